@@ -1,0 +1,45 @@
+//! The names of every channel between skylane's processes, in one place: Zenoh key
+//! expressions (between machines) and iceoryx2 service names (between processes on one
+//! drone). Payload types are in [`crate::wire`]; `docs/wire.md` lists each with its version.
+
+/// Root of every skylane Zenoh key.
+pub const ROOT: &str = "skylane";
+
+/// Telemetry samples of one drone: `skylane/telemetry/<drone_id>` ([`crate::wire::TelemetrySample`], JSON).
+pub fn telemetry(drone_id: &str) -> String {
+    format!("{ROOT}/telemetry/{drone_id}")
+}
+/// Every drone's telemetry.
+pub const TELEMETRY_ALL: &str = "skylane/telemetry/*";
+
+/// Liveliness token of one drone: `skylane/alive/drone/<drone_id>`.
+pub fn drone_alive(drone_id: &str) -> String {
+    format!("{ROOT}/alive/drone/{drone_id}")
+}
+/// Every drone's liveliness token.
+pub const DRONE_ALIVE_ALL: &str = "skylane/alive/drone/*";
+
+/// Signed manifest announcements and the queryable for the current manifest of a route:
+/// `skylane/registry/manifest/<route>`.
+pub fn manifest(route: &str) -> String {
+    format!("{ROOT}/registry/manifest/{route}")
+}
+/// Every route's manifest.
+pub const MANIFEST_ALL: &str = "skylane/registry/manifest/*";
+
+/// Queryable serving artifact bytes by sha256 in chunks:
+/// `skylane/registry/artifact/<sha256>/<chunk_index>`.
+pub fn artifact_chunk(sha256: &str, chunk: u64) -> String {
+    format!("{ROOT}/registry/artifact/{sha256}/{chunk}")
+}
+
+/// iceoryx2 service carrying camera frames from the controller to inference:
+/// `skylane/<drone_id>/frames`.
+pub fn frames_service(drone_id: &str) -> String {
+    format!("{ROOT}/{drone_id}/frames")
+}
+/// iceoryx2 service carrying yaw commands from inference to the controller:
+/// `skylane/<drone_id>/commands`.
+pub fn commands_service(drone_id: &str) -> String {
+    format!("{ROOT}/{drone_id}/commands")
+}

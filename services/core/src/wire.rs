@@ -1,0 +1,214 @@
+//! Versioned serde types that cross process and machine boundaries: the yaw command the
+//! inference service answers a frame with, the telemetry sample a drone publishes each
+//! step, and the manifest of a model artifact. Each carries `format_version`; a reader
+//! refuses a version it does not know with [`check_version`].
+//!
+//! The transports (iceoryx2 service names, Zenoh key expressions) are documented with the
+//! services that use them; these are only the payloads.
+
+use crate::geometry::Pose;
+use serde::{Deserialize, Serialize};
+
+/// Format version of [`YawCommand`].
+pub const YAW_COMMAND_VERSION: u32 = 1;
+/// Format version of [`TelemetrySample`].
+pub const TELEMETRY_VERSION: u32 = 1;
+/// Format version of [`ModelManifest`].
+pub const MODEL_MANIFEST_VERSION: u32 = 1;
+
+/// A payload of a format version this build does not read.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{what}: format version {found} is not supported (this build reads version {supported})")]
+pub struct VersionError {
+    /// Which payload.
+    pub what: &'static str,
+    /// The version found.
+    pub found: u32,
+    /// The version this build reads.
+    pub supported: u32,
+}
+
+/// Refuses a payload whose version is not `supported`.
+pub fn check_version(what: &'static str, found: u32, supported: u32) -> Result<(), VersionError> {
+    if found == supported {
+        Ok(())
+    } else {
+        Err(VersionError {
+            what,
+            found,
+            supported,
+        })
+    }
+}
+
+/// The inference service's answer to one camera frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct YawCommand {
+    /// Always [`YAW_COMMAND_VERSION`] when written by this build.
+    pub format_version: u32,
+    /// Sequence number of the frame this answers.
+    pub frame_seq: u64,
+    /// Relative yaw to turn by, radians, (-π, π].
+    pub yaw_rad: f64,
+    /// sha256 of the model artifact that computed it (hex).
+    pub model_sha256: String,
+    /// Time the model took for this frame, microseconds.
+    pub compute_us: u64,
+}
+
+/// State of a drone's flight.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FlightState {
+    /// Following commands.
+    Flying,
+    /// No finite command within the timeout: holding heading, hovering.
+    Failsafe,
+    /// The flight is over (completed, failed, or stopped).
+    Done,
+}
+
+/// One telemetry sample, published by a drone each step.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TelemetrySample {
+    /// Always [`TELEMETRY_VERSION`] when written by this build.
+    pub format_version: u32,
+    /// The drone's id.
+    pub drone_id: String,
+    /// The flight's id (unique per drone and take-off).
+    pub flight_id: String,
+    /// The route flown.
+    pub route: String,
+    /// Sequence number, from 0, one per step, no gaps at the sender.
+    pub seq: u64,
+    /// Seconds since the flight started.
+    pub time_s: f64,
+    /// The drone's pose (ground truth in simulation; the estimator's elsewhere).
+    pub pose: Pose,
+    /// The last yaw command applied, radians, if any.
+    pub last_command_rad: Option<f64>,
+    /// sha256 of the model that produced the last command, if any.
+    pub model_sha256: Option<String>,
+    /// Registry version of that model, if known.
+    pub model_version: Option<u64>,
+    /// Flight state.
+    pub state: FlightState,
+}
+
+/// What kind of regressor head a model has.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase")]
+pub enum HeadKind {
+    /// Fully connected network on one frame's features.
+    Fcnn,
+    /// GRU over the last `steps` frames' features.
+    Gru {
+        /// Frames in the window (2 or 4 in the paper).
+        steps: usize,
+    },
+}
+
+impl std::fmt::Display for HeadKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            HeadKind::Fcnn => f.write_str("fcnn"),
+            HeadKind::Gru { steps } => write!(f, "gru{steps}"),
+        }
+    }
+}
+
+/// Input normalisation applied before the backbone.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Normalisation {
+    /// Channel order the network sees: "rgb" or "bgr".
+    pub channel_order: String,
+    /// Pixel scale before the mean is subtracted (e.g. 255.0 for 0–255 input).
+    pub scale: f32,
+    /// Per-channel mean, in `channel_order`.
+    pub mean: [f32; 3],
+    /// Per-channel standard deviation, in `channel_order`.
+    pub std: [f32; 3],
+}
+
+/// The frozen backbone a head was trained on.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BackboneSpec {
+    /// Human-readable id, e.g. "vgg16-imagenet".
+    pub id: String,
+    /// sha256 of the backbone weights (hex).
+    pub sha256: String,
+    /// Input width, pixels.
+    pub input_width: u32,
+    /// Input height, pixels.
+    pub input_height: u32,
+    /// Adaptive-average-pool grid applied to pool5: [rows, cols].
+    pub feature_grid: [u32; 2],
+    /// Length of the feature vector (512 · rows · cols for VGG-16).
+    pub feature_dim: usize,
+    /// Input normalisation.
+    pub normalisation: Normalisation,
+}
+
+/// The manifest of a model artifact: everything needed to load it and check that it fits.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelManifest {
+    /// Always [`MODEL_MANIFEST_VERSION`] when written by this build.
+    pub format_version: u32,
+    /// The route the model was trained for.
+    pub route: String,
+    /// The head.
+    pub head: HeadKind,
+    /// Hidden layer sizes (FCNN) or hidden size (GRU, one entry).
+    pub hidden: Vec<usize>,
+    /// Dropout probability used in training.
+    pub dropout: f32,
+    /// The frozen backbone.
+    pub backbone: BackboneSpec,
+    /// sha256 of the dataset it was trained on (hex).
+    pub dataset_sha256: String,
+    /// sha256 of the head weights file (hex).
+    pub weights_sha256: String,
+    /// Final training loss (MSE, rad²).
+    pub train_loss: f64,
+    /// Final validation loss (MSE, rad²).
+    pub val_loss: f64,
+    /// Epochs trained.
+    pub epochs: usize,
+    /// Creation time, seconds since the Unix epoch.
+    pub created_unix_s: u64,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn telemetry_round_trip_and_version_check() {
+        let s = TelemetrySample {
+            format_version: TELEMETRY_VERSION,
+            drone_id: "d1".into(),
+            flight_id: "f1".into(),
+            route: "blocks-1".into(),
+            seq: 7,
+            time_s: 1.75,
+            pose: Pose::new(1.0, 2.0, 5.0, 0.1),
+            last_command_rad: Some(0.01),
+            model_sha256: None,
+            model_version: Some(3),
+            state: FlightState::Flying,
+        };
+        let j = serde_json::to_string(&s).expect("ser");
+        let back: TelemetrySample = serde_json::from_str(&j).expect("de");
+        assert_eq!(back, s);
+        assert!(check_version("telemetry", back.format_version, TELEMETRY_VERSION).is_ok());
+        let e = check_version("telemetry", 9, TELEMETRY_VERSION).expect_err("v9");
+        assert!(e.to_string().contains("version 9"));
+    }
+
+    #[test]
+    fn head_kind_serde() {
+        let j = serde_json::to_string(&HeadKind::Gru { steps: 4 }).expect("ser");
+        assert_eq!(j, r#"{"kind":"gru","steps":4}"#);
+        assert_eq!(HeadKind::Gru { steps: 2 }.to_string(), "gru2");
+    }
+}

@@ -1,0 +1,34 @@
+//! Helpers shared by skylane's end-to-end tests: where the built binaries and the
+//! repository's config live.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+/// The repository root.
+pub fn repo_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .map(Path::to_path_buf)
+        .unwrap_or_else(|| PathBuf::from("."))
+}
+
+/// Path of a workspace binary, built into the same target directory as the tests.
+/// Run `cargo build --workspace` (the README's test command does) before the tests.
+pub fn bin(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().unwrap_or_default();
+    // target/<profile>/deps/<test> → target/<profile>/<name>
+    let dir = exe
+        .parent()
+        .and_then(Path::parent)
+        .map(Path::to_path_buf)
+        .unwrap_or_default();
+    dir.join(name)
+}
+
+/// A `skylane` command run from the repository root.
+pub fn skylane() -> Command {
+    let mut c = Command::new(bin("skylane"));
+    c.current_dir(repo_root());
+    c.env("SKYLANE_ROUTES_DIR", repo_root().join("fleet-config/routes"));
+    c
+}
