@@ -1,0 +1,234 @@
+//! Dataset collection: fly the navigation envelope of a route, render every frame, label it,
+//! and write it to an MCAP dataset with `skylane-dataset`.
+//!
+//! Order of work: generate the world, plan and fly every path (cheap, no rendering), check
+//! every pose lies in the world, then open one [`Renderer`] and the [`DatasetWriter`] and
+//! stream frames path by path. The writer writes `<out>.partial` and renames it when
+//! finished, so an error (or a full disk) never leaves a file that looks like a dataset.
+
+use crate::envelope::{self, PathFrame};
+use crate::error::{Result, SimError};
+use crate::flight::FlightConfig;
+use crate::render::{validate_size, Renderer};
+use crate::world::World;
+use skylane_core::{params, Route};
+use skylane_dataset::{CameraInfo, DatasetMeta, DatasetWriter, Frame, FrameLabel};
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::time::Instant;
+
+/// What to collect.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CollectConfig {
+    /// Envelope paths besides the optimal one.
+    pub aux_paths: usize,
+    /// Image width, pixels.
+    pub width: u32,
+    /// Image height, pixels.
+    pub height: u32,
+    /// Seed of the envelope.
+    pub seed: u64,
+    /// The dataset file to write.
+    pub out: PathBuf,
+}
+
+impl CollectConfig {
+    /// The paper's settings (16 aux paths, 512x288, seed 0) writing to `out`.
+    pub fn new(out: impl Into<PathBuf>) -> Self {
+        Self {
+            aux_paths: params::ENVELOPE_AUX_PATHS,
+            width: params::IMAGE_WIDTH,
+            height: params::IMAGE_HEIGHT,
+            seed: 0,
+            out: out.into(),
+        }
+    }
+}
+
+/// Progress of a collection, reported after each frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Progress {
+    /// Frames written so far.
+    pub frames_done: u64,
+    /// Frames in the whole dataset.
+    pub frames_total: u64,
+    /// The path being rendered.
+    pub path: u32,
+    /// Paths in the dataset.
+    pub paths: u32,
+}
+
+/// What a collection wrote (Table 1's columns and the file).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Summary {
+    /// The route.
+    pub route: String,
+    /// Images written.
+    pub images: u64,
+    /// Paths flown (optimal included).
+    pub paths: u32,
+    /// The route's length, metres.
+    pub route_length_m: f64,
+    /// Distance flown over all paths, metres.
+    pub flown_m: f64,
+    /// The route's Sum of Angle Change, radians.
+    pub sac_rad: f64,
+    /// The dataset file.
+    pub out: PathBuf,
+    /// Its size, bytes.
+    pub bytes: u64,
+    /// Its sha256, hex.
+    pub sha256: String,
+    /// Wall time of the whole collection, seconds.
+    pub wall_s: f64,
+    /// Of which rendering, seconds.
+    pub render_s: f64,
+    /// The graphics adapter used.
+    pub adapter: String,
+}
+
+impl std::fmt::Display for Summary {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{}: {} images over {} paths, route {:.1} m (flown {:.1} m in all), SAC {:.2} rad; \
+             {} in {:.1} s ({:.1} MB, sha256 {})",
+            self.route,
+            self.images,
+            self.paths,
+            self.route_length_m,
+            self.flown_m,
+            self.sac_rad,
+            self.out.display(),
+            self.wall_s,
+            self.bytes as f64 / 1e6,
+            &self.sha256[..self.sha256.len().min(12)]
+        )
+    }
+}
+
+/// Plans and flies every path of the envelope; checks every pose lies in the world.
+pub fn fly_envelope(
+    route: &Route,
+    world: &World,
+    aux_paths: usize,
+    seed: u64,
+) -> Result<Vec<(u32, Vec<PathFrame>)>> {
+    let flight = FlightConfig::for_route(route);
+    let mut out = Vec::with_capacity(aux_paths + 1);
+    for p in envelope::plan(route, aux_paths, seed) {
+        let frames = envelope::fly(route, &p, &flight)?;
+        for f in &frames {
+            world.check_inside(f.pose.x, f.pose.y)?;
+        }
+        out.push((p.index, frames));
+    }
+    Ok(out)
+}
+
+/// Collects the dataset of `route`; `progress` is called after every frame.
+pub fn collect(route: &Route, cfg: &CollectConfig, mut progress: impl FnMut(&Progress)) -> Result<Summary> {
+    let start = Instant::now();
+    validate_size(cfg.width, cfg.height)?;
+    if cfg.aux_paths > 10_000 {
+        return Err(SimError::Config(format!(
+            "{} auxiliary paths is absurd (at most 10000)",
+            cfg.aux_paths
+        )));
+    }
+    if let Some(dir) = cfg.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        if !dir.is_dir() {
+            return Err(SimError::Io {
+                path: cfg.out.clone(),
+                source: std::io::Error::new(
+                    std::io::ErrorKind::NotFound,
+                    format!("the folder {} does not exist", dir.display()),
+                ),
+            });
+        }
+    }
+    let world = World::generate(route)?;
+    let paths = fly_envelope(route, &world, cfg.aux_paths, cfg.seed)?;
+    let total: u64 = paths.iter().map(|(_, f)| f.len() as u64).sum();
+    let flown_m: f64 = paths
+        .iter()
+        .map(|(_, f)| f.windows(2).map(|w| (w[1].pose.xy() - w[0].pose.xy()).norm()).sum::<f64>())
+        .sum();
+    let mut renderer = Renderer::new(&world, cfg.width, cfg.height)?;
+    let mut extra = BTreeMap::new();
+    extra.insert("world_kind".into(), world.spec.kind.to_string());
+    extra.insert("world_seed".into(), world.spec.seed.to_string());
+    extra.insert("world_fingerprint".into(), format!("{:016x}", world.fingerprint()));
+    extra.insert("renderer".into(), renderer.adapter_name().to_string());
+    extra.insert("msaa_samples".into(), renderer.config().msaa_samples.to_string());
+    extra.insert(
+        "envelope".into(),
+        format!(
+            "position jitter U[-{p},{p}] m per axis; heading jitter U[-{h},{h}] rad on the initial heading and every step",
+            p = params::ENVELOPE_POSITION_JITTER_M,
+            h = params::ENVELOPE_HEADING_JITTER_RAD
+        ),
+    );
+    let meta = DatasetMeta {
+        format_version: skylane_dataset::DATASET_FORMAT_VERSION,
+        route_toml: route.to_toml(),
+        route_name: route.name.clone(),
+        camera: CameraInfo {
+            width: cfg.width,
+            height: cfg.height,
+            hfov_deg: renderer.config().hfov_deg,
+        },
+        aux_paths: cfg.aux_paths as u32,
+        seed: cfg.seed,
+        time_step_s: params::TIME_STEP_S,
+        sim_version: format!("skylane-sim {} (wgpu, {})", crate::SIM_VERSION, renderer.adapter_name()),
+        extra,
+    };
+    let ds = |e: skylane_dataset::DatasetError| SimError::Dataset(e.to_string());
+    let mut writer = DatasetWriter::create(&cfg.out, &meta).map_err(ds)?;
+    let mut done = 0u64;
+    let mut render_s = 0.0;
+    let n_paths = paths.len() as u32;
+    for (index, frames) in &paths {
+        for f in frames {
+            let t = Instant::now();
+            let image = renderer.render(&f.pose)?;
+            render_s += t.elapsed().as_secs_f64();
+            writer
+                .write(&Frame {
+                    path: *index,
+                    step: f.step,
+                    time_s: f.time_s,
+                    pose: f.pose,
+                    label: FrameLabel {
+                        yaw_rad: f.label_yaw_rad,
+                        next_waypoint: f.next_waypoint,
+                    },
+                    image,
+                })
+                .map_err(ds)?;
+            done += 1;
+            progress(&Progress {
+                frames_done: done,
+                frames_total: total,
+                path: *index,
+                paths: n_paths,
+            });
+        }
+    }
+    let s = writer.finish().map_err(ds)?;
+    Ok(Summary {
+        route: route.name.clone(),
+        images: s.frames,
+        paths: s.paths,
+        route_length_m: route.length_m(),
+        flown_m,
+        sac_rad: route.sac_rad(),
+        out: cfg.out.clone(),
+        bytes: s.bytes,
+        sha256: s.sha256,
+        wall_s: start.elapsed().as_secs_f64(),
+        render_s,
+        adapter: renderer.adapter_name().to_string(),
+    })
+}

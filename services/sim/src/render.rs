@@ -1,0 +1,1007 @@
+//! The headless `wgpu` renderer: created once per world and camera size, then asked for
+//! frame after frame.
+//!
+//! Each [`Renderer::render`] updates one uniform buffer, culls terrain chunks and tree
+//! batches against the view frustum (picking each chunk's level of detail by distance),
+//! draws a depth-only shadow map from the sun around the camera, then the sky, the terrain
+//! or floor, lake ice, instanced boxes and instanced trees into a 4x multisampled target,
+//! resolves it and reads it back as RGB. On machines without a GPU wgpu runs on Mesa's
+//! CPU Vulkan driver (lavapipe), or GL on llvmpipe.
+
+use crate::error::{Result, SimError};
+use crate::mesh::{self, material, MeshData, MeshRange, INSTANCE_FLOATS, VERTEX_FLOATS};
+use crate::world::{TreeKind, World};
+use image::RgbImage;
+use nalgebra::{Matrix4, Point3, Vector3, Vector4};
+use skylane_core::{params, Pose, WorldKind};
+use std::sync::mpsc;
+
+/// Limits and quality settings of the renderer.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RenderConfig {
+    /// Horizontal field of view, degrees.
+    pub hfov_deg: f64,
+    /// Multisample anti-aliasing samples (1 or 4).
+    pub msaa_samples: u32,
+    /// Shadow-map resolution, texels per side.
+    pub shadow_map_size: u32,
+    /// Half-width of the square the shadow map covers around the camera, metres.
+    pub shadow_radius_m: f32,
+    /// Near clipping plane, metres.
+    pub near_m: f32,
+    /// Far clipping plane, metres.
+    pub far_m: f32,
+    /// Terrain chunk side, metres.
+    pub chunk_m: f64,
+    /// Camera distances where the terrain switches to its next coarser level, metres.
+    pub lod_distances_m: [f64; 3],
+    /// Trees farther than this are not drawn, metres.
+    pub tree_draw_distance_m: f64,
+}
+
+impl Default for RenderConfig {
+    fn default() -> Self {
+        Self {
+            hfov_deg: params::CAMERA_HFOV_DEG,
+            msaa_samples: 4,
+            shadow_map_size: 1024,
+            shadow_radius_m: 45.0,
+            near_m: 0.1,
+            far_m: 1600.0,
+            chunk_m: 32.0,
+            lod_distances_m: [70.0, 160.0, 340.0],
+            tree_draw_distance_m: 280.0,
+        }
+    }
+}
+
+/// The largest image side the renderer accepts, pixels.
+pub const MAX_IMAGE_SIDE: u32 = 4096;
+/// The smallest image side, pixels.
+pub const MIN_IMAGE_SIDE: u32 = 8;
+/// The most elongated image accepted (longer side over shorter side).
+pub const MAX_ASPECT: f64 = 8.0;
+
+/// Checks a camera size: not zero, not huge, not absurdly elongated.
+pub fn validate_size(width: u32, height: u32) -> Result<()> {
+    let bad = |reason: String| SimError::InvalidCamera {
+        width,
+        height,
+        reason,
+    };
+    if width < MIN_IMAGE_SIDE || height < MIN_IMAGE_SIDE {
+        return Err(bad(format!("each side must be at least {MIN_IMAGE_SIDE} pixels")));
+    }
+    if width > MAX_IMAGE_SIDE || height > MAX_IMAGE_SIDE {
+        return Err(bad(format!("each side must be at most {MAX_IMAGE_SIDE} pixels")));
+    }
+    let aspect = width.max(height) as f64 / width.min(height) as f64;
+    if aspect > MAX_ASPECT {
+        return Err(bad(format!(
+            "aspect ratio {aspect:.1} exceeds {MAX_ASPECT} (longer over shorter side)"
+        )));
+    }
+    Ok(())
+}
+
+const COLOR_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rgba8UnormSrgb;
+const DEPTH_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Depth32Float;
+const GLOBALS_BYTES: u64 = 3 * 64 + 7 * 16;
+
+struct Chunk {
+    center: [f64; 3],
+    radius: f64,
+    /// Per level: the mesh, or `None` where it is never needed (far from the route).
+    lods: Vec<Option<MeshRange>>,
+    conifers: std::ops::Range<u32>,
+    broadleaves: std::ops::Range<u32>,
+}
+
+/// A headless renderer of one world at one image size.
+pub struct Renderer {
+    device: wgpu::Device,
+    queue: wgpu::Queue,
+    adapter_name: String,
+    width: u32,
+    height: u32,
+    config: RenderConfig,
+    kind: WorldKind,
+    globals: wgpu::Buffer,
+    bind_group: wgpu::BindGroup,
+    shadow_bind_group: wgpu::BindGroup,
+    main_pipeline: wgpu::RenderPipeline,
+    sky_pipeline: wgpu::RenderPipeline,
+    shadow_pipeline: wgpu::RenderPipeline,
+    static_vb: wgpu::Buffer,
+    static_ib: wgpu::Buffer,
+    object_vb: wgpu::Buffer,
+    object_ib: wgpu::Buffer,
+    instances: wgpu::Buffer,
+    color_msaa: Option<wgpu::TextureView>,
+    color: wgpu::Texture,
+    color_view: wgpu::TextureView,
+    depth_view: wgpu::TextureView,
+    shadow_view: wgpu::TextureView,
+    readback: wgpu::Buffer,
+    padded_row: u32,
+    // What to draw.
+    floor: Option<MeshRange>,
+    ice: Vec<MeshRange>,
+    chunks: Vec<Chunk>,
+    box_mesh: MeshRange,
+    conifer_mesh: MeshRange,
+    broadleaf_mesh: MeshRange,
+    boxes: std::ops::Range<u32>,
+    sky: crate::world::Sky,
+    texture_seed: f32,
+    /// Reused per frame: terrain draws (chunk, level).
+    draws: Vec<(usize, usize)>,
+    frames: u64,
+}
+
+/// Instance slots of the identity instances used by static meshes.
+const INST_FLOOR: u32 = 0;
+const INST_TERRAIN: u32 = 1;
+const INST_ICE: u32 = 2;
+
+fn identity_instance(out: &mut Vec<f32>, mat: u32) {
+    out.extend_from_slice(&[0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, mat as f32]);
+    out.extend_from_slice(&[1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]);
+}
+
+impl Renderer {
+    /// A renderer of `world` producing `width` x `height` frames, with default settings.
+    pub fn new(world: &World, width: u32, height: u32) -> Result<Self> {
+        Self::with_config(world, width, height, RenderConfig::default())
+    }
+
+    /// A renderer with explicit settings.
+    pub fn with_config(world: &World, width: u32, height: u32, config: RenderConfig) -> Result<Self> {
+        validate_size(width, height)?;
+        if !(config.msaa_samples == 1 || config.msaa_samples == 4) {
+            return Err(SimError::Config(format!(
+                "msaa_samples must be 1 or 4, got {}",
+                config.msaa_samples
+            )));
+        }
+        let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
+        desc.backends = wgpu::Backends::from_env().unwrap_or(wgpu::Backends::VULKAN | wgpu::Backends::GL);
+        let instance = wgpu::Instance::new(desc);
+        let adapter = pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
+            power_preference: wgpu::PowerPreference::HighPerformance,
+            force_fallback_adapter: false,
+            compatible_surface: None,
+            apply_limit_buckets: false,
+        }))
+        .map_err(|e| SimError::NoAdapter { detail: e.to_string() })?;
+        let info = adapter.get_info();
+        let adapter_name = format!("{} ({:?}, {:?})", info.name, info.backend, info.device_type);
+        tracing::info!("renderer adapter: {adapter_name}");
+        let limits = adapter.limits();
+        if width > limits.max_texture_dimension_2d || height > limits.max_texture_dimension_2d {
+            return Err(SimError::InvalidCamera {
+                width,
+                height,
+                reason: format!(
+                    "the adapter supports at most {} pixels per side",
+                    limits.max_texture_dimension_2d
+                ),
+            });
+        }
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("skylane-sim"),
+            required_features: wgpu::Features::empty(),
+            required_limits: wgpu::Limits::downlevel_defaults().using_resolution(limits),
+            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            memory_hints: wgpu::MemoryHints::Performance,
+            trace: wgpu::Trace::Off,
+        }))
+        .map_err(|e| SimError::Device {
+            adapter: adapter_name.clone(),
+            detail: e.to_string(),
+        })?;
+
+        // ---- geometry ----
+        let mut statics = MeshData::default();
+        let mut instances: Vec<f32> = Vec::new();
+        identity_instance(&mut instances, material::FLOOR);
+        identity_instance(&mut instances, material::TERRAIN);
+        identity_instance(&mut instances, material::ICE);
+        let mut floor = None;
+        let mut ice = Vec::new();
+        let mut chunks = Vec::new();
+        match world.spec.kind {
+            WorldKind::Blocks => floor = Some(statics.append(&mesh::floor_quad(world))),
+            WorldKind::Landscape => {
+                for l in &world.lakes {
+                    ice.push(statics.append(&mesh::ice_disc(l)));
+                }
+                chunks = build_chunks(world, &config, &mut statics);
+            }
+        }
+        let mut objects = MeshData::default();
+        let box_mesh = objects.append(&mesh::unit_box());
+        let conifer_mesh = objects.append(&mesh::conifer());
+        let broadleaf_mesh = objects.append(&mesh::broadleaf());
+
+        let first_box = (instances.len() / INSTANCE_FLOATS) as u32;
+        for b in &world.blocks {
+            instances.extend_from_slice(&[
+                b.base[0] as f32,
+                b.base[1] as f32,
+                b.base[2] as f32,
+                b.rotation as f32,
+                b.size[0] as f32,
+                b.size[1] as f32,
+                b.size[2] as f32,
+                b.pattern.material() as f32,
+                b.color_a[0],
+                b.color_a[1],
+                b.color_a[2],
+                1.0,
+                b.color_b[0],
+                b.color_b[1],
+                b.color_b[2],
+                1.0,
+            ]);
+        }
+        let boxes = first_box..(instances.len() / INSTANCE_FLOATS) as u32;
+        // Trees sorted by chunk and kind, so each chunk draws two contiguous ranges.
+        if !chunks.is_empty() {
+            let nx = chunks_per_row(world, &config);
+            let mut order: Vec<(usize, u8, usize)> = world
+                .trees
+                .iter()
+                .enumerate()
+                .map(|(i, t)| {
+                    let ci = chunk_index(world, &config, nx, t.base[0], t.base[1]);
+                    (ci, (t.kind == TreeKind::Broadleaf) as u8, i)
+                })
+                .collect();
+            order.sort();
+            let mut k = 0;
+            for (ci, chunk) in chunks.iter_mut().enumerate() {
+                for kind in 0..2u8 {
+                    let start = (instances.len() / INSTANCE_FLOATS) as u32;
+                    while k < order.len() && order[k].0 == ci && order[k].1 == kind {
+                        let t = &world.trees[order[k].2];
+                        instances.extend_from_slice(&[
+                            t.base[0] as f32,
+                            t.base[1] as f32,
+                            t.base[2] as f32,
+                            t.rotation as f32,
+                            t.radius as f32,
+                            t.radius as f32,
+                            t.height as f32,
+                            material::PLAIN as f32,
+                            t.color[0],
+                            t.color[1],
+                            t.color[2],
+                            1.0,
+                            0.0,
+                            0.0,
+                            0.0,
+                            1.0,
+                        ]);
+                        k += 1;
+                    }
+                    let end = (instances.len() / INSTANCE_FLOATS) as u32;
+                    if kind == 0 {
+                        chunk.conifers = start..end;
+                    } else {
+                        chunk.broadleaves = start..end;
+                    }
+                }
+            }
+        }
+        let buf = |label: &str, data: &[u8], usage: wgpu::BufferUsages| {
+            let b = device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some(label),
+                size: (data.len() as u64).max(16).next_multiple_of(4),
+                usage: usage | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            });
+            queue.write_buffer(&b, 0, data);
+            b
+        };
+        let static_vb = buf("static-vb", bytemuck::cast_slice(&statics.vertices), wgpu::BufferUsages::VERTEX);
+        let static_ib = buf("static-ib", bytemuck::cast_slice(&statics.indices), wgpu::BufferUsages::INDEX);
+        let object_vb = buf("object-vb", bytemuck::cast_slice(&objects.vertices), wgpu::BufferUsages::VERTEX);
+        let object_ib = buf("object-ib", bytemuck::cast_slice(&objects.indices), wgpu::BufferUsages::INDEX);
+        let instance_buf = buf("instances", bytemuck::cast_slice(&instances), wgpu::BufferUsages::VERTEX);
+        tracing::debug!(
+            static_vertices = statics.vertex_count(),
+            static_triangles = statics.indices.len() / 3,
+            instances = instances.len() / INSTANCE_FLOATS,
+            "renderer geometry uploaded"
+        );
+
+        // ---- targets ----
+        let size3 = wgpu::Extent3d {
+            width,
+            height,
+            depth_or_array_layers: 1,
+        };
+        let tex = |label: &str, size: wgpu::Extent3d, samples: u32, format, usage| {
+            device.create_texture(&wgpu::TextureDescriptor {
+                label: Some(label),
+                size,
+                mip_level_count: 1,
+                sample_count: samples,
+                dimension: wgpu::TextureDimension::D2,
+                format,
+                usage,
+                view_formats: &[],
+            })
+        };
+        let samples = config.msaa_samples;
+        let color = tex(
+            "color",
+            size3,
+            1,
+            COLOR_FORMAT,
+            wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::COPY_SRC,
+        );
+        let color_view = color.create_view(&Default::default());
+        let color_msaa = (samples > 1).then(|| {
+            tex("color-msaa", size3, samples, COLOR_FORMAT, wgpu::TextureUsages::RENDER_ATTACHMENT)
+                .create_view(&Default::default())
+        });
+        let depth_view = tex("depth", size3, samples, DEPTH_FORMAT, wgpu::TextureUsages::RENDER_ATTACHMENT)
+            .create_view(&Default::default());
+        let ss = config.shadow_map_size;
+        let shadow_view = tex(
+            "shadow",
+            wgpu::Extent3d {
+                width: ss,
+                height: ss,
+                depth_or_array_layers: 1,
+            },
+            1,
+            DEPTH_FORMAT,
+            wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::TEXTURE_BINDING,
+        )
+        .create_view(&Default::default());
+        let padded_row = (width * 4).next_multiple_of(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT);
+        let readback = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("readback"),
+            size: padded_row as u64 * height as u64,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+
+        // ---- pipelines ----
+        let globals = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("globals"),
+            size: GLOBALS_BYTES,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let sampler = device.create_sampler(&wgpu::SamplerDescriptor {
+            label: Some("shadow"),
+            mag_filter: wgpu::FilterMode::Linear,
+            min_filter: wgpu::FilterMode::Linear,
+            compare: Some(wgpu::CompareFunction::LessEqual),
+            ..Default::default()
+        });
+        let vis = wgpu::ShaderStages::VERTEX | wgpu::ShaderStages::FRAGMENT;
+        let uniform_entry = wgpu::BindGroupLayoutEntry {
+            binding: 0,
+            visibility: vis,
+            ty: wgpu::BindingType::Buffer {
+                ty: wgpu::BufferBindingType::Uniform,
+                has_dynamic_offset: false,
+                min_binding_size: None,
+            },
+            count: None,
+        };
+        let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some("main"),
+            entries: &[
+                uniform_entry,
+                wgpu::BindGroupLayoutEntry {
+                    binding: 1,
+                    visibility: wgpu::ShaderStages::FRAGMENT,
+                    ty: wgpu::BindingType::Texture {
+                        sample_type: wgpu::TextureSampleType::Depth,
+                        view_dimension: wgpu::TextureViewDimension::D2,
+                        multisampled: false,
+                    },
+                    count: None,
+                },
+                wgpu::BindGroupLayoutEntry {
+                    binding: 2,
+                    visibility: wgpu::ShaderStages::FRAGMENT,
+                    ty: wgpu::BindingType::Sampler(wgpu::SamplerBindingType::Comparison),
+                    count: None,
+                },
+            ],
+        });
+        let shadow_layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some("shadow"),
+            entries: &[uniform_entry],
+        });
+        let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("main"),
+            layout: &layout,
+            entries: &[
+                wgpu::BindGroupEntry {
+                    binding: 0,
+                    resource: globals.as_entire_binding(),
+                },
+                wgpu::BindGroupEntry {
+                    binding: 1,
+                    resource: wgpu::BindingResource::TextureView(&shadow_view),
+                },
+                wgpu::BindGroupEntry {
+                    binding: 2,
+                    resource: wgpu::BindingResource::Sampler(&sampler),
+                },
+            ],
+        });
+        let shadow_bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("shadow"),
+            layout: &shadow_layout,
+            entries: &[wgpu::BindGroupEntry {
+                binding: 0,
+                resource: globals.as_entire_binding(),
+            }],
+        });
+        let shader = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some("skylane-sim"),
+            source: wgpu::ShaderSource::Wgsl(include_str!("shader.wgsl").into()),
+        });
+        let pl = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some("main"),
+            bind_group_layouts: &[Some(&layout)],
+            immediate_size: 0,
+        });
+        let shadow_pl = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some("shadow"),
+            bind_group_layouts: &[Some(&shadow_layout)],
+            immediate_size: 0,
+        });
+        let vertex_attrs = wgpu::vertex_attr_array![0 => Float32x3, 1 => Float32x3, 2 => Float32x4];
+        let instance_attrs =
+            wgpu::vertex_attr_array![3 => Float32x4, 4 => Float32x4, 5 => Float32x4, 6 => Float32x4];
+        let vbufs = [
+            Some(wgpu::VertexBufferLayout {
+                array_stride: (VERTEX_FLOATS * 4) as u64,
+                step_mode: wgpu::VertexStepMode::Vertex,
+                attributes: &vertex_attrs,
+            }),
+            Some(wgpu::VertexBufferLayout {
+                array_stride: (INSTANCE_FLOATS * 4) as u64,
+                step_mode: wgpu::VertexStepMode::Instance,
+                attributes: &instance_attrs,
+            }),
+        ];
+        let depth_state = |write: bool, cmp: wgpu::CompareFunction, bias: wgpu::DepthBiasState| {
+            Some(wgpu::DepthStencilState {
+                format: DEPTH_FORMAT,
+                depth_write_enabled: Some(write),
+                depth_compare: Some(cmp),
+                stencil: Default::default(),
+                bias,
+            })
+        };
+        let ms = wgpu::MultisampleState {
+            count: samples,
+            mask: !0,
+            alpha_to_coverage_enabled: false,
+        };
+        let target = [Some(wgpu::ColorTargetState {
+            format: COLOR_FORMAT,
+            blend: None,
+            write_mask: wgpu::ColorWrites::ALL,
+        })];
+        let main_pipeline = device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
+            label: Some("main"),
+            layout: Some(&pl),
+            vertex: wgpu::VertexState {
+                module: &shader,
+                entry_point: Some("vs_main"),
+                compilation_options: Default::default(),
+                buffers: &vbufs,
+            },
+            primitive: wgpu::PrimitiveState::default(),
+            depth_stencil: depth_state(true, wgpu::CompareFunction::Less, Default::default()),
+            multisample: ms,
+            fragment: Some(wgpu::FragmentState {
+                module: &shader,
+                entry_point: Some("fs_main"),
+                compilation_options: Default::default(),
+                targets: &target,
+            }),
+            multiview_mask: None,
+            cache: None,
+        });
+        let sky_pipeline = device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
+            label: Some("sky"),
+            layout: Some(&pl),
+            vertex: wgpu::VertexState {
+                module: &shader,
+                entry_point: Some("vs_sky"),
+                compilation_options: Default::default(),
+                buffers: &[],
+            },
+            primitive: wgpu::PrimitiveState::default(),
+            depth_stencil: depth_state(false, wgpu::CompareFunction::Always, Default::default()),
+            multisample: ms,
+            fragment: Some(wgpu::FragmentState {
+                module: &shader,
+                entry_point: Some("fs_sky"),
+                compilation_options: Default::default(),
+                targets: &target,
+            }),
+            multiview_mask: None,
+            cache: None,
+        });
+        let shadow_pipeline = device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
+            label: Some("shadow"),
+            layout: Some(&shadow_pl),
+            vertex: wgpu::VertexState {
+                module: &shader,
+                entry_point: Some("vs_shadow"),
+                compilation_options: Default::default(),
+                buffers: &vbufs,
+            },
+            primitive: wgpu::PrimitiveState::default(),
+            depth_stencil: depth_state(
+                true,
+                wgpu::CompareFunction::Less,
+                wgpu::DepthBiasState {
+                    constant: 2,
+                    slope_scale: 2.0,
+                    clamp: 0.0,
+                },
+            ),
+            multisample: wgpu::MultisampleState::default(),
+            fragment: None,
+            multiview_mask: None,
+            cache: None,
+        });
+
+        Ok(Self {
+            device,
+            queue,
+            adapter_name,
+            width,
+            height,
+            kind: world.spec.kind,
+            globals,
+            bind_group,
+            shadow_bind_group,
+            main_pipeline,
+            sky_pipeline,
+            shadow_pipeline,
+            static_vb,
+            static_ib,
+            object_vb,
+            object_ib,
+            instances: instance_buf,
+            color_msaa,
+            color,
+            color_view,
+            depth_view,
+            shadow_view,
+            readback,
+            padded_row,
+            floor,
+            ice,
+            chunks,
+            box_mesh,
+            conifer_mesh,
+            broadleaf_mesh,
+            boxes,
+            sky: world.sky.clone(),
+            texture_seed: (world.texture_seed % 4096) as f32,
+            draws: Vec::new(),
+            frames: 0,
+            config,
+        })
+    }
+
+    /// Image width, pixels.
+    pub fn width(&self) -> u32 {
+        self.width
+    }
+
+    /// Image height, pixels.
+    pub fn height(&self) -> u32 {
+        self.height
+    }
+
+    /// The graphics adapter in use (name, backend, device type).
+    pub fn adapter_name(&self) -> &str {
+        &self.adapter_name
+    }
+
+    /// The renderer's settings.
+    pub fn config(&self) -> &RenderConfig {
+        &self.config
+    }
+
+    /// Frames rendered so far.
+    pub fn frames(&self) -> u64 {
+        self.frames
+    }
+
+    /// Renders the view from `pose` (camera at the pose's height, looking along its heading,
+    /// horizontal) as an RGB image.
+    pub fn render(&mut self, pose: &Pose) -> Result<RgbImage> {
+        let mut img = RgbImage::new(self.width, self.height);
+        self.render_into(pose, &mut img)?;
+        Ok(img)
+    }
+
+    /// Renders into an existing RGB buffer of this renderer's size (`width * height * 3`
+    /// bytes, row-major), e.g. a shared-memory sample.
+    pub fn render_into(&mut self, pose: &Pose, out: &mut [u8]) -> Result<()> {
+        if !pose.is_finite() {
+            return Err(SimError::NonFinitePose(*pose));
+        }
+        let need = self.width as usize * self.height as usize * 3;
+        if out.len() != need {
+            return Err(SimError::Render(format!(
+                "output buffer holds {} bytes, a {}x{} RGB frame needs {need}",
+                out.len(),
+                self.width,
+                self.height
+            )));
+        }
+        let cam = CameraMatrices::new(pose, self.width, self.height, &self.config);
+        let (light, texel) = self.light_matrix(pose);
+        self.write_globals(&cam, &light, texel);
+        self.select_terrain(&cam);
+
+        let mut enc = self
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("frame") });
+        let cam_xy = [pose.x, pose.y];
+        {
+            let mut pass = enc.begin_render_pass(&wgpu::RenderPassDescriptor {
+                label: Some("shadow"),
+                color_attachments: &[],
+                depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
+                    view: &self.shadow_view,
+                    depth_ops: Some(wgpu::Operations {
+                        load: wgpu::LoadOp::Clear(1.0),
+                        store: wgpu::StoreOp::Store,
+                    }),
+                    stencil_ops: None,
+                }),
+                timestamp_writes: None,
+                occlusion_query_set: None,
+                multiview_mask: None,
+            });
+            pass.set_pipeline(&self.shadow_pipeline);
+            pass.set_bind_group(0, &self.shadow_bind_group, &[]);
+            pass.set_vertex_buffer(0, self.object_vb.slice(..));
+            pass.set_vertex_buffer(1, self.instances.slice(..));
+            pass.set_index_buffer(self.object_ib.slice(..), wgpu::IndexFormat::Uint32);
+            draw_range(&mut pass, self.box_mesh, self.boxes.clone());
+            let reach = self.config.shadow_radius_m as f64 * 1.5;
+            for c in &self.chunks {
+                let d = ((c.center[0] - cam_xy[0]).powi(2) + (c.center[1] - cam_xy[1]).powi(2)).sqrt();
+                if d - c.radius < reach {
+                    draw_range(&mut pass, self.conifer_mesh, c.conifers.clone());
+                    draw_range(&mut pass, self.broadleaf_mesh, c.broadleaves.clone());
+                }
+            }
+        }
+        {
+            let (view, resolve) = match &self.color_msaa {
+                Some(m) => (m, Some(&self.color_view)),
+                None => (&self.color_view, None),
+            };
+            let mut pass = enc.begin_render_pass(&wgpu::RenderPassDescriptor {
+                label: Some("main"),
+                color_attachments: &[Some(wgpu::RenderPassColorAttachment {
+                    view,
+                    depth_slice: None,
+                    resolve_target: resolve,
+                    ops: wgpu::Operations {
+                        load: wgpu::LoadOp::Clear(wgpu::Color::BLACK),
+                        store: wgpu::StoreOp::Store,
+                    },
+                })],
+                depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
+                    view: &self.depth_view,
+                    depth_ops: Some(wgpu::Operations {
+                        load: wgpu::LoadOp::Clear(1.0),
+                        store: wgpu::StoreOp::Discard,
+                    }),
+                    stencil_ops: None,
+                }),
+                timestamp_writes: None,
+                occlusion_query_set: None,
+                multiview_mask: None,
+            });
+            pass.set_bind_group(0, &self.bind_group, &[]);
+            pass.set_pipeline(&self.sky_pipeline);
+            pass.draw(0..3, 0..1);
+            pass.set_pipeline(&self.main_pipeline);
+            // Static meshes.
+            pass.set_vertex_buffer(0, self.static_vb.slice(..));
+            pass.set_vertex_buffer(1, self.instances.slice(..));
+            pass.set_index_buffer(self.static_ib.slice(..), wgpu::IndexFormat::Uint32);
+            if let Some(f) = self.floor {
+                draw_range(&mut pass, f, INST_FLOOR..INST_FLOOR + 1);
+            }
+            for &(ci, lod) in &self.draws {
+                if let Some(r) = self.chunks[ci].lods[lod] {
+                    draw_range(&mut pass, r, INST_TERRAIN..INST_TERRAIN + 1);
+                }
+            }
+            for &r in &self.ice {
+                draw_range(&mut pass, r, INST_ICE..INST_ICE + 1);
+            }
+            // Instanced objects.
+            pass.set_vertex_buffer(0, self.object_vb.slice(..));
+            pass.set_index_buffer(self.object_ib.slice(..), wgpu::IndexFormat::Uint32);
+            draw_range(&mut pass, self.box_mesh, self.boxes.clone());
+            let tree_far = self.config.tree_draw_distance_m;
+            for &(ci, _) in &self.draws {
+                let c = &self.chunks[ci];
+                let d = ((c.center[0] - cam_xy[0]).powi(2) + (c.center[1] - cam_xy[1]).powi(2)).sqrt();
+                if d - c.radius < tree_far {
+                    draw_range(&mut pass, self.conifer_mesh, c.conifers.clone());
+                    draw_range(&mut pass, self.broadleaf_mesh, c.broadleaves.clone());
+                }
+            }
+        }
+        enc.copy_texture_to_buffer(
+            wgpu::TexelCopyTextureInfo {
+                texture: &self.color,
+                mip_level: 0,
+                origin: wgpu::Origin3d::ZERO,
+                aspect: wgpu::TextureAspect::All,
+            },
+            wgpu::TexelCopyBufferInfo {
+                buffer: &self.readback,
+                layout: wgpu::TexelCopyBufferLayout {
+                    offset: 0,
+                    bytes_per_row: Some(self.padded_row),
+                    rows_per_image: Some(self.height),
+                },
+            },
+            wgpu::Extent3d {
+                width: self.width,
+                height: self.height,
+                depth_or_array_layers: 1,
+            },
+        );
+        self.queue.submit(Some(enc.finish()));
+        let slice = self.readback.slice(..);
+        let (tx, rx) = mpsc::channel();
+        slice.map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| SimError::Render(format!("waiting for the frame: {e}")))?;
+        match rx.recv() {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => return Err(SimError::Render(format!("mapping the frame: {e}"))),
+            Err(_) => return Err(SimError::Render("the frame was never mapped".into())),
+        }
+        {
+            let data = slice
+                .get_mapped_range()
+                .map_err(|e| SimError::Render(format!("reading the frame: {e}")))?;
+            let w = self.width as usize;
+            for (y, row) in out.chunks_exact_mut(w * 3).enumerate() {
+                let src = &data[y * self.padded_row as usize..][..w * 4];
+                for (d, s) in row.chunks_exact_mut(3).zip(src.chunks_exact(4)) {
+                    d.copy_from_slice(&s[..3]);
+                }
+            }
+        }
+        self.readback.unmap();
+        self.frames += 1;
+        Ok(())
+    }
+
+    fn light_matrix(&self, pose: &Pose) -> (Matrix4<f32>, f32) {
+        let sun = Vector3::new(
+            self.sky.sun_dir[0] as f32,
+            self.sky.sun_dir[1] as f32,
+            self.sky.sun_dir[2] as f32,
+        );
+        let r = self.config.shadow_radius_m;
+        let fwd = pose.forward();
+        // Centre the shadow square ahead of the camera, snapped to whole texels so shadows
+        // do not shimmer as the drone moves.
+        let texel = 2.0 * r / self.config.shadow_map_size as f32;
+        let snap = |v: f32| (v / texel).round() * texel;
+        let c = Point3::new(
+            snap((pose.x + fwd.x * r as f64 * 0.6) as f32),
+            snap((pose.y + fwd.y * r as f64 * 0.6) as f32),
+            0.0,
+        );
+        let eye = c + sun * 300.0;
+        let up = if sun.z.abs() > 0.99 { Vector3::y() } else { Vector3::z() };
+        let view = Matrix4::look_at_rh(&eye, &c, &up);
+        let (near, far) = (1.0f32, 700.0f32);
+        #[rustfmt::skip]
+        let proj = Matrix4::new(
+            1.0 / r, 0.0, 0.0, 0.0,
+            0.0, 1.0 / r, 0.0, 0.0,
+            0.0, 0.0, 1.0 / (near - far), near / (near - far),
+            0.0, 0.0, 0.0, 1.0,
+        );
+        (proj * view, 1.0 / self.config.shadow_map_size as f32)
+    }
+
+    fn write_globals(&self, cam: &CameraMatrices, light: &Matrix4<f32>, texel: f32) {
+        let mut g: Vec<f32> = Vec::with_capacity(GLOBALS_BYTES as usize / 4);
+        g.extend_from_slice(cam.view_proj.as_slice());
+        g.extend_from_slice(cam.inv_view_proj.as_slice());
+        g.extend_from_slice(light.as_slice());
+        let s = &self.sky;
+        let v3 = |v: [f32; 3], w: f32| [v[0], v[1], v[2], w];
+        g.extend_from_slice(&[cam.eye.x, cam.eye.y, cam.eye.z, 1.0]);
+        g.extend_from_slice(&[
+            s.sun_dir[0] as f32,
+            s.sun_dir[1] as f32,
+            s.sun_dir[2] as f32,
+            s.fog_density,
+        ]);
+        g.extend_from_slice(&v3(s.sun_color, 1.0));
+        g.extend_from_slice(&v3(s.ambient, 1.0));
+        g.extend_from_slice(&v3(s.zenith, 1.0));
+        g.extend_from_slice(&v3(s.horizon, 1.0));
+        let kind = match self.kind {
+            WorldKind::Blocks => 0.0,
+            WorldKind::Landscape => 1.0,
+        };
+        g.extend_from_slice(&[self.texture_seed, texel, kind, 0.0]);
+        self.queue.write_buffer(&self.globals, 0, bytemuck::cast_slice(&g));
+    }
+
+    fn select_terrain(&mut self, cam: &CameraMatrices) {
+        self.draws.clear();
+        let l = self.config.lod_distances_m;
+        for (i, c) in self.chunks.iter().enumerate() {
+            if !cam.sphere_visible(c.center, c.radius) {
+                continue;
+            }
+            let d = ((c.center[0] - cam.eye.x as f64).powi(2) + (c.center[1] - cam.eye.y as f64).powi(2))
+                .sqrt()
+                - c.radius * 0.5;
+            let want = if d < l[0] {
+                0
+            } else if d < l[1] {
+                1
+            } else if d < l[2] {
+                2
+            } else {
+                3
+            };
+            // The finest level at or above `want` that exists (levels near the route only).
+            let lod = (want..c.lods.len())
+                .find(|&k| c.lods[k].is_some())
+                .or_else(|| (0..want).rev().find(|&k| c.lods[k].is_some()));
+            if let Some(k) = lod {
+                self.draws.push((i, k));
+            }
+        }
+    }
+}
+
+fn draw_range(pass: &mut wgpu::RenderPass<'_>, m: MeshRange, inst: std::ops::Range<u32>) {
+    if inst.is_empty() || m.index_count == 0 {
+        return;
+    }
+    pass.draw_indexed(m.first_index..m.first_index + m.index_count, m.base_vertex, inst);
+}
+
+fn chunks_per_row(world: &World, cfg: &RenderConfig) -> usize {
+    ((world.max.x - world.min.x) / cfg.chunk_m).ceil() as usize
+}
+
+fn chunk_index(world: &World, cfg: &RenderConfig, nx: usize, x: f64, y: f64) -> usize {
+    let ny = ((world.max.y - world.min.y) / cfg.chunk_m).ceil() as usize;
+    let i = (((x - world.min.x) / cfg.chunk_m).floor().max(0.0) as usize).min(nx - 1);
+    let j = (((y - world.min.y) / cfg.chunk_m).floor().max(0.0) as usize).min(ny - 1);
+    j * nx + i
+}
+
+/// Terrain chunks at four levels (cells 1, 2, 4, 8 m); fine levels only near the route,
+/// where a camera can be close.
+fn build_chunks(world: &World, cfg: &RenderConfig, statics: &mut MeshData) -> Vec<Chunk> {
+    let nx = chunks_per_row(world, cfg);
+    let ny = ((world.max.y - world.min.y) / cfg.chunk_m).ceil() as usize;
+    let s = cfg.chunk_m;
+    let mut chunks = Vec::with_capacity(nx * ny);
+    let l = cfg.lod_distances_m;
+    for j in 0..ny {
+        for i in 0..nx {
+            let x0 = world.min.x + i as f64 * s;
+            let y0 = world.min.y + j as f64 * s;
+            let (cx, cy) = (x0 + s * 0.5, y0 + s * 0.5);
+            let dr = world.route_distance(cx, cy);
+            // A camera within 30 m of the route needs this level here.
+            let margin = 30.0 + s;
+            let mut lods = Vec::with_capacity(4);
+            let mut zmin = f64::INFINITY;
+            let mut zmax = f64::NEG_INFINITY;
+            for (k, cell) in [1.0, 2.0, 4.0, 8.0].into_iter().enumerate() {
+                let needed = k == 3 || dr - margin < l[k];
+                if needed {
+                    let m = mesh::terrain_chunk(world, x0, y0, s, cell);
+                    for v in m.vertices.chunks_exact(VERTEX_FLOATS) {
+                        zmin = zmin.min(v[2] as f64);
+                        zmax = zmax.max(v[2] as f64);
+                    }
+                    lods.push(Some(statics.append(&m)));
+                } else {
+                    lods.push(None);
+                }
+            }
+            let cz = 0.5 * (zmin + zmax);
+            let hz = 0.5 * (zmax - zmin);
+            chunks.push(Chunk {
+                center: [cx, cy, cz],
+                radius: (2.0 * (s * 0.5) * (s * 0.5) + hz * hz).sqrt(),
+                lods,
+                conifers: 0..0,
+                broadleaves: 0..0,
+            });
+        }
+    }
+    chunks
+}
+
+/// The camera of a pose: view and projection (wgpu's 0..1 depth), and frustum planes.
+struct CameraMatrices {
+    eye: Point3<f32>,
+    view_proj: Matrix4<f32>,
+    inv_view_proj: Matrix4<f32>,
+    planes: [Vector4<f32>; 6],
+}
+
+impl CameraMatrices {
+    fn new(pose: &Pose, width: u32, height: u32, cfg: &RenderConfig) -> Self {
+        let eye = Point3::new(pose.x as f32, pose.y as f32, pose.z as f32);
+        let f = pose.forward();
+        let target = eye + Vector3::new(f.x as f32, f.y as f32, 0.0);
+        let view = Matrix4::look_at_rh(&eye, &target, &Vector3::z());
+        let sx = 1.0 / (cfg.hfov_deg.to_radians() * 0.5).tan() as f32;
+        let sy = sx * width as f32 / height as f32;
+        let (n, fa) = (cfg.near_m, cfg.far_m);
+        #[rustfmt::skip]
+        let proj = Matrix4::new(
+            sx, 0.0, 0.0, 0.0,
+            0.0, sy, 0.0, 0.0,
+            0.0, 0.0, fa / (n - fa), n * fa / (n - fa),
+            0.0, 0.0, -1.0, 0.0,
+        );
+        let view_proj = proj * view;
+        let inv_view_proj = view_proj.try_inverse().unwrap_or_else(Matrix4::identity);
+        let r = |i: usize| view_proj.row(i).transpose();
+        let planes = [
+            r(3) + r(0),
+            r(3) - r(0),
+            r(3) + r(1),
+            r(3) - r(1),
+            r(2),
+            r(3) - r(2),
+        ];
+        Self {
+            eye,
+            view_proj,
+            inv_view_proj,
+            planes,
+        }
+    }
+
+    fn sphere_visible(&self, c: [f64; 3], r: f64) -> bool {
+        let c = Vector4::new(c[0] as f32, c[1] as f32, c[2] as f32, 1.0);
+        self.planes.iter().all(|p| {
+            let n = (p.x * p.x + p.y * p.y + p.z * p.z).sqrt();
+            p.dot(&c) >= -(r as f32) * n
+        })
+    }
+}

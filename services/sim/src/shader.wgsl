@@ -1,0 +1,249 @@
+// skylane-sim renderer: one lit, shadowed, fogged pipeline for every object, a sky pass
+// and a depth-only shadow pass. Materials are procedural (see mesh.rs `material`).
+
+struct Globals {
+    view_proj: mat4x4<f32>,
+    inv_view_proj: mat4x4<f32>,
+    light_view_proj: mat4x4<f32>,
+    cam_pos: vec4<f32>,
+    sun_dir: vec4<f32>,    // w: fog density
+    sun_color: vec4<f32>,
+    ambient: vec4<f32>,
+    zenith: vec4<f32>,
+    horizon: vec4<f32>,
+    misc: vec4<f32>,       // x: texture seed (small integer), y: shadow texel, z: world kind
+};
+
+@group(0) @binding(0) var<uniform> g: Globals;
+@group(0) @binding(1) var shadow_map: texture_depth_2d;
+@group(0) @binding(2) var shadow_sampler: sampler_comparison;
+
+struct VsIn {
+    @location(0) pos: vec3<f32>,
+    @location(1) normal: vec3<f32>,
+    @location(2) color: vec4<f32>,
+    @location(3) i_pos_rot: vec4<f32>,
+    @location(4) i_scale_mat: vec4<f32>,
+    @location(5) i_ca: vec4<f32>,
+    @location(6) i_cb: vec4<f32>,
+};
+
+struct VsOut {
+    @builtin(position) clip: vec4<f32>,
+    @location(0) world: vec3<f32>,
+    @location(1) normal: vec3<f32>,
+    @location(2) albedo: vec3<f32>,
+    @location(3) local: vec3<f32>,
+    @location(4) @interpolate(flat) mat: u32,
+    @location(5) cb: vec3<f32>,
+    @location(6) lnormal: vec3<f32>,
+};
+
+fn to_world(v: VsIn) -> vec3<f32> {
+    let c = cos(v.i_pos_rot.w);
+    let s = sin(v.i_pos_rot.w);
+    let l = v.pos * v.i_scale_mat.xyz;
+    return vec3<f32>(c * l.x - s * l.y, s * l.x + c * l.y, l.z) + v.i_pos_rot.xyz;
+}
+
+@vertex
+fn vs_main(v: VsIn) -> VsOut {
+    var o: VsOut;
+    let w = to_world(v);
+    o.clip = g.view_proj * vec4<f32>(w, 1.0);
+    o.world = w;
+    let c = cos(v.i_pos_rot.w);
+    let s = sin(v.i_pos_rot.w);
+    let ln = normalize(v.normal / v.i_scale_mat.xyz);
+    o.normal = vec3<f32>(c * ln.x - s * ln.y, s * ln.x + c * ln.y, ln.z);
+    o.lnormal = v.normal;
+    o.albedo = mix(v.color.rgb, v.i_ca.rgb * v.color.rgb, v.color.a);
+    o.local = v.pos * v.i_scale_mat.xyz;
+    o.mat = u32(v.i_scale_mat.w + 0.5);
+    o.cb = v.i_cb.rgb;
+    return o;
+}
+
+@vertex
+fn vs_shadow(v: VsIn) -> @builtin(position) vec4<f32> {
+    return g.light_view_proj * vec4<f32>(to_world(v), 1.0);
+}
+
+fn hash2(p: vec2<i32>) -> f32 {
+    var h = u32(p.x) * 374761393u + u32(p.y) * 668265263u + u32(g.misc.x) * 2246822519u;
+    h = (h ^ (h >> 13u)) * 1274126177u;
+    h = h ^ (h >> 16u);
+    return f32(h & 0xffffu) / 65535.0;
+}
+
+fn vnoise(p: vec2<f32>) -> f32 {
+    let i = vec2<i32>(floor(p));
+    let f = fract(p);
+    let u = f * f * (3.0 - 2.0 * f);
+    let a = hash2(i);
+    let b = hash2(i + vec2<i32>(1, 0));
+    let c = hash2(i + vec2<i32>(0, 1));
+    let d = hash2(i + vec2<i32>(1, 1));
+    return mix(mix(a, b, u.x), mix(c, d, u.x), u.y);
+}
+
+// Anti-aliased square wave in [0, 1]: 1 inside `[0, duty)` of each period.
+fn aa_pulse(x: f32, duty: f32) -> f32 {
+    let w = max(fwidth(x), 1e-4);
+    let f = fract(x);
+    let a = clamp((f) / w + 0.5, 0.0, 1.0) - clamp((f - duty) / w + 0.5, 0.0, 1.0);
+    // Fade to the average where the pattern would alias.
+    return mix(a, duty, clamp(w * 1.5 - 0.25, 0.0, 1.0));
+}
+
+fn hsv2rgb(h: f32, s: f32, v: f32) -> vec3<f32> {
+    let k = vec3<f32>(1.0, 2.0 / 3.0, 1.0 / 3.0);
+    let p = abs(fract(vec3<f32>(h) + k) * 6.0 - 3.0);
+    return v * mix(vec3<f32>(1.0), clamp(p - 1.0, vec3<f32>(0.0), vec3<f32>(1.0)), s);
+}
+
+fn sky_color(dir: vec3<f32>) -> vec3<f32> {
+    let up = clamp(dir.z, 0.0, 1.0);
+    var c = mix(g.horizon.rgb, g.zenith.rgb, pow(up, 0.6));
+    if (dir.z < 0.0) {
+        c = g.horizon.rgb * 0.92;
+    }
+    let sd = max(dot(dir, g.sun_dir.xyz), 0.0);
+    c += g.sun_color.rgb * (pow(sd, 300.0) * 2.0 + pow(sd, 12.0) * 0.18);
+    return c;
+}
+
+fn fog_color(dir: vec3<f32>) -> vec3<f32> {
+    let sd = max(dot(dir, g.sun_dir.xyz), 0.0);
+    return g.horizon.rgb + g.sun_color.rgb * pow(sd, 8.0) * 0.15;
+}
+
+fn shadow_factor(world: vec3<f32>, n: vec3<f32>) -> f32 {
+    let lp = g.light_view_proj * vec4<f32>(world + n * 0.05, 1.0);
+    let uv = vec2<f32>(lp.x * 0.5 + 0.5, 0.5 - lp.y * 0.5);
+    if (uv.x <= 0.0 || uv.x >= 1.0 || uv.y <= 0.0 || uv.y >= 1.0 || lp.z >= 1.0) {
+        return 1.0;
+    }
+    let t = g.misc.y;
+    var s = 0.0;
+    s += textureSampleCompareLevel(shadow_map, shadow_sampler, uv + vec2<f32>(-0.5, -0.5) * t, lp.z);
+    s += textureSampleCompareLevel(shadow_map, shadow_sampler, uv + vec2<f32>(0.5, -0.5) * t, lp.z);
+    s += textureSampleCompareLevel(shadow_map, shadow_sampler, uv + vec2<f32>(-0.5, 0.5) * t, lp.z);
+    s += textureSampleCompareLevel(shadow_map, shadow_sampler, uv + vec2<f32>(0.5, 0.5) * t, lp.z);
+    return s * 0.25;
+}
+
+@fragment
+fn fs_main(i: VsOut) -> @location(0) vec4<f32> {
+    var n = normalize(i.normal);
+    var albedo = i.albedo;
+    var spec = 0.0;
+    let to_cam = g.cam_pos.xyz - i.world;
+    let dist = length(to_cam);
+    let view = to_cam / dist;
+    switch i.mat {
+        case 1u: {
+            // Blocks floor: 2 m tiles whose colours drift across 24 m districts.
+            let p = i.world.xy;
+            let tile = vec2<i32>(floor(p / 2.0));
+            let district = vnoise(p / 24.0);
+            let hue = fract(district * 1.7 + hash2(vec2<i32>(floor(p / 48.0))) * 0.5);
+            let base = hsv2rgb(hue, 0.35 + 0.25 * vnoise(p / 11.0), 0.45 + 0.2 * vnoise(p / 7.0));
+            let tint = 0.8 + 0.4 * hash2(tile);
+            let grout_x = aa_pulse(p.x / 2.0 + 0.03, 0.06);
+            let grout_y = aa_pulse(p.y / 2.0 + 0.03, 0.06);
+            let grout = max(grout_x, grout_y);
+            albedo = mix(base * tint, vec3<f32>(0.18, 0.18, 0.2), grout * 0.8);
+            // Large painted markings every 16 m.
+            let mark = aa_pulse(p.x / 16.0, 0.03) * aa_pulse(p.y / 16.0 + 0.5, 0.5);
+            albedo = mix(albedo, vec3<f32>(0.9, 0.85, 0.3), mark);
+        }
+        case 2u: {
+            // Terrain: vertex colour with fine detail that fades with distance.
+            let d1 = vnoise(i.world.xy * 1.3);
+            let d2 = vnoise(i.world.xy * 0.25);
+            let fade = clamp(1.0 - dist / 90.0, 0.0, 1.0);
+            albedo = albedo * (1.0 + ((d1 - 0.5) * 0.35 * fade + (d2 - 0.5) * 0.25));
+        }
+        case 3u: {
+            // Ice: pale, with cracks and a reflection of the sky.
+            let p = i.world.xy;
+            let crack = 1.0 - smoothstep(0.0, 0.04 + fwidth(p.x) , abs(vnoise(p / 3.0) - 0.5));
+            albedo = albedo * (0.9 + 0.15 * vnoise(p * 0.7)) - vec3<f32>(0.25, 0.2, 0.12) * crack * 0.6;
+            let refl = reflect(-view, vec3<f32>(0.0, 0.0, 1.0));
+            let fres = 0.08 + 0.6 * pow(1.0 - max(view.z, 0.0), 5.0);
+            albedo = mix(albedo, sky_color(refl), fres);
+            spec = 0.6;
+        }
+        case 4u: {
+            let b = aa_pulse(i.local.z / 0.9, 0.45);
+            albedo = mix(albedo, i.cb, b);
+        }
+        case 5u: {
+            let q = i.local / 1.0;
+            let cx = aa_pulse(q.x * 0.5, 0.5);
+            let cy = aa_pulse(q.y * 0.5, 0.5);
+            let cz = aa_pulse(q.z * 0.5, 0.5);
+            let c = abs(abs(cx - cy) - cz);
+            albedo = mix(albedo, i.cb, c);
+        }
+        case 6u: {
+            if (abs(i.lnormal.z) < 0.5) {
+                let h = select(i.local.y, i.local.x, abs(i.lnormal.x) < 0.5);
+                let wx = aa_pulse(h / 1.4 + 0.2, 0.55);
+                let wz = aa_pulse(i.local.z / 1.6 - 0.25, 0.5);
+                albedo = mix(albedo, i.cb, wx * wz);
+                spec = 0.3 * wx * wz;
+            }
+        }
+        case 7u: {
+            let h = i.local.x + i.local.y;
+            albedo = mix(albedo, i.cb, aa_pulse(h / 0.8, 0.4));
+        }
+        default: {}
+    }
+    let sun = g.sun_dir.xyz;
+    let ndl = max(dot(n, sun), 0.0);
+    var sh = 1.0;
+    if (ndl > 0.0) {
+        sh = shadow_factor(i.world, n);
+    }
+    let hemi = 0.65 + 0.35 * n.z;
+    var color = albedo * (g.ambient.rgb * hemi + g.sun_color.rgb * ndl * sh);
+    if (spec > 0.0) {
+        let hv = normalize(sun + view);
+        color += g.sun_color.rgb * spec * pow(max(dot(n, hv), 0.0), 60.0) * sh;
+    }
+    let fog = exp(-g.sun_dir.w * dist);
+    color = mix(fog_color(-view), color, fog);
+    return vec4<f32>(color, 1.0);
+}
+
+struct SkyOut {
+    @builtin(position) clip: vec4<f32>,
+    @location(0) ndc: vec2<f32>,
+};
+
+@vertex
+fn vs_sky(@builtin(vertex_index) vi: u32) -> SkyOut {
+    var o: SkyOut;
+    let x = f32((vi << 1u) & 2u) * 2.0 - 1.0;
+    let y = f32(vi & 2u) * 2.0 - 1.0;
+    o.clip = vec4<f32>(x, y, 0.0, 1.0);
+    o.ndc = vec2<f32>(x, y);
+    return o;
+}
+
+@fragment
+fn fs_sky(i: SkyOut) -> @location(0) vec4<f32> {
+    let far = g.inv_view_proj * vec4<f32>(i.ndc, 1.0, 1.0);
+    let dir = normalize(far.xyz / far.w - g.cam_pos.xyz);
+    var c = sky_color(dir);
+    if (dir.z > 0.01) {
+        // Clouds on a plane 400 m up.
+        let p = dir.xy / dir.z * 0.4 + vec2<f32>(g.misc.x * 0.37, 0.0);
+        let cl = smoothstep(0.5, 0.8, vnoise(p * 2.0) * 0.65 + vnoise(p * 5.3) * 0.35);
+        c = mix(c, vec3<f32>(0.96, 0.96, 0.98), cl * clamp(dir.z * 4.0, 0.0, 0.85));
+    }
+    return vec4<f32>(c, 1.0);
+}
