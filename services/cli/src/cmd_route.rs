@@ -62,7 +62,7 @@ pub fn run(cmd: RouteCmd) -> Result<()> {
         }
         RouteCmd::Check { files } => {
             for f in &files {
-                let r = Route::load(f).with_context(|| format!("route check failed"))?;
+                let r = Route::load(f).context("route check failed")?;
                 println!(
                     "{}: ok ({} waypoints, {:.2} m, {:.2} rad)",
                     f.display(),

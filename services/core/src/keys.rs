@@ -33,6 +33,15 @@ pub fn artifact_chunk(sha256: &str, chunk: u64) -> String {
     format!("{ROOT}/registry/artifact/{sha256}/{chunk}")
 }
 
+/// Control queryable of the registry service: a query makes it rescan its store and
+/// announce every route whose current version changed (`skylane registry publish` sends
+/// one). Replies with the current manifests (JSON).
+pub const REGISTRY_CONTROL: &str = "skylane/registry/control/reload";
+
+/// Queryable of the telemetry service answering the fleet's aggregate report (JSON, see
+/// the `skylane-telemetry` crate): `skylane/ground/telemetry/report`.
+pub const TELEMETRY_REPORT: &str = "skylane/ground/telemetry/report";
+
 /// iceoryx2 service carrying camera frames from the controller to inference:
 /// `skylane/<drone_id>/frames`.
 pub fn frames_service(drone_id: &str) -> String {
