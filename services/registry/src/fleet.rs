@@ -1,0 +1,208 @@
+//! `fleet-config/fleet.toml`: the fleet's drones and their routes, where the keys, the
+//! registry store and the telemetry state live, and the Zenoh endpoints.
+//!
+//! Paths may start with `~/` (the home folder); relative paths are relative to the folder
+//! holding fleet.toml. Unknown keys are an error.
+
+use serde::Deserialize;
+use std::path::{Path, PathBuf};
+
+/// Errors reading fleet.toml.
+#[derive(Debug, thiserror::Error)]
+pub enum FleetError {
+    /// The file could not be read.
+    #[error("read {path}: {source}")]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// The error.
+        source: std::io::Error,
+    },
+    /// The file does not parse or breaks a rule.
+    #[error("{path}: {message}")]
+    Invalid {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+}
+
+/// Key locations.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct KeysSection {
+    /// Folder with `fleet.key` (publishing machine only) and `fleet.pub`.
+    pub dir: PathBuf,
+}
+
+/// Zenoh endpoints of the ground services.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ZenohSection {
+    /// Where the registry listens (drones and the CLI connect here).
+    pub registry: String,
+    /// Where the telemetry service listens (drones and `fleet report` connect here).
+    pub telemetry: String,
+    /// Optional json5 Zenoh config files per role, relative paths allowed.
+    #[serde(default)]
+    pub registry_config: Option<PathBuf>,
+    /// See `registry_config`.
+    #[serde(default)]
+    pub telemetry_config: Option<PathBuf>,
+    /// See `registry_config`.
+    #[serde(default)]
+    pub drone_config: Option<PathBuf>,
+}
+
+/// Registry settings.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RegistrySection {
+    /// The store folder.
+    pub store: PathBuf,
+    /// Chunk size artifacts are served in, bytes.
+    #[serde(default = "default_chunk")]
+    pub chunk_size: u64,
+}
+
+fn default_chunk() -> u64 {
+    crate::store::DEFAULT_CHUNK_SIZE
+}
+
+/// Telemetry settings.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct TelemetrySection {
+    /// Folder the service keeps its state and report in.
+    pub state_dir: PathBuf,
+    /// Route files folder.
+    pub routes_dir: PathBuf,
+}
+
+/// One drone.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct DroneEntry {
+    /// Unique id (used in Zenoh keys: `[a-z0-9_-]+`).
+    pub id: String,
+    /// The route it is assigned.
+    pub route: String,
+    /// Folder of its last good model; default `<state>/drones/<id>`.
+    #[serde(default)]
+    pub cache_dir: Option<PathBuf>,
+}
+
+/// The whole fleet.toml.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct FleetConfig {
+    /// Keys.
+    pub keys: KeysSection,
+    /// Zenoh.
+    pub zenoh: ZenohSection,
+    /// Registry.
+    pub registry: RegistrySection,
+    /// Telemetry.
+    pub telemetry: TelemetrySection,
+    /// Drones.
+    #[serde(default, rename = "drone")]
+    pub drones: Vec<DroneEntry>,
+}
+
+fn expand(p: &Path, base: &Path) -> PathBuf {
+    if let Ok(rest) = p.strip_prefix("~") {
+        if let Some(home) = std::env::var_os("HOME") {
+            return PathBuf::from(home).join(rest);
+        }
+    }
+    if p.is_absolute() {
+        p.to_path_buf()
+    } else {
+        base.join(p)
+    }
+}
+
+impl FleetConfig {
+    /// Parses fleet.toml text; relative paths resolve against `base`.
+    pub fn from_toml_str(text: &str, base: &Path, path: &Path) -> Result<Self, FleetError> {
+        let invalid = |m: String| FleetError::Invalid { path: path.to_path_buf(), message: m };
+        let mut c: FleetConfig = toml::from_str(text).map_err(|e| invalid(e.to_string().trim_end().to_string()))?;
+        c.keys.dir = expand(&c.keys.dir, base);
+        c.registry.store = expand(&c.registry.store, base);
+        c.telemetry.state_dir = expand(&c.telemetry.state_dir, base);
+        c.telemetry.routes_dir = expand(&c.telemetry.routes_dir, base);
+        for f in [&mut c.zenoh.registry_config, &mut c.zenoh.telemetry_config, &mut c.zenoh.drone_config].into_iter().flatten() {
+            *f = expand(f, base);
+        }
+        let mut seen = std::collections::HashSet::new();
+        for d in &mut c.drones {
+            if !crate::store::valid_route_name(&d.id) {
+                return Err(invalid(format!("drone id {:?}: use [a-z0-9_-]+", d.id)));
+            }
+            if !seen.insert(d.id.clone()) {
+                return Err(invalid(format!("drone id {:?} appears twice", d.id)));
+            }
+            if let Some(cd) = &mut d.cache_dir {
+                *cd = expand(cd, base);
+            }
+        }
+        if c.registry.chunk_size == 0 {
+            return Err(invalid("registry.chunk_size must be > 0".into()));
+        }
+        Ok(c)
+    }
+
+    /// Loads fleet.toml.
+    pub fn load(path: &Path) -> Result<Self, FleetError> {
+        let text = std::fs::read_to_string(path).map_err(|source| FleetError::Read { path: path.to_path_buf(), source })?;
+        let base = path.parent().unwrap_or(Path::new("."));
+        Self::from_toml_str(&text, base, path)
+    }
+
+    /// The model cache folder of a drone.
+    pub fn drone_cache_dir(&self, d: &DroneEntry) -> PathBuf {
+        d.cache_dir.clone().unwrap_or_else(|| self.telemetry.state_dir.join("..").join("drones").join(&d.id))
+    }
+}
+
+/// The fleet file: `$SKYLANE_FLEET_CONFIG`, else `fleet-config/fleet.toml` in the current
+/// folder or a parent, else the source tree's.
+pub fn default_fleet_file() -> PathBuf {
+    if let Some(p) = std::env::var_os("SKYLANE_FLEET_CONFIG") {
+        return PathBuf::from(p);
+    }
+    if let Ok(cwd) = std::env::current_dir() {
+        for dir in cwd.ancestors() {
+            let c = dir.join("fleet-config").join("fleet.toml");
+            if c.is_file() {
+                return c;
+            }
+        }
+    }
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fleet-config/fleet.toml")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parses_the_repository_fleet_file() {
+        let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fleet-config/fleet.toml");
+        let c = FleetConfig::load(&p).expect("fleet.toml");
+        assert!(!c.drones.is_empty());
+        assert!(c.telemetry.routes_dir.ends_with("routes"));
+        assert!(c.zenoh.registry.starts_with("tcp/"));
+    }
+
+    #[test]
+    fn refuses_typos_and_duplicates() {
+        let base = Path::new("/x");
+        let ok = "[keys]\ndir='k'\n[zenoh]\nregistry='tcp/127.0.0.1:1'\ntelemetry='tcp/127.0.0.1:2'\n[registry]\nstore='s'\n[telemetry]\nstate_dir='t'\nroutes_dir='r'\n";
+        let c = FleetConfig::from_toml_str(ok, base, base).expect("ok");
+        assert_eq!(c.registry.store, PathBuf::from("/x/s"));
+        assert!(FleetConfig::from_toml_str(&format!("{ok}[[drone]]\nid='a'\nroute='r'\nrout='x'\n"), base, base).is_err());
+        assert!(FleetConfig::from_toml_str(&format!("{ok}[[drone]]\nid='a'\nroute='r'\n[[drone]]\nid='a'\nroute='r'\n"), base, base).is_err());
+    }
+}

@@ -1,0 +1,186 @@
+//! Signed manifests: what the registry announces for each version of a route's model.
+//!
+//! The signed bytes are [`SIGNING_CONTEXT`] followed by the body's JSON exactly as the
+//! registry wrote it (serde_json, fields in declaration order); the body travels as that
+//! string, so a verifier checks the very bytes that were signed and never depends on
+//! re-serialising JSON the same way.
+
+use crate::error::ManifestError;
+use crate::signing::key_id;
+use ed25519_dalek::{Signature, Signer, SigningKey, VerifyingKey};
+use serde::{Deserialize, Serialize};
+use skylane_core::wire::{check_version, ModelManifest, MODEL_MANIFEST_VERSION};
+
+/// Format version of [`SignedManifest`] and [`ManifestBody`].
+pub const SIGNED_MANIFEST_VERSION: u32 = 1;
+/// Domain-separation prefix of every signature.
+pub const SIGNING_CONTEXT: &[u8] = b"skylane signed model manifest v1\n";
+
+/// What a registry version says about its artifact.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ManifestBody {
+    /// Always [`SIGNED_MANIFEST_VERSION`].
+    pub format_version: u32,
+    /// The route this version is for.
+    pub route: String,
+    /// Registry version, from 1, strictly increasing per route (a rollback is a new version
+    /// pointing at an older artifact).
+    pub version: u64,
+    /// sha256 of the artifact archive (see [`crate::archive`]), lowercase hex.
+    pub artifact_sha256: String,
+    /// Artifact size in bytes.
+    pub artifact_size: u64,
+    /// Chunk size the registry serves the artifact in, bytes.
+    pub chunk_size: u64,
+    /// Publication time, seconds since the Unix epoch.
+    pub published_unix_s: u64,
+    /// When this version re-publishes an older one: that version.
+    pub rollback_of: Option<u64>,
+    /// The model's own manifest (head, backbone, training record).
+    pub model: ModelManifest,
+}
+
+impl ManifestBody {
+    /// Number of chunks the artifact is served in.
+    pub fn chunk_count(&self) -> u64 {
+        if self.chunk_size == 0 {
+            return 0;
+        }
+        self.artifact_size.div_ceil(self.chunk_size)
+    }
+}
+
+/// A body with its ed25519 signature.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SignedManifest {
+    /// Always [`SIGNED_MANIFEST_VERSION`].
+    pub format_version: u32,
+    /// [`key_id`] of the key that signed it (informative; the signature decides).
+    pub key_id: String,
+    /// The body, as the exact JSON text that was signed.
+    pub body: String,
+    /// ed25519 signature over `SIGNING_CONTEXT || body`, hex.
+    pub signature: String,
+}
+
+fn signed_bytes(body: &str) -> Vec<u8> {
+    let mut m = SIGNING_CONTEXT.to_vec();
+    m.extend_from_slice(body.as_bytes());
+    m
+}
+
+impl SignedManifest {
+    /// Signs `body` with the fleet's secret key.
+    pub fn sign(body: &ManifestBody, key: &SigningKey) -> Result<Self, ManifestError> {
+        let text = serde_json::to_string(body).map_err(|e| ManifestError::Serialise(e.to_string()))?;
+        let sig = key.sign(&signed_bytes(&text));
+        Ok(Self {
+            format_version: SIGNED_MANIFEST_VERSION,
+            key_id: key_id(&key.verifying_key()),
+            body: text,
+            signature: hex::encode(sig.to_bytes()),
+        })
+    }
+
+    /// Checks the signature against the fleet's public key and the format versions;
+    /// returns the body.
+    pub fn verify(&self, key: &VerifyingKey) -> Result<ManifestBody, ManifestError> {
+        check_version("signed manifest", self.format_version, SIGNED_MANIFEST_VERSION)?;
+        let sig_bytes: [u8; 64] = hex::decode(&self.signature)
+            .ok()
+            .and_then(|b| b.try_into().ok())
+            .ok_or_else(|| ManifestError::BadSignature("not 64 hex bytes".into()))?;
+        key.verify_strict(&signed_bytes(&self.body), &Signature::from_bytes(&sig_bytes))
+            .map_err(|e| ManifestError::BadSignature(e.to_string()))?;
+        let body = self.body_unverified()?;
+        check_version("manifest body", body.format_version, SIGNED_MANIFEST_VERSION)?;
+        check_version("model manifest", body.model.format_version, MODEL_MANIFEST_VERSION)?;
+        Ok(body)
+    }
+
+    /// Parses the body without checking the signature (for listings and routing only).
+    pub fn body_unverified(&self) -> Result<ManifestBody, ManifestError> {
+        serde_json::from_str(&self.body).map_err(|e| ManifestError::Parse(e.to_string()))
+    }
+
+    /// JSON text of the whole signed manifest.
+    pub fn to_json(&self) -> Result<String, ManifestError> {
+        serde_json::to_string_pretty(self).map_err(|e| ManifestError::Serialise(e.to_string()))
+    }
+
+    /// Parses a signed manifest from JSON bytes.
+    pub fn from_json(bytes: &[u8]) -> Result<Self, ManifestError> {
+        serde_json::from_slice(bytes).map_err(|e| ManifestError::Parse(e.to_string()))
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use skylane_core::wire::{BackboneSpec, HeadKind, Normalisation};
+
+    /// A plausible model manifest for tests.
+    pub fn model_manifest(route: &str, backbone_sha: &str, weights_sha: &str) -> ModelManifest {
+        ModelManifest {
+            format_version: MODEL_MANIFEST_VERSION,
+            route: route.into(),
+            head: HeadKind::Fcnn,
+            hidden: vec![256, 64],
+            dropout: 0.1,
+            backbone: BackboneSpec {
+                id: "vgg16-imagenet".into(),
+                sha256: backbone_sha.into(),
+                input_width: 224,
+                input_height: 224,
+                feature_grid: [1, 1],
+                feature_dim: 512,
+                normalisation: Normalisation {
+                    channel_order: "rgb".into(),
+                    scale: 255.0,
+                    mean: [0.485, 0.456, 0.406],
+                    std: [0.229, 0.224, 0.225],
+                },
+            },
+            dataset_sha256: "00".repeat(32),
+            weights_sha256: weights_sha.into(),
+            train_loss: 0.01,
+            val_loss: 0.02,
+            epochs: 3,
+            created_unix_s: 1_700_000_000,
+        }
+    }
+
+    fn body() -> ManifestBody {
+        ManifestBody {
+            format_version: SIGNED_MANIFEST_VERSION,
+            route: "r1".into(),
+            version: 3,
+            artifact_sha256: "ab".repeat(32),
+            artifact_size: 1000,
+            chunk_size: 300,
+            published_unix_s: 1,
+            rollback_of: None,
+            model: model_manifest("r1", &"cd".repeat(32), &"ef".repeat(32)),
+        }
+    }
+
+    #[test]
+    fn sign_verify_and_tamper() {
+        let sk = SigningKey::from_bytes(&[1u8; 32]);
+        let other = SigningKey::from_bytes(&[2u8; 32]);
+        let b = body();
+        assert_eq!(b.chunk_count(), 4);
+        let s = SignedManifest::sign(&b, &sk).expect("sign");
+        let back = SignedManifest::from_json(s.to_json().expect("json").as_bytes()).expect("parse");
+        assert_eq!(back.verify(&sk.verifying_key()).expect("verify"), b);
+        assert!(matches!(back.verify(&other.verifying_key()), Err(ManifestError::BadSignature(_))));
+        let mut t = back.clone();
+        t.body = t.body.replace("\"version\":3", "\"version\":4");
+        assert!(matches!(t.verify(&sk.verifying_key()), Err(ManifestError::BadSignature(_))));
+        let mut t = back;
+        t.signature = "00".into();
+        assert!(matches!(t.verify(&sk.verifying_key()), Err(ManifestError::BadSignature(_))));
+    }
+}

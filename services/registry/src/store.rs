@@ -1,0 +1,368 @@
+//! The registry's directory store.
+//!
+//! ```text
+//! STORE/objects/<sha256>                       artifact archives, immutable
+//! STORE/manifests/<route>/<version:020>.json   signed manifests, immutable
+//! ```
+//! Every file appears atomically (temp file, fsync, rename or hard link, fsync the folder),
+//! so a crash never leaves a half artifact or manifest that looks whole. An object is
+//! written before the manifest that names it. A route's current version is its highest
+//! manifest; a version number is claimed with a hard link, which fails when it exists, so
+//! two publishers never get the same number and versions only grow.
+
+use crate::archive::{is_sha256_hex, pack_dir, sha256_hex};
+use crate::error::{IoError, StoreError};
+use crate::fsutil::{create_atomic, sync_dir, write_temp};
+use crate::manifest::{ManifestBody, SignedManifest, SIGNED_MANIFEST_VERSION};
+use ed25519_dalek::SigningKey;
+use skylane_core::wire::ModelManifest;
+use std::io::{Read, Seek, SeekFrom};
+use std::path::{Path, PathBuf};
+
+/// File name of the model's own manifest inside a model directory.
+pub const MODEL_MANIFEST_FILE: &str = "manifest.json";
+/// Default chunk size artifacts are served in, bytes: small enough for slow radio links,
+/// large enough that a few-MB head moves in tens of requests.
+pub const DEFAULT_CHUNK_SIZE: u64 = 64 * 1024;
+
+/// True for a route name `[a-z0-9_-]+` (what core's `Route` allows; safe in keys and paths).
+pub fn valid_route_name(s: &str) -> bool {
+    !s.is_empty()
+        && s.bytes()
+            .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_' || b == b'-')
+}
+
+/// Reads and checks the model manifest of a model directory: `manifest.json` must parse as
+/// a core `ModelManifest`, and one file in the directory must have its `weights_sha256`.
+pub fn read_model_dir(dir: &Path) -> Result<ModelManifest, StoreError> {
+    let mpath = dir.join(MODEL_MANIFEST_FILE);
+    let text = std::fs::read(&mpath).map_err(|_| StoreError::NoModelManifest(dir.to_path_buf()))?;
+    let model: ModelManifest =
+        serde_json::from_slice(&text).map_err(|_| StoreError::NoModelManifest(dir.to_path_buf()))?;
+    let archive = pack_dir(dir)?;
+    let entries = crate::archive::parse(&archive)?;
+    if !entries.iter().any(|e| sha256_hex(e.bytes) == model.weights_sha256) {
+        return Err(StoreError::WeightsMissing {
+            dir: dir.to_path_buf(),
+            sha256: model.weights_sha256,
+        });
+    }
+    Ok(model)
+}
+
+/// One route's versions, for listings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RouteVersions {
+    /// The route.
+    pub route: String,
+    /// Every version's body, oldest first (the last is current).
+    pub versions: Vec<ManifestBody>,
+}
+
+/// The directory store.
+#[derive(Debug, Clone)]
+pub struct Store {
+    root: PathBuf,
+}
+
+fn now_unix_s() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0)
+}
+
+impl Store {
+    /// Opens (creating if needed) a store at `root`.
+    pub fn open(root: impl Into<PathBuf>) -> Result<Self, StoreError> {
+        let root = root.into();
+        for sub in ["objects", "manifests"] {
+            let d = root.join(sub);
+            std::fs::create_dir_all(&d).map_err(|e| IoError::new("create dir", &d, e))?;
+        }
+        Ok(Self { root })
+    }
+
+    /// The store's root folder.
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    /// Path of an object.
+    pub fn object_path(&self, sha256: &str) -> PathBuf {
+        self.root.join("objects").join(sha256)
+    }
+
+    fn route_dir(&self, route: &str) -> Result<PathBuf, StoreError> {
+        if !valid_route_name(route) {
+            return Err(StoreError::BadRoute(route.into()));
+        }
+        Ok(self.root.join("manifests").join(route))
+    }
+
+    /// Stores artifact bytes under their sha256 (idempotent); returns the sha256.
+    pub fn put_object(&self, bytes: &[u8]) -> Result<String, StoreError> {
+        let sha = sha256_hex(bytes);
+        let path = self.object_path(&sha);
+        if path.is_file() && self.verify_object(&sha)? {
+            return Ok(sha);
+        }
+        let tmp = write_temp(&path, bytes)?;
+        std::fs::rename(&tmp, &path).map_err(|e| {
+            let _ = std::fs::remove_file(&tmp);
+            IoError::new("rename", &path, e)
+        })?;
+        sync_dir(&self.root.join("objects"))?;
+        Ok(sha)
+    }
+
+    /// Re-hashes an object: true when its bytes hash to its name.
+    pub fn verify_object(&self, sha256: &str) -> Result<bool, StoreError> {
+        let p = self.object_path(sha256);
+        let bytes = std::fs::read(&p).map_err(|e| IoError::new("read", &p, e))?;
+        Ok(sha256_hex(&bytes) == sha256)
+    }
+
+    /// Reads chunk `index` (of `chunk_size` bytes) of an object; `None` past its end or
+    /// when the object is absent.
+    pub fn read_chunk(&self, sha256: &str, index: u64, chunk_size: u64) -> Result<Option<Vec<u8>>, StoreError> {
+        if !is_sha256_hex(sha256) || chunk_size == 0 {
+            return Ok(None);
+        }
+        let p = self.object_path(sha256);
+        let mut f = match std::fs::File::open(&p) {
+            Ok(f) => f,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(e) => return Err(IoError::new("open", &p, e).into()),
+        };
+        let len = f.metadata().map_err(|e| IoError::new("stat", &p, e))?.len();
+        let Some(start) = index.checked_mul(chunk_size).filter(|s| *s < len) else {
+            return Ok(None);
+        };
+        let n = chunk_size.min(len - start);
+        let mut buf = vec![0u8; n as usize];
+        f.seek(SeekFrom::Start(start))
+            .and_then(|_| f.read_exact(&mut buf))
+            .map_err(|e| IoError::new("read", &p, e))?;
+        Ok(Some(buf))
+    }
+
+    /// Every version number of a route, ascending.
+    pub fn versions(&self, route: &str) -> Result<Vec<u64>, StoreError> {
+        let dir = self.route_dir(route)?;
+        let rd = match std::fs::read_dir(&dir) {
+            Ok(rd) => rd,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+            Err(e) => return Err(IoError::new("read dir", &dir, e).into()),
+        };
+        let mut v: Vec<u64> = rd
+            .filter_map(|e| e.ok())
+            .filter_map(|e| {
+                let name = e.file_name().into_string().ok()?;
+                let stem = name.strip_suffix(".json")?;
+                if stem.len() == 20 && stem.bytes().all(|b| b.is_ascii_digit()) {
+                    stem.parse().ok()
+                } else {
+                    None
+                }
+            })
+            .collect();
+        v.sort_unstable();
+        Ok(v)
+    }
+
+    fn manifest_path(&self, route: &str, version: u64) -> Result<PathBuf, StoreError> {
+        Ok(self.route_dir(route)?.join(format!("{version:020}.json")))
+    }
+
+    /// The signed manifest of one version.
+    pub fn manifest(&self, route: &str, version: u64) -> Result<SignedManifest, StoreError> {
+        let p = self.manifest_path(route, version)?;
+        let bytes = std::fs::read(&p).map_err(|e| {
+            if e.kind() == std::io::ErrorKind::NotFound {
+                StoreError::NoSuchVersion {
+                    route: route.into(),
+                    version,
+                }
+            } else {
+                IoError::new("read", &p, e).into()
+            }
+        })?;
+        Ok(SignedManifest::from_json(&bytes)?)
+    }
+
+    /// The current (highest) version's signed manifest of a route.
+    pub fn current(&self, route: &str) -> Result<Option<SignedManifest>, StoreError> {
+        match self.versions(route)?.last() {
+            Some(&v) => Ok(Some(self.manifest(route, v)?)),
+            None => Ok(None),
+        }
+    }
+
+    /// Every route with at least one version, sorted.
+    pub fn routes(&self) -> Result<Vec<String>, StoreError> {
+        let dir = self.root.join("manifests");
+        let rd = std::fs::read_dir(&dir).map_err(|e| IoError::new("read dir", &dir, e))?;
+        let mut out: Vec<String> = rd
+            .filter_map(|e| e.ok())
+            .filter_map(|e| e.file_name().into_string().ok())
+            .filter(|n| valid_route_name(n))
+            .collect();
+        out.sort();
+        out.retain(|r| self.versions(r).map(|v| !v.is_empty()).unwrap_or(false));
+        Ok(out)
+    }
+
+    /// Every route's versions (bodies read without verifying signatures).
+    pub fn list(&self) -> Result<Vec<RouteVersions>, StoreError> {
+        let mut out = Vec::new();
+        for route in self.routes()? {
+            let mut versions = Vec::new();
+            for v in self.versions(&route)? {
+                versions.push(self.manifest(&route, v)?.body_unverified()?);
+            }
+            out.push(RouteVersions { route, versions });
+        }
+        Ok(out)
+    }
+
+    /// Signs `body_for(version)` and claims the next version of `route` atomically.
+    fn claim_next(
+        &self,
+        route: &str,
+        key: &SigningKey,
+        body_for: impl Fn(u64) -> ManifestBody,
+    ) -> Result<SignedManifest, StoreError> {
+        let dir = self.route_dir(route)?;
+        std::fs::create_dir_all(&dir).map_err(|e| IoError::new("create dir", &dir, e))?;
+        loop {
+            let next = self.versions(route)?.last().copied().unwrap_or(0) + 1;
+            let signed = SignedManifest::sign(&body_for(next), key)?;
+            let path = self.manifest_path(route, next)?;
+            match create_atomic(&path, signed.to_json()?.as_bytes()) {
+                Ok(()) => return Ok(signed),
+                Err(e) if e.source.kind() == std::io::ErrorKind::AlreadyExists => continue,
+                Err(e) => return Err(e.into()),
+            }
+        }
+    }
+
+    /// Publishes the model in `model_dir` as the next version of `route`: checks that the
+    /// model was trained for `route`, stores its artifact, signs and stores the manifest.
+    pub fn publish(
+        &self,
+        route: &str,
+        model_dir: &Path,
+        key: &SigningKey,
+        chunk_size: u64,
+    ) -> Result<ManifestBody, StoreError> {
+        if !valid_route_name(route) {
+            return Err(StoreError::BadRoute(route.into()));
+        }
+        let model = read_model_dir(model_dir)?;
+        if model.route != route {
+            return Err(StoreError::WrongRoute {
+                dir: model_dir.to_path_buf(),
+                expected: route.into(),
+                found: model.route,
+            });
+        }
+        let archive = pack_dir(model_dir)?;
+        let sha = self.put_object(&archive)?;
+        let size = archive.len() as u64;
+        let chunk_size = chunk_size.max(1);
+        let published = now_unix_s();
+        let signed = self.claim_next(route, key, |version| ManifestBody {
+            format_version: SIGNED_MANIFEST_VERSION,
+            route: route.into(),
+            version,
+            artifact_sha256: sha.clone(),
+            artifact_size: size,
+            chunk_size,
+            published_unix_s: published,
+            rollback_of: None,
+            model: model.clone(),
+        })?;
+        Ok(signed.body_unverified()?)
+    }
+
+    /// Makes the artifact of `to_version` current again, as a new version (versions only
+    /// grow, so drones can refuse replayed old manifests).
+    pub fn rollback(&self, route: &str, to_version: u64, key: &SigningKey) -> Result<ManifestBody, StoreError> {
+        let old = self.manifest(route, to_version)?.body_unverified()?;
+        if !self.verify_object(&old.artifact_sha256)? {
+            return Err(StoreError::CorruptObject(old.artifact_sha256));
+        }
+        let published = now_unix_s();
+        let signed = self.claim_next(route, key, |version| ManifestBody {
+            version,
+            published_unix_s: published,
+            rollback_of: Some(to_version),
+            ..old.clone()
+        })?;
+        Ok(signed.body_unverified()?)
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use crate::manifest::tests::model_manifest;
+
+    /// Writes a model directory for `route` with `weights` as its head weights.
+    pub fn write_model_dir(dir: &Path, route: &str, backbone_sha: &str, weights: &[u8]) {
+        std::fs::create_dir_all(dir).expect("mk");
+        std::fs::write(dir.join("head.safetensors"), weights).expect("w");
+        let m = model_manifest(route, backbone_sha, &sha256_hex(weights));
+        std::fs::write(dir.join(MODEL_MANIFEST_FILE), serde_json::to_vec_pretty(&m).expect("j")).expect("w");
+    }
+
+    #[test]
+    fn publish_versions_rollback_and_checks() {
+        let tmp = tempfile::tempdir().expect("tmp");
+        let store = Store::open(tmp.path().join("store")).expect("open");
+        let key = SigningKey::from_bytes(&[9u8; 32]);
+        let m1 = tmp.path().join("m1");
+        let m2 = tmp.path().join("m2");
+        write_model_dir(&m1, "r1", &"aa".repeat(32), &[1u8; 5000]);
+        write_model_dir(&m2, "r1", &"aa".repeat(32), &[2u8; 5000]);
+        let v1 = store.publish("r1", &m1, &key, 1024).expect("v1");
+        let v2 = store.publish("r1", &m2, &key, 1024).expect("v2");
+        assert_eq!((v1.version, v2.version), (1, 2));
+        assert_ne!(v1.artifact_sha256, v2.artifact_sha256);
+        let rb = store.rollback("r1", 1, &key).expect("rollback");
+        assert_eq!((rb.version, rb.rollback_of), (3, Some(1)));
+        assert_eq!(rb.artifact_sha256, v1.artifact_sha256);
+        let cur = store.current("r1").expect("cur").expect("some");
+        assert_eq!(cur.verify(&key.verifying_key()).expect("verify"), rb);
+        // Chunks reassemble the artifact.
+        let mut all = Vec::new();
+        for i in 0..rb.chunk_count() {
+            all.extend(store.read_chunk(&rb.artifact_sha256, i, rb.chunk_size).expect("c").expect("some"));
+        }
+        assert_eq!(sha256_hex(&all), rb.artifact_sha256);
+        assert!(store.read_chunk(&rb.artifact_sha256, rb.chunk_count(), rb.chunk_size).expect("c").is_none());
+        // A model of another route is refused, a missing version too.
+        let m3 = tmp.path().join("m3");
+        write_model_dir(&m3, "r2", &"aa".repeat(32), &[3u8; 10]);
+        assert!(matches!(store.publish("r1", &m3, &key, 1024), Err(StoreError::WrongRoute { .. })));
+        assert!(matches!(store.rollback("r1", 9, &key), Err(StoreError::NoSuchVersion { .. })));
+        assert!(matches!(store.publish("../x", &m1, &key, 1024), Err(StoreError::BadRoute(_))));
+        // Reopen: nothing lost.
+        let again = Store::open(tmp.path().join("store")).expect("reopen");
+        assert_eq!(again.versions("r1").expect("v"), vec![1, 2, 3]);
+        assert_eq!(again.list().expect("list")[0].versions.len(), 3);
+        // A stray temp file (a crash mid-write) is not a version.
+        std::fs::write(again.root().join("manifests/r1/.00000000000000000004.json.tmp-1-0"), b"{").expect("w");
+        assert_eq!(again.versions("r1").expect("v"), vec![1, 2, 3]);
+    }
+
+    #[test]
+    fn weights_must_be_present() {
+        let tmp = tempfile::tempdir().expect("tmp");
+        let m = tmp.path().join("m");
+        write_model_dir(&m, "r1", &"aa".repeat(32), &[1u8; 10]);
+        std::fs::write(m.join("head.safetensors"), b"other").expect("w");
+        assert!(matches!(read_model_dir(&m), Err(StoreError::WeightsMissing { .. })));
+    }
+}
