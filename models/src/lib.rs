@@ -1,1 +1,37 @@
-//! The networks: frozen VGG-16 backbone, FCNN and GRU heads, training, model artifacts (under construction).
+//! # skylane-models
+//!
+//! The networks of skylane (paper section 3.1): a frozen ImageNet VGG-16 turns each camera
+//! frame into a feature vector, and a small trained regressor — a fully connected net
+//! (FCNN) or a GRU over the last 2 or 4 frames — turns features into the relative yaw.
+//!
+//! The split is kept visible: **frozen work runs in ONNX Runtime** ([`backbone`]: skylane
+//! writes the backbone's ONNX graph itself from imported weights, [`onnx`]) and **trainable
+//! work runs in candle** ([`heads`], [`train`]).
+//!
+//! Data flow:
+//! ```text
+//! weights file (.onnx / .safetensors) ─ weights ─▶ store (backbones/<sha256>.safetensors)
+//! store ─▶ Backbone (ONNX graph: normalise, 13 conv+ReLU, 5 max-pools, grid pool, flatten)
+//! dataset frames ─▶ Backbone ─▶ cache (per dataset, backbone, input size, grid)
+//! cached features + labels ─▶ train (candle: FCNN / GRU-T, Adam, MSE) ─▶ artifact
+//!     (head.safetensors + manifest.json, identified by sha256)
+//! artifact ─▶ Model::load ─▶ Policy (per flight): frame ─▶ yaw
+//! ```
+
+pub mod artifact;
+pub mod backbone;
+pub mod error;
+pub mod heads;
+pub mod model;
+pub mod onnx;
+mod proto;
+pub mod store;
+pub mod train;
+pub mod weights;
+
+pub use backbone::{Backbone, BackboneConfig};
+pub use error::ModelError;
+pub use heads::HeadSpec;
+pub use model::{Model, Policy};
+pub use store::Store;
+pub use weights::BackboneWeights;

@@ -1,0 +1,574 @@
+//! The frozen backbone, run by ONNX Runtime: skylane writes the ONNX graph itself from
+//! imported weights (normalisation inside the graph, 13 conv+ReLU, 5 max-pools, adaptive
+//! average pooling of pool5 to a named grid, flatten) and runs it through `ort`.
+//!
+//! ```text
+//! RgbImage (any size) ─resize─▶ f32 NHWC 0–255 ─▶ [ONNX Runtime: transpose, normalise,
+//!     VGG-16 convolutions, pool5 ─▶ adaptive avg pool (rows x cols) ─▶ flatten] ─▶ features
+//! ```
+//! This is the frozen half of the network; the trainable half (the heads) lives in candle.
+
+use crate::error::ModelError;
+use crate::onnx::{Attr, GraphBuilder};
+use crate::store::{load_stored, Store, StoredBackbone};
+use crate::weights::{BackboneWeights, VGG16_BLOCKS};
+use image::RgbImage;
+use ort::session::builder::GraphOptimizationLevel;
+use ort::session::Session;
+use ort::value::TensorRef;
+use skylane_core::params;
+use skylane_core::wire::BackboneSpec;
+use std::path::PathBuf;
+use std::sync::{Mutex, OnceLock};
+
+/// Downsampling factor of VGG-16 at pool5 (five 2x2 max-pools).
+pub const POOL5_STRIDE: u32 = 32;
+/// Default feature grid (rows, cols) that pool5 is average-pooled to. Four columns keep
+/// where the scene's structure lies left or right of the heading, which is what the yaw
+/// depends on; 512 · 2 · 4 = 4096 features.
+pub const DEFAULT_FEATURE_GRID: [u32; 2] = [2, 4];
+/// Filter used to resize frames whose size differs from the backbone's input.
+pub const RESIZE_FILTER: image::imageops::FilterType = image::imageops::FilterType::Triangle;
+/// Name of the graph's input: float32 `[batch, height, width, 3]`, RGB, 0–255.
+pub const INPUT_NAME: &str = "image";
+/// Name of the graph's output: float32 `[batch, feature_dim]`.
+pub const OUTPUT_NAME: &str = "features";
+
+/// Shape of the backbone's computation: input size and feature grid.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct BackboneConfig {
+    /// Input width, pixels (frames are resized to it).
+    pub input_width: u32,
+    /// Input height, pixels.
+    pub input_height: u32,
+    /// Adaptive-average-pool grid of pool5: [rows, cols].
+    pub grid: [u32; 2],
+    /// ONNX Runtime intra-op threads (0 = ONNX Runtime's default: all cores).
+    pub threads: usize,
+}
+
+impl Default for BackboneConfig {
+    /// The paper's 512x288 input and [`DEFAULT_FEATURE_GRID`].
+    fn default() -> Self {
+        BackboneConfig {
+            input_width: params::IMAGE_WIDTH,
+            input_height: params::IMAGE_HEIGHT,
+            grid: DEFAULT_FEATURE_GRID,
+            threads: 0,
+        }
+    }
+}
+
+impl BackboneConfig {
+    /// pool5's spatial size (rows, cols) for this input.
+    pub fn pool5(&self) -> (usize, usize) {
+        (
+            (self.input_height / POOL5_STRIDE) as usize,
+            (self.input_width / POOL5_STRIDE) as usize,
+        )
+    }
+
+    /// Checks that the grid fits pool5.
+    pub fn validate(&self) -> Result<(), ModelError> {
+        let (h, w) = self.pool5();
+        let [r, c] = self.grid;
+        if h == 0 || w == 0 {
+            return Err(ModelError::Invalid {
+                what: "input size",
+                message: format!(
+                    "{}x{} is smaller than {POOL5_STRIDE}x{POOL5_STRIDE}",
+                    self.input_width, self.input_height
+                ),
+            });
+        }
+        if r == 0 || c == 0 || r as usize > h || c as usize > w {
+            return Err(ModelError::Invalid {
+                what: "feature grid",
+                message: format!(
+                    "{r}x{c} does not fit pool5 of {h}x{w} (input {}x{})",
+                    self.input_width, self.input_height
+                ),
+            });
+        }
+        Ok(())
+    }
+}
+
+/// The adaptive-average-pooling matrix `[h*w, rows*cols]` (PyTorch's bin rule: bin `i`
+/// covers `floor(i*n/k) .. ceil((i+1)*n/k)`).
+pub fn adaptive_pool_matrix(h: usize, w: usize, rows: usize, cols: usize) -> Vec<f32> {
+    let bins = |n: usize, k: usize| -> Vec<(usize, usize)> {
+        (0..k)
+            .map(|i| ((i * n) / k, ((i + 1) * n).div_ceil(k)))
+            .collect()
+    };
+    let (rb, cb) = (bins(h, rows), bins(w, cols));
+    let mut m = vec![0.0f32; h * w * rows * cols];
+    for (i, &(y0, y1)) in rb.iter().enumerate() {
+        for (j, &(x0, x1)) in cb.iter().enumerate() {
+            let v = 1.0 / ((y1 - y0) * (x1 - x0)) as f32;
+            for y in y0..y1 {
+                for x in x0..x1 {
+                    m[(y * w + x) * rows * cols + i * cols + j] = v;
+                }
+            }
+        }
+    }
+    m
+}
+
+/// Writes the backbone's ONNX graph for these weights and this configuration.
+/// Input [`INPUT_NAME`] float32 `[N, H, W, 3]` RGB 0–255; output [`OUTPUT_NAME`]
+/// `[N, C·rows·cols]`, channel-major (as PyTorch's `flatten` of `[N, C, rows, cols]`).
+pub fn backbone_graph(w: &BackboneWeights, cfg: &BackboneConfig) -> Result<Vec<u8>, ModelError> {
+    w.validate()?;
+    cfg.validate()?;
+    let n = &w.meta.normalisation;
+    let mut g = GraphBuilder::new();
+    // Normalisation: (p/255·scale − mean)/std = p·a − b per channel.
+    let a: Vec<f32> = (0..3).map(|c| n.scale / 255.0 / n.std[c]).collect();
+    let b: Vec<f32> = (0..3).map(|c| n.mean[c] / n.std[c]).collect();
+    g.init_f32("norm_scale", &[1, 3, 1, 1], &a);
+    g.init_f32("norm_shift", &[1, 3, 1, 1], &b);
+    g.node(
+        "Transpose",
+        &[INPUT_NAME],
+        &["nchw"],
+        &[("perm", Attr::Ints(vec![0, 3, 1, 2]))],
+    );
+    g.node("Mul", &["nchw", "norm_scale"], &["scaled"], &[]);
+    g.node("Sub", &["scaled", "norm_shift"], &["x0"], &[]);
+    let mut x = "x0".to_string();
+    let mut i = 0;
+    for (blk, &convs) in VGG16_BLOCKS.iter().enumerate() {
+        for _ in 0..convs {
+            let c = &w.convs[i];
+            let (wn, bn) = (format!("conv{i}.weight"), format!("conv{i}.bias"));
+            g.init_f32(&wn, &[c.out_ch, c.in_ch, 3, 3], &c.weight);
+            g.init_f32(&bn, &[c.out_ch], &c.bias);
+            let y = g.fresh("conv");
+            g.node(
+                "Conv",
+                &[&x, &wn, &bn],
+                &[&y],
+                &[
+                    ("kernel_shape", Attr::Ints(vec![3, 3])),
+                    ("pads", Attr::Ints(vec![1, 1, 1, 1])),
+                    ("strides", Attr::Ints(vec![1, 1])),
+                ],
+            );
+            let r = g.fresh("relu");
+            g.node("Relu", &[&y], &[&r], &[]);
+            x = r;
+            i += 1;
+        }
+        let p = format!("pool{}", blk + 1);
+        g.node(
+            "MaxPool",
+            &[&x],
+            &[&p],
+            &[
+                ("kernel_shape", Attr::Ints(vec![2, 2])),
+                ("strides", Attr::Ints(vec![2, 2])),
+            ],
+        );
+        x = p;
+    }
+    let ch = w.out_channels();
+    let (h, wd) = cfg.pool5();
+    let [rows, cols] = [cfg.grid[0] as usize, cfg.grid[1] as usize];
+    g.init_i64("pool5_shape", &[3], &[0, ch as i64, (h * wd) as i64]);
+    g.init_f32(
+        "grid_pool",
+        &[h * wd, rows * cols],
+        &adaptive_pool_matrix(h, wd, rows, cols),
+    );
+    g.init_i64("flat_shape", &[2], &[0, (ch * rows * cols) as i64]);
+    g.node("Reshape", &[&x, "pool5_shape"], &["pool5_flat"], &[]);
+    g.node("MatMul", &["pool5_flat", "grid_pool"], &["grid"], &[]);
+    g.node("Reshape", &["grid", "flat_shape"], &[OUTPUT_NAME], &[]);
+    let (hh, ww) = (cfg.input_height as usize, cfg.input_width as usize);
+    Ok(g.finish(
+        (INPUT_NAME, &[None, Some(hh), Some(ww), Some(3)]),
+        (OUTPUT_NAME, &[None, Some(ch * rows * cols)]),
+    ))
+}
+
+static ORT_ENV: OnceLock<Result<(PathBuf, ort::environment::Environment), String>> =
+    OnceLock::new();
+
+/// Loads libonnxruntime (once per process) from `$ORT_DYLIB_PATH` or the store, and
+/// returns the library path.
+pub fn init_runtime(store: &Store) -> Result<PathBuf, ModelError> {
+    let r = ORT_ENV.get_or_init(|| {
+        let lib = store.ort_library().map_err(|e| e.to_string())?;
+        let builder =
+            ort::init_from(&lib).map_err(|e| format!("cannot load {}: {e}", lib.display()))?;
+        let env = builder
+            .with_name("skylane")
+            .build()
+            .map_err(|e| format!("cannot create the environment: {e}"))?;
+        tracing::info!(lib = %lib.display(), "ONNX Runtime loaded");
+        Ok((lib, env))
+    });
+    match r {
+        Ok((p, _)) => Ok(p.clone()),
+        Err(e) => Err(ModelError::Runtime(e.clone())),
+    }
+}
+
+fn runtime_env(store: &Store) -> Result<&'static ort::environment::Environment, ModelError> {
+    init_runtime(store)?;
+    match ORT_ENV.get() {
+        Some(Ok((_, env))) => Ok(env),
+        _ => Err(ModelError::Runtime("environment not initialised".into())),
+    }
+}
+
+/// The frozen backbone: an ONNX Runtime session on the graph written for one
+/// configuration. Safe to share between threads (runs are serialised).
+pub struct Backbone {
+    session: Mutex<Session>,
+    spec: BackboneSpec,
+    cfg: BackboneConfig,
+    macs_per_frame: u64,
+}
+
+impl std::fmt::Debug for Backbone {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Backbone")
+            .field("spec", &self.spec)
+            .finish()
+    }
+}
+
+impl Backbone {
+    /// Loads the store's stored backbone `b` and builds its session.
+    pub fn from_store(
+        store: &Store,
+        b: &StoredBackbone,
+        cfg: BackboneConfig,
+    ) -> Result<Self, ModelError> {
+        let w = load_stored(b)?;
+        Self::new(store, &w, &b.sha256, cfg)
+    }
+
+    /// Builds the session for weights `w` (whose file sha256 is `sha256`).
+    pub fn new(
+        store: &Store,
+        w: &BackboneWeights,
+        sha256: &str,
+        cfg: BackboneConfig,
+    ) -> Result<Self, ModelError> {
+        let graph = backbone_graph(w, &cfg)?;
+        let env = runtime_env(store)?;
+        let mut b = Session::builder(env)?
+            .with_optimization_level(GraphOptimizationLevel::Level3)
+            .map_err(ort::Error::from)?;
+        if cfg.threads > 0 {
+            b = b
+                .with_intra_threads(cfg.threads)
+                .map_err(ort::Error::from)?;
+        }
+        let session = b.commit_from_memory(&graph)?;
+        let [rows, cols] = cfg.grid;
+        let spec = BackboneSpec {
+            id: w.meta.id.clone(),
+            sha256: sha256.to_string(),
+            input_width: cfg.input_width,
+            input_height: cfg.input_height,
+            feature_grid: cfg.grid,
+            feature_dim: w.out_channels() * (rows * cols) as usize,
+            normalisation: w.meta.normalisation.clone(),
+        };
+        Ok(Backbone {
+            session: Mutex::new(session),
+            spec,
+            cfg,
+            macs_per_frame: w.conv_macs(cfg.input_width, cfg.input_height),
+        })
+    }
+
+    /// What this backbone is (recorded in each model's manifest).
+    pub fn spec(&self) -> &BackboneSpec {
+        &self.spec
+    }
+
+    /// Its configuration.
+    pub fn config(&self) -> &BackboneConfig {
+        &self.cfg
+    }
+
+    /// Length of one frame's feature vector.
+    pub fn feature_dim(&self) -> usize {
+        self.spec.feature_dim
+    }
+
+    /// Multiply-accumulates of the convolutions per frame (for FLOP/s figures).
+    pub fn macs_per_frame(&self) -> u64 {
+        self.macs_per_frame
+    }
+
+    /// Appends one frame, resized to the input size if needed, as f32 HWC 0–255.
+    fn push_frame(&self, img: &RgbImage, out: &mut Vec<f32>) {
+        let (w, h) = (self.cfg.input_width, self.cfg.input_height);
+        if img.width() == w && img.height() == h {
+            out.extend(img.as_raw().iter().map(|&p| f32::from(p)));
+        } else {
+            let r = image::imageops::resize(img, w, h, RESIZE_FILTER);
+            out.extend(r.as_raw().iter().map(|&p| f32::from(p)));
+        }
+    }
+
+    /// Features of a batch of frames: `frames.len()` rows of [`Self::feature_dim`] values.
+    pub fn features_batch(&self, frames: &[&RgbImage]) -> Result<Vec<Vec<f32>>, ModelError> {
+        if frames.is_empty() {
+            return Ok(Vec::new());
+        }
+        let (w, h) = (
+            self.cfg.input_width as usize,
+            self.cfg.input_height as usize,
+        );
+        let mut input = Vec::with_capacity(frames.len() * w * h * 3);
+        for f in frames {
+            self.push_frame(f, &mut input);
+        }
+        let flat = self.run_raw(&input, frames.len())?;
+        Ok(flat
+            .chunks_exact(self.spec.feature_dim)
+            .map(<[f32]>::to_vec)
+            .collect())
+    }
+
+    /// Features of one frame.
+    pub fn features(&self, frame: &RgbImage) -> Result<Vec<f32>, ModelError> {
+        let mut v = self.features_batch(&[frame])?;
+        v.pop()
+            .ok_or_else(|| ModelError::Runtime("no output for the frame".into()))
+    }
+
+    /// Runs the graph on `n` frames already laid out as f32 NHWC 0–255; returns
+    /// `n · feature_dim` values.
+    pub fn run_raw(&self, nhwc: &[f32], n: usize) -> Result<Vec<f32>, ModelError> {
+        let (w, h) = (
+            self.cfg.input_width as usize,
+            self.cfg.input_height as usize,
+        );
+        if nhwc.len() != n * h * w * 3 {
+            return Err(ModelError::Invalid {
+                what: "backbone input",
+                message: format!("{} values for {n} frames of {w}x{h}x3", nhwc.len()),
+            });
+        }
+        let t = TensorRef::from_array_view(([n, h, w, 3], nhwc))?;
+        let mut s = self
+            .session
+            .lock()
+            .map_err(|_| ModelError::Runtime("session lock poisoned".into()))?;
+        let out = s.run(ort::inputs![INPUT_NAME => t])?;
+        let (shape, data) = out[OUTPUT_NAME].try_extract_tensor::<f32>()?;
+        let want = n * self.spec.feature_dim;
+        if data.len() != want {
+            return Err(ModelError::Runtime(format!(
+                "backbone output has shape {shape:?}, expected [{n}, {}]",
+                self.spec.feature_dim
+            )));
+        }
+        Ok(data.to_vec())
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use crate::weights::tests::{keras_onnx, tiny_weights};
+    use rand::{Rng, SeedableRng};
+
+    /// A store in a temporary folder; libonnxruntime from `ORT_DYLIB_PATH` (required).
+    pub(crate) fn test_store() -> (tempfile::TempDir, Store) {
+        let dir = tempfile::tempdir().expect("tmp");
+        let store = Store::at(dir.path());
+        if let Err(e) = init_runtime(&store) {
+            panic!("this test needs ONNX Runtime: set ORT_DYLIB_PATH to libonnxruntime.so ({e})");
+        }
+        (dir, store)
+    }
+
+    /// Naive reference: normalise, 13 x (3x3 conv pad 1 + ReLU), 2x2 max-pools, adaptive
+    /// average pool, flatten. `img` is HWC RGB 0–255.
+    fn reference(
+        w: &BackboneWeights,
+        img: &[f32],
+        h: usize,
+        wd: usize,
+        grid: [usize; 2],
+    ) -> Vec<f32> {
+        let n = &w.meta.normalisation;
+        // CHW
+        let mut x: Vec<f32> = vec![0.0; 3 * h * wd];
+        for y in 0..h {
+            for xx in 0..wd {
+                for c in 0..3 {
+                    let p = img[(y * wd + xx) * 3 + c];
+                    x[c * h * wd + y * wd + xx] = (p / 255.0 * n.scale - n.mean[c]) / n.std[c];
+                }
+            }
+        }
+        let (mut hh, mut ww, mut ch) = (h, wd, 3);
+        let mut i = 0;
+        for &convs in &VGG16_BLOCKS {
+            for _ in 0..convs {
+                let c = &w.convs[i];
+                let mut y = vec![0.0f32; c.out_ch * hh * ww];
+                for o in 0..c.out_ch {
+                    for py in 0..hh {
+                        for px in 0..ww {
+                            let mut acc = f64::from(c.bias[o]);
+                            for ic in 0..ch {
+                                for ky in 0..3 {
+                                    for kx in 0..3 {
+                                        let sy = py as isize + ky as isize - 1;
+                                        let sx = px as isize + kx as isize - 1;
+                                        if sy < 0
+                                            || sx < 0
+                                            || sy >= hh as isize
+                                            || sx >= ww as isize
+                                        {
+                                            continue;
+                                        }
+                                        let v = x[ic * hh * ww + sy as usize * ww + sx as usize];
+                                        let k = c.weight[((o * ch + ic) * 3 + ky) * 3 + kx];
+                                        acc += f64::from(v) * f64::from(k);
+                                    }
+                                }
+                            }
+                            y[o * hh * ww + py * ww + px] = (acc as f32).max(0.0);
+                        }
+                    }
+                }
+                x = y;
+                ch = c.out_ch;
+                i += 1;
+            }
+            let (nh, nw) = (hh / 2, ww / 2);
+            let mut y = vec![0.0f32; ch * nh * nw];
+            for c in 0..ch {
+                for py in 0..nh {
+                    for px in 0..nw {
+                        let mut m = f32::NEG_INFINITY;
+                        for dy in 0..2 {
+                            for dx in 0..2 {
+                                m = m.max(x[c * hh * ww + (2 * py + dy) * ww + 2 * px + dx]);
+                            }
+                        }
+                        y[c * nh * nw + py * nw + px] = m;
+                    }
+                }
+            }
+            x = y;
+            hh = nh;
+            ww = nw;
+        }
+        let [r, cc] = grid;
+        let mut out = Vec::new();
+        for c in 0..ch {
+            for i in 0..r {
+                for j in 0..cc {
+                    let (y0, y1) = (i * hh / r, ((i + 1) * hh).div_ceil(r));
+                    let (x0, x1) = (j * ww / cc, ((j + 1) * ww).div_ceil(cc));
+                    let mut s = 0.0;
+                    for y in y0..y1 {
+                        for xx in x0..x1 {
+                            s += x[c * hh * ww + y * ww + xx];
+                        }
+                    }
+                    out.push(s / ((y1 - y0) * (x1 - x0)) as f32);
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn tiny_vgg_in_both_formats_matches_naive_reference() {
+        let (dir, store) = test_store();
+        let w = tiny_weights([3, 4, 4, 5, 6], 11);
+        let onnx_path = dir.path().join("tiny.onnx");
+        std::fs::write(&onnx_path, keras_onnx(&w)).expect("write");
+        let st_path = dir.path().join("tiny.safetensors");
+        std::fs::write(&st_path, w.to_safetensors().expect("st")).expect("write");
+        let a = store.import_backbone(&onnx_path).expect("import onnx");
+        let b = store.import_backbone(&st_path).expect("import st");
+        // Both formats hold the same network: identical stored bytes. (Metadata differs in
+        // `source`, so compare the weights.)
+        let wa = crate::store::load_stored(&a).expect("load a");
+        let wb = crate::store::load_stored(&b).expect("load b");
+        assert_eq!(wa.convs, wb.convs);
+        assert_eq!(wa.convs, w.convs);
+        let cfg = BackboneConfig {
+            input_width: 96,
+            input_height: 64,
+            grid: [2, 2],
+            threads: 1,
+        };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let imgs: Vec<RgbImage> = (0..3)
+            .map(|_| {
+                RgbImage::from_fn(96, 64, |_, _| {
+                    image::Rgb([rng.random(), rng.random(), rng.random()])
+                })
+            })
+            .collect();
+        for stored in [&a, &b] {
+            let bb = Backbone::from_store(&store, stored, cfg).expect("backbone");
+            assert_eq!(bb.feature_dim(), 6 * 4);
+            let refs: Vec<&RgbImage> = imgs.iter().collect();
+            let batch = bb.features_batch(&refs).expect("batch");
+            for (img, got) in imgs.iter().zip(&batch) {
+                let raw: Vec<f32> = img.as_raw().iter().map(|&p| f32::from(p)).collect();
+                let want = reference(&w, &raw, 64, 96, [2, 2]);
+                assert!(
+                    want.iter().filter(|v| **v > 0.0).count() > want.len() / 4,
+                    "{want:?}"
+                );
+                let single = bb.features(img).expect("single");
+                for ((g, s), r) in got.iter().zip(&single).zip(&want) {
+                    assert!(
+                        (g - r).abs() <= 1e-3 * (1.0 + r.abs()),
+                        "batch {g} vs reference {r}"
+                    );
+                    assert!(
+                        (s - r).abs() <= 1e-3 * (1.0 + r.abs()),
+                        "single {s} vs reference {r}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn pool_matrix_matches_pytorch_bins() {
+        // 9 columns into 4 bins: [0,3) [2,5) [4,7) [6,9).
+        let m = adaptive_pool_matrix(1, 9, 1, 4);
+        let col = |j: usize| -> Vec<f32> { (0..9).map(|x| m[x * 4 + j]).collect() };
+        let third = 1.0 / 3.0;
+        assert_eq!(col(0), vec![third, third, third, 0., 0., 0., 0., 0., 0.]);
+        assert_eq!(col(1), vec![0., 0., third, third, third, 0., 0., 0., 0.]);
+        assert_eq!(col(3), vec![0., 0., 0., 0., 0., 0., third, third, third]);
+    }
+
+    #[test]
+    fn config_checks_grid() {
+        let mut c = BackboneConfig::default();
+        assert_eq!(c.pool5(), (9, 16));
+        assert!(c.validate().is_ok());
+        c.grid = [10, 4];
+        assert!(c
+            .validate()
+            .expect_err("grid")
+            .to_string()
+            .contains("pool5"));
+        c.input_width = 20;
+        assert!(c.validate().is_err());
+    }
+}

@@ -1,0 +1,347 @@
+//! The trainable regressor heads, in candle: the FCNN (one frame's features) and GRU-T
+//! (the last T frames' features of one flight, oldest first). Both output the relative yaw.
+//!
+//! Each head starts with a fixed per-feature standardisation (`input.mean`, `input.std`,
+//! computed on the training set and stored with the weights, never trained): VGG features
+//! range over orders of magnitude, and the paper's small learning rate trains poorly on them
+//! raw.
+//!
+//! Tensor names (safetensors): `input.mean`, `input.std` `[D]`; FCNN `fc{i}.weight`
+//! `[h_i, h_{i-1}]`, `fc{i}.bias`; GRU `gru.weight_ih_l0` `[3H, D]`, `gru.weight_hh_l0`
+//! `[3H, H]`, `gru.bias_ih_l0`, `gru.bias_hh_l0` `[3H]`; both `out.weight` `[1, h_last]`,
+//! `out.bias` `[1]`.
+
+use crate::error::ModelError;
+use candle_core::{DType, Device, Module, Tensor, Var};
+use candle_nn::rnn::{GRUConfig, RNN};
+use candle_nn::{Linear, VarBuilder, VarMap};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use skylane_core::wire::HeadKind;
+use std::collections::HashMap;
+
+/// Default FCNN hidden layer sizes.
+pub const DEFAULT_FCNN_HIDDEN: [usize; 2] = [256, 64];
+/// Default GRU hidden size.
+pub const DEFAULT_GRU_HIDDEN: usize = 128;
+/// Default dropout probability (FCNN hidden layers; GRU output).
+pub const DEFAULT_DROPOUT: f32 = 0.2;
+/// Smallest standard deviation used to standardise a feature (constant features).
+pub const MIN_FEATURE_STD: f32 = 1e-3;
+
+/// What a head is: kind, sizes, dropout and input width.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HeadSpec {
+    /// FCNN or GRU-T.
+    pub kind: HeadKind,
+    /// FCNN hidden layer sizes, or the GRU's hidden size (one entry).
+    pub hidden: Vec<usize>,
+    /// Dropout probability in training.
+    pub dropout: f32,
+    /// Length of one frame's feature vector.
+    pub feature_dim: usize,
+}
+
+impl HeadSpec {
+    /// The paper's head of `kind` with skylane's default sizes.
+    pub fn default_for(kind: HeadKind, feature_dim: usize) -> Self {
+        let hidden = match kind {
+            HeadKind::Fcnn => DEFAULT_FCNN_HIDDEN.to_vec(),
+            HeadKind::Gru { .. } => vec![DEFAULT_GRU_HIDDEN],
+        };
+        HeadSpec {
+            kind,
+            hidden,
+            dropout: DEFAULT_DROPOUT,
+            feature_dim,
+        }
+    }
+
+    /// Frames the head looks at (1 for the FCNN).
+    pub fn window(&self) -> usize {
+        match self.kind {
+            HeadKind::Fcnn => 1,
+            HeadKind::Gru { steps } => steps,
+        }
+    }
+
+    /// Checks sizes.
+    pub fn validate(&self) -> Result<(), ModelError> {
+        let bad = |m: String| {
+            Err(ModelError::Invalid {
+                what: "head",
+                message: m,
+            })
+        };
+        if self.feature_dim == 0 {
+            return bad("feature_dim is 0".into());
+        }
+        if !(0.0..1.0).contains(&self.dropout) {
+            return bad(format!("dropout {} not in [0, 1)", self.dropout));
+        }
+        if self.hidden.contains(&0) {
+            return bad(format!("hidden sizes {:?} contain 0", self.hidden));
+        }
+        match self.kind {
+            HeadKind::Fcnn if self.hidden.is_empty() => bad("FCNN needs hidden layers".into()),
+            HeadKind::Gru { steps } if steps == 0 => bad("GRU window of 0 frames".into()),
+            HeadKind::Gru { .. } if self.hidden.len() != 1 => {
+                bad(format!("GRU takes one hidden size, got {:?}", self.hidden))
+            }
+            _ => Ok(()),
+        }
+    }
+
+    /// Every tensor of the head: name, shape, and the bound of its uniform initialisation
+    /// (`None` for the fixed standardisation).
+    pub fn tensors(&self) -> Vec<(String, Vec<usize>, Option<f64>)> {
+        let d = self.feature_dim;
+        let mut v = vec![
+            ("input.mean".to_string(), vec![d], None),
+            ("input.std".to_string(), vec![d], None),
+        ];
+        let last = match self.kind {
+            HeadKind::Fcnn => {
+                let mut prev = d;
+                for (i, &h) in self.hidden.iter().enumerate() {
+                    let b = Some(1.0 / (prev as f64).sqrt());
+                    v.push((format!("fc{i}.weight"), vec![h, prev], b));
+                    v.push((format!("fc{i}.bias"), vec![h], b));
+                    prev = h;
+                }
+                prev
+            }
+            HeadKind::Gru { .. } => {
+                let h = self.hidden[0];
+                let b = Some(1.0 / (h as f64).sqrt());
+                v.push(("gru.weight_ih_l0".into(), vec![3 * h, d], b));
+                v.push(("gru.weight_hh_l0".into(), vec![3 * h, h], b));
+                v.push(("gru.bias_ih_l0".into(), vec![3 * h], b));
+                v.push(("gru.bias_hh_l0".into(), vec![3 * h], b));
+                h
+            }
+        };
+        let b = Some(1.0 / (last as f64).sqrt());
+        v.push(("out.weight".into(), vec![1, last], b));
+        v.push(("out.bias".into(), vec![1], b));
+        v
+    }
+}
+
+/// A head's network, built on candle tensors (from a [`VarMap`] in training, or from
+/// loaded tensors).
+#[derive(Debug, Clone)]
+pub struct HeadNet {
+    spec: HeadSpec,
+    mean: Tensor,
+    std: Tensor,
+    fc: Vec<Linear>,
+    gru: Option<candle_nn::rnn::GRU>,
+    out: Linear,
+}
+
+impl HeadNet {
+    /// Builds the network from a var builder holding every tensor of `spec`.
+    pub fn build(spec: &HeadSpec, vb: &VarBuilder<'_>) -> Result<Self, ModelError> {
+        spec.validate()?;
+        let d = spec.feature_dim;
+        let mean = vb.get(d, "input.mean")?;
+        let std = vb.get(d, "input.std")?;
+        let mut fc = Vec::new();
+        let mut gru = None;
+        let last = match spec.kind {
+            HeadKind::Fcnn => {
+                let mut prev = d;
+                for (i, &h) in spec.hidden.iter().enumerate() {
+                    fc.push(candle_nn::linear(prev, h, vb.pp(format!("fc{i}")))?);
+                    prev = h;
+                }
+                prev
+            }
+            HeadKind::Gru { .. } => {
+                let h = spec.hidden[0];
+                gru = Some(candle_nn::rnn::gru(
+                    d,
+                    h,
+                    GRUConfig::default(),
+                    vb.pp("gru"),
+                )?);
+                h
+            }
+        };
+        let out = candle_nn::linear(last, 1, vb.pp("out"))?;
+        Ok(HeadNet {
+            spec: spec.clone(),
+            mean,
+            std,
+            fc,
+            gru,
+            out,
+        })
+    }
+
+    /// The head's spec.
+    pub fn spec(&self) -> &HeadSpec {
+        &self.spec
+    }
+
+    /// Forward pass. `x` is `[B, D]` (FCNN) or `[B, T, D]` (GRU, oldest frame first);
+    /// returns `[B]`. `dropout` carries the RNG in training (`None` in inference).
+    pub fn forward(
+        &self,
+        x: &Tensor,
+        dropout: Option<&mut ChaCha8Rng>,
+    ) -> Result<Tensor, ModelError> {
+        let x = x.broadcast_sub(&self.mean)?.broadcast_div(&self.std)?;
+        let p = self.spec.dropout;
+        let mut rng = dropout;
+        let mut h = match &self.gru {
+            None => {
+                let mut h = x;
+                for l in &self.fc {
+                    h = l.forward(&h)?.relu()?;
+                    if let Some(r) = rng.as_deref_mut() {
+                        h = apply_dropout(&h, p, r)?;
+                    }
+                }
+                h
+            }
+            Some(g) => {
+                let states = g.seq(&x)?;
+                let last = states
+                    .last()
+                    .ok_or_else(|| ModelError::Invalid {
+                        what: "GRU input",
+                        message: "empty window".into(),
+                    })?
+                    .h()
+                    .clone();
+                last
+            }
+        };
+        if self.gru.is_some() {
+            if let Some(r) = rng.as_deref_mut() {
+                h = apply_dropout(&h, p, r)?;
+            }
+        }
+        Ok(self.out.forward(&h)?.squeeze(1)?)
+    }
+}
+
+/// Inverted dropout with a mask drawn from `rng` (repeatable, unlike candle's own).
+fn apply_dropout(h: &Tensor, p: f32, rng: &mut ChaCha8Rng) -> Result<Tensor, ModelError> {
+    if p <= 0.0 {
+        return Ok(h.clone());
+    }
+    let keep = 1.0 / (1.0 - p);
+    let n = h.elem_count();
+    let mask: Vec<f32> = (0..n)
+        .map(|_| if rng.random::<f32>() < p { 0.0 } else { keep })
+        .collect();
+    let m = Tensor::from_vec(mask, h.shape(), h.device())?;
+    Ok(h.mul(&m)?)
+}
+
+/// A fresh, seeded set of head variables: uniform initialisation as PyTorch's defaults,
+/// and the standardisation set from `mean`/`std` (each `[D]`).
+pub fn init_varmap(
+    spec: &HeadSpec,
+    mean: &[f32],
+    std: &[f32],
+    seed: u64,
+) -> Result<VarMap, ModelError> {
+    spec.validate()?;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let vm = VarMap::new();
+    let dev = Device::Cpu;
+    {
+        let mut data = vm.data().lock().map_err(|_| ModelError::Invalid {
+            what: "varmap",
+            message: "poisoned".into(),
+        })?;
+        for (name, shape, bound) in spec.tensors() {
+            let n: usize = shape.iter().product();
+            let v: Vec<f32> = match (name.as_str(), bound) {
+                ("input.mean", _) => mean.to_vec(),
+                ("input.std", _) => std.iter().map(|s| s.max(MIN_FEATURE_STD)).collect(),
+                (_, Some(b)) => (0..n).map(|_| rng.random_range(-b..b) as f32).collect(),
+                (_, None) => vec![0.0; n],
+            };
+            if v.len() != n {
+                return Err(ModelError::Invalid {
+                    what: "standardisation",
+                    message: format!("{name}: {} values for {n} features", v.len()),
+                });
+            }
+            let t = Tensor::from_vec(v, shape, &dev)?;
+            data.insert(name, Var::from_tensor(&t)?);
+        }
+    }
+    Ok(vm)
+}
+
+/// The trainable variables of a varmap (everything but the fixed standardisation).
+pub fn trainable_vars(vm: &VarMap) -> Vec<Var> {
+    match vm.data().lock() {
+        Ok(d) => {
+            let mut v: Vec<(&String, &Var)> =
+                d.iter().filter(|(k, _)| !k.starts_with("input.")).collect();
+            v.sort_by(|a, b| a.0.cmp(b.0));
+            v.into_iter().map(|(_, var)| var.clone()).collect()
+        }
+        Err(_) => Vec::new(),
+    }
+}
+
+/// A head network built from a plain tensor map (loaded weights).
+pub fn from_tensors(spec: &HeadSpec, ts: HashMap<String, Tensor>) -> Result<HeadNet, ModelError> {
+    let vb = VarBuilder::from_tensors(ts, DType::F32, &Device::Cpu);
+    HeadNet::build(spec, &vb)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shapes_and_forward() {
+        for kind in [HeadKind::Fcnn, HeadKind::Gru { steps: 4 }] {
+            let spec = HeadSpec {
+                kind,
+                hidden: if kind == HeadKind::Fcnn {
+                    vec![8, 4]
+                } else {
+                    vec![6]
+                },
+                dropout: 0.1,
+                feature_dim: 5,
+            };
+            let vm = init_varmap(&spec, &[0.0; 5], &[1.0; 5], 7).expect("init");
+            let net = HeadNet::build(
+                &spec,
+                &VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu),
+            )
+            .expect("build");
+            let x = match kind {
+                HeadKind::Fcnn => Tensor::ones((3, 5), DType::F32, &Device::Cpu),
+                HeadKind::Gru { steps } => Tensor::ones((3, steps, 5), DType::F32, &Device::Cpu),
+            }
+            .expect("x");
+            let y = net.forward(&x, None).expect("fwd");
+            assert_eq!(y.dims(), &[3]);
+            // Same seed, same weights.
+            let vm2 = init_varmap(&spec, &[0.0; 5], &[1.0; 5], 7).expect("init");
+            let net2 = HeadNet::build(
+                &spec,
+                &VarBuilder::from_varmap(&vm2, DType::F32, &Device::Cpu),
+            )
+            .expect("build");
+            let y2 = net2.forward(&x, None).expect("fwd");
+            assert_eq!(
+                y.to_vec1::<f32>().expect("v"),
+                y2.to_vec1::<f32>().expect("v")
+            );
+            assert_eq!(trainable_vars(&vm).len(), spec.tensors().len() - 2);
+        }
+    }
+}

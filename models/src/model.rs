@@ -1,0 +1,452 @@
+//! The inference API: a loaded model (frozen backbone + trained head) and a per-flight
+//! [`Policy`] that turns one camera frame into one relative yaw, keeping the GRU's window
+//! of past features.
+//!
+//! ```text
+//! Model::load(dir) ─▶ Arc<Model> ─▶ Policy::new(model)  (one per flight)
+//!   frame (RgbImage) ─▶ backbone (ONNX Runtime) ─▶ features ─▶ window ─▶ head (candle) ─▶ yaw
+//! ```
+
+use crate::artifact::{self, Artifact};
+use crate::backbone::{Backbone, BackboneConfig};
+use crate::error::ModelError;
+use crate::heads::HeadSpec;
+use crate::store::Store;
+use candle_core::{Device, Tensor};
+use image::RgbImage;
+use skylane_core::wire::{HeadKind, ModelManifest};
+use skylane_core::wrap_angle;
+use std::collections::VecDeque;
+use std::path::Path;
+use std::sync::Arc;
+
+/// A model ready to run: checked manifest, head network, and a backbone session built
+/// for the manifest's input size and grid.
+#[derive(Debug)]
+pub struct Model {
+    artifact: Artifact,
+    backbone: Arc<Backbone>,
+}
+
+impl Model {
+    /// Loads an artifact folder with the backbone from the default store
+    /// (`$SKYLANE_HOME`, else `~/.skylane`).
+    pub fn load(dir: &Path) -> Result<Self, ModelError> {
+        Self::load_with_store(dir, &Store::from_env())
+    }
+
+    /// Loads an artifact folder, taking its backbone (by sha256) from `store`.
+    pub fn load_with_store(dir: &Path, store: &Store) -> Result<Self, ModelError> {
+        let art = artifact::load(dir)?;
+        let b = &art.manifest.backbone;
+        let stored = store.backbone(&b.sha256)?;
+        let cfg = BackboneConfig {
+            input_width: b.input_width,
+            input_height: b.input_height,
+            grid: b.feature_grid,
+            threads: 0,
+        };
+        let backbone = Backbone::from_store(store, &stored, cfg)?;
+        Self::from_parts(art, Arc::new(backbone))
+    }
+
+    /// Loads an artifact folder and pairs it with an existing backbone session (e.g. to
+    /// swap heads without rebuilding the backbone). The backbone must be the one the head
+    /// was trained on: same weights, input size, grid and normalisation.
+    pub fn load_with_backbone(dir: &Path, backbone: Arc<Backbone>) -> Result<Self, ModelError> {
+        Self::from_parts(artifact::load(dir)?, backbone)
+    }
+
+    fn from_parts(artifact: Artifact, backbone: Arc<Backbone>) -> Result<Self, ModelError> {
+        let want = &artifact.manifest.backbone;
+        let have = backbone.spec();
+        if want.sha256 != have.sha256 {
+            return Err(ModelError::BackboneMismatch {
+                expected: want.sha256.clone(),
+                found: have.sha256.clone(),
+            });
+        }
+        if want != have {
+            return Err(ModelError::Invalid {
+                what: "backbone",
+                message: format!("the head expects {want:?}, the backbone is {have:?}"),
+            });
+        }
+        Ok(Model { artifact, backbone })
+    }
+
+    /// The manifest.
+    pub fn manifest(&self) -> &ModelManifest {
+        &self.artifact.manifest
+    }
+
+    /// sha256 of the manifest (the model's identity).
+    pub fn sha256(&self) -> &str {
+        &self.artifact.sha256
+    }
+
+    /// The head's spec.
+    pub fn head_spec(&self) -> &HeadSpec {
+        &self.artifact.spec
+    }
+
+    /// The backbone session.
+    pub fn backbone(&self) -> &Arc<Backbone> {
+        &self.backbone
+    }
+
+    /// Frames the head looks at (1 for FCNN, T for GRU-T).
+    pub fn window(&self) -> usize {
+        self.artifact.spec.window()
+    }
+
+    /// Yaw for each window of features (`windows[i]` holds [`Self::window`] feature
+    /// vectors, oldest first). The batch path for offline evaluation.
+    pub fn head_batch(&self, windows: &[Vec<&[f32]>]) -> Result<Vec<f64>, ModelError> {
+        if windows.is_empty() {
+            return Ok(Vec::new());
+        }
+        let t = self.window();
+        let d = self.artifact.spec.feature_dim;
+        let mut flat = Vec::with_capacity(windows.len() * t * d);
+        for w in windows {
+            if w.len() != t || w.iter().any(|f| f.len() != d) {
+                return Err(ModelError::Invalid {
+                    what: "head input",
+                    message: format!("need {t} feature vectors of {d} values per sample"),
+                });
+            }
+            for f in w {
+                flat.extend_from_slice(f);
+            }
+        }
+        let n = windows.len();
+        let x = match self.artifact.spec.kind {
+            HeadKind::Fcnn => Tensor::from_vec(flat, (n, d), &Device::Cpu)?,
+            HeadKind::Gru { .. } => Tensor::from_vec(flat, (n, t, d), &Device::Cpu)?,
+        };
+        let y = self.artifact.head.forward(&x, None)?.to_vec1::<f32>()?;
+        y.into_iter()
+            .map(|v| {
+                if v.is_finite() {
+                    Ok(wrap_angle(f64::from(v)))
+                } else {
+                    Err(ModelError::Invalid {
+                        what: "yaw",
+                        message: format!("the head output {v}"),
+                    })
+                }
+            })
+            .collect()
+    }
+
+    /// One step for many flights at once: one backbone batch for all frames, then one head
+    /// batch. `policies[i]` gets `frames[i]`; each must belong to this model.
+    pub fn step_many(
+        &self,
+        policies: &mut [&mut Policy],
+        frames: &[&RgbImage],
+    ) -> Result<Vec<f64>, ModelError> {
+        if policies.len() != frames.len() {
+            return Err(ModelError::Invalid {
+                what: "batch",
+                message: format!("{} policies for {} frames", policies.len(), frames.len()),
+            });
+        }
+        if let Some(p) = policies.iter().find(|p| p.model.sha256() != self.sha256()) {
+            return Err(ModelError::Invalid {
+                what: "batch",
+                message: format!(
+                    "a policy of model {} in a batch of {}",
+                    p.model.sha256(),
+                    self.sha256()
+                ),
+            });
+        }
+        let feats = self.backbone.features_batch(frames)?;
+        for (p, f) in policies.iter_mut().zip(feats) {
+            p.push(f);
+        }
+        let windows: Vec<Vec<&[f32]>> = policies
+            .iter()
+            .map(|p| p.window.iter().map(Vec::as_slice).collect())
+            .collect();
+        self.head_batch(&windows)
+    }
+}
+
+/// One flight's inference state: the model and the window of the last T frames'
+/// features. At the start of a flight, before T frames have been seen, the window is
+/// filled by repeating the first frame (as in training).
+#[derive(Debug, Clone)]
+pub struct Policy {
+    model: Arc<Model>,
+    window: VecDeque<Vec<f32>>,
+}
+
+impl Policy {
+    /// A fresh flight on `model`.
+    pub fn new(model: Arc<Model>) -> Self {
+        Policy {
+            model,
+            window: VecDeque::new(),
+        }
+    }
+
+    /// The model.
+    pub fn model(&self) -> &Arc<Model> {
+        &self.model
+    }
+
+    /// Forgets the window (a new flight).
+    pub fn reset(&mut self) {
+        self.window.clear();
+    }
+
+    fn push(&mut self, f: Vec<f32>) {
+        let t = self.model.window();
+        if self.window.is_empty() {
+            for _ in 1..t {
+                self.window.push_back(f.clone());
+            }
+        }
+        self.window.push_back(f);
+        while self.window.len() > t {
+            self.window.pop_front();
+        }
+    }
+
+    /// One camera frame in (any size; resized to the model's input), the relative yaw
+    /// out, radians in (-π, π].
+    pub fn step(&mut self, frame: &RgbImage) -> Result<f64, ModelError> {
+        let f = self.model.backbone.features(frame)?;
+        self.step_features(f)
+    }
+
+    /// As [`Self::step`], from a frame's features computed elsewhere.
+    pub fn step_features(&mut self, features: Vec<f32>) -> Result<f64, ModelError> {
+        let d = self.model.head_spec().feature_dim;
+        if features.len() != d {
+            return Err(ModelError::Invalid {
+                what: "features",
+                message: format!("{} values, the head takes {d}", features.len()),
+            });
+        }
+        self.push(features);
+        let w: Vec<&[f32]> = self.window.iter().map(Vec::as_slice).collect();
+        let mut y = self.model.head_batch(&[w])?;
+        y.pop()
+            .ok_or_else(|| ModelError::Runtime("no yaw from the head".into()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::artifact::{save, tensors_to_safetensors, MANIFEST_FILE, WEIGHTS_FILE};
+    use crate::backbone::tests::test_store;
+    use crate::heads::init_varmap;
+    use crate::weights::{sha256_hex, tests::tiny_weights};
+    use skylane_core::wire::MODEL_MANIFEST_VERSION;
+
+    fn manifest_for(spec: &HeadSpec, backbone: &Backbone) -> ModelManifest {
+        ModelManifest {
+            format_version: MODEL_MANIFEST_VERSION,
+            route: "test-route".into(),
+            head: spec.kind,
+            hidden: spec.hidden.clone(),
+            dropout: spec.dropout,
+            backbone: backbone.spec().clone(),
+            dataset_sha256: "00".repeat(32),
+            weights_sha256: String::new(),
+            train_loss: 0.1,
+            val_loss: 0.2,
+            epochs: 1,
+            created_unix_s: 0,
+        }
+    }
+
+    fn tensors(vm: &candle_nn::VarMap) -> std::collections::HashMap<String, Tensor> {
+        vm.data()
+            .lock()
+            .expect("lock")
+            .iter()
+            .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+            .collect()
+    }
+
+    #[test]
+    fn artifact_round_trip_and_policy() {
+        let (dir, store) = test_store();
+        let w = tiny_weights([2, 3, 3, 4, 4], 21);
+        let f = dir.path().join("tiny.safetensors");
+        std::fs::write(&f, w.to_safetensors().expect("st")).expect("write");
+        let stored = store.import_backbone(&f).expect("import");
+        let cfg = BackboneConfig {
+            input_width: 64,
+            input_height: 64,
+            grid: [2, 1],
+            threads: 1,
+        };
+        let backbone = Arc::new(Backbone::from_store(&store, &stored, cfg).expect("bb"));
+        let d = backbone.feature_dim();
+        let img = RgbImage::from_fn(80, 70, |x, y| {
+            image::Rgb([(x * 3) as u8, (y * 5) as u8, 77])
+        });
+        for kind in [HeadKind::Fcnn, HeadKind::Gru { steps: 2 }] {
+            let spec = HeadSpec::default_for(kind, d);
+            let vm = init_varmap(&spec, &vec![0.1; d], &vec![2.0; d], 3).expect("init");
+            let art = dir.path().join(format!("model-{kind}"));
+            let (m, sha) =
+                save(&art, &manifest_for(&spec, &backbone), &tensors(&vm)).expect("save");
+            let model = Arc::new(Model::load_with_store(&art, &store).expect("load"));
+            assert_eq!(model.sha256(), sha);
+            assert_eq!(model.manifest(), &m);
+            // The policy's yaw equals the head on the backbone's features.
+            let feats = backbone.features(&img).expect("features");
+            let direct = model
+                .head_batch(&[vec![feats.as_slice(); model.window()]])
+                .expect("head");
+            let mut p = Policy::new(model.clone());
+            let y1 = p.step(&img).expect("step");
+            assert!((y1 - direct[0]).abs() < 1e-5, "{y1} vs {direct:?}");
+            let y2 = p.step(&img).expect("step");
+            assert!((y2 - y1).abs() < 1e-5);
+            // Batch path for two flights.
+            let mut q = Policy::new(model.clone());
+            let mut r = Policy::new(model.clone());
+            let ys = model
+                .step_many(&mut [&mut q, &mut r], &[&img, &img])
+                .expect("many");
+            assert!(
+                (ys[0] - y1).abs() < 1e-4 && (ys[1] - y1).abs() < 1e-4,
+                "{ys:?}"
+            );
+            // Sharing the backbone works; a backbone of other weights is refused.
+            Model::load_with_backbone(&art, backbone.clone()).expect("shared");
+        }
+    }
+
+    #[test]
+    fn bad_artifacts_are_refused() {
+        let (dir, store) = test_store();
+        let w = tiny_weights([2, 2, 2, 2, 3], 22);
+        let f = dir.path().join("tiny.safetensors");
+        std::fs::write(&f, w.to_safetensors().expect("st")).expect("write");
+        let stored = store.import_backbone(&f).expect("import");
+        let cfg = BackboneConfig {
+            input_width: 32,
+            input_height: 32,
+            grid: [1, 1],
+            threads: 1,
+        };
+        let backbone = Arc::new(Backbone::from_store(&store, &stored, cfg).expect("bb"));
+        let d = backbone.feature_dim();
+        let spec = HeadSpec {
+            kind: HeadKind::Fcnn,
+            hidden: vec![4],
+            dropout: 0.0,
+            feature_dim: d,
+        };
+        let vm = init_varmap(&spec, &vec![0.0; d], &vec![1.0; d], 1).expect("init");
+        let art = dir.path().join("m");
+        let (m, _) = save(&art, &manifest_for(&spec, &backbone), &tensors(&vm)).expect("save");
+        let write_manifest = |m: &ModelManifest| {
+            std::fs::write(
+                art.join(MANIFEST_FILE),
+                serde_json::to_vec(m).expect("json"),
+            )
+            .expect("w")
+        };
+        let load_err = || {
+            Model::load_with_store(&art, &store)
+                .expect_err("must fail")
+                .to_string()
+        };
+
+        // Unknown format version.
+        write_manifest(&ModelManifest {
+            format_version: 99,
+            ..m.clone()
+        });
+        assert!(load_err().contains("version 99"));
+        // A head of another backbone.
+        let mut other = m.clone();
+        other.backbone.sha256 = "ab".repeat(32);
+        write_manifest(&other);
+        assert!(load_err().contains("not in the store"));
+        write_manifest(&m);
+        let e = Model::load_with_backbone(&art, {
+            let w2 = tiny_weights([2, 2, 2, 2, 3], 23);
+            let f2 = dir.path().join("other.safetensors");
+            std::fs::write(&f2, w2.to_safetensors().expect("st")).expect("write");
+            let s2 = store.import_backbone(&f2).expect("import");
+            Arc::new(Backbone::from_store(&store, &s2, cfg).expect("bb"))
+        })
+        .expect_err("other backbone");
+        assert!(matches!(e, ModelError::BackboneMismatch { .. }), "{e}");
+        // Tampered weights (sha mismatch).
+        let good = std::fs::read(art.join(WEIGHTS_FILE)).expect("read");
+        let mut bad = good.clone();
+        let last = bad.len() - 1;
+        bad[last] ^= 1;
+        std::fs::write(art.join(WEIGHTS_FILE), &bad).expect("w");
+        assert!(load_err().contains("does not match"));
+        // Missing tensor, wrong shape, wrong dtype — each with a matching sha, so the
+        // tensor check itself must catch it.
+        let mut list: Vec<(String, Vec<usize>, Vec<f32>)> = spec
+            .tensors()
+            .into_iter()
+            .map(|(n, s, _)| {
+                let t = tensors(&vm)[&n]
+                    .flatten_all()
+                    .expect("f")
+                    .to_vec1::<f32>()
+                    .expect("v");
+                (n, s, t)
+            })
+            .collect();
+        let put = |bytes: Vec<u8>| {
+            std::fs::write(art.join(WEIGHTS_FILE), &bytes).expect("w");
+            write_manifest(&ModelManifest {
+                weights_sha256: sha256_hex(&bytes),
+                ..m.clone()
+            });
+        };
+        let removed = list.remove(2);
+        put(tensors_to_safetensors(&list).expect("st"));
+        assert!(load_err().contains(&format!("missing tensor `{}`", removed.0)));
+        let mut wrong = removed.clone();
+        wrong.1 = vec![wrong.2.len()];
+        list.insert(2, wrong);
+        put(tensors_to_safetensors(&list).expect("st"));
+        assert!(load_err().contains("has shape"));
+        list[2] = removed;
+        let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = Vec::new();
+        drop(views);
+        let bytes16: Vec<Vec<u8>> = list
+            .iter()
+            .map(|(_, _, d)| vec![0u8; d.len() * 2])
+            .collect();
+        let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = list
+            .iter()
+            .zip(&bytes16)
+            .map(|((n, s, _), b)| {
+                (
+                    n.clone(),
+                    safetensors::tensor::TensorView::new(
+                        safetensors::tensor::Dtype::F16,
+                        s.clone(),
+                        b,
+                    )
+                    .expect("v"),
+                )
+            })
+            .collect();
+        put(safetensors::serialize(views, None).expect("ser"));
+        assert!(load_err().contains("dtype F16"));
+        // Restored, it loads again.
+        put(tensors_to_safetensors(&list).expect("st"));
+        Model::load_with_store(&art, &store).expect("restored");
+    }
+}
