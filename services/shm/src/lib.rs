@@ -37,6 +37,8 @@ use std::time::{Duration, Instant};
 
 /// The iceoryx2 service flavour used everywhere: inter-process.
 pub type Ipc = ipc::Service;
+/// An iceoryx2 node of this flavour (one per process).
+pub type IpcNode = Node<Ipc>;
 
 /// A received frame: the header and the pixel bytes, still in shared memory (borrowed, not
 /// copied). Dropping it returns the memory to the controller.

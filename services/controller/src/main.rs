@@ -1,0 +1,221 @@
+//! `skylane-controller`: flies one simulated drone along a route with the yaw commands of
+//! the inference process (iceoryx2), logs the flight to MCAP and publishes telemetry over
+//! Zenoh. Prints a one-line JSON summary on stdout when the flight ends.
+
+use anyhow::{Context, Result};
+use clap::{Parser, ValueEnum};
+use skylane_controller::sim_platform::{SimCamera, SimFlight, Start};
+use skylane_controller::{
+    fly, Channels, ClockMode, ControllerConfig, FailsafeConfig, FlightInfo, FlightLogConfig,
+    FlightLogWriter, Outcome, Sinks, TelemetryConfig, TelemetryLink,
+};
+use skylane_core::{default_routes_dir, params, Route};
+use skylane_shm::{ChannelConfig, CommandReceiver, FrameSender};
+use std::path::PathBuf;
+use std::time::Duration;
+use tracing_subscriber::EnvFilter;
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum Clock {
+    /// Wait for the command answering each frame (deterministic).
+    LockStep,
+    /// One step per time step of wall time.
+    RealTime,
+}
+
+/// Fly one simulated drone: camera and motion here, yaw from the inference process.
+#[derive(Debug, Parser)]
+#[command(name = "skylane-controller", version, about)]
+struct Args {
+    /// Drone id (names the iceoryx2 services and Zenoh keys).
+    #[arg(long)]
+    id: String,
+    /// Route name under the routes folder, or a path to a route `.toml`.
+    #[arg(long)]
+    route: String,
+    /// The routes folder.
+    #[arg(long, env = "SKYLANE_ROUTES_DIR")]
+    routes_dir: Option<PathBuf>,
+    /// Flight id (default: `<id>-<unix seconds>`).
+    #[arg(long)]
+    flight_id: Option<String>,
+    /// Pacing of the simulation.
+    #[arg(long, value_enum, default_value = "lock-step")]
+    clock: Clock,
+    /// MCAP flight log to write.
+    #[arg(long)]
+    log: Option<PathBuf>,
+    /// Log one camera frame in this many (0: none).
+    #[arg(long, default_value_t = skylane_controller::flight_log::DEFAULT_IMAGE_EVERY)]
+    image_every: u64,
+    /// Zenoh endpoint of the ground to connect to (repeatable).
+    #[arg(long, default_value = skylane_controller::telemetry::DEFAULT_CONNECT)]
+    connect: Vec<String>,
+    /// Zenoh endpoint to listen on (repeatable).
+    #[arg(long)]
+    listen: Vec<String>,
+    /// Do not publish telemetry.
+    #[arg(long)]
+    no_telemetry: bool,
+    /// Telemetry samples buffered while Zenoh is unreachable.
+    #[arg(long, default_value_t = skylane_controller::telemetry::DEFAULT_BUFFER_CAPACITY)]
+    telemetry_buffer: usize,
+    /// Failsafe: no finite command for this long → hold heading and hover, milliseconds.
+    #[arg(long, default_value_t = skylane_controller::control::DEFAULT_COMMAND_TIMEOUT.as_millis() as u64)]
+    command_timeout_ms: u64,
+    /// Wait for the first command (model load), seconds.
+    #[arg(long, default_value_t = skylane_controller::control::DEFAULT_STARTUP_TIMEOUT.as_secs())]
+    startup_timeout_s: u64,
+    /// Stop after this many steps.
+    #[arg(long)]
+    max_steps: Option<u64>,
+    /// Start from a random displacement of the first waypoint drawn with this seed
+    /// (default: the nominal start).
+    #[arg(long)]
+    start_seed: Option<u64>,
+    /// Camera width, pixels.
+    #[arg(long, default_value_t = params::IMAGE_WIDTH)]
+    width: u32,
+    /// Camera height, pixels.
+    #[arg(long, default_value_t = params::IMAGE_HEIGHT)]
+    height: u32,
+    /// Seconds to wait at the end for buffered telemetry to go out.
+    #[arg(long, default_value_t = 3.0)]
+    telemetry_linger_s: f64,
+}
+
+fn main() -> std::process::ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            EnvFilter::try_from_env("SKYLANE_LOG").unwrap_or_else(|_| EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match run(Args::parse()) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(a: Args) -> Result<()> {
+    let dir = a.routes_dir.clone().unwrap_or_else(default_routes_dir);
+    let route = Route::resolve(&a.route, &dir).with_context(|| format!("route {}", a.route))?;
+    let start = a.start_seed.map_or(Start::Nominal, Start::Random);
+    let flight_id = a
+        .flight_id
+        .clone()
+        .unwrap_or_else(|| format!("{}-{}", a.id, skylane_controller::unix_ns() / 1_000_000_000));
+    let mut motion = SimFlight::new(&route, start).context("simulated flight")?;
+    let mut camera = SimCamera::for_route(&route, a.width, a.height).context("simulated camera")?;
+    let channels = ChannelConfig {
+        max_frame_bytes: a.width as usize * a.height as usize * 3,
+        ..ChannelConfig::default()
+    };
+    let (node, cleaned) =
+        skylane_shm::open_node(&format!("skylane-controller-{}", a.id)).context("iceoryx2 node")?;
+    if cleaned > 0 {
+        tracing::info!(cleaned, "cleaned up shared memory of dead processes");
+    }
+    let frames = FrameSender::for_drone(&node, &a.id, &channels).context("frames service")?;
+    let commands =
+        CommandReceiver::for_drone(&node, &a.id, &channels).context("commands service")?;
+    let telemetry = (!a.no_telemetry).then(|| {
+        TelemetryLink::start(
+            &a.id,
+            TelemetryConfig {
+                connect: a.connect.clone(),
+                listen: a.listen.clone(),
+                buffer_capacity: a.telemetry_buffer,
+            },
+        )
+    });
+    let clock = match a.clock {
+        Clock::LockStep => ClockMode::LockStep,
+        Clock::RealTime => ClockMode::RealTime,
+    };
+    let cfg = ControllerConfig {
+        drone_id: a.id.clone(),
+        flight_id: flight_id.clone(),
+        route: route.clone(),
+        clock,
+        time_step_s: motion.time_step_s(),
+        failsafe: FailsafeConfig {
+            command_timeout: Duration::from_millis(a.command_timeout_ms),
+            startup_timeout: Duration::from_secs(a.startup_timeout_s),
+        },
+        max_steps: a.max_steps,
+    };
+    let mut log = match &a.log {
+        Some(p) => Some(
+            FlightLogWriter::create(
+                p,
+                &FlightInfo {
+                    log_version: skylane_controller::flight_log::FLIGHT_LOG_VERSION,
+                    drone_id: a.id.clone(),
+                    flight_id: flight_id.clone(),
+                    route_toml: route.to_toml(),
+                    clock: clock.name().to_string(),
+                    time_step_s: cfg.time_step_s,
+                    start: skylane_controller::Motion::pose(&motion),
+                    start_unix_ns: skylane_controller::unix_ns(),
+                },
+                FlightLogConfig {
+                    image_every: a.image_every,
+                    ..FlightLogConfig::default()
+                },
+            )
+            .context("flight log")?,
+        ),
+        None => None,
+    };
+    tracing::info!(drone = %a.id, flight = %flight_id, route = %route.name, clock = clock.name(), "take-off");
+    let summary = fly(
+        &cfg,
+        &mut camera,
+        &mut motion,
+        &Channels {
+            node: &node,
+            frames: &frames,
+            commands: &commands,
+        },
+        Sinks {
+            telemetry: telemetry.as_ref(),
+            log: log.as_mut(),
+        },
+    )
+    .context("flight")?;
+    let log_path = match log {
+        Some(l) => Some(l.finish().context("finishing the flight log")?),
+        None => None,
+    };
+    let tstats = telemetry.map(|t| t.close(Duration::from_secs_f64(a.telemetry_linger_s.max(0.0))));
+    let outcome = match summary.outcome {
+        Outcome::Finished(c) => serde_json::to_value(c)?,
+        Outcome::Stopped => serde_json::json!({"status": "stopped"}),
+        Outcome::StepLimit => serde_json::json!({"status": "step_limit"}),
+    };
+    let out = serde_json::json!({
+        "drone_id": a.id,
+        "flight_id": flight_id,
+        "route": route.name,
+        "clock": clock.name(),
+        "outcome": outcome,
+        "steps": summary.steps,
+        "mwmd_m": summary.metrics.mwmd_m,
+        "mctd_m": summary.metrics.mctd_m,
+        "failsafe_entries": summary.failsafe_entries,
+        "failsafe_steps": summary.failsafe_steps,
+        "commands_refused": summary.commands_refused,
+        "frames_unheard": summary.frames_unheard,
+        "telemetry_sent": tstats.map(|t| t.sent),
+        "telemetry_dropped": tstats.map(|t| t.dropped),
+        "telemetry_undelivered": tstats.map(|t| t.queued),
+        "log": log_path,
+    });
+    println!("{out}");
+    tracing::info!(steps = summary.steps, "flight over");
+    Ok(())
+}
