@@ -232,3 +232,64 @@ pub fn collect(route: &Route, cfg: &CollectConfig, mut progress: impl FnMut(&Pro
         adapter: renderer.adapter_name().to_string(),
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Point2;
+    use skylane_core::{WorldKind, WorldSpec};
+
+    fn route() -> Route {
+        Route::new(
+            "c",
+            WorldSpec { kind: WorldKind::Blocks, seed: 2 },
+            vec![Point2::new(0.0, 0.0), Point2::new(0.0, 4.0), Point2::new(3.0, 6.0)],
+        )
+        .expect("route")
+    }
+
+    #[test]
+    fn collected_dataset_rereads_with_as_many_frames_and_labels() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let mut cfg = CollectConfig::new(dir.path().join("d.mcap"));
+        cfg.aux_paths = 2;
+        cfg.width = 64;
+        cfg.height = 36;
+        let mut last = None;
+        let s = collect(&route(), &cfg, |p| last = Some(*p)).expect("collect");
+        assert_eq!(s.paths, 3);
+        let last = last.expect("progress reported");
+        assert_eq!(last.frames_done, s.images);
+        assert_eq!(last.frames_total, s.images);
+        let r = skylane_dataset::DatasetReader::open(&cfg.out).expect("open");
+        assert_eq!(r.len() as u64, s.images);
+        let labels = r.labels().expect("labels");
+        assert_eq!(labels.len() as u64, s.images);
+        let mut n = 0;
+        for f in r.frames() {
+            let f = f.expect("frame");
+            assert_eq!(f.image.dimensions(), (64, 36));
+            n += 1;
+        }
+        assert_eq!(n, s.images);
+        assert!(!dir.path().join("d.mcap.partial").exists());
+    }
+
+    #[test]
+    fn bad_inputs_fail_cleanly_without_files() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let mut cfg = CollectConfig::new(dir.path().join("x.mcap"));
+        cfg.width = 100_000;
+        cfg.height = 1;
+        let e = collect(&route(), &cfg, |_| {}).expect_err("absurd camera").to_string();
+        assert!(e.contains("100000x1"), "{e}");
+        cfg.width = 0;
+        assert!(collect(&route(), &cfg, |_| {}).is_err());
+        let mut cfg = CollectConfig::new(dir.path().join("no/such/dir/x.mcap"));
+        cfg.width = 64;
+        cfg.height = 36;
+        let e = collect(&route(), &cfg, |_| {}).expect_err("bad dir").to_string();
+        assert!(e.contains("does not exist"), "{e}");
+        assert_eq!(std::fs::read_dir(dir.path()).expect("ls").count(), 0);
+    }
+}

@@ -18,7 +18,7 @@
 //! front a real airframe with the same code.
 
 pub mod camera;
-// pub mod collect;
+pub mod collect;
 pub mod envelope;
 pub mod error;
 pub mod flight;
@@ -27,7 +27,7 @@ mod noise;
 pub mod render;
 pub mod world;
 
-// pub use collect::{collect, CollectConfig, Progress, Summary};
+pub use collect::{collect, CollectConfig, Progress, Summary};
 pub use camera::{Camera, CameraIntrinsics, SimCamera};
 pub use envelope::{EnvelopePath, PathFrame};
 pub use error::{Result, SimError};

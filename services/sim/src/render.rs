@@ -3,9 +3,11 @@
 //!
 //! Each [`Renderer::render`] updates one uniform buffer, culls terrain chunks and tree
 //! batches against the view frustum (picking each chunk's level of detail by distance),
-//! draws a depth-only shadow map from the sun around the camera, then the sky, the terrain
-//! or floor, lake ice, instanced boxes and instanced trees into a 4x multisampled target,
-//! resolves it and reads it back as RGB. On machines without a GPU wgpu runs on Mesa's
+//! draws a depth-only shadow map from the sun around the camera, then instanced boxes and
+//! trees, lake ice, the terrain or floor and last the sky (front to back, so hidden
+//! fragments are rejected early) and reads the frame back as RGB. Procedural patterns are
+//! filtered by their screen-space derivatives so they fade instead of aliasing; 4x MSAA is
+//! available ([`RenderConfig::msaa_samples`]) but costs 2-6x on CPU drivers. On machines without a GPU wgpu runs on Mesa's
 //! CPU Vulkan driver (lavapipe), or GL on llvmpipe.
 
 use crate::error::{Result, SimError};
@@ -43,14 +45,14 @@ impl Default for RenderConfig {
     fn default() -> Self {
         Self {
             hfov_deg: params::CAMERA_HFOV_DEG,
-            msaa_samples: 4,
+            msaa_samples: 1,
             shadow_map_size: 1024,
             shadow_radius_m: 45.0,
             near_m: 0.1,
             far_m: 1600.0,
             chunk_m: 32.0,
-            lod_distances_m: [70.0, 160.0, 340.0],
-            tree_draw_distance_m: 280.0,
+            lod_distances_m: [50.0, 120.0, 260.0],
+            tree_draw_distance_m: 220.0,
         }
     }
 }
@@ -526,7 +528,7 @@ impl Renderer {
                 buffers: &[],
             },
             primitive: wgpu::PrimitiveState::default(),
-            depth_stencil: depth_state(false, wgpu::CompareFunction::Always, Default::default()),
+            depth_stencil: depth_state(false, wgpu::CompareFunction::LessEqual, Default::default()),
             multisample: ms,
             fragment: Some(wgpu::FragmentState {
                 module: &shader,
@@ -719,25 +721,10 @@ impl Renderer {
                 multiview_mask: None,
             });
             pass.set_bind_group(0, &self.bind_group, &[]);
-            pass.set_pipeline(&self.sky_pipeline);
-            pass.draw(0..3, 0..1);
             pass.set_pipeline(&self.main_pipeline);
-            // Static meshes.
-            pass.set_vertex_buffer(0, self.static_vb.slice(..));
             pass.set_vertex_buffer(1, self.instances.slice(..));
-            pass.set_index_buffer(self.static_ib.slice(..), wgpu::IndexFormat::Uint32);
-            if let Some(f) = self.floor {
-                draw_range(&mut pass, f, INST_FLOOR..INST_FLOOR + 1);
-            }
-            for &(ci, lod) in &self.draws {
-                if let Some(r) = self.chunks[ci].lods[lod] {
-                    draw_range(&mut pass, r, INST_TERRAIN..INST_TERRAIN + 1);
-                }
-            }
-            for &r in &self.ice {
-                draw_range(&mut pass, r, INST_ICE..INST_ICE + 1);
-            }
-            // Instanced objects.
+            // Near occluders first so the depth test rejects hidden fragments early:
+            // instanced objects, then ice, ground, and the sky last (only where empty).
             pass.set_vertex_buffer(0, self.object_vb.slice(..));
             pass.set_index_buffer(self.object_ib.slice(..), wgpu::IndexFormat::Uint32);
             draw_range(&mut pass, self.box_mesh, self.boxes.clone());
@@ -750,6 +737,21 @@ impl Renderer {
                     draw_range(&mut pass, self.broadleaf_mesh, c.broadleaves.clone());
                 }
             }
+            pass.set_vertex_buffer(0, self.static_vb.slice(..));
+            pass.set_index_buffer(self.static_ib.slice(..), wgpu::IndexFormat::Uint32);
+            for &r in &self.ice {
+                draw_range(&mut pass, r, INST_ICE..INST_ICE + 1);
+            }
+            if let Some(f) = self.floor {
+                draw_range(&mut pass, f, INST_FLOOR..INST_FLOOR + 1);
+            }
+            for &(ci, lod) in &self.draws {
+                if let Some(r) = self.chunks[ci].lods[lod] {
+                    draw_range(&mut pass, r, INST_TERRAIN..INST_TERRAIN + 1);
+                }
+            }
+            pass.set_pipeline(&self.sky_pipeline);
+            pass.draw(0..3, 0..1);
         }
         enc.copy_texture_to_buffer(
             wgpu::TexelCopyTextureInfo {
@@ -1003,5 +1005,55 @@ impl CameraMatrices {
             let n = (p.x * p.x + p.y * p.y + p.z * p.z).sqrt();
             p.dot(&c) >= -(r as f32) * n
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Point2;
+    use skylane_core::{Route, WorldSpec};
+
+    fn route(kind: WorldKind, seed: u64) -> Route {
+        Route::new(
+            "r",
+            WorldSpec { kind, seed },
+            vec![Point2::new(0.0, 0.0), Point2::new(0.0, 30.0), Point2::new(20.0, 40.0)],
+        )
+        .expect("route")
+    }
+
+    #[test]
+    fn same_seed_same_frames_different_seed_differs() {
+        for kind in [WorldKind::Blocks, WorldKind::Landscape] {
+            let w = World::generate(&route(kind, 4)).expect("world");
+            let pose = Pose::new(0.0, 5.0, 5.0, 0.2);
+            let mut r = Renderer::new(&w, 64, 36).expect("renderer");
+            let a = r.render(&pose).expect("frame");
+            assert_eq!(a, r.render(&pose).expect("frame"), "{kind}: same renderer differs");
+            let mut r2 = Renderer::new(&World::generate(&route(kind, 4)).expect("w"), 64, 36).expect("r");
+            assert_eq!(a, r2.render(&pose).expect("frame"), "{kind}: same seed differs");
+            let w3 = World::generate(&route(kind, 5)).expect("world");
+            let c = Renderer::new(&w3, 64, 36).expect("r").render(&pose).expect("frame");
+            assert_ne!(a, c, "{kind}: different seeds give the same frame");
+            // Another heading sees something else, and the image is not flat.
+            let d = r.render(&Pose::new(0.0, 5.0, 5.0, 2.0)).expect("frame");
+            assert_ne!(a, d);
+            let (mn, mx) = a.pixels().fold((255u8, 0u8), |(mn, mx), p| (mn.min(p[1]), mx.max(p[1])));
+            assert!(mx - mn > 40, "{kind}: frame has almost no contrast ({mn}..{mx})");
+        }
+    }
+
+    #[test]
+    fn bad_sizes_and_poses_are_refused() {
+        let w = World::generate(&route(WorldKind::Blocks, 1)).expect("world");
+        for (x, y) in [(0, 36), (64, 0), (100_000, 1), (4097, 1000), (512, 8)] {
+            let e = Renderer::new(&w, x, y).err().expect("refused").to_string();
+            assert!(e.contains(&format!("{x}x{y}")), "{e}");
+        }
+        let mut r = Renderer::new(&w, 64, 36).expect("renderer");
+        assert!(r.render(&Pose::new(f64::NAN, 0.0, 5.0, 0.0)).is_err());
+        let mut small = vec![0u8; 10];
+        assert!(r.render_into(&Pose::new(0.0, 0.0, 5.0, 0.0), &mut small).is_err());
     }
 }

@@ -125,12 +125,8 @@ fn shadow_factor(world: vec3<f32>, n: vec3<f32>) -> f32 {
         return 1.0;
     }
     let t = g.misc.y;
-    var s = 0.0;
-    s += textureSampleCompareLevel(shadow_map, shadow_sampler, uv + vec2<f32>(-0.5, -0.5) * t, lp.z);
-    s += textureSampleCompareLevel(shadow_map, shadow_sampler, uv + vec2<f32>(0.5, -0.5) * t, lp.z);
-    s += textureSampleCompareLevel(shadow_map, shadow_sampler, uv + vec2<f32>(-0.5, 0.5) * t, lp.z);
-    s += textureSampleCompareLevel(shadow_map, shadow_sampler, uv + vec2<f32>(0.5, 0.5) * t, lp.z);
-    return s * 0.25;
+    // One bilinear comparison sample: 2x2 percentage-closer filtering.
+    return textureSampleCompareLevel(shadow_map, shadow_sampler, uv + vec2<f32>(0.0) * t, lp.z);
 }
 
 @fragment
@@ -229,7 +225,7 @@ fn vs_sky(@builtin(vertex_index) vi: u32) -> SkyOut {
     var o: SkyOut;
     let x = f32((vi << 1u) & 2u) * 2.0 - 1.0;
     let y = f32(vi & 2u) * 2.0 - 1.0;
-    o.clip = vec4<f32>(x, y, 0.0, 1.0);
+    o.clip = vec4<f32>(x, y, 1.0, 1.0);
     o.ndc = vec2<f32>(x, y);
     return o;
 }
