@@ -21,9 +21,11 @@
 pub mod artifact;
 pub mod backbone;
 pub mod error;
+pub mod features;
 pub mod heads;
 pub mod model;
 pub mod onnx;
+pub mod pipeline;
 mod proto;
 pub mod store;
 pub mod train;

@@ -560,16 +560,20 @@ pub(crate) mod tests {
             .expect("read");
         let get = |n: &str| raw.iter().find(|t| t.name == n).expect("tensor");
         assert_eq!(get(&names[0].0).shape, vec![64, 3, 3, 3]);
-        assert_eq!(get(&names[0].0).data[0], 0.480_015_4);
+        // The file is BGR: the published (RGB) first element 0.4800154 is the file's
+        // [0, 2, 0, 0] (its R plane); its [0, 0, 0, 0] is the B weight.
+        assert_eq!(get(&names[0].0).data[18], 0.480_015_4);
+        assert_eq!(get(&names[0].0).data[0], 0.429_470_57);
         assert_eq!(get(&names[0].1).data[0], 0.734_298_35);
         assert_eq!(get(&names[1].0).shape, vec![512, 512, 3, 3]);
         assert_eq!(get(&names[1].0).data[0], 0.000_407_882_97);
         assert_eq!(get(&names[1].1).data[0], 0.188_378_57);
-        // Converted: VGG-16's widths, RGB order (file's B plane is our third plane).
+        // Converted: VGG-16's widths, RGB order: the published first element is first.
         let w = BackboneWeights::from_keras_onnx(&bytes, "real").expect("import");
         let widths: Vec<usize> = w.convs.iter().map(|c| c.out_ch).collect();
         assert_eq!(widths, VGG16_CHANNELS.to_vec());
-        assert_eq!(w.convs[0].weight[18], 0.480_015_4);
+        assert_eq!(w.convs[0].weight[0], 0.480_015_4);
+        assert_eq!(w.convs[0].weight[18], 0.429_470_57);
         assert_eq!(w.convs[0].bias[0], 0.734_298_35);
         assert_eq!(w.convs[12].weight[0], 0.000_407_882_97);
     }

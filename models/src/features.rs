@@ -1,0 +1,282 @@
+//! Features of a dataset: computed once by the frozen backbone and cached per (dataset
+//! sha256, backbone sha256, input size, grid), then reused by every head and every epoch.
+//!
+//! Cache file (`<store>/features/<key>.bin`): the magic `SKYFEAT1`, a little-endian u32
+//! header length, a JSON header ([`CacheHeader`]: the key, the feature length and every
+//! frame's path, step and label), then the float32 features row by row. Written to a
+//! temporary name and renamed, so a half-written cache is never read.
+
+use crate::backbone::Backbone;
+use crate::error::ModelError;
+use crate::store::{write_atomic, Store};
+use crate::train::{FeatureSet, Sample};
+use crate::weights::sha256_hex;
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::{Deserialize, Serialize};
+use skylane_dataset::DatasetReader;
+use std::path::{Path, PathBuf};
+
+/// Frames per backbone batch when extracting a dataset's features.
+pub const EXTRACT_BATCH: usize = 8;
+/// Magic bytes of a feature cache file.
+pub const CACHE_MAGIC: &[u8; 8] = b"SKYFEAT1";
+
+/// What a cache holds the features of.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct CacheKey {
+    /// sha256 of the dataset file.
+    pub dataset_sha256: String,
+    /// sha256 of the backbone weights.
+    pub backbone_sha256: String,
+    /// Backbone input size, pixels: [width, height].
+    pub input_size: [u32; 2],
+    /// Feature grid: [rows, cols].
+    pub grid: [u32; 2],
+}
+
+impl CacheKey {
+    /// The key of `backbone`'s features of a dataset.
+    pub fn new(dataset_sha256: &str, backbone: &Backbone) -> Self {
+        let s = backbone.spec();
+        CacheKey {
+            dataset_sha256: dataset_sha256.to_string(),
+            backbone_sha256: s.sha256.clone(),
+            input_size: [s.input_width, s.input_height],
+            grid: s.feature_grid,
+        }
+    }
+
+    /// File name of this key's cache.
+    pub fn file_name(&self) -> String {
+        let id = format!(
+            "{}|{}|{}x{}|{}x{}",
+            self.dataset_sha256,
+            self.backbone_sha256,
+            self.input_size[0],
+            self.input_size[1],
+            self.grid[0],
+            self.grid[1]
+        );
+        format!("{}.bin", &sha256_hex(id.as_bytes())[..32])
+    }
+}
+
+/// Header of a cache file.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct CacheHeader {
+    /// The key.
+    pub key: CacheKey,
+    /// Feature length.
+    pub dim: usize,
+    /// (path, step, yaw) per row.
+    pub samples: Vec<(u32, u32, f32)>,
+}
+
+/// Writes a cache file.
+pub fn write_cache(path: &Path, key: &CacheKey, set: &FeatureSet) -> Result<(), ModelError> {
+    let header = CacheHeader {
+        key: key.clone(),
+        dim: set.dim,
+        samples: set
+            .samples
+            .iter()
+            .map(|s| (s.path, s.step, s.yaw))
+            .collect(),
+    };
+    let json = serde_json::to_vec(&header).map_err(|e| ModelError::Invalid {
+        what: "cache header",
+        message: e.to_string(),
+    })?;
+    let mut out = Vec::with_capacity(12 + json.len() + set.features.len() * 4);
+    out.extend_from_slice(CACHE_MAGIC);
+    out.extend_from_slice(&(json.len() as u32).to_le_bytes());
+    out.extend_from_slice(&json);
+    for v in &set.features {
+        out.extend_from_slice(&v.to_le_bytes());
+    }
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).map_err(|e| ModelError::io(dir, e))?;
+    }
+    write_atomic(path, &out)
+}
+
+/// Reads a cache file, checking that it holds `key`'s features and is complete.
+pub fn read_cache(path: &Path, key: &CacheKey) -> Result<FeatureSet, ModelError> {
+    let bytes = std::fs::read(path).map_err(|e| ModelError::io(path, e))?;
+    let bad = |m: &str| ModelError::Invalid {
+        what: "feature cache",
+        message: format!("{}: {m}", path.display()),
+    };
+    if bytes.len() < 12 || &bytes[..8] != CACHE_MAGIC {
+        return Err(bad("not a feature cache"));
+    }
+    let hl = u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize;
+    let body = bytes
+        .get(12..12 + hl)
+        .ok_or_else(|| bad("truncated header"))?;
+    let h: CacheHeader = serde_json::from_slice(body).map_err(|e| bad(&format!("header: {e}")))?;
+    if &h.key != key {
+        return Err(bad("holds features of another dataset or backbone"));
+    }
+    let data = &bytes[12 + hl..];
+    if data.len() != h.samples.len() * h.dim * 4 {
+        return Err(bad("truncated features"));
+    }
+    let features = data
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect();
+    Ok(FeatureSet {
+        dim: h.dim,
+        features,
+        samples: h
+            .samples
+            .into_iter()
+            .map(|(path, step, yaw)| Sample { path, step, yaw })
+            .collect(),
+    })
+}
+
+fn dataset_err(e: skylane_dataset::DatasetError) -> ModelError {
+    ModelError::Dataset(e.to_string())
+}
+
+/// Runs the backbone over every frame of a dataset (in batches of [`EXTRACT_BATCH`]).
+pub fn extract(
+    reader: &DatasetReader,
+    backbone: &Backbone,
+    progress: bool,
+) -> Result<FeatureSet, ModelError> {
+    let name = reader.path().display().to_string();
+    if reader.is_empty() {
+        return Err(ModelError::Dataset(format!("{name}: no labelled frames")));
+    }
+    let labels = reader.labels().map_err(dataset_err)?;
+    if labels.len() != reader.len() {
+        return Err(ModelError::Dataset(format!(
+            "{name}: {} frames but {} labels",
+            reader.len(),
+            labels.len()
+        )));
+    }
+    let bar = if progress {
+        ProgressBar::new(reader.len() as u64)
+    } else {
+        ProgressBar::hidden()
+    };
+    if let Ok(s) = ProgressStyle::with_template(
+        "features [{bar:30}] {pos}/{len} frames {per_sec} ({elapsed}, eta {eta})",
+    ) {
+        bar.set_style(s.progress_chars("=> "));
+    }
+    let mut set = FeatureSet {
+        dim: backbone.feature_dim(),
+        features: Vec::with_capacity(reader.len() * backbone.feature_dim()),
+        samples: Vec::with_capacity(reader.len()),
+    };
+    let mut pending = Vec::with_capacity(EXTRACT_BATCH);
+    let flush = |pending: &mut Vec<skylane_dataset::Frame>, set: &mut FeatureSet| {
+        let imgs: Vec<&image::RgbImage> = pending.iter().map(|f| &f.image).collect();
+        let feats = backbone.features_batch(&imgs)?;
+        for (f, v) in pending.iter().zip(feats) {
+            set.features.extend_from_slice(&v);
+            set.samples.push(Sample {
+                path: f.path,
+                step: f.step,
+                yaw: f.label.yaw_rad as f32,
+            });
+        }
+        bar.inc(pending.len() as u64);
+        pending.clear();
+        Ok::<(), ModelError>(())
+    };
+    for frame in reader.frames() {
+        let frame = frame.map_err(dataset_err)?;
+        if frame.image.width() == 0 || frame.image.height() == 0 {
+            return Err(ModelError::Dataset(format!(
+                "{name}: frame {} of path {} has no image",
+                frame.step, frame.path
+            )));
+        }
+        pending.push(frame);
+        if pending.len() == EXTRACT_BATCH {
+            flush(&mut pending, &mut set)?;
+        }
+    }
+    if !pending.is_empty() {
+        flush(&mut pending, &mut set)?;
+    }
+    bar.finish_and_clear();
+    set.validate()?;
+    Ok(set)
+}
+
+/// Features of a dataset: from the cache when there is one for this key, else extracted
+/// and cached. Returns the set and whether it came from the cache.
+pub fn cached_features(
+    store: &Store,
+    reader: &DatasetReader,
+    backbone: &Backbone,
+    progress: bool,
+) -> Result<(FeatureSet, bool, PathBuf), ModelError> {
+    let key = CacheKey::new(reader.sha256(), backbone);
+    let path = store.features_dir().join(key.file_name());
+    if path.exists() {
+        match read_cache(&path, &key) {
+            Ok(set) => return Ok((set, true, path)),
+            Err(e) => tracing::warn!(error = %e, "feature cache unusable; recomputing"),
+        }
+    }
+    let set = extract(reader, backbone, progress)?;
+    write_cache(&path, &key, &set)?;
+    Ok((set, false, path))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cache_round_trip_and_key_check() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let key = CacheKey {
+            dataset_sha256: "aa".into(),
+            backbone_sha256: "bb".into(),
+            input_size: [256, 144],
+            grid: [2, 4],
+        };
+        let set = FeatureSet {
+            dim: 2,
+            features: vec![1.0, 2.0, 3.0, 4.0],
+            samples: vec![
+                Sample {
+                    path: 0,
+                    step: 0,
+                    yaw: 0.1,
+                },
+                Sample {
+                    path: 1,
+                    step: 0,
+                    yaw: -0.2,
+                },
+            ],
+        };
+        let p = dir.path().join(key.file_name());
+        write_cache(&p, &key, &set).expect("write");
+        let back = read_cache(&p, &key).expect("read");
+        assert_eq!(back.features, set.features);
+        assert_eq!(back.samples, set.samples);
+        let other = CacheKey {
+            grid: [1, 4],
+            ..key.clone()
+        };
+        assert_ne!(other.file_name(), key.file_name());
+        assert!(read_cache(&p, &other).is_err());
+        let bytes = std::fs::read(&p).expect("r");
+        std::fs::write(&p, &bytes[..bytes.len() - 3]).expect("w");
+        assert!(read_cache(&p, &key)
+            .expect_err("cut")
+            .to_string()
+            .contains("truncated"));
+    }
+}

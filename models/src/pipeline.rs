@@ -1,0 +1,275 @@
+//! `skylane train` end to end: dataset → cached backbone features → trained head → model
+//! artifact folder with the loss curve (CSV and PNG).
+
+use crate::artifact::{self, MANIFEST_FILE};
+use crate::backbone::{Backbone, BackboneConfig};
+use crate::error::ModelError;
+use crate::features::cached_features;
+use crate::heads::HeadSpec;
+use crate::store::Store;
+use crate::train::{train, write_curve_csv, write_curve_png, TrainConfig};
+use skylane_core::wire::{HeadKind, ModelManifest, MODEL_MANIFEST_VERSION};
+use skylane_dataset::DatasetReader;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// File name of the loss curve CSV inside an artifact folder.
+pub const CURVE_CSV: &str = "loss.csv";
+/// File name of the loss curve plot inside an artifact folder.
+pub const CURVE_PNG: &str = "loss.png";
+
+/// What to train.
+#[derive(Debug, Clone)]
+pub struct TrainRequest {
+    /// The MCAP dataset.
+    pub dataset: PathBuf,
+    /// The head.
+    pub head: HeadKind,
+    /// Hidden sizes (default: [`HeadSpec::default_for`]).
+    pub hidden: Option<Vec<usize>>,
+    /// Dropout (default: [`crate::heads::DEFAULT_DROPOUT`]).
+    pub dropout: Option<f32>,
+    /// Output folder of the artifact.
+    pub out: PathBuf,
+    /// Backbone input size and grid.
+    pub backbone: BackboneConfig,
+    /// Backbone sha256 (default: the store's default backbone).
+    pub backbone_sha256: Option<String>,
+    /// Training settings.
+    pub train: TrainConfig,
+}
+
+/// What a training run produced.
+#[derive(Debug, Clone)]
+pub struct TrainReport {
+    /// The manifest written.
+    pub manifest: ModelManifest,
+    /// sha256 of the artifact (its manifest).
+    pub sha256: String,
+    /// The artifact folder.
+    pub dir: PathBuf,
+    /// Whether the features came from the cache.
+    pub features_cached: bool,
+    /// Frames in the dataset.
+    pub frames: usize,
+    /// Seconds spent getting features.
+    pub features_s: f64,
+    /// Seconds spent training.
+    pub train_s: f64,
+    /// Envelope paths held out for validation.
+    pub val_paths: Vec<u32>,
+}
+
+/// Trains a head on a dataset and writes the artifact to `req.out`.
+pub fn train_dataset(store: &Store, req: &TrainRequest) -> Result<TrainReport, ModelError> {
+    let reader =
+        DatasetReader::open(&req.dataset).map_err(|e| ModelError::Dataset(e.to_string()))?;
+    let stored = match &req.backbone_sha256 {
+        Some(s) => store.backbone(s)?,
+        None => store.default_backbone()?,
+    };
+    let backbone = Backbone::from_store(store, &stored, req.backbone)?;
+    let t0 = Instant::now();
+    let (set, cached, cache_path) = cached_features(store, &reader, &backbone, req.train.progress)?;
+    let features_s = t0.elapsed().as_secs_f64();
+    tracing::info!(cache = %cache_path.display(), cached, frames = set.samples.len(), "features");
+    let mut spec = HeadSpec::default_for(req.head, backbone.feature_dim());
+    if let Some(h) = &req.hidden {
+        spec.hidden = h.clone();
+    }
+    if let Some(d) = req.dropout {
+        spec.dropout = d;
+    }
+    let t1 = Instant::now();
+    let trained = train(&set, &spec, &req.train)?;
+    let train_s = t1.elapsed().as_secs_f64();
+    let last = *trained
+        .last()
+        .ok_or_else(|| ModelError::Dataset("no epoch trained".into()))?;
+    let manifest = ModelManifest {
+        format_version: MODEL_MANIFEST_VERSION,
+        route: reader.meta().route_name.clone(),
+        head: spec.kind,
+        hidden: spec.hidden.clone(),
+        dropout: spec.dropout,
+        backbone: backbone.spec().clone(),
+        dataset_sha256: reader.sha256().to_string(),
+        weights_sha256: String::new(),
+        train_loss: last.train,
+        val_loss: last.val,
+        epochs: trained.curve.len(),
+        created_unix_s: std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_secs()),
+    };
+    let (manifest, sha256) = artifact::save(&req.out, &manifest, &trained.tensors())?;
+    write_curve_csv(&req.out.join(CURVE_CSV), &trained.curve)?;
+    if let Err(e) = write_curve_png(&req.out.join(CURVE_PNG), &trained.curve) {
+        tracing::warn!(error = %e, "loss curve plot not written");
+    }
+    tracing::info!(dir = %req.out.display(), manifest = MANIFEST_FILE, %sha256, "model written");
+    Ok(TrainReport {
+        manifest,
+        sha256,
+        dir: req.out.clone(),
+        features_cached: cached,
+        frames: set.samples.len(),
+        features_s,
+        train_s,
+        val_paths: trained.val_paths.clone(),
+    })
+}
+
+/// Whether `dir` looks like a model artifact folder.
+pub fn is_artifact(dir: &Path) -> bool {
+    dir.join(MANIFEST_FILE).is_file()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::backbone::tests::test_store;
+    use crate::model::{Model, Policy};
+    use crate::weights::tests::tiny_weights;
+    use skylane_core::Pose;
+    use skylane_dataset::{CameraInfo, DatasetMeta, DatasetWriter, Frame, FrameLabel};
+    use std::sync::Arc;
+
+    fn meta(w: u32, h: u32) -> DatasetMeta {
+        DatasetMeta {
+            format_version: skylane_dataset::DATASET_FORMAT_VERSION,
+            route_toml: String::new(),
+            route_name: "synthetic".into(),
+            camera: CameraInfo {
+                width: w,
+                height: h,
+                hfov_deg: 90.0,
+            },
+            aux_paths: 3,
+            seed: 1,
+            time_step_s: 0.25,
+            sim_version: "test".into(),
+            extra: Default::default(),
+        }
+    }
+
+    /// Frames whose left/right brightness encodes the yaw.
+    fn write_dataset(path: &Path, paths: u32, steps: u32) {
+        let mut w = DatasetWriter::create(path, &meta(64, 32)).expect("create");
+        for p in 0..paths {
+            for s in 0..steps {
+                let yaw = ((p * 7 + s * 3) % 11) as f64 / 10.0 - 0.5;
+                let left = (128.0 + yaw * 200.0) as u8;
+                let img = image::RgbImage::from_fn(64, 32, |x, _| {
+                    if x < 32 {
+                        image::Rgb([left, left, left])
+                    } else {
+                        image::Rgb([128, 90, 60])
+                    }
+                });
+                w.write(&Frame {
+                    path: p,
+                    step: s,
+                    time_s: f64::from(s) * 0.25,
+                    pose: Pose::new(0.0, f64::from(s), 5.0, 0.0),
+                    label: FrameLabel {
+                        yaw_rad: yaw,
+                        next_waypoint: 1,
+                    },
+                    image: img,
+                })
+                .expect("write");
+            }
+        }
+        w.finish().expect("finish");
+    }
+
+    #[test]
+    fn train_from_dataset_caches_features_and_loads() {
+        let (dir, store) = test_store();
+        let wf = dir.path().join("tiny.safetensors");
+        std::fs::write(
+            &wf,
+            tiny_weights([3, 4, 4, 6, 6], 31)
+                .to_safetensors()
+                .expect("st"),
+        )
+        .expect("w");
+        store.import_backbone(&wf).expect("import");
+        let ds = dir.path().join("d.mcap");
+        write_dataset(&ds, 4, 12);
+        let req = TrainRequest {
+            dataset: ds.clone(),
+            head: HeadKind::Gru { steps: 2 },
+            hidden: Some(vec![8]),
+            dropout: None,
+            out: dir.path().join("model"),
+            backbone: BackboneConfig {
+                input_width: 64,
+                input_height: 32,
+                grid: [1, 2],
+                threads: 1,
+            },
+            backbone_sha256: None,
+            train: TrainConfig {
+                epochs: 3,
+                progress: false,
+                ..TrainConfig::default()
+            },
+        };
+        let r = train_dataset(&store, &req).expect("train");
+        assert!(!r.features_cached);
+        assert_eq!(r.frames, 48);
+        assert_eq!(r.manifest.route, "synthetic");
+        assert!(r.manifest.val_loss.is_finite());
+        assert!(req.out.join(CURVE_CSV).is_file() && req.out.join(CURVE_PNG).is_file());
+        let r2 = train_dataset(
+            &store,
+            &TrainRequest {
+                head: HeadKind::Fcnn,
+                hidden: None,
+                ..req.clone()
+            },
+        )
+        .expect("train again");
+        assert!(r2.features_cached, "second head reuses the cached features");
+        let model = Arc::new(Model::load_with_store(&req.out, &store).expect("load"));
+        assert_eq!(model.sha256(), r2.sha256);
+        let mut p = Policy::new(model);
+        let y = p.step(&image::RgbImage::new(64, 32)).expect("step");
+        assert!(y.is_finite());
+
+        // A dataset whose frames have no labels (images only) is refused by name.
+        let empty = dir.path().join("unlabelled.mcap");
+        {
+            let f = std::fs::File::create(&empty).expect("create");
+            let mut log =
+                skylane_dataset::LogWriter::new(std::io::BufWriter::new(f), &empty, 1 << 20)
+                    .expect("log");
+            let ch = log
+                .add_topic(
+                    skylane_dataset::TOPIC_IMAGE,
+                    skylane_dataset::TopicKind::RawImage,
+                )
+                .expect("topic");
+            log.write_image(ch, 0, 0, &image::RgbImage::new(64, 32))
+                .expect("image");
+            let json = serde_json::to_string(&meta(64, 32)).expect("json");
+            log.write_metadata(
+                skylane_dataset::META_RECORD,
+                [("json".to_string(), json)].into(),
+            )
+            .expect("meta");
+            log.finish().expect("finish");
+        }
+        let e = train_dataset(
+            &store,
+            &TrainRequest {
+                dataset: empty,
+                ..req.clone()
+            },
+        )
+        .expect_err("empty");
+        assert!(e.to_string().contains("no labelled frames"), "{e}");
+    }
+}
