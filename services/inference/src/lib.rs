@@ -1,0 +1,251 @@
+//! # skylane-inference
+//!
+//! The drone's inference process: images in, yaw out. It never receives the drone's pose.
+//!
+//! ```text
+//! iceoryx2 frames (FrameHeader + RGB8 bytes in shared memory, borrowed, not copied)
+//!    │ validate: layout version, pixel format, size = the model's input
+//!    ▼
+//! FrameModel::infer(&[u8]) ── backbone + head ──▶ yaw (rad)
+//!    │
+//!    ▼
+//! iceoryx2 commands: CommandMsg { frame_seq, yaw, model sha256, compute µs }
+//! ```
+//!
+//! The service sleeps in the kernel between frames (iceoryx2 events): with no controller it
+//! wakes only every [`skylane_shm::SIGNAL_CHECK_PERIOD`] to check for SIGTERM. A new model
+//! can be swapped in between two frames through a [`SwapHandle`] (the registry follower of
+//! the ground link hands verified models to it).
+
+pub mod model;
+
+pub use model::{load_model, FrameModel, ModelError};
+
+use skylane_core::wire::{YawCommand, YAW_COMMAND_VERSION};
+use skylane_shm::{
+    ChannelConfig, CommandMsg, CommandSender, FrameReceiver, FrameSample, IpcNode, ShmError,
+    FRAME_FORMAT_VERSION, PIXEL_FORMAT_RGB8,
+};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+/// Longest single idle wait for a frame; the service loops on it until terminated.
+pub const IDLE_WAIT: Duration = Duration::from_secs(3600);
+
+/// Errors of the inference service.
+#[derive(Debug, thiserror::Error)]
+pub enum InferenceError {
+    /// Shared memory.
+    #[error(transparent)]
+    Shm(#[from] ShmError),
+    /// The model.
+    #[error(transparent)]
+    Model(#[from] ModelError),
+}
+
+/// Why a frame was refused (no command is sent for it; the controller's failsafe covers it).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum FrameRejection {
+    /// Unknown header layout version.
+    #[error("frame layout version {0}, this build reads {FRAME_FORMAT_VERSION}")]
+    Version(u32),
+    /// Unknown pixel format.
+    #[error("pixel format {0} is not RGB8 ({PIXEL_FORMAT_RGB8})")]
+    PixelFormat(u32),
+    /// The byte count does not match the header.
+    #[error("frame of {got} bytes, header says {width}x{height} RGB8 = {want}")]
+    Length {
+        /// Bytes received.
+        got: usize,
+        /// Bytes the header implies.
+        want: usize,
+        /// Header width.
+        width: u32,
+        /// Header height.
+        height: u32,
+    },
+    /// The size is not the model's input size.
+    #[error("frame is {width}x{height}, the model takes {model_width}x{model_height}")]
+    Size {
+        /// Frame width.
+        width: u32,
+        /// Frame height.
+        height: u32,
+        /// Model input width.
+        model_width: u32,
+        /// Model input height.
+        model_height: u32,
+    },
+}
+
+/// Checks a frame against its header and the model's input size.
+pub fn validate_frame(sample: &FrameSample, model_size: (u32, u32)) -> Result<(), FrameRejection> {
+    let h = sample.user_header();
+    if h.format_version != FRAME_FORMAT_VERSION {
+        return Err(FrameRejection::Version(h.format_version));
+    }
+    if h.pixel_format != PIXEL_FORMAT_RGB8 {
+        return Err(FrameRejection::PixelFormat(h.pixel_format));
+    }
+    let want = h.expected_len().unwrap_or(usize::MAX);
+    let got = sample.payload().len();
+    if got != want {
+        return Err(FrameRejection::Length {
+            got,
+            want,
+            width: h.width,
+            height: h.height,
+        });
+    }
+    if (h.width, h.height) != model_size {
+        return Err(FrameRejection::Size {
+            width: h.width,
+            height: h.height,
+            model_width: model_size.0,
+            model_height: model_size.1,
+        });
+    }
+    Ok(())
+}
+
+/// Hands a new model to a running service; it takes over between two frames.
+#[derive(Debug, Clone)]
+pub struct SwapHandle(mpsc::Sender<Box<dyn FrameModel>>);
+
+impl SwapHandle {
+    /// Queues `model`; returns it back if the service has stopped.
+    pub fn swap(&self, model: Box<dyn FrameModel>) -> Result<(), Box<dyn FrameModel>> {
+        self.0.send(model).map_err(|e| e.0)
+    }
+}
+
+/// Counters of a service run.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct ServiceStats {
+    /// Frames answered.
+    pub answered: u64,
+    /// Frames refused (bad header, size, or a model error).
+    pub refused: u64,
+    /// Model swaps applied.
+    pub swaps: u64,
+}
+
+/// The inference service of one drone.
+pub struct InferenceService {
+    node: IpcNode,
+    frames: FrameReceiver,
+    commands: CommandSender,
+    model: Box<dyn FrameModel>,
+    swaps_rx: mpsc::Receiver<Box<dyn FrameModel>>,
+    swaps_tx: mpsc::Sender<Box<dyn FrameModel>>,
+    stats: ServiceStats,
+}
+
+impl std::fmt::Debug for InferenceService {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("InferenceService")
+            .field("model", &self.model.sha256())
+            .field("stats", &self.stats)
+            .finish_non_exhaustive()
+    }
+}
+
+impl InferenceService {
+    /// Opens the frames and commands services of drone `drone_id` (cleaning up shared memory
+    /// of dead processes first) with `model` loaded.
+    pub fn new(
+        drone_id: &str,
+        model: Box<dyn FrameModel>,
+        channels: &ChannelConfig,
+    ) -> Result<Self, InferenceError> {
+        let (node, _) = skylane_shm::open_node(&format!("skylane-inference-{drone_id}"))?;
+        let frames = FrameReceiver::for_drone(&node, drone_id, channels)?;
+        let commands = CommandSender::for_drone(&node, drone_id, channels)?;
+        let (swaps_tx, swaps_rx) = mpsc::channel();
+        Ok(Self {
+            node,
+            frames,
+            commands,
+            model,
+            swaps_rx,
+            swaps_tx,
+            stats: ServiceStats::default(),
+        })
+    }
+
+    /// A handle that swaps the model between two frames.
+    pub fn swap_handle(&self) -> SwapHandle {
+        SwapHandle(self.swaps_tx.clone())
+    }
+
+    /// The sha256 of the model answering now.
+    pub fn model_sha256(&self) -> &str {
+        self.model.sha256()
+    }
+
+    /// Counters so far.
+    pub fn stats(&self) -> ServiceStats {
+        self.stats
+    }
+
+    fn apply_swaps(&mut self) {
+        while let Ok(m) = self.swaps_rx.try_recv() {
+            tracing::info!(from = self.model.sha256(), to = m.sha256(), "model swapped");
+            self.model = m;
+            self.stats.swaps += 1;
+        }
+    }
+
+    /// Answers one frame if one arrives within `timeout`; `Ok(false)` on timeout.
+    pub fn serve_one(&mut self, timeout: Duration) -> Result<bool, InferenceError> {
+        let Some(mut sample) = self.frames.wait(&self.node, timeout)? else {
+            return Ok(false);
+        };
+        // Under the real-time clock frames can queue while the model computes: answer the
+        // newest, drop the older ones.
+        while let Some(newer) = self.frames.try_receive()? {
+            sample = newer;
+        }
+        self.apply_swaps();
+        let seq = sample.user_header().seq;
+        if let Err(why) = validate_frame(&sample, self.model.input_size()) {
+            self.stats.refused += 1;
+            tracing::warn!(seq, %why, "frame refused");
+            return Ok(true);
+        }
+        let t0 = Instant::now();
+        let h = *sample.user_header();
+        let yaw = match self.model.infer(h.width, h.height, sample.payload()) {
+            Ok(y) => y,
+            Err(e) => {
+                self.stats.refused += 1;
+                tracing::warn!(seq, error = %e, "model failed on a frame");
+                return Ok(true);
+            }
+        };
+        drop(sample);
+        let cmd = YawCommand {
+            format_version: YAW_COMMAND_VERSION,
+            frame_seq: seq,
+            yaw_rad: yaw,
+            model_sha256: self.model.sha256().to_string(),
+            compute_us: t0.elapsed().as_micros() as u64,
+        };
+        self.commands
+            .send(CommandMsg::from_command(&cmd, self.model.version()))?;
+        self.stats.answered += 1;
+        Ok(true)
+    }
+
+    /// Serves frames until SIGINT/SIGTERM. Returns the counters.
+    pub fn run(&mut self) -> Result<ServiceStats, InferenceError> {
+        tracing::info!(model = self.model.sha256(), "inference serving");
+        loop {
+            match self.serve_one(IDLE_WAIT) {
+                Ok(_) => {}
+                Err(InferenceError::Shm(ShmError::Terminated)) => return Ok(self.stats),
+                Err(e) => return Err(e),
+            }
+        }
+    }
+}

@@ -1,0 +1,123 @@
+//! The model behind the service: anything that turns one RGB8 frame into a relative yaw.
+
+/// Errors of loading or running a model.
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    /// The artifact could not be loaded.
+    #[error("model {dir} did not load: {message}")]
+    Load {
+        /// The artifact directory.
+        dir: std::path::PathBuf,
+        /// Why.
+        message: String,
+    },
+    /// Inference failed on a frame.
+    #[error("inference failed: {0}")]
+    Infer(String),
+}
+
+/// A model answering frames: backbone + head, with its identity.
+pub trait FrameModel: Send {
+    /// sha256 (hex) of the model artifact: the identity reported with every command.
+    fn sha256(&self) -> &str;
+    /// Registry version, when the model came from the registry.
+    fn version(&self) -> Option<u64> {
+        None
+    }
+    /// The frame size it takes: (width, height).
+    fn input_size(&self) -> (u32, u32);
+    /// The relative yaw (radians) for one RGB8 frame, `width * height * 3` bytes read in
+    /// place from shared memory (the network's input conversion is the only copy).
+    fn infer(&mut self, width: u32, height: u32, rgb: &[u8]) -> Result<f64, ModelError>;
+}
+
+/// A model artifact (frozen backbone + trained head) from `skylane-models`, with a
+/// per-flight [`skylane_models::Policy`] (the GRU's window of past frames).
+pub struct ArtifactModel {
+    policy: skylane_models::Policy,
+    sha256: String,
+    frame: (u32, u32),
+    input: (u32, u32),
+    /// Reused input buffer: the one conversion the network needs (u8 → f32 NHWC 0–255).
+    nhwc: Vec<f32>,
+}
+
+impl std::fmt::Debug for ArtifactModel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ArtifactModel")
+            .field("sha256", &self.sha256)
+            .field("frame", &self.frame)
+            .field("input", &self.input)
+            .finish_non_exhaustive()
+    }
+}
+
+impl ArtifactModel {
+    /// Wraps a loaded model for camera frames of `frame_size` (width, height).
+    pub fn new(model: std::sync::Arc<skylane_models::Model>, frame_size: (u32, u32)) -> Self {
+        let b = &model.manifest().backbone;
+        let input = (b.input_width, b.input_height);
+        Self {
+            sha256: model.sha256().to_string(),
+            policy: skylane_models::Policy::new(model),
+            frame: frame_size,
+            input,
+            nhwc: Vec::new(),
+        }
+    }
+
+    /// The model.
+    pub fn model(&self) -> &std::sync::Arc<skylane_models::Model> {
+        self.policy.model()
+    }
+}
+
+impl FrameModel for ArtifactModel {
+    fn sha256(&self) -> &str {
+        &self.sha256
+    }
+    fn input_size(&self) -> (u32, u32) {
+        self.frame
+    }
+    fn infer(&mut self, width: u32, height: u32, rgb: &[u8]) -> Result<f64, ModelError> {
+        let err = |e: skylane_models::ModelError| ModelError::Infer(e.to_string());
+        if (width, height) == self.input {
+            // The frame is read in place from shared memory; the only copy is the
+            // conversion to the backbone's f32 input, exactly as the backbone does it.
+            self.nhwc.clear();
+            self.nhwc.extend(rgb.iter().map(|&p| f32::from(p)));
+            let features = self
+                .policy
+                .model()
+                .backbone()
+                .run_raw(&self.nhwc, 1)
+                .map_err(err)?;
+            self.policy.step_features(features).map_err(err)
+        } else {
+            // Another size: the backbone resizes (one copy into an image first).
+            let img = image::RgbImage::from_raw(width, height, rgb.to_vec()).ok_or_else(|| {
+                ModelError::Infer(format!(
+                    "{} bytes is not a {width}x{height} RGB frame",
+                    rgb.len()
+                ))
+            })?;
+            self.policy.step(&img).map_err(err)
+        }
+    }
+}
+
+/// Loads the artifact directory `dir` (backbone from the default store, `$SKYLANE_HOME`)
+/// for camera frames of `frame_size`.
+pub fn load_model(
+    dir: &std::path::Path,
+    frame_size: (u32, u32),
+) -> Result<Box<dyn FrameModel>, ModelError> {
+    let model = skylane_models::Model::load(dir).map_err(|e| ModelError::Load {
+        dir: dir.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    Ok(Box::new(ArtifactModel::new(
+        std::sync::Arc::new(model),
+        frame_size,
+    )))
+}
