@@ -3,6 +3,7 @@
 //! Each subcommand lives in its own module (`cmd_*.rs`) and calls into the library crate
 //! that does the work; this file only parses arguments and dispatches.
 
+mod cmd_fleet;
 mod cmd_route;
 
 use clap::{Parser, Subcommand};
@@ -23,6 +24,21 @@ enum Command {
         #[command(subcommand)]
         cmd: cmd_route::RouteCmd,
     },
+    /// The fleet's signing keys.
+    Keys {
+        #[command(subcommand)]
+        cmd: cmd_fleet::KeysCmd,
+    },
+    /// Publish, roll back and list signed per-route models.
+    Registry {
+        #[command(subcommand)]
+        cmd: cmd_fleet::RegistryCmd,
+    },
+    /// Fleet report, local fleet, fleet benchmarks.
+    Fleet {
+        #[command(subcommand)]
+        cmd: cmd_fleet::FleetCmd,
+    },
 }
 
 fn main() -> std::process::ExitCode {
@@ -35,6 +51,9 @@ fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Route { cmd } => cmd_route::run(cmd),
+        Command::Keys { cmd } => cmd_fleet::run_keys(cmd),
+        Command::Registry { cmd } => cmd_fleet::run_registry(cmd),
+        Command::Fleet { cmd } => cmd_fleet::run_fleet(cmd),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

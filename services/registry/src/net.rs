@@ -61,8 +61,12 @@ pub fn peer_config(file: Option<&Path>, ep: &Endpoints) -> Result<zenoh::Config,
     if !ep.connect.is_empty() {
         set(&mut cfg, "connect/endpoints", &json(&ep.connect))?;
     }
-    set(&mut cfg, "connect/retry/period_init_ms", &CONNECT_RETRY_INIT.as_millis().to_string())?;
-    set(&mut cfg, "connect/retry/period_max_ms", &CONNECT_RETRY_MAX.as_millis().to_string())?;
+    let retry = format!(
+        "{{\"period_init_ms\": {}, \"period_max_ms\": {}, \"period_increase_factor\": 2.0}}",
+        CONNECT_RETRY_INIT.as_millis(),
+        CONNECT_RETRY_MAX.as_millis()
+    );
+    set(&mut cfg, "connect/retry", &retry)?;
     Ok(cfg)
 }
 
@@ -80,5 +84,21 @@ pub async fn wait_for_peers(session: &zenoh::Session, n: usize, timeout: Duratio
             return false;
         }
         tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn configs_build_and_repository_files_parse() {
+        let ep = Endpoints { listen: vec!["tcp/127.0.0.1:0".into()], connect: vec!["tcp/127.0.0.1:1".into()] };
+        peer_config(None, &ep).expect("default");
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+        for f in ["fleet-config/zenoh/registry.json5", "fleet-config/zenoh/telemetry.json5", "fleet-config/zenoh/drone.json5"] {
+            peer_config(Some(&root.join(f)), &ep).unwrap_or_else(|e| panic!("{f}: {e}"));
+        }
+        zenoh::Config::from_file(root.join("deploy/zenohd/router.json5")).expect("router config");
     }
 }

@@ -1,0 +1,617 @@
+//! `skylane keys`, `skylane registry` and `skylane fleet`: the ground side of the fleet —
+//! the fleet's signing keys, publishing / rolling back / listing signed per-route models,
+//! the fleet accuracy report, starting a local fleet, and the fleet benchmarks.
+
+use anyhow::{bail, Context, Result};
+use clap::Subcommand;
+use skylane_registry::fleet::{default_fleet_file, FleetConfig};
+use skylane_registry::net::{peer_config, wait_for_peers, Endpoints};
+use skylane_registry::signing::{init_keys, load_signing_key};
+use skylane_registry::Store;
+use std::path::{Path, PathBuf};
+use std::process::Stdio;
+use std::time::{Duration, Instant};
+
+/// How long the CLI waits to reach a ground service.
+const SERVICE_WAIT: Duration = Duration::from_secs(3);
+
+/// `skylane keys ...`
+#[derive(Debug, Subcommand)]
+pub enum KeysCmd {
+    /// Create the fleet's ed25519 key pair in DIR (refused inside a git repository).
+    Init {
+        /// Folder for fleet.key (secret) and fleet.pub.
+        dir: PathBuf,
+    },
+}
+
+/// Options shared by registry commands.
+#[derive(Debug, clap::Args)]
+pub struct RegistryOpts {
+    /// fleet.toml (default: $SKYLANE_FLEET_CONFIG or fleet-config/fleet.toml).
+    #[arg(long)]
+    fleet: Option<PathBuf>,
+    /// Store folder (default: fleet.toml's registry.store).
+    #[arg(long)]
+    store: Option<PathBuf>,
+    /// Key folder or secret key file (default: fleet.toml's keys.dir).
+    #[arg(long)]
+    keys: Option<PathBuf>,
+    /// Registry endpoint to notify (default: fleet.toml's zenoh.registry).
+    #[arg(long)]
+    connect: Option<String>,
+}
+
+/// `skylane registry ...`
+#[derive(Debug, Subcommand)]
+pub enum RegistryCmd {
+    /// Publish MODEL_DIR as the next version of a route's model.
+    Publish {
+        /// The route.
+        #[arg(long)]
+        route: String,
+        /// The model directory (manifest.json + weights).
+        model_dir: PathBuf,
+        #[command(flatten)]
+        opts: RegistryOpts,
+    },
+    /// Make an older version's model current again (as a new version).
+    Rollback {
+        /// The route.
+        #[arg(long)]
+        route: String,
+        /// The version whose model to bring back.
+        #[arg(long)]
+        to: u64,
+        #[command(flatten)]
+        opts: RegistryOpts,
+    },
+    /// List every route's versions.
+    List {
+        #[command(flatten)]
+        opts: RegistryOpts,
+    },
+}
+
+/// `skylane fleet ...`
+#[derive(Debug, Subcommand)]
+pub enum FleetCmd {
+    /// Print the fleet accuracy report and write JSON, Markdown and a PNG per route.
+    Report {
+        /// fleet.toml.
+        #[arg(long)]
+        fleet: Option<PathBuf>,
+        /// Telemetry endpoint (default: fleet.toml's zenoh.telemetry).
+        #[arg(long)]
+        connect: Option<String>,
+        /// Read this saved state instead of asking the running service.
+        #[arg(long)]
+        state: Option<PathBuf>,
+        /// Output folder (default: <telemetry state_dir>/report).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Start registry, telemetry and the fleet's drones on this machine; Ctrl-C stops all.
+    Up {
+        /// fleet.toml.
+        #[arg(long)]
+        fleet: Option<PathBuf>,
+        /// Number of drones (default: every drone in fleet.toml).
+        #[arg(long)]
+        drones: Option<usize>,
+        /// Fly stand-in drones that publish simulated telemetry (no camera, no model).
+        #[arg(long)]
+        stand_in: bool,
+        /// Stand-in flight length, samples.
+        #[arg(long, default_value_t = 400)]
+        stand_in_samples: u64,
+    },
+    /// Benchmarks: telemetry aggregation rate and model rollout time.
+    Bench {
+        #[command(subcommand)]
+        what: bench::BenchCmd,
+    },
+}
+
+fn load_fleet(p: Option<&Path>) -> Result<FleetConfig> {
+    let path = p.map(Path::to_path_buf).unwrap_or_else(default_fleet_file);
+    FleetConfig::load(&path).with_context(|| format!("fleet config {}", path.display()))
+}
+
+fn runtime() -> Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("tokio runtime")
+}
+
+/// Runs `skylane keys`.
+pub fn run_keys(cmd: KeysCmd) -> Result<()> {
+    match cmd {
+        KeysCmd::Init { dir } => {
+            let (paths, vk) = init_keys(&dir)?;
+            println!("secret key: {} (keep it on the publishing machine only)", paths.secret.display());
+            println!("public key: {} (give it to every drone)", paths.public.display());
+            println!("key id:     {}", skylane_registry::signing::key_id(&vk));
+        }
+    }
+    Ok(())
+}
+
+fn notify_registry(endpoint: &str) -> Result<bool> {
+    runtime()?.block_on(async {
+        let cfg = peer_config(None, &Endpoints { listen: vec![], connect: vec![endpoint.to_string()] })?;
+        let session = zenoh::open(cfg).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+        let reached = wait_for_peers(&session, 1, SERVICE_WAIT).await;
+        let answered = if reached {
+            skylane_registry::service::request_rescan(&session, SERVICE_WAIT).await?.is_some()
+        } else {
+            false
+        };
+        let _ = session.close().await;
+        Ok(answered)
+    })
+}
+
+/// Runs `skylane registry`.
+pub fn run_registry(cmd: RegistryCmd) -> Result<()> {
+    let (opts, action) = match &cmd {
+        RegistryCmd::Publish { opts, .. } => (opts, "publish"),
+        RegistryCmd::Rollback { opts, .. } => (opts, "rollback"),
+        RegistryCmd::List { opts } => (opts, "list"),
+    };
+    let fleet = load_fleet(opts.fleet.as_deref());
+    let store_dir = match (&opts.store, &fleet) {
+        (Some(s), _) => s.clone(),
+        (None, Ok(f)) => f.registry.store.clone(),
+        (None, Err(e)) => bail!("no --store and no fleet config: {e:#}"),
+    };
+    let store = Store::open(&store_dir).with_context(|| format!("store {}", store_dir.display()))?;
+    let key = || -> Result<_> {
+        let k = match (&opts.keys, &fleet) {
+            (Some(k), _) => k.clone(),
+            (None, Ok(f)) => f.keys.dir.clone(),
+            (None, Err(e)) => bail!("no --keys and no fleet config: {e:#}"),
+        };
+        load_signing_key(&k).with_context(|| format!("signing key {}", k.display()))
+    };
+    let endpoint = opts.connect.clone().or_else(|| fleet.as_ref().ok().map(|f| f.zenoh.registry.clone()));
+    let chunk = fleet.as_ref().map(|f| f.registry.chunk_size).unwrap_or(skylane_registry::store::DEFAULT_CHUNK_SIZE);
+    let body = match &cmd {
+        RegistryCmd::Publish { route, model_dir, .. } => store.publish(route, model_dir, &key()?, chunk)?,
+        RegistryCmd::Rollback { route, to, .. } => store.rollback(route, *to, &key()?)?,
+        RegistryCmd::List { .. } => {
+            for rv in store.list()? {
+                println!("{}:", rv.route);
+                let last = rv.versions.last().map(|b| b.version);
+                for b in &rv.versions {
+                    let rb = b.rollback_of.map(|v| format!(" (rollback to v{v})")).unwrap_or_default();
+                    let cur = if Some(b.version) == last { "  <- current" } else { "" };
+                    println!("  v{:<4} {} {:>9} B  {} {}{rb}{cur}", b.version, b.artifact_sha256, b.artifact_size, b.model.head, b.model.backbone.id);
+                }
+            }
+            return Ok(());
+        }
+    };
+    println!("{action}: route {} version {} sha256 {} ({} bytes)", body.route, body.version, body.artifact_sha256, body.artifact_size);
+    match endpoint {
+        Some(ep) => match notify_registry(&ep) {
+            Ok(true) => println!("registry at {ep} announced it"),
+            Ok(false) => println!("no registry answered at {ep}; it announces the new version when it (re)starts or rescans"),
+            Err(e) => println!("could not reach the registry at {ep} ({e:#}); it announces the new version when it (re)starts"),
+        },
+        None => println!("no registry endpoint configured; the registry announces the new version on its next rescan"),
+    }
+    Ok(())
+}
+
+/// Runs `skylane fleet`.
+pub fn run_fleet(cmd: FleetCmd) -> Result<()> {
+    match cmd {
+        FleetCmd::Report { fleet, connect, state, out } => report(fleet.as_deref(), connect, state, out),
+        FleetCmd::Up { fleet, drones, stand_in, stand_in_samples } => up(fleet.as_deref(), drones, stand_in, stand_in_samples),
+        FleetCmd::Bench { what } => bench::run(what),
+    }
+}
+
+fn report(fleet: Option<&Path>, connect: Option<String>, state: Option<PathBuf>, out: Option<PathBuf>) -> Result<()> {
+    let f = load_fleet(fleet);
+    let routes_dir = f.as_ref().map(|f| f.telemetry.routes_dir.clone()).unwrap_or_else(|_| skylane_core::default_routes_dir());
+    let rep = if let Some(s) = &state {
+        skylane_telemetry::service::load_state(s)?.with_context(|| format!("{} does not exist", s.display()))?
+    } else {
+        let ep = match (connect, &f) {
+            (Some(c), _) => c,
+            (None, Ok(f)) => f.zenoh.telemetry.clone(),
+            (None, Err(e)) => bail!("no --connect and no fleet config: {e:#}"),
+        };
+        let got = runtime()?.block_on(async {
+            let cfg = peer_config(None, &Endpoints { listen: vec![], connect: vec![ep.clone()] })?;
+            let session = zenoh::open(cfg).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+            let r = if wait_for_peers(&session, 1, SERVICE_WAIT).await {
+                skylane_telemetry::service::query_report(&session, SERVICE_WAIT).await?
+            } else {
+                None
+            };
+            let _ = session.close().await;
+            anyhow::Ok(r)
+        })?;
+        match got {
+            Some(r) => r,
+            None => {
+                // Fall back to the state the service saved last.
+                let saved = f.as_ref().ok().map(|f| f.telemetry.state_dir.join(skylane_telemetry::service::STATE_FILE));
+                match saved.as_deref().map(skylane_telemetry::service::load_state).transpose()?.flatten() {
+                    Some(r) => {
+                        eprintln!("no telemetry service answered at {ep}; using its last saved state");
+                        r
+                    }
+                    None => bail!("no telemetry service answered at {ep} and no saved state found"),
+                }
+            }
+        }
+    };
+    let out = match (out, &f) {
+        (Some(o), _) => o,
+        (None, Ok(f)) => f.telemetry.state_dir.join("report"),
+        (None, Err(_)) => PathBuf::from("fleet-report"),
+    };
+    print!("{}", rep.to_text());
+    let w = skylane_telemetry::report::write_report(&rep, &out, &routes_dir)?;
+    println!("wrote {} and {}", w.json.display(), w.markdown.display());
+    for (route, p) in &w.plots {
+        println!("plot of route {route}: {}", p.display());
+    }
+    Ok(())
+}
+
+/// Path of a workspace binary installed beside this one.
+pub fn sibling_bin(name: &str) -> PathBuf {
+    std::env::current_exe()
+        .ok()
+        .and_then(|p| p.parent().map(|d| d.join(name)))
+        .unwrap_or_else(|| PathBuf::from(name))
+}
+
+/// Children started by `fleet up`, stopped (SIGTERM, then kill) when dropped.
+pub struct Children(pub Vec<(String, std::process::Child)>);
+
+impl Children {
+    /// Sends SIGTERM to every child and waits up to `grace` before killing the rest.
+    pub fn stop(&mut self, grace: Duration) {
+        for (_, c) in &self.0 {
+            if let Ok(pid) = i32::try_from(c.id()) {
+                let _ = nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid), nix::sys::signal::Signal::SIGTERM);
+            }
+        }
+        let deadline = Instant::now() + grace;
+        for (name, c) in &mut self.0 {
+            loop {
+                match c.try_wait() {
+                    Ok(Some(_)) => break,
+                    Ok(None) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(50)),
+                    _ => {
+                        eprintln!("{name} did not stop in time; killing it");
+                        let _ = c.kill();
+                        let _ = c.wait();
+                        break;
+                    }
+                }
+            }
+        }
+        self.0.clear();
+    }
+}
+
+impl Drop for Children {
+    fn drop(&mut self) {
+        self.stop(Duration::from_secs(5));
+    }
+}
+
+fn up(fleet: Option<&Path>, drones: Option<usize>, stand_in: bool, stand_in_samples: u64) -> Result<()> {
+    let f = load_fleet(fleet)?;
+    let mut children = Children(Vec::new());
+    let mut reg = std::process::Command::new(sibling_bin("skylane-registry"));
+    reg.args(["serve", "--store"]).arg(&f.registry.store).args(["--listen", &f.zenoh.registry]);
+    let pubkey = f.keys.dir.join(skylane_registry::signing::PUBLIC_KEY_FILE);
+    if pubkey.is_file() {
+        reg.arg("--public-key").arg(&pubkey);
+    }
+    children.0.push(("registry".into(), reg.stdin(Stdio::null()).spawn().context("start skylane-registry")?));
+    let tel = std::process::Command::new(sibling_bin("skylane-telemetry"))
+        .args(["serve", "--listen", &f.zenoh.telemetry, "--connect", &f.zenoh.registry, "--routes-dir"])
+        .arg(&f.telemetry.routes_dir)
+        .arg("--state-dir")
+        .arg(&f.telemetry.state_dir)
+        .stdin(Stdio::null())
+        .spawn()
+        .context("start skylane-telemetry")?;
+    children.0.push(("telemetry".into(), tel));
+    let n = drones.unwrap_or(f.drones.len());
+    if n > 0 && f.drones.is_empty() {
+        bail!("fleet.toml lists no drones");
+    }
+    let list: Vec<_> = (0..n)
+        .map(|i| {
+            let d = &f.drones[i % f.drones.len()];
+            let id = if i < f.drones.len() { d.id.clone() } else { format!("{}-{}", d.id, i / f.drones.len()) };
+            (id, d.route.clone())
+        })
+        .collect();
+    for (id, route) in &list {
+        let child = if stand_in {
+            std::process::Command::new(sibling_bin("skylane-telemetry"))
+                .args(["simulate", "--route", route, "--drones", "1", "--prefix", id, "--end-seq", &stand_in_samples.to_string(), "--finish"])
+                .arg("--routes-dir")
+                .arg(&f.telemetry.routes_dir)
+                .args(["--connect", &f.zenoh.telemetry, "--connect", &f.zenoh.registry])
+                .stdin(Stdio::null())
+                .spawn()
+                .context("start a stand-in drone")?
+        } else {
+            std::process::Command::new(sibling_bin("skylane"))
+                .args(["drone", "--id", id, "--route", route])
+                .env("SKYLANE_FLEET_CONFIG", fleet.map(Path::to_path_buf).unwrap_or_else(default_fleet_file))
+                .stdin(Stdio::null())
+                .spawn()
+                .context("start `skylane drone` (use --stand-in to fly simulated telemetry instead)")?
+        };
+        children.0.push((format!("drone {id}"), child));
+    }
+    println!("fleet up: registry at {}, telemetry at {}, {} drone(s){}; Ctrl-C stops all", f.zenoh.registry, f.zenoh.telemetry, list.len(), if stand_in { " (stand-ins)" } else { "" });
+    let rt = runtime()?;
+    rt.block_on(async {
+        #[cfg(unix)]
+        {
+            use tokio::signal::unix::{signal, SignalKind};
+            let mut term = signal(SignalKind::terminate())?;
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = term.recv() => {}
+            }
+        }
+        #[cfg(not(unix))]
+        tokio::signal::ctrl_c().await?;
+        anyhow::Ok(())
+    })?;
+    println!("stopping the fleet");
+    children.stop(Duration::from_secs(5));
+    Ok(())
+}
+
+/// `skylane fleet bench`: figures measured in one run, each with its baseline.
+mod bench {
+    use super::{runtime, sibling_bin, Children, SERVICE_WAIT};
+    use anyhow::{bail, Context, Result};
+    use clap::Subcommand;
+    use skylane_registry::net::{peer_config, wait_for_peers, Endpoints};
+    use skylane_telemetry::simulate::{sample, SimSpec};
+    use std::io::{BufRead, BufReader};
+    use std::path::Path;
+    use std::process::{Command, Stdio};
+    use std::time::{Duration, Instant};
+
+    /// Which benchmark.
+    #[derive(Debug, Subcommand)]
+    pub enum BenchCmd {
+        /// Samples per second one telemetry process aggregates.
+        Telemetry {
+            /// Fleet sizes to try (drones), each at `rate_hz`.
+            #[arg(long, value_delimiter = ',', default_values_t = vec![100usize, 300, 1000])]
+            drones: Vec<usize>,
+            /// Samples per second per drone.
+            #[arg(long, default_value_t = 10.0)]
+            rate_hz: f64,
+            /// Seconds per fleet size.
+            #[arg(long, default_value_t = 5.0)]
+            seconds: f64,
+        },
+        /// Time from `publish` until N followers run the new version.
+        Rollout {
+            /// Followers.
+            #[arg(long, default_value_t = 20)]
+            followers: usize,
+            /// Head weights size, bytes.
+            #[arg(long, default_value_t = 2_000_000)]
+            weights_bytes: usize,
+        },
+    }
+
+    /// Runs a benchmark.
+    pub fn run(cmd: BenchCmd) -> Result<()> {
+        match cmd {
+            BenchCmd::Telemetry { drones, rate_hz, seconds } => telemetry(&drones, rate_hz, seconds),
+            BenchCmd::Rollout { followers, weights_bytes } => rollout(followers, weights_bytes),
+        }
+    }
+
+    fn free_endpoint() -> Result<String> {
+        let l = std::net::TcpListener::bind("127.0.0.1:0")?;
+        Ok(format!("tcp/127.0.0.1:{}", l.local_addr()?.port()))
+    }
+
+    /// CPU seconds (user + system) a process has used, from /proc.
+    fn cpu_seconds(pid: u32) -> Option<f64> {
+        let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+        let after = stat.rsplit_once(')')?.1;
+        let f: Vec<&str> = after.split_whitespace().collect();
+        let ticks: f64 = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
+        Some(ticks / 100.0) // USER_HZ is 100 on Linux
+    }
+
+    fn bench_route(dir: &Path) -> Result<skylane_core::Route> {
+        let routes = dir.join("routes");
+        std::fs::create_dir_all(&routes)?;
+        let text = "name = \"bench\"\nworld = { kind = \"blocks\", seed = 1 }\nwaypoints = [[0.0, 0.0], [0.0, 40.0], [30.0, 40.0], [30.0, 80.0]]\n";
+        std::fs::write(routes.join("bench.toml"), text)?;
+        Ok(skylane_core::Route::resolve("bench", &routes)?)
+    }
+
+    fn telemetry(sizes: &[usize], rate_hz: f64, seconds: f64) -> Result<()> {
+        let tmp = tempfile_dir()?;
+        let route = bench_route(&tmp)?;
+        let routes_dir = tmp.join("routes");
+        // Baseline: the aggregator alone (parse + metrics + gap tracking) in this process.
+        let spec = SimSpec { drones: (1..=100).map(|i| format!("b-{i}")).collect(), route: route.clone(), flight_id: "f".into(), rate_hz, first_seq: 0, end_seq: 200, finish: false, model: None, wait_for_subscriber: None };
+        let mut payloads = Vec::new();
+        for seq in 0..spec.end_seq {
+            for d in &spec.drones {
+                payloads.push((skylane_core::keys::telemetry(d), serde_json::to_vec(&sample(&spec, d, seq))?));
+            }
+        }
+        let mut agg = skylane_telemetry::Aggregator::new(&routes_dir);
+        let t0 = Instant::now();
+        for (k, p) in &payloads {
+            let _ = agg.ingest_bytes(k, p);
+        }
+        let base = payloads.len() as f64 / t0.elapsed().as_secs_f64();
+        println!("baseline: aggregator alone (no Zenoh) ingests {base:.0} samples/s on one core ({} samples)", payloads.len());
+
+        for &n in sizes {
+            let ep = free_endpoint()?;
+            let state = tmp.join(format!("state-{n}"));
+            let mut kids = Children(Vec::new());
+            let tel = Command::new(sibling_bin("skylane-telemetry"))
+                .args(["serve", "--listen", &ep, "--routes-dir"]).arg(&routes_dir)
+                .arg("--state-dir").arg(&state)
+                .env("SKYLANE_LOG", "error")
+                .stdin(Stdio::null()).spawn().context("start skylane-telemetry")?;
+            let pid = tel.id();
+            kids.0.push(("telemetry".into(), tel));
+            std::thread::sleep(Duration::from_millis(500));
+            let end = (seconds * rate_hz).round() as u64;
+            let cpu0 = cpu_seconds(pid).unwrap_or(0.0);
+            let t0 = Instant::now();
+            let out = Command::new(sibling_bin("skylane-telemetry"))
+                .args(["simulate", "--route", "bench", "--drones", &n.to_string(), "--prefix", "d", "--rate-hz", &rate_hz.to_string(), "--end-seq", &end.to_string(), "--wait-subscriber-ms", "10000", "--connect", &ep, "--routes-dir"])
+                .arg(&routes_dir)
+                .env("SKYLANE_LOG", "error")
+                .output().context("simulate")?;
+            if !out.status.success() {
+                bail!("simulate failed: {}", String::from_utf8_lossy(&out.stderr));
+            }
+            let stats: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_default();
+            std::thread::sleep(Duration::from_millis(500));
+            let wall = t0.elapsed().as_secs_f64();
+            let cpu = cpu_seconds(pid).unwrap_or(0.0) - cpu0;
+            let rep = runtime()?.block_on(async {
+                let cfg = peer_config(None, &Endpoints { listen: vec![], connect: vec![ep.clone()] })?;
+                let s = zenoh::open(cfg).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+                let r = if wait_for_peers(&s, 1, SERVICE_WAIT).await { skylane_telemetry::service::query_report(&s, Duration::from_secs(10)).await? } else { None };
+                let _ = s.close().await;
+                anyhow::Ok(r)
+            })?.context("no report from the telemetry service")?;
+            let published = stats["published"].as_u64().unwrap_or(0);
+            let pub_s = stats["elapsed_s"].as_f64().unwrap_or(f64::NAN);
+            let got = rep.fleet.samples;
+            let offered = published as f64 / pub_s;
+            println!(
+                "{n:>5} drones x {rate_hz} Hz: published {published} in {pub_s:.2} s ({offered:.0}/s offered, {} late ticks), aggregated {got} ({:.1} %), missing {}, telemetry CPU {cpu:.2} s over {wall:.2} s = {:.0} % of a core -> {:.0} samples/s per core; vs baseline {:.2}x",
+                stats["late_ticks"], 100.0 * got as f64 / published.max(1) as f64, rep.fleet.missing, 100.0 * cpu / wall,
+                got as f64 / cpu.max(1e-9), (got as f64 / cpu.max(1e-9)) / base
+            );
+            kids.stop(Duration::from_secs(5));
+        }
+        let _ = std::fs::remove_dir_all(&tmp);
+        Ok(())
+    }
+
+    fn tempfile_dir() -> Result<std::path::PathBuf> {
+        let d = std::env::temp_dir().join(format!("skylane-bench-{}-{}", std::process::id(), rand_suffix()));
+        std::fs::create_dir_all(&d)?;
+        Ok(d)
+    }
+
+    fn rand_suffix() -> u64 {
+        std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0)
+    }
+
+    fn write_model(dir: &Path, route: &str, backbone: &str, weights: &[u8]) -> Result<()> {
+        use skylane_core::wire::*;
+        std::fs::create_dir_all(dir)?;
+        std::fs::write(dir.join("head.safetensors"), weights)?;
+        let m = ModelManifest {
+            format_version: MODEL_MANIFEST_VERSION, route: route.into(), head: HeadKind::Fcnn, hidden: vec![64], dropout: 0.0,
+            backbone: BackboneSpec { id: "bench".into(), sha256: backbone.into(), input_width: 224, input_height: 224, feature_grid: [1, 1], feature_dim: 512,
+                normalisation: Normalisation { channel_order: "rgb".into(), scale: 255.0, mean: [0.0; 3], std: [1.0; 3] } },
+            dataset_sha256: "00".repeat(32), weights_sha256: skylane_registry::archive::sha256_hex(weights),
+            train_loss: 0.0, val_loss: 0.0, epochs: 0, created_unix_s: 0,
+        };
+        std::fs::write(dir.join(skylane_registry::store::MODEL_MANIFEST_FILE), serde_json::to_vec(&m)?)?;
+        Ok(())
+    }
+
+    fn rollout(n: usize, weights_bytes: usize) -> Result<()> {
+        let tmp = tempfile_dir()?;
+        let keys = tmp.join("keys");
+        let (_, _) = skylane_registry::signing::init_keys(&keys)?;
+        let sk = skylane_registry::signing::load_signing_key(&keys)?;
+        let store = skylane_registry::Store::open(tmp.join("store"))?;
+        let backbone = "ab".repeat(32);
+        let ep = free_endpoint()?;
+        let mut kids = Children(Vec::new());
+        kids.0.push(("registry".into(), Command::new(sibling_bin("skylane-registry"))
+            .args(["serve", "--listen", &ep, "--store"]).arg(store.root())
+            .env("SKYLANE_LOG", "error").stdin(Stdio::null()).spawn().context("start registry")?));
+        let (tx, rx) = std::sync::mpsc::channel::<(usize, u64, Instant)>();
+        for i in 0..n {
+            let mut c = Command::new(sibling_bin("skylane-registry"))
+                .args(["follow", "--route", "bench", "--backbone-sha256", &backbone, "--connect", &ep, "--public-key"]).arg(&keys)
+                .arg("--cache").arg(tmp.join(format!("cache-{i}")))
+                .env("SKYLANE_LOG", "error").stdin(Stdio::null()).stdout(Stdio::piped()).spawn().context("start follower")?;
+            let out = c.stdout.take().context("stdout")?;
+            let tx = tx.clone();
+            std::thread::spawn(move || {
+                for l in BufReader::new(out).lines().map_while(Result::ok) {
+                    if let Ok(v) = serde_json::from_str::<serde_json::Value>(&l) {
+                        if v["event"] == "installed" {
+                            let _ = tx.send((i, v["version"].as_u64().unwrap_or(0), Instant::now()));
+                        }
+                    }
+                }
+            });
+            kids.0.push((format!("follower {i}"), c));
+        }
+        // Let every follower connect and subscribe.
+        std::thread::sleep(Duration::from_secs(3));
+        for round in 1..=3u64 {
+            let m = tmp.join(format!("m{round}"));
+            write_model(&m, "bench", &backbone, &vec![round as u8; weights_bytes])?;
+            let t0 = Instant::now();
+            let body = store.publish("bench", &m, &sk, skylane_registry::store::DEFAULT_CHUNK_SIZE)?;
+            let t_store = t0.elapsed();
+            runtime()?.block_on(async {
+                let cfg = peer_config(None, &Endpoints { listen: vec![], connect: vec![ep.clone()] })?;
+                let s = zenoh::open(cfg).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+                wait_for_peers(&s, 1, SERVICE_WAIT).await;
+                skylane_registry::service::request_rescan(&s, SERVICE_WAIT).await?;
+                let _ = s.close().await;
+                anyhow::Ok(())
+            })?;
+            let mut done = vec![None; n];
+            let deadline = Instant::now() + Duration::from_secs(60);
+            while done.iter().any(Option::is_none) && Instant::now() < deadline {
+                if let Ok((i, v, at)) = rx.recv_timeout(Duration::from_millis(100)) {
+                    if v == body.version {
+                        done[i] = Some(at.duration_since(t0));
+                    }
+                }
+            }
+            let mut times: Vec<f64> = done.iter().flatten().map(|d| d.as_secs_f64()).collect();
+            times.sort_by(f64::total_cmp);
+            let all = times.len();
+            let last = times.last().copied().unwrap_or(f64::NAN);
+            let first = times.first().copied().unwrap_or(f64::NAN);
+            println!(
+                "round {round}: version {} ({} bytes, {} chunks): store+sign {:.1} ms; {all}/{n} followers installed; first {:.0} ms, median {:.0} ms, last {:.0} ms after publish started (last / store+sign = {:.1}x)",
+                body.version, body.artifact_size, body.chunk_count(), t_store.as_secs_f64() * 1e3,
+                first * 1e3, times.get(all / 2).copied().unwrap_or(f64::NAN) * 1e3, last * 1e3, last / t_store.as_secs_f64()
+            );
+        }
+        kids.stop(Duration::from_secs(5));
+        let _ = std::fs::remove_dir_all(&tmp);
+        Ok(())
+    }
+}

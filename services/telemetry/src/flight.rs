@@ -1,0 +1,216 @@
+//! One flight as the ground sees it: its samples' sequence numbers (gaps, duplicates, late
+//! arrivals), its online MCTD/MWMD against the route, its flown path and the models it ran.
+
+use crate::report::{FlightReport, ModelSeen, SeqRange};
+use nalgebra::Point2;
+use skylane_core::wire::{FlightState, TelemetrySample};
+use skylane_core::{OnlineMetrics, Route};
+
+/// Tracks one flight.
+#[derive(Debug, Clone)]
+pub struct FlightTracker {
+    drone_id: String,
+    flight_id: String,
+    route: String,
+    metrics: Option<OnlineMetrics>,
+    /// Next sequence number expected (one past the highest seen).
+    next_seq: u64,
+    /// Missing sequence numbers below `next_seq`, as sorted disjoint half-open ranges.
+    missing: Vec<SeqRange>,
+    samples: u64,
+    duplicates: u64,
+    late: u64,
+    path: Vec<[f64; 3]>,
+    models: Vec<ModelSeen>,
+    state: FlightState,
+    last_time_s: f64,
+    last_seq: Option<u64>,
+}
+
+impl FlightTracker {
+    /// Starts tracking a flight; `route` is `None` when the route file is unknown here (the
+    /// flight is still tracked, its metrics are NaN).
+    pub fn new(drone_id: &str, flight_id: &str, route_name: &str, route: Option<&Route>) -> Self {
+        Self {
+            drone_id: drone_id.into(),
+            flight_id: flight_id.into(),
+            route: route_name.into(),
+            metrics: route.map(OnlineMetrics::for_route),
+            next_seq: 0,
+            missing: Vec::new(),
+            samples: 0,
+            duplicates: 0,
+            late: 0,
+            path: Vec::new(),
+            models: Vec::new(),
+            state: FlightState::Flying,
+            last_time_s: 0.0,
+            last_seq: None,
+        }
+    }
+
+    fn take_from_missing(&mut self, seq: u64) -> bool {
+        let Some(i) = self.missing.iter().position(|r| r.start <= seq && seq < r.end) else {
+            return false;
+        };
+        let r = self.missing[i];
+        let mut repl = Vec::new();
+        if r.start < seq {
+            repl.push(SeqRange { start: r.start, end: seq });
+        }
+        if seq + 1 < r.end {
+            repl.push(SeqRange { start: seq + 1, end: r.end });
+        }
+        self.missing.splice(i..=i, repl);
+        true
+    }
+
+    /// Takes one sample; returns false when it was a duplicate (ignored).
+    pub fn push(&mut self, s: &TelemetrySample) -> bool {
+        if s.seq >= self.next_seq {
+            if s.seq > self.next_seq {
+                tracing::warn!(drone = %self.drone_id, flight = %self.flight_id, from = self.next_seq, to = s.seq, "telemetry gap");
+                self.missing.push(SeqRange { start: self.next_seq, end: s.seq });
+            }
+            self.next_seq = s.seq + 1;
+            self.state = s.state;
+            self.last_time_s = s.time_s;
+            self.last_seq = Some(s.seq);
+        } else if self.take_from_missing(s.seq) {
+            self.late += 1;
+        } else {
+            self.duplicates += 1;
+            return false;
+        }
+        self.samples += 1;
+        self.path.push([s.pose.x, s.pose.y, s.time_s]);
+        if let Some(m) = &mut self.metrics {
+            m.push(s.time_s, Point2::new(s.pose.x, s.pose.y));
+        }
+        if let Some(sha) = &s.model_sha256 {
+            let known = self
+                .models
+                .last()
+                .is_some_and(|m| &m.sha256 == sha && m.version == s.model_version);
+            if !known {
+                self.models.push(ModelSeen { sha256: sha.clone(), version: s.model_version, first_seq: s.seq, first_time_s: s.time_s });
+            }
+        }
+        true
+    }
+
+    /// The flight's report.
+    pub fn report(&self, alive: bool) -> FlightReport {
+        let snap = self.metrics.as_ref().map(|m| m.snapshot());
+        FlightReport {
+            drone_id: self.drone_id.clone(),
+            flight_id: self.flight_id.clone(),
+            route: self.route.clone(),
+            route_known: self.metrics.is_some(),
+            samples: self.samples,
+            next_seq: self.next_seq,
+            last_seq: self.last_seq,
+            missing: self.missing.clone(),
+            missing_count: self.missing.iter().map(|r| r.end - r.start).sum(),
+            duplicates: self.duplicates,
+            late: self.late,
+            state: self.state,
+            last_time_s: self.last_time_s,
+            mwmd_m: snap.map(|s| s.mwmd_m).filter(|v| v.is_finite()),
+            mctd_m: snap.map(|s| s.mctd_m).filter(|v| v.is_finite()),
+            max_cross_track_m: snap.map(|s| s.max_cross_track_m).filter(|v| v.is_finite()),
+            completion: snap.map(|s| s.completion),
+            models: self.models.clone(),
+            alive,
+            path: self.path.clone(),
+        }
+    }
+
+    /// Rebuilds a tracker from a saved report: the path is replayed in arrival order, so
+    /// the metrics come out bit-for-bit as before.
+    pub fn restore(r: &FlightReport, route: Option<&Route>) -> Self {
+        let mut metrics = route.map(OnlineMetrics::for_route);
+        if let Some(m) = &mut metrics {
+            for p in &r.path {
+                m.push(p[2], Point2::new(p[0], p[1]));
+            }
+        }
+        Self {
+            drone_id: r.drone_id.clone(),
+            flight_id: r.flight_id.clone(),
+            route: r.route.clone(),
+            metrics,
+            next_seq: r.next_seq,
+            missing: r.missing.clone(),
+            samples: r.samples,
+            duplicates: r.duplicates,
+            late: r.late,
+            path: r.path.clone(),
+            models: r.models.clone(),
+            state: r.state,
+            last_time_s: r.last_time_s,
+            last_seq: r.last_seq,
+        }
+    }
+
+    /// The route's name.
+    pub fn route(&self) -> &str {
+        &self.route
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use skylane_core::wire::TELEMETRY_VERSION;
+    use skylane_core::{Pose, WorldKind, WorldSpec};
+
+    fn sample(seq: u64, x: f64, y: f64) -> TelemetrySample {
+        TelemetrySample {
+            format_version: TELEMETRY_VERSION,
+            drone_id: "d1".into(),
+            flight_id: "f1".into(),
+            route: "r".into(),
+            seq,
+            time_s: seq as f64 * 0.25,
+            pose: Pose::new(x, y, 5.0, 0.0),
+            last_command_rad: None,
+            model_sha256: Some("aa".into()),
+            model_version: Some(1),
+            state: FlightState::Flying,
+        }
+    }
+
+    fn route() -> Route {
+        Route::new("r", WorldSpec { kind: WorldKind::Blocks, seed: 1 }, vec![Point2::new(0.0, 0.0), Point2::new(0.0, 10.0)]).expect("route")
+    }
+
+    #[test]
+    fn gaps_duplicates_late_fill_and_metrics() {
+        let r = route();
+        let mut t = FlightTracker::new("d1", "f1", "r", Some(&r));
+        for seq in [0, 1, 2, 6, 7, 2, 4] {
+            t.push(&sample(seq, 1.0, seq as f64));
+        }
+        let rep = t.report(true);
+        assert_eq!(rep.missing, vec![SeqRange { start: 3, end: 4 }, SeqRange { start: 5, end: 6 }]);
+        assert_eq!((rep.missing_count, rep.duplicates, rep.late, rep.samples), (2, 1, 1, 6));
+        // Every position is 1 m off the x=0 route: MCTD 1.
+        assert!((rep.mctd_m.expect("mctd") - 1.0).abs() < 1e-12);
+        let batch = skylane_core::mwmd(&r.waypoints, &rep.path.iter().map(|p| Point2::new(p[0], p[1])).collect::<Vec<_>>()).expect("m");
+        assert!((rep.mwmd_m.expect("mwmd") - batch).abs() < 1e-12);
+        // Restoring gives identical figures and gap state.
+        let back = FlightTracker::restore(&rep, Some(&r)).report(true);
+        assert_eq!(back.mctd_m.map(f64::to_bits), rep.mctd_m.map(f64::to_bits));
+        assert_eq!(back.missing, rep.missing);
+    }
+
+    #[test]
+    fn first_sample_late_is_a_gap_from_zero() {
+        let mut t = FlightTracker::new("d1", "f1", "r", None);
+        t.push(&sample(5, 0.0, 0.0));
+        let rep = t.report(false);
+        assert_eq!(rep.missing, vec![SeqRange { start: 0, end: 5 }]);
+        assert!(rep.mctd_m.is_none() && !rep.route_known);
+    }
+}

@@ -1,0 +1,139 @@
+//! `skylane-telemetry`: the fleet telemetry service (`serve`), and a stand-in fleet
+//! (`simulate`) that publishes telemetry like N drones, for tests and benchmarks.
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use skylane_registry::net::{peer_config, Endpoints};
+use skylane_telemetry::service::{self, TelemetryConfig, DEFAULT_SNAPSHOT_INTERVAL};
+use skylane_telemetry::simulate::{self, SimSpec};
+use std::path::PathBuf;
+use tracing_subscriber::EnvFilter;
+
+#[derive(Debug, Parser)]
+#[command(name = "skylane-telemetry", version, about = "skylane's fleet telemetry service")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Debug, clap::Args)]
+struct Net {
+    /// Zenoh endpoint to listen on (repeatable).
+    #[arg(long)]
+    listen: Vec<String>,
+    /// Zenoh endpoint to connect to (repeatable).
+    #[arg(long)]
+    connect: Vec<String>,
+    /// A json5 Zenoh config to start from.
+    #[arg(long)]
+    zenoh_config: Option<PathBuf>,
+}
+
+#[derive(Debug, Subcommand)]
+enum Cmd {
+    /// Aggregate the fleet's telemetry until Ctrl-C / SIGTERM.
+    Serve {
+        /// Route files folder.
+        #[arg(long, env = "SKYLANE_ROUTES_DIR")]
+        routes_dir: Option<PathBuf>,
+        /// State folder (saved report; resumed from on restart).
+        #[arg(long)]
+        state_dir: Option<PathBuf>,
+        /// Interval between state saves, milliseconds.
+        #[arg(long, default_value_t = DEFAULT_SNAPSHOT_INTERVAL.as_millis() as u64)]
+        snapshot_ms: u64,
+        #[command(flatten)]
+        net: Net,
+    },
+    /// Publish simulated telemetry of N drones along a route.
+    Simulate {
+        /// Route name or file.
+        #[arg(long)]
+        route: String,
+        /// Route files folder.
+        #[arg(long, env = "SKYLANE_ROUTES_DIR")]
+        routes_dir: Option<PathBuf>,
+        /// Number of drones (ids PREFIX-1 .. PREFIX-N).
+        #[arg(long, default_value_t = 1)]
+        drones: usize,
+        /// Drone id prefix.
+        #[arg(long, default_value = "sim")]
+        prefix: String,
+        /// Flight id.
+        #[arg(long, default_value = "f1")]
+        flight: String,
+        /// Samples per second per drone.
+        #[arg(long, default_value_t = 10.0)]
+        rate_hz: f64,
+        /// First sequence number.
+        #[arg(long, default_value_t = 0)]
+        first_seq: u64,
+        /// One past the last sequence number.
+        #[arg(long)]
+        end_seq: u64,
+        /// Mark the last sample as done.
+        #[arg(long)]
+        finish: bool,
+        /// Wait up to this many milliseconds for the telemetry service to subscribe.
+        #[arg(long)]
+        wait_subscriber_ms: Option<u64>,
+        #[command(flatten)]
+        net: Net,
+    },
+}
+
+async fn shutdown_signal() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{signal, SignalKind};
+        if let Ok(mut term) = signal(SignalKind::terminate()) {
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = term.recv() => {}
+            }
+            return;
+        }
+    }
+    let _ = tokio::signal::ctrl_c().await;
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(EnvFilter::try_from_env("SKYLANE_LOG").unwrap_or_else(|_| EnvFilter::new("info")))
+        .with_writer(std::io::stderr)
+        .init();
+    match Cli::parse().cmd {
+        Cmd::Serve { routes_dir, state_dir, snapshot_ms, net } => {
+            let zenoh = peer_config(net.zenoh_config.as_deref(), &Endpoints { listen: net.listen, connect: net.connect })?;
+            let cfg = TelemetryConfig {
+                zenoh,
+                routes_dir: routes_dir.unwrap_or_else(skylane_core::default_routes_dir),
+                state_dir,
+                snapshot_interval: std::time::Duration::from_millis(snapshot_ms.max(1)),
+            };
+            service::run(cfg, shutdown_signal()).await?;
+        }
+        Cmd::Simulate { route, routes_dir, drones, prefix, flight, rate_hz, first_seq, end_seq, finish, wait_subscriber_ms, net } => {
+            let routes_dir = routes_dir.unwrap_or_else(skylane_core::default_routes_dir);
+            let route = skylane_core::Route::resolve(&route, &routes_dir).context("route")?;
+            let zenoh = peer_config(net.zenoh_config.as_deref(), &Endpoints { listen: net.listen, connect: net.connect })?;
+            let session = zenoh::open(zenoh).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+            let spec = SimSpec {
+                drones: (1..=drones).map(|i| format!("{prefix}-{i}")).collect(),
+                route,
+                flight_id: flight,
+                rate_hz,
+                first_seq,
+                end_seq,
+                finish,
+                model: None,
+                wait_for_subscriber: wait_subscriber_ms.map(std::time::Duration::from_millis),
+            };
+            let stats = simulate::run(&session, &spec).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+            println!("{}", serde_json::json!({"published": stats.published, "elapsed_s": stats.elapsed_s, "late_ticks": stats.late_ticks}));
+            session.close().await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+        }
+    }
+    Ok(())
+}

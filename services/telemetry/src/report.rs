@@ -1,0 +1,454 @@
+//! The fleet report: per flight, per drone, per route and for the whole fleet; what the
+//! telemetry service saves and answers, and what `skylane fleet report` prints and writes
+//! (JSON, Markdown, one PNG per route with every flown path over the waypoints).
+
+use plotters::prelude::*;
+use serde::{Deserialize, Serialize};
+use skylane_core::metrics::Completion;
+use skylane_core::wire::FlightState;
+use skylane_core::Route;
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+/// Format version of [`FleetReport`].
+pub const REPORT_VERSION: u32 = 1;
+/// Size of each route plot, pixels.
+pub const PLOT_SIZE: (u32, u32) = (900, 900);
+
+/// Missing sequence numbers `[start, end)`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SeqRange {
+    /// First missing.
+    pub start: u64,
+    /// One past the last missing.
+    pub end: u64,
+}
+
+/// A model a flight reported running, from the first sample that named it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelSeen {
+    /// Artifact sha256.
+    pub sha256: String,
+    /// Registry version.
+    pub version: Option<u64>,
+    /// First sequence number with it.
+    pub first_seq: u64,
+    /// Flight time of that sample, seconds.
+    pub first_time_s: f64,
+}
+
+/// One flight.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FlightReport {
+    /// Drone.
+    pub drone_id: String,
+    /// Flight.
+    pub flight_id: String,
+    /// Route flown.
+    pub route: String,
+    /// Whether the route file was found (else no metrics).
+    pub route_known: bool,
+    /// Samples received (duplicates not counted).
+    pub samples: u64,
+    /// One past the highest sequence number received.
+    pub next_seq: u64,
+    /// Highest sequence number received.
+    pub last_seq: Option<u64>,
+    /// Sequence numbers never received, as ranges.
+    pub missing: Vec<SeqRange>,
+    /// How many sequence numbers are missing.
+    pub missing_count: u64,
+    /// Duplicates ignored.
+    pub duplicates: u64,
+    /// Samples that arrived after later ones (filled a gap).
+    pub late: u64,
+    /// Last state reported.
+    pub state: FlightState,
+    /// Flight time of the latest sample, seconds.
+    pub last_time_s: f64,
+    /// MWMD so far, metres.
+    pub mwmd_m: Option<f64>,
+    /// MCTD so far, metres.
+    pub mctd_m: Option<f64>,
+    /// Largest cross-track distance, metres.
+    pub max_cross_track_m: Option<f64>,
+    /// Completion against the route's limits.
+    pub completion: Option<Completion>,
+    /// Models run, in order.
+    pub models: Vec<ModelSeen>,
+    /// The drone's liveliness token is present.
+    pub alive: bool,
+    /// Flown path: [x, y, time_s] per sample, in arrival order.
+    pub path: Vec<[f64; 3]>,
+}
+
+/// Mean of the `Some` values.
+fn mean(v: impl Iterator<Item = Option<f64>>) -> Option<f64> {
+    let (mut s, mut n) = (0.0, 0usize);
+    for x in v.flatten() {
+        s += x;
+        n += 1;
+    }
+    (n > 0).then(|| s / n as f64)
+}
+
+/// Aggregates of a set of flights.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Aggregate {
+    /// Flights.
+    pub flights: usize,
+    /// Flights that completed the route.
+    pub completed: usize,
+    /// Samples received.
+    pub samples: u64,
+    /// Sequence numbers missing.
+    pub missing: u64,
+    /// Mean over flights of MWMD, metres.
+    pub mean_mwmd_m: Option<f64>,
+    /// Mean over flights of MCTD, metres.
+    pub mean_mctd_m: Option<f64>,
+}
+
+impl Aggregate {
+    fn of<'a>(fl: impl Iterator<Item = &'a FlightReport> + Clone) -> Self {
+        Self {
+            flights: fl.clone().count(),
+            completed: fl.clone().filter(|f| f.completion.is_some_and(|c| c.is_completed())).count(),
+            samples: fl.clone().map(|f| f.samples).sum(),
+            missing: fl.clone().map(|f| f.missing_count).sum(),
+            mean_mwmd_m: mean(fl.clone().map(|f| f.mwmd_m)),
+            mean_mctd_m: mean(fl.map(|f| f.mctd_m)),
+        }
+    }
+}
+
+/// One drone.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DroneReport {
+    /// Drone.
+    pub drone_id: String,
+    /// Liveliness token present.
+    pub alive: bool,
+    /// Its flights.
+    pub totals: Aggregate,
+    /// The last model it reported.
+    pub model_sha256: Option<String>,
+    /// That model's registry version.
+    pub model_version: Option<u64>,
+}
+
+/// One route.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RouteReport {
+    /// Route.
+    pub route: String,
+    /// Its flights.
+    pub totals: Aggregate,
+}
+
+/// The whole report.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FleetReport {
+    /// Always [`REPORT_VERSION`].
+    pub format_version: u32,
+    /// When it was made, seconds since the Unix epoch.
+    pub generated_unix_s: u64,
+    /// Samples refused (unparsable or wrong version).
+    pub rejected_samples: u64,
+    /// Every flight.
+    pub flights: Vec<FlightReport>,
+    /// Every drone seen (telemetry or liveliness).
+    pub drones: Vec<DroneReport>,
+    /// Every route flown.
+    pub routes: Vec<RouteReport>,
+    /// The fleet.
+    pub fleet: Aggregate,
+    /// Drones whose liveliness token is present.
+    pub drones_alive: usize,
+}
+
+impl FleetReport {
+    /// Builds the aggregates from flights and liveliness.
+    pub fn build(flights: Vec<FlightReport>, alive: &BTreeMap<String, bool>, rejected_samples: u64) -> Self {
+        let mut ids: BTreeMap<String, bool> = alive.clone();
+        for f in &flights {
+            ids.entry(f.drone_id.clone()).or_insert(false);
+        }
+        let drones = ids
+            .iter()
+            .map(|(id, &al)| {
+                let mine = flights.iter().filter(|f| &f.drone_id == id);
+                let last_model = mine.clone().filter_map(|f| f.models.last()).next_back();
+                DroneReport {
+                    drone_id: id.clone(),
+                    alive: al,
+                    totals: Aggregate::of(mine),
+                    model_sha256: last_model.map(|m| m.sha256.clone()),
+                    model_version: last_model.and_then(|m| m.version),
+                }
+            })
+            .collect();
+        let mut route_names: Vec<&str> = flights.iter().map(|f| f.route.as_str()).collect();
+        route_names.sort_unstable();
+        route_names.dedup();
+        let routes = route_names
+            .iter()
+            .map(|r| RouteReport { route: r.to_string(), totals: Aggregate::of(flights.iter().filter(|f| f.route == *r)) })
+            .collect();
+        Self {
+            format_version: REPORT_VERSION,
+            generated_unix_s: std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0),
+            rejected_samples,
+            fleet: Aggregate::of(flights.iter()),
+            drones_alive: ids.values().filter(|a| **a).count(),
+            drones,
+            routes,
+            flights,
+        }
+    }
+
+    /// The report as text tables (what `skylane fleet report` prints).
+    pub fn to_text(&self) -> String {
+        let f = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.3}"));
+        let mut s = String::new();
+        let _ = writeln!(s, "flights ({}):", self.flights.len());
+        let _ = writeln!(s, "  {:<12} {:<22} {:<12} {:>7} {:>7} {:>8} {:>8} {:<10} {:<12} model", "drone", "flight", "route", "samples", "missing", "MWMD m", "MCTD m", "state", "completion");
+        for fl in &self.flights {
+            let comp = fl.completion.map_or("-".to_string(), |c| completion_word(&c).to_string());
+            let model = fl.models.last().map_or("-".to_string(), |m| format!("v{} {}", m.version.map_or("?".into(), |v| v.to_string()), short(&m.sha256)));
+            let _ = writeln!(s, "  {:<12} {:<22} {:<12} {:>7} {:>7} {:>8} {:>8} {:<10} {:<12} {}", fl.drone_id, fl.flight_id, fl.route, fl.samples, fl.missing_count, f(fl.mwmd_m), f(fl.mctd_m), state_word(fl.state), comp, model);
+        }
+        let _ = writeln!(s, "drones ({}, {} alive):", self.drones.len(), self.drones_alive);
+        for d in &self.drones {
+            let _ = writeln!(s, "  {:<12} alive={:<5} flights={} completed={} samples={} missing={} MWMD={} MCTD={} model={}", d.drone_id, d.alive, d.totals.flights, d.totals.completed, d.totals.samples, d.totals.missing, f(d.totals.mean_mwmd_m), f(d.totals.mean_mctd_m), d.model_sha256.as_deref().map_or("-".into(), short));
+        }
+        let _ = writeln!(s, "routes ({}):", self.routes.len());
+        for r in &self.routes {
+            let _ = writeln!(s, "  {:<12} flights={} completed={} MWMD={} MCTD={} missing={}", r.route, r.totals.flights, r.totals.completed, f(r.totals.mean_mwmd_m), f(r.totals.mean_mctd_m), r.totals.missing);
+        }
+        let t = &self.fleet;
+        let _ = writeln!(s, "fleet: flights={} completed={} samples={} missing={} MWMD={} MCTD={} rejected={}", t.flights, t.completed, t.samples, t.missing, f(t.mean_mwmd_m), f(t.mean_mctd_m), self.rejected_samples);
+        s
+    }
+
+    /// The report as Markdown.
+    pub fn to_markdown(&self, plots: &[(String, PathBuf)]) -> String {
+        let f = |v: Option<f64>| v.map_or("–".to_string(), |x| format!("{x:.3}"));
+        let mut s = String::from("# Fleet accuracy report\n\n");
+        let t = &self.fleet;
+        let _ = writeln!(s, "Fleet: {} flights, {} completed, mean MWMD {} m, mean MCTD {} m, {} samples, {} missing sequence numbers, {} samples rejected.\n", t.flights, t.completed, f(t.mean_mwmd_m), f(t.mean_mctd_m), t.samples, t.missing, self.rejected_samples);
+        s.push_str("## Routes\n\n| route | flights | completed | MWMD (m) | MCTD (m) | missing |\n|---|---:|---:|---:|---:|---:|\n");
+        for r in &self.routes {
+            let _ = writeln!(s, "| {} | {} | {} | {} | {} | {} |", r.route, r.totals.flights, r.totals.completed, f(r.totals.mean_mwmd_m), f(r.totals.mean_mctd_m), r.totals.missing);
+        }
+        s.push_str("\n## Drones\n\n| drone | alive | flights | completed | MWMD (m) | MCTD (m) | missing | model |\n|---|---|---:|---:|---:|---:|---:|---|\n");
+        for d in &self.drones {
+            let _ = writeln!(s, "| {} | {} | {} | {} | {} | {} | {} | {} |", d.drone_id, d.alive, d.totals.flights, d.totals.completed, f(d.totals.mean_mwmd_m), f(d.totals.mean_mctd_m), d.totals.missing, d.model_sha256.as_deref().map_or("–".into(), short));
+        }
+        s.push_str("\n## Flights\n\n| drone | flight | route | samples | missing | MWMD (m) | MCTD (m) | state | completion | models (version sha256 from seq) |\n|---|---|---|---:|---:|---:|---:|---|---|---|\n");
+        for fl in &self.flights {
+            let models: Vec<String> = fl.models.iter().map(|m| format!("v{} {} @{}", m.version.map_or("?".into(), |v| v.to_string()), short(&m.sha256), m.first_seq)).collect();
+            let gaps = if fl.missing.is_empty() { String::new() } else { format!(" ({})", fl.missing.iter().map(|r| format!("{}..{}", r.start, r.end)).collect::<Vec<_>>().join(", ")) };
+            let _ = writeln!(s, "| {} | {} | {} | {} | {}{} | {} | {} | {} | {} | {} |", fl.drone_id, fl.flight_id, fl.route, fl.samples, fl.missing_count, gaps, f(fl.mwmd_m), f(fl.mctd_m), state_word(fl.state), fl.completion.map_or("–", |c| completion_word(&c)), models.join(", "));
+        }
+        if !plots.is_empty() {
+            s.push_str("\n## Plots\n\n");
+            for (route, p) in plots {
+                let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+                let _ = writeln!(s, "![{route}]({name})");
+            }
+        }
+        s
+    }
+}
+
+fn short(sha: &str) -> String {
+    sha.chars().take(12).collect()
+}
+
+fn state_word(s: FlightState) -> &'static str {
+    match s {
+        FlightState::Flying => "flying",
+        FlightState::Failsafe => "failsafe",
+        FlightState::Done => "done",
+    }
+}
+
+fn completion_word(c: &Completion) -> &'static str {
+    match c {
+        Completion::InProgress => "in progress",
+        Completion::Completed { .. } => "completed",
+        Completion::Drifted { .. } => "drifted",
+        Completion::TimedOut { .. } => "timed out",
+    }
+}
+
+/// Errors writing report files.
+#[derive(Debug, thiserror::Error)]
+pub enum ReportError {
+    /// A file could not be written.
+    #[error("write {path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The error.
+        source: std::io::Error,
+    },
+    /// Drawing failed.
+    #[error("plot {path}: {message}")]
+    Plot {
+        /// The file.
+        path: PathBuf,
+        /// What failed.
+        message: String,
+    },
+    /// Serialising failed.
+    #[error("json: {0}")]
+    Json(String),
+}
+
+/// Files written by [`write_report`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct WrittenReport {
+    /// report.json
+    pub json: PathBuf,
+    /// report.md
+    pub markdown: PathBuf,
+    /// (route, png) per route.
+    pub plots: Vec<(String, PathBuf)>,
+}
+
+/// Draws every flown path of `route_name` over its waypoints (waypoints red, paths blue
+/// shades) into `path`.
+pub fn plot_route(path: &Path, route_name: &str, route: Option<&Route>, flights: &[&FlightReport]) -> Result<(), ReportError> {
+    let perr = |m: String| ReportError::Plot { path: path.to_path_buf(), message: m };
+    let mut xs: Vec<f64> = Vec::new();
+    let mut ys: Vec<f64> = Vec::new();
+    if let Some(r) = route {
+        xs.extend(r.waypoints.iter().map(|w| w.x));
+        ys.extend(r.waypoints.iter().map(|w| w.y));
+    }
+    for f in flights {
+        xs.extend(f.path.iter().map(|p| p[0]));
+        ys.extend(f.path.iter().map(|p| p[1]));
+    }
+    let lo = |v: &[f64]| v.iter().copied().filter(|x| x.is_finite()).fold(f64::INFINITY, f64::min);
+    let hi = |v: &[f64]| v.iter().copied().filter(|x| x.is_finite()).fold(f64::NEG_INFINITY, f64::max);
+    let (mut x0, mut x1, mut y0, mut y1) = (lo(&xs), hi(&xs), lo(&ys), hi(&ys));
+    if !(x0.is_finite() && y0.is_finite()) {
+        (x0, x1, y0, y1) = (-1.0, 1.0, -1.0, 1.0);
+    }
+    // Equal scale on both axes, with a margin.
+    let span = (x1 - x0).max(y1 - y0).max(1.0) * 1.1;
+    let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
+    let (x0, x1, y0, y1) = (cx - span / 2.0, cx + span / 2.0, cy - span / 2.0, cy + span / 2.0);
+    let root = BitMapBackend::new(path, PLOT_SIZE).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| perr(e.to_string()))?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(format!("route {route_name}: {} flight(s)", flights.len()), ("sans-serif", 24))
+        .margin(15)
+        .x_label_area_size(40)
+        .y_label_area_size(50)
+        .build_cartesian_2d(x0..x1, y0..y1)
+        .map_err(|e| perr(e.to_string()))?;
+    chart.configure_mesh().x_desc("x east (m)").y_desc("y north (m)").draw().map_err(|e| perr(e.to_string()))?;
+    for (i, f) in flights.iter().enumerate() {
+        let shade = RGBColor(0, (60 + (i * 47) % 150) as u8, 255 - ((i * 31) % 120) as u8);
+        let pts: Vec<(f64, f64)> = f.path.iter().map(|p| (p[0], p[1])).collect();
+        chart
+            .draw_series(LineSeries::new(pts, shade.stroke_width(2)))
+            .map_err(|e| perr(e.to_string()))?
+            .label(format!("{} {}", f.drone_id, f.flight_id))
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], shade.stroke_width(2)));
+    }
+    if let Some(r) = route {
+        let w: Vec<(f64, f64)> = r.waypoints.iter().map(|p| (p.x, p.y)).collect();
+        chart.draw_series(LineSeries::new(w.clone(), RED.stroke_width(1))).map_err(|e| perr(e.to_string()))?;
+        chart
+            .draw_series(w.into_iter().map(|p| Circle::new(p, 5, RED.filled())))
+            .map_err(|e| perr(e.to_string()))?
+            .label("waypoints")
+            .legend(|(x, y)| Circle::new((x + 10, y), 5, RED.filled()));
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .map_err(|e| perr(e.to_string()))?;
+    root.present().map_err(|e| perr(e.to_string()))?;
+    Ok(())
+}
+
+/// Writes `report.json`, `report.md` and `<route>.png` per route into `out_dir`; route
+/// files are looked up in `routes_dir` (a route not found is plotted without waypoints).
+pub fn write_report(report: &FleetReport, out_dir: &Path, routes_dir: &Path) -> Result<WrittenReport, ReportError> {
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| ReportError::Io { path, source }
+    };
+    std::fs::create_dir_all(out_dir).map_err(io(out_dir))?;
+    let mut plots = Vec::new();
+    for r in &report.routes {
+        let route = Route::resolve(&r.route, routes_dir).ok();
+        let flights: Vec<&FlightReport> = report.flights.iter().filter(|f| f.route == r.route).collect();
+        let p = out_dir.join(format!("{}.png", r.route));
+        plot_route(&p, &r.route, route.as_ref(), &flights)?;
+        plots.push((r.route.clone(), p));
+    }
+    let json = out_dir.join("report.json");
+    let text = serde_json::to_string_pretty(report).map_err(|e| ReportError::Json(e.to_string()))?;
+    std::fs::write(&json, text).map_err(io(&json))?;
+    let markdown = out_dir.join("report.md");
+    std::fs::write(&markdown, report.to_markdown(&plots)).map_err(io(&markdown))?;
+    Ok(WrittenReport { json, markdown, plots })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::flight::FlightTracker;
+    use nalgebra::Point2;
+    use skylane_core::wire::{TelemetrySample, TELEMETRY_VERSION};
+    use skylane_core::{Pose, WorldKind, WorldSpec};
+
+    #[test]
+    fn aggregates_and_files() {
+        let tmp = tempfile::tempdir().expect("tmp");
+        let route = Route::new("sq", WorldSpec { kind: WorldKind::Blocks, seed: 1 }, vec![Point2::new(0.0, 0.0), Point2::new(0.0, 10.0)]).expect("route");
+        std::fs::write(tmp.path().join("sq.toml"), route.to_toml()).expect("route file");
+        let mut flights = Vec::new();
+        for (d, off) in [("a", 1.0), ("b", 3.0)] {
+            let mut t = FlightTracker::new(d, "f", "sq", Some(&route));
+            for seq in 0..=10u64 {
+                t.push(&TelemetrySample {
+                    format_version: TELEMETRY_VERSION,
+                    drone_id: d.into(),
+                    flight_id: "f".into(),
+                    route: "sq".into(),
+                    seq,
+                    time_s: seq as f64,
+                    pose: Pose::new(off, seq as f64, 5.0, 0.0),
+                    last_command_rad: None,
+                    model_sha256: Some("ab".repeat(32)),
+                    model_version: Some(2),
+                    state: FlightState::Flying,
+                });
+            }
+            flights.push(t.report(true));
+        }
+        let r = FleetReport::build(flights, &BTreeMap::new(), 0);
+        // MCTD is the lateral offset; the route mean is their mean.
+        assert!((r.routes[0].totals.mean_mctd_m.expect("m") - 2.0).abs() < 1e-12);
+        assert_eq!(r.fleet.samples, 22);
+        assert_eq!(r.drones[0].model_version, Some(2));
+        let w = write_report(&r, &tmp.path().join("out"), tmp.path()).expect("write");
+        assert!(std::fs::metadata(&w.plots[0].1).expect("png").len() > 1000);
+        let md = std::fs::read_to_string(&w.markdown).expect("md");
+        assert!(md.contains("| sq | 2 |") && md.contains("sq.png"));
+        let back: FleetReport = serde_json::from_slice(&std::fs::read(&w.json).expect("json")).expect("parse");
+        assert_eq!(back, r);
+        assert!(r.to_text().contains("fleet: flights=2"));
+    }
+}

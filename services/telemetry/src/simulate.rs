@@ -1,0 +1,133 @@
+//! A stand-in fleet for tests and benchmarks: publishes [`TelemetrySample`]s of N drones
+//! flying along a route's polyline (with a small deterministic weave) at a fixed rate, each
+//! with its liveliness token, exactly as the drone side's publisher does on the wire.
+
+use skylane_core::keys;
+use skylane_core::wire::{FlightState, TelemetrySample, TELEMETRY_VERSION};
+use skylane_core::{Pose, Route};
+use std::time::{Duration, Instant};
+use zenoh::qos::CongestionControl;
+
+/// Amplitude of the weave across the route, metres.
+pub const WEAVE_AMPLITUDE_M: f64 = 0.5;
+
+/// What to simulate.
+#[derive(Debug, Clone)]
+pub struct SimSpec {
+    /// Drone ids.
+    pub drones: Vec<String>,
+    /// The route flown.
+    pub route: Route,
+    /// Flight id (the same for every drone; ids differ per drone anyway).
+    pub flight_id: String,
+    /// Samples per second per drone.
+    pub rate_hz: f64,
+    /// Sequence numbers to send: `first_seq..end_seq`.
+    pub first_seq: u64,
+    /// One past the last sequence number.
+    pub end_seq: u64,
+    /// Mark the last sample `Done`.
+    pub finish: bool,
+    /// Registry version and sha256 to report, if any.
+    pub model: Option<(u64, String)>,
+    /// Before the first sample, wait up to this long until every drone's publisher has a
+    /// matching subscriber (so a test's first samples are not sent into the void).
+    pub wait_for_subscriber: Option<Duration>,
+}
+
+/// Position at arc length `s` along the route, with the weave.
+pub fn position(route: &Route, s: f64) -> (f64, f64, f64) {
+    let mut left = s.max(0.0);
+    let w = &route.waypoints;
+    let legs = w.len().saturating_sub(1);
+    for (i, seg) in w.windows(2).enumerate() {
+        let d = seg[1] - seg[0];
+        let len = d.norm();
+        if left <= len || i + 1 == legs {
+            let t = if len > 0.0 { (left / len).min(1.0) } else { 0.0 };
+            let p = seg[0] + d * t;
+            let n = if len > 0.0 { nalgebra::Vector2::new(d.y, -d.x) / len } else { nalgebra::Vector2::zeros() };
+            let off = WEAVE_AMPLITUDE_M * (s * 0.7).sin();
+            let yaw = d.x.atan2(d.y);
+            return (p.x + n.x * off, p.y + n.y * off, yaw);
+        }
+        left -= len;
+    }
+    (w[0].x, w[0].y, 0.0)
+}
+
+/// The sample of `drone` at `seq`.
+pub fn sample(spec: &SimSpec, drone: &str, seq: u64) -> TelemetrySample {
+    let t = seq as f64 / spec.rate_hz.max(1e-9);
+    let (x, y, yaw) = position(&spec.route, t * spec.route.speed_mps);
+    let last = seq + 1 == spec.end_seq;
+    TelemetrySample {
+        format_version: TELEMETRY_VERSION,
+        drone_id: drone.into(),
+        flight_id: spec.flight_id.clone(),
+        route: spec.route.name.clone(),
+        seq,
+        time_s: t,
+        pose: Pose::new(x, y, spec.route.altitude_m, yaw),
+        last_command_rad: Some(0.0),
+        model_sha256: spec.model.as_ref().map(|m| m.1.clone()),
+        model_version: spec.model.as_ref().map(|m| m.0),
+        state: if last && spec.finish { FlightState::Done } else { FlightState::Flying },
+    }
+}
+
+/// Figures of a simulation run.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SimStats {
+    /// Samples published.
+    pub published: u64,
+    /// Wall time, seconds.
+    pub elapsed_s: f64,
+    /// Ticks that started late by more than one period (the publisher fell behind).
+    pub late_ticks: u64,
+}
+
+/// Publishes the simulated fleet on `session` (liveliness tokens held while it runs).
+pub async fn run(session: &zenoh::Session, spec: &SimSpec) -> Result<SimStats, zenoh::Error> {
+    let mut tokens = Vec::new();
+    let mut pubs = Vec::new();
+    for d in &spec.drones {
+        tokens.push(session.liveliness().declare_token(keys::drone_alive(d)).await?);
+        pubs.push(
+            session
+                .declare_publisher(keys::telemetry(d))
+                .congestion_control(CongestionControl::Block)
+                .await?,
+        );
+    }
+    if let Some(limit) = spec.wait_for_subscriber {
+        let deadline = Instant::now() + limit;
+        for p in &pubs {
+            while !p.matching_status().await?.matching() && Instant::now() < deadline {
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+        }
+    }
+    let period = Duration::from_secs_f64(1.0 / spec.rate_hz.max(1e-9));
+    let start = Instant::now();
+    let mut published = 0u64;
+    let mut late_ticks = 0u64;
+    for (k, seq) in (spec.first_seq..spec.end_seq).enumerate() {
+        let due = start + period * k as u32;
+        let now = Instant::now();
+        if due > now {
+            tokio::time::sleep(due - now).await;
+        } else if now - due > period {
+            late_ticks += 1;
+        }
+        for (d, p) in spec.drones.iter().zip(&pubs) {
+            let s = sample(spec, d, seq);
+            let json = serde_json::to_vec(&s).map_err(|e| zenoh::Error::from(e.to_string()))?;
+            p.put(json).await?;
+            published += 1;
+        }
+    }
+    let elapsed_s = start.elapsed().as_secs_f64();
+    drop(tokens);
+    Ok(SimStats { published, elapsed_s, late_ticks })
+}
