@@ -8,7 +8,12 @@
 //! - **MWMD** (Mean Waypoints Minimum Distance): for each waypoint, the distance to the
 //!   nearest position the drone reached; the mean over waypoints.
 //! - **MCTD** (Mean Cross Track Distance): for each recorded position, the distance to the
-//!   segment between the two waypoints closest to it; the mean over the flight.
+//!   segment between the two waypoints closest to it; the mean over the flight. "The two
+//!   waypoints" are read as a pair of *consecutive* waypoints — a leg of the route — so the
+//!   cross-track distance is the distance to the nearest leg. (Read as the two individually
+//!   nearest waypoints, a position exactly on a short leg next to a long one would measure
+//!   metres off the route; the paper's "the next two closest waypoints" and the requirement
+//!   that positions on the route score 0 both say leg.)
 //!
 //! Distances are horizontal (x, y): the flight height is fixed.
 
@@ -44,33 +49,17 @@ pub fn point_segment_distance(p: &Point2<f64>, a: &Point2<f64>, b: &Point2<f64>)
     (p - (a + ab * t)).norm()
 }
 
-/// Indices of the two waypoints closest to `p` (ties go to the lower index).
-fn two_nearest(waypoints: &[Point2<f64>], p: &Point2<f64>) -> (usize, usize) {
-    let mut best = (usize::MAX, f64::INFINITY);
-    let mut second = (usize::MAX, f64::INFINITY);
-    for (i, w) in waypoints.iter().enumerate() {
-        let d = (p - w).norm_squared();
-        if d < best.1 {
-            second = best;
-            best = (i, d);
-        } else if d < second.1 {
-            second = (i, d);
-        }
-    }
-    (best.0, second.0)
-}
-
-/// Cross-track distance of one position: the distance to the segment between the two
-/// waypoints closest to it. Needs at least two waypoints (a [`Route`] always has them);
-/// with fewer it is the distance to the only waypoint, or infinite.
+/// Cross-track distance of one position: the distance to the nearest leg (the segment
+/// between the two consecutive waypoints closest to it). With a single waypoint it is the
+/// distance to it; with none it is infinite.
 pub fn cross_track_distance(waypoints: &[Point2<f64>], p: &Point2<f64>) -> f64 {
     match waypoints.len() {
         0 => f64::INFINITY,
         1 => (p - waypoints[0]).norm(),
-        _ => {
-            let (i, j) = two_nearest(waypoints, p);
-            point_segment_distance(p, &waypoints[i], &waypoints[j])
-        }
+        _ => waypoints
+            .windows(2)
+            .map(|w| point_segment_distance(p, &w[0], &w[1]))
+            .fold(f64::INFINITY, f64::min),
     }
 }
 
@@ -132,7 +121,8 @@ impl CompletionParams {
 pub enum Completion {
     /// Still flying: neither completed nor failed.
     InProgress,
-    /// Reached the last waypoint within the goal radius at this time.
+    /// Reached the last waypoint within the goal radius; `time_s` is the time of the
+    /// closest approach (the flight is judged complete once it moves away again).
     Completed {
         /// Seconds since the start.
         time_s: f64,
@@ -190,6 +180,8 @@ pub struct OnlineMetrics {
     samples: u64,
     params: CompletionParams,
     completion: Completion,
+    /// Closest approach to the last waypoint since entering the goal radius: (distance, time).
+    goal_best: Option<(f64, f64)>,
 }
 
 impl OnlineMetrics {
@@ -204,6 +196,7 @@ impl OnlineMetrics {
             samples: 0,
             params,
             completion: Completion::InProgress,
+            goal_best: None,
         }
     }
 
@@ -224,18 +217,32 @@ impl OnlineMetrics {
         self.max_ctd = self.max_ctd.max(ctd);
         self.samples += 1;
         if !self.completion.is_final() {
-            let goal = self.waypoints.last().map(|g| (p - g).norm());
-            self.completion = if goal.is_some_and(|d| d <= self.params.goal_radius_m) {
-                Completion::Completed { time_s }
-            } else if ctd > self.params.max_cross_track_m {
-                Completion::Drifted {
+            let d_goal = self
+                .waypoints
+                .last()
+                .map(|g| (p - g).norm())
+                .unwrap_or(f64::INFINITY);
+            self.completion = match self.goal_best {
+                // Inside the goal radius: complete at the closest approach, once the
+                // distance to the goal grows again (or time runs out).
+                Some((best, t_best)) => {
+                    if d_goal > best || time_s > self.params.time_limit_s {
+                        Completion::Completed { time_s: t_best }
+                    } else {
+                        self.goal_best = Some((d_goal, time_s));
+                        Completion::InProgress
+                    }
+                }
+                None if d_goal <= self.params.goal_radius_m => {
+                    self.goal_best = Some((d_goal, time_s));
+                    Completion::InProgress
+                }
+                None if ctd > self.params.max_cross_track_m => Completion::Drifted {
                     time_s,
                     cross_track_m: ctd,
-                }
-            } else if time_s > self.params.time_limit_s {
-                Completion::TimedOut { time_s }
-            } else {
-                Completion::InProgress
+                },
+                None if time_s > self.params.time_limit_s => Completion::TimedOut { time_s },
+                None => Completion::InProgress,
             };
         }
         self.completion
@@ -323,8 +330,7 @@ mod tests {
             50f64.sqrt() / 3.0,
             epsilon = 1e-12
         );
-        // Cross-track: (0,0) → 0; (5,5): the two nearest waypoints are all at √50 — ties go
-        // to the lower index: (0,0) and (0,10), segment x=0 → 5; (10,10) → 0.
+        // Cross-track: (0,0) → 0; (5,5) is 5 m from both legs; (10,10) → 0.
         assert_relative_eq!(mctd(&w, &flight).expect("flight"), 5.0 / 3.0, epsilon = 1e-12);
     }
 
@@ -355,7 +361,14 @@ mod tests {
         };
         let mut m = OnlineMetrics::new(w.clone(), params);
         assert_eq!(m.push(0.0, Point2::new(0.0, 0.0)), Completion::InProgress);
-        assert!(m.push(9.5, Point2::new(0.0, 9.5)).is_completed());
+        // Inside the goal radius, still closing in: not final yet.
+        assert_eq!(m.push(9.5, Point2::new(0.0, 9.5)), Completion::InProgress);
+        assert_eq!(m.push(9.8, Point2::new(0.1, 9.8)), Completion::InProgress);
+        // Moving away again: completed at the closest approach.
+        assert_eq!(
+            m.push(10.5, Point2::new(0.2, 10.5)),
+            Completion::Completed { time_s: 9.8 }
+        );
         let mut m = OnlineMetrics::new(w.clone(), params);
         assert!(matches!(
             m.push(1.0, Point2::new(4.0, 5.0)),
@@ -384,17 +397,16 @@ mod tests {
     proptest! {
         #[test]
         fn mctd_of_positions_on_the_route_is_zero(
-            w in route_strategy(), ts in prop::collection::vec(0.0f64..1.0, 1..20)
+            w in route_strategy(),
+            at in prop::collection::vec((0usize..100, 0.0f64..=1.0), 1..40)
         ) {
-            // Points on each leg between the two waypoints closest to them are on the
-            // route; test the waypoints themselves and points on legs whose endpoints are
-            // each other's nearest pair.
-            for wp in &w {
-                prop_assert!(cross_track_distance(&w, wp) < 1e-9);
+            // Points anywhere on any leg, and the waypoints themselves.
+            let mut on: Vec<_> = w.clone();
+            for (leg, t) in at {
+                let i = leg % (w.len() - 1);
+                on.push(w[i] + (w[i + 1] - w[i]) * t);
             }
-            let two = vec![w[0], w[1]];
-            let on: Vec<_> = ts.iter().map(|t| w[0] + (w[1] - w[0]) * *t).collect();
-            prop_assert!(mctd(&two, &on).expect("non-empty") < 1e-9);
+            prop_assert!(mctd(&w, &on).expect("non-empty") < 1e-9);
         }
 
         #[test]
@@ -412,9 +424,6 @@ mod tests {
             let (a, b) = (mwmd(&w, &f).expect("f"), mwmd(&w2, &f2).expect("f"));
             prop_assert!((a - b).abs() < 1e-7, "mwmd {a} vs {b}");
             let (a, b) = (mctd(&w, &f).expect("f"), mctd(&w2, &f2).expect("f"));
-            // Near-ties between waypoint distances may resolve differently after rounding;
-            // a tie changes nothing for a point equidistant from the candidates... except
-            // the segment chosen, so allow only rounding-sized differences.
             prop_assert!((a - b).abs() < 1e-6, "mctd {a} vs {b}");
         }
 

@@ -43,7 +43,8 @@ pub const LR_HALVE_EVERY_EPOCHS: usize = 25;
 /// A waypoint counts as reached (the label moves on to the next one) when the drone comes
 /// this close to it, metres. See [`crate::label::WaypointTracker`] for the whole rule.
 pub const WAYPOINT_ADVANCE_RADIUS_M: f64 = 1.0;
-/// Completion: the flight must come this close to the last waypoint, metres.
+/// Completion: the flight must come this close to the last waypoint, metres; it is judged
+/// complete at its closest approach inside this radius.
 pub const GOAL_RADIUS_M: f64 = 2.0;
 /// Completion: the flight fails when its cross-track distance exceeds this, metres.
 pub const MAX_CROSS_TRACK_M: f64 = 10.0;
