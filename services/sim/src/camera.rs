@@ -25,7 +25,9 @@ impl CameraIntrinsics {
 
     /// Vertical field of view, degrees.
     pub fn vfov_deg(&self) -> f64 {
-        2.0 * (self.height as f64 * 0.5 / self.focal_px()).atan().to_degrees()
+        2.0 * (self.height as f64 * 0.5 / self.focal_px())
+            .atan()
+            .to_degrees()
     }
 }
 

@@ -127,7 +127,11 @@ pub fn fly_envelope(
 }
 
 /// Collects the dataset of `route`; `progress` is called after every frame.
-pub fn collect(route: &Route, cfg: &CollectConfig, mut progress: impl FnMut(&Progress)) -> Result<Summary> {
+pub fn collect(
+    route: &Route,
+    cfg: &CollectConfig,
+    mut progress: impl FnMut(&Progress),
+) -> Result<Summary> {
     let start = Instant::now();
     validate_size(cfg.width, cfg.height)?;
     if cfg.aux_paths > 10_000 {
@@ -152,15 +156,25 @@ pub fn collect(route: &Route, cfg: &CollectConfig, mut progress: impl FnMut(&Pro
     let total: u64 = paths.iter().map(|(_, f)| f.len() as u64).sum();
     let flown_m: f64 = paths
         .iter()
-        .map(|(_, f)| f.windows(2).map(|w| (w[1].pose.xy() - w[0].pose.xy()).norm()).sum::<f64>())
+        .map(|(_, f)| {
+            f.windows(2)
+                .map(|w| (w[1].pose.xy() - w[0].pose.xy()).norm())
+                .sum::<f64>()
+        })
         .sum();
     let mut renderer = Renderer::new(&world, cfg.width, cfg.height)?;
     let mut extra = BTreeMap::new();
     extra.insert("world_kind".into(), world.spec.kind.to_string());
     extra.insert("world_seed".into(), world.spec.seed.to_string());
-    extra.insert("world_fingerprint".into(), format!("{:016x}", world.fingerprint()));
+    extra.insert(
+        "world_fingerprint".into(),
+        format!("{:016x}", world.fingerprint()),
+    );
     extra.insert("renderer".into(), renderer.adapter_name().to_string());
-    extra.insert("msaa_samples".into(), renderer.config().msaa_samples.to_string());
+    extra.insert(
+        "msaa_samples".into(),
+        renderer.config().msaa_samples.to_string(),
+    );
     extra.insert(
         "envelope".into(),
         format!(
@@ -181,7 +195,11 @@ pub fn collect(route: &Route, cfg: &CollectConfig, mut progress: impl FnMut(&Pro
         aux_paths: cfg.aux_paths as u32,
         seed: cfg.seed,
         time_step_s: params::TIME_STEP_S,
-        sim_version: format!("skylane-sim {} (wgpu, {})", crate::SIM_VERSION, renderer.adapter_name()),
+        sim_version: format!(
+            "skylane-sim {} (wgpu, {})",
+            crate::SIM_VERSION,
+            renderer.adapter_name()
+        ),
         extra,
     };
     let ds = |e: skylane_dataset::DatasetError| SimError::Dataset(e.to_string());
@@ -242,8 +260,15 @@ mod tests {
     fn route() -> Route {
         Route::new(
             "c",
-            WorldSpec { kind: WorldKind::Blocks, seed: 2 },
-            vec![Point2::new(0.0, 0.0), Point2::new(0.0, 4.0), Point2::new(3.0, 6.0)],
+            WorldSpec {
+                kind: WorldKind::Blocks,
+                seed: 2,
+            },
+            vec![
+                Point2::new(0.0, 0.0),
+                Point2::new(0.0, 4.0),
+                Point2::new(3.0, 6.0),
+            ],
         )
         .expect("route")
     }
@@ -281,14 +306,18 @@ mod tests {
         let mut cfg = CollectConfig::new(dir.path().join("x.mcap"));
         cfg.width = 100_000;
         cfg.height = 1;
-        let e = collect(&route(), &cfg, |_| {}).expect_err("absurd camera").to_string();
+        let e = collect(&route(), &cfg, |_| {})
+            .expect_err("absurd camera")
+            .to_string();
         assert!(e.contains("100000x1"), "{e}");
         cfg.width = 0;
         assert!(collect(&route(), &cfg, |_| {}).is_err());
         let mut cfg = CollectConfig::new(dir.path().join("no/such/dir/x.mcap"));
         cfg.width = 64;
         cfg.height = 36;
-        let e = collect(&route(), &cfg, |_| {}).expect_err("bad dir").to_string();
+        let e = collect(&route(), &cfg, |_| {})
+            .expect_err("bad dir")
+            .to_string();
         assert!(e.contains("does not exist"), "{e}");
         assert_eq!(std::fs::read_dir(dir.path()).expect("ls").count(), 0);
     }

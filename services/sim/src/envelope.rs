@@ -82,7 +82,13 @@ pub fn plan_with(route: &Route, k: usize, seed: u64, jitter: EnvelopeJitter) -> 
         step_heading_jitter_rad: 0.0,
         noise_seed: 0,
     });
-    let u = |rng: &mut ChaCha8Rng, a: f64| if a > 0.0 { rng.random_range(-a..=a) } else { 0.0 };
+    let u = |rng: &mut ChaCha8Rng, a: f64| {
+        if a > 0.0 {
+            rng.random_range(-a..=a)
+        } else {
+            0.0
+        }
+    };
     for i in 1..=k {
         let waypoints = route
             .waypoints
@@ -149,7 +155,11 @@ pub fn fly(route: &Route, path: &EnvelopePath, flight: &FlightConfig) -> Result<
             next_waypoint: truth.next() as u32,
         });
         let j = path.step_heading_jitter_rad;
-        let noise = if j > 0.0 { rng.random_range(-j..=j) } else { 0.0 };
+        let noise = if j > 0.0 {
+            rng.random_range(-j..=j)
+        } else {
+            0.0
+        };
         let cmd = relative_yaw(&pose.xy(), pose.yaw, &path.waypoints[target]) + noise;
         pose = drone.step(cmd);
     }
@@ -164,7 +174,10 @@ mod tests {
     fn route() -> Route {
         Route::new(
             "e",
-            WorldSpec { kind: WorldKind::Blocks, seed: 1 },
+            WorldSpec {
+                kind: WorldKind::Blocks,
+                seed: 1,
+            },
             vec![
                 Point2::new(0.0, 0.0),
                 Point2::new(0.0, 12.0),
@@ -209,7 +222,9 @@ mod tests {
                 assert!(ct < 3.0, "path {} strays {ct} m", p.index);
             }
             // Waypoint indices only move forward.
-            assert!(frames.windows(2).all(|w| w[0].next_waypoint <= w[1].next_waypoint));
+            assert!(frames
+                .windows(2)
+                .all(|w| w[0].next_waypoint <= w[1].next_waypoint));
             assert_eq!(frames.last().map(|f| f.next_waypoint), Some(3));
         }
         let again = fly(&r, &plan(&r, 4, 1)[3], &flight).expect("fly");

@@ -68,8 +68,9 @@ impl FlightConfig {
                 self.max_yaw_rate_rad_s
             )));
         }
-        if !self.wind_mps.iter().all(|w| w.is_finite())
-            || !(self.heading_noise_rad.is_finite() && self.heading_noise_rad >= 0.0)
+        if !(self.wind_mps.iter().all(|w| w.is_finite())
+            && self.heading_noise_rad.is_finite()
+            && self.heading_noise_rad >= 0.0)
         {
             return Err(SimError::Config(
                 "wind must be finite and heading noise a non-negative number".into(),
@@ -194,7 +195,10 @@ mod tests {
     fn route() -> Route {
         Route::new(
             "f",
-            WorldSpec { kind: WorldKind::Blocks, seed: 1 },
+            WorldSpec {
+                kind: WorldKind::Blocks,
+                seed: 1,
+            },
             vec![Point2::new(0.0, 0.0), Point2::new(10.0, 0.0)],
         )
         .expect("route")
@@ -205,7 +209,11 @@ mod tests {
         let mut d = SimMotion::at_route_start(&route()).expect("drone");
         assert_relative_eq!(d.pose().yaw, std::f64::consts::FRAC_PI_2);
         let p = d.step(0.0);
-        assert_relative_eq!(p.x, params::SPEED_MPS * params::TIME_STEP_S, epsilon = 1e-12);
+        assert_relative_eq!(
+            p.x,
+            params::SPEED_MPS * params::TIME_STEP_S,
+            epsilon = 1e-12
+        );
         assert_relative_eq!(p.y, 0.0, epsilon = 1e-12);
         assert_relative_eq!(p.z, params::ALTITUDE_M);
         assert_relative_eq!(d.time_s(), params::TIME_STEP_S);

@@ -27,8 +27,8 @@ mod noise;
 pub mod render;
 pub mod world;
 
-pub use collect::{collect, CollectConfig, Progress, Summary};
 pub use camera::{Camera, CameraIntrinsics, SimCamera};
+pub use collect::{collect, CollectConfig, Progress, Summary};
 pub use envelope::{EnvelopePath, PathFrame};
 pub use error::{Result, SimError};
 pub use flight::{Drone, FlightConfig, Motion, SimMotion};

@@ -51,7 +51,8 @@ impl MeshData {
     /// Adds a vertex; returns its index.
     pub fn push(&mut self, p: [f32; 3], n: [f32; 3], c: [f32; 3], tint: f32) -> u32 {
         let i = self.vertex_count() as u32;
-        self.vertices.extend_from_slice(&[p[0], p[1], p[2], n[0], n[1], n[2], c[0], c[1], c[2], tint]);
+        self.vertices
+            .extend_from_slice(&[p[0], p[1], p[2], n[0], n[1], n[2], c[0], c[1], c[2], tint]);
         i
     }
 
@@ -87,7 +88,10 @@ pub fn unit_box() -> MeshData {
     for (n, u, v) in faces {
         let c = [0.5 * n[0], 0.5 * n[1], 0.5 + 0.5 * n[2]];
         let mut idx = [0u32; 4];
-        for (k, (a, b)) in [(-1.0f32, -1.0f32), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)].iter().enumerate() {
+        for (k, (a, b)) in [(-1.0f32, -1.0f32), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)]
+            .iter()
+            .enumerate()
+        {
             let p = [
                 c[0] + 0.5 * (a * u[0] + b * v[0]),
                 c[1] + 0.5 * (a * u[1] + b * v[1]),
@@ -95,7 +99,8 @@ pub fn unit_box() -> MeshData {
             ];
             idx[k] = m.push(p, n, [1.0, 1.0, 1.0], 1.0);
         }
-        m.indices.extend_from_slice(&[idx[0], idx[1], idx[2], idx[0], idx[2], idx[3]]);
+        m.indices
+            .extend_from_slice(&[idx[0], idx[1], idx[2], idx[0], idx[2], idx[3]]);
     }
     m
 }
@@ -125,12 +130,18 @@ fn cone(m: &mut MeshData, r: f32, z0: f32, z1: f32, seg: usize, shade: f32) {
     for i in 0..seg {
         let a = i as f32 / seg as f32 * std::f32::consts::TAU;
         let (c, s) = (a.cos(), a.sin());
-        ring.push(m.push([r * c, r * s, z0], normalize([c, s, slope]), [shade; 3], 1.0));
+        ring.push(m.push(
+            [r * c, r * s, z0],
+            normalize([c, s, slope]),
+            [shade; 3],
+            1.0,
+        ));
         under.push(m.push([r * c, r * s, z0], [0.0, 0.0, -1.0], [shade * 0.6; 3], 1.0));
     }
     for i in 0..seg {
         let j = (i + 1) % seg;
-        m.indices.extend_from_slice(&[ring[i], ring[j], apex, under[j], under[i], centre]);
+        m.indices
+            .extend_from_slice(&[ring[i], ring[j], apex, under[j], under[i], centre]);
     }
 }
 
@@ -176,7 +187,11 @@ pub fn broadleaf() -> MeshData {
 pub fn terrain_color(world: &World, x: f64, y: f64, h: f64, nz: f64) -> [f32; 3] {
     let s = world.texture_seed as u64;
     let mix = |a: [f64; 3], b: [f64; 3], t: f64| -> [f64; 3] {
-        [a[0] + (b[0] - a[0]) * t, a[1] + (b[1] - a[1]) * t, a[2] + (b[2] - a[2]) * t]
+        [
+            a[0] + (b[0] - a[0]) * t,
+            a[1] + (b[1] - a[1]) * t,
+            a[2] + (b[2] - a[2]) * t,
+        ]
     };
     // Meadow colours drift across regions: dry grass, green, heather, bare soil.
     let r1 = 0.5 + 0.5 * fbm(x / 55.0, y / 55.0, 3, s ^ 0x101);
@@ -241,7 +256,7 @@ pub fn terrain_chunk(world: &World, x0: f64, y0: f64, size: f64, cell: f64) -> M
     // Skirts: each edge vertex gets a copy lowered well below any neighbour's error.
     let drop = (cell * 2.0 + 1.0) as f32;
     let edges: [Vec<usize>; 4] = [
-        (0..=n).map(|i| i).collect(),
+        (0..=n).collect(),
         (0..=n).map(|i| n * (n + 1) + i).collect(),
         (0..=n).map(|j| j * (n + 1)).collect(),
         (0..=n).map(|j| j * (n + 1) + n).collect(),
@@ -259,7 +274,8 @@ pub fn terrain_chunk(world: &World, x0: f64, y0: f64, size: f64, cell: f64) -> M
                 0.0,
             );
             if let Some((pt, pl)) = prev {
-                m.indices.extend_from_slice(&[pt, grid[gi], low, pt, low, pl]);
+                m.indices
+                    .extend_from_slice(&[pt, grid[gi], low, pt, low, pl]);
             }
             prev = Some((grid[gi], low));
         }
@@ -272,7 +288,12 @@ pub fn ice_disc(lake: &Lake) -> MeshData {
     let mut m = MeshData::default();
     let seg = 40;
     let z = lake.level as f32;
-    let c = m.push([lake.center[0] as f32, lake.center[1] as f32, z], [0.0, 0.0, 1.0], lake.tint, 0.0);
+    let c = m.push(
+        [lake.center[0] as f32, lake.center[1] as f32, z],
+        [0.0, 0.0, 1.0],
+        lake.tint,
+        0.0,
+    );
     let (ux, uy) = (lake.dir[0], lake.dir[1]);
     for i in 0..seg {
         let a = i as f64 / seg as f64 * std::f64::consts::TAU;

@@ -37,7 +37,12 @@ pub fn value(x: f64, y: f64, seed: u64) -> f64 {
 pub fn fbm(x: f64, y: f64, octaves: u32, seed: u64) -> f64 {
     let (mut sum, mut amp, mut norm, mut f) = (0.0, 1.0, 0.0, 1.0);
     for o in 0..octaves {
-        sum += amp * value(x * f + 17.3 * o as f64, y * f - 9.1 * o as f64, seed.wrapping_add(o as u64));
+        sum += amp
+            * value(
+                x * f + 17.3 * o as f64,
+                y * f - 9.1 * o as f64,
+                seed.wrapping_add(o as u64),
+            );
         norm += amp;
         amp *= 0.5;
         f *= 2.03;
@@ -49,7 +54,13 @@ pub fn fbm(x: f64, y: f64, octaves: u32, seed: u64) -> f64 {
 pub fn ridged(x: f64, y: f64, octaves: u32, seed: u64) -> f64 {
     let (mut sum, mut amp, mut norm, mut f) = (0.0, 1.0, 0.0, 1.0);
     for o in 0..octaves {
-        let n = 1.0 - value(x * f + 5.7 * o as f64, y * f + 3.3 * o as f64, seed ^ (0xA5A5 + o as u64)).abs();
+        let n = 1.0
+            - value(
+                x * f + 5.7 * o as f64,
+                y * f + 3.3 * o as f64,
+                seed ^ (0xA5A5 + o as u64),
+            )
+            .abs();
         sum += amp * n * n;
         norm += amp;
         amp *= 0.5;

@@ -72,10 +72,14 @@ pub fn validate_size(width: u32, height: u32) -> Result<()> {
         reason,
     };
     if width < MIN_IMAGE_SIDE || height < MIN_IMAGE_SIDE {
-        return Err(bad(format!("each side must be at least {MIN_IMAGE_SIDE} pixels")));
+        return Err(bad(format!(
+            "each side must be at least {MIN_IMAGE_SIDE} pixels"
+        )));
     }
     if width > MAX_IMAGE_SIDE || height > MAX_IMAGE_SIDE {
-        return Err(bad(format!("each side must be at most {MAX_IMAGE_SIDE} pixels")));
+        return Err(bad(format!(
+            "each side must be at most {MAX_IMAGE_SIDE} pixels"
+        )));
     }
     let aspect = width.max(height) as f64 / width.min(height) as f64;
     if aspect > MAX_ASPECT {
@@ -158,7 +162,12 @@ impl Renderer {
     }
 
     /// A renderer with explicit settings.
-    pub fn with_config(world: &World, width: u32, height: u32, config: RenderConfig) -> Result<Self> {
+    pub fn with_config(
+        world: &World,
+        width: u32,
+        height: u32,
+        config: RenderConfig,
+    ) -> Result<Self> {
         validate_size(width, height)?;
         if !(config.msaa_samples == 1 || config.msaa_samples == 4) {
             return Err(SimError::Config(format!(
@@ -166,16 +175,26 @@ impl Renderer {
                 config.msaa_samples
             )));
         }
-        let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
-        desc.backends = wgpu::Backends::from_env().unwrap_or(wgpu::Backends::VULKAN | wgpu::Backends::GL);
-        let instance = wgpu::Instance::new(desc);
-        let adapter = pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
-            power_preference: wgpu::PowerPreference::HighPerformance,
-            force_fallback_adapter: false,
-            compatible_surface: None,
-            apply_limit_buckets: false,
-        }))
-        .map_err(|e| SimError::NoAdapter { detail: e.to_string() })?;
+        // Vulkan first (lavapipe on CPU machines); GL (llvmpipe through EGL) only as a
+        // fallback, so a working Vulkan never triggers the noisy EGL probe.
+        let request = |backends: wgpu::Backends| {
+            let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
+            desc.backends = backends;
+            let instance = wgpu::Instance::new(desc);
+            pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
+                power_preference: wgpu::PowerPreference::HighPerformance,
+                force_fallback_adapter: false,
+                compatible_surface: None,
+                apply_limit_buckets: false,
+            }))
+        };
+        let adapter = match wgpu::Backends::from_env() {
+            Some(b) => request(b),
+            None => request(wgpu::Backends::VULKAN).or_else(|_| request(wgpu::Backends::GL)),
+        }
+        .map_err(|e| SimError::NoAdapter {
+            detail: e.to_string(),
+        })?;
         let info = adapter.get_info();
         let adapter_name = format!("{} ({:?}, {:?})", info.name, info.backend, info.device_type);
         tracing::info!("renderer adapter: {adapter_name}");
@@ -306,11 +325,31 @@ impl Renderer {
             queue.write_buffer(&b, 0, data);
             b
         };
-        let static_vb = buf("static-vb", bytemuck::cast_slice(&statics.vertices), wgpu::BufferUsages::VERTEX);
-        let static_ib = buf("static-ib", bytemuck::cast_slice(&statics.indices), wgpu::BufferUsages::INDEX);
-        let object_vb = buf("object-vb", bytemuck::cast_slice(&objects.vertices), wgpu::BufferUsages::VERTEX);
-        let object_ib = buf("object-ib", bytemuck::cast_slice(&objects.indices), wgpu::BufferUsages::INDEX);
-        let instance_buf = buf("instances", bytemuck::cast_slice(&instances), wgpu::BufferUsages::VERTEX);
+        let static_vb = buf(
+            "static-vb",
+            bytemuck::cast_slice(&statics.vertices),
+            wgpu::BufferUsages::VERTEX,
+        );
+        let static_ib = buf(
+            "static-ib",
+            bytemuck::cast_slice(&statics.indices),
+            wgpu::BufferUsages::INDEX,
+        );
+        let object_vb = buf(
+            "object-vb",
+            bytemuck::cast_slice(&objects.vertices),
+            wgpu::BufferUsages::VERTEX,
+        );
+        let object_ib = buf(
+            "object-ib",
+            bytemuck::cast_slice(&objects.indices),
+            wgpu::BufferUsages::INDEX,
+        );
+        let instance_buf = buf(
+            "instances",
+            bytemuck::cast_slice(&instances),
+            wgpu::BufferUsages::VERTEX,
+        );
         tracing::debug!(
             static_vertices = statics.vertex_count(),
             static_triangles = statics.indices.len() / 3,
@@ -346,11 +385,23 @@ impl Renderer {
         );
         let color_view = color.create_view(&Default::default());
         let color_msaa = (samples > 1).then(|| {
-            tex("color-msaa", size3, samples, COLOR_FORMAT, wgpu::TextureUsages::RENDER_ATTACHMENT)
-                .create_view(&Default::default())
+            tex(
+                "color-msaa",
+                size3,
+                samples,
+                COLOR_FORMAT,
+                wgpu::TextureUsages::RENDER_ATTACHMENT,
+            )
+            .create_view(&Default::default())
         });
-        let depth_view = tex("depth", size3, samples, DEPTH_FORMAT, wgpu::TextureUsages::RENDER_ATTACHMENT)
-            .create_view(&Default::default());
+        let depth_view = tex(
+            "depth",
+            size3,
+            samples,
+            DEPTH_FORMAT,
+            wgpu::TextureUsages::RENDER_ATTACHMENT,
+        )
+        .create_view(&Default::default());
         let ss = config.shadow_map_size;
         let shadow_view = tex(
             "shadow",
@@ -464,8 +515,7 @@ impl Renderer {
             immediate_size: 0,
         });
         let vertex_attrs = wgpu::vertex_attr_array![0 => Float32x3, 1 => Float32x3, 2 => Float32x4];
-        let instance_attrs =
-            wgpu::vertex_attr_array![3 => Float32x4, 4 => Float32x4, 5 => Float32x4, 6 => Float32x4];
+        let instance_attrs = wgpu::vertex_attr_array![3 => Float32x4, 4 => Float32x4, 5 => Float32x4, 6 => Float32x4];
         let vbufs = [
             Some(wgpu::VertexBufferLayout {
                 array_stride: (VERTEX_FLOATS * 4) as u64,
@@ -659,7 +709,9 @@ impl Renderer {
 
         let mut enc = self
             .device
-            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("frame") });
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some("frame"),
+            });
         let cam_xy = [pose.x, pose.y];
         {
             let mut pass = enc.begin_render_pass(&wgpu::RenderPassDescriptor {
@@ -685,7 +737,8 @@ impl Renderer {
             draw_range(&mut pass, self.box_mesh, self.boxes.clone());
             let reach = self.config.shadow_radius_m as f64 * 1.5;
             for c in &self.chunks {
-                let d = ((c.center[0] - cam_xy[0]).powi(2) + (c.center[1] - cam_xy[1]).powi(2)).sqrt();
+                let d =
+                    ((c.center[0] - cam_xy[0]).powi(2) + (c.center[1] - cam_xy[1]).powi(2)).sqrt();
                 if d - c.radius < reach {
                     draw_range(&mut pass, self.conifer_mesh, c.conifers.clone());
                     draw_range(&mut pass, self.broadleaf_mesh, c.broadleaves.clone());
@@ -731,7 +784,8 @@ impl Renderer {
             let tree_far = self.config.tree_draw_distance_m;
             for &(ci, _) in &self.draws {
                 let c = &self.chunks[ci];
-                let d = ((c.center[0] - cam_xy[0]).powi(2) + (c.center[1] - cam_xy[1]).powi(2)).sqrt();
+                let d =
+                    ((c.center[0] - cam_xy[0]).powi(2) + (c.center[1] - cam_xy[1]).powi(2)).sqrt();
                 if d - c.radius < tree_far {
                     draw_range(&mut pass, self.conifer_mesh, c.conifers.clone());
                     draw_range(&mut pass, self.broadleaf_mesh, c.broadleaves.clone());
@@ -823,7 +877,11 @@ impl Renderer {
             0.0,
         );
         let eye = c + sun * 300.0;
-        let up = if sun.z.abs() > 0.99 { Vector3::y() } else { Vector3::z() };
+        let up = if sun.z.abs() > 0.99 {
+            Vector3::y()
+        } else {
+            Vector3::z()
+        };
         let view = Matrix4::look_at_rh(&eye, &c, &up);
         let (near, far) = (1.0f32, 700.0f32);
         #[rustfmt::skip]
@@ -859,7 +917,8 @@ impl Renderer {
             WorldKind::Landscape => 1.0,
         };
         g.extend_from_slice(&[self.texture_seed, texel, kind, 0.0]);
-        self.queue.write_buffer(&self.globals, 0, bytemuck::cast_slice(&g));
+        self.queue
+            .write_buffer(&self.globals, 0, bytemuck::cast_slice(&g));
     }
 
     fn select_terrain(&mut self, cam: &CameraMatrices) {
@@ -869,8 +928,9 @@ impl Renderer {
             if !cam.sphere_visible(c.center, c.radius) {
                 continue;
             }
-            let d = ((c.center[0] - cam.eye.x as f64).powi(2) + (c.center[1] - cam.eye.y as f64).powi(2))
-                .sqrt()
+            let d = ((c.center[0] - cam.eye.x as f64).powi(2)
+                + (c.center[1] - cam.eye.y as f64).powi(2))
+            .sqrt()
                 - c.radius * 0.5;
             let want = if d < l[0] {
                 0
@@ -896,7 +956,11 @@ fn draw_range(pass: &mut wgpu::RenderPass<'_>, m: MeshRange, inst: std::ops::Ran
     if inst.is_empty() || m.index_count == 0 {
         return;
     }
-    pass.draw_indexed(m.first_index..m.first_index + m.index_count, m.base_vertex, inst);
+    pass.draw_indexed(
+        m.first_index..m.first_index + m.index_count,
+        m.base_vertex,
+        inst,
+    );
 }
 
 fn chunks_per_row(world: &World, cfg: &RenderConfig) -> usize {
@@ -1018,7 +1082,11 @@ mod tests {
         Route::new(
             "r",
             WorldSpec { kind, seed },
-            vec![Point2::new(0.0, 0.0), Point2::new(0.0, 30.0), Point2::new(20.0, 40.0)],
+            vec![
+                Point2::new(0.0, 0.0),
+                Point2::new(0.0, 30.0),
+                Point2::new(20.0, 40.0),
+            ],
         )
         .expect("route")
     }
@@ -1030,17 +1098,34 @@ mod tests {
             let pose = Pose::new(0.0, 5.0, 5.0, 0.2);
             let mut r = Renderer::new(&w, 64, 36).expect("renderer");
             let a = r.render(&pose).expect("frame");
-            assert_eq!(a, r.render(&pose).expect("frame"), "{kind}: same renderer differs");
-            let mut r2 = Renderer::new(&World::generate(&route(kind, 4)).expect("w"), 64, 36).expect("r");
-            assert_eq!(a, r2.render(&pose).expect("frame"), "{kind}: same seed differs");
+            assert_eq!(
+                a,
+                r.render(&pose).expect("frame"),
+                "{kind}: same renderer differs"
+            );
+            let mut r2 =
+                Renderer::new(&World::generate(&route(kind, 4)).expect("w"), 64, 36).expect("r");
+            assert_eq!(
+                a,
+                r2.render(&pose).expect("frame"),
+                "{kind}: same seed differs"
+            );
             let w3 = World::generate(&route(kind, 5)).expect("world");
-            let c = Renderer::new(&w3, 64, 36).expect("r").render(&pose).expect("frame");
+            let c = Renderer::new(&w3, 64, 36)
+                .expect("r")
+                .render(&pose)
+                .expect("frame");
             assert_ne!(a, c, "{kind}: different seeds give the same frame");
             // Another heading sees something else, and the image is not flat.
             let d = r.render(&Pose::new(0.0, 5.0, 5.0, 2.0)).expect("frame");
             assert_ne!(a, d);
-            let (mn, mx) = a.pixels().fold((255u8, 0u8), |(mn, mx), p| (mn.min(p[1]), mx.max(p[1])));
-            assert!(mx - mn > 40, "{kind}: frame has almost no contrast ({mn}..{mx})");
+            let (mn, mx) = a
+                .pixels()
+                .fold((255u8, 0u8), |(mn, mx), p| (mn.min(p[1]), mx.max(p[1])));
+            assert!(
+                mx - mn > 40,
+                "{kind}: frame has almost no contrast ({mn}..{mx})"
+            );
         }
     }
 
@@ -1054,6 +1139,8 @@ mod tests {
         let mut r = Renderer::new(&w, 64, 36).expect("renderer");
         assert!(r.render(&Pose::new(f64::NAN, 0.0, 5.0, 0.0)).is_err());
         let mut small = vec![0u8; 10];
-        assert!(r.render_into(&Pose::new(0.0, 0.0, 5.0, 0.0), &mut small).is_err());
+        assert!(r
+            .render_into(&Pose::new(0.0, 0.0, 5.0, 0.0), &mut small)
+            .is_err());
     }
 }

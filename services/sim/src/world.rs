@@ -439,11 +439,7 @@ impl World {
                     for i in 0..n {
                         let s = i as f64 * spacing;
                         let mut b = self.random_block(rng, c.x + dx * s, c.y + dy * s, base_color);
-                        b.size = [
-                            size[0],
-                            size[1],
-                            size[2] * rng.random_range(0.6..1.4),
-                        ];
+                        b.size = [size[0], size[1], size[2] * rng.random_range(0.6..1.4)];
                         b.rotation = rot;
                         group.push(b);
                     }
@@ -496,7 +492,8 @@ impl World {
             4 => Pattern::Windows,
             _ => Pattern::Stripes,
         };
-        let jitter = |c: f32, rng: &mut ChaCha8Rng| (c + rng.random_range(-0.15..0.15)).clamp(0.02, 1.0);
+        let jitter =
+            |c: f32, rng: &mut ChaCha8Rng| (c + rng.random_range(-0.15..0.15)).clamp(0.02, 1.0);
         let color_a = [
             jitter(family[0], rng),
             jitter(family[1], rng),
@@ -529,15 +526,17 @@ impl World {
             let c = [p.x + dx * dist, p.y + dy * dist];
             let a = rng.random_range(7.0..26.0);
             let b = a * rng.random_range(0.45..1.0);
-            if self
-                .lakes
-                .iter()
-                .any(|l| ((l.center[0] - c[0]).powi(2) + (l.center[1] - c[1]).powi(2)).sqrt() < l.axes[0] + a + 5.0)
-            {
+            if self.lakes.iter().any(|l| {
+                ((l.center[0] - c[0]).powi(2) + (l.center[1] - c[1]).powi(2)).sqrt()
+                    < l.axes[0] + a + 5.0
+            }) {
                 continue;
             }
             let (ux, uy) = unit_dir(rng);
-            let level = self.raw_height(c[0], c[1]).min(self.route_ground_level(c[0], c[1])) - 0.3;
+            let level = self
+                .raw_height(c[0], c[1])
+                .min(self.route_ground_level(c[0], c[1]))
+                - 0.3;
             let t = rng.random_range(0.0..1.0f32);
             self.lakes.push(Lake {
                 center: c,
@@ -566,7 +565,8 @@ impl World {
                 }
                 let height = rng.random_range(4.0..13.0);
                 let radius = height * rng.random_range(0.22..0.35);
-                if !self.clear_of_route(x, y, radius) || self.lakes.iter().any(|l| l.q(x, y) < 1.25) {
+                if !self.clear_of_route(x, y, radius) || self.lakes.iter().any(|l| l.q(x, y) < 1.25)
+                {
                     continue;
                 }
                 let h = self.ground_height(x, y);
@@ -627,7 +627,11 @@ impl World {
                     rng.random_range(0.4..0.8),
                 );
                 b.color_b = [0.95, 0.93, 0.85];
-                b.pattern = if rng.random_bool(0.5) { Pattern::Windows } else { Pattern::Stripes };
+                b.pattern = if rng.random_bool(0.5) {
+                    Pattern::Windows
+                } else {
+                    Pattern::Stripes
+                };
             } else {
                 let g = rng.random_range(0.3..0.6f32);
                 b.color_a = [g, g * 0.97, g * 0.92];
@@ -641,7 +645,10 @@ impl World {
             }
             if !self.clear_of_route(x, y, b.footprint_radius())
                 || self.lakes.iter().any(|l| l.q(x, y) < 1.2)
-                || self.trees.iter().any(|t| ((t.base[0] - x).powi(2) + (t.base[1] - y).powi(2)) < (t.radius + b.footprint_radius()).powi(2))
+                || self.trees.iter().any(|t| {
+                    ((t.base[0] - x).powi(2) + (t.base[1] - y).powi(2))
+                        < (t.radius + b.footprint_radius()).powi(2)
+                })
             {
                 continue;
             }
@@ -682,7 +689,10 @@ impl World {
         for b in &self.blocks {
             b.base.iter().chain(&b.size).for_each(|v| h.f(*v));
             h.f(b.rotation);
-            b.color_a.iter().chain(&b.color_b).for_each(|v| h.f(*v as f64));
+            b.color_a
+                .iter()
+                .chain(&b.color_b)
+                .for_each(|v| h.f(*v as f64));
             h.u(b.pattern.material() as u64);
         }
         for t in &self.trees {
@@ -692,7 +702,11 @@ impl World {
             t.color.iter().for_each(|v| h.f(*v as f64));
         }
         for l in &self.lakes {
-            l.center.iter().chain(&l.axes).chain(&l.dir).for_each(|v| h.f(*v));
+            l.center
+                .iter()
+                .chain(&l.axes)
+                .chain(&l.dir)
+                .for_each(|v| h.f(*v));
             h.f(l.level);
         }
         let n = 24;
@@ -825,7 +839,11 @@ mod tests {
         let w = World::generate(&r).expect("gen");
         for i in 0..=30 {
             let y = i as f64;
-            assert!(w.ground_height(0.0, y).abs() < 1.5, "{}", w.ground_height(0.0, y));
+            assert!(
+                w.ground_height(0.0, y).abs() < 1.5,
+                "{}",
+                w.ground_height(0.0, y)
+            );
         }
         let far = w.ground_height(w.max.x - 5.0, w.max.y - 5.0);
         assert!(far > 40.0, "far ground only {far} m high");
@@ -836,7 +854,10 @@ mod tests {
     fn oversized_route_is_refused() {
         let r = Route::new(
             "big",
-            WorldSpec { kind: WorldKind::Blocks, seed: 1 },
+            WorldSpec {
+                kind: WorldKind::Blocks,
+                seed: 1,
+            },
             vec![Point2::new(0.0, 0.0), Point2::new(0.0, 5000.0)],
         )
         .expect("route");

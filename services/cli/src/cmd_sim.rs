@@ -1,0 +1,272 @@
+//! `skylane collect`, `skylane render` and `skylane bench sim`: the built-in simulator.
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use skylane_core::{default_routes_dir, params, Pose, Route, WorldKind};
+use skylane_sim::collect::{collect, CollectConfig};
+use skylane_sim::{Renderer, World};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Arguments of `skylane collect`.
+#[derive(Debug, Args)]
+pub struct CollectArgs {
+    /// Route name (in fleet-config/routes) or route file.
+    #[arg(long)]
+    route: String,
+    /// Envelope paths besides the optimal one.
+    #[arg(long, default_value_t = params::ENVELOPE_AUX_PATHS)]
+    aux_paths: usize,
+    /// Image width, pixels.
+    #[arg(long, default_value_t = params::IMAGE_WIDTH)]
+    width: u32,
+    /// Image height, pixels.
+    #[arg(long, default_value_t = params::IMAGE_HEIGHT)]
+    height: u32,
+    /// Seed of the envelope's jitter.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// The dataset to write (MCAP).
+    #[arg(long)]
+    out: PathBuf,
+}
+
+/// Arguments of `skylane render`.
+#[derive(Debug, Args)]
+pub struct RenderArgs {
+    /// Route name (in fleet-config/routes) or route file.
+    #[arg(long)]
+    route: String,
+    /// Camera position and heading: `X,Y,YAW` (metres east, metres north, radians from
+    /// north, clockwise). Defaults to the route's start, facing the second waypoint.
+    #[arg(long, allow_hyphen_values = true)]
+    at: Option<String>,
+    /// Image width, pixels.
+    #[arg(long, default_value_t = params::IMAGE_WIDTH)]
+    width: u32,
+    /// Image height, pixels.
+    #[arg(long, default_value_t = params::IMAGE_HEIGHT)]
+    height: u32,
+    /// The image to write (PNG or JPEG, by extension).
+    #[arg(long)]
+    out: PathBuf,
+}
+
+/// Arguments of `skylane bench sim`.
+#[derive(Debug, Args)]
+pub struct BenchSimArgs {
+    /// Frames rendered per measurement.
+    #[arg(long, default_value_t = 200)]
+    frames: u32,
+    /// Route whose whole collection (16 aux paths) is timed; `none` skips it.
+    #[arg(long, default_value = "blocks-1")]
+    collect_route: String,
+}
+
+fn load_route(name: &str) -> Result<Route> {
+    Route::resolve(name, &default_routes_dir()).with_context(|| format!("loading route `{name}`"))
+}
+
+/// Writes via a temporary name in the same folder, renamed into place when complete.
+fn atomic_save(img: &image::RgbImage, out: &Path) -> Result<()> {
+    let ext = out
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(|e| e.to_ascii_lowercase())
+        .unwrap_or_default();
+    let format = match ext.as_str() {
+        "png" => image::ImageFormat::Png,
+        "jpg" | "jpeg" => image::ImageFormat::Jpeg,
+        _ => bail!(
+            "{}: the image must end in .png, .jpg or .jpeg",
+            out.display()
+        ),
+    };
+    let mut tmp = out.as_os_str().to_owned();
+    tmp.push(".partial");
+    let tmp = PathBuf::from(tmp);
+    let r = img
+        .save_with_format(&tmp, format)
+        .with_context(|| format!("writing {}", out.display()))
+        .and_then(|()| {
+            std::fs::rename(&tmp, out).with_context(|| format!("writing {}", out.display()))
+        });
+    if r.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    r
+}
+
+fn parse_at(s: &str) -> Result<(f64, f64, f64)> {
+    let v: Vec<&str> = s.split(',').map(str::trim).collect();
+    if v.len() != 3 {
+        bail!("--at wants X,Y,YAW (three numbers), got `{s}`");
+    }
+    let mut n = [0.0; 3];
+    for (i, p) in v.iter().enumerate() {
+        n[i] = p
+            .parse::<f64>()
+            .ok()
+            .filter(|x| x.is_finite())
+            .with_context(|| format!("--at: `{p}` is not a finite number"))?;
+    }
+    Ok((n[0], n[1], n[2]))
+}
+
+/// `skylane collect`.
+pub fn run_collect(a: CollectArgs) -> Result<()> {
+    let route = load_route(&a.route)?;
+    let cfg = CollectConfig {
+        aux_paths: a.aux_paths,
+        width: a.width,
+        height: a.height,
+        seed: a.seed,
+        out: a.out,
+    };
+    let bar = ProgressBar::new(0);
+    bar.set_style(
+        ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} frames ({per_sec}, eta {eta})")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    let summary = collect(&route, &cfg, |p| {
+        if bar.length() != Some(p.frames_total) {
+            bar.set_length(p.frames_total);
+        }
+        bar.set_position(p.frames_done);
+        bar.set_message(format!("path {}/{}", p.path + 1, p.paths));
+    })
+    .with_context(|| {
+        format!(
+            "collecting route `{}` into {}",
+            route.name,
+            cfg.out.display()
+        )
+    });
+    bar.finish_and_clear();
+    let s = summary?;
+    println!("{s}");
+    println!(
+        "| route | length (m) | SAC (rad) | images |\n| {} | {:.1} | {:.2} | {} |",
+        s.route, s.route_length_m, s.sac_rad, s.images
+    );
+    Ok(())
+}
+
+/// `skylane render`.
+pub fn run_render(a: RenderArgs) -> Result<()> {
+    let route = load_route(&a.route)?;
+    let (x, y, yaw) = match &a.at {
+        Some(s) => parse_at(s)?,
+        None => {
+            let w = &route.waypoints;
+            (w[0].x, w[0].y, skylane_core::bearing(&w[0], &w[1]))
+        }
+    };
+    let world = World::generate(&route)?;
+    world.check_inside(x, y)?;
+    let mut r = Renderer::new(&world, a.width, a.height)?;
+    let img = r.render(&Pose::new(x, y, route.altitude_m, yaw))?;
+    atomic_save(&img, &a.out)?;
+    println!(
+        "{}: {}x{} frame of {} world (seed {}) at ({x:.2}, {y:.2}), yaw {yaw:.3} rad, via {}",
+        a.out.display(),
+        a.width,
+        a.height,
+        world.spec.kind,
+        world.spec.seed,
+        r.adapter_name()
+    );
+    Ok(())
+}
+
+fn bench_route(kind: WorldKind) -> Result<Route> {
+    let text = format!(
+        "name = \"bench-{kind}\"\nworld = {{ kind = \"{kind}\", seed = 1 }}\n\
+         waypoints = [[0.0, 0.0], [0.0, 40.0], [30.0, 60.0], [60.0, 20.0]]\n"
+    );
+    Ok(Route::from_toml_str(&text, Path::new("<bench>"))?)
+}
+
+fn peak_rss_mb() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}
+
+/// `skylane bench sim`.
+pub fn bench(a: BenchSimArgs) -> Result<()> {
+    let cores = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
+    println!(
+        "skylane bench sim: {} frames per measurement, {cores} cores",
+        a.frames
+    );
+    for kind in [WorldKind::Blocks, WorldKind::Landscape] {
+        let route = bench_route(kind)?;
+        let t = Instant::now();
+        let world = World::generate(&route)?;
+        let gen_s = t.elapsed().as_secs_f64();
+        // Poses along the route's optimal path.
+        let flight = skylane_sim::FlightConfig::for_route(&route);
+        let path = &skylane_sim::envelope::plan(&route, 0, 0)[0];
+        let frames = skylane_sim::envelope::fly(&route, path, &flight)?;
+        for (w, h) in [(512u32, 288u32), (256, 144)] {
+            let t = Instant::now();
+            let mut r = Renderer::new(&world, w, h)?;
+            let setup_s = t.elapsed().as_secs_f64();
+            r.render(&frames[0].pose)?; // warm-up
+            let t = Instant::now();
+            for i in 0..a.frames as usize {
+                r.render(&frames[i % frames.len()].pose)?;
+            }
+            let dt = t.elapsed().as_secs_f64();
+            let fps = a.frames as f64 / dt;
+            let target = match kind {
+                WorldKind::Blocks => 150.0,
+                WorldKind::Landscape => 60.0,
+            };
+            let verdict = if (w, h) == (512, 288) {
+                format!(
+                    " (target {target:.0} fps: {})",
+                    if fps >= target { "met" } else { "NOT met" }
+                )
+            } else {
+                String::new()
+            };
+            println!(
+                "{kind:>9} {w}x{h}: {fps:7.1} fps ({:.2} ms/frame){verdict}; world generation {gen_s:.2} s, renderer setup {setup_s:.2} s, adapter {}",
+                1e3 * dt / a.frames as f64,
+                r.adapter_name()
+            );
+        }
+    }
+    println!(
+        "backbone comparison: not measured here (run `skylane bench drone --model ...` for the backbone's frame rate)"
+    );
+    if a.collect_route != "none" {
+        let route = load_route(&a.collect_route)?;
+        let out = std::env::temp_dir().join(format!("skylane-bench-{}.mcap", std::process::id()));
+        let cfg = CollectConfig::new(&out);
+        let s = collect(&route, &cfg, |_| {}).context("benchmark collection");
+        let _ = std::fs::remove_file(&out);
+        let s = s?;
+        println!(
+            "collect {} ({} aux paths, {}x{}): {} images in {:.1} s wall ({:.1} s rendering, {:.0} frames/s overall), {:.1} MB, peak RSS {}",
+            s.route,
+            cfg.aux_paths,
+            cfg.width,
+            cfg.height,
+            s.images,
+            s.wall_s,
+            s.render_s,
+            s.images as f64 / s.wall_s,
+            s.bytes as f64 / 1e6,
+            peak_rss_mb().map(|m| format!("{m:.0} MB")).unwrap_or_else(|| "unknown".into())
+        );
+    }
+    Ok(())
+}
