@@ -91,8 +91,6 @@ pub fn zenoh_config(
     // Retry the ground in the background for ever; never fail start-up because of it.
     set(&mut c, "connect/exit_on_failure", "false".to_string())?;
     set(&mut c, "connect/timeout_ms", "-1".to_string())?;
-    set(&mut c, "connect/retry/period_init_ms", "250".to_string())?;
-    set(&mut c, "connect/retry/period_max_ms", "1000".to_string())?;
     Ok(c)
 }
 

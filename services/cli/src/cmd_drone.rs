@@ -1,0 +1,589 @@
+//! `skylane drone`: one simulated drone as two processes (inference + controller), and
+//! `skylane bench drone`: the frame hand-off and step-rate benchmark.
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, ValueEnum};
+use std::path::{Path, PathBuf};
+use std::process::ExitStatus;
+use std::time::Duration;
+
+/// How long each process gets to stop after SIGINT/SIGTERM before it is killed.
+const STOP_GRACE: Duration = Duration::from_secs(10);
+
+/// Pacing of the simulation.
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum Clock {
+    /// Wait for the command answering each frame (deterministic).
+    LockStep,
+    /// One step per time step of wall time.
+    RealTime,
+}
+
+/// `skylane drone`.
+#[derive(Debug, Args)]
+pub struct DroneArgs {
+    /// Route name under the routes folder, or a path to a route `.toml`.
+    #[arg(long)]
+    pub route: String,
+    /// Model artifact directory.
+    #[arg(long)]
+    pub model: PathBuf,
+    /// Drone id.
+    #[arg(long, default_value = "drone-1")]
+    pub id: String,
+    /// The routes folder.
+    #[arg(long, env = "SKYLANE_ROUTES_DIR")]
+    pub routes_dir: Option<PathBuf>,
+    /// Pacing.
+    #[arg(long, value_enum, default_value = "lock-step")]
+    pub clock: Clock,
+    /// MCAP flight log (default: flights/<id>-<unix seconds>.mcap).
+    #[arg(long)]
+    pub log: Option<PathBuf>,
+    /// Zenoh endpoint of the ground (repeatable).
+    #[arg(long)]
+    pub connect: Vec<String>,
+    /// Do not publish telemetry.
+    #[arg(long)]
+    pub no_telemetry: bool,
+    /// Failsafe timeout, milliseconds.
+    #[arg(long)]
+    pub command_timeout_ms: Option<u64>,
+    /// Stop after this many steps.
+    #[arg(long)]
+    pub max_steps: Option<u64>,
+    /// Random start drawn with this seed (default: nominal start).
+    #[arg(long)]
+    pub start_seed: Option<u64>,
+}
+
+/// A sibling binary of this executable (the workspace's target directory).
+pub fn sibling_bin(name: &str) -> Result<PathBuf> {
+    let exe = std::env::current_exe().context("locating this executable")?;
+    let p = exe
+        .parent()
+        .map(|d| d.join(name))
+        .context("executable has no directory")?;
+    if !p.is_file() {
+        bail!(
+            "{} not found next to {} (build it: cargo build -p {name})",
+            p.display(),
+            exe.display()
+        );
+    }
+    Ok(p)
+}
+
+fn signal(child: &tokio::process::Child, sig: nix::sys::signal::Signal) {
+    if let Some(pid) = child.id() {
+        let _ = nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid as i32), sig);
+    }
+}
+
+/// Sends `sig`, waits up to [`STOP_GRACE`], then kills.
+async fn stop(
+    child: &mut tokio::process::Child,
+    name: &str,
+    sig: nix::sys::signal::Signal,
+) -> Option<ExitStatus> {
+    signal(child, sig);
+    match tokio::time::timeout(STOP_GRACE, child.wait()).await {
+        Ok(Ok(s)) => Some(s),
+        _ => {
+            tracing::warn!(name, "did not stop in time: killing");
+            let _ = child.kill().await;
+            child.wait().await.ok()
+        }
+    }
+}
+
+/// Runs `skylane drone`.
+pub fn run(a: DroneArgs) -> Result<()> {
+    let inference = sibling_bin("skylane-inference")?;
+    let controller = sibling_bin("skylane-controller")?;
+    let log = a.log.clone().unwrap_or_else(|| {
+        PathBuf::from("flights").join(format!(
+            "{}-{}.mcap",
+            a.id,
+            std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.as_secs())
+                .unwrap_or(0)
+        ))
+    });
+    let mut inf_cmd = tokio::process::Command::new(&inference);
+    inf_cmd.arg("--id").arg(&a.id).arg("--model").arg(&a.model);
+    let mut ctl_cmd = tokio::process::Command::new(&controller);
+    ctl_cmd
+        .arg("--id")
+        .arg(&a.id)
+        .arg("--route")
+        .arg(&a.route)
+        .arg("--log")
+        .arg(&log)
+        .arg("--clock")
+        .arg(match a.clock {
+            Clock::LockStep => "lock-step",
+            Clock::RealTime => "real-time",
+        });
+    if let Some(d) = &a.routes_dir {
+        ctl_cmd.arg("--routes-dir").arg(d);
+    }
+    for c in &a.connect {
+        ctl_cmd.arg("--connect").arg(c);
+    }
+    if a.no_telemetry {
+        ctl_cmd.arg("--no-telemetry");
+    }
+    if let Some(t) = a.command_timeout_ms {
+        ctl_cmd.arg("--command-timeout-ms").arg(t.to_string());
+    }
+    if let Some(n) = a.max_steps {
+        ctl_cmd.arg("--max-steps").arg(n.to_string());
+    }
+    if let Some(s) = a.start_seed {
+        ctl_cmd.arg("--start-seed").arg(s.to_string());
+    }
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("tokio runtime")?;
+    rt.block_on(supervise(inf_cmd, ctl_cmd, &log))
+}
+
+async fn supervise(
+    mut inf_cmd: tokio::process::Command,
+    mut ctl_cmd: tokio::process::Command,
+    log: &Path,
+) -> Result<()> {
+    use nix::sys::signal::Signal;
+    use tokio::signal::unix::{signal as unix_signal, SignalKind};
+    let mut sigint = unix_signal(SignalKind::interrupt()).context("SIGINT handler")?;
+    let mut sigterm = unix_signal(SignalKind::terminate()).context("SIGTERM handler")?;
+    let mut inf = inf_cmd
+        .kill_on_drop(true)
+        .spawn()
+        .context("starting skylane-inference")?;
+    let mut ctl = ctl_cmd
+        .kill_on_drop(true)
+        .spawn()
+        .context("starting skylane-controller")?;
+    eprintln!(
+        "drone: inference pid {:?}, controller pid {:?}, log {}",
+        inf.id(),
+        ctl.id(),
+        log.display()
+    );
+    tokio::select! {
+        st = ctl.wait() => {
+            let st = st.context("waiting for the controller")?;
+            stop(&mut inf, "inference", Signal::SIGTERM).await;
+            if !st.success() {
+                bail!("controller failed ({st})");
+            }
+            eprintln!("drone: flight done, log {}", log.display());
+            Ok(())
+        }
+        st = inf.wait() => {
+            let st = st.context("waiting for inference")?;
+            stop(&mut ctl, "controller", Signal::SIGTERM).await;
+            bail!("inference exited before the flight was over ({st})")
+        }
+        _ = sigint.recv() => {
+            eprintln!("drone: interrupted, stopping both processes");
+            let (c, i) = tokio::join!(stop(&mut ctl, "controller", Signal::SIGINT), stop(&mut inf, "inference", Signal::SIGINT));
+            eprintln!("drone: controller {c:?}, inference {i:?}");
+            Ok(())
+        }
+        _ = sigterm.recv() => {
+            let (c, i) = tokio::join!(stop(&mut ctl, "controller", Signal::SIGTERM), stop(&mut inf, "inference", Signal::SIGTERM));
+            eprintln!("drone: terminated; controller {c:?}, inference {i:?}");
+            Ok(())
+        }
+    }
+}
+
+/// `skylane bench drone`.
+#[derive(Debug, Args)]
+pub struct BenchDroneArgs {
+    /// Timed round trips per transport and waiting mode.
+    #[arg(long, default_value_t = 2000)]
+    pub iterations: usize,
+    /// Untimed round trips first.
+    #[arg(long, default_value_t = 200)]
+    pub warmup: usize,
+    /// Frame width, pixels.
+    #[arg(long, default_value_t = skylane_core::params::IMAGE_WIDTH)]
+    pub width: u32,
+    /// Frame height, pixels.
+    #[arg(long, default_value_t = skylane_core::params::IMAGE_HEIGHT)]
+    pub height: u32,
+    /// TCP port on 127.0.0.1 for the Zenoh loopback pair.
+    #[arg(long, default_value_t = 17461)]
+    pub zenoh_port: u16,
+    /// A model artifact: also measure the end-to-end step rate against the backbone alone.
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Route for the end-to-end step rate (its world is rendered).
+    #[arg(long, default_value = "blocks-1")]
+    pub route: String,
+    /// Steps timed for the end-to-end rate.
+    #[arg(long, default_value_t = 100)]
+    pub steps: u64,
+    /// Write the figures as JSON here too.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+/// Round-trip times, microseconds, sorted.
+#[derive(Debug, Clone)]
+struct Rtt(Vec<f64>);
+
+impl Rtt {
+    fn new(mut v: Vec<f64>) -> Self {
+        v.sort_by(f64::total_cmp);
+        Self(v)
+    }
+    fn q(&self, p: f64) -> f64 {
+        if self.0.is_empty() {
+            return f64::NAN;
+        }
+        let i = ((self.0.len() - 1) as f64 * p).round() as usize;
+        self.0[i.min(self.0.len() - 1)]
+    }
+    fn json(&self) -> serde_json::Value {
+        serde_json::json!({
+            "rtt_median_us": self.q(0.5), "rtt_p99_us": self.q(0.99),
+            "one_way_median_us": self.q(0.5) / 2.0, "one_way_p99_us": self.q(0.99) / 2.0,
+            "samples": self.0.len(),
+        })
+    }
+}
+
+/// iceoryx2 round trips: frame out (zero-copy loan), command back.
+fn bench_iceoryx2(a: &BenchDroneArgs, spin: bool) -> Result<Rtt> {
+    use skylane_shm::{
+        ChannelConfig, CommandMsg, CommandReceiver, CommandSender, FrameHeader, FrameReceiver,
+        FrameSender,
+    };
+    use std::time::Instant;
+    let id = format!(
+        "bench-{}-{}",
+        std::process::id(),
+        if spin { "spin" } else { "event" }
+    );
+    let len = a.width as usize * a.height as usize * 3;
+    let cfg = ChannelConfig {
+        max_frame_bytes: len,
+        ..ChannelConfig::default()
+    };
+    let total = a.warmup + a.iterations;
+    let ready = std::sync::Arc::new(std::sync::Barrier::new(2));
+    let r2 = ready.clone();
+    let id2 = id.clone();
+    // The "inference" side: read the header and the pixels in place, answer.
+    let echo = std::thread::spawn(move || -> Result<()> {
+        let (node, _) = skylane_shm::open_node("bench-echo")?;
+        let frames = FrameReceiver::for_drone(&node, &id2, &cfg)?;
+        let cmds = CommandSender::for_drone(&node, &id2, &cfg)?;
+        r2.wait();
+        for _ in 0..total {
+            let f = if spin {
+                frames.spin(Duration::from_secs(10))?
+            } else {
+                frames.wait(&node, Duration::from_secs(10))?
+            };
+            let f = f.context("echo: no frame within 10 s")?;
+            let h = *f.user_header();
+            let px = f.payload();
+            let touch = px.first().copied().unwrap_or(0) ^ px.last().copied().unwrap_or(0);
+            drop(f);
+            cmds.send(CommandMsg::from_command(
+                &skylane_core::wire::YawCommand {
+                    format_version: skylane_core::wire::YAW_COMMAND_VERSION,
+                    frame_seq: h.seq,
+                    yaw_rad: f64::from(touch),
+                    model_sha256: String::new(),
+                    compute_us: 0,
+                },
+                None,
+            ))?;
+        }
+        Ok(())
+    });
+    let (node, _) = skylane_shm::open_node("bench-controller")?;
+    let frames = FrameSender::for_drone(&node, &id, &cfg)?;
+    let cmds = CommandReceiver::for_drone(&node, &id, &cfg)?;
+    ready.wait();
+    // Let the echo side connect before the first frame.
+    std::thread::sleep(Duration::from_millis(100));
+    let mut rtts = Vec::with_capacity(a.iterations);
+    for i in 0..total {
+        let mut t0 = Instant::now();
+        let header = FrameHeader::rgb8(i as u64, 0.0, a.width, a.height);
+        frames.send_with(header, len, |buf| {
+            buf[0] = i as u8;
+            // Timing starts when the frame is complete in the loan (what a render leaves).
+            t0 = Instant::now();
+            Ok::<(), std::convert::Infallible>(())
+        })??;
+        let c = if spin {
+            cmds.spin(Duration::from_secs(10))?
+        } else {
+            cmds.wait(&node, Duration::from_secs(10))?
+        };
+        let c = c.context("no command within 10 s")?;
+        let dt = t0.elapsed().as_secs_f64() * 1e6;
+        if c.frame_seq != i as u64 {
+            bail!("answer to frame {} for frame {i}", c.frame_seq);
+        }
+        if i >= a.warmup {
+            rtts.push(dt);
+        }
+    }
+    echo.join()
+        .map_err(|_| anyhow::anyhow!("echo thread panicked"))??;
+    Ok(Rtt::new(rtts))
+}
+
+/// Zenoh round trips on loopback TCP between two peer sessions: the same frame bytes out,
+/// a command back.
+fn bench_zenoh(a: &BenchDroneArgs, spin: bool) -> Result<Rtt> {
+    use std::time::Instant;
+    use zenoh::Wait;
+    let ep = format!("tcp/127.0.0.1:{}", a.zenoh_port + u16::from(spin));
+    let za = |e| anyhow::anyhow!("zenoh: {e}");
+    let cfg_a = skylane_controller::zenoh_config(&[], std::slice::from_ref(&ep))?;
+    let cfg_b = skylane_controller::zenoh_config(std::slice::from_ref(&ep), &[])?;
+    let sa = zenoh::open(cfg_a).wait().map_err(za)?;
+    let sb = zenoh::open(cfg_b).wait().map_err(za)?;
+    let kf = format!("skylane/bench/{}/frames", std::process::id());
+    let kc = format!("skylane/bench/{}/commands", std::process::id());
+    let cmd_pub = sb
+        .declare_publisher(kc.clone())
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .wait()
+        .map_err(za)?;
+    // The "inference" side answers in its subscriber callback.
+    let _echo = sb
+        .declare_subscriber(kf.clone())
+        .callback(move |s| {
+            let px = s.payload().to_bytes();
+            let seq = px
+                .get(..8)
+                .map_or(0, |b| u64::from_le_bytes(b.try_into().unwrap_or([0; 8])));
+            let _ = cmd_pub.put(seq.to_le_bytes().to_vec()).wait();
+        })
+        .wait()
+        .map_err(za)?;
+    let answers = sa.declare_subscriber(kc).wait().map_err(za)?;
+    let frame_pub = sa
+        .declare_publisher(kf)
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .wait()
+        .map_err(za)?;
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while !frame_pub.matching_status().wait().map_err(za)?.matching() {
+        if Instant::now() > deadline {
+            bail!("zenoh peers did not connect on {ep}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let len = a.width as usize * a.height as usize * 3;
+    let frame = vec![7u8; len];
+    let mut rtts = Vec::with_capacity(a.iterations);
+    for i in 0..a.warmup + a.iterations {
+        let t0 = Instant::now();
+        // The frame's bytes go into a Zenoh buffer (the copy this transport needs).
+        let mut buf = frame.clone();
+        buf[..8].copy_from_slice(&(i as u64).to_le_bytes());
+        frame_pub.put(buf).wait().map_err(za)?;
+        let got = if spin {
+            loop {
+                if let Some(s) = answers.try_recv().map_err(za)? {
+                    break s;
+                }
+                if Instant::now() > t0 + Duration::from_secs(10) {
+                    bail!("no zenoh answer within 10 s");
+                }
+                std::hint::spin_loop();
+            }
+        } else {
+            answers
+                .recv_timeout(Duration::from_secs(10))
+                .map_err(za)?
+                .context("no zenoh answer within 10 s")?
+        };
+        let dt = t0.elapsed().as_secs_f64() * 1e6;
+        let seq = got.payload().to_bytes().get(..8).map_or(u64::MAX, |b| {
+            u64::from_le_bytes(b.try_into().unwrap_or([0xff; 8]))
+        });
+        if seq != i as u64 {
+            bail!("zenoh answer to frame {seq} for frame {i}");
+        }
+        if i >= a.warmup {
+            rtts.push(dt);
+        }
+    }
+    let _ = sb.close().wait();
+    let _ = sa.close().wait();
+    Ok(Rtt::new(rtts))
+}
+
+/// Runs `skylane bench drone`.
+pub fn bench(a: BenchDroneArgs) -> Result<()> {
+    println!(
+        "frame hand-off controller -> inference -> controller, {}x{} RGB ({} bytes), {} round trips each (+{} warm-up)",
+        a.width,
+        a.height,
+        a.width as usize * a.height as usize * 3,
+        a.iterations,
+        a.warmup
+    );
+    let ice_ev = bench_iceoryx2(&a, false).context("iceoryx2, event-driven")?;
+    let ice_sp = bench_iceoryx2(&a, true).context("iceoryx2, spinning")?;
+    let z_ev = bench_zenoh(&a, false).context("zenoh, event-driven")?;
+    let z_sp = bench_zenoh(&a, true).context("zenoh, spinning")?;
+    println!(
+        "{:<28} {:>12} {:>12} {:>14} {:>14}",
+        "transport / waiting", "rtt med µs", "rtt p99 µs", "one-way med µs", "one-way p99 µs"
+    );
+    for (name, r) in [
+        ("iceoryx2 event-driven", &ice_ev),
+        ("iceoryx2 spinning", &ice_sp),
+        ("zenoh loopback event-driven", &z_ev),
+        ("zenoh loopback spinning", &z_sp),
+    ] {
+        println!(
+            "{name:<28} {:>12.1} {:>12.1} {:>14.2} {:>14.2}",
+            r.q(0.5),
+            r.q(0.99),
+            r.q(0.5) / 2.0,
+            r.q(0.99) / 2.0
+        );
+    }
+    let ratio_p99 = z_ev.q(0.99) / ice_ev.q(0.99);
+    let ratio_med = z_ev.q(0.5) / ice_ev.q(0.5);
+    println!(
+        "event-driven: zenoh / iceoryx2 = {ratio_med:.1}x at the median, {ratio_p99:.1}x at p99 (target >= 10x at p99)"
+    );
+    let mut out = serde_json::json!({
+        "width": a.width, "height": a.height, "iterations": a.iterations,
+        "iceoryx2_event": ice_ev.json(), "iceoryx2_spin": ice_sp.json(),
+        "zenoh_event": z_ev.json(), "zenoh_spin": z_sp.json(),
+        "zenoh_over_iceoryx2_event_p99": ratio_p99,
+        "zenoh_over_iceoryx2_event_median": ratio_med,
+    });
+    if let Some(model) = &a.model {
+        let e2e = step_rate(&a, model).context("end-to-end step rate")?;
+        out["end_to_end"] = e2e;
+    }
+    if let Some(p) = &a.json {
+        std::fs::write(p, serde_json::to_vec_pretty(&out)?)
+            .with_context(|| format!("writing {}", p.display()))?;
+    }
+    Ok(())
+}
+
+/// End-to-end step rate of one drone (render + hand-offs + backbone + head, lock-step,
+/// inference on its own thread over the real iceoryx2 services) against the backbone
+/// alone on the same frames.
+fn step_rate(a: &BenchDroneArgs, model_dir: &Path) -> Result<serde_json::Value> {
+    use skylane_controller::sim_platform::{SimCamera, SimFlight, Start};
+    use skylane_controller::{Camera, ClockMode, ControllerConfig, FailsafeConfig};
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::Arc;
+    use std::time::Instant;
+    let route = skylane_core::Route::resolve(&a.route, &skylane_core::default_routes_dir())
+        .with_context(|| format!("route {}", a.route))?;
+    let frame = (a.width, a.height);
+    let model = Arc::new(skylane_models::Model::load(model_dir).context("loading the model")?);
+
+    // Baseline: the backbone alone, on frames rendered beforehand.
+    let mut cam = SimCamera::for_route(&route, a.width, a.height)?;
+    let mut motion = SimFlight::new(&route, Start::Nominal)?;
+    let mut frames = Vec::new();
+    for _ in 0..8 {
+        let mut buf = vec![0u8; cam.frame_len()];
+        let p = skylane_controller::Motion::pose(&motion);
+        cam.capture(&p, &mut buf)?;
+        frames.push(image::RgbImage::from_raw(a.width, a.height, buf).context("frame")?);
+        let dt = motion.time_step_s();
+        skylane_controller::Motion::step(&mut motion, 0.0, dt)?;
+    }
+    let backbone = model.backbone().clone();
+    for f in frames.iter().take(3) {
+        backbone.features(f)?;
+    }
+    let t0 = Instant::now();
+    for i in 0..a.steps {
+        backbone.features(&frames[i as usize % frames.len()])?;
+    }
+    let backbone_s = t0.elapsed().as_secs_f64() / a.steps as f64;
+
+    // End to end: controller loop + inference service, as on the drone.
+    let id = format!("bench-e2e-{}", std::process::id());
+    let channels = skylane_shm::ChannelConfig {
+        max_frame_bytes: a.width as usize * a.height as usize * 3,
+        ..skylane_shm::ChannelConfig::default()
+    };
+    let stop = Arc::new(AtomicBool::new(false));
+    let stop2 = stop.clone();
+    let id2 = id.clone();
+    let m2 = model.clone();
+    let inf = std::thread::spawn(move || -> Result<()> {
+        let fm = Box::new(skylane_inference::model::ArtifactModel::new(m2, frame));
+        let mut svc = skylane_inference::InferenceService::new(&id2, fm, &channels)?;
+        while !stop2.load(Ordering::Relaxed) {
+            svc.serve_one(Duration::from_millis(200))?;
+        }
+        Ok(())
+    });
+    let (node, _) = skylane_shm::open_node("bench-e2e-controller")?;
+    let fs = skylane_shm::FrameSender::for_drone(&node, &id, &channels)?;
+    let cr = skylane_shm::CommandReceiver::for_drone(&node, &id, &channels)?;
+    let mut motion = SimFlight::new(&route, Start::Nominal)?;
+    let cfg = ControllerConfig {
+        drone_id: id.clone(),
+        flight_id: "bench".into(),
+        route: route.clone(),
+        clock: ClockMode::LockStep,
+        time_step_s: motion.time_step_s(),
+        failsafe: FailsafeConfig::default(),
+        max_steps: Some(3),
+    };
+    let ch = skylane_controller::Channels {
+        node: &node,
+        frames: &fs,
+        commands: &cr,
+    };
+    // Warm-up flight (inference connects, sessions warm), then the timed one.
+    skylane_controller::fly(&cfg, &mut cam, &mut motion, &ch, Default::default())?;
+    let mut motion = SimFlight::new(&route, Start::Nominal)?;
+    let timed = ControllerConfig {
+        max_steps: Some(a.steps),
+        ..cfg
+    };
+    let t0 = Instant::now();
+    let s = skylane_controller::fly(&timed, &mut cam, &mut motion, &ch, Default::default())?;
+    let e2e_s = t0.elapsed().as_secs_f64() / s.steps.max(1) as f64;
+    stop.store(true, Ordering::Relaxed);
+    inf.join()
+        .map_err(|_| anyhow::anyhow!("inference thread panicked"))??;
+    let overhead = e2e_s / backbone_s - 1.0;
+    println!(
+        "end to end ({} steps, {}x{}): {:.2} steps/s ({:.1} ms/step); backbone alone {:.2} frames/s ({:.1} ms); overhead {:+.1} % (target <= 5 %)",
+        s.steps,
+        a.width,
+        a.height,
+        1.0 / e2e_s,
+        e2e_s * 1e3,
+        1.0 / backbone_s,
+        backbone_s * 1e3,
+        overhead * 100.0
+    );
+    Ok(serde_json::json!({
+        "steps": s.steps, "step_ms": e2e_s * 1e3, "backbone_ms": backbone_s * 1e3,
+        "overhead": overhead,
+    }))
+}
