@@ -135,7 +135,7 @@ pub fn read_manifest(dir: &Path) -> Result<(ModelManifest, String), ModelError> 
     }
     let b = &m.backbone;
     let [r, c] = b.feature_grid;
-    if r == 0 || c == 0 || b.feature_dim == 0 || b.feature_dim % (r * c) as usize != 0 {
+    if r == 0 || c == 0 || b.feature_dim == 0 || !b.feature_dim.is_multiple_of((r * c) as usize) {
         return Err(bad(format!(
             "feature_dim {} does not fit grid {r}x{c}",
             b.feature_dim

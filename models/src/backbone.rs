@@ -378,6 +378,39 @@ impl Backbone {
     }
 }
 
+/// Side of the square matrices of [`measured_peak_gflops`].
+pub const PEAK_MATMUL_N: usize = 2048;
+
+/// The machine's measured peak: ONNX Runtime's (MLAS) f32 matmul of two
+/// [`PEAK_MATMUL_N`]² matrices on all cores, GFLOP/s (median of 3 runs).
+pub fn measured_peak_gflops(store: &Store) -> Result<f64, ModelError> {
+    let n = PEAK_MATMUL_N;
+    let mut g = GraphBuilder::new();
+    let b: Vec<f32> = (0..n * n).map(|i| (i % 7) as f32 * 0.01).collect();
+    g.init_f32("b", &[n, n], &b);
+    g.node("MatMul", &["a", "b"], &["c"], &[]);
+    let graph = g.finish(("a", &[Some(n), Some(n)]), ("c", &[Some(n), Some(n)]));
+    let env = runtime_env(store)?;
+    let mut s = Session::builder(env)?
+        .with_optimization_level(GraphOptimizationLevel::Level3)
+        .map_err(ort::Error::from)?
+        .commit_from_memory(&graph)?;
+    let a: Vec<f32> = (0..n * n).map(|i| (i % 5) as f32 * 0.01).collect();
+    let mut times = Vec::new();
+    for i in 0..4 {
+        let t = TensorRef::from_array_view(([n, n], a.as_slice()))?;
+        let t0 = std::time::Instant::now();
+        let out = s.run(ort::inputs!["a" => t])?;
+        let el = t0.elapsed().as_secs_f64();
+        drop(out);
+        if i > 0 {
+            times.push(el);
+        }
+    }
+    times.sort_by(f64::total_cmp);
+    Ok(2.0 * (n as f64).powi(3) / times[1] / 1e9)
+}
+
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;

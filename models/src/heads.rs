@@ -84,7 +84,7 @@ impl HeadSpec {
         }
         match self.kind {
             HeadKind::Fcnn if self.hidden.is_empty() => bad("FCNN needs hidden layers".into()),
-            HeadKind::Gru { steps } if steps == 0 => bad("GRU window of 0 frames".into()),
+            HeadKind::Gru { steps: 0 } => bad("GRU window of 0 frames".into()),
             HeadKind::Gru { .. } if self.hidden.len() != 1 => {
                 bad(format!("GRU takes one hidden size, got {:?}", self.hidden))
             }
@@ -220,7 +220,7 @@ impl HeadNet {
             }
         };
         if self.gru.is_some() {
-            if let Some(r) = rng.as_deref_mut() {
+            if let Some(r) = rng {
                 h = apply_dropout(&h, p, r)?;
             }
         }

@@ -199,8 +199,13 @@ impl BackboneWeights {
     /// `.safetensors` (torchvision layout, or a file skylane wrote).
     pub fn read(path: &Path) -> Result<Self, ModelError> {
         let bytes = std::fs::read(path).map_err(|e| ModelError::io(path, e))?;
+        // Only the file name goes into the metadata, so the stored bytes (and the sha256)
+        // do not depend on where the file was imported from.
+        let name = path
+            .file_name()
+            .map_or_else(String::new, |n| n.to_string_lossy().into_owned());
         match path.extension().and_then(|e| e.to_str()) {
-            Some("onnx") => Self::from_keras_onnx(&bytes, &path.display().to_string()),
+            Some("onnx") => Self::from_keras_onnx(&bytes, &name),
             Some("safetensors") => Self::from_safetensors(&bytes, path),
             _ => Err(ModelError::UnknownFormat(path.to_path_buf())),
         }
@@ -278,7 +283,11 @@ impl BackboneWeights {
             None => BackboneMeta {
                 id: "vgg16-torchvision".into(),
                 normalisation: torchvision_normalisation(),
-                source: format!("safetensors {} (torchvision layout)", path.display()),
+                source: format!(
+                    "safetensors {} (torchvision layout)",
+                    path.file_name()
+                        .map_or_else(String::new, |n| n.to_string_lossy().into_owned())
+                ),
             },
         };
         let mut convs = Vec::with_capacity(VGG16_CONVS);
