@@ -8,7 +8,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 need_pkgs=()
-for p in mesa-vulkan-drivers libvulkan1; do
+for p in mesa-vulkan-drivers libvulkan1 libfontconfig1-dev fonts-dejavu-core unzip; do
   dpkg -s "$p" >/dev/null 2>&1 || need_pkgs+=("$p")
 done
 if [ ${#need_pkgs[@]} -gt 0 ]; then
@@ -18,6 +18,8 @@ if [ ${#need_pkgs[@]} -gt 0 ]; then
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${need_pkgs[@]}" >/dev/null
 fi
 
-if [ -f models/setup-weights.sh ]; then
+# `--system`: only the system packages (the test command imports the weights itself with
+# the binary it builds).
+if [ "${1:-}" != "--system" ]; then
   bash models/setup-weights.sh
 fi

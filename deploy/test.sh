@@ -2,8 +2,10 @@
 # skylane's test command: set up a fresh machine, build everything, run every test.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash deploy/setup.sh
-# shellcheck disable=SC1091
-[ -f "${SKYLANE_HOME:-$HOME/.skylane}/env.sh" ] && . "${SKYLANE_HOME:-$HOME/.skylane}/env.sh"
+bash deploy/setup.sh --system
 cargo build --workspace --all-targets --locked
+# The backbone weights and ONNX Runtime into the model store, imported by the binary just built.
+target="${CARGO_TARGET_DIR:-target}"
+SKYLANE="$target/debug/skylane" bash models/setup-weights.sh
+export ORT_DYLIB_PATH="${ORT_DYLIB_PATH:-${SKYLANE_HOME:-$HOME/.skylane}/onnxruntime/libonnxruntime.so}"
 cargo test --workspace --locked --no-fail-fast
