@@ -15,15 +15,43 @@ use std::process::Command;
 
 fn telemetry(routes: &Path, state: &Path, ep: &str) -> Proc {
     let mut c = Command::new(bin("skylane-telemetry"));
-    c.args(["serve", "--listen", ep, "--snapshot-ms", "100", "--routes-dir"]).arg(routes).arg("--state-dir").arg(state);
+    c.args([
+        "serve",
+        "--listen",
+        ep,
+        "--snapshot-ms",
+        "100",
+        "--routes-dir",
+    ])
+    .arg(routes)
+    .arg("--state-dir")
+    .arg(state);
     Proc::start(c, false)
 }
 
 fn simulate(routes: &Path, ep: &str, first: u64, end: u64, wait: bool, finish: bool) {
     let mut c = Command::new(bin("skylane-telemetry"));
-    c.args(["simulate", "--route", "t1", "--drones", "2", "--prefix", "sim", "--rate-hz", "100"])
-        .args(["--first-seq", &first.to_string(), "--end-seq", &end.to_string(), "--connect", ep, "--routes-dir"])
-        .arg(routes);
+    c.args([
+        "simulate",
+        "--route",
+        "t1",
+        "--drones",
+        "2",
+        "--prefix",
+        "sim",
+        "--rate-hz",
+        "100",
+    ])
+    .args([
+        "--first-seq",
+        &first.to_string(),
+        "--end-seq",
+        &end.to_string(),
+        "--connect",
+        ep,
+        "--routes-dir",
+    ])
+    .arg(routes);
     if wait {
         c.args(["--wait-subscriber-ms", "10000"]);
     }
@@ -31,7 +59,11 @@ fn simulate(routes: &Path, ep: &str, first: u64, end: u64, wait: bool, finish: b
         c.arg("--finish");
     }
     let out = c.output().expect("simulate");
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 }
 
 #[test]
@@ -59,30 +91,64 @@ fn metrics_gaps_restart_and_report() {
         .output()
         .expect("report");
     let text = String::from_utf8_lossy(&out.stdout).to_string();
-    assert!(out.status.success(), "{text}{}", String::from_utf8_lossy(&out.stderr));
-    let rep: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("report.json")).expect("json")).expect("parse");
+    assert!(
+        out.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let rep: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out_dir.join("report.json")).expect("json"))
+            .expect("parse");
     assert!(out_dir.join("report.md").is_file());
-    assert!(std::fs::metadata(out_dir.join("t1.png")).expect("png").len() > 1000);
+    assert!(
+        std::fs::metadata(out_dir.join("t1.png"))
+            .expect("png")
+            .len()
+            > 1000
+    );
 
     let route = skylane_core::Route::resolve("t1", &routes).expect("route");
-    let spec = SimSpec { drones: vec![], route: route.clone(), flight_id: "f1".into(), rate_hz: 100.0, first_seq: 0, end_seq: 100, finish: true, model: None, wait_for_subscriber: None };
+    let spec = SimSpec {
+        drones: vec![],
+        route: route.clone(),
+        flight_id: "f1".into(),
+        rate_hz: 100.0,
+        first_seq: 0,
+        end_seq: 100,
+        finish: true,
+        model: None,
+        wait_for_subscriber: None,
+    };
     let flights = rep["flights"].as_array().expect("flights");
     assert_eq!(flights.len(), 2, "{text}");
     for f in flights {
         let id = f["drone_id"].as_str().expect("id");
-        assert_eq!(f["missing"], serde_json::json!([{"start": 40, "end": 60}]), "{id}: {text}");
+        assert_eq!(
+            f["missing"],
+            serde_json::json!([{"start": 40, "end": 60}]),
+            "{id}: {text}"
+        );
         assert_eq!(f["missing_count"], 20);
         assert_eq!(f["samples"], 80);
         assert_eq!(f["state"], "done");
         // Recompute from the samples that were received.
-        let pts: Vec<Point2<f64>> = (0..40).chain(60..100).map(|s| {
-            let x = sample(&spec, id, s);
-            Point2::new(x.pose.x, x.pose.y)
-        }).collect();
+        let pts: Vec<Point2<f64>> = (0..40)
+            .chain(60..100)
+            .map(|s| {
+                let x = sample(&spec, id, s);
+                Point2::new(x.pose.x, x.pose.y)
+            })
+            .collect();
         let mctd = skylane_core::mctd(&route.waypoints, &pts).expect("mctd");
         let mwmd = skylane_core::mwmd(&route.waypoints, &pts).expect("mwmd");
-        assert!((f["mctd_m"].as_f64().expect("mctd") - mctd).abs() < 1e-6, "{id}");
-        assert!((f["mwmd_m"].as_f64().expect("mwmd") - mwmd).abs() < 1e-6, "{id}");
+        assert!(
+            (f["mctd_m"].as_f64().expect("mctd") - mctd).abs() < 1e-6,
+            "{id}"
+        );
+        assert!(
+            (f["mwmd_m"].as_f64().expect("mwmd") - mwmd).abs() < 1e-6,
+            "{id}"
+        );
     }
     assert_eq!(rep["fleet"]["missing"], 40);
     assert_eq!(rep["routes"][0]["route"], "t1");

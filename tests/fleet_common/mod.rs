@@ -3,7 +3,9 @@
 
 #![allow(dead_code)]
 
-use skylane_core::wire::{BackboneSpec, HeadKind, ModelManifest, Normalisation, MODEL_MANIFEST_VERSION};
+use skylane_core::wire::{
+    BackboneSpec, HeadKind, ModelManifest, Normalisation, MODEL_MANIFEST_VERSION,
+};
 use std::io::{BufRead, BufReader};
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
@@ -70,12 +72,18 @@ impl Proc {
     }
 
     /// The next JSON line within `timeout` that satisfies `pred`.
-    pub fn next_json(&self, timeout: Duration, pred: impl Fn(&serde_json::Value) -> bool) -> serde_json::Value {
+    pub fn next_json(
+        &self,
+        timeout: Duration,
+        pred: impl Fn(&serde_json::Value) -> bool,
+    ) -> serde_json::Value {
         let rx = self.lines.as_ref().expect("reading stdout");
         let deadline = Instant::now() + timeout;
         loop {
             let left = deadline.saturating_duration_since(Instant::now());
-            let line = rx.recv_timeout(left).unwrap_or_else(|_| panic!("no matching line within {timeout:?}"));
+            let line = rx
+                .recv_timeout(left)
+                .unwrap_or_else(|_| panic!("no matching line within {timeout:?}"));
             if let Ok(v) = serde_json::from_str::<serde_json::Value>(&line) {
                 if pred(&v) {
                     return v;
@@ -113,7 +121,12 @@ pub fn write_model(dir: &Path, route: &str, backbone: &str, weights: &[u8]) {
             input_height: 224,
             feature_grid: [1, 1],
             feature_dim: 512,
-            normalisation: Normalisation { channel_order: "rgb".into(), scale: 255.0, mean: [0.485, 0.456, 0.406], std: [0.229, 0.224, 0.225] },
+            normalisation: Normalisation {
+                channel_order: "rgb".into(),
+                scale: 255.0,
+                mean: [0.485, 0.456, 0.406],
+                std: [0.229, 0.224, 0.225],
+            },
         },
         dataset_sha256: "22".repeat(32),
         weights_sha256: skylane_registry::archive::sha256_hex(weights),
@@ -122,7 +135,11 @@ pub fn write_model(dir: &Path, route: &str, backbone: &str, weights: &[u8]) {
         epochs: 1,
         created_unix_s: 0,
     };
-    std::fs::write(dir.join("manifest.json"), serde_json::to_vec_pretty(&m).expect("json")).expect("manifest");
+    std::fs::write(
+        dir.join("manifest.json"),
+        serde_json::to_vec_pretty(&m).expect("json"),
+    )
+    .expect("manifest");
 }
 
 /// Writes a short route file and returns its folder.

@@ -131,8 +131,14 @@ pub fn run_keys(cmd: KeysCmd) -> Result<()> {
     match cmd {
         KeysCmd::Init { dir } => {
             let (paths, vk) = init_keys(&dir)?;
-            println!("secret key: {} (keep it on the publishing machine only)", paths.secret.display());
-            println!("public key: {} (give it to every drone)", paths.public.display());
+            println!(
+                "secret key: {} (keep it on the publishing machine only)",
+                paths.secret.display()
+            );
+            println!(
+                "public key: {} (give it to every drone)",
+                paths.public.display()
+            );
             println!("key id:     {}", skylane_registry::signing::key_id(&vk));
         }
     }
@@ -141,11 +147,21 @@ pub fn run_keys(cmd: KeysCmd) -> Result<()> {
 
 fn notify_registry(endpoint: &str) -> Result<bool> {
     runtime()?.block_on(async {
-        let cfg = peer_config(None, &Endpoints { listen: vec![], connect: vec![endpoint.to_string()] })?;
-        let session = zenoh::open(cfg).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+        let cfg = peer_config(
+            None,
+            &Endpoints {
+                listen: vec![],
+                connect: vec![endpoint.to_string()],
+            },
+        )?;
+        let session = zenoh::open(cfg)
+            .await
+            .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
         let reached = wait_for_peers(&session, 1, SERVICE_WAIT).await;
         let answered = if reached {
-            skylane_registry::service::request_rescan(&session, SERVICE_WAIT).await?.is_some()
+            skylane_registry::service::request_rescan(&session, SERVICE_WAIT)
+                .await?
+                .is_some()
         } else {
             false
         };
@@ -167,7 +183,8 @@ pub fn run_registry(cmd: RegistryCmd) -> Result<()> {
         (None, Ok(f)) => f.registry.store.clone(),
         (None, Err(e)) => bail!("no --store and no fleet config: {e:#}"),
     };
-    let store = Store::open(&store_dir).with_context(|| format!("store {}", store_dir.display()))?;
+    let store =
+        Store::open(&store_dir).with_context(|| format!("store {}", store_dir.display()))?;
     let key = || -> Result<_> {
         let k = match (&opts.keys, &fleet) {
             (Some(k), _) => k.clone(),
@@ -176,25 +193,50 @@ pub fn run_registry(cmd: RegistryCmd) -> Result<()> {
         };
         load_signing_key(&k).with_context(|| format!("signing key {}", k.display()))
     };
-    let endpoint = opts.connect.clone().or_else(|| fleet.as_ref().ok().map(|f| f.zenoh.registry.clone()));
-    let chunk = fleet.as_ref().map(|f| f.registry.chunk_size).unwrap_or(skylane_registry::store::DEFAULT_CHUNK_SIZE);
+    let endpoint = opts
+        .connect
+        .clone()
+        .or_else(|| fleet.as_ref().ok().map(|f| f.zenoh.registry.clone()));
+    let chunk = fleet
+        .as_ref()
+        .map(|f| f.registry.chunk_size)
+        .unwrap_or(skylane_registry::store::DEFAULT_CHUNK_SIZE);
     let body = match &cmd {
-        RegistryCmd::Publish { route, model_dir, .. } => store.publish(route, model_dir, &key()?, chunk)?,
+        RegistryCmd::Publish {
+            route, model_dir, ..
+        } => store.publish(route, model_dir, &key()?, chunk)?,
         RegistryCmd::Rollback { route, to, .. } => store.rollback(route, *to, &key()?)?,
         RegistryCmd::List { .. } => {
             for rv in store.list()? {
                 println!("{}:", rv.route);
                 let last = rv.versions.last().map(|b| b.version);
                 for b in &rv.versions {
-                    let rb = b.rollback_of.map(|v| format!(" (rollback to v{v})")).unwrap_or_default();
-                    let cur = if Some(b.version) == last { "  <- current" } else { "" };
-                    println!("  v{:<4} {} {:>9} B  {} {}{rb}{cur}", b.version, b.artifact_sha256, b.artifact_size, b.model.head, b.model.backbone.id);
+                    let rb = b
+                        .rollback_of
+                        .map(|v| format!(" (rollback to v{v})"))
+                        .unwrap_or_default();
+                    let cur = if Some(b.version) == last {
+                        "  <- current"
+                    } else {
+                        ""
+                    };
+                    println!(
+                        "  v{:<4} {} {:>9} B  {} {}{rb}{cur}",
+                        b.version,
+                        b.artifact_sha256,
+                        b.artifact_size,
+                        b.model.head,
+                        b.model.backbone.id
+                    );
                 }
             }
             return Ok(());
         }
     };
-    println!("{action}: route {} version {} sha256 {} ({} bytes)", body.route, body.version, body.artifact_sha256, body.artifact_size);
+    println!(
+        "{action}: route {} version {} sha256 {} ({} bytes)",
+        body.route, body.version, body.artifact_sha256, body.artifact_size
+    );
     match endpoint {
         Some(ep) => match notify_registry(&ep) {
             Ok(true) => println!("registry at {ep} announced it"),
@@ -209,17 +251,36 @@ pub fn run_registry(cmd: RegistryCmd) -> Result<()> {
 /// Runs `skylane fleet`.
 pub fn run_fleet(cmd: FleetCmd) -> Result<()> {
     match cmd {
-        FleetCmd::Report { fleet, connect, state, out } => report(fleet.as_deref(), connect, state, out),
-        FleetCmd::Up { fleet, drones, stand_in, stand_in_samples } => up(fleet.as_deref(), drones, stand_in, stand_in_samples),
+        FleetCmd::Report {
+            fleet,
+            connect,
+            state,
+            out,
+        } => report(fleet.as_deref(), connect, state, out),
+        FleetCmd::Up {
+            fleet,
+            drones,
+            stand_in,
+            stand_in_samples,
+        } => up(fleet.as_deref(), drones, stand_in, stand_in_samples),
         FleetCmd::Bench { what } => bench::run(what),
     }
 }
 
-fn report(fleet: Option<&Path>, connect: Option<String>, state: Option<PathBuf>, out: Option<PathBuf>) -> Result<()> {
+fn report(
+    fleet: Option<&Path>,
+    connect: Option<String>,
+    state: Option<PathBuf>,
+    out: Option<PathBuf>,
+) -> Result<()> {
     let f = load_fleet(fleet);
-    let routes_dir = f.as_ref().map(|f| f.telemetry.routes_dir.clone()).unwrap_or_else(|_| skylane_core::default_routes_dir());
+    let routes_dir = f
+        .as_ref()
+        .map(|f| f.telemetry.routes_dir.clone())
+        .unwrap_or_else(|_| skylane_core::default_routes_dir());
     let rep = if let Some(s) = &state {
-        skylane_telemetry::service::load_state(s)?.with_context(|| format!("{} does not exist", s.display()))?
+        skylane_telemetry::service::load_state(s)?
+            .with_context(|| format!("{} does not exist", s.display()))?
     } else {
         let ep = match (connect, &f) {
             (Some(c), _) => c,
@@ -227,8 +288,16 @@ fn report(fleet: Option<&Path>, connect: Option<String>, state: Option<PathBuf>,
             (None, Err(e)) => bail!("no --connect and no fleet config: {e:#}"),
         };
         let got = runtime()?.block_on(async {
-            let cfg = peer_config(None, &Endpoints { listen: vec![], connect: vec![ep.clone()] })?;
-            let session = zenoh::open(cfg).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+            let cfg = peer_config(
+                None,
+                &Endpoints {
+                    listen: vec![],
+                    connect: vec![ep.clone()],
+                },
+            )?;
+            let session = zenoh::open(cfg)
+                .await
+                .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
             let r = if wait_for_peers(&session, 1, SERVICE_WAIT).await {
                 skylane_telemetry::service::query_report(&session, SERVICE_WAIT).await?
             } else {
@@ -241,10 +310,21 @@ fn report(fleet: Option<&Path>, connect: Option<String>, state: Option<PathBuf>,
             Some(r) => r,
             None => {
                 // Fall back to the state the service saved last.
-                let saved = f.as_ref().ok().map(|f| f.telemetry.state_dir.join(skylane_telemetry::service::STATE_FILE));
-                match saved.as_deref().map(skylane_telemetry::service::load_state).transpose()?.flatten() {
+                let saved = f.as_ref().ok().map(|f| {
+                    f.telemetry
+                        .state_dir
+                        .join(skylane_telemetry::service::STATE_FILE)
+                });
+                match saved
+                    .as_deref()
+                    .map(skylane_telemetry::service::load_state)
+                    .transpose()?
+                    .flatten()
+                {
                     Some(r) => {
-                        eprintln!("no telemetry service answered at {ep}; using its last saved state");
+                        eprintln!(
+                            "no telemetry service answered at {ep}; using its last saved state"
+                        );
                         r
                     }
                     None => bail!("no telemetry service answered at {ep} and no saved state found"),
@@ -282,7 +362,10 @@ impl Children {
     pub fn stop(&mut self, grace: Duration) {
         for (_, c) in &self.0 {
             if let Ok(pid) = i32::try_from(c.id()) {
-                let _ = nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid), nix::sys::signal::Signal::SIGTERM);
+                let _ = nix::sys::signal::kill(
+                    nix::unistd::Pid::from_raw(pid),
+                    nix::sys::signal::Signal::SIGTERM,
+                );
             }
         }
         let deadline = Instant::now() + grace;
@@ -290,7 +373,9 @@ impl Children {
             loop {
                 match c.try_wait() {
                     Ok(Some(_)) => break,
-                    Ok(None) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(50)),
+                    Ok(None) if Instant::now() < deadline => {
+                        std::thread::sleep(Duration::from_millis(50))
+                    }
                     _ => {
                         eprintln!("{name} did not stop in time; killing it");
                         let _ = c.kill();
@@ -310,18 +395,37 @@ impl Drop for Children {
     }
 }
 
-fn up(fleet: Option<&Path>, drones: Option<usize>, stand_in: bool, stand_in_samples: u64) -> Result<()> {
+fn up(
+    fleet: Option<&Path>,
+    drones: Option<usize>,
+    stand_in: bool,
+    stand_in_samples: u64,
+) -> Result<()> {
     let f = load_fleet(fleet)?;
     let mut children = Children(Vec::new());
     let mut reg = std::process::Command::new(sibling_bin("skylane-registry"));
-    reg.args(["serve", "--store"]).arg(&f.registry.store).args(["--listen", &f.zenoh.registry]);
+    reg.args(["serve", "--store"])
+        .arg(&f.registry.store)
+        .args(["--listen", &f.zenoh.registry]);
     let pubkey = f.keys.dir.join(skylane_registry::signing::PUBLIC_KEY_FILE);
     if pubkey.is_file() {
         reg.arg("--public-key").arg(&pubkey);
     }
-    children.0.push(("registry".into(), reg.stdin(Stdio::null()).spawn().context("start skylane-registry")?));
+    children.0.push((
+        "registry".into(),
+        reg.stdin(Stdio::null())
+            .spawn()
+            .context("start skylane-registry")?,
+    ));
     let tel = std::process::Command::new(sibling_bin("skylane-telemetry"))
-        .args(["serve", "--listen", &f.zenoh.telemetry, "--connect", &f.zenoh.registry, "--routes-dir"])
+        .args([
+            "serve",
+            "--listen",
+            &f.zenoh.telemetry,
+            "--connect",
+            &f.zenoh.registry,
+            "--routes-dir",
+        ])
         .arg(&f.telemetry.routes_dir)
         .arg("--state-dir")
         .arg(&f.telemetry.state_dir)
@@ -336,31 +440,64 @@ fn up(fleet: Option<&Path>, drones: Option<usize>, stand_in: bool, stand_in_samp
     let list: Vec<_> = (0..n)
         .map(|i| {
             let d = &f.drones[i % f.drones.len()];
-            let id = if i < f.drones.len() { d.id.clone() } else { format!("{}-{}", d.id, i / f.drones.len()) };
+            let id = if i < f.drones.len() {
+                d.id.clone()
+            } else {
+                format!("{}-{}", d.id, i / f.drones.len())
+            };
             (id, d.route.clone())
         })
         .collect();
     for (id, route) in &list {
         let child = if stand_in {
             std::process::Command::new(sibling_bin("skylane-telemetry"))
-                .args(["simulate", "--route", route, "--drones", "1", "--prefix", id, "--end-seq", &stand_in_samples.to_string(), "--finish"])
+                .args([
+                    "simulate",
+                    "--route",
+                    route,
+                    "--drones",
+                    "1",
+                    "--prefix",
+                    id,
+                    "--end-seq",
+                    &stand_in_samples.to_string(),
+                    "--finish",
+                ])
                 .arg("--routes-dir")
                 .arg(&f.telemetry.routes_dir)
-                .args(["--connect", &f.zenoh.telemetry, "--connect", &f.zenoh.registry])
+                .args([
+                    "--connect",
+                    &f.zenoh.telemetry,
+                    "--connect",
+                    &f.zenoh.registry,
+                ])
                 .stdin(Stdio::null())
                 .spawn()
                 .context("start a stand-in drone")?
         } else {
             std::process::Command::new(sibling_bin("skylane"))
                 .args(["drone", "--id", id, "--route", route])
-                .env("SKYLANE_FLEET_CONFIG", fleet.map(Path::to_path_buf).unwrap_or_else(default_fleet_file))
+                .env(
+                    "SKYLANE_FLEET_CONFIG",
+                    fleet
+                        .map(Path::to_path_buf)
+                        .unwrap_or_else(default_fleet_file),
+                )
                 .stdin(Stdio::null())
                 .spawn()
-                .context("start `skylane drone` (use --stand-in to fly simulated telemetry instead)")?
+                .context(
+                    "start `skylane drone` (use --stand-in to fly simulated telemetry instead)",
+                )?
         };
         children.0.push((format!("drone {id}"), child));
     }
-    println!("fleet up: registry at {}, telemetry at {}, {} drone(s){}; Ctrl-C stops all", f.zenoh.registry, f.zenoh.telemetry, list.len(), if stand_in { " (stand-ins)" } else { "" });
+    println!(
+        "fleet up: registry at {}, telemetry at {}, {} drone(s){}; Ctrl-C stops all",
+        f.zenoh.registry,
+        f.zenoh.telemetry,
+        list.len(),
+        if stand_in { " (stand-ins)" } else { "" }
+    );
     let rt = runtime()?;
     rt.block_on(async {
         #[cfg(unix)]
@@ -422,8 +559,15 @@ mod bench {
     /// Runs a benchmark.
     pub fn run(cmd: BenchCmd) -> Result<()> {
         match cmd {
-            BenchCmd::Telemetry { drones, rate_hz, seconds } => telemetry(&drones, rate_hz, seconds),
-            BenchCmd::Rollout { followers, weights_bytes } => rollout(followers, weights_bytes),
+            BenchCmd::Telemetry {
+                drones,
+                rate_hz,
+                seconds,
+            } => telemetry(&drones, rate_hz, seconds),
+            BenchCmd::Rollout {
+                followers,
+                weights_bytes,
+            } => rollout(followers, weights_bytes),
         }
     }
 
@@ -454,11 +598,24 @@ mod bench {
         let route = bench_route(&tmp)?;
         let routes_dir = tmp.join("routes");
         // Baseline: the aggregator alone (parse + metrics + gap tracking) in this process.
-        let spec = SimSpec { drones: (1..=100).map(|i| format!("b-{i}")).collect(), route: route.clone(), flight_id: "f".into(), rate_hz, first_seq: 0, end_seq: 200, finish: false, model: None, wait_for_subscriber: None };
+        let spec = SimSpec {
+            drones: (1..=100).map(|i| format!("b-{i}")).collect(),
+            route: route.clone(),
+            flight_id: "f".into(),
+            rate_hz,
+            first_seq: 0,
+            end_seq: 200,
+            finish: false,
+            model: None,
+            wait_for_subscriber: None,
+        };
         let mut payloads = Vec::new();
         for seq in 0..spec.end_seq {
             for d in &spec.drones {
-                payloads.push((skylane_core::keys::telemetry(d), serde_json::to_vec(&sample(&spec, d, seq))?));
+                payloads.push((
+                    skylane_core::keys::telemetry(d),
+                    serde_json::to_vec(&sample(&spec, d, seq))?,
+                ));
             }
         }
         let mut agg = skylane_telemetry::Aggregator::new(&routes_dir);
@@ -474,10 +631,14 @@ mod bench {
             let state = tmp.join(format!("state-{n}"));
             let mut kids = Children(Vec::new());
             let tel = Command::new(sibling_bin("skylane-telemetry"))
-                .args(["serve", "--listen", &ep, "--routes-dir"]).arg(&routes_dir)
-                .arg("--state-dir").arg(&state)
+                .args(["serve", "--listen", &ep, "--routes-dir"])
+                .arg(&routes_dir)
+                .arg("--state-dir")
+                .arg(&state)
                 .env("SKYLANE_LOG", "error")
-                .stdin(Stdio::null()).spawn().context("start skylane-telemetry")?;
+                .stdin(Stdio::null())
+                .spawn()
+                .context("start skylane-telemetry")?;
             let pid = tel.id();
             kids.0.push(("telemetry".into(), tel));
             std::thread::sleep(Duration::from_millis(500));
@@ -485,10 +646,28 @@ mod bench {
             let cpu0 = cpu_seconds(pid).unwrap_or(0.0);
             let t0 = Instant::now();
             let out = Command::new(sibling_bin("skylane-telemetry"))
-                .args(["simulate", "--route", "bench", "--drones", &n.to_string(), "--prefix", "d", "--rate-hz", &rate_hz.to_string(), "--end-seq", &end.to_string(), "--wait-subscriber-ms", "10000", "--connect", &ep, "--routes-dir"])
+                .args([
+                    "simulate",
+                    "--route",
+                    "bench",
+                    "--drones",
+                    &n.to_string(),
+                    "--prefix",
+                    "d",
+                    "--rate-hz",
+                    &rate_hz.to_string(),
+                    "--end-seq",
+                    &end.to_string(),
+                    "--wait-subscriber-ms",
+                    "10000",
+                    "--connect",
+                    &ep,
+                    "--routes-dir",
+                ])
                 .arg(&routes_dir)
                 .env("SKYLANE_LOG", "error")
-                .output().context("simulate")?;
+                .output()
+                .context("simulate")?;
             if !out.status.success() {
                 bail!("simulate failed: {}", String::from_utf8_lossy(&out.stderr));
             }
@@ -496,13 +675,28 @@ mod bench {
             std::thread::sleep(Duration::from_millis(500));
             let wall = t0.elapsed().as_secs_f64();
             let cpu = cpu_seconds(pid).unwrap_or(0.0) - cpu0;
-            let rep = runtime()?.block_on(async {
-                let cfg = peer_config(None, &Endpoints { listen: vec![], connect: vec![ep.clone()] })?;
-                let s = zenoh::open(cfg).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
-                let r = if wait_for_peers(&s, 1, SERVICE_WAIT).await { skylane_telemetry::service::query_report(&s, Duration::from_secs(10)).await? } else { None };
-                let _ = s.close().await;
-                anyhow::Ok(r)
-            })?.context("no report from the telemetry service")?;
+            let rep = runtime()?
+                .block_on(async {
+                    let cfg = peer_config(
+                        None,
+                        &Endpoints {
+                            listen: vec![],
+                            connect: vec![ep.clone()],
+                        },
+                    )?;
+                    let s = zenoh::open(cfg)
+                        .await
+                        .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+                    let r = if wait_for_peers(&s, 1, SERVICE_WAIT).await {
+                        skylane_telemetry::service::query_report(&s, Duration::from_secs(10))
+                            .await?
+                    } else {
+                        None
+                    };
+                    let _ = s.close().await;
+                    anyhow::Ok(r)
+                })?
+                .context("no report from the telemetry service")?;
             let published = stats["published"].as_u64().unwrap_or(0);
             let pub_s = stats["elapsed_s"].as_f64().unwrap_or(f64::NAN);
             let got = rep.fleet.samples;
@@ -519,13 +713,20 @@ mod bench {
     }
 
     fn tempfile_dir() -> Result<std::path::PathBuf> {
-        let d = std::env::temp_dir().join(format!("skylane-bench-{}-{}", std::process::id(), rand_suffix()));
+        let d = std::env::temp_dir().join(format!(
+            "skylane-bench-{}-{}",
+            std::process::id(),
+            rand_suffix()
+        ));
         std::fs::create_dir_all(&d)?;
         Ok(d)
     }
 
     fn rand_suffix() -> u64 {
-        std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0)
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_nanos() as u64)
+            .unwrap_or(0)
     }
 
     fn write_model(dir: &Path, route: &str, backbone: &str, weights: &[u8]) -> Result<()> {
@@ -533,13 +734,36 @@ mod bench {
         std::fs::create_dir_all(dir)?;
         std::fs::write(dir.join("head.safetensors"), weights)?;
         let m = ModelManifest {
-            format_version: MODEL_MANIFEST_VERSION, route: route.into(), head: HeadKind::Fcnn, hidden: vec![64], dropout: 0.0,
-            backbone: BackboneSpec { id: "bench".into(), sha256: backbone.into(), input_width: 224, input_height: 224, feature_grid: [1, 1], feature_dim: 512,
-                normalisation: Normalisation { channel_order: "rgb".into(), scale: 255.0, mean: [0.0; 3], std: [1.0; 3] } },
-            dataset_sha256: "00".repeat(32), weights_sha256: skylane_registry::archive::sha256_hex(weights),
-            train_loss: 0.0, val_loss: 0.0, epochs: 0, created_unix_s: 0,
+            format_version: MODEL_MANIFEST_VERSION,
+            route: route.into(),
+            head: HeadKind::Fcnn,
+            hidden: vec![64],
+            dropout: 0.0,
+            backbone: BackboneSpec {
+                id: "bench".into(),
+                sha256: backbone.into(),
+                input_width: 224,
+                input_height: 224,
+                feature_grid: [1, 1],
+                feature_dim: 512,
+                normalisation: Normalisation {
+                    channel_order: "rgb".into(),
+                    scale: 255.0,
+                    mean: [0.0; 3],
+                    std: [1.0; 3],
+                },
+            },
+            dataset_sha256: "00".repeat(32),
+            weights_sha256: skylane_registry::archive::sha256_hex(weights),
+            train_loss: 0.0,
+            val_loss: 0.0,
+            epochs: 0,
+            created_unix_s: 0,
         };
-        std::fs::write(dir.join(skylane_registry::store::MODEL_MANIFEST_FILE), serde_json::to_vec(&m)?)?;
+        std::fs::write(
+            dir.join(skylane_registry::store::MODEL_MANIFEST_FILE),
+            serde_json::to_vec(&m)?,
+        )?;
         Ok(())
     }
 
@@ -552,22 +776,45 @@ mod bench {
         let backbone = "ab".repeat(32);
         let ep = free_endpoint()?;
         let mut kids = Children(Vec::new());
-        kids.0.push(("registry".into(), Command::new(sibling_bin("skylane-registry"))
-            .args(["serve", "--listen", &ep, "--store"]).arg(store.root())
-            .env("SKYLANE_LOG", "error").stdin(Stdio::null()).spawn().context("start registry")?));
+        kids.0.push((
+            "registry".into(),
+            Command::new(sibling_bin("skylane-registry"))
+                .args(["serve", "--listen", &ep, "--store"])
+                .arg(store.root())
+                .env("SKYLANE_LOG", "error")
+                .stdin(Stdio::null())
+                .spawn()
+                .context("start registry")?,
+        ));
         let (tx, rx) = std::sync::mpsc::channel::<(usize, u64, Instant)>();
         for i in 0..n {
             let mut c = Command::new(sibling_bin("skylane-registry"))
-                .args(["follow", "--route", "bench", "--backbone-sha256", &backbone, "--connect", &ep, "--public-key"]).arg(&keys)
-                .arg("--cache").arg(tmp.join(format!("cache-{i}")))
-                .env("SKYLANE_LOG", "error").stdin(Stdio::null()).stdout(Stdio::piped()).spawn().context("start follower")?;
+                .args([
+                    "follow",
+                    "--route",
+                    "bench",
+                    "--backbone-sha256",
+                    &backbone,
+                    "--connect",
+                    &ep,
+                    "--public-key",
+                ])
+                .arg(&keys)
+                .arg("--cache")
+                .arg(tmp.join(format!("cache-{i}")))
+                .env("SKYLANE_LOG", "error")
+                .stdin(Stdio::null())
+                .stdout(Stdio::piped())
+                .spawn()
+                .context("start follower")?;
             let out = c.stdout.take().context("stdout")?;
             let tx = tx.clone();
             std::thread::spawn(move || {
                 for l in BufReader::new(out).lines().map_while(Result::ok) {
                     if let Ok(v) = serde_json::from_str::<serde_json::Value>(&l) {
                         if v["event"] == "installed" {
-                            let _ = tx.send((i, v["version"].as_u64().unwrap_or(0), Instant::now()));
+                            let _ =
+                                tx.send((i, v["version"].as_u64().unwrap_or(0), Instant::now()));
                         }
                     }
                 }
@@ -580,11 +827,24 @@ mod bench {
             let m = tmp.join(format!("m{round}"));
             write_model(&m, "bench", &backbone, &vec![round as u8; weights_bytes])?;
             let t0 = Instant::now();
-            let body = store.publish("bench", &m, &sk, skylane_registry::store::DEFAULT_CHUNK_SIZE)?;
+            let body = store.publish(
+                "bench",
+                &m,
+                &sk,
+                skylane_registry::store::DEFAULT_CHUNK_SIZE,
+            )?;
             let t_store = t0.elapsed();
             runtime()?.block_on(async {
-                let cfg = peer_config(None, &Endpoints { listen: vec![], connect: vec![ep.clone()] })?;
-                let s = zenoh::open(cfg).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+                let cfg = peer_config(
+                    None,
+                    &Endpoints {
+                        listen: vec![],
+                        connect: vec![ep.clone()],
+                    },
+                )?;
+                let s = zenoh::open(cfg)
+                    .await
+                    .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
                 wait_for_peers(&s, 1, SERVICE_WAIT).await;
                 skylane_registry::service::request_rescan(&s, SERVICE_WAIT).await?;
                 let _ = s.close().await;

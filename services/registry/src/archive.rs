@@ -29,10 +29,16 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
 
 /// True when `s` looks like a lowercase hex sha256 (64 hex digits).
 pub fn is_sha256_hex(s: &str) -> bool {
-    s.len() == 64 && s.bytes().all(|b| b.is_ascii_digit() || (b'a'..=b'f').contains(&b))
+    s.len() == 64
+        && s.bytes()
+            .all(|b| b.is_ascii_digit() || (b'a'..=b'f').contains(&b))
 }
 
-fn collect(root: &Path, dir: &Path, out: &mut BTreeMap<String, PathBuf>) -> Result<(), ArchiveError> {
+fn collect(
+    root: &Path,
+    dir: &Path,
+    out: &mut BTreeMap<String, PathBuf>,
+) -> Result<(), ArchiveError> {
     let rd = std::fs::read_dir(dir).map_err(|e| IoError::new("read dir", dir, e))?;
     for entry in rd {
         let entry = entry.map_err(|e| IoError::new("read dir", dir, e))?;
@@ -125,7 +131,8 @@ pub fn parse(bytes: &[u8]) -> Result<Vec<Entry<'_>>, ArchiveError> {
         let size_b = take(&mut pos, 8)?;
         let mut a = [0u8; 8];
         a.copy_from_slice(size_b);
-        let size = usize::try_from(u64::from_le_bytes(a)).map_err(|_| ArchiveError::Truncated(pos))?;
+        let size =
+            usize::try_from(u64::from_le_bytes(a)).map_err(|_| ArchiveError::Truncated(pos))?;
         let data = take(&mut pos, size)?;
         if let Some(prev) = entries.last() {
             if prev.path == name {
@@ -133,10 +140,15 @@ pub fn parse(bytes: &[u8]) -> Result<Vec<Entry<'_>>, ArchiveError> {
             }
             if prev.path > name {
                 // Not the canonical order: it could not hash like the directory it unpacks to.
-                return Err(ArchiveError::BadName(format!("{name} (entries out of order)")));
+                return Err(ArchiveError::BadName(format!(
+                    "{name} (entries out of order)"
+                )));
             }
         }
-        entries.push(Entry { path: name, bytes: data });
+        entries.push(Entry {
+            path: name,
+            bytes: data,
+        });
     }
     Ok(entries)
 }
@@ -189,7 +201,10 @@ mod tests {
         let d = model_dir();
         let a = pack_dir(d.path()).expect("pack");
         for cut in [a.len() - 1, a.len() - 500, MAGIC.len() + 2] {
-            assert!(matches!(parse(&a[..cut]), Err(ArchiveError::Truncated(_))), "cut {cut}");
+            assert!(
+                matches!(parse(&a[..cut]), Err(ArchiveError::Truncated(_))),
+                "cut {cut}"
+            );
         }
         assert!(matches!(parse(b"nope"), Err(ArchiveError::BadMagic)));
         let mut evil = MAGIC.to_vec();

@@ -33,7 +33,9 @@ pub enum ArchiveError {
     #[error(transparent)]
     Io(#[from] IoError),
     /// The model directory holds something other than plain files and folders.
-    #[error("{0}: only plain files and folders can be archived (symlinks and devices are refused)")]
+    #[error(
+        "{0}: only plain files and folders can be archived (symlinks and devices are refused)"
+    )]
     NotPlain(PathBuf),
     /// A file name is not valid UTF-8 or not a plain relative component.
     #[error("bad entry name {0:?} in archive")]
@@ -59,7 +61,9 @@ pub enum KeyError {
     #[error(transparent)]
     Io(#[from] IoError),
     /// Keys must never live in a source repository.
-    #[error("{dir} is inside the git repository at {repo}: keep fleet keys outside any repository")]
+    #[error(
+        "{dir} is inside the git repository at {repo}: keep fleet keys outside any repository"
+    )]
     InsideRepository {
         /// The directory asked for.
         dir: PathBuf,

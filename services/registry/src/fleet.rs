@@ -126,13 +126,24 @@ fn expand(p: &Path, base: &Path) -> PathBuf {
 impl FleetConfig {
     /// Parses fleet.toml text; relative paths resolve against `base`.
     pub fn from_toml_str(text: &str, base: &Path, path: &Path) -> Result<Self, FleetError> {
-        let invalid = |m: String| FleetError::Invalid { path: path.to_path_buf(), message: m };
-        let mut c: FleetConfig = toml::from_str(text).map_err(|e| invalid(e.to_string().trim_end().to_string()))?;
+        let invalid = |m: String| FleetError::Invalid {
+            path: path.to_path_buf(),
+            message: m,
+        };
+        let mut c: FleetConfig =
+            toml::from_str(text).map_err(|e| invalid(e.to_string().trim_end().to_string()))?;
         c.keys.dir = expand(&c.keys.dir, base);
         c.registry.store = expand(&c.registry.store, base);
         c.telemetry.state_dir = expand(&c.telemetry.state_dir, base);
         c.telemetry.routes_dir = expand(&c.telemetry.routes_dir, base);
-        for f in [&mut c.zenoh.registry_config, &mut c.zenoh.telemetry_config, &mut c.zenoh.drone_config].into_iter().flatten() {
+        for f in [
+            &mut c.zenoh.registry_config,
+            &mut c.zenoh.telemetry_config,
+            &mut c.zenoh.drone_config,
+        ]
+        .into_iter()
+        .flatten()
+        {
             *f = expand(f, base);
         }
         let mut seen = std::collections::HashSet::new();
@@ -155,14 +166,23 @@ impl FleetConfig {
 
     /// Loads fleet.toml.
     pub fn load(path: &Path) -> Result<Self, FleetError> {
-        let text = std::fs::read_to_string(path).map_err(|source| FleetError::Read { path: path.to_path_buf(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| FleetError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
         let base = path.parent().unwrap_or(Path::new("."));
         Self::from_toml_str(&text, base, path)
     }
 
     /// The model cache folder of a drone.
     pub fn drone_cache_dir(&self, d: &DroneEntry) -> PathBuf {
-        d.cache_dir.clone().unwrap_or_else(|| self.telemetry.state_dir.join("..").join("drones").join(&d.id))
+        d.cache_dir.clone().unwrap_or_else(|| {
+            self.telemetry
+                .state_dir
+                .join("..")
+                .join("drones")
+                .join(&d.id)
+        })
     }
 }
 
@@ -202,7 +222,17 @@ mod tests {
         let ok = "[keys]\ndir='k'\n[zenoh]\nregistry='tcp/127.0.0.1:1'\ntelemetry='tcp/127.0.0.1:2'\n[registry]\nstore='s'\n[telemetry]\nstate_dir='t'\nroutes_dir='r'\n";
         let c = FleetConfig::from_toml_str(ok, base, base).expect("ok");
         assert_eq!(c.registry.store, PathBuf::from("/x/s"));
-        assert!(FleetConfig::from_toml_str(&format!("{ok}[[drone]]\nid='a'\nroute='r'\nrout='x'\n"), base, base).is_err());
-        assert!(FleetConfig::from_toml_str(&format!("{ok}[[drone]]\nid='a'\nroute='r'\n[[drone]]\nid='a'\nroute='r'\n"), base, base).is_err());
+        assert!(FleetConfig::from_toml_str(
+            &format!("{ok}[[drone]]\nid='a'\nroute='r'\nrout='x'\n"),
+            base,
+            base
+        )
+        .is_err());
+        assert!(FleetConfig::from_toml_str(
+            &format!("{ok}[[drone]]\nid='a'\nroute='r'\n[[drone]]\nid='a'\nroute='r'\n"),
+            base,
+            base
+        )
+        .is_err());
     }
 }

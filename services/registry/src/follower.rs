@@ -72,7 +72,12 @@ pub struct FollowerConfig {
 
 impl FollowerConfig {
     /// A config with the [`defaults`].
-    pub fn new(route: impl Into<String>, public_key: VerifyingKey, backbone_sha256: impl Into<String>, cache_dir: impl Into<PathBuf>) -> Self {
+    pub fn new(
+        route: impl Into<String>,
+        public_key: VerifyingKey,
+        backbone_sha256: impl Into<String>,
+        cache_dir: impl Into<PathBuf>,
+    ) -> Self {
         Self {
             route: route.into(),
             public_key,
@@ -175,7 +180,7 @@ pub enum FollowEvent {
     /// A model is ready to swap in (`from_cache`: loaded from disk at start).
     Installed {
         /// The model.
-        model: VerifiedModel,
+        model: Box<VerifiedModel>,
         /// Loaded from the cache at start rather than fetched.
         from_cache: bool,
     },
@@ -202,11 +207,18 @@ pub enum FollowerError {
 }
 
 fn cache_paths(cache: &Path) -> (PathBuf, PathBuf, PathBuf) {
-    (cache.join("current.json"), cache.join("models"), cache.join("tmp"))
+    (
+        cache.join("current.json"),
+        cache.join("models"),
+        cache.join("tmp"),
+    )
 }
 
 /// Checks a signed manifest against the follower's settings (no fetching).
-pub fn check_manifest(cfg: &FollowerConfig, signed: &SignedManifest) -> Result<ManifestBody, Refusal> {
+pub fn check_manifest(
+    cfg: &FollowerConfig,
+    signed: &SignedManifest,
+) -> Result<ManifestBody, Refusal> {
     let body = signed.verify(&cfg.public_key).map_err(|e| match e {
         ManifestError::BadSignature(m) => Refusal::BadSignature(m),
         other => Refusal::Malformed(other.to_string()),
@@ -245,10 +257,14 @@ fn check_dir(dir: &Path, body: &ManifestBody) -> Result<(), Refusal> {
             found: sha,
         });
     }
-    let m = std::fs::read(dir.join(MODEL_MANIFEST_FILE)).map_err(|e| Refusal::BadContent(format!("{MODEL_MANIFEST_FILE}: {e}")))?;
-    let model: ModelManifest = serde_json::from_slice(&m).map_err(|e| Refusal::BadContent(format!("{MODEL_MANIFEST_FILE}: {e}")))?;
+    let m = std::fs::read(dir.join(MODEL_MANIFEST_FILE))
+        .map_err(|e| Refusal::BadContent(format!("{MODEL_MANIFEST_FILE}: {e}")))?;
+    let model: ModelManifest = serde_json::from_slice(&m)
+        .map_err(|e| Refusal::BadContent(format!("{MODEL_MANIFEST_FILE}: {e}")))?;
     if model != body.model {
-        return Err(Refusal::BadContent("model manifest differs from the signed one".into()));
+        return Err(Refusal::BadContent(
+            "model manifest differs from the signed one".into(),
+        ));
     }
     Ok(())
 }
@@ -280,7 +296,11 @@ pub fn load_last_good(cfg: &FollowerConfig) -> Option<VerifiedModel> {
     })
 }
 
-async fn fetch_artifact(session: &zenoh::Session, cfg: &FollowerConfig, body: &ManifestBody) -> Result<Vec<u8>, Refusal> {
+async fn fetch_artifact(
+    session: &zenoh::Session,
+    cfg: &FollowerConfig,
+    body: &ManifestBody,
+) -> Result<Vec<u8>, Refusal> {
     let n = body.chunk_count();
     let mut out = Vec::with_capacity(body.artifact_size as usize);
     let mut next = 0u64;
@@ -307,12 +327,17 @@ async fn fetch_artifact(session: &zenoh::Session, cfg: &FollowerConfig, body: &M
                     Ok(s) => Ok(Some(s.payload().to_bytes().into_owned())),
                     Err(_) => Ok(None),
                 },
-                Err(_) => Err(Refusal::Fetch(format!("no reply for chunk {}", next + k as u64))),
+                Err(_) => Err(Refusal::Fetch(format!(
+                    "no reply for chunk {}",
+                    next + k as u64
+                ))),
             });
         }
         for (k, r) in got.into_iter().enumerate() {
             let i = next + k as u64;
-            let expected = body.chunk_size.min(body.artifact_size - i * body.chunk_size);
+            let expected = body
+                .chunk_size
+                .min(body.artifact_size - i * body.chunk_size);
             match r? {
                 Some(bytes) if bytes.len() as u64 == expected => out.extend_from_slice(&bytes),
                 Some(bytes) => {
@@ -336,7 +361,12 @@ async fn fetch_artifact(session: &zenoh::Session, cfg: &FollowerConfig, body: &M
 
 /// Installs a verified artifact: unpack to tmp, check, rename into models/, update
 /// current.json.
-fn install(cfg: &FollowerConfig, signed: &SignedManifest, body: &ManifestBody, bytes: Option<&[u8]>) -> Result<VerifiedModel, Refusal> {
+fn install(
+    cfg: &FollowerConfig,
+    signed: &SignedManifest,
+    body: &ManifestBody,
+    bytes: Option<&[u8]>,
+) -> Result<VerifiedModel, Refusal> {
     let (current, models, tmp) = cache_paths(&cfg.cache_dir);
     let final_dir = models.join(&body.artifact_sha256);
     let cache_err = |e: &dyn std::fmt::Display| Refusal::Cache(e.to_string());
@@ -376,7 +406,11 @@ struct Worker<F> {
 
 impl<F: FnMut(FollowEvent)> Worker<F> {
     fn current_version(&self) -> Option<u64> {
-        self.current.lock().unwrap_or_else(|p| p.into_inner()).as_ref().map(|m| m.version)
+        self.current
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .as_ref()
+            .map(|m| m.version)
     }
 
     fn refuse(&mut self, version: Option<u64>, sha256: Option<String>, reason: Refusal) {
@@ -384,7 +418,11 @@ impl<F: FnMut(FollowEvent)> Worker<F> {
         if let (Some(v), Some(s), false) = (version, sha256.as_ref(), reason.is_transient()) {
             self.refused.insert((v, s.clone()));
         }
-        (self.on_event)(FollowEvent::Refused { version, sha256, reason });
+        (self.on_event)(FollowEvent::Refused {
+            version,
+            sha256,
+            reason,
+        });
     }
 
     async fn handle(&mut self, payload: &[u8]) {
@@ -393,7 +431,10 @@ impl<F: FnMut(FollowEvent)> Worker<F> {
             Err(e) => return self.refuse(None, None, Refusal::Malformed(e.to_string())),
         };
         let peek = signed.body_unverified().ok();
-        let (pv, ps) = (peek.as_ref().map(|b| b.version), peek.as_ref().map(|b| b.artifact_sha256.clone()));
+        let (pv, ps) = (
+            peek.as_ref().map(|b| b.version),
+            peek.as_ref().map(|b| b.artifact_sha256.clone()),
+        );
         if let (Some(v), Some(s)) = (pv, ps.as_ref()) {
             if self.refused.contains(&(v, s.clone())) {
                 return;
@@ -416,9 +457,15 @@ impl<F: FnMut(FollowEvent)> Worker<F> {
                 Ok(bytes) => {
                     let sha = sha256_hex(&bytes);
                     if bytes.len() as u64 != body.artifact_size {
-                        Err(Refusal::Truncated { expected: body.artifact_size, got: bytes.len() as u64 })
+                        Err(Refusal::Truncated {
+                            expected: body.artifact_size,
+                            got: bytes.len() as u64,
+                        })
                     } else if sha != body.artifact_sha256 {
-                        Err(Refusal::Sha256Mismatch { expected: body.artifact_sha256.clone(), found: sha })
+                        Err(Refusal::Sha256Mismatch {
+                            expected: body.artifact_sha256.clone(),
+                            found: sha,
+                        })
                     } else {
                         install(&self.cfg, &signed, &body, Some(&bytes))
                     }
@@ -430,14 +477,22 @@ impl<F: FnMut(FollowEvent)> Worker<F> {
             Ok(model) => {
                 tracing::info!(route = %self.cfg.route, version = model.version, sha256 = %model.sha256, "model installed");
                 *self.current.lock().unwrap_or_else(|p| p.into_inner()) = Some(model.clone());
-                (self.on_event)(FollowEvent::Installed { model, from_cache: false });
+                (self.on_event)(FollowEvent::Installed {
+                    model: Box::new(model),
+                    from_cache: false,
+                });
             }
             Err(r) => self.refuse(Some(body.version), Some(body.artifact_sha256), r),
         }
     }
 
     async fn query(&mut self) {
-        let replies = match self.session.get(keys::manifest(&self.cfg.route)).timeout(self.cfg.query_timeout).await {
+        let replies = match self
+            .session
+            .get(keys::manifest(&self.cfg.route))
+            .timeout(self.cfg.query_timeout)
+            .await
+        {
             Ok(r) => r,
             Err(e) => return tracing::debug!("manifest query failed: {e}"),
         };
@@ -455,9 +510,16 @@ impl<F: FnMut(FollowEvent)> Worker<F> {
     async fn run(mut self, mut stop: tokio::sync::oneshot::Receiver<()>) {
         if let Some(m) = load_last_good(&self.cfg) {
             *self.current.lock().unwrap_or_else(|p| p.into_inner()) = Some(m.clone());
-            (self.on_event)(FollowEvent::Installed { model: m, from_cache: true });
+            (self.on_event)(FollowEvent::Installed {
+                model: Box::new(m),
+                from_cache: true,
+            });
         }
-        let sub = match self.session.declare_subscriber(keys::manifest(&self.cfg.route)).await {
+        let sub = match self
+            .session
+            .declare_subscriber(keys::manifest(&self.cfg.route))
+            .await
+        {
             Ok(s) => s,
             Err(e) => return tracing::error!("cannot subscribe to manifests: {e}"),
         };
@@ -493,7 +555,8 @@ impl Follower {
         cfg: FollowerConfig,
         on_event: impl FnMut(FollowEvent) + Send + 'static,
     ) -> Result<Self, FollowerError> {
-        std::fs::create_dir_all(&cfg.cache_dir).map_err(|e| IoError::new("create dir", &cfg.cache_dir, e))?;
+        std::fs::create_dir_all(&cfg.cache_dir)
+            .map_err(|e| IoError::new("create dir", &cfg.cache_dir, e))?;
         let current = Arc::new(Mutex::new(None));
         let (tx, rx) = tokio::sync::oneshot::channel();
         let worker = Worker {
@@ -520,7 +583,10 @@ impl Follower {
 
     /// The model in use now (the last one installed), if any.
     pub fn current(&self) -> Option<VerifiedModel> {
-        self.current.lock().unwrap_or_else(|p| p.into_inner()).clone()
+        self.current
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
     }
 }
 

@@ -12,7 +12,11 @@ use std::path::PathBuf;
 use tracing_subscriber::EnvFilter;
 
 #[derive(Debug, Parser)]
-#[command(name = "skylane-registry", version, about = "skylane's signed model registry over Zenoh")]
+#[command(
+    name = "skylane-registry",
+    version,
+    about = "skylane's signed model registry over Zenoh"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
@@ -95,7 +99,11 @@ fn event_json(e: &FollowEvent) -> serde_json::Value {
             "event": "installed", "version": model.version, "sha256": model.sha256,
             "dir": model.dir, "from_cache": from_cache,
         }),
-        FollowEvent::Refused { version, sha256, reason } => serde_json::json!({
+        FollowEvent::Refused {
+            version,
+            sha256,
+            reason,
+        } => serde_json::json!({
             "event": "refused", "version": version, "sha256": sha256,
             "reason": reason.to_string(), "transient": reason.is_transient(),
         }),
@@ -105,23 +113,59 @@ fn event_json(e: &FollowEvent) -> serde_json::Value {
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
-        .with_env_filter(EnvFilter::try_from_env("SKYLANE_LOG").unwrap_or_else(|_| EnvFilter::new("info")))
+        .with_env_filter(
+            EnvFilter::try_from_env("SKYLANE_LOG").unwrap_or_else(|_| EnvFilter::new("info")),
+        )
         .with_writer(std::io::stderr)
         .init();
     match Cli::parse().cmd {
-        Cmd::Serve { store, public_key, poll_ms, net } => {
-            let public_key = public_key.map(|p| load_verifying_key(&p)).transpose().context("public key")?;
-            let zenoh = peer_config(net.zenoh_config.as_deref(), &Endpoints { listen: net.listen, connect: net.connect })?;
+        Cmd::Serve {
+            store,
+            public_key,
+            poll_ms,
+            net,
+        } => {
+            let public_key = public_key
+                .map(|p| load_verifying_key(&p))
+                .transpose()
+                .context("public key")?;
+            let zenoh = peer_config(
+                net.zenoh_config.as_deref(),
+                &Endpoints {
+                    listen: net.listen,
+                    connect: net.connect,
+                },
+            )?;
             service::run(
-                ServiceConfig { store, zenoh, poll_interval: std::time::Duration::from_millis(poll_ms.max(1)), public_key },
+                ServiceConfig {
+                    store,
+                    zenoh,
+                    poll_interval: std::time::Duration::from_millis(poll_ms.max(1)),
+                    public_key,
+                },
                 shutdown_signal(),
             )
             .await?;
         }
-        Cmd::Follow { route, public_key, backbone_sha256, cache, requery_ms, net } => {
+        Cmd::Follow {
+            route,
+            public_key,
+            backbone_sha256,
+            cache,
+            requery_ms,
+            net,
+        } => {
             let key = load_verifying_key(&public_key).context("public key")?;
-            let zenoh = peer_config(net.zenoh_config.as_deref(), &Endpoints { listen: net.listen, connect: net.connect })?;
-            let session = zenoh::open(zenoh).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+            let zenoh = peer_config(
+                net.zenoh_config.as_deref(),
+                &Endpoints {
+                    listen: net.listen,
+                    connect: net.connect,
+                },
+            )?;
+            let session = zenoh::open(zenoh)
+                .await
+                .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
             let mut cfg = FollowerConfig::new(route, key, backbone_sha256, cache);
             if let Some(ms) = requery_ms {
                 cfg.requery_interval = std::time::Duration::from_millis(ms.max(1));
@@ -131,7 +175,10 @@ async fn main() -> anyhow::Result<()> {
             })?;
             shutdown_signal().await;
             drop(follower);
-            session.close().await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+            session
+                .close()
+                .await
+                .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
         }
     }
     Ok(())

@@ -74,7 +74,8 @@ fn signed_bytes(body: &str) -> Vec<u8> {
 impl SignedManifest {
     /// Signs `body` with the fleet's secret key.
     pub fn sign(body: &ManifestBody, key: &SigningKey) -> Result<Self, ManifestError> {
-        let text = serde_json::to_string(body).map_err(|e| ManifestError::Serialise(e.to_string()))?;
+        let text =
+            serde_json::to_string(body).map_err(|e| ManifestError::Serialise(e.to_string()))?;
         let sig = key.sign(&signed_bytes(&text));
         Ok(Self {
             format_version: SIGNED_MANIFEST_VERSION,
@@ -87,16 +88,31 @@ impl SignedManifest {
     /// Checks the signature against the fleet's public key and the format versions;
     /// returns the body.
     pub fn verify(&self, key: &VerifyingKey) -> Result<ManifestBody, ManifestError> {
-        check_version("signed manifest", self.format_version, SIGNED_MANIFEST_VERSION)?;
+        check_version(
+            "signed manifest",
+            self.format_version,
+            SIGNED_MANIFEST_VERSION,
+        )?;
         let sig_bytes: [u8; 64] = hex::decode(&self.signature)
             .ok()
             .and_then(|b| b.try_into().ok())
             .ok_or_else(|| ManifestError::BadSignature("not 64 hex bytes".into()))?;
-        key.verify_strict(&signed_bytes(&self.body), &Signature::from_bytes(&sig_bytes))
-            .map_err(|e| ManifestError::BadSignature(e.to_string()))?;
+        key.verify_strict(
+            &signed_bytes(&self.body),
+            &Signature::from_bytes(&sig_bytes),
+        )
+        .map_err(|e| ManifestError::BadSignature(e.to_string()))?;
         let body = self.body_unverified()?;
-        check_version("manifest body", body.format_version, SIGNED_MANIFEST_VERSION)?;
-        check_version("model manifest", body.model.format_version, MODEL_MANIFEST_VERSION)?;
+        check_version(
+            "manifest body",
+            body.format_version,
+            SIGNED_MANIFEST_VERSION,
+        )?;
+        check_version(
+            "model manifest",
+            body.model.format_version,
+            MODEL_MANIFEST_VERSION,
+        )?;
         Ok(body)
     }
 
@@ -175,12 +191,21 @@ pub(crate) mod tests {
         let s = SignedManifest::sign(&b, &sk).expect("sign");
         let back = SignedManifest::from_json(s.to_json().expect("json").as_bytes()).expect("parse");
         assert_eq!(back.verify(&sk.verifying_key()).expect("verify"), b);
-        assert!(matches!(back.verify(&other.verifying_key()), Err(ManifestError::BadSignature(_))));
+        assert!(matches!(
+            back.verify(&other.verifying_key()),
+            Err(ManifestError::BadSignature(_))
+        ));
         let mut t = back.clone();
         t.body = t.body.replace("\"version\":3", "\"version\":4");
-        assert!(matches!(t.verify(&sk.verifying_key()), Err(ManifestError::BadSignature(_))));
+        assert!(matches!(
+            t.verify(&sk.verifying_key()),
+            Err(ManifestError::BadSignature(_))
+        ));
         let mut t = back;
         t.signature = "00".into();
-        assert!(matches!(t.verify(&sk.verifying_key()), Err(ManifestError::BadSignature(_))));
+        assert!(matches!(
+            t.verify(&sk.verifying_key()),
+            Err(ManifestError::BadSignature(_))
+        ));
     }
 }

@@ -76,7 +76,8 @@ pub fn peer_config(file: Option<&Path>, ep: &Endpoints) -> Result<zenoh::Config,
 pub async fn wait_for_peers(session: &zenoh::Session, n: usize, timeout: Duration) -> bool {
     let deadline = tokio::time::Instant::now() + timeout;
     loop {
-        let peers = session.info().peers_zid().await.count() + session.info().routers_zid().await.count();
+        let peers =
+            session.info().peers_zid().await.count() + session.info().routers_zid().await.count();
         if peers >= n {
             return true;
         }
@@ -93,10 +94,17 @@ mod tests {
 
     #[test]
     fn configs_build_and_repository_files_parse() {
-        let ep = Endpoints { listen: vec!["tcp/127.0.0.1:0".into()], connect: vec!["tcp/127.0.0.1:1".into()] };
+        let ep = Endpoints {
+            listen: vec!["tcp/127.0.0.1:0".into()],
+            connect: vec!["tcp/127.0.0.1:1".into()],
+        };
         peer_config(None, &ep).expect("default");
         let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
-        for f in ["fleet-config/zenoh/registry.json5", "fleet-config/zenoh/telemetry.json5", "fleet-config/zenoh/drone.json5"] {
+        for f in [
+            "fleet-config/zenoh/registry.json5",
+            "fleet-config/zenoh/telemetry.json5",
+            "fleet-config/zenoh/drone.json5",
+        ] {
             peer_config(Some(&root.join(f)), &ep).unwrap_or_else(|e| panic!("{f}: {e}"));
         }
         zenoh::Config::from_file(root.join("deploy/zenohd/router.json5")).expect("router config");

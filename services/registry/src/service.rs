@@ -69,7 +69,11 @@ fn lock(s: &Shared) -> std::sync::MutexGuard<'_, State> {
 }
 
 /// Rescans the store; returns the routes whose current version changed.
-fn rescan(store: &Store, state: &Shared, key: Option<&VerifyingKey>) -> Result<Vec<(String, SignedManifest)>, StoreError> {
+fn rescan(
+    store: &Store,
+    state: &Shared,
+    key: Option<&VerifyingKey>,
+) -> Result<Vec<(String, SignedManifest)>, StoreError> {
     let mut current = BTreeMap::new();
     let mut objects = HashMap::new();
     for rv in store.list()? {
@@ -127,18 +131,27 @@ fn current_json(state: &Shared) -> String {
 }
 
 /// Runs the service until `shutdown` resolves.
-pub async fn run(cfg: ServiceConfig, shutdown: impl std::future::Future<Output = ()>) -> Result<(), ServiceError> {
+pub async fn run(
+    cfg: ServiceConfig,
+    shutdown: impl std::future::Future<Output = ()>,
+) -> Result<(), ServiceError> {
     let store = Store::open(&cfg.store)?;
     let session = zenoh::open(cfg.zenoh).await.map_err(zerr)?;
     let state: Shared = Arc::default();
     let key = cfg.public_key;
 
-    let manifest_q = session.declare_queryable(keys::MANIFEST_ALL).await.map_err(zerr)?;
+    let manifest_q = session
+        .declare_queryable(keys::MANIFEST_ALL)
+        .await
+        .map_err(zerr)?;
     let artifact_q = session
         .declare_queryable(format!("{}/registry/artifact/**", keys::ROOT))
         .await
         .map_err(zerr)?;
-    let control_q = session.declare_queryable(keys::REGISTRY_CONTROL).await.map_err(zerr)?;
+    let control_q = session
+        .declare_queryable(keys::REGISTRY_CONTROL)
+        .await
+        .map_err(zerr)?;
 
     let changed = rescan(&store, &state, key.as_ref())?;
     tracing::info!(routes = changed.len(), store = %cfg.store.display(), "registry serving");
@@ -176,10 +189,15 @@ pub async fn run(cfg: ServiceConfig, shutdown: impl std::future::Future<Output =
         while let Ok(q) = artifact_q.recv_async().await {
             let ke = q.key_expr().as_str().to_string();
             let mut parts = ke.rsplit('/');
-            let (idx, sha) = (parts.next().and_then(|i| i.parse::<u64>().ok()), parts.next());
+            let (idx, sha) = (
+                parts.next().and_then(|i| i.parse::<u64>().ok()),
+                parts.next(),
+            );
             let chunk_size = sha.and_then(|s| lock(&st).objects.get(s).map(|o| o.1));
             let result = match (idx, sha, chunk_size) {
-                (Some(i), Some(sha), Some(cs)) => store2.read_chunk(sha, i, cs).map_err(|e| e.to_string()),
+                (Some(i), Some(sha), Some(cs)) => {
+                    store2.read_chunk(sha, i, cs).map_err(|e| e.to_string())
+                }
                 _ => Ok(None),
             };
             let r = match result {
@@ -240,7 +258,10 @@ pub async fn run(cfg: ServiceConfig, shutdown: impl std::future::Future<Output =
 /// Asks a running registry to rescan its store now (what `skylane registry publish` does
 /// after writing a version); returns the current manifests it answered with, or `None`
 /// when no registry answered within `timeout`.
-pub async fn request_rescan(session: &zenoh::Session, timeout: Duration) -> Result<Option<Vec<SignedManifest>>, ServiceError> {
+pub async fn request_rescan(
+    session: &zenoh::Session,
+    timeout: Duration,
+) -> Result<Option<Vec<SignedManifest>>, ServiceError> {
     let replies = session
         .get(keys::REGISTRY_CONTROL)
         .timeout(timeout)
@@ -248,7 +269,8 @@ pub async fn request_rescan(session: &zenoh::Session, timeout: Duration) -> Resu
         .map_err(zerr)?;
     while let Ok(r) = replies.recv_async().await {
         if let Ok(s) = r.into_result() {
-            let list: Vec<SignedManifest> = serde_json::from_slice(&s.payload().to_bytes()).map_err(zerr)?;
+            let list: Vec<SignedManifest> =
+                serde_json::from_slice(&s.payload().to_bytes()).map_err(zerr)?;
             return Ok(Some(list));
         }
     }

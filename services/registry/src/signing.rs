@@ -60,7 +60,10 @@ pub fn init_keys(dir: &Path) -> Result<(KeyPaths, VerifyingKey), KeyError> {
     let sk = SigningKey::from_bytes(&seed);
     let vk = sk.verifying_key();
     write_private(&paths.secret, hex::encode(sk.to_bytes()).as_bytes())?;
-    crate::fsutil::write_atomic(&paths.public, format!("{}\n", hex::encode(vk.to_bytes())).as_bytes())?;
+    crate::fsutil::write_atomic(
+        &paths.public,
+        format!("{}\n", hex::encode(vk.to_bytes())).as_bytes(),
+    )?;
     Ok((paths, vk))
 }
 
@@ -73,7 +76,9 @@ fn write_private(path: &Path, bytes: &[u8]) -> Result<(), IoError> {
         use std::os::unix::fs::OpenOptionsExt;
         opts.mode(0o600);
     }
-    let mut f = opts.open(path).map_err(|e| IoError::new("create", path, e))?;
+    let mut f = opts
+        .open(path)
+        .map_err(|e| IoError::new("create", path, e))?;
     f.write_all(bytes)
         .and_then(|_| f.write_all(b"\n"))
         .and_then(|_| f.sync_all())
@@ -90,13 +95,21 @@ fn read_key_bytes(path: &Path) -> Result<[u8; 32], KeyError> {
 
 /// Loads a secret key file (or a key directory holding [`SECRET_KEY_FILE`]).
 pub fn load_signing_key(path: &Path) -> Result<SigningKey, KeyError> {
-    let p = if path.is_dir() { path.join(SECRET_KEY_FILE) } else { path.to_path_buf() };
+    let p = if path.is_dir() {
+        path.join(SECRET_KEY_FILE)
+    } else {
+        path.to_path_buf()
+    };
     Ok(SigningKey::from_bytes(&read_key_bytes(&p)?))
 }
 
 /// Loads a public key file (or a key directory holding [`PUBLIC_KEY_FILE`]).
 pub fn load_verifying_key(path: &Path) -> Result<VerifyingKey, KeyError> {
-    let p = if path.is_dir() { path.join(PUBLIC_KEY_FILE) } else { path.to_path_buf() };
+    let p = if path.is_dir() {
+        path.join(PUBLIC_KEY_FILE)
+    } else {
+        path.to_path_buf()
+    };
     VerifyingKey::from_bytes(&read_key_bytes(&p)?).map_err(|_| KeyError::Malformed(p))
 }
 
@@ -114,16 +127,30 @@ mod tests {
         let d = tempfile::tempdir().expect("tmp");
         let (paths, vk) = init_keys(&d.path().join("keys")).expect("init");
         assert_eq!(load_verifying_key(&paths.public).expect("pub"), vk);
-        assert_eq!(load_signing_key(&d.path().join("keys")).expect("sk").verifying_key(), vk);
-        assert!(matches!(init_keys(&d.path().join("keys")), Err(KeyError::Exists(_))));
+        assert_eq!(
+            load_signing_key(&d.path().join("keys"))
+                .expect("sk")
+                .verifying_key(),
+            vk
+        );
+        assert!(matches!(
+            init_keys(&d.path().join("keys")),
+            Err(KeyError::Exists(_))
+        ));
         // This source tree is a git repository.
         let inside = Path::new(env!("CARGO_MANIFEST_DIR")).join("target-keys-test");
-        assert!(matches!(init_keys(&inside), Err(KeyError::InsideRepository { .. })));
+        assert!(matches!(
+            init_keys(&inside),
+            Err(KeyError::InsideRepository { .. })
+        ));
         assert!(!inside.exists());
         #[cfg(unix)]
         {
             use std::os::unix::fs::PermissionsExt;
-            let mode = std::fs::metadata(&paths.secret).expect("m").permissions().mode();
+            let mode = std::fs::metadata(&paths.secret)
+                .expect("m")
+                .permissions()
+                .mode();
             assert_eq!(mode & 0o777, 0o600);
         }
     }

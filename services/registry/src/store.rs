@@ -37,11 +37,14 @@ pub fn valid_route_name(s: &str) -> bool {
 pub fn read_model_dir(dir: &Path) -> Result<ModelManifest, StoreError> {
     let mpath = dir.join(MODEL_MANIFEST_FILE);
     let text = std::fs::read(&mpath).map_err(|_| StoreError::NoModelManifest(dir.to_path_buf()))?;
-    let model: ModelManifest =
-        serde_json::from_slice(&text).map_err(|_| StoreError::NoModelManifest(dir.to_path_buf()))?;
+    let model: ModelManifest = serde_json::from_slice(&text)
+        .map_err(|_| StoreError::NoModelManifest(dir.to_path_buf()))?;
     let archive = pack_dir(dir)?;
     let entries = crate::archive::parse(&archive)?;
-    if !entries.iter().any(|e| sha256_hex(e.bytes) == model.weights_sha256) {
+    if !entries
+        .iter()
+        .any(|e| sha256_hex(e.bytes) == model.weights_sha256)
+    {
         return Err(StoreError::WeightsMissing {
             dir: dir.to_path_buf(),
             sha256: model.weights_sha256,
@@ -125,7 +128,12 @@ impl Store {
 
     /// Reads chunk `index` (of `chunk_size` bytes) of an object; `None` past its end or
     /// when the object is absent.
-    pub fn read_chunk(&self, sha256: &str, index: u64, chunk_size: u64) -> Result<Option<Vec<u8>>, StoreError> {
+    pub fn read_chunk(
+        &self,
+        sha256: &str,
+        index: u64,
+        chunk_size: u64,
+    ) -> Result<Option<Vec<u8>>, StoreError> {
         if !is_sha256_hex(sha256) || chunk_size == 0 {
             return Ok(None);
         }
@@ -288,7 +296,12 @@ impl Store {
 
     /// Makes the artifact of `to_version` current again, as a new version (versions only
     /// grow, so drones can refuse replayed old manifests).
-    pub fn rollback(&self, route: &str, to_version: u64, key: &SigningKey) -> Result<ManifestBody, StoreError> {
+    pub fn rollback(
+        &self,
+        route: &str,
+        to_version: u64,
+        key: &SigningKey,
+    ) -> Result<ManifestBody, StoreError> {
         let old = self.manifest(route, to_version)?.body_unverified()?;
         if !self.verify_object(&old.artifact_sha256)? {
             return Err(StoreError::CorruptObject(old.artifact_sha256));
@@ -314,7 +327,11 @@ pub(crate) mod tests {
         std::fs::create_dir_all(dir).expect("mk");
         std::fs::write(dir.join("head.safetensors"), weights).expect("w");
         let m = model_manifest(route, backbone_sha, &sha256_hex(weights));
-        std::fs::write(dir.join(MODEL_MANIFEST_FILE), serde_json::to_vec_pretty(&m).expect("j")).expect("w");
+        std::fs::write(
+            dir.join(MODEL_MANIFEST_FILE),
+            serde_json::to_vec_pretty(&m).expect("j"),
+        )
+        .expect("w");
     }
 
     #[test]
@@ -338,22 +355,45 @@ pub(crate) mod tests {
         // Chunks reassemble the artifact.
         let mut all = Vec::new();
         for i in 0..rb.chunk_count() {
-            all.extend(store.read_chunk(&rb.artifact_sha256, i, rb.chunk_size).expect("c").expect("some"));
+            all.extend(
+                store
+                    .read_chunk(&rb.artifact_sha256, i, rb.chunk_size)
+                    .expect("c")
+                    .expect("some"),
+            );
         }
         assert_eq!(sha256_hex(&all), rb.artifact_sha256);
-        assert!(store.read_chunk(&rb.artifact_sha256, rb.chunk_count(), rb.chunk_size).expect("c").is_none());
+        assert!(store
+            .read_chunk(&rb.artifact_sha256, rb.chunk_count(), rb.chunk_size)
+            .expect("c")
+            .is_none());
         // A model of another route is refused, a missing version too.
         let m3 = tmp.path().join("m3");
         write_model_dir(&m3, "r2", &"aa".repeat(32), &[3u8; 10]);
-        assert!(matches!(store.publish("r1", &m3, &key, 1024), Err(StoreError::WrongRoute { .. })));
-        assert!(matches!(store.rollback("r1", 9, &key), Err(StoreError::NoSuchVersion { .. })));
-        assert!(matches!(store.publish("../x", &m1, &key, 1024), Err(StoreError::BadRoute(_))));
+        assert!(matches!(
+            store.publish("r1", &m3, &key, 1024),
+            Err(StoreError::WrongRoute { .. })
+        ));
+        assert!(matches!(
+            store.rollback("r1", 9, &key),
+            Err(StoreError::NoSuchVersion { .. })
+        ));
+        assert!(matches!(
+            store.publish("../x", &m1, &key, 1024),
+            Err(StoreError::BadRoute(_))
+        ));
         // Reopen: nothing lost.
         let again = Store::open(tmp.path().join("store")).expect("reopen");
         assert_eq!(again.versions("r1").expect("v"), vec![1, 2, 3]);
         assert_eq!(again.list().expect("list")[0].versions.len(), 3);
         // A stray temp file (a crash mid-write) is not a version.
-        std::fs::write(again.root().join("manifests/r1/.00000000000000000004.json.tmp-1-0"), b"{").expect("w");
+        std::fs::write(
+            again
+                .root()
+                .join("manifests/r1/.00000000000000000004.json.tmp-1-0"),
+            b"{",
+        )
+        .expect("w");
         assert_eq!(again.versions("r1").expect("v"), vec![1, 2, 3]);
     }
 
@@ -363,6 +403,9 @@ pub(crate) mod tests {
         let m = tmp.path().join("m");
         write_model_dir(&m, "r1", &"aa".repeat(32), &[1u8; 10]);
         std::fs::write(m.join("head.safetensors"), b"other").expect("w");
-        assert!(matches!(read_model_dir(&m), Err(StoreError::WeightsMissing { .. })));
+        assert!(matches!(
+            read_model_dir(&m),
+            Err(StoreError::WeightsMissing { .. })
+        ));
     }
 }

@@ -50,16 +50,26 @@ impl FlightTracker {
     }
 
     fn take_from_missing(&mut self, seq: u64) -> bool {
-        let Some(i) = self.missing.iter().position(|r| r.start <= seq && seq < r.end) else {
+        let Some(i) = self
+            .missing
+            .iter()
+            .position(|r| r.start <= seq && seq < r.end)
+        else {
             return false;
         };
         let r = self.missing[i];
         let mut repl = Vec::new();
         if r.start < seq {
-            repl.push(SeqRange { start: r.start, end: seq });
+            repl.push(SeqRange {
+                start: r.start,
+                end: seq,
+            });
         }
         if seq + 1 < r.end {
-            repl.push(SeqRange { start: seq + 1, end: r.end });
+            repl.push(SeqRange {
+                start: seq + 1,
+                end: r.end,
+            });
         }
         self.missing.splice(i..=i, repl);
         true
@@ -70,7 +80,10 @@ impl FlightTracker {
         if s.seq >= self.next_seq {
             if s.seq > self.next_seq {
                 tracing::warn!(drone = %self.drone_id, flight = %self.flight_id, from = self.next_seq, to = s.seq, "telemetry gap");
-                self.missing.push(SeqRange { start: self.next_seq, end: s.seq });
+                self.missing.push(SeqRange {
+                    start: self.next_seq,
+                    end: s.seq,
+                });
             }
             self.next_seq = s.seq + 1;
             self.state = s.state;
@@ -93,7 +106,12 @@ impl FlightTracker {
                 .last()
                 .is_some_and(|m| &m.sha256 == sha && m.version == s.model_version);
             if !known {
-                self.models.push(ModelSeen { sha256: sha.clone(), version: s.model_version, first_seq: s.seq, first_time_s: s.time_s });
+                self.models.push(ModelSeen {
+                    sha256: sha.clone(),
+                    version: s.model_version,
+                    first_seq: s.seq,
+                    first_time_s: s.time_s,
+                });
             }
         }
         true
@@ -182,7 +200,15 @@ mod tests {
     }
 
     fn route() -> Route {
-        Route::new("r", WorldSpec { kind: WorldKind::Blocks, seed: 1 }, vec![Point2::new(0.0, 0.0), Point2::new(0.0, 10.0)]).expect("route")
+        Route::new(
+            "r",
+            WorldSpec {
+                kind: WorldKind::Blocks,
+                seed: 1,
+            },
+            vec![Point2::new(0.0, 0.0), Point2::new(0.0, 10.0)],
+        )
+        .expect("route")
     }
 
     #[test]
@@ -193,11 +219,24 @@ mod tests {
             t.push(&sample(seq, 1.0, seq as f64));
         }
         let rep = t.report(true);
-        assert_eq!(rep.missing, vec![SeqRange { start: 3, end: 4 }, SeqRange { start: 5, end: 6 }]);
-        assert_eq!((rep.missing_count, rep.duplicates, rep.late, rep.samples), (2, 1, 1, 6));
+        assert_eq!(
+            rep.missing,
+            vec![SeqRange { start: 3, end: 4 }, SeqRange { start: 5, end: 6 }]
+        );
+        assert_eq!(
+            (rep.missing_count, rep.duplicates, rep.late, rep.samples),
+            (2, 1, 1, 6)
+        );
         // Every position is 1 m off the x=0 route: MCTD 1.
         assert!((rep.mctd_m.expect("mctd") - 1.0).abs() < 1e-12);
-        let batch = skylane_core::mwmd(&r.waypoints, &rep.path.iter().map(|p| Point2::new(p[0], p[1])).collect::<Vec<_>>()).expect("m");
+        let batch = skylane_core::mwmd(
+            &r.waypoints,
+            &rep.path
+                .iter()
+                .map(|p| Point2::new(p[0], p[1]))
+                .collect::<Vec<_>>(),
+        )
+        .expect("m");
         assert!((rep.mwmd_m.expect("mwmd") - batch).abs() < 1e-12);
         // Restoring gives identical figures and gap state.
         let back = FlightTracker::restore(&rep, Some(&r)).report(true);

@@ -10,7 +10,11 @@ use std::path::PathBuf;
 use tracing_subscriber::EnvFilter;
 
 #[derive(Debug, Parser)]
-#[command(name = "skylane-telemetry", version, about = "skylane's fleet telemetry service")]
+#[command(
+    name = "skylane-telemetry",
+    version,
+    about = "skylane's fleet telemetry service"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
@@ -100,12 +104,25 @@ async fn shutdown_signal() {
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
-        .with_env_filter(EnvFilter::try_from_env("SKYLANE_LOG").unwrap_or_else(|_| EnvFilter::new("info")))
+        .with_env_filter(
+            EnvFilter::try_from_env("SKYLANE_LOG").unwrap_or_else(|_| EnvFilter::new("info")),
+        )
         .with_writer(std::io::stderr)
         .init();
     match Cli::parse().cmd {
-        Cmd::Serve { routes_dir, state_dir, snapshot_ms, net } => {
-            let zenoh = peer_config(net.zenoh_config.as_deref(), &Endpoints { listen: net.listen, connect: net.connect })?;
+        Cmd::Serve {
+            routes_dir,
+            state_dir,
+            snapshot_ms,
+            net,
+        } => {
+            let zenoh = peer_config(
+                net.zenoh_config.as_deref(),
+                &Endpoints {
+                    listen: net.listen,
+                    connect: net.connect,
+                },
+            )?;
             let cfg = TelemetryConfig {
                 zenoh,
                 routes_dir: routes_dir.unwrap_or_else(skylane_core::default_routes_dir),
@@ -114,11 +131,31 @@ async fn main() -> anyhow::Result<()> {
             };
             service::run(cfg, shutdown_signal()).await?;
         }
-        Cmd::Simulate { route, routes_dir, drones, prefix, flight, rate_hz, first_seq, end_seq, finish, wait_subscriber_ms, net } => {
+        Cmd::Simulate {
+            route,
+            routes_dir,
+            drones,
+            prefix,
+            flight,
+            rate_hz,
+            first_seq,
+            end_seq,
+            finish,
+            wait_subscriber_ms,
+            net,
+        } => {
             let routes_dir = routes_dir.unwrap_or_else(skylane_core::default_routes_dir);
             let route = skylane_core::Route::resolve(&route, &routes_dir).context("route")?;
-            let zenoh = peer_config(net.zenoh_config.as_deref(), &Endpoints { listen: net.listen, connect: net.connect })?;
-            let session = zenoh::open(zenoh).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+            let zenoh = peer_config(
+                net.zenoh_config.as_deref(),
+                &Endpoints {
+                    listen: net.listen,
+                    connect: net.connect,
+                },
+            )?;
+            let session = zenoh::open(zenoh)
+                .await
+                .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
             let spec = SimSpec {
                 drones: (1..=drones).map(|i| format!("{prefix}-{i}")).collect(),
                 route,
@@ -130,9 +167,17 @@ async fn main() -> anyhow::Result<()> {
                 model: None,
                 wait_for_subscriber: wait_subscriber_ms.map(std::time::Duration::from_millis),
             };
-            let stats = simulate::run(&session, &spec).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
-            println!("{}", serde_json::json!({"published": stats.published, "elapsed_s": stats.elapsed_s, "late_ticks": stats.late_ticks}));
-            session.close().await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+            let stats = simulate::run(&session, &spec)
+                .await
+                .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+            println!(
+                "{}",
+                serde_json::json!({"published": stats.published, "elapsed_s": stats.elapsed_s, "late_ticks": stats.late_ticks})
+            );
+            session
+                .close()
+                .await
+                .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
         }
     }
     Ok(())

@@ -114,7 +114,10 @@ impl Aggregate {
     fn of<'a>(fl: impl Iterator<Item = &'a FlightReport> + Clone) -> Self {
         Self {
             flights: fl.clone().count(),
-            completed: fl.clone().filter(|f| f.completion.is_some_and(|c| c.is_completed())).count(),
+            completed: fl
+                .clone()
+                .filter(|f| f.completion.is_some_and(|c| c.is_completed()))
+                .count(),
             samples: fl.clone().map(|f| f.samples).sum(),
             missing: fl.clone().map(|f| f.missing_count).sum(),
             mean_mwmd_m: mean(fl.clone().map(|f| f.mwmd_m)),
@@ -170,7 +173,11 @@ pub struct FleetReport {
 
 impl FleetReport {
     /// Builds the aggregates from flights and liveliness.
-    pub fn build(flights: Vec<FlightReport>, alive: &BTreeMap<String, bool>, rejected_samples: u64) -> Self {
+    pub fn build(
+        flights: Vec<FlightReport>,
+        alive: &BTreeMap<String, bool>,
+        rejected_samples: u64,
+    ) -> Self {
         let mut ids: BTreeMap<String, bool> = alive.clone();
         for f in &flights {
             ids.entry(f.drone_id.clone()).or_insert(false);
@@ -194,11 +201,17 @@ impl FleetReport {
         route_names.dedup();
         let routes = route_names
             .iter()
-            .map(|r| RouteReport { route: r.to_string(), totals: Aggregate::of(flights.iter().filter(|f| f.route == *r)) })
+            .map(|r| RouteReport {
+                route: r.to_string(),
+                totals: Aggregate::of(flights.iter().filter(|f| f.route == *r)),
+            })
             .collect();
         Self {
             format_version: REPORT_VERSION,
-            generated_unix_s: std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0),
+            generated_unix_s: std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.as_secs())
+                .unwrap_or(0),
             rejected_samples,
             fleet: Aggregate::of(flights.iter()),
             drones_alive: ids.values().filter(|a| **a).count(),
@@ -213,22 +226,79 @@ impl FleetReport {
         let f = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.3}"));
         let mut s = String::new();
         let _ = writeln!(s, "flights ({}):", self.flights.len());
-        let _ = writeln!(s, "  {:<12} {:<22} {:<12} {:>7} {:>7} {:>8} {:>8} {:<10} {:<12} model", "drone", "flight", "route", "samples", "missing", "MWMD m", "MCTD m", "state", "completion");
+        let _ = writeln!(
+            s,
+            "  {:<12} {:<22} {:<12} {:>7} {:>7} {:>8} {:>8} {:<10} {:<12} model",
+            "drone",
+            "flight",
+            "route",
+            "samples",
+            "missing",
+            "MWMD m",
+            "MCTD m",
+            "state",
+            "completion"
+        );
         for fl in &self.flights {
-            let comp = fl.completion.map_or("-".to_string(), |c| completion_word(&c).to_string());
-            let model = fl.models.last().map_or("-".to_string(), |m| format!("v{} {}", m.version.map_or("?".into(), |v| v.to_string()), short(&m.sha256)));
-            let _ = writeln!(s, "  {:<12} {:<22} {:<12} {:>7} {:>7} {:>8} {:>8} {:<10} {:<12} {}", fl.drone_id, fl.flight_id, fl.route, fl.samples, fl.missing_count, f(fl.mwmd_m), f(fl.mctd_m), state_word(fl.state), comp, model);
+            let comp = fl
+                .completion
+                .map_or("-".to_string(), |c| completion_word(&c).to_string());
+            let model = fl.models.last().map_or("-".to_string(), |m| {
+                format!(
+                    "v{} {}",
+                    m.version.map_or("?".into(), |v| v.to_string()),
+                    short(&m.sha256)
+                )
+            });
+            let _ = writeln!(
+                s,
+                "  {:<12} {:<22} {:<12} {:>7} {:>7} {:>8} {:>8} {:<10} {:<12} {}",
+                fl.drone_id,
+                fl.flight_id,
+                fl.route,
+                fl.samples,
+                fl.missing_count,
+                f(fl.mwmd_m),
+                f(fl.mctd_m),
+                state_word(fl.state),
+                comp,
+                model
+            );
         }
-        let _ = writeln!(s, "drones ({}, {} alive):", self.drones.len(), self.drones_alive);
+        let _ = writeln!(
+            s,
+            "drones ({}, {} alive):",
+            self.drones.len(),
+            self.drones_alive
+        );
         for d in &self.drones {
             let _ = writeln!(s, "  {:<12} alive={:<5} flights={} completed={} samples={} missing={} MWMD={} MCTD={} model={}", d.drone_id, d.alive, d.totals.flights, d.totals.completed, d.totals.samples, d.totals.missing, f(d.totals.mean_mwmd_m), f(d.totals.mean_mctd_m), d.model_sha256.as_deref().map_or("-".into(), short));
         }
         let _ = writeln!(s, "routes ({}):", self.routes.len());
         for r in &self.routes {
-            let _ = writeln!(s, "  {:<12} flights={} completed={} MWMD={} MCTD={} missing={}", r.route, r.totals.flights, r.totals.completed, f(r.totals.mean_mwmd_m), f(r.totals.mean_mctd_m), r.totals.missing);
+            let _ = writeln!(
+                s,
+                "  {:<12} flights={} completed={} MWMD={} MCTD={} missing={}",
+                r.route,
+                r.totals.flights,
+                r.totals.completed,
+                f(r.totals.mean_mwmd_m),
+                f(r.totals.mean_mctd_m),
+                r.totals.missing
+            );
         }
         let t = &self.fleet;
-        let _ = writeln!(s, "fleet: flights={} completed={} samples={} missing={} MWMD={} MCTD={} rejected={}", t.flights, t.completed, t.samples, t.missing, f(t.mean_mwmd_m), f(t.mean_mctd_m), self.rejected_samples);
+        let _ = writeln!(
+            s,
+            "fleet: flights={} completed={} samples={} missing={} MWMD={} MCTD={} rejected={}",
+            t.flights,
+            t.completed,
+            t.samples,
+            t.missing,
+            f(t.mean_mwmd_m),
+            f(t.mean_mctd_m),
+            self.rejected_samples
+        );
         s
     }
 
@@ -240,22 +310,81 @@ impl FleetReport {
         let _ = writeln!(s, "Fleet: {} flights, {} completed, mean MWMD {} m, mean MCTD {} m, {} samples, {} missing sequence numbers, {} samples rejected.\n", t.flights, t.completed, f(t.mean_mwmd_m), f(t.mean_mctd_m), t.samples, t.missing, self.rejected_samples);
         s.push_str("## Routes\n\n| route | flights | completed | MWMD (m) | MCTD (m) | missing |\n|---|---:|---:|---:|---:|---:|\n");
         for r in &self.routes {
-            let _ = writeln!(s, "| {} | {} | {} | {} | {} | {} |", r.route, r.totals.flights, r.totals.completed, f(r.totals.mean_mwmd_m), f(r.totals.mean_mctd_m), r.totals.missing);
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {} | {} | {} |",
+                r.route,
+                r.totals.flights,
+                r.totals.completed,
+                f(r.totals.mean_mwmd_m),
+                f(r.totals.mean_mctd_m),
+                r.totals.missing
+            );
         }
         s.push_str("\n## Drones\n\n| drone | alive | flights | completed | MWMD (m) | MCTD (m) | missing | model |\n|---|---|---:|---:|---:|---:|---:|---|\n");
         for d in &self.drones {
-            let _ = writeln!(s, "| {} | {} | {} | {} | {} | {} | {} | {} |", d.drone_id, d.alive, d.totals.flights, d.totals.completed, f(d.totals.mean_mwmd_m), f(d.totals.mean_mctd_m), d.totals.missing, d.model_sha256.as_deref().map_or("–".into(), short));
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {} | {} | {} | {} | {} |",
+                d.drone_id,
+                d.alive,
+                d.totals.flights,
+                d.totals.completed,
+                f(d.totals.mean_mwmd_m),
+                f(d.totals.mean_mctd_m),
+                d.totals.missing,
+                d.model_sha256.as_deref().map_or("–".into(), short)
+            );
         }
         s.push_str("\n## Flights\n\n| drone | flight | route | samples | missing | MWMD (m) | MCTD (m) | state | completion | models (version sha256 from seq) |\n|---|---|---|---:|---:|---:|---:|---|---|---|\n");
         for fl in &self.flights {
-            let models: Vec<String> = fl.models.iter().map(|m| format!("v{} {} @{}", m.version.map_or("?".into(), |v| v.to_string()), short(&m.sha256), m.first_seq)).collect();
-            let gaps = if fl.missing.is_empty() { String::new() } else { format!(" ({})", fl.missing.iter().map(|r| format!("{}..{}", r.start, r.end)).collect::<Vec<_>>().join(", ")) };
-            let _ = writeln!(s, "| {} | {} | {} | {} | {}{} | {} | {} | {} | {} | {} |", fl.drone_id, fl.flight_id, fl.route, fl.samples, fl.missing_count, gaps, f(fl.mwmd_m), f(fl.mctd_m), state_word(fl.state), fl.completion.map_or("–", |c| completion_word(&c)), models.join(", "));
+            let models: Vec<String> = fl
+                .models
+                .iter()
+                .map(|m| {
+                    format!(
+                        "v{} {} @{}",
+                        m.version.map_or("?".into(), |v| v.to_string()),
+                        short(&m.sha256),
+                        m.first_seq
+                    )
+                })
+                .collect();
+            let gaps = if fl.missing.is_empty() {
+                String::new()
+            } else {
+                format!(
+                    " ({})",
+                    fl.missing
+                        .iter()
+                        .map(|r| format!("{}..{}", r.start, r.end))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                )
+            };
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {} | {}{} | {} | {} | {} | {} | {} |",
+                fl.drone_id,
+                fl.flight_id,
+                fl.route,
+                fl.samples,
+                fl.missing_count,
+                gaps,
+                f(fl.mwmd_m),
+                f(fl.mctd_m),
+                state_word(fl.state),
+                fl.completion.map_or("–", |c| completion_word(&c)),
+                models.join(", ")
+            );
         }
         if !plots.is_empty() {
             s.push_str("\n## Plots\n\n");
             for (route, p) in plots {
-                let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+                let name = p
+                    .file_name()
+                    .map(|n| n.to_string_lossy().into_owned())
+                    .unwrap_or_default();
                 let _ = writeln!(s, "![{route}]({name})");
             }
         }
@@ -321,8 +450,16 @@ pub struct WrittenReport {
 
 /// Draws every flown path of `route_name` over its waypoints (waypoints red, paths blue
 /// shades) into `path`.
-pub fn plot_route(path: &Path, route_name: &str, route: Option<&Route>, flights: &[&FlightReport]) -> Result<(), ReportError> {
-    let perr = |m: String| ReportError::Plot { path: path.to_path_buf(), message: m };
+pub fn plot_route(
+    path: &Path,
+    route_name: &str,
+    route: Option<&Route>,
+    flights: &[&FlightReport],
+) -> Result<(), ReportError> {
+    let perr = |m: String| ReportError::Plot {
+        path: path.to_path_buf(),
+        message: m,
+    };
     let mut xs: Vec<f64> = Vec::new();
     let mut ys: Vec<f64> = Vec::new();
     if let Some(r) = route {
@@ -333,8 +470,18 @@ pub fn plot_route(path: &Path, route_name: &str, route: Option<&Route>, flights:
         xs.extend(f.path.iter().map(|p| p[0]));
         ys.extend(f.path.iter().map(|p| p[1]));
     }
-    let lo = |v: &[f64]| v.iter().copied().filter(|x| x.is_finite()).fold(f64::INFINITY, f64::min);
-    let hi = |v: &[f64]| v.iter().copied().filter(|x| x.is_finite()).fold(f64::NEG_INFINITY, f64::max);
+    let lo = |v: &[f64]| {
+        v.iter()
+            .copied()
+            .filter(|x| x.is_finite())
+            .fold(f64::INFINITY, f64::min)
+    };
+    let hi = |v: &[f64]| {
+        v.iter()
+            .copied()
+            .filter(|x| x.is_finite())
+            .fold(f64::NEG_INFINITY, f64::max)
+    };
     let (mut x0, mut x1, mut y0, mut y1) = (lo(&xs), hi(&xs), lo(&ys), hi(&ys));
     if !(x0.is_finite() && y0.is_finite()) {
         (x0, x1, y0, y1) = (-1.0, 1.0, -1.0, 1.0);
@@ -342,17 +489,30 @@ pub fn plot_route(path: &Path, route_name: &str, route: Option<&Route>, flights:
     // Equal scale on both axes, with a margin.
     let span = (x1 - x0).max(y1 - y0).max(1.0) * 1.1;
     let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
-    let (x0, x1, y0, y1) = (cx - span / 2.0, cx + span / 2.0, cy - span / 2.0, cy + span / 2.0);
+    let (x0, x1, y0, y1) = (
+        cx - span / 2.0,
+        cx + span / 2.0,
+        cy - span / 2.0,
+        cy + span / 2.0,
+    );
     let root = BitMapBackend::new(path, PLOT_SIZE).into_drawing_area();
     root.fill(&WHITE).map_err(|e| perr(e.to_string()))?;
     let mut chart = ChartBuilder::on(&root)
-        .caption(format!("route {route_name}: {} flight(s)", flights.len()), ("sans-serif", 24))
+        .caption(
+            format!("route {route_name}: {} flight(s)", flights.len()),
+            ("sans-serif", 24),
+        )
         .margin(15)
         .x_label_area_size(40)
         .y_label_area_size(50)
         .build_cartesian_2d(x0..x1, y0..y1)
         .map_err(|e| perr(e.to_string()))?;
-    chart.configure_mesh().x_desc("x east (m)").y_desc("y north (m)").draw().map_err(|e| perr(e.to_string()))?;
+    chart
+        .configure_mesh()
+        .x_desc("x east (m)")
+        .y_desc("y north (m)")
+        .draw()
+        .map_err(|e| perr(e.to_string()))?;
     for (i, f) in flights.iter().enumerate() {
         let shade = RGBColor(0, (60 + (i * 47) % 150) as u8, 255 - ((i * 31) % 120) as u8);
         let pts: Vec<(f64, f64)> = f.path.iter().map(|p| (p[0], p[1])).collect();
@@ -360,11 +520,15 @@ pub fn plot_route(path: &Path, route_name: &str, route: Option<&Route>, flights:
             .draw_series(LineSeries::new(pts, shade.stroke_width(2)))
             .map_err(|e| perr(e.to_string()))?
             .label(format!("{} {}", f.drone_id, f.flight_id))
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], shade.stroke_width(2)));
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], shade.stroke_width(2))
+            });
     }
     if let Some(r) = route {
         let w: Vec<(f64, f64)> = r.waypoints.iter().map(|p| (p.x, p.y)).collect();
-        chart.draw_series(LineSeries::new(w.clone(), RED.stroke_width(1))).map_err(|e| perr(e.to_string()))?;
+        chart
+            .draw_series(LineSeries::new(w.clone(), RED.stroke_width(1)))
+            .map_err(|e| perr(e.to_string()))?;
         chart
             .draw_series(w.into_iter().map(|p| Circle::new(p, 5, RED.filled())))
             .map_err(|e| perr(e.to_string()))?
@@ -383,7 +547,11 @@ pub fn plot_route(path: &Path, route_name: &str, route: Option<&Route>, flights:
 
 /// Writes `report.json`, `report.md` and `<route>.png` per route into `out_dir`; route
 /// files are looked up in `routes_dir` (a route not found is plotted without waypoints).
-pub fn write_report(report: &FleetReport, out_dir: &Path, routes_dir: &Path) -> Result<WrittenReport, ReportError> {
+pub fn write_report(
+    report: &FleetReport,
+    out_dir: &Path,
+    routes_dir: &Path,
+) -> Result<WrittenReport, ReportError> {
     let io = |path: &Path| {
         let path = path.to_path_buf();
         move |source| ReportError::Io { path, source }
@@ -392,17 +560,26 @@ pub fn write_report(report: &FleetReport, out_dir: &Path, routes_dir: &Path) -> 
     let mut plots = Vec::new();
     for r in &report.routes {
         let route = Route::resolve(&r.route, routes_dir).ok();
-        let flights: Vec<&FlightReport> = report.flights.iter().filter(|f| f.route == r.route).collect();
+        let flights: Vec<&FlightReport> = report
+            .flights
+            .iter()
+            .filter(|f| f.route == r.route)
+            .collect();
         let p = out_dir.join(format!("{}.png", r.route));
         plot_route(&p, &r.route, route.as_ref(), &flights)?;
         plots.push((r.route.clone(), p));
     }
     let json = out_dir.join("report.json");
-    let text = serde_json::to_string_pretty(report).map_err(|e| ReportError::Json(e.to_string()))?;
+    let text =
+        serde_json::to_string_pretty(report).map_err(|e| ReportError::Json(e.to_string()))?;
     std::fs::write(&json, text).map_err(io(&json))?;
     let markdown = out_dir.join("report.md");
     std::fs::write(&markdown, report.to_markdown(&plots)).map_err(io(&markdown))?;
-    Ok(WrittenReport { json, markdown, plots })
+    Ok(WrittenReport {
+        json,
+        markdown,
+        plots,
+    })
 }
 
 #[cfg(test)]
@@ -416,7 +593,15 @@ mod tests {
     #[test]
     fn aggregates_and_files() {
         let tmp = tempfile::tempdir().expect("tmp");
-        let route = Route::new("sq", WorldSpec { kind: WorldKind::Blocks, seed: 1 }, vec![Point2::new(0.0, 0.0), Point2::new(0.0, 10.0)]).expect("route");
+        let route = Route::new(
+            "sq",
+            WorldSpec {
+                kind: WorldKind::Blocks,
+                seed: 1,
+            },
+            vec![Point2::new(0.0, 0.0), Point2::new(0.0, 10.0)],
+        )
+        .expect("route");
         std::fs::write(tmp.path().join("sq.toml"), route.to_toml()).expect("route file");
         let mut flights = Vec::new();
         for (d, off) in [("a", 1.0), ("b", 3.0)] {
@@ -447,7 +632,8 @@ mod tests {
         assert!(std::fs::metadata(&w.plots[0].1).expect("png").len() > 1000);
         let md = std::fs::read_to_string(&w.markdown).expect("md");
         assert!(md.contains("| sq | 2 |") && md.contains("sq.png"));
-        let back: FleetReport = serde_json::from_slice(&std::fs::read(&w.json).expect("json")).expect("parse");
+        let back: FleetReport =
+            serde_json::from_slice(&std::fs::read(&w.json).expect("json")).expect("parse");
         assert_eq!(back, r);
         assert!(r.to_text().contains("fleet: flights=2"));
     }

@@ -89,7 +89,10 @@ impl Aggregator {
         let r = match Route::resolve(name, &self.routes_dir) {
             Ok(r) => Some(r),
             Err(e) => {
-                tracing::warn!(route = name, "route unknown, flights on it get no metrics: {e}");
+                tracing::warn!(
+                    route = name,
+                    "route unknown, flights on it get no metrics: {e}"
+                );
                 None
             }
         };
@@ -102,7 +105,10 @@ impl Aggregator {
         let k = (s.drone_id.clone(), s.flight_id.clone());
         if !self.flights.contains_key(&k) {
             let route = self.route(&s.route);
-            self.flights.insert(k.clone(), FlightTracker::new(&s.drone_id, &s.flight_id, &s.route, route.as_ref()));
+            self.flights.insert(
+                k.clone(),
+                FlightTracker::new(&s.drone_id, &s.flight_id, &s.route, route.as_ref()),
+            );
         }
         if let Some(t) = self.flights.get_mut(&k) {
             t.push(s);
@@ -154,7 +160,10 @@ impl Aggregator {
     pub fn restore(&mut self, saved: &FleetReport) {
         for f in &saved.flights {
             let route = self.route(&f.route);
-            self.flights.insert((f.drone_id.clone(), f.flight_id.clone()), FlightTracker::restore(f, route.as_ref()));
+            self.flights.insert(
+                (f.drone_id.clone(), f.flight_id.clone()),
+                FlightTracker::restore(f, route.as_ref()),
+            );
             self.alive.entry(f.drone_id.clone()).or_insert(false);
         }
         for d in &saved.drones {
@@ -166,11 +175,15 @@ impl Aggregator {
 
 /// Parses a sample and checks it came on its own drone's key.
 pub fn parse_sample(key: &str, payload: &[u8]) -> Result<TelemetrySample, SampleError> {
-    let s: TelemetrySample = serde_json::from_slice(payload).map_err(|e| SampleError::Parse(e.to_string()))?;
+    let s: TelemetrySample =
+        serde_json::from_slice(payload).map_err(|e| SampleError::Parse(e.to_string()))?;
     check_version("telemetry sample", s.format_version, TELEMETRY_VERSION)?;
     let key_id = key.rsplit('/').next().unwrap_or_default();
     if key_id != s.drone_id {
-        return Err(SampleError::WrongKey { key: key_id.into(), sample: s.drone_id });
+        return Err(SampleError::WrongKey {
+            key: key_id.into(),
+            sample: s.drone_id,
+        });
     }
     Ok(s)
 }
@@ -180,19 +193,30 @@ pub fn load_state(path: &Path) -> Result<Option<FleetReport>, TelemetryError> {
     match std::fs::read(path) {
         Ok(b) => serde_json::from_slice(&b)
             .map(Some)
-            .map_err(|e| TelemetryError::State { path: path.into(), message: e.to_string() }),
+            .map_err(|e| TelemetryError::State {
+                path: path.into(),
+                message: e.to_string(),
+            }),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
-        Err(e) => Err(TelemetryError::State { path: path.into(), message: e.to_string() }),
+        Err(e) => Err(TelemetryError::State {
+            path: path.into(),
+            message: e.to_string(),
+        }),
     }
 }
 
 /// Saves a state atomically (temp file, fsync, rename).
 pub fn save_state(path: &Path, report: &FleetReport) -> Result<(), TelemetryError> {
-    let err = |m: String| TelemetryError::State { path: path.into(), message: m };
+    let err = |m: String| TelemetryError::State {
+        path: path.into(),
+        message: m,
+    };
     let bytes = serde_json::to_vec(report).map_err(|e| err(e.to_string()))?;
     let tmp = path.with_extension(format!("tmp-{}", std::process::id()));
     let mut f = std::fs::File::create(&tmp).map_err(|e| err(e.to_string()))?;
-    f.write_all(&bytes).and_then(|_| f.sync_all()).map_err(|e| err(e.to_string()))?;
+    f.write_all(&bytes)
+        .and_then(|_| f.sync_all())
+        .map_err(|e| err(e.to_string()))?;
     std::fs::rename(&tmp, path).map_err(|e| err(e.to_string()))?;
     Ok(())
 }
@@ -215,15 +239,25 @@ fn lock(a: &Mutex<Aggregator>) -> std::sync::MutexGuard<'_, Aggregator> {
 }
 
 /// Runs the service until `shutdown` resolves; saves the state a last time on the way out.
-pub async fn run(cfg: TelemetryConfig, shutdown: impl std::future::Future<Output = ()>) -> Result<(), TelemetryError> {
+pub async fn run(
+    cfg: TelemetryConfig,
+    shutdown: impl std::future::Future<Output = ()>,
+) -> Result<(), TelemetryError> {
     let mut agg = Aggregator::new(&cfg.routes_dir);
     let state_file = cfg.state_dir.as_ref().map(|d| d.join(STATE_FILE));
     if let Some(d) = &cfg.state_dir {
-        std::fs::create_dir_all(d).map_err(|e| TelemetryError::State { path: d.clone(), message: e.to_string() })?;
+        std::fs::create_dir_all(d).map_err(|e| TelemetryError::State {
+            path: d.clone(),
+            message: e.to_string(),
+        })?;
     }
     if let Some(p) = &state_file {
         if let Some(saved) = load_state(p)? {
-            tracing::info!(flights = saved.flights.len(), "resuming from {}", p.display());
+            tracing::info!(
+                flights = saved.flights.len(),
+                "resuming from {}",
+                p.display()
+            );
             agg.restore(&saved);
         }
     }
@@ -245,7 +279,13 @@ pub async fn run(cfg: TelemetryConfig, shutdown: impl std::future::Future<Output
         .declare_subscriber(keys::DRONE_ALIVE_ALL)
         .history(true)
         .callback(move |s| {
-            let id = s.key_expr().as_str().rsplit('/').next().unwrap_or_default().to_string();
+            let id = s
+                .key_expr()
+                .as_str()
+                .rsplit('/')
+                .next()
+                .unwrap_or_default()
+                .to_string();
             let up = s.kind() == zenoh::sample::SampleKind::Put;
             tracing::info!(drone = %id, alive = up, "liveliness");
             lock(&a).set_alive(&id, up);
@@ -294,8 +334,15 @@ pub async fn run(cfg: TelemetryConfig, shutdown: impl std::future::Future<Output
 }
 
 /// Asks a running telemetry service for its report; `None` when none answered in `timeout`.
-pub async fn query_report(session: &zenoh::Session, timeout: Duration) -> Result<Option<FleetReport>, TelemetryError> {
-    let replies = session.get(keys::TELEMETRY_REPORT).timeout(timeout).await.map_err(zerr)?;
+pub async fn query_report(
+    session: &zenoh::Session,
+    timeout: Duration,
+) -> Result<Option<FleetReport>, TelemetryError> {
+    let replies = session
+        .get(keys::TELEMETRY_REPORT)
+        .timeout(timeout)
+        .await
+        .map_err(zerr)?;
     while let Ok(r) = replies.recv_async().await {
         if let Ok(s) = r.into_result() {
             let rep: FleetReport = serde_json::from_slice(&s.payload().to_bytes()).map_err(zerr)?;
@@ -332,13 +379,32 @@ mod tests {
     fn refuses_foreign_keys_bad_versions_and_garbage() {
         let tmp = tempfile::tempdir().expect("tmp");
         let mut a = Aggregator::new(tmp.path());
-        assert!(a.ingest_bytes("skylane/telemetry/d1", &bytes("d1", 0, TELEMETRY_VERSION)).is_ok());
-        assert!(matches!(a.ingest_bytes("skylane/telemetry/d2", &bytes("d1", 1, TELEMETRY_VERSION)), Err(SampleError::WrongKey { .. })));
-        assert!(matches!(a.ingest_bytes("skylane/telemetry/d1", &bytes("d1", 1, 99)), Err(SampleError::Version(_))));
-        assert!(matches!(a.ingest_bytes("skylane/telemetry/d1", b"{"), Err(SampleError::Parse(_))));
+        assert!(a
+            .ingest_bytes("skylane/telemetry/d1", &bytes("d1", 0, TELEMETRY_VERSION))
+            .is_ok());
+        assert!(matches!(
+            a.ingest_bytes("skylane/telemetry/d2", &bytes("d1", 1, TELEMETRY_VERSION)),
+            Err(SampleError::WrongKey { .. })
+        ));
+        assert!(matches!(
+            a.ingest_bytes("skylane/telemetry/d1", &bytes("d1", 1, 99)),
+            Err(SampleError::Version(_))
+        ));
+        assert!(matches!(
+            a.ingest_bytes("skylane/telemetry/d1", b"{"),
+            Err(SampleError::Parse(_))
+        ));
         a.set_alive("d3", true);
         let r = a.report();
-        assert_eq!((r.rejected_samples, r.flights.len(), r.drones.len(), r.drones_alive), (3, 1, 2, 1));
+        assert_eq!(
+            (
+                r.rejected_samples,
+                r.flights.len(),
+                r.drones.len(),
+                r.drones_alive
+            ),
+            (3, 1, 2, 1)
+        );
         // Unknown route: tracked, no metrics.
         assert!(!r.flights[0].route_known && r.flights[0].mctd_m.is_none());
         // Save and resume.

@@ -44,9 +44,17 @@ pub fn position(route: &Route, s: f64) -> (f64, f64, f64) {
         let d = seg[1] - seg[0];
         let len = d.norm();
         if left <= len || i + 1 == legs {
-            let t = if len > 0.0 { (left / len).min(1.0) } else { 0.0 };
+            let t = if len > 0.0 {
+                (left / len).min(1.0)
+            } else {
+                0.0
+            };
             let p = seg[0] + d * t;
-            let n = if len > 0.0 { nalgebra::Vector2::new(d.y, -d.x) / len } else { nalgebra::Vector2::zeros() };
+            let n = if len > 0.0 {
+                nalgebra::Vector2::new(d.y, -d.x) / len
+            } else {
+                nalgebra::Vector2::zeros()
+            };
             let off = WEAVE_AMPLITUDE_M * (s * 0.7).sin();
             let yaw = d.x.atan2(d.y);
             return (p.x + n.x * off, p.y + n.y * off, yaw);
@@ -72,7 +80,11 @@ pub fn sample(spec: &SimSpec, drone: &str, seq: u64) -> TelemetrySample {
         last_command_rad: Some(0.0),
         model_sha256: spec.model.as_ref().map(|m| m.1.clone()),
         model_version: spec.model.as_ref().map(|m| m.0),
-        state: if last && spec.finish { FlightState::Done } else { FlightState::Flying },
+        state: if last && spec.finish {
+            FlightState::Done
+        } else {
+            FlightState::Flying
+        },
     }
 }
 
@@ -92,7 +104,12 @@ pub async fn run(session: &zenoh::Session, spec: &SimSpec) -> Result<SimStats, z
     let mut tokens = Vec::new();
     let mut pubs = Vec::new();
     for d in &spec.drones {
-        tokens.push(session.liveliness().declare_token(keys::drone_alive(d)).await?);
+        tokens.push(
+            session
+                .liveliness()
+                .declare_token(keys::drone_alive(d))
+                .await?,
+        );
         pubs.push(
             session
                 .declare_publisher(keys::telemetry(d))
@@ -129,5 +146,9 @@ pub async fn run(session: &zenoh::Session, spec: &SimSpec) -> Result<SimStats, z
     }
     let elapsed_s = start.elapsed().as_secs_f64();
     drop(tokens);
-    Ok(SimStats { published, elapsed_s, late_ticks })
+    Ok(SimStats {
+        published,
+        elapsed_s,
+        late_ticks,
+    })
 }
