@@ -174,6 +174,8 @@ struct LoopState {
 
 /// Runs one flight to its end. `camera` and `motion` are the airframe; the motion's pose at
 /// call time is the start.
+// `u64::is_multiple_of` needs Rust 1.87; the workspace's rust-version is 1.85.
+#[allow(clippy::manual_is_multiple_of)]
 pub fn fly<C: Camera, M: Motion>(
     cfg: &ControllerConfig,
     camera: &mut C,
