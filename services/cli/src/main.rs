@@ -3,8 +3,14 @@
 //! Each subcommand lives in its own module (`cmd_*.rs`) and calls into the library crate
 //! that does the work; this file only parses arguments and dispatches.
 
+mod cmd_bench;
+mod cmd_drone;
+mod cmd_eval;
+mod cmd_reproduce;
 mod cmd_fleet;
+mod cmd_model;
 mod cmd_route;
+mod cmd_sim;
 
 use clap::{Parser, Subcommand};
 use tracing_subscriber::EnvFilter;
@@ -34,6 +40,28 @@ enum Command {
         #[command(subcommand)]
         cmd: cmd_fleet::RegistryCmd,
     },
+    /// Closed-loop evaluation of a model in the simulator (Table 2 metrics, baselines, plot).
+    Eval(cmd_eval::EvalArgs),
+    /// The paper's experiment end to end: collect, train, evaluate, write docs/results.md.
+    Reproduce(cmd_reproduce::ReproduceArgs),
+    /// Fly one simulated drone: inference and controller processes over iceoryx2.
+    Drone(cmd_drone::DroneArgs),
+    /// Fly a route's navigation envelope in the simulator and record an MCAP dataset.
+    Collect(cmd_sim::CollectArgs),
+    /// Render one simulator frame of a route's world to an image.
+    Render(cmd_sim::RenderArgs),
+    /// Benchmarks (figures and ratios against a baseline of the same run).
+    Bench {
+        #[command(subcommand)]
+        cmd: cmd_bench::BenchCmd,
+    },
+    /// Backbone weights in the local model store.
+    Backbone {
+        #[command(subcommand)]
+        cmd: cmd_model::BackboneCmd,
+    },
+    /// Train a regressor head on a dataset's cached backbone features.
+    Train(cmd_model::TrainArgs),
     /// Fleet report, local fleet, fleet benchmarks.
     Fleet {
         #[command(subcommand)]
@@ -51,9 +79,17 @@ fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Route { cmd } => cmd_route::run(cmd),
+        Command::Backbone { cmd } => cmd_model::run_backbone(cmd),
+        Command::Train(a) => cmd_model::run_train(a),
         Command::Keys { cmd } => cmd_fleet::run_keys(cmd),
         Command::Registry { cmd } => cmd_fleet::run_registry(cmd),
         Command::Fleet { cmd } => cmd_fleet::run_fleet(cmd),
+        Command::Drone(a) => cmd_drone::run(a),
+        Command::Eval(a) => cmd_eval::run(a),
+        Command::Reproduce(a) => cmd_reproduce::run(a),
+        Command::Bench { cmd } => cmd_bench::run(cmd),
+        Command::Collect(a) => cmd_sim::run_collect(a),
+        Command::Render(a) => cmd_sim::run_render(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
