@@ -63,6 +63,9 @@ enum Cmd {
         /// Drone id prefix.
         #[arg(long, default_value = "sim")]
         prefix: String,
+        /// Explicit drone ids (repeatable; replaces --drones/--prefix).
+        #[arg(long)]
+        id: Vec<String>,
         /// Flight id.
         #[arg(long, default_value = "f1")]
         flight: String,
@@ -136,6 +139,7 @@ async fn main() -> anyhow::Result<()> {
             routes_dir,
             drones,
             prefix,
+            id,
             flight,
             rate_hz,
             first_seq,
@@ -157,7 +161,11 @@ async fn main() -> anyhow::Result<()> {
                 .await
                 .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
             let spec = SimSpec {
-                drones: (1..=drones).map(|i| format!("{prefix}-{i}")).collect(),
+                drones: if id.is_empty() {
+                    (1..=drones).map(|i| format!("{prefix}-{i}")).collect()
+                } else {
+                    id
+                },
                 route,
                 flight_id: flight,
                 rate_hz,
