@@ -18,7 +18,11 @@ fn routes_match_table_1_within_half_a_percent() {
             .args(["route", "info", name, "--json"])
             .output()
             .expect("run skylane");
-        assert!(out.status.success(), "{name}: {}", String::from_utf8_lossy(&out.stderr));
+        assert!(
+            out.status.success(),
+            "{name}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
         let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON object");
         assert_eq!(v["name"], name);
         let l = v["length_m"].as_f64().expect("length_m");
@@ -30,7 +34,10 @@ fn routes_match_table_1_within_half_a_percent() {
         let text = fs::read_to_string(repo_root().join(format!("fleet-config/routes/{name}.toml")))
             .expect("route file");
         let route: toml_like::Waypoints = toml_like::parse(&text);
-        assert!(route.0.iter().all(|(x, y)| x.abs() <= 150.0 && y.abs() <= 150.0));
+        assert!(route
+            .0
+            .iter()
+            .all(|(x, y)| x.abs() <= 150.0 && y.abs() <= 150.0));
     }
 }
 
@@ -44,7 +51,10 @@ fn route_info_by_path_and_plain_text() {
         .expect("run");
     assert!(out.status.success());
     let s = String::from_utf8_lossy(&out.stdout);
-    assert!(s.contains("145.9") && s.contains("5.00 rad") && s.contains("6 waypoints"), "{s}");
+    assert!(
+        s.contains("145.9") && s.contains("5.00 rad") && s.contains("6 waypoints"),
+        "{s}"
+    );
 }
 
 #[test]
@@ -56,7 +66,11 @@ fn route_check_accepts_the_repository_routes() {
         cmd.arg(dir.join(format!("{name}.toml")));
     }
     let out = cmd.output().expect("run");
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 }
 
 /// Each bad input gets a non-zero exit and an error naming the file and the field.
@@ -102,12 +116,22 @@ fn route_check_refuses_each_bad_input() {
     for (file, text, needles) in cases {
         let path = dir.path().join(format!("{file}.toml"));
         fs::write(&path, text).expect("write");
-        let out = skylane().args(["route", "check"]).arg(&path).output().expect("run");
+        let out = skylane()
+            .args(["route", "check"])
+            .arg(&path)
+            .output()
+            .expect("run");
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(!out.status.success(), "{file}: accepted");
-        assert!(err.contains(&format!("{file}.toml")), "{file}: error does not name the file: {err}");
+        assert!(
+            err.contains(&format!("{file}.toml")),
+            "{file}: error does not name the file: {err}"
+        );
         for n in *needles {
-            assert!(err.contains(n), "{file}: error does not mention `{n}`: {err}");
+            assert!(
+                err.contains(n),
+                "{file}: error does not mention `{n}`: {err}"
+            );
         }
         assert!(!err.contains("panicked"), "{file}: panicked: {err}");
     }
@@ -121,7 +145,12 @@ fn route_check_refuses_each_bad_input() {
     // The first bad file stops the check, after the good ones before it.
     let good = repo_root().join("fleet-config/routes/blocks-1.toml");
     let bad = dir.path().join("one-waypoint.toml");
-    let out = skylane().args(["route", "check"]).arg(&good).arg(&bad).output().expect("run");
+    let out = skylane()
+        .args(["route", "check"])
+        .arg(&good)
+        .arg(&bad)
+        .output()
+        .expect("run");
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stdout).contains("blocks-1.toml: ok"));
 }

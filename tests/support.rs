@@ -29,6 +29,9 @@ pub fn bin(name: &str) -> PathBuf {
 pub fn skylane() -> Command {
     let mut c = Command::new(bin("skylane"));
     c.current_dir(repo_root());
-    c.env("SKYLANE_ROUTES_DIR", repo_root().join("fleet-config/routes"));
+    c.env(
+        "SKYLANE_ROUTES_DIR",
+        repo_root().join("fleet-config/routes"),
+    );
     c
 }

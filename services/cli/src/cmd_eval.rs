@@ -49,7 +49,10 @@ pub fn run(a: EvalArgs) -> Result<()> {
             .with_context(|| format!("loading model {}", a.model.display()))?,
     );
     let b = &model.manifest().backbone;
-    let (w, h) = (a.width.unwrap_or(b.input_width), a.height.unwrap_or(b.input_height));
+    let (w, h) = (
+        a.width.unwrap_or(b.input_width),
+        a.height.unwrap_or(b.input_height),
+    );
     let world = World::generate(&route).context("generating the world")?;
     let mut camera = SimCamera::new(&world, w, h).context("starting the camera")?;
     let mut cfg = EvalConfig::for_route(&route);
@@ -84,10 +87,17 @@ pub fn run(a: EvalArgs) -> Result<()> {
         "route {}  head {}  start {}  runs {}",
         report.route,
         report.head,
-        if report.random_start { "random" } else { "nominal" },
+        if report.random_start {
+            "random"
+        } else {
+            "nominal"
+        },
         report.runs
     );
-    println!("{:<16} {:>9} {:>9} {:>9}", "pilot", "completed", "MWMD (m)", "MCTD (m)");
+    println!(
+        "{:<16} {:>9} {:>9} {:>9}",
+        "pilot", "completed", "MWMD (m)", "MCTD (m)"
+    );
     println!(
         "{:<16} {:>9} {:>9} {:>9}",
         "model",

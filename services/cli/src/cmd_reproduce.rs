@@ -25,14 +25,88 @@ const PAPER_TABLE1: &[(&str, &str, u32, f64, f64)] = &[
 
 /// The paper's Table 2: (route, random start) → [MWMD FCNN, GRU-2, GRU-4, MCTD FCNN, GRU-2, GRU-4].
 const PAPER_TABLE2: &[(&str, bool, [Option<f64>; 6])] = &[
-    ("blocks-1", false, [Some(0.92), Some(1.2), Some(0.94), Some(1.62), Some(0.93), Some(0.92)]),
-    ("blocks-1", true, [Some(0.92), Some(1.25), Some(1.01), Some(1.64), Some(0.97), Some(0.96)]),
-    ("blocks-2", false, [Some(1.12), Some(1.57), Some(2.51), Some(1.55), Some(2.63), Some(3.90)]),
-    ("blocks-2", true, [Some(1.16), Some(1.64), Some(2.86), Some(1.53), Some(2.66), Some(4.34)]),
-    ("landscape-3", false, [Some(0.86), Some(2.62), Some(2.77), Some(1.07), Some(2.85), Some(3.44)]),
-    ("landscape-3", true, [Some(0.87), Some(2.62), Some(2.01), Some(1.41), Some(2.89), Some(3.56)]),
-    ("landscape-4", false, [Some(0.82), Some(1.28), None, Some(1.05), Some(1.65), None]),
-    ("landscape-4", true, [Some(0.83), Some(1.29), None, Some(1.1), Some(1.73), None]),
+    (
+        "blocks-1",
+        false,
+        [
+            Some(0.92),
+            Some(1.2),
+            Some(0.94),
+            Some(1.62),
+            Some(0.93),
+            Some(0.92),
+        ],
+    ),
+    (
+        "blocks-1",
+        true,
+        [
+            Some(0.92),
+            Some(1.25),
+            Some(1.01),
+            Some(1.64),
+            Some(0.97),
+            Some(0.96),
+        ],
+    ),
+    (
+        "blocks-2",
+        false,
+        [
+            Some(1.12),
+            Some(1.57),
+            Some(2.51),
+            Some(1.55),
+            Some(2.63),
+            Some(3.90),
+        ],
+    ),
+    (
+        "blocks-2",
+        true,
+        [
+            Some(1.16),
+            Some(1.64),
+            Some(2.86),
+            Some(1.53),
+            Some(2.66),
+            Some(4.34),
+        ],
+    ),
+    (
+        "landscape-3",
+        false,
+        [
+            Some(0.86),
+            Some(2.62),
+            Some(2.77),
+            Some(1.07),
+            Some(2.85),
+            Some(3.44),
+        ],
+    ),
+    (
+        "landscape-3",
+        true,
+        [
+            Some(0.87),
+            Some(2.62),
+            Some(2.01),
+            Some(1.41),
+            Some(2.89),
+            Some(3.56),
+        ],
+    ),
+    (
+        "landscape-4",
+        false,
+        [Some(0.82), Some(1.28), None, Some(1.05), Some(1.65), None],
+    ),
+    (
+        "landscape-4",
+        true,
+        [Some(0.83), Some(1.29), None, Some(1.1), Some(1.73), None],
+    ),
 ];
 
 /// Arguments of `skylane reproduce`.
@@ -92,7 +166,14 @@ fn parse_head(s: &str) -> Result<HeadKind> {
 
 fn plan(a: &ReproduceArgs) -> Result<Plan> {
     let (routes, heads, aux, w, h, epochs) = if a.quick {
-        (vec!["blocks-1".to_string()], vec!["fcnn".to_string()], 4, 128, 72, 20)
+        (
+            vec!["blocks-1".to_string()],
+            vec!["fcnn".to_string()],
+            4,
+            128,
+            72,
+            20,
+        )
     } else {
         (
             PAPER_TABLE1.iter().map(|r| r.0.to_string()).collect(),
@@ -138,7 +219,10 @@ pub fn run(a: ReproduceArgs) -> Result<()> {
             route.name, p.width, p.height, p.aux_paths
         ));
         if !ds.exists() {
-            eprintln!("[{}] collecting {} envelope paths at {}x{}", route.name, p.aux_paths, p.width, p.height);
+            eprintln!(
+                "[{}] collecting {} envelope paths at {}x{}",
+                route.name, p.aux_paths, p.width, p.height
+            );
             let mut cfg = skylane_sim::collect::CollectConfig::new(&ds);
             cfg.aux_paths = p.aux_paths;
             cfg.width = p.width;
@@ -157,8 +241,10 @@ pub fn run(a: ReproduceArgs) -> Result<()> {
             let model_dir = a.work.join("models").join(format!("{}-{head}", route.name));
             if !model_dir.join("manifest.json").exists() {
                 eprintln!("[{}] training {head} for {} epochs", route.name, p.epochs);
-                let mut train = skylane_models::train::TrainConfig::default();
-                train.epochs = p.epochs;
+                let train = skylane_models::train::TrainConfig {
+                    epochs: p.epochs,
+                    ..Default::default()
+                };
                 let req = pipeline::TrainRequest {
                     dataset: ds.clone(),
                     head: *head,
@@ -206,9 +292,15 @@ pub fn run(a: ReproduceArgs) -> Result<()> {
                         cfg.runs = p.runs;
                         cfg.random_start = random;
                         let bar = bar("eval", (p.runs * 3) as u64);
-                        let r = evaluate(&route, &model_dir, model.clone(), &mut camera, &cfg, &out, &mut |_, _, _, _| {
-                            bar.inc(1)
-                        })?;
+                        let r = evaluate(
+                            &route,
+                            &model_dir,
+                            model.clone(),
+                            &mut camera,
+                            &cfg,
+                            &out,
+                            &mut |_, _, _, _| bar.inc(1),
+                        )?;
                         bar.finish_and_clear();
                         r
                     }
@@ -253,22 +345,35 @@ fn command_line(a: &ReproduceArgs) -> String {
     if a.quick {
         c.push_str(" --quick");
     }
-    for (k, v) in [
+    let options = [
         ("--routes", a.routes.as_ref().map(|v| v.join(","))),
         ("--heads", a.heads.as_ref().map(|v| v.join(","))),
         ("--aux-paths", a.aux_paths.map(|v| v.to_string())),
         ("--width", a.width.map(|v| v.to_string())),
         ("--height", a.height.map(|v| v.to_string())),
         ("--epochs", a.epochs.map(|v| v.to_string())),
-    ] {
-        if let Some(v) = v {
-            let _ = write!(c, " {k} {v}");
-        }
+    ];
+    for (k, v) in options
+        .iter()
+        .filter_map(|(k, v)| v.as_ref().map(|v| (k, v)))
+    {
+        let _ = write!(c, " {k} {v}");
     }
     if a.runs != 1 {
         let _ = write!(c, " --runs {}", a.runs);
     }
     c
+}
+
+/// Sums for the averages of Table 2: ours over completed routes, the paper's beside them.
+#[derive(Default)]
+struct Sums {
+    ours_mwmd: f64,
+    ours_mctd: f64,
+    ours_n: usize,
+    paper_mwmd: f64,
+    paper_mctd: f64,
+    paper_n: usize,
 }
 
 fn head_col(h: &str) -> Option<usize> {
@@ -320,11 +425,14 @@ fn results_page(
             paper.map_or("-".into(), |t| format!("{:.2}", t.4)),
         );
     }
-    let _ = writeln!(s, "\n## Table 2: closed-loop errors (metres), ours / paper\n");
+    let _ = writeln!(
+        s,
+        "\n## Table 2: closed-loop errors (metres), ours / paper\n"
+    );
     let _ = writeln!(s, "Means over completed flights; `n/m` is flights completed. Baselines flown under the same settings: the oracle steers with the true pose, dead reckoning from the start pose with a drifting gyro.\n");
     let _ = writeln!(s, "| route | random start | head | completed | MWMD ours | MWMD paper | MCTD ours | MCTD paper | oracle MWMD / MCTD | dead reckoning MWMD / MCTD |");
     let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|");
-    let mut avg: std::collections::BTreeMap<(String, bool), (f64, f64, usize, f64, f64, usize)> = Default::default();
+    let mut avg: std::collections::BTreeMap<(String, bool), Sums> = Default::default();
     for r in reports {
         let paper = PAPER_TABLE2
             .iter()
@@ -337,7 +445,9 @@ fn results_page(
             r.baselines
                 .iter()
                 .find(|b| b.pilot == name)
-                .map_or("-".into(), |b| format!("{} / {}", fmt(b.mwmd_m), fmt(b.mctd_m)))
+                .map_or("-".into(), |b| {
+                    format!("{} / {}", fmt(b.mwmd_m), fmt(b.mctd_m))
+                })
         };
         let _ = writeln!(
             s,
@@ -356,36 +466,61 @@ fn results_page(
         );
         let e = avg.entry((r.head.clone(), r.random_start)).or_default();
         if let (Some(m), Some(c)) = (r.mwmd_m, r.mctd_m) {
-            e.0 += m;
-            e.1 += c;
-            e.2 += 1;
+            e.ours_mwmd += m;
+            e.ours_mctd += c;
+            e.ours_n += 1;
         }
         if let (Some(m), Some(c)) = (pm, pc) {
-            e.3 += m;
-            e.4 += c;
-            e.5 += 1;
+            e.paper_mwmd += m;
+            e.paper_mctd += c;
+            e.paper_n += 1;
         }
     }
     let _ = writeln!(s, "\n### Averages over the routes flown\n");
-    let _ = writeln!(s, "| head | random start | routes | MWMD ours | MWMD paper | MCTD ours | MCTD paper |");
+    let _ = writeln!(
+        s,
+        "| head | random start | routes | MWMD ours | MWMD paper | MCTD ours | MCTD paper |"
+    );
     let _ = writeln!(s, "|---|---|---|---|---|---|---|");
     for ((head, random), e) in &avg {
-        let ours = |v: f64| if e.2 > 0 { format!("{:.2}", v / e.2 as f64) } else { "-".into() };
-        let paper = |v: f64| if e.5 > 0 { format!("{:.2}", v / e.5 as f64) } else { "-".into() };
+        let ours = |v: f64| {
+            if e.ours_n > 0 {
+                format!("{:.2}", v / e.ours_n as f64)
+            } else {
+                "-".into()
+            }
+        };
+        let paper = |v: f64| {
+            if e.paper_n > 0 {
+                format!("{:.2}", v / e.paper_n as f64)
+            } else {
+                "-".into()
+            }
+        };
         let _ = writeln!(
             s,
             "| {head} | {} | {} | {} | {} | {} | {} |",
             if *random { "yes" } else { "no" },
-            e.2,
-            ours(e.0),
-            paper(e.3),
-            ours(e.1),
-            paper(e.4)
+            e.ours_n,
+            ours(e.ours_mwmd),
+            paper(e.paper_mwmd),
+            ours(e.ours_mctd),
+            paper(e.paper_mctd)
         );
     }
-    let _ = writeln!(s, "\nThe paper's averages run over all four routes; ours over the routes this run flew.\n");
-    let _ = writeln!(s, "## Plots (Fig. 3 style: waypoints red, flown path blue)\n");
-    let img_dir = a.results.parent().unwrap_or(Path::new(".")).join("img/results");
+    let _ = writeln!(
+        s,
+        "\nThe paper's averages run over all four routes; ours over the routes this run flew.\n"
+    );
+    let _ = writeln!(
+        s,
+        "## Plots (Fig. 3 style: waypoints red, flown path blue)\n"
+    );
+    let img_dir = a
+        .results
+        .parent()
+        .unwrap_or(Path::new("."))
+        .join("img/results");
     std::fs::create_dir_all(&img_dir)?;
     for r in reports {
         if let Some(plot) = &r.plot {
@@ -396,7 +531,11 @@ fn results_page(
                 if r.random_start { "random" } else { "nominal" }
             );
             if std::fs::copy(plot, img_dir.join(&name)).is_ok() {
-                let _ = writeln!(s, "![{}](img/results/{name})", name.trim_end_matches(".png"));
+                let _ = writeln!(
+                    s,
+                    "![{}](img/results/{name})",
+                    name.trim_end_matches(".png")
+                );
             }
         }
     }

@@ -6,9 +6,9 @@
 mod cmd_bench;
 mod cmd_drone;
 mod cmd_eval;
-mod cmd_reproduce;
 mod cmd_fleet;
 mod cmd_model;
+mod cmd_reproduce;
 mod cmd_route;
 mod cmd_sim;
 

@@ -89,7 +89,11 @@ impl WaypointTracker {
     pub fn label(&mut self, waypoints: &[Point2<f64>], pose: &Pose) -> f64 {
         let p = pose.xy();
         let k = self.update(waypoints, &p);
-        relative_yaw(&p, pose.yaw, &waypoints[k.min(waypoints.len().saturating_sub(1))])
+        relative_yaw(
+            &p,
+            pose.yaw,
+            &waypoints[k.min(waypoints.len().saturating_sub(1))],
+        )
     }
 }
 
@@ -140,7 +144,10 @@ mod tests {
         assert_relative_eq!(t.label(&w, &Pose::new(0.0, 0.0, 5.0, 0.0)), 0.0);
         // Facing east at the start: the waypoint is 90° to the left.
         let mut t = WaypointTracker::default();
-        assert_relative_eq!(t.label(&w, &Pose::new(0.0, 0.0, 5.0, FRAC_PI_2)), -FRAC_PI_2);
+        assert_relative_eq!(
+            t.label(&w, &Pose::new(0.0, 0.0, 5.0, FRAC_PI_2)),
+            -FRAC_PI_2
+        );
         // Offset 1 m east, 5 m north, facing north: target is up-left.
         let mut t = WaypointTracker::default();
         let y = t.label(&w, &Pose::new(1.0, 5.0, 5.0, 0.0));

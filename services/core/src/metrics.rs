@@ -314,8 +314,16 @@ mod tests {
         assert_relative_eq!(sum_of_angle_change(&zig), PI, epsilon = 1e-12);
         // Heading wrap: legs at +170° and -170° differ by 20°, not 340°.
         let a = 170f64.to_radians();
-        let wrap = pts(&[(0., 0.), (a.sin(), a.cos()), (a.sin() - a.sin(), 2.0 * a.cos())]);
-        assert_relative_eq!(sum_of_angle_change(&wrap), 20f64.to_radians(), epsilon = 1e-9);
+        let wrap = pts(&[
+            (0., 0.),
+            (a.sin(), a.cos()),
+            (a.sin() - a.sin(), 2.0 * a.cos()),
+        ]);
+        assert_relative_eq!(
+            sum_of_angle_change(&wrap),
+            20f64.to_radians(),
+            epsilon = 1e-9
+        );
     }
 
     #[test]
@@ -331,7 +339,11 @@ mod tests {
             epsilon = 1e-12
         );
         // Cross-track: (0,0) → 0; (5,5) is 5 m from both legs; (10,10) → 0.
-        assert_relative_eq!(mctd(&w, &flight).expect("flight"), 5.0 / 3.0, epsilon = 1e-12);
+        assert_relative_eq!(
+            mctd(&w, &flight).expect("flight"),
+            5.0 / 3.0,
+            epsilon = 1e-12
+        );
     }
 
     #[test]

@@ -219,7 +219,10 @@ impl Route {
         if !(self.altitude_m.is_finite() && self.altitude_m > 0.0) {
             return Err(bad(
                 "altitude_m".into(),
-                format!("must be a positive number of metres, got {}", self.altitude_m),
+                format!(
+                    "must be a positive number of metres, got {}",
+                    self.altitude_m
+                ),
             ));
         }
         if !(self.speed_mps.is_finite() && self.speed_mps > 0.0) {
@@ -329,7 +332,9 @@ waypoints = [[0.0, 0.0], [0.0, 25.0], [18.0, 25.0]]
 
     #[test]
     fn too_few_waypoints() {
-        let e = err_of("name = \"r\"\nworld = { kind = \"blocks\", seed = 1 }\nwaypoints = [[0.0,0.0]]\n");
+        let e = err_of(
+            "name = \"r\"\nworld = { kind = \"blocks\", seed = 1 }\nwaypoints = [[0.0,0.0]]\n",
+        );
         assert!(e.contains("`waypoints`") && e.contains("at least 2"), "{e}");
     }
 
@@ -350,7 +355,10 @@ waypoints = [[0.0, 0.0], [0.0, 25.0], [18.0, 25.0]]
         let e = err_of(
             "name = \"r\"\nworld = { kind = \"blocks\", seed = 1 }\nwaypoints = [[0.0,0.0],[3.0,1.0],[3.0,1.0]]\n",
         );
-        assert!(e.contains("waypoints[2]") && e.contains("waypoints[1]"), "{e}");
+        assert!(
+            e.contains("waypoints[2]") && e.contains("waypoints[1]"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -390,7 +398,9 @@ waypoints = [[0.0, 0.0], [0.0, 25.0], [18.0, 25.0]]
             .to_string();
         assert!(e.contains("/definitely/not/here.toml"), "{e}");
         let dir = tempfile::tempdir().expect("tmp");
-        let e = Route::resolve("nope", dir.path()).expect_err("no route").to_string();
+        let e = Route::resolve("nope", dir.path())
+            .expect_err("no route")
+            .to_string();
         assert!(e.contains("nope"), "{e}");
     }
 }

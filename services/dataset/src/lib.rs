@@ -236,7 +236,8 @@ impl DatasetWriter {
         let image_ch = log.add_topic(TOPIC_IMAGE, TopicKind::RawImage)?;
         let pose_ch = log.add_topic(TOPIC_POSE, TopicKind::PoseInFrame)?;
         let label_ch = log.add_topic(TOPIC_LABEL, TopicKind::Json("skylane.Label"))?;
-        let meta_json = serde_json::to_string(meta).map_err(|e| DatasetError::format(path, e.to_string()))?;
+        let meta_json =
+            serde_json::to_string(meta).map_err(|e| DatasetError::format(path, e.to_string()))?;
         let mut m = BTreeMap::new();
         m.insert("json".to_string(), meta_json);
         m.insert("route".to_string(), meta.route_name.clone());
@@ -303,7 +304,10 @@ impl DatasetWriter {
     /// Finishes the file (summary, fsync), renames it into place and returns its summary.
     pub fn finish(mut self) -> Result<DatasetSummary, DatasetError> {
         if self.frames == 0 {
-            return Err(DatasetError::format(&self.path, "refusing to write an empty dataset"));
+            return Err(DatasetError::format(
+                &self.path,
+                "refusing to write an empty dataset",
+            ));
         }
         let Some(log) = self.log.take() else {
             return Err(DatasetError::format(&self.path, "dataset already finished"));
@@ -312,7 +316,8 @@ impl DatasetWriter {
         let file = writer
             .into_inner()
             .map_err(|e| DatasetError::io(&self.partial, e.into_error()))?;
-        file.sync_all().map_err(|e| DatasetError::io(&self.partial, e))?;
+        file.sync_all()
+            .map_err(|e| DatasetError::io(&self.partial, e))?;
         drop(file);
         std::fs::rename(&self.partial, &self.path).map_err(|e| DatasetError::io(&self.path, e))?;
         self.finished = true;
@@ -384,12 +389,19 @@ impl DatasetReader {
         let map = map_file(&file).map_err(|e| DatasetError::io(path, e))?;
         let summary = mcap::Summary::read(&map)
             .map_err(|e| DatasetError::mcap(path, e))?
-            .ok_or_else(|| DatasetError::format(path, "MCAP file has no summary section (was it finished?)"))?;
+            .ok_or_else(|| {
+                DatasetError::format(path, "MCAP file has no summary section (was it finished?)")
+            })?;
         let index = summary
             .metadata_indexes
             .iter()
             .find(|m| m.name == META_RECORD)
-            .ok_or_else(|| DatasetError::format(path, format!("no `{META_RECORD}` metadata: not a skylane dataset")))?;
+            .ok_or_else(|| {
+                DatasetError::format(
+                    path,
+                    format!("no `{META_RECORD}` metadata: not a skylane dataset"),
+                )
+            })?;
         let record = mcap::read::metadata(&map, index).map_err(|e| DatasetError::mcap(path, e))?;
         let json = record
             .metadata
@@ -474,7 +486,9 @@ impl DatasetReader {
 
     /// Every frame's label and pose, without decoding images.
     pub fn labels(&self) -> Result<Vec<LabelEntry>, DatasetError> {
-        FrameIter::new(self, false).map(|r| r.map(|(e, _, _)| e)).collect()
+        FrameIter::new(self, false)
+            .map(|r| r.map(|(e, _, _)| e))
+            .collect()
     }
 }
 

@@ -56,7 +56,10 @@ impl<W: Write + Seek> LogWriter<W> {
         let (schema, encoding) = match kind {
             TopicKind::PoseInFrame => (msgs::pose_schema(), "protobuf"),
             TopicKind::RawImage => (msgs::image_schema(), "protobuf"),
-            TopicKind::Json(name) => ((name.to_string(), "jsonschema".to_string(), b"{}".to_vec()), "json"),
+            TopicKind::Json(name) => (
+                (name.to_string(), "jsonschema".to_string(), b"{}".to_vec()),
+                "json",
+            ),
         };
         let sid = self
             .inner
@@ -67,7 +70,13 @@ impl<W: Write + Seek> LogWriter<W> {
             .map_err(|e| self.err(e))
     }
 
-    fn write(&mut self, channel: u16, seq: u32, t_ns: u64, data: &[u8]) -> Result<(), DatasetError> {
+    fn write(
+        &mut self,
+        channel: u16,
+        seq: u32,
+        t_ns: u64,
+        data: &[u8],
+    ) -> Result<(), DatasetError> {
         let header = mcap::records::MessageHeader {
             channel_id: channel,
             sequence: seq,
@@ -80,7 +89,13 @@ impl<W: Write + Seek> LogWriter<W> {
     }
 
     /// Writes a pose.
-    pub fn write_pose(&mut self, channel: u16, seq: u32, t_ns: u64, pose: &Pose) -> Result<(), DatasetError> {
+    pub fn write_pose(
+        &mut self,
+        channel: u16,
+        seq: u32,
+        t_ns: u64,
+        pose: &Pose,
+    ) -> Result<(), DatasetError> {
         let data = msgs::encode_pose(t_ns, pose);
         self.write(channel, seq, t_ns, &data)
     }
@@ -113,7 +128,11 @@ impl<W: Write + Seek> LogWriter<W> {
     }
 
     /// Writes a metadata record.
-    pub fn write_metadata(&mut self, name: &str, entries: BTreeMap<String, String>) -> Result<(), DatasetError> {
+    pub fn write_metadata(
+        &mut self,
+        name: &str,
+        entries: BTreeMap<String, String>,
+    ) -> Result<(), DatasetError> {
         self.inner
             .write_metadata(&mcap::records::Metadata {
                 name: name.to_string(),
@@ -124,7 +143,9 @@ impl<W: Write + Seek> LogWriter<W> {
 
     /// Flushes the current chunk to the file.
     pub fn flush(&mut self) -> Result<(), DatasetError> {
-        self.inner.flush().map_err(|e| DatasetError::mcap(&self.path, e))
+        self.inner
+            .flush()
+            .map_err(|e| DatasetError::mcap(&self.path, e))
     }
 
     /// Writes the summary and the footer; returns the underlying writer.

@@ -8,7 +8,10 @@ fn meta(w: u32, h: u32) -> DatasetMeta {
             kind: WorldKind::Blocks,
             seed: 3,
         },
-        vec![nalgebra::Point2::new(0.0, 0.0), nalgebra::Point2::new(0.0, 10.0)],
+        vec![
+            nalgebra::Point2::new(0.0, 0.0),
+            nalgebra::Point2::new(0.0, 10.0),
+        ],
     )
     .expect("route");
     DatasetMeta {
@@ -36,7 +39,12 @@ fn frame(path: u32, step: u32, w: u32, h: u32) -> Frame {
         path,
         step,
         time_s: step as f64 * 0.25,
-        pose: Pose::new(0.1 * step as f64, 0.5 * step as f64, 5.0, 0.3 - 0.01 * step as f64),
+        pose: Pose::new(
+            0.1 * step as f64,
+            0.5 * step as f64,
+            5.0,
+            0.3 - 0.01 * step as f64,
+        ),
         label: FrameLabel {
             yaw_rad: -0.2 + 0.01 * step as f64,
             next_waypoint: 1,

@@ -49,7 +49,10 @@ pub fn plot_flights(
         .margin(10)
         .x_label_area_size(35)
         .y_label_area_size(45)
-        .build_cartesian_2d((c.x - half_w)..(c.x + half_w), (c.y - half_h)..(c.y + half_h))
+        .build_cartesian_2d(
+            (c.x - half_w)..(c.x + half_w),
+            (c.y - half_h)..(c.y + half_h),
+        )
         .map_err(|e| err(e.to_string()))?;
     chart
         .configure_mesh()
@@ -62,11 +65,15 @@ pub fn plot_flights(
         let color = s.color;
         for (i, f) in s.flights.iter().enumerate() {
             let line = chart
-                .draw_series(LineSeries::new(f.iter().map(|p| (p.x, p.y)), color.stroke_width(2)))
+                .draw_series(LineSeries::new(
+                    f.iter().map(|p| (p.x, p.y)),
+                    color.stroke_width(2),
+                ))
                 .map_err(|e| err(e.to_string()))?;
             if i == 0 {
-                line.label(s.label)
-                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+                line.label(s.label).legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+                });
             }
         }
     }
@@ -77,7 +84,11 @@ pub fn plot_flights(
         ))
         .map_err(|e| err(e.to_string()))?;
     chart
-        .draw_series(waypoints.iter().map(|p| Circle::new((p.x, p.y), 5, RED.filled())))
+        .draw_series(
+            waypoints
+                .iter()
+                .map(|p| Circle::new((p.x, p.y), 5, RED.filled())),
+        )
         .map_err(|e| err(e.to_string()))?
         .label("waypoints")
         .legend(|(x, y)| Circle::new((x + 10, y), 5, RED.filled()));

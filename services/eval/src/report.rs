@@ -100,7 +100,15 @@ pub fn fly_runs(
     for i in 0..cfg.runs {
         let start = start_pose(route, cfg.random_start, cfg.seed, i);
         let log = out_dir.join(format!("{prefix}-run{i}.mcap"));
-        let o = fly(route, camera, pilot, cfg, start, cfg.seed.wrapping_add(i as u64), Some(&log))?;
+        let o = fly(
+            route,
+            camera,
+            pilot,
+            cfg,
+            start,
+            cfg.seed.wrapping_add(i as u64),
+            Some(&log),
+        )?;
         let r = RunReport {
             run: i,
             start: [start.x, start.y, start.yaw],
@@ -184,21 +192,43 @@ pub fn evaluate(
     let mut oracle = crate::pilots::OraclePilot::new(route);
     let mut dr = crate::pilots::DeadReckoningPilot::new(route);
     let runs = cfg.runs;
-    let (model_rep, model_paths) = fly_runs(route, camera, &mut model_pilot, cfg, out_dir, "model", |i, r| {
-        progress("model", i, runs, r)
-    })?;
-    let (oracle_rep, oracle_paths) = fly_runs(route, camera, &mut oracle, cfg, out_dir, "oracle", |i, r| {
-        progress("oracle", i, runs, r)
-    })?;
-    let (dr_rep, dr_paths) = fly_runs(route, camera, &mut dr, cfg, out_dir, "dead-reckoning", |i, r| {
-        progress("dead-reckoning", i, runs, r)
-    })?;
+    let (model_rep, model_paths) = fly_runs(
+        route,
+        camera,
+        &mut model_pilot,
+        cfg,
+        out_dir,
+        "model",
+        |i, r| progress("model", i, runs, r),
+    )?;
+    let (oracle_rep, oracle_paths) = fly_runs(
+        route,
+        camera,
+        &mut oracle,
+        cfg,
+        out_dir,
+        "oracle",
+        |i, r| progress("oracle", i, runs, r),
+    )?;
+    let (dr_rep, dr_paths) = fly_runs(
+        route,
+        camera,
+        &mut dr,
+        cfg,
+        out_dir,
+        "dead-reckoning",
+        |i, r| progress("dead-reckoning", i, runs, r),
+    )?;
     let plot = out_dir.join("flights.png");
     let title = format!(
         "{} — {} ({} start)",
         route.name,
         head,
-        if cfg.random_start { "random" } else { "nominal" }
+        if cfg.random_start {
+            "random"
+        } else {
+            "nominal"
+        }
     );
     crate::plot::plot_flights(
         &plot,
@@ -280,8 +310,16 @@ mod tests {
         cfg.runs = 2;
         cfg.random_start = true;
         cfg.seed = 11;
-        let (rep, paths) = fly_runs(&r, &mut cam, &mut OraclePilot::new(&r), &cfg, dir.path(), "oracle", |_, _| {})
-            .expect("fly");
+        let (rep, paths) = fly_runs(
+            &r,
+            &mut cam,
+            &mut OraclePilot::new(&r),
+            &cfg,
+            dir.path(),
+            "oracle",
+            |_, _| {},
+        )
+        .expect("fly");
         assert_eq!(rep.completed, 2, "{rep:?}");
         let mwmd_m = rep.mwmd_m.expect("completed");
         let mctd_m = rep.mctd_m.expect("completed");
@@ -291,9 +329,20 @@ mod tests {
         // From the nominal start only the corners (turn radius v / yaw rate) cost anything.
         cfg.random_start = false;
         cfg.runs = 1;
-        let (nominal, _) = fly_runs(&r, &mut cam, &mut OraclePilot::new(&r), &cfg, dir.path(), "n", |_, _| {})
-            .expect("fly");
-        let (a, b) = (nominal.mwmd_m.expect("completed"), nominal.mctd_m.expect("completed"));
+        let (nominal, _) = fly_runs(
+            &r,
+            &mut cam,
+            &mut OraclePilot::new(&r),
+            &cfg,
+            dir.path(),
+            "n",
+            |_, _| {},
+        )
+        .expect("fly");
+        let (a, b) = (
+            nominal.mwmd_m.expect("completed"),
+            nominal.mctd_m.expect("completed"),
+        );
         assert!(a < 0.4 && b < 0.15, "nominal oracle MWMD {a} MCTD {b}");
         for (run, flown) in rep.per_run.iter().zip(&paths) {
             let log = run.log.as_ref().expect("log");
@@ -314,12 +363,38 @@ mod tests {
         let mut cfg = EvalConfig::for_route(&r);
         cfg.runs = 3;
         cfg.random_start = true;
-        let (o, _) = fly_runs(&r, &mut cam, &mut OraclePilot::new(&r), &cfg, dir.path(), "o", |_, _| {})
-            .expect("oracle");
-        let (d, _) = fly_runs(&r, &mut cam, &mut DeadReckoningPilot::new(&r), &cfg, dir.path(), "d", |_, _| {})
-            .expect("dead reckoning");
-        assert!(d.mctd_all_m > o.mctd_all_m, "dr {} vs oracle {}", d.mctd_all_m, o.mctd_all_m);
-        assert!(d.mwmd_all_m > o.mwmd_all_m, "dr {} vs oracle {}", d.mwmd_all_m, o.mwmd_all_m);
+        let (o, _) = fly_runs(
+            &r,
+            &mut cam,
+            &mut OraclePilot::new(&r),
+            &cfg,
+            dir.path(),
+            "o",
+            |_, _| {},
+        )
+        .expect("oracle");
+        let (d, _) = fly_runs(
+            &r,
+            &mut cam,
+            &mut DeadReckoningPilot::new(&r),
+            &cfg,
+            dir.path(),
+            "d",
+            |_, _| {},
+        )
+        .expect("dead reckoning");
+        assert!(
+            d.mctd_all_m > o.mctd_all_m,
+            "dr {} vs oracle {}",
+            d.mctd_all_m,
+            o.mctd_all_m
+        );
+        assert!(
+            d.mwmd_all_m > o.mwmd_all_m,
+            "dr {} vs oracle {}",
+            d.mwmd_all_m,
+            o.mwmd_all_m
+        );
     }
 
     #[test]

@@ -6,7 +6,9 @@ use nalgebra::Point2;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
-use skylane_core::{bearing, params, Completion, CompletionParams, FlightMetrics, OnlineMetrics, Pose, Route};
+use skylane_core::{
+    bearing, params, Completion, CompletionParams, FlightMetrics, OnlineMetrics, Pose, Route,
+};
 use skylane_dataset::{LogWriter, TopicKind};
 use skylane_sim::{Camera, FlightConfig, Motion, SimMotion};
 use std::fs::File;
@@ -223,7 +225,8 @@ pub fn read_log_positions(path: &Path) -> Result<Vec<Point2<f64>>, EvalError> {
         path: path.to_path_buf(),
         source,
     })?;
-    let stream = mcap::MessageStream::new(&bytes).map_err(|e| EvalError::Config(format!("{}: {e}", path.display())))?;
+    let stream = mcap::MessageStream::new(&bytes)
+        .map_err(|e| EvalError::Config(format!("{}: {e}", path.display())))?;
     let mut out = Vec::new();
     for m in stream {
         let m = m.map_err(|e| EvalError::Config(format!("{}: {e}", path.display())))?;
