@@ -84,6 +84,9 @@ pub struct EvalReport {
     pub plot: Option<PathBuf>,
 }
 
+/// The positions of one flight.
+pub type FlownPath = Vec<Point2<f64>>;
+
 /// Flies `cfg.runs` flights with one pilot; logs go to `out_dir/<prefix>-run<i>.mcap`.
 /// Also returns each flight's positions for plotting.
 pub fn fly_runs(
@@ -94,7 +97,7 @@ pub fn fly_runs(
     out_dir: &Path,
     prefix: &str,
     mut on_run: impl FnMut(usize, &RunReport),
-) -> Result<(PilotReport, Vec<Vec<Point2<f64>>>), EvalError> {
+) -> Result<(PilotReport, Vec<FlownPath>), EvalError> {
     let mut per_run = Vec::with_capacity(cfg.runs);
     let mut paths = Vec::with_capacity(cfg.runs);
     for i in 0..cfg.runs {
