@@ -29,6 +29,22 @@ pub const DEFAULT_DROPOUT: f32 = 0.2;
 /// Smallest standard deviation used to standardise a feature (constant features).
 pub const MIN_FEATURE_STD: f32 = 1e-3;
 
+/// Each feature is divided by `std + STD_SHRINK · mean(std)` rather than by its own std.
+/// A third of VGG's pool5 features are (nearly) always zero on a route's training paths;
+/// dividing by their tiny std turned the few frames where they fire into inputs of 10⁴ and
+/// the validation MSE into 2.5 rad² (40x worse than predicting 0). Shrinking towards the
+/// mean scale keeps such features bounded (measured with ridge regression on blocks-1:
+/// held-out MSE 0.041 against 7.6 with the plain std).
+pub const STD_SHRINK: f32 = 1.0;
+
+/// The divisor [`init_varmap`] stores for each feature, from the training rows' `std`.
+pub fn feature_scale(std: &[f32]) -> Vec<f32> {
+    let mean = std.iter().sum::<f32>() / std.len().max(1) as f32;
+    std.iter()
+        .map(|s| (s + STD_SHRINK * mean).max(MIN_FEATURE_STD))
+        .collect()
+}
+
 /// What a head is: kind, sizes, dropout and input width.
 #[derive(Debug, Clone, PartialEq)]
 pub struct HeadSpec {
@@ -243,7 +259,8 @@ fn apply_dropout(h: &Tensor, p: f32, rng: &mut ChaCha8Rng) -> Result<Tensor, Mod
 }
 
 /// A fresh, seeded set of head variables: uniform initialisation as PyTorch's defaults,
-/// and the standardisation set from `mean`/`std` (each `[D]`).
+/// and the standardisation set from `mean`/`std` (each `[D]`; the stored divisor is
+/// [`feature_scale`] of `std`).
 pub fn init_varmap(
     spec: &HeadSpec,
     mean: &[f32],
@@ -263,7 +280,7 @@ pub fn init_varmap(
             let n: usize = shape.iter().product();
             let v: Vec<f32> = match (name.as_str(), bound) {
                 ("input.mean", _) => mean.to_vec(),
-                ("input.std", _) => std.iter().map(|s| s.max(MIN_FEATURE_STD)).collect(),
+                ("input.std", _) => feature_scale(std),
                 (_, Some(b)) => (0..n).map(|_| rng.random_range(-b..b) as f32).collect(),
                 (_, None) => vec![0.0; n],
             };
@@ -302,6 +319,17 @@ pub fn from_tensors(spec: &HeadSpec, ts: HashMap<String, Tensor>) -> Result<Head
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn feature_scale_bounds_rarely_firing_features() {
+        // Feature 0 is almost constant on the training rows; feature 1 varies.
+        let scale = feature_scale(&[1e-6, 2.0]);
+        assert!((scale[1] - (2.0 + STD_SHRINK * 1.0)).abs() < 1e-5);
+        assert!(scale[0] >= 0.9, "a dead feature is divided by the mean scale, not by 1e-6");
+        // A firing of 5 on a new frame stays a moderate input.
+        assert!(5.0 / scale[0] < 10.0);
+        assert_eq!(feature_scale(&[0.0, 0.0]), vec![MIN_FEATURE_STD; 2]);
+    }
 
     #[test]
     fn shapes_and_forward() {

@@ -239,7 +239,7 @@ pub fn run(a: ReproduceArgs) -> Result<()> {
         table1.push((route.clone(), reader.len()));
         for head in &p.heads {
             let model_dir = a.work.join("models").join(format!("{}-{head}", route.name));
-            if !model_dir.join("manifest.json").exists() {
+            if !model_is_current(&model_dir, &reader, *head, &p) {
                 eprintln!("[{}] training {head} for {} epochs", route.name, p.epochs);
                 let train = skylane_models::train::TrainConfig {
                     epochs: p.epochs,
@@ -325,6 +325,27 @@ pub fn run(a: ReproduceArgs) -> Result<()> {
     std::fs::write(&a.results, page).with_context(|| format!("writing {}", a.results.display()))?;
     println!("wrote {}", a.results.display());
     Ok(())
+}
+
+/// Whether `dir` holds a model trained by this plan on this dataset (resuming reuses it;
+/// anything else — another dataset, input size, head or epoch count — is retrained).
+fn model_is_current(
+    dir: &std::path::Path,
+    reader: &skylane_dataset::DatasetReader,
+    head: HeadKind,
+    p: &Plan,
+) -> bool {
+    let Ok(bytes) = std::fs::read(dir.join("manifest.json")) else {
+        return false;
+    };
+    let Ok(m) = serde_json::from_slice::<skylane_core::wire::ModelManifest>(&bytes) else {
+        return false;
+    };
+    m.dataset_sha256 == reader.sha256()
+        && m.head == head
+        && m.epochs == p.epochs
+        && m.backbone.input_width == p.width
+        && m.backbone.input_height == p.height
 }
 
 fn bar(what: &str, len: u64) -> ProgressBar {
