@@ -18,6 +18,7 @@
 //! artifact ─▶ Model::load ─▶ Policy (per flight): frame ─▶ yaw
 //! ```
 
+pub mod adam;
 pub mod artifact;
 pub mod backbone;
 pub mod error;

@@ -1,5 +1,5 @@
 //! Training a head on cached features, with the paper's defaults (section 3.1): Adam
-//! (candle's AdamW with weight decay 0), lr 1e-4 halved every 25 epochs, batch 64, 100
+//! ([`FusedAdam`], the same arithmetic as PyTorch's), lr 1e-4 halved every 25 epochs, batch 64, 100
 //! epochs, MSE on the relative yaw. Validation uses held-out envelope *paths* (never frames
 //! of a path that is also trained on). A seed fixes initialisation, path split, shuffling and
 //! dropout, so a run is repeatable.
@@ -7,7 +7,8 @@
 use crate::error::ModelError;
 use crate::heads::{init_varmap, trainable_vars, HeadNet, HeadSpec};
 use candle_core::{DType, Device, Tensor};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
+use crate::adam::{AdamConfig, FusedAdam};
+use candle_nn::{Optimizer, VarBuilder, VarMap};
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -313,12 +314,11 @@ pub fn train(data: &FeatureSet, spec: &HeadSpec, cfg: &TrainConfig) -> Result<Tr
         spec,
         &VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu),
     )?;
-    let mut opt = AdamW::new(
+    let mut opt = FusedAdam::new(
         trainable_vars(&vars),
-        ParamsAdamW {
+        AdamConfig {
             lr: cfg.learning_rate,
-            weight_decay: 0.0,
-            ..ParamsAdamW::default()
+            ..AdamConfig::default()
         },
     )?;
     let all = Tensor::from_slice(&data.features, (data.samples.len(), d), &Device::Cpu)?;
