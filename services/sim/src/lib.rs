@@ -32,7 +32,7 @@ pub use collect::{collect, CollectConfig, Progress, Summary};
 pub use envelope::{EnvelopePath, PathFrame};
 pub use error::{Result, SimError};
 pub use flight::{Drone, FlightConfig, Motion, SimMotion};
-pub use render::{RenderConfig, Renderer};
+pub use render::{FrameStats, PassStats, RenderConfig, Renderer};
 pub use world::{World, WorldParams};
 
 /// The simulator's version, recorded in datasets.

@@ -7,7 +7,9 @@ use crate::world::{Lake, World};
 
 /// Floats per vertex: position (3), normal (3), colour (3) + tint weight (1).
 pub const VERTEX_FLOATS: usize = 10;
-/// Floats per instance: position + rotation (4), scale + material (4), colour A (4), colour B (4).
+/// Floats per instance: position + cosine of the rotation about z (4), scale + its sine (4),
+/// colour A (4), colour B (4). The rotation's cosine and sine are computed once on the CPU,
+/// not per vertex.
 pub const INSTANCE_FLOATS: usize = 16;
 
 /// Material ids shared with the shader.
@@ -20,6 +22,9 @@ pub mod material {
     pub const TERRAIN: u32 = 2;
     /// Lake ice.
     pub const ICE: u32 = 3;
+    /// Number of material ids (boxes' patterns use 4 to 7, see `world::Pattern::material`):
+    /// each gets its own render pipeline.
+    pub const COUNT: u32 = 8;
 }
 
 /// Triangles with interleaved vertices.

@@ -7,8 +7,15 @@
 //! trees, lake ice, the terrain or floor and last the sky (front to back, so hidden
 //! fragments are rejected early) and reads the frame back as RGB. Procedural patterns are
 //! filtered by their screen-space derivatives so they fade instead of aliasing; 4x MSAA is
-//! available ([`RenderConfig::msaa_samples`]) but costs 2-6x on CPU drivers. On machines without a GPU wgpu runs on Mesa's
-//! CPU Vulkan driver (lavapipe), or GL on llvmpipe.
+//! available ([`RenderConfig::msaa_samples`]) but costs 2-6x on CPU drivers. On machines
+//! without a GPU wgpu runs on Mesa's CPU Vulkan driver (lavapipe), or GL on llvmpipe.
+//!
+//! Speed on CPU drivers: llvmpipe runs every branch of a shader for every pixel, so each
+//! material has its own pipeline with the material folded in as an override constant
+//! (boxes are grouped by pattern, one instanced draw per group); per-pixel work is kept
+//! small (no `pow`, shadow coordinates per vertex); rotations are precomputed per
+//! instance; terrain levels of detail are coarse where the camera can only be far.
+//! [`Renderer::last_stats`] counts draw calls and triangles per pass.
 
 use crate::error::{Result, SimError};
 use crate::mesh::{self, material, MeshData, MeshRange, INSTANCE_FLOATS, VERTEX_FLOATS};
@@ -35,6 +42,8 @@ pub struct RenderConfig {
     pub far_m: f32,
     /// Terrain chunk side, metres.
     pub chunk_m: f64,
+    /// Terrain grid spacing of each level of detail, finest first, metres.
+    pub lod_cells_m: [f64; 4],
     /// Camera distances where the terrain switches to its next coarser level, metres.
     pub lod_distances_m: [f64; 3],
     /// Trees farther than this are not drawn, metres.
@@ -46,12 +55,13 @@ impl Default for RenderConfig {
         Self {
             hfov_deg: params::CAMERA_HFOV_DEG,
             msaa_samples: 1,
-            shadow_map_size: 1024,
+            shadow_map_size: 512,
             shadow_radius_m: 45.0,
             near_m: 0.1,
             far_m: 1600.0,
-            chunk_m: 32.0,
-            lod_distances_m: [50.0, 120.0, 260.0],
+            chunk_m: 64.0,
+            lod_cells_m: [2.0, 4.0, 8.0, 16.0],
+            lod_distances_m: [40.0, 100.0, 240.0],
             tree_draw_distance_m: 220.0,
         }
     }
@@ -94,6 +104,24 @@ const COLOR_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rgba8UnormSrgb;
 const DEPTH_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Depth32Float;
 const GLOBALS_BYTES: u64 = 3 * 64 + 7 * 16;
 
+/// Draw calls and triangles of one render pass.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct PassStats {
+    /// Draw calls issued.
+    pub draw_calls: u32,
+    /// Triangles submitted (instances included), before clipping and culling.
+    pub triangles: u64,
+}
+
+/// What one frame drew, per pass.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct FrameStats {
+    /// The depth-only shadow pass.
+    pub shadow: PassStats,
+    /// The lit main pass (sky included).
+    pub main: PassStats,
+}
+
 struct Chunk {
     center: [f64; 3],
     radius: f64,
@@ -115,7 +143,8 @@ pub struct Renderer {
     globals: wgpu::Buffer,
     bind_group: wgpu::BindGroup,
     shadow_bind_group: wgpu::BindGroup,
-    main_pipeline: wgpu::RenderPipeline,
+    /// The lit pipeline of each material id (`None` where the world has no such surface).
+    main_pipelines: Vec<Option<wgpu::RenderPipeline>>,
     sky_pipeline: wgpu::RenderPipeline,
     shadow_pipeline: wgpu::RenderPipeline,
     static_vb: wgpu::Buffer,
@@ -137,12 +166,16 @@ pub struct Renderer {
     box_mesh: MeshRange,
     conifer_mesh: MeshRange,
     broadleaf_mesh: MeshRange,
+    /// Every box instance (the shadow pass draws them in one go).
     boxes: std::ops::Range<u32>,
+    /// Box instances by material: (material, instances).
+    box_groups: Vec<(u32, std::ops::Range<u32>)>,
     sky: crate::world::Sky,
     texture_seed: f32,
     /// Reused per frame: terrain draws (chunk, level).
     draws: Vec<(usize, usize)>,
     frames: u64,
+    stats: FrameStats,
 }
 
 /// Instance slots of the identity instances used by static meshes.
@@ -150,8 +183,9 @@ const INST_FLOOR: u32 = 0;
 const INST_TERRAIN: u32 = 1;
 const INST_ICE: u32 = 2;
 
-fn identity_instance(out: &mut Vec<f32>, mat: u32) {
-    out.extend_from_slice(&[0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, mat as f32]);
+/// An instance with no offset, rotation or scale (the material is the pipeline's).
+fn identity_instance(out: &mut Vec<f32>) {
+    out.extend_from_slice(&[0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0, 0.0]);
     out.extend_from_slice(&[1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]);
 }
 
@@ -225,9 +259,9 @@ impl Renderer {
         // ---- geometry ----
         let mut statics = MeshData::default();
         let mut instances: Vec<f32> = Vec::new();
-        identity_instance(&mut instances, material::FLOOR);
-        identity_instance(&mut instances, material::TERRAIN);
-        identity_instance(&mut instances, material::ICE);
+        identity_instance(&mut instances);
+        identity_instance(&mut instances);
+        identity_instance(&mut instances);
         let mut floor = None;
         let mut ice = Vec::new();
         let mut chunks = Vec::new();
@@ -246,16 +280,26 @@ impl Renderer {
         let broadleaf_mesh = objects.append(&mesh::broadleaf());
 
         let first_box = (instances.len() / INSTANCE_FLOATS) as u32;
-        for b in &world.blocks {
+        // Boxes grouped by material (stable, so the order is the world's within a group):
+        // each group is one instanced draw with its material's pipeline.
+        let mut blocks: Vec<&crate::world::Block> = world.blocks.iter().collect();
+        blocks.sort_by_key(|b| b.pattern.material());
+        let mut box_groups: Vec<(u32, std::ops::Range<u32>)> = Vec::new();
+        for b in blocks {
+            let at = (instances.len() / INSTANCE_FLOATS) as u32;
+            match box_groups.last_mut() {
+                Some((m, r)) if *m == b.pattern.material() => r.end = at + 1,
+                _ => box_groups.push((b.pattern.material(), at..at + 1)),
+            }
             instances.extend_from_slice(&[
                 b.base[0] as f32,
                 b.base[1] as f32,
                 b.base[2] as f32,
-                b.rotation as f32,
+                b.rotation.cos() as f32,
                 b.size[0] as f32,
                 b.size[1] as f32,
                 b.size[2] as f32,
-                b.pattern.material() as f32,
+                b.rotation.sin() as f32,
                 b.color_a[0],
                 b.color_a[1],
                 b.color_a[2],
@@ -290,11 +334,11 @@ impl Renderer {
                             t.base[0] as f32,
                             t.base[1] as f32,
                             t.base[2] as f32,
-                            t.rotation as f32,
+                            t.rotation.cos() as f32,
                             t.radius as f32,
                             t.radius as f32,
                             t.height as f32,
-                            material::PLAIN as f32,
+                            t.rotation.sin() as f32,
                             t.color[0],
                             t.color[1],
                             t.color[2],
@@ -547,27 +591,56 @@ impl Renderer {
             blend: None,
             write_mask: wgpu::ColorWrites::ALL,
         })];
-        let main_pipeline = device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
-            label: Some("main"),
-            layout: Some(&pl),
-            vertex: wgpu::VertexState {
-                module: &shader,
-                entry_point: Some("vs_main"),
-                compilation_options: Default::default(),
-                buffers: &vbufs,
-            },
-            primitive: wgpu::PrimitiveState::default(),
-            depth_stencil: depth_state(true, wgpu::CompareFunction::Less, Default::default()),
-            multisample: ms,
-            fragment: Some(wgpu::FragmentState {
-                module: &shader,
-                entry_point: Some("fs_main"),
-                compilation_options: Default::default(),
-                targets: &target,
-            }),
-            multiview_mask: None,
-            cache: None,
-        });
+        // One lit pipeline per material present, with the material folded into the shader.
+        let mut used = vec![false; material::COUNT as usize];
+        used[material::PLAIN as usize] = true;
+        match world.spec.kind {
+            WorldKind::Blocks => used[material::FLOOR as usize] = true,
+            WorldKind::Landscape => {
+                used[material::TERRAIN as usize] = true;
+                used[material::ICE as usize] = !ice.is_empty();
+            }
+        }
+        for (m, _) in &box_groups {
+            used[*m as usize] = true;
+        }
+        let main_pipelines: Vec<Option<wgpu::RenderPipeline>> = used
+            .iter()
+            .enumerate()
+            .map(|(m, &u)| {
+                u.then(|| {
+                    let constants = [("MATERIAL", m as f64)];
+                    device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
+                        label: Some("main"),
+                        layout: Some(&pl),
+                        vertex: wgpu::VertexState {
+                            module: &shader,
+                            entry_point: Some("vs_main"),
+                            compilation_options: Default::default(),
+                            buffers: &vbufs,
+                        },
+                        primitive: wgpu::PrimitiveState::default(),
+                        depth_stencil: depth_state(
+                            true,
+                            wgpu::CompareFunction::Less,
+                            Default::default(),
+                        ),
+                        multisample: ms,
+                        fragment: Some(wgpu::FragmentState {
+                            module: &shader,
+                            entry_point: Some("fs_main"),
+                            compilation_options: wgpu::PipelineCompilationOptions {
+                                constants: &constants,
+                                ..Default::default()
+                            },
+                            targets: &target,
+                        }),
+                        multiview_mask: None,
+                        cache: None,
+                    })
+                })
+            })
+            .collect();
         let sky_pipeline = device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
             label: Some("sky"),
             layout: Some(&pl),
@@ -624,7 +697,7 @@ impl Renderer {
             globals,
             bind_group,
             shadow_bind_group,
-            main_pipeline,
+            main_pipelines,
             sky_pipeline,
             shadow_pipeline,
             static_vb,
@@ -646,10 +719,12 @@ impl Renderer {
             conifer_mesh,
             broadleaf_mesh,
             boxes,
+            box_groups,
             sky: world.sky.clone(),
             texture_seed: (world.texture_seed % 4096) as f32,
             draws: Vec::new(),
             frames: 0,
+            stats: FrameStats::default(),
             config,
         })
     }
@@ -677,6 +752,11 @@ impl Renderer {
     /// Frames rendered so far.
     pub fn frames(&self) -> u64 {
         self.frames
+    }
+
+    /// What the last frame drew.
+    pub fn last_stats(&self) -> FrameStats {
+        self.stats
     }
 
     /// Renders the view from `pose` (camera at the pose's height, looking along its heading,
@@ -713,6 +793,7 @@ impl Renderer {
                 label: Some("frame"),
             });
         let cam_xy = [pose.x, pose.y];
+        let mut stats = FrameStats::default();
         {
             let mut pass = enc.begin_render_pass(&wgpu::RenderPassDescriptor {
                 label: Some("shadow"),
@@ -734,14 +815,29 @@ impl Renderer {
             pass.set_vertex_buffer(0, self.object_vb.slice(..));
             pass.set_vertex_buffer(1, self.instances.slice(..));
             pass.set_index_buffer(self.object_ib.slice(..), wgpu::IndexFormat::Uint32);
-            draw_range(&mut pass, self.box_mesh, self.boxes.clone());
+            draw_range(
+                &mut pass,
+                &mut stats.shadow,
+                self.box_mesh,
+                self.boxes.clone(),
+            );
             let reach = self.config.shadow_radius_m as f64 * 1.5;
             for c in &self.chunks {
                 let d =
                     ((c.center[0] - cam_xy[0]).powi(2) + (c.center[1] - cam_xy[1]).powi(2)).sqrt();
                 if d - c.radius < reach {
-                    draw_range(&mut pass, self.conifer_mesh, c.conifers.clone());
-                    draw_range(&mut pass, self.broadleaf_mesh, c.broadleaves.clone());
+                    draw_range(
+                        &mut pass,
+                        &mut stats.shadow,
+                        self.conifer_mesh,
+                        c.conifers.clone(),
+                    );
+                    draw_range(
+                        &mut pass,
+                        &mut stats.shadow,
+                        self.broadleaf_mesh,
+                        c.broadleaves.clone(),
+                    );
                 }
             }
         }
@@ -774,38 +870,64 @@ impl Renderer {
                 multiview_mask: None,
             });
             pass.set_bind_group(0, &self.bind_group, &[]);
-            pass.set_pipeline(&self.main_pipeline);
             pass.set_vertex_buffer(1, self.instances.slice(..));
             // Near occluders first so the depth test rejects hidden fragments early:
             // instanced objects, then ice, ground, and the sky last (only where empty).
             pass.set_vertex_buffer(0, self.object_vb.slice(..));
             pass.set_index_buffer(self.object_ib.slice(..), wgpu::IndexFormat::Uint32);
-            draw_range(&mut pass, self.box_mesh, self.boxes.clone());
+            for (m, r) in &self.box_groups {
+                if self.set_material(&mut pass, *m) {
+                    draw_range(&mut pass, &mut stats.main, self.box_mesh, r.clone());
+                }
+            }
+            self.set_material(&mut pass, material::PLAIN);
             let tree_far = self.config.tree_draw_distance_m;
             for &(ci, _) in &self.draws {
                 let c = &self.chunks[ci];
                 let d =
                     ((c.center[0] - cam_xy[0]).powi(2) + (c.center[1] - cam_xy[1]).powi(2)).sqrt();
                 if d - c.radius < tree_far {
-                    draw_range(&mut pass, self.conifer_mesh, c.conifers.clone());
-                    draw_range(&mut pass, self.broadleaf_mesh, c.broadleaves.clone());
+                    draw_range(
+                        &mut pass,
+                        &mut stats.main,
+                        self.conifer_mesh,
+                        c.conifers.clone(),
+                    );
+                    draw_range(
+                        &mut pass,
+                        &mut stats.main,
+                        self.broadleaf_mesh,
+                        c.broadleaves.clone(),
+                    );
                 }
             }
             pass.set_vertex_buffer(0, self.static_vb.slice(..));
             pass.set_index_buffer(self.static_ib.slice(..), wgpu::IndexFormat::Uint32);
-            for &r in &self.ice {
-                draw_range(&mut pass, r, INST_ICE..INST_ICE + 1);
+            if !self.ice.is_empty() && self.set_material(&mut pass, material::ICE) {
+                for &r in &self.ice {
+                    draw_range(&mut pass, &mut stats.main, r, INST_ICE..INST_ICE + 1);
+                }
             }
             if let Some(f) = self.floor {
-                draw_range(&mut pass, f, INST_FLOOR..INST_FLOOR + 1);
+                if self.set_material(&mut pass, material::FLOOR) {
+                    draw_range(&mut pass, &mut stats.main, f, INST_FLOOR..INST_FLOOR + 1);
+                }
             }
+            self.set_material(&mut pass, material::TERRAIN);
             for &(ci, lod) in &self.draws {
                 if let Some(r) = self.chunks[ci].lods[lod] {
-                    draw_range(&mut pass, r, INST_TERRAIN..INST_TERRAIN + 1);
+                    draw_range(
+                        &mut pass,
+                        &mut stats.main,
+                        r,
+                        INST_TERRAIN..INST_TERRAIN + 1,
+                    );
                 }
             }
             pass.set_pipeline(&self.sky_pipeline);
             pass.draw(0..3, 0..1);
+            stats.main.draw_calls += 1;
+            stats.main.triangles += 1;
         }
         enc.copy_texture_to_buffer(
             wgpu::TexelCopyTextureInfo {
@@ -856,7 +978,19 @@ impl Renderer {
         }
         self.readback.unmap();
         self.frames += 1;
+        self.stats = stats;
         Ok(())
+    }
+
+    /// Binds the pipeline of material `m`; false where the world has none.
+    fn set_material(&self, pass: &mut wgpu::RenderPass<'_>, m: u32) -> bool {
+        match self.main_pipelines.get(m as usize) {
+            Some(Some(p)) => {
+                pass.set_pipeline(p);
+                true
+            }
+            _ => false,
+        }
     }
 
     fn light_matrix(&self, pose: &Pose) -> (Matrix4<f32>, f32) {
@@ -952,10 +1086,17 @@ impl Renderer {
     }
 }
 
-fn draw_range(pass: &mut wgpu::RenderPass<'_>, m: MeshRange, inst: std::ops::Range<u32>) {
+fn draw_range(
+    pass: &mut wgpu::RenderPass<'_>,
+    stats: &mut PassStats,
+    m: MeshRange,
+    inst: std::ops::Range<u32>,
+) {
     if inst.is_empty() || m.index_count == 0 {
         return;
     }
+    stats.draw_calls += 1;
+    stats.triangles += (m.index_count / 3) as u64 * inst.len() as u64;
     pass.draw_indexed(
         m.first_index..m.first_index + m.index_count,
         m.base_vertex,
@@ -974,7 +1115,7 @@ fn chunk_index(world: &World, cfg: &RenderConfig, nx: usize, x: f64, y: f64) -> 
     j * nx + i
 }
 
-/// Terrain chunks at four levels (cells 1, 2, 4, 8 m); fine levels only near the route,
+/// Terrain chunks at four levels ([`RenderConfig::lod_cells_m`]); fine levels only near the route,
 /// where a camera can be close.
 fn build_chunks(world: &World, cfg: &RenderConfig, statics: &mut MeshData) -> Vec<Chunk> {
     let nx = chunks_per_row(world, cfg);
@@ -993,7 +1134,7 @@ fn build_chunks(world: &World, cfg: &RenderConfig, statics: &mut MeshData) -> Ve
             let mut lods = Vec::with_capacity(4);
             let mut zmin = f64::INFINITY;
             let mut zmax = f64::NEG_INFINITY;
-            for (k, cell) in [1.0, 2.0, 4.0, 8.0].into_iter().enumerate() {
+            for (k, cell) in cfg.lod_cells_m.into_iter().enumerate() {
                 let needed = k == 3 || dr - margin < l[k];
                 if needed {
                     let m = mesh::terrain_chunk(world, x0, y0, s, cell);

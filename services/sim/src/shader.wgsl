@@ -1,5 +1,10 @@
-// skylane-sim renderer: one lit, shadowed, fogged pipeline for every object, a sky pass
-// and a depth-only shadow pass. Materials are procedural (see mesh.rs `material`).
+// skylane-sim renderer: lit, shadowed, fogged pipelines for the objects, a sky pass and a
+// depth-only shadow pass. Materials are procedural (see mesh.rs `material`).
+//
+// `MATERIAL` is set per pipeline: CPU drivers (llvmpipe) run every branch of a shader for
+// every pixel, so one pipeline per material, where the switch below folds to one case, runs
+// only that material's code.
+override MATERIAL: u32 = 0u;
 
 struct Globals {
     view_proj: mat4x4<f32>,
@@ -22,8 +27,8 @@ struct VsIn {
     @location(0) pos: vec3<f32>,
     @location(1) normal: vec3<f32>,
     @location(2) color: vec4<f32>,
-    @location(3) i_pos_rot: vec4<f32>,
-    @location(4) i_scale_mat: vec4<f32>,
+    @location(3) i_pos_cos: vec4<f32>,
+    @location(4) i_scale_sin: vec4<f32>,
     @location(5) i_ca: vec4<f32>,
     @location(6) i_cb: vec4<f32>,
 };
@@ -34,16 +39,19 @@ struct VsOut {
     @location(1) normal: vec3<f32>,
     @location(2) albedo: vec3<f32>,
     @location(3) local: vec3<f32>,
-    @location(4) @interpolate(flat) mat: u32,
     @location(5) cb: vec3<f32>,
     @location(6) lnormal: vec3<f32>,
+    // Shadow-map coordinates (light clip space), affine in the world position so they
+    // interpolate exactly: computed per vertex, not per pixel.
+    @location(7) shadow: vec3<f32>,
 };
 
+// Instances carry the cosine and sine of their rotation about z in the w components.
 fn to_world(v: VsIn) -> vec3<f32> {
-    let c = cos(v.i_pos_rot.w);
-    let s = sin(v.i_pos_rot.w);
-    let l = v.pos * v.i_scale_mat.xyz;
-    return vec3<f32>(c * l.x - s * l.y, s * l.x + c * l.y, l.z) + v.i_pos_rot.xyz;
+    let c = v.i_pos_cos.w;
+    let s = v.i_scale_sin.w;
+    let l = v.pos * v.i_scale_sin.xyz;
+    return vec3<f32>(c * l.x - s * l.y, s * l.x + c * l.y, l.z) + v.i_pos_cos.xyz;
 }
 
 @vertex
@@ -52,15 +60,15 @@ fn vs_main(v: VsIn) -> VsOut {
     let w = to_world(v);
     o.clip = g.view_proj * vec4<f32>(w, 1.0);
     o.world = w;
-    let c = cos(v.i_pos_rot.w);
-    let s = sin(v.i_pos_rot.w);
-    let ln = normalize(v.normal / v.i_scale_mat.xyz);
+    let c = v.i_pos_cos.w;
+    let s = v.i_scale_sin.w;
+    let ln = normalize(v.normal / v.i_scale_sin.xyz);
     o.normal = vec3<f32>(c * ln.x - s * ln.y, s * ln.x + c * ln.y, ln.z);
     o.lnormal = v.normal;
     o.albedo = mix(v.color.rgb, v.i_ca.rgb * v.color.rgb, v.color.a);
-    o.local = v.pos * v.i_scale_mat.xyz;
-    o.mat = u32(v.i_scale_mat.w + 0.5);
+    o.local = v.pos * v.i_scale_sin.xyz;
     o.cb = v.i_cb.rgb;
+    o.shadow = (g.light_view_proj * vec4<f32>(w + o.normal * SHADOW_NORMAL_OFFSET, 1.0)).xyz;
     return o;
 }
 
@@ -102,31 +110,36 @@ fn hsv2rgb(h: f32, s: f32, v: f32) -> vec3<f32> {
     return v * mix(vec3<f32>(1.0), clamp(p - 1.0, vec3<f32>(0.0), vec3<f32>(1.0)), s);
 }
 
+// Costly transcendental functions are avoided where a cheaper form looks the same:
+// CPU drivers evaluate `pow` as `exp2(y * log2(x))` for every pixel.
 fn sky_color(dir: vec3<f32>) -> vec3<f32> {
     let up = clamp(dir.z, 0.0, 1.0);
-    var c = mix(g.horizon.rgb, g.zenith.rgb, pow(up, 0.6));
-    if (dir.z < 0.0) {
-        c = g.horizon.rgb * 0.92;
-    }
+    // About up^0.6.
+    var c = mix(g.horizon.rgb, g.zenith.rgb, sqrt(up) * (0.8 + 0.2 * up));
+    c = select(c, g.horizon.rgb * 0.92, dir.z < 0.0);
     let sd = max(dot(dir, g.sun_dir.xyz), 0.0);
-    c += g.sun_color.rgb * (pow(sd, 300.0) * 2.0 + pow(sd, 12.0) * 0.18);
+    // Sun disc and glow: sd^300 and sd^12, as exp(k (sd - 1)) (ln sd ~ sd - 1 near the sun).
+    c += g.sun_color.rgb * (exp(300.0 * (sd - 1.0)) * 2.0 + exp(12.0 * (sd - 1.0)) * 0.18);
     return c;
 }
 
 fn fog_color(dir: vec3<f32>) -> vec3<f32> {
     let sd = max(dot(dir, g.sun_dir.xyz), 0.0);
-    return g.horizon.rgb + g.sun_color.rgb * pow(sd, 8.0) * 0.15;
+    let sd2 = sd * sd;
+    let sd4 = sd2 * sd2;
+    return g.horizon.rgb + g.sun_color.rgb * (sd4 * sd4) * 0.15;
 }
 
-fn shadow_factor(world: vec3<f32>, n: vec3<f32>) -> f32 {
-    let lp = g.light_view_proj * vec4<f32>(world + n * 0.05, 1.0);
+// Surfaces are pushed this far along their normal before the shadow-map lookup (metres).
+const SHADOW_NORMAL_OFFSET: f32 = 0.05;
+
+fn shadow_factor(lp: vec3<f32>) -> f32 {
     let uv = vec2<f32>(lp.x * 0.5 + 0.5, 0.5 - lp.y * 0.5);
     if (uv.x <= 0.0 || uv.x >= 1.0 || uv.y <= 0.0 || uv.y >= 1.0 || lp.z >= 1.0) {
         return 1.0;
     }
-    let t = g.misc.y;
     // One bilinear comparison sample: 2x2 percentage-closer filtering.
-    return textureSampleCompareLevel(shadow_map, shadow_sampler, uv + vec2<f32>(0.0) * t, lp.z);
+    return textureSampleCompareLevel(shadow_map, shadow_sampler, uv, lp.z);
 }
 
 @fragment
@@ -137,7 +150,7 @@ fn fs_main(i: VsOut) -> @location(0) vec4<f32> {
     let to_cam = g.cam_pos.xyz - i.world;
     let dist = length(to_cam);
     let view = to_cam / dist;
-    switch i.mat {
+    switch MATERIAL {
         case 1u: {
             // Blocks floor: 2 m tiles whose colours drift across 24 m districts.
             let p = i.world.xy;
@@ -202,7 +215,7 @@ fn fs_main(i: VsOut) -> @location(0) vec4<f32> {
     let ndl = max(dot(n, sun), 0.0);
     var sh = 1.0;
     if (ndl > 0.0) {
-        sh = shadow_factor(i.world, n);
+        sh = shadow_factor(i.shadow);
     }
     let hemi = 0.65 + 0.35 * n.z;
     var color = albedo * (g.ambient.rgb * hemi + g.sun_color.rgb * ndl * sh);
