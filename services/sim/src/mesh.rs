@@ -315,16 +315,32 @@ pub fn ice_disc(lake: &Lake) -> MeshData {
     m
 }
 
-/// The Blocks floor: one quad over the whole world (its texture is procedural).
+/// Side of the Blocks floor's grid cells, metres: the floor is a grid rather than one quad
+/// so that the per-vertex distance fog interpolates smoothly over it.
+pub const FLOOR_CELL_M: f64 = 32.0;
+
+/// The Blocks floor: a flat grid over the whole world (its texture is procedural).
 pub fn floor_quad(world: &World) -> MeshData {
     let mut m = MeshData::default();
     let (lo, hi) = (world.min, world.max);
+    let nx = ((hi.x - lo.x) / FLOOR_CELL_M).ceil().max(1.0) as usize;
+    let ny = ((hi.y - lo.y) / FLOOR_CELL_M).ceil().max(1.0) as usize;
     let n = [0.0, 0.0, 1.0];
     let c = [1.0, 1.0, 1.0];
-    let a = m.push([lo.x as f32, lo.y as f32, 0.0], n, c, 0.0);
-    let b = m.push([hi.x as f32, lo.y as f32, 0.0], n, c, 0.0);
-    let d = m.push([hi.x as f32, hi.y as f32, 0.0], n, c, 0.0);
-    let e = m.push([lo.x as f32, hi.y as f32, 0.0], n, c, 0.0);
-    m.indices.extend_from_slice(&[a, b, d, a, d, e]);
+    for j in 0..=ny {
+        for i in 0..=nx {
+            let x = lo.x + (hi.x - lo.x) * i as f64 / nx as f64;
+            let y = lo.y + (hi.y - lo.y) * j as f64 / ny as f64;
+            m.push([x as f32, y as f32, 0.0], n, c, 0.0);
+        }
+    }
+    let row = (nx + 1) as u32;
+    for j in 0..ny as u32 {
+        for i in 0..nx as u32 {
+            let a = j * row + i;
+            let (b, d, e) = (a + 1, a + row + 1, a + row);
+            m.indices.extend_from_slice(&[a, b, d, a, d, e]);
+        }
+    }
     m
 }

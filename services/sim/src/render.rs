@@ -36,6 +36,10 @@ pub struct RenderConfig {
     pub shadow_map_size: u32,
     /// Half-width of the square the shadow map covers around the camera, metres.
     pub shadow_radius_m: f32,
+    /// The shadow map is centred on the camera's position snapped to a grid of this step
+    /// (metres) and redrawn only when that grid point changes: the sun and the world are
+    /// static, so the map depends on the grid point alone and frames on the pose alone.
+    pub shadow_recentre_m: f32,
     /// Near clipping plane, metres.
     pub near_m: f32,
     /// Far clipping plane, metres.
@@ -55,8 +59,9 @@ impl Default for RenderConfig {
         Self {
             hfov_deg: params::CAMERA_HFOV_DEG,
             msaa_samples: 1,
-            shadow_map_size: 512,
-            shadow_radius_m: 45.0,
+            shadow_map_size: 1024,
+            shadow_radius_m: 64.0,
+            shadow_recentre_m: 8.0,
             near_m: 0.1,
             far_m: 1600.0,
             chunk_m: 64.0,
@@ -176,6 +181,8 @@ pub struct Renderer {
     draws: Vec<(usize, usize)>,
     frames: u64,
     stats: FrameStats,
+    /// The shadow-map grid point the shadow map was last drawn for.
+    shadow_key: Option<[i64; 2]>,
 }
 
 /// Instance slots of the identity instances used by static meshes.
@@ -725,6 +732,7 @@ impl Renderer {
             draws: Vec::new(),
             frames: 0,
             stats: FrameStats::default(),
+            shadow_key: None,
             config,
         })
     }
@@ -783,7 +791,14 @@ impl Renderer {
             )));
         }
         let cam = CameraMatrices::new(pose, self.width, self.height, &self.config);
-        let (light, texel) = self.light_matrix(pose);
+        let step = self.config.shadow_recentre_m.max(1e-3) as f64;
+        let shadow_key = [
+            (pose.x / step).round() as i64,
+            (pose.y / step).round() as i64,
+        ];
+        let shadow_centre = [shadow_key[0] as f64 * step, shadow_key[1] as f64 * step];
+        let (light, texel) = self.light_matrix(shadow_centre);
+        let redraw_shadow = self.shadow_key != Some(shadow_key);
         self.write_globals(&cam, &light, texel);
         self.select_terrain(&cam);
 
@@ -794,7 +809,7 @@ impl Renderer {
             });
         let cam_xy = [pose.x, pose.y];
         let mut stats = FrameStats::default();
-        {
+        if redraw_shadow {
             let mut pass = enc.begin_render_pass(&wgpu::RenderPassDescriptor {
                 label: Some("shadow"),
                 color_attachments: &[],
@@ -823,8 +838,9 @@ impl Renderer {
             );
             let reach = self.config.shadow_radius_m as f64 * 1.5;
             for c in &self.chunks {
-                let d =
-                    ((c.center[0] - cam_xy[0]).powi(2) + (c.center[1] - cam_xy[1]).powi(2)).sqrt();
+                let d = ((c.center[0] - shadow_centre[0]).powi(2)
+                    + (c.center[1] - shadow_centre[1]).powi(2))
+                .sqrt();
                 if d - c.radius < reach {
                     draw_range(
                         &mut pass,
@@ -870,60 +886,7 @@ impl Renderer {
                 multiview_mask: None,
             });
             pass.set_bind_group(0, &self.bind_group, &[]);
-            pass.set_vertex_buffer(1, self.instances.slice(..));
-            // Near occluders first so the depth test rejects hidden fragments early:
-            // instanced objects, then ice, ground, and the sky last (only where empty).
-            pass.set_vertex_buffer(0, self.object_vb.slice(..));
-            pass.set_index_buffer(self.object_ib.slice(..), wgpu::IndexFormat::Uint32);
-            for (m, r) in &self.box_groups {
-                if self.set_material(&mut pass, *m) {
-                    draw_range(&mut pass, &mut stats.main, self.box_mesh, r.clone());
-                }
-            }
-            self.set_material(&mut pass, material::PLAIN);
-            let tree_far = self.config.tree_draw_distance_m;
-            for &(ci, _) in &self.draws {
-                let c = &self.chunks[ci];
-                let d =
-                    ((c.center[0] - cam_xy[0]).powi(2) + (c.center[1] - cam_xy[1]).powi(2)).sqrt();
-                if d - c.radius < tree_far {
-                    draw_range(
-                        &mut pass,
-                        &mut stats.main,
-                        self.conifer_mesh,
-                        c.conifers.clone(),
-                    );
-                    draw_range(
-                        &mut pass,
-                        &mut stats.main,
-                        self.broadleaf_mesh,
-                        c.broadleaves.clone(),
-                    );
-                }
-            }
-            pass.set_vertex_buffer(0, self.static_vb.slice(..));
-            pass.set_index_buffer(self.static_ib.slice(..), wgpu::IndexFormat::Uint32);
-            if !self.ice.is_empty() && self.set_material(&mut pass, material::ICE) {
-                for &r in &self.ice {
-                    draw_range(&mut pass, &mut stats.main, r, INST_ICE..INST_ICE + 1);
-                }
-            }
-            if let Some(f) = self.floor {
-                if self.set_material(&mut pass, material::FLOOR) {
-                    draw_range(&mut pass, &mut stats.main, f, INST_FLOOR..INST_FLOOR + 1);
-                }
-            }
-            self.set_material(&mut pass, material::TERRAIN);
-            for &(ci, lod) in &self.draws {
-                if let Some(r) = self.chunks[ci].lods[lod] {
-                    draw_range(
-                        &mut pass,
-                        &mut stats.main,
-                        r,
-                        INST_TERRAIN..INST_TERRAIN + 1,
-                    );
-                }
-            }
+            self.draw_scene(&mut pass, &mut stats.main, cam_xy);
             pass.set_pipeline(&self.sky_pipeline);
             pass.draw(0..3, 0..1);
             stats.main.draw_calls += 1;
@@ -951,6 +914,7 @@ impl Renderer {
             },
         );
         self.queue.submit(Some(enc.finish()));
+        self.shadow_key = Some(shadow_key);
         let slice = self.readback.slice(..);
         let (tx, rx) = mpsc::channel();
         slice.map_async(wgpu::MapMode::Read, move |r| {
@@ -982,6 +946,48 @@ impl Renderer {
         Ok(())
     }
 
+    /// Draws the world's geometry (not the sky), near occluders first.
+    fn draw_scene(&self, pass: &mut wgpu::RenderPass<'_>, stats: &mut PassStats, cam_xy: [f64; 2]) {
+        pass.set_vertex_buffer(1, self.instances.slice(..));
+        // Near occluders first so the depth test rejects hidden fragments early:
+        // instanced objects, then ice, ground, and the sky last (only where empty).
+        pass.set_vertex_buffer(0, self.object_vb.slice(..));
+        pass.set_index_buffer(self.object_ib.slice(..), wgpu::IndexFormat::Uint32);
+        for (m, r) in &self.box_groups {
+            if self.set_material(pass, *m) {
+                draw_range(pass, stats, self.box_mesh, r.clone());
+            }
+        }
+        self.set_material(pass, material::PLAIN);
+        let tree_far = self.config.tree_draw_distance_m;
+        for &(ci, _) in &self.draws {
+            let c = &self.chunks[ci];
+            let d = ((c.center[0] - cam_xy[0]).powi(2) + (c.center[1] - cam_xy[1]).powi(2)).sqrt();
+            if d - c.radius < tree_far {
+                draw_range(pass, stats, self.conifer_mesh, c.conifers.clone());
+                draw_range(pass, stats, self.broadleaf_mesh, c.broadleaves.clone());
+            }
+        }
+        pass.set_vertex_buffer(0, self.static_vb.slice(..));
+        pass.set_index_buffer(self.static_ib.slice(..), wgpu::IndexFormat::Uint32);
+        if !self.ice.is_empty() && self.set_material(pass, material::ICE) {
+            for &r in &self.ice {
+                draw_range(pass, stats, r, INST_ICE..INST_ICE + 1);
+            }
+        }
+        if let Some(f) = self.floor {
+            if self.set_material(pass, material::FLOOR) {
+                draw_range(pass, stats, f, INST_FLOOR..INST_FLOOR + 1);
+            }
+        }
+        self.set_material(pass, material::TERRAIN);
+        for &(ci, lod) in &self.draws {
+            if let Some(r) = self.chunks[ci].lods[lod] {
+                draw_range(pass, stats, r, INST_TERRAIN..INST_TERRAIN + 1);
+            }
+        }
+    }
+
     /// Binds the pipeline of material `m`; false where the world has none.
     fn set_material(&self, pass: &mut wgpu::RenderPass<'_>, m: u32) -> bool {
         match self.main_pipelines.get(m as usize) {
@@ -993,23 +999,16 @@ impl Renderer {
         }
     }
 
-    fn light_matrix(&self, pose: &Pose) -> (Matrix4<f32>, f32) {
+    /// The sun's view-projection of the shadow square centred on `centre` (metres), and
+    /// the size of a shadow texel in texture coordinates.
+    fn light_matrix(&self, centre: [f64; 2]) -> (Matrix4<f32>, f32) {
         let sun = Vector3::new(
             self.sky.sun_dir[0] as f32,
             self.sky.sun_dir[1] as f32,
             self.sky.sun_dir[2] as f32,
         );
         let r = self.config.shadow_radius_m;
-        let fwd = pose.forward();
-        // Centre the shadow square ahead of the camera, snapped to whole texels so shadows
-        // do not shimmer as the drone moves.
-        let texel = 2.0 * r / self.config.shadow_map_size as f32;
-        let snap = |v: f32| (v / texel).round() * texel;
-        let c = Point3::new(
-            snap((pose.x + fwd.x * r as f64 * 0.6) as f32),
-            snap((pose.y + fwd.y * r as f64 * 0.6) as f32),
-            0.0,
-        );
+        let c = Point3::new(centre[0] as f32, centre[1] as f32, 0.0);
         let eye = c + sun * 300.0;
         let up = if sun.z.abs() > 0.99 {
             Vector3::y()

@@ -44,6 +44,9 @@ struct VsOut {
     // Shadow-map coordinates (light clip space), affine in the world position so they
     // interpolate exactly: computed per vertex, not per pixel.
     @location(7) shadow: vec3<f32>,
+    // Distance fog per vertex (rgb: fog colour, a: how much of the surface shows): smooth
+    // over the (small, or tessellated) triangles, and far cheaper than per pixel.
+    @location(8) fog: vec4<f32>,
 };
 
 // Instances carry the cosine and sine of their rotation about z in the w components.
@@ -69,6 +72,9 @@ fn vs_main(v: VsIn) -> VsOut {
     o.local = v.pos * v.i_scale_sin.xyz;
     o.cb = v.i_cb.rgb;
     o.shadow = (g.light_view_proj * vec4<f32>(w + o.normal * SHADOW_NORMAL_OFFSET, 1.0)).xyz;
+    let to_cam = g.cam_pos.xyz - w;
+    let dist = length(to_cam);
+    o.fog = vec4<f32>(fog_color(-to_cam / max(dist, 1e-3)), exp(-g.sun_dir.w * dist));
     return o;
 }
 
@@ -223,8 +229,7 @@ fn fs_main(i: VsOut) -> @location(0) vec4<f32> {
         let hv = normalize(sun + view);
         color += g.sun_color.rgb * spec * pow(max(dot(n, hv), 0.0), 60.0) * sh;
     }
-    let fog = exp(-g.sun_dir.w * dist);
-    color = mix(fog_color(-view), color, fog);
+    color = mix(i.fog.rgb, color, i.fog.a);
     return vec4<f32>(color, 1.0);
 }
 
