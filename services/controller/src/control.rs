@@ -4,7 +4,9 @@
 //! ## Clocks
 //! - **Lock-step** ([`ClockMode::LockStep`]): step N waits for the command answering frame N
 //!   (`frame_seq == N`), so the flight is the same sequence of (image, yaw, pose) on any CPU:
-//!   the same model, route and start give the same flight to the last bit.
+//!   the same model, route and start give the same flight to the last bit. A frame that
+//!   reached no inference process (it is still loading its model) is offered again every
+//!   [`UNHEARD_RESEND_PERIOD`] until one subscribes, within the same timeout.
 //! - **Real time** ([`ClockMode::RealTime`]): one step per `time_step_s` of wall time; the
 //!   newest command that arrived during the step is applied; with none, the drone flies
 //!   straight on (a relative yaw of 0) while the last finite command is younger than the
@@ -30,6 +32,8 @@ use std::time::{Duration, Instant};
 pub const DEFAULT_COMMAND_TIMEOUT: Duration = Duration::from_millis(500);
 /// Default wait for the first command (model load, backbone warm-up on a cold CPU).
 pub const DEFAULT_STARTUP_TIMEOUT: Duration = Duration::from_secs(120);
+/// Lock-step: how often a frame that reached no inference process is offered again.
+pub const UNHEARD_RESEND_PERIOD: Duration = Duration::from_millis(20);
 
 /// How the controller paces the flight.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -153,9 +157,12 @@ pub struct Sinks<'a> {
     pub log: Option<&'a mut FlightLogWriter>,
 }
 
+/// A decoded command and the registry version of the model that computed it.
+type Decoded = (YawCommand, Option<u64>);
+
 enum Answer {
-    Finite(YawCommand),
-    NonFinite(YawCommand),
+    Finite(Decoded),
+    NonFinite(Decoded),
     None,
 }
 
@@ -164,6 +171,7 @@ struct LoopState {
     time_s: f64,
     state: FlightState,
     last_command: Option<YawCommand>,
+    last_model_version: Option<u64>,
     last_finite_at: Option<Instant>,
     any_command: bool,
     failsafe_entries: u64,
@@ -189,6 +197,7 @@ pub fn fly<C: Camera, M: Motion>(
         time_s: 0.0,
         state: FlightState::Flying,
         last_command: None,
+        last_model_version: None,
         last_finite_at: None,
         any_command: false,
         failsafe_entries: 0,
@@ -209,7 +218,7 @@ pub fn fly<C: Camera, M: Motion>(
         .as_ref()
         .map_or(0, |l| l.config().checkpoint_every_steps);
     let mut next_tick = Instant::now();
-    let outcome = loop {
+    let outcome = 'flight: loop {
         if completion.is_final() {
             break Outcome::Finished(completion);
         }
@@ -223,15 +232,31 @@ pub fn fly<C: Camera, M: Motion>(
         let header = FrameHeader::rgb8(st.seq, st.time_s, w, h);
         let keep_image = image_every > 0 && st.seq % image_every == 0;
         let mut kept: Option<Vec<u8>> = None;
-        let reached = ch.frames.send_with(header, len, |buf| {
-            camera.capture(&pose, buf)?;
-            if keep_image {
-                kept = Some(buf.to_vec());
-            }
-            Ok::<(), PlatformError>(())
-        })??;
+        let mut send = |kept: &mut Option<Vec<u8>>| -> Result<usize, ControlError> {
+            Ok(ch.frames.send_with(header, len, |buf| {
+                camera.capture(&pose, buf)?;
+                if keep_image {
+                    *kept = Some(buf.to_vec());
+                }
+                Ok::<(), PlatformError>(())
+            })??)
+        };
+        let mut reached = send(&mut kept)?;
         if reached == 0 {
             st.unheard += 1;
+            if cfg.clock == ClockMode::LockStep {
+                // Nobody listens yet (the inference process is still loading its model, or
+                // restarting): offer the same frame again until it is heard or the wait for
+                // its answer is over, so a start-up race does not cost a failsafe timeout.
+                let deadline = Instant::now() + answer_timeout(cfg, &st);
+                while reached == 0 && Instant::now() < deadline {
+                    if skylane_shm::check_termination(ch.node).is_err() {
+                        break 'flight Outcome::Stopped;
+                    }
+                    std::thread::sleep(UNHEARD_RESEND_PERIOD);
+                    reached = send(&mut kept)?;
+                }
+            }
         }
         // 2. The answer.
         let answer = match cfg.clock {
@@ -249,7 +274,7 @@ pub fn fly<C: Camera, M: Motion>(
         // 3. Apply it, or hover.
         let now = Instant::now();
         let yaw = match &answer {
-            Answer::Finite(c) => {
+            Answer::Finite((c, _)) => {
                 st.last_finite_at = Some(now);
                 Some(c.yaw_rad)
             }
@@ -264,11 +289,12 @@ pub fn fly<C: Camera, M: Motion>(
                 _ => None,
             },
         };
-        if let Answer::Finite(c) | Answer::NonFinite(c) = &answer {
+        if let Answer::Finite((c, v)) | Answer::NonFinite((c, v)) = &answer {
             if let Some(log) = sinks.log.as_deref_mut() {
                 log.write_command(st.time_s, c)?;
             }
             st.last_command = Some(c.clone());
+            st.last_model_version = *v;
         }
         pose = match yaw {
             Some(y) => {
@@ -311,7 +337,7 @@ pub fn fly<C: Camera, M: Motion>(
             pose,
             last_command_rad: st.last_command.as_ref().map(|c| c.yaw_rad),
             model_sha256: st.last_command.as_ref().map(|c| c.model_sha256.clone()),
-            model_version: None,
+            model_version: st.last_model_version,
             state,
         };
         if let Some(t) = sinks.telemetry {
@@ -343,10 +369,11 @@ pub fn fly<C: Camera, M: Motion>(
     })
 }
 
-/// Decodes a received command; counts and drops undecodable ones.
-fn decode(msg: &skylane_shm::CommandMsg, st: &mut LoopState) -> Option<YawCommand> {
+/// Decodes a received command (with its model's registry version); counts and drops
+/// undecodable ones.
+fn decode(msg: &skylane_shm::CommandMsg, st: &mut LoopState) -> Option<Decoded> {
     match msg.to_command() {
-        Ok(c) => Some(c),
+        Ok(c) => Some((c, msg.model_version())),
         Err(e) => {
             st.refused += 1;
             tracing::warn!(error = %e, "command refused");
@@ -355,10 +382,11 @@ fn decode(msg: &skylane_shm::CommandMsg, st: &mut LoopState) -> Option<YawComman
     }
 }
 
-fn classify(c: YawCommand, st: &mut LoopState) -> Answer {
+fn classify(d: Decoded, st: &mut LoopState) -> Answer {
     st.any_command = true;
+    let c = &d.0;
     if c.yaw_rad.is_finite() {
-        Answer::Finite(c)
+        Answer::Finite(d)
     } else {
         st.refused += 1;
         tracing::warn!(
@@ -366,7 +394,17 @@ fn classify(c: YawCommand, st: &mut LoopState) -> Answer {
             yaw = c.yaw_rad,
             "non-finite yaw refused"
         );
-        Answer::NonFinite(c)
+        Answer::NonFinite(d)
+    }
+}
+
+/// How long a frame's answer is waited for: the start-up timeout until the first command,
+/// then the command timeout.
+fn answer_timeout(cfg: &ControllerConfig, st: &LoopState) -> Duration {
+    if st.any_command {
+        cfg.failsafe.command_timeout
+    } else {
+        cfg.failsafe.startup_timeout
     }
 }
 
@@ -376,23 +414,18 @@ fn wait_lock_step(
     ch: &Channels<'_>,
     st: &mut LoopState,
 ) -> Result<Answer, ShmError> {
-    let timeout = if st.any_command {
-        cfg.failsafe.command_timeout
-    } else {
-        cfg.failsafe.startup_timeout
-    };
-    let deadline = Instant::now() + timeout;
+    let deadline = Instant::now() + answer_timeout(cfg, st);
     loop {
         let left = deadline.saturating_duration_since(Instant::now());
         let Some(msg) = ch.commands.wait(ch.node, left)? else {
             return Ok(Answer::None);
         };
-        let Some(c) = decode(&msg, st) else { continue };
-        if c.frame_seq == st.seq {
-            return Ok(classify(c, st));
+        let Some(d) = decode(&msg, st) else { continue };
+        if d.0.frame_seq == st.seq {
+            return Ok(classify(d, st));
         }
         // An answer to an earlier frame (e.g. one that came after its timeout): stale.
-        tracing::debug!(want = st.seq, got = c.frame_seq, "stale command dropped");
+        tracing::debug!(want = st.seq, got = d.0.frame_seq, "stale command dropped");
     }
 }
 
@@ -402,7 +435,7 @@ fn wait_real_time(
     st: &mut LoopState,
     tick: Instant,
 ) -> Result<Answer, ShmError> {
-    let mut newest: Option<YawCommand> = None;
+    let mut newest: Option<Decoded> = None;
     loop {
         let left = tick.saturating_duration_since(Instant::now());
         if left.is_zero() {
@@ -410,9 +443,12 @@ fn wait_real_time(
         }
         match ch.commands.wait(ch.node, left)? {
             Some(msg) => {
-                if let Some(c) = decode(&msg, st) {
-                    if newest.as_ref().is_none_or(|n| c.frame_seq >= n.frame_seq) {
-                        newest = Some(c);
+                if let Some(d) = decode(&msg, st) {
+                    if newest
+                        .as_ref()
+                        .is_none_or(|n| d.0.frame_seq >= n.0.frame_seq)
+                    {
+                        newest = Some(d);
                     }
                 }
             }
@@ -421,9 +457,12 @@ fn wait_real_time(
     }
     // Anything already buffered.
     while let Some(msg) = ch.commands.try_receive()? {
-        if let Some(c) = decode(&msg, st) {
-            if newest.as_ref().is_none_or(|n| c.frame_seq >= n.frame_seq) {
-                newest = Some(c);
+        if let Some(d) = decode(&msg, st) {
+            if newest
+                .as_ref()
+                .is_none_or(|n| d.0.frame_seq >= n.0.frame_seq)
+            {
+                newest = Some(d);
             }
         }
     }

@@ -1,7 +1,7 @@
 //! The client a drone runs to follow its route's model.
 //!
-//! A [`Follower`] runs on its own thread (with its own small async runtime, so the caller
-//! needs none) on a Zenoh session the caller opened. It
+//! A [`Follower`] runs on its own thread (with its own small async runtime of one worker,
+//! so the caller needs none) on a Zenoh session the caller opened. It
 //! 1. loads the last good model from its cache folder (so a drone starts with the registry
 //!    down) and reports it;
 //! 2. subscribes to `keys::manifest(route)` and queries it once (late joiners), and queries
@@ -566,7 +566,11 @@ impl Follower {
             refused: HashSet::new(),
             on_event,
         };
-        let rt = tokio::runtime::Builder::new_current_thread()
+        // Zenoh's own runtime refuses a current-thread Tokio scheduler (dropping the session
+        // at the end would panic): one worker thread.
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(1)
+            .thread_name("model-follower-rt")
             .enable_all()
             .build()
             .map_err(|e| FollowerError::Thread(e.to_string()))?;
