@@ -14,11 +14,14 @@
 //!
 //! The service sleeps in the kernel between frames (iceoryx2 events): with no controller it
 //! wakes only every [`skylane_shm::SIGNAL_CHECK_PERIOD`] to check for SIGTERM. A new model
-//! can be swapped in between two frames through a [`SwapHandle`] (the registry follower of
-//! the ground link hands verified models to it).
+//! can be swapped in between two frames through a [`SwapHandle`]: with [`follow`], the
+//! service follows its route's model in the ground registry (signed, checked, cached on
+//! disk as the last good model) and every verified model is handed to it that way.
 
+pub mod follow;
 pub mod model;
 
+pub use follow::{FollowConfig, ModelFeed};
 pub use model::{load_model, FrameModel, ModelError};
 
 use skylane_core::wire::{YawCommand, YAW_COMMAND_VERSION};

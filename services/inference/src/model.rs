@@ -36,6 +36,7 @@ pub trait FrameModel: Send {
 pub struct ArtifactModel {
     policy: skylane_models::Policy,
     sha256: String,
+    version: Option<u64>,
     frame: (u32, u32),
     input: (u32, u32),
     /// Reused input buffer: the one conversion the network needs (u8 → f32 NHWC 0–255).
@@ -46,6 +47,7 @@ impl std::fmt::Debug for ArtifactModel {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("ArtifactModel")
             .field("sha256", &self.sha256)
+            .field("version", &self.version)
             .field("frame", &self.frame)
             .field("input", &self.input)
             .finish_non_exhaustive()
@@ -59,11 +61,20 @@ impl ArtifactModel {
         let input = (b.input_width, b.input_height);
         Self {
             sha256: model.sha256().to_string(),
+            version: None,
             policy: skylane_models::Policy::new(model),
             frame: frame_size,
             input,
             nhwc: Vec::new(),
         }
+    }
+
+    /// Reports the registry's identity instead of the artifact folder's own: `sha256` of
+    /// the registry artifact (what `skylane registry list` shows) and its `version`.
+    pub fn with_registry_identity(mut self, sha256: impl Into<String>, version: u64) -> Self {
+        self.sha256 = sha256.into();
+        self.version = Some(version);
+        self
     }
 
     /// The model.
@@ -75,6 +86,9 @@ impl ArtifactModel {
 impl FrameModel for ArtifactModel {
     fn sha256(&self) -> &str {
         &self.sha256
+    }
+    fn version(&self) -> Option<u64> {
+        self.version
     }
     fn input_size(&self) -> (u32, u32) {
         self.frame
