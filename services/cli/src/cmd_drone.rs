@@ -20,18 +20,42 @@ pub enum Clock {
 }
 
 /// `skylane drone`.
+///
+/// With `--model` the drone flies that model. Without it the drone's inference follows its
+/// route's model in the ground registry: signature checked against the fleet's public key,
+/// sha256, route and backbone; the last good model is kept in the cache folder (a drone
+/// starts with the registry down); new versions are swapped in between two frames. Where
+/// the registry, the key, the cache, the telemetry endpoint and the route come from:
+/// the flags, else `fleet.toml` (`--fleet`, `$SKYLANE_FLEET_CONFIG`, or the repository's).
 #[derive(Debug, Args)]
 pub struct DroneArgs {
-    /// Route name under the routes folder, or a path to a route `.toml`.
+    /// Route name under the routes folder, or a path to a route `.toml` (default: the
+    /// drone's route in fleet.toml).
     #[arg(long)]
-    pub route: String,
-    /// Model artifact directory.
+    pub route: Option<String>,
+    /// Model artifact directory (default: follow the route's model in the registry).
     #[arg(long)]
-    pub model: PathBuf,
+    pub model: Option<PathBuf>,
     /// Drone id.
     #[arg(long, default_value = "drone-1")]
     pub id: String,
-    /// The routes folder.
+    /// fleet.toml (default: $SKYLANE_FLEET_CONFIG or fleet-config/fleet.toml).
+    #[arg(long)]
+    pub fleet: Option<PathBuf>,
+    /// Registry endpoint to follow the model from (repeatable; default: fleet.toml's).
+    #[arg(long)]
+    pub registry: Vec<String>,
+    /// The fleet's public key (fleet.pub or its folder; default: fleet.toml's keys.dir).
+    #[arg(long)]
+    pub public_key: Option<PathBuf>,
+    /// Folder of the drone's last good model (default: fleet.toml's for this drone).
+    #[arg(long)]
+    pub cache: Option<PathBuf>,
+    /// Manifest re-query interval of the model follower, milliseconds.
+    #[arg(long)]
+    pub requery_ms: Option<u64>,
+    /// The routes folder (default: $SKYLANE_ROUTES_DIR, else fleet.toml's, else the
+    /// repository's).
     #[arg(long, env = "SKYLANE_ROUTES_DIR")]
     pub routes_dir: Option<PathBuf>,
     /// Pacing.
@@ -40,7 +64,7 @@ pub struct DroneArgs {
     /// MCAP flight log (default: flights/<id>-<unix seconds>.mcap).
     #[arg(long)]
     pub log: Option<PathBuf>,
-    /// Zenoh endpoint of the ground (repeatable).
+    /// Zenoh endpoint of the ground telemetry (repeatable; default: fleet.toml's).
     #[arg(long)]
     pub connect: Vec<String>,
     /// Do not publish telemetry.
@@ -49,12 +73,33 @@ pub struct DroneArgs {
     /// Failsafe timeout, milliseconds.
     #[arg(long)]
     pub command_timeout_ms: Option<u64>,
+    /// Wait for the first command (model load or fetch), seconds.
+    #[arg(long)]
+    pub startup_timeout_s: Option<u64>,
     /// Stop after this many steps.
     #[arg(long)]
     pub max_steps: Option<u64>,
     /// Random start drawn with this seed (default: nominal start).
     #[arg(long)]
     pub start_seed: Option<u64>,
+    /// Camera width, pixels (the model's backbone input is cheapest: no resize).
+    #[arg(long, default_value_t = skylane_core::params::IMAGE_WIDTH)]
+    pub width: u32,
+    /// Camera height, pixels.
+    #[arg(long, default_value_t = skylane_core::params::IMAGE_HEIGHT)]
+    pub height: u32,
+    /// Log one camera frame in this many to the flight log (0: none).
+    #[arg(long)]
+    pub image_every: Option<u64>,
+}
+
+/// Where a following drone's pieces come from, after flags and fleet.toml.
+#[derive(Debug, Clone, PartialEq)]
+struct Follow {
+    route: String,
+    public_key: PathBuf,
+    cache: PathBuf,
+    registry: Vec<String>,
 }
 
 /// A sibling binary of this executable (the workspace's target directory).
@@ -101,6 +146,68 @@ async fn stop(
 pub fn run(a: DroneArgs) -> Result<()> {
     let inference = sibling_bin("skylane-inference")?;
     let controller = sibling_bin("skylane-controller")?;
+    let fleet_path = a
+        .fleet
+        .clone()
+        .unwrap_or_else(skylane_registry::fleet::default_fleet_file);
+    let fleet = skylane_registry::fleet::FleetConfig::load(&fleet_path);
+    let entry = fleet
+        .as_ref()
+        .ok()
+        .and_then(|f| f.drones.iter().find(|d| d.id == a.id).cloned());
+    let route_arg = match (&a.route, &entry) {
+        (Some(r), _) => r.clone(),
+        (None, Some(e)) => e.route.clone(),
+        (None, None) => bail!(
+            "no --route, and drone {} is not in {}",
+            a.id,
+            fleet_path.display()
+        ),
+    };
+    let routes_dir = a
+        .routes_dir
+        .clone()
+        .or_else(|| fleet.as_ref().ok().map(|f| f.telemetry.routes_dir.clone()))
+        .unwrap_or_else(skylane_core::default_routes_dir);
+    // The route's own name is what the registry files models under.
+    let route = skylane_core::Route::resolve(&route_arg, &routes_dir)
+        .with_context(|| format!("route {route_arg}"))?;
+    let fleet_err = |what: &str| match &fleet {
+        Ok(_) => anyhow::anyhow!("no {what} given and none in {}", fleet_path.display()),
+        Err(e) => anyhow::anyhow!("no {what} given and no fleet config: {e}"),
+    };
+    let follow = match &a.model {
+        Some(_) => None,
+        None => Some(Follow {
+            route: route.name.clone(),
+            public_key: match (&a.public_key, &fleet) {
+                (Some(k), _) => k.clone(),
+                (None, Ok(f)) => f.keys.dir.join(skylane_registry::signing::PUBLIC_KEY_FILE),
+                (None, Err(_)) => return Err(fleet_err("--public-key")),
+            },
+            cache: match (&a.cache, &fleet) {
+                (Some(c), _) => c.clone(),
+                (None, Ok(f)) => match &entry {
+                    Some(e) => f.drone_cache_dir(e),
+                    None => f.telemetry.state_dir.join("..").join("drones").join(&a.id),
+                },
+                (None, Err(_)) => return Err(fleet_err("--cache")),
+            },
+            registry: match (&a.registry, &fleet) {
+                (r, _) if !r.is_empty() => r.clone(),
+                (_, Ok(f)) => vec![f.zenoh.registry.clone()],
+                (_, Err(_)) => return Err(fleet_err("--registry")),
+            },
+        }),
+    };
+    let telemetry: Vec<String> = if !a.connect.is_empty() {
+        a.connect.clone()
+    } else {
+        fleet
+            .as_ref()
+            .map(|f| vec![f.zenoh.telemetry.clone()])
+            .unwrap_or_default()
+    };
     let log = a.log.clone().unwrap_or_else(|| {
         PathBuf::from("flights").join(format!(
             "{}-{}.mcap",
@@ -111,25 +218,65 @@ pub fn run(a: DroneArgs) -> Result<()> {
                 .unwrap_or(0)
         ))
     });
+    if let Some(dir) = log.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
     let mut inf_cmd = tokio::process::Command::new(&inference);
-    inf_cmd.arg("--id").arg(&a.id).arg("--model").arg(&a.model);
+    inf_cmd
+        .arg("--id")
+        .arg(&a.id)
+        .arg("--frame-width")
+        .arg(a.width.to_string())
+        .arg("--frame-height")
+        .arg(a.height.to_string());
+    match (&a.model, &follow) {
+        (Some(m), _) => {
+            inf_cmd.arg("--model").arg(m);
+        }
+        (None, Some(f)) => {
+            inf_cmd
+                .arg("--route")
+                .arg(&f.route)
+                .arg("--public-key")
+                .arg(&f.public_key)
+                .arg("--cache")
+                .arg(&f.cache);
+            for r in &f.registry {
+                inf_cmd.arg("--connect").arg(r);
+            }
+            if let Some(ms) = a.requery_ms {
+                inf_cmd.arg("--requery-ms").arg(ms.to_string());
+            }
+            if let Some(c) = fleet
+                .as_ref()
+                .ok()
+                .and_then(|f| f.zenoh.drone_config.clone())
+            {
+                inf_cmd.arg("--zenoh-config").arg(c);
+            }
+        }
+        (None, None) => bail!("no model and nothing to follow"),
+    }
     let mut ctl_cmd = tokio::process::Command::new(&controller);
     ctl_cmd
         .arg("--id")
         .arg(&a.id)
         .arg("--route")
-        .arg(&a.route)
+        .arg(&route_arg)
+        .arg("--routes-dir")
+        .arg(&routes_dir)
         .arg("--log")
         .arg(&log)
+        .arg("--width")
+        .arg(a.width.to_string())
+        .arg("--height")
+        .arg(a.height.to_string())
         .arg("--clock")
         .arg(match a.clock {
             Clock::LockStep => "lock-step",
             Clock::RealTime => "real-time",
         });
-    if let Some(d) = &a.routes_dir {
-        ctl_cmd.arg("--routes-dir").arg(d);
-    }
-    for c in &a.connect {
+    for c in &telemetry {
         ctl_cmd.arg("--connect").arg(c);
     }
     if a.no_telemetry {
@@ -138,11 +285,27 @@ pub fn run(a: DroneArgs) -> Result<()> {
     if let Some(t) = a.command_timeout_ms {
         ctl_cmd.arg("--command-timeout-ms").arg(t.to_string());
     }
+    if let Some(t) = a.startup_timeout_s {
+        ctl_cmd.arg("--startup-timeout-s").arg(t.to_string());
+    }
     if let Some(n) = a.max_steps {
         ctl_cmd.arg("--max-steps").arg(n.to_string());
     }
     if let Some(s) = a.start_seed {
         ctl_cmd.arg("--start-seed").arg(s.to_string());
+    }
+    if let Some(n) = a.image_every {
+        ctl_cmd.arg("--image-every").arg(n.to_string());
+    }
+    match &follow {
+        Some(f) => eprintln!(
+            "drone {}: route {}, model followed from the registry at {} (cache {})",
+            a.id,
+            route.name,
+            f.registry.join(", "),
+            f.cache.display()
+        ),
+        None => eprintln!("drone {}: route {}, fixed model", a.id, route.name),
     }
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()

@@ -92,6 +92,8 @@ pub enum FleetCmd {
         out: Option<PathBuf>,
     },
     /// Start registry, telemetry and the fleet's drones on this machine; Ctrl-C stops all.
+    /// Each simulated drone follows its route's model in the registry (publish one with
+    /// `skylane registry publish`; a drone with a cached model flies it at once).
     Up {
         /// fleet.toml.
         #[arg(long)]
@@ -105,6 +107,12 @@ pub enum FleetCmd {
         /// Stand-in flight length, samples.
         #[arg(long, default_value_t = 400)]
         stand_in_samples: u64,
+        /// Camera width of the simulated drones, pixels (use the model's backbone input).
+        #[arg(long, default_value_t = skylane_core::params::IMAGE_WIDTH)]
+        width: u32,
+        /// Camera height of the simulated drones, pixels.
+        #[arg(long, default_value_t = skylane_core::params::IMAGE_HEIGHT)]
+        height: u32,
     },
     /// Benchmarks: telemetry aggregation rate and model rollout time.
     Bench {
@@ -262,7 +270,15 @@ pub fn run_fleet(cmd: FleetCmd) -> Result<()> {
             drones,
             stand_in,
             stand_in_samples,
-        } => up(fleet.as_deref(), drones, stand_in, stand_in_samples),
+            width,
+            height,
+        } => up(
+            fleet.as_deref(),
+            drones,
+            stand_in,
+            stand_in_samples,
+            (width, height),
+        ),
         FleetCmd::Bench { what } => bench::run(what),
     }
 }
@@ -395,14 +411,23 @@ impl Drop for Children {
     }
 }
 
-fn up(
-    fleet: Option<&Path>,
-    drones: Option<usize>,
-    stand_in: bool,
-    stand_in_samples: u64,
-) -> Result<()> {
-    let f = load_fleet(fleet)?;
-    let mut children = Children(Vec::new());
+/// Starts the ground services of fleet `f` on this machine — the registry (serving
+/// `f.registry.store`, announcing only manifests signed with the fleet's key when its
+/// public key is there) and the telemetry service — as children. With `logs`, their
+/// stderr goes to `registry.log` and `telemetry.log` there.
+pub fn start_ground(f: &FleetConfig, children: &mut Children, logs: Option<&Path>) -> Result<()> {
+    let log = |name: &str| -> Result<Stdio> {
+        Ok(match logs {
+            Some(d) => {
+                let p = d.join(format!("{name}.log"));
+                Stdio::from(
+                    std::fs::File::create(&p)
+                        .with_context(|| format!("creating {}", p.display()))?,
+                )
+            }
+            None => Stdio::inherit(),
+        })
+    };
     let mut reg = std::process::Command::new(sibling_bin("skylane-registry"));
     reg.args(["serve", "--store"])
         .arg(&f.registry.store)
@@ -411,28 +436,76 @@ fn up(
     if pubkey.is_file() {
         reg.arg("--public-key").arg(&pubkey);
     }
+    if let Some(c) = &f.zenoh.registry_config {
+        reg.arg("--zenoh-config").arg(c);
+    }
     children.0.push((
         "registry".into(),
         reg.stdin(Stdio::null())
+            .stderr(log("registry")?)
             .spawn()
             .context("start skylane-registry")?,
     ));
-    let tel = std::process::Command::new(sibling_bin("skylane-telemetry"))
-        .args([
-            "serve",
-            "--listen",
-            &f.zenoh.telemetry,
-            "--connect",
-            &f.zenoh.registry,
-            "--routes-dir",
-        ])
-        .arg(&f.telemetry.routes_dir)
-        .arg("--state-dir")
-        .arg(&f.telemetry.state_dir)
-        .stdin(Stdio::null())
-        .spawn()
-        .context("start skylane-telemetry")?;
-    children.0.push(("telemetry".into(), tel));
+    let mut tel = std::process::Command::new(sibling_bin("skylane-telemetry"));
+    tel.args([
+        "serve",
+        "--listen",
+        &f.zenoh.telemetry,
+        "--connect",
+        &f.zenoh.registry,
+        "--routes-dir",
+    ])
+    .arg(&f.telemetry.routes_dir)
+    .arg("--state-dir")
+    .arg(&f.telemetry.state_dir);
+    if let Some(c) = &f.zenoh.telemetry_config {
+        tel.arg("--zenoh-config").arg(c);
+    }
+    children.0.push((
+        "telemetry".into(),
+        tel.stdin(Stdio::null())
+            .stderr(log("telemetry")?)
+            .spawn()
+            .context("start skylane-telemetry")?,
+    ));
+    Ok(())
+}
+
+/// The `skylane drone` command of drone `id` on `route` of the fleet in `fleet_file`: its
+/// inference follows the route's model in the fleet's registry (key, cache and endpoints
+/// from fleet.toml), its controller flies a `camera` (width, height) simulated camera and
+/// logs to `log`.
+pub fn drone_command(
+    fleet_file: &Path,
+    id: &str,
+    route: &str,
+    camera: (u32, u32),
+    log: &Path,
+) -> std::process::Command {
+    let mut c = std::process::Command::new(sibling_bin("skylane"));
+    c.args(["drone", "--id", id, "--route", route, "--fleet"])
+        .arg(fleet_file)
+        .args(["--width", &camera.0.to_string()])
+        .args(["--height", &camera.1.to_string()])
+        .arg("--log")
+        .arg(log)
+        .stdin(Stdio::null());
+    c
+}
+
+fn up(
+    fleet: Option<&Path>,
+    drones: Option<usize>,
+    stand_in: bool,
+    stand_in_samples: u64,
+    camera: (u32, u32),
+) -> Result<()> {
+    let fleet_file = fleet
+        .map(Path::to_path_buf)
+        .unwrap_or_else(default_fleet_file);
+    let f = load_fleet(Some(&fleet_file))?;
+    let mut children = Children(Vec::new());
+    start_ground(&f, &mut children, None)?;
     let n = drones.unwrap_or(f.drones.len());
     if n > 0 && f.drones.is_empty() {
         bail!("fleet.toml lists no drones");
@@ -448,6 +521,10 @@ fn up(
             (id, d.route.clone())
         })
         .collect();
+    let flights = f.telemetry.state_dir.join("..").join("flights");
+    let stamp = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
     for (id, route) in &list {
         let child = if stand_in {
             std::process::Command::new(sibling_bin("skylane-telemetry"))
@@ -475,15 +552,8 @@ fn up(
                 .spawn()
                 .context("start a stand-in drone")?
         } else {
-            std::process::Command::new(sibling_bin("skylane"))
-                .args(["drone", "--id", id, "--route", route])
-                .env(
-                    "SKYLANE_FLEET_CONFIG",
-                    fleet
-                        .map(Path::to_path_buf)
-                        .unwrap_or_else(default_fleet_file),
-                )
-                .stdin(Stdio::null())
+            let log = flights.join(format!("{id}-{stamp}.mcap"));
+            drone_command(&fleet_file, id, route, camera, &log)
                 .spawn()
                 .context(
                     "start `skylane drone` (use --stand-in to fly simulated telemetry instead)",

@@ -4,6 +4,7 @@
 //! that does the work; this file only parses arguments and dispatches.
 
 mod cmd_bench;
+mod cmd_demo;
 mod cmd_drone;
 mod cmd_eval;
 mod cmd_fleet;
@@ -25,6 +26,9 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// The whole system on built-in defaults, no arguments needed: keys, a small dataset,
+    /// an FCNN, publish it, fly three simulated drones, the fleet report (a few minutes).
+    Demo(cmd_demo::DemoArgs),
     /// Inspect and validate route files.
     Route {
         #[command(subcommand)]
@@ -75,9 +79,12 @@ fn main() -> std::process::ExitCode {
             EnvFilter::try_from_env("SKYLANE_LOG").unwrap_or_else(|_| EnvFilter::new("warn")),
         )
         .with_writer(std::io::stderr)
+        // Colours only on a terminal: logs redirected to files stay plain text.
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     let cli = Cli::parse();
     let result = match cli.command {
+        Command::Demo(a) => cmd_demo::run(a),
         Command::Route { cmd } => cmd_route::run(cmd),
         Command::Backbone { cmd } => cmd_model::run_backbone(cmd),
         Command::Train(a) => cmd_model::run_train(a),
