@@ -67,6 +67,18 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             fps[fps.len() / 2],
         );
         println!("          last frame: {:?}", r.last_stats());
+        // Pipelined: the next frame renders while this one is read back.
+        let poses: Vec<_> = (0..batches * per)
+            .map(|i| frames[i % frames.len()].pose)
+            .collect();
+        let t = Instant::now();
+        let cpu0 = cpu_seconds();
+        r.render_sequence(&poses, |_, _| Ok(()))?;
+        println!(
+            "          sequence: {:6.1} fps, {:.2} CPU ms/frame",
+            poses.len() as f64 / t.elapsed().as_secs_f64(),
+            1e3 * (cpu_seconds() - cpu0) / poses.len() as f64
+        );
     }
     Ok(())
 }

@@ -152,20 +152,44 @@ fn cone(m: &mut MeshData, r: f32, z0: f32, z1: f32, seg: usize, shade: f32) {
 
 /// A conifer of unit height and unit crown radius (scaled per instance).
 pub fn conifer() -> MeshData {
+    conifer_with(8, 5)
+}
+
+/// The conifer drawn far from the camera: the same tiers with fewer sides.
+pub fn conifer_far() -> MeshData {
+    conifer_with(5, 3)
+}
+
+fn conifer_with(sides: usize, trunk_sides: usize) -> MeshData {
     let mut m = MeshData::default();
-    prism(&mut m, 0.1, 0.0, 0.35, 5, TRUNK, 0.0);
-    cone(&mut m, 1.0, 0.18, 0.62, 8, 0.85);
-    cone(&mut m, 0.78, 0.42, 0.84, 8, 1.0);
-    cone(&mut m, 0.52, 0.66, 1.0, 7, 1.15);
+    prism(&mut m, 0.1, 0.0, 0.35, trunk_sides, TRUNK, 0.0);
+    cone(&mut m, 1.0, 0.18, 0.62, sides, 0.85);
+    cone(&mut m, 0.78, 0.42, 0.84, sides, 1.0);
+    cone(
+        &mut m,
+        0.52,
+        0.66,
+        1.0,
+        sides.saturating_sub(1).max(3),
+        1.15,
+    );
     m
 }
 
 /// A broadleaf of unit height and unit crown radius: a trunk and a lumpy round crown.
 pub fn broadleaf() -> MeshData {
+    broadleaf_with(9, 5, 5)
+}
+
+/// The broadleaf drawn far from the camera: a coarser crown.
+pub fn broadleaf_far() -> MeshData {
+    broadleaf_with(6, 3, 3)
+}
+
+fn broadleaf_with(seg: usize, rings: usize, trunk_sides: usize) -> MeshData {
     let mut m = MeshData::default();
-    prism(&mut m, 0.09, 0.0, 0.5, 5, TRUNK, 0.0);
-    // A UV sphere, 8 x 5, squashed and lumpy.
-    let (seg, rings) = (9usize, 5usize);
+    prism(&mut m, 0.09, 0.0, 0.5, trunk_sides, TRUNK, 0.0);
+    // A UV sphere, squashed and lumpy.
     let (cz, rz) = (0.66f32, 0.34f32);
     let mut idx = vec![vec![0u32; seg + 1]; rings + 1];
     for (j, row) in idx.iter_mut().enumerate() {
@@ -182,7 +206,8 @@ pub fn broadleaf() -> MeshData {
     for j in 0..rings {
         for i in 0..seg {
             let (a, b, c, d) = (idx[j][i], idx[j][i + 1], idx[j + 1][i + 1], idx[j + 1][i]);
-            m.indices.extend_from_slice(&[a, b, c, a, c, d]);
+            // Counter-clockwise seen from outside (back faces are culled).
+            m.indices.extend_from_slice(&[a, c, b, a, d, c]);
         }
     }
     m

@@ -23,6 +23,7 @@ use crate::world::{TreeKind, World};
 use image::RgbImage;
 use nalgebra::{Matrix4, Point3, Vector3, Vector4};
 use skylane_core::{params, Pose, WorldKind};
+use std::collections::VecDeque;
 use std::sync::mpsc;
 
 /// Limits and quality settings of the renderer.
@@ -52,6 +53,8 @@ pub struct RenderConfig {
     pub lod_distances_m: [f64; 3],
     /// Trees farther than this are not drawn, metres.
     pub tree_draw_distance_m: f64,
+    /// Trees farther than this are drawn with coarser meshes, metres.
+    pub tree_detail_distance_m: f64,
 }
 
 impl Default for RenderConfig {
@@ -68,8 +71,20 @@ impl Default for RenderConfig {
             lod_cells_m: [2.0, 4.0, 8.0, 16.0],
             lod_distances_m: [40.0, 100.0, 240.0],
             tree_draw_distance_m: 220.0,
+            tree_detail_distance_m: 40.0,
         }
     }
+}
+
+/// Frames a [`Renderer::render_sequence`] keeps in flight: one being read back while the
+/// next renders.
+pub const PIPELINE_DEPTH: usize = 2;
+
+/// A submitted frame waiting to be read back.
+struct InFlight {
+    readback: usize,
+    submission: wgpu::SubmissionIndex,
+    mapped: mpsc::Receiver<std::result::Result<(), wgpu::BufferAsyncError>>,
 }
 
 /// The largest image side the renderer accepts, pixels.
@@ -162,7 +177,12 @@ pub struct Renderer {
     color_view: wgpu::TextureView,
     depth_view: wgpu::TextureView,
     shadow_view: wgpu::TextureView,
-    readback: wgpu::Buffer,
+    /// Staging buffers, one per frame in flight ([`PIPELINE_DEPTH`]).
+    readbacks: Vec<wgpu::Buffer>,
+    /// Frames submitted and not yet read back, oldest first.
+    in_flight: VecDeque<InFlight>,
+    /// The staging buffer the next frame copies into.
+    next_readback: usize,
     padded_row: u32,
     // What to draw.
     floor: Option<MeshRange>,
@@ -171,6 +191,8 @@ pub struct Renderer {
     box_mesh: MeshRange,
     conifer_mesh: MeshRange,
     broadleaf_mesh: MeshRange,
+    conifer_far_mesh: MeshRange,
+    broadleaf_far_mesh: MeshRange,
     /// Every box instance (the shadow pass draws them in one go).
     boxes: std::ops::Range<u32>,
     /// Box instances by material: (material, instances).
@@ -285,6 +307,8 @@ impl Renderer {
         let box_mesh = objects.append(&mesh::unit_box());
         let conifer_mesh = objects.append(&mesh::conifer());
         let broadleaf_mesh = objects.append(&mesh::broadleaf());
+        let conifer_far_mesh = objects.append(&mesh::conifer_far());
+        let broadleaf_far_mesh = objects.append(&mesh::broadleaf_far());
 
         let first_box = (instances.len() / INSTANCE_FLOATS) as u32;
         // Boxes grouped by material (stable, so the order is the world's within a group):
@@ -467,12 +491,16 @@ impl Renderer {
         )
         .create_view(&Default::default());
         let padded_row = (width * 4).next_multiple_of(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT);
-        let readback = device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("readback"),
-            size: padded_row as u64 * height as u64,
-            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
+        let readbacks = (0..PIPELINE_DEPTH)
+            .map(|_| {
+                device.create_buffer(&wgpu::BufferDescriptor {
+                    label: Some("readback"),
+                    size: padded_row as u64 * height as u64,
+                    usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                    mapped_at_creation: false,
+                })
+            })
+            .collect();
 
         // ---- pipelines ----
         let globals = device.create_buffer(&wgpu::BufferDescriptor {
@@ -626,7 +654,12 @@ impl Renderer {
                             compilation_options: Default::default(),
                             buffers: &vbufs,
                         },
-                        primitive: wgpu::PrimitiveState::default(),
+                        primitive: wgpu::PrimitiveState {
+                            // Objects are closed meshes: their back faces are never seen.
+                            // Ground and ice stay two-sided (skirts, seen from any side).
+                            cull_mode: is_object_material(m as u32).then_some(wgpu::Face::Back),
+                            ..Default::default()
+                        },
                         depth_stencil: depth_state(
                             true,
                             wgpu::CompareFunction::Less,
@@ -717,7 +750,9 @@ impl Renderer {
             color_view,
             depth_view,
             shadow_view,
-            readback,
+            readbacks,
+            in_flight: VecDeque::with_capacity(PIPELINE_DEPTH),
+            next_readback: 0,
             padded_row,
             floor,
             ice,
@@ -725,6 +760,8 @@ impl Renderer {
             box_mesh,
             conifer_mesh,
             broadleaf_mesh,
+            conifer_far_mesh,
+            broadleaf_far_mesh,
             boxes,
             box_groups,
             sky: world.sky.clone(),
@@ -778,9 +815,43 @@ impl Renderer {
     /// Renders into an existing RGB buffer of this renderer's size (`width * height * 3`
     /// bytes, row-major), e.g. a shared-memory sample.
     pub fn render_into(&mut self, pose: &Pose, out: &mut [u8]) -> Result<()> {
-        if !pose.is_finite() {
-            return Err(SimError::NonFinitePose(*pose));
+        self.check_out(out)?;
+        // Frames of an interrupted sequence are dropped: this frame is the pose's.
+        self.drain()?;
+        self.submit(pose)?;
+        self.receive_into(out)
+    }
+
+    /// Renders the frames of `poses` in order, handing each to `sink` with its index as
+    /// soon as it is read back. Up to [`PIPELINE_DEPTH`] frames are in flight, so the
+    /// driver renders the next frame while `sink` works on this one (on CPU drivers the
+    /// two overlap on different cores). Each frame is the same as [`Renderer::render`]
+    /// gives for its pose.
+    pub fn render_sequence<F>(&mut self, poses: &[Pose], mut sink: F) -> Result<()>
+    where
+        F: FnMut(usize, RgbImage) -> Result<()>,
+    {
+        self.drain()?;
+        let mut next = 0;
+        for i in 0..poses.len() {
+            while next < poses.len() && next < i + PIPELINE_DEPTH {
+                if let Err(e) = self.submit(&poses[next]) {
+                    let _ = self.drain();
+                    return Err(e);
+                }
+                next += 1;
+            }
+            let mut img = RgbImage::new(self.width, self.height);
+            let r = self.receive_into(&mut img).and_then(|()| sink(i, img));
+            if r.is_err() {
+                let _ = self.drain();
+                return r;
+            }
         }
+        Ok(())
+    }
+
+    fn check_out(&self, out: &[u8]) -> Result<()> {
         let need = self.width as usize * self.height as usize * 3;
         if out.len() != need {
             return Err(SimError::Render(format!(
@@ -788,6 +859,32 @@ impl Renderer {
                 out.len(),
                 self.width,
                 self.height
+            )));
+        }
+        Ok(())
+    }
+
+    /// Waits for every frame in flight and discards it.
+    fn drain(&mut self) -> Result<()> {
+        let mut first_err = Ok(());
+        while let Some(f) = self.in_flight.pop_front() {
+            let r = self.wait_mapped(&f);
+            self.readbacks[f.readback].unmap();
+            if first_err.is_ok() {
+                first_err = r;
+            }
+        }
+        first_err
+    }
+
+    /// Encodes and submits the frame of `pose`, copying it into the next staging buffer.
+    fn submit(&mut self, pose: &Pose) -> Result<()> {
+        if !pose.is_finite() {
+            return Err(SimError::NonFinitePose(*pose));
+        }
+        if self.in_flight.len() >= PIPELINE_DEPTH {
+            return Err(SimError::Render(format!(
+                "more than {PIPELINE_DEPTH} frames in flight"
             )));
         }
         let cam = CameraMatrices::new(pose, self.width, self.height, &self.config);
@@ -900,7 +997,7 @@ impl Renderer {
                 aspect: wgpu::TextureAspect::All,
             },
             wgpu::TexelCopyBufferInfo {
-                buffer: &self.readback,
+                buffer: &self.readbacks[self.next_readback],
                 layout: wgpu::TexelCopyBufferLayout {
                     offset: 0,
                     bytes_per_row: Some(self.padded_row),
@@ -913,37 +1010,59 @@ impl Renderer {
                 depth_or_array_layers: 1,
             },
         );
-        self.queue.submit(Some(enc.finish()));
+        let submission = self.queue.submit(Some(enc.finish()));
         self.shadow_key = Some(shadow_key);
-        let slice = self.readback.slice(..);
+        let readback = self.next_readback;
+        self.next_readback = (readback + 1) % PIPELINE_DEPTH;
         let (tx, rx) = mpsc::channel();
-        slice.map_async(wgpu::MapMode::Read, move |r| {
-            let _ = tx.send(r);
+        self.readbacks[readback]
+            .slice(..)
+            .map_async(wgpu::MapMode::Read, move |r| {
+                let _ = tx.send(r);
+            });
+        self.in_flight.push_back(InFlight {
+            readback,
+            submission,
+            mapped: rx,
         });
-        self.device
-            .poll(wgpu::PollType::wait_indefinitely())
-            .map_err(|e| SimError::Render(format!("waiting for the frame: {e}")))?;
-        match rx.recv() {
-            Ok(Ok(())) => {}
-            Ok(Err(e)) => return Err(SimError::Render(format!("mapping the frame: {e}"))),
-            Err(_) => return Err(SimError::Render("the frame was never mapped".into())),
-        }
-        {
-            let data = slice
-                .get_mapped_range()
-                .map_err(|e| SimError::Render(format!("reading the frame: {e}")))?;
-            let w = self.width as usize;
-            for (y, row) in out.chunks_exact_mut(w * 3).enumerate() {
-                let src = &data[y * self.padded_row as usize..][..w * 4];
-                for (d, s) in row.chunks_exact_mut(3).zip(src.chunks_exact(4)) {
-                    d.copy_from_slice(&s[..3]);
-                }
-            }
-        }
-        self.readback.unmap();
         self.frames += 1;
         self.stats = stats;
         Ok(())
+    }
+
+    /// Waits until frame `f` is rendered and its staging buffer mapped.
+    fn wait_mapped(&self, f: &InFlight) -> Result<()> {
+        self.device
+            .poll(wgpu::PollType::Wait {
+                submission_index: Some(f.submission.clone()),
+                timeout: None,
+            })
+            .map_err(|e| SimError::Render(format!("waiting for the frame: {e}")))?;
+        match f.mapped.recv() {
+            Ok(Ok(())) => Ok(()),
+            Ok(Err(e)) => Err(SimError::Render(format!("mapping the frame: {e}"))),
+            Err(_) => Err(SimError::Render("the frame was never mapped".into())),
+        }
+    }
+
+    /// Reads the oldest frame in flight back into `out` as RGB.
+    fn receive_into(&mut self, out: &mut [u8]) -> Result<()> {
+        self.check_out(out)?;
+        let f = self
+            .in_flight
+            .pop_front()
+            .ok_or_else(|| SimError::Render("no frame in flight".into()))?;
+        let r = self.wait_mapped(&f).and_then(|()| {
+            let buf = &self.readbacks[f.readback];
+            let data = buf
+                .slice(..)
+                .get_mapped_range()
+                .map_err(|e| SimError::Render(format!("reading the frame: {e}")))?;
+            rgba_rows_to_rgb(&data, self.padded_row as usize, self.width as usize, out);
+            Ok(())
+        });
+        self.readbacks[f.readback].unmap();
+        r
     }
 
     /// Draws the world's geometry (not the sky), near occluders first.
@@ -964,8 +1083,13 @@ impl Renderer {
             let c = &self.chunks[ci];
             let d = ((c.center[0] - cam_xy[0]).powi(2) + (c.center[1] - cam_xy[1]).powi(2)).sqrt();
             if d - c.radius < tree_far {
-                draw_range(pass, stats, self.conifer_mesh, c.conifers.clone());
-                draw_range(pass, stats, self.broadleaf_mesh, c.broadleaves.clone());
+                let (conifer, broadleaf) = if d - c.radius < self.config.tree_detail_distance_m {
+                    (self.conifer_mesh, self.broadleaf_mesh)
+                } else {
+                    (self.conifer_far_mesh, self.broadleaf_far_mesh)
+                };
+                draw_range(pass, stats, conifer, c.conifers.clone());
+                draw_range(pass, stats, broadleaf, c.broadleaves.clone());
             }
         }
         pass.set_vertex_buffer(0, self.static_vb.slice(..));
@@ -1083,6 +1207,22 @@ impl Renderer {
             }
         }
     }
+}
+
+/// Copies padded RGBA rows into tightly packed RGB.
+fn rgba_rows_to_rgb(data: &[u8], padded_row: usize, width: usize, out: &mut [u8]) {
+    for (y, row) in out.chunks_exact_mut(width * 3).enumerate() {
+        let src = &data[y * padded_row..][..width * 4];
+        for (d, s) in row.chunks_exact_mut(3).zip(src.chunks_exact(4)) {
+            d.copy_from_slice(&s[..3]);
+        }
+    }
+}
+
+/// Whether a material belongs to instanced objects (boxes, trees): closed meshes whose back
+/// faces can be culled.
+fn is_object_material(m: u32) -> bool {
+    !matches!(m, material::FLOOR | material::TERRAIN | material::ICE)
 }
 
 fn draw_range(
@@ -1266,6 +1406,43 @@ mod tests {
                 mx - mn > 40,
                 "{kind}: frame has almost no contrast ({mn}..{mx})"
             );
+        }
+    }
+
+    #[test]
+    fn sequence_frames_equal_single_frames() {
+        for kind in [WorldKind::Blocks, WorldKind::Landscape] {
+            let w = World::generate(&route(kind, 3)).expect("world");
+            let poses: Vec<Pose> = (0..5)
+                .map(|i| Pose::new(0.3 * i as f64, 2.0 + 4.0 * i as f64, 5.0, 0.1 * i as f64))
+                .collect();
+            let mut r = Renderer::new(&w, 64, 36).expect("renderer");
+            let mut seq = Vec::new();
+            r.render_sequence(&poses, |i, img| {
+                seq.push((i, img));
+                Ok(())
+            })
+            .expect("sequence");
+            assert_eq!(seq.len(), poses.len());
+            // A fresh renderer, frame by frame in reverse order (other shadow-map history).
+            let mut r2 = Renderer::new(&w, 64, 36).expect("renderer");
+            for (i, img) in seq.iter().rev() {
+                assert_eq!(
+                    *img,
+                    r2.render(&poses[*i]).expect("frame"),
+                    "{kind}: frame {i}"
+                );
+            }
+            // A failing sink stops the sequence and leaves the renderer usable.
+            let e = r.render_sequence(&poses, |i, _| {
+                if i == 1 {
+                    Err(SimError::Render("stop".into()))
+                } else {
+                    Ok(())
+                }
+            });
+            assert!(e.is_err());
+            assert_eq!(r.render(&poses[2]).expect("frame"), seq[2].1);
         }
     }
 
