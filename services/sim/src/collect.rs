@@ -15,7 +15,12 @@ use skylane_core::{params, Route};
 use skylane_dataset::{CameraInfo, DatasetMeta, DatasetWriter, Frame, FrameLabel};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc;
 use std::time::Instant;
+
+/// Rendered frames that may wait for the dataset writer (each is one image in memory).
+const WRITE_QUEUE_FRAMES: usize = 4;
 
 /// What to collect.
 #[derive(Debug, Clone, PartialEq)]
@@ -81,7 +86,8 @@ pub struct Summary {
     pub sha256: String,
     /// Wall time of the whole collection, seconds.
     pub wall_s: f64,
-    /// Of which rendering, seconds.
+    /// Of which rendering (the pipelined render loop less the hand-off to the writer
+    /// thread), seconds.
     pub render_s: f64,
     /// The graphics adapter used.
     pub adapter: String,
@@ -203,38 +209,78 @@ pub fn collect(
         extra,
     };
     let ds = |e: skylane_dataset::DatasetError| SimError::Dataset(e.to_string());
-    let mut writer = DatasetWriter::create(&cfg.out, &meta).map_err(ds)?;
-    let mut done = 0u64;
-    let mut render_s = 0.0;
+    let writer = DatasetWriter::create(&cfg.out, &meta).map_err(ds)?;
+    // Every frame in order; rendered pipelined (the next frame renders while this one is
+    // handed on) and written by a writer thread (MCAP's zstd compression overlaps
+    // rendering), with a short queue so memory stays bounded.
+    let order: Vec<(u32, &PathFrame)> = paths
+        .iter()
+        .flat_map(|(index, frames)| frames.iter().map(move |f| (*index, f)))
+        .collect();
+    let poses: Vec<_> = order.iter().map(|(_, f)| f.pose).collect();
     let n_paths = paths.len() as u32;
-    for (index, frames) in &paths {
-        for f in frames {
+    let render_start = Instant::now();
+    let mut handoff_s = 0.0;
+    let mut writer_stopped = false;
+    let complete = AtomicBool::new(false);
+    let (s, rendered) = std::thread::scope(|scope| {
+        let (tx, rx) = mpsc::sync_channel::<Frame>(WRITE_QUEUE_FRAMES);
+        let complete = &complete;
+        let writer_thread = scope.spawn(move || -> Result<skylane_dataset::DatasetSummary> {
+            let mut writer = writer;
+            for frame in rx {
+                writer.write(&frame).map_err(ds)?;
+            }
+            if !complete.load(Ordering::SeqCst) {
+                // Rendering failed: dropping the writer removes the partial file.
+                return Err(SimError::Render("collection stopped before the end".into()));
+            }
+            writer.finish().map_err(ds)
+        });
+        let mut done = 0u64;
+        let rendered = renderer.render_sequence(&poses, |k, image| {
             let t = Instant::now();
-            let image = renderer.render(&f.pose)?;
-            render_s += t.elapsed().as_secs_f64();
-            writer
-                .write(&Frame {
-                    path: *index,
-                    step: f.step,
-                    time_s: f.time_s,
-                    pose: f.pose,
-                    label: FrameLabel {
-                        yaw_rad: f.label_yaw_rad,
-                        next_waypoint: f.next_waypoint,
-                    },
-                    image,
-                })
-                .map_err(ds)?;
+            let (index, f) = order[k];
+            let sent = tx.send(Frame {
+                path: index,
+                step: f.step,
+                time_s: f.time_s,
+                pose: f.pose,
+                label: FrameLabel {
+                    yaw_rad: f.label_yaw_rad,
+                    next_waypoint: f.next_waypoint,
+                },
+                image,
+            });
+            handoff_s += t.elapsed().as_secs_f64();
+            if sent.is_err() {
+                // The writer stopped; its error is reported below.
+                writer_stopped = true;
+                return Err(SimError::Dataset("the dataset writer stopped".into()));
+            }
             done += 1;
             progress(&Progress {
                 frames_done: done,
                 frames_total: total,
-                path: *index,
+                path: index,
                 paths: n_paths,
             });
-        }
-    }
-    let s = writer.finish().map_err(ds)?;
+            Ok(())
+        });
+        complete.store(rendered.is_ok(), Ordering::SeqCst);
+        drop(tx);
+        let written = writer_thread
+            .join()
+            .unwrap_or_else(|_| Err(SimError::Dataset("the dataset writer panicked".into())));
+        (written, rendered)
+    });
+    let render_s = render_start.elapsed().as_secs_f64() - handoff_s;
+    // When the writer stopped (e.g. a full disk), its error is the cause.
+    let s = match (s, rendered) {
+        (Err(e), _) if writer_stopped => return Err(e),
+        (_, Err(e)) => return Err(e),
+        (s, Ok(())) => s?,
+    };
     Ok(Summary {
         route: route.name.clone(),
         images: s.frames,
