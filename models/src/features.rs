@@ -32,6 +32,14 @@ pub struct CacheKey {
     pub input_size: [u32; 2],
     /// Feature grid: [rows, cols].
     pub grid: [u32; 2],
+    /// Every how many steps of each path a frame was kept (1 = all; caches written before
+    /// the field existed hold every frame).
+    #[serde(default = "one")]
+    pub frame_stride: u32,
+}
+
+fn one() -> u32 {
+    1
 }
 
 impl CacheKey {
@@ -43,6 +51,15 @@ impl CacheKey {
             backbone_sha256: s.sha256.clone(),
             input_size: [s.input_width, s.input_height],
             grid: s.feature_grid,
+            frame_stride: 1,
+        }
+    }
+
+    /// The same key with another frame stride.
+    pub fn with_stride(&self, frame_stride: u32) -> Self {
+        CacheKey {
+            frame_stride: frame_stride.max(1),
+            ..self.clone()
         }
     }
 
@@ -57,6 +74,12 @@ impl CacheKey {
             self.grid[0],
             self.grid[1]
         );
+        // Stride 1 keeps the name caches had before strides existed.
+        let id = if self.frame_stride > 1 {
+            format!("{id}|stride{}", self.frame_stride)
+        } else {
+            id
+        };
         format!("{}.bin", &sha256_hex(id.as_bytes())[..32])
     }
 }
@@ -141,12 +164,15 @@ fn dataset_err(e: skylane_dataset::DatasetError) -> ModelError {
     ModelError::Dataset(e.to_string())
 }
 
-/// Runs the backbone over every frame of a dataset (in batches of [`EXTRACT_BATCH`]).
+/// Runs the backbone over every `frame_stride`-th step of each path of a dataset (in
+/// batches of [`EXTRACT_BATCH`]; stride 1 = every frame).
 pub fn extract(
     reader: &DatasetReader,
     backbone: &Backbone,
+    frame_stride: u32,
     progress: bool,
 ) -> Result<FeatureSet, ModelError> {
+    let stride = frame_stride.max(1);
     let name = reader.path().display().to_string();
     if reader.is_empty() {
         return Err(ModelError::Dataset(format!("{name}: no labelled frames")));
@@ -160,7 +186,7 @@ pub fn extract(
         )));
     }
     let bar = if progress {
-        ProgressBar::new(reader.len() as u64)
+        ProgressBar::new(labels.iter().filter(|l| l.step % stride == 0).count() as u64)
     } else {
         ProgressBar::hidden()
     };
@@ -192,6 +218,9 @@ pub fn extract(
     };
     for frame in reader.frames() {
         let frame = frame.map_err(dataset_err)?;
+        if frame.step % stride != 0 {
+            continue;
+        }
         if frame.image.width() == 0 || frame.image.height() == 0 {
             return Err(ModelError::Dataset(format!(
                 "{name}: frame {} of path {} has no image",
@@ -211,15 +240,19 @@ pub fn extract(
     Ok(set)
 }
 
-/// Features of a dataset: from the cache when there is one for this key, else extracted
-/// and cached. Returns the set and whether it came from the cache.
+/// Features of every `frame_stride`-th step of a dataset: from the cache when there is one
+/// for this key, else subsampled from the cache of every frame when that exists, else
+/// extracted and cached. Returns the set, whether it came from a cache, and the cache file.
 pub fn cached_features(
     store: &Store,
     reader: &DatasetReader,
     backbone: &Backbone,
+    frame_stride: u32,
     progress: bool,
 ) -> Result<(FeatureSet, bool, PathBuf), ModelError> {
-    let key = CacheKey::new(reader.sha256(), backbone);
+    let stride = frame_stride.max(1);
+    let full = CacheKey::new(reader.sha256(), backbone);
+    let key = full.with_stride(stride);
     let path = store.features_dir().join(key.file_name());
     if path.exists() {
         match read_cache(&path, &key) {
@@ -227,9 +260,33 @@ pub fn cached_features(
             Err(e) => tracing::warn!(error = %e, "feature cache unusable; recomputing"),
         }
     }
-    let set = extract(reader, backbone, progress)?;
+    if stride > 1 {
+        let full_path = store.features_dir().join(full.file_name());
+        if let Ok(all) = read_cache(&full_path, &full) {
+            return Ok((subsample(&all, stride), true, full_path));
+        }
+    }
+    let set = extract(reader, backbone, stride, progress)?;
     write_cache(&path, &key, &set)?;
     Ok((set, false, path))
+}
+
+/// The rows of `set` whose step is a multiple of `stride`.
+pub fn subsample(set: &FeatureSet, stride: u32) -> FeatureSet {
+    let stride = stride.max(1);
+    let mut out = FeatureSet {
+        dim: set.dim,
+        features: Vec::new(),
+        samples: Vec::new(),
+    };
+    for (i, s) in set.samples.iter().enumerate() {
+        if s.step % stride == 0 {
+            out.samples.push(*s);
+            out.features
+                .extend_from_slice(&set.features[i * set.dim..(i + 1) * set.dim]);
+        }
+    }
+    out
 }
 
 #[cfg(test)]
@@ -244,6 +301,7 @@ mod tests {
             backbone_sha256: "bb".into(),
             input_size: [256, 144],
             grid: [2, 4],
+            frame_stride: 1,
         };
         let set = FeatureSet {
             dim: 2,
@@ -271,6 +329,27 @@ mod tests {
             ..key.clone()
         };
         assert_ne!(other.file_name(), key.file_name());
+        assert_ne!(key.with_stride(2).file_name(), key.file_name());
+        let half = subsample(&set, 2);
+        assert_eq!(half.samples.len(), 2, "step 0 of both paths");
+        let set3 = FeatureSet {
+            dim: 1,
+            features: vec![0.0, 1.0, 2.0, 3.0],
+            samples: (0..4)
+                .map(|step| Sample {
+                    path: 0,
+                    step,
+                    yaw: 0.0,
+                })
+                .collect(),
+        };
+        assert_eq!(subsample(&set3, 2).features, vec![0.0, 2.0]);
+        // A header written before strides existed reads as stride 1.
+        let old: CacheKey = serde_json::from_str(
+            r#"{"dataset_sha256":"aa","backbone_sha256":"bb","input_size":[256,144],"grid":[2,4]}"#,
+        )
+        .expect("old key");
+        assert_eq!(old, key);
         assert!(read_cache(&p, &other).is_err());
         let bytes = std::fs::read(&p).expect("r");
         std::fs::write(&p, &bytes[..bytes.len() - 3]).expect("w");

@@ -35,6 +35,9 @@ pub struct TrainRequest {
     pub backbone: BackboneConfig,
     /// Backbone sha256 (default: the store's default backbone).
     pub backbone_sha256: Option<String>,
+    /// Train on every this many steps of each envelope path (1 = every frame; the
+    /// features of the others are never computed).
+    pub frame_stride: u32,
     /// Training settings.
     pub train: TrainConfig,
 }
@@ -70,7 +73,13 @@ pub fn train_dataset(store: &Store, req: &TrainRequest) -> Result<TrainReport, M
     };
     let backbone = Backbone::from_store(store, &stored, req.backbone)?;
     let t0 = Instant::now();
-    let (set, cached, cache_path) = cached_features(store, &reader, &backbone, req.train.progress)?;
+    let (set, cached, cache_path) = cached_features(
+        store,
+        &reader,
+        &backbone,
+        req.frame_stride,
+        req.train.progress,
+    )?;
     let features_s = t0.elapsed().as_secs_f64();
     tracing::info!(cache = %cache_path.display(), cached, frames = set.samples.len(), "features");
     let mut spec = HeadSpec::default_for(req.head, backbone.feature_dim());
@@ -211,6 +220,7 @@ mod tests {
                 threads: 1,
             },
             backbone_sha256: None,
+            frame_stride: 1,
             train: TrainConfig {
                 epochs: 3,
                 progress: false,

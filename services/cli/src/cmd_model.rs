@@ -101,6 +101,10 @@ pub struct TrainArgs {
     /// ONNX Runtime threads (0 = all cores).
     #[arg(long, default_value_t = 0)]
     threads: usize,
+    /// Train on every N-th frame of each envelope path (1 = all). Consecutive frames are
+    /// 0.25 m apart and nearly alike; 2 halves the backbone time.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
+    frame_stride: u32,
 }
 
 /// Runs `skylane train`.
@@ -119,6 +123,7 @@ pub fn run_train(a: TrainArgs) -> Result<()> {
             threads: a.threads,
         },
         backbone_sha256: a.backbone,
+        frame_stride: a.frame_stride,
         train: TrainConfig {
             epochs: a.epochs,
             batch_size: a.batch,
@@ -270,7 +275,7 @@ pub fn bench(a: BenchModelArgs) -> Result<()> {
         };
         let bb = Backbone::new(&store, &w, &stored.sha256, cfg)?;
         let t0 = Instant::now();
-        let set = skylane_models::features::extract(&reader, &bb, true)?;
+        let set = skylane_models::features::extract(&reader, &bb, 1, true)?;
         let s = t0.elapsed().as_secs_f64();
         println!(
             "feature extraction of {} ({} frames, decode + resize + backbone at 256x144, batch {}): {:.1} frames/s",

@@ -110,6 +110,11 @@ const PAPER_TABLE2: &[(&str, bool, [Option<f64>; 6])] = &[
 ];
 
 /// Arguments of `skylane reproduce`.
+/// Default work folder of `skylane reproduce`.
+const DEFAULT_WORK: &str = "out/reproduce";
+/// Default results page of `skylane reproduce`.
+const DEFAULT_RESULTS: &str = "docs/results.md";
+
 #[derive(Debug, Args)]
 pub struct ReproduceArgs {
     /// Reduced run that finishes within about 15 minutes on 2 cores: blocks-1 only, FCNN,
@@ -134,14 +139,18 @@ pub struct ReproduceArgs {
     /// Training epochs (default 100, as in the paper).
     #[arg(long)]
     pub epochs: Option<usize>,
+    /// Train on every N-th frame of each envelope path (default 1: all frames; 2 halves
+    /// the backbone time, frames 0.5 m apart)
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
+    pub frame_stride: Option<u32>,
     /// Evaluation flights per route, head and start mode.
     #[arg(long, default_value_t = 1)]
     pub runs: usize,
     /// Work folder: datasets, models, evaluations (kept between runs to resume).
-    #[arg(long, default_value = "out/reproduce")]
+    #[arg(long, default_value = DEFAULT_WORK)]
     pub work: PathBuf,
     /// The results page to write.
-    #[arg(long, default_value = "docs/results.md")]
+    #[arg(long, default_value = DEFAULT_RESULTS)]
     pub results: PathBuf,
 }
 
@@ -153,6 +162,7 @@ struct Plan {
     height: u32,
     epochs: usize,
     runs: usize,
+    frame_stride: u32,
 }
 
 fn parse_head(s: &str) -> Result<HeadKind> {
@@ -198,6 +208,7 @@ fn plan(a: &ReproduceArgs) -> Result<Plan> {
         height: a.height.unwrap_or(h),
         epochs: a.epochs.unwrap_or(epochs),
         runs: a.runs.max(1),
+        frame_stride: a.frame_stride.unwrap_or(1),
     })
 }
 
@@ -257,6 +268,7 @@ pub fn run(a: ReproduceArgs) -> Result<()> {
                         ..BackboneConfig::default()
                     },
                     backbone_sha256: None,
+                    frame_stride: p.frame_stride,
                     train,
                 };
                 let r = pipeline::train_dataset(&store, &req)?;
@@ -373,6 +385,15 @@ fn command_line(a: &ReproduceArgs) -> String {
         ("--width", a.width.map(|v| v.to_string())),
         ("--height", a.height.map(|v| v.to_string())),
         ("--epochs", a.epochs.map(|v| v.to_string())),
+        ("--frame-stride", a.frame_stride.map(|v| v.to_string())),
+        (
+            "--work",
+            Some(a.work.display().to_string()).filter(|w| w != DEFAULT_WORK),
+        ),
+        (
+            "--results",
+            Some(a.results.display().to_string()).filter(|r| r != DEFAULT_RESULTS),
+        ),
     ];
     for (k, v) in options
         .iter()
@@ -419,12 +440,14 @@ fn results_page(
         s,
         "Regenerate with `{}` (from the repository root, after `bash deploy/setup.sh`). \
          This run took {:.0} minutes on this machine. Settings: {} envelope paths, camera and \
-         backbone input {}x{}, {} epochs, {} evaluation flight(s) per route, head and start.\n",
+         backbone input {}x{}, trained on every {} frame(s) of each path, {} epochs, {} \
+         evaluation flight(s) per route, head and start.\n",
         command_line(a),
         wall_s / 60.0,
         p.aux_paths,
         p.width,
         p.height,
+        p.frame_stride,
         p.epochs,
         p.runs
     );
