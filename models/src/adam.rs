@@ -128,7 +128,10 @@ mod tests {
             .matmul(w.as_tensor())
             .and_then(|p| p.broadcast_add(b.as_tensor()))
             .expect("forward");
-        (p - y).and_then(|d| d.sqr()).and_then(|d| d.mean_all()).expect("loss")
+        (p - y)
+            .and_then(|d| d.sqr())
+            .and_then(|d| d.mean_all())
+            .expect("loss")
     }
 
     #[test]
@@ -170,13 +173,20 @@ mod tests {
                 ours.set_learning_rate(lr / 2.0);
                 theirs.set_learning_rate(lr / 2.0);
             }
-            ours.backward_step(&loss(&wa, &ba, &x, &y)).expect("ours step");
+            ours.backward_step(&loss(&wa, &ba, &x, &y))
+                .expect("ours step");
             theirs
                 .backward_step(&loss(&wb, &bb, &x, &y))
                 .expect("their step");
         }
-        let a = wa.as_tensor().flatten_all().and_then(|t| t.to_vec1::<f32>());
-        let b = wb.as_tensor().flatten_all().and_then(|t| t.to_vec1::<f32>());
+        let a = wa
+            .as_tensor()
+            .flatten_all()
+            .and_then(|t| t.to_vec1::<f32>());
+        let b = wb
+            .as_tensor()
+            .flatten_all()
+            .and_then(|t| t.to_vec1::<f32>());
         for (p, q) in a.expect("a").iter().zip(&b.expect("b")) {
             assert!((p - q).abs() < 1e-5, "{p} vs {q}");
         }
@@ -189,8 +199,8 @@ mod tests {
         let dev = Device::Cpu;
         let used = Var::from_tensor(&Tensor::ones(2, DType::F32, &dev).expect("t")).expect("v");
         let unused = Var::from_tensor(&Tensor::ones(2, DType::F32, &dev).expect("t")).expect("v");
-        let mut opt = FusedAdam::new(vec![used.clone(), unused.clone()], AdamConfig::default())
-            .expect("opt");
+        let mut opt =
+            FusedAdam::new(vec![used.clone(), unused.clone()], AdamConfig::default()).expect("opt");
         let l = used.as_tensor().sqr().and_then(|t| t.sum_all()).expect("l");
         opt.backward_step(&l).expect("step");
         let u = unused.as_tensor().to_vec1::<f32>().expect("u");

@@ -325,7 +325,10 @@ mod tests {
         // Feature 0 is almost constant on the training rows; feature 1 varies.
         let scale = feature_scale(&[1e-6, 2.0]);
         assert!((scale[1] - (2.0 + STD_SHRINK * 1.0)).abs() < 1e-5);
-        assert!(scale[0] >= 0.9, "a dead feature is divided by the mean scale, not by 1e-6");
+        assert!(
+            scale[0] >= 0.9,
+            "a dead feature is divided by the mean scale, not by 1e-6"
+        );
         // A firing of 5 on a new frame stays a moderate input.
         assert!(5.0 / scale[0] < 10.0);
         assert_eq!(feature_scale(&[0.0, 0.0]), vec![MIN_FEATURE_STD; 2]);

@@ -4,10 +4,10 @@
 //! of a path that is also trained on). A seed fixes initialisation, path split, shuffling and
 //! dropout, so a run is repeatable.
 
+use crate::adam::{AdamConfig, FusedAdam};
 use crate::error::ModelError;
 use crate::heads::{init_varmap, trainable_vars, HeadNet, HeadSpec};
 use candle_core::{DType, Device, Tensor};
-use crate::adam::{AdamConfig, FusedAdam};
 use candle_nn::{Optimizer, VarBuilder, VarMap};
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::seq::SliceRandom;
