@@ -14,7 +14,11 @@
 //! material has its own pipeline with the material folded in as an override constant
 //! (boxes are grouped by pattern, one instanced draw per group); per-pixel work is kept
 //! small (no `pow`, shadow coordinates per vertex); rotations are precomputed per
-//! instance; terrain levels of detail are coarse where the camera can only be far.
+//! instance; terrain levels of detail are coarse where the camera can only be far; the
+//! sky is drawn once per renderer into a panorama and looked up by a coarse grid (the
+//! camera is level and the sky at infinity, so a frame's sky depends on its yaw alone);
+//! the shadow map is redrawn only when the camera enters another cell of an 8 m grid;
+//! back faces of objects are culled, and far trees use coarser meshes.
 //! [`Renderer::last_stats`] counts draw calls and triangles per pass.
 
 use crate::error::{Result, SimError};
@@ -122,7 +126,17 @@ pub fn validate_size(width: u32, height: u32) -> Result<()> {
 
 const COLOR_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rgba8UnormSrgb;
 const DEPTH_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Depth32Float;
-const GLOBALS_BYTES: u64 = 3 * 64 + 7 * 16;
+const GLOBALS_BYTES: u64 = 3 * 64 + 8 * 16;
+/// The sky grid's cells across and down the screen (shader.wgsl `SKY_GRID_*`).
+const SKY_GRID_COLS: u32 = 16;
+const SKY_GRID_ROWS: u32 = 9;
+/// The sky panorama's texels per image pixel across (it spans a full turn, the image the
+/// field of view), and the elevation it covers beyond the top of the view, radians.
+const SKY_PANO_TEXELS_PER_PIXEL: u32 = 4;
+const SKY_PANO_MARGIN_RAD: f64 = 0.05;
+/// The panorama's format: linear, bright enough that 8 bits do not band, and sampled by the
+/// CPU drivers' fast path.
+const SKY_PANO_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rgba8Unorm;
 
 /// Draw calls and triangles of one render pass.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -205,6 +219,12 @@ pub struct Renderer {
     stats: FrameStats,
     /// The shadow-map grid point the shadow map was last drawn for.
     shadow_key: Option<[i64; 2]>,
+    /// Uniforms and the sky panorama, for the sky pass.
+    sky_bind_group: wgpu::BindGroup,
+    /// Tangents of the half fields of view (horizontal, vertical).
+    tan_half_fov: [f32; 2],
+    /// The panorama covers elevations of +-this, radians.
+    pano_el: f32,
 }
 
 /// Instance slots of the identity instances used by static meshes.
@@ -579,6 +599,78 @@ impl Renderer {
                 resource: globals.as_entire_binding(),
             }],
         });
+        // The sky panorama (see shader.wgsl): a full turn across, +-pano_el down.
+        let tan_hx = (config.hfov_deg.to_radians() * 0.5).tan();
+        let tan_hy = tan_hx * height as f64 / width as f64;
+        let pano_el = tan_hy.atan() + SKY_PANO_MARGIN_RAD;
+        let max_side = device.limits().max_texture_dimension_2d;
+        let pano_w = (width * SKY_PANO_TEXELS_PER_PIXEL).min(max_side);
+        let pano_h = ((height as f64 * pano_el / tan_hy.atan()).ceil() as u32).min(max_side);
+        let pano = tex(
+            "sky-panorama",
+            wgpu::Extent3d {
+                width: pano_w,
+                height: pano_h,
+                depth_or_array_layers: 1,
+            },
+            1,
+            SKY_PANO_FORMAT,
+            wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::TEXTURE_BINDING,
+        );
+        let pano_view = pano.create_view(&Default::default());
+        let pano_sampler = device.create_sampler(&wgpu::SamplerDescriptor {
+            label: Some("sky-panorama"),
+            address_mode_u: wgpu::AddressMode::Repeat,
+            address_mode_v: wgpu::AddressMode::ClampToEdge,
+            mag_filter: wgpu::FilterMode::Linear,
+            min_filter: wgpu::FilterMode::Linear,
+            ..Default::default()
+        });
+        let sky_layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some("sky"),
+            entries: &[
+                uniform_entry,
+                wgpu::BindGroupLayoutEntry {
+                    binding: 3,
+                    visibility: wgpu::ShaderStages::FRAGMENT,
+                    ty: wgpu::BindingType::Texture {
+                        sample_type: wgpu::TextureSampleType::Float { filterable: true },
+                        view_dimension: wgpu::TextureViewDimension::D2,
+                        multisampled: false,
+                    },
+                    count: None,
+                },
+                wgpu::BindGroupLayoutEntry {
+                    binding: 4,
+                    visibility: wgpu::ShaderStages::FRAGMENT,
+                    ty: wgpu::BindingType::Sampler(wgpu::SamplerBindingType::Filtering),
+                    count: None,
+                },
+            ],
+        });
+        let sky_bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("sky"),
+            layout: &sky_layout,
+            entries: &[
+                wgpu::BindGroupEntry {
+                    binding: 0,
+                    resource: globals.as_entire_binding(),
+                },
+                wgpu::BindGroupEntry {
+                    binding: 3,
+                    resource: wgpu::BindingResource::TextureView(&pano_view),
+                },
+                wgpu::BindGroupEntry {
+                    binding: 4,
+                    resource: wgpu::BindingResource::Sampler(&pano_sampler),
+                },
+            ],
+        });
+        let sky_pl = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some("sky"),
+            bind_group_layouts: &[Some(&sky_layout)],
+            immediate_size: 0,
+        });
         let shader = device.create_shader_module(wgpu::ShaderModuleDescriptor {
             label: Some("skylane-sim"),
             source: wgpu::ShaderSource::Wgsl(include_str!("shader.wgsl").into()),
@@ -681,9 +773,34 @@ impl Renderer {
                 })
             })
             .collect();
+        let pano_pipeline = device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
+            label: Some("sky-panorama"),
+            layout: Some(&shadow_pl),
+            vertex: wgpu::VertexState {
+                module: &shader,
+                entry_point: Some("vs_fullscreen"),
+                compilation_options: Default::default(),
+                buffers: &[],
+            },
+            primitive: wgpu::PrimitiveState::default(),
+            depth_stencil: None,
+            multisample: wgpu::MultisampleState::default(),
+            fragment: Some(wgpu::FragmentState {
+                module: &shader,
+                entry_point: Some("fs_pano"),
+                compilation_options: Default::default(),
+                targets: &[Some(wgpu::ColorTargetState {
+                    format: SKY_PANO_FORMAT,
+                    blend: None,
+                    write_mask: wgpu::ColorWrites::ALL,
+                })],
+            }),
+            multiview_mask: None,
+            cache: None,
+        });
         let sky_pipeline = device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
             label: Some("sky"),
-            layout: Some(&pl),
+            layout: Some(&sky_pl),
             vertex: wgpu::VertexState {
                 module: &shader,
                 entry_point: Some("vs_sky"),
@@ -727,7 +844,7 @@ impl Renderer {
             cache: None,
         });
 
-        Ok(Self {
+        let renderer = Self {
             device,
             queue,
             adapter_name,
@@ -770,8 +887,46 @@ impl Renderer {
             frames: 0,
             stats: FrameStats::default(),
             shadow_key: None,
+            sky_bind_group,
+            tan_half_fov: [tan_hx as f32, tan_hy as f32],
+            pano_el: pano_el as f32,
             config,
-        })
+        };
+        renderer.draw_panorama(&pano_pipeline, &pano_view);
+        Ok(renderer)
+    }
+
+    /// Draws the sky panorama once (the sky does not change).
+    fn draw_panorama(&self, pipeline: &wgpu::RenderPipeline, view: &wgpu::TextureView) {
+        let cam = CameraMatrices::new(&Pose::new(0.0, 0.0, 0.0, 0.0), 8, 8, &self.config);
+        self.write_globals(&cam, &Matrix4::identity(), 0.0);
+        let mut enc = self
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some("sky-panorama"),
+            });
+        {
+            let mut pass = enc.begin_render_pass(&wgpu::RenderPassDescriptor {
+                label: Some("sky-panorama"),
+                color_attachments: &[Some(wgpu::RenderPassColorAttachment {
+                    view,
+                    depth_slice: None,
+                    resolve_target: None,
+                    ops: wgpu::Operations {
+                        load: wgpu::LoadOp::Clear(wgpu::Color::BLACK),
+                        store: wgpu::StoreOp::Store,
+                    },
+                })],
+                depth_stencil_attachment: None,
+                timestamp_writes: None,
+                occlusion_query_set: None,
+                multiview_mask: None,
+            });
+            pass.set_pipeline(pipeline);
+            pass.set_bind_group(0, &self.shadow_bind_group, &[]);
+            pass.draw(0..3, 0..1);
+        }
+        self.queue.submit(Some(enc.finish()));
     }
 
     /// Image width, pixels.
@@ -985,9 +1140,10 @@ impl Renderer {
             pass.set_bind_group(0, &self.bind_group, &[]);
             self.draw_scene(&mut pass, &mut stats.main, cam_xy);
             pass.set_pipeline(&self.sky_pipeline);
-            pass.draw(0..3, 0..1);
+            pass.set_bind_group(0, &self.sky_bind_group, &[]);
+            pass.draw(0..SKY_GRID_COLS * SKY_GRID_ROWS * 6, 0..1);
             stats.main.draw_calls += 1;
-            stats.main.triangles += 1;
+            stats.main.triangles += (SKY_GRID_COLS * SKY_GRID_ROWS * 2) as u64;
         }
         enc.copy_texture_to_buffer(
             wgpu::TexelCopyTextureInfo {
@@ -1174,6 +1330,12 @@ impl Renderer {
             WorldKind::Landscape => 1.0,
         };
         g.extend_from_slice(&[self.texture_seed, texel, kind, 0.0]);
+        g.extend_from_slice(&[
+            cam.yaw,
+            self.tan_half_fov[0],
+            self.tan_half_fov[1],
+            self.pano_el,
+        ]);
         self.queue
             .write_buffer(&self.globals, 0, bytemuck::cast_slice(&g));
     }
@@ -1303,6 +1465,8 @@ fn build_chunks(world: &World, cfg: &RenderConfig, statics: &mut MeshData) -> Ve
 /// The camera of a pose: view and projection (wgpu's 0..1 depth), and frustum planes.
 struct CameraMatrices {
     eye: Point3<f32>,
+    /// Heading, radians clockwise from north.
+    yaw: f32,
     view_proj: Matrix4<f32>,
     inv_view_proj: Matrix4<f32>,
     planes: [Vector4<f32>; 6],
@@ -1337,6 +1501,7 @@ impl CameraMatrices {
         ];
         Self {
             eye,
+            yaw: pose.yaw as f32,
             view_proj,
             inv_view_proj,
             planes,

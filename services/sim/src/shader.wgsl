@@ -17,11 +17,22 @@ struct Globals {
     zenith: vec4<f32>,
     horizon: vec4<f32>,
     misc: vec4<f32>,       // x: texture seed (small integer), y: shadow texel, z: world kind
+    sky_cam: vec4<f32>,    // x: camera yaw, y/z: tan of the half fields of view, w: panorama's top elevation
 };
 
 @group(0) @binding(0) var<uniform> g: Globals;
 @group(0) @binding(1) var shadow_map: texture_depth_2d;
 @group(0) @binding(2) var shadow_sampler: sampler_comparison;
+// The sky, drawn once per renderer as a panorama (azimuth x elevation): the sky is at
+// infinity and the camera level, so a frame's sky depends on its yaw alone.
+@group(0) @binding(3) var sky_pano: texture_2d<f32>;
+@group(0) @binding(4) var sky_sampler: sampler;
+
+const TAU: f32 = 6.28318530718;
+// The sky grid's cells across and down the screen (render.rs SKY_GRID_*): panorama
+// coordinates are exact at the grid's vertices and interpolated between them.
+const SKY_GRID_COLS: u32 = 16u;
+const SKY_GRID_ROWS: u32 = 9u;
 
 struct VsIn {
     @location(0) pos: vec3<f32>,
@@ -235,29 +246,66 @@ fn fs_main(i: VsOut) -> @location(0) vec4<f32> {
 
 struct SkyOut {
     @builtin(position) clip: vec4<f32>,
-    @location(0) ndc: vec2<f32>,
+    @location(0) uv: vec2<f32>,
 };
 
+// The sky's colour in a direction: gradient, sun, and clouds on a plane 400 m up.
+fn sky_radiance(dir: vec3<f32>) -> vec3<f32> {
+    var c = sky_color(dir);
+    if (dir.z > 0.01) {
+        let p = dir.xy / dir.z * 0.4 + vec2<f32>(g.misc.x * 0.37, 0.0);
+        let cl = smoothstep(0.5, 0.8, vnoise(p * 2.0) * 0.65 + vnoise(p * 5.3) * 0.35);
+        c = mix(c, vec3<f32>(0.96, 0.96, 0.98), cl * clamp(dir.z * 4.0, 0.0, 0.85));
+    }
+    return c;
+}
+
+// A full-screen triangle with texture coordinates (v down).
 @vertex
-fn vs_sky(@builtin(vertex_index) vi: u32) -> SkyOut {
+fn vs_fullscreen(@builtin(vertex_index) vi: u32) -> SkyOut {
     var o: SkyOut;
     let x = f32((vi << 1u) & 2u) * 2.0 - 1.0;
     let y = f32(vi & 2u) * 2.0 - 1.0;
+    o.clip = vec4<f32>(x, y, 0.0, 1.0);
+    o.uv = vec2<f32>(x * 0.5 + 0.5, 0.5 - y * 0.5);
+    return o;
+}
+
+// The panorama: u is the azimuth (clockwise from north, a full turn), v the elevation from
+// +sky_cam.w (top) to -sky_cam.w.
+@fragment
+fn fs_pano(i: SkyOut) -> @location(0) vec4<f32> {
+    let az = i.uv.x * TAU;
+    let el = g.sky_cam.w * (1.0 - 2.0 * i.uv.y);
+    let ce = cos(el);
+    return vec4<f32>(sky_radiance(vec3<f32>(sin(az) * ce, cos(az) * ce, sin(el))), 1.0);
+}
+
+// The sky behind everything: a grid at the far plane whose vertices look up the panorama.
+@vertex
+fn vs_sky(@builtin(vertex_index) vi: u32) -> SkyOut {
+    var o: SkyOut;
+    let cell = vi / 6u;
+    let k = vi % 6u;
+    // Two triangles per cell: corners (0,0) (1,0) (1,1) and (0,0) (1,1) (0,1).
+    let cx = select(0u, 1u, k == 1u || k == 2u || k == 4u);
+    let cy = select(0u, 1u, k == 2u || k == 4u || k == 5u);
+    let col = cell % SKY_GRID_COLS + cx;
+    let row = cell / SKY_GRID_COLS + cy;
+    let x = -1.0 + 2.0 * f32(col) / f32(SKY_GRID_COLS);
+    let y = -1.0 + 2.0 * f32(row) / f32(SKY_GRID_ROWS);
     o.clip = vec4<f32>(x, y, 1.0, 1.0);
-    o.ndc = vec2<f32>(x, y);
+    // Camera ray (right, up, forward = 1): azimuth yaw + atan(right), elevation from level.
+    let xr = x * g.sky_cam.y;
+    let yu = y * g.sky_cam.z;
+    let az = g.sky_cam.x + atan(xr);
+    let el = atan(yu / sqrt(1.0 + xr * xr));
+    // u is not wrapped (the sampler repeats), so it never jumps inside a cell.
+    o.uv = vec2<f32>(az / TAU, 0.5 - 0.5 * el / g.sky_cam.w);
     return o;
 }
 
 @fragment
 fn fs_sky(i: SkyOut) -> @location(0) vec4<f32> {
-    let far = g.inv_view_proj * vec4<f32>(i.ndc, 1.0, 1.0);
-    let dir = normalize(far.xyz / far.w - g.cam_pos.xyz);
-    var c = sky_color(dir);
-    if (dir.z > 0.01) {
-        // Clouds on a plane 400 m up.
-        let p = dir.xy / dir.z * 0.4 + vec2<f32>(g.misc.x * 0.37, 0.0);
-        let cl = smoothstep(0.5, 0.8, vnoise(p * 2.0) * 0.65 + vnoise(p * 5.3) * 0.35);
-        c = mix(c, vec3<f32>(0.96, 0.96, 0.98), cl * clamp(dir.z * 4.0, 0.0, 0.85));
-    }
-    return vec4<f32>(c, 1.0);
+    return vec4<f32>(textureSampleLevel(sky_pano, sky_sampler, i.uv, 0.0).rgb, 1.0);
 }
