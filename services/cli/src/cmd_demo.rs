@@ -199,7 +199,6 @@ fn fmt_m(v: Option<f64>) -> String {
 
 /// Runs `skylane demo`.
 pub fn run(a: DemoArgs) -> Result<()> {
-    let started = Instant::now();
     if a.drones == 0 {
         bail!("--drones must be at least 1");
     }
@@ -210,7 +209,11 @@ pub fn run(a: DemoArgs) -> Result<()> {
     models
         .ort_library()
         .context("ONNX Runtime not found: run `bash deploy/setup.sh` first")?;
+    let build = Instant::now();
     ensure_service_binaries()?;
+    let build_s = build.elapsed().as_secs_f64();
+    // The demo's own time starts once the binaries are there.
+    let started = Instant::now();
 
     let work = a
         .work
@@ -533,11 +536,16 @@ pub fn run(a: DemoArgs) -> Result<()> {
         logs.display()
     );
     println!(
-        "time: {:.0} s in all (collect {:.0} s, train {:.0} s, fly {:.0} s)",
+        "time: {:.0} s in all (collect {:.0} s, train {:.0} s, fly {:.0} s){}",
         started.elapsed().as_secs_f64(),
         collect_s,
         train_s,
-        fly_s
+        fly_s,
+        if build_s >= 1.0 {
+            format!("; building the service binaries first took {build_s:.0} s")
+        } else {
+            String::new()
+        }
     );
     Ok(())
 }
