@@ -140,9 +140,10 @@ pub struct ReproduceArgs {
     #[arg(long)]
     pub epochs: Option<usize>,
     /// Train on every N-th frame of each envelope path (default 1: all frames; 2 halves
-    /// the backbone time, frames 0.5 m apart)
-    #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
-    pub frame_stride: Option<u32>,
+    /// the backbone time, frames 0.5 m apart). One value for every route, or one per route
+    /// in the order of --routes (comma-separated)
+    #[arg(long, value_delimiter = ',', value_parser = clap::value_parser!(u32).range(1..))]
+    pub frame_stride: Option<Vec<u32>>,
     /// Evaluation flights per route, head and start mode.
     #[arg(long, default_value_t = 1)]
     pub runs: usize,
@@ -162,7 +163,8 @@ struct Plan {
     height: u32,
     epochs: usize,
     runs: usize,
-    frame_stride: u32,
+    /// One per route.
+    frame_stride: Vec<u32>,
 }
 
 fn parse_head(s: &str) -> Result<HeadKind> {
@@ -194,8 +196,19 @@ fn plan(a: &ReproduceArgs) -> Result<Plan> {
             skylane_core::params::EPOCHS,
         )
     };
+    let routes = a.routes.clone().unwrap_or(routes);
+    let frame_stride = match a.frame_stride.as_deref() {
+        None | Some([]) => vec![1; routes.len()],
+        Some(&[one]) => vec![one; routes.len()],
+        Some(v) if v.len() == routes.len() => v.to_vec(),
+        Some(v) => anyhow::bail!(
+            "--frame-stride has {} values for {} routes (give one, or one per route)",
+            v.len(),
+            routes.len()
+        ),
+    };
     Ok(Plan {
-        routes: a.routes.clone().unwrap_or(routes),
+        routes,
         heads: a
             .heads
             .clone()
@@ -208,7 +221,7 @@ fn plan(a: &ReproduceArgs) -> Result<Plan> {
         height: a.height.unwrap_or(h),
         epochs: a.epochs.unwrap_or(epochs),
         runs: a.runs.max(1),
-        frame_stride: a.frame_stride.unwrap_or(1),
+        frame_stride,
     })
 }
 
@@ -223,7 +236,7 @@ pub fn run(a: ReproduceArgs) -> Result<()> {
     }
     let mut table1 = Vec::new();
     let mut reports: Vec<EvalReport> = Vec::new();
-    for name in &p.routes {
+    for (name, &frame_stride) in p.routes.iter().zip(&p.frame_stride) {
         let route = Route::resolve(name, &default_routes_dir())?;
         let ds = a.work.join("datasets").join(format!(
             "{}-{}x{}-k{}.mcap",
@@ -268,7 +281,7 @@ pub fn run(a: ReproduceArgs) -> Result<()> {
                         ..BackboneConfig::default()
                     },
                     backbone_sha256: None,
-                    frame_stride: p.frame_stride,
+                    frame_stride,
                     train,
                 };
                 let r = pipeline::train_dataset(&store, &req)?;
@@ -385,7 +398,12 @@ fn command_line(a: &ReproduceArgs) -> String {
         ("--width", a.width.map(|v| v.to_string())),
         ("--height", a.height.map(|v| v.to_string())),
         ("--epochs", a.epochs.map(|v| v.to_string())),
-        ("--frame-stride", a.frame_stride.map(|v| v.to_string())),
+        (
+            "--frame-stride",
+            a.frame_stride
+                .as_ref()
+                .map(|v| v.iter().map(u32::to_string).collect::<Vec<_>>().join(",")),
+        ),
         (
             "--work",
             Some(a.work.display().to_string()).filter(|w| w != DEFAULT_WORK),
@@ -440,14 +458,18 @@ fn results_page(
         s,
         "Regenerate with `{}` (from the repository root, after `bash deploy/setup.sh`). \
          This run took {:.0} minutes on this machine. Settings: {} envelope paths, camera and \
-         backbone input {}x{}, trained on every {} frame(s) of each path, {} epochs, {} \
+         backbone input {}x{}, trained on every {} frame(s) of each path (per route), {} epochs, {} \
          evaluation flight(s) per route, head and start.\n",
         command_line(a),
         wall_s / 60.0,
         p.aux_paths,
         p.width,
         p.height,
-        p.frame_stride,
+        p.frame_stride
+            .iter()
+            .map(u32::to_string)
+            .collect::<Vec<_>>()
+            .join("/"),
         p.epochs,
         p.runs
     );
