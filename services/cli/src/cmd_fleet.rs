@@ -153,18 +153,23 @@ pub fn run_keys(cmd: KeysCmd) -> Result<()> {
     Ok(())
 }
 
+/// A Zenoh peer session that connects to `endpoint` only (no listener).
+async fn open_client(endpoint: &str) -> Result<zenoh::Session> {
+    let cfg = peer_config(
+        None,
+        &Endpoints {
+            listen: vec![],
+            connect: vec![endpoint.to_string()],
+        },
+    )?;
+    zenoh::open(cfg)
+        .await
+        .map_err(|e| anyhow::anyhow!("zenoh: {e}"))
+}
+
 fn notify_registry(endpoint: &str) -> Result<bool> {
     runtime()?.block_on(async {
-        let cfg = peer_config(
-            None,
-            &Endpoints {
-                listen: vec![],
-                connect: vec![endpoint.to_string()],
-            },
-        )?;
-        let session = zenoh::open(cfg)
-            .await
-            .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+        let session = open_client(endpoint).await?;
         let reached = wait_for_peers(&session, 1, SERVICE_WAIT).await;
         let answered = if reached {
             skylane_registry::service::request_rescan(&session, SERVICE_WAIT)
@@ -304,16 +309,7 @@ fn report(
             (None, Err(e)) => bail!("no --connect and no fleet config: {e:#}"),
         };
         let got = runtime()?.block_on(async {
-            let cfg = peer_config(
-                None,
-                &Endpoints {
-                    listen: vec![],
-                    connect: vec![ep.clone()],
-                },
-            )?;
-            let session = zenoh::open(cfg)
-                .await
-                .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+            let session = open_client(&ep).await?;
             let r = if wait_for_peers(&session, 1, SERVICE_WAIT).await {
                 skylane_telemetry::service::query_report(&session, SERVICE_WAIT).await?
             } else {
@@ -590,10 +586,10 @@ fn up(
 
 /// `skylane fleet bench`: figures measured in one run, each with its baseline.
 mod bench {
-    use super::{runtime, sibling_bin, Children, SERVICE_WAIT};
+    use super::{open_client, runtime, sibling_bin, Children, SERVICE_WAIT};
     use anyhow::{bail, Context, Result};
     use clap::Subcommand;
-    use skylane_registry::net::{peer_config, wait_for_peers, Endpoints};
+    use skylane_registry::net::wait_for_peers;
     use skylane_telemetry::simulate::{sample, SimSpec};
     use std::io::{BufRead, BufReader};
     use std::path::Path;
@@ -747,16 +743,7 @@ mod bench {
             let cpu = cpu_seconds(pid).unwrap_or(0.0) - cpu0;
             let rep = runtime()?
                 .block_on(async {
-                    let cfg = peer_config(
-                        None,
-                        &Endpoints {
-                            listen: vec![],
-                            connect: vec![ep.clone()],
-                        },
-                    )?;
-                    let s = zenoh::open(cfg)
-                        .await
-                        .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+                    let s = open_client(&ep).await?;
                     let r = if wait_for_peers(&s, 1, SERVICE_WAIT).await {
                         skylane_telemetry::service::query_report(&s, Duration::from_secs(10))
                             .await?
@@ -905,16 +892,7 @@ mod bench {
             )?;
             let t_store = t0.elapsed();
             runtime()?.block_on(async {
-                let cfg = peer_config(
-                    None,
-                    &Endpoints {
-                        listen: vec![],
-                        connect: vec![ep.clone()],
-                    },
-                )?;
-                let s = zenoh::open(cfg)
-                    .await
-                    .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+                let s = open_client(&ep).await?;
                 wait_for_peers(&s, 1, SERVICE_WAIT).await;
                 skylane_registry::service::request_rescan(&s, SERVICE_WAIT).await?;
                 let _ = s.close().await;
