@@ -167,10 +167,7 @@ impl Model {
         for (p, f) in policies.iter_mut().zip(feats) {
             p.push(f);
         }
-        let windows: Vec<Vec<&[f32]>> = policies
-            .iter()
-            .map(|p| p.window.iter().map(Vec::as_slice).collect())
-            .collect();
+        let windows: Vec<Vec<&[f32]>> = policies.iter().map(|p| p.head_window()).collect();
         self.head_batch(&windows)
     }
 }
@@ -203,17 +200,31 @@ impl Policy {
         self.window.clear();
     }
 
-    fn push(&mut self, f: Vec<f32>) {
+    /// Frames kept: the head's T frames spaced by the training frame stride
+    /// (`t, t-N, …, t-(T-1)N`), so the flight's window has the spacing of training's.
+    fn span(&self) -> usize {
         let t = self.model.window();
+        let n = self.model.manifest().frame_stride.max(1) as usize;
+        (t - 1) * n + 1
+    }
+
+    fn push(&mut self, f: Vec<f32>) {
+        let span = self.span();
         if self.window.is_empty() {
-            for _ in 1..t {
+            for _ in 1..span {
                 self.window.push_back(f.clone());
             }
         }
         self.window.push_back(f);
-        while self.window.len() > t {
+        while self.window.len() > span {
             self.window.pop_front();
         }
+    }
+
+    /// The head's input: every N-th kept frame, oldest first.
+    fn head_window(&self) -> Vec<&[f32]> {
+        let n = self.model.manifest().frame_stride.max(1) as usize;
+        self.window.iter().step_by(n).map(Vec::as_slice).collect()
     }
 
     /// One camera frame in (any size; resized to the model's input), the relative yaw
@@ -233,8 +244,7 @@ impl Policy {
             });
         }
         self.push(features);
-        let w: Vec<&[f32]> = self.window.iter().map(Vec::as_slice).collect();
-        let mut y = self.model.head_batch(&[w])?;
+        let mut y = self.model.head_batch(&[self.head_window()])?;
         y.pop()
             .ok_or_else(|| ModelError::Runtime("no yaw from the head".into()))
     }
@@ -262,6 +272,7 @@ mod tests {
             train_loss: 0.1,
             val_loss: 0.2,
             epochs: 1,
+            frame_stride: 1,
             created_unix_s: 0,
         }
     }
@@ -325,6 +336,56 @@ mod tests {
             // Sharing the backbone works; a backbone of other weights is refused.
             Model::load_with_backbone(&art, backbone.clone()).expect("shared");
         }
+    }
+
+    #[test]
+    fn gru_window_at_flight_time_has_the_training_stride() {
+        let (dir, store) = test_store();
+        let w = tiny_weights([2, 2, 2, 2, 3], 24);
+        let f = dir.path().join("tiny.safetensors");
+        std::fs::write(&f, w.to_safetensors().expect("st")).expect("write");
+        let stored = store.import_backbone(&f).expect("import");
+        let cfg = BackboneConfig {
+            input_width: 32,
+            input_height: 32,
+            grid: [1, 1],
+            threads: 1,
+        };
+        let backbone = Arc::new(Backbone::from_store(&store, &stored, cfg).expect("bb"));
+        let d = backbone.feature_dim();
+        let spec = HeadSpec::default_for(HeadKind::Gru { steps: 2 }, d);
+        let vm = init_varmap(&spec, &vec![0.0; d], &vec![1.0; d], 5).expect("init");
+        let art = dir.path().join("gru2-stride3");
+        let manifest = ModelManifest {
+            frame_stride: 3,
+            ..manifest_for(&spec, &backbone)
+        };
+        save(&art, &manifest, &tensors(&vm)).expect("save");
+        let model = Arc::new(Model::load_with_store(&art, &store).expect("load"));
+        let feats: Vec<Vec<f32>> = (0..6)
+            .map(|i| (0..d).map(|j| (i * 7 + j) as f32 * 0.01).collect())
+            .collect();
+        let mut p = Policy::new(model.clone());
+        let ys: Vec<f64> = feats
+            .iter()
+            .map(|f| p.step_features(f.clone()).expect("step"))
+            .collect();
+        let head = |a: usize, b: usize| {
+            model
+                .head_batch(&[vec![feats[a].as_slice(), feats[b].as_slice()]])
+                .expect("head")[0]
+        };
+        // Before three frames have passed, the oldest slot repeats the first frame.
+        assert!((ys[0] - head(0, 0)).abs() < 1e-6);
+        assert!((ys[2] - head(0, 2)).abs() < 1e-6);
+        // Then frames t-3 and t, as training's windows over every 3rd frame.
+        for (t, y) in ys.iter().enumerate().skip(3) {
+            assert!((y - head(t - 3, t)).abs() < 1e-6, "step {t}");
+        }
+        assert!(
+            (ys[5] - head(4, 5)).abs() > 1e-9,
+            "consecutive frames are not the window"
+        );
     }
 
     #[test]

@@ -133,6 +133,7 @@ pub fn write_model(dir: &Path, route: &str, backbone: &str, weights: &[u8]) {
         train_loss: 0.0,
         val_loss: 0.0,
         epochs: 1,
+        frame_stride: 1,
         created_unix_s: 0,
     };
     std::fs::write(

@@ -815,6 +815,7 @@ mod bench {
             train_loss: 0.0,
             val_loss: 0.0,
             epochs: 0,
+            frame_stride: 1,
             created_unix_s: 0,
         };
         std::fs::write(

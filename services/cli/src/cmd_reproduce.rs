@@ -144,6 +144,14 @@ pub struct ReproduceArgs {
     /// in the order of --routes (comma-separated)
     #[arg(long, value_delimiter = ',', value_parser = clap::value_parser!(u32).range(1..))]
     pub frame_stride: Option<Vec<u32>>,
+    /// Heading jitter of the envelope's auxiliary paths, radians (default 0.1, the paper's).
+    /// One value for every route, or one per route in the order of --routes.
+    #[arg(long, value_delimiter = ',')]
+    pub heading_jitter: Option<Vec<f64>>,
+    /// Waypoint jitter of the envelope's auxiliary paths, metres per axis (default 1, the
+    /// paper's). One value for every route, or one per route.
+    #[arg(long, value_delimiter = ',')]
+    pub position_jitter: Option<Vec<f64>>,
     /// Evaluation flights per route, head and start mode.
     #[arg(long, default_value_t = 1)]
     pub runs: usize,
@@ -165,6 +173,21 @@ struct Plan {
     runs: usize,
     /// One per route.
     frame_stride: Vec<u32>,
+    /// Envelope jitter, one per route.
+    jitter: Vec<skylane_sim::EnvelopeJitter>,
+}
+
+/// One value per route from a flag that takes one value, or one per route.
+fn per_route<T: Copy>(flag: &str, v: Option<&[T]>, default: T, routes: usize) -> Result<Vec<T>> {
+    match v {
+        None | Some([]) => Ok(vec![default; routes]),
+        Some(&[one]) => Ok(vec![one; routes]),
+        Some(v) if v.len() == routes => Ok(v.to_vec()),
+        Some(v) => anyhow::bail!(
+            "{flag} has {} values for {routes} routes (give one, or one per route)",
+            v.len()
+        ),
+    }
 }
 
 fn parse_head(s: &str) -> Result<HeadKind> {
@@ -197,16 +220,29 @@ fn plan(a: &ReproduceArgs) -> Result<Plan> {
         )
     };
     let routes = a.routes.clone().unwrap_or(routes);
-    let frame_stride = match a.frame_stride.as_deref() {
-        None | Some([]) => vec![1; routes.len()],
-        Some(&[one]) => vec![one; routes.len()],
-        Some(v) if v.len() == routes.len() => v.to_vec(),
-        Some(v) => anyhow::bail!(
-            "--frame-stride has {} values for {} routes (give one, or one per route)",
-            v.len(),
-            routes.len()
-        ),
-    };
+    let n = routes.len();
+    let frame_stride = per_route("--frame-stride", a.frame_stride.as_deref(), 1, n)?;
+    let paper = skylane_sim::EnvelopeJitter::default();
+    let heading = per_route(
+        "--heading-jitter",
+        a.heading_jitter.as_deref(),
+        paper.heading_rad,
+        n,
+    )?;
+    let position = per_route(
+        "--position-jitter",
+        a.position_jitter.as_deref(),
+        paper.position_m,
+        n,
+    )?;
+    let jitter = heading
+        .iter()
+        .zip(&position)
+        .map(|(&heading_rad, &position_m)| skylane_sim::EnvelopeJitter {
+            position_m,
+            heading_rad,
+        })
+        .collect();
     Ok(Plan {
         routes,
         heads: a
@@ -222,6 +258,7 @@ fn plan(a: &ReproduceArgs) -> Result<Plan> {
         epochs: a.epochs.unwrap_or(epochs),
         runs: a.runs.max(1),
         frame_stride,
+        jitter,
     })
 }
 
@@ -236,10 +273,16 @@ pub fn run(a: ReproduceArgs) -> Result<()> {
     }
     let mut table1 = Vec::new();
     let mut reports: Vec<EvalReport> = Vec::new();
-    for (name, &frame_stride) in p.routes.iter().zip(&p.frame_stride) {
+    for ((name, &frame_stride), &jitter) in p.routes.iter().zip(&p.frame_stride).zip(&p.jitter) {
         let route = Route::resolve(name, &default_routes_dir())?;
+        // The paper's envelope keeps the names datasets had before the jitter was a flag.
+        let envelope = if jitter == skylane_sim::EnvelopeJitter::default() {
+            String::new()
+        } else {
+            format!("-j{}m{}rad", jitter.position_m, jitter.heading_rad)
+        };
         let ds = a.work.join("datasets").join(format!(
-            "{}-{}x{}-k{}.mcap",
+            "{}-{}x{}-k{}{envelope}.mcap",
             route.name, p.width, p.height, p.aux_paths
         ));
         if !ds.exists() {
@@ -251,6 +294,7 @@ pub fn run(a: ReproduceArgs) -> Result<()> {
             cfg.aux_paths = p.aux_paths;
             cfg.width = p.width;
             cfg.height = p.height;
+            cfg.jitter = jitter;
             let bar = bar("collect", 0);
             let s = skylane_sim::collect::collect(&route, &cfg, |pr| {
                 bar.set_length(pr.frames_total);
@@ -263,7 +307,7 @@ pub fn run(a: ReproduceArgs) -> Result<()> {
         table1.push((route.clone(), reader.len()));
         for head in &p.heads {
             let model_dir = a.work.join("models").join(format!("{}-{head}", route.name));
-            if !model_is_current(&model_dir, &reader, *head, &p) {
+            if !model_is_current(&model_dir, &reader, *head, &p, frame_stride) {
                 eprintln!("[{}] training {head} for {} epochs", route.name, p.epochs);
                 let train = skylane_models::train::TrainConfig {
                     epochs: p.epochs,
@@ -359,6 +403,7 @@ fn model_is_current(
     reader: &skylane_dataset::DatasetReader,
     head: HeadKind,
     p: &Plan,
+    frame_stride: u32,
 ) -> bool {
     let Ok(bytes) = std::fs::read(dir.join("manifest.json")) else {
         return false;
@@ -366,11 +411,18 @@ fn model_is_current(
     let Ok(m) = serde_json::from_slice::<skylane_core::wire::ModelManifest>(&bytes) else {
         return false;
     };
+    // Manifests written before the stride was recorded: an FCNN flies the same whatever
+    // stride it was trained at, so it is kept (the results page states the plan's stride);
+    // a GRU's window depends on it, so it is retrained.
+    let recorded = serde_json::from_slice::<serde_json::Value>(&bytes)
+        .is_ok_and(|v| v.get("frame_stride").is_some());
+    let stride_ok = m.frame_stride == frame_stride || (!recorded && head == HeadKind::Fcnn);
     m.dataset_sha256 == reader.sha256()
         && m.head == head
         && m.epochs == p.epochs
         && m.backbone.input_width == p.width
         && m.backbone.input_height == p.height
+        && stride_ok
 }
 
 fn bar(what: &str, len: u64) -> ProgressBar {
@@ -384,6 +436,10 @@ fn bar(what: &str, len: u64) -> ProgressBar {
 
 fn fmt(v: Option<f64>) -> String {
     v.map_or("-".into(), |v| format!("{v:.2}"))
+}
+
+fn join(v: &[f64]) -> String {
+    v.iter().map(f64::to_string).collect::<Vec<_>>().join(",")
 }
 
 fn command_line(a: &ReproduceArgs) -> String {
@@ -403,6 +459,14 @@ fn command_line(a: &ReproduceArgs) -> String {
             a.frame_stride
                 .as_ref()
                 .map(|v| v.iter().map(u32::to_string).collect::<Vec<_>>().join(",")),
+        ),
+        (
+            "--heading-jitter",
+            a.heading_jitter.as_ref().map(|v| join(v)),
+        ),
+        (
+            "--position-jitter",
+            a.position_jitter.as_ref().map(|v| join(v)),
         ),
         (
             "--work",
@@ -458,7 +522,7 @@ fn results_page(
         s,
         "Regenerate with `{}` (from the repository root, after `bash deploy/setup.sh`). \
          This run took {:.0} minutes on this machine. Settings: {} envelope paths, camera and \
-         backbone input {}x{}, trained on every {} frame(s) of each path (per route), {} epochs, {} \
+         backbone input {}x{}, trained on every {} frame(s) of each path, envelope jitter ±{} m and ±{} rad (per route), {} epochs, {} \
          evaluation flight(s) per route, head and start.\n",
         command_line(a),
         wall_s / 60.0,
@@ -470,6 +534,8 @@ fn results_page(
             .map(u32::to_string)
             .collect::<Vec<_>>()
             .join("/"),
+        join(&p.jitter.iter().map(|j| j.position_m).collect::<Vec<_>>()).replace(',', "/"),
+        join(&p.jitter.iter().map(|j| j.heading_rad).collect::<Vec<_>>()).replace(',', "/"),
         p.epochs,
         p.runs
     );

@@ -27,6 +27,13 @@ pub struct CollectArgs {
     /// Seed of the envelope's jitter.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Waypoint jitter of the auxiliary paths, metres per axis, U[-j, j] (paper: 1).
+    #[arg(long, default_value_t = params::ENVELOPE_POSITION_JITTER_M)]
+    position_jitter_m: f64,
+    /// Heading jitter of the auxiliary paths, radians, U[-j, j] on the initial heading and
+    /// every step (paper: 0.1).
+    #[arg(long, default_value_t = params::ENVELOPE_HEADING_JITTER_RAD)]
+    heading_jitter_rad: f64,
     /// The dataset to write (MCAP).
     #[arg(long)]
     out: PathBuf,
@@ -126,6 +133,10 @@ pub fn run_collect(a: CollectArgs) -> Result<()> {
         width: a.width,
         height: a.height,
         seed: a.seed,
+        jitter: skylane_sim::EnvelopeJitter {
+            position_m: a.position_jitter_m,
+            heading_rad: a.heading_jitter_rad,
+        },
         out: a.out,
     };
     let bar = ProgressBar::new(0);

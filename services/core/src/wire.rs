@@ -174,8 +174,17 @@ pub struct ModelManifest {
     pub val_loss: f64,
     /// Epochs trained.
     pub epochs: usize,
+    /// Trained on every N-th frame of each envelope path (1: all). A GRU's window at flight
+    /// time spans the same spacing: frames `t, t-N, t-2N, …`. Manifests written before the
+    /// field existed read as 1.
+    #[serde(default = "one")]
+    pub frame_stride: u32,
     /// Creation time, seconds since the Unix epoch.
     pub created_unix_s: u64,
+}
+
+fn one() -> u32 {
+    1
 }
 
 #[cfg(test)]

@@ -164,6 +164,7 @@ pub(crate) mod tests {
             train_loss: 0.01,
             val_loss: 0.02,
             epochs: 3,
+            frame_stride: 1,
             created_unix_s: 1_700_000_000,
         }
     }

@@ -6,7 +6,7 @@
 //! stream frames path by path. The writer writes `<out>.partial` and renames it when
 //! finished, so an error (or a full disk) never leaves a file that looks like a dataset.
 
-use crate::envelope::{self, PathFrame};
+use crate::envelope::{self, EnvelopeJitter, PathFrame};
 use crate::error::{Result, SimError};
 use crate::flight::FlightConfig;
 use crate::render::{validate_size, Renderer};
@@ -33,6 +33,8 @@ pub struct CollectConfig {
     pub height: u32,
     /// Seed of the envelope.
     pub seed: u64,
+    /// Jitter of the auxiliary paths (default: the paper's, U[-1, 1] m and U[-0.1, 0.1] rad).
+    pub jitter: EnvelopeJitter,
     /// The dataset file to write.
     pub out: PathBuf,
 }
@@ -45,10 +47,16 @@ impl CollectConfig {
             width: params::IMAGE_WIDTH,
             height: params::IMAGE_HEIGHT,
             seed: 0,
+            jitter: EnvelopeJitter::default(),
             out: out.into(),
         }
     }
 }
+
+/// The largest envelope waypoint jitter accepted, metres (beyond it paths cross blocks).
+pub const MAX_POSITION_JITTER_M: f64 = 5.0;
+/// The largest envelope heading jitter accepted, radians.
+pub const MAX_HEADING_JITTER_RAD: f64 = 1.0;
 
 /// Progress of a collection, reported after each frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -119,10 +127,11 @@ pub fn fly_envelope(
     world: &World,
     aux_paths: usize,
     seed: u64,
+    jitter: EnvelopeJitter,
 ) -> Result<Vec<(u32, Vec<PathFrame>)>> {
     let flight = FlightConfig::for_route(route);
     let mut out = Vec::with_capacity(aux_paths + 1);
-    for p in envelope::plan(route, aux_paths, seed) {
+    for p in envelope::plan_with(route, aux_paths, seed, jitter) {
         let frames = envelope::fly(route, &p, &flight)?;
         for f in &frames {
             world.check_inside(f.pose.x, f.pose.y)?;
@@ -158,7 +167,19 @@ pub fn collect(
         }
     }
     let world = World::generate(route)?;
-    let paths = fly_envelope(route, &world, cfg.aux_paths, cfg.seed)?;
+    let j = cfg.jitter;
+    if !(j.position_m.is_finite() && j.heading_rad.is_finite())
+        || j.position_m < 0.0
+        || j.heading_rad < 0.0
+        || j.position_m > MAX_POSITION_JITTER_M
+        || j.heading_rad > MAX_HEADING_JITTER_RAD
+    {
+        return Err(SimError::Config(format!(
+            "envelope jitter {} m / {} rad is outside [0, {MAX_POSITION_JITTER_M}] m and [0, {MAX_HEADING_JITTER_RAD}] rad",
+            j.position_m, j.heading_rad
+        )));
+    }
+    let paths = fly_envelope(route, &world, cfg.aux_paths, cfg.seed, cfg.jitter)?;
     let total: u64 = paths.iter().map(|(_, f)| f.len() as u64).sum();
     let flown_m: f64 = paths
         .iter()
@@ -185,8 +206,8 @@ pub fn collect(
         "envelope".into(),
         format!(
             "position jitter U[-{p},{p}] m per axis; heading jitter U[-{h},{h}] rad on the initial heading and every step",
-            p = params::ENVELOPE_POSITION_JITTER_M,
-            h = params::ENVELOPE_HEADING_JITTER_RAD
+            p = cfg.jitter.position_m,
+            h = cfg.jitter.heading_rad
         ),
     );
     let meta = DatasetMeta {
@@ -365,6 +386,19 @@ mod tests {
             .expect_err("bad dir")
             .to_string();
         assert!(e.contains("does not exist"), "{e}");
+        let mut cfg = CollectConfig::new(dir.path().join("y.mcap"));
+        cfg.width = 64;
+        cfg.height = 36;
+        for (p, h) in [(-1.0, 0.1), (1.0, f64::NAN), (50.0, 0.1), (1.0, 3.0)] {
+            cfg.jitter = EnvelopeJitter {
+                position_m: p,
+                heading_rad: h,
+            };
+            let e = collect(&route(), &cfg, |_| {})
+                .expect_err("bad jitter")
+                .to_string();
+            assert!(e.contains("envelope jitter"), "{e}");
+        }
         assert_eq!(std::fs::read_dir(dir.path()).expect("ls").count(), 0);
     }
 }

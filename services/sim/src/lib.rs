@@ -29,7 +29,7 @@ pub mod world;
 
 pub use camera::{Camera, CameraIntrinsics, SimCamera};
 pub use collect::{collect, CollectConfig, Progress, Summary};
-pub use envelope::{EnvelopePath, PathFrame};
+pub use envelope::{EnvelopeJitter, EnvelopePath, PathFrame};
 pub use error::{Result, SimError};
 pub use flight::{Drone, FlightConfig, Motion, SimMotion};
 pub use render::{FrameStats, PassStats, RenderConfig, Renderer};

@@ -1,0 +1,491 @@
+//! The drone's two processes with a trained model (the real VGG-16 at 64x36, an FCNN head
+//! trained by `skylane train` on a `skylane collect` dataset):
+//!
+//! - a lock-step flight through `skylane drone` (controller and inference over iceoryx2)
+//!   flies exactly the flight of `skylane eval` with the same model, route and random start:
+//!   every logged position within 1e-6, and MWMD/MCTD recomputed from the drone's MCAP log
+//!   equal to eval's report within 1e-6;
+//! - the faults with real processes: the inference killed mid-flight (the controller hovers
+//!   in failsafe within its timeout and flies on when a new inference process starts), the
+//!   controller killed (the inference waits without spinning a core and serves the next
+//!   controller), frames of the wrong size or pixel format (refused, the service goes on),
+//!   a model that fails to load (a clear error naming the file).
+
+mod drone_common;
+
+use drone_common::*;
+use skylane_core::wire::FlightState;
+use skylane_core::{mctd, mwmd, Route};
+use skylane_e2e::{bin, skylane};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+/// Two legs (20 m north, 12 m east) in the Blocks world of blocks-1.
+const ROUTE: &str = r#"
+name = "drone-e2e"
+world = { kind = "blocks", seed = 1 }
+waypoints = [[-18.49, -52.72], [-18.49, -32.72], [-6.49, -32.72]]
+"#;
+
+/// Camera and backbone input: small, so a step costs milliseconds.
+const W: u32 = 64;
+const H: u32 = 36;
+
+/// A route file and a model trained for it, shared by the tests of this file.
+struct Fixture {
+    dir: PathBuf,
+    route: PathBuf,
+    model: PathBuf,
+}
+
+fn run_ok(c: &mut Command) -> String {
+    let out = c.output().expect("run");
+    assert!(
+        out.status.success(),
+        "{c:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+fn fixture() -> &'static Fixture {
+    static F: OnceLock<Fixture> = OnceLock::new();
+    F.get_or_init(|| {
+        let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
+            .join(format!("drone-inference-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).expect("fixture dir");
+        let route = dir.join("drone-e2e.toml");
+        std::fs::write(&route, ROUTE).expect("route");
+        let ds = dir.join("ds.mcap");
+        let model = dir.join("model");
+        run_ok(
+            skylane()
+                .args(["collect", "--aux-paths", "3", "--width"])
+                .arg(W.to_string())
+                .arg("--height")
+                .arg(H.to_string())
+                .arg("--route")
+                .arg(&route)
+                .arg("--out")
+                .arg(&ds),
+        );
+        run_ok(
+            skylane()
+                .args(["train", "--head", "fcnn", "--grid", "1x2", "--epochs", "20"])
+                .arg("--input")
+                .arg(format!("{W}x{H}"))
+                .arg("--dataset")
+                .arg(&ds)
+                .arg("--out")
+                .arg(&model),
+        );
+        Fixture { dir, route, model }
+    })
+}
+
+/// A fresh folder for one test's files.
+fn test_dir(tag: &str) -> PathBuf {
+    let d = fixture().dir.join(tag);
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).expect("test dir");
+    d
+}
+
+/// `skylane-inference` for drone `id` with the fixture's model; stderr to `log`.
+fn inference(id: &str, model: &Path, log: &Path) -> Child {
+    Command::new(bin("skylane-inference"))
+        .args(["--id", id, "--frame-width"])
+        .arg(W.to_string())
+        .arg("--frame-height")
+        .arg(H.to_string())
+        .arg("--model")
+        .arg(model)
+        .env("SKYLANE_LOG", "info")
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(log).expect("stderr file"))
+        .spawn()
+        .expect("inference")
+}
+
+/// Waits until `path` contains `what`; panics with the file after `timeout`.
+fn wait_for_line(path: &Path, what: &str, timeout: Duration) {
+    let t0 = Instant::now();
+    while t0.elapsed() < timeout {
+        if std::fs::read_to_string(path).is_ok_and(|s| s.contains(what)) {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    panic!(
+        "{what:?} not in {} within {timeout:?}:\n{}",
+        path.display(),
+        std::fs::read_to_string(path).unwrap_or_default()
+    );
+}
+
+/// Sends SIGTERM to a child and waits for it; returns whether it exited successfully.
+fn terminate(mut child: Child, timeout: Duration) -> bool {
+    let pid = nix::unistd::Pid::from_raw(child.id() as i32);
+    let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM);
+    let t0 = Instant::now();
+    while t0.elapsed() < timeout {
+        if let Some(st) = child.try_wait().expect("try_wait") {
+            return st.success();
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let _ = child.kill();
+    panic!("process did not stop within {timeout:?} of SIGTERM");
+}
+
+#[test]
+fn lock_step_drone_flies_exactly_the_eval_flight() {
+    let f = fixture();
+    let d = test_dir("equal");
+    let eval_out = d.join("eval");
+    run_ok(
+        skylane()
+            .args(["eval", "--random-start", "--seed", "7", "--route"])
+            .arg(&f.route)
+            .arg("--model")
+            .arg(&f.model)
+            .arg("--out")
+            .arg(&eval_out),
+    );
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(eval_out.join("report.json")).expect("report"))
+            .expect("report JSON");
+    let run = &report["per_run"][0];
+    let eval_pos = skylane_eval::run::read_log_positions(Path::new(
+        run["log"].as_str().expect("eval log path"),
+    ))
+    .expect("eval flight log");
+
+    let log = d.join("drone.mcap");
+    let out = run_ok(
+        skylane()
+            .args([
+                "drone",
+                "--no-telemetry",
+                "--start-seed",
+                "7",
+                "--image-every",
+                "0",
+            ])
+            .args(["--id", &unique_id("eq"), "--width"])
+            .arg(W.to_string())
+            .arg("--height")
+            .arg(H.to_string())
+            .arg("--route")
+            .arg(&f.route)
+            .arg("--model")
+            .arg(&f.model)
+            .arg("--log")
+            .arg(&log)
+            .env("SKYLANE_LOG", "warn"),
+    );
+    let flight = skylane_controller::read_flight_log(&log).expect("drone flight log");
+    assert!(!flight.truncated);
+    let drone_pos = flight.positions();
+    assert!(drone_pos.len() > 40, "{} poses: {out}", drone_pos.len());
+    assert_eq!(
+        drone_pos.len(),
+        eval_pos.len(),
+        "same number of steps (drone {out})"
+    );
+    for (i, (a, b)) in drone_pos.iter().zip(&eval_pos).enumerate() {
+        assert!(
+            (a - b).norm() < 1e-6,
+            "step {i}: drone at {a:?}, eval at {b:?}"
+        );
+    }
+    let route = Route::load(&f.route).expect("route");
+    let (m, c) = (
+        mwmd(&route.waypoints, &drone_pos).expect("mwmd"),
+        mctd(&route.waypoints, &drone_pos).expect("mctd"),
+    );
+    let (rm, rc) = (
+        run["mwmd_m"].as_f64().expect("mwmd_m"),
+        run["mctd_m"].as_f64().expect("mctd_m"),
+    );
+    assert!((m - rm).abs() < 1e-6, "MWMD drone {m} vs eval {rm}");
+    assert!((c - rc).abs() < 1e-6, "MCTD drone {c} vs eval {rc}");
+}
+
+#[test]
+fn inference_killed_mid_flight_failsafe_then_flies_on_with_a_new_one() {
+    let f = fixture();
+    let d = test_dir("kill-inference");
+    let id = unique_id("killinf");
+    let log = d.join("flight.mcap");
+    let timeout_ms = 500u64;
+    let ctl = controller(&id, &f.route, &log)
+        .args([
+            "--no-telemetry",
+            "--clock",
+            "real-time",
+            "--max-steps",
+            "48",
+        ])
+        .args(["--command-timeout-ms", &timeout_ms.to_string()])
+        .args(["--startup-timeout-s", "120"])
+        .spawn()
+        .expect("controller");
+    let inf_log = d.join("inference-1.log");
+    let mut first = inference(&id, &f.model, &inf_log);
+    wait_for_line(&inf_log, "inference serving", Duration::from_secs(120));
+    std::thread::sleep(Duration::from_secs(3));
+    first.kill().expect("SIGKILL the inference");
+    let _ = first.wait();
+    std::thread::sleep(Duration::from_secs(2));
+    let second_log = d.join("inference-2.log");
+    let second = inference(&id, &f.model, &second_log);
+    let (st, out, err) = wait_output(ctl, Duration::from_secs(120));
+    assert!(st.success(), "controller failed: {err}");
+    assert!(
+        terminate(second, Duration::from_secs(10)),
+        "second inference stops cleanly"
+    );
+
+    let s = summary(&out);
+    assert_eq!(s["steps"], 48, "{s}");
+    assert!(s["failsafe_entries"].as_u64() >= Some(1), "{s}");
+    assert!(err.contains("failsafe"), "failsafe reported: {err}");
+    let flight = skylane_controller::read_flight_log(&log).expect("flight log");
+    let states: Vec<FlightState> = flight.telemetry.iter().map(|t| t.state).collect();
+    // The episode after the kill: the first failsafe after flying (in real time the
+    // controller also hovers at take-off until the first inference answers).
+    let flying = states
+        .iter()
+        .position(|s| *s == FlightState::Flying)
+        .expect("flying");
+    let first_fs = flying
+        + states[flying..]
+            .iter()
+            .position(|s| *s == FlightState::Failsafe)
+            .expect("a failsafe step after the kill");
+    let back = first_fs
+        + states[first_fs..]
+            .iter()
+            .position(|s| *s == FlightState::Flying)
+            .expect("flying again after the failsafe");
+    // About 2 s without inference at 0.25 s a step, less the timeout.
+    assert!(back - first_fs >= 4, "failsafe steps {first_fs}..{back}");
+    assert!(
+        states[back..].iter().all(|s| *s != FlightState::Failsafe),
+        "flies on after the new inference: {states:?}"
+    );
+    // Hover: position held during the failsafe.
+    let tel = &flight.telemetry;
+    assert_eq!(tel[first_fs].pose, tel[back - 1].pose, "hovering");
+    // Entered within the timeout (plus one step): the last command before it is recent.
+    let last_cmd_t = flight
+        .commands
+        .iter()
+        .map(|(t, _)| *t)
+        .filter(|t| *t <= tel[first_fs].time_s)
+        .fold(f64::NAN, f64::max);
+    let late = tel[first_fs].time_s - last_cmd_t;
+    assert!(
+        late <= timeout_ms as f64 / 1000.0 + 0.25 + 1e-9,
+        "failsafe {late} s after the last command"
+    );
+    // The new inference answered the rest of the flight with the same model.
+    let model_sha = flight
+        .commands
+        .last()
+        .expect("commands")
+        .1
+        .model_sha256
+        .clone();
+    assert_eq!(tel.last().expect("telemetry").model_sha256, Some(model_sha));
+}
+
+#[test]
+fn controller_killed_inference_waits_idle_then_serves_the_next() {
+    let f = fixture();
+    let d = test_dir("kill-controller");
+    let id = unique_id("killctl");
+    let inf_log = d.join("inference.log");
+    let inf = inference(&id, &f.model, &inf_log);
+    let mut ctl = controller(&id, &f.route, &d.join("first.mcap"))
+        .args([
+            "--no-telemetry",
+            "--clock",
+            "real-time",
+            "--startup-timeout-s",
+            "120",
+        ])
+        .spawn()
+        .expect("controller");
+    wait_for_line(&inf_log, "model loaded", Duration::from_secs(120));
+    std::thread::sleep(Duration::from_secs(2));
+    ctl.kill().expect("SIGKILL the controller");
+    let _ = ctl.wait();
+    // No frames come: the inference sleeps on its iceoryx2 listener.
+    std::thread::sleep(Duration::from_millis(500));
+    let before = cpu_ticks(inf.id());
+    std::thread::sleep(Duration::from_secs(3));
+    let used = cpu_ticks(inf.id()) - before;
+    // Clock ticks are 1/100 s: spinning would use about 300 over 3 s.
+    assert!(
+        used < 30,
+        "inference used {used} ticks in 3 s without frames"
+    );
+    // A new controller (its predecessor's shared memory is stale) is served.
+    let log = d.join("second.mcap");
+    let next = controller(&id, &f.route, &log)
+        .args(["--no-telemetry", "--max-steps", "20"])
+        .spawn()
+        .expect("second controller");
+    let (st, out, err) = wait_output(next, Duration::from_secs(120));
+    assert!(st.success(), "second controller: {err}");
+    let s = summary(&out);
+    assert_eq!(s["steps"], 20, "{s}");
+    assert_eq!(s["failsafe_entries"], 0, "{s}");
+    assert!(
+        terminate(inf, Duration::from_secs(10)),
+        "inference stops cleanly"
+    );
+}
+
+#[test]
+fn frames_of_wrong_size_or_format_are_refused_and_service_goes_on() {
+    let f = fixture();
+    let d = test_dir("bad-frames");
+    let id = unique_id("badframe");
+    let inf_log = d.join("inference.log");
+    let inf = inference(&id, &f.model, &inf_log);
+    wait_for_line(&inf_log, "model loaded", Duration::from_secs(120));
+    let cfg = skylane_shm::ChannelConfig {
+        max_frame_bytes: (W * H * 3) as usize,
+        ..skylane_shm::ChannelConfig::default()
+    };
+    let (node, _) = skylane_shm::open_node("test-camera").expect("node");
+    let frames = skylane_shm::FrameSender::for_drone(&node, &id, &cfg).expect("frames");
+    let commands = skylane_shm::CommandReceiver::for_drone(&node, &id, &cfg).expect("commands");
+    let grey = vec![128u8; (W * H * 3) as usize];
+    let good = |seq| skylane_shm::FrameHeader::rgb8(seq, seq as f64 * 0.25, W, H);
+    let answer = |timeout| {
+        commands
+            .wait(&node, timeout)
+            .expect("command wait")
+            .map(|c| c.to_command().expect("command decodes"))
+    };
+    // The subscriber may connect a moment after the service opens: retry the first frame.
+    let t0 = Instant::now();
+    let c0 = loop {
+        frames.send_copy(good(0), &grey).expect("send");
+        if let Some(c) = answer(Duration::from_secs(2)) {
+            break c;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "no answer to a good frame"
+        );
+    };
+    assert_eq!(c0.frame_seq, 0);
+    assert!(c0.yaw_rad.is_finite());
+    // One bad frame at a time (the service answers the latest frame and skips older ones).
+    let small = skylane_shm::FrameHeader::rgb8(1, 0.25, W / 2, H);
+    let mut bgra = good(2);
+    bgra.pixel_format = 77;
+    let bad: [(skylane_shm::FrameHeader, &[u8]); 3] = [
+        (small, &grey[..(W / 2 * H * 3) as usize]),
+        (bgra, &grey),
+        // A header that claims more pixels than the payload holds.
+        (good(3), &grey[..100]),
+    ];
+    for (h, pixels) in bad {
+        frames.send_copy(h, pixels).expect("send");
+        assert!(
+            answer(Duration::from_millis(700)).is_none(),
+            "bad frame {} was answered",
+            h.seq
+        );
+    }
+    frames.send_copy(good(4), &grey).expect("send");
+    let c4 = answer(Duration::from_secs(10)).expect("the good frame after the bad ones");
+    assert_eq!(c4.frame_seq, 4);
+    assert_eq!(c4.yaw_rad, c0.yaw_rad, "same frame, same model, same yaw");
+    assert!(
+        terminate(inf, Duration::from_secs(10)),
+        "inference stops cleanly"
+    );
+    let refused = lines(&inf_log, "frame refused");
+    assert_eq!(refused.len(), 3, "{refused:#?}");
+    assert!(
+        refused[0].contains("seq=1") && refused[0].contains("32"),
+        "{}",
+        refused[0]
+    );
+    assert!(
+        refused[1].contains("seq=2") && refused[1].contains("77"),
+        "{}",
+        refused[1]
+    );
+    assert!(refused[2].contains("seq=3"), "{}", refused[2]);
+}
+
+#[test]
+fn a_model_that_fails_to_load_is_a_clear_error() {
+    let f = fixture();
+    let d = test_dir("bad-model");
+    // A copy of the model whose head weights are cut short.
+    let bad = d.join("model");
+    std::fs::create_dir_all(&bad).expect("dir");
+    for e in std::fs::read_dir(&f.model).expect("model dir") {
+        let e = e.expect("entry");
+        std::fs::copy(e.path(), bad.join(e.file_name())).expect("copy");
+    }
+    let head = bad.join("head.safetensors");
+    let bytes = std::fs::read(&head).expect("head");
+    std::fs::write(&head, &bytes[..bytes.len() / 2]).expect("truncate");
+    let out = Command::new(bin("skylane-inference"))
+        .args(["--id", &unique_id("badmodel"), "--model"])
+        .arg(&bad)
+        .output()
+        .expect("inference");
+    assert!(!out.status.success(), "a truncated model must not load");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("loading the model") && err.contains("head.safetensors"),
+        "error names the file: {err}"
+    );
+    assert!(!err.contains("panicked"), "{err}");
+    // A folder without a model.
+    let out = skylane()
+        .args([
+            "drone",
+            "--no-telemetry",
+            "--id",
+            &unique_id("nomodel"),
+            "--route",
+        ])
+        .arg(&f.route)
+        .arg("--model")
+        .arg(d.join("missing"))
+        .arg("--log")
+        .arg(d.join("f.mcap"))
+        .args(["--startup-timeout-s", "20"])
+        .output()
+        .expect("drone");
+    assert!(!out.status.success(), "a drone without a model must fail");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("missing"), "error names the folder: {err}");
+    assert!(!err.contains("panicked"), "{err}");
+}
+
+/// Lines of a file that contain `what`.
+fn lines(path: &Path, what: &str) -> Vec<String> {
+    std::fs::read_to_string(path)
+        .unwrap_or_default()
+        .lines()
+        .filter(|l| l.contains(what))
+        .map(str::to_string)
+        .collect()
+}
