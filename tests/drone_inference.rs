@@ -16,7 +16,7 @@ mod drone_common;
 use drone_common::*;
 use skylane_core::wire::FlightState;
 use skylane_core::{mctd, mwmd, Route};
-use skylane_e2e::{bin, skylane};
+use skylane_e2e::{bin, lines_with, skylane};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::OnceLock;
@@ -416,7 +416,7 @@ fn frames_of_wrong_size_or_format_are_refused_and_service_goes_on() {
         terminate(inf, Duration::from_secs(10)),
         "inference stops cleanly"
     );
-    let refused = lines(&inf_log, "frame refused");
+    let refused = lines_with(&inf_log, "frame refused");
     assert_eq!(refused.len(), 3, "{refused:#?}");
     assert!(
         refused[0].contains("seq=1") && refused[0].contains("32"),
@@ -478,14 +478,4 @@ fn a_model_that_fails_to_load_is_a_clear_error() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("missing"), "error names the folder: {err}");
     assert!(!err.contains("panicked"), "{err}");
-}
-
-/// Lines of a file that contain `what`.
-fn lines(path: &Path, what: &str) -> Vec<String> {
-    std::fs::read_to_string(path)
-        .unwrap_or_default()
-        .lines()
-        .filter(|l| l.contains(what))
-        .map(str::to_string)
-        .collect()
 }

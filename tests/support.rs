@@ -35,3 +35,13 @@ pub fn skylane() -> Command {
     );
     c
 }
+
+/// Lines of a file that contain `what`.
+pub fn lines_with(path: &Path, what: &str) -> Vec<String> {
+    std::fs::read_to_string(path)
+        .unwrap_or_default()
+        .lines()
+        .filter(|l| l.contains(what))
+        .map(str::to_string)
+        .collect()
+}

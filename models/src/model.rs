@@ -286,20 +286,32 @@ mod tests {
             .collect()
     }
 
-    #[test]
-    fn artifact_round_trip_and_policy() {
-        let (dir, store) = test_store();
-        let w = tiny_weights([2, 3, 3, 4, 4], 21);
-        let f = dir.path().join("tiny.safetensors");
+    /// A tiny random VGG-shaped backbone imported into `store`, run at `size` with `grid`.
+    fn tiny_backbone(
+        dir: &tempfile::TempDir,
+        store: &Store,
+        widths: [usize; 5],
+        seed: u64,
+        size: u32,
+        grid: [u32; 2],
+    ) -> Arc<Backbone> {
+        let w = tiny_weights(widths, seed);
+        let f = dir.path().join(format!("tiny-{seed}.safetensors"));
         std::fs::write(&f, w.to_safetensors().expect("st")).expect("write");
         let stored = store.import_backbone(&f).expect("import");
         let cfg = BackboneConfig {
-            input_width: 64,
-            input_height: 64,
-            grid: [2, 1],
+            input_width: size,
+            input_height: size,
+            grid,
             threads: 1,
         };
-        let backbone = Arc::new(Backbone::from_store(&store, &stored, cfg).expect("bb"));
+        Arc::new(Backbone::from_store(store, &stored, cfg).expect("bb"))
+    }
+
+    #[test]
+    fn artifact_round_trip_and_policy() {
+        let (dir, store) = test_store();
+        let backbone = tiny_backbone(&dir, &store, [2, 3, 3, 4, 4], 21, 64, [2, 1]);
         let d = backbone.feature_dim();
         let img = RgbImage::from_fn(80, 70, |x, y| {
             image::Rgb([(x * 3) as u8, (y * 5) as u8, 77])
@@ -341,17 +353,7 @@ mod tests {
     #[test]
     fn gru_window_at_flight_time_has_the_training_stride() {
         let (dir, store) = test_store();
-        let w = tiny_weights([2, 2, 2, 2, 3], 24);
-        let f = dir.path().join("tiny.safetensors");
-        std::fs::write(&f, w.to_safetensors().expect("st")).expect("write");
-        let stored = store.import_backbone(&f).expect("import");
-        let cfg = BackboneConfig {
-            input_width: 32,
-            input_height: 32,
-            grid: [1, 1],
-            threads: 1,
-        };
-        let backbone = Arc::new(Backbone::from_store(&store, &stored, cfg).expect("bb"));
+        let backbone = tiny_backbone(&dir, &store, [2, 2, 2, 2, 3], 24, 32, [1, 1]);
         let d = backbone.feature_dim();
         let spec = HeadSpec::default_for(HeadKind::Gru { steps: 2 }, d);
         let vm = init_varmap(&spec, &vec![0.0; d], &vec![1.0; d], 5).expect("init");

@@ -3,6 +3,7 @@
 //! ground services and drones as processes.
 #![allow(dead_code)]
 
+pub use skylane_e2e::lines_with;
 use skylane_e2e::{bin, skylane};
 use skylane_models::weights::{
     caffe_normalisation, BackboneMeta, BackboneWeights, ConvLayer, VGG16_BLOCKS,
@@ -269,16 +270,6 @@ pub fn drone(home: &Path, id: &str, log: &Path, stderr: &Path) -> Command {
         .stdout(Stdio::piped())
         .stderr(std::fs::File::create(stderr).expect("stderr file"));
     c
-}
-
-/// Lines of a file that contain `what`.
-pub fn lines_with(path: &Path, what: &str) -> Vec<String> {
-    std::fs::read_to_string(path)
-        .unwrap_or_default()
-        .lines()
-        .filter(|l| l.contains(what))
-        .map(str::to_string)
-        .collect()
 }
 
 /// `skylane fleet report` from the telemetry service at `ep`, as JSON.

@@ -390,9 +390,14 @@ pub struct BenchDroneArgs {
     /// Route for the end-to-end step rate (its world is rendered).
     #[arg(long, default_value = "blocks-1")]
     pub route: String,
-    /// Steps timed for the end-to-end rate.
+    /// Steps timed for the end-to-end rate (and frames for the backbone alone), split
+    /// over --rounds.
     #[arg(long, default_value_t = 100)]
     pub steps: u64,
+    /// Rounds that alternate the backbone alone and the end-to-end flight, so that a
+    /// change of load on a shared machine falls on both; the ratio is the median round's.
+    #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u64).range(1..))]
+    pub rounds: u64,
     /// Write the figures as JSON here too.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -678,11 +683,7 @@ fn step_rate(a: &BenchDroneArgs, model_dir: &Path) -> Result<serde_json::Value> 
     for f in frames.iter().take(3) {
         backbone.features(f)?;
     }
-    let t0 = Instant::now();
-    for i in 0..a.steps {
-        backbone.features(&frames[i as usize % frames.len()])?;
-    }
-    let backbone_s = t0.elapsed().as_secs_f64() / a.steps as f64;
+    let per_round = (a.steps / a.rounds).max(1);
 
     // End to end: controller loop + inference service, as on the drone.
     let id = format!("bench-e2e-{}", std::process::id());
@@ -722,31 +723,50 @@ fn step_rate(a: &BenchDroneArgs, model_dir: &Path) -> Result<serde_json::Value> 
     };
     // Warm-up flight (inference connects, sessions warm), then the timed one.
     skylane_controller::fly(&cfg, &mut cam, &mut motion, &ch, Default::default())?;
-    let mut motion = SimFlight::new(&route, Start::Nominal)?;
     let timed = ControllerConfig {
-        max_steps: Some(a.steps),
+        max_steps: Some(per_round),
         ..cfg
     };
-    let t0 = Instant::now();
-    let s = skylane_controller::fly(&timed, &mut cam, &mut motion, &ch, Default::default())?;
-    let e2e_s = t0.elapsed().as_secs_f64() / s.steps.max(1) as f64;
+    // Rounds: the backbone alone on the pre-rendered frames, then a flight of as many steps.
+    let mut rounds = Vec::new();
+    for _ in 0..a.rounds {
+        let t0 = Instant::now();
+        for i in 0..per_round {
+            backbone.features(&frames[i as usize % frames.len()])?;
+        }
+        let bb = t0.elapsed().as_secs_f64() / per_round as f64;
+        let mut motion = SimFlight::new(&route, Start::Nominal)?;
+        let t0 = Instant::now();
+        let s = skylane_controller::fly(&timed, &mut cam, &mut motion, &ch, Default::default())?;
+        rounds.push((bb, t0.elapsed().as_secs_f64() / s.steps.max(1) as f64));
+    }
     stop.store(true, Ordering::Relaxed);
     inf.join()
         .map_err(|_| anyhow::anyhow!("inference thread panicked"))??;
-    let overhead = e2e_s / backbone_s - 1.0;
+    let n = rounds.len() as f64;
+    let backbone_s = rounds.iter().map(|r| r.0).sum::<f64>() / n;
+    let e2e_s = rounds.iter().map(|r| r.1).sum::<f64>() / n;
+    let mut ratios: Vec<f64> = rounds.iter().map(|(b, e)| e / b - 1.0).collect();
+    ratios.sort_by(f64::total_cmp);
+    let overhead = ratios[ratios.len() / 2];
     println!(
-        "end to end ({} steps, {}x{}): {:.2} steps/s ({:.1} ms/step); backbone alone {:.2} frames/s ({:.1} ms); overhead {:+.1} % (target <= 5 %)",
-        s.steps,
+        "end to end ({} rounds x {per_round} steps, {}x{}): {:.2} steps/s ({:.1} ms/step); backbone alone {:.2} frames/s ({:.1} ms); overhead {:+.1} % median round (rounds {}) (target <= 5 %)",
+        rounds.len(),
         a.width,
         a.height,
         1.0 / e2e_s,
         e2e_s * 1e3,
         1.0 / backbone_s,
         backbone_s * 1e3,
-        overhead * 100.0
+        overhead * 100.0,
+        ratios
+            .iter()
+            .map(|r| format!("{:+.1}", r * 100.0))
+            .collect::<Vec<_>>()
+            .join(" ")
     );
     Ok(serde_json::json!({
-        "steps": s.steps, "step_ms": e2e_s * 1e3, "backbone_ms": backbone_s * 1e3,
-        "overhead": overhead,
+        "rounds": rounds.len(), "steps_per_round": per_round, "step_ms": e2e_s * 1e3,
+        "backbone_ms": backbone_s * 1e3, "overhead_median": overhead, "overhead_rounds": ratios,
     }))
 }
