@@ -273,6 +273,8 @@ pub fn run(a: ReproduceArgs) -> Result<()> {
     }
     let mut table1 = Vec::new();
     let mut reports: Vec<EvalReport> = Vec::new();
+    // Datasets collected, models trained and evaluations flown by this invocation.
+    let mut fresh = 0usize;
     for ((name, &frame_stride), &jitter) in p.routes.iter().zip(&p.frame_stride).zip(&p.jitter) {
         let route = Route::resolve(name, &default_routes_dir())?;
         // The paper's envelope keeps the names datasets had before the jitter was a flag.
@@ -302,6 +304,7 @@ pub fn run(a: ReproduceArgs) -> Result<()> {
             })?;
             bar.finish_and_clear();
             eprintln!("[{}] {s}", route.name);
+            fresh += 1;
         }
         let reader = skylane_dataset::DatasetReader::open(&ds)?;
         table1.push((route.clone(), reader.len()));
@@ -329,6 +332,7 @@ pub fn run(a: ReproduceArgs) -> Result<()> {
                     train,
                 };
                 let r = pipeline::train_dataset(&store, &req)?;
+                fresh += 1;
                 eprintln!(
                     "[{}] {head}: train loss {:.4}, val loss {:.4} ({} frames; features {:.0} s{}, training {:.0} s)",
                     route.name,
@@ -371,6 +375,7 @@ pub fn run(a: ReproduceArgs) -> Result<()> {
                             &mut |_, _, _, _| bar.inc(1),
                         )?;
                         bar.finish_and_clear();
+                        fresh += 1;
                         r
                     }
                 };
@@ -387,7 +392,8 @@ pub fn run(a: ReproduceArgs) -> Result<()> {
             }
         }
     }
-    let page = results_page(&a, &p, &table1, &reports, started.elapsed().as_secs_f64())?;
+    let wall = (fresh > 0).then(|| started.elapsed().as_secs_f64());
+    let page = results_page(&a, &p, &table1, &reports, wall)?;
     if let Some(dir) = a.results.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir)?;
     }
@@ -514,18 +520,23 @@ fn results_page(
     p: &Plan,
     table1: &[(Route, usize)],
     reports: &[EvalReport],
-    wall_s: f64,
+    wall_s: Option<f64>,
 ) -> Result<String> {
     let mut s = String::new();
     let _ = writeln!(s, "# Results: reproducing Amer et al., Tables 1 and 2\n");
     let _ = writeln!(
         s,
         "Regenerate with `{}` (from the repository root, after `bash deploy/setup.sh`). \
-         This run took {:.0} minutes on this machine. Settings: {} envelope paths, camera and \
+         {} Settings: {} envelope paths, camera and \
          backbone input {}x{}, trained on every {} frame(s) of each path, envelope jitter ±{} m and ±{} rad (per route), {} epochs, {} \
          evaluation flight(s) per route, head and start.\n",
         command_line(a),
-        wall_s / 60.0,
+        match wall_s {
+            Some(w) => format!("This run took {:.0} minutes on this machine.", w / 60.0),
+            None => "This invocation reused every dataset, model and evaluation of the work \
+                     folder (it only rewrote this page)."
+                .to_string(),
+        },
         p.aux_paths,
         p.width,
         p.height,
