@@ -680,10 +680,20 @@ fn step_rate(a: &BenchDroneArgs, model_dir: &Path) -> Result<serde_json::Value> 
         skylane_controller::Motion::step(&mut motion, 0.0, dt)?;
     }
     let backbone = model.backbone().clone();
+    let t0 = Instant::now();
     for f in frames.iter().take(3) {
         backbone.features(f)?;
     }
+    let warm_s = t0.elapsed().as_secs_f64() / 3.0;
     let per_round = (a.steps / a.rounds).max(1);
+    // Lock-step waits for every answer: the failsafe timeout must not cut a slow backbone
+    // short (on 2 CPU cores one 512x288 frame takes longer than the drone's 500 ms default).
+    let failsafe = FailsafeConfig {
+        command_timeout: FailsafeConfig::default()
+            .command_timeout
+            .max(Duration::from_secs_f64(warm_s * 20.0 + 1.0)),
+        ..FailsafeConfig::default()
+    };
 
     // End to end: controller loop + inference service, as on the drone.
     let id = format!("bench-e2e-{}", std::process::id());
@@ -713,7 +723,7 @@ fn step_rate(a: &BenchDroneArgs, model_dir: &Path) -> Result<serde_json::Value> 
         route: route.clone(),
         clock: ClockMode::LockStep,
         time_step_s: motion.time_step_s(),
-        failsafe: FailsafeConfig::default(),
+        failsafe,
         max_steps: Some(3),
     };
     let ch = skylane_controller::Channels {
@@ -738,6 +748,14 @@ fn step_rate(a: &BenchDroneArgs, model_dir: &Path) -> Result<serde_json::Value> 
         let mut motion = SimFlight::new(&route, Start::Nominal)?;
         let t0 = Instant::now();
         let s = skylane_controller::fly(&timed, &mut cam, &mut motion, &ch, Default::default())?;
+        if s.failsafe_steps > 0 {
+            bail!(
+                "{} of {} timed steps were failsafe (no answer within {:?}): the figure would not be the step rate",
+                s.failsafe_steps,
+                s.steps,
+                timed.failsafe.command_timeout
+            );
+        }
         rounds.push((bb, t0.elapsed().as_secs_f64() / s.steps.max(1) as f64));
     }
     stop.store(true, Ordering::Relaxed);
