@@ -305,13 +305,40 @@ fn inference_killed_mid_flight_failsafe_then_flies_on_with_a_new_one() {
     assert_eq!(tel.last().expect("telemetry").model_sha256, Some(model_sha));
 }
 
-#[test]
-fn controller_killed_inference_waits_idle_then_serves_the_next() {
+/// One test's setting: the fixture, a fresh folder, a drone id, and an inference process
+/// for that id with the fixture's model (its stderr in `inference.log`).
+struct WithInference {
+    f: &'static Fixture,
+    d: PathBuf,
+    id: String,
+    inf_log: PathBuf,
+    inf: Child,
+}
+
+fn with_inference(tag: &str) -> WithInference {
     let f = fixture();
-    let d = test_dir("kill-controller");
-    let id = unique_id("killctl");
+    let d = test_dir(tag);
+    let id = unique_id(tag);
     let inf_log = d.join("inference.log");
     let inf = inference(&id, &f.model, &inf_log);
+    WithInference {
+        f,
+        d,
+        id,
+        inf_log,
+        inf,
+    }
+}
+
+#[test]
+fn controller_killed_inference_waits_idle_then_serves_the_next() {
+    let WithInference {
+        f,
+        d,
+        id,
+        inf_log,
+        inf,
+    } = with_inference("killctl");
     let mut ctl = controller(&id, &f.route, &d.join("first.mcap"))
         .args([
             "--no-telemetry",
@@ -355,11 +382,13 @@ fn controller_killed_inference_waits_idle_then_serves_the_next() {
 
 #[test]
 fn frames_of_wrong_size_or_format_are_refused_and_service_goes_on() {
-    let f = fixture();
-    let d = test_dir("bad-frames");
-    let id = unique_id("badframe");
-    let inf_log = d.join("inference.log");
-    let inf = inference(&id, &f.model, &inf_log);
+    let WithInference {
+        f: _,
+        d: _,
+        id,
+        inf_log,
+        inf,
+    } = with_inference("badframe");
     wait_for_line(&inf_log, "model loaded", Duration::from_secs(120));
     let cfg = skylane_shm::ChannelConfig {
         max_frame_bytes: (W * H * 3) as usize,
