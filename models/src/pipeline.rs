@@ -135,6 +135,89 @@ pub fn is_artifact(dir: &Path) -> bool {
     dir.join(MANIFEST_FILE).is_file()
 }
 
+/// Frames whose label is at least this large (radians) count as turning in [`score_dataset`].
+pub const TURN_LABEL_RAD: f32 = 0.3;
+
+/// Squared error of a model's yaw over a group of frames.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct GroupError {
+    /// Frames in the group.
+    pub frames: usize,
+    /// Mean squared error, rad².
+    pub mse: f64,
+    /// Mean of |label|, radians.
+    pub mean_abs_label: f64,
+    /// Mean of |prediction|, radians.
+    pub mean_abs_pred: f64,
+}
+
+/// A model's open-loop errors on a dataset, split by path and by turning.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ScoreReport {
+    /// Frames scored (every `frame_stride`-th of each path, as trained).
+    pub all: GroupError,
+    /// Frames with |label| below [`TURN_LABEL_RAD`] (legs).
+    pub legs: GroupError,
+    /// Frames with |label| at least [`TURN_LABEL_RAD`] (corners).
+    pub turns: GroupError,
+    /// The optimal path (path 0) only.
+    pub optimal_path: GroupError,
+    /// The frame stride used (the model's).
+    pub frame_stride: u32,
+}
+
+/// Scores a model open-loop on a dataset's frames with the model's own window and frame
+/// stride (features from the cache, computed once otherwise): where its yaw errors are.
+pub fn score_dataset(
+    store: &Store,
+    model_dir: &Path,
+    dataset: &Path,
+) -> Result<ScoreReport, ModelError> {
+    let model = crate::Model::load_with_store(model_dir, store)?;
+    let reader = DatasetReader::open(dataset).map_err(|e| ModelError::Dataset(e.to_string()))?;
+    let stride = model.manifest().frame_stride.max(1);
+    let (set, _, _) = cached_features(store, &reader, model.backbone(), stride, false)?;
+    set.validate()?;
+    let d = set.dim;
+    let windows = set.windows(model.window());
+    let mut preds = Vec::with_capacity(set.samples.len());
+    for chunk in windows.chunks(256) {
+        let w: Vec<Vec<&[f32]>> = chunk
+            .iter()
+            .map(|rows| {
+                rows.iter()
+                    .map(|&r| &set.features[r as usize * d..(r as usize + 1) * d])
+                    .collect()
+            })
+            .collect();
+        preds.extend(model.head_batch(&w)?);
+    }
+    let group = |keep: &dyn Fn(&crate::train::Sample) -> bool| {
+        let mut g = GroupError::default();
+        for (s, &p) in set.samples.iter().zip(&preds) {
+            if keep(s) {
+                let y = f64::from(s.yaw);
+                g.frames += 1;
+                g.mse += (p - y).powi(2);
+                g.mean_abs_label += y.abs();
+                g.mean_abs_pred += p.abs();
+            }
+        }
+        let n = g.frames.max(1) as f64;
+        g.mse /= n;
+        g.mean_abs_label /= n;
+        g.mean_abs_pred /= n;
+        g
+    };
+    Ok(ScoreReport {
+        all: group(&|_| true),
+        legs: group(&|s| s.yaw.abs() < TURN_LABEL_RAD),
+        turns: group(&|s| s.yaw.abs() >= TURN_LABEL_RAD),
+        optimal_path: group(&|s| s.path == 0),
+        frame_stride: stride,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -246,9 +329,21 @@ mod tests {
         assert!(r2.features_cached, "second head reuses the cached features");
         let model = Arc::new(Model::load_with_store(&req.out, &store).expect("load"));
         assert_eq!(model.sha256(), r2.sha256);
-        let mut p = Policy::new(model);
+        let mut p = Policy::new(model.clone());
         let y = p.step(&image::RgbImage::new(64, 32)).expect("step");
         assert!(y.is_finite());
+
+        // Scoring the model on its dataset: the groups partition the frames, and the MSE
+        // is the mean over frames of (head output - label)².
+        let sc = score_dataset(&store, &req.out, &ds).expect("score");
+        assert_eq!(sc.all.frames, 48);
+        assert_eq!(sc.legs.frames + sc.turns.frames, 48);
+        assert_eq!(sc.optimal_path.frames, 12);
+        assert!(sc.all.mse.is_finite() && sc.all.mse >= 0.0);
+        let n = sc.all.frames as f64;
+        let recombined =
+            (sc.legs.mse * sc.legs.frames as f64 + sc.turns.mse * sc.turns.frames as f64) / n;
+        assert!((recombined - sc.all.mse).abs() < 1e-9, "{sc:?}");
 
         // A dataset whose frames have no labels (images only) is refused by name.
         let empty = dir.path().join("unlabelled.mcap");

@@ -58,6 +58,44 @@ fn parse_head(s: &str) -> Result<HeadKind, String> {
     }
 }
 
+/// `skylane score`: where a model's yaw errors are, frame by frame (no flight).
+#[derive(Debug, Args)]
+pub struct ScoreArgs {
+    /// Model artifact folder.
+    #[arg(long)]
+    model: PathBuf,
+    /// MCAP dataset (from `skylane collect`); scored with the model's window and frame stride.
+    #[arg(long)]
+    dataset: PathBuf,
+}
+
+/// Runs `skylane score`.
+pub fn run_score(a: ScoreArgs) -> Result<()> {
+    let r = skylane_models::pipeline::score_dataset(&Store::from_env(), &a.model, &a.dataset)
+        .with_context(|| format!("scoring {} on {}", a.model.display(), a.dataset.display()))?;
+    println!(
+        "every {}th frame of each path; turns: |label| >= {} rad",
+        r.frame_stride,
+        skylane_models::pipeline::TURN_LABEL_RAD
+    );
+    println!(
+        "{:<14} {:>7} {:>10} {:>9} {:>9}",
+        "frames", "n", "MSE rad2", "mean |y|", "mean |p|"
+    );
+    for (name, g) in [
+        ("all", r.all),
+        ("legs", r.legs),
+        ("turns", r.turns),
+        ("optimal path", r.optimal_path),
+    ] {
+        println!(
+            "{name:<14} {:>7} {:>10.5} {:>9.3} {:>9.3}",
+            g.frames, g.mse, g.mean_abs_label, g.mean_abs_pred
+        );
+    }
+    Ok(())
+}
+
 /// `skylane train`.
 #[derive(Debug, Args)]
 pub struct TrainArgs {

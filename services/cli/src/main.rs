@@ -66,6 +66,8 @@ enum Command {
     },
     /// Train a regressor head on a dataset's cached backbone features.
     Train(cmd_model::TrainArgs),
+    /// Open-loop errors of a model on a dataset: legs against turns, the optimal path.
+    Score(cmd_model::ScoreArgs),
     /// Fleet report, local fleet, fleet benchmarks.
     Fleet {
         #[command(subcommand)]
@@ -88,6 +90,7 @@ fn main() -> std::process::ExitCode {
         Command::Route { cmd } => cmd_route::run(cmd),
         Command::Backbone { cmd } => cmd_model::run_backbone(cmd),
         Command::Train(a) => cmd_model::run_train(a),
+        Command::Score(a) => cmd_model::run_score(a),
         Command::Keys { cmd } => cmd_fleet::run_keys(cmd),
         Command::Registry { cmd } => cmd_fleet::run_registry(cmd),
         Command::Fleet { cmd } => cmd_fleet::run_fleet(cmd),
