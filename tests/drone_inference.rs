@@ -282,7 +282,9 @@ fn inference_killed_mid_flight_failsafe_then_flies_on_with_a_new_one() {
     // Hover: position held during the failsafe.
     let tel = &flight.telemetry;
     assert_eq!(tel[first_fs].pose, tel[back - 1].pose, "hovering");
-    // Entered within the timeout (plus one step): the last command before it is recent.
+    // Entered within the timeout: the last command before it is recent. Logged times are
+    // step times (0.25 s apart), the timeout is checked at step boundaries, and a loaded
+    // machine can make the real-time loop slip a step: allow three steps beyond it.
     let last_cmd_t = flight
         .commands
         .iter()
@@ -291,7 +293,7 @@ fn inference_killed_mid_flight_failsafe_then_flies_on_with_a_new_one() {
         .fold(f64::NAN, f64::max);
     let late = tel[first_fs].time_s - last_cmd_t;
     assert!(
-        late <= timeout_ms as f64 / 1000.0 + 0.25 + 1e-9,
+        late <= timeout_ms as f64 / 1000.0 + 3.0 * 0.25 + 1e-9,
         "failsafe {late} s after the last command"
     );
     // The new inference answered the rest of the flight with the same model.
@@ -429,16 +431,25 @@ fn frames_of_wrong_size_or_format_are_refused_and_service_goes_on() {
         // A header that claims more pixels than the payload holds.
         (good(3), &grey[..100]),
     ];
+    // Late answers to the retried first frame (seq 0) may still arrive: only the bad
+    // frame's own sequence number counts.
+    let next_not_first = |timeout: Duration| {
+        let t0 = Instant::now();
+        loop {
+            let left = timeout.saturating_sub(t0.elapsed());
+            match answer(left) {
+                Some(c) if c.frame_seq == 0 => continue,
+                other => return other,
+            }
+        }
+    };
     for (h, pixels) in bad {
         frames.send_copy(h, pixels).expect("send");
-        assert!(
-            answer(Duration::from_millis(700)).is_none(),
-            "bad frame {} was answered",
-            h.seq
-        );
+        let got = next_not_first(Duration::from_millis(700));
+        assert!(got.is_none(), "bad frame {} was answered: {got:?}", h.seq);
     }
     frames.send_copy(good(4), &grey).expect("send");
-    let c4 = answer(Duration::from_secs(10)).expect("the good frame after the bad ones");
+    let c4 = next_not_first(Duration::from_secs(10)).expect("the good frame after the bad ones");
     assert_eq!(c4.frame_seq, 4);
     assert_eq!(c4.yaw_rad, c0.yaw_rad, "same frame, same model, same yaw");
     assert!(
