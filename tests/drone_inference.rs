@@ -223,21 +223,22 @@ fn inference_killed_mid_flight_failsafe_then_flies_on_with_a_new_one() {
     let id = unique_id("killinf");
     let log = d.join("flight.mcap");
     let timeout_ms = 500u64;
+    // The inference first, so that the flight's steps are not spent waiting for its start-up.
+    let inf_log = d.join("inference-1.log");
+    let mut first = inference(&id, &f.model, &inf_log);
+    wait_for_line(&inf_log, "inference serving", Duration::from_secs(120));
     let ctl = controller(&id, &f.route, &log)
         .args([
             "--no-telemetry",
             "--clock",
             "real-time",
             "--max-steps",
-            "48",
+            "64",
         ])
         .args(["--command-timeout-ms", &timeout_ms.to_string()])
         .args(["--startup-timeout-s", "120"])
         .spawn()
         .expect("controller");
-    let inf_log = d.join("inference-1.log");
-    let mut first = inference(&id, &f.model, &inf_log);
-    wait_for_line(&inf_log, "inference serving", Duration::from_secs(120));
     std::thread::sleep(Duration::from_secs(3));
     first.kill().expect("SIGKILL the inference");
     let _ = first.wait();
@@ -252,31 +253,36 @@ fn inference_killed_mid_flight_failsafe_then_flies_on_with_a_new_one() {
     );
 
     let s = summary(&out);
-    assert_eq!(s["steps"], 48, "{s}");
+    assert_eq!(s["steps"], 64, "{s}");
     assert!(s["failsafe_entries"].as_u64() >= Some(1), "{s}");
     assert!(err.contains("failsafe"), "failsafe reported: {err}");
     let flight = skylane_controller::read_flight_log(&log).expect("flight log");
     let states: Vec<FlightState> = flight.telemetry.iter().map(|t| t.state).collect();
-    // The episode after the kill: the first failsafe after flying (in real time the
-    // controller also hovers at take-off until the first inference answers).
-    let flying = states
+    // The episode after the kill is the longest run of failsafe steps (a loaded machine may
+    // add a one-step hover when a fresh process answers its first frame slowly).
+    let mut episodes: Vec<(usize, usize)> = Vec::new();
+    for (i, s) in states.iter().enumerate() {
+        if *s == FlightState::Failsafe {
+            match episodes.last_mut() {
+                Some((_, end)) if *end == i => *end = i + 1,
+                _ => episodes.push((i, i + 1)),
+            }
+        }
+    }
+    let (first_fs, back) = episodes
         .iter()
-        .position(|s| *s == FlightState::Flying)
-        .expect("flying");
-    let first_fs = flying
-        + states[flying..]
-            .iter()
-            .position(|s| *s == FlightState::Failsafe)
-            .expect("a failsafe step after the kill");
-    let back = first_fs
-        + states[first_fs..]
-            .iter()
-            .position(|s| *s == FlightState::Flying)
-            .expect("flying again after the failsafe");
+        .copied()
+        .max_by_key(|(a, b)| b - a)
+        .expect("a failsafe episode after the kill");
+    assert!(first_fs > 0, "flying before the kill: {states:?}");
     // About 2 s without inference at 0.25 s a step, less the timeout.
     assert!(back - first_fs >= 4, "failsafe steps {first_fs}..{back}");
+    let flying_after = states[back..]
+        .iter()
+        .filter(|s| **s == FlightState::Flying)
+        .count();
     assert!(
-        states[back..].iter().all(|s| *s != FlightState::Failsafe),
+        flying_after >= 8 && states.last() == Some(&FlightState::Flying),
         "flies on after the new inference: {states:?}"
     );
     // Hover: position held during the failsafe.

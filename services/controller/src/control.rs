@@ -30,6 +30,11 @@ use std::time::{Duration, Instant};
 /// Default failsafe timeout: no finite command for this long → hover. Two steps of the
 /// paper's 0.25 s clock.
 pub const DEFAULT_COMMAND_TIMEOUT: Duration = Duration::from_millis(500);
+/// Default failsafe timeout under the lock-step clock. Simulated time stands still while the
+/// controller waits, so the failsafe there is for a dead or stuck inference, not a slow one:
+/// a 512x288 frame takes over a second on 2 CPU cores, and a loaded machine must not change
+/// a lock-step flight.
+pub const DEFAULT_LOCK_STEP_COMMAND_TIMEOUT: Duration = Duration::from_secs(10);
 /// Default wait for the first command (model load, backbone warm-up on a cold CPU).
 pub const DEFAULT_STARTUP_TIMEOUT: Duration = Duration::from_secs(120);
 /// Lock-step: how often a frame that reached no inference process is offered again.

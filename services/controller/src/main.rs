@@ -60,9 +60,10 @@ struct Args {
     /// Telemetry samples buffered while Zenoh is unreachable.
     #[arg(long, default_value_t = skylane_controller::telemetry::DEFAULT_BUFFER_CAPACITY)]
     telemetry_buffer: usize,
-    /// Failsafe: no finite command for this long → hold heading and hover, milliseconds.
-    #[arg(long, default_value_t = skylane_controller::control::DEFAULT_COMMAND_TIMEOUT.as_millis() as u64)]
-    command_timeout_ms: u64,
+    /// Failsafe: no finite command for this long → hold heading and hover, milliseconds
+    /// (default: 500 in real time, 10000 in lock-step, where simulated time waits).
+    #[arg(long)]
+    command_timeout_ms: Option<u64>,
     /// Wait for the first command (model load), seconds.
     #[arg(long, default_value_t = skylane_controller::control::DEFAULT_STARTUP_TIMEOUT.as_secs())]
     startup_timeout_s: u64,
@@ -145,7 +146,13 @@ fn run(a: Args) -> Result<()> {
         clock,
         time_step_s: motion.time_step_s(),
         failsafe: FailsafeConfig {
-            command_timeout: Duration::from_millis(a.command_timeout_ms),
+            command_timeout: match (a.command_timeout_ms, clock) {
+                (Some(ms), _) => Duration::from_millis(ms),
+                (None, ClockMode::LockStep) => {
+                    skylane_controller::control::DEFAULT_LOCK_STEP_COMMAND_TIMEOUT
+                }
+                (None, ClockMode::RealTime) => skylane_controller::control::DEFAULT_COMMAND_TIMEOUT,
+            },
             startup_timeout: Duration::from_secs(a.startup_timeout_s),
         },
         max_steps: a.max_steps,
