@@ -2,9 +2,7 @@
 //! straight into the shared-memory loan; [`SimFlight`] flies the simulator's kinematic drone.
 
 use crate::platform::{Camera, Motion, PlatformError};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
-use skylane_core::{params, Pose, Route};
+use skylane_core::{Pose, Route};
 use skylane_sim::Motion as _;
 
 /// The simulator's camera.
@@ -59,27 +57,21 @@ pub enum Start {
     /// At the first waypoint, facing the second.
     Nominal,
     /// The nominal start displaced by U[-1, 1] m per axis and U[-0.1, 0.1] rad of heading
-    /// ([`params::RANDOM_START_POSITION_M`], [`params::RANDOM_START_HEADING_RAD`]), drawn
+    /// ([`skylane_core::params::RANDOM_START_POSITION_M`],
+    /// [`skylane_core::params::RANDOM_START_HEADING_RAD`]), drawn
     /// from ChaCha8 seeded with this seed (x, then y, then heading).
     Random(u64),
 }
 
-/// The start pose of a route.
+/// The start pose of a route (the simulator's rule, shared with `eval`).
 pub fn start_pose(route: &Route, start: Start) -> Pose {
-    let w = &route.waypoints;
-    let yaw = skylane_core::bearing(&w[0], &w[1]);
-    match start {
-        Start::Nominal => Pose::new(w[0].x, w[0].y, route.altitude_m, yaw),
-        Start::Random(seed) => {
-            let mut rng = ChaCha8Rng::seed_from_u64(seed);
-            let p = params::RANDOM_START_POSITION_M;
-            let h = params::RANDOM_START_HEADING_RAD;
-            let dx = rng.random_range(-p..=p);
-            let dy = rng.random_range(-p..=p);
-            let dh = rng.random_range(-h..=h);
-            Pose::new(w[0].x + dx, w[0].y + dy, route.altitude_m, yaw + dh)
-        }
-    }
+    skylane_sim::start_pose(
+        route,
+        match start {
+            Start::Nominal => None,
+            Start::Random(seed) => Some(seed),
+        },
+    )
 }
 
 /// The simulator's kinematic drone.

@@ -3,12 +3,8 @@
 use crate::pilots::{Observation, Pilot};
 use crate::EvalError;
 use nalgebra::Point2;
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
-use skylane_core::{
-    bearing, params, Completion, CompletionParams, FlightMetrics, OnlineMetrics, Pose, Route,
-};
+use skylane_core::{Completion, CompletionParams, FlightMetrics, OnlineMetrics, Pose, Route};
 use skylane_dataset::{LogWriter, TopicKind};
 use skylane_sim::{Camera, FlightConfig, Motion, SimMotion};
 use std::fs::File;
@@ -50,25 +46,13 @@ impl EvalConfig {
 
 /// The nominal start: the first waypoint, facing the second.
 pub fn nominal_start(route: &Route) -> Pose {
-    let w = &route.waypoints;
-    Pose::new(w[0].x, w[0].y, route.altitude_m, bearing(&w[0], &w[1]))
+    skylane_sim::start_pose(route, None)
 }
 
-/// The start of run `run`: nominal, or displaced as in the paper's section 5.
+/// The start of run `run`: nominal, or displaced as in the paper's section 5 (seed
+/// `seed + run`; the drone's `--start-seed` with that value starts at the same pose).
 pub fn start_pose(route: &Route, random: bool, seed: u64, run: usize) -> Pose {
-    let p = nominal_start(route);
-    if !random {
-        return p;
-    }
-    let mut rng = ChaCha8Rng::seed_from_u64(seed.wrapping_add(run as u64));
-    let d = params::RANDOM_START_POSITION_M;
-    let h = params::RANDOM_START_HEADING_RAD;
-    Pose::new(
-        p.x + rng.random_range(-d..=d),
-        p.y + rng.random_range(-d..=d),
-        p.z,
-        p.yaw + rng.random_range(-h..=h),
-    )
+    skylane_sim::start_pose(route, random.then(|| seed.wrapping_add(run as u64)))
 }
 
 /// A command as logged.

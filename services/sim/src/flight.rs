@@ -185,6 +185,26 @@ impl Motion for SimMotion {
     }
 }
 
+/// The start of a flight of `route`: the first waypoint at the route's altitude, facing the
+/// second; with a seed, displaced by U[-1, 1] m per axis and U[-0.1, 0.1] rad of heading
+/// ([`params::RANDOM_START_POSITION_M`], [`params::RANDOM_START_HEADING_RAD`], the paper's
+/// section 5), drawn from ChaCha8 seeded with it (x, then y, then heading). `eval` and the
+/// drone's controller both start here, so the same seed starts both at the same pose.
+pub fn start_pose(route: &Route, random_seed: Option<u64>) -> Pose {
+    let w = &route.waypoints;
+    let yaw = skylane_core::bearing(&w[0], &w[1]);
+    let p = Pose::new(w[0].x, w[0].y, route.altitude_m, yaw);
+    let Some(seed) = random_seed else {
+        return p;
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let d = params::RANDOM_START_POSITION_M;
+    let h = params::RANDOM_START_HEADING_RAD;
+    let dx = rng.random_range(-d..=d);
+    let dy = rng.random_range(-d..=d);
+    let dh = rng.random_range(-h..=h);
+    Pose::new(p.x + dx, p.y + dy, p.z, p.yaw + dh)
+}
 #[cfg(test)]
 mod tests {
     use super::*;

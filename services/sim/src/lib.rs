@@ -31,7 +31,7 @@ pub use camera::{Camera, CameraIntrinsics, SimCamera};
 pub use collect::{collect, CollectConfig, Progress, Summary};
 pub use envelope::{EnvelopeJitter, EnvelopePath, PathFrame};
 pub use error::{Result, SimError};
-pub use flight::{Drone, FlightConfig, Motion, SimMotion};
+pub use flight::{start_pose, Drone, FlightConfig, Motion, SimMotion};
 pub use render::{FrameStats, PassStats, RenderConfig, Renderer};
 pub use world::{World, WorldParams};
 
