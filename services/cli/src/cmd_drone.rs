@@ -686,11 +686,11 @@ fn step_rate(a: &BenchDroneArgs, model_dir: &Path) -> Result<serde_json::Value> 
     }
     let warm_s = t0.elapsed().as_secs_f64() / 3.0;
     let per_round = (a.steps / a.rounds).max(1);
-    // Lock-step waits for every answer: the failsafe timeout must not cut a slow backbone
-    // short (on 2 CPU cores one 512x288 frame takes longer than the drone's 500 ms default).
+    // Lock-step waits for every answer: the failsafe timeout must not cut even a very slow
+    // backbone short, or the figure would count hover steps.
     let failsafe = FailsafeConfig {
-        command_timeout: FailsafeConfig::default()
-            .command_timeout
+        command_timeout: ClockMode::LockStep
+            .default_command_timeout()
             .max(Duration::from_secs_f64(warm_s * 20.0 + 1.0)),
         ..FailsafeConfig::default()
     };

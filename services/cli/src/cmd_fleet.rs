@@ -643,14 +643,6 @@ mod bench {
     }
 
     /// CPU seconds (user + system) a process has used, from /proc.
-    fn cpu_seconds(pid: u32) -> Option<f64> {
-        let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
-        let after = stat.rsplit_once(')')?.1;
-        let f: Vec<&str> = after.split_whitespace().collect();
-        let ticks: f64 = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
-        Some(ticks / 100.0) // USER_HZ is 100 on Linux
-    }
-
     fn bench_route(dir: &Path) -> Result<skylane_core::Route> {
         let routes = dir.join("routes");
         std::fs::create_dir_all(&routes)?;
@@ -709,7 +701,7 @@ mod bench {
             kids.0.push(("telemetry".into(), tel));
             std::thread::sleep(Duration::from_millis(500));
             let end = (seconds * rate_hz).round() as u64;
-            let cpu0 = cpu_seconds(pid).unwrap_or(0.0);
+            let cpu0 = crate::cmd_bench::cpu_seconds(Some(pid)).unwrap_or(0.0);
             let t0 = Instant::now();
             let out = Command::new(sibling_bin("skylane-telemetry"))
                 .args([
@@ -740,7 +732,7 @@ mod bench {
             let stats: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_default();
             std::thread::sleep(Duration::from_millis(500));
             let wall = t0.elapsed().as_secs_f64();
-            let cpu = cpu_seconds(pid).unwrap_or(0.0) - cpu0;
+            let cpu = crate::cmd_bench::cpu_seconds(Some(pid)).unwrap_or(0.0) - cpu0;
             let rep = runtime()?
                 .block_on(async {
                     let s = open_client(&ep).await?;

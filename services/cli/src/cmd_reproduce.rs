@@ -109,12 +109,12 @@ const PAPER_TABLE2: &[(&str, bool, [Option<f64>; 6])] = &[
     ),
 ];
 
-/// Arguments of `skylane reproduce`.
 /// Default work folder of `skylane reproduce`.
 const DEFAULT_WORK: &str = "out/reproduce";
 /// Default results page of `skylane reproduce`.
 const DEFAULT_RESULTS: &str = "docs/results.md";
 
+/// Arguments of `skylane reproduce`.
 #[derive(Debug, Args)]
 pub struct ReproduceArgs {
     /// Reduced run that finishes within about 15 minutes on 2 cores: blocks-1 only, FCNN,
@@ -444,8 +444,9 @@ fn fmt(v: Option<f64>) -> String {
     v.map_or("-".into(), |v| format!("{v:.2}"))
 }
 
-fn join(v: &[f64]) -> String {
-    v.iter().map(f64::to_string).collect::<Vec<_>>().join(",")
+/// `v`'s values written out, separated by `sep`.
+fn join<T: ToString>(v: &[T], sep: &str) -> String {
+    v.iter().map(T::to_string).collect::<Vec<_>>().join(sep)
 }
 
 fn command_line(a: &ReproduceArgs) -> String {
@@ -462,17 +463,15 @@ fn command_line(a: &ReproduceArgs) -> String {
         ("--epochs", a.epochs.map(|v| v.to_string())),
         (
             "--frame-stride",
-            a.frame_stride
-                .as_ref()
-                .map(|v| v.iter().map(u32::to_string).collect::<Vec<_>>().join(",")),
+            a.frame_stride.as_deref().map(|v| join(v, ",")),
         ),
         (
             "--heading-jitter",
-            a.heading_jitter.as_ref().map(|v| join(v)),
+            a.heading_jitter.as_deref().map(|v| join(v, ",")),
         ),
         (
             "--position-jitter",
-            a.position_jitter.as_ref().map(|v| join(v)),
+            a.position_jitter.as_deref().map(|v| join(v, ",")),
         ),
         (
             "--work",
@@ -540,13 +539,9 @@ fn results_page(
         p.aux_paths,
         p.width,
         p.height,
-        p.frame_stride
-            .iter()
-            .map(u32::to_string)
-            .collect::<Vec<_>>()
-            .join("/"),
-        join(&p.jitter.iter().map(|j| j.position_m).collect::<Vec<_>>()).replace(',', "/"),
-        join(&p.jitter.iter().map(|j| j.heading_rad).collect::<Vec<_>>()).replace(',', "/"),
+        join(&p.frame_stride, "/"),
+        join(&p.jitter.iter().map(|j| j.position_m).collect::<Vec<_>>(), "/"),
+        join(&p.jitter.iter().map(|j| j.heading_rad).collect::<Vec<_>>(), "/"),
         p.epochs,
         p.runs
     );

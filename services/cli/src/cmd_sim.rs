@@ -219,20 +219,6 @@ fn load_average() -> String {
         .unwrap_or_else(|| "unknown".into())
 }
 
-/// CPU time of this process, all threads (the renderer's driver threads included), seconds.
-fn cpu_seconds() -> Option<f64> {
-    let s = std::fs::read_to_string("/proc/self/stat").ok()?;
-    let (_, rest) = s.rsplit_once(')')?;
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    // After the command: state is field 0, utime 11 and stime 12, in clock ticks.
-    let utime: f64 = f.get(11)?.parse().ok()?;
-    let stime: f64 = f.get(12)?.parse().ok()?;
-    Some((utime + stime) / CLOCK_TICKS_PER_S)
-}
-
-/// Linux's `USER_HZ`, the unit of `/proc/self/stat` CPU times.
-const CLOCK_TICKS_PER_S: f64 = 100.0;
-
 /// Frame-rate targets of issue 3 at 512x288 on 2 cores.
 const TARGET_FPS_BLOCKS: f64 = 150.0;
 const TARGET_FPS_LANDSCAPE: f64 = 60.0;
@@ -244,12 +230,13 @@ struct Rate {
 }
 
 fn measure(frames: usize, run: &mut dyn FnMut() -> Result<()>) -> Result<Rate> {
-    let cpu0 = cpu_seconds();
+    // This process, all threads: the renderer's driver threads included.
+    let cpu0 = crate::cmd_bench::cpu_seconds(None);
     let t = Instant::now();
     run()?;
     let dt = t.elapsed().as_secs_f64();
     let cpu_ms = cpu0
-        .zip(cpu_seconds())
+        .zip(crate::cmd_bench::cpu_seconds(None))
         .map(|(a, b)| 1e3 * (b - a) / frames as f64);
     Ok(Rate {
         fps: frames as f64 / dt,

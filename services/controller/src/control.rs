@@ -50,6 +50,15 @@ pub enum ClockMode {
 }
 
 impl ClockMode {
+    /// The failsafe timeout this clock uses unless told otherwise:
+    /// [`DEFAULT_LOCK_STEP_COMMAND_TIMEOUT`] or [`DEFAULT_COMMAND_TIMEOUT`].
+    pub fn default_command_timeout(self) -> Duration {
+        match self {
+            ClockMode::LockStep => DEFAULT_LOCK_STEP_COMMAND_TIMEOUT,
+            ClockMode::RealTime => DEFAULT_COMMAND_TIMEOUT,
+        }
+    }
+
     /// The name used in logs and on the command line.
     pub fn name(&self) -> &'static str {
         match self {

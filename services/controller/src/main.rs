@@ -146,13 +146,9 @@ fn run(a: Args) -> Result<()> {
         clock,
         time_step_s: motion.time_step_s(),
         failsafe: FailsafeConfig {
-            command_timeout: match (a.command_timeout_ms, clock) {
-                (Some(ms), _) => Duration::from_millis(ms),
-                (None, ClockMode::LockStep) => {
-                    skylane_controller::control::DEFAULT_LOCK_STEP_COMMAND_TIMEOUT
-                }
-                (None, ClockMode::RealTime) => skylane_controller::control::DEFAULT_COMMAND_TIMEOUT,
-            },
+            command_timeout: a
+                .command_timeout_ms
+                .map_or(clock.default_command_timeout(), Duration::from_millis),
             startup_timeout: Duration::from_secs(a.startup_timeout_s),
         },
         max_steps: a.max_steps,

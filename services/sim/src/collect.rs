@@ -155,6 +155,16 @@ pub fn collect(
             cfg.aux_paths
         )));
     }
+    let j = cfg.jitter;
+    // A range excludes NaN as well as negative and too-large values.
+    if !(0.0..=MAX_POSITION_JITTER_M).contains(&j.position_m)
+        || !(0.0..=MAX_HEADING_JITTER_RAD).contains(&j.heading_rad)
+    {
+        return Err(SimError::Config(format!(
+            "envelope jitter {} m / {} rad is outside [0, {MAX_POSITION_JITTER_M}] m and [0, {MAX_HEADING_JITTER_RAD}] rad",
+            j.position_m, j.heading_rad
+        )));
+    }
     if let Some(dir) = cfg.out.parent().filter(|d| !d.as_os_str().is_empty()) {
         if !dir.is_dir() {
             return Err(SimError::Io {
@@ -167,18 +177,6 @@ pub fn collect(
         }
     }
     let world = World::generate(route)?;
-    let j = cfg.jitter;
-    if !(j.position_m.is_finite() && j.heading_rad.is_finite())
-        || j.position_m < 0.0
-        || j.heading_rad < 0.0
-        || j.position_m > MAX_POSITION_JITTER_M
-        || j.heading_rad > MAX_HEADING_JITTER_RAD
-    {
-        return Err(SimError::Config(format!(
-            "envelope jitter {} m / {} rad is outside [0, {MAX_POSITION_JITTER_M}] m and [0, {MAX_HEADING_JITTER_RAD}] rad",
-            j.position_m, j.heading_rad
-        )));
-    }
     let paths = fly_envelope(route, &world, cfg.aux_paths, cfg.seed, cfg.jitter)?;
     let total: u64 = paths.iter().map(|(_, f)| f.len() as u64).sum();
     let flown_m: f64 = paths

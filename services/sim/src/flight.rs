@@ -205,6 +205,7 @@ pub fn start_pose(route: &Route, random_seed: Option<u64>) -> Pose {
     let dh = rng.random_range(-h..=h);
     Pose::new(p.x + dx, p.y + dy, p.z, p.yaw + dh)
 }
+
 #[cfg(test)]
 mod tests {
     use super::*;
