@@ -14,6 +14,7 @@ use crate::weights::sha256_hex;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 use skylane_dataset::DatasetReader;
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 /// Frames per backbone batch when extracting a dataset's features.
@@ -172,6 +173,19 @@ pub fn extract(
     frame_stride: u32,
     progress: bool,
 ) -> Result<FeatureSet, ModelError> {
+    extract_reusing(reader, backbone, frame_stride, None, progress)
+}
+
+/// [`extract`], taking the rows `known` already holds (same dataset and backbone, matched by
+/// path and step) instead of running the backbone on those frames again. Rows come out in
+/// the dataset's order whichever way they were obtained.
+pub fn extract_reusing(
+    reader: &DatasetReader,
+    backbone: &Backbone,
+    frame_stride: u32,
+    known: Option<&FeatureSet>,
+    progress: bool,
+) -> Result<FeatureSet, ModelError> {
     let stride = frame_stride.max(1);
     let name = reader.path().display().to_string();
     if reader.is_empty() {
@@ -185,8 +199,22 @@ pub fn extract(
             labels.len()
         )));
     }
+    let dim = backbone.feature_dim();
+    let known_rows: HashMap<(u32, u32), usize> = match known {
+        Some(k) if k.dim == dim => k
+            .samples
+            .iter()
+            .enumerate()
+            .map(|(i, s)| ((s.path, s.step), i))
+            .collect(),
+        _ => HashMap::new(),
+    };
+    let to_run = labels
+        .iter()
+        .filter(|l| l.step % stride == 0 && !known_rows.contains_key(&(l.path, l.step)))
+        .count();
     let bar = if progress {
-        ProgressBar::new(labels.iter().filter(|l| l.step % stride == 0).count() as u64)
+        ProgressBar::new(to_run as u64)
     } else {
         ProgressBar::hidden()
     };
@@ -195,22 +223,26 @@ pub fn extract(
     ) {
         bar.set_style(s.progress_chars("=> "));
     }
+    if !known_rows.is_empty() {
+        tracing::info!(
+            reused = labels.len().min(known_rows.len()),
+            to_run,
+            "features: reusing rows of a cached stride"
+        );
+    }
     let mut set = FeatureSet {
-        dim: backbone.feature_dim(),
-        features: Vec::with_capacity(reader.len() * backbone.feature_dim()),
+        dim,
+        features: Vec::with_capacity(reader.len() * dim),
         samples: Vec::with_capacity(reader.len()),
     };
-    let mut pending = Vec::with_capacity(EXTRACT_BATCH);
-    let flush = |pending: &mut Vec<skylane_dataset::Frame>, set: &mut FeatureSet| {
-        let imgs: Vec<&image::RgbImage> = pending.iter().map(|f| &f.image).collect();
+    // Rows are appended in dataset order; a frame to run reserves its row, which the
+    // batch fills in when it is flushed.
+    let mut pending: Vec<(usize, skylane_dataset::Frame)> = Vec::with_capacity(EXTRACT_BATCH);
+    let flush = |pending: &mut Vec<(usize, skylane_dataset::Frame)>, set: &mut FeatureSet| {
+        let imgs: Vec<&image::RgbImage> = pending.iter().map(|(_, f)| &f.image).collect();
         let feats = backbone.features_batch(&imgs)?;
-        for (f, v) in pending.iter().zip(feats) {
-            set.features.extend_from_slice(&v);
-            set.samples.push(Sample {
-                path: f.path,
-                step: f.step,
-                yaw: f.label.yaw_rad as f32,
-            });
+        for ((row, _), v) in pending.iter().zip(feats) {
+            set.features[row * dim..(row + 1) * dim].copy_from_slice(&v);
         }
         bar.inc(pending.len() as u64);
         pending.clear();
@@ -221,13 +253,25 @@ pub fn extract(
         if frame.step % stride != 0 {
             continue;
         }
+        let row = set.samples.len();
+        set.samples.push(Sample {
+            path: frame.path,
+            step: frame.step,
+            yaw: frame.label.yaw_rad as f32,
+        });
+        if let (Some(k), Some(&r)) = (known, known_rows.get(&(frame.path, frame.step))) {
+            set.features
+                .extend_from_slice(&k.features[r * dim..(r + 1) * dim]);
+            continue;
+        }
         if frame.image.width() == 0 || frame.image.height() == 0 {
             return Err(ModelError::Dataset(format!(
                 "{name}: frame {} of path {} has no image",
                 frame.step, frame.path
             )));
         }
-        pending.push(frame);
+        set.features.resize(set.features.len() + dim, 0.0);
+        pending.push((row, frame));
         if pending.len() == EXTRACT_BATCH {
             flush(&mut pending, &mut set)?;
         }
@@ -240,9 +284,15 @@ pub fn extract(
     Ok(set)
 }
 
+/// Largest stride whose cache [`cached_features`] looks for to reuse.
+pub const MAX_REUSED_STRIDE: u32 = 8;
+
 /// Features of every `frame_stride`-th step of a dataset: from the cache when there is one
 /// for this key, else subsampled from the cache of every frame when that exists, else
-/// extracted and cached. Returns the set, whether it came from a cache, and the cache file.
+/// extracted and cached — reusing the rows of a cache of a coarser stride (a multiple of
+/// this one) when there is one, so going from stride 3 to stride 1 runs the backbone on
+/// the two thirds it has not seen. Returns the set, whether it came from a cache, and the
+/// cache file.
 pub fn cached_features(
     store: &Store,
     reader: &DatasetReader,
@@ -266,7 +316,14 @@ pub fn cached_features(
             return Ok((subsample(&all, stride), true, full_path));
         }
     }
-    let set = extract(reader, backbone, stride, progress)?;
+    // The coarser stride with the most rows (the smallest multiple) that has a cache.
+    let known = (2..=MAX_REUSED_STRIDE)
+        .filter(|k| k % stride == 0 && *k > stride)
+        .find_map(|k| {
+            let kk = full.with_stride(k);
+            read_cache(&store.features_dir().join(kk.file_name()), &kk).ok()
+        });
+    let set = extract_reusing(reader, backbone, stride, known.as_ref(), progress)?;
     write_cache(&path, &key, &set)?;
     Ok((set, false, path))
 }

@@ -12,8 +12,8 @@
 //! `out.bias` `[1]`.
 
 use crate::error::ModelError;
-use candle_core::{DType, Device, Module, Tensor, Var};
-use candle_nn::rnn::{GRUConfig, RNN};
+use candle_core::backend::BackendStorage;
+use candle_core::{CpuStorage, CustomOp2, DType, Device, Layout, Module, Shape, Tensor, Var};
 use candle_nn::{Linear, VarBuilder, VarMap};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -151,9 +151,69 @@ pub struct HeadNet {
     spec: HeadSpec,
     mean: Tensor,
     std: Tensor,
+    /// FCNN: the first layer's weight and bias (an [`InputProjection`]), then the rest.
+    first: Option<(Tensor, Tensor)>,
     fc: Vec<Linear>,
-    gru: Option<candle_nn::rnn::GRU>,
+    gru: Option<Gru>,
     out: Linear,
+}
+
+/// The GRU's tensors (PyTorch's layout and gate order r, z, n).
+#[derive(Debug, Clone)]
+struct Gru {
+    hidden: usize,
+    w_ih: Tensor,
+    w_hh: Tensor,
+    b_ih: Tensor,
+    b_hh: Tensor,
+}
+
+/// `x · wᵀ` for the head's first layer, whose input is data (cached features), never
+/// trained: the backward pass gives the weight's gradient only, in the weight's own
+/// `[out, in]` layout. candle's `matmul` would also compute the input's gradient (as much
+/// arithmetic again as the weight's, then discarded) and accumulate the weight's through a
+/// transposed view; on the 4096-wide features that was a third of an epoch.
+#[derive(Debug, Clone, Copy)]
+pub struct InputProjection;
+
+impl CustomOp2 for InputProjection {
+    fn name(&self) -> &'static str {
+        "skylane-input-projection"
+    }
+
+    fn cpu_fwd(
+        &self,
+        x: &CpuStorage,
+        xl: &Layout,
+        w: &CpuStorage,
+        wl: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (n, k) = xl.shape().dims2()?;
+        let (o, k2) = wl.shape().dims2()?;
+        if k != k2 {
+            return Err(candle_core::Error::Msg(format!(
+                "input projection: input [{n}, {k}] against weight [{o}, {k2}]"
+            )));
+        }
+        let wt = wl.transpose(0, 1)?;
+        let y = x.matmul(w, (1, n, o, k), xl, &wt)?;
+        Ok((y, Shape::from((n, o))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        _w: &Tensor,
+        _y: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        Ok((None, Some(grad.t()?.matmul(x)?)))
+    }
+}
+
+/// `x · wᵀ + b` with `x` `[N, in]` data (see [`InputProjection`]).
+fn project(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor, ModelError> {
+    Ok(x.apply_op2(w, InputProjection)?.broadcast_add(b)?)
 }
 
 impl HeadNet {
@@ -161,14 +221,19 @@ impl HeadNet {
     pub fn build(spec: &HeadSpec, vb: &VarBuilder<'_>) -> Result<Self, ModelError> {
         spec.validate()?;
         let d = spec.feature_dim;
-        let mean = vb.get(d, "input.mean")?;
-        let std = vb.get(d, "input.std")?;
+        // The standardisation is fixed: detached, so backprop never computes the (unused)
+        // gradient of the input through the first layer.
+        let mean = vb.get(d, "input.mean")?.detach();
+        let std = vb.get(d, "input.std")?.detach();
+        let mut first = None;
         let mut fc = Vec::new();
         let mut gru = None;
         let last = match spec.kind {
             HeadKind::Fcnn => {
-                let mut prev = d;
-                for (i, &h) in spec.hidden.iter().enumerate() {
+                let h0 = spec.hidden[0];
+                first = Some((vb.get((h0, d), "fc0.weight")?, vb.get(h0, "fc0.bias")?));
+                let mut prev = h0;
+                for (i, &h) in spec.hidden.iter().enumerate().skip(1) {
                     fc.push(candle_nn::linear(prev, h, vb.pp(format!("fc{i}")))?);
                     prev = h;
                 }
@@ -176,12 +241,13 @@ impl HeadNet {
             }
             HeadKind::Gru { .. } => {
                 let h = spec.hidden[0];
-                gru = Some(candle_nn::rnn::gru(
-                    d,
-                    h,
-                    GRUConfig::default(),
-                    vb.pp("gru"),
-                )?);
+                gru = Some(Gru {
+                    hidden: h,
+                    w_ih: vb.get((3 * h, d), "gru.weight_ih_l0")?,
+                    w_hh: vb.get((3 * h, h), "gru.weight_hh_l0")?,
+                    b_ih: vb.get(3 * h, "gru.bias_ih_l0")?,
+                    b_hh: vb.get(3 * h, "gru.bias_hh_l0")?,
+                });
                 h
             }
         };
@@ -190,6 +256,7 @@ impl HeadNet {
             spec: spec.clone(),
             mean,
             std,
+            first,
             fc,
             gru,
             out,
@@ -208,12 +275,29 @@ impl HeadNet {
         x: &Tensor,
         dropout: Option<&mut ChaCha8Rng>,
     ) -> Result<Tensor, ModelError> {
-        let x = x.broadcast_sub(&self.mean)?.broadcast_div(&self.std)?;
+        self.forward_standardized(&self.standardize(x)?, dropout)
+    }
+
+    /// The head's fixed input standardisation, `(x - mean) / std` per feature (any leading
+    /// dimensions). Training applies it once to all cached features instead of per batch.
+    pub fn standardize(&self, x: &Tensor) -> Result<Tensor, ModelError> {
+        Ok(x.broadcast_sub(&self.mean)?.broadcast_div(&self.std)?)
+    }
+
+    /// [`HeadNet::forward`] on features already passed through [`HeadNet::standardize`].
+    pub fn forward_standardized(
+        &self,
+        x: &Tensor,
+        dropout: Option<&mut ChaCha8Rng>,
+    ) -> Result<Tensor, ModelError> {
         let p = self.spec.dropout;
         let mut rng = dropout;
-        let mut h = match &self.gru {
-            None => {
-                let mut h = x;
+        let mut h = match (&self.first, &self.gru) {
+            (Some((w, b)), _) => {
+                let mut h = project(x, w, b)?.relu()?;
+                if let Some(r) = rng.as_deref_mut() {
+                    h = apply_dropout(&h, p, r)?;
+                }
                 for l in &self.fc {
                     h = l.forward(&h)?.relu()?;
                     if let Some(r) = rng.as_deref_mut() {
@@ -222,17 +306,12 @@ impl HeadNet {
                 }
                 h
             }
-            Some(g) => {
-                let states = g.seq(&x)?;
-                let last = states
-                    .last()
-                    .ok_or_else(|| ModelError::Invalid {
-                        what: "GRU input",
-                        message: "empty window".into(),
-                    })?
-                    .h()
-                    .clone();
-                last
+            (None, Some(g)) => g.last_state(x)?,
+            (None, None) => {
+                return Err(ModelError::Invalid {
+                    what: "head",
+                    message: "neither FCNN layers nor a GRU".into(),
+                })
             }
         };
         if self.gru.is_some() {
@@ -241,6 +320,35 @@ impl HeadNet {
             }
         }
         Ok(self.out.forward(&h)?.squeeze(1)?)
+    }
+}
+
+impl Gru {
+    /// The hidden state after the last frame of `x` `[B, T, D]` (oldest first), from a zero
+    /// state. The input projections of all `T` frames are one product (`[B·T, D]`), so the
+    /// big weight's gradient is one product too; the recurrence runs per frame.
+    fn last_state(&self, x: &Tensor) -> Result<Tensor, ModelError> {
+        let (b, t, d) = x.dims3()?;
+        if t == 0 {
+            return Err(ModelError::Invalid {
+                what: "GRU input",
+                message: "empty window".into(),
+            });
+        }
+        let hs = self.hidden;
+        let gx =
+            project(&x.reshape((b * t, d))?, &self.w_ih, &self.b_ih)?.reshape((b, t, 3 * hs))?;
+        let mut h = Tensor::zeros((b, hs), x.dtype(), x.device())?;
+        for step in 0..t {
+            let gi = gx.narrow(1, step, 1)?.squeeze(1)?;
+            let gh = h.matmul(&self.w_hh.t()?)?.broadcast_add(&self.b_hh)?;
+            let r = candle_nn::ops::sigmoid(&(gi.narrow(1, 0, hs)? + gh.narrow(1, 0, hs)?)?)?;
+            let z = candle_nn::ops::sigmoid(&(gi.narrow(1, hs, hs)? + gh.narrow(1, hs, hs)?)?)?;
+            let n = (gi.narrow(1, 2 * hs, hs)? + (r * gh.narrow(1, 2 * hs, hs)?)?)?.tanh()?;
+            // h' = (1 − z)·n + z·h
+            h = (&n + (&z * (&h - &n)?)?)?;
+        }
+        Ok(h)
     }
 }
 
@@ -332,6 +440,82 @@ mod tests {
         // A firing of 5 on a new frame stays a moderate input.
         assert!(5.0 / scale[0] < 10.0);
         assert_eq!(feature_scale(&[0.0, 0.0]), vec![MIN_FEATURE_STD; 2]);
+    }
+
+    fn random(shape: &[usize], seed: u64) -> Tensor {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let n: usize = shape.iter().product();
+        let v: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+        Tensor::from_vec(v, shape, &Device::Cpu).expect("tensor")
+    }
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .expect("sub")
+            .abs()
+            .expect("abs")
+            .flatten_all()
+            .expect("flat")
+            .max(0)
+            .expect("max")
+            .to_scalar::<f32>()
+            .expect("scalar")
+    }
+
+    #[test]
+    fn input_projection_matches_matmul_forward_and_weight_gradient() {
+        let x = random(&[5, 7], 1);
+        let w = Var::from_tensor(&random(&[3, 7], 2)).expect("var");
+        let b = random(&[3], 3);
+        let ours = project(&x, w.as_tensor(), &b).expect("project");
+        let reference = x
+            .matmul(&w.as_tensor().t().expect("t"))
+            .expect("mm")
+            .broadcast_add(&b)
+            .expect("add");
+        assert!(max_diff(&ours, &reference) < 1e-6);
+        let g_ours = ours
+            .sqr()
+            .expect("sq")
+            .sum_all()
+            .expect("sum")
+            .backward()
+            .expect("bwd");
+        let g_ref = reference
+            .sqr()
+            .expect("sq")
+            .sum_all()
+            .expect("sum")
+            .backward()
+            .expect("bwd");
+        let a = g_ours.get(w.as_tensor()).expect("grad");
+        let r = g_ref.get(w.as_tensor()).expect("grad");
+        assert_eq!(a.dims(), &[3, 7]);
+        assert!(max_diff(a, r) < 1e-5, "{a} vs {r}");
+    }
+
+    #[test]
+    fn gru_matches_candle_nn_gru() {
+        // candle-nn's GRU (PyTorch's equations) is the independent reference for ours.
+        let (d, h, b, t) = (6, 4, 3, 5);
+        let spec = HeadSpec {
+            kind: HeadKind::Gru { steps: t },
+            hidden: vec![h],
+            dropout: 0.0,
+            feature_dim: d,
+        };
+        let vm = init_varmap(&spec, &[0.0; 6], &[1.0; 6], 11).expect("init");
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+        let net = HeadNet::build(&spec, &vb).expect("build");
+        let x = random(&[b, t, d], 4);
+        let ours = net.gru.as_ref().expect("gru").last_state(&x).expect("ours");
+        use candle_nn::rnn::RNN;
+        let reference =
+            candle_nn::rnn::gru(d, h, candle_nn::rnn::GRUConfig::default(), vb.pp("gru"))
+                .expect("candle gru");
+        let states = reference.seq(&x).expect("seq");
+        let last = states.last().expect("last").h().clone();
+        assert!(max_diff(&ours, &last) < 1e-5, "{ours} vs {last}");
     }
 
     #[test]

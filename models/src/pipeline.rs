@@ -278,6 +278,55 @@ mod tests {
     }
 
     #[test]
+    fn stride_one_reuses_a_coarser_cache_and_equals_a_fresh_extraction() {
+        let (dir, store) = test_store();
+        let wf = dir.path().join("tiny.safetensors");
+        std::fs::write(
+            &wf,
+            tiny_weights([3, 4, 4, 6, 6], 5)
+                .to_safetensors()
+                .expect("st"),
+        )
+        .expect("w");
+        let stored = store.import_backbone(&wf).expect("import");
+        let ds = dir.path().join("d.mcap");
+        write_dataset(&ds, 3, 10);
+        let reader = DatasetReader::open(&ds).expect("open");
+        let bb = Backbone::from_store(
+            &store,
+            &stored,
+            BackboneConfig {
+                input_width: 64,
+                input_height: 32,
+                grid: [1, 2],
+                threads: 1,
+            },
+        )
+        .expect("backbone");
+        let (s3, cached3, _) = cached_features(&store, &reader, &bb, 3, false).expect("stride 3");
+        assert!(!cached3);
+        assert_eq!(s3.samples.len(), 3 * 4, "steps 0, 3, 6, 9 of 3 paths");
+        // Stride 1 with the stride-3 cache present: reuses its rows, runs the rest.
+        let (s1, cached1, _) = cached_features(&store, &reader, &bb, 1, false).expect("stride 1");
+        assert!(!cached1);
+        let fresh = crate::features::extract(&reader, &bb, 1, false).expect("fresh");
+        assert_eq!(s1.samples, fresh.samples, "same rows in dataset order");
+        assert_eq!(s1.samples.len(), 30);
+        for (a, b) in s1.features.iter().zip(&fresh.features) {
+            assert!((a - b).abs() <= 1e-5 * b.abs().max(1.0), "{a} vs {b}");
+        }
+        // And the reused rows are the stride-3 cache's own.
+        for (i, s) in s1.samples.iter().enumerate() {
+            if let Some(j) = s3.samples.iter().position(|t| t == s) {
+                assert_eq!(
+                    s1.features[i * s1.dim..(i + 1) * s1.dim],
+                    s3.features[j * s3.dim..(j + 1) * s3.dim]
+                );
+            }
+        }
+    }
+
+    #[test]
     fn train_from_dataset_caches_features_and_loads() {
         let (dir, store) = test_store();
         let wf = dir.path().join("tiny.safetensors");

@@ -239,7 +239,7 @@ fn gather(
     })
 }
 
-/// Mean squared error of the head on `rows` (no dropout).
+/// Mean squared error of the head on `rows` (no dropout); `all` is standardised.
 fn eval_mse(
     net: &HeadNet,
     all: &Tensor,
@@ -252,7 +252,7 @@ fn eval_mse(
         let x = gather(all, windows, chunk, net.spec().kind)?;
         let y: Vec<f32> = chunk.iter().map(|&r| labels[r]).collect();
         let y = Tensor::from_vec(y, chunk.len(), &Device::Cpu)?;
-        let d = (net.forward(&x, None)? - y)?;
+        let d = (net.forward_standardized(&x, None)? - y)?;
         sum += f64::from(d.sqr()?.sum_all()?.to_scalar::<f32>()?);
     }
     Ok(sum / rows.len().max(1) as f64)
@@ -321,7 +321,12 @@ pub fn train(data: &FeatureSet, spec: &HeadSpec, cfg: &TrainConfig) -> Result<Tr
             ..AdamConfig::default()
         },
     )?;
-    let all = Tensor::from_slice(&data.features, (data.samples.len(), d), &Device::Cpu)?;
+    // Standardised once here, not in every batch's forward pass.
+    let all = net.standardize(&Tensor::from_slice(
+        &data.features,
+        (data.samples.len(), d),
+        &Device::Cpu,
+    )?)?;
     let windows = data.windows(spec.window());
     let labels: Vec<f32> = data.samples.iter().map(|s| s.yaw).collect();
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
@@ -350,7 +355,7 @@ pub fn train(data: &FeatureSet, spec: &HeadSpec, cfg: &TrainConfig) -> Result<Tr
             let x = gather(&all, &windows, batch, spec.kind)?;
             let y: Vec<f32> = batch.iter().map(|&r| labels[r]).collect();
             let y = Tensor::from_vec(y, batch.len(), &Device::Cpu)?;
-            let pred = net.forward(&x, Some(&mut rng))?;
+            let pred = net.forward_standardized(&x, Some(&mut rng))?;
             let loss = (pred - y)?.sqr()?.mean_all()?;
             let l = f64::from(loss.to_scalar::<f32>()?);
             if !l.is_finite() {

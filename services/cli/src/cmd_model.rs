@@ -212,6 +212,12 @@ pub struct BenchModelArgs {
     /// Cached samples for the head-training figure.
     #[arg(long, default_value_t = 30_000)]
     samples: usize,
+    /// Measure head training only (no backbone, no Python reference, no extraction).
+    #[arg(long)]
+    heads_only: bool,
+    /// Training epochs timed per head (the median epoch is reported).
+    #[arg(long, default_value_t = 1)]
+    epochs: usize,
     /// ONNX Runtime threads for both sides (0 = all cores).
     #[arg(long, default_value_t = 0)]
     threads: usize,
@@ -229,6 +235,9 @@ pub fn bench(a: BenchModelArgs) -> Result<()> {
         .default_backbone()
         .context("bench model needs the real backbone: run models/setup-weights.sh")?;
     let w = load_stored(&stored)?;
+    if a.heads_only {
+        return bench_heads(&a, w.out_channels());
+    }
     let lib = skylane_models::backbone::init_runtime(&store)?;
     println!("backbone {} sha256 {}", w.meta.id, stored.sha256);
     println!("onnxruntime library {}", lib.display());
@@ -325,8 +334,14 @@ pub fn bench(a: BenchModelArgs) -> Result<()> {
     } else {
         println!("feature extraction: skipped (pass --dataset FILE.mcap)");
     }
-    // Head training on cached samples (synthetic features of the default grid's size).
-    let dim = w.out_channels() * (DEFAULT_FEATURE_GRID[0] * DEFAULT_FEATURE_GRID[1]) as usize;
+    let _ = std::fs::remove_dir_all(&tmp);
+    bench_heads(&a, w.out_channels())
+}
+
+/// Head training seconds per epoch on `a.samples` synthetic cached samples of the default
+/// grid's feature length.
+fn bench_heads(a: &BenchModelArgs, channels: usize) -> Result<()> {
+    let dim = channels * (DEFAULT_FEATURE_GRID[0] * DEFAULT_FEATURE_GRID[1]) as usize;
     if a.samples < 10 {
         bail!("--samples must be at least 10");
     }
@@ -361,12 +376,12 @@ pub fn bench(a: BenchModelArgs) -> Result<()> {
     for kind in [HeadKind::Fcnn, HeadKind::Gru { steps: 4 }] {
         let spec = HeadSpec::default_for(kind, dim);
         let cfg = TrainConfig {
-            epochs: 1,
+            epochs: a.epochs.max(1),
             progress: false,
             ..TrainConfig::default()
         };
         let t = train(&set, &spec, &cfg)?;
-        let e = t.last().map_or(f64::NAN, |e| e.seconds);
+        let e = median(t.curve.iter().map(|e| e.seconds).collect());
         println!(
             "head training {kind} (hidden {:?}): {e:.2} s/epoch on {} cached samples of {dim} features ({} of {paths} paths trained, batch {})",
             spec.hidden,
@@ -375,6 +390,5 @@ pub fn bench(a: BenchModelArgs) -> Result<()> {
             cfg.batch_size
         );
     }
-    let _ = std::fs::remove_dir_all(&tmp);
     Ok(())
 }

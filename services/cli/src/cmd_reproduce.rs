@@ -124,7 +124,8 @@ pub struct ReproduceArgs {
     /// Routes (default: the four of Table 1).
     #[arg(long, value_delimiter = ',')]
     pub routes: Option<Vec<String>>,
-    /// Heads (default: fcnn,gru2,gru4).
+    /// Heads (default: fcnn,gru2,gru4). `ROUTE:HEAD` trains and flies that head on that
+    /// route only (e.g. `fcnn,gru2,blocks-1:gru4`).
     #[arg(long, value_delimiter = ',')]
     pub heads: Option<Vec<String>>,
     /// Envelope paths besides the optimal one (default 16, as in Table 1).
@@ -144,6 +145,11 @@ pub struct ReproduceArgs {
     /// in the order of --routes (comma-separated)
     #[arg(long, value_delimiter = ',', value_parser = clap::value_parser!(u32).range(1..))]
     pub frame_stride: Option<Vec<u32>>,
+    /// The GRU heads' frame stride (default 1: the last T consecutive frames, as in the
+    /// paper; a GRU trained on every 3rd frame flies a window it has not seen once the
+    /// drone leaves the envelope's spacing). One value, or one per route.
+    #[arg(long, value_delimiter = ',', value_parser = clap::value_parser!(u32).range(1..))]
+    pub gru_frame_stride: Option<Vec<u32>>,
     /// Heading jitter of the envelope's auxiliary paths, radians (default 0.1, the paper's).
     /// One value for every route, or one per route in the order of --routes.
     #[arg(long, value_delimiter = ',')]
@@ -165,14 +171,17 @@ pub struct ReproduceArgs {
 
 struct Plan {
     routes: Vec<String>,
-    heads: Vec<HeadKind>,
+    /// Heads, each for every route (`None`) or for one.
+    heads: Vec<(Option<String>, HeadKind)>,
     aux_paths: usize,
     width: u32,
     height: u32,
     epochs: usize,
     runs: usize,
-    /// One per route.
+    /// One per route (FCNN).
     frame_stride: Vec<u32>,
+    /// One per route (GRU heads).
+    gru_frame_stride: Vec<u32>,
     /// Envelope jitter, one per route.
     jitter: Vec<skylane_sim::EnvelopeJitter>,
 }
@@ -186,6 +195,18 @@ fn per_route<T: Copy>(flag: &str, v: Option<&[T]>, default: T, routes: usize) ->
         Some(v) => anyhow::bail!(
             "{flag} has {} values for {routes} routes (give one, or one per route)",
             v.len()
+        ),
+    }
+}
+
+/// `HEAD` or `ROUTE:HEAD`.
+fn parse_route_head(s: &str, routes: &[String]) -> Result<(Option<String>, HeadKind)> {
+    match s.rsplit_once(':') {
+        None => Ok((None, parse_head(s)?)),
+        Some((r, h)) if routes.iter().any(|x| x == r) => Ok((Some(r.to_string()), parse_head(h)?)),
+        Some((r, _)) => anyhow::bail!(
+            "--heads {s}: route `{r}` is not one of --routes ({})",
+            routes.join(", ")
         ),
     }
 }
@@ -222,6 +243,7 @@ fn plan(a: &ReproduceArgs) -> Result<Plan> {
     let routes = a.routes.clone().unwrap_or(routes);
     let n = routes.len();
     let frame_stride = per_route("--frame-stride", a.frame_stride.as_deref(), 1, n)?;
+    let gru_frame_stride = per_route("--gru-frame-stride", a.gru_frame_stride.as_deref(), 1, n)?;
     let paper = skylane_sim::EnvelopeJitter::default();
     let heading = per_route(
         "--heading-jitter",
@@ -243,21 +265,23 @@ fn plan(a: &ReproduceArgs) -> Result<Plan> {
             heading_rad,
         })
         .collect();
+    let heads = a
+        .heads
+        .clone()
+        .unwrap_or(heads)
+        .iter()
+        .map(|h| parse_route_head(h, &routes))
+        .collect::<Result<_>>()?;
     Ok(Plan {
         routes,
-        heads: a
-            .heads
-            .clone()
-            .unwrap_or(heads)
-            .iter()
-            .map(|h| parse_head(h))
-            .collect::<Result<_>>()?,
+        heads,
         aux_paths: a.aux_paths.unwrap_or(aux),
         width: a.width.unwrap_or(w),
         height: a.height.unwrap_or(h),
         epochs: a.epochs.unwrap_or(epochs),
         runs: a.runs.max(1),
         frame_stride,
+        gru_frame_stride,
         jitter,
     })
 }
@@ -275,7 +299,7 @@ pub fn run(a: ReproduceArgs) -> Result<()> {
     let mut reports: Vec<EvalReport> = Vec::new();
     // Datasets collected, models trained and evaluations flown by this invocation.
     let mut fresh = 0usize;
-    for ((name, &frame_stride), &jitter) in p.routes.iter().zip(&p.frame_stride).zip(&p.jitter) {
+    for (ri, (name, &jitter)) in p.routes.iter().zip(&p.jitter).enumerate() {
         let route = Route::resolve(name, &default_routes_dir())?;
         // The paper's envelope keeps the names datasets had before the jitter was a flag.
         let envelope = if jitter == skylane_sim::EnvelopeJitter::default() {
@@ -308,7 +332,16 @@ pub fn run(a: ReproduceArgs) -> Result<()> {
         }
         let reader = skylane_dataset::DatasetReader::open(&ds)?;
         table1.push((route.clone(), reader.len()));
-        for head in &p.heads {
+        let heads = p
+            .heads
+            .iter()
+            .filter(|(r, _)| r.as_ref().is_none_or(|r| r == name))
+            .map(|(_, h)| h);
+        for head in heads {
+            let frame_stride = match head {
+                HeadKind::Fcnn => p.frame_stride[ri],
+                HeadKind::Gru { .. } => p.gru_frame_stride[ri],
+            };
             let model_dir = a.work.join("models").join(format!("{}-{head}", route.name));
             if !model_is_current(&model_dir, &reader, *head, &p, frame_stride) {
                 eprintln!("[{}] training {head} for {} epochs", route.name, p.epochs);
@@ -466,6 +499,10 @@ fn command_line(a: &ReproduceArgs) -> String {
             a.frame_stride.as_deref().map(|v| join(v, ",")),
         ),
         (
+            "--gru-frame-stride",
+            a.gru_frame_stride.as_deref().map(|v| join(v, ",")),
+        ),
+        (
             "--heading-jitter",
             a.heading_jitter.as_deref().map(|v| join(v, ",")),
         ),
@@ -527,7 +564,7 @@ fn results_page(
         s,
         "Regenerate with `{}` (from the repository root, after `bash deploy/setup.sh`). \
          {} Settings: {} envelope paths, camera and \
-         backbone input {}x{}, trained on every {} frame(s) of each path, envelope jitter ±{} m and ±{} rad (per route), {} epochs, {} \
+         backbone input {}x{}, FCNN trained on every {} frame(s) of each path and the GRU heads on windows of every {} frame(s), envelope jitter ±{} m and ±{} rad (per route), {} epochs, {} \
          evaluation flight(s) per route, head and start.\n",
         command_line(a),
         match wall_s {
@@ -540,6 +577,7 @@ fn results_page(
         p.width,
         p.height,
         join(&p.frame_stride, "/"),
+        join(&p.gru_frame_stride, "/"),
         join(&p.jitter.iter().map(|j| j.position_m).collect::<Vec<_>>(), "/"),
         join(&p.jitter.iter().map(|j| j.heading_rad).collect::<Vec<_>>(), "/"),
         p.epochs,
@@ -678,4 +716,59 @@ fn results_page(
         }
     }
     Ok(s)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        a: ReproduceArgs,
+    }
+
+    fn plan_of(args: &[&str]) -> Result<Plan> {
+        let cli = Cli::try_parse_from(std::iter::once("reproduce").chain(args.iter().copied()))?;
+        plan(&cli.a)
+    }
+
+    #[test]
+    fn heads_for_one_route_and_strides_per_head_kind() {
+        let p = plan_of(&[
+            "--routes",
+            "blocks-1,blocks-2",
+            "--heads",
+            "fcnn,gru2,blocks-1:gru4",
+            "--frame-stride",
+            "3",
+            "--gru-frame-stride",
+            "1,2",
+        ])
+        .expect("plan");
+        assert_eq!(
+            p.heads,
+            vec![
+                (None, HeadKind::Fcnn),
+                (None, HeadKind::Gru { steps: 2 }),
+                (Some("blocks-1".into()), HeadKind::Gru { steps: 4 }),
+            ]
+        );
+        assert_eq!(p.frame_stride, vec![3, 3]);
+        assert_eq!(p.gru_frame_stride, vec![1, 2]);
+        // The GRU stride defaults to consecutive frames whatever the FCNN's.
+        let p = plan_of(&["--routes", "blocks-1", "--frame-stride", "3"]).expect("plan");
+        assert_eq!(p.gru_frame_stride, vec![1]);
+    }
+
+    #[test]
+    fn a_head_for_a_route_not_flown_is_refused_by_name() {
+        let e = plan_of(&["--routes", "blocks-1", "--heads", "landscape-3:gru4"])
+            .err()
+            .expect("refused");
+        assert!(e.to_string().contains("landscape-3"), "{e}");
+        let e = plan_of(&["--heads", "gru3"]).err().expect("refused");
+        assert!(e.to_string().contains("gru3"), "{e}");
+    }
 }
