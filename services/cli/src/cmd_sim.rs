@@ -73,6 +73,17 @@ pub struct BenchSimArgs {
     /// Route whose whole collection (16 aux paths) is timed; `none` skips it.
     #[arg(long, default_value = "blocks-1")]
     collect_route: String,
+    /// Worlds to measure (default both).
+    #[arg(long, value_delimiter = ',', default_value = "blocks,landscape", value_parser = parse_world)]
+    worlds: Vec<WorldKind>,
+}
+
+fn parse_world(s: &str) -> std::result::Result<WorldKind, String> {
+    match s {
+        "blocks" => Ok(WorldKind::Blocks),
+        "landscape" => Ok(WorldKind::Landscape),
+        other => Err(format!("unknown world `{other}` (blocks, landscape)")),
+    }
 }
 
 fn load_route(name: &str) -> Result<Route> {
@@ -272,7 +283,7 @@ pub fn bench(a: BenchSimArgs) -> Result<()> {
         std::env::var("LP_NUM_THREADS").unwrap_or_else(|_| "unset".into()),
         load_average()
     );
-    for kind in [WorldKind::Blocks, WorldKind::Landscape] {
+    for &kind in &a.worlds {
         let route = bench_route(kind)?;
         let t = Instant::now();
         let world = World::generate(&route)?;

@@ -59,6 +59,9 @@ pub struct RenderConfig {
     pub tree_draw_distance_m: f64,
     /// Trees farther than this are drawn with coarser meshes, metres.
     pub tree_detail_distance_m: f64,
+    /// Trees are culled against the view in squares of this side, metres (a divisor of
+    /// `chunk_m` keeps the squares inside chunks).
+    pub tree_group_m: f64,
 }
 
 impl Default for RenderConfig {
@@ -76,6 +79,7 @@ impl Default for RenderConfig {
             lod_distances_m: [40.0, 100.0, 240.0],
             tree_draw_distance_m: 220.0,
             tree_detail_distance_m: 40.0,
+            tree_group_m: 16.0,
         }
     }
 }
@@ -161,6 +165,16 @@ struct Chunk {
     radius: f64,
     /// Per level: the mesh, or `None` where it is never needed (far from the route).
     lods: Vec<Option<MeshRange>>,
+    /// The chunk's trees in groups of [`RenderConfig::tree_group_m`] squares, each culled
+    /// against the view on its own.
+    trees: Vec<TreeGroup>,
+}
+
+/// Trees of one square of a chunk: a bounding sphere and two instance ranges.
+#[derive(Debug, Clone)]
+struct TreeGroup {
+    center: [f64; 3],
+    radius: f64,
     conifers: std::ops::Range<u32>,
     broadleaves: std::ops::Range<u32>,
 }
@@ -215,6 +229,10 @@ pub struct Renderer {
     texture_seed: f32,
     /// Reused per frame: terrain draws (chunk, level).
     draws: Vec<(usize, usize)>,
+    /// Reused per frame: each draw's camera distance, metres.
+    draw_dist: Vec<f64>,
+    /// Reused per frame: tree groups in view (chunk, group), nearest chunks first.
+    tree_draws: Vec<(usize, usize)>,
     frames: u64,
     stats: FrameStats,
     /// The shadow-map grid point the shadow map was last drawn for.
@@ -362,25 +380,74 @@ impl Renderer {
             ]);
         }
         let boxes = first_box..(instances.len() / INSTANCE_FLOATS) as u32;
-        // Trees sorted by chunk and kind, so each chunk draws two contiguous ranges.
+        // Trees sorted by chunk, group square and kind, so each group draws two contiguous
+        // ranges.
         if !chunks.is_empty() {
             let nx = chunks_per_row(world, &config);
-            let mut order: Vec<(usize, u8, usize)> = world
+            let g = config.tree_group_m.max(1.0);
+            let mut order: Vec<(usize, i64, i64, u8, usize)> = world
                 .trees
                 .iter()
                 .enumerate()
                 .map(|(i, t)| {
                     let ci = chunk_index(world, &config, nx, t.base[0], t.base[1]);
-                    (ci, (t.kind == TreeKind::Broadleaf) as u8, i)
+                    (
+                        ci,
+                        (t.base[0] / g).floor() as i64,
+                        (t.base[1] / g).floor() as i64,
+                        (t.kind == TreeKind::Broadleaf) as u8,
+                        i,
+                    )
                 })
                 .collect();
             order.sort();
             let mut k = 0;
-            for (ci, chunk) in chunks.iter_mut().enumerate() {
+            while k < order.len() {
+                let (ci, gx, gy) = (order[k].0, order[k].1, order[k].2);
+                let same = |o: &(usize, i64, i64, u8, usize)| (o.0, o.1, o.2) == (ci, gx, gy);
+                let members: Vec<usize> = order[k..]
+                    .iter()
+                    .take_while(|o| same(o))
+                    .map(|o| o.4)
+                    .collect();
+                // Bounding sphere: each tree as the sphere around its trunk-to-top box.
+                let n = members.len() as f64;
+                let spheres: Vec<([f64; 3], f64)> = members
+                    .iter()
+                    .map(|&i| {
+                        let t = &world.trees[i];
+                        (
+                            [t.base[0], t.base[1], t.base[2] + t.height / 2.0],
+                            (t.radius * t.radius + t.height * t.height / 4.0).sqrt(),
+                        )
+                    })
+                    .collect();
+                let mut center = [0.0; 3];
+                for (c, _) in &spheres {
+                    for a in 0..3 {
+                        center[a] += c[a] / n;
+                    }
+                }
+                let radius = spheres
+                    .iter()
+                    .map(|(c, r)| {
+                        ((c[0] - center[0]).powi(2)
+                            + (c[1] - center[1]).powi(2)
+                            + (c[2] - center[2]).powi(2))
+                        .sqrt()
+                            + r
+                    })
+                    .fold(0.0, f64::max);
+                let mut group = TreeGroup {
+                    center,
+                    radius,
+                    conifers: 0..0,
+                    broadleaves: 0..0,
+                };
                 for kind in 0..2u8 {
                     let start = (instances.len() / INSTANCE_FLOATS) as u32;
-                    while k < order.len() && order[k].0 == ci && order[k].1 == kind {
-                        let t = &world.trees[order[k].2];
+                    while k < order.len() && same(&order[k]) && order[k].3 == kind {
+                        let t = &world.trees[order[k].4];
                         instances.extend_from_slice(&[
                             t.base[0] as f32,
                             t.base[1] as f32,
@@ -403,11 +470,12 @@ impl Renderer {
                     }
                     let end = (instances.len() / INSTANCE_FLOATS) as u32;
                     if kind == 0 {
-                        chunk.conifers = start..end;
+                        group.conifers = start..end;
                     } else {
-                        chunk.broadleaves = start..end;
+                        group.broadleaves = start..end;
                     }
                 }
+                chunks[ci].trees.push(group);
             }
         }
         let buf = |label: &str, data: &[u8], usage: wgpu::BufferUsages| {
@@ -884,6 +952,8 @@ impl Renderer {
             sky: world.sky.clone(),
             texture_seed: (world.texture_seed % 4096) as f32,
             draws: Vec::new(),
+            draw_dist: Vec::new(),
+            tree_draws: Vec::new(),
             frames: 0,
             stats: FrameStats::default(),
             shadow_key: None,
@@ -1094,18 +1164,20 @@ impl Renderer {
                     + (c.center[1] - shadow_centre[1]).powi(2))
                 .sqrt();
                 if d - c.radius < reach {
-                    draw_range(
-                        &mut pass,
-                        &mut stats.shadow,
-                        self.conifer_mesh,
-                        c.conifers.clone(),
-                    );
-                    draw_range(
-                        &mut pass,
-                        &mut stats.shadow,
-                        self.broadleaf_mesh,
-                        c.broadleaves.clone(),
-                    );
+                    for t in &c.trees {
+                        draw_range(
+                            &mut pass,
+                            &mut stats.shadow,
+                            self.conifer_mesh,
+                            t.conifers.clone(),
+                        );
+                        draw_range(
+                            &mut pass,
+                            &mut stats.shadow,
+                            self.broadleaf_mesh,
+                            t.broadleaves.clone(),
+                        );
+                    }
                 }
             }
         }
@@ -1235,8 +1307,10 @@ impl Renderer {
         }
         self.set_material(pass, material::PLAIN);
         let tree_far = self.config.tree_draw_distance_m;
-        for &(ci, _) in &self.draws {
+        for &(ci, gi) in &self.tree_draws {
             let c = &self.chunks[ci];
+            // Level of detail by the chunk's distance (as before groups existed), so the
+            // same tree is drawn with the same mesh whatever its group.
             let d = ((c.center[0] - cam_xy[0]).powi(2) + (c.center[1] - cam_xy[1]).powi(2)).sqrt();
             if d - c.radius < tree_far {
                 let (conifer, broadleaf) = if d - c.radius < self.config.tree_detail_distance_m {
@@ -1244,8 +1318,9 @@ impl Renderer {
                 } else {
                     (self.conifer_far_mesh, self.broadleaf_far_mesh)
                 };
-                draw_range(pass, stats, conifer, c.conifers.clone());
-                draw_range(pass, stats, broadleaf, c.broadleaves.clone());
+                let t = &c.trees[gi];
+                draw_range(pass, stats, conifer, t.conifers.clone());
+                draw_range(pass, stats, broadleaf, t.broadleaves.clone());
             }
         }
         pass.set_vertex_buffer(0, self.static_vb.slice(..));
@@ -1342,6 +1417,7 @@ impl Renderer {
 
     fn select_terrain(&mut self, cam: &CameraMatrices) {
         self.draws.clear();
+        self.draw_dist.clear();
         let l = self.config.lod_distances_m;
         for (i, c) in self.chunks.iter().enumerate() {
             if !cam.sphere_visible(c.center, c.radius) {
@@ -1366,6 +1442,21 @@ impl Renderer {
                 .or_else(|| (0..want).rev().find(|&k| c.lods[k].is_some()));
             if let Some(k) = lod {
                 self.draws.push((i, k));
+                self.draw_dist.push(d);
+            }
+        }
+        // Front to back: near chunks (and their trees) fill the depth buffer first, so the
+        // hills and trees they hide are rejected before shading.
+        let mut order: Vec<usize> = (0..self.draws.len()).collect();
+        order.sort_by(|&a, &b| self.draw_dist[a].total_cmp(&self.draw_dist[b]));
+        let sorted: Vec<(usize, usize)> = order.iter().map(|&k| self.draws[k]).collect();
+        self.draws = sorted;
+        self.tree_draws.clear();
+        for &(ci, _) in &self.draws {
+            for (gi, t) in self.chunks[ci].trees.iter().enumerate() {
+                if cam.sphere_visible(t.center, t.radius) {
+                    self.tree_draws.push((ci, gi));
+                }
             }
         }
     }
@@ -1454,8 +1545,7 @@ fn build_chunks(world: &World, cfg: &RenderConfig, statics: &mut MeshData) -> Ve
                 center: [cx, cy, cz],
                 radius: (2.0 * (s * 0.5) * (s * 0.5) + hz * hz).sqrt(),
                 lods,
-                conifers: 0..0,
-                broadleaves: 0..0,
+                trees: Vec::new(),
             });
         }
     }
@@ -1534,6 +1624,81 @@ mod tests {
             ],
         )
         .expect("route")
+    }
+
+    #[test]
+    fn tree_groups_hold_every_tree_once_inside_their_bounding_spheres() {
+        let route = route(WorldKind::Landscape, 3);
+        let world = World::generate(&route).expect("world");
+        assert!(world.trees.len() > 100, "a landscape has trees");
+        let r = Renderer::new(&world, 64, 36).expect("renderer");
+        let mut seen = 0usize;
+        let mut ranges = Vec::new();
+        // Every vertex of both tree meshes, in the unit tree's frame.
+        let unit: Vec<[f64; 3]> = [mesh::conifer(), mesh::broadleaf()]
+            .iter()
+            .flat_map(|m| {
+                m.vertices
+                    .chunks_exact(mesh::VERTEX_FLOATS)
+                    .map(|v| [f64::from(v[0]), f64::from(v[1]), f64::from(v[2])])
+                    .collect::<Vec<_>>()
+            })
+            .collect();
+        for c in &r.chunks {
+            for g in &c.trees {
+                for range in [g.conifers.clone(), g.broadleaves.clone()] {
+                    seen += range.len();
+                    ranges.push(range);
+                }
+            }
+        }
+        assert_eq!(seen, world.trees.len(), "each tree in one group");
+        ranges.sort_by_key(|r| r.start);
+        assert!(
+            ranges.windows(2).all(|w| w[0].end <= w[1].start),
+            "disjoint"
+        );
+        // Each tree's mesh, placed as the shader places it, lies inside its group's sphere.
+        let mut checked = 0usize;
+        for c in &r.chunks {
+            for g in &c.trees {
+                let members = world.trees.iter().filter(|t| {
+                    let i = chunk_index(
+                        &world,
+                        &r.config,
+                        chunks_per_row(&world, &r.config),
+                        t.base[0],
+                        t.base[1],
+                    );
+                    let gm = r.config.tree_group_m;
+                    std::ptr::eq(&r.chunks[i], c)
+                        && (t.base[0] / gm).floor() == (g.center[0] / gm).floor()
+                        && (t.base[1] / gm).floor() == (g.center[1] / gm).floor()
+                });
+                for t in members {
+                    checked += 1;
+                    for v in &unit {
+                        let (cs, sn) = (t.rotation.cos(), t.rotation.sin());
+                        let l = [v[0] * t.radius, v[1] * t.radius, v[2] * t.height];
+                        let w = [
+                            cs * l[0] - sn * l[1] + t.base[0],
+                            sn * l[0] + cs * l[1] + t.base[1],
+                            l[2] + t.base[2],
+                        ];
+                        let d = ((w[0] - g.center[0]).powi(2)
+                            + (w[1] - g.center[1]).powi(2)
+                            + (w[2] - g.center[2]).powi(2))
+                        .sqrt();
+                        assert!(
+                            d <= g.radius + 1e-6,
+                            "vertex {d} m from a group of radius {}",
+                            g.radius
+                        );
+                    }
+                }
+            }
+        }
+        assert_eq!(checked, world.trees.len());
     }
 
     #[test]
