@@ -686,7 +686,7 @@ fn results_page(
     }
     let _ = writeln!(
         s,
-        "\nThe paper's averages run over all four routes; ours over the routes this run flew.\n"
+        "\nBoth columns average over the routes this run flew (the paper's own Table 2 averages over all four).\n"
     );
     let _ = writeln!(
         s,
