@@ -227,10 +227,8 @@ pub struct Renderer {
     box_groups: Vec<(u32, std::ops::Range<u32>)>,
     sky: crate::world::Sky,
     texture_seed: f32,
-    /// Reused per frame: terrain draws (chunk, level).
-    draws: Vec<(usize, usize)>,
-    /// Reused per frame: each draw's camera distance, metres.
-    draw_dist: Vec<f64>,
+    /// Reused per frame: terrain draws (chunk, level, camera distance in metres), nearest first.
+    draws: Vec<(usize, usize, f64)>,
     /// Reused per frame: tree groups in view (chunk, group), nearest chunks first.
     tree_draws: Vec<(usize, usize)>,
     frames: u64,
@@ -952,7 +950,6 @@ impl Renderer {
             sky: world.sky.clone(),
             texture_seed: (world.texture_seed % 4096) as f32,
             draws: Vec::new(),
-            draw_dist: Vec::new(),
             tree_draws: Vec::new(),
             frames: 0,
             stats: FrameStats::default(),
@@ -1336,7 +1333,7 @@ impl Renderer {
             }
         }
         self.set_material(pass, material::TERRAIN);
-        for &(ci, lod) in &self.draws {
+        for &(ci, lod, _) in &self.draws {
             if let Some(r) = self.chunks[ci].lods[lod] {
                 draw_range(pass, stats, r, INST_TERRAIN..INST_TERRAIN + 1);
             }
@@ -1417,7 +1414,6 @@ impl Renderer {
 
     fn select_terrain(&mut self, cam: &CameraMatrices) {
         self.draws.clear();
-        self.draw_dist.clear();
         let l = self.config.lod_distances_m;
         for (i, c) in self.chunks.iter().enumerate() {
             if !cam.sphere_visible(c.center, c.radius) {
@@ -1441,18 +1437,14 @@ impl Renderer {
                 .find(|&k| c.lods[k].is_some())
                 .or_else(|| (0..want).rev().find(|&k| c.lods[k].is_some()));
             if let Some(k) = lod {
-                self.draws.push((i, k));
-                self.draw_dist.push(d);
+                self.draws.push((i, k, d));
             }
         }
         // Front to back: near chunks (and their trees) fill the depth buffer first, so the
         // hills and trees they hide are rejected before shading.
-        let mut order: Vec<usize> = (0..self.draws.len()).collect();
-        order.sort_by(|&a, &b| self.draw_dist[a].total_cmp(&self.draw_dist[b]));
-        let sorted: Vec<(usize, usize)> = order.iter().map(|&k| self.draws[k]).collect();
-        self.draws = sorted;
+        self.draws.sort_by(|a, b| a.2.total_cmp(&b.2));
         self.tree_draws.clear();
-        for &(ci, _) in &self.draws {
+        for &(ci, _, _) in &self.draws {
             for (gi, t) in self.chunks[ci].trees.iter().enumerate() {
                 if cam.sphere_visible(t.center, t.radius) {
                     self.tree_draws.push((ci, gi));
