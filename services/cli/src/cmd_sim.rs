@@ -5,7 +5,7 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use skylane_core::{default_routes_dir, params, Pose, Route, WorldKind};
 use skylane_sim::collect::{collect, CollectConfig};
-use skylane_sim::{Renderer, World};
+use skylane_sim::{Renderer, RendererPool, World};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -37,6 +37,10 @@ pub struct CollectArgs {
     /// The dataset to write (MCAP).
     #[arg(long)]
     out: PathBuf,
+    /// Renderers working side by side, each with its own device and thread (faster on
+    /// CPU drivers; the frames are the same for any number).
+    #[arg(long, default_value_t = skylane_sim::DEFAULT_POOL_RENDERERS, value_parser = parse_renderers)]
+    renderers: usize,
 }
 
 /// Arguments of `skylane render`.
@@ -76,6 +80,9 @@ pub struct BenchSimArgs {
     /// Worlds to measure (default both).
     #[arg(long, value_delimiter = ',', default_value = "blocks,landscape", value_parser = parse_world)]
     worlds: Vec<WorldKind>,
+    /// Renderers of the pool measured beside the single renderer (as `collect` uses them).
+    #[arg(long, default_value_t = skylane_sim::DEFAULT_POOL_RENDERERS, value_parser = parse_renderers)]
+    renderers: usize,
 }
 
 fn parse_world(s: &str) -> std::result::Result<WorldKind, String> {
@@ -83,6 +90,18 @@ fn parse_world(s: &str) -> std::result::Result<WorldKind, String> {
         "blocks" => Ok(WorldKind::Blocks),
         "landscape" => Ok(WorldKind::Landscape),
         other => Err(format!("unknown world `{other}` (blocks, landscape)")),
+    }
+}
+
+/// The largest renderer pool the CLI accepts (each renderer holds the world's meshes).
+const MAX_RENDERERS: usize = 16;
+
+fn parse_renderers(s: &str) -> std::result::Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(n) if (1..=MAX_RENDERERS).contains(&n) => Ok(n),
+        _ => Err(format!(
+            "expected a whole number from 1 to {MAX_RENDERERS}, got `{s}`"
+        )),
     }
 }
 
@@ -149,6 +168,7 @@ pub fn run_collect(a: CollectArgs) -> Result<()> {
             heading_rad: a.heading_jitter_rad,
         },
         out: a.out,
+        renderers: a.renderers,
     };
     let bar = ProgressBar::new(0);
     bar.set_style(
@@ -300,8 +320,11 @@ pub fn bench(a: BenchSimArgs) -> Result<()> {
             let mut r = Renderer::new(&world, w, h)?;
             let setup_s = t.elapsed().as_secs_f64();
             r.render(&poses[0])?; // warm-up
+            let mut pool = RendererPool::new(&world, w, h, a.renderers)?;
+            pool.render_sequence(&poses[..a.renderers.min(poses.len())], |_, _| Ok(()))?;
             let mut single = Vec::new();
             let mut piped = Vec::new();
+            let mut pooled = Vec::new();
             for _ in 0..repeat {
                 // Closed loop: each frame rendered and read back before the next pose.
                 let mut img = vec![0u8; w as usize * h as usize * 3];
@@ -316,16 +339,23 @@ pub fn bench(a: BenchSimArgs) -> Result<()> {
                     r.render_sequence(&poses, |_, _| Ok(()))?;
                     Ok(())
                 })?);
+                // Collection as `collect` runs it: the pool's renderers side by side.
+                pooled.push(measure(poses.len(), &mut || {
+                    pool.render_sequence(&poses, |_, _| Ok(()))?;
+                    Ok(())
+                })?);
             }
+            drop(pool);
             let stats = r.last_stats();
             let (best_single, single) = summarise(single);
             let (best_piped, piped) = summarise(piped);
+            let (best_pooled, pooled) = summarise(pooled);
             let target = match kind {
                 WorldKind::Blocks => TARGET_FPS_BLOCKS,
                 WorldKind::Landscape => TARGET_FPS_LANDSCAPE,
             };
             let verdict = if (w, h) == (512, 288) {
-                let best = best_single.max(best_piped);
+                let best = best_single.max(best_piped).max(best_pooled);
                 format!(
                     "; target {target:.0} fps: {}",
                     if best >= target { "met" } else { "NOT met" }
@@ -334,9 +364,13 @@ pub fn bench(a: BenchSimArgs) -> Result<()> {
                 String::new()
             };
             println!(
-                "{kind:>9} {w}x{h}: render() {single}; pipelined {piped}{verdict}\n\
+                "{kind:>9} {w}x{h}: render() {single}; pipelined {piped}\n\
+                 {:>9}          pool of {} renderers {pooled} ({:.2}x pipelined){verdict}\n\
                  {:>9}          {} + {} draws, {} + {} triangles (shadow + main, last frame); \
                  world generation {gen_s:.2} s, renderer setup {setup_s:.2} s, adapter {}",
+                "",
+                a.renderers,
+                best_pooled / best_piped.max(1e-9),
                 "",
                 stats.shadow.draw_calls,
                 stats.main.draw_calls,

@@ -2,14 +2,15 @@
 //! and write it to an MCAP dataset with `skylane-dataset`.
 //!
 //! Order of work: generate the world, plan and fly every path (cheap, no rendering), check
-//! every pose lies in the world, then open one [`Renderer`] and the [`DatasetWriter`] and
+//! every pose lies in the world, then open a [`RendererPool`] and the [`DatasetWriter`] and
 //! stream frames path by path. The writer writes `<out>.partial` and renames it when
 //! finished, so an error (or a full disk) never leaves a file that looks like a dataset.
 
 use crate::envelope::{self, EnvelopeJitter, PathFrame};
 use crate::error::{Result, SimError};
 use crate::flight::FlightConfig;
-use crate::render::{validate_size, Renderer};
+use crate::pool::{RendererPool, DEFAULT_POOL_RENDERERS};
+use crate::render::validate_size;
 use crate::world::World;
 use skylane_core::{params, Route};
 use skylane_dataset::{CameraInfo, DatasetMeta, DatasetWriter, Frame, FrameLabel};
@@ -37,6 +38,8 @@ pub struct CollectConfig {
     pub jitter: EnvelopeJitter,
     /// The dataset file to write.
     pub out: PathBuf,
+    /// Renderers working side by side (see [`RendererPool`]); the frames do not depend on it.
+    pub renderers: usize,
 }
 
 impl CollectConfig {
@@ -49,6 +52,7 @@ impl CollectConfig {
             seed: 0,
             jitter: EnvelopeJitter::default(),
             out: out.into(),
+            renderers: DEFAULT_POOL_RENDERERS,
         }
     }
 }
@@ -187,7 +191,9 @@ pub fn collect(
                 .sum::<f64>()
         })
         .sum();
-    let mut renderer = Renderer::new(&world, cfg.width, cfg.height)?;
+    let mut pool = RendererPool::new(&world, cfg.width, cfg.height, cfg.renderers)?;
+    let adapter = pool.first().adapter_name().to_string();
+    let render_config = pool.first().config().clone();
     let mut extra = BTreeMap::new();
     extra.insert("world_kind".into(), world.spec.kind.to_string());
     extra.insert("world_seed".into(), world.spec.seed.to_string());
@@ -195,10 +201,10 @@ pub fn collect(
         "world_fingerprint".into(),
         format!("{:016x}", world.fingerprint()),
     );
-    extra.insert("renderer".into(), renderer.adapter_name().to_string());
+    extra.insert("renderer".into(), adapter.clone());
     extra.insert(
         "msaa_samples".into(),
-        renderer.config().msaa_samples.to_string(),
+        render_config.msaa_samples.to_string(),
     );
     extra.insert(
         "envelope".into(),
@@ -215,16 +221,12 @@ pub fn collect(
         camera: CameraInfo {
             width: cfg.width,
             height: cfg.height,
-            hfov_deg: renderer.config().hfov_deg,
+            hfov_deg: render_config.hfov_deg,
         },
         aux_paths: cfg.aux_paths as u32,
         seed: cfg.seed,
         time_step_s: params::TIME_STEP_S,
-        sim_version: format!(
-            "skylane-sim {} (wgpu, {})",
-            crate::SIM_VERSION,
-            renderer.adapter_name()
-        ),
+        sim_version: format!("skylane-sim {} (wgpu, {})", crate::SIM_VERSION, adapter),
         extra,
     };
     let ds = |e: skylane_dataset::DatasetError| SimError::Dataset(e.to_string());
@@ -257,7 +259,7 @@ pub fn collect(
             writer.finish().map_err(ds)
         });
         let mut done = 0u64;
-        let rendered = renderer.render_sequence(&poses, |k, image| {
+        let rendered = pool.render_sequence(&poses, |k, image| {
             let t = Instant::now();
             let (index, f) = order[k];
             let sent = tx.send(Frame {
@@ -312,7 +314,7 @@ pub fn collect(
         sha256: s.sha256,
         wall_s: start.elapsed().as_secs_f64(),
         render_s,
-        adapter: renderer.adapter_name().to_string(),
+        adapter,
     })
 }
 

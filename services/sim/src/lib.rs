@@ -13,6 +13,7 @@
 //! Route ──▶ envelope::plan (optimal + K jittered paths)
 //!             └─▶ envelope::fly: SimMotion::step(yaw) per time step (Motion) + true-waypoint labels
 //!                    └─▶ collect::collect: render every frame ──▶ dataset (MCAP)
+//!                          (RendererPool: several renderers side by side, frames in order)
 //! ```
 //! Camera ([`Camera`]) and motion ([`Motion`]) are separate traits, so the controller can
 //! front a real airframe with the same code.
@@ -24,6 +25,7 @@ pub mod error;
 pub mod flight;
 pub mod mesh;
 mod noise;
+pub mod pool;
 pub mod render;
 pub mod world;
 
@@ -32,6 +34,7 @@ pub use collect::{collect, CollectConfig, Progress, Summary};
 pub use envelope::{EnvelopeJitter, EnvelopePath, PathFrame};
 pub use error::{Result, SimError};
 pub use flight::{start_pose, Drone, FlightConfig, Motion, SimMotion};
+pub use pool::{RendererPool, DEFAULT_POOL_RENDERERS};
 pub use render::{FrameStats, PassStats, RenderConfig, Renderer};
 pub use world::{World, WorldParams};
 
