@@ -228,6 +228,34 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+/// The backbone's rate at `width` x `height` (batches of 8, median of `iters`), frames/s:
+/// the baseline the simulator's frame rate is compared with in `skylane bench sim`.
+pub fn backbone_frames_per_s(width: u32, height: u32, iters: usize) -> Result<f64> {
+    const BATCH: usize = 8;
+    let store = Store::from_env();
+    let stored = store
+        .default_backbone()
+        .context("no backbone weights in the model store (run models/setup-weights.sh)")?;
+    let w = load_stored(&stored)?;
+    skylane_models::backbone::init_runtime(&store)?;
+    let cfg = BackboneConfig {
+        input_width: width,
+        input_height: height,
+        grid: DEFAULT_FEATURE_GRID,
+        threads: 0,
+    };
+    let bb = Backbone::new(&store, &w, &stored.sha256, cfg)?;
+    let x = vec![0.5f32; BATCH * (width * height * 3) as usize];
+    bb.run_raw(&x, BATCH)?; // warm-up
+    let mut times = Vec::new();
+    for _ in 0..iters.max(1) {
+        let t0 = Instant::now();
+        bb.run_raw(&x, BATCH)?;
+        times.push(t0.elapsed().as_secs_f64());
+    }
+    Ok(BATCH as f64 / median(times))
+}
+
 /// Runs `skylane bench model`.
 pub fn bench(a: BenchModelArgs) -> Result<()> {
     let store = Store::from_env();

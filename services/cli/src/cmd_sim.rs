@@ -6,6 +6,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use skylane_core::{default_routes_dir, params, Pose, Route, WorldKind};
 use skylane_sim::collect::{collect, CollectConfig};
 use skylane_sim::{Renderer, RendererPool, World};
+use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -83,6 +84,10 @@ pub struct BenchSimArgs {
     /// Renderers of the pool measured beside the single renderer (as `collect` uses them).
     #[arg(long, default_value_t = skylane_sim::DEFAULT_POOL_RENDERERS, value_parser = parse_renderers)]
     renderers: usize,
+    /// Skip the backbone's frame rate (the baseline of the "ten times faster than the CNN"
+    /// target; measured when the model store holds the backbone's weights).
+    #[arg(long)]
+    no_backbone: bool,
 }
 
 fn parse_world(s: &str) -> std::result::Result<WorldKind, String> {
@@ -253,6 +258,9 @@ fn load_average() -> String {
 /// Frame-rate targets of issue 3 at 512x288 on 2 cores.
 const TARGET_FPS_BLOCKS: f64 = 150.0;
 const TARGET_FPS_LANDSCAPE: f64 = 60.0;
+/// Issue 3: the simulator renders at least this many times the frames the backbone
+/// consumes at the same size, so collection is bound by the CNN.
+const BACKBONE_RATIO_TARGET: f64 = 10.0;
 
 /// One measurement: frames per second and CPU milliseconds per frame.
 struct Rate {
@@ -303,6 +311,24 @@ pub fn bench(a: BenchSimArgs) -> Result<()> {
         std::env::var("LP_NUM_THREADS").unwrap_or_else(|_| "unset".into()),
         load_average()
     );
+    // The baseline of the "ten times faster than the CNN" target, per image size.
+    let sizes = [(512u32, 288u32), (256, 144)];
+    let backbone: Vec<std::result::Result<f64, String>> = sizes
+        .iter()
+        .map(|&(w, h)| {
+            if a.no_backbone {
+                Err("skipped (--no-backbone)".into())
+            } else {
+                crate::cmd_model::backbone_frames_per_s(w, h, 3).map_err(|e| format!("{e:#}"))
+            }
+        })
+        .collect();
+    for (&(w, h), b) in sizes.iter().zip(&backbone) {
+        match b {
+            Ok(fps) => println!("backbone (VGG-16, batch 8) {w}x{h}: {fps:.2} frames/s"),
+            Err(e) => println!("backbone {w}x{h}: not measured: {e}"),
+        }
+    }
     for &kind in &a.worlds {
         let route = bench_route(kind)?;
         let t = Instant::now();
@@ -315,7 +341,7 @@ pub fn bench(a: BenchSimArgs) -> Result<()> {
         let poses: Vec<Pose> = (0..a.frames as usize)
             .map(|i| frames[i % frames.len()].pose)
             .collect();
-        for (w, h) in [(512u32, 288u32), (256, 144)] {
+        for (&(w, h), backbone) in sizes.iter().zip(&backbone) {
             let t = Instant::now();
             let mut r = Renderer::new(&world, w, h)?;
             let setup_s = t.elapsed().as_secs_f64();
@@ -354,8 +380,8 @@ pub fn bench(a: BenchSimArgs) -> Result<()> {
                 WorldKind::Blocks => TARGET_FPS_BLOCKS,
                 WorldKind::Landscape => TARGET_FPS_LANDSCAPE,
             };
-            let verdict = if (w, h) == (512, 288) {
-                let best = best_single.max(best_piped).max(best_pooled);
+            let best = best_single.max(best_piped).max(best_pooled);
+            let mut verdict = if (w, h) == (512, 288) {
                 format!(
                     "; target {target:.0} fps: {}",
                     if best >= target { "met" } else { "NOT met" }
@@ -363,6 +389,15 @@ pub fn bench(a: BenchSimArgs) -> Result<()> {
             } else {
                 String::new()
             };
+            if let Ok(b) = backbone {
+                let ratio = best / b.max(1e-9);
+                let _ =
+                    write!(
+                    verdict,
+                    "; {ratio:.0}x the backbone's rate (target {BACKBONE_RATIO_TARGET:.0}x: {})",
+                    if ratio >= BACKBONE_RATIO_TARGET { "met" } else { "NOT met" }
+                );
+            }
             println!(
                 "{kind:>9} {w}x{h}: render() {single}; pipelined {piped}\n\
                  {:>9}          pool of {} renderers {pooled} ({:.2}x pipelined){verdict}\n\
@@ -381,9 +416,6 @@ pub fn bench(a: BenchSimArgs) -> Result<()> {
         }
     }
     println!("load average after the frame rates: {}", load_average());
-    println!(
-        "backbone comparison: not measured here (run `skylane bench drone --model ...` for the backbone's frame rate)"
-    );
     if a.collect_route != "none" {
         let route = load_route(&a.collect_route)?;
         let out = std::env::temp_dir().join(format!("skylane-bench-{}.mcap", std::process::id()));
