@@ -673,11 +673,15 @@ fn results_page(
                 "-".into()
             }
         };
+        let routes = if e.ours_n == e.paper_n {
+            e.ours_n.to_string()
+        } else {
+            format!("{} / {}", e.ours_n, e.paper_n)
+        };
         let _ = writeln!(
             s,
-            "| {head} | {} | {} | {} | {} | {} | {} |",
+            "| {head} | {} | {routes} | {} | {} | {} | {} |",
             if *random { "yes" } else { "no" },
-            e.ours_n,
             ours(e.ours_mwmd),
             paper(e.paper_mwmd),
             ours(e.ours_mctd),
@@ -686,7 +690,9 @@ fn results_page(
     }
     let _ = writeln!(
         s,
-        "\nBoth columns average over the routes this run flew (the paper's own Table 2 averages over all four).\n"
+        "\nOurs average over the routes this run flew; the paper's over the same routes where it \
+         reports a figure (where the two differ, `routes` gives both counts: the paper's GRU-4 has \
+         no figure for path 4, whose flight drifted away).\n"
     );
     let _ = writeln!(
         s,
