@@ -228,9 +228,23 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-/// The backbone's rate at `width` x `height` (batches of 8, median of `iters`), frames/s:
-/// the baseline the simulator's frame rate is compared with in `skylane bench sim`.
-pub fn backbone_frames_per_s(width: u32, height: u32, iters: usize) -> Result<f64> {
+/// Runs the backbone once to warm up, then `iters` times (at least once) on `x`, a batch
+/// of `batch` frames: the median seconds per run and the last run's output.
+fn time_backbone(bb: &Backbone, x: &[f32], batch: usize, iters: usize) -> Result<(f64, Vec<f32>)> {
+    let mut out = bb.run_raw(x, batch)?;
+    let mut times = Vec::new();
+    for _ in 0..iters.max(1) {
+        let t0 = Instant::now();
+        out = bb.run_raw(x, batch)?;
+        times.push(t0.elapsed().as_secs_f64());
+    }
+    Ok((median(times), out))
+}
+
+/// The backbone's rate at each of `sizes` (width, height), in batches of 8, median of
+/// `iters` runs, frames/s: the baseline the simulator's frame rate is compared with in
+/// `skylane bench sim`.
+pub fn backbone_frames_per_s(sizes: &[(u32, u32)], iters: usize) -> Result<Vec<f64>> {
     const BATCH: usize = 8;
     let store = Store::from_env();
     let stored = store
@@ -238,22 +252,21 @@ pub fn backbone_frames_per_s(width: u32, height: u32, iters: usize) -> Result<f6
         .context("no backbone weights in the model store (run models/setup-weights.sh)")?;
     let w = load_stored(&stored)?;
     skylane_models::backbone::init_runtime(&store)?;
-    let cfg = BackboneConfig {
-        input_width: width,
-        input_height: height,
-        grid: DEFAULT_FEATURE_GRID,
-        threads: 0,
-    };
-    let bb = Backbone::new(&store, &w, &stored.sha256, cfg)?;
-    let x = vec![0.5f32; BATCH * (width * height * 3) as usize];
-    bb.run_raw(&x, BATCH)?; // warm-up
-    let mut times = Vec::new();
-    for _ in 0..iters.max(1) {
-        let t0 = Instant::now();
-        bb.run_raw(&x, BATCH)?;
-        times.push(t0.elapsed().as_secs_f64());
-    }
-    Ok(BATCH as f64 / median(times))
+    sizes
+        .iter()
+        .map(|&(width, height)| {
+            let cfg = BackboneConfig {
+                input_width: width,
+                input_height: height,
+                grid: DEFAULT_FEATURE_GRID,
+                threads: 0,
+            };
+            let bb = Backbone::new(&store, &w, &stored.sha256, cfg)?;
+            let x = vec![0.5f32; BATCH * (width * height * 3) as usize];
+            let (s, _) = time_backbone(&bb, &x, BATCH, iters)?;
+            Ok(BATCH as f64 / s)
+        })
+        .collect()
 }
 
 /// Runs `skylane bench model`.
@@ -290,14 +303,8 @@ pub fn bench(a: BenchModelArgs) -> Result<()> {
         for batch in [1usize, 8] {
             let n = batch * (wd * ht * 3) as usize;
             let x: Vec<f32> = (0..n).map(|i| ((i as u64 * 7919) % 256) as f32).collect();
-            let mut out = bb.run_raw(&x, batch)?;
-            let mut times = Vec::new();
-            for _ in 0..a.iters.max(1) {
-                let t0 = Instant::now();
-                out = bb.run_raw(&x, batch)?;
-                times.push(t0.elapsed().as_secs_f64());
-            }
-            let ms = median(times) * 1e3 / batch as f64;
+            let (run_s, out) = time_backbone(&bb, &x, batch, a.iters)?;
+            let ms = run_s * 1e3 / batch as f64;
             let gflops = 2.0 * bb.macs_per_frame() as f64 / (ms / 1e3) / 1e9;
             let sum: f64 = out.iter().map(|&v| f64::from(v)).sum();
             let py = std::process::Command::new(&a.python)

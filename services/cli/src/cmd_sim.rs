@@ -313,22 +313,23 @@ pub fn bench(a: BenchSimArgs) -> Result<()> {
     );
     // The baseline of the "ten times faster than the CNN" target, per image size.
     let sizes = [(512u32, 288u32), (256, 144)];
-    let backbone: Vec<std::result::Result<f64, String>> = sizes
-        .iter()
-        .map(|&(w, h)| {
-            if a.no_backbone {
-                Err("skipped (--no-backbone)".into())
-            } else {
-                crate::cmd_model::backbone_frames_per_s(w, h, 3).map_err(|e| format!("{e:#}"))
+    let backbone: Vec<Option<f64>> = if a.no_backbone {
+        println!("backbone: not measured: skipped (--no-backbone)");
+        vec![None; sizes.len()]
+    } else {
+        match crate::cmd_model::backbone_frames_per_s(&sizes, 3) {
+            Ok(rates) => {
+                for (&(w, h), fps) in sizes.iter().zip(&rates) {
+                    println!("backbone (VGG-16, batch 8) {w}x{h}: {fps:.2} frames/s");
+                }
+                rates.into_iter().map(Some).collect()
             }
-        })
-        .collect();
-    for (&(w, h), b) in sizes.iter().zip(&backbone) {
-        match b {
-            Ok(fps) => println!("backbone (VGG-16, batch 8) {w}x{h}: {fps:.2} frames/s"),
-            Err(e) => println!("backbone {w}x{h}: not measured: {e}"),
+            Err(e) => {
+                println!("backbone: not measured: {e:#}");
+                vec![None; sizes.len()]
+            }
         }
-    }
+    };
     for &kind in &a.worlds {
         let route = bench_route(kind)?;
         let t = Instant::now();
@@ -389,7 +390,7 @@ pub fn bench(a: BenchSimArgs) -> Result<()> {
             } else {
                 String::new()
             };
-            if let Ok(b) = backbone {
+            if let Some(b) = backbone {
                 let ratio = best / b.max(1e-9);
                 let _ =
                     write!(

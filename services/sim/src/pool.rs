@@ -58,12 +58,8 @@ impl RendererPool {
         Ok(Self { renderers })
     }
 
-    /// The pool's renderers (all alike: same world, size, configuration and adapter).
-    pub fn renderers(&self) -> &[Renderer] {
-        &self.renderers
-    }
-
-    /// The first renderer: its adapter name and configuration are the pool's.
+    /// The first renderer (all are alike: same world, size, configuration and adapter), for
+    /// the pool's adapter name and configuration.
     pub fn first(&self) -> &Renderer {
         &self.renderers[0]
     }
