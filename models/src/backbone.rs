@@ -530,10 +530,17 @@ pub(crate) mod tests {
         std::fs::write(&onnx_path, keras_onnx(&w)).expect("write");
         let st_path = dir.path().join("tiny.safetensors");
         std::fs::write(&st_path, w.to_safetensors().expect("st")).expect("write");
-        let a = store.import_backbone(&onnx_path).expect("import onnx");
-        let b = store.import_backbone(&st_path).expect("import st");
-        // Both formats hold the same network: identical stored bytes. (Metadata differs in
-        // `source`, so compare the weights.)
+        let a = store
+            .import_backbone(&onnx_path, true)
+            .expect("import onnx")
+            .stored;
+        let b = store
+            .import_backbone(&st_path, true)
+            .expect("import st")
+            .stored;
+        // Both formats hold the same network and normalisation: the same stored backbone,
+        // whatever the file's name or format.
+        assert_eq!(a.sha256, b.sha256);
         let wa = crate::store::load_stored(&a).expect("load a");
         let wb = crate::store::load_stored(&b).expect("load b");
         assert_eq!(wa.convs, wb.convs);

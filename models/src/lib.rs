@@ -30,6 +30,7 @@ pub mod pipeline;
 mod proto;
 pub mod store;
 pub mod train;
+pub mod verify;
 pub mod weights;
 
 pub use backbone::{Backbone, BackboneConfig};

@@ -298,7 +298,7 @@ mod tests {
         let w = tiny_weights(widths, seed);
         let f = dir.path().join(format!("tiny-{seed}.safetensors"));
         std::fs::write(&f, w.to_safetensors().expect("st")).expect("write");
-        let stored = store.import_backbone(&f).expect("import");
+        let stored = store.import_backbone(&f, true).expect("import").stored;
         let cfg = BackboneConfig {
             input_width: size,
             input_height: size,
@@ -396,7 +396,7 @@ mod tests {
         let w = tiny_weights([2, 2, 2, 2, 3], 22);
         let f = dir.path().join("tiny.safetensors");
         std::fs::write(&f, w.to_safetensors().expect("st")).expect("write");
-        let stored = store.import_backbone(&f).expect("import");
+        let stored = store.import_backbone(&f, true).expect("import").stored;
         let cfg = BackboneConfig {
             input_width: 32,
             input_height: 32,
@@ -443,7 +443,7 @@ mod tests {
             let w2 = tiny_weights([2, 2, 2, 2, 3], 23);
             let f2 = dir.path().join("other.safetensors");
             std::fs::write(&f2, w2.to_safetensors().expect("st")).expect("write");
-            let s2 = store.import_backbone(&f2).expect("import");
+            let s2 = store.import_backbone(&f2, true).expect("import").stored;
             Arc::new(Backbone::from_store(&store, &s2, cfg).expect("bb"))
         })
         .expect_err("other backbone");

@@ -288,7 +288,7 @@ mod tests {
                 .expect("st"),
         )
         .expect("w");
-        let stored = store.import_backbone(&wf).expect("import");
+        let stored = store.import_backbone(&wf, true).expect("import").stored;
         let ds = dir.path().join("d.mcap");
         write_dataset(&ds, 3, 10);
         let reader = DatasetReader::open(&ds).expect("open");
@@ -337,7 +337,7 @@ mod tests {
                 .expect("st"),
         )
         .expect("w");
-        store.import_backbone(&wf).expect("import");
+        store.import_backbone(&wf, true).expect("import");
         let ds = dir.path().join("d.mcap");
         write_dataset(&ds, 4, 12);
         let req = TrainRequest {

@@ -35,6 +35,17 @@ pub struct StoredBackbone {
     pub path: PathBuf,
 }
 
+/// What [`Store::import_backbone`] stored.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ImportedBackbone {
+    /// The stored file.
+    pub stored: StoredBackbone,
+    /// The id every manifest built on it records.
+    pub id: String,
+    /// How it was verified.
+    pub provenance: crate::verify::Provenance,
+}
+
 impl Store {
     /// The store at `root`.
     pub fn at(root: impl Into<PathBuf>) -> Self {
@@ -64,21 +75,36 @@ impl Store {
         self.root.join("features")
     }
 
-    /// Imports a weights file (`.onnx` or `.safetensors`), stores it as safetensors and
-    /// makes it the default. Importing the same weights again is a no-op with the same sha.
-    pub fn import_backbone(&self, file: &Path) -> Result<StoredBackbone, ModelError> {
-        let w = BackboneWeights::read(file)?;
-        let bytes = w.to_safetensors()?;
-        let sha = sha256_hex(&bytes);
+    /// Imports a weights file (`.onnx`, `.safetensors` or a torchvision `.pth`), verifies it
+    /// ([`crate::verify`]: sane values; known weights unless `trust_unknown`, which labels
+    /// them unverified), stores it as safetensors and makes it the default. Importing the
+    /// same weights again, from any file, is a no-op with the same sha.
+    pub fn import_backbone(
+        &self,
+        file: &Path,
+        trust_unknown: bool,
+    ) -> Result<ImportedBackbone, ModelError> {
+        let bytes = std::fs::read(file).map_err(|e| ModelError::io(file, e))?;
+        let mut w = BackboneWeights::parse(file, &bytes)?;
+        let torchvision_file = file.extension().is_some_and(|e| e == "pth")
+            && crate::verify::is_torchvision_vgg16(&bytes);
+        drop(bytes);
+        let provenance = crate::verify::identify(&mut w, torchvision_file, trust_unknown)?;
+        let stored_bytes = w.to_safetensors()?;
+        let sha = sha256_hex(&stored_bytes);
         let dir = self.backbones();
         std::fs::create_dir_all(&dir).map_err(|e| ModelError::io(&dir, e))?;
         let path = dir.join(format!("{sha}.safetensors"));
         if !path.exists() {
-            write_atomic(&path, &bytes)?;
+            write_atomic(&path, &stored_bytes)?;
         }
         write_atomic(&dir.join("DEFAULT"), sha.as_bytes())?;
-        tracing::info!(sha256 = %sha, path = %path.display(), "backbone imported");
-        Ok(StoredBackbone { sha256: sha, path })
+        tracing::info!(sha256 = %sha, path = %path.display(), id = %w.meta.id, "backbone imported");
+        Ok(ImportedBackbone {
+            stored: StoredBackbone { sha256: sha, path },
+            id: w.meta.id,
+            provenance,
+        })
     }
 
     /// The default backbone (the last one imported).

@@ -83,15 +83,15 @@ pub struct ConvLayer {
     pub bias: Vec<f32>,
 }
 
-/// What skylane records in a backbone's safetensors metadata.
+/// What skylane records in a backbone's safetensors metadata: only what identifies the
+/// network (its id, set by [`crate::verify::identify`]) and its preprocessing, so the stored
+/// file's sha256 depends on nothing else (not on the imported file's name or format).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct BackboneMeta {
     /// Human-readable id.
     pub id: String,
     /// Input normalisation (RGB order).
     pub normalisation: Normalisation,
-    /// Where the weights came from.
-    pub source: String,
 }
 
 /// The 13 convolutions of a VGG-16-shaped network and its input normalisation.
@@ -195,25 +195,21 @@ impl BackboneWeights {
         macs
     }
 
-    /// Reads a weights file, by extension: `.onnx` (Keras/tf2onnx VGG-16) or
-    /// `.safetensors` (torchvision layout, or a file skylane wrote).
-    pub fn read(path: &Path) -> Result<Self, ModelError> {
-        let bytes = std::fs::read(path).map_err(|e| ModelError::io(path, e))?;
-        // Only the file name goes into the metadata, so the stored bytes (and the sha256)
-        // do not depend on where the file was imported from.
-        let name = path
-            .file_name()
-            .map_or_else(String::new, |n| n.to_string_lossy().into_owned());
+    /// Parses a weights file's bytes, by the extension of `path`: `.onnx` (Keras/tf2onnx
+    /// VGG-16), `.safetensors` (torchvision layout, or a file skylane wrote) or `.pth`
+    /// (a torchvision checkpoint). The id is provisional until [`crate::verify::identify`].
+    pub fn parse(path: &Path, bytes: &[u8]) -> Result<Self, ModelError> {
         match path.extension().and_then(|e| e.to_str()) {
-            Some("onnx") => Self::from_keras_onnx(&bytes, &name),
-            Some("safetensors") => Self::from_safetensors(&bytes, path),
+            Some("onnx") => Self::from_keras_onnx(bytes),
+            Some("safetensors") => Self::from_safetensors(bytes, path),
+            Some("pth") => Self::from_torchvision_pth(path),
             _ => Err(ModelError::UnknownFormat(path.to_path_buf())),
         }
     }
 
     /// Imports the Keras/tf2onnx VGG-16 of an ONNX file (BGR, Caffe normalisation) and
     /// converts it to RGB order.
-    pub fn from_keras_onnx(bytes: &[u8], source: &str) -> Result<Self, ModelError> {
+    pub fn from_keras_onnx(bytes: &[u8]) -> Result<Self, ModelError> {
         let wanted: HashMap<String, ()> = (0..VGG16_CONVS)
             .flat_map(|i| {
                 let (w, b) = keras_names(i);
@@ -254,7 +250,6 @@ impl BackboneWeights {
             meta: BackboneMeta {
                 id: VGG16_IMAGENET_ID.into(),
                 normalisation: caffe_normalisation(),
-                source: format!("ONNX {source} (Keras VGG-16, Caffe weights, BGR→RGB)"),
             },
             convs,
         };
@@ -281,13 +276,8 @@ impl BackboneWeights {
                 })?
             }
             None => BackboneMeta {
-                id: "vgg16-torchvision".into(),
+                id: crate::verify::VGG16_TORCHVISION_ID.into(),
                 normalisation: torchvision_normalisation(),
-                source: format!(
-                    "safetensors {} (torchvision layout)",
-                    path.file_name()
-                        .map_or_else(String::new, |n| n.to_string_lossy().into_owned())
-                ),
             },
         };
         let mut convs = Vec::with_capacity(VGG16_CONVS);
@@ -298,6 +288,51 @@ impl BackboneWeights {
             convs.push(conv_from(&wn, &ws, wd, &bn, &bs, bd)?);
         }
         let w = BackboneWeights { meta, convs };
+        w.validate()?;
+        Ok(w)
+    }
+
+    /// Reads a torchvision checkpoint (`torch.save` of `vgg16().state_dict()`, a zip of
+    /// pickled storages) through candle's reader; only `features.*` tensors are read.
+    pub fn from_torchvision_pth(path: &Path) -> Result<Self, ModelError> {
+        let bad = |message: String| ModelError::Safetensors {
+            path: path.to_path_buf(),
+            message,
+        };
+        let pth = candle_core::pickle::PthTensors::new(path, None)
+            .map_err(|e| bad(format!("not a readable PyTorch checkpoint: {e}")))?;
+        let mut convs = Vec::with_capacity(VGG16_CONVS);
+        let get = |name: &str| -> Result<(Vec<usize>, Vec<f32>), ModelError> {
+            let t = pth
+                .get(name)
+                .map_err(|e| bad(format!("tensor `{name}`: {e}")))?
+                .ok_or_else(|| ModelError::MissingTensor(name.to_string()))?;
+            if t.dtype() != candle_core::DType::F32 {
+                return Err(ModelError::Dtype {
+                    name: name.to_string(),
+                    found: format!("{:?}", t.dtype()),
+                });
+            }
+            let shape = t.dims().to_vec();
+            let v = t
+                .flatten_all()
+                .and_then(|t| t.to_vec1::<f32>())
+                .map_err(|e| bad(format!("tensor `{name}`: {e}")))?;
+            Ok((shape, v))
+        };
+        for i in 0..VGG16_CONVS {
+            let (wn, bn) = torchvision_names(i);
+            let (ws, wd) = get(&wn)?;
+            let (bs, bd) = get(&bn)?;
+            convs.push(conv_from(&wn, &ws, wd, &bn, &bs, bd)?);
+        }
+        let w = BackboneWeights {
+            meta: BackboneMeta {
+                id: crate::verify::VGG16_TORCHVISION_ID.into(),
+                normalisation: torchvision_normalisation(),
+            },
+            convs,
+        };
         w.validate()?;
         Ok(w)
     }
@@ -445,7 +480,6 @@ pub(crate) mod tests {
             meta: BackboneMeta {
                 id: "tiny-test".into(),
                 normalisation: caffe_normalisation(),
-                source: "test".into(),
             },
             convs,
         }
@@ -477,7 +511,7 @@ pub(crate) mod tests {
     fn keras_onnx_import_swaps_to_rgb() {
         let w = tiny_weights([2, 3, 4, 4, 5], 1);
         let onnx = keras_onnx(&w);
-        let back = BackboneWeights::from_keras_onnx(&onnx, "t").expect("import");
+        let back = BackboneWeights::from_keras_onnx(&onnx).expect("import");
         assert_eq!(back.convs, w.convs);
         assert_eq!(back.meta.normalisation, caffe_normalisation());
     }
@@ -502,7 +536,7 @@ pub(crate) mod tests {
             g.init_f32(&wn, &[c.out_ch, c.in_ch, 3, 3], &c.weight);
             g.init_f32(&bn, &[c.out_ch], &c.bias);
         }
-        let e = BackboneWeights::from_keras_onnx(&g.finish(("x", &[]), ("y", &[])), "t")
+        let e = BackboneWeights::from_keras_onnx(&g.finish(("x", &[]), ("y", &[])))
             .expect_err("missing");
         assert!(e.to_string().contains("block5_conv3"), "{e}");
         // Wrong shape: a 5x5 kernel.
@@ -516,8 +550,8 @@ pub(crate) mod tests {
             }
             g.init_f32(&bn, &[c.out_ch], &c.bias);
         }
-        let e = BackboneWeights::from_keras_onnx(&g.finish(("x", &[]), ("y", &[])), "t")
-            .expect_err("shape");
+        let e =
+            BackboneWeights::from_keras_onnx(&g.finish(("x", &[]), ("y", &[]))).expect_err("shape");
         assert!(
             e.to_string().contains("block3_conv1") && e.to_string().contains("shape"),
             "{e}"
@@ -549,7 +583,7 @@ pub(crate) mod tests {
             .expect_err("truncated");
         assert!(e.to_string().contains("t.safetensors"), "{e}");
         let onnx = keras_onnx(&w);
-        let e = BackboneWeights::from_keras_onnx(&onnx[..onnx.len() - 100], "t").expect_err("cut");
+        let e = BackboneWeights::from_keras_onnx(&onnx[..onnx.len() - 100]).expect_err("cut");
         assert!(e.to_string().contains("truncated"), "{e}");
     }
 
@@ -578,7 +612,7 @@ pub(crate) mod tests {
         assert_eq!(get(&names[1].0).data[0], 0.000_407_882_97);
         assert_eq!(get(&names[1].1).data[0], 0.188_378_57);
         // Converted: VGG-16's widths, RGB order: the published first element is first.
-        let w = BackboneWeights::from_keras_onnx(&bytes, "real").expect("import");
+        let w = BackboneWeights::from_keras_onnx(&bytes).expect("import");
         let widths: Vec<usize> = w.convs.iter().map(|c| c.out_ch).collect();
         assert_eq!(widths, VGG16_CHANNELS.to_vec());
         assert_eq!(w.convs[0].weight[0], 0.480_015_4);

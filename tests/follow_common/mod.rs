@@ -73,7 +73,6 @@ pub fn tiny_weights(widths: [usize; 5], seed: u64) -> BackboneWeights {
         meta: BackboneMeta {
             id: "tiny-e2e".into(),
             normalisation: caffe_normalisation(),
-            source: "e2e test".into(),
         },
         convs,
     }
@@ -104,8 +103,9 @@ pub fn tiny_store(home: &Path, seed: u64) -> String {
     )
     .expect("write weights");
     skylane_models::Store::at(home)
-        .import_backbone(&f)
+        .import_backbone(&f, true)
         .expect("import")
+        .stored
         .sha256
 }
 
