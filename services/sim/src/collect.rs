@@ -62,6 +62,21 @@ pub const MAX_POSITION_JITTER_M: f64 = 5.0;
 /// The largest envelope heading jitter accepted, radians.
 pub const MAX_HEADING_JITTER_RAD: f64 = 1.0;
 
+/// Refuses envelope jitter outside [0, [`MAX_POSITION_JITTER_M`]] m and
+/// [0, [`MAX_HEADING_JITTER_RAD`]] rad (NaN included).
+pub fn validate_jitter(j: &EnvelopeJitter) -> Result<()> {
+    // A range excludes NaN as well as negative and too-large values.
+    if !(0.0..=MAX_POSITION_JITTER_M).contains(&j.position_m)
+        || !(0.0..=MAX_HEADING_JITTER_RAD).contains(&j.heading_rad)
+    {
+        return Err(SimError::Config(format!(
+            "envelope jitter {} m / {} rad is outside [0, {MAX_POSITION_JITTER_M}] m and [0, {MAX_HEADING_JITTER_RAD}] rad",
+            j.position_m, j.heading_rad
+        )));
+    }
+    Ok(())
+}
+
 /// Progress of a collection, reported after each frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Progress {
@@ -159,16 +174,7 @@ pub fn collect(
             cfg.aux_paths
         )));
     }
-    let j = cfg.jitter;
-    // A range excludes NaN as well as negative and too-large values.
-    if !(0.0..=MAX_POSITION_JITTER_M).contains(&j.position_m)
-        || !(0.0..=MAX_HEADING_JITTER_RAD).contains(&j.heading_rad)
-    {
-        return Err(SimError::Config(format!(
-            "envelope jitter {} m / {} rad is outside [0, {MAX_POSITION_JITTER_M}] m and [0, {MAX_HEADING_JITTER_RAD}] rad",
-            j.position_m, j.heading_rad
-        )));
-    }
+    validate_jitter(&cfg.jitter)?;
     if let Some(dir) = cfg.out.parent().filter(|d| !d.as_os_str().is_empty()) {
         if !dir.is_dir() {
             return Err(SimError::Io {

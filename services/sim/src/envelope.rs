@@ -218,7 +218,7 @@ mod tests {
                 let expect = relative_yaw(&f.pose.xy(), f.pose.yaw, &w);
                 assert!((f.label_yaw_rad - expect).abs() < 1e-12);
                 // The envelope stays close to the route.
-                let ct = skylane_core::cross_track_distance(&r.waypoints, &f.pose.xy());
+                let ct = skylane_core::nearest_leg_distance(&r.waypoints, &f.pose.xy());
                 assert!(ct < 3.0, "path {} strays {ct} m", p.index);
             }
             // Waypoint indices only move forward.

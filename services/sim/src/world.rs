@@ -100,6 +100,20 @@ impl Pattern {
     }
 }
 
+/// What a box stands for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum BlockKind {
+    /// A building of the Blocks world.
+    Building,
+    /// A boulder of the Landscape.
+    Boulder,
+    /// A cabin of the Landscape.
+    Cabin,
+}
+
+/// Elliptical "radius" ([`Lake::q`]) within which a lake is covered by ice.
+pub const LAKE_ICE_EDGE_Q: f64 = 1.02;
+
 /// An axis-aligned (in its own frame) box resting on the ground or on another box.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Block {
@@ -115,6 +129,8 @@ pub struct Block {
     pub color_b: [f32; 3],
     /// Surface pattern.
     pub pattern: Pattern,
+    /// What it stands for.
+    pub kind: BlockKind,
 }
 
 impl Block {
@@ -379,7 +395,7 @@ impl World {
 
     /// Whether `(x, y)` lies on a frozen lake.
     pub fn on_lake(&self, x: f64, y: f64) -> bool {
-        self.lakes.iter().any(|l| l.q(x, y) < 1.02)
+        self.lakes.iter().any(|l| l.q(x, y) < LAKE_ICE_EDGE_Q)
     }
 
     fn clear_of_route(&self, x: f64, y: f64, radius: f64) -> bool {
@@ -510,6 +526,7 @@ impl World {
             color_a,
             color_b: rng_color(rng, 0.2, 0.5),
             pattern,
+            kind: BlockKind::Building,
         }
     }
 
@@ -616,6 +633,7 @@ impl World {
             let cabin = rng.random_bool(0.4);
             let mut b = self.random_block(rng, x, y, [0.5, 0.5, 0.5]);
             if cabin {
+                b.kind = BlockKind::Cabin;
                 b.size = [
                     rng.random_range(3.0..6.0),
                     rng.random_range(3.0..8.0),
@@ -633,6 +651,7 @@ impl World {
                     Pattern::Stripes
                 };
             } else {
+                b.kind = BlockKind::Boulder;
                 let g = rng.random_range(0.3..0.6f32);
                 b.color_a = [g, g * 0.97, g * 0.92];
                 b.color_b = [g * 0.7, g * 0.7, g * 0.7];
@@ -776,9 +795,10 @@ impl Fnv {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
+    /// A four-waypoint test route in a world of `kind`.
     pub(crate) fn route(kind: WorldKind, seed: u64) -> Route {
         Route::new(
             "t",
