@@ -12,6 +12,14 @@ pub fn telemetry(drone_id: &str) -> String {
 /// Every drone's telemetry.
 pub const TELEMETRY_ALL: &str = "skylane/telemetry/*";
 
+/// Camera thumbnails of one drone, a small JPEG at a low rate (the operator's dashboard):
+/// `skylane/thumbnail/<drone_id>`.
+pub fn thumbnail(drone_id: &str) -> String {
+    format!("{ROOT}/thumbnail/{drone_id}")
+}
+/// Every drone's thumbnails.
+pub const THUMBNAIL_ALL: &str = "skylane/thumbnail/*";
+
 /// Liveliness token of one drone: `skylane/alive/drone/<drone_id>`.
 pub fn drone_alive(drone_id: &str) -> String {
     format!("{ROOT}/alive/drone/{drone_id}")

@@ -30,7 +30,7 @@ pub use error::RouteError;
 pub use geometry::{bearing, heading_vector, wrap_angle, Pose};
 pub use label::{relative_yaw, WaypointTracker};
 pub use metrics::{
-    cross_track_distance, mctd, mwmd, route_length, sum_of_angle_change, Completion,
-    CompletionParams, FlightMetrics, OnlineMetrics,
+    mctd, mean_xtd, mwmd, nearest_leg_distance, paper_cross_track, route_length,
+    sum_of_angle_change, Completion, CompletionParams, FlightMetrics, OnlineMetrics,
 };
 pub use route::{default_routes_dir, Route, WorldKind, WorldSpec};

@@ -13,6 +13,15 @@ pub const TIME_STEP_S: f64 = 0.25;
 /// to `MAX_YAW_RATE_RAD_S * TIME_STEP_S`).
 pub const MAX_YAW_RATE_RAD_S: f64 = 1.0;
 
+/// Radius of the sphere the simulator tests against the world's objects and ground each
+/// step, metres (a small quadcopter's body and propellers).
+pub const DRONE_BODY_RADIUS_M: f64 = 0.3;
+
+/// A failsafe (no usable command) that lasts longer than this lands the drone, seconds.
+pub const FAILSAFE_LAND_AFTER_S: f64 = 10.0;
+/// Descent rate of a failsafe landing, metres per second.
+pub const LANDING_DESCENT_MPS: f64 = 1.0;
+
 /// Envelope paths per route besides the optimal one (paper 4 / Table 1: "16 jittered paths").
 pub const ENVELOPE_AUX_PATHS: usize = 16;
 /// Envelope waypoint jitter, metres, per axis: U[-1, 1] (paper 3.3).
@@ -46,7 +55,9 @@ pub const WAYPOINT_ADVANCE_RADIUS_M: f64 = 1.0;
 /// Completion: the flight must come this close to the last waypoint, metres; it is judged
 /// complete at its closest approach inside this radius.
 pub const GOAL_RADIUS_M: f64 = 2.0;
-/// Completion: the flight fails when its cross-track distance exceeds this, metres.
+/// Completion: the flight must pass every other waypoint, in order, this close, metres.
+pub const WAYPOINT_PASS_RADIUS_M: f64 = 2.0;
+/// Completion: the flight fails when its distance to the nearest leg exceeds this, metres.
 pub const MAX_CROSS_TRACK_M: f64 = 10.0;
 /// Completion: the time limit is this factor times the nominal flight time
 /// (route length / speed) ...

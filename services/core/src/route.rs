@@ -49,7 +49,8 @@ pub struct WorldSpec {
     pub seed: u64,
 }
 
-/// The on-disk form, exactly the schema above.
+/// The on-disk form, exactly the schema above. Waypoints are read as lists of any length
+/// and checked to hold exactly two numbers (a fixed `[f64; 2]` would silently drop a third).
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct RouteFile {
@@ -59,7 +60,7 @@ struct RouteFile {
     altitude_m: f64,
     #[serde(default = "default_speed")]
     speed_mps: f64,
-    waypoints: Vec<[f64; 2]>,
+    waypoints: Vec<Vec<f64>>,
 }
 
 fn default_altitude() -> f64 {
@@ -120,16 +121,29 @@ impl Route {
             path: path.to_path_buf(),
             message: e.to_string().trim_end().to_string(),
         })?;
+        let mut waypoints = Vec::with_capacity(file.waypoints.len());
+        for (i, w) in file.waypoints.iter().enumerate() {
+            match w.as_slice() {
+                [x, y] => waypoints.push(Point2::new(*x, *y)),
+                other => {
+                    return Err(RouteError::Invalid {
+                        path: path.to_path_buf(),
+                        field: format!("waypoints[{i}]"),
+                        reason: format!(
+                            "has {} number(s) {other:?}; a waypoint is [x, y]: east and north \
+                             in metres (the height is the route's `altitude_m`)",
+                            other.len()
+                        ),
+                    })
+                }
+            }
+        }
         let route = Route {
             name: file.name,
             world: file.world,
             altitude_m: file.altitude_m,
             speed_mps: file.speed_mps,
-            waypoints: file
-                .waypoints
-                .iter()
-                .map(|w| Point2::new(w[0], w[1]))
-                .collect(),
+            waypoints,
         };
         route.validate(path)?;
         Ok(route)
@@ -163,7 +177,7 @@ impl Route {
             world: self.world,
             altitude_m: self.altitude_m,
             speed_mps: self.speed_mps,
-            waypoints: self.waypoints.iter().map(|p| [p.x, p.y]).collect(),
+            waypoints: self.waypoints.iter().map(|p| vec![p.x, p.y]).collect(),
         };
         toml::to_string(&file).unwrap_or_default()
     }
@@ -308,6 +322,22 @@ waypoints = [[0.0, 0.0], [0.0, 25.0], [18.0, 25.0]]
         assert!((r.sac_rad() - std::f64::consts::FRAC_PI_2).abs() < 1e-12);
         let again = parse(&r.to_toml()).expect("round trip");
         assert_eq!(again, r);
+    }
+
+    #[test]
+    fn a_waypoint_with_three_numbers_is_refused_by_index() {
+        let e = err_of(
+            "name = \"r\"\nworld = { kind = \"blocks\", seed = 1 }\n\
+             waypoints = [[0.0, 0.0], [0.0, 10.0, 1.0], [5.0, 10.0]]\n",
+        );
+        assert!(
+            e.contains("test.toml") && e.contains("waypoints[1]") && e.contains("[x, y]"),
+            "{e}"
+        );
+        let e = err_of(
+            "name = \"r\"\nworld = { kind = \"blocks\", seed = 1 }\nwaypoints = [[0.0], [1.0, 1.0]]\n",
+        );
+        assert!(e.contains("waypoints[0]") && e.contains("1 number"), "{e}");
     }
 
     #[test]

@@ -11,8 +11,9 @@ use serde::{Deserialize, Serialize};
 
 /// Format version of [`YawCommand`].
 pub const YAW_COMMAND_VERSION: u32 = 1;
-/// Format version of [`TelemetrySample`].
-pub const TELEMETRY_VERSION: u32 = 1;
+/// Format version of [`TelemetrySample`] (2: flight states of the strict judge, the
+/// outcome on the last sample, the model's status).
+pub const TELEMETRY_VERSION: u32 = 2;
 /// Format version of [`ModelManifest`].
 pub const MODEL_MANIFEST_VERSION: u32 = 1;
 
@@ -57,15 +58,131 @@ pub struct YawCommand {
 }
 
 /// State of a drone's flight.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum FlightState {
     /// Following commands.
     Flying,
     /// No finite command within the timeout: holding heading, hovering.
     Failsafe,
-    /// The flight is over (completed, failed, or stopped).
+    /// The failsafe outlasted its limit: descending to land.
+    Landing,
+    /// Landed after a failsafe (the flight is over).
+    LandedFailsafe,
+    /// Hit an object or the ground (the flight is over).
+    Crashed,
+    /// The flight is over otherwise (completed, missed a waypoint, drifted, timed out, or
+    /// stopped); the last sample's `outcome` says which.
     Done,
+}
+
+impl FlightState {
+    /// The flight is over.
+    pub fn is_final(self) -> bool {
+        matches!(
+            self,
+            FlightState::LandedFailsafe | FlightState::Crashed | FlightState::Done
+        )
+    }
+}
+
+/// Why the drone refused a model the registry offered (the wire form of the follower's
+/// refusals; [`ModelStatus::refused`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RefusalKind {
+    /// The manifest does not parse or has an unknown format version.
+    Malformed,
+    /// The signature does not verify.
+    BadSignature,
+    /// Signed by a key the drone's signed key list does not hold (or holds no more).
+    UnknownKey,
+    /// The signed key list is expired, rolled back, or not signed by the root.
+    BadKeyList,
+    /// For another route.
+    WrongRoute,
+    /// Trained on another backbone.
+    WrongBackbone,
+    /// Larger than allowed, or more bytes or chunks than signed.
+    TooLarge,
+    /// The artifact came short.
+    Truncated,
+    /// The artifact's bytes do not hash to the signed sha256.
+    Sha256Mismatch,
+    /// The artifact does not unpack, or its content differs from the signed manifest.
+    BadContent,
+    /// The manifest's signed expiry has passed.
+    Expired,
+    /// An older version than one already verified.
+    Rollback,
+    /// The inference process could not load the model or answer a probe frame with it.
+    LoadFailed,
+    /// Anything else.
+    Other,
+}
+
+impl RefusalKind {
+    /// Every kind, in code order ([`RefusalKind::code`] is the index + 1).
+    pub const ALL: [RefusalKind; 14] = [
+        RefusalKind::Malformed,
+        RefusalKind::BadSignature,
+        RefusalKind::UnknownKey,
+        RefusalKind::BadKeyList,
+        RefusalKind::WrongRoute,
+        RefusalKind::WrongBackbone,
+        RefusalKind::TooLarge,
+        RefusalKind::Truncated,
+        RefusalKind::Sha256Mismatch,
+        RefusalKind::BadContent,
+        RefusalKind::Expired,
+        RefusalKind::Rollback,
+        RefusalKind::LoadFailed,
+        RefusalKind::Other,
+    ];
+
+    /// The fixed-layout code (1-based; 0 means "no refusal" in shared memory).
+    pub fn code(self) -> u32 {
+        Self::ALL
+            .iter()
+            .position(|k| *k == self)
+            .map_or(0, |i| i as u32 + 1)
+    }
+
+    /// The kind of a fixed-layout code; `None` for 0, [`RefusalKind::Other`] for a code
+    /// this build does not know.
+    pub fn from_code(code: u32) -> Option<Self> {
+        match code {
+            0 => None,
+            c => Some(
+                Self::ALL
+                    .get(c as usize - 1)
+                    .copied()
+                    .unwrap_or(RefusalKind::Other),
+            ),
+        }
+    }
+}
+
+/// A model the drone refused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ModelRefusal {
+    /// The refused manifest's registry version, when it could be read.
+    pub version: Option<u64>,
+    /// Why.
+    pub kind: RefusalKind,
+}
+
+/// What a drone knows about the model it flies: computed by the inference process, carried
+/// to the controller in every command and to the ground in every telemetry sample.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ModelStatus {
+    /// The signed manifest of the model flying has expired and no newer one verified: the
+    /// drone flies on (a frozen registry must not ground a fleet) but says so.
+    #[serde(default)]
+    pub stale: bool,
+    /// The last model refused since the current one was installed, if any.
+    #[serde(default)]
+    pub refused: Option<ModelRefusal>,
 }
 
 /// One telemetry sample, published by a drone each step.
@@ -91,8 +208,16 @@ pub struct TelemetrySample {
     pub model_sha256: Option<String>,
     /// Registry version of that model, if known.
     pub model_version: Option<u64>,
+    /// The model's status (stale manifest, last refusal), as the inference reported it with
+    /// the last command.
+    #[serde(default)]
+    pub model_status: ModelStatus,
     /// Flight state.
     pub state: FlightState,
+    /// How the flight ended, on its last sample only (the drone's own judgement: the ground
+    /// recomputes the figures, but only the drone sees a collision).
+    #[serde(default)]
+    pub outcome: Option<crate::metrics::Completion>,
 }
 
 /// What kind of regressor head a model has.
@@ -204,7 +329,19 @@ mod tests {
             last_command_rad: Some(0.01),
             model_sha256: None,
             model_version: Some(3),
-            state: FlightState::Flying,
+            model_status: ModelStatus {
+                stale: true,
+                refused: Some(ModelRefusal {
+                    version: Some(4),
+                    kind: RefusalKind::LoadFailed,
+                }),
+            },
+            state: FlightState::Crashed,
+            outcome: Some(crate::metrics::Completion::Crashed {
+                time_s: 1.75,
+                position: [1.0, 2.0, 5.0],
+                object: "block 3".into(),
+            }),
         };
         let j = serde_json::to_string(&s).expect("ser");
         let back: TelemetrySample = serde_json::from_str(&j).expect("de");
@@ -212,6 +349,15 @@ mod tests {
         assert!(check_version("telemetry", back.format_version, TELEMETRY_VERSION).is_ok());
         let e = check_version("telemetry", 9, TELEMETRY_VERSION).expect_err("v9");
         assert!(e.to_string().contains("version 9"));
+    }
+
+    #[test]
+    fn refusal_codes_round_trip() {
+        for k in RefusalKind::ALL {
+            assert_eq!(RefusalKind::from_code(k.code()), Some(k));
+        }
+        assert_eq!(RefusalKind::from_code(0), None);
+        assert_eq!(RefusalKind::from_code(999), Some(RefusalKind::Other));
     }
 
     #[test]

@@ -9,7 +9,7 @@
 #![allow(unsafe_code)]
 
 use iceoryx2::prelude::ZeroCopySend;
-use skylane_core::wire::{YawCommand, YAW_COMMAND_VERSION};
+use skylane_core::wire::{ModelRefusal, ModelStatus, RefusalKind, YawCommand, YAW_COMMAND_VERSION};
 
 /// Version of [`FrameHeader`]'s layout (also in its iceoryx2 type name).
 pub const FRAME_FORMAT_VERSION: u32 = 1;
@@ -72,9 +72,10 @@ pub fn unix_ns() -> u64 {
         .unwrap_or(0)
 }
 
-/// A yaw command in shared memory: the fixed-layout form of [`YawCommand`].
+/// A yaw command in shared memory: the fixed-layout form of [`YawCommand`], with the
+/// registry version and [`ModelStatus`] of the model that computed it.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("skylane.CommandMsg.v1")]
+#[type_name("skylane.CommandMsg.v2")]
 #[repr(C)]
 pub struct CommandMsg {
     /// [`YAW_COMMAND_VERSION`] when written by this build.
@@ -91,6 +92,13 @@ pub struct CommandMsg {
     pub model_version: u64,
     /// Wall-clock send time, nanoseconds since the Unix epoch.
     pub stamp_unix_ns: u64,
+    /// 1 when the model's signed manifest has expired ([`ModelStatus::stale`]), else 0.
+    pub model_stale: u32,
+    /// [`RefusalKind::code`] of the last model refused since this one was installed, 0 for
+    /// none.
+    pub refusal_kind: u32,
+    /// Registry version of that refused model, 0 when unknown.
+    pub refused_version: u64,
     /// sha256 of the model artifact, lowercase hex ASCII.
     pub model_sha256: [u8; SHA256_HEX_LEN],
 }
@@ -107,7 +115,8 @@ pub enum CommandDecodeError {
 }
 
 impl CommandMsg {
-    /// The shared-memory form of `cmd`; `model_version` is the registry version if known.
+    /// The shared-memory form of `cmd`; `model_version` is the registry version if known
+    /// (the model's status is none: see [`CommandMsg::with_status`]).
     pub fn from_command(cmd: &YawCommand, model_version: Option<u64>) -> Self {
         let mut sha = [0u8; SHA256_HEX_LEN];
         let src = cmd.model_sha256.as_bytes();
@@ -121,13 +130,35 @@ impl CommandMsg {
             compute_us: cmd.compute_us,
             model_version: model_version.unwrap_or(0),
             stamp_unix_ns: unix_ns(),
+            model_stale: 0,
+            refusal_kind: 0,
+            refused_version: 0,
             model_sha256: sha,
         }
+    }
+
+    /// The same command carrying the model's `status`.
+    pub fn with_status(mut self, status: &ModelStatus) -> Self {
+        self.model_stale = u32::from(status.stale);
+        self.refusal_kind = status.refused.map_or(0, |r| r.kind.code());
+        self.refused_version = status.refused.and_then(|r| r.version).unwrap_or(0);
+        self
     }
 
     /// The registry version, if known.
     pub fn model_version(&self) -> Option<u64> {
         (self.model_version != 0).then_some(self.model_version)
+    }
+
+    /// The model's status as the inference reported it.
+    pub fn model_status(&self) -> ModelStatus {
+        ModelStatus {
+            stale: self.model_stale != 0,
+            refused: RefusalKind::from_code(self.refusal_kind).map(|kind| ModelRefusal {
+                version: (self.refused_version != 0).then_some(self.refused_version),
+                kind,
+            }),
+        }
     }
 
     /// Decodes into the wire type, checking the version.

@@ -3,8 +3,8 @@
 
 use crate::report::{FlightReport, ModelSeen, SeqRange};
 use nalgebra::Point2;
-use skylane_core::wire::{FlightState, TelemetrySample};
-use skylane_core::{OnlineMetrics, Route};
+use skylane_core::wire::{FlightState, ModelStatus, TelemetrySample};
+use skylane_core::{Completion, OnlineMetrics, Route};
 
 /// Tracks one flight.
 #[derive(Debug, Clone)]
@@ -25,6 +25,10 @@ pub struct FlightTracker {
     state: FlightState,
     last_time_s: f64,
     last_seq: Option<u64>,
+    /// The outcome the drone reported on its last sample.
+    drone_outcome: Option<Completion>,
+    /// The model status of the latest sample.
+    model_status: ModelStatus,
 }
 
 impl FlightTracker {
@@ -46,6 +50,8 @@ impl FlightTracker {
             state: FlightState::Flying,
             last_time_s: 0.0,
             last_seq: None,
+            drone_outcome: None,
+            model_status: ModelStatus::default(),
         }
     }
 
@@ -99,7 +105,26 @@ impl FlightTracker {
         self.path.push([s.pose.x, s.pose.y, s.time_s]);
         if let Some(m) = &mut self.metrics {
             m.push(s.time_s, Point2::new(s.pose.x, s.pose.y));
+            // Only the drone sees a collision or its own landing: take those from its last
+            // sample; every other outcome the ground judges from the positions itself.
+            match &s.outcome {
+                Some(Completion::Crashed {
+                    time_s,
+                    position,
+                    object,
+                }) => {
+                    m.crash(*time_s, *position, object.clone());
+                }
+                Some(Completion::LandedFailsafe { time_s }) => {
+                    m.landed_failsafe(*time_s);
+                }
+                _ => {}
+            }
         }
+        if s.outcome.is_some() {
+            self.drone_outcome = s.outcome.clone();
+        }
+        self.model_status = s.model_status;
         if let Some(sha) = &s.model_sha256 {
             let known = self
                 .models
@@ -134,10 +159,21 @@ impl FlightTracker {
             late: self.late,
             state: self.state,
             last_time_s: self.last_time_s,
-            mwmd_m: snap.map(|s| s.mwmd_m).filter(|v| v.is_finite()),
-            mctd_m: snap.map(|s| s.mctd_m).filter(|v| v.is_finite()),
-            max_cross_track_m: snap.map(|s| s.max_cross_track_m).filter(|v| v.is_finite()),
+            mwmd_m: snap.as_ref().map(|s| s.mwmd_m).filter(|v| v.is_finite()),
+            mctd_m: snap.as_ref().map(|s| s.mctd_m).filter(|v| v.is_finite()),
+            xtd_m: snap.as_ref().map(|s| s.xtd_m).filter(|v| v.is_finite()),
+            max_cross_track_m: snap
+                .as_ref()
+                .map(|s| s.max_cross_track_m)
+                .filter(|v| v.is_finite()),
+            waypoints_passed: snap.as_ref().map(|s| s.waypoints_passed),
+            outcome: snap
+                .as_ref()
+                .map(|s| s.completion.outcome().to_string())
+                .or_else(|| self.drone_outcome.as_ref().map(|c| c.outcome().to_string())),
             completion: snap.map(|s| s.completion),
+            drone_outcome: self.drone_outcome.clone(),
+            model_status: self.model_status,
             models: self.models.clone(),
             alive,
             path: self.path.clone(),
@@ -151,6 +187,19 @@ impl FlightTracker {
         if let Some(m) = &mut metrics {
             for p in &r.path {
                 m.push(p[2], Point2::new(p[0], p[1]));
+            }
+            match &r.drone_outcome {
+                Some(Completion::Crashed {
+                    time_s,
+                    position,
+                    object,
+                }) => {
+                    m.crash(*time_s, *position, object.clone());
+                }
+                Some(Completion::LandedFailsafe { time_s }) => {
+                    m.landed_failsafe(*time_s);
+                }
+                _ => {}
             }
         }
         Self {
@@ -168,6 +217,8 @@ impl FlightTracker {
             state: r.state,
             last_time_s: r.last_time_s,
             last_seq: r.last_seq,
+            drone_outcome: r.drone_outcome.clone(),
+            model_status: r.model_status,
         }
     }
 
@@ -195,7 +246,9 @@ mod tests {
             last_command_rad: None,
             model_sha256: Some("aa".into()),
             model_version: Some(1),
+            model_status: Default::default(),
             state: FlightState::Flying,
+            outcome: None,
         }
     }
 
@@ -227,8 +280,10 @@ mod tests {
             (rep.missing_count, rep.duplicates, rep.late, rep.samples),
             (2, 1, 1, 6)
         );
-        // Every position is 1 m off the x=0 route: MCTD 1.
+        // Every position is 1 m off the x=0 route: MCTD 1 (one leg: the paper's segment and
+        // the nearest leg agree).
         assert!((rep.mctd_m.expect("mctd") - 1.0).abs() < 1e-12);
+        assert!((rep.xtd_m.expect("xtd") - 1.0).abs() < 1e-12);
         let batch = skylane_core::mwmd(
             &r.waypoints,
             &rep.path
@@ -242,6 +297,29 @@ mod tests {
         let back = FlightTracker::restore(&rep, Some(&r)).report(true);
         assert_eq!(back.mctd_m.map(f64::to_bits), rep.mctd_m.map(f64::to_bits));
         assert_eq!(back.missing, rep.missing);
+    }
+
+    #[test]
+    fn a_crash_reported_by_the_drone_is_the_flights_outcome_and_survives_a_restore() {
+        let r = route();
+        let mut t = FlightTracker::new("d1", "f1", "r", Some(&r));
+        t.push(&sample(0, 0.0, 0.0));
+        let mut last = sample(1, 0.0, 0.25);
+        last.state = FlightState::Crashed;
+        last.outcome = Some(Completion::Crashed {
+            time_s: 0.2,
+            position: [0.0, 0.2, 5.0],
+            object: "block 9".into(),
+        });
+        t.push(&last);
+        let rep = t.report(true);
+        assert_eq!(rep.outcome.as_deref(), Some("crashed"));
+        let back = FlightTracker::restore(&rep, Some(&r)).report(true);
+        assert_eq!(back.completion, rep.completion);
+        assert!(back
+            .completion
+            .as_ref()
+            .is_some_and(|c| c.describe().contains("block 9")));
     }
 
     #[test]

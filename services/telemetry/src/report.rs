@@ -11,8 +11,9 @@ use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-/// Format version of [`FleetReport`].
-pub const REPORT_VERSION: u32 = 1;
+/// Format version of [`FleetReport`] (2: the strict judge's outcomes, the paper's MCTD,
+/// means over all and over completed flights).
+pub const REPORT_VERSION: u32 = 2;
 /// Size of each route plot, pixels.
 pub const PLOT_SIZE: (u32, u32) = (900, 900);
 
@@ -69,12 +70,27 @@ pub struct FlightReport {
     pub last_time_s: f64,
     /// MWMD so far, metres.
     pub mwmd_m: Option<f64>,
-    /// MCTD so far, metres.
+    /// MCTD so far (the paper's definition), metres.
     pub mctd_m: Option<f64>,
-    /// Largest cross-track distance, metres.
+    /// Mean cross-track distance to the nearest leg so far, metres (not the paper's MCTD).
+    #[serde(default)]
+    pub xtd_m: Option<f64>,
+    /// Largest distance to the nearest leg, metres.
     pub max_cross_track_m: Option<f64>,
+    /// Waypoints passed in order so far.
+    #[serde(default)]
+    pub waypoints_passed: Option<usize>,
+    /// The outcome's name (`in_progress` while flying), see [`Completion::OUTCOMES`].
+    #[serde(default)]
+    pub outcome: Option<String>,
     /// Completion against the route's limits.
     pub completion: Option<Completion>,
+    /// The outcome the drone reported on its last sample (a collision only the drone sees).
+    #[serde(default)]
+    pub drone_outcome: Option<Completion>,
+    /// The model status of the latest sample (stale manifest, last refusal).
+    #[serde(default)]
+    pub model_status: skylane_core::wire::ModelStatus,
     /// Models run, in order.
     pub models: Vec<ModelSeen>,
     /// The drone's liveliness token is present.
@@ -98,31 +114,68 @@ fn mean(v: impl Iterator<Item = Option<f64>>) -> Option<f64> {
 pub struct Aggregate {
     /// Flights.
     pub flights: usize,
+    /// Flights that have ended (any outcome but `in_progress`).
+    pub ended: usize,
     /// Flights that completed the route.
     pub completed: usize,
+    /// `completed / ended` (none before a flight ends).
+    pub completion_rate: Option<f64>,
+    /// Flights per outcome name (`in_progress` for those still flying).
+    pub outcomes: BTreeMap<String, usize>,
     /// Samples received.
     pub samples: u64,
     /// Sequence numbers missing.
     pub missing: u64,
-    /// Mean over flights of MWMD, metres.
+    /// Mean over all flights of MWMD, metres.
     pub mean_mwmd_m: Option<f64>,
-    /// Mean over flights of MCTD, metres.
+    /// Mean over all flights of MCTD (the paper's), metres.
     pub mean_mctd_m: Option<f64>,
+    /// Mean over completed flights of MWMD, metres.
+    pub mean_mwmd_completed_m: Option<f64>,
+    /// Mean over completed flights of MCTD, metres.
+    pub mean_mctd_completed_m: Option<f64>,
+    /// Mean over all flights of the cross-track to the nearest leg, metres.
+    pub mean_xtd_m: Option<f64>,
 }
 
 impl Aggregate {
     fn of<'a>(fl: impl Iterator<Item = &'a FlightReport> + Clone) -> Self {
+        let done = fl
+            .clone()
+            .filter(|f| f.completion.as_ref().is_some_and(|c| c.is_completed()));
+        let mut outcomes: BTreeMap<String, usize> = BTreeMap::new();
+        for f in fl.clone() {
+            *outcomes
+                .entry(f.outcome.clone().unwrap_or_else(|| "unknown".into()))
+                .or_default() += 1;
+        }
+        let flights = fl.clone().count();
+        let ended = flights - outcomes.get("in_progress").copied().unwrap_or(0);
+        let completed = done.clone().count();
         Self {
-            flights: fl.clone().count(),
-            completed: fl
-                .clone()
-                .filter(|f| f.completion.is_some_and(|c| c.is_completed()))
-                .count(),
+            flights,
+            ended,
+            completed,
+            completion_rate: (ended > 0).then(|| completed as f64 / ended as f64),
+            outcomes,
             samples: fl.clone().map(|f| f.samples).sum(),
             missing: fl.clone().map(|f| f.missing_count).sum(),
             mean_mwmd_m: mean(fl.clone().map(|f| f.mwmd_m)),
-            mean_mctd_m: mean(fl.map(|f| f.mctd_m)),
+            mean_mctd_m: mean(fl.clone().map(|f| f.mctd_m)),
+            mean_mwmd_completed_m: mean(done.clone().map(|f| f.mwmd_m)),
+            mean_mctd_completed_m: mean(done.map(|f| f.mctd_m)),
+            mean_xtd_m: mean(fl.map(|f| f.xtd_m)),
         }
+    }
+
+    /// Outcome counts other than `completed`, as `crashed 1, drifted 2` (empty when none).
+    pub fn failures(&self) -> String {
+        self.outcomes
+            .iter()
+            .filter(|(k, v)| **v > 0 && k.as_str() != "completed")
+            .map(|(k, v)| format!("{k} {v}"))
+            .collect::<Vec<_>>()
+            .join(", ")
     }
 }
 
@@ -228,7 +281,7 @@ impl FleetReport {
         let _ = writeln!(s, "flights ({}):", self.flights.len());
         let _ = writeln!(
             s,
-            "  {:<12} {:<22} {:<12} {:>7} {:>7} {:>8} {:>8} {:<10} {:<12} model",
+            "  {:<12} {:<22} {:<12} {:>7} {:>7} {:>8} {:>8} {:<15} {:<15} model",
             "drone",
             "flight",
             "route",
@@ -237,12 +290,10 @@ impl FleetReport {
             "MWMD m",
             "MCTD m",
             "state",
-            "completion"
+            "outcome"
         );
         for fl in &self.flights {
-            let comp = fl
-                .completion
-                .map_or("-".to_string(), |c| completion_word(&c).to_string());
+            let comp = fl.outcome.clone().unwrap_or_else(|| "-".to_string());
             let model = fl.models.last().map_or("-".to_string(), |m| {
                 format!(
                     "v{} {}",
@@ -252,7 +303,7 @@ impl FleetReport {
             });
             let _ = writeln!(
                 s,
-                "  {:<12} {:<22} {:<12} {:>7} {:>7} {:>8} {:>8} {:<10} {:<12} {}",
+                "  {:<12} {:<22} {:<12} {:>7} {:>7} {:>8} {:>8} {:<15} {:<15} {}",
                 fl.drone_id,
                 fl.flight_id,
                 fl.route,
@@ -276,27 +327,34 @@ impl FleetReport {
         }
         let _ = writeln!(s, "routes ({}):", self.routes.len());
         for r in &self.routes {
+            let t = &r.totals;
             let _ = writeln!(
                 s,
-                "  {:<12} flights={} completed={} MWMD={} MCTD={} missing={}",
+                "  {:<12} flights={} completed={}{} MWMD={} MCTD={} (completed flights: {} / {}) missing={}",
                 r.route,
-                r.totals.flights,
-                r.totals.completed,
-                f(r.totals.mean_mwmd_m),
-                f(r.totals.mean_mctd_m),
-                r.totals.missing
+                t.flights,
+                t.completed,
+                paren(&t.failures()),
+                f(t.mean_mwmd_m),
+                f(t.mean_mctd_m),
+                f(t.mean_mwmd_completed_m),
+                f(t.mean_mctd_completed_m),
+                t.missing
             );
         }
         let t = &self.fleet;
         let _ = writeln!(
             s,
-            "fleet: flights={} completed={} samples={} missing={} MWMD={} MCTD={} rejected={}",
+            "fleet: flights={} completed={}{} samples={} missing={} MWMD={} MCTD={} (completed flights: {} / {}) rejected={}",
             t.flights,
             t.completed,
+            paren(&t.failures()),
             t.samples,
             t.missing,
             f(t.mean_mwmd_m),
             f(t.mean_mctd_m),
+            f(t.mean_mwmd_completed_m),
+            f(t.mean_mctd_completed_m),
             self.rejected_samples
         );
         s
@@ -307,18 +365,26 @@ impl FleetReport {
         let f = |v: Option<f64>| v.map_or("–".to_string(), |x| format!("{x:.3}"));
         let mut s = String::from("# Fleet accuracy report\n\n");
         let t = &self.fleet;
-        let _ = writeln!(s, "Fleet: {} flights, {} completed, mean MWMD {} m, mean MCTD {} m, {} samples, {} missing sequence numbers, {} samples rejected.\n", t.flights, t.completed, f(t.mean_mwmd_m), f(t.mean_mctd_m), t.samples, t.missing, self.rejected_samples);
-        s.push_str("## Routes\n\n| route | flights | completed | MWMD (m) | MCTD (m) | missing |\n|---|---:|---:|---:|---:|---:|\n");
+        let _ = writeln!(s, "Fleet: {} flights, {} completed{}, mean over all flights MWMD {} m and MCTD {} m (completed flights: {} m / {} m), {} samples, {} missing sequence numbers, {} samples rejected. MCTD is the paper's (the segment between the two waypoints closest to each position).\n", t.flights, t.completed, paren(&t.failures()), f(t.mean_mwmd_m), f(t.mean_mctd_m), f(t.mean_mwmd_completed_m), f(t.mean_mctd_completed_m), t.samples, t.missing, self.rejected_samples);
+        s.push_str("## Routes\n\n| route | flights | completed | other outcomes | MWMD all (m) | MCTD all (m) | MWMD completed (m) | MCTD completed (m) | missing |\n|---|---:|---:|---|---:|---:|---:|---:|---:|\n");
         for r in &self.routes {
+            let t = &r.totals;
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {} | {} | {} |",
+                "| {} | {} | {} | {} | {} | {} | {} | {} | {} |",
                 r.route,
-                r.totals.flights,
-                r.totals.completed,
-                f(r.totals.mean_mwmd_m),
-                f(r.totals.mean_mctd_m),
-                r.totals.missing
+                t.flights,
+                t.completed,
+                if t.failures().is_empty() {
+                    "–".into()
+                } else {
+                    t.failures()
+                },
+                f(t.mean_mwmd_m),
+                f(t.mean_mctd_m),
+                f(t.mean_mwmd_completed_m),
+                f(t.mean_mctd_completed_m),
+                t.missing
             );
         }
         s.push_str("\n## Drones\n\n| drone | alive | flights | completed | MWMD (m) | MCTD (m) | missing | model |\n|---|---|---:|---:|---:|---:|---:|---|\n");
@@ -336,7 +402,7 @@ impl FleetReport {
                 d.model_sha256.as_deref().map_or("–".into(), short)
             );
         }
-        s.push_str("\n## Flights\n\n| drone | flight | route | samples | missing | MWMD (m) | MCTD (m) | state | completion | models (version sha256 from seq) |\n|---|---|---|---:|---:|---:|---:|---|---|---|\n");
+        s.push_str("\n## Flights\n\n| drone | flight | route | samples | missing | MWMD (m) | MCTD (m) | state | outcome | models (version sha256 from seq) |\n|---|---|---|---:|---:|---:|---:|---|---|---|\n");
         for fl in &self.flights {
             let models: Vec<String> = fl
                 .models
@@ -374,7 +440,9 @@ impl FleetReport {
                 f(fl.mwmd_m),
                 f(fl.mctd_m),
                 state_word(fl.state),
-                fl.completion.map_or("–", |c| completion_word(&c)),
+                fl.completion
+                    .as_ref()
+                    .map_or("–".to_string(), |c| c.describe()),
                 models.join(", ")
             );
         }
@@ -396,20 +464,24 @@ fn short(sha: &str) -> String {
     sha.chars().take(12).collect()
 }
 
-fn state_word(s: FlightState) -> &'static str {
-    match s {
-        FlightState::Flying => "flying",
-        FlightState::Failsafe => "failsafe",
-        FlightState::Done => "done",
+fn paren(s: &str) -> String {
+    if s.is_empty() {
+        String::new()
+    } else {
+        format!(" ({s})")
     }
 }
 
-fn completion_word(c: &Completion) -> &'static str {
-    match c {
-        Completion::InProgress => "in progress",
-        Completion::Completed { .. } => "completed",
-        Completion::Drifted { .. } => "drifted",
-        Completion::TimedOut { .. } => "timed out",
+/// The state's name as on the wire (`flying`, `failsafe`, `landing`, `landed_failsafe`,
+/// `crashed`, `done`).
+pub fn state_word(s: FlightState) -> &'static str {
+    match s {
+        FlightState::Flying => "flying",
+        FlightState::Failsafe => "failsafe",
+        FlightState::Landing => "landing",
+        FlightState::LandedFailsafe => "landed_failsafe",
+        FlightState::Crashed => "crashed",
+        FlightState::Done => "done",
     }
 }
 
@@ -618,7 +690,9 @@ mod tests {
                     last_command_rad: None,
                     model_sha256: Some("ab".repeat(32)),
                     model_version: Some(2),
+                    model_status: Default::default(),
                     state: FlightState::Flying,
+                    outcome: None,
                 });
             }
             flights.push(t.report(true));

@@ -370,7 +370,9 @@ mod tests {
             last_command_rad: None,
             model_sha256: None,
             model_version: None,
+            model_status: Default::default(),
             state: FlightState::Flying,
+            outcome: None,
         })
         .expect("json")
     }

@@ -80,6 +80,8 @@ pub fn sample(spec: &SimSpec, drone: &str, seq: u64) -> TelemetrySample {
         last_command_rad: Some(0.0),
         model_sha256: spec.model.as_ref().map(|m| m.1.clone()),
         model_version: spec.model.as_ref().map(|m| m.0),
+        model_status: Default::default(),
+        outcome: None,
         state: if last && spec.finish {
             FlightState::Done
         } else {
