@@ -45,7 +45,7 @@ fn non_finite_yaw_enters_failsafe_and_flies_on() {
     assert_eq!(s["commands_refused"], 3, "{s}");
     assert!(err.contains("failsafe"), "failsafe reported: {err}");
 
-    let f = skylane_controller::read_flight_log(&log).expect("log");
+    let f = skylane_flight::read_flight_log(&log).expect("log");
     assert!(!f.truncated);
     let states: Vec<FlightState> = f.telemetry.iter().map(|t| t.state).collect();
     assert_eq!(states.len(), 12);

@@ -188,7 +188,7 @@ fn lock_step_drone_flies_exactly_the_eval_flight() {
             .arg(&log)
             .env("SKYLANE_LOG", "warn"),
     );
-    let flight = skylane_controller::read_flight_log(&log).expect("drone flight log");
+    let flight = skylane_flight::read_flight_log(&log).expect("drone flight log");
     assert!(!flight.truncated);
     let drone_pos = flight.positions();
     assert!(drone_pos.len() > 40, "{} poses: {out}", drone_pos.len());
@@ -256,7 +256,7 @@ fn inference_killed_mid_flight_failsafe_then_flies_on_with_a_new_one() {
     assert_eq!(s["steps"], 64, "{s}");
     assert!(s["failsafe_entries"].as_u64() >= Some(1), "{s}");
     assert!(err.contains("failsafe"), "failsafe reported: {err}");
-    let flight = skylane_controller::read_flight_log(&log).expect("flight log");
+    let flight = skylane_flight::read_flight_log(&log).expect("flight log");
     let states: Vec<FlightState> = flight.telemetry.iter().map(|t| t.state).collect();
     // The episode after the kill is the longest run of failsafe steps (a loaded machine may
     // add a one-step hover when a fresh process answers its first frame slowly).

@@ -92,7 +92,7 @@ fn published_model_reaches_drones_flights_complete_report_matches_logs() {
         let log = std::fs::read_to_string(t.join(format!("{id}.log"))).unwrap_or_default();
         assert!(st.success(), "drone {id} failed:\n{log}");
         let s = summary(&out);
-        let yaws: Vec<String> = skylane_controller::read_flight_log(&t.join(format!("{id}.mcap")))
+        let yaws: Vec<String> = skylane_flight::read_flight_log(&t.join(format!("{id}.mcap")))
             .map(|l| {
                 l.commands
                     .iter()
@@ -126,7 +126,7 @@ fn published_model_reaches_drones_flights_complete_report_matches_logs() {
         assert_eq!(models[0]["sha256"], sha1.as_str());
         assert_eq!(models[0]["version"], 1);
         // The report's metrics, recomputed from the drone's own MCAP log.
-        let log = skylane_controller::read_flight_log(&t.join(format!("{id}.mcap"))).expect("log");
+        let log = skylane_flight::read_flight_log(&t.join(format!("{id}.mcap"))).expect("log");
         assert!(!log.truncated);
         assert_eq!(f["samples"], log.telemetry.len() as u64);
         let pts: Vec<Point2<f64>> = log
@@ -168,7 +168,7 @@ fn published_model_reaches_drones_flights_complete_report_matches_logs() {
         std::fs::read_to_string(t.join("again.log")).unwrap_or_default()
     );
     assert_eq!(summary(&out)["steps"], 8);
-    let log = skylane_controller::read_flight_log(&again).expect("log");
+    let log = skylane_flight::read_flight_log(&again).expect("log");
     assert_eq!(log.commands.len(), 8);
     assert!(log
         .telemetry
@@ -477,7 +477,7 @@ fn mid_flight_update_rollback_and_refusals_keep_flying() {
         assert_eq!(s["commands_refused"], 0, "{s}");
         // No frame dropped: from the first command on, every frame has its command, and the
         // drone never fell back to the failsafe (a swap between two frames costs none).
-        let log = skylane_controller::read_flight_log(&t.join(format!("{id}.mcap"))).expect("log");
+        let log = skylane_flight::read_flight_log(&t.join(format!("{id}.mcap"))).expect("log");
         let seqs: Vec<u64> = log.commands.iter().map(|(_, c)| c.frame_seq).collect();
         let first = seqs[0];
         assert_eq!(

@@ -17,7 +17,7 @@ use crate::cmd_fleet::{drone_command, sibling_bin, start_ground, Children};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
-use skylane_core::wire::{FlightState, HeadKind};
+use skylane_core::wire::HeadKind;
 use skylane_core::Route;
 use skylane_models::{pipeline, BackboneConfig, Store as ModelStore};
 use skylane_registry::fleet::FleetConfig;
@@ -433,10 +433,9 @@ pub fn run(a: DemoArgs) -> Result<()> {
                     .last()
                     .map(|m| format!("model v{}", m.version.unwrap_or(0)))
                     .unwrap_or_default();
-                let state = match (f.state, f.completion) {
-                    (FlightState::Done, Some(c)) if c.is_completed() => "completed".to_string(),
-                    (FlightState::Done, Some(c)) => format!("ended: {c:?}"),
-                    (s, _) => format!("{s:?}").to_lowercase(),
+                let state = match (f.state, &f.completion) {
+                    (s, Some(c)) if s.is_final() && c.is_final() => c.describe(),
+                    (s, _) => skylane_telemetry::report::state_word(s).to_string(),
                 };
                 b.set_message(format!("{state}, {model}, MCTD {}", fmt_m(f.mctd_m)));
             }
@@ -470,7 +469,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
         if let Some(rep) = query(&rt, &session) {
             update(&rep);
             let done = rep.flights.len() >= fleet.drones.len()
-                && rep.flights.iter().all(|f| f.state == FlightState::Done);
+                && rep.flights.iter().all(|f| f.state.is_final());
             report = Some(rep);
             if done {
                 break;
@@ -507,16 +506,35 @@ pub fn run(a: DemoArgs) -> Result<()> {
     let out = work.join("report");
     let w = skylane_telemetry::report::write_report(&report, &out, &routes)?;
     let completed = report.fleet.completed;
+    // Counted against the drones started: one that never reported is a flight that failed.
+    let silent: Vec<&str> = fleet
+        .drones
+        .iter()
+        .map(|d| d.id.as_str())
+        .filter(|id| !report.flights.iter().any(|f| f.drone_id == *id))
+        .collect();
     println!();
     println!(
-        "{completed} of {} flights completed the route{}.",
-        report.flights.len(),
+        "{completed} of {} flights completed the route{}{}.",
+        fleet.drones.len(),
+        if report.fleet.failures().is_empty() {
+            String::new()
+        } else {
+            format!(" ({})", report.fleet.failures())
+        },
         if stopped_early {
             " (stopped at the time limit)"
         } else {
             ""
         }
     );
+    if !silent.is_empty() {
+        println!(
+            "no telemetry at all from: {} (see the drone logs in {})",
+            silent.join(", "),
+            drone_logs.display()
+        );
+    }
     println!(
         "model: {} (registry version {}), trained on {} frames, validation loss {:.4} rad²",
         &body.artifact_sha256[..16],

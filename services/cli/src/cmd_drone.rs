@@ -657,8 +657,8 @@ pub fn bench(a: BenchDroneArgs) -> Result<()> {
 /// inference on its own thread over the real iceoryx2 services) against the backbone
 /// alone on the same frames.
 fn step_rate(a: &BenchDroneArgs, model_dir: &Path) -> Result<serde_json::Value> {
-    use skylane_controller::sim_platform::{SimCamera, SimFlight, Start};
-    use skylane_controller::{Camera, ClockMode, ControllerConfig, FailsafeConfig};
+    use skylane_controller::{ClockMode, ControllerConfig, FailsafeConfig};
+    use skylane_flight::{Camera, Motion, SimCamera, SimFlight, Start};
     use std::sync::atomic::{AtomicBool, Ordering};
     use std::sync::Arc;
     use std::time::Instant;
@@ -668,16 +668,17 @@ fn step_rate(a: &BenchDroneArgs, model_dir: &Path) -> Result<serde_json::Value> 
     let model = Arc::new(skylane_models::Model::load(model_dir).context("loading the model")?);
 
     // Baseline: the backbone alone, on frames rendered beforehand.
-    let mut cam = SimCamera::for_route(&route, a.width, a.height)?;
-    let mut motion = SimFlight::new(&route, Start::Nominal)?;
+    let world = skylane_sim::World::generate(&route)?;
+    let mut cam = SimCamera::new(&world, a.width, a.height)?;
+    let mut motion = SimFlight::new(&route, &world, Start::Nominal)?;
     let mut frames = Vec::new();
     for _ in 0..8 {
         let mut buf = vec![0u8; cam.frame_len()];
-        let p = skylane_controller::Motion::pose(&motion);
+        let p = motion.pose();
         cam.capture(&p, &mut buf)?;
         frames.push(image::RgbImage::from_raw(a.width, a.height, buf).context("frame")?);
         let dt = motion.time_step_s();
-        skylane_controller::Motion::step(&mut motion, 0.0, dt)?;
+        motion.step(0.0, dt)?;
     }
     let backbone = model.backbone().clone();
     let t0 = Instant::now();
@@ -716,7 +717,7 @@ fn step_rate(a: &BenchDroneArgs, model_dir: &Path) -> Result<serde_json::Value> 
     let (node, _) = skylane_shm::open_node("bench-e2e-controller")?;
     let fs = skylane_shm::FrameSender::for_drone(&node, &id, &channels)?;
     let cr = skylane_shm::CommandReceiver::for_drone(&node, &id, &channels)?;
-    let mut motion = SimFlight::new(&route, Start::Nominal)?;
+    let mut motion = SimFlight::new(&route, &world, Start::Nominal)?;
     let cfg = ControllerConfig {
         drone_id: id.clone(),
         flight_id: "bench".into(),
@@ -745,18 +746,21 @@ fn step_rate(a: &BenchDroneArgs, model_dir: &Path) -> Result<serde_json::Value> 
             backbone.features(&frames[i as usize % frames.len()])?;
         }
         let bb = t0.elapsed().as_secs_f64() / per_round as f64;
-        let mut motion = SimFlight::new(&route, Start::Nominal)?;
+        let mut motion = SimFlight::new(&route, &world, Start::Nominal)?;
         let t0 = Instant::now();
         let s = skylane_controller::fly(&timed, &mut cam, &mut motion, &ch, Default::default())?;
         if s.failsafe_steps > 0 {
             bail!(
                 "{} of {} timed steps were failsafe (no answer within {:?}): the figure would not be the step rate",
                 s.failsafe_steps,
-                s.steps,
+                s.flight.steps,
                 timed.failsafe.command_timeout
             );
         }
-        rounds.push((bb, t0.elapsed().as_secs_f64() / s.steps.max(1) as f64));
+        rounds.push((
+            bb,
+            t0.elapsed().as_secs_f64() / s.flight.steps.max(1) as f64,
+        ));
     }
     stop.store(true, Ordering::Relaxed);
     inf.join()

@@ -5,7 +5,8 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use skylane_core::{default_routes_dir, Route};
 use skylane_eval::{report::evaluate, EvalConfig};
-use skylane_sim::{SimCamera, World};
+use skylane_flight::SimCamera;
+use skylane_sim::World;
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -66,6 +67,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
     );
     let report = evaluate(
         &route,
+        &world,
         &a.model,
         model.clone(),
         &mut camera,
@@ -74,17 +76,17 @@ pub fn run(a: EvalArgs) -> Result<()> {
         &mut |pilot, i, _n, r| {
             bar.inc(1);
             bar.set_message(format!(
-                "{pilot} run {i}: MWMD {:.2} m, MCTD {:.2} m{}",
+                "{pilot} run {i}: {}, MWMD {:.2} m, MCTD {:.2} m",
+                r.completion.describe(),
                 r.mwmd_m,
                 r.mctd_m,
-                if r.completed { "" } else { " (not completed)" }
             ));
         },
     )?;
     bar.finish_and_clear();
     let fmt = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.2}"));
     println!(
-        "route {}  head {}  start {}  runs {}",
+        "route {}  head {}  start {}  runs {}  (MCTD: the paper's definition; means over all flights, and over completed ones)",
         report.route,
         report.head,
         if report.random_start {
@@ -92,27 +94,40 @@ pub fn run(a: EvalArgs) -> Result<()> {
         } else {
             "nominal"
         },
-        report.runs
+        report.stats.runs
     );
     println!(
-        "{:<16} {:>9} {:>9} {:>9}",
-        "pilot", "completed", "MWMD (m)", "MCTD (m)"
+        "{:<15} {:>18} {:>9} {:>9} {:>9} {:>9} {:>11}  outcomes",
+        "pilot",
+        "completed (95% CI)",
+        "MWMD all",
+        "MCTD all",
+        "MWMD cmp",
+        "MCTD cmp",
+        "MCTD p50/90"
     );
-    println!(
-        "{:<16} {:>9} {:>9} {:>9}",
-        "model",
-        format!("{}/{}", report.completed, report.runs),
-        fmt(report.mwmd_m),
-        fmt(report.mctd_m)
-    );
-    for b in &report.baselines {
+    let row = |name: &str, st: &skylane_eval::SeriesStats| {
         println!(
-            "{:<16} {:>9} {:>9} {:>9}",
-            b.pilot,
-            format!("{}/{}", b.completed, b.runs),
-            fmt(b.mwmd_m),
-            fmt(b.mctd_m)
+            "{:<15} {:>18} {:>9} {:>9} {:>9} {:>9} {:>11}  {}",
+            name,
+            format!(
+                "{}/{} ({:.0}-{:.0}%)",
+                st.completed,
+                st.runs,
+                st.completion_ci95[0] * 100.0,
+                st.completion_ci95[1] * 100.0
+            ),
+            fmt(st.mwmd_all_m),
+            fmt(st.mctd_all_m),
+            fmt(st.mwmd_m),
+            fmt(st.mctd_m),
+            format!("{}/{}", fmt(st.mctd_median_m), fmt(st.mctd_p90_m)),
+            skylane_eval::reproduce::outcome_counts(&st.outcomes),
         );
+    };
+    row("model", &report.stats);
+    for b in &report.baselines {
+        row(&b.pilot, &b.stats);
     }
     println!("report: {}", a.out.join("report.json").display());
     if let Some(p) = &report.plot {

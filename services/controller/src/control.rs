@@ -1,5 +1,7 @@
-//! The control loop: capture a frame into shared memory, wait for the yaw command that
-//! answers it, apply it (or hover in failsafe), log, publish telemetry, check completion.
+//! The drone's pilot: each step the camera renders into a shared-memory loan, the frame goes
+//! to the inference process, and the yaw command that answers it comes back — or the
+//! failsafe holds. [`fly`] runs it in the one flight loop of [`skylane_flight`], with the
+//! telemetry link as the loop's observer.
 //!
 //! ## Clocks
 //! - **Lock-step** ([`ClockMode::LockStep`]): step N waits for the command answering frame N
@@ -14,16 +16,20 @@
 //!
 //! ## Failsafe
 //! When no finite command arrives within [`FailsafeConfig::command_timeout`] (the inference
-//! process died, hangs, or answers NaN/inf), the drone holds its heading and hovers
-//! ([`Motion::hover`]), reports [`FlightState::Failsafe`] in telemetry and the log, and keeps
-//! publishing frames; as soon as a finite command answers a frame it flies on. Before the
-//! first command the wait is [`FailsafeConfig::startup_timeout`] (the model loads).
+//! process died, hangs, or answers NaN/inf), the drone holds its heading and hovers, reports
+//! [`FlightState::Failsafe`](skylane_core::wire::FlightState::Failsafe) in telemetry and the
+//! log, and keeps publishing frames; as soon as a finite command answers a frame it flies on.
+//! A failsafe that lasts longer than [`FailsafeConfig::land_after`] (wall-clock time since it
+//! began; [`skylane_core::params::FAILSAFE_LAND_AFTER_S`]) lands the drone: it descends and
+//! the flight ends `landed_failsafe`. Before the first command the wait is
+//! [`FailsafeConfig::startup_timeout`] (the model loads).
 
-use crate::flight_log::FlightLogWriter;
-use crate::platform::{Camera, Motion, PlatformError};
 use crate::telemetry::TelemetryLink;
-use skylane_core::wire::{FlightState, TelemetrySample, YawCommand, TELEMETRY_VERSION};
-use skylane_core::{Completion, FlightMetrics, OnlineMetrics, Pose, Route};
+use skylane_core::Route;
+use skylane_flight::{
+    Action, Camera, Decision, FlightLogWriter, FlightPlan, Motion, Observer, Pilot, PilotError,
+    Received, StepContext, StepRecord,
+};
 use skylane_shm::{CommandReceiver, FrameHeader, FrameSender, IpcNode, ShmError};
 use std::time::{Duration, Instant};
 
@@ -75,6 +81,8 @@ pub struct FailsafeConfig {
     pub command_timeout: Duration,
     /// Wait for the very first command.
     pub startup_timeout: Duration,
+    /// A failsafe longer than this (wall clock) lands the drone.
+    pub land_after: Duration,
 }
 
 impl Default for FailsafeConfig {
@@ -82,11 +90,12 @@ impl Default for FailsafeConfig {
         Self {
             command_timeout: DEFAULT_COMMAND_TIMEOUT,
             startup_timeout: DEFAULT_STARTUP_TIMEOUT,
+            land_after: Duration::from_secs_f64(skylane_core::params::FAILSAFE_LAND_AFTER_S),
         }
     }
 }
 
-/// Everything the loop needs besides the airframe and the channels.
+/// Everything the controller needs besides the airframe and the channels.
 #[derive(Debug, Clone)]
 pub struct ControllerConfig {
     /// The drone.
@@ -105,50 +114,30 @@ pub struct ControllerConfig {
     pub max_steps: Option<u64>,
 }
 
-/// Why the flight ended.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Outcome {
-    /// The completion rule ended it (completed, drifted, timed out).
-    Finished(Completion),
-    /// SIGINT/SIGTERM.
-    Stopped,
-    /// `max_steps` reached.
-    StepLimit,
-}
-
-/// What a flight did.
+/// What a flight did: the flight loop's summary and the failsafe's counts.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FlightSummary {
-    /// Why it ended.
-    pub outcome: Outcome,
-    /// Steps flown (including hover steps).
-    pub steps: u64,
-    /// MWMD, MCTD and completion over every logged position (the start and each step).
-    pub metrics: FlightMetrics,
+    /// The flight loop's summary (how it ended, metrics, positions).
+    pub flight: skylane_flight::FlightSummary,
     /// Times the failsafe was entered.
     pub failsafe_entries: u64,
-    /// Steps spent in failsafe.
+    /// Steps spent in failsafe (hovering or landing).
     pub failsafe_steps: u64,
     /// Commands refused: non-finite yaw, bad version, or answering another frame.
     pub commands_refused: u64,
     /// Frames published while no inference process subscribed.
     pub frames_unheard: u64,
-    /// The last pose.
-    pub final_pose: Pose,
 }
 
-/// Errors of the control loop.
+/// Errors of the controller's pilot and flight.
 #[derive(Debug, thiserror::Error)]
 pub enum ControlError {
     /// Shared memory.
     #[error(transparent)]
     Shm(#[from] ShmError),
-    /// Camera or motion.
+    /// The flight loop (camera, motion, log).
     #[error(transparent)]
-    Platform(#[from] PlatformError),
-    /// Flight log.
-    #[error(transparent)]
-    Log(#[from] crate::flight_log::FlightLogError),
+    Flight(#[from] skylane_flight::FlightError),
 }
 
 /// The iceoryx2 side of the controller.
@@ -171,317 +160,321 @@ pub struct Sinks<'a> {
     pub log: Option<&'a mut FlightLogWriter>,
 }
 
-/// A decoded command and the registry version of the model that computed it.
-type Decoded = (YawCommand, Option<u64>);
-
 enum Answer {
-    Finite(Decoded),
-    NonFinite(Decoded),
+    Finite(Received),
+    NonFinite(Received),
     None,
 }
 
-struct LoopState {
-    seq: u64,
-    time_s: f64,
-    state: FlightState,
-    last_command: Option<YawCommand>,
-    last_model_version: Option<u64>,
+/// The failsafe's state between steps.
+#[derive(Debug, Default)]
+struct Failsafe {
+    since: Option<Instant>,
+    landing: bool,
+    entries: u64,
+    steps: u64,
+}
+
+/// The pilot of a drone: frames to the inference process over iceoryx2, commands back,
+/// failsafe and landing when they stop.
+pub struct ShmPilot<'a> {
+    cfg: &'a ControllerConfig,
+    ch: &'a Channels<'a>,
+    next_tick: Instant,
     last_finite_at: Option<Instant>,
     any_command: bool,
-    failsafe_entries: u64,
-    failsafe_steps: u64,
+    failsafe: Failsafe,
     refused: u64,
     unheard: u64,
 }
 
-/// Runs one flight to its end. `camera` and `motion` are the airframe; the motion's pose at
-/// call time is the start.
-// `u64::is_multiple_of` needs Rust 1.87; the workspace's rust-version is 1.85.
-#[allow(clippy::manual_is_multiple_of)]
+impl std::fmt::Debug for ShmPilot<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ShmPilot")
+            .field("drone", &self.cfg.drone_id)
+            .field("failsafe", &self.failsafe)
+            .finish_non_exhaustive()
+    }
+}
+
+impl<'a> ShmPilot<'a> {
+    /// A pilot for one flight.
+    pub fn new(cfg: &'a ControllerConfig, ch: &'a Channels<'a>) -> Self {
+        Self {
+            cfg,
+            ch,
+            next_tick: Instant::now(),
+            last_finite_at: None,
+            any_command: false,
+            failsafe: Failsafe::default(),
+            refused: 0,
+            unheard: 0,
+        }
+    }
+
+    /// How long a frame's answer is waited for: the start-up timeout until the first
+    /// command, then the command timeout.
+    fn answer_timeout(&self) -> Duration {
+        if self.any_command {
+            self.cfg.failsafe.command_timeout
+        } else {
+            self.cfg.failsafe.startup_timeout
+        }
+    }
+
+    /// Decodes a received command (with its model's registry version and status); counts
+    /// and drops undecodable ones.
+    fn decode(&mut self, msg: &skylane_shm::CommandMsg) -> Option<Received> {
+        match msg.to_command() {
+            Ok(command) => Some(Received {
+                command,
+                model_version: msg.model_version(),
+                model_status: msg.model_status(),
+            }),
+            Err(e) => {
+                self.refused += 1;
+                tracing::warn!(error = %e, "command refused");
+                None
+            }
+        }
+    }
+
+    fn classify(&mut self, r: Received) -> Answer {
+        self.any_command = true;
+        if r.command.yaw_rad.is_finite() {
+            Answer::Finite(r)
+        } else {
+            self.refused += 1;
+            tracing::warn!(
+                frame = r.command.frame_seq,
+                yaw = r.command.yaw_rad,
+                "non-finite yaw refused"
+            );
+            Answer::NonFinite(r)
+        }
+    }
+
+    /// Lock-step: the command answering frame `seq`, or none within the timeout.
+    fn wait_lock_step(&mut self, seq: u64) -> Result<Answer, ShmError> {
+        let deadline = Instant::now() + self.answer_timeout();
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            let Some(msg) = self.ch.commands.wait(self.ch.node, left)? else {
+                return Ok(Answer::None);
+            };
+            let Some(r) = self.decode(&msg) else { continue };
+            if r.command.frame_seq == seq {
+                return Ok(self.classify(r));
+            }
+            // An answer to an earlier frame (e.g. one that came after its timeout): stale.
+            tracing::debug!(
+                want = seq,
+                got = r.command.frame_seq,
+                "stale command dropped"
+            );
+        }
+    }
+
+    /// Real time: the newest command that arrives before the next tick.
+    fn wait_real_time(&mut self) -> Result<Answer, ShmError> {
+        self.next_tick += Duration::from_secs_f64(self.cfg.time_step_s);
+        let tick = self.next_tick;
+        let mut newest: Option<Received> = None;
+        let take = |r: Received, newest: &mut Option<Received>| {
+            if newest
+                .as_ref()
+                .is_none_or(|n| r.command.frame_seq >= n.command.frame_seq)
+            {
+                *newest = Some(r);
+            }
+        };
+        loop {
+            let left = tick.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                break;
+            }
+            match self.ch.commands.wait(self.ch.node, left)? {
+                Some(msg) => {
+                    if let Some(r) = self.decode(&msg) {
+                        take(r, &mut newest);
+                    }
+                }
+                None => break,
+            }
+        }
+        // Anything already buffered.
+        while let Some(msg) = self.ch.commands.try_receive()? {
+            if let Some(r) = self.decode(&msg) {
+                take(r, &mut newest);
+            }
+        }
+        Ok(match newest {
+            Some(r) => self.classify(r),
+            None => Answer::None,
+        })
+    }
+
+    /// Publishes frame `seq` (the camera renders into the loan); in lock-step, offers it
+    /// again while no inference process hears it. `Ok(false)`: a signal arrived.
+    fn publish(
+        &mut self,
+        ctx: &StepContext<'_>,
+        camera: &mut dyn Camera,
+    ) -> Result<bool, PilotError> {
+        let (w, h) = (camera.width(), camera.height());
+        let len = camera.frame_len();
+        let header = FrameHeader::rgb8(ctx.seq, ctx.time_s, w, h);
+        let send = |camera: &mut dyn Camera| -> Result<usize, PilotError> {
+            Ok(self
+                .ch
+                .frames
+                .send_with(header, len, |buf| camera.capture(ctx.pose, buf))??)
+        };
+        let mut reached = send(camera)?;
+        if reached == 0 {
+            self.unheard += 1;
+            if self.cfg.clock == ClockMode::LockStep {
+                // Nobody listens yet (the inference process is still loading its model, or
+                // restarting): offer the same frame again until it is heard or the wait for
+                // its answer is over, so a start-up race does not cost a failsafe timeout.
+                let deadline = Instant::now() + self.answer_timeout();
+                while reached == 0 && Instant::now() < deadline {
+                    if skylane_shm::check_termination(self.ch.node).is_err() {
+                        return Ok(false);
+                    }
+                    std::thread::sleep(UNHEARD_RESEND_PERIOD);
+                    reached = send(camera)?;
+                }
+            }
+        }
+        Ok(true)
+    }
+
+    fn counts(&self) -> (u64, u64, u64, u64) {
+        (
+            self.failsafe.entries,
+            self.failsafe.steps,
+            self.refused,
+            self.unheard,
+        )
+    }
+}
+
+impl Pilot for ShmPilot<'_> {
+    fn decide(
+        &mut self,
+        ctx: &StepContext<'_>,
+        camera: &mut dyn Camera,
+    ) -> Result<Decision, PilotError> {
+        if skylane_shm::check_termination(self.ch.node).is_err() || !self.publish(ctx, camera)? {
+            return Ok(stop());
+        }
+        let answer = match self.cfg.clock {
+            ClockMode::LockStep => self.wait_lock_step(ctx.seq),
+            ClockMode::RealTime => self.wait_real_time(),
+        };
+        // SIGINT/SIGTERM seen while waiting (iceoryx2 reports a signal once).
+        let answer = match answer {
+            Err(ShmError::Terminated) => return Ok(stop()),
+            other => other?,
+        };
+        let now = Instant::now();
+        let (yaw, received, why) = match answer {
+            Answer::Finite(r) => {
+                self.last_finite_at = Some(now);
+                (Some(r.command.yaw_rad), Some(r), "")
+            }
+            Answer::NonFinite(r) => (None, Some(r), "non-finite yaw command"),
+            Answer::None => match (self.cfg.clock, self.last_finite_at) {
+                // Real time: no new command this step but a recent one: fly straight on.
+                (ClockMode::RealTime, Some(t))
+                    if now.duration_since(t) < self.cfg.failsafe.command_timeout =>
+                {
+                    (Some(0.0), None, "")
+                }
+                _ => (None, None, "no command within the timeout"),
+            },
+        };
+        let fs = &mut self.failsafe;
+        let action = match yaw {
+            // Once landing, the drone lands: commands that come back do not take off again.
+            Some(y) if !fs.landing => {
+                if fs.since.take().is_some() {
+                    tracing::info!(seq = ctx.seq, "commands are back: leaving failsafe");
+                }
+                Action::Fly(y)
+            }
+            _ => {
+                let since = *fs.since.get_or_insert_with(|| {
+                    fs.entries += 1;
+                    tracing::warn!(seq = ctx.seq, why, "failsafe: holding heading, hovering");
+                    now
+                });
+                fs.steps += 1;
+                if !fs.landing && now.duration_since(since) > self.cfg.failsafe.land_after {
+                    fs.landing = true;
+                    tracing::warn!(
+                        seq = ctx.seq,
+                        after_s = now.duration_since(since).as_secs_f64(),
+                        "failsafe outlasted its limit: landing"
+                    );
+                }
+                if fs.landing {
+                    Action::Land
+                } else {
+                    Action::Hover
+                }
+            }
+        };
+        Ok(Decision { action, received })
+    }
+}
+
+fn stop() -> Decision {
+    Decision {
+        action: Action::Stop,
+        received: None,
+    }
+}
+
+/// Publishes every step's sample on the telemetry link.
+struct Publish<'a>(Option<&'a TelemetryLink>);
+
+impl Observer for Publish<'_> {
+    fn on_step(&mut self, step: &StepRecord<'_>) {
+        if let Some(t) = self.0 {
+            t.publish(step.sample);
+        }
+    }
+}
+
+/// Flies one flight to its end with the inference process as the pilot. `camera` and
+/// `motion` are the airframe; the motion's pose at call time is the start.
 pub fn fly<C: Camera, M: Motion>(
     cfg: &ControllerConfig,
     camera: &mut C,
     motion: &mut M,
     ch: &Channels<'_>,
-    mut sinks: Sinks<'_>,
+    sinks: Sinks<'_>,
 ) -> Result<FlightSummary, ControlError> {
-    let mut metrics = OnlineMetrics::for_route(&cfg.route);
-    let mut st = LoopState {
-        seq: 0,
-        time_s: 0.0,
-        state: FlightState::Flying,
-        last_command: None,
-        last_model_version: None,
-        last_finite_at: None,
-        any_command: false,
-        failsafe_entries: 0,
-        failsafe_steps: 0,
-        refused: 0,
-        unheard: 0,
-    };
-    let mut pose = motion.pose();
-    let mut completion = metrics.push(0.0, pose.xy());
-    if let Some(log) = sinks.log.as_deref_mut() {
-        log.write_pose(0.0, &pose)?;
-    }
-    let (w, h) = (camera.width(), camera.height());
-    let len = camera.frame_len();
-    let image_every = sinks.log.as_ref().map_or(0, |l| l.config().image_every);
-    let checkpoint_every = sinks
-        .log
-        .as_ref()
-        .map_or(0, |l| l.config().checkpoint_every_steps);
-    let mut next_tick = Instant::now();
-    let outcome = 'flight: loop {
-        if completion.is_final() {
-            break Outcome::Finished(completion);
-        }
-        if cfg.max_steps.is_some_and(|m| st.seq >= m) {
-            break Outcome::StepLimit;
-        }
-        if skylane_shm::check_termination(ch.node).is_err() {
-            break Outcome::Stopped;
-        }
-        // 1. Frame N into shared memory: the camera renders into the loan.
-        let header = FrameHeader::rgb8(st.seq, st.time_s, w, h);
-        let keep_image = image_every > 0 && st.seq % image_every == 0;
-        let mut kept: Option<Vec<u8>> = None;
-        let mut send = |kept: &mut Option<Vec<u8>>| -> Result<usize, ControlError> {
-            Ok(ch.frames.send_with(header, len, |buf| {
-                camera.capture(&pose, buf)?;
-                if keep_image {
-                    *kept = Some(buf.to_vec());
-                }
-                Ok::<(), PlatformError>(())
-            })??)
-        };
-        let mut reached = send(&mut kept)?;
-        if reached == 0 {
-            st.unheard += 1;
-            if cfg.clock == ClockMode::LockStep {
-                // Nobody listens yet (the inference process is still loading its model, or
-                // restarting): offer the same frame again until it is heard or the wait for
-                // its answer is over, so a start-up race does not cost a failsafe timeout.
-                let deadline = Instant::now() + answer_timeout(cfg, &st);
-                while reached == 0 && Instant::now() < deadline {
-                    if skylane_shm::check_termination(ch.node).is_err() {
-                        break 'flight Outcome::Stopped;
-                    }
-                    std::thread::sleep(UNHEARD_RESEND_PERIOD);
-                    reached = send(&mut kept)?;
-                }
-            }
-        }
-        // 2. The answer.
-        let answer = match cfg.clock {
-            ClockMode::LockStep => wait_lock_step(cfg, ch, &mut st),
-            ClockMode::RealTime => {
-                next_tick += Duration::from_secs_f64(cfg.time_step_s);
-                wait_real_time(ch, &mut st, next_tick)
-            }
-        };
-        // SIGINT/SIGTERM seen while waiting (iceoryx2 reports a signal once).
-        let answer = match answer {
-            Err(ShmError::Terminated) => break Outcome::Stopped,
-            other => other?,
-        };
-        // 3. Apply it, or hover.
-        let now = Instant::now();
-        let yaw = match &answer {
-            Answer::Finite((c, _)) => {
-                st.last_finite_at = Some(now);
-                Some(c.yaw_rad)
-            }
-            Answer::NonFinite(_) => None,
-            Answer::None => match (cfg.clock, st.last_finite_at) {
-                // Real time: no new command this step but a recent one: fly straight on.
-                (ClockMode::RealTime, Some(t))
-                    if now.duration_since(t) < cfg.failsafe.command_timeout =>
-                {
-                    Some(0.0)
-                }
-                _ => None,
-            },
-        };
-        if let Answer::Finite((c, v)) | Answer::NonFinite((c, v)) = &answer {
-            if let Some(log) = sinks.log.as_deref_mut() {
-                log.write_command(st.time_s, c)?;
-            }
-            st.last_command = Some(c.clone());
-            st.last_model_version = *v;
-        }
-        pose = match yaw {
-            Some(y) => {
-                if st.state == FlightState::Failsafe {
-                    tracing::info!(seq = st.seq, "commands are back: leaving failsafe");
-                }
-                st.state = FlightState::Flying;
-                motion.step(y, cfg.time_step_s)?
-            }
-            None => {
-                if st.state != FlightState::Failsafe {
-                    st.failsafe_entries += 1;
-                    let why = match answer {
-                        Answer::NonFinite(_) => "non-finite yaw command",
-                        _ => "no command within the timeout",
-                    };
-                    tracing::warn!(seq = st.seq, why, "failsafe: holding heading, hovering");
-                }
-                st.state = FlightState::Failsafe;
-                st.failsafe_steps += 1;
-                motion.hover(cfg.time_step_s)?
-            }
-        };
-        st.time_s += cfg.time_step_s;
-        st.seq += 1;
-        completion = metrics.push(st.time_s, pose.xy());
-        let state = if completion.is_final() {
-            FlightState::Done
-        } else {
-            st.state
-        };
-        // 4. Report.
-        let sample = TelemetrySample {
-            format_version: TELEMETRY_VERSION,
-            drone_id: cfg.drone_id.clone(),
-            flight_id: cfg.flight_id.clone(),
-            route: cfg.route.name.clone(),
-            seq: st.seq - 1,
-            time_s: st.time_s,
-            pose,
-            last_command_rad: st.last_command.as_ref().map(|c| c.yaw_rad),
-            model_sha256: st.last_command.as_ref().map(|c| c.model_sha256.clone()),
-            model_version: st.last_model_version,
-            state,
-        };
-        if let Some(t) = sinks.telemetry {
-            t.publish(&sample);
-        }
-        if let Some(log) = sinks.log.as_deref_mut() {
-            log.write_pose(st.time_s, &pose)?;
-            log.write_telemetry(&sample)?;
-            if let Some(px) = kept {
-                log.write_image(header.time_s, w, h, &px)?;
-            }
-            if checkpoint_every > 0 && st.seq % checkpoint_every == 0 {
-                log.checkpoint()?;
-            }
-        }
-    };
-    if let Some(log) = sinks.log.as_deref_mut() {
-        log.checkpoint()?;
-    }
+    let mut plan = FlightPlan::for_route(&cfg.drone_id, &cfg.flight_id, &cfg.route);
+    plan.time_step_s = cfg.time_step_s;
+    plan.max_steps = cfg.max_steps;
+    let mut pilot = ShmPilot::new(cfg, ch);
+    let flight = skylane_flight::fly(
+        &plan,
+        camera,
+        motion,
+        &mut pilot,
+        sinks.log,
+        &mut Publish(sinks.telemetry),
+    )?;
+    let (failsafe_entries, failsafe_steps, commands_refused, frames_unheard) = pilot.counts();
     Ok(FlightSummary {
-        outcome,
-        steps: st.seq,
-        metrics: metrics.snapshot(),
-        failsafe_entries: st.failsafe_entries,
-        failsafe_steps: st.failsafe_steps,
-        commands_refused: st.refused,
-        frames_unheard: st.unheard,
-        final_pose: pose,
-    })
-}
-
-/// Decodes a received command (with its model's registry version); counts and drops
-/// undecodable ones.
-fn decode(msg: &skylane_shm::CommandMsg, st: &mut LoopState) -> Option<Decoded> {
-    match msg.to_command() {
-        Ok(c) => Some((c, msg.model_version())),
-        Err(e) => {
-            st.refused += 1;
-            tracing::warn!(error = %e, "command refused");
-            None
-        }
-    }
-}
-
-fn classify(d: Decoded, st: &mut LoopState) -> Answer {
-    st.any_command = true;
-    let c = &d.0;
-    if c.yaw_rad.is_finite() {
-        Answer::Finite(d)
-    } else {
-        st.refused += 1;
-        tracing::warn!(
-            frame = c.frame_seq,
-            yaw = c.yaw_rad,
-            "non-finite yaw refused"
-        );
-        Answer::NonFinite(d)
-    }
-}
-
-/// How long a frame's answer is waited for: the start-up timeout until the first command,
-/// then the command timeout.
-fn answer_timeout(cfg: &ControllerConfig, st: &LoopState) -> Duration {
-    if st.any_command {
-        cfg.failsafe.command_timeout
-    } else {
-        cfg.failsafe.startup_timeout
-    }
-}
-
-/// Lock-step: the command answering frame `st.seq`, or none within the timeout.
-fn wait_lock_step(
-    cfg: &ControllerConfig,
-    ch: &Channels<'_>,
-    st: &mut LoopState,
-) -> Result<Answer, ShmError> {
-    let deadline = Instant::now() + answer_timeout(cfg, st);
-    loop {
-        let left = deadline.saturating_duration_since(Instant::now());
-        let Some(msg) = ch.commands.wait(ch.node, left)? else {
-            return Ok(Answer::None);
-        };
-        let Some(d) = decode(&msg, st) else { continue };
-        if d.0.frame_seq == st.seq {
-            return Ok(classify(d, st));
-        }
-        // An answer to an earlier frame (e.g. one that came after its timeout): stale.
-        tracing::debug!(want = st.seq, got = d.0.frame_seq, "stale command dropped");
-    }
-}
-
-/// Real time: the newest command that arrives before `tick`.
-fn wait_real_time(
-    ch: &Channels<'_>,
-    st: &mut LoopState,
-    tick: Instant,
-) -> Result<Answer, ShmError> {
-    let mut newest: Option<Decoded> = None;
-    loop {
-        let left = tick.saturating_duration_since(Instant::now());
-        if left.is_zero() {
-            break;
-        }
-        match ch.commands.wait(ch.node, left)? {
-            Some(msg) => {
-                if let Some(d) = decode(&msg, st) {
-                    if newest
-                        .as_ref()
-                        .is_none_or(|n| d.0.frame_seq >= n.0.frame_seq)
-                    {
-                        newest = Some(d);
-                    }
-                }
-            }
-            None => break,
-        }
-    }
-    // Anything already buffered.
-    while let Some(msg) = ch.commands.try_receive()? {
-        if let Some(d) = decode(&msg, st) {
-            if newest
-                .as_ref()
-                .is_none_or(|n| d.0.frame_seq >= n.0.frame_seq)
-            {
-                newest = Some(d);
-            }
-        }
-    }
-    Ok(match newest {
-        Some(c) => classify(c, st),
-        None => Answer::None,
+        flight,
+        failsafe_entries,
+        failsafe_steps,
+        commands_refused,
+        frames_unheard,
     })
 }

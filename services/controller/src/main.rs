@@ -4,12 +4,14 @@
 
 use anyhow::{Context, Result};
 use clap::{Parser, ValueEnum};
-use skylane_controller::sim_platform::{SimCamera, SimFlight, Start};
 use skylane_controller::{
-    fly, Channels, ClockMode, ControllerConfig, FailsafeConfig, FlightInfo, FlightLogConfig,
-    FlightLogWriter, Outcome, Sinks, TelemetryConfig, TelemetryLink,
+    fly, Channels, ClockMode, ControllerConfig, FailsafeConfig, Sinks, TelemetryConfig,
+    TelemetryLink,
 };
 use skylane_core::{default_routes_dir, params, Route};
+use skylane_flight::{
+    unix_ns, Ended, FlightInfo, FlightLogConfig, FlightLogWriter, SimCamera, SimFlight, Start,
+};
 use skylane_shm::{ChannelConfig, CommandReceiver, FrameSender};
 use std::path::PathBuf;
 use std::time::Duration;
@@ -46,7 +48,7 @@ struct Args {
     #[arg(long)]
     log: Option<PathBuf>,
     /// Log one camera frame in this many (0: none).
-    #[arg(long, default_value_t = skylane_controller::flight_log::DEFAULT_IMAGE_EVERY)]
+    #[arg(long, default_value_t = skylane_flight::log::DEFAULT_IMAGE_EVERY)]
     image_every: u64,
     /// Zenoh endpoint of the ground to connect to (repeatable).
     #[arg(long, default_value = skylane_controller::telemetry::DEFAULT_CONNECT)]
@@ -67,6 +69,9 @@ struct Args {
     /// Wait for the first command (model load), seconds.
     #[arg(long, default_value_t = skylane_controller::control::DEFAULT_STARTUP_TIMEOUT.as_secs())]
     startup_timeout_s: u64,
+    /// A failsafe longer than this lands the drone, seconds.
+    #[arg(long, default_value_t = params::FAILSAFE_LAND_AFTER_S)]
+    land_after_s: f64,
     /// Stop after this many steps.
     #[arg(long)]
     max_steps: Option<u64>,
@@ -86,6 +91,7 @@ struct Args {
 }
 
 fn main() -> std::process::ExitCode {
+    skylane_sim::prepare_headless_process();
     tracing_subscriber::fmt()
         .with_env_filter(
             EnvFilter::try_from_env("SKYLANE_LOG").unwrap_or_else(|_| EnvFilter::new("info")),
@@ -106,13 +112,17 @@ fn main() -> std::process::ExitCode {
 fn run(a: Args) -> Result<()> {
     let dir = a.routes_dir.clone().unwrap_or_else(default_routes_dir);
     let route = Route::resolve(&a.route, &dir).with_context(|| format!("route {}", a.route))?;
-    let start = a.start_seed.map_or(Start::Nominal, Start::Random);
+    let start = Start::from_seed(a.start_seed);
     let flight_id = a
         .flight_id
         .clone()
-        .unwrap_or_else(|| format!("{}-{}", a.id, skylane_controller::unix_ns() / 1_000_000_000));
-    let mut motion = SimFlight::new(&route, start).context("simulated flight")?;
-    let mut camera = SimCamera::for_route(&route, a.width, a.height).context("simulated camera")?;
+        .unwrap_or_else(|| format!("{}-{}", a.id, unix_ns() / 1_000_000_000));
+    let world = skylane_sim::World::generate(&route).context("world")?;
+    let mut motion = SimFlight::new(&route, &world, start).context("simulated flight")?;
+    let mut camera = SimCamera::new(&world, a.width, a.height).context("simulated camera")?;
+    if !(a.land_after_s.is_finite() && a.land_after_s >= 0.0) {
+        anyhow::bail!("--land-after-s must be a non-negative number of seconds");
+    }
     let channels = ChannelConfig {
         max_frame_bytes: a.width as usize * a.height as usize * 3,
         ..ChannelConfig::default()
@@ -150,6 +160,7 @@ fn run(a: Args) -> Result<()> {
                 .command_timeout_ms
                 .map_or(clock.default_command_timeout(), Duration::from_millis),
             startup_timeout: Duration::from_secs(a.startup_timeout_s),
+            land_after: Duration::from_secs_f64(a.land_after_s),
         },
         max_steps: a.max_steps,
     };
@@ -158,14 +169,14 @@ fn run(a: Args) -> Result<()> {
             FlightLogWriter::create(
                 p,
                 &FlightInfo {
-                    log_version: skylane_controller::flight_log::FLIGHT_LOG_VERSION,
+                    log_version: skylane_flight::log::FLIGHT_LOG_VERSION,
                     drone_id: a.id.clone(),
                     flight_id: flight_id.clone(),
                     route_toml: route.to_toml(),
                     clock: clock.name().to_string(),
                     time_step_s: cfg.time_step_s,
-                    start: skylane_controller::Motion::pose(&motion),
-                    start_unix_ns: skylane_controller::unix_ns(),
+                    start: skylane_flight::Motion::pose(&motion),
+                    start_unix_ns: unix_ns(),
                 },
                 FlightLogConfig {
                     image_every: a.image_every,
@@ -197,10 +208,11 @@ fn run(a: Args) -> Result<()> {
         None => None,
     };
     let tstats = telemetry.map(|t| t.close(Duration::from_secs_f64(a.telemetry_linger_s.max(0.0))));
-    let outcome = match summary.outcome {
-        Outcome::Finished(c) => serde_json::to_value(c)?,
-        Outcome::Stopped => serde_json::json!({"status": "stopped"}),
-        Outcome::StepLimit => serde_json::json!({"status": "step_limit"}),
+    let m = &summary.flight.metrics;
+    let outcome = match summary.flight.ended {
+        Ended::Judged => serde_json::to_value(&m.completion)?,
+        Ended::Stopped => serde_json::json!({"status": "stopped"}),
+        Ended::StepLimit => serde_json::json!({"status": "step_limit"}),
     };
     let out = serde_json::json!({
         "drone_id": a.id,
@@ -208,9 +220,11 @@ fn run(a: Args) -> Result<()> {
         "route": route.name,
         "clock": clock.name(),
         "outcome": outcome,
-        "steps": summary.steps,
-        "mwmd_m": summary.metrics.mwmd_m,
-        "mctd_m": summary.metrics.mctd_m,
+        "steps": summary.flight.steps,
+        "mwmd_m": m.mwmd_m,
+        "mctd_m": m.mctd_m,
+        "xtd_m": m.xtd_m,
+        "waypoints_passed": m.waypoints_passed,
         "failsafe_entries": summary.failsafe_entries,
         "failsafe_steps": summary.failsafe_steps,
         "commands_refused": summary.commands_refused,
@@ -221,6 +235,6 @@ fn run(a: Args) -> Result<()> {
         "log": log_path,
     });
     println!("{out}");
-    tracing::info!(steps = summary.steps, "flight over");
+    tracing::info!(steps = summary.flight.steps, "flight over");
     Ok(())
 }

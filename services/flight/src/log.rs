@@ -1,4 +1,5 @@
-//! The drone's flight log: an MCAP file with Foxglove schemas, written as the flight goes.
+//! The flight log: an MCAP file with Foxglove schemas, written as the flight goes. The one
+//! layout of every flight, flown by `skylane eval` or by a drone's controller.
 //!
 //! Poses are encoded by `skylane-dataset`'s helpers, exactly as in training datasets.
 //!
@@ -42,8 +43,17 @@ pub const TOPIC_TELEMETRY: &str = "/drone/telemetry";
 pub const TOPIC_IMAGE: &str = "/camera/image";
 /// Coordinate frame of the poses.
 pub const WORLD_FRAME: &str = skylane_dataset::msgs::WORLD_FRAME;
-/// Version of the flight-log layout (topics and payloads above), in the MCAP metadata.
-pub const FLIGHT_LOG_VERSION: u32 = 1;
+/// Version of the flight-log layout (topics and payloads above), in the MCAP metadata
+/// (2: telemetry samples of `TELEMETRY_VERSION` 2, written by eval and drones alike).
+pub const FLIGHT_LOG_VERSION: u32 = 2;
+
+/// Nanoseconds since the Unix epoch, now (0 if the clock is before 1970).
+pub fn unix_ns() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0)
+}
 
 /// Default target size of one chunk, bytes (small, so a power cut loses little).
 pub const DEFAULT_CHUNK_BYTES: u64 = 64 * 1024;
@@ -87,7 +97,7 @@ pub struct FlightInfo {
     pub flight_id: String,
     /// The route, as TOML in the route-file schema.
     pub route_toml: String,
-    /// "lock-step" or "real-time".
+    /// "eval" (simulated, in one process), "lock-step" or "real-time" (a drone's clocks).
     pub clock: String,
     /// Simulation step, seconds.
     pub time_step_s: f64,
@@ -215,7 +225,7 @@ impl FlightLogWriter {
         let file = File::create(path).map_err(io)?;
         let mut writer = WriteOptions::new()
             .profile("")
-            .library(concat!("skylane-controller ", env!("CARGO_PKG_VERSION")))
+            .library(concat!("skylane-flight ", env!("CARGO_PKG_VERSION")))
             .compression(None::<Compression>)
             .chunk_size(Some(cfg.chunk_bytes))
             .disable_seeking(true)
@@ -305,7 +315,7 @@ impl FlightLogWriter {
             channel_id,
             sequence: self.seq,
             log_time: t,
-            publish_time: crate::unix_ns(),
+            publish_time: unix_ns(),
         };
         self.seq = self.seq.wrapping_add(1);
         self.writer()?
@@ -552,7 +562,9 @@ mod tests {
                 last_command_rad: Some(0.01),
                 model_sha256: None,
                 model_version: None,
+                model_status: Default::default(),
                 state: FlightState::Flying,
+                outcome: None,
             })
             .expect("tel");
             if i % 8 == 0 {
