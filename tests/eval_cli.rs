@@ -126,7 +126,9 @@ fn eval_report_matches_its_flight_logs_and_refuses_another_routes_model() {
         oracle["mwmd_m"].as_f64().expect("oracle mwmd"),
         oracle["mctd_m"].as_f64().expect("oracle mctd"),
     );
-    assert!(om < 0.6 && oc < 0.4, "oracle MWMD {om} MCTD {oc}");
+    // From a random start up to 1.4 m off a 35 m route, the first metres weigh in the
+    // paper's MCTD (the segment between the two closest waypoints, not the nearest leg).
+    assert!(om < 0.6 && oc < 0.6, "oracle MWMD {om} MCTD {oc}");
 
     // The model of route A flown on route B is refused, naming both routes.
     let refused = skylane()
@@ -150,4 +152,73 @@ fn eval_report_matches_its_flight_logs_and_refuses_another_routes_model() {
         err.contains("eval-e2e-a") && err.contains("eval-e2e-b"),
         "error names both routes: {err}"
     );
+}
+
+/// `skylane reproduce` on a short route with a tiny plan: the page is written from the work
+/// folder, a second run reuses every evaluation, and an evaluation recorded as flown by
+/// other code is flown again.
+#[test]
+fn reproduce_reuses_only_evaluations_of_this_code() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let route = dir.path().join("a.toml");
+    std::fs::write(&route, ROUTE_A).expect("route");
+    let work = dir.path().join("work");
+    let page = dir.path().join("docs/results.md");
+    let args = [
+        "reproduce",
+        "--routes",
+        s(&route),
+        "--fresh",
+        "none",
+        "--heads",
+        "fcnn",
+        "--aux-paths",
+        "1",
+        "--epochs",
+        "2",
+        "--width",
+        "128",
+        "--height",
+        "72",
+        "--runs",
+        "1",
+        "--work",
+        s(&work),
+        "--results",
+        s(&page),
+    ];
+    let first = skylane().args(args).output().expect("run skylane");
+    let err = String::from_utf8_lossy(&first.stderr);
+    assert!(first.status.success(), "reproduce: {err}");
+    assert!(
+        !err.contains("XDG_RUNTIME_DIR"),
+        "a headless run prints no display-probe errors: {err}"
+    );
+    let out = String::from_utf8_lossy(&first.stdout);
+    assert!(out.contains("flew 2 evaluation(s)"), "{out}");
+    let text = std::fs::read_to_string(&page).expect("page");
+    assert!(text.contains("| eval-e2e-a | fcnn | nominal |"), "{text}");
+    assert!(text.contains("| eval-e2e-a | fcnn | random |"), "{text}");
+    assert!(text.contains("Command: `skylane reproduce"), "{text}");
+
+    let again = run_ok(&args);
+    assert!(again.contains("flew 0 evaluation(s)"), "{again}");
+
+    // Another code version flew the nominal evaluation: it is flown again, the other kept.
+    let key = std::fs::read_dir(work.join("eval"))
+        .expect("eval dir")
+        .flatten()
+        .next()
+        .expect("a configuration")
+        .path();
+    let report = key.join("eval-e2e-a-fcnn-nominal/report.json");
+    let mut r: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&report).expect("report")).expect("json");
+    r["code"]["flight_code_sha256"] = serde_json::json!("0".repeat(64));
+    std::fs::write(&report, serde_json::to_vec(&r).expect("json")).expect("write");
+    let third = run_ok(&args);
+    assert!(third.contains("flew 1 evaluation(s)"), "{third}");
+    let r: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&report).expect("report")).expect("json");
+    assert_ne!(r["code"]["flight_code_sha256"], "0".repeat(64));
 }

@@ -1,8 +1,8 @@
-//! `skylane route info|check`.
+//! `skylane route info|check|new`.
 
 use anyhow::{Context, Result};
 use clap::Subcommand;
-use skylane_core::{default_routes_dir, Route};
+use skylane_core::{default_routes_dir, Route, WorldKind, WorldSpec};
 use std::path::PathBuf;
 
 /// Route subcommands.
@@ -25,6 +25,34 @@ pub enum RouteCmd {
         #[arg(required = true)]
         files: Vec<PathBuf>,
     },
+    /// Make a fresh random route (a few legs of tens of metres, turns of 30–120°, never
+    /// crossing itself) from a seed, to check a setting on a route it was not chosen on.
+    New {
+        /// The route's name (default: `fresh-<world>-<seed>`).
+        #[arg(long)]
+        name: Option<String>,
+        /// The world kind.
+        #[arg(long, value_enum, default_value = "blocks")]
+        world: WorldArg,
+        /// Seed of the route and of its world.
+        #[arg(long)]
+        seed: u64,
+        /// Number of legs.
+        #[arg(long, default_value_t = skylane_sim::route_gen::RouteGenParams::default().legs)]
+        legs: usize,
+        /// The route file to write (refuses to overwrite one).
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+/// World kinds on the command line.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum WorldArg {
+    /// Abstract coloured boxes on a flat floor.
+    Blocks,
+    /// Terrain, lakes, trees, boulders and cabins.
+    Landscape,
 }
 
 /// Runs a route subcommand.
@@ -58,6 +86,49 @@ pub fn run(cmd: RouteCmd) -> Result<()> {
                     r.sac_rad()
                 );
             }
+            Ok(())
+        }
+        RouteCmd::New {
+            name,
+            world,
+            seed,
+            legs,
+            out,
+        } => {
+            let kind = match world {
+                WorldArg::Blocks => WorldKind::Blocks,
+                WorldArg::Landscape => WorldKind::Landscape,
+            };
+            let name = name.unwrap_or_else(|| format!("fresh-{kind}-{seed}"));
+            let params = skylane_sim::route_gen::RouteGenParams {
+                legs,
+                ..Default::default()
+            };
+            let r = skylane_sim::route_gen::random_route(
+                &name,
+                WorldSpec { kind, seed },
+                seed,
+                &params,
+            )?;
+            if out.exists() {
+                anyhow::bail!("{} exists: not overwriting it", out.display());
+            }
+            std::fs::write(
+                &out,
+                format!(
+                    "# Made by `skylane route new --world {kind} --seed {seed} --legs {legs}`.\n{}",
+                    r.to_toml()
+                ),
+            )
+            .with_context(|| format!("writing {}", out.display()))?;
+            println!(
+                "{}: {} waypoints, length {:.2} m, SAC {:.2} rad -> {}",
+                r.name,
+                r.waypoints.len(),
+                r.length_m(),
+                r.sac_rad(),
+                out.display()
+            );
             Ok(())
         }
         RouteCmd::Check { files } => {

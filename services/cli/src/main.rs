@@ -76,6 +76,7 @@ enum Command {
 }
 
 fn main() -> std::process::ExitCode {
+    skylane_sim::prepare_headless_process();
     tracing_subscriber::fmt()
         .with_env_filter(
             EnvFilter::try_from_env("SKYLANE_LOG").unwrap_or_else(|_| EnvFilter::new("warn")),

@@ -1,17 +1,22 @@
 //! # skylane-eval
 //!
-//! Closed-loop evaluation in the simulator, measured the way the paper's Table 2 is: the
-//! drone starts at the route's first waypoint (or displaced, with `random_start`), and each
-//! step the camera renders a frame, a [`Pilot`] answers with a yaw command, and the
-//! simulator moves the drone; the flight ends by the core crate's completion rule.
+//! Closed-loop evaluation in the simulator, measured the way the paper's Table 2 is, and the
+//! whole experiment of `skylane reproduce`. The drone starts at the route's first waypoint
+//! (or displaced, with `random_start`), and each step of the one flight loop
+//! ([`skylane_flight::fly`]) the camera renders a frame, a [`Pilot`] answers with a yaw
+//! command, the simulator moves the drone and tests it against the world; the flight ends by
+//! the core crate's strict completion rule (every waypoint in order, no collision, no drift,
+//! in time).
 //!
 //! ```text
 //! Route ─▶ World ─▶ SimCamera ──frame──▶ Pilot (model | oracle | dead reckoning)
 //!             ▲                                 │ yaw
-//!             └──────── SimMotion ◀─────────────┘
-//!                          │ pose
-//!                          ├─▶ OnlineMetrics (MWMD, MCTD, completion)
-//!                          └─▶ flight log (MCAP: /drone/pose, /command)
+//!             └──────── SimFlight ◀─────────────┘   (collisions: skylane_sim::Collider)
+//!                          │ pose, contact
+//!                          ├─▶ OnlineMetrics (MWMD, MCTD, XTD, waypoints, outcome)
+//!                          └─▶ flight log (MCAP, the drones' layout)
+//! report: per run → SeriesStats (completion rate + Wilson CI, outcomes, means, p50/p90)
+//! reproduce: plan → datasets → models → evaluations (cached by code version) → results page
 //! ```
 //!
 //! Baselines bracket every figure: the [`OraclePilot`] steers with the true pose (the best
@@ -21,11 +26,33 @@
 pub mod pilots;
 pub mod plot;
 pub mod report;
+pub mod reproduce;
 pub mod run;
+pub mod stats;
 
 pub use pilots::{DeadReckoningPilot, ModelPilot, Observation, OraclePilot, Pilot};
-pub use report::{EvalReport, PilotReport, RunReport};
-pub use run::{fly, start_pose, EvalConfig, FlightOutcome};
+pub use report::{EvalReport, PilotReport, RunReport, SeriesStats};
+pub use run::{fly, start_pose, EvalConfig, FlightOutcome, Judge};
+
+/// The code that flies and judges an evaluation, recorded in every report.
+#[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct CodeVersion {
+    /// sha256 over the sources of the simulator, the flight loop, eval, the core's metrics,
+    /// labels, parameters and routes, and the models' inference code (see `build.rs`). Two
+    /// evaluations with equal digests were flown by the same code.
+    pub flight_code_sha256: String,
+    /// The git commit the binary was built from (`+dirty`: with uncommitted changes to those
+    /// sources).
+    pub git_commit: String,
+}
+
+/// This build's [`CodeVersion`].
+pub fn code_version() -> CodeVersion {
+    CodeVersion {
+        flight_code_sha256: env!("SKYLANE_FLIGHT_CODE_SHA256").to_string(),
+        git_commit: env!("SKYLANE_GIT_COMMIT").to_string(),
+    }
+}
 
 /// Errors of closed-loop evaluation.
 #[derive(Debug, thiserror::Error)]
@@ -36,9 +63,15 @@ pub enum EvalError {
     /// The model failed to load or run.
     #[error(transparent)]
     Model(#[from] skylane_models::ModelError),
-    /// Writing the flight log failed.
+    /// The flight loop failed (camera, motion, flight log).
     #[error(transparent)]
-    Log(#[from] skylane_dataset::DatasetError),
+    Flight(#[from] skylane_flight::FlightError),
+    /// Camera or motion failed outside a flight.
+    #[error(transparent)]
+    Platform(#[from] skylane_flight::PlatformError),
+    /// The flight log failed.
+    #[error(transparent)]
+    Log(#[from] skylane_flight::FlightLogError),
     /// File-system error on a named path.
     #[error("{path}: {source}")]
     Io {

@@ -1,0 +1,735 @@
+//! `skylane reproduce`: the paper's experiment end to end, and the results page written from
+//! what it leaves in its work folder.
+//!
+//! For every route (the four of Table 1 and a route made fresh from a seed, which no
+//! setting was chosen on), with **one setting for every route** ([`Settings`]):
+//! collect the navigation envelope (MCAP) → train each head on the frozen backbone's
+//! features → fly each model from the nominal start and from [`defaults::RANDOM_RUNS`]
+//! random starts, beside the oracle and dead-reckoning baselines, under the strict judge.
+//! Everything is kept and reused:
+//!
+//! ```text
+//! WORK/routes/<fresh>.toml                       the generated check route
+//! WORK/datasets/<route>-<W>x<H>-k<K>-j<m>m<rad>rad-s<seed>.mcap
+//! WORK/models/<config>/<route>-<head>/            model artifacts     (config = <W>x<H>-<backbone id>)
+//! WORK/eval/<config>/<route>-<head>-<start>/      report.json, flight logs, flights.png
+//! WORK/runs/<config>.json                         settings, command, invocations, wall time
+//! ```
+//!
+//! A dataset is reused when it holds the route as it is now; a model when its manifest
+//! records this dataset, head, epochs, input size, frame stride and backbone; an evaluation
+//! only when the model, the route file, the settings and the code version of the flight
+//! ([`crate::code_version`]) all match — otherwise it is flown again. The page
+//! ([`page::write`]) is written whole from the work folder: every configuration run so far,
+//! its tables, distributions, plots, settings, command, wall time and the code version that
+//! flew each evaluation.
+
+pub mod page;
+pub mod paper;
+
+use crate::report::{evaluate, EvalReport};
+use crate::{code_version, EvalConfig, EvalError};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::{Deserialize, Serialize};
+use skylane_core::wire::HeadKind;
+use skylane_core::{Route, WorldKind, WorldSpec};
+use skylane_models::{pipeline, BackboneConfig, Store};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+/// The settings `skylane reproduce` runs with unless told otherwise: one for every route.
+pub mod defaults {
+    use skylane_core::params;
+
+    /// The routes of the paper's Table 1.
+    pub const ROUTES: [&str; 4] = ["blocks-1", "blocks-2", "landscape-3", "landscape-4"];
+    /// The check route, made fresh by [`skylane_sim::route_gen`] from this seed (its world's
+    /// seed too) in the Blocks world; no setting was ever chosen on it.
+    pub const FRESH_ROUTE_SEED: u64 = 20_261_216;
+    /// Envelope paths besides the optimal one (the paper's 16).
+    pub const AUX_PATHS: usize = params::ENVELOPE_AUX_PATHS;
+    /// Camera and backbone input width. The paper's is 512 ([`params::IMAGE_WIDTH`]); the
+    /// full table at 512x288 costs about 16x the backbone time, so the default run is at a
+    /// quarter of each side and `--width 512 --height 288` runs the paper's input.
+    pub const WIDTH: u32 = 128;
+    /// Camera and backbone input height (see [`WIDTH`]).
+    pub const HEIGHT: u32 = 72;
+    /// Training epochs (the paper's 100).
+    pub const EPOCHS: usize = params::EPOCHS;
+    /// The FCNN trains on every 3rd frame of each path (0.75 m apart; a 90° turn at 1 rad/s
+    /// still leaves two frames per corner and path).
+    pub const FCNN_FRAME_STRIDE: u32 = 3;
+    /// The GRU heads train on windows of consecutive frames, as they fly.
+    pub const GRU_FRAME_STRIDE: u32 = 1;
+    /// Envelope waypoint jitter, metres per axis, for every route. Wider than the paper's
+    /// U[-1, 1] m ([`params::ENVELOPE_POSITION_JITTER_M`]): with the paper's envelope a model
+    /// only ever sees headings within about ±0.15 rad of the path on a leg and never learns
+    /// to come back from further off (blocks-2's random start drifted away with it). Objects
+    /// keep 4 m from the legs, so the paths still never touch one.
+    pub const POSITION_JITTER_M: f64 = 2.0;
+    /// Envelope heading jitter, radians, for every route (the paper's is
+    /// [`params::ENVELOPE_HEADING_JITTER_RAD`] = 0.1; see [`POSITION_JITTER_M`]).
+    pub const HEADING_JITTER_RAD: f64 = 0.3;
+    /// Seed of the envelope (the datasets).
+    pub const COLLECT_SEED: u64 = 0;
+    /// Random starts per route and head.
+    pub const RANDOM_RUNS: usize = 5;
+    /// Seed of the random starts (run `i` starts from seed `START_SEED + i`).
+    pub const START_SEED: u64 = 0;
+}
+
+/// One configuration of the experiment: the same for every route.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Settings {
+    /// Routes by name (under the routes folder) or file.
+    pub routes: Vec<String>,
+    /// Seeds of fresh check routes (Blocks world), generated into the work folder.
+    pub fresh_seeds: Vec<u64>,
+    /// Heads trained and flown on every route.
+    pub heads: Vec<HeadKind>,
+    /// Envelope paths besides the optimal one.
+    pub aux_paths: usize,
+    /// Camera and backbone input width, pixels.
+    pub width: u32,
+    /// Camera and backbone input height, pixels.
+    pub height: u32,
+    /// The backbone: `None` for the store's default, else its sha256.
+    pub backbone: Option<String>,
+    /// Training epochs.
+    pub epochs: usize,
+    /// FCNN frame stride.
+    pub fcnn_frame_stride: u32,
+    /// GRU frame stride.
+    pub gru_frame_stride: u32,
+    /// Envelope waypoint jitter, metres per axis.
+    pub position_jitter_m: f64,
+    /// Envelope heading jitter, radians.
+    pub heading_jitter_rad: f64,
+    /// Seed of the envelope.
+    pub collect_seed: u64,
+    /// Random starts per route and head (besides the one nominal start).
+    pub random_runs: usize,
+    /// Seed of the random starts.
+    pub start_seed: u64,
+}
+
+impl Default for Settings {
+    fn default() -> Self {
+        use defaults as d;
+        Self {
+            routes: d::ROUTES.iter().map(|s| s.to_string()).collect(),
+            fresh_seeds: vec![d::FRESH_ROUTE_SEED],
+            heads: vec![
+                HeadKind::Fcnn,
+                HeadKind::Gru { steps: 2 },
+                HeadKind::Gru { steps: 4 },
+            ],
+            aux_paths: d::AUX_PATHS,
+            width: d::WIDTH,
+            height: d::HEIGHT,
+            backbone: None,
+            epochs: d::EPOCHS,
+            fcnn_frame_stride: d::FCNN_FRAME_STRIDE,
+            gru_frame_stride: d::GRU_FRAME_STRIDE,
+            position_jitter_m: d::POSITION_JITTER_M,
+            heading_jitter_rad: d::HEADING_JITTER_RAD,
+            collect_seed: d::COLLECT_SEED,
+            random_runs: d::RANDOM_RUNS,
+            start_seed: d::START_SEED,
+        }
+    }
+}
+
+impl Settings {
+    /// Refuses settings that cannot run, naming the setting.
+    pub fn validate(&self) -> Result<(), EvalError> {
+        let bad = |m: String| Err(EvalError::Config(m));
+        if self.routes.is_empty() && self.fresh_seeds.is_empty() {
+            return bad("no routes to fly (give --routes, or keep the fresh check route)".into());
+        }
+        if self.heads.is_empty() {
+            return bad("no heads to train (--heads)".into());
+        }
+        if self.width < 32 || self.height < 32 {
+            return bad(format!(
+                "input {}x{} is too small: VGG-16 needs at least 32x32",
+                self.width, self.height
+            ));
+        }
+        if self.epochs == 0 || self.fcnn_frame_stride == 0 || self.gru_frame_stride == 0 {
+            return bad("--epochs and the frame strides must be at least 1".into());
+        }
+        if self.random_runs == 0 {
+            return bad("--runs must be at least 1".into());
+        }
+        let j = skylane_sim::EnvelopeJitter {
+            position_m: self.position_jitter_m,
+            heading_rad: self.heading_jitter_rad,
+        };
+        skylane_sim::collect::validate_jitter(&j).map_err(|e| EvalError::Config(e.to_string()))
+    }
+
+    /// The frame stride a head trains on.
+    pub fn frame_stride(&self, head: HeadKind) -> u32 {
+        match head {
+            HeadKind::Fcnn => self.fcnn_frame_stride,
+            HeadKind::Gru { .. } => self.gru_frame_stride,
+        }
+    }
+}
+
+/// Where one configuration's results live: `<W>x<H>-<backbone id>`.
+pub fn config_key(width: u32, height: u32, backbone_id: &str) -> String {
+    format!("{width}x{height}-{backbone_id}")
+}
+
+/// One invocation of `reproduce` on a configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Invocation {
+    /// When it started, seconds since the Unix epoch.
+    pub started_unix_s: u64,
+    /// Wall time, seconds.
+    pub wall_s: f64,
+    /// Datasets collected.
+    pub collected: usize,
+    /// Models trained.
+    pub trained: usize,
+    /// Evaluations flown (the others were reused).
+    pub flown: usize,
+}
+
+/// A route as flown by a configuration (Table 1).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RouteRow {
+    /// Name.
+    pub name: String,
+    /// World kind.
+    pub world: WorldKind,
+    /// Frames in its dataset.
+    pub images: usize,
+    /// Length, metres.
+    pub length_m: f64,
+    /// Sum of Angle Change, radians.
+    pub sac_rad: f64,
+    /// A fresh check route (not among the paper's).
+    pub fresh: bool,
+    /// sha256 of the route file (TOML) flown.
+    pub route_sha256: String,
+}
+
+/// `WORK/runs/<config>.json`: what a configuration is and what was run of it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunRecord {
+    /// The configuration's key.
+    pub key: String,
+    /// Its settings.
+    pub settings: Settings,
+    /// The command that runs it again.
+    pub command: String,
+    /// The backbone's id.
+    pub backbone_id: String,
+    /// The backbone's sha256.
+    pub backbone_sha256: String,
+    /// The routes, as flown.
+    pub routes: Vec<RouteRow>,
+    /// Every invocation, oldest first.
+    pub invocations: Vec<Invocation>,
+}
+
+/// The folders of a work folder.
+#[derive(Debug, Clone)]
+pub struct Work {
+    root: PathBuf,
+}
+
+impl Work {
+    /// The work folder at `root`.
+    pub fn new(root: impl Into<PathBuf>) -> Self {
+        Self { root: root.into() }
+    }
+    /// Its root.
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+    fn dir(&self, sub: &str) -> PathBuf {
+        self.root.join(sub)
+    }
+    /// The record of a configuration.
+    pub fn run_record(&self, key: &str) -> PathBuf {
+        self.dir("runs").join(format!("{key}.json"))
+    }
+    /// Every configuration recorded, by key.
+    pub fn run_records(&self) -> Result<Vec<RunRecord>, EvalError> {
+        let dir = self.dir("runs");
+        let Ok(rd) = std::fs::read_dir(&dir) else {
+            return Ok(Vec::new());
+        };
+        let mut out = Vec::new();
+        for e in rd.flatten() {
+            let p = e.path();
+            if p.extension().is_some_and(|x| x == "json") {
+                out.push(read_json::<RunRecord>(&p)?);
+            }
+        }
+        out.sort_by(|a, b| a.key.cmp(&b.key));
+        Ok(out)
+    }
+    /// The dataset of a route.
+    pub fn dataset(&self, route: &str, s: &Settings) -> PathBuf {
+        self.dir("datasets").join(format!(
+            "{route}-{}x{}-k{}-j{}m{}rad-s{}.mcap",
+            s.width,
+            s.height,
+            s.aux_paths,
+            s.position_jitter_m,
+            s.heading_jitter_rad,
+            s.collect_seed
+        ))
+    }
+    /// The model of a route and head in a configuration.
+    pub fn model(&self, key: &str, route: &str, head: HeadKind) -> PathBuf {
+        self.dir("models").join(key).join(format!("{route}-{head}"))
+    }
+    /// The evaluation of a route, head and start in a configuration.
+    pub fn eval(&self, key: &str, route: &str, head: HeadKind, random: bool) -> PathBuf {
+        self.dir("eval").join(key).join(format!(
+            "{route}-{head}-{}",
+            if random { "random" } else { "nominal" }
+        ))
+    }
+    /// Where fresh routes are written.
+    pub fn fresh_route(&self, name: &str) -> PathBuf {
+        self.dir("routes").join(format!("{name}.toml"))
+    }
+}
+
+fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, EvalError> {
+    let bytes = std::fs::read(path).map_err(|source| EvalError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    serde_json::from_slice(&bytes)
+        .map_err(|e| EvalError::Config(format!("{}: {e}", path.display())))
+}
+
+fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<(), EvalError> {
+    let io = |source| EvalError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
+    if let Some(d) = path.parent() {
+        std::fs::create_dir_all(d).map_err(io)?;
+    }
+    let json = serde_json::to_vec_pretty(v).map_err(|e| EvalError::Config(e.to_string()))?;
+    let tmp = path.with_extension("json.partial");
+    std::fs::write(&tmp, json).map_err(io)?;
+    std::fs::rename(&tmp, path).map_err(io)
+}
+
+/// sha256 of a route's file form.
+pub fn route_sha256(route: &Route) -> String {
+    use sha2::{Digest, Sha256};
+    hex::encode(Sha256::digest(route.to_toml().as_bytes()))
+}
+
+/// The name of the fresh check route of `seed`.
+pub fn fresh_route_name(seed: u64) -> String {
+    format!("fresh-blocks-{seed}")
+}
+
+/// Why a cached evaluation is not reused (`None`: it is).
+pub fn stale_reason(
+    r: &EvalReport,
+    model_sha256: &str,
+    route_sha: &str,
+    runs: usize,
+    random: bool,
+    seed: u64,
+) -> Option<String> {
+    let now = code_version();
+    if r.model_sha256 != model_sha256 {
+        Some("another model".into())
+    } else if r.route_sha256 != route_sha {
+        Some("the route file changed".into())
+    } else if r.stats.runs != runs || r.random_start != random || r.seed != seed {
+        Some("other settings".into())
+    } else if r.code.flight_code_sha256 != now.flight_code_sha256 {
+        Some(format!(
+            "flown by other code ({}, now {})",
+            short(&r.code.git_commit),
+            short(&now.git_commit)
+        ))
+    } else {
+        None
+    }
+}
+
+fn short(commit: &str) -> String {
+    let (sha, dirty) = commit
+        .strip_suffix("+dirty")
+        .map_or((commit, ""), |s| (s, "+dirty"));
+    format!("{}{dirty}", sha.chars().take(10).collect::<String>())
+}
+
+/// What one invocation did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Summary {
+    /// The configuration's key.
+    pub key: String,
+    /// This invocation.
+    pub invocation: Invocation,
+    /// The page written.
+    pub page: PathBuf,
+}
+
+fn bar(what: &str, len: u64) -> ProgressBar {
+    let b = ProgressBar::new(len);
+    b.set_style(
+        ProgressStyle::with_template(&format!(
+            "{what} [{{bar:30}}] {{pos}}/{{len}} {{elapsed}} eta {{eta}} {{msg}}"
+        ))
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    b
+}
+
+/// Resolves the routes of `s`: named ones from `routes_dir`, fresh ones generated (and
+/// written) into the work folder. Returns (route, fresh).
+pub fn routes(
+    s: &Settings,
+    routes_dir: &Path,
+    work: &Work,
+) -> Result<Vec<(Route, bool)>, EvalError> {
+    let mut out = Vec::new();
+    for name in &s.routes {
+        let r = Route::resolve(name, routes_dir)
+            .map_err(|e| EvalError::Config(format!("route {name}: {e}")))?;
+        out.push((r, false));
+    }
+    for &seed in &s.fresh_seeds {
+        let name = fresh_route_name(seed);
+        let r = skylane_sim::route_gen::random_route(
+            &name,
+            WorldSpec {
+                kind: WorldKind::Blocks,
+                seed,
+            },
+            seed,
+            &skylane_sim::route_gen::RouteGenParams::default(),
+        )?;
+        let path = work.fresh_route(&name);
+        if let Some(d) = path.parent() {
+            std::fs::create_dir_all(d).map_err(|source| EvalError::Io {
+                path: d.to_path_buf(),
+                source,
+            })?;
+        }
+        std::fs::write(
+            &path,
+            format!(
+                "# A fresh check route, generated by `skylane reproduce` (seed {seed}); no setting was chosen on it.\n{}",
+                r.to_toml()
+            ),
+        )
+        .map_err(|source| EvalError::Io {
+            path: path.clone(),
+            source,
+        })?;
+        out.push((r, true));
+    }
+    Ok(out)
+}
+
+/// Runs a configuration: collects, trains and flies what is missing or stale, records the
+/// invocation, and writes the whole results page to `page_path` from the work folder.
+pub fn run(
+    s: &Settings,
+    command: &str,
+    work: &Work,
+    routes_dir: &Path,
+    page_path: &Path,
+) -> Result<Summary, EvalError> {
+    s.validate()?;
+    let started = Instant::now();
+    let started_unix_s = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
+    let store = Store::from_env();
+    let stored = match &s.backbone {
+        Some(sha) => store.backbone(sha)?,
+        None => store.default_backbone()?,
+    };
+    let backbone_id = skylane_models::store::load_stored(&stored)?.meta.id;
+    let key = config_key(s.width, s.height, &backbone_id);
+    let mut inv = Invocation {
+        started_unix_s,
+        wall_s: 0.0,
+        collected: 0,
+        trained: 0,
+        flown: 0,
+    };
+    let routes = routes(s, routes_dir, work)?;
+    let mut rows = Vec::new();
+    // A record written before the work, so an interrupted run still shows on the page.
+    let mut record = match read_json::<RunRecord>(&work.run_record(&key)) {
+        Ok(r) if r.settings == *s => r,
+        _ => RunRecord {
+            key: key.clone(),
+            settings: s.clone(),
+            command: command.to_string(),
+            backbone_id: backbone_id.clone(),
+            backbone_sha256: stored.sha256.clone(),
+            routes: Vec::new(),
+            invocations: Vec::new(),
+        },
+    };
+    record.command = command.to_string();
+    let cell_count = routes.len() * s.heads.len();
+    let mut cell = 0usize;
+    for (route, fresh) in &routes {
+        let rsha = route_sha256(route);
+        let ds = work.dataset(&route.name, s);
+        if !dataset_is_current(&ds, route) {
+            eprintln!(
+                "[{}] collecting {} envelope paths at {}x{}",
+                route.name, s.aux_paths, s.width, s.height
+            );
+            if let Some(d) = ds.parent() {
+                std::fs::create_dir_all(d).map_err(|source| EvalError::Io {
+                    path: d.to_path_buf(),
+                    source,
+                })?;
+            }
+            let mut cfg = skylane_sim::collect::CollectConfig::new(&ds);
+            cfg.aux_paths = s.aux_paths;
+            cfg.width = s.width;
+            cfg.height = s.height;
+            cfg.seed = s.collect_seed;
+            cfg.jitter = skylane_sim::EnvelopeJitter {
+                position_m: s.position_jitter_m,
+                heading_rad: s.heading_jitter_rad,
+            };
+            let b = bar("collect", 0);
+            let sum = skylane_sim::collect::collect(route, &cfg, |p| {
+                b.set_length(p.frames_total);
+                b.set_position(p.frames_done);
+            })?;
+            b.finish_and_clear();
+            eprintln!("[{}] {sum}", route.name);
+            inv.collected += 1;
+        }
+        let reader = skylane_dataset::DatasetReader::open(&ds)
+            .map_err(|e| EvalError::Config(format!("{}: {e}", ds.display())))?;
+        rows.push(RouteRow {
+            name: route.name.clone(),
+            world: route.world.kind,
+            images: reader.len(),
+            length_m: route.length_m(),
+            sac_rad: route.sac_rad(),
+            fresh: *fresh,
+            route_sha256: rsha.clone(),
+        });
+        let world = skylane_sim::World::generate(route)?;
+        let mut camera = skylane_flight::SimCamera::new(&world, s.width, s.height)?;
+        for &head in &s.heads {
+            cell += 1;
+            let stride = s.frame_stride(head);
+            let model_dir = work.model(&key, &route.name, head);
+            if !model_is_current(&model_dir, &reader, head, s, stride, &stored.sha256) {
+                eprintln!(
+                    "[{}] ({cell}/{cell_count}) training {head} for {} epochs on every {stride} frame(s)",
+                    route.name, s.epochs
+                );
+                let req = pipeline::TrainRequest {
+                    dataset: ds.clone(),
+                    head,
+                    hidden: None,
+                    dropout: None,
+                    out: model_dir.clone(),
+                    backbone: BackboneConfig {
+                        input_width: s.width,
+                        input_height: s.height,
+                        ..BackboneConfig::default()
+                    },
+                    backbone_sha256: Some(stored.sha256.clone()),
+                    frame_stride: stride,
+                    train: skylane_models::train::TrainConfig {
+                        epochs: s.epochs,
+                        ..Default::default()
+                    },
+                };
+                let r = pipeline::train_dataset(&store, &req)?;
+                inv.trained += 1;
+                eprintln!(
+                    "[{}] {head}: train loss {:.4}, val loss {:.4} ({} frames; features {:.0} s{}, training {:.0} s)",
+                    route.name,
+                    r.manifest.train_loss,
+                    r.manifest.val_loss,
+                    r.frames,
+                    r.features_s,
+                    if r.features_cached { " cached" } else { "" },
+                    r.train_s
+                );
+            }
+            let model = Arc::new(skylane_models::Model::load_with_store(&model_dir, &store)?);
+            for random in [false, true] {
+                let runs = if random { s.random_runs } else { 1 };
+                let out = work.eval(&key, &route.name, head, random);
+                let cached = EvalReport::read(&out.join("report.json")).ok();
+                let stale = match &cached {
+                    None => Some("not flown yet".to_string()),
+                    Some(r) => stale_reason(r, model.sha256(), &rsha, runs, random, s.start_seed),
+                };
+                let start = if random { "random" } else { "nominal" };
+                let rep = match (cached, stale) {
+                    (Some(r), None) => r,
+                    (_, why) => {
+                        let why = why.unwrap_or_default();
+                        eprintln!(
+                            "[{}] ({cell}/{cell_count}) flying {head} from the {start} start ({runs} flight(s) + baselines): {why}",
+                            route.name
+                        );
+                        if out.exists() {
+                            std::fs::remove_dir_all(&out).map_err(|source| EvalError::Io {
+                                path: out.clone(),
+                                source,
+                            })?;
+                        }
+                        let mut cfg = EvalConfig::for_route(route);
+                        cfg.runs = runs;
+                        cfg.random_start = random;
+                        cfg.seed = s.start_seed;
+                        cfg.compare_lenient = true;
+                        let b = bar("eval", (runs * 3) as u64);
+                        let t0 = Instant::now();
+                        let mut r = evaluate(
+                            route,
+                            &world,
+                            &model_dir,
+                            model.clone(),
+                            &mut camera,
+                            &cfg,
+                            &out,
+                            &mut |pilot, i, _, rr| {
+                                b.inc(1);
+                                b.set_message(format!("{pilot} {i}: {}", rr.completion.describe()));
+                            },
+                        )?;
+                        b.finish_and_clear();
+                        r.route_sha256 = rsha.clone();
+                        r.wall_s = t0.elapsed().as_secs_f64();
+                        r.write(&out.join("report.json"))?;
+                        inv.flown += 1;
+                        r
+                    }
+                };
+                eprintln!(
+                    "[{}] {head} {start}: {}/{} completed ({}), MWMD {} m, MCTD {} m over all flights",
+                    route.name,
+                    rep.stats.completed,
+                    rep.stats.runs,
+                    outcome_counts(&rep.stats.outcomes),
+                    fmt(rep.stats.mwmd_all_m),
+                    fmt(rep.stats.mctd_all_m)
+                );
+            }
+        }
+    }
+    inv.wall_s = started.elapsed().as_secs_f64();
+    record.routes = rows;
+    record.backbone_id = backbone_id;
+    record.backbone_sha256 = stored.sha256.clone();
+    record.invocations.push(inv.clone());
+    write_json(&work.run_record(&key), &record)?;
+    page::write(work, page_path)?;
+    Ok(Summary {
+        key,
+        invocation: inv,
+        page: page_path.to_path_buf(),
+    })
+}
+
+/// `crashed 1, completed 4` style counts of the outcomes that occurred.
+pub fn outcome_counts(o: &std::collections::BTreeMap<String, usize>) -> String {
+    o.iter()
+        .filter(|(_, n)| **n > 0)
+        .map(|(k, n)| format!("{k} {n}"))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+fn fmt(v: Option<f64>) -> String {
+    v.map_or("-".into(), |v| format!("{v:.2}"))
+}
+
+/// Whether `ds` exists and holds `route` as it is now.
+fn dataset_is_current(ds: &Path, route: &Route) -> bool {
+    skylane_dataset::DatasetReader::open(ds)
+        .ok()
+        .and_then(|r| r.route().ok())
+        .is_some_and(|r| r == *route)
+}
+
+/// Whether `dir` holds a model trained by these settings on this dataset and backbone.
+fn model_is_current(
+    dir: &Path,
+    reader: &skylane_dataset::DatasetReader,
+    head: HeadKind,
+    s: &Settings,
+    frame_stride: u32,
+    backbone_sha256: &str,
+) -> bool {
+    let Ok(bytes) = std::fs::read(dir.join("manifest.json")) else {
+        return false;
+    };
+    let Ok(m) = serde_json::from_slice::<skylane_core::wire::ModelManifest>(&bytes) else {
+        return false;
+    };
+    m.dataset_sha256 == reader.sha256()
+        && m.head == head
+        && m.epochs == s.epochs
+        && m.backbone.input_width == s.width
+        && m.backbone.input_height == s.height
+        && m.backbone.sha256 == backbone_sha256
+        && m.frame_stride == frame_stride
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_valid_and_one_for_every_route() {
+        let s = Settings::default();
+        s.validate().expect("defaults");
+        assert_eq!(s.routes.len(), 4);
+        assert_eq!(s.fresh_seeds.len(), 1);
+        assert_eq!(s.random_runs, 5);
+        let mut bad = s.clone();
+        bad.heads.clear();
+        assert!(bad.validate().is_err());
+        bad = s.clone();
+        bad.width = 16;
+        assert!(bad
+            .validate()
+            .expect_err("too small")
+            .to_string()
+            .contains("16x72"));
+    }
+
+    #[test]
+    fn a_fresh_route_is_generated_and_written() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let work = Work::new(dir.path());
+        let s = Settings {
+            routes: vec![],
+            ..Settings::default()
+        };
+        let r = routes(&s, Path::new("/nonexistent"), &work).expect("routes");
+        assert_eq!(r.len(), 1);
+        assert!(r[0].1);
+        let back = Route::load(work.fresh_route(&r[0].0.name)).expect("written");
+        assert_eq!(back, r[0].0);
+    }
+}

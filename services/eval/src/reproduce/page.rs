@@ -1,0 +1,457 @@
+//! The results page, written whole from a work folder: nothing on it is typed by hand.
+//!
+//! For every configuration recorded in `WORK/runs/` (input size × backbone), in this order:
+//! the command and settings, the wall time, Table 1, Table 2 over every flight under the
+//! strict judge (completion with its 95 % interval, outcomes, MWMD/MCTD over all and over
+//! completed flights, MCTD median and 90th percentile, the paper's figures, the baselines),
+//! the averages over the paper's routes, a box plot per route (MWMD and MCTD per head), the
+//! flights (Fig. 3 style), what the old lenient judge would have called those flights, and
+//! the code version (git commit) that flew each evaluation. An evaluation flown by other
+//! code than this binary's, or missing, is listed as such and left out of the tables.
+
+use super::{outcome_counts, paper, stale_reason, RunRecord, Work};
+use crate::plot::{box_plot, BoxGroup, BoxPanel};
+use crate::report::EvalReport;
+use crate::{code_version, EvalError};
+use skylane_core::wire::HeadKind;
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::Path;
+
+fn f2(v: Option<f64>) -> String {
+    v.map_or("-".into(), |v| format!("{v:.2}"))
+}
+
+fn start_word(random: bool) -> &'static str {
+    if random {
+        "random"
+    } else {
+        "nominal"
+    }
+}
+
+fn pct(v: f64) -> String {
+    format!("{:.0} %", v * 100.0)
+}
+
+fn minutes(s: f64) -> String {
+    let m = (s / 60.0).round() as u64;
+    if m >= 60 {
+        format!("{} h {:02} min", m / 60, m % 60)
+    } else {
+        format!("{m} min")
+    }
+}
+
+/// A loaded evaluation of a configuration and whether it is current.
+struct Cell {
+    route: String,
+    fresh: bool,
+    head: HeadKind,
+    random: bool,
+    report: Option<EvalReport>,
+    stale: Option<String>,
+}
+
+/// Writes the page for every configuration of `work` to `path`; images go to
+/// `<page folder>/img/results/<config>/`.
+pub fn write(work: &Work, path: &Path) -> Result<(), EvalError> {
+    let records = work.run_records()?;
+    let page_dir = path
+        .parent()
+        .filter(|d| !d.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let io = |p: &Path, source| EvalError::Io {
+        path: p.to_path_buf(),
+        source,
+    };
+    let mut s = String::new();
+    let _ = writeln!(s, "# Results: reproducing Amer et al., Tables 1 and 2\n");
+    let now = code_version();
+    let _ = writeln!(
+        s,
+        "Written whole by `skylane reproduce` from its work folder (`{}`), by the build of commit \
+         `{}`; do not edit it by hand — findings written by hand are in \
+         [`findings.md`](findings.md) and quote only figures shown here.\n",
+        work.root().display(),
+        now.git_commit
+    );
+    let _ = writeln!(
+        s,
+        "**The judge.** A flight *completes* when it passes every waypoint in order (each within \
+         {:.0} m, the last within {:.0} m), never collides (the drone is a sphere of {:.1} m \
+         radius, tested each step against every box, tree, boulder and cabin and the ground, \
+         swept between the step's two poses), never drifts more than {:.0} m from the nearest \
+         leg, and ends within the time limit ({}× the nominal time + {:.0} s). Otherwise it ends \
+         `crashed`, `missed_waypoint`, `drifted` or `timed_out`. **MCTD is the paper's \
+         definition**: for each position, the distance to the segment between the two waypoints \
+         closest to it, averaged over the flight; *XTD* (to the nearest leg) is shown only where \
+         named. Means are over **all** flights unless a column says *completed*. Baselines fly \
+         the same starts: the oracle steers with the true pose, dead reckoning from the start \
+         with a drifting gyro.\n",
+        skylane_core::params::WAYPOINT_PASS_RADIUS_M,
+        skylane_core::params::GOAL_RADIUS_M,
+        skylane_core::params::DRONE_BODY_RADIUS_M,
+        skylane_core::params::MAX_CROSS_TRACK_M,
+        skylane_core::params::TIME_LIMIT_FACTOR,
+        skylane_core::params::TIME_LIMIT_SLACK_S,
+    );
+    if records.is_empty() {
+        let _ = writeln!(s, "Nothing has been run in this work folder yet.");
+    }
+    for rec in &records {
+        section(&mut s, work, rec, page_dir)?;
+    }
+    if let Some(d) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(d).map_err(|e| io(d, e))?;
+    }
+    std::fs::write(path, s).map_err(|e| io(path, e))
+}
+
+fn section(s: &mut String, work: &Work, rec: &RunRecord, page_dir: &Path) -> Result<(), EvalError> {
+    let st = &rec.settings;
+    let heads: Vec<String> = st.heads.iter().map(|h| h.to_string()).collect();
+    let _ = writeln!(
+        s,
+        "## {}x{}, backbone {} (`{}`)\n",
+        st.width,
+        st.height,
+        rec.backbone_id,
+        &rec.backbone_sha256.chars().take(12).collect::<String>()
+    );
+    let wall: f64 = rec.invocations.iter().map(|i| i.wall_s).sum();
+    let _ = writeln!(s, "Command: `{}`\n", rec.command);
+    let _ = writeln!(
+        s,
+        "Settings, the same for every route: heads {}; {} envelope paths with waypoint jitter \
+         ±{} m and heading jitter ±{} rad (seed {}); camera and backbone input {}x{}; {} epochs; \
+         the FCNN on every {} frame(s) of each path, the GRU heads on windows of every {}; one \
+         nominal start and {} random starts per route and head (seeds {}..{}).\n",
+        heads.join(", "),
+        st.aux_paths,
+        st.position_jitter_m,
+        st.heading_jitter_rad,
+        st.collect_seed,
+        st.width,
+        st.height,
+        st.epochs,
+        st.fcnn_frame_stride,
+        st.gru_frame_stride,
+        st.random_runs,
+        st.start_seed,
+        st.start_seed + st.random_runs as u64 - 1
+    );
+    let _ = writeln!(
+        s,
+        "Wall time on this machine: {} over {} invocation(s) (collection, features, training and \
+         flights; a second invocation reuses what is current).\n",
+        minutes(wall),
+        rec.invocations.len()
+    );
+
+    // The cells of this configuration.
+    let mut cells = Vec::new();
+    for r in &rec.routes {
+        for &head in &st.heads {
+            for random in [false, true] {
+                let dir = work.eval(&rec.key, &r.name, head, random);
+                let report = EvalReport::read(&dir.join("report.json")).ok();
+                let runs = if random { st.random_runs } else { 1 };
+                let stale = match &report {
+                    None => Some("not flown".to_string()),
+                    Some(rep) => stale_reason(
+                        rep,
+                        &rep.model_sha256,
+                        &r.route_sha256,
+                        runs,
+                        random,
+                        st.start_seed,
+                    ),
+                };
+                cells.push(Cell {
+                    route: r.name.clone(),
+                    fresh: r.fresh,
+                    head,
+                    random,
+                    report,
+                    stale,
+                });
+            }
+        }
+    }
+    fn current(c: &Cell) -> Option<&EvalReport> {
+        c.stale.is_none().then_some(c.report.as_ref()).flatten()
+    }
+
+    // Table 1.
+    let _ = writeln!(s, "### Table 1: routes\n");
+    let _ = writeln!(
+        s,
+        "| route | world | images (ours) | images (paper) | distance m (ours / paper) | SAC rad (ours / paper) |"
+    );
+    let _ = writeln!(s, "|---|---|---:|---:|---|---|");
+    for r in &rec.routes {
+        let p = paper::table1(&r.name);
+        let _ = writeln!(
+            s,
+            "| {}{} | {} | {} | {} | {:.2} / {} | {:.2} / {} |",
+            r.name,
+            if r.fresh { " (fresh)" } else { "" },
+            r.world,
+            r.images,
+            p.map_or("-".into(), |t| t.2.to_string()),
+            r.length_m,
+            p.map_or("-".into(), |t| format!("{:.2}", t.3)),
+            r.sac_rad,
+            p.map_or("-".into(), |t| format!("{:.2}", t.4)),
+        );
+    }
+
+    // Table 2.
+    let _ = writeln!(
+        s,
+        "\n### Table 2: closed-loop errors (metres) of every flight\n"
+    );
+    let _ = writeln!(
+        s,
+        "| route | head | start | completed (95 % CI) | outcomes | MWMD all | MWMD completed | MWMD paper | MCTD all | MCTD completed | MCTD paper | MCTD p50 / p90 | oracle MWMD / MCTD | dead reckoning MWMD / MCTD |"
+    );
+    let _ = writeln!(
+        s,
+        "|---|---|---|---|---|---:|---:|---:|---:|---:|---:|---|---|---|"
+    );
+    for c in &cells {
+        let Some(r) = current(c) else { continue };
+        let (pm, pc) = if c.fresh {
+            (None, None)
+        } else {
+            paper::table2(&c.route, c.random, &c.head.to_string())
+        };
+        let base = |name: &str| {
+            r.baseline(name).map_or("-".into(), |b| {
+                let st = crate::report::SeriesStats::of(&b.per_run);
+                format!("{} / {}", f2(st.mwmd_all_m), f2(st.mctd_all_m))
+            })
+        };
+        // Recomputed from the flights, so the figures follow this build's statistics.
+        let st = &crate::report::SeriesStats::of(&r.per_run);
+        let _ = writeln!(
+            s,
+            "| {}{} | {} | {} | {}/{} ({}–{}) | {} | {} | {} | {} | {} | {} | {} | {} / {} | {} | {} |",
+            c.route,
+            if c.fresh { " (fresh)" } else { "" },
+            c.head,
+            start_word(c.random),
+            st.completed,
+            st.runs,
+            pct(st.completion_ci95[0]),
+            pct(st.completion_ci95[1]),
+            outcome_counts(&st.outcomes),
+            f2(st.mwmd_all_m),
+            f2(st.mwmd_m),
+            f2(pm),
+            f2(st.mctd_all_m),
+            f2(st.mctd_m),
+            f2(pc),
+            f2(st.mctd_median_m),
+            f2(st.mctd_p90_m),
+            base("oracle"),
+            base("dead-reckoning"),
+        );
+    }
+
+    // Averages over the paper's routes.
+    let _ = writeln!(
+        s,
+        "\n### Averages over the paper's routes (all flights)\n\nOurs: the mean over routes of each route's all-flight mean; the paper's over the same routes where it reports a figure (its GRU-4 has none for path 4, whose flight drifted away).\n"
+    );
+    let _ = writeln!(
+        s,
+        "| head | start | routes (ours / paper) | flights completed | MWMD ours | MWMD paper | MCTD ours | MCTD paper |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---:|---:|---:|---:|");
+    for &head in &st.heads {
+        for random in [false, true] {
+            let mut ours = (0.0, 0.0, 0usize);
+            let mut theirs = (0.0, 0.0, 0usize);
+            let (mut done, mut flights) = (0usize, 0usize);
+            for c in cells
+                .iter()
+                .filter(|c| !c.fresh && c.head == head && c.random == random)
+            {
+                let Some(r) = current(c) else { continue };
+                let st = crate::report::SeriesStats::of(&r.per_run);
+                if let (Some(m), Some(t)) = (st.mwmd_all_m, st.mctd_all_m) {
+                    ours = (ours.0 + m, ours.1 + t, ours.2 + 1);
+                }
+                done += st.completed;
+                flights += st.runs;
+                if let (Some(m), Some(t)) = paper::table2(&c.route, random, &head.to_string()) {
+                    theirs = (theirs.0 + m, theirs.1 + t, theirs.2 + 1);
+                }
+            }
+            if ours.2 == 0 {
+                continue;
+            }
+            let avg = |t: (f64, f64, usize), i: usize| {
+                (t.2 > 0).then(|| if i == 0 { t.0 } else { t.1 } / t.2 as f64)
+            };
+            let _ = writeln!(
+                s,
+                "| {head} | {} | {} / {} | {done}/{flights} | {} | {} | {} | {} |",
+                start_word(random),
+                ours.2,
+                theirs.2,
+                f2(avg(ours, 0)),
+                f2(avg(theirs, 0)),
+                f2(avg(ours, 1)),
+                f2(avg(theirs, 1)),
+            );
+        }
+    }
+
+    // The old judge.
+    let mut lenient_rows = Vec::new();
+    let mut failed = 0usize;
+    for c in &cells {
+        let Some(r) = current(c) else { continue };
+        for run in r.per_run.iter().filter(|x| !x.completed) {
+            failed += 1;
+            if let Some(l) = &run.lenient {
+                if l.completed {
+                    lenient_rows.push(format!(
+                        "{} {} {} run {}: {} (old judge: completed, MWMD {:.2} m)",
+                        c.route,
+                        c.head,
+                        start_word(c.random),
+                        run.run,
+                        run.completion.describe(),
+                        l.mwmd_m
+                    ));
+                }
+            }
+        }
+    }
+    let _ = writeln!(
+        s,
+        "\n### The strict judge against the old one\n\n{failed} model flight(s) failed the strict \
+         judge. Each was flown again from the same start under the old, lenient judge (no \
+         collisions; only the last waypoint within {:.0} m): {} of them it would have called \
+         completed{}\n",
+        skylane_core::params::GOAL_RADIUS_M,
+        lenient_rows.len(),
+        if lenient_rows.is_empty() { "." } else { ":" }
+    );
+    for row in &lenient_rows {
+        let _ = writeln!(s, "- {row}");
+    }
+
+    // Distributions and flights.
+    let img_rel = format!("img/results/{}", rec.key);
+    let img_dir = page_dir.join(&img_rel);
+    std::fs::create_dir_all(&img_dir).map_err(|source| EvalError::Io {
+        path: img_dir.clone(),
+        source,
+    })?;
+    let _ = writeln!(
+        s,
+        "\n### Distributions: every flight of each head (nominal and random starts)\n"
+    );
+    for r in &rec.routes {
+        let mut per_head: BTreeMap<String, (Vec<f64>, Vec<f64>)> = BTreeMap::new();
+        for c in cells.iter().filter(|c| c.route == r.name) {
+            let Some(rep) = current(c) else { continue };
+            let e = per_head.entry(c.head.to_string()).or_default();
+            for run in &rep.per_run {
+                e.0.push(run.mwmd_m);
+                e.1.push(run.mctd_m);
+            }
+        }
+        if per_head.is_empty() {
+            continue;
+        }
+        let name = format!("box-{}.png", r.name);
+        let mwmd = BoxPanel {
+            title: "MWMD",
+            groups: per_head
+                .iter()
+                .map(|(h, v)| BoxGroup {
+                    label: h,
+                    values: &v.0,
+                })
+                .collect(),
+        };
+        let mctd = BoxPanel {
+            title: "MCTD (paper's)",
+            groups: per_head
+                .iter()
+                .map(|(h, v)| BoxGroup {
+                    label: h,
+                    values: &v.1,
+                })
+                .collect(),
+        };
+        box_plot(
+            &img_dir.join(&name),
+            &format!("{} — every flight", r.name),
+            &[mwmd, mctd],
+            (900, 380),
+        )?;
+        let _ = writeln!(s, "![{} distributions]({img_rel}/{name})", r.name);
+    }
+    let _ = writeln!(
+        s,
+        "\n### Flights (Fig. 3 style: waypoints red, the model's flights blue, oracle green, dead reckoning grey)\n"
+    );
+    for c in &cells {
+        let Some(r) = current(c) else { continue };
+        let Some(plot) = &r.plot else { continue };
+        let name = format!("{}-{}-{}.png", c.route, c.head, start_word(c.random));
+        if std::fs::copy(plot, img_dir.join(&name)).is_ok() {
+            let _ = writeln!(s, "![{}]({img_rel}/{name})", name.trim_end_matches(".png"));
+        }
+    }
+
+    // Provenance.
+    let _ = writeln!(s, "\n### Evaluations and the code that flew them\n");
+    let _ = writeln!(
+        s,
+        "| route | head | start | flights | wall | git commit | flight code sha256 | status |"
+    );
+    let _ = writeln!(s, "|---|---|---|---:|---:|---|---|---|");
+    for c in &cells {
+        let (flights, wall, commit, code) =
+            c.report
+                .as_ref()
+                .map_or(("-".into(), "-".into(), "-".into(), "-".into()), |r| {
+                    (
+                        r.stats.runs.to_string(),
+                        format!("{:.0} s", r.wall_s),
+                        format!(
+                            "`{}`",
+                            r.code.git_commit.chars().take(16).collect::<String>()
+                        ),
+                        format!(
+                            "`{}`",
+                            r.code
+                                .flight_code_sha256
+                                .chars()
+                                .take(12)
+                                .collect::<String>()
+                        ),
+                    )
+                });
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {flights} | {wall} | {commit} | {code} | {} |",
+            c.route,
+            c.head,
+            start_word(c.random),
+            c.stale
+                .as_ref()
+                .map_or("current".to_string(), |w| format!("left out: {w}")),
+        );
+    }
+    let _ = writeln!(s);
+    Ok(())
+}
