@@ -13,7 +13,7 @@
 //!    (`vgg16-397923af.pth`), and the file's sha256 must begin with them
 //!    ([`TORCHVISION_VGG16_FILE`]).
 //! 3. Anything else is refused unless the caller trusts unknown weights; it is then stored
-//!    with an id ending in [`UNVERIFIED_SUFFIX`], which every manifest built on it carries.
+//!    with the id [`UNVERIFIED_ID`], which every manifest built on it carries.
 //!
 //! The stored backbone records only the id and the input normalisation beside the weights,
 //! so its sha256 depends on the weights and the preprocessing, never on the imported file's
@@ -26,8 +26,10 @@ use skylane_core::wire::Normalisation;
 
 /// The largest weight or bias magnitude an imported backbone may hold.
 pub const MAX_ABS_WEIGHT: f32 = 1.0e3;
-/// Appended to the id of a backbone imported without verification.
+/// The end of the id of every backbone imported without verification.
 pub const UNVERIFIED_SUFFIX: &str = "-unverified";
+/// The id of every backbone imported without verification.
+pub const UNVERIFIED_ID: &str = "vgg16-unverified";
 /// torchvision's ImageNet VGG-16 checkpoint: its file name and the sha256 prefix in it.
 pub const TORCHVISION_VGG16_FILE: (&str, &str) = ("vgg16-397923af.pth", "397923af");
 /// Id of the torchvision VGG-16 (its own ImageNet training, torchvision normalisation).
@@ -186,12 +188,9 @@ pub fn identify(
             ),
         });
     }
-    let base = if w.meta.id.is_empty() {
-        "vgg16"
-    } else {
-        w.meta.id.trim_end_matches(UNVERIFIED_SUFFIX)
-    };
-    w.meta.id = format!("{base}{UNVERIFIED_SUFFIX}");
+    // Not the file's own claim: the id of unknown weights must not depend on what the file
+    // calls itself, or the same weights would be two backbones.
+    w.meta.id = UNVERIFIED_ID.to_string();
     Ok(Provenance::Unverified {
         conv_digest: digest,
     })
@@ -300,7 +299,7 @@ mod tests {
         let c = store
             .import_backbone(&put("flipped.onnx", &flipped), true)
             .expect("trusted");
-        assert_eq!(c.id, "vgg16-imagenet-unverified");
+        assert_eq!(c.id, UNVERIFIED_ID);
         assert_ne!(c.stored.sha256, a.stored.sha256);
     }
 
