@@ -92,7 +92,12 @@ fn zenoh_unreachable_buffers_telemetry_then_delivers_in_order() {
         pilot.answer(h.seq, 0.0);
     }
     // The ground comes up.
-    let cfg = skylane_controller::zenoh_config(&[], std::slice::from_ref(&ep)).expect("cfg");
+    let cfg = skylane_zenoh::ZenohSettings {
+        listen: vec![ep.clone()],
+        ..Default::default()
+    }
+    .build()
+    .expect("cfg");
     let session = zenoh::open(cfg).wait().expect("zenoh");
     let sub = session
         .declare_subscriber(skylane_core::keys::telemetry(&id))

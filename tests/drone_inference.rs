@@ -6,7 +6,8 @@
 //!   every logged position within 1e-6, and MWMD/MCTD recomputed from the drone's MCAP log
 //!   equal to eval's report within 1e-6;
 //! - the faults with real processes: the inference killed mid-flight (the controller hovers
-//!   in failsafe within its timeout and flies on when a new inference process starts), the
+//!   in failsafe within its timeout and flies on when a new inference process starts; under
+//!   `skylane drone` its supervisor starts that new process, and the flight completes), the
 //!   controller killed (the inference waits without spinning a core and serves the next
 //!   controller), frames of the wrong size or pixel format (refused, the service goes on),
 //!   a model that fails to load (a clear error naming the file).
@@ -311,6 +312,73 @@ fn inference_killed_mid_flight_failsafe_then_flies_on_with_a_new_one() {
         .model_sha256
         .clone();
     assert_eq!(tel.last().expect("telemetry").model_sha256, Some(model_sha));
+}
+
+#[test]
+fn skylane_drone_restarts_a_killed_inference_and_the_flight_completes() {
+    let f = fixture();
+    let d = test_dir("drone-restart");
+    let id = unique_id("restart");
+    let log = d.join("flight.mcap");
+    let err = d.join("drone.log");
+    let drone = skylane()
+        .args(["drone", "--id", &id, "--route"])
+        .arg(&f.route)
+        .arg("--model")
+        .arg(&f.model)
+        .args(["--clock", "real-time", "--no-telemetry", "--command-timeout-ms", "500"])
+        .args(["--width", &W.to_string(), "--height", &H.to_string(), "--image-every", "0"])
+        .arg("--log")
+        .arg(&log)
+        .env("SKYLANE_FLEET_CONFIG", "/nonexistent/fleet.toml")
+        .env("SKYLANE_LOG", "info")
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(std::fs::File::create(&err).expect("stderr file"))
+        .spawn()
+        .expect("skylane drone");
+    // Once it flies on its model: SIGKILL the inference (its pid from the drone's line).
+    wait_for_line(&err, "inference serving", Duration::from_secs(120));
+    std::thread::sleep(Duration::from_secs(2));
+    let pid = std::fs::read_to_string(&err)
+        .unwrap_or_default()
+        .lines()
+        .find_map(|l| {
+            l.split("inference pid ")
+                .nth(1)
+                .and_then(|r| r.split(',').next())
+                .and_then(|p| p.trim().parse::<i32>().ok())
+        })
+        .expect("the drone names its inference's pid");
+    nix::sys::signal::kill(
+        nix::unistd::Pid::from_raw(pid),
+        nix::sys::signal::Signal::SIGKILL,
+    )
+    .expect("SIGKILL the inference");
+    let (st, out, _) = wait_output(drone, Duration::from_secs(240));
+    let text = std::fs::read_to_string(&err).unwrap_or_default();
+    assert!(st.success(), "skylane drone failed:\n{text}");
+    let s = summary(&out);
+    assert_eq!(s["outcome"]["status"], "completed", "{s}\n{text}");
+    assert!(s["failsafe_entries"].as_u64() >= Some(1), "{s}");
+    assert!(text.contains("inference restarted"), "{text}");
+    assert!(text.contains("inference restarted 1 time"), "{text}");
+    // Flying, failsafe while the new process loads, flying again to the end.
+    let flight = skylane_flight::read_flight_log(&log).expect("flight log");
+    let states: Vec<FlightState> = flight.telemetry.iter().map(|t| t.state).collect();
+    let fs = states
+        .iter()
+        .position(|s| *s == FlightState::Failsafe)
+        .expect("a failsafe after the kill");
+    assert!(fs > 0, "{states:?}");
+    assert!(
+        states[fs..].contains(&FlightState::Flying),
+        "flies again after the restart: {states:?}"
+    );
+    assert!(
+        !states.contains(&FlightState::Landing),
+        "back before the failsafe landing: {states:?}"
+    );
 }
 
 /// One test's setting: the fixture, a fresh folder, a drone id, and an inference process

@@ -1,8 +1,10 @@
 //! Registry, telemetry and simulated drones whose inference follows the registry, all as
 //! real processes on loopback, with real (tiny-backbone) models from the training pipeline:
-//! - a published model reaches two drones, both flights complete, and the per-flight MCTD
-//!   and MWMD in the fleet report equal those recomputed from the drones' MCAP logs; a
-//!   drone restarted with the registry down flies its cached last good model;
+//! - as `skylane fleet up` runs a fleet (its router, every process behind it over mutual
+//!   TLS, certificates from `skylane certs init`), a published model reaches two drones,
+//!   both flights complete, and the per-flight MCTD and MWMD in the fleet report equal
+//!   those recomputed from the drones' MCAP logs; a drone restarted with the whole ground
+//!   down flies its cached last good model;
 //! - a version published mid-flight is flown within one second with no frame dropped,
 //!   rollback brings the old sha256 back to every drone, and a bad signature, a wrong
 //!   sha256, a truncated artifact, another route's model and another backbone's model are
@@ -11,6 +13,7 @@
 mod drone_common;
 mod fleet_common;
 mod follow_common;
+mod secure_common;
 
 use drone_common::{summary, unique_id, wait_output};
 use fleet_common::Proc;
@@ -39,11 +42,38 @@ fn published_model_reaches_drones_flights_complete_report_matches_logs() {
 
     let keys = t.join("keys");
     init_keys(&keys);
-    let [reg_ep, tel_ep] = free_endpoints();
     let store = t.join("store");
-    let mut reg = Proc::start(registry(&store, &reg_ep), false);
-    let _tel = Proc::start(telemetry(&routes, &t.join("state"), &tel_ep), false);
-    let out = publish(&store, &keys, &reg_ep, "e2e-a", &t.join("m1"));
+    // The drones find everything in a fleet.toml, as `skylane fleet up` starts them.
+    let ids = [unique_id("a1"), unique_id("a2")];
+    let router = secure_common::free_tls_endpoint();
+    let fleet_file = secure_common::SecureFleet {
+        router: &router,
+        certs: &t.join("certs"),
+        router_config: &t.join("router.json5"),
+        keys: &keys,
+        store: &store,
+        state: &t.join("state"),
+        routes: &routes,
+        drones: ids
+            .iter()
+            .map(|id| (id.clone(), "e2e-a".to_string(), t.join(format!("cache-{id}"))))
+            .collect(),
+    }
+    .write(&t.join("fleet.toml"));
+    secure_common::certs_init(&fleet_file, &[]);
+    let mut up = skylane_e2e::skylane();
+    up.args(["fleet", "up", "--drones", "0", "--fleet"])
+        .arg(&fleet_file)
+        .env("SKYLANE_LOG", "warn");
+    let mut ground = Proc::start(up, false);
+    let o = skylane_e2e::skylane()
+        .args(["registry", "publish", "--route", "e2e-a", "--fleet"])
+        .arg(&fleet_file)
+        .arg(t.join("m1"))
+        .output()
+        .expect("publish");
+    let out = String::from_utf8_lossy(&o.stdout).to_string();
+    assert!(o.status.success(), "{out}{}", String::from_utf8_lossy(&o.stderr));
     assert!(out.contains("version 1"), "{out}");
     let sha1 = Store::open(&store)
         .expect("store")
@@ -54,23 +84,6 @@ fn published_model_reaches_drones_flights_complete_report_matches_logs() {
         .expect("body")
         .artifact_sha256;
 
-    // The drones find everything in a fleet.toml, as `skylane fleet up` starts them.
-    let ids = [unique_id("a1"), unique_id("a2")];
-    let mut fleet = format!(
-        "[keys]\ndir = {:?}\n[zenoh]\nregistry = \"{reg_ep}\"\ntelemetry = \"{tel_ep}\"\n[registry]\nstore = {:?}\n[telemetry]\nstate_dir = {:?}\nroutes_dir = {:?}\n",
-        keys.display().to_string(),
-        store.display().to_string(),
-        t.join("state").display().to_string(),
-        routes.display().to_string()
-    );
-    for id in &ids {
-        fleet.push_str(&format!(
-            "[[drone]]\nid = \"{id}\"\nroute = \"e2e-a\"\ncache_dir = {:?}\n",
-            t.join(format!("cache-{id}")).display().to_string()
-        ));
-    }
-    let fleet_file = t.join("fleet.toml");
-    std::fs::write(&fleet_file, fleet).expect("fleet.toml");
     let children: Vec<_> = ids
         .iter()
         .map(|id| {
@@ -108,7 +121,17 @@ fn published_model_reaches_drones_flights_complete_report_matches_logs() {
     }
     std::thread::sleep(Duration::from_millis(500));
 
-    let rep = report(&tel_ep, &routes, &t.join("report"));
+    let o = skylane_e2e::skylane()
+        .args(["fleet", "report", "--fleet"])
+        .arg(&fleet_file)
+        .arg("--out")
+        .arg(t.join("report"))
+        .output()
+        .expect("report");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let rep: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(t.join("report/report.json")).expect("report"))
+            .expect("report json");
     let route = skylane_core::Route::resolve("e2e-a", &routes).expect("route");
     let flights = rep["flights"].as_array().expect("flights");
     assert_eq!(flights.len(), 2, "{rep}");
@@ -150,8 +173,9 @@ fn published_model_reaches_drones_flights_complete_report_matches_logs() {
         assert!(log.commands.iter().all(|(_, c)| c.model_sha256 == sha1));
     }
 
-    // The registry down: a drone restarts and flies its cached last good model.
-    reg.kill();
+    // The whole ground down (router, registry, telemetry): a drone restarts and flies its
+    // cached last good model (its Zenoh peer keeps trying the router in the background).
+    ground.terminate();
     let id = &ids[0];
     let again = t.join("again.mcap");
     let c = drone(&home, id, &again, &t.join("again.log"))
@@ -275,10 +299,12 @@ fn mid_flight_update_rollback_and_refusals_keep_flying() {
     let _tel = Proc::start(telemetry(&routes, &t.join("state"), &tel_ep), false);
 
     // This test listens for telemetry itself (arrival times), and talks to the registry.
-    let cfg = skylane_controller::zenoh_config(
-        std::slice::from_ref(&reg_ep),
-        std::slice::from_ref(&my_ep),
-    )
+    let cfg = skylane_zenoh::ZenohSettings {
+        connect: vec![reg_ep.clone()],
+        listen: vec![my_ep.clone()],
+        ..Default::default()
+    }
+    .build()
     .expect("zenoh config");
     let session = zenoh::open(cfg).wait().expect("zenoh");
     let (tx, rx) = mpsc::channel::<Arrival>();

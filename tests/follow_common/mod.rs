@@ -3,6 +3,7 @@
 //! ground services and drones as processes.
 #![allow(dead_code)]
 
+#[allow(unused_imports)]
 pub use skylane_e2e::lines_with;
 use skylane_e2e::{bin, skylane};
 use skylane_models::weights::{

@@ -5,27 +5,58 @@
 //!    blocks-1: 20 m north, then 12 m east) — the optimal path and a few envelope paths;
 //! 3. trains an FCNN head on frozen VGG-16 features (`skylane_models::pipeline`);
 //! 4. publishes it to a registry store, signed;
-//! 5. starts the registry and telemetry services and three simulated drones as real
-//!    processes on loopback (each drone's inference follows the route's model in the
-//!    registry and verifies it; its controller flies the simulator and reports telemetry);
-//! 6. prints the fleet report and where the JSON, Markdown and route plot are.
+//! 5. issues the fleet's certificates (a CA, one per identity) and generates the router's
+//!    access control from the demo's fleet.toml, starts the router, the registry and
+//!    telemetry services and three simulated drones as real processes, every link over
+//!    mutual TLS through the router (each drone's inference follows the route's model in
+//!    the registry and verifies it; its controller flies the simulator and reports
+//!    telemetry);
+//! 6. prints the fleet report and where the JSON, Markdown and route plot are, and the
+//!    router's endpoint and the certificate folder; with `--keep-running S` the fleet stays
+//!    up S seconds more, for an outside client to try.
 //!
 //! Everything is written under the work folder (default: a fresh folder in the system's
-//! temporary directory); backbone features are cached in the model store as usual.
+//! temporary directory); backbone features are cached in the model store as usual. Every
+//! process is this executable (`skylane router`, `skylane service …`, `skylane drone`):
+//! nothing else is built.
 
-use crate::cmd_fleet::{drone_command, sibling_bin, start_ground, Children};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
+use nix::sys::signal::Signal;
 use skylane_core::wire::HeadKind;
 use skylane_core::Route;
+use skylane_fleet::local::{self, Logs};
+use skylane_fleet::{Event, Output, ProcId, Supervisor};
 use skylane_models::{pipeline, BackboneConfig, Store as ModelStore};
 use skylane_registry::fleet::FleetConfig;
-use skylane_registry::net::{peer_config, wait_for_peers, Endpoints};
 use skylane_telemetry::report::FleetReport;
+use skylane_zenoh::acl::RouterPlacement;
+use skylane_zenoh::defaults::OPERATOR_ID;
+use skylane_zenoh::wait_for_peers;
 use std::path::{Path, PathBuf};
-use std::process::Stdio;
 use std::time::{Duration, Instant};
+
+/// The Zenoh configs per role the demo writes into its work folder (those of the
+/// repository's fleet-config/zenoh/, built in).
+const ROLE_CONFIGS: [(&str, &str); 4] = [
+    (
+        "registry.json5",
+        include_str!("../../../fleet-config/zenoh/registry.json5"),
+    ),
+    (
+        "telemetry.json5",
+        include_str!("../../../fleet-config/zenoh/telemetry.json5"),
+    ),
+    (
+        "drone.json5",
+        include_str!("../../../fleet-config/zenoh/drone.json5"),
+    ),
+    (
+        "operator.json5",
+        include_str!("../../../fleet-config/zenoh/operator.json5"),
+    ),
+];
 
 /// The demo's route name.
 pub const ROUTE_NAME: &str = "demo";
@@ -71,6 +102,10 @@ pub struct DemoArgs {
     /// Camera and backbone input height, pixels (the paper: 288).
     #[arg(long, default_value_t = 72)]
     pub height: u32,
+    /// Keep the router and the ground services up this many seconds after the report, so
+    /// that an outside client (with a certificate of the printed folder) can try them.
+    #[arg(long, value_name = "S", default_value_t = 0)]
+    pub keep_running: u64,
 }
 
 fn unix_s() -> u64 {
@@ -79,95 +114,41 @@ fn unix_s() -> u64 {
         .map_or(0, |d| d.as_secs())
 }
 
-fn free_endpoint() -> Result<String> {
+fn free_port() -> Result<u16> {
     let l = std::net::TcpListener::bind("127.0.0.1:0").context("finding a free port")?;
-    Ok(format!("tcp/127.0.0.1:{}", l.local_addr()?.port()))
-}
-
-fn spinner(msg: &str) -> ProgressBar {
-    let b = ProgressBar::new_spinner();
-    b.set_style(
-        ProgressStyle::with_template("{spinner} {msg} ({elapsed})")
-            .unwrap_or_else(|_| ProgressStyle::default_spinner()),
-    );
-    b.set_message(msg.to_string());
-    b.enable_steady_tick(Duration::from_millis(120));
-    b
+    Ok(l.local_addr()?.port())
 }
 
 fn step(n: usize, what: &str) {
     eprintln!("\n[{n}/6] {what}");
 }
 
-/// The service binaries the demo starts must sit beside this executable. Under `cargo run`
-/// (a source tree) the missing ones are built once with the same profile; otherwise the
-/// demo says what to build.
-fn ensure_service_binaries() -> Result<()> {
-    const BINS: [&str; 4] = [
-        "skylane-registry",
-        "skylane-telemetry",
-        "skylane-inference",
-        "skylane-controller",
-    ];
-    let missing: Vec<&str> = BINS
-        .iter()
-        .copied()
-        .filter(|b| !sibling_bin(b).is_file())
-        .collect();
-    if missing.is_empty() {
-        return Ok(());
-    }
-    let Some(cargo) = std::env::var_os("CARGO") else {
-        bail!(
-            "{} not found beside this executable: build them with `cargo build --release --workspace`",
-            missing.join(", ")
-        );
-    };
-    let release = std::env::current_exe()
-        .ok()
-        .and_then(|p| p.parent().map(|d| d.ends_with("release")))
-        .unwrap_or(false);
-    let manifest = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../Cargo.toml");
-    let bar = spinner(&format!(
-        "building the service binaries the demo starts (once): {}",
-        missing.join(", ")
-    ));
-    let mut c = std::process::Command::new(cargo);
-    c.arg("build").arg("--manifest-path").arg(&manifest);
-    if release {
-        c.arg("--release");
-    }
-    for b in &missing {
-        c.args(["-p", b]);
-    }
-    let out = c
-        .stdin(Stdio::null())
-        .output()
-        .context("running cargo build")?;
-    bar.finish_and_clear();
-    if !out.status.success() {
-        bail!(
-            "building {} failed:\n{}",
-            missing.join(", "),
-            String::from_utf8_lossy(&out.stderr)
-        );
-    }
-    Ok(())
-}
-
-/// Writes the demo's fleet.toml: keys, free loopback endpoints, store and state in `work`.
+/// Writes the demo's fleet.toml (keys, a router on a free loopback port, certificates,
+/// the role configs, store and state in `work`) and the role configs.
 fn write_fleet(
     work: &Path,
     keys: &Path,
+    certs: &Path,
     routes: &Path,
     drones: usize,
 ) -> Result<(PathBuf, FleetConfig)> {
     let q = |p: &Path| serde_json::to_string(&p.display().to_string()).unwrap_or_default();
+    let zdir = work.join("zenoh");
+    std::fs::create_dir_all(&zdir).with_context(|| format!("creating {}", zdir.display()))?;
+    for (name, text) in ROLE_CONFIGS {
+        std::fs::write(zdir.join(name), text)
+            .with_context(|| format!("writing {}", zdir.join(name).display()))?;
+    }
     let mut text = format!(
-        "# Written by `skylane demo`.\n[keys]\ndir = {}\n\n[zenoh]\nregistry = \"{}\"\ntelemetry = \"{}\"\n\n[registry]\nstore = {}\n\n[telemetry]\nstate_dir = {}\nroutes_dir = {}\n",
+        "# Written by `skylane demo`.\n[keys]\ndir = {}\n\n[zenoh]\nrouter = \"tls/127.0.0.1:{}\"\ncerts = {}\nrouter_config = {}\nregistry_config = {}\ntelemetry_config = {}\ndrone_config = {}\noperator_config = {}\n\n[registry]\nstore = {}\n\n[telemetry]\nstate_dir = {}\nroutes_dir = {}\n",
         q(keys),
-        free_endpoint()?,
-        free_endpoint()?,
+        free_port()?,
+        q(certs),
+        q(&zdir.join("router.json5")),
+        q(&zdir.join("registry.json5")),
+        q(&zdir.join("telemetry.json5")),
+        q(&zdir.join("drone.json5")),
+        q(&zdir.join("operator.json5")),
         q(&work.join("registry")),
         q(&work.join("telemetry")),
         q(routes),
@@ -209,10 +190,6 @@ pub fn run(a: DemoArgs) -> Result<()> {
     models
         .ort_library()
         .context("ONNX Runtime not found: run `bash deploy/setup.sh` first")?;
-    let build = Instant::now();
-    ensure_service_binaries()?;
-    let build_s = build.elapsed().as_secs_f64();
-    // The demo's own time starts once the binaries are there.
     let started = Instant::now();
 
     let work = a
@@ -225,11 +202,14 @@ pub fn run(a: DemoArgs) -> Result<()> {
 
     // 1. Keys.
     step(1, "the fleet's signing keys");
-    let keys = if skylane_registry::signing::enclosing_repository(&work).is_some() {
-        std::env::temp_dir().join(format!("skylane-demo-keys-{}", unix_s()))
+    // Secrets (signing key, certificates' keys) never go inside a git repository.
+    let secrets = if skylane_registry::signing::enclosing_repository(&work).is_some() {
+        std::env::temp_dir().join(format!("skylane-demo-secrets-{}", unix_s()))
     } else {
-        work.join("keys")
+        work.clone()
     };
+    let keys = secrets.join("keys");
+    let certs = secrets.join("certs");
     let (paths, vk) = skylane_registry::signing::init_keys(&keys)
         .with_context(|| format!("making keys in {}", keys.display()))?;
     eprintln!(
@@ -326,7 +306,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
 
     // 4. Publish.
     step(4, "publishing the model to the registry, signed");
-    let (fleet_file, fleet) = write_fleet(&work, &keys, &routes, a.drones)?;
+    let (fleet_file, fleet) = write_fleet(&work, &keys, &certs, &routes, a.drones)?;
     let store = skylane_registry::Store::open(&fleet.registry.store)?;
     let sk = skylane_registry::signing::load_signing_key(&paths.secret)?;
     let body = store.publish(ROUTE_NAME, &model_dir, &sk, fleet.registry.chunk_size)?;
@@ -343,46 +323,64 @@ pub fn run(a: DemoArgs) -> Result<()> {
     step(
         5,
         &format!(
-            "flying {} simulated drones: registry, telemetry and drones as processes on loopback",
+            "flying {} simulated drones: router, registry, telemetry and drones as processes, every link over mutual TLS through the router",
             a.drones
         ),
     );
     let t = Instant::now();
-    let mut ground = Children(Vec::new());
+    let issued = crate::cmd_certs::init_certs(&fleet, &certs, &[], &[])?;
+    crate::cmd_certs::write_router_config(
+        &fleet,
+        &RouterPlacement {
+            listen: vec![local::router_listen(&fleet)],
+            certs_dir: certs.display().to_string(),
+        },
+        &fleet.zenoh.router_config,
+    )?;
+    eprintln!(
+        "  certificates in {} (CA {}, {} identities); router config with access control {}",
+        certs.display(),
+        issued.ca.display(),
+        issued.issued.len(),
+        fleet.zenoh.router_config.display()
+    );
+    crate::cmd_fleet::check_certs(&fleet)?;
+    let exe = local::exe()?;
     let drone_logs = work.join("logs");
     std::fs::create_dir_all(&drone_logs)?;
-    start_ground(&fleet, &mut ground, Some(&drone_logs))?;
+    let mut sup = Supervisor::new();
+    for spec in local::ground(&fleet, &exe, &Logs::Folder(drone_logs.clone())) {
+        sup.start(spec)?;
+    }
     let logs = work.join("flights");
     std::fs::create_dir_all(&logs)?;
-    let mut drones = Children(Vec::new());
+    let mut drones: Vec<(String, ProcId)> = Vec::new();
     for (i, d) in fleet.drones.iter().enumerate() {
-        let mut c = drone_command(
+        let mut spec = local::drone(
             &fleet_file,
             &d.id,
             &d.route,
             (a.width, a.height),
             &logs.join(format!("{}.mcap", d.id)),
-        );
+            &exe,
+        )
         // Lock-step: each frame waits for its answer however busy the CPU is (three VGG-16
         // runs share it); the failsafe is for answers that do not come at all.
-        c.args([
+        .args([
             "--command-timeout-ms",
             &LOCK_STEP_COMMAND_TIMEOUT_MS.to_string(),
-        ]);
+        ])
+        .stdout(Output::Null)
+        .stderr(Output::Append(drone_logs.join(format!("{}.log", d.id))));
         // The first drone starts on the route; the others from random displacements.
         if i > 0 {
-            c.args(["--start-seed", &i.to_string()]);
+            spec = spec.args(["--start-seed", &i.to_string()]);
         }
-        let err = std::fs::File::create(drone_logs.join(format!("{}.log", d.id)))?;
-        c.stdout(Stdio::null()).stderr(err);
-        drones
-            .0
-            .push((d.id.clone(), c.spawn().context("starting a drone")?));
+        drones.push((d.id.clone(), sup.start(spec).context("starting a drone")?));
     }
     eprintln!(
-        "  registry {}, telemetry {}; logs in {}",
-        fleet.zenoh.registry,
-        fleet.zenoh.telemetry,
+        "  router {} (mutual TLS, access control), registry and telemetry behind it; logs in {}",
+        fleet.zenoh.router,
         drone_logs.display()
     );
     let rt = tokio::runtime::Builder::new_multi_thread()
@@ -390,17 +388,10 @@ pub fn run(a: DemoArgs) -> Result<()> {
         .enable_all()
         .build()
         .context("tokio runtime")?;
+    // The demo asks for the report as an operator, through the router.
+    let operator = fleet.operator_args().settings(OPERATOR_ID);
     let session = rt.block_on(async {
-        let cfg = peer_config(
-            None,
-            &Endpoints {
-                listen: vec![],
-                connect: vec![fleet.zenoh.telemetry.clone()],
-            },
-        )?;
-        let s = zenoh::open(cfg)
-            .await
-            .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+        let s = crate::cmd_fleet::open_client(&operator).await?;
         wait_for_peers(&s, 1, Duration::from_secs(10)).await;
         anyhow::Ok(s)
     })?;
@@ -420,7 +411,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
             (d.id.clone(), b)
         })
         .collect();
-    let mut exits: Vec<Option<std::process::ExitStatus>> = vec![None; drones.0.len()];
+    let mut exits: Vec<Option<std::process::ExitStatus>> = vec![None; drones.len()];
     let update = |rep: &FleetReport| {
         for (id, b) in &bars {
             if let Some(f) = rep.flights.iter().rev().find(|f| &f.drone_id == id) {
@@ -442,14 +433,20 @@ pub fn run(a: DemoArgs) -> Result<()> {
         }
     };
     let mut stopped_early = false;
+    let mut last_query = Instant::now() - Duration::from_secs(1);
     loop {
-        for (i, (_, c)) in drones.0.iter_mut().enumerate() {
-            if exits[i].is_none() {
-                exits[i] = c.try_wait().ok().flatten();
+        for e in sup.wait_events(Duration::from_millis(100)) {
+            if let Event::Exited { id, status, .. } = e {
+                if let Some(i) = drones.iter().position(|(_, d)| *d == id) {
+                    exits[i] = Some(status);
+                }
             }
         }
-        if let Some(rep) = query(&rt, &session) {
-            update(&rep);
+        if last_query.elapsed() >= Duration::from_millis(500) {
+            last_query = Instant::now();
+            if let Some(rep) = query(&rt, &session) {
+                update(&rep);
+            }
         }
         if exits.iter().all(Option::is_some) {
             break;
@@ -457,10 +454,10 @@ pub fn run(a: DemoArgs) -> Result<()> {
         if t.elapsed() > FLIGHT_LIMIT {
             stopped_early = true;
             multi.println("  the flights ran out of time: stopping the drones")?;
-            drones.stop(Duration::from_secs(10));
+            let ids: Vec<ProcId> = drones.iter().map(|(_, d)| *d).collect();
+            sup.stop_ids_blocking(&ids, Signal::SIGTERM, Duration::from_secs(10));
             break;
         }
-        std::thread::sleep(Duration::from_millis(500));
     }
     // The last samples are on their way: wait until every flight is done (or a moment).
     let settle = Instant::now();
@@ -481,7 +478,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
         b.finish();
     }
     let fly_s = t.elapsed().as_secs_f64();
-    for ((id, _), st) in drones.0.iter().zip(&exits) {
+    for ((id, _), st) in drones.iter().zip(&exits) {
         match st {
             Some(s) if s.success() => {}
             Some(s) => eprintln!(
@@ -491,8 +488,6 @@ pub fn run(a: DemoArgs) -> Result<()> {
             None => eprintln!("  drone {id} was stopped"),
         }
     }
-    let _ = rt.block_on(async { session.close().await });
-    ground.stop(Duration::from_secs(5));
 
     // 6. Report.
     step(6, "the fleet report");
@@ -554,16 +549,37 @@ pub fn run(a: DemoArgs) -> Result<()> {
         logs.display()
     );
     println!(
-        "time: {:.0} s in all (collect {:.0} s, train {:.0} s, fly {:.0} s){}",
+        "time: {:.0} s in all (collect {:.0} s, train {:.0} s, fly {:.0} s)",
         started.elapsed().as_secs_f64(),
         collect_s,
         train_s,
         fly_s,
-        if build_s >= 1.0 {
-            format!("; building the service binaries first took {build_s:.0} s")
-        } else {
-            String::new()
-        }
     );
+    let operator_dir = fleet
+        .identities
+        .operators
+        .first()
+        .map_or_else(|| certs.join(OPERATOR_ID), |o| certs.join(o));
+    println!(
+        "router: {} (mutual TLS; access control {}); certificates: {} (an operator's: {})",
+        fleet.zenoh.router,
+        fleet.zenoh.router_config.display(),
+        certs.display(),
+        operator_dir.display()
+    );
+    if a.keep_running > 0 {
+        println!(
+            "keeping the router and the ground services up {} s; try:\n  skylane fleet report --fleet {}\n  (or any Zenoh client over tls/ with a certificate of {}: the access control decides)",
+            a.keep_running,
+            fleet_file.display(),
+            certs.display()
+        );
+        let until = Instant::now() + Duration::from_secs(a.keep_running);
+        while Instant::now() < until {
+            let _ = sup.wait_events(until.saturating_duration_since(Instant::now()).min(Duration::from_secs(1)));
+        }
+    }
+    let _ = rt.block_on(async { session.close().await });
+    sup.stop_all_blocking(Signal::SIGTERM, Duration::from_secs(5));
     Ok(())
 }

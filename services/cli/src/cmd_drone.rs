@@ -1,14 +1,17 @@
-//! `skylane drone`: one simulated drone as two processes (inference + controller), and
-//! `skylane bench drone`: the frame hand-off and step-rate benchmark.
+//! `skylane drone`: one simulated drone as two processes (inference + controller) under
+//! the supervisor of `skylane-fleet` (an inference that dies is restarted while the
+//! controller holds its failsafe), and `skylane bench drone`: the frame hand-off and
+//! step-rate benchmark.
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
+use skylane_fleet::drone::DroneEnd;
+use skylane_fleet::ProcessSpec;
+use skylane_registry::fleet::Role;
+use skylane_zenoh::ZenohArgs;
+use std::ffi::OsString;
 use std::path::{Path, PathBuf};
-use std::process::ExitStatus;
 use std::time::Duration;
-
-/// How long each process gets to stop after SIGINT/SIGTERM before it is killed.
-const STOP_GRACE: Duration = Duration::from_secs(10);
 
 /// Pacing of the simulation.
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -26,7 +29,12 @@ pub enum Clock {
 /// sha256, route and backbone; the last good model is kept in the cache folder (a drone
 /// starts with the registry down); new versions are swapped in between two frames. Where
 /// the registry, the key, the cache, the telemetry endpoint and the route come from:
-/// the flags, else `fleet.toml` (`--fleet`, `$SKYLANE_FLEET_CONFIG`, or the repository's).
+/// the flags, else `fleet.toml` (`--fleet`, `$SKYLANE_FLEET_CONFIG`, or the repository's):
+/// by default both processes reach the fleet's router over mutual TLS with the drone's
+/// certificate (`skylane certs init`).
+///
+/// Both processes are this executable (`skylane service inference|controller`); when the
+/// inference dies it is restarted with backoff while the controller holds its failsafe.
 #[derive(Debug, Args)]
 pub struct DroneArgs {
     /// Route name under the routes folder, or a path to a route `.toml` (default: the
@@ -42,7 +50,8 @@ pub struct DroneArgs {
     /// fleet.toml (default: $SKYLANE_FLEET_CONFIG or fleet-config/fleet.toml).
     #[arg(long)]
     pub fleet: Option<PathBuf>,
-    /// Registry endpoint to follow the model from (repeatable; default: fleet.toml's).
+    /// Zenoh endpoint the inference follows the model through (repeatable; default:
+    /// fleet.toml's router).
     #[arg(long)]
     pub registry: Vec<String>,
     /// The fleet's public key (fleet.pub or its folder; default: fleet.toml's keys.dir).
@@ -64,9 +73,18 @@ pub struct DroneArgs {
     /// MCAP flight log (default: flights/<id>-<unix seconds>.mcap).
     #[arg(long)]
     pub log: Option<PathBuf>,
-    /// Zenoh endpoint of the ground telemetry (repeatable; default: fleet.toml's).
+    /// Zenoh endpoint the controller sends telemetry to (repeatable; default: fleet.toml's
+    /// router).
     #[arg(long)]
     pub connect: Vec<String>,
+    /// Zenoh config of both processes (default: fleet.toml's drone config, unless
+    /// --registry / --connect are given).
+    #[arg(long, value_name = "FILE")]
+    pub zenoh_config: Option<PathBuf>,
+    /// Certificate folder: both processes present the drone's certificate from it
+    /// (default: fleet.toml's, unless --registry / --connect are given).
+    #[arg(long, value_name = "DIR")]
+    pub certs: Option<PathBuf>,
     /// Do not publish telemetry.
     #[arg(long)]
     pub no_telemetry: bool,
@@ -99,53 +117,31 @@ struct Follow {
     route: String,
     public_key: PathBuf,
     cache: PathBuf,
-    registry: Vec<String>,
 }
 
-/// A sibling binary of this executable (the workspace's target directory).
-pub fn sibling_bin(name: &str) -> Result<PathBuf> {
-    let exe = std::env::current_exe().context("locating this executable")?;
-    let p = exe
-        .parent()
-        .map(|d| d.join(name))
-        .context("executable has no directory")?;
-    if !p.is_file() {
-        bail!(
-            "{} not found next to {} (build it: cargo build -p {name})",
-            p.display(),
-            exe.display()
-        );
+/// The Zenoh flags of one of the drone's processes: the explicit ones (`endpoints` and the
+/// shared `--zenoh-config` / `--certs`) when any is given, else the fleet's drone role.
+fn zenoh_for(
+    a: &DroneArgs,
+    endpoints: &[String],
+    fleet: Option<&skylane_registry::fleet::FleetConfig>,
+) -> Option<ZenohArgs> {
+    let explicit =
+        !a.registry.is_empty() || !a.connect.is_empty() || a.zenoh_config.is_some() || a.certs.is_some();
+    if explicit {
+        return Some(ZenohArgs {
+            zenoh_config: a.zenoh_config.clone(),
+            connect: endpoints.to_vec(),
+            certs: a.certs.clone(),
+            ..Default::default()
+        });
     }
-    Ok(p)
-}
-
-fn signal(child: &tokio::process::Child, sig: nix::sys::signal::Signal) {
-    if let Some(pid) = child.id() {
-        let _ = nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid as i32), sig);
-    }
-}
-
-/// Sends `sig`, waits up to [`STOP_GRACE`], then kills.
-async fn stop(
-    child: &mut tokio::process::Child,
-    name: &str,
-    sig: nix::sys::signal::Signal,
-) -> Option<ExitStatus> {
-    signal(child, sig);
-    match tokio::time::timeout(STOP_GRACE, child.wait()).await {
-        Ok(Ok(s)) => Some(s),
-        _ => {
-            tracing::warn!(name, "did not stop in time: killing");
-            let _ = child.kill().await;
-            child.wait().await.ok()
-        }
-    }
+    fleet.map(|f| f.zenoh_args(Role::Drone, &a.id))
 }
 
 /// Runs `skylane drone`.
 pub fn run(a: DroneArgs) -> Result<()> {
-    let inference = sibling_bin("skylane-inference")?;
-    let controller = sibling_bin("skylane-controller")?;
+    let exe = skylane_fleet::local::exe()?;
     let fleet_path = a
         .fleet
         .clone()
@@ -193,20 +189,18 @@ pub fn run(a: DroneArgs) -> Result<()> {
                 },
                 (None, Err(_)) => return Err(fleet_err("--cache")),
             },
-            registry: match (&a.registry, &fleet) {
-                (r, _) if !r.is_empty() => r.clone(),
-                (_, Ok(f)) => vec![f.zenoh.registry.clone()],
-                (_, Err(_)) => return Err(fleet_err("--registry")),
-            },
         }),
     };
-    let telemetry: Vec<String> = if !a.connect.is_empty() {
-        a.connect.clone()
+    let fleet_ok = fleet.as_ref().ok();
+    let inf_zenoh = match (&follow, zenoh_for(&a, &a.registry, fleet_ok)) {
+        (None, _) => None,
+        (Some(_), Some(z)) => Some(z),
+        (Some(_), None) => return Err(fleet_err("--registry")),
+    };
+    let ctl_zenoh = if a.no_telemetry {
+        None
     } else {
-        fleet
-            .as_ref()
-            .map(|f| vec![f.zenoh.telemetry.clone()])
-            .unwrap_or_default()
+        zenoh_for(&a, &a.connect, fleet_ok)
     };
     let log = a.log.clone().unwrap_or_else(|| {
         PathBuf::from("flights").join(format!(
@@ -221,44 +215,40 @@ pub fn run(a: DroneArgs) -> Result<()> {
     if let Some(dir) = log.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    let mut inf_cmd = tokio::process::Command::new(&inference);
-    inf_cmd
-        .arg("--id")
-        .arg(&a.id)
-        .arg("--frame-width")
-        .arg(a.width.to_string())
-        .arg("--frame-height")
-        .arg(a.height.to_string());
+    let mut inf: Vec<OsString> = vec![
+        "service".into(),
+        "inference".into(),
+        "--id".into(),
+        a.id.clone().into(),
+        "--frame-width".into(),
+        a.width.to_string().into(),
+        "--frame-height".into(),
+        a.height.to_string().into(),
+    ];
     match (&a.model, &follow) {
         (Some(m), _) => {
-            inf_cmd.arg("--model").arg(m);
+            inf.push("--model".into());
+            inf.push(m.into());
         }
         (None, Some(f)) => {
-            inf_cmd
-                .arg("--route")
-                .arg(&f.route)
-                .arg("--public-key")
-                .arg(&f.public_key)
-                .arg("--cache")
-                .arg(&f.cache);
-            for r in &f.registry {
-                inf_cmd.arg("--connect").arg(r);
+            for (k, v) in [
+                ("--route", OsString::from(&f.route)),
+                ("--public-key", f.public_key.clone().into()),
+                ("--cache", f.cache.clone().into()),
+            ] {
+                inf.push(k.into());
+                inf.push(v);
             }
             if let Some(ms) = a.requery_ms {
-                inf_cmd.arg("--requery-ms").arg(ms.to_string());
+                inf.push("--requery-ms".into());
+                inf.push(ms.to_string().into());
             }
-            if let Some(c) = fleet
-                .as_ref()
-                .ok()
-                .and_then(|f| f.zenoh.drone_config.clone())
-            {
-                inf_cmd.arg("--zenoh-config").arg(c);
-            }
+            inf.extend(inf_zenoh.iter().flat_map(ZenohArgs::to_args));
         }
         (None, None) => bail!("no model and nothing to follow"),
     }
-    let mut ctl_cmd = tokio::process::Command::new(&controller);
-    ctl_cmd
+    let mut ctl_cmd = ProcessSpec::new("controller", &exe).args(["service", "controller"]);
+    ctl_cmd = ctl_cmd
         .arg("--id")
         .arg(&a.id)
         .arg("--route")
@@ -276,91 +266,71 @@ pub fn run(a: DroneArgs) -> Result<()> {
             Clock::LockStep => "lock-step",
             Clock::RealTime => "real-time",
         });
-    for c in &telemetry {
-        ctl_cmd.arg("--connect").arg(c);
+    match &ctl_zenoh {
+        Some(z) => ctl_cmd = ctl_cmd.args(z.to_args()),
+        None if a.no_telemetry => ctl_cmd = ctl_cmd.arg("--no-telemetry"),
+        None => {}
     }
-    if a.no_telemetry {
-        ctl_cmd.arg("--no-telemetry");
-    }
-    if let Some(t) = a.command_timeout_ms {
-        ctl_cmd.arg("--command-timeout-ms").arg(t.to_string());
-    }
-    if let Some(t) = a.startup_timeout_s {
-        ctl_cmd.arg("--startup-timeout-s").arg(t.to_string());
-    }
-    if let Some(n) = a.max_steps {
-        ctl_cmd.arg("--max-steps").arg(n.to_string());
-    }
-    if let Some(s) = a.start_seed {
-        ctl_cmd.arg("--start-seed").arg(s.to_string());
-    }
-    if let Some(n) = a.image_every {
-        ctl_cmd.arg("--image-every").arg(n.to_string());
-    }
+    let opt = |flag: &str, v: Option<String>| -> Vec<String> {
+        v.map(|v| vec![flag.to_string(), v]).unwrap_or_default()
+    };
+    ctl_cmd = ctl_cmd
+        .args(opt("--command-timeout-ms", a.command_timeout_ms.map(|t| t.to_string())))
+        .args(opt("--startup-timeout-s", a.startup_timeout_s.map(|t| t.to_string())))
+        .args(opt("--max-steps", a.max_steps.map(|n| n.to_string())))
+        .args(opt("--start-seed", a.start_seed.map(|s| s.to_string())))
+        .args(opt("--image-every", a.image_every.map(|n| n.to_string())));
+    let via = |z: &Option<ZenohArgs>| {
+        z.as_ref().map_or("nowhere".to_string(), |z| {
+            let mut s = z.connect.join(", ");
+            if let Some(c) = &z.certs {
+                s.push_str(&format!(" (mutual TLS, certificate {})", c.join(&a.id).display()));
+            }
+            s
+        })
+    };
     match &follow {
         Some(f) => eprintln!(
-            "drone {}: route {}, model followed from the registry at {} (cache {})",
+            "drone {}: route {}, model followed from the registry through {} (cache {}); telemetry through {}",
             a.id,
             route.name,
-            f.registry.join(", "),
-            f.cache.display()
+            via(&inf_zenoh),
+            f.cache.display(),
+            via(&ctl_zenoh)
         ),
-        None => eprintln!("drone {}: route {}, fixed model", a.id, route.name),
+        None => eprintln!(
+            "drone {}: route {}, fixed model; telemetry through {}",
+            a.id,
+            route.name,
+            via(&ctl_zenoh)
+        ),
     }
+    let inf_cmd = ProcessSpec::new("inference", &exe).args(inf);
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
         .context("tokio runtime")?;
-    rt.block_on(supervise(inf_cmd, ctl_cmd, &log))
-}
-
-async fn supervise(
-    mut inf_cmd: tokio::process::Command,
-    mut ctl_cmd: tokio::process::Command,
-    log: &Path,
-) -> Result<()> {
-    use nix::sys::signal::Signal;
-    use tokio::signal::unix::{signal as unix_signal, SignalKind};
-    let mut sigint = unix_signal(SignalKind::interrupt()).context("SIGINT handler")?;
-    let mut sigterm = unix_signal(SignalKind::terminate()).context("SIGTERM handler")?;
-    let mut inf = inf_cmd
-        .kill_on_drop(true)
-        .spawn()
-        .context("starting skylane-inference")?;
-    let mut ctl = ctl_cmd
-        .kill_on_drop(true)
-        .spawn()
-        .context("starting skylane-controller")?;
-    eprintln!(
-        "drone: inference pid {:?}, controller pid {:?}, log {}",
-        inf.id(),
-        ctl.id(),
-        log.display()
-    );
-    tokio::select! {
-        st = ctl.wait() => {
-            let st = st.context("waiting for the controller")?;
-            stop(&mut inf, "inference", Signal::SIGTERM).await;
-            if !st.success() {
-                bail!("controller failed ({st})");
-            }
-            eprintln!("drone: flight done, log {}", log.display());
+    let run = rt.block_on(skylane_fleet::drone::fly(inf_cmd, ctl_cmd, |i, c| {
+        eprintln!(
+            "drone: inference pid {}, controller pid {}, log {}",
+            i.map_or("-".into(), |p| p.to_string()),
+            c.map_or("-".into(), |p| p.to_string()),
+            log.display()
+        )
+    }))?;
+    let restarts = if run.inference_restarts > 0 {
+        format!(" (inference restarted {} time(s))", run.inference_restarts)
+    } else {
+        String::new()
+    };
+    match run.end {
+        DroneEnd::Flown(st) if st.success() => {
+            eprintln!("drone: flight done{restarts}, log {}", log.display());
             Ok(())
         }
-        st = inf.wait() => {
-            let st = st.context("waiting for inference")?;
-            stop(&mut ctl, "controller", Signal::SIGTERM).await;
-            bail!("inference exited before the flight was over ({st})")
-        }
-        _ = sigint.recv() => {
-            eprintln!("drone: interrupted, stopping both processes");
-            let (c, i) = tokio::join!(stop(&mut ctl, "controller", Signal::SIGINT), stop(&mut inf, "inference", Signal::SIGINT));
-            eprintln!("drone: controller {c:?}, inference {i:?}");
-            Ok(())
-        }
-        _ = sigterm.recv() => {
-            let (c, i) = tokio::join!(stop(&mut ctl, "controller", Signal::SIGTERM), stop(&mut inf, "inference", Signal::SIGTERM));
-            eprintln!("drone: terminated; controller {c:?}, inference {i:?}");
+        DroneEnd::Flown(st) => bail!("controller failed ({st}){restarts}"),
+        DroneEnd::Interrupted { signal } => {
+            eprintln!("drone: {signal}: both processes stopped{restarts}");
             Ok(())
         }
     }
@@ -521,8 +491,12 @@ fn bench_zenoh(a: &BenchDroneArgs, spin: bool) -> Result<Rtt> {
     use zenoh::Wait;
     let ep = format!("tcp/127.0.0.1:{}", a.zenoh_port + u16::from(spin));
     let za = |e| anyhow::anyhow!("zenoh: {e}");
-    let cfg_a = skylane_controller::zenoh_config(&[], std::slice::from_ref(&ep))?;
-    let cfg_b = skylane_controller::zenoh_config(std::slice::from_ref(&ep), &[])?;
+    let cfg_a = skylane_zenoh::ZenohSettings {
+        listen: vec![ep.clone()],
+        ..Default::default()
+    }
+    .build()?;
+    let cfg_b = skylane_zenoh::ZenohSettings::connecting_to(std::slice::from_ref(&ep)).build()?;
     let sa = zenoh::open(cfg_a).wait().map_err(za)?;
     let sb = zenoh::open(cfg_b).wait().map_err(za)?;
     let kf = format!("skylane/bench/{}/frames", std::process::id());

@@ -1,16 +1,22 @@
 //! `skylane keys`, `skylane registry` and `skylane fleet`: the ground side of the fleet —
 //! the fleet's signing keys, publishing / rolling back / listing signed per-route models,
 //! the fleet accuracy report, starting a local fleet, and the fleet benchmarks.
+//!
+//! Every Zenoh client here (the report, the publish announcement) is configured by the one
+//! builder of `skylane-zenoh`: from the Zenoh flags when given, else as fleet.toml's
+//! operator (its config, the router, the operator's certificate).
 
 use anyhow::{bail, Context, Result};
 use clap::Subcommand;
-use skylane_registry::fleet::{default_fleet_file, FleetConfig};
-use skylane_registry::net::{peer_config, wait_for_peers, Endpoints};
+use skylane_fleet::local::{self, Logs};
+use skylane_fleet::{Output, ProcessSpec, Supervisor};
+use skylane_registry::fleet::{default_fleet_file, FleetConfig, Role};
 use skylane_registry::signing::{init_keys, load_signing_key};
 use skylane_registry::Store;
+use skylane_zenoh::defaults::OPERATOR_ID;
+use skylane_zenoh::{wait_for_peers, ZenohArgs};
 use std::path::{Path, PathBuf};
-use std::process::Stdio;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 /// How long the CLI waits to reach a ground service.
 const SERVICE_WAIT: Duration = Duration::from_secs(3);
@@ -37,9 +43,9 @@ pub struct RegistryOpts {
     /// Key folder or secret key file (default: fleet.toml's keys.dir).
     #[arg(long)]
     keys: Option<PathBuf>,
-    /// Registry endpoint to notify (default: fleet.toml's zenoh.registry).
-    #[arg(long)]
-    connect: Option<String>,
+    /// Zenoh, to tell the registry (default: fleet.toml's operator, through its router).
+    #[command(flatten)]
+    zenoh: ZenohArgs,
 }
 
 /// `skylane registry ...`
@@ -81,9 +87,10 @@ pub enum FleetCmd {
         /// fleet.toml.
         #[arg(long)]
         fleet: Option<PathBuf>,
-        /// Telemetry endpoint (default: fleet.toml's zenoh.telemetry).
-        #[arg(long)]
-        connect: Option<String>,
+        /// Zenoh, to ask the telemetry service (default: fleet.toml's operator, through its
+        /// router).
+        #[command(flatten)]
+        zenoh: ZenohArgs,
         /// Read this saved state instead of asking the running service.
         #[arg(long)]
         state: Option<PathBuf>,
@@ -91,9 +98,11 @@ pub enum FleetCmd {
         #[arg(long)]
         out: Option<PathBuf>,
     },
-    /// Start registry, telemetry and the fleet's drones on this machine; Ctrl-C stops all.
-    /// Each simulated drone follows its route's model in the registry (publish one with
-    /// `skylane registry publish`; a drone with a cached model flies it at once).
+    /// Start the router, registry, telemetry and the fleet's drones on this machine, every
+    /// link over mutual TLS through the router and its access control (certificates:
+    /// `skylane certs init`); Ctrl-C stops all. Each simulated drone follows its route's
+    /// model in the registry (publish one with `skylane registry publish`; a drone with a
+    /// cached model flies it at once).
     Up {
         /// fleet.toml.
         #[arg(long)]
@@ -153,23 +162,41 @@ pub fn run_keys(cmd: KeysCmd) -> Result<()> {
     Ok(())
 }
 
-/// A Zenoh peer session that connects to `endpoint` only (no listener).
-async fn open_client(endpoint: &str) -> Result<zenoh::Session> {
-    let cfg = peer_config(
-        None,
-        &Endpoints {
-            listen: vec![],
-            connect: vec![endpoint.to_string()],
-        },
-    )?;
+/// The Zenoh settings of a command-line client: the flags when any is given, else fleet
+/// `f`'s operator.
+pub fn client_settings(
+    flags: &ZenohArgs,
+    f: &Result<FleetConfig>,
+) -> Result<skylane_zenoh::ZenohSettings> {
+    if flags.zenoh_config.is_some() || !flags.connect.is_empty() {
+        return Ok(flags.settings(OPERATOR_ID));
+    }
+    match f {
+        Ok(f) => Ok(f.operator_args().settings(OPERATOR_ID)),
+        Err(e) => bail!("no --connect or --zenoh-config, and no fleet config: {e:#}"),
+    }
+}
+
+/// A Zenoh session of a command-line client.
+pub async fn open_client(s: &skylane_zenoh::ZenohSettings) -> Result<zenoh::Session> {
+    let cfg = s.build()?;
     zenoh::open(cfg)
         .await
         .map_err(|e| anyhow::anyhow!("zenoh: {e}"))
 }
 
-fn notify_registry(endpoint: &str) -> Result<bool> {
+/// Where a client connects, for messages.
+fn target(s: &skylane_zenoh::ZenohSettings) -> String {
+    if s.connect.is_empty() {
+        "the configured router".to_string()
+    } else {
+        s.connect.join(", ")
+    }
+}
+
+fn notify_registry(s: &skylane_zenoh::ZenohSettings) -> Result<bool> {
     runtime()?.block_on(async {
-        let session = open_client(endpoint).await?;
+        let session = open_client(s).await?;
         let reached = wait_for_peers(&session, 1, SERVICE_WAIT).await;
         let answered = if reached {
             skylane_registry::service::request_rescan(&session, SERVICE_WAIT)
@@ -206,10 +233,7 @@ pub fn run_registry(cmd: RegistryCmd) -> Result<()> {
         };
         load_signing_key(&k).with_context(|| format!("signing key {}", k.display()))
     };
-    let endpoint = opts
-        .connect
-        .clone()
-        .or_else(|| fleet.as_ref().ok().map(|f| f.zenoh.registry.clone()));
+    let client = client_settings(&opts.zenoh, &fleet);
     let chunk = fleet
         .as_ref()
         .map(|f| f.registry.chunk_size)
@@ -250,13 +274,16 @@ pub fn run_registry(cmd: RegistryCmd) -> Result<()> {
         "{action}: route {} version {} sha256 {} ({} bytes)",
         body.route, body.version, body.artifact_sha256, body.artifact_size
     );
-    match endpoint {
-        Some(ep) => match notify_registry(&ep) {
-            Ok(true) => println!("registry at {ep} announced it"),
-            Ok(false) => println!("no registry answered at {ep}; it announces the new version when it (re)starts or rescans"),
-            Err(e) => println!("could not reach the registry at {ep} ({e:#}); it announces the new version when it (re)starts"),
-        },
-        None => println!("no registry endpoint configured; the registry announces the new version on its next rescan"),
+    match client {
+        Ok(c) => {
+            let ep = target(&c);
+            match notify_registry(&c) {
+                Ok(true) => println!("registry at {ep} announced it"),
+                Ok(false) => println!("no registry answered at {ep}; it announces the new version when it (re)starts or rescans"),
+                Err(e) => println!("could not reach the registry at {ep} ({e:#}); it announces the new version when it (re)starts"),
+            }
+        }
+        Err(e) => println!("not announced ({e:#}); the registry announces the new version on its next rescan"),
     }
     Ok(())
 }
@@ -266,10 +293,10 @@ pub fn run_fleet(cmd: FleetCmd) -> Result<()> {
     match cmd {
         FleetCmd::Report {
             fleet,
-            connect,
+            zenoh,
             state,
             out,
-        } => report(fleet.as_deref(), connect, state, out),
+        } => report(fleet.as_deref(), &zenoh, state, out),
         FleetCmd::Up {
             fleet,
             drones,
@@ -290,7 +317,7 @@ pub fn run_fleet(cmd: FleetCmd) -> Result<()> {
 
 fn report(
     fleet: Option<&Path>,
-    connect: Option<String>,
+    zenoh: &ZenohArgs,
     state: Option<PathBuf>,
     out: Option<PathBuf>,
 ) -> Result<()> {
@@ -303,13 +330,10 @@ fn report(
         skylane_telemetry::service::load_state(s)?
             .with_context(|| format!("{} does not exist", s.display()))?
     } else {
-        let ep = match (connect, &f) {
-            (Some(c), _) => c,
-            (None, Ok(f)) => f.zenoh.telemetry.clone(),
-            (None, Err(e)) => bail!("no --connect and no fleet config: {e:#}"),
-        };
+        let client = client_settings(zenoh, &f)?;
+        let ep = target(&client);
         let got = runtime()?.block_on(async {
-            let session = open_client(&ep).await?;
+            let session = open_client(&client).await?;
             let r = if wait_for_peers(&session, 1, SERVICE_WAIT).await {
                 skylane_telemetry::service::query_report(&session, SERVICE_WAIT).await?
             } else {
@@ -358,135 +382,37 @@ fn report(
     Ok(())
 }
 
-/// Path of a workspace binary installed beside this one.
-pub fn sibling_bin(name: &str) -> PathBuf {
-    std::env::current_exe()
-        .ok()
-        .and_then(|p| p.parent().map(|d| d.join(name)))
-        .unwrap_or_else(|| PathBuf::from(name))
-}
-
-/// Children started by `fleet up`, stopped (SIGTERM, then kill) when dropped.
-pub struct Children(pub Vec<(String, std::process::Child)>);
-
-impl Children {
-    /// Sends SIGTERM to every child and waits up to `grace` before killing the rest.
-    pub fn stop(&mut self, grace: Duration) {
-        for (_, c) in &self.0 {
-            if let Ok(pid) = i32::try_from(c.id()) {
-                let _ = nix::sys::signal::kill(
-                    nix::unistd::Pid::from_raw(pid),
-                    nix::sys::signal::Signal::SIGTERM,
-                );
-            }
-        }
-        let deadline = Instant::now() + grace;
-        for (name, c) in &mut self.0 {
-            loop {
-                match c.try_wait() {
-                    Ok(Some(_)) => break,
-                    Ok(None) if Instant::now() < deadline => {
-                        std::thread::sleep(Duration::from_millis(50))
-                    }
-                    _ => {
-                        eprintln!("{name} did not stop in time; killing it");
-                        let _ = c.kill();
-                        let _ = c.wait();
-                        break;
-                    }
-                }
-            }
-        }
-        self.0.clear();
-    }
-}
-
-impl Drop for Children {
-    fn drop(&mut self) {
-        self.stop(Duration::from_secs(5));
-    }
-}
-
-/// Starts the ground services of fleet `f` on this machine — the registry (serving
-/// `f.registry.store`, announcing only manifests signed with the fleet's key when its
-/// public key is there) and the telemetry service — as children. With `logs`, their
-/// stderr goes to `registry.log` and `telemetry.log` there.
-pub fn start_ground(f: &FleetConfig, children: &mut Children, logs: Option<&Path>) -> Result<()> {
-    let log = |name: &str| -> Result<Stdio> {
-        Ok(match logs {
-            Some(d) => {
-                let p = d.join(format!("{name}.log"));
-                Stdio::from(
-                    std::fs::File::create(&p)
-                        .with_context(|| format!("creating {}", p.display()))?,
-                )
-            }
-            None => Stdio::inherit(),
+/// Checks that the certificates fleet `f` needs are in its certificate folder.
+pub fn check_certs(f: &FleetConfig) -> Result<()> {
+    let dir = &f.zenoh.certs;
+    let ids = f.identities();
+    let missing: Vec<&str> = ids
+        .all()
+        .into_iter()
+        .filter(|id| {
+            let t = skylane_zenoh::TlsIdentity::in_folder(dir, id);
+            !(t.ca.is_file() && t.cert.is_file() && t.key.is_file())
         })
-    };
-    let mut reg = std::process::Command::new(sibling_bin("skylane-registry"));
-    reg.args(["serve", "--store"])
-        .arg(&f.registry.store)
-        .args(["--listen", &f.zenoh.registry]);
-    let pubkey = f.keys.dir.join(skylane_registry::signing::PUBLIC_KEY_FILE);
-    if pubkey.is_file() {
-        reg.arg("--public-key").arg(&pubkey);
+        .collect();
+    if !missing.is_empty() {
+        bail!(
+            "no certificate for {} in {}: run `skylane certs init` (it issues what is missing)",
+            missing.join(", "),
+            dir.display()
+        );
     }
-    if let Some(c) = &f.zenoh.registry_config {
-        reg.arg("--zenoh-config").arg(c);
+    // The router's own settings, checked here (key permissions, files) before it starts.
+    skylane_zenoh::router::RouterArgs {
+        config: f.zenoh.router_config.clone(),
+        listen: vec![local::router_listen(f)],
+        certs: Some(dir.clone()),
+        identity: f.identities.router.clone(),
+        cfg: Vec::new(),
     }
-    children.0.push((
-        "registry".into(),
-        reg.stdin(Stdio::null())
-            .stderr(log("registry")?)
-            .spawn()
-            .context("start skylane-registry")?,
-    ));
-    let mut tel = std::process::Command::new(sibling_bin("skylane-telemetry"));
-    tel.args([
-        "serve",
-        "--listen",
-        &f.zenoh.telemetry,
-        "--connect",
-        &f.zenoh.registry,
-        "--routes-dir",
-    ])
-    .arg(&f.telemetry.routes_dir)
-    .arg("--state-dir")
-    .arg(&f.telemetry.state_dir);
-    if let Some(c) = &f.zenoh.telemetry_config {
-        tel.arg("--zenoh-config").arg(c);
-    }
-    children.0.push((
-        "telemetry".into(),
-        tel.stdin(Stdio::null())
-            .stderr(log("telemetry")?)
-            .spawn()
-            .context("start skylane-telemetry")?,
-    ));
+    .settings()?
+    .build()
+    .with_context(|| format!("the router's config {}", f.zenoh.router_config.display()))?;
     Ok(())
-}
-
-/// The `skylane drone` command of drone `id` on `route` of the fleet in `fleet_file`: its
-/// inference follows the route's model in the fleet's registry (key, cache and endpoints
-/// from fleet.toml), its controller flies a `camera` (width, height) simulated camera and
-/// logs to `log`.
-pub fn drone_command(
-    fleet_file: &Path,
-    id: &str,
-    route: &str,
-    camera: (u32, u32),
-    log: &Path,
-) -> std::process::Command {
-    let mut c = std::process::Command::new(sibling_bin("skylane"));
-    c.args(["drone", "--id", id, "--route", route, "--fleet"])
-        .arg(fleet_file)
-        .args(["--width", &camera.0.to_string()])
-        .args(["--height", &camera.1.to_string()])
-        .arg("--log")
-        .arg(log)
-        .stdin(Stdio::null());
-    c
 }
 
 fn up(
@@ -500,101 +426,92 @@ fn up(
         .map(Path::to_path_buf)
         .unwrap_or_else(default_fleet_file);
     let f = load_fleet(Some(&fleet_file))?;
-    let mut children = Children(Vec::new());
-    start_ground(&f, &mut children, None)?;
+    check_certs(&f)?;
+    let exe = local::exe()?;
+    let mut sup = Supervisor::new();
+    for spec in local::ground(&f, &exe, &Logs::Inherit) {
+        sup.start(spec)?;
+    }
     let n = drones.unwrap_or(f.drones.len());
     if n > 0 && f.drones.is_empty() {
         bail!("fleet.toml lists no drones");
     }
-    let list: Vec<_> = (0..n)
-        .map(|i| {
-            let d = &f.drones[i % f.drones.len()];
-            let id = if i < f.drones.len() {
-                d.id.clone()
-            } else {
-                format!("{}-{}", d.id, i / f.drones.len())
-            };
-            (id, d.route.clone())
-        })
-        .collect();
+    if n > f.drones.len() {
+        bail!(
+            "--drones {n}: fleet.toml lists {} (each drone needs its entry, certificate and access-control rules: add entries, then `skylane certs init`)",
+            f.drones.len()
+        );
+    }
     let flights = f.telemetry.state_dir.join("..").join("flights");
+    std::fs::create_dir_all(&flights)
+        .with_context(|| format!("creating {}", flights.display()))?;
     let stamp = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_secs());
-    for (id, route) in &list {
-        let child = if stand_in {
-            std::process::Command::new(sibling_bin("skylane-telemetry"))
-                .args([
-                    "simulate",
-                    "--route",
-                    route,
-                    "--id",
-                    id,
-                    "--wait-subscriber-ms",
-                    "5000",
-                    "--end-seq",
-                    &stand_in_samples.to_string(),
-                    "--finish",
-                ])
+    for d in f.drones.iter().take(n) {
+        let spec = if stand_in {
+            ProcessSpec::new(&format!("stand-in {}", d.id), &exe)
+                .args(["service", "telemetry", "simulate", "--route", &d.route])
+                .args(["--id", &d.id, "--wait-subscriber-ms", "5000"])
+                .args(["--end-seq", &stand_in_samples.to_string(), "--finish"])
                 .arg("--routes-dir")
                 .arg(&f.telemetry.routes_dir)
-                .args([
-                    "--connect",
-                    &f.zenoh.telemetry,
-                    "--connect",
-                    &f.zenoh.registry,
-                ])
-                .stdin(Stdio::null())
-                .spawn()
-                .context("start a stand-in drone")?
+                .args(f.zenoh_args(Role::Drone, &d.id).to_args())
+                .stdout(Output::Null)
         } else {
-            let log = flights.join(format!("{id}-{stamp}.mcap"));
-            drone_command(&fleet_file, id, route, camera, &log)
-                .spawn()
-                .context(
-                    "start `skylane drone` (use --stand-in to fly simulated telemetry instead)",
-                )?
+            let log = flights.join(format!("{}-{stamp}.mcap", d.id));
+            local::drone(&fleet_file, &d.id, &d.route, camera, &log, &exe)
         };
-        children.0.push((format!("drone {id}"), child));
+        sup.start(spec)
+            .context("start a drone (use --stand-in to fly simulated telemetry instead)")?;
     }
     println!(
-        "fleet up: registry at {}, telemetry at {}, {} drone(s){}; Ctrl-C stops all",
-        f.zenoh.registry,
-        f.zenoh.telemetry,
-        list.len(),
+        "fleet up: router at {} (mutual TLS, access control from {}), certificates in {}, {} drone(s){}; Ctrl-C stops all",
+        f.zenoh.router,
+        f.zenoh.router_config.display(),
+        f.zenoh.certs.display(),
+        n,
         if stand_in { " (stand-ins)" } else { "" }
     );
     let rt = runtime()?;
     rt.block_on(async {
-        #[cfg(unix)]
-        {
-            use tokio::signal::unix::{signal, SignalKind};
-            let mut term = signal(SignalKind::terminate())?;
+        loop {
             tokio::select! {
-                _ = tokio::signal::ctrl_c() => {}
-                _ = term.recv() => {}
+                // Restarts are logged by the supervisor; drones end on their own.
+                _ = sup.next_events() => {}
+                _ = crate::shutdown_signal() => break,
             }
         }
-        #[cfg(not(unix))]
-        tokio::signal::ctrl_c().await?;
+        println!("stopping the fleet");
+        sup.stop_all(
+            nix::sys::signal::Signal::SIGTERM,
+            skylane_fleet::defaults::STOP_GRACE,
+        )
+        .await;
         anyhow::Ok(())
-    })?;
-    println!("stopping the fleet");
-    children.stop(Duration::from_secs(5));
-    Ok(())
+    })
 }
 
 /// `skylane fleet bench`: figures measured in one run, each with its baseline.
 mod bench {
-    use super::{open_client, runtime, sibling_bin, Children, SERVICE_WAIT};
+    use super::{open_client, runtime, SERVICE_WAIT};
     use anyhow::{bail, Context, Result};
     use clap::Subcommand;
-    use skylane_registry::net::wait_for_peers;
+    use nix::sys::signal::Signal;
+    use skylane_fleet::{Output, ProcessSpec, Supervisor};
     use skylane_telemetry::simulate::{sample, SimSpec};
+    use skylane_zenoh::{wait_for_peers, ZenohSettings};
     use std::io::{BufRead, BufReader};
     use std::path::Path;
-    use std::process::{Command, Stdio};
+    use std::process::Command;
     use std::time::{Duration, Instant};
+
+    /// This executable running one of its services (`skylane service NAME ...`).
+    fn service(name: &str, exe: &Path) -> ProcessSpec {
+        ProcessSpec::new(name, exe)
+            .args(["service", name])
+            .env("SKYLANE_LOG", "error")
+    }
 
     /// Which benchmark.
     #[derive(Debug, Subcommand)]
@@ -684,27 +601,27 @@ mod bench {
         let base = payloads.len() as f64 / t0.elapsed().as_secs_f64();
         println!("baseline: aggregator alone (no Zenoh) ingests {base:.0} samples/s on one core ({} samples)", payloads.len());
 
+        let exe = skylane_fleet::local::exe()?;
         for &n in sizes {
             let ep = free_endpoint()?;
             let state = tmp.join(format!("state-{n}"));
-            let mut kids = Children(Vec::new());
-            let tel = Command::new(sibling_bin("skylane-telemetry"))
-                .args(["serve", "--listen", &ep, "--routes-dir"])
-                .arg(&routes_dir)
-                .arg("--state-dir")
-                .arg(&state)
-                .env("SKYLANE_LOG", "error")
-                .stdin(Stdio::null())
-                .spawn()
-                .context("start skylane-telemetry")?;
-            let pid = tel.id();
-            kids.0.push(("telemetry".into(), tel));
+            let mut kids = Supervisor::new();
+            let tel = kids.start(
+                service("telemetry", &exe)
+                    .args(["serve", "--listen", &ep, "--routes-dir"])
+                    .arg(&routes_dir)
+                    .arg("--state-dir")
+                    .arg(&state),
+            )?;
+            let pid = kids.pid(tel).context("telemetry is not running")?;
             std::thread::sleep(Duration::from_millis(500));
             let end = (seconds * rate_hz).round() as u64;
             let cpu0 = crate::cmd_bench::cpu_seconds(Some(pid)).unwrap_or(0.0);
             let t0 = Instant::now();
-            let out = Command::new(sibling_bin("skylane-telemetry"))
+            let out = Command::new(&exe)
                 .args([
+                    "service",
+                    "telemetry",
                     "simulate",
                     "--route",
                     "bench",
@@ -735,7 +652,7 @@ mod bench {
             let cpu = crate::cmd_bench::cpu_seconds(Some(pid)).unwrap_or(0.0) - cpu0;
             let rep = runtime()?
                 .block_on(async {
-                    let s = open_client(&ep).await?;
+                    let s = open_client(&ZenohSettings::connecting_to(std::slice::from_ref(&ep))).await?;
                     let r = if wait_for_peers(&s, 1, SERVICE_WAIT).await {
                         skylane_telemetry::service::query_report(&s, Duration::from_secs(10))
                             .await?
@@ -755,7 +672,7 @@ mod bench {
                 stats["late_ticks"], 100.0 * got as f64 / published.max(1) as f64, rep.fleet.missing, 100.0 * cpu / wall,
                 got as f64 / cpu.max(1e-9), (got as f64 / cpu.max(1e-9)) / base
             );
-            kids.stop(Duration::from_secs(5));
+            kids.stop_all_blocking(Signal::SIGTERM, Duration::from_secs(5));
         }
         let _ = std::fs::remove_dir_all(&tmp);
         Ok(())
@@ -825,21 +742,18 @@ mod bench {
         let store = skylane_registry::Store::open(tmp.join("store"))?;
         let backbone = "ab".repeat(32);
         let ep = free_endpoint()?;
-        let mut kids = Children(Vec::new());
-        kids.0.push((
-            "registry".into(),
-            Command::new(sibling_bin("skylane-registry"))
+        let exe = skylane_fleet::local::exe()?;
+        let mut kids = Supervisor::new();
+        kids.start(
+            service("registry", &exe)
                 .args(["serve", "--listen", &ep, "--store"])
-                .arg(store.root())
-                .env("SKYLANE_LOG", "error")
-                .stdin(Stdio::null())
-                .spawn()
-                .context("start registry")?,
-        ));
+                .arg(store.root()),
+        )?;
         let (tx, rx) = std::sync::mpsc::channel::<(usize, u64, Instant)>();
         for i in 0..n {
-            let mut c = Command::new(sibling_bin("skylane-registry"))
-                .args([
+            let id = kids.start(
+                service("registry", &exe)
+                    .args([
                     "follow",
                     "--route",
                     "bench",
@@ -852,12 +766,9 @@ mod bench {
                 .arg(&keys)
                 .arg("--cache")
                 .arg(tmp.join(format!("cache-{i}")))
-                .env("SKYLANE_LOG", "error")
-                .stdin(Stdio::null())
-                .stdout(Stdio::piped())
-                .spawn()
-                .context("start follower")?;
-            let out = c.stdout.take().context("stdout")?;
+                .stdout(Output::Pipe),
+            )?;
+            let out = kids.take_stdout(id).context("follower stdout")?;
             let tx = tx.clone();
             std::thread::spawn(move || {
                 for l in BufReader::new(out).lines().map_while(Result::ok) {
@@ -869,7 +780,6 @@ mod bench {
                     }
                 }
             });
-            kids.0.push((format!("follower {i}"), c));
         }
         // Let every follower connect and subscribe.
         std::thread::sleep(Duration::from_secs(3));
@@ -885,7 +795,7 @@ mod bench {
             )?;
             let t_store = t0.elapsed();
             runtime()?.block_on(async {
-                let s = open_client(&ep).await?;
+                let s = open_client(&ZenohSettings::connecting_to(std::slice::from_ref(&ep))).await?;
                 wait_for_peers(&s, 1, SERVICE_WAIT).await;
                 skylane_registry::service::request_rescan(&s, SERVICE_WAIT).await?;
                 let _ = s.close().await;
@@ -911,7 +821,7 @@ mod bench {
                 first * 1e3, times.get(all / 2).copied().unwrap_or(f64::NAN) * 1e3, last * 1e3, last / t_store.as_secs_f64()
             );
         }
-        kids.stop(Duration::from_secs(5));
+        kids.stop_all_blocking(Signal::SIGTERM, Duration::from_secs(5));
         let _ = std::fs::remove_dir_all(&tmp);
         Ok(())
     }

@@ -4,6 +4,7 @@
 //! that does the work; this file only parses arguments and dispatches.
 
 mod cmd_bench;
+mod cmd_certs;
 mod cmd_demo;
 mod cmd_drone;
 mod cmd_eval;
@@ -73,19 +74,74 @@ enum Command {
         #[command(subcommand)]
         cmd: cmd_fleet::FleetCmd,
     },
+    /// The fleet's certificates (mutual TLS) and the router's access control, from fleet.toml.
+    Certs {
+        #[command(subcommand)]
+        cmd: cmd_certs::CertsCmd,
+    },
+    /// The fleet's Zenoh router: a router-mode session from a router config file (what
+    /// `zenohd -c FILE` runs), until Ctrl-C.
+    Router(skylane_zenoh::router::RouterArgs),
+    /// Runs one of skylane's services in this process: what `skylane drone`, `fleet up` and
+    /// `demo` start (the same command lines as the stand-alone service binaries).
+    #[command(hide = true)]
+    Service {
+        #[command(subcommand)]
+        cmd: ServiceCmd,
+    },
+}
+
+/// The services `skylane service` runs.
+#[derive(Debug, Subcommand)]
+enum ServiceCmd {
+    /// `skylane-registry`.
+    Registry {
+        #[command(subcommand)]
+        cmd: skylane_registry::cli::Cmd,
+    },
+    /// `skylane-telemetry`.
+    Telemetry {
+        #[command(subcommand)]
+        cmd: skylane_telemetry::cli::Cmd,
+    },
+    /// `skylane-inference`.
+    Inference(skylane_inference::cli::Args),
+    /// `skylane-controller`.
+    Controller(skylane_controller::cli::Args),
+}
+
+/// Resolves on Ctrl-C or SIGTERM.
+pub async fn shutdown_signal() {
+    use tokio::signal::unix::{signal, SignalKind};
+    match signal(SignalKind::terminate()) {
+        Ok(mut term) => {
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = term.recv() => {}
+            }
+        }
+        Err(_) => {
+            let _ = tokio::signal::ctrl_c().await;
+        }
+    }
 }
 
 fn main() -> std::process::ExitCode {
     skylane_sim::prepare_headless_process();
+    let cli = Cli::parse();
+    // Services log what they do, as their own binaries do; commands only what goes wrong.
+    let level = match cli.command {
+        Command::Service { .. } | Command::Router(_) => "info",
+        _ => "warn",
+    };
     tracing_subscriber::fmt()
         .with_env_filter(
-            EnvFilter::try_from_env("SKYLANE_LOG").unwrap_or_else(|_| EnvFilter::new("warn")),
+            EnvFilter::try_from_env("SKYLANE_LOG").unwrap_or_else(|_| EnvFilter::new(level)),
         )
         .with_writer(std::io::stderr)
         // Colours only on a terminal: logs redirected to files stay plain text.
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
-    let cli = Cli::parse();
     let result = match cli.command {
         Command::Demo(a) => cmd_demo::run(a),
         Command::Route { cmd } => cmd_route::run(cmd),
@@ -101,6 +157,16 @@ fn main() -> std::process::ExitCode {
         Command::Bench { cmd } => cmd_bench::run(cmd),
         Command::Collect(a) => cmd_sim::run_collect(a),
         Command::Render(a) => cmd_sim::run_render(a),
+        Command::Certs { cmd } => cmd_certs::run(cmd),
+        Command::Router(a) => cmd_certs::run_router(a),
+        Command::Service { cmd } => match cmd {
+            ServiceCmd::Registry { cmd } => skylane_registry::cli::run(skylane_registry::cli::Cli { cmd }),
+            ServiceCmd::Telemetry { cmd } => {
+                skylane_telemetry::cli::run(skylane_telemetry::cli::Cli { cmd })
+            }
+            ServiceCmd::Inference(a) => skylane_inference::cli::run(a),
+            ServiceCmd::Controller(a) => skylane_controller::cli::run(a),
+        },
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -15,8 +15,13 @@
 //! ```
 //!
 //! [`control`] is the pilot and [`fly`]; [`telemetry`] the Zenoh side with its bounded
-//! in-order buffer.
+//! in-order buffer; [`cli`] the `skylane-controller` command line (also run by `skylane
+//! service controller`).
 
+// The command line names this crate as its binaries do.
+extern crate self as skylane_controller;
+
+pub mod cli;
 pub mod control;
 pub mod telemetry;
 
@@ -25,4 +30,4 @@ pub use control::{
     ShmPilot, Sinks,
 };
 pub use skylane_flight::{Camera, Motion, PlatformError};
-pub use telemetry::{zenoh_config, TelemetryConfig, TelemetryLink, TelemetryStats};
+pub use telemetry::{TelemetryConfig, TelemetryLink, TelemetryStats};

@@ -19,11 +19,21 @@
 //! because only the sender thread blocks, never the control loop, and the bounded buffer
 //! absorbs the back-pressure. Priority is `Data` (the default), below control traffic.
 //!
+//! ## Never wait on the network holding the buffer
+//! The sender takes the buffer's lock only to look at its front and to pop what was sent;
+//! the matching status, the put and the session's start all happen with the lock released,
+//! so the control loop's `publish` never waits behind the network.
+//!
+//! ## Closing
+//! [`TelemetryLink::close`] waits up to its linger for the buffer to drain (the flight's
+//! last sample included) and reports what was left undelivered; the controller closes the
+//! link that way whether the flight ended well or in an error. A sender stuck in Zenoh
+//! (a client waiting for its router) does not hold the process past the linger.
+//!
 //! ## Zenoh configuration
-//! Peer mode, multicast scouting off, explicit endpoints (`tcp/127.0.0.1:<port>` on one
-//! machine): the drone connects to [`TelemetryConfig::connect`] (the ground: telemetry
-//! service or a `zenohd` router) and retries in the background, and listens on
-//! [`TelemetryConfig::listen`] if given.
+//! Whatever the process's settings say (`skylane_zenoh::ZenohSettings`): on a drone, a peer
+//! with no listener connected to the fleet's router over mutual TLS, retrying in the
+//! background for ever (`fleet-config/zenoh/drone.json5`).
 
 use skylane_core::keys;
 use skylane_core::wire::TelemetrySample;
@@ -36,7 +46,7 @@ use zenoh::Wait;
 
 /// Default capacity of the telemetry buffer, samples: 2,000 s of flight at 4 steps/s.
 pub const DEFAULT_BUFFER_CAPACITY: usize = 8_000;
-/// Default ground endpoint the drone connects to.
+/// Default ground endpoint the drone connects to (no config file, no endpoint given).
 pub const DEFAULT_CONNECT: &str = "tcp/127.0.0.1:7447";
 /// Wait between two attempts to open the Zenoh session.
 pub const SESSION_RETRY: Duration = Duration::from_millis(500);
@@ -45,53 +55,27 @@ pub const SESSION_RETRY: Duration = Duration::from_millis(500);
 pub const MATCH_RECHECK: Duration = Duration::from_millis(500);
 /// Default time [`TelemetryLink::close`] waits for the buffer to drain.
 pub const DEFAULT_CLOSE_LINGER: Duration = Duration::from_secs(3);
+/// How long [`TelemetryLink::close`] waits beyond its linger for the sender to finish (a
+/// put under way, the session closing) before it leaves it behind.
+pub const CLOSE_GRACE: Duration = Duration::from_secs(2);
 
 /// Where and how telemetry goes.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone)]
 pub struct TelemetryConfig {
-    /// Zenoh endpoints to connect to, e.g. `tcp/127.0.0.1:7447`.
-    pub connect: Vec<String>,
-    /// Zenoh endpoints to listen on (empty: none).
-    pub listen: Vec<String>,
+    /// The Zenoh session's configuration.
+    pub zenoh: zenoh::Config,
     /// Samples buffered while they cannot be sent; the oldest is dropped beyond this.
     pub buffer_capacity: usize,
 }
 
-impl Default for TelemetryConfig {
-    fn default() -> Self {
+impl TelemetryConfig {
+    /// Telemetry over `zenoh` with the default buffer.
+    pub fn new(zenoh: zenoh::Config) -> Self {
         Self {
-            connect: vec![DEFAULT_CONNECT.to_string()],
-            listen: vec![],
+            zenoh,
             buffer_capacity: DEFAULT_BUFFER_CAPACITY,
         }
     }
-}
-
-/// Errors building the Zenoh configuration.
-#[derive(Debug, thiserror::Error)]
-#[error("zenoh config: {0}")]
-pub struct ZenohConfigError(pub String);
-
-/// The Zenoh configuration of a skylane peer: peer mode, no multicast scouting, explicit
-/// endpoints. Shared by the drone, the benchmark and the tests.
-pub fn zenoh_config(
-    connect: &[String],
-    listen: &[String],
-) -> Result<zenoh::Config, ZenohConfigError> {
-    let mut c = zenoh::Config::default();
-    let set = |c: &mut zenoh::Config, k: &str, v: String| {
-        c.insert_json5(k, &v)
-            .map_err(|e| ZenohConfigError(format!("{k}: {e}")))
-    };
-    let list = |v: &[String]| serde_json::to_string(v).unwrap_or_else(|_| "[]".to_string());
-    set(&mut c, "mode", r#""peer""#.to_string())?;
-    set(&mut c, "scouting/multicast/enabled", "false".to_string())?;
-    set(&mut c, "connect/endpoints", list(connect))?;
-    set(&mut c, "listen/endpoints", list(listen))?;
-    // Retry the ground in the background for ever; never fail start-up because of it.
-    set(&mut c, "connect/exit_on_failure", "false".to_string())?;
-    set(&mut c, "connect/timeout_ms", "-1".to_string())?;
-    Ok(c)
 }
 
 /// Counters of the telemetry link.
@@ -121,14 +105,40 @@ struct Shared {
     inner: Mutex<Inner>,
     wake: Condvar,
     matched: AtomicBool,
+    /// Set by the sender when it has finished (under `inner`'s lock).
+    finished: Mutex<bool>,
+    finished_cv: Condvar,
 }
 
 impl Shared {
     fn lock(&self) -> MutexGuard<'_, Inner> {
         self.inner.lock().unwrap_or_else(|p| p.into_inner())
     }
+    /// Wakes the sender. Taking the lock first means a wake-up cannot fall between the
+    /// sender's last look and its wait.
     fn notify(&self) {
+        drop(self.lock());
         self.wake.notify_all();
+    }
+    fn set_finished(&self) {
+        *self.finished.lock().unwrap_or_else(|p| p.into_inner()) = true;
+        self.finished_cv.notify_all();
+    }
+    /// Waits until the sender finished or `until`; true when it did.
+    fn wait_finished(&self, until: Instant) -> bool {
+        let mut g = self.finished.lock().unwrap_or_else(|p| p.into_inner());
+        while !*g {
+            let left = until.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return false;
+            }
+            g = self
+                .finished_cv
+                .wait_timeout(g, left)
+                .map(|(g, _)| g)
+                .unwrap_or_else(|p| p.into_inner().0);
+        }
+        true
     }
 }
 
@@ -153,12 +163,17 @@ impl TelemetryLink {
             }),
             wake: Condvar::new(),
             matched: AtomicBool::new(false),
+            finished: Mutex::new(false),
+            finished_cv: Condvar::new(),
         });
         let s = shared.clone();
         let id = drone_id.to_string();
         let thread = std::thread::Builder::new()
             .name("telemetry".into())
-            .spawn(move || sender(&s, &id, &cfg))
+            .spawn(move || {
+                sender(&s, &id, &cfg);
+                s.set_finished();
+            })
             .map_err(|e| tracing::error!(error = %e, "telemetry thread did not start"))
             .ok();
         Self { shared, thread }
@@ -196,23 +211,38 @@ impl TelemetryLink {
     }
 
     /// Waits up to `linger` for the buffer to drain, then stops the sender (undeclaring the
-    /// liveliness token). Returns the final counters.
+    /// liveliness token). Returns the final counters; `queued` is what was left undelivered.
     pub fn close(mut self, linger: Duration) -> TelemetryStats {
-        self.shared.lock().closing = Some(Instant::now() + linger);
+        self.stop(linger);
+        let st = self.stats();
+        if st.queued > 0 {
+            tracing::warn!(
+                undelivered = st.queued,
+                sent = st.sent,
+                "telemetry: samples left undelivered at close (the ground sees them missing)"
+            );
+        }
+        st
+    }
+
+    fn stop(&mut self, linger: Duration) {
+        let until = Instant::now() + linger;
+        self.shared.lock().closing = Some(until);
         self.shared.notify();
         if let Some(t) = self.thread.take() {
-            let _ = t.join();
+            if self.shared.wait_finished(until + CLOSE_GRACE) {
+                let _ = t.join();
+            } else {
+                tracing::warn!("telemetry sender still busy in Zenoh at close: leaving it");
+            }
         }
-        self.stats()
     }
 }
 
 impl Drop for TelemetryLink {
     fn drop(&mut self) {
-        if let Some(t) = self.thread.take() {
-            self.shared.lock().closing = Some(Instant::now());
-            self.shared.notify();
-            let _ = t.join();
+        if self.thread.is_some() {
+            self.stop(Duration::ZERO);
         }
     }
 }
@@ -225,16 +255,9 @@ fn should_stop(g: &Inner) -> bool {
 
 fn sender(shared: &Arc<Shared>, drone_id: &str, cfg: &TelemetryConfig) {
     let key = keys::telemetry(drone_id);
-    let zcfg = match zenoh_config(&cfg.connect, &cfg.listen) {
-        Ok(c) => c,
-        Err(e) => {
-            tracing::error!(error = %e, "telemetry disabled: bad Zenoh configuration");
-            return;
-        }
-    };
     // Open the session, retrying; samples keep buffering meanwhile.
     let session = loop {
-        match zenoh::open(zcfg.clone()).wait() {
+        match zenoh::open(cfg.zenoh.clone()).wait() {
             Ok(s) => break s,
             Err(e) => {
                 tracing::warn!(error = %e, "Zenoh session did not open; retrying");
@@ -277,37 +300,101 @@ fn sender(shared: &Arc<Shared>, drone_id: &str, cfg: &TelemetryConfig) {
         .ok();
     tracing::info!(%key, "telemetry link up");
     loop {
-        let g = shared.lock();
-        if should_stop(&g) {
-            break;
-        }
-        let matched = publisher
-            .matching_status()
-            .wait()
-            .map(|m| m.matching())
-            .unwrap_or(false);
-        shared.matched.store(matched, Ordering::Relaxed);
-        let Some((id, front)) = g.queue.front().cloned().filter(|_| matched) else {
-            // Nothing to send, or nobody listening: sleep until a sample, a match or close.
-            let _ = shared.wake.wait_timeout(g, MATCH_RECHECK);
-            continue;
-        };
-        drop(g);
-        match publisher.put(front).wait() {
-            Ok(()) => {
-                let mut g = shared.lock();
-                // The sample may have been dropped (buffer full) while it was being put.
-                if g.queue.front().is_some_and(|(f, _)| *f == id) {
-                    g.queue.pop_front();
-                }
-                g.stats.sent += 1;
+        // Look at the buffer under the lock; do everything else without it.
+        let front = {
+            let g = shared.lock();
+            if should_stop(&g) {
+                break;
             }
-            Err(e) => {
-                tracing::warn!(error = %e, "telemetry put failed; keeping the sample");
+            g.queue.front().cloned()
+        };
+        let matched = shared.matched.load(Ordering::Relaxed);
+        match front {
+            Some((id, body)) if matched => match publisher.put(body).wait() {
+                Ok(()) => {
+                    let mut g = shared.lock();
+                    // The sample may have been dropped (buffer full) while it was being put.
+                    if g.queue.front().is_some_and(|(f, _)| *f == id) {
+                        g.queue.pop_front();
+                    }
+                    g.stats.sent += 1;
+                }
+                Err(e) => {
+                    tracing::warn!(error = %e, "telemetry put failed; keeping the sample");
+                    let g = shared.lock();
+                    let _ = shared.wake.wait_timeout(g, SESSION_RETRY);
+                }
+            },
+            _ => {
+                if front.is_some() {
+                    // Samples wait and nobody listens: ask Zenoh (a listener's wake-up may
+                    // have been missed), without the lock.
+                    let m = publisher
+                        .matching_status()
+                        .wait()
+                        .map(|m| m.matching())
+                        .unwrap_or(false);
+                    shared.matched.store(m, Ordering::Relaxed);
+                    if m {
+                        continue;
+                    }
+                }
+                // Sleep until a sample, a match or close.
                 let g = shared.lock();
-                let _ = shared.wake.wait_timeout(g, SESSION_RETRY);
+                if should_stop(&g) {
+                    break;
+                }
+                let idle = g.queue.is_empty() || !shared.matched.load(Ordering::Relaxed);
+                if idle {
+                    let _ = shared.wake.wait_timeout(g, MATCH_RECHECK);
+                }
             }
         }
     }
     let _ = session.close().wait();
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample(seq: u64) -> TelemetrySample {
+        TelemetrySample {
+            format_version: skylane_core::wire::TELEMETRY_VERSION,
+            drone_id: "d".into(),
+            flight_id: "f".into(),
+            route: "r".into(),
+            seq,
+            time_s: 0.0,
+            pose: skylane_core::Pose::new(0.0, 0.0, 5.0, 0.0),
+            last_command_rad: None,
+            model_sha256: None,
+            model_version: None,
+            model_status: Default::default(),
+            state: skylane_core::wire::FlightState::Flying,
+            outcome: None,
+        }
+    }
+
+    #[test]
+    fn publish_never_waits_and_close_reports_what_was_left() {
+        // A peer that connects nowhere: nobody ever matches.
+        let zenoh = skylane_zenoh::ZenohSettings::default()
+            .build()
+            .expect("config");
+        let link = TelemetryLink::start(
+            "d",
+            TelemetryConfig {
+                zenoh,
+                buffer_capacity: 5,
+            },
+        );
+        let t0 = Instant::now();
+        for seq in 0..8 {
+            link.publish(&sample(seq));
+        }
+        assert!(t0.elapsed() < Duration::from_millis(200), "publish is a push");
+        let st = link.close(Duration::from_millis(300));
+        assert_eq!((st.sent, st.dropped, st.queued), (0, 3, 5), "{st:?}");
+    }
 }

@@ -34,6 +34,12 @@ pub enum RouteError {
         /// What is wrong with it.
         reason: String,
     },
+    /// A name that cannot be a route's (a path, an extension, other characters).
+    #[error("`{name}` is not a route name (a-z, 0-9, `-` and `_` only)")]
+    BadName {
+        /// The name given (at most 64 characters of it).
+        name: String,
+    },
     /// A route name was given that is neither a file nor a route under the routes folder.
     #[error("route `{name}` not found: no such file, and no `{name}.toml` in {dir}")]
     NotFound {

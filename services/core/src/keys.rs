@@ -41,6 +41,9 @@ pub fn artifact_chunk(sha256: &str, chunk: u64) -> String {
     format!("{ROOT}/registry/artifact/{sha256}/{chunk}")
 }
 
+/// Every artifact chunk (the registry's queryable).
+pub const ARTIFACT_ALL: &str = "skylane/registry/artifact/**";
+
 /// Control queryable of the registry service: a query makes it rescan its store and
 /// announce every route whose current version changed (`skylane registry publish` sends
 /// one). Replies with the current manifests (JSON).

@@ -33,4 +33,4 @@ pub use metrics::{
     mctd, mean_xtd, mwmd, nearest_leg_distance, paper_cross_track, route_length,
     sum_of_angle_change, Completion, CompletionParams, FlightMetrics, OnlineMetrics,
 };
-pub use route::{default_routes_dir, Route, WorldKind, WorldSpec};
+pub use route::{default_routes_dir, valid_name as valid_route_name, Route, WorldKind, WorldSpec};

@@ -87,6 +87,15 @@ pub struct Route {
 
 const INLINE: &str = "<inline>";
 
+/// Whether `s` can name a route: non-empty, only `a-z`, `0-9`, `-` and `_` (it is also a
+/// file name and a Zenoh key chunk).
+pub fn valid_name(s: &str) -> bool {
+    !s.is_empty()
+        && s
+            .bytes()
+            .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-' || b == b'_')
+}
+
 impl Route {
     /// Builds and validates a route in code.
     pub fn new(
@@ -149,7 +158,37 @@ impl Route {
         Ok(route)
     }
 
+    /// The route named `name` in `routes_dir` (its file `<routes_dir>/<name>.toml`) and
+    /// nothing else: a name that is not a route name ([`valid_name`]: no path, no `..`, no
+    /// extension) is refused without touching the file system, and the file must name the
+    /// same route. For names that come from outside (a telemetry sample, a manifest): unlike
+    /// [`Route::resolve`], it never opens a path it is given.
+    pub fn by_name(name: &str, routes_dir: &Path) -> Result<Self, RouteError> {
+        if !valid_name(name) {
+            return Err(RouteError::BadName {
+                name: name.chars().take(64).collect(),
+            });
+        }
+        let path = routes_dir.join(format!("{name}.toml"));
+        if !path.is_file() {
+            return Err(RouteError::NotFound {
+                name: name.to_string(),
+                dir: routes_dir.to_path_buf(),
+            });
+        }
+        let r = Self::load(&path)?;
+        if r.name != name {
+            return Err(RouteError::Invalid {
+                path,
+                field: "name".into(),
+                reason: format!("the file names route `{}`, not `{name}`", r.name),
+            });
+        }
+        Ok(r)
+    }
+
     /// Finds a route by name under `routes_dir`, or loads `name_or_path` when it is a file.
+    /// For names and paths the user types; see [`Route::by_name`] for names from outside.
     pub fn resolve(name_or_path: &str, routes_dir: &Path) -> Result<Self, RouteError> {
         let p = Path::new(name_or_path);
         if p.is_file() {
@@ -216,12 +255,7 @@ impl Route {
             field,
             reason,
         };
-        if self.name.is_empty()
-            || !self
-                .name
-                .chars()
-                .all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '-' || c == '_')
-        {
+        if !valid_name(&self.name) {
             return Err(bad(
                 "name".into(),
                 format!(
@@ -432,5 +466,34 @@ waypoints = [[0.0, 0.0], [0.0, 25.0], [18.0, 25.0]]
             .expect_err("no route")
             .to_string();
         assert!(e.contains("nope"), "{e}");
+    }
+
+    #[test]
+    fn by_name_opens_only_route_names_of_the_folder() {
+        let tmp = tempfile::tempdir().expect("tmp");
+        let dir = tmp.path().join("routes");
+        std::fs::create_dir_all(&dir).expect("mkdir");
+        let text = "name = \"r1\"\nworld = { kind = \"blocks\", seed = 1 }\nwaypoints = [[0.0,0.0],[1.0,1.0]]\n";
+        std::fs::write(dir.join("r1.toml"), text).expect("write");
+        std::fs::write(dir.join("alias.toml"), text).expect("write");
+        std::fs::write(tmp.path().join("outside.toml"), text).expect("write");
+        assert_eq!(Route::by_name("r1", &dir).expect("r1").name, "r1");
+        for bad in ["../outside", "/etc/passwd", "r1.toml", "", "R1", "a b"] {
+            assert!(
+                matches!(Route::by_name(bad, &dir), Err(RouteError::BadName { .. })),
+                "{bad:?} refused"
+            );
+        }
+        assert!(matches!(
+            Route::by_name("nope", &dir),
+            Err(RouteError::NotFound { .. })
+        ));
+        // A file under another name than the route it holds.
+        assert!(matches!(
+            Route::by_name("alias", &dir),
+            Err(RouteError::Invalid { .. })
+        ));
+        // resolve, for what users type, still takes paths.
+        assert!(Route::resolve(&tmp.path().join("outside.toml").display().to_string(), &dir).is_ok());
     }
 }

@@ -16,6 +16,10 @@ pub const YAW_COMMAND_VERSION: u32 = 1;
 pub const TELEMETRY_VERSION: u32 = 2;
 /// Format version of [`ModelManifest`].
 pub const MODEL_MANIFEST_VERSION: u32 = 1;
+/// Largest telemetry sample a reader takes, bytes of JSON. A sample is well under 1 KiB;
+/// the fleet's router drops bigger puts on telemetry keys and the telemetry service drops
+/// (and counts) what still comes, so no sender makes the ground parse megabytes.
+pub const MAX_TELEMETRY_SAMPLE_BYTES: usize = 16 * 1024;
 
 /// A payload of a format version this build does not read.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]

@@ -17,7 +17,12 @@
 //! can be swapped in between two frames through a [`SwapHandle`]: with [`follow`], the
 //! service follows its route's model in the ground registry (signed, checked, cached on
 //! disk as the last good model) and every verified model is handed to it that way.
+//! [`cli`] is the `skylane-inference` command line (also run by `skylane service inference`).
 
+// The command line names this crate as its binaries do.
+extern crate self as skylane_inference;
+
+pub mod cli;
 pub mod follow;
 pub mod model;
 

@@ -1,5 +1,7 @@
 //! `fleet-config/fleet.toml`: the fleet's drones and their routes, where the keys, the
-//! registry store and the telemetry state live, and the Zenoh endpoints.
+//! registry store and the telemetry state live, the router every process connects to, the
+//! certificate folder, one Zenoh config per role, and the ground's identities (the router's
+//! access control is generated from them and the drones: `skylane certs init`).
 //!
 //! Paths may start with `~/` (the home folder); relative paths are relative to the folder
 //! holding fleet.toml. Unknown keys are an error.
@@ -36,23 +38,88 @@ pub struct KeysSection {
     pub dir: PathBuf,
 }
 
-/// Zenoh endpoints of the ground services.
+/// How every process reaches the fleet's Zenoh router.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct ZenohSection {
-    /// Where the registry listens (drones and the CLI connect here).
-    pub registry: String,
-    /// Where the telemetry service listens (drones and `fleet report` connect here).
-    pub telemetry: String,
-    /// Optional json5 Zenoh config files per role, relative paths allowed.
+    /// The router every process connects to, e.g. `tls/127.0.0.1:7447`.
+    pub router: String,
+    /// The certificate folder (`skylane certs init`): the fleet CA and one certificate per
+    /// identity.
+    pub certs: PathBuf,
+    /// The router's configuration; its access control is generated from this file.
+    pub router_config: PathBuf,
+    /// Zenoh config of the registry service (json5; relative paths allowed).
     #[serde(default)]
     pub registry_config: Option<PathBuf>,
-    /// See `registry_config`.
+    /// Zenoh config of the telemetry service.
     #[serde(default)]
     pub telemetry_config: Option<PathBuf>,
-    /// See `registry_config`.
+    /// Zenoh config of both processes of every drone.
     #[serde(default)]
     pub drone_config: Option<PathBuf>,
+    /// Zenoh config of the command line's clients (`fleet report`, `registry publish`).
+    #[serde(default)]
+    pub operator_config: Option<PathBuf>,
+}
+
+/// The ground's identities: certificate common names, and subjects in the router's access
+/// control (drones are named by their ids).
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct IdentitiesSection {
+    /// The router.
+    #[serde(default = "default_router_id")]
+    pub router: String,
+    /// The registry service.
+    #[serde(default = "default_registry_id")]
+    pub registry: String,
+    /// The telemetry service.
+    #[serde(default = "default_telemetry_id")]
+    pub telemetry: String,
+    /// Operators (the command line's clients).
+    #[serde(default = "default_operators")]
+    pub operators: Vec<String>,
+}
+
+fn default_router_id() -> String {
+    skylane_zenoh::defaults::ROUTER_ID.into()
+}
+fn default_registry_id() -> String {
+    skylane_zenoh::defaults::REGISTRY_ID.into()
+}
+fn default_telemetry_id() -> String {
+    skylane_zenoh::defaults::TELEMETRY_ID.into()
+}
+fn default_operators_first() -> String {
+    skylane_zenoh::defaults::OPERATOR_ID.into()
+}
+fn default_operators() -> Vec<String> {
+    vec![skylane_zenoh::defaults::OPERATOR_ID.into()]
+}
+
+impl Default for IdentitiesSection {
+    fn default() -> Self {
+        Self {
+            router: default_router_id(),
+            registry: default_registry_id(),
+            telemetry: default_telemetry_id(),
+            operators: default_operators(),
+        }
+    }
+}
+
+/// The kinds of process of a fleet, each with its own Zenoh config.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Role {
+    /// The registry service.
+    Registry,
+    /// The telemetry service.
+    Telemetry,
+    /// A drone's inference or controller.
+    Drone,
+    /// The command line's clients.
+    Operator,
 }
 
 /// Registry settings.
@@ -105,6 +172,9 @@ pub struct FleetConfig {
     pub registry: RegistrySection,
     /// Telemetry.
     pub telemetry: TelemetrySection,
+    /// The ground's identities.
+    #[serde(default)]
+    pub identities: IdentitiesSection,
     /// Drones.
     #[serde(default, rename = "drone")]
     pub drones: Vec<DroneEntry>,
@@ -136,10 +206,13 @@ impl FleetConfig {
         c.registry.store = expand(&c.registry.store, base);
         c.telemetry.state_dir = expand(&c.telemetry.state_dir, base);
         c.telemetry.routes_dir = expand(&c.telemetry.routes_dir, base);
+        c.zenoh.certs = expand(&c.zenoh.certs, base);
+        c.zenoh.router_config = expand(&c.zenoh.router_config, base);
         for f in [
             &mut c.zenoh.registry_config,
             &mut c.zenoh.telemetry_config,
             &mut c.zenoh.drone_config,
+            &mut c.zenoh.operator_config,
         ]
         .into_iter()
         .flatten()
@@ -161,6 +234,9 @@ impl FleetConfig {
         if c.registry.chunk_size == 0 {
             return Err(invalid("registry.chunk_size must be > 0".into()));
         }
+        c.identities()
+            .validate()
+            .map_err(|e| invalid(format!("identities: {e}")))?;
         Ok(c)
     }
 
@@ -172,6 +248,47 @@ impl FleetConfig {
         })?;
         let base = path.parent().unwrap_or(Path::new("."));
         Self::from_toml_str(&text, base, path)
+    }
+
+    /// Every identity of the fleet (certificate common names): the router, the ground
+    /// services, the operators and the drones.
+    pub fn identities(&self) -> skylane_zenoh::acl::Identities {
+        skylane_zenoh::acl::Identities {
+            router: self.identities.router.clone(),
+            registry: self.identities.registry.clone(),
+            telemetry: self.identities.telemetry.clone(),
+            operators: self.identities.operators.clone(),
+            drones: self.drones.iter().map(|d| d.id.clone()).collect(),
+        }
+    }
+
+    /// The Zenoh flags of a process of `role` presenting `identity`: its role's config
+    /// file, the router and the certificate folder.
+    pub fn zenoh_args(&self, role: Role, identity: &str) -> skylane_zenoh::ZenohArgs {
+        let file = match role {
+            Role::Registry => &self.zenoh.registry_config,
+            Role::Telemetry => &self.zenoh.telemetry_config,
+            Role::Drone => &self.zenoh.drone_config,
+            Role::Operator => &self.zenoh.operator_config,
+        };
+        skylane_zenoh::ZenohArgs {
+            zenoh_config: file.clone(),
+            connect: vec![self.zenoh.router.clone()],
+            certs: Some(self.zenoh.certs.clone()),
+            identity: Some(identity.to_string()),
+            ..Default::default()
+        }
+    }
+
+    /// The Zenoh flags of the command line's clients (the first operator's certificate).
+    pub fn operator_args(&self) -> skylane_zenoh::ZenohArgs {
+        let id = self
+            .identities
+            .operators
+            .first()
+            .cloned()
+            .unwrap_or_else(default_operators_first);
+        self.zenoh_args(Role::Operator, &id)
     }
 
     /// The model cache folder of a drone.
@@ -213,13 +330,23 @@ mod tests {
         let c = FleetConfig::load(&p).expect("fleet.toml");
         assert!(!c.drones.is_empty());
         assert!(c.telemetry.routes_dir.ends_with("routes"));
-        assert!(c.zenoh.registry.starts_with("tcp/"));
+        assert!(c.zenoh.router.starts_with("tls/"));
+        assert!(c.zenoh.router_config.is_file(), "{}", c.zenoh.router_config.display());
+        for f in [
+            &c.zenoh.registry_config,
+            &c.zenoh.telemetry_config,
+            &c.zenoh.drone_config,
+            &c.zenoh.operator_config,
+        ] {
+            let f = f.as_ref().expect("a config per role");
+            zenoh::Config::from_file(f).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
+        }
     }
 
     #[test]
     fn refuses_typos_and_duplicates() {
         let base = Path::new("/x");
-        let ok = "[keys]\ndir='k'\n[zenoh]\nregistry='tcp/127.0.0.1:1'\ntelemetry='tcp/127.0.0.1:2'\n[registry]\nstore='s'\n[telemetry]\nstate_dir='t'\nroutes_dir='r'\n";
+        let ok = "[keys]\ndir='k'\n[zenoh]\nrouter='tls/127.0.0.1:1'\ncerts='c'\nrouter_config='r.json5'\n[registry]\nstore='s'\n[telemetry]\nstate_dir='t'\nroutes_dir='r'\n";
         let c = FleetConfig::from_toml_str(ok, base, base).expect("ok");
         assert_eq!(c.registry.store, PathBuf::from("/x/s"));
         assert!(FleetConfig::from_toml_str(
@@ -234,5 +361,13 @@ mod tests {
             base
         )
         .is_err());
+        // A drone named like a ground service would share its rights.
+        let e = FleetConfig::from_toml_str(
+            &format!("{ok}[[drone]]\nid='skylane-registry'\nroute='r'\n"),
+            base,
+            base,
+        )
+        .expect_err("a drone named like the registry");
+        assert!(e.to_string().contains("skylane-registry"), "{e}");
     }
 }

@@ -9,15 +9,20 @@
 //! [`follower::Follower`] follows its route's manifest, verifies signature, route,
 //! backbone, size and sha256, installs the model in its cache (keeping the last good one)
 //! and hands the verified model directory to the inference service through a callback.
-//! [`fleet`] reads `fleet-config/fleet.toml`; [`net`] builds Zenoh peer configs.
+//! [`fleet`] reads `fleet-config/fleet.toml`; Zenoh sessions are configured by
+//! `skylane-zenoh`. [`cli`] is the `skylane-registry` command line (also run by
+//! `skylane service registry`).
+
+// The command line names this crate as its binaries do.
+extern crate self as skylane_registry;
 
 pub mod archive;
+pub mod cli;
 pub mod error;
 pub mod fleet;
 pub mod follower;
 pub mod fsutil;
 pub mod manifest;
-pub mod net;
 pub mod service;
 pub mod signing;
 pub mod store;

@@ -1,10 +1,22 @@
 //! One flight as the ground sees it: its samples' sequence numbers (gaps, duplicates, late
 //! arrivals), its online MCTD/MWMD against the route, its flown path and the models it ran.
 
+use crate::defaults::{MAX_GAP_RANGES, MAX_SEQ_JUMP};
 use crate::report::{FlightReport, ModelSeen, SeqRange};
 use nalgebra::Point2;
 use skylane_core::wire::{FlightState, ModelStatus, TelemetrySample};
 use skylane_core::{Completion, OnlineMetrics, Route};
+
+/// What [`FlightTracker::push`] did with a sample.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Pushed {
+    /// Taken (new, or late filling a gap).
+    Taken,
+    /// A sequence number already received: ignored.
+    Duplicate,
+    /// A sequence number more than [`MAX_SEQ_JUMP`] past the next expected one: refused.
+    Implausible,
+}
 
 /// Tracks one flight.
 #[derive(Debug, Clone)]
@@ -56,14 +68,16 @@ impl FlightTracker {
     }
 
     fn take_from_missing(&mut self, seq: u64) -> bool {
-        let Some(i) = self
-            .missing
-            .iter()
-            .position(|r| r.start <= seq && seq < r.end)
-        else {
+        // Ranges are sorted and disjoint: the one that could hold `seq` is the last that
+        // starts at or before it.
+        let i = self.missing.partition_point(|r| r.start <= seq);
+        let Some(i) = i.checked_sub(1) else {
             return false;
         };
         let r = self.missing[i];
+        if seq >= r.end {
+            return false;
+        }
         let mut repl = Vec::new();
         if r.start < seq {
             repl.push(SeqRange {
@@ -71,6 +85,7 @@ impl FlightTracker {
                 end: seq,
             });
         }
+        // seq < r.end, so seq + 1 cannot overflow.
         if seq + 1 < r.end {
             repl.push(SeqRange {
                 start: seq + 1,
@@ -81,27 +96,45 @@ impl FlightTracker {
         true
     }
 
-    /// Takes one sample; returns false when it was a duplicate (ignored).
-    pub fn push(&mut self, s: &TelemetrySample) -> bool {
+    /// Records `[start, end)` as missing, merging into the last gap past [`MAX_GAP_RANGES`].
+    fn add_gap(&mut self, start: u64, end: u64) {
+        if self.missing.len() >= MAX_GAP_RANGES {
+            if let Some(last) = self.missing.last_mut() {
+                last.end = end;
+                return;
+            }
+        }
+        self.missing.push(SeqRange { start, end });
+    }
+
+    /// Takes one sample.
+    pub fn push(&mut self, s: &TelemetrySample) -> Pushed {
         if s.seq >= self.next_seq {
+            if s.seq - self.next_seq > MAX_SEQ_JUMP {
+                return Pushed::Implausible;
+            }
             if s.seq > self.next_seq {
                 tracing::warn!(drone = %self.drone_id, flight = %self.flight_id, from = self.next_seq, to = s.seq, "telemetry gap");
-                self.missing.push(SeqRange {
-                    start: self.next_seq,
-                    end: s.seq,
-                });
+                self.add_gap(self.next_seq, s.seq);
             }
-            self.next_seq = s.seq + 1;
+            // The largest sequence number has no successor: it ends the flight's numbering.
+            self.next_seq = s.seq.saturating_add(1);
             self.state = s.state;
             self.last_time_s = s.time_s;
             self.last_seq = Some(s.seq);
         } else if self.take_from_missing(s.seq) {
-            self.late += 1;
+            self.late = self.late.saturating_add(1);
         } else {
-            self.duplicates += 1;
-            return false;
+            self.duplicates = self.duplicates.saturating_add(1);
+            return Pushed::Duplicate;
         }
-        self.samples += 1;
+        self.samples = self.samples.saturating_add(1);
+        self.record(s);
+        Pushed::Taken
+    }
+
+    /// The metrics, path and models of a taken sample.
+    fn record(&mut self, s: &TelemetrySample) {
         self.path.push([s.pose.x, s.pose.y, s.time_s]);
         if let Some(m) = &mut self.metrics {
             m.push(s.time_s, Point2::new(s.pose.x, s.pose.y));
@@ -139,7 +172,16 @@ impl FlightTracker {
                 });
             }
         }
-        true
+    }
+
+    /// The next sequence number expected (one past the highest taken).
+    pub fn next_seq(&self) -> u64 {
+        self.next_seq
+    }
+
+    /// Samples taken so far.
+    pub fn samples(&self) -> u64 {
+        self.samples
     }
 
     /// The flight's report.
@@ -154,7 +196,10 @@ impl FlightTracker {
             next_seq: self.next_seq,
             last_seq: self.last_seq,
             missing: self.missing.clone(),
-            missing_count: self.missing.iter().map(|r| r.end - r.start).sum(),
+            missing_count: self
+                .missing
+                .iter()
+                .fold(0u64, |n, r| n.saturating_add(r.end.saturating_sub(r.start))),
             duplicates: self.duplicates,
             late: self.late,
             state: self.state,
@@ -329,5 +374,41 @@ mod tests {
         let rep = t.report(false);
         assert_eq!(rep.missing, vec![SeqRange { start: 0, end: 5 }]);
         assert!(rep.mctd_m.is_none() && !rep.route_known);
+    }
+
+    #[test]
+    fn sequence_arithmetic_cannot_overflow_and_absurd_jumps_are_refused() {
+        let mut t = FlightTracker::new("d1", "f1", "r", None);
+        assert_eq!(t.push(&sample(0, 0.0, 0.0)), Pushed::Taken);
+        assert_eq!(
+            t.push(&sample(MAX_SEQ_JUMP + 2, 0.0, 0.0)),
+            Pushed::Implausible
+        );
+        assert_eq!(t.push(&sample(MAX_SEQ_JUMP, 0.0, 0.0)), Pushed::Taken);
+        let rep = t.report(true);
+        assert_eq!(rep.missing_count, MAX_SEQ_JUMP - 1);
+        // The very last sequence number: no overflow, and it stays the last.
+        let mut u = FlightTracker::new("d1", "f2", "r", None);
+        u.next_seq = u64::MAX - 5;
+        assert_eq!(u.push(&sample(u64::MAX, 0.0, 0.0)), Pushed::Taken);
+        assert_eq!(u.push(&sample(u64::MAX, 0.0, 0.0)), Pushed::Duplicate);
+        assert_eq!(u.report(true).next_seq, u64::MAX);
+        assert_eq!(u.report(true).missing_count, 5);
+    }
+
+    #[test]
+    fn gaps_past_the_cap_merge_and_loss_is_never_undercounted() {
+        let mut t = FlightTracker::new("d1", "f1", "r", None);
+        // Every other sequence number: one gap each.
+        for i in 0..(MAX_GAP_RANGES as u64 + 100) {
+            t.push(&sample(2 * i, 0.0, 0.0));
+        }
+        let rep = t.report(true);
+        assert_eq!(rep.missing.len(), MAX_GAP_RANGES);
+        assert!(rep.missing_count >= MAX_GAP_RANGES as u64 + 99, "{}", rep.missing_count);
+        // A late sample inside the merged gap fills it (counted late, not duplicate).
+        let last = *rep.missing.last().expect("gap");
+        assert_eq!(t.push(&sample(last.end - 2, 0.0, 0.0)), Pushed::Taken);
+        assert_eq!(t.report(true).late, 1);
     }
 }

@@ -9,7 +9,13 @@
 //! its state folder and answers on `keys::TELEMETRY_REPORT`. `skylane fleet report` fetches
 //! it and writes JSON, Markdown and a PNG per route ([`report::write_report`]).
 //! [`simulate`] is a stand-in fleet publishing the same samples, for tests and benchmarks.
+//! [`cli`] is the `skylane-telemetry` command line (also run by `skylane service telemetry`).
 
+// The command line names this crate as its binaries do.
+extern crate self as skylane_telemetry;
+
+pub mod cli;
+pub mod defaults;
 pub mod flight;
 pub mod report;
 pub mod service;

@@ -158,8 +158,10 @@ impl Aggregate {
             completed,
             completion_rate: (ended > 0).then(|| completed as f64 / ended as f64),
             outcomes,
-            samples: fl.clone().map(|f| f.samples).sum(),
-            missing: fl.clone().map(|f| f.missing_count).sum(),
+            samples: fl.clone().fold(0u64, |n, f| n.saturating_add(f.samples)),
+            missing: fl
+                .clone()
+                .fold(0u64, |n, f| n.saturating_add(f.missing_count)),
             mean_mwmd_m: mean(fl.clone().map(|f| f.mwmd_m)),
             mean_mctd_m: mean(fl.clone().map(|f| f.mctd_m)),
             mean_mwmd_completed_m: mean(done.clone().map(|f| f.mwmd_m)),
@@ -203,6 +205,61 @@ pub struct RouteReport {
     pub totals: Aggregate,
 }
 
+/// Samples the telemetry service dropped on purpose, by reason (see
+/// `crate::defaults`): what a sender could not make it keep.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Dropped {
+    /// Bigger than `skylane_core::wire::MAX_TELEMETRY_SAMPLE_BYTES`.
+    pub oversized: u64,
+    /// From a drone id beyond the number of drones tracked.
+    pub unknown_drones: u64,
+    /// From a flight beyond the flights tracked per drone.
+    pub unknown_flights: u64,
+    /// Beyond a drone's sample budget.
+    pub over_budget: u64,
+    /// With a sequence number implausibly far past the flight's next one.
+    pub implausible_seq: u64,
+    /// With a position or time that is not a finite number.
+    pub not_finite: u64,
+    /// The ingest queue was full (the service fell behind).
+    pub overload: u64,
+}
+
+impl Dropped {
+    /// All of them.
+    pub fn total(&self) -> u64 {
+        [
+            self.oversized,
+            self.unknown_drones,
+            self.unknown_flights,
+            self.over_budget,
+            self.implausible_seq,
+            self.not_finite,
+            self.overload,
+        ]
+        .iter()
+        .fold(0u64, |n, v| n.saturating_add(*v))
+    }
+
+    /// The non-zero counts as `oversized 3, overload 1` (empty when none).
+    pub fn describe(&self) -> String {
+        [
+            ("oversized", self.oversized),
+            ("unknown drones", self.unknown_drones),
+            ("unknown flights", self.unknown_flights),
+            ("over budget", self.over_budget),
+            ("implausible seq", self.implausible_seq),
+            ("not finite", self.not_finite),
+            ("overload", self.overload),
+        ]
+        .iter()
+        .filter(|(_, v)| *v > 0)
+        .map(|(k, v)| format!("{k} {v}"))
+        .collect::<Vec<_>>()
+        .join(", ")
+    }
+}
+
 /// The whole report.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FleetReport {
@@ -210,8 +267,11 @@ pub struct FleetReport {
     pub format_version: u32,
     /// When it was made, seconds since the Unix epoch.
     pub generated_unix_s: u64,
-    /// Samples refused (unparsable or wrong version).
+    /// Samples refused (unparsable, wrong version, on another drone's key).
     pub rejected_samples: u64,
+    /// Samples dropped past the service's limits, by reason.
+    #[serde(default)]
+    pub dropped: Dropped,
     /// Every flight.
     pub flights: Vec<FlightReport>,
     /// Every drone seen (telemetry or liveliness).
@@ -266,12 +326,19 @@ impl FleetReport {
                 .map(|d| d.as_secs())
                 .unwrap_or(0),
             rejected_samples,
+            dropped: Dropped::default(),
             fleet: Aggregate::of(flights.iter()),
             drones_alive: ids.values().filter(|a| **a).count(),
             drones,
             routes,
             flights,
         }
+    }
+
+    /// The report with its drop counts.
+    pub fn with_dropped(mut self, dropped: Dropped) -> Self {
+        self.dropped = dropped;
+        self
     }
 
     /// The report as text tables (what `skylane fleet report` prints).
@@ -357,6 +424,9 @@ impl FleetReport {
             f(t.mean_mctd_completed_m),
             self.rejected_samples
         );
+        if self.dropped.total() > 0 {
+            let _ = writeln!(s, "dropped by the service: {}", self.dropped.describe());
+        }
         s
     }
 

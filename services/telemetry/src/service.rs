@@ -2,22 +2,48 @@
 //! and liveliness (`keys::DRONE_ALIVE_ALL`), feeds an [`Aggregator`], answers the fleet
 //! report on `keys::TELEMETRY_REPORT`, and saves it to `STATE/fleet-state.json` (atomic
 //! write) every snapshot interval, from which a restarted service resumes.
+//!
+//! ## It trusts nothing it receives
+//! - a sample names its route by name only: the route is the file of that name in the
+//!   routes folder ([`Route::by_name`]), never a path the sender chose;
+//! - a sample bigger than [`MAX_TELEMETRY_SAMPLE_BYTES`] is dropped unread; one on another
+//!   drone's key, of an unknown version, unparsable or with a non-finite number is refused;
+//! - new drones, a drone's flights and its samples are capped ([`crate::defaults`]); what is
+//!   over a cap is dropped;
+//! - sequence numbers cannot overflow, and an absurd jump is refused, not counted as loss;
+//! - every refusal and drop is counted in the report ([`FleetReport::rejected_samples`],
+//!   [`Dropped`]) and logged at 1, 2, 4, 8, ... of a kind (a flood does not flood the log);
+//! - a state file that does not parse is moved aside (`fleet-state.json.corrupt-<time>`)
+//!   with the reason logged, and the service starts empty.
+//!
+//! ## Nothing slow on the runtime's workers
+//! Zenoh's callbacks only check a sample's size and queue it ([`INGEST_QUEUE`]); one ingest
+//! thread parses and aggregates (reading a route file the first time a route is named).
+//! Report queries and state saves (building the whole report, JSON, the write and its fsync)
+//! run on Tokio's blocking pool, holding the aggregator's lock only while the flights are
+//! copied out.
 
-use crate::flight::FlightTracker;
-use crate::report::FleetReport;
+use crate::defaults::{
+    INGEST_QUEUE, MAX_DRONES, MAX_FLIGHTS_PER_DRONE, MAX_SAMPLES_PER_DRONE, MAX_UNKNOWN_ROUTES,
+};
+use crate::flight::{FlightTracker, Pushed};
+use crate::report::{Dropped, FleetReport};
 use skylane_core::keys;
-use skylane_core::wire::{check_version, TelemetrySample, TELEMETRY_VERSION};
-use skylane_core::Route;
+use skylane_core::wire::{
+    check_version, TelemetrySample, MAX_TELEMETRY_SAMPLE_BYTES, TELEMETRY_VERSION,
+};
+use skylane_core::{Route, RouteError};
 use std::collections::{BTreeMap, HashMap};
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 /// File name of the saved state in the state folder.
 pub const STATE_FILE: &str = "fleet-state.json";
 /// Default interval between two state saves.
-pub const DEFAULT_SNAPSHOT_INTERVAL: Duration = Duration::from_secs(1);
+pub const DEFAULT_SNAPSHOT_INTERVAL: Duration = crate::defaults::SNAPSHOT_INTERVAL;
 
 /// Errors of the service.
 #[derive(Debug, thiserror::Error)]
@@ -33,13 +59,16 @@ pub enum TelemetryError {
         /// What failed.
         message: String,
     },
+    /// A thread or blocking task failed.
+    #[error("telemetry task: {0}")]
+    Task(String),
 }
 
 fn zerr(e: impl std::fmt::Display) -> TelemetryError {
     TelemetryError::Zenoh(e.to_string())
 }
 
-/// Why a sample was refused.
+/// Why a sample was refused or dropped.
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum SampleError {
     /// Not a telemetry sample.
@@ -56,6 +85,36 @@ pub enum SampleError {
         /// Drone id in the sample.
         sample: String,
     },
+    /// Bigger than [`MAX_TELEMETRY_SAMPLE_BYTES`].
+    #[error("sample of {bytes} bytes (the limit is {MAX_TELEMETRY_SAMPLE_BYTES})")]
+    TooLarge {
+        /// Its size.
+        bytes: usize,
+    },
+    /// A position or time that is not a finite number.
+    #[error("sample {seq} has a position or time that is not a finite number")]
+    NotFinite {
+        /// Its sequence number.
+        seq: u64,
+    },
+    /// Over one of the service's limits.
+    #[error("dropped: {0}")]
+    OverLimit(&'static str),
+    /// A sequence number too far past the flight's next one.
+    #[error("sequence number {seq} is implausibly far past {next}")]
+    ImplausibleSeq {
+        /// The sample's.
+        seq: u64,
+        /// The flight's next expected.
+        next: u64,
+    },
+}
+
+/// What the aggregator knows of one drone: its flights and samples so far.
+#[derive(Debug, Clone, Copy, Default)]
+struct DroneUse {
+    flights: usize,
+    samples: u64,
 }
 
 /// Every flight's tracker, liveliness, and the route files.
@@ -63,10 +122,18 @@ pub enum SampleError {
 pub struct Aggregator {
     routes_dir: PathBuf,
     routes: HashMap<String, Option<Route>>,
+    unknown_routes: usize,
     flights: BTreeMap<(String, String), FlightTracker>,
+    drones: HashMap<String, DroneUse>,
     alive: BTreeMap<String, bool>,
     rejected: u64,
+    dropped: Dropped,
     changes: u64,
+}
+
+/// Logs at the 1st, 2nd, 4th, 8th, ... occurrence of a kind.
+fn worth_logging(count: u64) -> bool {
+    count.is_power_of_two()
 }
 
 impl Aggregator {
@@ -75,64 +142,168 @@ impl Aggregator {
         Self {
             routes_dir: routes_dir.into(),
             routes: HashMap::new(),
+            unknown_routes: 0,
             flights: BTreeMap::new(),
+            drones: HashMap::new(),
             alive: BTreeMap::new(),
             rejected: 0,
+            dropped: Dropped::default(),
             changes: 0,
         }
     }
 
+    /// The route `name` of the routes folder, or none (a bad name, no such file).
     fn route(&mut self, name: &str) -> Option<Route> {
         if let Some(r) = self.routes.get(name) {
             return r.clone();
         }
-        let r = match Route::resolve(name, &self.routes_dir) {
-            Ok(r) => Some(r),
-            Err(e) => {
-                tracing::warn!(
-                    route = name,
-                    "route unknown, flights on it get no metrics: {e}"
-                );
+        match Route::by_name(name, &self.routes_dir) {
+            Ok(r) => {
+                self.routes.insert(name.into(), Some(r.clone()));
+                Some(r)
+            }
+            Err(RouteError::BadName { .. }) => {
+                // Not a name at all: never looked up, never remembered.
+                tracing::warn!(route = %name.chars().take(64).collect::<String>(), "not a route name: the flight gets no metrics");
                 None
             }
-        };
-        self.routes.insert(name.into(), r.clone());
-        r
+            Err(e) => {
+                tracing::warn!(route = name, "route unknown, flights on it get no metrics: {e}");
+                if self.unknown_routes < MAX_UNKNOWN_ROUTES {
+                    self.unknown_routes += 1;
+                    self.routes.insert(name.into(), None);
+                }
+                None
+            }
+        }
     }
 
-    /// Takes one parsed sample.
-    pub fn ingest(&mut self, s: &TelemetrySample) {
+    /// Admits drone `id` (within [`MAX_DRONES`]); false when it is new and there is no room.
+    fn admit_drone(&mut self, id: &str) -> bool {
+        if self.drones.contains_key(id) {
+            return true;
+        }
+        if self.drones.len() >= MAX_DRONES {
+            return false;
+        }
+        self.drones.insert(id.to_string(), DroneUse::default());
+        true
+    }
+
+    fn drop_sample(&mut self, e: SampleError) -> SampleError {
+        let count = match &e {
+            SampleError::OverLimit("drones") => {
+                self.dropped.unknown_drones += 1;
+                self.dropped.unknown_drones
+            }
+            SampleError::OverLimit("flights") => {
+                self.dropped.unknown_flights += 1;
+                self.dropped.unknown_flights
+            }
+            SampleError::OverLimit(_) => {
+                self.dropped.over_budget += 1;
+                self.dropped.over_budget
+            }
+            SampleError::ImplausibleSeq { .. } => {
+                self.dropped.implausible_seq += 1;
+                self.dropped.implausible_seq
+            }
+            SampleError::NotFinite { .. } => {
+                self.dropped.not_finite += 1;
+                self.dropped.not_finite
+            }
+            SampleError::TooLarge { .. } => {
+                self.dropped.oversized += 1;
+                self.dropped.oversized
+            }
+            _ => {
+                self.rejected += 1;
+                self.rejected
+            }
+        };
+        self.changes += 1;
+        if worth_logging(count) {
+            tracing::warn!(count, "telemetry refused: {e}");
+        }
+        e
+    }
+
+    /// Takes one parsed sample (within the service's limits).
+    pub fn ingest(&mut self, s: &TelemetrySample) -> Result<(), SampleError> {
+        let finite = s.time_s.is_finite()
+            && s.pose.x.is_finite()
+            && s.pose.y.is_finite()
+            && s.pose.z.is_finite()
+            && s.pose.yaw.is_finite();
+        if !finite {
+            return Err(self.drop_sample(SampleError::NotFinite { seq: s.seq }));
+        }
+        if !self.admit_drone(&s.drone_id) {
+            return Err(self.drop_sample(SampleError::OverLimit("drones")));
+        }
+        let usage = self.drones.get(&s.drone_id).copied().unwrap_or_default();
+        if usage.samples >= MAX_SAMPLES_PER_DRONE {
+            return Err(self.drop_sample(SampleError::OverLimit("samples of the drone")));
+        }
         let k = (s.drone_id.clone(), s.flight_id.clone());
         if !self.flights.contains_key(&k) {
+            if usage.flights >= MAX_FLIGHTS_PER_DRONE {
+                return Err(self.drop_sample(SampleError::OverLimit("flights")));
+            }
             let route = self.route(&s.route);
             self.flights.insert(
                 k.clone(),
                 FlightTracker::new(&s.drone_id, &s.flight_id, &s.route, route.as_ref()),
             );
+            if let Some(u) = self.drones.get_mut(&s.drone_id) {
+                u.flights += 1;
+            }
         }
-        if let Some(t) = self.flights.get_mut(&k) {
-            t.push(s);
+        let pushed = self
+            .flights
+            .get_mut(&k)
+            .map(|t| (t.push(s), t.next_seq()));
+        match pushed {
+            Some((Pushed::Implausible, next)) => {
+                return Err(self.drop_sample(SampleError::ImplausibleSeq { seq: s.seq, next }))
+            }
+            Some((Pushed::Taken, _)) => {
+                if let Some(u) = self.drones.get_mut(&s.drone_id) {
+                    u.samples += 1;
+                }
+            }
+            _ => {}
         }
         self.alive.entry(s.drone_id.clone()).or_insert(false);
         self.changes += 1;
+        Ok(())
     }
 
-    /// Takes one sample as it came on `key` (JSON); refused samples are counted.
+    /// Takes one sample as it came on `key` (JSON); refused and dropped samples are counted.
     pub fn ingest_bytes(&mut self, key: &str, payload: &[u8]) -> Result<(), SampleError> {
-        let r = parse_sample(key, payload);
-        match &r {
-            Ok(s) => self.ingest(s),
-            Err(e) => {
-                self.rejected += 1;
-                self.changes += 1;
-                tracing::warn!(key, "telemetry refused: {e}");
-            }
+        if payload.len() > MAX_TELEMETRY_SAMPLE_BYTES {
+            return Err(self.drop_sample(SampleError::TooLarge {
+                bytes: payload.len(),
+            }));
         }
-        r.map(|_| ())
+        match parse_sample(key, payload) {
+            Ok(s) => self.ingest(&s),
+            Err(e) => Err(self.drop_sample(e)),
+        }
     }
 
-    /// Records a drone's liveliness.
+    /// Counts a sample the service could not even queue (overload).
+    pub fn count_overload(&mut self, n: u64) {
+        self.dropped.overload += n;
+        self.changes += 1;
+    }
+
+    /// Records a drone's liveliness (a new drone within [`MAX_DRONES`]).
     pub fn set_alive(&mut self, drone_id: &str, alive: bool) {
+        if !self.admit_drone(drone_id) {
+            self.dropped.unknown_drones += 1;
+            return;
+        }
         self.alive.insert(drone_id.into(), alive);
         self.changes += 1;
     }
@@ -142,34 +313,72 @@ impl Aggregator {
         self.changes
     }
 
-    /// The fleet report now.
-    pub fn report(&self) -> FleetReport {
-        let flights = self
-            .flights
-            .values()
-            .map(|t| {
-                let r = t.report(false);
-                let alive = self.alive.get(&r.drone_id).copied().unwrap_or(false);
-                crate::report::FlightReport { alive, ..r }
-            })
-            .collect();
-        FleetReport::build(flights, &self.alive, self.rejected)
+    /// What [`FleetReport::build`] needs, copied out (the heavy part of a report that must
+    /// hold the aggregator: the flights' paths).
+    fn parts(&self) -> ReportParts {
+        ReportParts {
+            flights: self
+                .flights
+                .values()
+                .map(|t| {
+                    let r = t.report(false);
+                    let alive = self.alive.get(&r.drone_id).copied().unwrap_or(false);
+                    crate::report::FlightReport { alive, ..r }
+                })
+                .collect(),
+            alive: self.alive.clone(),
+            rejected: self.rejected,
+            dropped: self.dropped,
+        }
     }
 
-    /// Resumes from a saved report (liveliness starts unknown = not alive).
+    /// The fleet report now.
+    pub fn report(&self) -> FleetReport {
+        self.parts().build()
+    }
+
+    /// Resumes from a saved report (liveliness starts unknown = not alive), within the
+    /// service's limits.
     pub fn restore(&mut self, saved: &FleetReport) {
         for f in &saved.flights {
+            if !self.admit_drone(&f.drone_id) {
+                continue;
+            }
+            let usage = self.drones.get(&f.drone_id).copied().unwrap_or_default();
+            if usage.flights >= MAX_FLIGHTS_PER_DRONE {
+                continue;
+            }
             let route = self.route(&f.route);
-            self.flights.insert(
-                (f.drone_id.clone(), f.flight_id.clone()),
-                FlightTracker::restore(f, route.as_ref()),
-            );
+            let t = FlightTracker::restore(f, route.as_ref());
+            if let Some(u) = self.drones.get_mut(&f.drone_id) {
+                u.flights += 1;
+                u.samples = u.samples.saturating_add(t.samples());
+            }
+            self.flights
+                .insert((f.drone_id.clone(), f.flight_id.clone()), t);
             self.alive.entry(f.drone_id.clone()).or_insert(false);
         }
         for d in &saved.drones {
-            self.alive.entry(d.drone_id.clone()).or_insert(false);
+            if self.admit_drone(&d.drone_id) {
+                self.alive.entry(d.drone_id.clone()).or_insert(false);
+            }
         }
         self.rejected = saved.rejected_samples;
+        self.dropped = saved.dropped;
+    }
+}
+
+/// A report's parts, copied out of the aggregator.
+struct ReportParts {
+    flights: Vec<crate::report::FlightReport>,
+    alive: BTreeMap<String, bool>,
+    rejected: u64,
+    dropped: Dropped,
+}
+
+impl ReportParts {
+    fn build(self) -> FleetReport {
+        FleetReport::build(self.flights, &self.alive, self.rejected).with_dropped(self.dropped)
     }
 }
 
@@ -181,8 +390,8 @@ pub fn parse_sample(key: &str, payload: &[u8]) -> Result<TelemetrySample, Sample
     let key_id = key.rsplit('/').next().unwrap_or_default();
     if key_id != s.drone_id {
         return Err(SampleError::WrongKey {
-            key: key_id.into(),
-            sample: s.drone_id,
+            key: key_id.chars().take(64).collect(),
+            sample: s.drone_id.chars().take(64).collect(),
         });
     }
     Ok(s)
@@ -202,6 +411,32 @@ pub fn load_state(path: &Path) -> Result<Option<FleetReport>, TelemetryError> {
             path: path.into(),
             message: e.to_string(),
         }),
+    }
+}
+
+/// Reads the saved state to resume from; one that does not parse is moved aside (the reason
+/// logged) and the service starts empty. Returns the state and where a corrupt one went.
+pub fn load_state_or_set_aside(path: &Path) -> (Option<FleetReport>, Option<PathBuf>) {
+    match load_state(path) {
+        Ok(r) => (r, None),
+        Err(e) => {
+            let stamp = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_secs());
+            let mut aside = path.as_os_str().to_owned();
+            aside.push(format!(".corrupt-{stamp}"));
+            let aside = PathBuf::from(aside);
+            match std::fs::rename(path, &aside) {
+                Ok(()) => {
+                    tracing::error!(moved_to = %aside.display(), "the saved state does not load ({e}): moved aside, starting empty");
+                    (None, Some(aside))
+                }
+                Err(re) => {
+                    tracing::error!("the saved state does not load ({e}) and cannot be moved aside ({re}): starting empty");
+                    (None, None)
+                }
+            }
+        }
     }
 }
 
@@ -238,43 +473,139 @@ fn lock(a: &Mutex<Aggregator>) -> std::sync::MutexGuard<'_, Aggregator> {
     a.lock().unwrap_or_else(|p| p.into_inner())
 }
 
+/// What Zenoh's callbacks hand the ingest thread.
+enum Input {
+    Sample(String, Vec<u8>),
+    /// A sample over the size limit (its size; the bytes are not copied).
+    Oversized(usize),
+    Alive(String, bool),
+}
+
+/// Queues `input`; counts it when the queue is full (Zenoh's threads never wait).
+fn offer(tx: &SyncSender<Input>, overflow: &std::sync::atomic::AtomicU64, input: Input) {
+    if let Err(TrySendError::Full(_)) = tx.try_send(input) {
+        let n = overflow.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+        if worth_logging(n) {
+            tracing::warn!(dropped = n, "telemetry ingest queue full: samples dropped");
+        }
+    }
+}
+
+/// The ingest thread: drains the queue into the aggregator until every sender is gone.
+fn ingest_loop(rx: Receiver<Input>, agg: Arc<Mutex<Aggregator>>, overflow: Arc<std::sync::atomic::AtomicU64>) {
+    for input in rx {
+        let mut g = lock(&agg);
+        let lost = overflow.swap(0, std::sync::atomic::Ordering::Relaxed);
+        if lost > 0 {
+            g.count_overload(lost);
+        }
+        match input {
+            Input::Sample(key, payload) => {
+                let _ = g.ingest_bytes(&key, &payload);
+            }
+            Input::Oversized(bytes) => {
+                let _ = g.drop_sample(SampleError::TooLarge { bytes });
+            }
+            Input::Alive(id, up) => {
+                tracing::info!(drone = %id, alive = up, "liveliness");
+                g.set_alive(&id, up);
+            }
+        }
+    }
+}
+
+/// The report as JSON, built on the blocking pool.
+async fn report_json(agg: &Arc<Mutex<Aggregator>>) -> Result<String, TelemetryError> {
+    let a = agg.clone();
+    tokio::task::spawn_blocking(move || {
+        let parts = lock(&a).parts();
+        serde_json::to_string(&parts.build()).unwrap_or_else(|_| "{}".into())
+    })
+    .await
+    .map_err(|e| TelemetryError::Task(e.to_string()))
+}
+
+/// Saves the state if it changed since `last` (on the blocking pool); returns the change
+/// counter saved.
+async fn save_changed(agg: &Arc<Mutex<Aggregator>>, path: &Path, last: u64) -> u64 {
+    let a = agg.clone();
+    let p = path.to_path_buf();
+    tokio::task::spawn_blocking(move || {
+        let (parts, changes) = {
+            let g = lock(&a);
+            if g.changes() == last {
+                return last;
+            }
+            (g.parts(), g.changes())
+        };
+        match save_state(&p, &parts.build()) {
+            Ok(()) => changes,
+            Err(e) => {
+                tracing::error!("{e}");
+                last
+            }
+        }
+    })
+    .await
+    .unwrap_or(last)
+}
+
 /// Runs the service until `shutdown` resolves; saves the state a last time on the way out.
 pub async fn run(
     cfg: TelemetryConfig,
     shutdown: impl std::future::Future<Output = ()>,
 ) -> Result<(), TelemetryError> {
-    let mut agg = Aggregator::new(&cfg.routes_dir);
     let state_file = cfg.state_dir.as_ref().map(|d| d.join(STATE_FILE));
-    if let Some(d) = &cfg.state_dir {
-        std::fs::create_dir_all(d).map_err(|e| TelemetryError::State {
-            path: d.clone(),
-            message: e.to_string(),
-        })?;
-    }
-    if let Some(p) = &state_file {
-        if let Some(saved) = load_state(p)? {
-            tracing::info!(
-                flights = saved.flights.len(),
-                "resuming from {}",
-                p.display()
-            );
-            agg.restore(&saved);
+    let routes_dir = cfg.routes_dir.clone();
+    let (state_dir, sf) = (cfg.state_dir.clone(), state_file.clone());
+    // Reading (and maybe moving aside) the saved state and the routes: file work, off the
+    // runtime's workers.
+    let agg = tokio::task::spawn_blocking(move || -> Result<Aggregator, TelemetryError> {
+        let mut agg = Aggregator::new(&routes_dir);
+        if let Some(d) = &state_dir {
+            std::fs::create_dir_all(d).map_err(|e| TelemetryError::State {
+                path: d.clone(),
+                message: e.to_string(),
+            })?;
         }
-    }
+        if let Some(p) = &sf {
+            if let (Some(saved), _) = load_state_or_set_aside(p) {
+                tracing::info!(flights = saved.flights.len(), "resuming from {}", p.display());
+                agg.restore(&saved);
+            }
+        }
+        Ok(agg)
+    })
+    .await
+    .map_err(|e| TelemetryError::Task(e.to_string()))??;
     let agg = Arc::new(Mutex::new(agg));
+    let (tx, rx) = sync_channel::<Input>(INGEST_QUEUE);
+    let overflow = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let ingest = {
+        let (a, o) = (agg.clone(), overflow.clone());
+        std::thread::Builder::new()
+            .name("telemetry-ingest".into())
+            .spawn(move || ingest_loop(rx, a, o))
+            .map_err(|e| TelemetryError::Task(e.to_string()))?
+    };
     let session = zenoh::open(cfg.zenoh).await.map_err(zerr)?;
 
-    let a = agg.clone();
-    let _telemetry = session
+    let (t, o) = (tx.clone(), overflow.clone());
+    let telemetry = session
         .declare_subscriber(keys::TELEMETRY_ALL)
         .callback(move |s| {
-            let payload = s.payload().to_bytes();
-            let _ = lock(&a).ingest_bytes(s.key_expr().as_str(), &payload);
+            // Only the size is looked at here; a too-big payload is not even copied.
+            let input = if s.payload().len() > MAX_TELEMETRY_SAMPLE_BYTES {
+                Input::Oversized(s.payload().len())
+            } else {
+                Input::Sample(s.key_expr().as_str().to_string(), s.payload().to_bytes().into_owned())
+            };
+            offer(&t, &o, input);
         })
         .await
         .map_err(zerr)?;
-    let a = agg.clone();
-    let _alive = session
+    let (t, o) = (tx.clone(), overflow.clone());
+    let alive = session
         .liveliness()
         .declare_subscriber(keys::DRONE_ALIVE_ALL)
         .history(true)
@@ -287,49 +618,46 @@ pub async fn run(
                 .unwrap_or_default()
                 .to_string();
             let up = s.kind() == zenoh::sample::SampleKind::Put;
-            tracing::info!(drone = %id, alive = up, "liveliness");
-            lock(&a).set_alive(&id, up);
+            offer(&t, &o, Input::Alive(id, up));
         })
         .await
         .map_err(zerr)?;
-    let a = agg.clone();
-    let _report = session
+    let report_q = session
         .declare_queryable(keys::TELEMETRY_REPORT)
-        .callback(move |q| {
-            let json = serde_json::to_string(&lock(&a).report()).unwrap_or_else(|_| "{}".into());
-            if let Err(e) = zenoh::Wait::wait(q.reply(keys::TELEMETRY_REPORT, json)) {
-                tracing::warn!("report reply failed: {e}");
-            }
-        })
         .await
         .map_err(zerr)?;
     tracing::info!(routes = %cfg.routes_dir.display(), "telemetry listening");
 
-    let save = |agg: &Arc<Mutex<Aggregator>>, last: &mut u64| {
-        let Some(p) = &state_file else { return };
-        let (report, changes) = {
-            let g = lock(agg);
-            if g.changes() == *last {
-                return;
-            }
-            (g.report(), g.changes())
-        };
-        match save_state(p, &report) {
-            Ok(()) => *last = changes,
-            Err(e) => tracing::error!("{e}"),
-        }
-    };
     let mut last = u64::MAX;
     let mut tick = tokio::time::interval(cfg.snapshot_interval);
     tokio::pin!(shutdown);
     loop {
         tokio::select! {
             _ = &mut shutdown => break,
-            _ = tick.tick() => save(&agg, &mut last),
+            _ = tick.tick() => {
+                if let Some(p) = &state_file {
+                    last = save_changed(&agg, p, last).await;
+                }
+            }
+            q = report_q.recv_async() => {
+                let Ok(q) = q else { break };
+                let json = report_json(&agg).await?;
+                if let Err(e) = q.reply(keys::TELEMETRY_REPORT, json).await {
+                    tracing::warn!("report reply failed: {e}");
+                }
+            }
         }
     }
-    save(&agg, &mut last);
+    // Stop taking input, let the ingest thread drain, save a last time.
+    drop(telemetry);
+    drop(alive);
+    drop(report_q);
+    drop(tx);
     session.close().await.map_err(zerr)?;
+    let _ = tokio::task::spawn_blocking(move || ingest.join()).await;
+    if let Some(p) = &state_file {
+        save_changed(&agg, p, last).await;
+    }
     Ok(())
 }
 
@@ -358,11 +686,11 @@ mod tests {
     use skylane_core::wire::FlightState;
     use skylane_core::Pose;
 
-    fn bytes(drone: &str, seq: u64, version: u32) -> Vec<u8> {
-        serde_json::to_vec(&TelemetrySample {
+    fn sample(drone: &str, flight: &str, seq: u64, version: u32) -> TelemetrySample {
+        TelemetrySample {
             format_version: version,
             drone_id: drone.into(),
-            flight_id: "f".into(),
+            flight_id: flight.into(),
             route: "nowhere".into(),
             seq,
             time_s: seq as f64,
@@ -373,8 +701,11 @@ mod tests {
             model_status: Default::default(),
             state: FlightState::Flying,
             outcome: None,
-        })
-        .expect("json")
+        }
+    }
+
+    fn bytes(drone: &str, seq: u64, version: u32) -> Vec<u8> {
+        serde_json::to_vec(&sample(drone, "f", seq, version)).expect("json")
     }
 
     #[test]
@@ -415,5 +746,97 @@ mod tests {
         let mut b = Aggregator::new(tmp.path());
         b.restore(&load_state(&p).expect("load").expect("some"));
         assert_eq!(b.report().flights, r.flights);
+    }
+
+    #[test]
+    fn a_route_is_a_name_of_the_routes_folder_never_a_path() {
+        let tmp = tempfile::tempdir().expect("tmp");
+        let routes = tmp.path().join("routes");
+        std::fs::create_dir_all(&routes).expect("routes");
+        let text = |n: &str| {
+            format!("name = \"{n}\"\nworld = {{ kind = \"blocks\", seed = 1 }}\nwaypoints = [[0.0,0.0],[0.0,10.0]]\n")
+        };
+        std::fs::write(routes.join("r1.toml"), text("r1")).expect("r1");
+        // A valid route file outside the folder, named by path.
+        let outside = tmp.path().join("outside.toml");
+        std::fs::write(&outside, text("outside")).expect("outside");
+        let mut a = Aggregator::new(&routes);
+        let mut s = sample("d1", "f1", 0, TELEMETRY_VERSION);
+        s.route = "r1".into();
+        a.ingest(&s).expect("r1");
+        let mut s = sample("d1", "f2", 0, TELEMETRY_VERSION);
+        s.route = outside.display().to_string();
+        a.ingest(&s).expect("tracked, without metrics");
+        let mut s = sample("d1", "f3", 0, TELEMETRY_VERSION);
+        s.route = "../outside".into();
+        a.ingest(&s).expect("tracked, without metrics");
+        let r = a.report();
+        let known: Vec<(String, bool)> = r
+            .flights
+            .iter()
+            .map(|f| (f.flight_id.clone(), f.route_known))
+            .collect();
+        assert_eq!(
+            known,
+            [
+                ("f1".to_string(), true),
+                ("f2".to_string(), false),
+                ("f3".to_string(), false)
+            ]
+        );
+    }
+
+    #[test]
+    fn drones_flights_and_sizes_are_capped_and_counted() {
+        let tmp = tempfile::tempdir().expect("tmp");
+        let mut a = Aggregator::new(tmp.path());
+        // Flights per drone.
+        for i in 0..MAX_FLIGHTS_PER_DRONE + 3 {
+            let _ = a.ingest(&sample("d1", &format!("f{i}"), 0, TELEMETRY_VERSION));
+        }
+        // Drones.
+        for i in 0..MAX_DRONES + 2 {
+            let _ = a.ingest(&sample(&format!("x{i}"), "f", 0, TELEMETRY_VERSION));
+        }
+        // Size.
+        let big = vec![b' '; MAX_TELEMETRY_SAMPLE_BYTES + 1];
+        assert!(matches!(
+            a.ingest_bytes("skylane/telemetry/d1", &big),
+            Err(SampleError::TooLarge { .. })
+        ));
+        // Sequence: an absurd jump.
+        let mut s = sample("d1", "f0", u64::MAX, TELEMETRY_VERSION);
+        assert!(matches!(
+            a.ingest(&s),
+            Err(SampleError::ImplausibleSeq { .. })
+        ));
+        s.seq = 1;
+        s.pose.x = f64::INFINITY;
+        assert!(matches!(a.ingest(&s), Err(SampleError::NotFinite { .. })));
+        let r = a.report();
+        assert_eq!(r.dropped.unknown_flights, 3);
+        // d1 is one of the drones; the x-drones fill the rest.
+        assert_eq!(r.dropped.unknown_drones, 3);
+        assert_eq!(r.dropped.oversized, 1);
+        assert_eq!(r.dropped.implausible_seq, 1);
+        assert_eq!(r.dropped.not_finite, 1);
+        assert_eq!(r.drones.len(), MAX_DRONES);
+        assert!(r.to_text().contains("dropped by the service"));
+    }
+
+    #[test]
+    fn a_corrupt_state_file_is_set_aside() {
+        let tmp = tempfile::tempdir().expect("tmp");
+        let p = tmp.path().join(STATE_FILE);
+        std::fs::write(&p, b"{\"format_version\": 2, \"flights\": [tru").expect("write");
+        let (state, aside) = load_state_or_set_aside(&p);
+        assert!(state.is_none());
+        let aside = aside.expect("moved aside");
+        assert!(aside.is_file() && !p.exists());
+        assert!(aside
+            .file_name()
+            .is_some_and(|n| n.to_string_lossy().starts_with("fleet-state.json.corrupt-")));
+        // No file at all is no error.
+        assert_eq!(load_state_or_set_aside(&p), (None, None));
     }
 }

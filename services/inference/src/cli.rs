@@ -3,21 +3,24 @@
 //! fleet's public key and a cache folder for the last good model), and answers every camera
 //! frame from the controller (iceoryx2 shared memory) with a yaw command, until
 //! SIGINT/SIGTERM. New registry versions are swapped in between two frames.
+//!
+//! The command line lives in the library so that two binaries run it:
+//! `skylane-inference` and `skylane service inference` (what `skylane drone` starts: one
+//! binary on the drone). Like a binary's front, it returns `anyhow` errors with context.
 
 use anyhow::{bail, Context, Result};
 use clap::Parser;
 use skylane_inference::{FollowConfig, ModelFeed};
-use skylane_registry::net::{peer_config, Endpoints};
 use skylane_registry::signing::load_verifying_key;
 use skylane_shm::ChannelConfig;
+use skylane_zenoh::ZenohArgs;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
-use tracing_subscriber::EnvFilter;
 
 /// Answer camera frames with yaw commands.
 #[derive(Debug, Parser)]
 #[command(name = "skylane-inference", version, about)]
-struct Args {
+pub struct Args {
     /// Drone id (names the iceoryx2 services).
     #[arg(long)]
     id: String,
@@ -34,15 +37,9 @@ struct Args {
     /// registry down.
     #[arg(long)]
     cache: Option<PathBuf>,
-    /// Zenoh endpoint of the registry to connect to (repeatable).
-    #[arg(long)]
-    connect: Vec<String>,
-    /// Zenoh endpoint to listen on (repeatable).
-    #[arg(long)]
-    listen: Vec<String>,
-    /// A json5 Zenoh config to start from.
-    #[arg(long)]
-    zenoh_config: Option<PathBuf>,
+    /// Zenoh, to reach the registry (default identity with --certs: the drone id).
+    #[command(flatten)]
+    zenoh: ZenohArgs,
     /// This drone's backbone sha256 (default: the model store's default backbone).
     #[arg(long)]
     backbone_sha256: Option<String>,
@@ -57,28 +54,11 @@ struct Args {
     frame_height: u32,
 }
 
-fn main() -> std::process::ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            EnvFilter::try_from_env("SKYLANE_LOG").unwrap_or_else(|_| EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        // Colours only on a terminal: logs redirected to files stay plain text.
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .init();
-    match run(Args::parse()) {
-        Ok(()) => std::process::ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("error: {e:#}");
-            std::process::ExitCode::FAILURE
-        }
-    }
-}
-
 /// How often the wait for a first model is reported.
 const WAITING_REPORT: Duration = Duration::from_secs(10);
 
-fn run(a: Args) -> Result<()> {
+/// Runs the inference process until SIGINT/SIGTERM.
+pub fn run(a: Args) -> Result<()> {
     let frame = (a.frame_width, a.frame_height);
     // Keeps following (and swapping in new versions) while the service runs.
     let mut feed = None;
@@ -90,13 +70,7 @@ fn run(a: Args) -> Result<()> {
             };
             let public_key = load_verifying_key(pk)
                 .with_context(|| format!("fleet public key {}", pk.display()))?;
-            let zenoh = peer_config(
-                a.zenoh_config.as_deref(),
-                &Endpoints {
-                    listen: a.listen.clone(),
-                    connect: a.connect.clone(),
-                },
-            )?;
+            let zenoh = a.zenoh.settings(&a.id).build()?;
             let f = ModelFeed::start(
                 FollowConfig {
                     drone_id: a.id.clone(),
@@ -119,7 +93,7 @@ fn run(a: Args) -> Result<()> {
                 tracing::info!(
                     route = %route,
                     waited_s = t0.elapsed().as_secs(),
-                    registry = ?a.connect,
+                    registry = ?a.zenoh.connect,
                     "no model yet (none cached, none fetched): waiting for the registry"
                 );
             };

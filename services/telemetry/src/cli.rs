@@ -1,40 +1,34 @@
 //! `skylane-telemetry`: the fleet telemetry service (`serve`), and a stand-in fleet
 //! (`simulate`) that publishes telemetry like N drones, for tests and benchmarks.
+//!
+//! The command line lives in the library so that two binaries run it: `skylane-telemetry`
+//! (systemd) and `skylane service telemetry` (the `skylane` binary runs every service
+//! itself). Like a binary's front, it returns `anyhow` errors with context.
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
-use skylane_registry::net::{peer_config, Endpoints};
 use skylane_telemetry::service::{self, TelemetryConfig, DEFAULT_SNAPSHOT_INTERVAL};
 use skylane_telemetry::simulate::{self, SimSpec};
+use skylane_zenoh::defaults::TELEMETRY_ID;
+use skylane_zenoh::ZenohArgs;
 use std::path::PathBuf;
-use tracing_subscriber::EnvFilter;
 
+/// The `skylane-telemetry` command line.
 #[derive(Debug, Parser)]
 #[command(
     name = "skylane-telemetry",
     version,
     about = "skylane's fleet telemetry service"
 )]
-struct Cli {
+pub struct Cli {
+    /// What to run.
     #[command(subcommand)]
-    cmd: Cmd,
+    pub cmd: Cmd,
 }
 
-#[derive(Debug, clap::Args)]
-struct Net {
-    /// Zenoh endpoint to listen on (repeatable).
-    #[arg(long)]
-    listen: Vec<String>,
-    /// Zenoh endpoint to connect to (repeatable).
-    #[arg(long)]
-    connect: Vec<String>,
-    /// A json5 Zenoh config to start from.
-    #[arg(long)]
-    zenoh_config: Option<PathBuf>,
-}
-
+/// `skylane-telemetry` subcommands.
 #[derive(Debug, Subcommand)]
-enum Cmd {
+pub enum Cmd {
     /// Aggregate the fleet's telemetry until Ctrl-C / SIGTERM.
     Serve {
         /// Route files folder.
@@ -46,8 +40,9 @@ enum Cmd {
         /// Interval between state saves, milliseconds.
         #[arg(long, default_value_t = DEFAULT_SNAPSHOT_INTERVAL.as_millis() as u64)]
         snapshot_ms: u64,
+        /// Zenoh (default identity with --certs: skylane-telemetry).
         #[command(flatten)]
-        net: Net,
+        net: ZenohArgs,
     },
     /// Publish simulated telemetry of N drones along a route.
     Simulate {
@@ -84,8 +79,9 @@ enum Cmd {
         /// Wait up to this many milliseconds for the telemetry service to subscribe.
         #[arg(long)]
         wait_subscriber_ms: Option<u64>,
+        /// Zenoh (default identity with --certs: the first drone id).
         #[command(flatten)]
-        net: Net,
+        net: ZenohArgs,
     },
 }
 
@@ -104,30 +100,24 @@ async fn shutdown_signal() {
     let _ = tokio::signal::ctrl_c().await;
 }
 
-#[tokio::main]
-async fn main() -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            EnvFilter::try_from_env("SKYLANE_LOG").unwrap_or_else(|_| EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        // Colours only on a terminal: logs redirected to files stay plain text.
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .init();
-    match Cli::parse().cmd {
+/// Runs a parsed command line until it is done or Ctrl-C / SIGTERM.
+pub fn run(cli: Cli) -> anyhow::Result<()> {
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("tokio runtime")?
+        .block_on(run_async(cli))
+}
+
+async fn run_async(cli: Cli) -> anyhow::Result<()> {
+    match cli.cmd {
         Cmd::Serve {
             routes_dir,
             state_dir,
             snapshot_ms,
             net,
         } => {
-            let zenoh = peer_config(
-                net.zenoh_config.as_deref(),
-                &Endpoints {
-                    listen: net.listen,
-                    connect: net.connect,
-                },
-            )?;
+            let zenoh = net.settings(TELEMETRY_ID).build()?;
             let cfg = TelemetryConfig {
                 zenoh,
                 routes_dir: routes_dir.unwrap_or_else(skylane_core::default_routes_dir),
@@ -152,22 +142,19 @@ async fn main() -> anyhow::Result<()> {
         } => {
             let routes_dir = routes_dir.unwrap_or_else(skylane_core::default_routes_dir);
             let route = skylane_core::Route::resolve(&route, &routes_dir).context("route")?;
-            let zenoh = peer_config(
-                net.zenoh_config.as_deref(),
-                &Endpoints {
-                    listen: net.listen,
-                    connect: net.connect,
-                },
-            )?;
+            let drones: Vec<String> = if id.is_empty() {
+                (1..=drones).map(|i| format!("{prefix}-{i}")).collect()
+            } else {
+                id
+            };
+            let zenoh = net
+                .settings(drones.first().map_or("", String::as_str))
+                .build()?;
             let session = zenoh::open(zenoh)
                 .await
                 .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
             let spec = SimSpec {
-                drones: if id.is_empty() {
-                    (1..=drones).map(|i| format!("{prefix}-{i}")).collect()
-                } else {
-                    id
-                },
+                drones,
                 route,
                 flight_id: flight,
                 rate_hz,

@@ -1,42 +1,37 @@
 //! `skylane-registry`: the registry service (`serve`), and a stand-alone model follower
 //! (`follow`) that prints what it installs or refuses as JSON lines — what a drone's
 //! inference service embeds, runnable alone for checks and benchmarks.
+//!
+//! The command line lives in the library so that two binaries run it: `skylane-registry`
+//! (for systemd, `deploy/systemd/`) and `skylane service registry` (the `skylane` binary
+//! runs every service itself, so one `cargo build` of it is all a machine needs). Like a
+//! binary's front, it returns `anyhow` errors with context.
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use skylane_registry::follower::{FollowEvent, Follower, FollowerConfig};
-use skylane_registry::net::{peer_config, Endpoints};
 use skylane_registry::service::{self, ServiceConfig, DEFAULT_POLL_INTERVAL};
 use skylane_registry::signing::load_verifying_key;
+use skylane_zenoh::defaults::{OPERATOR_ID, REGISTRY_ID};
+use skylane_zenoh::ZenohArgs;
 use std::path::PathBuf;
-use tracing_subscriber::EnvFilter;
 
+/// The `skylane-registry` command line.
 #[derive(Debug, Parser)]
 #[command(
     name = "skylane-registry",
     version,
     about = "skylane's signed model registry over Zenoh"
 )]
-struct Cli {
+pub struct Cli {
+    /// What to run.
     #[command(subcommand)]
-    cmd: Cmd,
+    pub cmd: Cmd,
 }
 
-#[derive(Debug, clap::Args)]
-struct Net {
-    /// Zenoh endpoint to listen on (repeatable), e.g. tcp/127.0.0.1:7447.
-    #[arg(long)]
-    listen: Vec<String>,
-    /// Zenoh endpoint to connect to (repeatable).
-    #[arg(long)]
-    connect: Vec<String>,
-    /// A json5 Zenoh config to start from.
-    #[arg(long)]
-    zenoh_config: Option<PathBuf>,
-}
-
+/// `skylane-registry` subcommands.
 #[derive(Debug, Subcommand)]
-enum Cmd {
+pub enum Cmd {
     /// Serve a store over Zenoh until Ctrl-C / SIGTERM.
     Serve {
         /// The store folder.
@@ -48,8 +43,9 @@ enum Cmd {
         /// Store rescan interval, milliseconds.
         #[arg(long, default_value_t = DEFAULT_POLL_INTERVAL.as_millis() as u64)]
         poll_ms: u64,
+        /// Zenoh (default identity with --certs: skylane-registry).
         #[command(flatten)]
-        net: Net,
+        net: ZenohArgs,
     },
     /// Follow a route's model and print each installed/refused model as a JSON line.
     Follow {
@@ -68,8 +64,9 @@ enum Cmd {
         /// Manifest re-query interval, milliseconds.
         #[arg(long)]
         requery_ms: Option<u64>,
+        /// Zenoh (default identity with --certs: skylane-operator; a drone's to follow as it).
         #[command(flatten)]
-        net: Net,
+        net: ZenohArgs,
     },
 }
 
@@ -110,17 +107,17 @@ fn event_json(e: &FollowEvent) -> serde_json::Value {
     }
 }
 
-#[tokio::main]
-async fn main() -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            EnvFilter::try_from_env("SKYLANE_LOG").unwrap_or_else(|_| EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        // Colours only on a terminal: logs redirected to files stay plain text.
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .init();
-    match Cli::parse().cmd {
+/// Runs a parsed command line until it is done or Ctrl-C / SIGTERM.
+pub fn run(cli: Cli) -> anyhow::Result<()> {
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("tokio runtime")?
+        .block_on(run_async(cli))
+}
+
+async fn run_async(cli: Cli) -> anyhow::Result<()> {
+    match cli.cmd {
         Cmd::Serve {
             store,
             public_key,
@@ -131,13 +128,7 @@ async fn main() -> anyhow::Result<()> {
                 .map(|p| load_verifying_key(&p))
                 .transpose()
                 .context("public key")?;
-            let zenoh = peer_config(
-                net.zenoh_config.as_deref(),
-                &Endpoints {
-                    listen: net.listen,
-                    connect: net.connect,
-                },
-            )?;
+            let zenoh = net.settings(REGISTRY_ID).build()?;
             service::run(
                 ServiceConfig {
                     store,
@@ -158,13 +149,7 @@ async fn main() -> anyhow::Result<()> {
             net,
         } => {
             let key = load_verifying_key(&public_key).context("public key")?;
-            let zenoh = peer_config(
-                net.zenoh_config.as_deref(),
-                &Endpoints {
-                    listen: net.listen,
-                    connect: net.connect,
-                },
-            )?;
+            let zenoh = net.settings(OPERATOR_ID).build()?;
             let session = zenoh::open(zenoh)
                 .await
                 .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;

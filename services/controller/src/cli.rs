@@ -1,6 +1,10 @@
 //! `skylane-controller`: flies one simulated drone along a route with the yaw commands of
 //! the inference process (iceoryx2), logs the flight to MCAP and publishes telemetry over
 //! Zenoh. Prints a one-line JSON summary on stdout when the flight ends.
+//!
+//! The command line lives in the library so that two binaries run it:
+//! `skylane-controller` and `skylane service controller` (what `skylane drone` starts: one
+//! binary on the drone). Like a binary's front, it returns `anyhow` errors with context.
 
 use anyhow::{Context, Result};
 use clap::{Parser, ValueEnum};
@@ -13,12 +17,13 @@ use skylane_flight::{
     unix_ns, Ended, FlightInfo, FlightLogConfig, FlightLogWriter, SimCamera, SimFlight, Start,
 };
 use skylane_shm::{ChannelConfig, CommandReceiver, FrameSender};
+use skylane_zenoh::ZenohArgs;
 use std::path::PathBuf;
 use std::time::Duration;
-use tracing_subscriber::EnvFilter;
 
+/// Pacing of the simulation.
 #[derive(Debug, Clone, Copy, ValueEnum)]
-enum Clock {
+pub enum Clock {
     /// Wait for the command answering each frame (deterministic).
     LockStep,
     /// One step per time step of wall time.
@@ -28,7 +33,7 @@ enum Clock {
 /// Fly one simulated drone: camera and motion here, yaw from the inference process.
 #[derive(Debug, Parser)]
 #[command(name = "skylane-controller", version, about)]
-struct Args {
+pub struct Args {
     /// Drone id (names the iceoryx2 services and Zenoh keys).
     #[arg(long)]
     id: String,
@@ -50,12 +55,10 @@ struct Args {
     /// Log one camera frame in this many (0: none).
     #[arg(long, default_value_t = skylane_flight::log::DEFAULT_IMAGE_EVERY)]
     image_every: u64,
-    /// Zenoh endpoint of the ground to connect to (repeatable).
-    #[arg(long, default_value = skylane_controller::telemetry::DEFAULT_CONNECT)]
-    connect: Vec<String>,
-    /// Zenoh endpoint to listen on (repeatable).
-    #[arg(long)]
-    listen: Vec<String>,
+    /// Zenoh, for telemetry (default: connect to tcp/127.0.0.1:7447; default identity with
+    /// --certs: the drone id).
+    #[command(flatten)]
+    zenoh: ZenohArgs,
     /// Do not publish telemetry.
     #[arg(long)]
     no_telemetry: bool,
@@ -90,26 +93,9 @@ struct Args {
     telemetry_linger_s: f64,
 }
 
-fn main() -> std::process::ExitCode {
-    skylane_sim::prepare_headless_process();
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            EnvFilter::try_from_env("SKYLANE_LOG").unwrap_or_else(|_| EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        // Colours only on a terminal: logs redirected to files stay plain text.
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .init();
-    match run(Args::parse()) {
-        Ok(()) => std::process::ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("error: {e:#}");
-            std::process::ExitCode::FAILURE
-        }
-    }
-}
-
-fn run(a: Args) -> Result<()> {
+/// Flies the flight; with telemetry, the link drains its buffer (up to the linger) however
+/// the flight ends, the last sample included.
+pub fn run(a: Args) -> Result<()> {
     let dir = a.routes_dir.clone().unwrap_or_else(default_routes_dir);
     let route = Route::resolve(&a.route, &dir).with_context(|| format!("route {}", a.route))?;
     let start = Start::from_seed(a.start_seed);
@@ -135,16 +121,23 @@ fn run(a: Args) -> Result<()> {
     let frames = FrameSender::for_drone(&node, &a.id, &channels).context("frames service")?;
     let commands =
         CommandReceiver::for_drone(&node, &a.id, &channels).context("commands service")?;
-    let telemetry = (!a.no_telemetry).then(|| {
-        TelemetryLink::start(
+    let telemetry = if a.no_telemetry {
+        None
+    } else {
+        let mut z = a.zenoh.clone();
+        if z.zenoh_config.is_none() && z.connect.is_empty() {
+            z.connect = vec![skylane_controller::telemetry::DEFAULT_CONNECT.to_string()];
+        }
+        let zenoh = z.settings(&a.id).build().context("telemetry's Zenoh config")?;
+        Some(TelemetryLink::start(
             &a.id,
             TelemetryConfig {
-                connect: a.connect.clone(),
-                listen: a.listen.clone(),
+                zenoh,
                 buffer_capacity: a.telemetry_buffer,
             },
-        )
-    });
+        ))
+    };
+    let linger = Duration::from_secs_f64(a.telemetry_linger_s.max(0.0));
     let clock = match a.clock {
         Clock::LockStep => ClockMode::LockStep,
         Clock::RealTime => ClockMode::RealTime,
@@ -188,7 +181,7 @@ fn run(a: Args) -> Result<()> {
         None => None,
     };
     tracing::info!(drone = %a.id, flight = %flight_id, route = %route.name, clock = clock.name(), "take-off");
-    let summary = fly(
+    let flown = fly(
         &cfg,
         &mut camera,
         &mut motion,
@@ -201,13 +194,34 @@ fn run(a: Args) -> Result<()> {
             telemetry: telemetry.as_ref(),
             log: log.as_mut(),
         },
-    )
-    .context("flight")?;
+    );
+    let summary = match flown {
+        Ok(s) => s,
+        Err(e) => {
+            // The samples already flown still go to the ground, the last one included, and
+            // the log keeps what was written.
+            if let Some(l) = log {
+                if let Err(le) = l.finish() {
+                    tracing::warn!(error = %le, "the flight log did not finish");
+                }
+            }
+            if let Some(t) = telemetry {
+                let st = t.close(linger);
+                tracing::warn!(
+                    sent = st.sent,
+                    undelivered = st.queued,
+                    dropped = st.dropped,
+                    "flight failed; telemetry drained"
+                );
+            }
+            return Err(anyhow::Error::new(e).context("flight"));
+        }
+    };
     let log_path = match log {
         Some(l) => Some(l.finish().context("finishing the flight log")?),
         None => None,
     };
-    let tstats = telemetry.map(|t| t.close(Duration::from_secs_f64(a.telemetry_linger_s.max(0.0))));
+    let tstats = telemetry.map(|t| t.close(linger));
     let m = &summary.flight.metrics;
     let outcome = match summary.flight.ended {
         Ended::Judged => serde_json::to_value(&m.completion)?,

@@ -1,0 +1,248 @@
+//! `skylane certs` and `skylane router`: the fleet's certificates and the router's
+//! configuration (access control generated from fleet.toml), and the router itself.
+
+use anyhow::{bail, Context, Result};
+use clap::Subcommand;
+use skylane_registry::fleet::FleetConfig;
+use skylane_zenoh::acl::{router_config, RouterPlacement};
+use skylane_zenoh::certs::{InitReport, Request, Validity};
+use skylane_zenoh::router::{Router, RouterArgs};
+use std::path::{Path, PathBuf};
+
+/// `skylane certs ...`
+#[derive(Debug, Subcommand)]
+pub enum CertsCmd {
+    /// Make the fleet's CA (once) and a certificate for every identity of fleet.toml that has
+    /// none (router, ground services, operators, drones; common name = the id), private keys
+    /// 0600 in 0700 folders; then write the router's configuration, its access control
+    /// generated from fleet.toml, to fleet.toml's zenoh.router_config. Run it again after
+    /// adding a drone.
+    Init {
+        /// Certificate folder (default: fleet.toml's zenoh.certs); refused inside a git
+        /// repository.
+        dir: Option<PathBuf>,
+        /// fleet.toml (default: $SKYLANE_FLEET_CONFIG or fleet-config/fleet.toml).
+        #[arg(long)]
+        fleet: Option<PathBuf>,
+        /// Another host name or address clients reach the router at (repeatable; the
+        /// router's certificate names localhost, 127.0.0.1, ::1 and fleet.toml's
+        /// zenoh.router host already).
+        #[arg(long = "router-host", value_name = "HOST")]
+        router_hosts: Vec<String>,
+        /// Re-issue this identity's certificate even if it has one (repeatable).
+        #[arg(long, value_name = "NAME")]
+        renew: Vec<String>,
+        /// Write the router's configuration here instead of fleet.toml's zenoh.router_config.
+        #[arg(long, value_name = "FILE")]
+        router_config: Option<PathBuf>,
+    },
+    /// Print the router configuration fleet.toml generates (or write it with --out).
+    RouterConfig {
+        /// fleet.toml.
+        #[arg(long)]
+        fleet: Option<PathBuf>,
+        /// Write it to this file.
+        #[arg(long, value_name = "FILE")]
+        out: Option<PathBuf>,
+        /// The certificate folder as the router sees it.
+        #[arg(long, value_name = "DIR", default_value = skylane_zenoh::defaults::DEPLOY_CERTS_DIR)]
+        certs_dir: String,
+        /// Where the router listens (repeatable).
+        #[arg(long, value_name = "ENDPOINT", default_values_t = vec![skylane_zenoh::defaults::DEPLOY_LISTEN.to_string()])]
+        listen: Vec<String>,
+    },
+}
+
+fn load_fleet(p: Option<&Path>) -> Result<(PathBuf, FleetConfig)> {
+    let path = p
+        .map(Path::to_path_buf)
+        .unwrap_or_else(skylane_registry::fleet::default_fleet_file);
+    let f = FleetConfig::load(&path).with_context(|| format!("fleet config {}", path.display()))?;
+    Ok((path, f))
+}
+
+/// The host of a `proto/host:port` endpoint (brackets of an IPv6 address removed).
+pub fn endpoint_host(ep: &str) -> Option<String> {
+    let addr = ep.split_once('/')?.1;
+    let addr = addr.split(['?', '#']).next().unwrap_or(addr);
+    let host = match addr.strip_prefix('[') {
+        Some(rest) => rest.split(']').next()?,
+        None => addr.rsplit_once(':').map_or(addr, |(h, _)| h),
+    };
+    (!host.is_empty() && host != "0.0.0.0" && host != "::").then(|| host.to_string())
+}
+
+/// The names and addresses in the router's certificate: loopback, fleet.toml's router host
+/// and `extra`.
+pub fn router_hosts(f: &FleetConfig, extra: &[String]) -> Vec<String> {
+    let mut v: Vec<String> = ["localhost", "127.0.0.1", "::1"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    v.extend(endpoint_host(&f.zenoh.router));
+    v.extend(extra.iter().cloned());
+    let mut seen = std::collections::HashSet::new();
+    v.retain(|h| seen.insert(h.clone()));
+    v
+}
+
+/// Issues the fleet's certificates in `dir` (see `skylane certs init`).
+pub fn init_certs(
+    f: &FleetConfig,
+    dir: &Path,
+    extra_hosts: &[String],
+    renew: &[String],
+) -> Result<InitReport> {
+    if let Some(repo) = skylane_registry::signing::enclosing_repository(dir) {
+        bail!(
+            "{} is inside the git repository {}: private keys must not be; choose a folder outside it",
+            dir.display(),
+            repo.display()
+        );
+    }
+    let ids = f.identities();
+    let mut reqs = vec![Request::router(&ids.router, &router_hosts(f, extra_hosts))];
+    reqs.extend(
+        ids.all()
+            .into_iter()
+            .skip(1)
+            .map(Request::client),
+    );
+    skylane_zenoh::certs::init_renewing(dir, &reqs, Validity::default(), renew)
+        .with_context(|| format!("certificates in {}", dir.display()))
+}
+
+/// Writes the router configuration fleet `f` generates for `at` to `path`.
+pub fn write_router_config(f: &FleetConfig, at: &RouterPlacement, path: &Path) -> Result<()> {
+    let text = router_config(&f.identities(), at)?;
+    if let Some(d) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+    }
+    std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
+}
+
+/// Runs `skylane certs`.
+pub fn run(cmd: CertsCmd) -> Result<()> {
+    match cmd {
+        CertsCmd::Init {
+            dir,
+            fleet,
+            router_hosts: hosts,
+            renew,
+            router_config: rc,
+        } => {
+            let (fleet_file, f) = load_fleet(fleet.as_deref())?;
+            let dir = dir.unwrap_or_else(|| f.zenoh.certs.clone());
+            let r = init_certs(&f, &dir, &hosts, &renew)?;
+            println!(
+                "fleet CA: {}{}",
+                r.ca.display(),
+                if r.ca_new { " (new)" } else { "" }
+            );
+            for i in &r.issued {
+                println!(
+                    "  {:<20} {} {}",
+                    i.name,
+                    if i.new { "issued" } else { "kept  " },
+                    i.dir.display()
+                );
+            }
+            let out = rc.unwrap_or_else(|| f.zenoh.router_config.clone());
+            write_router_config(&f, &RouterPlacement::default(), &out)?;
+            println!(
+                "router configuration (access control from {}): {}",
+                fleet_file.display(),
+                out.display()
+            );
+            println!(
+                "a machine needs {} and its identity's folder; the CA's key ({}/ca/) stays here",
+                r.ca.display(),
+                dir.display()
+            );
+        }
+        CertsCmd::RouterConfig {
+            fleet,
+            out,
+            certs_dir,
+            listen,
+        } => {
+            let (_, f) = load_fleet(fleet.as_deref())?;
+            let at = RouterPlacement { listen, certs_dir };
+            match out {
+                Some(p) => {
+                    write_router_config(&f, &at, &p)?;
+                    println!("wrote {}", p.display());
+                }
+                None => print!("{}", router_config(&f.identities(), &at)?),
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Runs `skylane router` until Ctrl-C / SIGTERM.
+pub fn run_router(a: RouterArgs) -> Result<()> {
+    let settings = a.settings()?;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("tokio runtime")?;
+    rt.block_on(async {
+        let r = Router::start(&settings)
+            .await
+            .with_context(|| format!("router from {}", a.config.display()))?;
+        eprintln!(
+            "router {} listening on {} (config {})",
+            r.zid(),
+            r.listening().join(", "),
+            a.config.display()
+        );
+        crate::shutdown_signal().await;
+        r.close().await?;
+        anyhow::Ok(())
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn endpoint_hosts() {
+        assert_eq!(
+            endpoint_host("tls/127.0.0.1:7447").as_deref(),
+            Some("127.0.0.1")
+        );
+        assert_eq!(
+            endpoint_host("tls/router.example:7447#iface=eth0").as_deref(),
+            Some("router.example")
+        );
+        assert_eq!(endpoint_host("tls/[::1]:7447").as_deref(), Some("::1"));
+        assert_eq!(endpoint_host("tls/0.0.0.0:7447"), None);
+    }
+
+    #[test]
+    fn the_shipped_router_config_is_what_the_shipped_fleet_file_generates() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+        let f = FleetConfig::load(&root.join("fleet-config/fleet.toml")).expect("fleet.toml");
+        let shipped = root.join("deploy/zenohd/router.json5");
+        assert_eq!(
+            f.zenoh.router_config.canonicalize().expect("router_config"),
+            shipped.canonicalize().expect("shipped")
+        );
+        let generated =
+            router_config(&f.identities(), &RouterPlacement::default()).expect("generate");
+        let on_disk = std::fs::read_to_string(&shipped).expect("router.json5");
+        assert!(
+            on_disk == generated,
+            "deploy/zenohd/router.json5 is not what fleet-config/fleet.toml generates: run `skylane certs router-config --out deploy/zenohd/router.json5`"
+        );
+        for d in &f.drones {
+            assert!(
+                on_disk.contains(&format!("\"{}\"", skylane_core::keys::telemetry(&d.id))),
+                "{} has its own rule",
+                d.id
+            );
+        }
+    }
+}

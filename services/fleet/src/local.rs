@@ -1,0 +1,163 @@
+//! The processes of a fleet on one machine (`skylane fleet up`, `skylane demo`): the router,
+//! the registry and the telemetry service, and one `skylane drone` per drone — each the
+//! `skylane` executable itself running a subcommand (`skylane router`, `skylane service
+//! registry serve`, ...), so a machine needs no binary but the one it built. Every ground
+//! process is restarted with backoff if it dies; every process but the router connects to it
+//! as fleet.toml says (role config, router endpoint, its own certificate).
+
+use crate::supervisor::{Backoff, Output, ProcessSpec, Restart};
+use skylane_registry::fleet::{FleetConfig, Role};
+use std::path::{Path, PathBuf};
+
+/// Errors assembling the local fleet.
+#[derive(Debug, thiserror::Error)]
+pub enum LocalError {
+    /// This executable cannot be found.
+    #[error("locating this executable: {0}")]
+    Exe(std::io::Error),
+}
+
+/// This executable: every process of the fleet runs it.
+pub fn exe() -> Result<PathBuf, LocalError> {
+    std::env::current_exe().map_err(LocalError::Exe)
+}
+
+/// Where each process's log goes: a folder (`<name>.log` appended), or inherited.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Logs {
+    /// The caller's standard error.
+    Inherit,
+    /// `DIR/<name>.log`.
+    Folder(PathBuf),
+}
+
+impl Logs {
+    /// The output of process `name`.
+    pub fn of(&self, name: &str) -> Output {
+        match self {
+            Logs::Inherit => Output::Inherit,
+            Logs::Folder(d) => Output::Append(d.join(format!("{name}.log"))),
+        }
+    }
+}
+
+/// The router's listen endpoint for the fleet's `zenoh.router` endpoint: the same address.
+pub fn router_listen(f: &FleetConfig) -> String {
+    f.zenoh.router.clone()
+}
+
+/// `skylane router` of the fleet: its router config (fleet.toml's `zenoh.router_config`),
+/// listening on the fleet's router endpoint, with the certificates of `zenoh.certs`.
+pub fn router(f: &FleetConfig, exe: &Path, logs: &Logs) -> ProcessSpec {
+    ProcessSpec::new("router", exe)
+        .arg("router")
+        .arg("--config")
+        .arg(&f.zenoh.router_config)
+        .arg("--listen")
+        .arg(router_listen(f))
+        .arg("--certs")
+        .arg(&f.zenoh.certs)
+        .arg("--identity")
+        .arg(&f.identities.router)
+        .stdout(Output::Null)
+        .stderr(logs.of("router"))
+        .restart(Restart::Always(Backoff::default()))
+}
+
+/// The registry service of the fleet (announcing only manifests signed with the fleet's key
+/// when its public key is there).
+pub fn registry(f: &FleetConfig, exe: &Path, logs: &Logs) -> ProcessSpec {
+    let mut s = ProcessSpec::new("registry", exe)
+        .args(["service", "registry", "serve", "--store"])
+        .arg(&f.registry.store);
+    let pubkey = f.keys.dir.join(skylane_registry::signing::PUBLIC_KEY_FILE);
+    if pubkey.is_file() {
+        s = s.arg("--public-key").arg(pubkey);
+    }
+    s.args(
+        f.zenoh_args(Role::Registry, &f.identities.registry)
+            .to_args(),
+    )
+    .stdout(Output::Null)
+    .stderr(logs.of("registry"))
+    .restart(Restart::Always(Backoff::default()))
+}
+
+/// The telemetry service of the fleet.
+pub fn telemetry(f: &FleetConfig, exe: &Path, logs: &Logs) -> ProcessSpec {
+    ProcessSpec::new("telemetry", exe)
+        .args(["service", "telemetry", "serve", "--routes-dir"])
+        .arg(&f.telemetry.routes_dir)
+        .arg("--state-dir")
+        .arg(&f.telemetry.state_dir)
+        .args(
+            f.zenoh_args(Role::Telemetry, &f.identities.telemetry)
+                .to_args(),
+        )
+        .stdout(Output::Null)
+        .stderr(logs.of("telemetry"))
+        .restart(Restart::Always(Backoff::default()))
+}
+
+/// The router, the registry and the telemetry service, in the order to start them.
+pub fn ground(f: &FleetConfig, exe: &Path, logs: &Logs) -> Vec<ProcessSpec> {
+    vec![router(f, exe, logs), registry(f, exe, logs), telemetry(f, exe, logs)]
+}
+
+/// `skylane drone` of drone `id` on `route` of the fleet in `fleet_file`: its inference
+/// follows the route's model in the registry, its controller flies a simulated camera of
+/// `camera` (width, height) and logs to `log`; both reach the router as fleet.toml says.
+/// Not restarted: its flight ends.
+pub fn drone(
+    fleet_file: &Path,
+    id: &str,
+    route: &str,
+    camera: (u32, u32),
+    log: &Path,
+    exe: &Path,
+) -> ProcessSpec {
+    ProcessSpec::new(&format!("drone {id}"), exe)
+        .args(["drone", "--id", id, "--route", route, "--fleet"])
+        .arg(fleet_file)
+        .args(["--width", &camera.0.to_string()])
+        .args(["--height", &camera.1.to_string()])
+        .arg("--log")
+        .arg(log)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_ground_process_is_this_executable_with_its_certificate() {
+        let tmp = tempfile::tempdir().expect("tmp");
+        let text = "[keys]\ndir='k'\n[zenoh]\nrouter='tls/127.0.0.1:17447'\ncerts='c'\nrouter_config='r.json5'\nregistry_config='reg.json5'\n[registry]\nstore='s'\n[telemetry]\nstate_dir='t'\nroutes_dir='r'\n[[drone]]\nid='d1'\nroute='x'\n";
+        let f = FleetConfig::from_toml_str(text, tmp.path(), tmp.path()).expect("fleet");
+        let exe = PathBuf::from("/opt/skylane");
+        let g = ground(&f, &exe, &Logs::Folder(tmp.path().to_path_buf()));
+        assert_eq!(g.len(), 3);
+        assert!(g.iter().all(|s| s.program == exe));
+        let args = |s: &ProcessSpec| -> Vec<String> {
+            s.args
+                .iter()
+                .map(|a| a.to_string_lossy().into_owned())
+                .collect()
+        };
+        let r = args(&g[0]);
+        assert_eq!(r[0], "router");
+        assert!(r.windows(2).any(|w| w[0] == "--listen" && w[1] == "tls/127.0.0.1:17447"));
+        let reg = args(&g[1]);
+        assert_eq!(&reg[..3], ["service", "registry", "serve"]);
+        assert!(reg.windows(2).any(|w| w[0] == "--identity" && w[1] == "skylane-registry"));
+        assert!(reg.windows(2).any(|w| w[0] == "--connect" && w[1] == "tls/127.0.0.1:17447"));
+        assert!(reg
+            .windows(2)
+            .any(|w| w[0] == "--zenoh-config" && w[1].ends_with("reg.json5")));
+        let tel = args(&g[2]);
+        assert!(tel.windows(2).any(|w| w[0] == "--identity" && w[1] == "skylane-telemetry"));
+        assert!(g
+            .iter()
+            .all(|s| matches!(s.restart, Restart::Always(_))));
+    }
+}

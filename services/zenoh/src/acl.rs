@@ -1,0 +1,564 @@
+//! The router's configuration, generated from the fleet's identities: mutual TLS only, and
+//! access control that denies everything not allowed here.
+//!
+//! Zenoh's access control (1.x) checks every message a router receives from a session
+//! (`ingress`) and every message it would send to one (`egress`), by the *subjects* the
+//! session matches — here the common name of the certificate it presented — against
+//! *rules* (message kinds × key expressions that must include the message's key). A
+//! session allowed nothing is allowed nothing: `default_permission: "deny"`.
+//!
+//! What each identity may do ([`rules`] is the whole list):
+//! - **drone-N** puts only `skylane/telemetry/drone-N` and `skylane/thumbnail/drone-N` and
+//!   holds only the liveliness token `skylane/alive/drone/drone-N`; it subscribes to and
+//!   queries what the registry serves ([`REGISTRY_SERVES`]: manifests, artifact chunks) and
+//!   receives its announcements and replies; it sees that a subscriber takes telemetry
+//!   (without which its publisher would buffer for ever) and nothing else;
+//! - the **registry** alone puts manifests and answers what [`REGISTRY_SERVES`] names and the
+//!   rescan control;
+//! - the **telemetry** service alone subscribes to telemetry, thumbnails and drones'
+//!   liveliness, and answers the fleet report;
+//! - an **operator** queries the fleet report and asks the registry to rescan (what
+//!   `skylane registry publish` sends).
+//!
+//! Anything else — another drone's key, a manifest from a drone, an answer to an artifact
+//! or report query from anyone but their service, a certificate of this CA with an unknown
+//! name — is dropped by the router. The generated text is deterministic: a test checks that
+//! `deploy/zenohd/router.json5` is what `fleet-config/fleet.toml` generates.
+
+use crate::certs::{valid_name, CA_CERT_FILE, CERT_FILE, KEY_FILE};
+use crate::defaults::ROUTER_MAX_MESSAGE_BYTES;
+use skylane_core::keys;
+use std::fmt::Write as _;
+
+/// Key expressions the registry serves (puts, answers) and drones read (subscribe, query).
+/// The update-security work's signed key list goes here when it gets a key of its own.
+pub const REGISTRY_SERVES: &[&str] = &[keys::MANIFEST_ALL, keys::ARTIFACT_ALL];
+
+/// Errors generating the router's configuration.
+#[derive(Debug, thiserror::Error)]
+pub enum AclError {
+    /// An identity that cannot be a certificate's common name.
+    #[error("identity {0:?}: use [a-z0-9_-]+")]
+    BadName(String),
+    /// Two identities with the same name.
+    #[error("identity {0:?} is named twice (drones, ground services and operators share one namespace)")]
+    Duplicate(String),
+}
+
+/// Every identity of a fleet (certificate common names).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Identities {
+    /// The router.
+    pub router: String,
+    /// The registry service.
+    pub registry: String,
+    /// The telemetry service.
+    pub telemetry: String,
+    /// Operators (the command line's Zenoh clients).
+    pub operators: Vec<String>,
+    /// Drones.
+    pub drones: Vec<String>,
+}
+
+impl Identities {
+    /// Every identity, the router first.
+    pub fn all(&self) -> Vec<&str> {
+        let mut v = vec![
+            self.router.as_str(),
+            self.registry.as_str(),
+            self.telemetry.as_str(),
+        ];
+        v.extend(self.operators.iter().map(String::as_str));
+        v.extend(self.drones.iter().map(String::as_str));
+        v
+    }
+
+    /// Checks names and uniqueness.
+    pub fn validate(&self) -> Result<(), AclError> {
+        let mut seen = std::collections::HashSet::new();
+        for n in self.all() {
+            if !valid_name(n) || n == crate::certs::CA_KEY_DIR {
+                return Err(AclError::BadName(n.to_string()));
+            }
+            if !seen.insert(n) {
+                return Err(AclError::Duplicate(n.to_string()));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Where the router listens and finds its certificates.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RouterPlacement {
+    /// Endpoints to listen on (`tls/…`).
+    pub listen: Vec<String>,
+    /// The certificate folder (the layout of `skylane certs init`), as the router sees it.
+    pub certs_dir: String,
+}
+
+impl Default for RouterPlacement {
+    /// A deployed router: [`crate::defaults::DEPLOY_LISTEN`],
+    /// [`crate::defaults::DEPLOY_CERTS_DIR`].
+    fn default() -> Self {
+        Self {
+            listen: vec![crate::defaults::DEPLOY_LISTEN.to_string()],
+            certs_dir: crate::defaults::DEPLOY_CERTS_DIR.to_string(),
+        }
+    }
+}
+
+/// Which way a rule looks at messages.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Flow {
+    /// Messages the router receives from the subject.
+    Ingress,
+    /// Messages the router sends to the subject.
+    Egress,
+}
+
+/// One access-control rule (allow).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Rule {
+    /// Unique id.
+    pub id: String,
+    /// What it is for (a comment in the file).
+    pub why: String,
+    /// Direction.
+    pub flow: Flow,
+    /// Zenoh's message kinds: `put`, `declare_subscriber`, `query`, `reply`, …
+    pub messages: Vec<&'static str>,
+    /// Key expressions (a message's key must be included in one).
+    pub key_exprs: Vec<String>,
+    /// The subjects it applies to (subject ids).
+    pub subjects: Vec<String>,
+}
+
+fn rule(
+    id: &str,
+    why: &str,
+    flow: Flow,
+    messages: &[&'static str],
+    key_exprs: &[&str],
+    subject: &str,
+) -> Rule {
+    Rule {
+        id: id.to_string(),
+        why: why.to_string(),
+        flow,
+        messages: messages.to_vec(),
+        key_exprs: key_exprs.iter().map(|k| k.to_string()).collect(),
+        subjects: vec![subject.to_string()],
+    }
+}
+
+/// Subject id of the registry.
+pub const SUBJECT_REGISTRY: &str = "role-registry";
+/// Subject id of the telemetry service.
+pub const SUBJECT_TELEMETRY: &str = "role-telemetry";
+/// Subject id of the operators.
+pub const SUBJECT_OPERATORS: &str = "role-operators";
+/// Subject id of every drone.
+pub const SUBJECT_DRONES: &str = "role-drones";
+
+/// Subject id of one drone.
+pub fn drone_subject(id: &str) -> String {
+    format!("drone-{id}")
+}
+
+/// The subjects: (id, certificate common names).
+pub fn subjects(ids: &Identities) -> Vec<(String, Vec<String>)> {
+    let mut v = vec![
+        (SUBJECT_REGISTRY.to_string(), vec![ids.registry.clone()]),
+        (SUBJECT_TELEMETRY.to_string(), vec![ids.telemetry.clone()]),
+    ];
+    if !ids.operators.is_empty() {
+        v.push((SUBJECT_OPERATORS.to_string(), ids.operators.clone()));
+    }
+    if !ids.drones.is_empty() {
+        v.push((SUBJECT_DRONES.to_string(), ids.drones.clone()));
+    }
+    for d in &ids.drones {
+        v.push((drone_subject(d), vec![d.clone()]));
+    }
+    v
+}
+
+/// Every rule of the fleet, in file order.
+pub fn rules(ids: &Identities) -> Vec<Rule> {
+    use Flow::{Egress, Ingress};
+    let serves: Vec<&str> = REGISTRY_SERVES.to_vec();
+    let mut serves_and_control = serves.clone();
+    serves_and_control.push(keys::REGISTRY_CONTROL);
+    let samples = [keys::TELEMETRY_ALL, keys::THUMBNAIL_ALL];
+    let mut v = vec![
+        rule(
+            "registry-serves",
+            "The registry alone announces manifests and answers manifest and artifact queries.",
+            Ingress,
+            &["put", "declare_queryable", "reply"],
+            &serves,
+            SUBJECT_REGISTRY,
+        ),
+        rule(
+            "registry-control",
+            "... and answers the rescan control (`skylane registry publish`).",
+            Ingress,
+            &["declare_queryable", "reply"],
+            &[keys::REGISTRY_CONTROL],
+            SUBJECT_REGISTRY,
+        ),
+        rule(
+            "registry-hears",
+            "It receives the queries addressed to it and learns who subscribes to its announcements.",
+            Egress,
+            &["query", "declare_subscriber"],
+            &serves_and_control,
+            SUBJECT_REGISTRY,
+        ),
+        rule(
+            "telemetry-subscribes",
+            "The telemetry service alone subscribes to every drone's telemetry and thumbnails...",
+            Ingress,
+            &["declare_subscriber"],
+            &samples,
+            SUBJECT_TELEMETRY,
+        ),
+        rule(
+            "telemetry-receives",
+            "... and receives them.",
+            Egress,
+            &["put"],
+            &samples,
+            SUBJECT_TELEMETRY,
+        ),
+        rule(
+            "telemetry-watches",
+            "It watches every drone's liveliness token...",
+            Ingress,
+            &["declare_liveliness_subscriber", "liveliness_query"],
+            &[keys::DRONE_ALIVE_ALL],
+            SUBJECT_TELEMETRY,
+        ),
+        rule(
+            "telemetry-sees-tokens",
+            "... and sees them come and go.",
+            Egress,
+            &["liveliness_token"],
+            &[keys::DRONE_ALIVE_ALL],
+            SUBJECT_TELEMETRY,
+        ),
+        rule(
+            "telemetry-answers",
+            "It alone answers the fleet report...",
+            Ingress,
+            &["declare_queryable", "reply"],
+            &[keys::TELEMETRY_REPORT],
+            SUBJECT_TELEMETRY,
+        ),
+        rule(
+            "telemetry-hears",
+            "... and receives its queries.",
+            Egress,
+            &["query"],
+            &[keys::TELEMETRY_REPORT],
+            SUBJECT_TELEMETRY,
+        ),
+    ];
+    if !ids.operators.is_empty() {
+        v.extend([
+            rule(
+                "operators-ask",
+                "Operators query the fleet report and ask the registry to rescan...",
+                Ingress,
+                &["query"],
+                &[keys::TELEMETRY_REPORT, keys::REGISTRY_CONTROL],
+                SUBJECT_OPERATORS,
+            ),
+            rule(
+                "operators-hear",
+                "... and receive the answers.",
+                Egress,
+                &["reply", "declare_queryable"],
+                &[keys::TELEMETRY_REPORT, keys::REGISTRY_CONTROL],
+                SUBJECT_OPERATORS,
+            ),
+        ]);
+    }
+    if !ids.drones.is_empty() {
+        v.extend([
+            rule(
+                "drones-read-models",
+                "Every drone subscribes to and queries what the registry serves...",
+                Ingress,
+                &["declare_subscriber", "query"],
+                &serves,
+                SUBJECT_DRONES,
+            ),
+            rule(
+                "drones-receive-models",
+                "... and receives its announcements and answers.",
+                Egress,
+                &["put", "reply", "declare_queryable"],
+                &serves,
+                SUBJECT_DRONES,
+            ),
+            rule(
+                "drones-see-listeners",
+                "A drone learns that the ground subscribes to telemetry (its publisher sends only then).",
+                Egress,
+                &["declare_subscriber"],
+                &samples,
+                SUBJECT_DRONES,
+            ),
+        ]);
+    }
+    for d in &ids.drones {
+        let s = drone_subject(d);
+        let tel = keys::telemetry(d);
+        let thumb = keys::thumbnail(d);
+        let alive = keys::drone_alive(d);
+        v.push(rule(
+            &format!("{d}-publishes"),
+            &format!("{d} puts only its own telemetry and thumbnails..."),
+            Ingress,
+            &["put"],
+            &[&tel, &thumb],
+            &s,
+        ));
+        v.push(rule(
+            &format!("{d}-alive"),
+            "... and holds only its own liveliness token.",
+            Ingress,
+            &["liveliness_token"],
+            &[&alive],
+            &s,
+        ));
+    }
+    v
+}
+
+fn q(s: &str) -> String {
+    serde_json::Value::String(s.to_string()).to_string()
+}
+
+fn list(v: &[String]) -> String {
+    let items: Vec<String> = v.iter().map(|s| q(s)).collect();
+    format!("[{}]", items.join(", "))
+}
+
+/// The router's configuration (json5, with comments) for `ids`, listening and finding its
+/// certificates as `at` says.
+pub fn router_config(ids: &Identities, at: &RouterPlacement) -> Result<String, AclError> {
+    ids.validate()?;
+    let certs = at.certs_dir.trim_end_matches('/');
+    let file = |rel: &str| q(&format!("{certs}/{rel}"));
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "// The skylane fleet's Zenoh router: every ground service and drone connects to it over
+// mutual TLS, and its access control (default deny) lets each identity do only its job.
+//
+// GENERATED from fleet-config/fleet.toml by `skylane certs init` (or `skylane certs
+// router-config`): edit fleet.toml and generate it again, never this file. A test checks
+// that the two agree.
+//
+//   zenohd -c deploy/zenohd/router.json5               (the real router; deploy/README.md)
+//   skylane router --config deploy/zenohd/router.json5  (the same file, a router-mode session)
+//
+// Certificates: `skylane certs init DIR` (one CA; one certificate per identity, its common
+// name the identity below), installed under {certs}/. Elsewhere, override the paths:
+//   --cfg 'transport/link/tls/root_ca_certificate:\"DIR/{CA_CERT_FILE}\"' (and the listen_*
+//   pair), or `skylane router --certs DIR`."
+    );
+    let _ = writeln!(s, "{{");
+    let _ = writeln!(s, "  mode: \"router\",");
+    let _ = writeln!(
+        s,
+        "  listen: {{ endpoints: {} }},",
+        list(&at.listen)
+    );
+    let _ = writeln!(s, "  connect: {{ endpoints: [] }},");
+    let _ = writeln!(
+        s,
+        "  // No multicast, no gossip: the router is found at its address, and tells no one of others."
+    );
+    let _ = writeln!(
+        s,
+        "  scouting: {{ multicast: {{ enabled: false }}, gossip: {{ enabled: false }} }},"
+    );
+    let _ = writeln!(s, "  adminspace: {{ enabled: false }},");
+    let _ = writeln!(s, "  transport: {{");
+    let _ = writeln!(s, "    link: {{");
+    let _ = writeln!(
+        s,
+        "      // TLS links only, each side authenticated by the fleet's CA."
+    );
+    let _ = writeln!(s, "      protocols: [\"tls\"],");
+    let _ = writeln!(s, "      tls: {{");
+    let _ = writeln!(s, "        root_ca_certificate: {},", file(CA_CERT_FILE));
+    let _ = writeln!(
+        s,
+        "        listen_certificate: {},",
+        file(&format!("{}/{CERT_FILE}", ids.router))
+    );
+    let _ = writeln!(
+        s,
+        "        listen_private_key: {},",
+        file(&format!("{}/{KEY_FILE}", ids.router))
+    );
+    let _ = writeln!(s, "        enable_mtls: true,");
+    let _ = writeln!(s, "        close_link_on_expiration: true,");
+    let _ = writeln!(s, "      }},");
+    let _ = writeln!(
+        s,
+        "      // No peer makes the router reassemble more than this (bytes)."
+    );
+    let _ = writeln!(
+        s,
+        "      rx: {{ max_message_size: {ROUTER_MAX_MESSAGE_BYTES} }},"
+    );
+    let _ = writeln!(s, "    }},");
+    let _ = writeln!(s, "  }},");
+    let _ = writeln!(
+        s,
+        "  // Telemetry samples are small: bigger puts on telemetry keys are dropped here."
+    );
+    let _ = writeln!(s, "  low_pass_filter: [");
+    let _ = writeln!(
+        s,
+        "    {{ id: \"telemetry-size\", flows: [\"ingress\"], messages: [\"put\"], key_exprs: [{}], size_limit: {} }},",
+        q(keys::TELEMETRY_ALL),
+        skylane_core::wire::MAX_TELEMETRY_SAMPLE_BYTES
+    );
+    let _ = writeln!(s, "  ],");
+    let _ = writeln!(s, "  access_control: {{");
+    let _ = writeln!(s, "    enabled: true,");
+    let _ = writeln!(s, "    default_permission: \"deny\",");
+    let rules = rules(ids);
+    let _ = writeln!(s, "    rules: [");
+    for r in &rules {
+        let _ = writeln!(s, "      // {}", r.why);
+        let flow = match r.flow {
+            Flow::Ingress => "ingress",
+            Flow::Egress => "egress",
+        };
+        let msgs: Vec<String> = r.messages.iter().map(|m| m.to_string()).collect();
+        let _ = writeln!(
+            s,
+            "      {{ id: {}, permission: \"allow\", flows: [\"{flow}\"], messages: {}, key_exprs: {} }},",
+            q(&r.id),
+            list(&msgs),
+            list(&r.key_exprs)
+        );
+    }
+    let _ = writeln!(s, "    ],");
+    let _ = writeln!(
+        s,
+        "    // Identities are certificate common names, over TLS links only."
+    );
+    let _ = writeln!(s, "    subjects: [");
+    for (id, cns) in subjects(ids) {
+        let _ = writeln!(
+            s,
+            "      {{ id: {}, cert_common_names: {}, link_protocols: [\"tls\"] }},",
+            q(&id),
+            list(&cns)
+        );
+    }
+    let _ = writeln!(s, "    ],");
+    let _ = writeln!(s, "    policies: [");
+    for r in &rules {
+        let _ = writeln!(
+            s,
+            "      {{ rules: [{}], subjects: {} }},",
+            q(&r.id),
+            list(&r.subjects)
+        );
+    }
+    let _ = writeln!(s, "    ],");
+    let _ = writeln!(s, "  }},");
+    let _ = writeln!(s, "}}");
+    Ok(s)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ids() -> Identities {
+        Identities {
+            router: "skylane-router".into(),
+            registry: "skylane-registry".into(),
+            telemetry: "skylane-telemetry".into(),
+            operators: vec!["skylane-operator".into()],
+            drones: vec!["drone-1".into(), "drone-2".into()],
+        }
+    }
+
+    #[test]
+    fn the_generated_config_is_a_router_config_zenoh_reads() {
+        let text = router_config(&ids(), &RouterPlacement::default()).expect("generate");
+        let c = zenoh::Config::from_json5(&text).expect("zenoh reads it");
+        assert_eq!(c.get_json("mode").expect("mode"), "\"router\"");
+        assert_eq!(
+            c.get_json("access_control/default_permission")
+                .expect("acl"),
+            "\"deny\""
+        );
+        // Deterministic.
+        assert_eq!(
+            text,
+            router_config(&ids(), &RouterPlacement::default()).expect("again")
+        );
+    }
+
+    #[test]
+    fn each_drone_may_put_only_on_its_own_keys() {
+        let r = rules(&ids());
+        let puts: Vec<&Rule> = r
+            .iter()
+            .filter(|r| r.flow == Flow::Ingress && r.messages.contains(&"put"))
+            .collect();
+        for d in ["drone-1", "drone-2"] {
+            let mine: Vec<&String> = puts
+                .iter()
+                .filter(|r| r.subjects.contains(&drone_subject(d)))
+                .flat_map(|r| r.key_exprs.iter())
+                .collect();
+            assert_eq!(
+                mine,
+                [&keys::telemetry(d), &keys::thumbnail(d)],
+                "{d} puts only on its own keys"
+            );
+        }
+        // No drone rule names a wildcard it could put or declare on.
+        assert!(puts
+            .iter()
+            .filter(|r| r.subjects.iter().any(|s| s.starts_with("drone-")))
+            .all(|r| r.key_exprs.iter().all(|k| !k.contains('*'))));
+        // Manifests: only the registry puts them.
+        let manifest_putters: Vec<&String> = puts
+            .iter()
+            .filter(|r| r.key_exprs.iter().any(|k| k == keys::MANIFEST_ALL))
+            .flat_map(|r| r.subjects.iter())
+            .collect();
+        assert_eq!(manifest_putters, [SUBJECT_REGISTRY]);
+    }
+
+    #[test]
+    fn bad_and_duplicate_names_are_refused() {
+        let mut i = ids();
+        i.drones.push("skylane-registry".into());
+        assert!(matches!(
+            router_config(&i, &RouterPlacement::default()),
+            Err(AclError::Duplicate(_))
+        ));
+        let mut i = ids();
+        i.drones.push("Drone 3".into());
+        assert!(matches!(
+            router_config(&i, &RouterPlacement::default()),
+            Err(AclError::BadName(_))
+        ));
+    }
+}
