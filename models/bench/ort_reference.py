@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
-"""Reference timing for `skylane bench model`: runs an ONNX graph (the one skylane wrote for
-its backbone, same weights) with onnxruntime from Python and prints one JSON line.
+"""Reference timing for `skylane bench model`: runs an ONNX graph (the bytes skylane wrote for
+its fp32 or INT8 backbone) with onnxruntime from Python and prints one JSON line.
 
     python3 models/bench/ort_reference.py GRAPH.onnx --batch 8 --iters 5 --threads 2
 
@@ -25,12 +25,17 @@ def main() -> None:
     ap.add_argument("--iters", type=int, default=5)
     ap.add_argument("--warmup", type=int, default=1)
     ap.add_argument("--threads", type=int, default=0, help="intra-op threads, 0 = all cores")
+    ap.add_argument("--config", action="append", default=[], metavar="KEY=VALUE",
+                    help="session config entry (skylane sets session.qdq_is_int8_allowed=1 for s8 graphs)")
     a = ap.parse_args()
 
     so = ort.SessionOptions()
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     if a.threads > 0:
         so.intra_op_num_threads = a.threads
+    for kv in a.config:
+        key, _, value = kv.partition("=")
+        so.add_session_config_entry(key, value)
     sess = ort.InferenceSession(a.graph, so, providers=["CPUExecutionProvider"])
     inp = sess.get_inputs()[0]
     _, h, w, c = inp.shape

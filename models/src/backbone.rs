@@ -10,14 +10,14 @@
 
 use crate::error::ModelError;
 use crate::onnx::{Attr, GraphBuilder};
-use crate::store::{load_stored, Store, StoredBackbone};
+use crate::store::{load_net, Store, StoredBackbone, StoredNet};
 use crate::weights::{BackboneWeights, VGG16_BLOCKS};
 use image::RgbImage;
 use ort::session::builder::GraphOptimizationLevel;
 use ort::session::Session;
 use ort::value::TensorRef;
 use skylane_core::params;
-use skylane_core::wire::BackboneSpec;
+use skylane_core::wire::{BackboneSpec, Normalisation};
 use std::path::PathBuf;
 use std::sync::{Mutex, OnceLock};
 
@@ -117,15 +117,34 @@ pub fn adaptive_pool_matrix(h: usize, w: usize, rows: usize, cols: usize) -> Vec
     m
 }
 
-/// Writes the backbone's ONNX graph for these weights and this configuration.
-/// Input [`INPUT_NAME`] float32 `[N, H, W, 3]` RGB 0–255; output [`OUTPUT_NAME`]
-/// `[N, C·rows·cols]`, channel-major (as PyTorch's `flatten` of `[N, C, rows, cols]`).
-pub fn backbone_graph(w: &BackboneWeights, cfg: &BackboneConfig) -> Result<Vec<u8>, ModelError> {
-    w.validate()?;
-    cfg.validate()?;
-    let n = &w.meta.normalisation;
-    let mut g = GraphBuilder::new();
-    // Normalisation: (p/255·scale − mean)/std = p·a − b per channel.
+/// Name of graph output `i` of [`calibration_graph`]: `0` is the normalised input, `1..=13`
+/// the ReLU outputs of the 13 convolutions (the tensors an INT8 graph quantizes).
+pub fn tap_name(i: usize) -> String {
+    if i == 0 {
+        "x0".to_string()
+    } else {
+        format!("act{}", i - 1)
+    }
+}
+
+/// The range `[lo, hi]` of the normalised input over every possible pixel (0–255 in each
+/// channel): what the INT8 graph's input quantization covers, so no frame is clipped.
+pub fn input_range(n: &Normalisation) -> (f32, f32) {
+    let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
+    for c in 0..3 {
+        let (a, b) = (n.scale / 255.0 / n.std[c], n.mean[c] / n.std[c]);
+        for v in [-b, 255.0 * a - b] {
+            lo = lo.min(v);
+            hi = hi.max(v);
+        }
+    }
+    (lo, hi)
+}
+
+/// Writes the graph's input and normalisation: [`INPUT_NAME`] NHWC 0–255 to NCHW
+/// `(p/255·scale − mean)/std` = `p·a − b` per channel. Returns the normalised tensor's
+/// name ([`tap_name`]`(0)`).
+pub(crate) fn write_normalise(g: &mut GraphBuilder, n: &Normalisation) -> String {
     let a: Vec<f32> = (0..3).map(|c| n.scale / 255.0 / n.std[c]).collect();
     let b: Vec<f32> = (0..3).map(|c| n.mean[c] / n.std[c]).collect();
     g.init_f32("norm_scale", &[1, 3, 1, 1], &a);
@@ -137,44 +156,38 @@ pub fn backbone_graph(w: &BackboneWeights, cfg: &BackboneConfig) -> Result<Vec<u
         &[("perm", Attr::Ints(vec![0, 3, 1, 2]))],
     );
     g.node("Mul", &["nchw", "norm_scale"], &["scaled"], &[]);
-    g.node("Sub", &["scaled", "norm_shift"], &["x0"], &[]);
-    let mut x = "x0".to_string();
-    let mut i = 0;
-    for (blk, &convs) in VGG16_BLOCKS.iter().enumerate() {
-        for _ in 0..convs {
-            let c = &w.convs[i];
-            let (wn, bn) = (format!("conv{i}.weight"), format!("conv{i}.bias"));
-            g.init_f32(&wn, &[c.out_ch, c.in_ch, 3, 3], &c.weight);
-            g.init_f32(&bn, &[c.out_ch], &c.bias);
-            let y = g.fresh("conv");
-            g.node(
-                "Conv",
-                &[&x, &wn, &bn],
-                &[&y],
-                &[
-                    ("kernel_shape", Attr::Ints(vec![3, 3])),
-                    ("pads", Attr::Ints(vec![1, 1, 1, 1])),
-                    ("strides", Attr::Ints(vec![1, 1])),
-                ],
-            );
-            let r = g.fresh("relu");
-            g.node("Relu", &[&y], &[&r], &[]);
-            x = r;
-            i += 1;
-        }
-        let p = format!("pool{}", blk + 1);
-        g.node(
-            "MaxPool",
-            &[&x],
-            &[&p],
-            &[
-                ("kernel_shape", Attr::Ints(vec![2, 2])),
-                ("strides", Attr::Ints(vec![2, 2])),
-            ],
-        );
-        x = p;
-    }
-    let ch = w.out_channels();
+    let x0 = tap_name(0);
+    g.node("Sub", &["scaled", "norm_shift"], &[&x0], &[]);
+    x0
+}
+
+/// The attributes of VGG's 3x3 convolutions (padding 1, stride 1).
+pub(crate) fn conv_attrs() -> [(&'static str, Attr); 3] {
+    [
+        ("kernel_shape", Attr::Ints(vec![3, 3])),
+        ("pads", Attr::Ints(vec![1, 1, 1, 1])),
+        ("strides", Attr::Ints(vec![1, 1])),
+    ]
+}
+
+/// The attributes of VGG's 2x2 max-pools.
+pub(crate) fn pool_attrs() -> [(&'static str, Attr); 2] {
+    [
+        ("kernel_shape", Attr::Ints(vec![2, 2])),
+        ("strides", Attr::Ints(vec![2, 2])),
+    ]
+}
+
+/// Writes the graph's tail from pool5 (`x`, float32 `[N, ch, h, w]`): the adaptive average
+/// pool to the grid as one MatMul, flattened channel-major to [`OUTPUT_NAME`]; then encodes
+/// the model with `taps` as extra outputs.
+pub(crate) fn finish_graph(
+    mut g: GraphBuilder,
+    x: &str,
+    ch: usize,
+    cfg: &BackboneConfig,
+    taps: &[String],
+) -> Vec<u8> {
     let (h, wd) = cfg.pool5();
     let [rows, cols] = [cfg.grid[0] as usize, cfg.grid[1] as usize];
     g.init_i64("pool5_shape", &[3], &[0, ch as i64, (h * wd) as i64]);
@@ -184,14 +197,112 @@ pub fn backbone_graph(w: &BackboneWeights, cfg: &BackboneConfig) -> Result<Vec<u
         &adaptive_pool_matrix(h, wd, rows, cols),
     );
     g.init_i64("flat_shape", &[2], &[0, (ch * rows * cols) as i64]);
-    g.node("Reshape", &[&x, "pool5_shape"], &["pool5_flat"], &[]);
+    g.node("Reshape", &[x, "pool5_shape"], &["pool5_flat"], &[]);
     g.node("MatMul", &["pool5_flat", "grid_pool"], &["grid"], &[]);
     g.node("Reshape", &["grid", "flat_shape"], &[OUTPUT_NAME], &[]);
     let (hh, ww) = (cfg.input_height as usize, cfg.input_width as usize);
-    Ok(g.finish(
-        (INPUT_NAME, &[None, Some(hh), Some(ww), Some(3)]),
-        (OUTPUT_NAME, &[None, Some(ch * rows * cols)]),
-    ))
+    let out_dims = [None, Some(ch * rows * cols)];
+    let mut outputs: Vec<(&str, Option<&[Option<usize>]>)> = vec![(OUTPUT_NAME, Some(&out_dims))];
+    outputs.extend(taps.iter().map(|t| (t.as_str(), None)));
+    g.finish_outputs((INPUT_NAME, &[None, Some(hh), Some(ww), Some(3)]), &outputs)
+}
+
+fn fp32_graph(
+    w: &BackboneWeights,
+    cfg: &BackboneConfig,
+    taps: bool,
+) -> Result<Vec<u8>, ModelError> {
+    w.validate()?;
+    cfg.validate()?;
+    let mut g = GraphBuilder::new();
+    let mut x = write_normalise(&mut g, &w.meta.normalisation);
+    let mut i = 0;
+    for (blk, &convs) in VGG16_BLOCKS.iter().enumerate() {
+        for _ in 0..convs {
+            let c = &w.convs[i];
+            let (wn, bn) = (format!("conv{i}.weight"), format!("conv{i}.bias"));
+            g.init_f32(&wn, &[c.out_ch, c.in_ch, 3, 3], &c.weight);
+            g.init_f32(&bn, &[c.out_ch], &c.bias);
+            let y = g.fresh("conv");
+            g.node("Conv", &[&x, &wn, &bn], &[&y], &conv_attrs());
+            let r = tap_name(i + 1);
+            g.node("Relu", &[&y], &[&r], &[]);
+            x = r;
+            i += 1;
+        }
+        let p = format!("pool{}", blk + 1);
+        g.node("MaxPool", &[&x], &[&p], &pool_attrs());
+        x = p;
+    }
+    let taps: Vec<String> = if taps {
+        (1..=w.convs.len()).map(tap_name).collect()
+    } else {
+        Vec::new()
+    };
+    Ok(finish_graph(g, &x, w.out_channels(), cfg, &taps))
+}
+
+/// Writes the backbone's ONNX graph for these weights and this configuration.
+/// Input [`INPUT_NAME`] float32 `[N, H, W, 3]` RGB 0–255; output [`OUTPUT_NAME`]
+/// `[N, C·rows·cols]`, channel-major (as PyTorch's `flatten` of `[N, C, rows, cols]`).
+pub fn backbone_graph(w: &BackboneWeights, cfg: &BackboneConfig) -> Result<Vec<u8>, ModelError> {
+    fp32_graph(w, cfg, false)
+}
+
+/// The fp32 graph with the ReLU outputs of the 13 convolutions as extra outputs,
+/// [`tap_name`]`(1..=13)`: what calibration measures (the normalised input's range is
+/// known without measuring, [`input_range`]).
+pub fn calibration_graph(w: &BackboneWeights, cfg: &BackboneConfig) -> Result<Vec<u8>, ModelError> {
+    fp32_graph(w, cfg, true)
+}
+
+/// The graph of a stored network for this configuration: fp32 or INT8 QDQ.
+pub fn graph_of(net: &StoredNet, cfg: &BackboneConfig) -> Result<Vec<u8>, ModelError> {
+    match net {
+        StoredNet::Fp32(w) => backbone_graph(w, cfg),
+        StoredNet::Int8(q) => crate::int8::qdq_graph(q, cfg),
+    }
+}
+
+/// Appends one frame, resized to `cfg`'s input size if needed, as f32 HWC 0–255: the
+/// backbone's preprocessing (the rest happens inside the graph).
+pub fn push_frame(cfg: &BackboneConfig, img: &RgbImage, out: &mut Vec<f32>) {
+    let (w, h) = (cfg.input_width, cfg.input_height);
+    if img.width() == w && img.height() == h {
+        out.extend(img.as_raw().iter().map(|&p| f32::from(p)));
+    } else {
+        let r = image::imageops::resize(img, w, h, RESIZE_FILTER);
+        out.extend(r.as_raw().iter().map(|&p| f32::from(p)));
+    }
+}
+
+/// ONNX Runtime session option that lets its QDQ fusion keep signed 8-bit activations on
+/// x86 (where it otherwise leaves s8 graphs as float Conv between Q/DQ pairs).
+pub const QDQ_INT8_ALLOWED_KEY: &str = "session.qdq_is_int8_allowed";
+
+/// An ONNX Runtime session on `graph` with the backbone's settings (all graph
+/// optimisations; `threads` intra-op threads, 0 = ONNX Runtime's default). A graph of
+/// signed 8-bit activations also gets [`QDQ_INT8_ALLOWED_KEY`], so ONNX Runtime runs it on
+/// its s8 kernels rather than in float.
+pub(crate) fn session(
+    store: &Store,
+    graph: &[u8],
+    threads: usize,
+    signed_int8: bool,
+) -> Result<Session, ModelError> {
+    let env = runtime_env(store)?;
+    let mut b = Session::builder(env)?
+        .with_optimization_level(GraphOptimizationLevel::Level3)
+        .map_err(ort::Error::from)?;
+    if threads > 0 {
+        b = b.with_intra_threads(threads).map_err(ort::Error::from)?;
+    }
+    if signed_int8 {
+        b = b
+            .with_config_entry(QDQ_INT8_ALLOWED_KEY, "1")
+            .map_err(ort::Error::from)?;
+    }
+    Ok(b.commit_from_memory(graph)?)
 }
 
 static ORT_ENV: OnceLock<Result<(PathBuf, ort::environment::Environment), String>> =
@@ -225,12 +336,32 @@ fn runtime_env(store: &Store) -> Result<&'static ort::environment::Environment, 
     }
 }
 
+/// Numeric precision of a backbone's graph.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    /// float32 convolutions (the imported weights as they are).
+    Fp32,
+    /// INT8 QDQ graph: per-channel int8 weights, calibrated 8-bit activations.
+    Int8,
+}
+
+impl std::fmt::Display for Precision {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Precision::Fp32 => "fp32",
+            Precision::Int8 => "int8",
+        })
+    }
+}
+
 /// The frozen backbone: an ONNX Runtime session on the graph written for one
 /// configuration. Safe to share between threads (runs are serialised).
 pub struct Backbone {
     session: Mutex<Session>,
     spec: BackboneSpec,
     cfg: BackboneConfig,
+    precision: Precision,
     macs_per_frame: u64,
 }
 
@@ -238,19 +369,26 @@ impl std::fmt::Debug for Backbone {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Backbone")
             .field("spec", &self.spec)
+            .field("precision", &self.precision)
             .finish()
     }
 }
 
 impl Backbone {
-    /// Loads the store's stored backbone `b` and builds its session.
+    /// Loads the store's stored backbone `b` (fp32, or INT8 after [`crate::int8`]'s checks
+    /// of its manifest and parent) and builds its session.
     pub fn from_store(
         store: &Store,
         b: &StoredBackbone,
         cfg: BackboneConfig,
     ) -> Result<Self, ModelError> {
-        let w = load_stored(b)?;
-        Self::new(store, &w, &b.sha256, cfg)
+        match load_net(b)? {
+            StoredNet::Fp32(w) => Self::new(store, &w, &b.sha256, cfg),
+            StoredNet::Int8(q) => {
+                crate::int8::verify_stored(store, b, &q)?;
+                Self::new_int8(store, &q, &b.sha256, cfg)
+            }
+        }
     }
 
     /// Builds the session for weights `w` (whose file sha256 is `sha256`).
@@ -261,32 +399,75 @@ impl Backbone {
         cfg: BackboneConfig,
     ) -> Result<Self, ModelError> {
         let graph = backbone_graph(w, &cfg)?;
-        let env = runtime_env(store)?;
-        let mut b = Session::builder(env)?
-            .with_optimization_level(GraphOptimizationLevel::Level3)
-            .map_err(ort::Error::from)?;
-        if cfg.threads > 0 {
-            b = b
-                .with_intra_threads(cfg.threads)
-                .map_err(ort::Error::from)?;
-        }
-        let session = b.commit_from_memory(&graph)?;
+        let session = session(store, &graph, cfg.threads, false)?;
+        Ok(Self::from_parts(
+            session,
+            &w.meta.id,
+            sha256,
+            &w.meta.normalisation,
+            w.out_channels(),
+            cfg,
+            Precision::Fp32,
+            w.conv_macs(cfg.input_width, cfg.input_height),
+        ))
+    }
+
+    /// Builds the session of an INT8 backbone `q` (whose file sha256 is `sha256`) without
+    /// checking it against the store: [`Self::from_store`] does that.
+    pub fn new_int8(
+        store: &Store,
+        q: &crate::int8::Int8Weights,
+        sha256: &str,
+        cfg: BackboneConfig,
+    ) -> Result<Self, ModelError> {
+        let graph = crate::int8::qdq_graph(q, &cfg)?;
+        let signed = q.meta.activations == crate::int8::ActivationType::S8;
+        let session = session(store, &graph, cfg.threads, signed)?;
+        Ok(Self::from_parts(
+            session,
+            &q.meta.id,
+            sha256,
+            &q.meta.normalisation,
+            q.out_channels(),
+            cfg,
+            Precision::Int8,
+            q.conv_macs(cfg.input_width, cfg.input_height),
+        ))
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn from_parts(
+        session: Session,
+        id: &str,
+        sha256: &str,
+        normalisation: &Normalisation,
+        channels: usize,
+        cfg: BackboneConfig,
+        precision: Precision,
+        macs_per_frame: u64,
+    ) -> Self {
         let [rows, cols] = cfg.grid;
         let spec = BackboneSpec {
-            id: w.meta.id.clone(),
+            id: id.to_string(),
             sha256: sha256.to_string(),
             input_width: cfg.input_width,
             input_height: cfg.input_height,
             feature_grid: cfg.grid,
-            feature_dim: w.out_channels() * (rows * cols) as usize,
-            normalisation: w.meta.normalisation.clone(),
+            feature_dim: channels * (rows * cols) as usize,
+            normalisation: normalisation.clone(),
         };
-        Ok(Backbone {
+        Backbone {
             session: Mutex::new(session),
             spec,
             cfg,
-            macs_per_frame: w.conv_macs(cfg.input_width, cfg.input_height),
-        })
+            precision,
+            macs_per_frame,
+        }
+    }
+
+    /// Its precision (fp32 or INT8).
+    pub fn precision(&self) -> Precision {
+        self.precision
     }
 
     /// What this backbone is (recorded in each model's manifest).
@@ -309,17 +490,6 @@ impl Backbone {
         self.macs_per_frame
     }
 
-    /// Appends one frame, resized to the input size if needed, as f32 HWC 0–255.
-    fn push_frame(&self, img: &RgbImage, out: &mut Vec<f32>) {
-        let (w, h) = (self.cfg.input_width, self.cfg.input_height);
-        if img.width() == w && img.height() == h {
-            out.extend(img.as_raw().iter().map(|&p| f32::from(p)));
-        } else {
-            let r = image::imageops::resize(img, w, h, RESIZE_FILTER);
-            out.extend(r.as_raw().iter().map(|&p| f32::from(p)));
-        }
-    }
-
     /// Features of a batch of frames: `frames.len()` rows of [`Self::feature_dim`] values.
     pub fn features_batch(&self, frames: &[&RgbImage]) -> Result<Vec<Vec<f32>>, ModelError> {
         if frames.is_empty() {
@@ -331,7 +501,7 @@ impl Backbone {
         );
         let mut input = Vec::with_capacity(frames.len() * w * h * 3);
         for f in frames {
-            self.push_frame(f, &mut input);
+            push_frame(&self.cfg, f, &mut input);
         }
         let flat = self.run_raw(&input, frames.len())?;
         Ok(flat
@@ -378,6 +548,33 @@ impl Backbone {
     }
 }
 
+/// The nodes ONNX Runtime runs for `graph` after its optimisations (level 3, as the
+/// backbone's sessions): how a QDQ graph was fused (`QLinearConv`, ...). `dir` holds the
+/// optimized model file ONNX Runtime writes.
+pub fn optimized_ops(
+    store: &Store,
+    graph: &[u8],
+    signed_int8: bool,
+    dir: &std::path::Path,
+) -> Result<Vec<crate::onnx::NodeOp>, ModelError> {
+    let path = dir.join(format!("optimized-{}.onnx", std::process::id()));
+    let env = runtime_env(store)?;
+    let mut b = Session::builder(env)?
+        .with_optimization_level(GraphOptimizationLevel::Level3)
+        .map_err(ort::Error::from)?
+        .with_optimized_model_path(&path)
+        .map_err(ort::Error::from)?;
+    if signed_int8 {
+        b = b
+            .with_config_entry(QDQ_INT8_ALLOWED_KEY, "1")
+            .map_err(ort::Error::from)?;
+    }
+    drop(b.commit_from_memory(graph)?);
+    let bytes = std::fs::read(&path).map_err(|e| ModelError::io(&path, e))?;
+    let _ = std::fs::remove_file(&path);
+    crate::onnx::read_node_ops(&bytes)
+}
+
 /// Side of the square matrices of [`measured_peak_gflops`].
 pub const PEAK_MATMUL_N: usize = 2048;
 
@@ -390,11 +587,7 @@ pub fn measured_peak_gflops(store: &Store) -> Result<f64, ModelError> {
     g.init_f32("b", &[n, n], &b);
     g.node("MatMul", &["a", "b"], &["c"], &[]);
     let graph = g.finish(("a", &[Some(n), Some(n)]), ("c", &[Some(n), Some(n)]));
-    let env = runtime_env(store)?;
-    let mut s = Session::builder(env)?
-        .with_optimization_level(GraphOptimizationLevel::Level3)
-        .map_err(ort::Error::from)?
-        .commit_from_memory(&graph)?;
+    let mut s = session(store, &graph, 0, false)?;
     let a: Vec<f32> = (0..n * n).map(|i| (i % 5) as f32 * 0.01).collect();
     let mut times = Vec::new();
     for i in 0..4 {

@@ -21,9 +21,11 @@
 pub mod adam;
 pub mod artifact;
 pub mod backbone;
+pub mod calibrate;
 pub mod error;
 pub mod features;
 pub mod heads;
+pub mod int8;
 pub mod model;
 pub mod onnx;
 pub mod pipeline;
@@ -33,7 +35,7 @@ pub mod train;
 pub mod verify;
 pub mod weights;
 
-pub use backbone::{Backbone, BackboneConfig};
+pub use backbone::{Backbone, BackboneConfig, Precision};
 pub use error::ModelError;
 pub use heads::HeadSpec;
 pub use model::{Model, Policy};

@@ -10,6 +10,12 @@ use crate::proto::{packed_varints, Field, Reader, Writer};
 
 /// ONNX `TensorProto.DataType.FLOAT`.
 pub const DTYPE_FLOAT: i64 = 1;
+/// ONNX `TensorProto.DataType.UINT8`.
+pub const DTYPE_UINT8: i64 = 2;
+/// ONNX `TensorProto.DataType.INT8`.
+pub const DTYPE_INT8: i64 = 3;
+/// ONNX `TensorProto.DataType.INT32`.
+pub const DTYPE_INT32: i64 = 6;
 /// ONNX `TensorProto.DataType.INT64`.
 pub const DTYPE_INT64: i64 = 7;
 
@@ -190,7 +196,49 @@ pub enum Attr {
     Ints(Vec<i64>),
 }
 
-/// Builds an ONNX model: initializers, nodes, one float32 input and one output.
+/// One node of a model as read back: its operator and domain (`""` is the default ONNX
+/// domain). Enough to see what ONNX Runtime fused a graph into (its optimized model file).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct NodeOp {
+    /// Operator type, e.g. `QLinearConv`.
+    pub op_type: String,
+    /// Operator domain, e.g. `com.microsoft`.
+    pub domain: String,
+}
+
+/// The nodes of an ONNX model's main graph, in file order.
+pub fn read_node_ops(model: &[u8]) -> Result<Vec<NodeOp>, ModelError> {
+    let mut r = Reader::new(model, "ModelProto");
+    let mut graph = None;
+    while let Some(f) = r.next_field()? {
+        if let Field::Len(7, b) = f {
+            graph = Some(b);
+        }
+    }
+    let graph = graph.ok_or_else(|| ModelError::Onnx("file holds no graph".into()))?;
+    let mut out = Vec::new();
+    let mut g = Reader::new(graph, "GraphProto");
+    while let Some(f) = g.next_field()? {
+        if let Field::Len(1, b) = f {
+            let mut n = Reader::new(b, "NodeProto");
+            let mut op = NodeOp {
+                op_type: String::new(),
+                domain: String::new(),
+            };
+            while let Some(nf) = n.next_field()? {
+                match nf {
+                    Field::Len(4, v) => op.op_type = String::from_utf8_lossy(v).into_owned(),
+                    Field::Len(7, v) => op.domain = String::from_utf8_lossy(v).into_owned(),
+                    _ => {}
+                }
+            }
+            out.push(op);
+        }
+    }
+    Ok(out)
+}
+
+/// Builds an ONNX model: initializers, nodes, one float32 input and float32 outputs.
 #[derive(Debug, Default)]
 pub struct GraphBuilder {
     nodes: Vec<Writer>,
@@ -208,19 +256,22 @@ fn tensor_proto(name: &str, dims: &[usize], dtype: i64, raw: &[u8]) -> Writer {
     t
 }
 
-fn value_info(name: &str, dims: &[Option<usize>], sym: &str) -> Writer {
-    let mut shape = Writer::new();
-    for d in dims {
-        let mut dim = Writer::new();
-        match d {
-            Some(v) => dim.varint(1, *v as i64),
-            None => dim.string(2, sym),
-        };
-        shape.message(1, &dim);
-    }
+/// A float32 value's type; `dims` `None`: no shape recorded (ONNX Runtime infers it).
+fn value_info(name: &str, dims: Option<&[Option<usize>]>, sym: &str) -> Writer {
     let mut tensor = Writer::new();
     tensor.varint(1, DTYPE_FLOAT);
-    tensor.message(2, &shape);
+    if let Some(dims) = dims {
+        let mut shape = Writer::new();
+        for d in dims {
+            let mut dim = Writer::new();
+            match d {
+                Some(v) => dim.varint(1, *v as i64),
+                None => dim.string(2, sym),
+            };
+            shape.message(1, &dim);
+        }
+        tensor.message(2, &shape);
+    }
     let mut ty = Writer::new();
     ty.message(1, &tensor);
     let mut vi = Writer::new();
@@ -253,6 +304,26 @@ impl GraphBuilder {
         let raw: Vec<u8> = data.iter().flat_map(|v| v.to_le_bytes()).collect();
         self.initializers
             .push(tensor_proto(name, dims, DTYPE_INT64, &raw));
+    }
+
+    /// Adds an int32 initializer (e.g. a quantized bias).
+    pub fn init_i32(&mut self, name: &str, dims: &[usize], data: &[i32]) {
+        let raw: Vec<u8> = data.iter().flat_map(|v| v.to_le_bytes()).collect();
+        self.initializers
+            .push(tensor_proto(name, dims, DTYPE_INT32, &raw));
+    }
+
+    /// Adds an int8 initializer (e.g. quantized weights or a signed zero point).
+    pub fn init_i8(&mut self, name: &str, dims: &[usize], data: &[i8]) {
+        let raw: Vec<u8> = data.iter().map(|&v| v as u8).collect();
+        self.initializers
+            .push(tensor_proto(name, dims, DTYPE_INT8, &raw));
+    }
+
+    /// Adds a uint8 initializer (e.g. an unsigned zero point).
+    pub fn init_u8(&mut self, name: &str, dims: &[usize], data: &[u8]) {
+        self.initializers
+            .push(tensor_proto(name, dims, DTYPE_UINT8, data));
     }
 
     /// Adds a node `op(inputs) -> outputs` with attributes.
@@ -296,6 +367,16 @@ impl GraphBuilder {
         input: (&str, &[Option<usize>]),
         output: (&str, &[Option<usize>]),
     ) -> Vec<u8> {
+        self.finish_outputs(input, &[(output.0, Some(output.1))])
+    }
+
+    /// As [`Self::finish`], with several float32 outputs; an output's shape `None` is left
+    /// for ONNX Runtime to infer (intermediate tensors exposed for calibration).
+    pub fn finish_outputs(
+        self,
+        input: (&str, &[Option<usize>]),
+        outputs: &[(&str, Option<&[Option<usize>]>)],
+    ) -> Vec<u8> {
         let mut g = Writer::new();
         for n in &self.nodes {
             g.message(1, n);
@@ -304,8 +385,10 @@ impl GraphBuilder {
         for t in &self.initializers {
             g.message(5, t);
         }
-        g.message(11, &value_info(input.0, input.1, "batch"));
-        g.message(12, &value_info(output.0, output.1, "batch"));
+        g.message(11, &value_info(input.0, Some(input.1), "batch"));
+        for (name, dims) in outputs {
+            g.message(12, &value_info(name, *dims, "batch"));
+        }
         let mut opset = Writer::new();
         opset.string(1, "");
         opset.varint(2, 17);

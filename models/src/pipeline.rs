@@ -33,7 +33,8 @@ pub struct TrainRequest {
     pub out: PathBuf,
     /// Backbone input size and grid.
     pub backbone: BackboneConfig,
-    /// Backbone sha256 (default: the store's default backbone).
+    /// Backbone: sha256, or any selector of [`Store::resolve_backbone`] (`int8`, `fp32`, an
+    /// id); default: the store's default backbone.
     pub backbone_sha256: Option<String>,
     /// Train on every this many steps of each envelope path (1 = every frame; the
     /// features of the others are never computed).
@@ -68,7 +69,7 @@ pub fn train_dataset(store: &Store, req: &TrainRequest) -> Result<TrainReport, M
     let reader =
         DatasetReader::open(&req.dataset).map_err(|e| ModelError::Dataset(e.to_string()))?;
     let stored = match &req.backbone_sha256 {
-        Some(s) => store.backbone(s)?,
+        Some(s) => store.resolve_backbone(s)?,
         None => store.default_backbone()?,
     };
     let backbone = Backbone::from_store(store, &stored, req.backbone)?;

@@ -179,20 +179,8 @@ impl BackboneWeights {
 
     /// Multiply-accumulates of the convolutions for one `width` x `height` frame.
     pub fn conv_macs(&self, width: u32, height: u32) -> u64 {
-        let (mut w, mut h) = (u64::from(width), u64::from(height));
-        let mut macs = 0u64;
-        let mut i = 0;
-        for &n in &VGG16_BLOCKS {
-            for _ in 0..n {
-                if let Some(c) = self.convs.get(i) {
-                    macs += w * h * (c.out_ch * c.in_ch * KERNEL * KERNEL) as u64;
-                }
-                i += 1;
-            }
-            w /= 2;
-            h /= 2;
-        }
-        macs
+        let shapes: Vec<(usize, usize)> = self.convs.iter().map(|c| (c.out_ch, c.in_ch)).collect();
+        conv_macs(&shapes, width, height)
     }
 
     /// Parses a weights file's bytes, by the extension of `path`: `.onnx` (Keras/tf2onnx
@@ -377,6 +365,25 @@ impl BackboneWeights {
             message: e.to_string(),
         })
     }
+}
+
+/// Multiply-accumulates of VGG-shaped 3x3 convolutions (`(out, in)` channels each, in
+/// order, a 2x2 pool after each block of [`VGG16_BLOCKS`]) for one `width` x `height` frame.
+pub fn conv_macs(shapes: &[(usize, usize)], width: u32, height: u32) -> u64 {
+    let (mut w, mut h) = (u64::from(width), u64::from(height));
+    let mut macs = 0u64;
+    let mut i = 0;
+    for &n in &VGG16_BLOCKS {
+        for _ in 0..n {
+            if let Some(&(o, c)) = shapes.get(i) {
+                macs += w * h * (o * c * KERNEL * KERNEL) as u64;
+            }
+            i += 1;
+        }
+        w /= 2;
+        h /= 2;
+    }
+    macs
 }
 
 /// sha256 of bytes, lowercase hex.

@@ -4,7 +4,8 @@
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 use skylane_core::wire::HeadKind;
-use skylane_models::backbone::{backbone_graph, Backbone, BackboneConfig, DEFAULT_FEATURE_GRID};
+use skylane_models::backbone::{Backbone, BackboneConfig, DEFAULT_FEATURE_GRID};
+use skylane_models::calibrate::{quantize, CalibrationMethod, QuantizeRequest};
 use skylane_models::heads::HeadSpec;
 use skylane_models::pipeline::{train_dataset, TrainRequest};
 use skylane_models::store::load_stored;
@@ -29,6 +30,50 @@ pub enum BackboneCmd {
         #[arg(long)]
         trust_unknown: bool,
     },
+    /// Make an INT8 backbone from an fp32 one: per-channel symmetric int8 weights and
+    /// per-tensor u8 activation scales calibrated on a dataset's frames (a QDQ ONNX graph
+    /// ONNX Runtime runs on its integer kernels). It is stored beside its parent with its
+    /// own sha256 and a manifest of the calibration; `--backbone int8` then selects it.
+    Quantize {
+        /// Calibration dataset (MCAP, from `skylane collect`).
+        #[arg(long)]
+        calibrate: PathBuf,
+        /// Frames to calibrate on, evenly spaced over the dataset.
+        #[arg(long, default_value_t = skylane_models::calibrate::DEFAULT_CALIBRATION_FRAMES)]
+        frames: usize,
+        /// How each activation's clipping threshold is chosen: percentile or entropy.
+        #[arg(long, value_enum, default_value = "percentile")]
+        method: MethodArg,
+        /// Percentile of the percentile method.
+        #[arg(long, default_value_t = skylane_models::calibrate::DEFAULT_PERCENTILE)]
+        percentile: f64,
+        /// Bins of each activation's histogram.
+        #[arg(long, default_value_t = skylane_models::calibrate::DEFAULT_HISTOGRAM_BINS)]
+        bins: usize,
+        /// 8-bit type of the activations (u8 is what ONNX Runtime's x86 kernels run fastest).
+        #[arg(long, default_value = "u8")]
+        activations: skylane_models::int8::ActivationType,
+        /// The fp32 backbone to quantize: sha256, id or fp32 (the default backbone).
+        #[arg(long, default_value = "fp32")]
+        parent: String,
+        /// Backbone input size WxH of the calibration runs (default: the dataset's frames).
+        #[arg(long, value_parser = parse_pair)]
+        input: Option<[u32; 2]>,
+        /// ONNX Runtime threads (0 = all cores).
+        #[arg(long, default_value_t = 0)]
+        threads: usize,
+    },
+    /// List the store's backbones: sha256, precision, id, parent, which is the default.
+    List,
+}
+
+/// Calibration method on the command line.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum MethodArg {
+    /// The value below --percentile percent of a tensor's values.
+    Percentile,
+    /// Minimum KL divergence between the clipped and the quantized distributions.
+    Entropy,
 }
 
 /// Runs a backbone subcommand.
@@ -45,6 +90,105 @@ pub fn run_backbone(cmd: BackboneCmd) -> Result<()> {
             println!("imported {}: {}", b.id, b.provenance);
             println!("sha256  {}", b.stored.sha256);
             println!("stored  {}", b.stored.path.display());
+            Ok(())
+        }
+        BackboneCmd::Quantize {
+            calibrate,
+            frames,
+            method,
+            percentile,
+            bins,
+            activations,
+            parent,
+            input,
+            threads,
+        } => {
+            let store = Store::from_env();
+            let parent_b = store
+                .resolve_backbone(&parent)
+                .with_context(|| format!("the fp32 backbone `{parent}`"))?;
+            let method = match method {
+                MethodArg::Percentile => {
+                    if !(percentile > 0.0 && percentile <= 100.0) {
+                        bail!("--percentile must be in (0, 100], not {percentile}");
+                    }
+                    CalibrationMethod::Percentile { percentile }
+                }
+                MethodArg::Entropy => CalibrationMethod::Entropy,
+            };
+            if bins < 256 {
+                bail!("--bins must be at least 256 (one per 8-bit code), not {bins}");
+            }
+            let req = QuantizeRequest {
+                dataset: calibrate.clone(),
+                frames,
+                method,
+                bins,
+                activations,
+                input,
+                threads,
+                command: std::env::args().collect::<Vec<_>>().join(" "),
+                progress: true,
+            };
+            let r = quantize(&store, &parent_b, &req)
+                .with_context(|| format!("quantizing with {}", calibrate.display()))?;
+            let m = &r.manifest;
+            println!(
+                "quantized {} ({}) on {} frames of {} ({}, {}x{}), {}: {:.1} s",
+                m.parent_id,
+                m.parent_sha256,
+                m.calibration.frames,
+                m.calibration.route,
+                calibrate.display(),
+                m.calibration.input_size[0],
+                m.calibration.input_size[1],
+                m.calibration.method,
+                m.calibration.seconds
+            );
+            println!("id      {} ({} activations)", m.id, m.activations);
+            println!("sha256  {}", r.stored.sha256);
+            println!("stored  {}", r.stored.path.display());
+            println!(
+                "scales  {} (sha256 {})",
+                m.activation_scales
+                    .iter()
+                    .map(|s| format!("{s:.4}"))
+                    .collect::<Vec<_>>()
+                    .join(" "),
+                m.scales_sha256
+            );
+            if r.selected_as_int8 {
+                println!("`--backbone int8` now selects it");
+            }
+            Ok(())
+        }
+        BackboneCmd::List => {
+            let store = Store::from_env();
+            let default = store.default_backbone().ok().map(|b| b.sha256);
+            let int8 = store.int8_backbone().ok().map(|b| b.sha256);
+            let all = store.list_backbones()?;
+            if all.is_empty() {
+                println!("no backbones in {}", store.root().display());
+            }
+            for b in all {
+                let mut tags = Vec::new();
+                if default.as_deref() == Some(b.stored.sha256.as_str()) {
+                    tags.push("default, fp32");
+                }
+                if int8.as_deref() == Some(b.stored.sha256.as_str()) {
+                    tags.push("int8");
+                }
+                let parent = b
+                    .parent_sha256
+                    .map(|p| format!(" parent {p}"))
+                    .unwrap_or_default();
+                let tags = if tags.is_empty() {
+                    String::new()
+                } else {
+                    format!("  <- {}", tags.join("; "))
+                };
+                println!("{} {} {}{parent}{tags}", b.stored.sha256, b.precision, b.id);
+            }
             Ok(())
         }
     }
@@ -142,7 +286,8 @@ pub struct TrainArgs {
     /// Seed (initialisation, validation split, shuffling, dropout).
     #[arg(long, default_value_t = skylane_models::train::DEFAULT_SEED)]
     seed: u64,
-    /// Backbone sha256 (default: the store's default backbone).
+    /// Backbone: sha256, id, int8 (the INT8 backbone of the default) or fp32 (default: the
+    /// store's default backbone, fp32).
     #[arg(long)]
     backbone: Option<String>,
     /// ONNX Runtime threads (0 = all cores).
@@ -209,9 +354,10 @@ pub struct BenchModelArgs {
     /// Timed runs per configuration (the median is reported).
     #[arg(long, default_value_t = 3)]
     iters: usize,
-    /// Python interpreter with numpy and onnxruntime, for the reference runs.
-    #[arg(long, default_value = "python3")]
-    python: String,
+    /// Python interpreter with numpy and onnxruntime, for the reference runs (default: the
+    /// store's venv from models/bench/setup-python.sh, else python3).
+    #[arg(long)]
+    python: Option<String>,
     /// The reference script.
     #[arg(long, default_value = "models/bench/ort_reference.py")]
     script: PathBuf,
@@ -230,6 +376,32 @@ pub struct BenchModelArgs {
     /// ONNX Runtime threads for both sides (0 = all cores).
     #[arg(long, default_value_t = 0)]
     threads: usize,
+    /// Backbone input sizes WxH, comma-separated.
+    #[arg(long, value_parser = parse_pair, value_delimiter = ',', default_value = "128x72,256x144,512x288")]
+    sizes: Vec<[u32; 2]>,
+    /// The INT8 backbone to compare with fp32: int8 (the default backbone's), a sha256 or
+    /// an id.
+    #[arg(long, default_value = "int8")]
+    int8: String,
+    /// Held-out frames for the INT8 cosine figure from this dataset (default: rendered
+    /// along the optimal path of a route other than the calibration's).
+    #[arg(long)]
+    cosine_dataset: Option<PathBuf>,
+    /// Route to render the held-out frames of (default: landscape-3, or blocks-1 when the
+    /// calibration was on landscape-3).
+    #[arg(long)]
+    cosine_route: Option<String>,
+    /// Held-out frames per size for the cosine figure.
+    #[arg(long, default_value_t = 16)]
+    cosine_frames: usize,
+    /// Print the backbone figures as one JSON object on stdout (per size: fp32_ms, int8_ms,
+    /// python_fp32_ms, python_int8_ms, int8_cosine, ...); the table goes to stderr, and
+    /// extraction and head training are not measured.
+    #[arg(long)]
+    json: bool,
+    /// Measure only the INT8 cosine figure (no timing, no Python): to compare calibrations.
+    #[arg(long)]
+    cosine_only: bool,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -288,74 +460,29 @@ pub fn bench(a: BenchModelArgs) -> Result<()> {
     if a.heads_only {
         return bench_heads(&a, w.out_channels());
     }
-    let lib = skylane_models::backbone::init_runtime(&store)?;
-    println!("backbone {} sha256 {}", w.meta.id, stored.sha256);
-    println!("onnxruntime library {}", lib.display());
-    let peak = skylane_models::backbone::measured_peak_gflops(&store)?;
-    println!("measured peak: {peak:.1} GFLOP/s (f32 matmul 2048² in ONNX Runtime, all cores)");
-    let tmp = std::env::temp_dir().join(format!("skylane-bench-{}", std::process::id()));
-    std::fs::create_dir_all(&tmp)?;
-    println!(
-        "{:>9} {:>5} {:>10} {:>9} {:>7} {:>11} {:>7} {:>9}",
-        "input", "batch", "ms/frame", "GFLOP/s", "%peak", "python ms", "ratio", "out Δrel"
-    );
-    for (wd, ht) in [(256u32, 144u32), (512, 288)] {
-        let cfg = BackboneConfig {
-            input_width: wd,
-            input_height: ht,
-            grid: DEFAULT_FEATURE_GRID,
-            threads: a.threads,
-        };
-        let bb = Backbone::new(&store, &w, &stored.sha256, cfg)?;
-        let graph = tmp.join(format!("vgg16-{wd}x{ht}.onnx"));
-        std::fs::write(&graph, backbone_graph(&w, &cfg)?)?;
-        for batch in [1usize, 8] {
-            let n = batch * (wd * ht * 3) as usize;
-            let x: Vec<f32> = (0..n).map(|i| ((i as u64 * 7919) % 256) as f32).collect();
-            let (run_s, out) = time_backbone(&bb, &x, batch, a.iters)?;
-            let ms = run_s * 1e3 / batch as f64;
-            let gflops = 2.0 * bb.macs_per_frame() as f64 / (ms / 1e3) / 1e9;
-            let sum: f64 = out.iter().map(|&v| f64::from(v)).sum();
-            let py = std::process::Command::new(&a.python)
-                .arg(&a.script)
-                .arg(&graph)
-                .args([
-                    "--batch",
-                    &batch.to_string(),
-                    "--iters",
-                    &a.iters.max(1).to_string(),
-                ])
-                .args(["--threads", &a.threads.to_string()])
-                .output();
-            let (py_ms, ratio, drel) = match py {
-                Ok(o) if o.status.success() => {
-                    let j: serde_json::Value =
-                        serde_json::from_slice(&o.stdout).context("reference script output")?;
-                    let pm = j["ms_per_frame"].as_f64().unwrap_or(f64::NAN);
-                    let ps = j["output_sum"].as_f64().unwrap_or(f64::NAN);
-                    (
-                        format!("{pm:.1}"),
-                        format!("{:.3}", pm / ms),
-                        format!("{:.1e}", (ps - sum).abs() / sum.abs().max(1e-12)),
-                    )
-                }
-                Ok(o) => {
-                    eprintln!("reference failed: {}", String::from_utf8_lossy(&o.stderr));
-                    ("failed".into(), "-".into(), "-".into())
-                }
-                Err(e) => {
-                    eprintln!("cannot run {}: {e}", a.python);
-                    ("n/a".into(), "-".into(), "-".into())
-                }
-            };
-            println!(
-                "{:>9} {batch:>5} {ms:>10.1} {gflops:>9.1} {:>6.1}% {py_ms:>11} {ratio:>7} {drel:>9}",
-                format!("{wd}x{ht}"),
-                100.0 * gflops / peak
-            );
-        }
+    let figures = crate::bench_backbone::run(&crate::bench_backbone::BackboneBench {
+        iters: a.iters,
+        python: a
+            .python
+            .clone()
+            .unwrap_or_else(|| crate::bench_backbone::default_python(&store)),
+        script: a.script.clone(),
+        threads: a.threads,
+        sizes: a.sizes.iter().map(|s| (s[0], s[1])).collect(),
+        batch: skylane_models::features::EXTRACT_BATCH,
+        int8: a.int8.clone(),
+        cosine_dataset: a.cosine_dataset.clone(),
+        cosine_route: a.cosine_route.clone(),
+        cosine_frames: a.cosine_frames,
+        quiet_stdout: a.json,
+        cosine_only: a.cosine_only,
+    })?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&figures)?);
     }
-    println!("ratio = python ms / skylane ms (≥ 0.95: skylane loses nothing); out Δrel = |Σpython − Σskylane| / |Σskylane|");
+    if a.json || a.cosine_only {
+        return Ok(());
+    }
     if let Some(ds) = &a.dataset {
         let reader = skylane_dataset::DatasetReader::open(ds)?;
         let cfg = BackboneConfig {
@@ -378,7 +505,6 @@ pub fn bench(a: BenchModelArgs) -> Result<()> {
     } else {
         println!("feature extraction: skipped (pass --dataset FILE.mcap)");
     }
-    let _ = std::fs::remove_dir_all(&tmp);
     bench_heads(&a, w.out_channels())
 }
 

@@ -1,0 +1,590 @@
+//! The backbone half of `skylane bench model`: fp32 and INT8 ms/frame per input size at
+//! batch 1 and at the feature-extraction batch, each against Python's onnxruntime running
+//! the same graph bytes in the same run, the machine's measured FLOP/s, and the INT8
+//! features' cosine similarity to fp32 on held-out frames of another route than the
+//! calibration's.
+
+use anyhow::{Context, Result};
+use serde_json::{json, Map, Value};
+use skylane_core::Pose;
+use skylane_models::backbone::{graph_of, Backbone, BackboneConfig, DEFAULT_FEATURE_GRID};
+use skylane_models::int8::{read_manifest, verify_stored, Int8Manifest};
+use skylane_models::store::{load_net, StoredBackbone, StoredNet};
+use skylane_models::Store;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Instant;
+
+/// Held-out route of the cosine figure when the calibration was on another route.
+pub const HELD_OUT_ROUTE: &str = "landscape-3";
+/// Held-out route when the calibration was on [`HELD_OUT_ROUTE`] itself.
+pub const HELD_OUT_FALLBACK: &str = "blocks-1";
+/// Issue 18's targets: INT8 at least this much faster than fp32 at 512x288 ...
+pub const TARGET_INT8_SPEEDUP: f64 = 2.0;
+/// ... its features at least this similar to fp32's (cosine) ...
+pub const TARGET_COSINE: f64 = 0.99;
+/// ... and skylane at least this fraction of Python onnxruntime's speed on both graphs.
+pub const TARGET_PYTHON_RATIO: f64 = 0.95;
+
+/// What the backbone bench measures.
+#[derive(Debug, Clone)]
+pub struct BackboneBench {
+    /// Timed runs per configuration (median reported).
+    pub iters: usize,
+    /// Python interpreter with numpy and onnxruntime.
+    pub python: String,
+    /// The reference script.
+    pub script: PathBuf,
+    /// ONNX Runtime threads for both sides (0 = all cores).
+    pub threads: usize,
+    /// Input sizes.
+    pub sizes: Vec<(u32, u32)>,
+    /// The larger batch (the feature-extraction batch).
+    pub batch: usize,
+    /// The INT8 backbone: selector (`int8`, a sha256 or an id).
+    pub int8: String,
+    /// Held-out frames for the cosine figure: from this dataset (else rendered).
+    pub cosine_dataset: Option<PathBuf>,
+    /// Route to render held-out frames of (default: not the calibration's).
+    pub cosine_route: Option<String>,
+    /// Held-out frames per size.
+    pub cosine_frames: usize,
+    /// Print human-readable lines to stderr (JSON mode) instead of stdout.
+    pub quiet_stdout: bool,
+    /// Measure the cosine figure only (no timing, no Python): to compare calibrations.
+    pub cosine_only: bool,
+}
+
+macro_rules! say {
+    ($b:expr, $($t:tt)*) => {
+        if $b.quiet_stdout { eprintln!($($t)*) } else { println!($($t)*) }
+    };
+}
+
+/// Python's onnxruntime, when it can run.
+struct PythonRef {
+    exe: String,
+    script: PathBuf,
+    version: String,
+}
+
+impl PythonRef {
+    /// Checks that `exe` imports onnxruntime and numpy; the reason when it does not.
+    fn probe(exe: &str, script: &Path) -> std::result::Result<Self, String> {
+        if !script.is_file() {
+            return Err(format!("reference script {} not found", script.display()));
+        }
+        let o = Command::new(exe)
+            .args([
+                "-c",
+                "import numpy, onnxruntime; print(onnxruntime.__version__)",
+            ])
+            .output()
+            .map_err(|e| format!("cannot run {exe}: {e}"))?;
+        if !o.status.success() {
+            let err = String::from_utf8_lossy(&o.stderr);
+            let last = err.lines().last().unwrap_or("failed").to_string();
+            return Err(format!("{exe}: {last}"));
+        }
+        Ok(PythonRef {
+            exe: exe.to_string(),
+            script: script.to_path_buf(),
+            version: String::from_utf8_lossy(&o.stdout).trim().to_string(),
+        })
+    }
+
+    /// Runs the graph file at `batch`: ms per frame and the output's sum.
+    fn run(
+        &self,
+        graph: &Path,
+        batch: usize,
+        iters: usize,
+        threads: usize,
+        config: &[(&str, &str)],
+    ) -> std::result::Result<(f64, f64), String> {
+        let mut c = Command::new(&self.exe);
+        c.arg(&self.script)
+            .arg(graph)
+            .args(["--batch", &batch.to_string()])
+            .args(["--iters", &iters.max(1).to_string()])
+            .args(["--threads", &threads.to_string()]);
+        for (k, v) in config {
+            c.args(["--config", &format!("{k}={v}")]);
+        }
+        let o = c.output().map_err(|e| e.to_string())?;
+        if !o.status.success() {
+            return Err(String::from_utf8_lossy(&o.stderr).trim().to_string());
+        }
+        let j: Value = serde_json::from_slice(&o.stdout).map_err(|e| e.to_string())?;
+        match (j["ms_per_frame"].as_f64(), j["output_sum"].as_f64()) {
+            (Some(ms), Some(sum)) => Ok((ms, sum)),
+            _ => Err(format!("unexpected output {j}")),
+        }
+    }
+}
+
+/// The default interpreter: the store's venv (`models/bench/setup-python.sh`), else
+/// `python3` on PATH.
+pub fn default_python(store: &Store) -> String {
+    let venv = store.root().join("venv/bin/python3");
+    if venv.is_file() {
+        venv.display().to_string()
+    } else {
+        "python3".to_string()
+    }
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// A deterministic batch (value i = (i · 7919) mod 256, as the reference script fills it).
+fn pattern(n: usize) -> Vec<f32> {
+    (0..n).map(|i| ((i as u64 * 7919) % 256) as f32).collect()
+}
+
+/// Median seconds per run of `bb` on `x` (`batch` frames) after one warm-up, and the
+/// last output's sum.
+fn time_runs(bb: &Backbone, x: &[f32], batch: usize, iters: usize) -> Result<(f64, f64)> {
+    let mut out = bb.run_raw(x, batch)?;
+    let mut times = Vec::new();
+    for _ in 0..iters.max(1) {
+        let t0 = Instant::now();
+        out = bb.run_raw(x, batch)?;
+        times.push(t0.elapsed().as_secs_f64());
+    }
+    Ok((median(times), out.iter().map(|&v| f64::from(v)).sum()))
+}
+
+/// Cosine similarity of two vectors.
+pub fn cosine(a: &[f32], b: &[f32]) -> f64 {
+    let (mut ab, mut aa, mut bb) = (0.0f64, 0.0f64, 0.0f64);
+    for (&x, &y) in a.iter().zip(b) {
+        let (x, y) = (f64::from(x), f64::from(y));
+        ab += x * y;
+        aa += x * x;
+        bb += y * y;
+    }
+    if aa == 0.0 || bb == 0.0 {
+        return if aa == bb { 1.0 } else { 0.0 };
+    }
+    ab / (aa.sqrt() * bb.sqrt())
+}
+
+/// Held-out frames: where they come from, in words, and a source per size.
+enum HeldOut {
+    Dataset(Vec<image::RgbImage>),
+    Render {
+        world: Box<skylane_sim::World>,
+        poses: Vec<Pose>,
+    },
+}
+
+impl HeldOut {
+    fn frames(&self, w: u32, h: u32) -> Result<Vec<image::RgbImage>> {
+        match self {
+            HeldOut::Dataset(f) => Ok(f.clone()),
+            HeldOut::Render { world, poses } => {
+                let mut r = skylane_sim::Renderer::new(world, w, h)?;
+                poses
+                    .iter()
+                    .map(|p| r.render(p).map_err(anyhow::Error::from))
+                    .collect()
+            }
+        }
+    }
+}
+
+fn held_out(
+    b: &BackboneBench,
+    calibration: Option<&Int8Manifest>,
+) -> Result<(HeldOut, String, Value)> {
+    let n = b.cosine_frames.max(1);
+    if let Some(ds) = &b.cosine_dataset {
+        let reader = skylane_dataset::DatasetReader::open(ds)?;
+        let total = reader.len();
+        anyhow::ensure!(total > 0, "{}: no frames", ds.display());
+        let n = n.min(total);
+        let mut frames = Vec::with_capacity(n);
+        for (i, f) in reader.frames().enumerate() {
+            if frames.len() < n && i == frames.len() * total / n {
+                frames.push(f?.image);
+            }
+        }
+        let route = reader.meta().route_name.clone();
+        let same = calibration.is_some_and(|m| m.calibration.dataset_sha256 == reader.sha256());
+        let words = format!(
+            "{n} frames of dataset {} (route {route}{}), resized to each size",
+            ds.display(),
+            if same {
+                "; THE CALIBRATION DATASET ITSELF, not held out"
+            } else {
+                ""
+            }
+        );
+        let j = json!({"source": "dataset", "dataset": ds.display().to_string(),
+            "route": route, "frames": n, "calibration_dataset": same});
+        return Ok((HeldOut::Dataset(frames), words, j));
+    }
+    let cal_route = calibration.map(|m| m.calibration.route.clone());
+    let route_name = match (&b.cosine_route, &cal_route) {
+        (Some(r), _) => r.clone(),
+        (None, Some(c)) if c == HELD_OUT_ROUTE => HELD_OUT_FALLBACK.to_string(),
+        _ => HELD_OUT_ROUTE.to_string(),
+    };
+    let route = skylane_core::Route::resolve(&route_name, &skylane_core::default_routes_dir())
+        .with_context(|| format!("held-out route {route_name}"))?;
+    let world = skylane_sim::World::generate(&route)?;
+    let flight = skylane_sim::FlightConfig::for_route(&route);
+    let path = &skylane_sim::envelope::plan(&route, 0, 0)[0];
+    let flown = skylane_sim::envelope::fly(&route, path, &flight)?;
+    let poses: Vec<Pose> = (0..n).map(|i| flown[i * flown.len() / n].pose).collect();
+    let same = cal_route.as_deref() == Some(route.name.as_str());
+    let words = format!(
+        "{n} frames rendered along {}'s optimal path at each size{}",
+        route.name,
+        if same {
+            " (THE CALIBRATION ROUTE: not held out)".to_string()
+        } else {
+            match &cal_route {
+                Some(c) => format!(" (calibrated on {c})"),
+                None => String::new(),
+            }
+        }
+    );
+    let j = json!({"source": "rendered", "route": route.name, "frames": n,
+        "calibration_route": cal_route, "same_route": same});
+    Ok((
+        HeldOut::Render {
+            world: Box::new(world),
+            poses,
+        },
+        words,
+        j,
+    ))
+}
+
+/// Per-frame cosines of the INT8 backbone's features to fp32's on `frames`.
+fn cosines(
+    fp: &Backbone,
+    q: &Backbone,
+    frames: &[image::RgbImage],
+    batch: usize,
+) -> Result<Vec<f64>> {
+    let refs: Vec<&image::RgbImage> = frames.iter().collect();
+    let mut cs = Vec::new();
+    for chunk in refs.chunks(batch.max(1)) {
+        let a = fp.features_batch(chunk)?;
+        let b = q.features_batch(chunk)?;
+        cs.extend(a.iter().zip(&b).map(|(x, y)| cosine(x, y)));
+    }
+    Ok(cs)
+}
+
+fn mean_min(cs: &[f64]) -> (f64, f64) {
+    (
+        cs.iter().sum::<f64>() / cs.len().max(1) as f64,
+        cs.iter().copied().fold(f64::INFINITY, f64::min),
+    )
+}
+
+/// `--cosine-only`: the INT8 features' cosine to fp32 per size, nothing timed.
+fn cosine_only(
+    b: &BackboneBench,
+    store: &Store,
+    fp32: &StoredBackbone,
+    int8: Option<&(StoredBackbone, StoredNet, Int8Manifest)>,
+) -> Result<Value> {
+    let Some((s, StoredNet::Int8(q), m)) = int8 else {
+        anyhow::bail!("--cosine-only needs an INT8 backbone (--int8)");
+    };
+    let (held, words, held_json) = held_out(b, Some(m))?;
+    say!(b, "cosine frames: {words}");
+    let mut out = Map::new();
+    for &(wd, ht) in &b.sizes {
+        let cfg = BackboneConfig {
+            input_width: wd,
+            input_height: ht,
+            grid: DEFAULT_FEATURE_GRID,
+            threads: b.threads,
+        };
+        let fp = Backbone::from_store(store, fp32, cfg)?;
+        let qb = Backbone::new_int8(store, q, &s.sha256, cfg)?;
+        let (mean, min) = mean_min(&cosines(&fp, &qb, &held.frames(wd, ht)?, b.batch)?);
+        say!(
+            b,
+            "{:>8}: INT8 cosine to fp32 mean {mean:.4}, min {min:.4}",
+            format!("{wd}x{ht}")
+        );
+        out.insert(
+            format!("{wd}x{ht}"),
+            json!({"int8_cosine": mean, "int8_cosine_min": min}),
+        );
+    }
+    out.insert("cosine_frames".into(), held_json);
+    out.insert(
+        "int8_backbone".into(),
+        json!({"sha256": s.sha256, "id": m.id, "activations": m.activations, "calibration": m.calibration}),
+    );
+    Ok(Value::Object(out))
+}
+
+fn opt(v: Option<f64>) -> Value {
+    v.filter(|x| x.is_finite()).map_or(Value::Null, Value::from)
+}
+
+fn cell(v: Option<f64>, prec: usize) -> String {
+    v.filter(|x| x.is_finite())
+        .map_or_else(|| "-".to_string(), |x| format!("{x:.prec$}"))
+}
+
+/// Runs the backbone bench; returns the JSON object it measured.
+pub fn run(b: &BackboneBench) -> Result<Value> {
+    let store = Store::from_env();
+    let fp32 = store
+        .default_backbone()
+        .context("bench model needs the real backbone: run models/setup-weights.sh")?;
+    let StoredNet::Fp32(w) = load_net(&fp32)? else {
+        anyhow::bail!("the default backbone {} is not fp32", fp32.sha256);
+    };
+    let lib = skylane_models::backbone::init_runtime(&store)?;
+    say!(b, "onnxruntime library {}", lib.display());
+    say!(b, "fp32 backbone {} sha256 {}", w.meta.id, fp32.sha256);
+    let int8: Option<(StoredBackbone, StoredNet, Int8Manifest)> = match store
+        .resolve_backbone(&b.int8)
+    {
+        Ok(s) => {
+            let net = load_net(&s)?;
+            let StoredNet::Int8(q) = &net else {
+                anyhow::bail!("--int8 {}: {} is not an INT8 backbone", b.int8, s.sha256);
+            };
+            verify_stored(&store, &s, q)?;
+            let m = read_manifest(&s)?;
+            say!(
+                    b,
+                    "INT8 backbone {} sha256 {} ({} activations; calibrated on {} frames of {} at {}x{}, {})",
+                    q.meta.id,
+                    s.sha256,
+                    q.meta.activations,
+                    m.calibration.frames,
+                    m.calibration.route,
+                    m.calibration.input_size[0],
+                    m.calibration.input_size[1],
+                    m.calibration.method
+                );
+            Some((s, net, m))
+        }
+        Err(e) => {
+            say!(b, "INT8 backbone: none ({e}); INT8 figures are null");
+            None
+        }
+    };
+    if b.cosine_only {
+        return cosine_only(b, &store, &fp32, int8.as_ref());
+    }
+    let python = PythonRef::probe(&b.python, &b.script);
+    match &python {
+        Ok(p) => say!(b, "python reference: onnxruntime {} ({})", p.version, p.exe),
+        Err(e) => say!(
+            b,
+            "python reference: UNAVAILABLE ({e}); python figures are null (install: bash models/bench/setup-python.sh)"
+        ),
+    }
+    let peak = skylane_models::backbone::measured_peak_gflops(&store)?;
+    say!(
+        b,
+        "measured peak: {peak:.1} GFLOP/s (f32 matmul 2048² in ONNX Runtime, all cores)"
+    );
+    let (held, held_words, held_json) = held_out(b, int8.as_ref().map(|(_, _, m)| m))?;
+    say!(b, "cosine frames: {held_words}");
+    let tmp = std::env::temp_dir().join(format!("skylane-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp)?;
+    let fp32_net = StoredNet::Fp32(w);
+    let batches = [1usize, b.batch.max(1)];
+    let mut out = Map::new();
+    say!(
+        b,
+        "{:>8} {:>5} {:>9} {:>7} {:>9} {:>7} | {:>9} {:>7} {:>9} {:>7} | {:>7} {:>8} {:>8}",
+        "input",
+        "batch",
+        "fp32 ms",
+        "GFLOP/s",
+        "py ms",
+        "ratio",
+        "int8 ms",
+        "GOP/s",
+        "py ms",
+        "ratio",
+        "speedup",
+        "cos mean",
+        "cos min"
+    );
+    for &(wd, ht) in &b.sizes {
+        let cfg = BackboneConfig {
+            input_width: wd,
+            input_height: ht,
+            grid: DEFAULT_FEATURE_GRID,
+            threads: b.threads,
+        };
+        let fp_bb = Backbone::from_store(&store, &fp32, cfg)?;
+        let fp_graph = tmp.join(format!("fp32-{wd}x{ht}.onnx"));
+        std::fs::write(&fp_graph, graph_of(&fp32_net, &cfg)?)?;
+        let q_side = match &int8 {
+            Some((s, net, _)) => {
+                let StoredNet::Int8(q) = net else {
+                    unreachable!("checked above")
+                };
+                let bb = Backbone::new_int8(&store, q, &s.sha256, cfg)?;
+                let g = tmp.join(format!("int8-{wd}x{ht}.onnx"));
+                std::fs::write(&g, graph_of(net, &cfg)?)?;
+                let signed = q.meta.activations == skylane_models::int8::ActivationType::S8;
+                Some((bb, g, signed))
+            }
+            None => None,
+        };
+        let macs = fp_bb.macs_per_frame() as f64;
+        let mut size = Map::new();
+        for (bi, &batch) in batches.iter().enumerate() {
+            let x = pattern(batch * (wd * ht * 3) as usize);
+            let (fs, fsum) = time_runs(&fp_bb, &x, batch, b.iters)?;
+            let fp_ms = fs * 1e3 / batch as f64;
+            let py = |g: &Path, cfgs: &[(&str, &str)]| -> Option<(f64, f64)> {
+                let p = python.as_ref().ok()?;
+                match p.run(g, batch, b.iters, b.threads, cfgs) {
+                    Ok(r) => Some(r),
+                    Err(e) => {
+                        eprintln!("python reference failed on {}: {e}", g.display());
+                        None
+                    }
+                }
+            };
+            let py_fp = py(&fp_graph, &[]);
+            let (q_ms, q_sum, py_q) = match &q_side {
+                Some((bb, g, signed)) => {
+                    let (qs, qsum) = time_runs(bb, &x, batch, b.iters)?;
+                    let cfgs: &[(&str, &str)] = if *signed {
+                        &[(skylane_models::backbone::QDQ_INT8_ALLOWED_KEY, "1")]
+                    } else {
+                        &[]
+                    };
+                    (Some(qs * 1e3 / batch as f64), Some(qsum), py(g, cfgs))
+                }
+                None => (None, None, None),
+            };
+            let rel = |py: Option<(f64, f64)>, sum: Option<f64>| -> Option<f64> {
+                let (_, ps) = py?;
+                let s = sum?;
+                Some((ps - s).abs() / s.abs().max(1e-12))
+            };
+            let fp_ratio = py_fp.map(|(pm, _)| pm / fp_ms);
+            let q_ratio = match (py_q, q_ms) {
+                (Some((pm, _)), Some(m)) => Some(pm / m),
+                _ => None,
+            };
+            let speedup = q_ms.map(|m| fp_ms / m);
+            let suffix = if bi == 0 { "" } else { "_batch" };
+            size.insert(format!("fp32_ms{suffix}"), opt(Some(fp_ms)));
+            size.insert(format!("int8_ms{suffix}"), opt(q_ms));
+            size.insert(format!("python_fp32_ms{suffix}"), opt(py_fp.map(|p| p.0)));
+            size.insert(format!("python_int8_ms{suffix}"), opt(py_q.map(|p| p.0)));
+            size.insert(format!("fp32_ratio_python{suffix}"), opt(fp_ratio));
+            size.insert(format!("int8_ratio_python{suffix}"), opt(q_ratio));
+            size.insert(format!("int8_speedup{suffix}"), opt(speedup));
+            size.insert(
+                format!("fp32_gflops{suffix}"),
+                opt(Some(2.0 * macs / (fp_ms / 1e3) / 1e9)),
+            );
+            size.insert(
+                format!("int8_gops{suffix}"),
+                opt(q_ms.map(|m| 2.0 * macs / (m / 1e3) / 1e9)),
+            );
+            size.insert(
+                format!("fp32_output_rel_diff_python{suffix}"),
+                opt(rel(py_fp, Some(fsum))),
+            );
+            size.insert(
+                format!("int8_output_rel_diff_python{suffix}"),
+                opt(rel(py_q, q_sum)),
+            );
+            let (cos_mean, cos_min) = if bi == 0 {
+                match &q_side {
+                    Some((qbb, _, _)) => {
+                        let (mean, min) =
+                            mean_min(&cosines(&fp_bb, qbb, &held.frames(wd, ht)?, b.batch)?);
+                        (Some(mean), Some(min))
+                    }
+                    None => (None, None),
+                }
+            } else {
+                (None, None)
+            };
+            if bi == 0 {
+                size.insert("int8_cosine".into(), opt(cos_mean));
+                size.insert("int8_cosine_min".into(), opt(cos_min));
+            }
+            say!(
+                b,
+                "{:>8} {batch:>5} {fp_ms:>9.1} {:>7.1} {:>9} {:>7} | {:>9} {:>7} {:>9} {:>7} | {:>7} {:>8} {:>8}",
+                format!("{wd}x{ht}"),
+                2.0 * macs / (fp_ms / 1e3) / 1e9,
+                cell(py_fp.map(|p| p.0), 1),
+                cell(fp_ratio, 3),
+                cell(q_ms, 1),
+                cell(q_ms.map(|m| 2.0 * macs / (m / 1e3) / 1e9), 1),
+                cell(py_q.map(|p| p.0), 1),
+                cell(q_ratio, 3),
+                cell(speedup, 2),
+                cell(cos_mean, 4),
+                cell(cos_min, 4)
+            );
+        }
+        out.insert(format!("{wd}x{ht}"), Value::Object(size));
+    }
+    let _ = std::fs::remove_dir_all(&tmp);
+    say!(
+        b,
+        "ratio = python ms / skylane ms (target ≥ {TARGET_PYTHON_RATIO}); speedup = fp32 ms / int8 ms (target ≥ {TARGET_INT8_SPEEDUP} at 512x288); cos = cosine of INT8 to fp32 features per held-out frame (target ≥ {TARGET_COSINE}); GOP/s counts the convolutions' 2·MACs"
+    );
+    say!(
+        b,
+        "batch {} is the feature-extraction batch (features::EXTRACT_BATCH); ms are per frame, medians of {} runs; threads {}",
+        b.batch,
+        b.iters.max(1),
+        if b.threads == 0 {
+            "all cores".to_string()
+        } else {
+            b.threads.to_string()
+        }
+    );
+    out.insert("batch".into(), json!(b.batch));
+    out.insert("threads".into(), json!(b.threads));
+    out.insert("iters".into(), json!(b.iters.max(1)));
+    out.insert("peak_gflops".into(), json!(peak));
+    out.insert(
+        "python".into(),
+        match &python {
+            Ok(p) => json!({"available": true, "onnxruntime": p.version, "exe": p.exe}),
+            Err(e) => json!({"available": false, "reason": e}),
+        },
+    );
+    out.insert(
+        "fp32_backbone".into(),
+        json!({"sha256": fp32.sha256, "id": match &fp32_net { StoredNet::Fp32(w) => w.meta.id.clone(), StoredNet::Int8(q) => q.meta.id.clone() }}),
+    );
+    out.insert(
+        "int8_backbone".into(),
+        match &int8 {
+            Some((s, _, m)) => json!({"sha256": s.sha256, "id": m.id, "activations": m.activations,
+                "calibration": m.calibration}),
+            None => Value::Null,
+        },
+    );
+    out.insert("cosine_frames".into(), held_json);
+    out.insert(
+        "targets".into(),
+        json!({"int8_speedup_512x288": TARGET_INT8_SPEEDUP, "int8_cosine": TARGET_COSINE,
+            "ratio_python": TARGET_PYTHON_RATIO}),
+    );
+    Ok(Value::Object(out))
+}
