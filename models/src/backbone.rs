@@ -7,6 +7,9 @@
 //!     VGG-16 convolutions, pool5 ─▶ adaptive avg pool (rows x cols) ─▶ flatten] ─▶ features
 //! ```
 //! This is the frozen half of the network; the trainable half (the heads) lives in candle.
+//! The same input and output serve both precisions: [`Backbone::from_store`] builds the
+//! fp32 graph of imported weights or the INT8 QDQ graph of [`crate::int8`], by what the
+//! stored file is ([`Precision`]).
 
 use crate::error::ModelError;
 use crate::onnx::{Attr, GraphBuilder};

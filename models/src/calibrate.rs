@@ -43,8 +43,16 @@ pub const CALIBRATION_GRID: [u32; 2] = [1, 1];
 pub const DEFAULT_CALIBRATION_FRAMES: usize = 256;
 /// Bins of each activation's histogram.
 pub const DEFAULT_HISTOGRAM_BINS: usize = 4096;
-/// Percentile of the percentile method when none is said.
-pub const DEFAULT_PERCENTILE: f64 = 99.999;
+/// Percentile of the percentile method when none is said. Chosen by measured fidelity
+/// (real VGG-16 calibrated on 256 blocks-1 frames at 128x72, cosine of INT8 to fp32
+/// features on 16 held-out landscape-3 frames, mean at 128x72 / 256x144 / 512x288):
+/// 99.99 → 0.9969 / 0.9971 / 0.9967, 99.999 → 0.9994 / 0.9991 / 0.9988, 99.9999 → 0.9995 /
+/// 0.9994 / 0.9992, the maximum → 0.9994 / 0.9993 / 0.9992, entropy → 0.9988 / 0.9986 /
+/// 0.9982. Clipping costs more than resolution here: the features are averages over the
+/// grid, so the largest activations weigh most, and another route's frames reach further
+/// than the calibration route's. 99.9999 matches the maximum while ignoring the top
+/// millionth of the values (one outlier frame does not set a scale).
+pub const DEFAULT_PERCENTILE: f64 = 99.9999;
 /// Probability mass moved onto empty bins before the KL divergence (ONNX Runtime's and
 /// MXNet's `smooth_distribution`).
 pub const ENTROPY_SMOOTHING: f64 = 1e-4;

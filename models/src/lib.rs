@@ -6,13 +6,19 @@
 //!
 //! The split is kept visible: **frozen work runs in ONNX Runtime** ([`backbone`]: skylane
 //! writes the backbone's ONNX graph itself from imported weights, [`onnx`]) and **trainable
-//! work runs in candle** ([`heads`], [`train`]).
+//! work runs in candle** ([`heads`], [`train`]). The backbone comes in two precisions: the
+//! imported fp32 weights, and an INT8 QDQ graph quantized from them ([`int8`], calibrated on
+//! a dataset's frames by [`calibrate`]); each is its own stored backbone with its own
+//! sha256, and a head trained on one refuses the other.
 //!
 //! Data flow:
 //! ```text
 //! weights file (.onnx / .safetensors) ─ weights ─▶ store (backbones/<sha256>.safetensors)
-//! store ─▶ Backbone (ONNX graph: normalise, 13 conv+ReLU, 5 max-pools, grid pool, flatten)
-//! dataset frames ─▶ Backbone ─▶ cache (per dataset, backbone, input size, grid)
+//! fp32 backbone + dataset frames ─ calibrate ─▶ INT8 backbone (store: <sha256>.safetensors
+//!     + <sha256>.int8.json, the calibration's record)
+//! store ─▶ Backbone (ONNX graph: normalise, 13 conv+ReLU, 5 max-pools, grid pool, flatten;
+//!     fp32, or INT8 with Q/DQ pairs ONNX Runtime fuses into QLinearConv)
+//! dataset frames ─▶ Backbone ─▶ cache (per dataset, backbone sha256, input size, grid)
 //! cached features + labels ─▶ train (candle: FCNN / GRU-T, Adam, MSE) ─▶ artifact
 //!     (head.safetensors + manifest.json, identified by sha256)
 //! artifact ─▶ Model::load ─▶ Policy (per flight): frame ─▶ yaw

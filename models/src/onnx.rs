@@ -1,6 +1,8 @@
 //! ONNX files, natively: reading the float32 initializers of any ONNX model (that is how
-//! `skylane backbone import` gets VGG-16's weights without Python), and writing ONNX
-//! graphs (the backbone's graph, built from imported weights, and test networks).
+//! `skylane backbone import` gets VGG-16's weights without Python), writing ONNX graphs
+//! (the fp32 backbone's graph, the INT8 QDQ graph with its int8/uint8/int32 initializers,
+//! the calibration graph with extra outputs, and test networks), and reading back which
+//! operators a model holds (what ONNX Runtime fused a QDQ graph into).
 //!
 //! Only the parts of `onnx.proto` that skylane uses are modelled; field numbers are those
 //! of onnx.proto3 (ONNX IR version 8).

@@ -91,6 +91,10 @@ pub struct DroneArgs {
     /// Log one camera frame in this many to the flight log (0: none).
     #[arg(long)]
     pub image_every: Option<u64>,
+    /// The drone's backbone: fp32, int8, an id or a sha256 (default: the model store's
+    /// default, fp32). Its inference refuses models trained on another.
+    #[arg(long)]
+    pub backbone: Option<String>,
 }
 
 /// Where a following drone's pieces come from, after flags and fleet.toml.
@@ -229,6 +233,9 @@ pub fn run(a: DroneArgs) -> Result<()> {
         .arg(a.width.to_string())
         .arg("--frame-height")
         .arg(a.height.to_string());
+    if let Some(b) = &a.backbone {
+        inf_cmd.arg("--backbone").arg(b);
+    }
     match (&a.model, &follow) {
         (Some(m), _) => {
             inf_cmd.arg("--model").arg(m);

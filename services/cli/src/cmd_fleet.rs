@@ -113,6 +113,10 @@ pub enum FleetCmd {
         /// Camera height of the simulated drones, pixels.
         #[arg(long, default_value_t = skylane_core::params::IMAGE_HEIGHT)]
         height: u32,
+        /// The drones' backbone: fp32, int8, an id or a sha256 (default: the model
+        /// store's default, fp32); each refuses models trained on another.
+        #[arg(long)]
+        backbone: Option<String>,
     },
     /// Benchmarks: telemetry aggregation rate and model rollout time.
     Bench {
@@ -277,12 +281,14 @@ pub fn run_fleet(cmd: FleetCmd) -> Result<()> {
             stand_in_samples,
             width,
             height,
+            backbone,
         } => up(
             fleet.as_deref(),
             drones,
             stand_in,
             stand_in_samples,
             (width, height),
+            backbone.as_deref(),
         ),
         FleetCmd::Bench { what } => bench::run(what),
     }
@@ -495,6 +501,7 @@ fn up(
     stand_in: bool,
     stand_in_samples: u64,
     camera: (u32, u32),
+    backbone: Option<&str>,
 ) -> Result<()> {
     let fleet_file = fleet
         .map(Path::to_path_buf)
@@ -549,11 +556,13 @@ fn up(
                 .context("start a stand-in drone")?
         } else {
             let log = flights.join(format!("{id}-{stamp}.mcap"));
-            drone_command(&fleet_file, id, route, camera, &log)
-                .spawn()
-                .context(
-                    "start `skylane drone` (use --stand-in to fly simulated telemetry instead)",
-                )?
+            let mut c = drone_command(&fleet_file, id, route, camera, &log);
+            if let Some(b) = backbone {
+                c.args(["--backbone", b]);
+            }
+            c.spawn().context(
+                "start `skylane drone` (use --stand-in to fly simulated telemetry instead)",
+            )?
         };
         children.0.push((format!("drone {id}"), child));
     }

@@ -8,8 +8,10 @@
 //!         (swapped in between two frames through its SwapHandle)
 //! ```
 //!
-//! The drone's own backbone is the default backbone of its model store (`$SKYLANE_HOME`);
-//! a model trained on another is refused before a byte of it is fetched. At start the last
+//! The drone's own backbone is the one it is started with (`--backbone`: fp32, int8, an id
+//! or a sha256), by default the default backbone of its model store (`$SKYLANE_HOME`); a
+//! model trained on another (an fp32 model on an INT8 drone, or the reverse) is refused
+//! before a byte of it is fetched. At start the last
 //! good model comes from the cache folder, so a drone flies with the registry down. The
 //! model answers under the registry's identity ([`ArtifactModel::with_registry_identity`]):
 //! every yaw command, and so every telemetry sample, carries the artifact sha256 and the
@@ -39,7 +41,9 @@ pub struct FollowConfig {
     pub public_key: VerifyingKey,
     /// Folder of the last good model (per drone).
     pub cache_dir: PathBuf,
-    /// The drone's backbone sha256; `None`: the model store's default backbone.
+    /// The drone's backbone: a sha256 or another selector of
+    /// [`skylane_models::Store::resolve_backbone`] (`int8`, `fp32`, an id); `None`: the
+    /// model store's default backbone. Models trained on another are refused.
     pub backbone_sha256: Option<String>,
     /// Camera frame size (width, height) the models answer.
     pub frame_size: (u32, u32),
@@ -123,7 +127,7 @@ impl ModelFeed {
         store: skylane_models::Store,
     ) -> Result<Self, FollowError> {
         let backbone_sha256 = match &cfg.backbone_sha256 {
-            Some(s) => store.backbone(s)?.sha256,
+            Some(s) => store.resolve_backbone(s)?.sha256,
             None => store.default_backbone()?.sha256,
         };
         let session = zenoh::open(zenoh)

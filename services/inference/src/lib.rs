@@ -22,7 +22,7 @@ pub mod follow;
 pub mod model;
 
 pub use follow::{FollowConfig, ModelFeed};
-pub use model::{load_model, FrameModel, ModelError};
+pub use model::{load_model, load_model_on, FrameModel, ModelError};
 
 use skylane_core::wire::{YawCommand, YAW_COMMAND_VERSION};
 use skylane_shm::{

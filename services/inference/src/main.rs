@@ -43,9 +43,11 @@ struct Args {
     /// A json5 Zenoh config to start from.
     #[arg(long)]
     zenoh_config: Option<PathBuf>,
-    /// This drone's backbone sha256 (default: the model store's default backbone).
-    #[arg(long)]
-    backbone_sha256: Option<String>,
+    /// This drone's backbone: sha256, id, int8 (the INT8 backbone of the store's default)
+    /// or fp32 (default: the model store's default backbone). A model trained on another
+    /// is refused, from the registry and as --model.
+    #[arg(long, visible_alias = "backbone-sha256")]
+    backbone: Option<String>,
     /// Manifest re-query interval, milliseconds (catches missed announcements).
     #[arg(long)]
     requery_ms: Option<u64>,
@@ -83,7 +85,8 @@ fn run(a: Args) -> Result<()> {
     // Keeps following (and swapping in new versions) while the service runs.
     let mut feed = None;
     let model = match (&a.model, &a.route) {
-        (Some(dir), _) => skylane_inference::load_model(dir, frame).context("loading the model")?,
+        (Some(dir), _) => skylane_inference::load_model_on(dir, frame, a.backbone.as_deref())
+            .context("loading the model")?,
         (None, Some(route)) => {
             let (Some(pk), Some(cache)) = (&a.public_key, &a.cache) else {
                 bail!("--route needs --public-key and --cache");
@@ -103,7 +106,7 @@ fn run(a: Args) -> Result<()> {
                     route: route.clone(),
                     public_key,
                     cache_dir: cache.clone(),
-                    backbone_sha256: a.backbone_sha256.clone(),
+                    backbone_sha256: a.backbone.clone(),
                     frame_size: frame,
                     requery_interval: a.requery_ms.map(Duration::from_millis),
                 },

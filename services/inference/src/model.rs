@@ -126,10 +126,36 @@ pub fn load_model(
     dir: &std::path::Path,
     frame_size: (u32, u32),
 ) -> Result<Box<dyn FrameModel>, ModelError> {
-    let model = skylane_models::Model::load(dir).map_err(|e| ModelError::Load {
+    load_model_on(dir, frame_size, None)
+}
+
+/// As [`load_model`], on the drone's backbone `backbone` (a selector of
+/// [`skylane_models::Store::resolve_backbone`]: sha256, id, `int8`, `fp32`) when given: a
+/// model trained on another backbone is refused, naming both.
+pub fn load_model_on(
+    dir: &std::path::Path,
+    frame_size: (u32, u32),
+    backbone: Option<&str>,
+) -> Result<Box<dyn FrameModel>, ModelError> {
+    let load = |message: String| ModelError::Load {
         dir: dir.to_path_buf(),
-        message: e.to_string(),
-    })?;
+        message,
+    };
+    let store = skylane_models::Store::from_env();
+    let model =
+        skylane_models::Model::load_with_store(dir, &store).map_err(|e| load(e.to_string()))?;
+    if let Some(sel) = backbone {
+        let want = store
+            .resolve_backbone(sel)
+            .map_err(|e| load(format!("the drone's backbone `{sel}`: {e}")))?;
+        let have = &model.manifest().backbone;
+        if have.sha256 != want.sha256 {
+            return Err(load(format!(
+                "trained on backbone {} ({}), but this drone runs {} (`{sel}`)",
+                have.sha256, have.id, want.sha256
+            )));
+        }
+    }
     Ok(Box::new(ArtifactModel::new(
         std::sync::Arc::new(model),
         frame_size,
