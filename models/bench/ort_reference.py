@@ -25,17 +25,12 @@ def main() -> None:
     ap.add_argument("--iters", type=int, default=5)
     ap.add_argument("--warmup", type=int, default=1)
     ap.add_argument("--threads", type=int, default=0, help="intra-op threads, 0 = all cores")
-    ap.add_argument("--config", action="append", default=[], metavar="KEY=VALUE",
-                    help="session config entry (skylane sets session.qdq_is_int8_allowed=1 for s8 graphs)")
     a = ap.parse_args()
 
     so = ort.SessionOptions()
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     if a.threads > 0:
         so.intra_op_num_threads = a.threads
-    for kv in a.config:
-        key, _, value = kv.partition("=")
-        so.add_session_config_entry(key, value)
     sess = ort.InferenceSession(a.graph, so, providers=["CPUExecutionProvider"])
     inp = sess.get_inputs()[0]
     _, h, w, c = inp.shape
@@ -49,6 +44,7 @@ def main() -> None:
         out = sess.run(None, {inp.name: x})[0]
         times.append(time.perf_counter() - t0)
     med = statistics.median(times)
+    best = min(times)
     print(json.dumps({
         "onnxruntime": ort.__version__,
         "batch": a.batch,
@@ -57,6 +53,8 @@ def main() -> None:
         "iters": a.iters,
         "ms_per_batch": med * 1e3,
         "ms_per_frame": med * 1e3 / a.batch,
+        "ms_per_frame_min": best * 1e3 / a.batch,
+        "ms_per_frame_runs": [t * 1e3 / a.batch for t in times],
         "output_sum": float(out.astype(np.float64).sum()),
         "output_shape": list(out.shape),
     }))

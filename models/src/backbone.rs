@@ -279,31 +279,17 @@ pub fn push_frame(cfg: &BackboneConfig, img: &RgbImage, out: &mut Vec<f32>) {
     }
 }
 
-/// ONNX Runtime session option that lets its QDQ fusion keep signed 8-bit activations on
-/// x86 (where it otherwise leaves s8 graphs as float Conv between Q/DQ pairs).
-pub const QDQ_INT8_ALLOWED_KEY: &str = "session.qdq_is_int8_allowed";
-
-/// An ONNX Runtime session on `graph` with the backbone's settings (all graph
-/// optimisations; `threads` intra-op threads, 0 = ONNX Runtime's default). A graph of
-/// signed 8-bit activations also gets [`QDQ_INT8_ALLOWED_KEY`], so ONNX Runtime runs it on
-/// its s8 kernels rather than in float.
-pub(crate) fn session(
-    store: &Store,
-    graph: &[u8],
-    threads: usize,
-    signed_int8: bool,
-) -> Result<Session, ModelError> {
+/// An ONNX Runtime session on `graph` with the backbone's settings: all graph
+/// optimisations (level 3: QDQ fusion and the NHWC layout of the integer kernels included),
+/// `threads` intra-op threads (0 = ONNX Runtime's default), nothing else, as Python's
+/// `InferenceSession` with `ORT_ENABLE_ALL` gets.
+pub(crate) fn session(store: &Store, graph: &[u8], threads: usize) -> Result<Session, ModelError> {
     let env = runtime_env(store)?;
     let mut b = Session::builder(env)?
         .with_optimization_level(GraphOptimizationLevel::Level3)
         .map_err(ort::Error::from)?;
     if threads > 0 {
         b = b.with_intra_threads(threads).map_err(ort::Error::from)?;
-    }
-    if signed_int8 {
-        b = b
-            .with_config_entry(QDQ_INT8_ALLOWED_KEY, "1")
-            .map_err(ort::Error::from)?;
     }
     Ok(b.commit_from_memory(graph)?)
 }
@@ -402,7 +388,7 @@ impl Backbone {
         cfg: BackboneConfig,
     ) -> Result<Self, ModelError> {
         let graph = backbone_graph(w, &cfg)?;
-        let session = session(store, &graph, cfg.threads, false)?;
+        let session = session(store, &graph, cfg.threads)?;
         Ok(Self::from_parts(
             session,
             &w.meta.id,
@@ -424,8 +410,7 @@ impl Backbone {
         cfg: BackboneConfig,
     ) -> Result<Self, ModelError> {
         let graph = crate::int8::qdq_graph(q, &cfg)?;
-        let signed = q.meta.activations == crate::int8::ActivationType::S8;
-        let session = session(store, &graph, cfg.threads, signed)?;
+        let session = session(store, &graph, cfg.threads)?;
         Ok(Self::from_parts(
             session,
             &q.meta.id,
@@ -557,7 +542,6 @@ impl Backbone {
 pub fn optimized_ops(
     store: &Store,
     graph: &[u8],
-    signed_int8: bool,
     dir: &std::path::Path,
 ) -> Result<Vec<crate::onnx::NodeOp>, ModelError> {
     let path = dir.join(format!("optimized-{}.onnx", std::process::id()));
@@ -567,11 +551,6 @@ pub fn optimized_ops(
         .map_err(ort::Error::from)?
         .with_optimized_model_path(&path)
         .map_err(ort::Error::from)?;
-    if signed_int8 {
-        b = b
-            .with_config_entry(QDQ_INT8_ALLOWED_KEY, "1")
-            .map_err(ort::Error::from)?;
-    }
     drop(b.commit_from_memory(graph)?);
     let bytes = std::fs::read(&path).map_err(|e| ModelError::io(&path, e))?;
     let _ = std::fs::remove_file(&path);
@@ -590,7 +569,7 @@ pub fn measured_peak_gflops(store: &Store) -> Result<f64, ModelError> {
     g.init_f32("b", &[n, n], &b);
     g.node("MatMul", &["a", "b"], &["c"], &[]);
     let graph = g.finish(("a", &[Some(n), Some(n)]), ("c", &[Some(n), Some(n)]));
-    let mut s = session(store, &graph, 0, false)?;
+    let mut s = session(store, &graph, 0)?;
     let a: Vec<f32> = (0..n * n).map(|i| (i % 5) as f32 * 0.01).collect();
     let mut times = Vec::new();
     for i in 0..4 {

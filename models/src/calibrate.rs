@@ -196,7 +196,7 @@ impl Histogram {
             Some(l) => l,
             None => return self.max,
         };
-        if last + 1 <= levels {
+        if last < levels {
             // No more bins than codes: nothing to gain by clipping.
             return self.max;
         }
@@ -310,7 +310,7 @@ impl Calibrator {
     ) -> Result<Self, ModelError> {
         let graph = calibration_graph(w, &cfg)?;
         Ok(Calibrator {
-            session: session(store, &graph, cfg.threads, false)?,
+            session: session(store, &graph, cfg.threads)?,
             cfg,
             normalisation: w.meta.normalisation.clone(),
             histograms: (0..w.convs.len()).map(|_| Histogram::new(bins)).collect(),

@@ -20,12 +20,13 @@
 //! With its layout transformer (optimisation level 3) the convolutions then run NHWC on
 //! MLAS's integer kernels.
 //!
-//! **u8 or s8 activations.** Both are written ([`ActivationType`]); u8 is the default
-//! because it is what ONNX Runtime 1.32's x86 CPU kernels run fastest on an AVX2 machine
-//! without VNNI: its QDQ fusion keeps s8 activations only on ARM unless told
-//! ([`crate::backbone::QDQ_INT8_ALLOWED_KEY`], which the backbone sets for s8 graphs), and
-//! its fast symmetric convolution kernel (`ConvSym`, `vpmaddubsw`) is u8 x s8 only. The
-//! figures are in the crate's `BENCHMARK.md`.
+//! **u8 or s8 activations.** Both are written ([`ActivationType`]). Measured with ONNX
+//! Runtime 1.32 on the development machine (AMD EPYC, AVX2, no VNNI): both graphs fuse into
+//! the same 13 `QLinearConv` and 5 `NhwcMaxPool` and run equally fast (within the noise of a
+//! shared machine), with the same features. u8 is the default: post-ReLU tensors take zero
+//! point 0 (all 256 codes for values ≥ 0), and u8 x s8 is the pairing MLAS's x86 integer
+//! kernels are built around (`vpmaddubsw`), whereas ONNX Runtime before 1.32 left s8 QDQ
+//! convolutions unfused on x86. The figures are in the crate's `BENCHMARK.md`.
 //!
 //! **Identity.** The stored file holds the int8 weights, their scales, the float biases,
 //! the activation scales and zero points, and metadata recording only the id, the input
@@ -843,12 +844,16 @@ mod tests {
     }
 
     fn request(dataset: &Path, frames: usize) -> QuantizeRequest {
+        request_of(dataset, frames, ActivationType::U8)
+    }
+
+    fn request_of(dataset: &Path, frames: usize, ty: ActivationType) -> QuantizeRequest {
         QuantizeRequest {
             dataset: dataset.to_path_buf(),
             frames,
             method: CalibrationMethod::default(),
             bins: DEFAULT_HISTOGRAM_BINS,
-            activations: ActivationType::U8,
+            activations: ty,
             input: None,
             threads: 1,
             command: "test".into(),
@@ -863,13 +868,22 @@ mod tests {
         w: u32,
         h: u32,
     ) -> (tempfile::TempDir, Store, StoredBackbone, QuantizeReport) {
+        tiny_int8_of(widths, w, h, ActivationType::U8)
+    }
+
+    fn tiny_int8_of(
+        widths: [usize; 5],
+        w: u32,
+        h: u32,
+        ty: ActivationType,
+    ) -> (tempfile::TempDir, Store, StoredBackbone, QuantizeReport) {
         let (dir, store) = test_store();
         let f = dir.path().join("tiny.safetensors");
         std::fs::write(&f, tiny_weights(widths, 7).to_safetensors().expect("st")).expect("w");
         let parent = store.import_backbone(&f, true).expect("import").stored;
         let ds = dir.path().join("calibration.mcap");
         scene_dataset(&ds, 24, w, h, 1);
-        let r = quantize(&store, &parent, &request(&ds, 16)).expect("quantize");
+        let r = quantize(&store, &parent, &request_of(&ds, 16, ty)).expect("quantize");
         (dir, store, parent, r)
     }
 
@@ -929,8 +943,18 @@ mod tests {
     /// `QLinearConv` and runs no float convolution.
     #[test]
     fn tiny_qdq_graph_matches_fp32_and_is_fused() {
-        let (dir, store, parent, r) = tiny_int8([8, 8, 16, 16, 16], 96, 64);
+        for ty in [ActivationType::U8, ActivationType::S8] {
+            tiny_qdq_graph_of(ty);
+        }
+    }
+
+    fn tiny_qdq_graph_of(ty: ActivationType) {
+        let (dir, store, parent, r) = tiny_int8_of([8, 8, 16, 16, 16], 96, 64, ty);
         assert_eq!(r.weights.meta.id, "tiny-test-int8-unverified");
+        assert_eq!(r.weights.meta.activations, ty);
+        assert!(r.weights.activations[1..]
+            .iter()
+            .all(|a| a.zero_point == ty.qmin()));
         assert!(r.selected_as_int8);
         for (w, h) in [(96, 64), (128, 96)] {
             let fp = Backbone::from_store(&store, &parent, cfg(w, h)).expect("fp32");
@@ -941,16 +965,16 @@ mod tests {
             assert_eq!(q.spec().normalisation, fp.spec().normalisation);
             let cs = held_out_cosines(&fp, &q, w, h);
             let mean = cs.iter().sum::<f64>() / cs.len() as f64;
-            assert!(mean >= COSINE_TOLERANCE, "{w}x{h}: {cs:?}");
+            assert!(mean >= COSINE_TOLERANCE, "{ty} {w}x{h}: {cs:?}");
             assert!(
                 cs.iter().all(|c| *c >= COSINE_MIN_TOLERANCE),
-                "{w}x{h}: {cs:?}"
+                "{ty} {w}x{h}: {cs:?}"
             );
         }
         let graph = qdq_graph(&r.weights, &cfg(96, 64)).expect("graph");
-        let ops = optimized_ops(&store, &graph, false, dir.path()).expect("ops");
+        let ops = optimized_ops(&store, &graph, dir.path()).expect("ops");
         let count = |name: &str| ops.iter().filter(|o| o.op_type == name).count();
-        assert_eq!(count("QLinearConv"), 13, "{ops:?}");
+        assert_eq!(count("QLinearConv"), 13, "{ty}: {ops:?}");
         assert_eq!(count("Conv"), 0, "a convolution left in float: {ops:?}");
         assert_eq!(count("QuantizeLinear"), 1, "{ops:?}");
         assert_eq!(count("DequantizeLinear"), 1, "{ops:?}");

@@ -229,7 +229,8 @@ impl Store {
         })
     }
 
-    /// Every backbone in the store, by sha256.
+    /// Every backbone in the store, by sha256 (a file whose header does not read is skipped
+    /// with a warning).
     pub fn list_backbones(&self) -> Result<Vec<BackboneInfo>, ModelError> {
         let dir = self.backbones();
         let Ok(rd) = std::fs::read_dir(&dir) else {
@@ -242,8 +243,14 @@ impl Store {
             let Some(sha) = name.strip_suffix(".safetensors") else {
                 continue;
             };
-            if let Ok(b) = self.backbone(sha) {
-                out.push(self.backbone_info(&b)?);
+            let Ok(b) = self.backbone(sha) else {
+                continue;
+            };
+            match self.backbone_info(&b) {
+                Ok(i) => out.push(i),
+                Err(e) => {
+                    tracing::warn!(file = %b.path.display(), "not a readable backbone, skipped: {e}")
+                }
             }
         }
         out.sort_by(|a, b| a.stored.sha256.cmp(&b.stored.sha256));

@@ -29,8 +29,11 @@ pub const TARGET_PYTHON_RATIO: f64 = 0.95;
 /// What the backbone bench measures.
 #[derive(Debug, Clone)]
 pub struct BackboneBench {
-    /// Timed runs per configuration (median reported).
+    /// Timed runs per round and configuration.
     pub iters: usize,
+    /// Rounds: each runs skylane fp32, Python fp32, skylane INT8 and Python INT8 in turn
+    /// (after one warm-up run each), so that a busy spell of a shared machine hits all four.
+    pub rounds: usize,
     /// Python interpreter with numpy and onnxruntime.
     pub python: String,
     /// The reference script.
@@ -93,31 +96,32 @@ impl PythonRef {
         })
     }
 
-    /// Runs the graph file at `batch`: ms per frame and the output's sum.
+    /// Runs the graph file at `batch` (one warm-up, then `iters` timed runs): ms per frame
+    /// of each timed run, and the output's sum.
     fn run(
         &self,
         graph: &Path,
         batch: usize,
         iters: usize,
         threads: usize,
-        config: &[(&str, &str)],
-    ) -> std::result::Result<(f64, f64), String> {
+    ) -> std::result::Result<(Vec<f64>, f64), String> {
         let mut c = Command::new(&self.exe);
         c.arg(&self.script)
             .arg(graph)
             .args(["--batch", &batch.to_string()])
             .args(["--iters", &iters.max(1).to_string()])
             .args(["--threads", &threads.to_string()]);
-        for (k, v) in config {
-            c.args(["--config", &format!("{k}={v}")]);
-        }
         let o = c.output().map_err(|e| e.to_string())?;
         if !o.status.success() {
             return Err(String::from_utf8_lossy(&o.stderr).trim().to_string());
         }
         let j: Value = serde_json::from_slice(&o.stdout).map_err(|e| e.to_string())?;
-        match (j["ms_per_frame"].as_f64(), j["output_sum"].as_f64()) {
-            (Some(ms), Some(sum)) => Ok((ms, sum)),
+        let runs: Vec<f64> = j["ms_per_frame_runs"]
+            .as_array()
+            .map(|a| a.iter().filter_map(Value::as_f64).collect())
+            .unwrap_or_default();
+        match (runs.is_empty(), j["output_sum"].as_f64()) {
+            (false, Some(sum)) => Ok((runs, sum)),
             _ => Err(format!("unexpected output {j}")),
         }
     }
@@ -144,17 +148,47 @@ fn pattern(n: usize) -> Vec<f32> {
     (0..n).map(|i| ((i as u64 * 7919) % 256) as f32).collect()
 }
 
-/// Median seconds per run of `bb` on `x` (`batch` frames) after one warm-up, and the
-/// last output's sum.
-fn time_runs(bb: &Backbone, x: &[f32], batch: usize, iters: usize) -> Result<(f64, f64)> {
+/// Runs `bb` on `x` (`batch` frames) once to warm up, then `iters` times: ms per frame of
+/// each timed run, and the last output's sum.
+fn time_runs(bb: &Backbone, x: &[f32], batch: usize, iters: usize) -> Result<(Vec<f64>, f64)> {
     let mut out = bb.run_raw(x, batch)?;
     let mut times = Vec::new();
     for _ in 0..iters.max(1) {
         let t0 = Instant::now();
         out = bb.run_raw(x, batch)?;
-        times.push(t0.elapsed().as_secs_f64());
+        times.push(t0.elapsed().as_secs_f64() * 1e3 / batch as f64);
     }
-    Ok((median(times), out.iter().map(|&v| f64::from(v)).sum()))
+    Ok((times, out.iter().map(|&v| f64::from(v)).sum()))
+}
+
+/// The timed runs of one side of the comparison, pooled over rounds.
+#[derive(Default)]
+struct Runs {
+    ms: Vec<f64>,
+    sum: Option<f64>,
+    failed: bool,
+}
+
+impl Runs {
+    fn add(&mut self, r: Option<(Vec<f64>, f64)>) {
+        match r {
+            Some((ms, sum)) => {
+                self.ms.extend(ms);
+                self.sum = Some(sum);
+            }
+            None => self.failed = true,
+        }
+    }
+
+    /// The fastest run: the least disturbed on a shared machine (`None` if a round failed).
+    fn best(&self) -> Option<f64> {
+        (!self.failed && !self.ms.is_empty())
+            .then(|| self.ms.iter().copied().fold(f64::INFINITY, f64::min))
+    }
+
+    fn median(&self) -> Option<f64> {
+        (!self.failed && !self.ms.is_empty()).then(|| median(self.ms.clone()))
+    }
 }
 
 /// Cosine similarity of two vectors.
@@ -400,6 +434,7 @@ pub fn run(b: &BackboneBench) -> Result<Value> {
     say!(b, "cosine frames: {held_words}");
     let tmp = std::env::temp_dir().join(format!("skylane-bench-{}", std::process::id()));
     std::fs::create_dir_all(&tmp)?;
+    let fp32_id = w.meta.id.clone();
     let fp32_net = StoredNet::Fp32(w);
     let batches = [1usize, b.batch.max(1)];
     let mut out = Map::new();
@@ -438,20 +473,41 @@ pub fn run(b: &BackboneBench) -> Result<Value> {
                 let bb = Backbone::new_int8(&store, q, &s.sha256, cfg)?;
                 let g = tmp.join(format!("int8-{wd}x{ht}.onnx"));
                 std::fs::write(&g, graph_of(net, &cfg)?)?;
-                let signed = q.meta.activations == skylane_models::int8::ActivationType::S8;
-                Some((bb, g, signed))
+                Some((bb, g))
             }
             None => None,
         };
+        if let (Some((_, g)), false) = (&q_side, out.contains_key("int8_graph_ops")) {
+            let bytes = std::fs::read(g)?;
+            let ops = skylane_models::backbone::optimized_ops(&store, &bytes, &tmp)?;
+            let mut counts: Vec<(String, usize)> = Vec::new();
+            for o in &ops {
+                match counts.iter_mut().find(|(n, _)| *n == o.op_type) {
+                    Some((_, c)) => *c += 1,
+                    None => counts.push((o.op_type.clone(), 1)),
+                }
+            }
+            say!(
+                b,
+                "INT8 graph as ONNX Runtime runs it: {}",
+                counts
+                    .iter()
+                    .map(|(n, c)| format!("{c} {n}"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+            out.insert(
+                "int8_graph_ops".into(),
+                Value::Object(counts.into_iter().map(|(n, c)| (n, json!(c))).collect()),
+            );
+        }
         let macs = fp_bb.macs_per_frame() as f64;
         let mut size = Map::new();
         for (bi, &batch) in batches.iter().enumerate() {
             let x = pattern(batch * (wd * ht * 3) as usize);
-            let (fs, fsum) = time_runs(&fp_bb, &x, batch, b.iters)?;
-            let fp_ms = fs * 1e3 / batch as f64;
-            let py = |g: &Path, cfgs: &[(&str, &str)]| -> Option<(f64, f64)> {
+            let py = |g: &Path| -> Option<(Vec<f64>, f64)> {
                 let p = python.as_ref().ok()?;
-                match p.run(g, batch, b.iters, b.threads, cfgs) {
+                match p.run(g, batch, b.iters, b.threads) {
                     Ok(r) => Some(r),
                     Err(e) => {
                         eprintln!("python reference failed on {}: {e}", g.display());
@@ -459,35 +515,42 @@ pub fn run(b: &BackboneBench) -> Result<Value> {
                     }
                 }
             };
-            let py_fp = py(&fp_graph, &[]);
-            let (q_ms, q_sum, py_q) = match &q_side {
-                Some((bb, g, signed)) => {
-                    let (qs, qsum) = time_runs(bb, &x, batch, b.iters)?;
-                    let cfgs: &[(&str, &str)] = if *signed {
-                        &[(skylane_models::backbone::QDQ_INT8_ALLOWED_KEY, "1")]
-                    } else {
-                        &[]
-                    };
-                    (Some(qs * 1e3 / batch as f64), Some(qsum), py(g, cfgs))
+            let (mut fp, mut py_fp, mut q, mut py_q) = (
+                Runs::default(),
+                Runs::default(),
+                Runs::default(),
+                Runs::default(),
+            );
+            for _ in 0..b.rounds.max(1) {
+                fp.add(Some(time_runs(&fp_bb, &x, batch, b.iters)?));
+                py_fp.add(py(&fp_graph));
+                if let Some((bb, g)) = &q_side {
+                    q.add(Some(time_runs(bb, &x, batch, b.iters)?));
+                    py_q.add(py(g));
                 }
-                None => (None, None, None),
-            };
-            let rel = |py: Option<(f64, f64)>, sum: Option<f64>| -> Option<f64> {
-                let (_, ps) = py?;
-                let s = sum?;
+            }
+            let fp_ms = fp.best().unwrap_or(f64::NAN);
+            let q_ms = q.best();
+            let rel = |py: &Runs, mine: &Runs| -> Option<f64> {
+                let (ps, s) = (py.sum?, mine.sum?);
                 Some((ps - s).abs() / s.abs().max(1e-12))
             };
-            let fp_ratio = py_fp.map(|(pm, _)| pm / fp_ms);
-            let q_ratio = match (py_q, q_ms) {
-                (Some((pm, _)), Some(m)) => Some(pm / m),
+            let fp_ratio = py_fp.best().map(|pm| pm / fp_ms);
+            let q_ratio = match (py_q.best(), q_ms) {
+                (Some(pm), Some(m)) => Some(pm / m),
                 _ => None,
             };
             let speedup = q_ms.map(|m| fp_ms / m);
             let suffix = if bi == 0 { "" } else { "_batch" };
-            size.insert(format!("fp32_ms{suffix}"), opt(Some(fp_ms)));
-            size.insert(format!("int8_ms{suffix}"), opt(q_ms));
-            size.insert(format!("python_fp32_ms{suffix}"), opt(py_fp.map(|p| p.0)));
-            size.insert(format!("python_int8_ms{suffix}"), opt(py_q.map(|p| p.0)));
+            for (key, runs) in [
+                ("fp32_ms", &fp),
+                ("int8_ms", &q),
+                ("python_fp32_ms", &py_fp),
+                ("python_int8_ms", &py_q),
+            ] {
+                size.insert(format!("{key}{suffix}"), opt(runs.best()));
+                size.insert(format!("{key}{suffix}_median"), opt(runs.median()));
+            }
             size.insert(format!("fp32_ratio_python{suffix}"), opt(fp_ratio));
             size.insert(format!("int8_ratio_python{suffix}"), opt(q_ratio));
             size.insert(format!("int8_speedup{suffix}"), opt(speedup));
@@ -501,15 +564,16 @@ pub fn run(b: &BackboneBench) -> Result<Value> {
             );
             size.insert(
                 format!("fp32_output_rel_diff_python{suffix}"),
-                opt(rel(py_fp, Some(fsum))),
+                opt(rel(&py_fp, &fp)),
             );
             size.insert(
                 format!("int8_output_rel_diff_python{suffix}"),
-                opt(rel(py_q, q_sum)),
+                opt(rel(&py_q, &q)),
             );
+            let (py_fp, py_q) = (py_fp.best(), py_q.best());
             let (cos_mean, cos_min) = if bi == 0 {
                 match &q_side {
-                    Some((qbb, _, _)) => {
+                    Some((qbb, _)) => {
                         let (mean, min) =
                             mean_min(&cosines(&fp_bb, qbb, &held.frames(wd, ht)?, b.batch)?);
                         (Some(mean), Some(min))
@@ -528,11 +592,11 @@ pub fn run(b: &BackboneBench) -> Result<Value> {
                 "{:>8} {batch:>5} {fp_ms:>9.1} {:>7.1} {:>9} {:>7} | {:>9} {:>7} {:>9} {:>7} | {:>7} {:>8} {:>8}",
                 format!("{wd}x{ht}"),
                 2.0 * macs / (fp_ms / 1e3) / 1e9,
-                cell(py_fp.map(|p| p.0), 1),
+                cell(py_fp, 1),
                 cell(fp_ratio, 3),
                 cell(q_ms, 1),
                 cell(q_ms.map(|m| 2.0 * macs / (m / 1e3) / 1e9), 1),
-                cell(py_q.map(|p| p.0), 1),
+                cell(py_q, 1),
                 cell(q_ratio, 3),
                 cell(speedup, 2),
                 cell(cos_mean, 4),
@@ -548,8 +612,9 @@ pub fn run(b: &BackboneBench) -> Result<Value> {
     );
     say!(
         b,
-        "batch {} is the feature-extraction batch (features::EXTRACT_BATCH); ms are per frame, medians of {} runs; threads {}",
+        "batch {} is the feature-extraction batch (features::EXTRACT_BATCH); ms are per frame, the best of {} rounds x {} runs (rounds alternate skylane and Python, fp32 and INT8; medians in the JSON); threads {}",
         b.batch,
+        b.rounds.max(1),
         b.iters.max(1),
         if b.threads == 0 {
             "all cores".to_string()
@@ -560,6 +625,11 @@ pub fn run(b: &BackboneBench) -> Result<Value> {
     out.insert("batch".into(), json!(b.batch));
     out.insert("threads".into(), json!(b.threads));
     out.insert("iters".into(), json!(b.iters.max(1)));
+    out.insert("rounds".into(), json!(b.rounds.max(1)));
+    out.insert(
+        "statistic".into(),
+        json!("best run per side (medians: *_median)"),
+    );
     out.insert("peak_gflops".into(), json!(peak));
     out.insert(
         "python".into(),
@@ -570,7 +640,7 @@ pub fn run(b: &BackboneBench) -> Result<Value> {
     );
     out.insert(
         "fp32_backbone".into(),
-        json!({"sha256": fp32.sha256, "id": match &fp32_net { StoredNet::Fp32(w) => w.meta.id.clone(), StoredNet::Int8(q) => q.meta.id.clone() }}),
+        json!({"sha256": fp32.sha256, "id": fp32_id}),
     );
     out.insert(
         "int8_backbone".into(),

@@ -351,9 +351,14 @@ pub fn run_train(a: TrainArgs) -> Result<()> {
 /// `skylane bench model`.
 #[derive(Debug, Args)]
 pub struct BenchModelArgs {
-    /// Timed runs per configuration (the median is reported).
+    /// Timed runs per configuration (the median is reported; for the backbone, per round).
     #[arg(long, default_value_t = 3)]
     iters: usize,
+    /// Backbone rounds: each times skylane fp32, Python fp32, skylane INT8 and Python INT8
+    /// in turn; the best run of each side is reported (a shared machine's busy spells hit
+    /// every side alike).
+    #[arg(long, default_value_t = 3)]
+    rounds: usize,
     /// Python interpreter with numpy and onnxruntime, for the reference runs (default: the
     /// store's venv from models/bench/setup-python.sh, else python3).
     #[arg(long)]
@@ -462,6 +467,7 @@ pub fn bench(a: BenchModelArgs) -> Result<()> {
     }
     let figures = crate::bench_backbone::run(&crate::bench_backbone::BackboneBench {
         iters: a.iters,
+        rounds: a.rounds,
         python: a
             .python
             .clone()
