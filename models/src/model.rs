@@ -165,20 +165,29 @@ impl Model {
         }
         let feats = self.backbone.features_batch(frames)?;
         for (p, f) in policies.iter_mut().zip(feats) {
-            p.push(f);
+            let t = p.steps as f64 * skylane_core::params::TIME_STEP_S;
+            p.steps += 1;
+            p.push(t, f);
         }
         let windows: Vec<Vec<&[f32]>> = policies.iter().map(|p| p.head_window()).collect();
         self.head_batch(&windows)
     }
 }
 
-/// One flight's inference state: the model and the window of the last T frames'
-/// features. At the start of a flight, before T frames have been seen, the window is
-/// filled by repeating the first frame (as in training).
+/// One flight's inference state: the model and the window of past frames' features, kept
+/// **by frame time**. A GRU-T trained on every N-th frame sees, at time `t`, the frames
+/// nearest to `t, t − N·dt, …, t − (T−1)·N·dt` (`dt` = [`skylane_core::params::TIME_STEP_S`],
+/// the spacing of the training frames), whatever frames reached it in between — so a drone
+/// whose inference skipped frames (real-time clock) keeps the spacing it was trained on. At the
+/// start of a flight, before `(T−1)·N·dt` has passed, the missing frames are the first one (as
+/// in training). A frame time earlier than the last one starts a new flight.
 #[derive(Debug, Clone)]
 pub struct Policy {
     model: Arc<Model>,
-    window: VecDeque<Vec<f32>>,
+    /// (frame time s, features), oldest first.
+    window: VecDeque<(f64, Vec<f32>)>,
+    /// Frames taken by [`Policy::step`]/[`Policy::step_features`] (their clock).
+    steps: u64,
 }
 
 impl Policy {
@@ -187,6 +196,7 @@ impl Policy {
         Policy {
             model,
             window: VecDeque::new(),
+            steps: 0,
         }
     }
 
@@ -198,37 +208,50 @@ impl Policy {
     /// Forgets the window (a new flight).
     pub fn reset(&mut self) {
         self.window.clear();
+        self.steps = 0;
     }
 
-    /// Frames kept: the head's T frames spaced by the training frame stride
-    /// (`t, t-N, …, t-(T-1)N`), so the flight's window has the spacing of training's.
-    fn span(&self) -> usize {
-        let t = self.model.window();
-        let n = self.model.manifest().frame_stride.max(1) as usize;
-        (t - 1) * n + 1
+    /// Seconds between the head's frames: the training frame stride times the time step.
+    fn spacing_s(&self) -> f64 {
+        f64::from(self.model.manifest().frame_stride.max(1)) * skylane_core::params::TIME_STEP_S
     }
 
-    fn push(&mut self, f: Vec<f32>) {
-        let span = self.span();
-        if self.window.is_empty() {
-            for _ in 1..span {
-                self.window.push_back(f.clone());
-            }
+    fn push(&mut self, time_s: f64, f: Vec<f32>) {
+        if self.window.back().is_some_and(|(t, _)| time_s < *t) {
+            self.window.clear();
         }
-        self.window.push_back(f);
-        while self.window.len() > span {
+        self.window.push_back((time_s, f));
+        // Keep one frame at or before the oldest time the head can ask for.
+        let cutoff = time_s - (self.model.window() - 1) as f64 * self.spacing_s();
+        while self.window.len() >= 2 && self.window[1].0 <= cutoff {
             self.window.pop_front();
         }
     }
 
-    /// The head's input: every N-th kept frame, oldest first.
+    /// The head's input at the newest frame's time: for each of its times, the kept frame
+    /// nearest to it (the older of two equally near); oldest first.
     fn head_window(&self) -> Vec<&[f32]> {
-        let n = self.model.manifest().frame_stride.max(1) as usize;
-        self.window.iter().step_by(n).map(Vec::as_slice).collect()
+        let Some((now, _)) = self.window.back() else {
+            return Vec::new();
+        };
+        let t = self.model.window();
+        (0..t)
+            .rev()
+            .map(|k| {
+                let target = now - k as f64 * self.spacing_s();
+                self.window
+                    .iter()
+                    .fold(None::<&(f64, Vec<f32>)>, |best, c| match best {
+                        Some(b) if (b.0 - target).abs() <= (c.0 - target).abs() => Some(b),
+                        _ => Some(c),
+                    })
+                    .map_or(&[][..], |(_, f)| f.as_slice())
+            })
+            .collect()
     }
 
     /// One camera frame in (any size; resized to the model's input), the relative yaw
-    /// out, radians in (-π, π].
+    /// out, radians in (-π, π]. Frames are taken one time step apart.
     pub fn step(&mut self, frame: &RgbImage) -> Result<f64, ModelError> {
         let f = self.model.backbone.features(frame)?;
         self.step_features(f)
@@ -236,6 +259,13 @@ impl Policy {
 
     /// As [`Self::step`], from a frame's features computed elsewhere.
     pub fn step_features(&mut self, features: Vec<f32>) -> Result<f64, ModelError> {
+        let t = self.steps as f64 * skylane_core::params::TIME_STEP_S;
+        self.step_features_at(t, features)
+    }
+
+    /// As [`Self::step_features`], for the frame captured at flight time `time_s` seconds
+    /// (what a drone's inference does: its frames carry their time, and some are skipped).
+    pub fn step_features_at(&mut self, time_s: f64, features: Vec<f32>) -> Result<f64, ModelError> {
         let d = self.model.head_spec().feature_dim;
         if features.len() != d {
             return Err(ModelError::Invalid {
@@ -243,7 +273,14 @@ impl Policy {
                 message: format!("{} values, the head takes {d}", features.len()),
             });
         }
-        self.push(features);
+        if !time_s.is_finite() {
+            return Err(ModelError::Invalid {
+                what: "frame time",
+                message: format!("{time_s} s"),
+            });
+        }
+        self.steps += 1;
+        self.push(time_s, features);
         let mut y = self.model.head_batch(&[self.head_window()])?;
         y.pop()
             .ok_or_else(|| ModelError::Runtime("no yaw from the head".into()))
@@ -388,6 +425,21 @@ mod tests {
             (ys[5] - head(4, 5)).abs() > 1e-9,
             "consecutive frames are not the window"
         );
+        // By frame time: frames 1, 2 and 4 skipped (a real-time drone's inference was busy)
+        // still pair the frame at t with the one nearest t − 0.75 s, not the previous one.
+        let dt = skylane_core::params::TIME_STEP_S;
+        let mut q = Policy::new(model.clone());
+        let at = |q: &mut Policy, i: usize| {
+            q.step_features_at(i as f64 * dt, feats[i].clone())
+                .expect("step")
+        };
+        assert!((at(&mut q, 0) - head(0, 0)).abs() < 1e-6);
+        assert!((at(&mut q, 3) - head(0, 3)).abs() < 1e-6);
+        // t − 3 is frame 2, skipped: the nearest kept frame is 3 (0 is further).
+        assert!((at(&mut q, 5) - head(3, 5)).abs() < 1e-6);
+        // A frame time earlier than the last starts a new flight.
+        assert!((at(&mut q, 1) - head(1, 1)).abs() < 1e-6);
+        assert!(q.step_features_at(f64::NAN, feats[0].clone()).is_err());
     }
 
     #[test]

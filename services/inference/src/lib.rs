@@ -218,7 +218,10 @@ impl InferenceService {
         }
         let t0 = Instant::now();
         let h = *sample.user_header();
-        let yaw = match self.model.infer(h.width, h.height, sample.payload()) {
+        let yaw = match self
+            .model
+            .infer(h.time_s, h.width, h.height, sample.payload())
+        {
             Ok(y) => y,
             Err(e) => {
                 self.stats.refused += 1;

@@ -26,9 +26,17 @@ pub trait FrameModel: Send {
     }
     /// The frame size it takes: (width, height).
     fn input_size(&self) -> (u32, u32);
-    /// The relative yaw (radians) for one RGB8 frame, `width * height * 3` bytes read in
-    /// place from shared memory (the network's input conversion is the only copy).
-    fn infer(&mut self, width: u32, height: u32, rgb: &[u8]) -> Result<f64, ModelError>;
+    /// The relative yaw (radians) for one RGB8 frame captured at flight time `time_s`,
+    /// `width * height * 3` bytes read in place from shared memory (the network's input
+    /// conversion is the only copy). A GRU's window is kept by this time, so frames the
+    /// service skipped do not change the spacing it was trained on.
+    fn infer(
+        &mut self,
+        time_s: f64,
+        width: u32,
+        height: u32,
+        rgb: &[u8],
+    ) -> Result<f64, ModelError>;
 }
 
 /// A model artifact (frozen backbone + trained head) from `skylane-models`, with a
@@ -93,7 +101,13 @@ impl FrameModel for ArtifactModel {
     fn input_size(&self) -> (u32, u32) {
         self.frame
     }
-    fn infer(&mut self, width: u32, height: u32, rgb: &[u8]) -> Result<f64, ModelError> {
+    fn infer(
+        &mut self,
+        time_s: f64,
+        width: u32,
+        height: u32,
+        rgb: &[u8],
+    ) -> Result<f64, ModelError> {
         let err = |e: skylane_models::ModelError| ModelError::Infer(e.to_string());
         if (width, height) == self.input {
             // The frame is read in place from shared memory; the only copy is the
@@ -106,7 +120,7 @@ impl FrameModel for ArtifactModel {
                 .backbone()
                 .run_raw(&self.nhwc, 1)
                 .map_err(err)?;
-            self.policy.step_features(features).map_err(err)
+            self.policy.step_features_at(time_s, features).map_err(err)
         } else {
             // Another size: the backbone resizes (one copy into an image first).
             let img = image::RgbImage::from_raw(width, height, rgb.to_vec()).ok_or_else(|| {
@@ -115,7 +129,8 @@ impl FrameModel for ArtifactModel {
                     rgb.len()
                 ))
             })?;
-            self.policy.step(&img).map_err(err)
+            let features = self.policy.model().backbone().features(&img).map_err(err)?;
+            self.policy.step_features_at(time_s, features).map_err(err)
         }
     }
 }
