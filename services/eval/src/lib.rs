@@ -46,6 +46,38 @@ pub struct CodeVersion {
     pub git_commit: String,
 }
 
+/// Reads a JSON file, naming it in the error.
+pub(crate) fn read_json<T: for<'de> serde::Deserialize<'de>>(
+    path: &std::path::Path,
+) -> Result<T, EvalError> {
+    let bytes = std::fs::read(path).map_err(|source| EvalError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    serde_json::from_slice(&bytes)
+        .map_err(|e| EvalError::Config(format!("{}: {e}", path.display())))
+}
+
+/// Writes pretty JSON through a temporary file and a rename (parent folders created), so a
+/// reader never sees half a file.
+pub(crate) fn write_json<T: serde::Serialize>(
+    path: &std::path::Path,
+    v: &T,
+) -> Result<(), EvalError> {
+    let io = |source| EvalError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
+    if let Some(d) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(d).map_err(io)?;
+    }
+    let json = serde_json::to_vec_pretty(v)
+        .map_err(|e| EvalError::Config(format!("{}: {e}", path.display())))?;
+    let tmp = path.with_extension("json.partial");
+    std::fs::write(&tmp, json).map_err(io)?;
+    std::fs::rename(&tmp, path).map_err(io)
+}
+
 /// This build's [`CodeVersion`].
 pub fn code_version() -> CodeVersion {
     CodeVersion {

@@ -246,22 +246,12 @@ pub fn summarise(pilot: &str, per_run: Vec<RunReport>) -> PilotReport {
 impl EvalReport {
     /// Writes the report as pretty JSON.
     pub fn write(&self, path: &Path) -> Result<(), EvalError> {
-        let json = serde_json::to_string_pretty(self)
-            .map_err(|e| EvalError::Config(format!("report: {e}")))?;
-        std::fs::write(path, json).map_err(|source| EvalError::Io {
-            path: path.to_path_buf(),
-            source,
-        })
+        crate::write_json(path, self)
     }
 
     /// Reads a report written by [`EvalReport::write`].
     pub fn read(path: &Path) -> Result<Self, EvalError> {
-        let bytes = std::fs::read(path).map_err(|source| EvalError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        serde_json::from_slice(&bytes)
-            .map_err(|e| EvalError::Config(format!("{}: {e}", path.display())))
+        crate::read_json(path)
     }
 
     /// The baseline flown by `pilot`, if any.

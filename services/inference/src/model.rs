@@ -109,18 +109,13 @@ impl FrameModel for ArtifactModel {
         rgb: &[u8],
     ) -> Result<f64, ModelError> {
         let err = |e: skylane_models::ModelError| ModelError::Infer(e.to_string());
-        if (width, height) == self.input {
+        let backbone = self.policy.model().backbone().clone();
+        let features = if (width, height) == self.input {
             // The frame is read in place from shared memory; the only copy is the
             // conversion to the backbone's f32 input, exactly as the backbone does it.
             self.nhwc.clear();
             self.nhwc.extend(rgb.iter().map(|&p| f32::from(p)));
-            let features = self
-                .policy
-                .model()
-                .backbone()
-                .run_raw(&self.nhwc, 1)
-                .map_err(err)?;
-            self.policy.step_features_at(time_s, features).map_err(err)
+            backbone.run_raw(&self.nhwc, 1).map_err(err)?
         } else {
             // Another size: the backbone resizes (one copy into an image first).
             let img = image::RgbImage::from_raw(width, height, rgb.to_vec()).ok_or_else(|| {
@@ -129,9 +124,9 @@ impl FrameModel for ArtifactModel {
                     rgb.len()
                 ))
             })?;
-            let features = self.policy.model().backbone().features(&img).map_err(err)?;
-            self.policy.step_features_at(time_s, features).map_err(err)
-        }
+            backbone.features(&img).map_err(err)?
+        };
+        self.policy.step_features_at(time_s, features).map_err(err)
     }
 }
 

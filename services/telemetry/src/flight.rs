@@ -6,6 +6,24 @@ use nalgebra::Point2;
 use skylane_core::wire::{FlightState, ModelStatus, TelemetrySample};
 use skylane_core::{Completion, OnlineMetrics, Route};
 
+/// Only the drone sees a collision or its own landing: takes those from the outcome on its
+/// last sample; every other outcome the ground judges from the positions itself.
+fn apply_drone_outcome(m: &mut OnlineMetrics, outcome: Option<&Completion>) {
+    match outcome {
+        Some(Completion::Crashed {
+            time_s,
+            position,
+            object,
+        }) => {
+            m.crash(*time_s, *position, object.clone());
+        }
+        Some(Completion::LandedFailsafe { time_s }) => {
+            m.landed_failsafe(*time_s);
+        }
+        _ => {}
+    }
+}
+
 /// Tracks one flight.
 #[derive(Debug, Clone)]
 pub struct FlightTracker {
@@ -105,21 +123,7 @@ impl FlightTracker {
         self.path.push([s.pose.x, s.pose.y, s.time_s]);
         if let Some(m) = &mut self.metrics {
             m.push(s.time_s, Point2::new(s.pose.x, s.pose.y));
-            // Only the drone sees a collision or its own landing: take those from its last
-            // sample; every other outcome the ground judges from the positions itself.
-            match &s.outcome {
-                Some(Completion::Crashed {
-                    time_s,
-                    position,
-                    object,
-                }) => {
-                    m.crash(*time_s, *position, object.clone());
-                }
-                Some(Completion::LandedFailsafe { time_s }) => {
-                    m.landed_failsafe(*time_s);
-                }
-                _ => {}
-            }
+            apply_drone_outcome(m, s.outcome.as_ref());
         }
         if s.outcome.is_some() {
             self.drone_outcome = s.outcome.clone();
@@ -188,19 +192,7 @@ impl FlightTracker {
             for p in &r.path {
                 m.push(p[2], Point2::new(p[0], p[1]));
             }
-            match &r.drone_outcome {
-                Some(Completion::Crashed {
-                    time_s,
-                    position,
-                    object,
-                }) => {
-                    m.crash(*time_s, *position, object.clone());
-                }
-                Some(Completion::LandedFailsafe { time_s }) => {
-                    m.landed_failsafe(*time_s);
-                }
-                _ => {}
-            }
+            apply_drone_outcome(m, r.drone_outcome.as_ref());
         }
         Self {
             drone_id: r.drone_id.clone(),

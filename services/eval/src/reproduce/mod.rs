@@ -28,7 +28,7 @@ pub mod page;
 pub mod paper;
 
 use crate::report::{evaluate, EvalReport};
-use crate::{code_version, EvalConfig, EvalError};
+use crate::{code_version, read_json, write_json, EvalConfig, EvalError};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 use skylane_core::wire::HeadKind;
@@ -302,29 +302,6 @@ impl Work {
     pub fn fresh_route(&self, name: &str) -> PathBuf {
         self.dir("routes").join(format!("{name}.toml"))
     }
-}
-
-fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, EvalError> {
-    let bytes = std::fs::read(path).map_err(|source| EvalError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    serde_json::from_slice(&bytes)
-        .map_err(|e| EvalError::Config(format!("{}: {e}", path.display())))
-}
-
-fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<(), EvalError> {
-    let io = |source| EvalError::Io {
-        path: path.to_path_buf(),
-        source,
-    };
-    if let Some(d) = path.parent() {
-        std::fs::create_dir_all(d).map_err(io)?;
-    }
-    let json = serde_json::to_vec_pretty(v).map_err(|e| EvalError::Config(e.to_string()))?;
-    let tmp = path.with_extension("json.partial");
-    std::fs::write(&tmp, json).map_err(io)?;
-    std::fs::rename(&tmp, path).map_err(io)
 }
 
 /// sha256 of a route's file form.
