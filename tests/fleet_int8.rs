@@ -93,7 +93,7 @@ fn drones_fly_only_models_of_their_own_backbone() {
         .trim()
         .to_string();
     assert_ne!(int8_sha, fp32_sha);
-    assert!(out.contains("tiny-e2e-int8-unverified"), "{out}");
+    assert!(out.contains("vgg16-int8-unverified"), "{out}");
     let o = skylane()
         .args(["backbone", "list"])
         .env("SKYLANE_HOME", &home)
@@ -102,7 +102,7 @@ fn drones_fly_only_models_of_their_own_backbone() {
     let list = String::from_utf8_lossy(&o.stdout).to_string();
     assert!(
         list.contains(&format!(
-            "{int8_sha} int8 tiny-e2e-int8-unverified parent {fp32_sha}"
+            "{int8_sha} int8 vgg16-int8-unverified parent {fp32_sha}"
         )),
         "{list}"
     );
@@ -184,7 +184,7 @@ fn drones_fly_only_models_of_their_own_backbone() {
         std::fs::read_to_string(&log).unwrap_or_default()
     );
     assert_eq!(summary(&stdout)["steps"], 6);
-    let flight = skylane_controller::read_flight_log(&t.join("q1.mcap")).expect("flight log");
+    let flight = skylane_flight::read_flight_log(&t.join("q1.mcap")).expect("flight log");
     let v2_sha = skylane_registry::Store::open(&store)
         .expect("store")
         .current("e2e-q")

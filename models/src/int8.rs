@@ -950,7 +950,7 @@ mod tests {
 
     fn tiny_qdq_graph_of(ty: ActivationType) {
         let (dir, store, parent, r) = tiny_int8_of([8, 8, 16, 16, 16], 96, 64, ty);
-        assert_eq!(r.weights.meta.id, "tiny-test-int8-unverified");
+        assert_eq!(r.weights.meta.id, "vgg16-int8-unverified");
         assert_eq!(r.weights.meta.activations, ty);
         assert!(r.weights.activations[1..]
             .iter()
@@ -1055,11 +1055,11 @@ mod tests {
         assert_eq!(sha("fp32"), parent.sha256);
         assert_eq!(sha("int8"), r.stored.sha256);
         assert_eq!(sha(&r.stored.sha256), r.stored.sha256);
-        assert_eq!(sha("tiny-test-unverified"), parent.sha256);
-        assert_eq!(sha("tiny-test-int8-unverified"), r.stored.sha256);
+        assert_eq!(sha("vgg16-unverified"), parent.sha256);
+        assert_eq!(sha("vgg16-int8-unverified"), r.stored.sha256);
         let e = store.resolve_backbone("vgg99").expect_err("unknown");
         assert!(
-            e.to_string().contains("`vgg99`") && e.to_string().contains("tiny-test-int8"),
+            e.to_string().contains("`vgg99`") && e.to_string().contains("vgg16-int8-unverified"),
             "{e}"
         );
         let e = store
@@ -1074,7 +1074,7 @@ mod tests {
         let ds = dir.path().join("calibration.mcap");
         let second = quantize(&store, &parent, &request(&ds, 5)).expect("second");
         let e = store
-            .resolve_backbone("tiny-test-int8-unverified")
+            .resolve_backbone("vgg16-int8-unverified")
             .expect_err("ambiguous");
         assert!(e.to_string().contains("ambiguous"), "{e}");
         assert_eq!(sha("int8"), second.stored.sha256);
@@ -1199,7 +1199,7 @@ mod tests {
         assert!(!q.features_cached, "INT8 features are not fp32's cache");
         assert_eq!(fp.manifest.backbone.sha256, parent.sha256);
         assert_eq!(q.manifest.backbone.sha256, r.stored.sha256);
-        assert_eq!(q.manifest.backbone.id, "tiny-test-int8-unverified");
+        assert_eq!(q.manifest.backbone.id, "vgg16-int8-unverified");
         let mq = crate::Model::load_with_store(&q.dir, &store).expect("load int8 model");
         assert_eq!(mq.backbone().precision(), Precision::Int8);
         let mf = crate::Model::load_with_store(&fp.dir, &store).expect("load fp32 model");
