@@ -1,6 +1,7 @@
 //! `skylane demo`: the whole system on built-in defaults, in a few minutes on a laptop's CPU.
 //!
-//! 1. makes the fleet's signing keys (in the work folder, never inside a repository);
+//! 1. makes the fleet's keys — an offline root key and a signing key it lists (in the
+//!    work folder, never inside a repository);
 //! 2. collects a small dataset on a short route of the Blocks world (the first corner of
 //!    blocks-1: 20 m north, then 12 m east) — the optimal path and a few envelope paths;
 //! 3. trains an FCNN head on frozen VGG-16 features (`skylane_models::pipeline`);
@@ -224,18 +225,28 @@ pub fn run(a: DemoArgs) -> Result<()> {
     eprintln!("skylane demo: work folder {}", work.display());
 
     // 1. Keys.
-    step(1, "the fleet's signing keys");
+    step(
+        1,
+        "the fleet's keys: an offline root key and a signing key it lists",
+    );
     let keys = if skylane_registry::signing::enclosing_repository(&work).is_some() {
         std::env::temp_dir().join(format!("skylane-demo-keys-{}", unix_s()))
     } else {
         work.join("keys")
     };
-    let (paths, vk) = skylane_registry::signing::init_keys(&keys)
-        .with_context(|| format!("making keys in {}", keys.display()))?;
+    let root_dir = skylane_registry::signing::default_root_dir(&keys);
+    let k = skylane_registry::signing::init_keys(
+        &keys,
+        &root_dir,
+        skylane_registry::defaults::KEY_LIST_EXPIRY,
+    )
+    .with_context(|| format!("making keys in {}", keys.display()))?;
     eprintln!(
-        "  key pair in {} (key id {})",
+        "  root key in {} (key id {}), signing key and key list in {} (key id {})",
+        root_dir.display(),
+        k.root_key_id,
         keys.display(),
-        skylane_registry::signing::key_id(&vk)
+        k.signing_key_id
     );
     let routes = work.join("routes");
     std::fs::create_dir_all(&routes)?;
@@ -328,8 +339,14 @@ pub fn run(a: DemoArgs) -> Result<()> {
     step(4, "publishing the model to the registry, signed");
     let (fleet_file, fleet) = write_fleet(&work, &keys, &routes, a.drones)?;
     let store = skylane_registry::Store::open(&fleet.registry.store)?;
-    let sk = skylane_registry::signing::load_signing_key(&paths.secret)?;
-    let body = store.publish(ROUTE_NAME, &model_dir, &sk, fleet.registry.chunk_size)?;
+    let signer = skylane_registry::signing::load_signer(&keys)?;
+    let body = store.publish(
+        ROUTE_NAME,
+        &model_dir,
+        &signer,
+        fleet.registry.chunk_size,
+        skylane_registry::defaults::MANIFEST_EXPIRY,
+    )?;
     eprintln!(
         "  route {} version {}: sha256 {} ({} bytes) in {}",
         body.route,

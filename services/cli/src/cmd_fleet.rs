@@ -4,9 +4,10 @@
 
 use anyhow::{bail, Context, Result};
 use clap::Subcommand;
+use skylane_registry::defaults::{KEY_LIST_EXPIRY, MANIFEST_EXPIRY};
 use skylane_registry::fleet::{default_fleet_file, FleetConfig};
 use skylane_registry::net::{peer_config, wait_for_peers, Endpoints};
-use skylane_registry::signing::{init_keys, load_signing_key};
+use skylane_registry::signing::{default_root_dir, init_keys, load_signer, rotate_keys};
 use skylane_registry::Store;
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
@@ -18,10 +19,39 @@ const SERVICE_WAIT: Duration = Duration::from_secs(3);
 /// `skylane keys ...`
 #[derive(Debug, Subcommand)]
 pub enum KeysCmd {
-    /// Create the fleet's ed25519 key pair in DIR (refused inside a git repository).
+    /// Create the fleet's keys: an offline root key (in --root) and a first signing key
+    /// with the root-signed key list naming it (in DIR). Refused inside a git repository.
     Init {
-        /// Folder for fleet.key (secret) and fleet.pub.
+        /// Key folder for the publishing machine: root.pub (give it to every drone and to
+        /// the registry), signing.key (secret) and keylist.json.
         dir: PathBuf,
+        /// Folder for the root's secret (root.key): keep it offline, apart from DIR
+        /// (default: DIR-root beside DIR; move it to removable media afterwards).
+        #[arg(long)]
+        root: Option<PathBuf>,
+        /// How long the key list stays valid, e.g. 365d (default: a year; rotate before).
+        #[arg(long, value_parser = humantime::parse_duration)]
+        list_expires_in: Option<Duration>,
+    },
+    /// Retire the signing key: a new signing key and a new key list (one version higher,
+    /// naming only it), signed with the root key. Drones that see the new list refuse the
+    /// old key's manifests, so re-sign the routes' current versions (--store does it).
+    Rotate {
+        /// The key folder (as for `keys init`).
+        dir: PathBuf,
+        /// The root key folder (default: DIR-root).
+        #[arg(long)]
+        root: Option<PathBuf>,
+        /// How long the new key list stays valid (default: a year).
+        #[arg(long, value_parser = humantime::parse_duration)]
+        list_expires_in: Option<Duration>,
+        /// Re-sign every route's current version in this registry store with the new key
+        /// (new versions, same artifacts), so drones move to the new key at once.
+        #[arg(long)]
+        store: Option<PathBuf>,
+        /// Validity of the re-signed manifests (default: 30 days).
+        #[arg(long, value_parser = humantime::parse_duration)]
+        expires_in: Option<Duration>,
     },
 }
 
@@ -34,7 +64,7 @@ pub struct RegistryOpts {
     /// Store folder (default: fleet.toml's registry.store).
     #[arg(long)]
     store: Option<PathBuf>,
-    /// Key folder or secret key file (default: fleet.toml's keys.dir).
+    /// Key folder with signing.key and keylist.json (default: fleet.toml's keys.dir).
     #[arg(long)]
     keys: Option<PathBuf>,
     /// Registry endpoint to notify (default: fleet.toml's zenoh.registry).
@@ -52,6 +82,10 @@ pub enum RegistryCmd {
         route: String,
         /// The model directory (manifest.json + weights).
         model_dir: PathBuf,
+        /// How long the signed manifest stays valid, e.g. 30d or 12h (default: 30 days);
+        /// a drone flying it afterwards reports model_stale.
+        #[arg(long, value_parser = humantime::parse_duration)]
+        expires_in: Option<Duration>,
         #[command(flatten)]
         opts: RegistryOpts,
     },
@@ -63,6 +97,21 @@ pub enum RegistryCmd {
         /// The version whose model to bring back.
         #[arg(long)]
         to: u64,
+        /// How long the new manifest stays valid (default: 30 days).
+        #[arg(long, value_parser = humantime::parse_duration)]
+        expires_in: Option<Duration>,
+        #[command(flatten)]
+        opts: RegistryOpts,
+    },
+    /// Re-sign a route's current version as a new version (same model) with a fresh
+    /// expiry and the current signing key: before manifests expire, after `keys rotate`.
+    Resign {
+        /// The route.
+        #[arg(long)]
+        route: String,
+        /// How long the new manifest stays valid (default: 30 days).
+        #[arg(long, value_parser = humantime::parse_duration)]
+        expires_in: Option<Duration>,
         #[command(flatten)]
         opts: RegistryOpts,
     },
@@ -134,23 +183,93 @@ fn runtime() -> Result<tokio::runtime::Runtime> {
         .context("tokio runtime")
 }
 
+fn unix_date(t: u64) -> String {
+    humantime::format_rfc3339_seconds(std::time::UNIX_EPOCH + Duration::from_secs(t)).to_string()
+}
+
 /// Runs `skylane keys`.
 pub fn run_keys(cmd: KeysCmd) -> Result<()> {
     match cmd {
-        KeysCmd::Init { dir } => {
-            let (paths, vk) = init_keys(&dir)?;
+        KeysCmd::Init {
+            dir,
+            root,
+            list_expires_in,
+        } => {
+            let root = root.unwrap_or_else(|| default_root_dir(&dir));
+            let k = init_keys(&dir, &root, list_expires_in.unwrap_or(KEY_LIST_EXPIRY))?;
             println!(
-                "secret key: {} (keep it on the publishing machine only)",
-                paths.secret.display()
+                "root key:    {} (id {}): keep it offline; it is needed only for `skylane keys rotate`",
+                k.root_secret.display(),
+                k.root_key_id
             );
             println!(
-                "public key: {} (give it to every drone)",
-                paths.public.display()
+                "trust anchor: {} (give it to every drone and to the registry)",
+                k.root_public.display()
             );
-            println!("key id:     {}", skylane_registry::signing::key_id(&vk));
+            println!(
+                "signing key: {} (id {}), on the publishing machine only",
+                k.signing_secret.display(),
+                k.signing_key_id
+            );
+            println!(
+                "key list:    {} (version 1, valid until {})",
+                k.key_list.display(),
+                unix_date(k.list_expires_unix_s)
+            );
+        }
+        KeysCmd::Rotate {
+            dir,
+            root,
+            list_expires_in,
+            store,
+            expires_in,
+        } => {
+            let root = root.unwrap_or_else(|| default_root_dir(&dir));
+            let r = rotate_keys(&dir, &root, list_expires_in.unwrap_or(KEY_LIST_EXPIRY))?;
+            let expires_in = expires_in.unwrap_or(MANIFEST_EXPIRY);
+            println!(
+                "key list version {} (valid until {}): signing key {}; retired {}",
+                r.list_version,
+                unix_date(r.list_expires_unix_s),
+                r.new_key_id,
+                if r.retired.is_empty() {
+                    "none".to_string()
+                } else {
+                    r.retired.join(", ")
+                }
+            );
+            match store {
+                Some(s) => {
+                    let signer = load_signer(&dir)?;
+                    let store =
+                        Store::open(&s).with_context(|| format!("store {}", s.display()))?;
+                    let listing = store.list()?;
+                    report_skipped(&listing.skipped);
+                    for rv in &listing.routes {
+                        let b = store.resign(&rv.route, &signer, expires_in)?;
+                        println!(
+                            "route {}: re-signed as version {} (model of version {})",
+                            b.route,
+                            b.version,
+                            b.rollback_of.unwrap_or(b.version)
+                        );
+                    }
+                    println!("a running registry announces them at its next rescan");
+                }
+                None => println!(
+                    "drones refuse manifests of the retired key once they see the new list: \
+                     re-sign each route (`skylane registry resign --route R`)"
+                ),
+            }
         }
     }
     Ok(())
+}
+
+fn report_skipped(skipped: &[skylane_registry::store::Skipped]) {
+    for s in skipped {
+        eprintln!("skipped {}: {}", s.path.display(), s.why);
+    }
 }
 
 /// A Zenoh peer session that connects to `endpoint` only (no listener).
@@ -188,6 +307,7 @@ pub fn run_registry(cmd: RegistryCmd) -> Result<()> {
     let (opts, action) = match &cmd {
         RegistryCmd::Publish { opts, .. } => (opts, "publish"),
         RegistryCmd::Rollback { opts, .. } => (opts, "rollback"),
+        RegistryCmd::Resign { opts, .. } => (opts, "resign"),
         RegistryCmd::List { opts } => (opts, "list"),
     };
     let fleet = load_fleet(opts.fleet.as_deref());
@@ -204,7 +324,7 @@ pub fn run_registry(cmd: RegistryCmd) -> Result<()> {
             (None, Ok(f)) => f.keys.dir.clone(),
             (None, Err(e)) => bail!("no --keys and no fleet config: {e:#}"),
         };
-        load_signing_key(&k).with_context(|| format!("signing key {}", k.display()))
+        load_signer(&k).with_context(|| format!("signing keys in {}", k.display()))
     };
     let endpoint = opts
         .connect
@@ -213,14 +333,35 @@ pub fn run_registry(cmd: RegistryCmd) -> Result<()> {
     let chunk = fleet
         .as_ref()
         .map(|f| f.registry.chunk_size)
-        .unwrap_or(skylane_registry::store::DEFAULT_CHUNK_SIZE);
+        .unwrap_or(skylane_registry::defaults::CHUNK_SIZE);
     let body = match &cmd {
         RegistryCmd::Publish {
-            route, model_dir, ..
-        } => store.publish(route, model_dir, &key()?, chunk)?,
-        RegistryCmd::Rollback { route, to, .. } => store.rollback(route, *to, &key()?)?,
+            route,
+            model_dir,
+            expires_in,
+            ..
+        } => store.publish(
+            route,
+            model_dir,
+            &key()?,
+            chunk,
+            expires_in.unwrap_or(MANIFEST_EXPIRY),
+        )?,
+        RegistryCmd::Rollback {
+            route,
+            to,
+            expires_in,
+            ..
+        } => store.rollback(route, *to, &key()?, expires_in.unwrap_or(MANIFEST_EXPIRY))?,
+        RegistryCmd::Resign {
+            route, expires_in, ..
+        } => store.resign(route, &key()?, expires_in.unwrap_or(MANIFEST_EXPIRY))?,
         RegistryCmd::List { .. } => {
-            for rv in store.list()? {
+            let listing = store.list()?;
+            let now = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_secs());
+            for rv in &listing.routes {
                 println!("{}:", rv.route);
                 let last = rv.versions.last().map(|b| b.version);
                 for b in &rv.versions {
@@ -233,8 +374,13 @@ pub fn run_registry(cmd: RegistryCmd) -> Result<()> {
                     } else {
                         ""
                     };
+                    let exp = if b.is_expired(now) {
+                        " EXPIRED".to_string()
+                    } else {
+                        format!(" until {}", unix_date(b.expires_unix_s))
+                    };
                     println!(
-                        "  v{:<4} {} {:>9} B  {} {}{rb}{cur}",
+                        "  v{:<4} {} {:>9} B  {} {}{exp}{rb}{cur}",
                         b.version,
                         b.artifact_sha256,
                         b.artifact_size,
@@ -243,12 +389,17 @@ pub fn run_registry(cmd: RegistryCmd) -> Result<()> {
                     );
                 }
             }
+            report_skipped(&listing.skipped);
             return Ok(());
         }
     };
     println!(
-        "{action}: route {} version {} sha256 {} ({} bytes)",
-        body.route, body.version, body.artifact_sha256, body.artifact_size
+        "{action}: route {} version {} sha256 {} ({} bytes), valid until {}",
+        body.route,
+        body.version,
+        body.artifact_sha256,
+        body.artifact_size,
+        unix_date(body.expires_unix_s)
     );
     match endpoint {
         Some(ep) => match notify_registry(&ep) {
@@ -408,8 +559,8 @@ impl Drop for Children {
 }
 
 /// Starts the ground services of fleet `f` on this machine — the registry (serving
-/// `f.registry.store`, announcing only manifests signed with the fleet's key when its
-/// public key is there) and the telemetry service — as children. With `logs`, their
+/// `f.registry.store`, announcing only manifests whose chain verifies against the fleet's
+/// root key when its root.pub is there) and the telemetry service — as children. With `logs`, their
 /// stderr goes to `registry.log` and `telemetry.log` there.
 pub fn start_ground(f: &FleetConfig, children: &mut Children, logs: Option<&Path>) -> Result<()> {
     let log = |name: &str| -> Result<Stdio> {
@@ -820,8 +971,12 @@ mod bench {
     fn rollout(n: usize, weights_bytes: usize) -> Result<()> {
         let tmp = tempfile_dir()?;
         let keys = tmp.join("keys");
-        let (_, _) = skylane_registry::signing::init_keys(&keys)?;
-        let sk = skylane_registry::signing::load_signing_key(&keys)?;
+        skylane_registry::signing::init_keys(
+            &keys,
+            &tmp.join("root"),
+            skylane_registry::defaults::KEY_LIST_EXPIRY,
+        )?;
+        let sk = skylane_registry::signing::load_signer(&keys)?;
         let store = skylane_registry::Store::open(tmp.join("store"))?;
         let backbone = "ab".repeat(32);
         let ep = free_endpoint()?;
@@ -881,7 +1036,8 @@ mod bench {
                 "bench",
                 &m,
                 &sk,
-                skylane_registry::store::DEFAULT_CHUNK_SIZE,
+                skylane_registry::defaults::CHUNK_SIZE,
+                skylane_registry::defaults::MANIFEST_EXPIRY,
             )?;
             let t_store = t0.elapsed();
             runtime()?.block_on(async {

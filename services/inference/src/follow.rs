@@ -1,11 +1,13 @@
 //! Model following: the drone's inference service takes its model from the ground registry.
 //!
 //! ```text
-//! registry ──zenoh──▶ Follower (skylane-registry: signature, route, backbone, size, sha256,
-//!                     last good model cached on disk) ──FollowEvent──▶ loader thread
+//! registry ──zenoh──▶ Follower (skylane-registry: key list, signature, route, backbone,
+//!                     size, version, expiry, sha256) ──FollowEvent::Verified──▶ loader thread
 //! loader: Model::load_with_backbone (the backbone session is reused when the new head was
-//!         trained on the same backbone shape) ──Box<dyn FrameModel>──▶ InferenceService
-//!         (swapped in between two frames through its SwapHandle)
+//!         trained on the same backbone shape), then one probe frame; only a model that
+//!         answered it is committed (current.json: the last good model a restart boots)
+//!         ──Box<dyn FrameModel>──▶ InferenceService (swapped in between two frames
+//!         through its SwapHandle)
 //! ```
 //!
 //! The drone's own backbone is the default backbone of its model store (`$SKYLANE_HOME`);
@@ -15,13 +17,19 @@
 //! every yaw command, and so every telemetry sample, carries the artifact sha256 and the
 //! registry version it was computed with — the proof that an update took.
 //!
-//! A model that passes the registry's checks but does not load here (a corrupt head file in
-//! the right archive, say) is refused by the loader; the model in use stays.
+//! A model that passes the registry's checks but does not load here, or does not answer a
+//! probe frame with a finite yaw (a corrupt head file in the right archive, a head whose
+//! shape is not its manifest's), is rejected: the follower remembers it as refused
+//! (`load_failed`), the model in use stays, and the cache keeps the last good model.
+//! [`ModelFeed::status`] says where the model in use stands (stale, last refusal) for
+//! telemetry.
 
 use crate::model::{ArtifactModel, FrameModel};
 use ed25519_dalek::VerifyingKey;
 use skylane_models::{Backbone, Model};
-use skylane_registry::follower::{FollowEvent, Follower, FollowerConfig, VerifiedModel};
+use skylane_registry::follower::{
+    FollowEvent, Follower, FollowerConfig, ModelStatus, StatusHandle, VerifiedModel,
+};
 use std::path::PathBuf;
 use std::sync::mpsc;
 use std::sync::Arc;
@@ -35,7 +43,7 @@ pub struct FollowConfig {
     pub drone_id: String,
     /// The route assigned to the drone.
     pub route: String,
-    /// The fleet's public key.
+    /// The fleet's root public key.
     pub public_key: VerifyingKey,
     /// Folder of the last good model (per drone).
     pub cache_dir: PathBuf,
@@ -65,6 +73,9 @@ pub enum FollowError {
     Thread(String),
 }
 
+/// Value of every byte of the probe frame a new model must answer (mid grey).
+pub const PROBE_GREY: u8 = 128;
+
 /// Loads verified models, reusing the backbone session when the shape is the same.
 struct Loader {
     store: skylane_models::Store,
@@ -73,17 +84,27 @@ struct Loader {
 }
 
 impl Loader {
-    fn load(
-        &mut self,
-        v: &VerifiedModel,
-    ) -> Result<Box<dyn FrameModel>, skylane_models::ModelError> {
+    /// Loads `v` and runs one probe frame of the camera's size through it; the model
+    /// returned has not seen the probe (a GRU's window starts empty).
+    fn load(&mut self, v: &VerifiedModel) -> Result<Box<dyn FrameModel>, String> {
         let model = match &self.backbone {
             Some(b) if b.spec() == &v.model().backbone => {
-                Model::load_with_backbone(&v.dir, b.clone())?
+                Model::load_with_backbone(&v.dir, b.clone())
             }
-            _ => Model::load_with_store(&v.dir, &self.store)?,
-        };
+            _ => Model::load_with_store(&v.dir, &self.store),
+        }
+        .map_err(|e| e.to_string())?;
         let model = Arc::new(model);
+        let (w, h) = self.frame_size;
+        let probe = vec![PROBE_GREY; w as usize * h as usize * 3];
+        let yaw = ArtifactModel::new(model.clone(), self.frame_size)
+            .infer(w, h, &probe)
+            .map_err(|e| format!("probe frame: {e}"))?;
+        if !yaw.is_finite() {
+            return Err(format!(
+                "probe frame answered with a non-finite yaw ({yaw})"
+            ));
+        }
         self.backbone = Some(model.backbone().clone());
         Ok(Box::new(
             ArtifactModel::new(model, self.frame_size)
@@ -152,30 +173,46 @@ impl ModelFeed {
                 let mut running: Option<(u64, String)> = None;
                 for ev in events_rx {
                     match ev {
-                        FollowEvent::Installed { model, from_cache } => {
+                        FollowEvent::Verified(pending) => {
+                            let (model, from_cache) =
+                                (pending.model().clone(), pending.from_cache());
                             let t0 = std::time::Instant::now();
                             match loader.load(&model) {
                                 Ok(m) => {
+                                    match pending.commit() {
+                                        Ok(true) => {}
+                                        Ok(false) => continue, // a newer one is in use
+                                        Err(e) => tracing::error!(
+                                            drone = %drone,
+                                            version = model.version,
+                                            "model flies but is not the cached last good one: {e}"
+                                        ),
+                                    }
                                     tracing::info!(
                                         drone = %drone,
                                         version = model.version,
                                         sha256 = %model.sha256,
                                         from_cache,
                                         load_ms = t0.elapsed().as_secs_f64() * 1e3,
-                                        "model ready: swapping it in before the next frame"
+                                        "model ready (loaded, probe frame answered): swapping it in before the next frame"
                                     );
                                     running = Some((model.version, model.sha256.clone()));
                                     if models_tx.send(m).is_err() {
                                         return;
                                     }
                                 }
-                                Err(e) => tracing::warn!(
-                                    drone = %drone,
-                                    version = model.version,
-                                    sha256 = %model.sha256,
-                                    keeping = ?running,
-                                    "model refused: it does not load: {e}"
-                                ),
+                                Err(e) => {
+                                    let reason = pending.reject(e);
+                                    tracing::warn!(
+                                        drone = %drone,
+                                        version = model.version,
+                                        sha256 = %model.sha256,
+                                        from_cache,
+                                        kind = reason.kind(),
+                                        keeping = ?running,
+                                        "model refused: it does not load: {reason}"
+                                    );
+                                }
                             }
                         }
                         FollowEvent::Refused {
@@ -186,8 +223,18 @@ impl ModelFeed {
                             drone = %drone,
                             ?version,
                             ?sha256,
+                            kind = reason.kind(),
                             keeping = ?running,
                             "model refused: {reason}"
+                        ),
+                        FollowEvent::Stale {
+                            version,
+                            valid_until_unix_s,
+                        } => tracing::warn!(
+                            drone = %drone,
+                            version,
+                            valid_until_unix_s,
+                            "model_stale: the model in use is past its manifest's (or key list's) expiry; flying on"
                         ),
                     }
                 }
@@ -216,9 +263,22 @@ impl ModelFeed {
         &self.backbone_sha256
     }
 
-    /// The model the follower has installed last (verified, maybe not yet loaded).
+    /// The last good model: the last one that loaded and answered its probe frame.
     pub fn installed(&self) -> Option<VerifiedModel> {
         self.follower.as_ref().and_then(Follower::current)
+    }
+
+    /// Where the model in use stands (stale, last refusal).
+    pub fn status(&self) -> ModelStatus {
+        self.follower
+            .as_ref()
+            .map(Follower::status)
+            .unwrap_or_default()
+    }
+
+    /// A handle that reads [`Self::status`] from another thread (the service's).
+    pub fn status_handle(&self) -> Option<StatusHandle> {
+        self.follower.as_ref().map(Follower::status_handle)
     }
 
     /// Waits up to `timeout` for the next loaded model. `None` on timeout, or when the feed

@@ -27,7 +27,7 @@ struct Args {
     /// Follow this route's model in the registry (needs --public-key and --cache).
     #[arg(long, requires_all = ["public_key", "cache"])]
     route: Option<String>,
-    /// The fleet's public key (fleet.pub, or the key folder).
+    /// The fleet's root public key (root.pub, or the key folder holding it).
     #[arg(long)]
     public_key: Option<PathBuf>,
     /// Folder of the last good model (per drone); the drone starts from it with the

@@ -73,9 +73,92 @@ pub enum KeyError {
     /// A key file already exists; it is never overwritten.
     #[error("{0} already exists: refusing to overwrite a fleet key")]
     Exists(PathBuf),
-    /// A key file does not hold a 32-byte hex key.
+    /// A key file does not hold a 32-byte hex ed25519 key.
     #[error("{0}: not a 32-byte hex ed25519 key")]
     Malformed(PathBuf),
+    /// The folder holds the single-level key pair of earlier builds.
+    #[error(
+        "{0} holds a single fleet key (fleet.key / fleet.pub) of an earlier skylane: keys now \
+         come in two levels (an offline root key signing a list of registry signing keys); \
+         run `skylane keys init` into a new folder and re-publish the models"
+    )]
+    LegacyLayout(PathBuf),
+    /// The root key folder and the signing key folder must be apart.
+    #[error(
+        "the root key folder {root} and the signing key folder {dir} overlap: keep the \
+         root's secret apart from the online keys (ideally offline)"
+    )]
+    RootWithSigningKeys {
+        /// The signing key folder.
+        dir: PathBuf,
+        /// The root key folder.
+        root: PathBuf,
+    },
+    /// A secret key file or its folder can be read by others.
+    #[error("{path} has mode {mode:o}: a secret key must be readable by its owner only (chmod {want:o})")]
+    OpenPermissions {
+        /// The file or folder.
+        path: PathBuf,
+        /// Its mode bits.
+        mode: u32,
+        /// The mode it should have.
+        want: u32,
+    },
+    /// The key list does not verify or does not parse.
+    #[error("{path}: {source}")]
+    KeyList {
+        /// The key list file.
+        path: PathBuf,
+        /// Why.
+        #[source]
+        source: KeyListError,
+    },
+    /// The signing key is not in the key list.
+    #[error(
+        "signing key {key_id} is not in the key list {list} (version {version}): a rotation \
+         that did not finish? run `skylane keys rotate` again"
+    )]
+    NotListed {
+        /// The signing key's id.
+        key_id: String,
+        /// The key list file.
+        list: PathBuf,
+        /// Its version.
+        version: u64,
+    },
+    /// The key list has expired.
+    #[error(
+        "the key list {list} (version {version}) expired at unix time {expired_unix_s}: drones \
+         refuse manifests it authorises; issue a new one with `skylane keys rotate`"
+    )]
+    ListExpired {
+        /// The key list file.
+        list: PathBuf,
+        /// Its version.
+        version: u64,
+        /// Its expiry.
+        expired_unix_s: u64,
+    },
+    /// A duration given for an expiry is zero or too large.
+    #[error("expiry of {0:?} is out of range")]
+    BadExpiry(std::time::Duration),
+}
+
+/// Errors of a signed key list.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum KeyListError {
+    /// The JSON does not parse.
+    #[error("key list does not parse: {0}")]
+    Parse(String),
+    /// A format version this build does not read.
+    #[error(transparent)]
+    Version(#[from] skylane_core::wire::VersionError),
+    /// The signature is malformed or not the root's.
+    #[error("bad key list signature: {0}")]
+    BadSignature(String),
+    /// Serialising failed (never expected for these types).
+    #[error("key list does not serialise: {0}")]
+    Serialise(String),
 }
 
 /// Errors of signed manifests.
@@ -87,12 +170,15 @@ pub enum ManifestError {
     /// A format version this build does not read.
     #[error(transparent)]
     Version(#[from] skylane_core::wire::VersionError),
-    /// The signature is malformed or does not verify against the fleet key.
+    /// The signature is malformed or does not verify against the signing key.
     #[error("bad signature: {0}")]
     BadSignature(String),
     /// Serialising failed (never expected for these types).
     #[error("manifest does not serialise: {0}")]
     Serialise(String),
+    /// The embedded key list failed.
+    #[error(transparent)]
+    KeyList(#[from] KeyListError),
 }
 
 /// Errors of the artifact store.
@@ -107,6 +193,18 @@ pub enum StoreError {
     /// A manifest in the store is unreadable.
     #[error(transparent)]
     Manifest(#[from] ManifestError),
+    /// A manifest file in the store is unreadable (named).
+    #[error("{path}: {source}")]
+    BadManifest {
+        /// The manifest file.
+        path: PathBuf,
+        /// Why.
+        #[source]
+        source: ManifestError,
+    },
+    /// The signing keys cannot sign (see [`KeyError`]).
+    #[error(transparent)]
+    Key(#[from] KeyError),
     /// The route name is not `[a-z0-9_-]+`.
     #[error("bad route name {0:?}: use [a-z0-9_-]+")]
     BadRoute(String),

@@ -32,7 +32,9 @@ pub enum FleetError {
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct KeysSection {
-    /// Folder with `fleet.key` (publishing machine only) and `fleet.pub`.
+    /// Key folder (see [`crate::signing`]): `root.pub` (every drone and the registry),
+    /// `signing.key` and `keylist.json` (the publishing machine only). The root's secret
+    /// lives elsewhere, offline.
     pub dir: PathBuf,
 }
 
@@ -67,7 +69,7 @@ pub struct RegistrySection {
 }
 
 fn default_chunk() -> u64 {
-    crate::store::DEFAULT_CHUNK_SIZE
+    crate::defaults::CHUNK_SIZE
 }
 
 /// Telemetry settings.

@@ -2,61 +2,61 @@
 //!
 //! A [`Follower`] runs on its own thread (with its own small async runtime of one worker,
 //! so the caller needs none) on a Zenoh session the caller opened. It
-//! 1. loads the last good model from its cache folder (so a drone starts with the registry
-//!    down) and reports it;
+//! 1. loads its trust state (`CACHE/trust.json`: the highest key list and per-route
+//!    version it verified, see [`crate::trust`]) and the last good model from its cache
+//!    folder (so a drone starts with the registry down), and offers that model;
 //! 2. subscribes to `keys::manifest(route)` and queries it once (late joiners), and queries
 //!    again every [`FollowerConfig::requery_interval`] (a missed announcement or a
 //!    restarted registry is caught up);
-//! 3. for each manifest newer than the model it has: checks the signature against the
-//!    fleet's public key, the route, the backbone sha256 and the size limit; fetches the
-//!    artifact in chunks; checks its size and sha256; unpacks it, checks the model manifest
-//!    inside equals the signed one; installs it in the cache (atomic rename, then
-//!    `current.json`), and reports it through the callback.
+//! 3. for each manifest: verifies the chain root key → key list → signature (a newer list
+//!    is adopted and persisted), then the route, the backbone, the signed size and chunk
+//!    count against its limits, the version against the highest verified for the route
+//!    (lower is a rollback; the floor is persisted before anything is fetched) and the
+//!    expiry; fetches the artifact in chunks, each cut off at the signed length; checks its
+//!    sha256; unpacks it and checks the model manifest inside equals the signed one;
+//! 4. offers the model ([`FollowEvent::Verified`]) as a [`PendingModel`]: the consumer loads
+//!    it and [`PendingModel::commit`]s it — only then is it written to `current.json`, the
+//!    last good model a restart boots — or [`PendingModel::reject`]s it (it did not load),
+//!    and the last good model stays.
 //!
 //! Anything refused is reported ([`FollowEvent::Refused`]) and the last good model stays.
-//! Versions must grow: a replayed older manifest is ignored.
+//! Refusals are remembered only for manifests whose signature chain verified (a forger
+//! cannot make the follower ignore the genuine manifest), in bounded memory
+//! ([`crate::defaults::REFUSALS_REMEMBERED`], oldest forgotten first); an artifact whose
+//! bytes came wrong is fetched again after a growing wait. A model whose manifest (or key
+//! list) expires keeps flying and is reported stale ([`FollowEvent::Stale`],
+//! [`ModelStatus::stale`]): a frozen registry must not ground a fleet.
 //!
-//! Cache layout: `CACHE/current.json` (signed manifest of the model in use),
-//! `CACHE/models/<sha256>/` (unpacked artifacts), `CACHE/tmp/` (work in progress).
+//! Cache layout: `CACHE/current.json` (signed manifest of the last good model),
+//! `CACHE/trust.json` (see [`crate::trust`]), `CACHE/models/<sha256>/` (unpacked
+//! artifacts), `CACHE/tmp/` (work in progress).
 
 use crate::archive::{pack_dir, sha256_hex, unpack};
-use crate::error::{ArchiveError, IoError, ManifestError};
+use crate::error::{ArchiveError, IoError};
 use crate::fsutil::write_atomic;
 use crate::manifest::{ManifestBody, SignedManifest};
+pub use crate::refusal::{Refusal, Retention};
 use crate::store::MODEL_MANIFEST_FILE;
+use crate::trust::{KeyRing, Loaded, TrustState};
 use ed25519_dalek::VerifyingKey;
+use indexmap::IndexMap;
 use skylane_core::keys;
 use skylane_core::wire::ModelManifest;
 use std::collections::HashSet;
 use std::path::{Path, PathBuf};
-use std::sync::{Arc, Mutex};
-use std::time::Duration;
-
-/// Default limits and timings of a follower.
-pub mod defaults {
-    use std::time::Duration;
-    /// Wait for one chunk reply.
-    pub const CHUNK_TIMEOUT: Duration = Duration::from_secs(5);
-    /// Wait for the answer to a manifest query.
-    pub const QUERY_TIMEOUT: Duration = Duration::from_secs(2);
-    /// Interval between two manifest queries.
-    pub const REQUERY_INTERVAL: Duration = Duration::from_secs(5);
-    /// Chunk requests in flight at once.
-    pub const CHUNK_WINDOW: usize = 8;
-    /// Largest artifact accepted, bytes.
-    pub const MAX_ARTIFACT_BYTES: u64 = 1 << 30;
-}
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
 
 /// Settings of a follower.
 #[derive(Debug, Clone)]
 pub struct FollowerConfig {
     /// The route assigned to this drone.
     pub route: String,
-    /// The fleet's public key.
+    /// The fleet's root public key (the trust anchor).
     pub public_key: VerifyingKey,
     /// sha256 of this drone's backbone; a model trained on another is refused.
     pub backbone_sha256: String,
-    /// Cache folder for the last good model (per drone).
+    /// Cache folder for the last good model and the trust state (per drone).
     pub cache_dir: PathBuf,
     /// Wait for one chunk reply.
     pub chunk_timeout: Duration,
@@ -68,26 +68,36 @@ pub struct FollowerConfig {
     pub chunk_window: usize,
     /// Largest artifact accepted, bytes.
     pub max_artifact_bytes: u64,
+    /// Most chunks fetched for one artifact.
+    pub max_chunk_count: u64,
+    /// Refusals of verified manifests remembered.
+    pub refusals_remembered: usize,
+    /// Longest wait before an artifact that came wrong is fetched again.
+    pub artifact_retry_max: Duration,
 }
 
 impl FollowerConfig {
-    /// A config with the [`defaults`].
+    /// A config with the [`crate::defaults`].
     pub fn new(
         route: impl Into<String>,
         public_key: VerifyingKey,
         backbone_sha256: impl Into<String>,
         cache_dir: impl Into<PathBuf>,
     ) -> Self {
+        use crate::defaults as d;
         Self {
             route: route.into(),
             public_key,
             backbone_sha256: backbone_sha256.into(),
             cache_dir: cache_dir.into(),
-            chunk_timeout: defaults::CHUNK_TIMEOUT,
-            query_timeout: defaults::QUERY_TIMEOUT,
-            requery_interval: defaults::REQUERY_INTERVAL,
-            chunk_window: defaults::CHUNK_WINDOW,
-            max_artifact_bytes: defaults::MAX_ARTIFACT_BYTES,
+            chunk_timeout: d::CHUNK_TIMEOUT,
+            query_timeout: d::QUERY_TIMEOUT,
+            requery_interval: d::REQUERY_INTERVAL,
+            chunk_window: d::CHUNK_WINDOW,
+            max_artifact_bytes: d::MAX_ARTIFACT_BYTES,
+            max_chunk_count: d::MAX_CHUNK_COUNT,
+            refusals_remembered: d::REFUSALS_REMEMBERED,
+            artifact_retry_max: d::ARTIFACT_RETRY_MAX,
         }
     }
 }
@@ -103,6 +113,11 @@ pub struct VerifiedModel {
     pub dir: PathBuf,
     /// The signed manifest body.
     pub body: ManifestBody,
+    /// The key that signed the manifest.
+    pub key_id: String,
+    /// When the manifest or the key list that authorised it expires, whichever is first
+    /// (Unix seconds): after it the model is stale.
+    pub valid_until_unix_s: u64,
 }
 
 impl VerifiedModel {
@@ -112,78 +127,47 @@ impl VerifiedModel {
     }
 }
 
-/// Why a manifest or artifact was refused.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-pub enum Refusal {
-    /// The payload does not parse or has an unknown format version.
-    #[error("malformed manifest: {0}")]
-    Malformed(String),
-    /// The signature does not verify against the fleet's key.
-    #[error("bad signature: {0}")]
-    BadSignature(String),
-    /// The manifest is for another route.
-    #[error("manifest is for route {found:?}, this drone follows {expected:?}")]
-    WrongRoute {
-        /// This drone's route.
-        expected: String,
-        /// The manifest's (or its model's) route.
-        found: String,
-    },
-    /// The model was trained on another backbone.
-    #[error("model needs backbone {found}, this drone runs {expected}")]
-    WrongBackbone {
-        /// This drone's backbone sha256.
-        expected: String,
-        /// The model's backbone sha256.
-        found: String,
-    },
-    /// The artifact is larger than allowed.
-    #[error("artifact of {0} bytes exceeds the limit")]
-    TooLarge(u64),
-    /// The artifact came short (a chunk shorter than announced, or missing bytes).
-    #[error("artifact truncated: got {got} of {expected} bytes")]
-    Truncated {
-        /// Bytes announced.
-        expected: u64,
-        /// Bytes received.
-        got: u64,
-    },
-    /// The artifact's bytes do not hash to the signed sha256.
-    #[error("artifact sha256 {found} does not match the signed {expected}")]
-    Sha256Mismatch {
-        /// Signed sha256.
-        expected: String,
-        /// sha256 of the bytes received.
-        found: String,
-    },
-    /// The artifact does not unpack, or its model manifest differs from the signed one.
-    #[error("artifact content refused: {0}")]
-    BadContent(String),
-    /// Fetching failed (registry unreachable, timeout); retried on the next query.
-    #[error("fetch failed: {0}")]
-    Fetch(String),
-    /// The cache could not be written.
-    #[error("cache: {0}")]
-    Cache(String),
+/// The last refusal, for telemetry.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RefusalRecord {
+    /// The refused manifest's version, when it could be read.
+    pub version: Option<u64>,
+    /// [`Refusal::kind`].
+    pub kind: &'static str,
+    /// The refusal, in words.
+    pub reason: String,
+    /// When (Unix seconds).
+    pub at_unix_s: u64,
 }
 
-impl Refusal {
-    /// Transient refusals are retried; the others are final for that manifest.
-    pub fn is_transient(&self) -> bool {
-        matches!(self, Refusal::Fetch(_) | Refusal::Cache(_))
+/// Where the model in use stands (what telemetry reports).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct ModelStatus {
+    /// Registry version of the last good model, if any.
+    pub version: Option<u64>,
+    /// Its artifact sha256.
+    pub sha256: Option<String>,
+    /// When it goes stale (Unix seconds).
+    pub valid_until_unix_s: Option<u64>,
+    /// The key list held no longer holds the key that signed it (rotated since).
+    pub signer_retired: bool,
+    /// The last refusal.
+    pub last_refusal: Option<RefusalRecord>,
+}
+
+impl ModelStatus {
+    /// True when the model in use flies on an expired manifest or key list, or on a
+    /// retired key's signature: it keeps flying, and says so.
+    pub fn stale(&self, now_unix_s: u64) -> bool {
+        self.signer_retired || self.valid_until_unix_s.is_some_and(|t| now_unix_s >= t)
     }
 }
 
 /// What the follower reports.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug)]
 pub enum FollowEvent {
-    /// A model is ready to swap in (`from_cache`: loaded from disk at start).
-    Installed {
-        /// The model.
-        model: Box<VerifiedModel>,
-        /// Loaded from the cache at start rather than fetched.
-        from_cache: bool,
-    },
+    /// A model passed every check: load it, then commit or reject it.
+    Verified(Box<PendingModel>),
     /// A manifest or artifact was refused; the current model stays.
     Refused {
         /// The manifest's version, when it could be read.
@@ -192,6 +176,14 @@ pub enum FollowEvent {
         sha256: Option<String>,
         /// Why.
         reason: Refusal,
+    },
+    /// The model in use went stale (its manifest or key list expired, or its key was
+    /// retired); it keeps flying.
+    Stale {
+        /// Its version.
+        version: u64,
+        /// When it went stale (Unix seconds).
+        valid_until_unix_s: u64,
     },
 }
 
@@ -206,23 +198,30 @@ pub enum FollowerError {
     Thread(String),
 }
 
-fn cache_paths(cache: &Path) -> (PathBuf, PathBuf, PathBuf) {
-    (
-        cache.join("current.json"),
-        cache.join("models"),
-        cache.join("tmp"),
-    )
+fn now_unix_s() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0)
 }
 
-/// Checks a signed manifest against the follower's settings (no fetching).
-pub fn check_manifest(
-    cfg: &FollowerConfig,
-    signed: &SignedManifest,
-) -> Result<ManifestBody, Refusal> {
-    let body = signed.verify(&cfg.public_key).map_err(|e| match e {
-        ManifestError::BadSignature(m) => Refusal::BadSignature(m),
-        other => Refusal::Malformed(other.to_string()),
-    })?;
+struct CachePaths {
+    current: PathBuf,
+    models: PathBuf,
+    tmp: PathBuf,
+}
+
+fn cache_paths(cache: &Path) -> CachePaths {
+    CachePaths {
+        current: cache.join("current.json"),
+        models: cache.join("models"),
+        tmp: cache.join("tmp"),
+    }
+}
+
+/// Checks a verified body against the follower's settings: route, backbone, the signed
+/// size and chunk count against the limits.
+pub fn check_body(cfg: &FollowerConfig, body: &ManifestBody) -> Result<(), Refusal> {
     for found in [&body.route, &body.model.route] {
         if *found != cfg.route {
             return Err(Refusal::WrongRoute {
@@ -243,7 +242,13 @@ pub fn check_manifest(
     if body.chunk_size == 0 {
         return Err(Refusal::Malformed("chunk size 0".into()));
     }
-    Ok(body)
+    if body.chunk_count() > cfg.max_chunk_count {
+        return Err(Refusal::TooManyChunks {
+            chunks: body.chunk_count(),
+            limit: cfg.max_chunk_count,
+        });
+    }
+    Ok(())
 }
 
 /// Checks an unpacked model directory against a verified body: it packs back to the signed
@@ -269,40 +274,269 @@ fn check_dir(dir: &Path, body: &ManifestBody) -> Result<(), Refusal> {
     Ok(())
 }
 
-/// Loads and re-verifies the last good model in `cfg.cache_dir` (signature, route,
-/// backbone, and the unpacked files' sha256). `Ok(None)` when there is none or it no
-/// longer passes (it is then not used).
-pub fn load_last_good(cfg: &FollowerConfig) -> Option<VerifiedModel> {
-    let (current, models, _) = cache_paths(&cfg.cache_dir);
-    let bytes = std::fs::read(&current).ok()?;
-    let signed = SignedManifest::from_json(&bytes).ok()?;
-    let body = match check_manifest(cfg, &signed) {
+/// Remembered refusals of verified manifests, by [`SignedManifest::body_digest`], oldest
+/// first. (An `IndexMap` keeps insertion order, so the oldest is forgotten first; the
+/// `lru` crate would reorder on every look-up, which is not what is wanted.)
+#[derive(Debug)]
+struct Refusals {
+    cap: usize,
+    map: IndexMap<String, Remembered>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Remembered {
+    /// `None`: for good; else not before this instant.
+    retry_at: Option<Instant>,
+    /// The wait that set `retry_at` (doubled at the next failure).
+    wait: Duration,
+}
+
+impl Refusals {
+    fn new(cap: usize) -> Self {
+        Self {
+            cap: cap.max(1),
+            map: IndexMap::new(),
+        }
+    }
+
+    /// True when `digest` is refused now.
+    fn blocks(&self, digest: &str, now: Instant) -> bool {
+        self.map
+            .get(digest)
+            .is_some_and(|r| r.retry_at.is_none_or(|t| now < t))
+    }
+
+    fn remember(&mut self, digest: &str, r: &Refusal, first_wait: Duration, max_wait: Duration) {
+        let entry = match r.retention() {
+            Retention::Never => return,
+            Retention::Final => Remembered {
+                retry_at: None,
+                wait: Duration::ZERO,
+            },
+            Retention::Backoff => {
+                let wait = match self.map.get(digest) {
+                    Some(prev) if !prev.wait.is_zero() => (prev.wait * 2).min(max_wait),
+                    _ => first_wait.min(max_wait),
+                };
+                Remembered {
+                    retry_at: Some(Instant::now() + wait),
+                    wait,
+                }
+            }
+        };
+        self.map.insert(digest.to_string(), entry);
+        while self.map.len() > self.cap {
+            self.map.shift_remove_index(0);
+        }
+    }
+
+    fn forget(&mut self, digest: &str) {
+        self.map.shift_remove(digest);
+    }
+}
+
+/// What the worker and the pending models share.
+struct Shared {
+    /// The last good model (committed): what flies.
+    current: Option<(VerifiedModel, String)>,
+    /// Digests of models offered and not yet committed or rejected.
+    staged: HashSet<String>,
+    refusals: Refusals,
+    last_refusal: Option<RefusalRecord>,
+    ring: KeyRing,
+    trust: TrustState,
+    /// Versions reported stale already.
+    stale_reported: Option<u64>,
+}
+
+struct Inner {
+    cache_dir: PathBuf,
+    shared: Mutex<Shared>,
+}
+
+impl Inner {
+    fn lock(&self) -> MutexGuard<'_, Shared> {
+        self.shared.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    fn status(&self) -> ModelStatus {
+        let s = self.lock();
+        let held = s.ring.held().map(|h| &h.body);
+        match &s.current {
+            Some((m, _)) => ModelStatus {
+                version: Some(m.version),
+                sha256: Some(m.sha256.clone()),
+                valid_until_unix_s: Some(held.map_or(m.valid_until_unix_s, |l| {
+                    m.valid_until_unix_s.min(l.expires_unix_s)
+                })),
+                signer_retired: held.is_some_and(|l| !l.holds(&m.key_id)),
+                last_refusal: s.last_refusal.clone(),
+            },
+            None => ModelStatus {
+                last_refusal: s.last_refusal.clone(),
+                ..ModelStatus::default()
+            },
+        }
+    }
+}
+
+fn record(version: Option<u64>, reason: &Refusal) -> RefusalRecord {
+    RefusalRecord {
+        version,
+        kind: reason.kind(),
+        reason: reason.to_string(),
+        at_unix_s: now_unix_s(),
+    }
+}
+
+/// A verified model waiting for its consumer's verdict: [`Self::commit`] once it loaded
+/// and answered a probe frame, [`Self::reject`] when it did not. Dropped undecided, it is
+/// offered again at the next manifest that names it.
+pub struct PendingModel {
+    model: VerifiedModel,
+    signed: SignedManifest,
+    digest: String,
+    from_cache: bool,
+    inner: Arc<Inner>,
+    decided: bool,
+}
+
+impl std::fmt::Debug for PendingModel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PendingModel")
+            .field("model", &self.model)
+            .field("from_cache", &self.from_cache)
+            .finish_non_exhaustive()
+    }
+}
+
+impl PendingModel {
+    /// The model.
+    pub fn model(&self) -> &VerifiedModel {
+        &self.model
+    }
+
+    /// True for the last good model found in the cache at start.
+    pub fn from_cache(&self) -> bool {
+        self.from_cache
+    }
+
+    /// Makes it the last good model: reports it as the model in use and writes
+    /// `current.json` (atomically), which a restart boots. `Ok(false)` when a newer model
+    /// was committed meanwhile (this one is then not used). An error means it is in use
+    /// but could not be persisted (a restart boots the previous last good model).
+    pub fn commit(mut self) -> Result<bool, Refusal> {
+        self.decided = true;
+        let mut s = self.inner.lock();
+        s.staged.remove(&self.digest);
+        if s.current
+            .as_ref()
+            .is_some_and(|(c, _)| c.version >= self.model.version)
+        {
+            return Ok(false);
+        }
+        s.current = Some((self.model.clone(), self.digest.clone()));
+        let current = cache_paths(&self.inner.cache_dir).current;
+        let json = self
+            .signed
+            .to_json()
+            .map_err(|e| Refusal::Cache(e.to_string()))?;
+        write_atomic(&current, json.as_bytes()).map_err(|e| Refusal::Cache(e.to_string()))?;
+        Ok(true)
+    }
+
+    /// Refuses it (it passed every check but did not load or answer the probe): it is
+    /// remembered as refused and reported as the last refusal; the last good model stays.
+    pub fn reject(mut self, why: impl Into<String>) -> Refusal {
+        self.decided = true;
+        let reason = Refusal::LoadFailed(why.into());
+        let mut s = self.inner.lock();
+        s.staged.remove(&self.digest);
+        s.refusals
+            .remember(&self.digest, &reason, Duration::ZERO, Duration::ZERO);
+        s.last_refusal = Some(record(Some(self.model.version), &reason));
+        reason
+    }
+}
+
+impl Drop for PendingModel {
+    fn drop(&mut self) {
+        if !self.decided {
+            self.inner.lock().staged.remove(&self.digest);
+        }
+    }
+}
+
+/// Reads the model status of a running follower (cheap: one lock, no I/O); clone it into
+/// the thread that builds telemetry.
+#[derive(Clone)]
+pub struct StatusHandle(Arc<Inner>);
+
+impl std::fmt::Debug for StatusHandle {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_tuple("StatusHandle").field(&self.status()).finish()
+    }
+}
+
+impl StatusHandle {
+    /// Where the model in use stands now.
+    pub fn status(&self) -> ModelStatus {
+        self.0.status()
+    }
+}
+
+/// The last good model in the cache, re-verified: its manifest's chain against the root
+/// (with the key list it came with, which verified when it was installed; expiry is not
+/// checked — a stale model still flies), the route, the backbone, and the unpacked files'
+/// sha256. `None` when there is none or it no longer passes (it is then not used).
+fn load_last_good(cfg: &FollowerConfig) -> Option<(VerifiedModel, SignedManifest)> {
+    let paths = cache_paths(&cfg.cache_dir);
+    let bytes = match std::fs::read(&paths.current) {
         Ok(b) => b,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return None,
         Err(e) => {
-            tracing::warn!("cached model not used: {e}");
+            tracing::warn!(file = %paths.current.display(), "cached model not used: {e}");
             return None;
         }
     };
-    let dir = models.join(&body.artifact_sha256);
-    if let Err(e) = check_dir(&dir, &body) {
-        tracing::warn!("cached model not used: {e}");
-        return None;
+    let checked = SignedManifest::from_json(&bytes)
+        .map_err(|e| Refusal::Malformed(e.to_string()))
+        .and_then(|signed| {
+            let v = KeyRing::new(cfg.public_key).verify(&signed, None).1?;
+            check_body(cfg, &v.body)?;
+            let dir = paths.models.join(&v.body.artifact_sha256);
+            check_dir(&dir, &v.body)?;
+            Ok((v, dir, signed))
+        });
+    match checked {
+        Ok((v, dir, signed)) => Some((
+            VerifiedModel {
+                version: v.body.version,
+                sha256: v.body.artifact_sha256.clone(),
+                dir,
+                key_id: v.key_id,
+                valid_until_unix_s: v.body.expires_unix_s.min(v.list_expires_unix_s),
+                body: v.body,
+            },
+            signed,
+        )),
+        Err(e) => {
+            tracing::warn!(file = %paths.current.display(), "cached model not used: {e}");
+            None
+        }
     }
-    Some(VerifiedModel {
-        version: body.version,
-        sha256: body.artifact_sha256.clone(),
-        dir,
-        body,
-    })
 }
 
+/// Fetches the artifact chunk by chunk; every chunk is cut off at the length the signed
+/// size and chunk size allow (a longer reply ends the fetch before its bytes are copied).
 async fn fetch_artifact(
     session: &zenoh::Session,
     cfg: &FollowerConfig,
     body: &ManifestBody,
 ) -> Result<Vec<u8>, Refusal> {
     let n = body.chunk_count();
-    let mut out = Vec::with_capacity(body.artifact_size as usize);
+    // Never trust the size for an allocation beyond the limit (check_body enforced it).
+    let mut out = Vec::with_capacity(body.artifact_size.min(cfg.max_artifact_bytes) as usize);
     let mut next = 0u64;
     let window = cfg.chunk_window.max(1) as u64;
     while next < n {
@@ -320,103 +554,103 @@ async fn fetch_artifact(
                     .map_err(|e| Refusal::Fetch(e.to_string()))?,
             );
         }
-        let mut got = Vec::new();
         for (k, replies) in pending.into_iter().enumerate() {
-            got.push(match replies.recv_async().await {
-                Ok(r) => match r.into_result() {
-                    Ok(s) => Ok(Some(s.payload().to_bytes().into_owned())),
-                    Err(_) => Ok(None),
-                },
-                Err(_) => Err(Refusal::Fetch(format!(
-                    "no reply for chunk {}",
-                    next + k as u64
-                ))),
-            });
-        }
-        for (k, r) in got.into_iter().enumerate() {
             let i = next + k as u64;
             let expected = body
                 .chunk_size
                 .min(body.artifact_size - i * body.chunk_size);
-            match r? {
-                Some(bytes) if bytes.len() as u64 == expected => out.extend_from_slice(&bytes),
-                Some(bytes) => {
-                    return Err(Refusal::Truncated {
-                        expected: body.artifact_size,
-                        got: out.len() as u64 + bytes.len() as u64,
-                    })
-                }
-                None => {
-                    return Err(Refusal::Truncated {
-                        expected: body.artifact_size,
-                        got: out.len() as u64,
-                    })
-                }
+            let reply = replies
+                .recv_async()
+                .await
+                .map_err(|_| Refusal::Fetch(format!("no reply for chunk {i}")))?;
+            let Ok(sample) = reply.into_result() else {
+                return Err(Refusal::Truncated {
+                    expected: body.artifact_size,
+                    got: out.len() as u64,
+                });
+            };
+            let payload = sample.payload();
+            let len = payload.len() as u64;
+            if len > expected {
+                return Err(Refusal::Oversized {
+                    chunk: i,
+                    got: len,
+                    expected,
+                });
             }
+            if len < expected {
+                return Err(Refusal::Truncated {
+                    expected: body.artifact_size,
+                    got: out.len() as u64 + len,
+                });
+            }
+            out.extend_from_slice(&payload.to_bytes());
         }
         next = end;
     }
     Ok(out)
 }
 
-/// Installs a verified artifact: unpack to tmp, check, rename into models/, update
-/// current.json.
-fn install(
+/// Unpacks verified artifact bytes into the cache (unpack to tmp, check, rename into
+/// models/).
+fn unpack_into_cache(
     cfg: &FollowerConfig,
-    signed: &SignedManifest,
     body: &ManifestBody,
-    bytes: Option<&[u8]>,
-) -> Result<VerifiedModel, Refusal> {
-    let (current, models, tmp) = cache_paths(&cfg.cache_dir);
-    let final_dir = models.join(&body.artifact_sha256);
+    bytes: &[u8],
+) -> Result<PathBuf, Refusal> {
+    let paths = cache_paths(&cfg.cache_dir);
+    let final_dir = paths.models.join(&body.artifact_sha256);
     let cache_err = |e: &dyn std::fmt::Display| Refusal::Cache(e.to_string());
-    if let Some(bytes) = bytes {
-        std::fs::create_dir_all(&tmp).map_err(|e| cache_err(&e))?;
-        std::fs::create_dir_all(&models).map_err(|e| cache_err(&e))?;
-        let nonce: u64 = rand::random();
-        let work = tmp.join(format!("{}-{nonce:016x}", body.artifact_sha256));
-        unpack(bytes, &work).map_err(|e: ArchiveError| Refusal::BadContent(e.to_string()))?;
-        if let Err(e) = check_dir(&work, body) {
-            let _ = std::fs::remove_dir_all(&work);
-            return Err(e);
-        }
-        if final_dir.exists() {
-            let _ = std::fs::remove_dir_all(&final_dir);
-        }
-        std::fs::rename(&work, &final_dir).map_err(|e| cache_err(&e))?;
-        crate::fsutil::sync_dir(&models).map_err(|e| cache_err(&e))?;
+    std::fs::create_dir_all(&paths.tmp).map_err(|e| cache_err(&e))?;
+    std::fs::create_dir_all(&paths.models).map_err(|e| cache_err(&e))?;
+    let nonce: u64 = rand::random();
+    let work = paths
+        .tmp
+        .join(format!("{}-{nonce:016x}", body.artifact_sha256));
+    if let Err(e) = unpack(bytes, &work) {
+        let _ = std::fs::remove_dir_all(&work);
+        return Err(Refusal::BadContent(ArchiveError::to_string(&e)));
     }
-    let json = signed.to_json().map_err(|e| cache_err(&e))?;
-    write_atomic(&current, json.as_bytes()).map_err(|e| cache_err(&e))?;
-    Ok(VerifiedModel {
-        version: body.version,
-        sha256: body.artifact_sha256.clone(),
-        dir: final_dir,
-        body: body.clone(),
-    })
+    if let Err(e) = check_dir(&work, body) {
+        let _ = std::fs::remove_dir_all(&work);
+        return Err(e);
+    }
+    if final_dir.exists() {
+        let _ = std::fs::remove_dir_all(&final_dir);
+    }
+    std::fs::rename(&work, &final_dir).map_err(|e| cache_err(&e))?;
+    crate::fsutil::sync_dir(&paths.models).map_err(|e| cache_err(&e))?;
+    Ok(final_dir)
 }
 
 struct Worker<F> {
     session: zenoh::Session,
     cfg: FollowerConfig,
-    current: Arc<Mutex<Option<VerifiedModel>>>,
-    refused: HashSet<(u64, String)>,
+    inner: Arc<Inner>,
     on_event: F,
 }
 
 impl<F: FnMut(FollowEvent)> Worker<F> {
-    fn current_version(&self) -> Option<u64> {
-        self.current
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .as_ref()
-            .map(|m| m.version)
-    }
-
-    fn refuse(&mut self, version: Option<u64>, sha256: Option<String>, reason: Refusal) {
-        tracing::warn!(route = %self.cfg.route, ?version, "refused: {reason}");
-        if let (Some(v), Some(s), false) = (version, sha256.as_ref(), reason.is_transient()) {
-            self.refused.insert((v, s.clone()));
+    /// Reports a refusal; remembers it by `digest` when the manifest verified.
+    fn refuse(
+        &mut self,
+        version: Option<u64>,
+        sha256: Option<String>,
+        digest: Option<&str>,
+        reason: Refusal,
+    ) {
+        tracing::warn!(route = %self.cfg.route, ?version, kind = reason.kind(), "refused: {reason}");
+        {
+            let mut s = self.inner.lock();
+            if let Some(d) = digest {
+                s.refusals.remember(
+                    d,
+                    &reason,
+                    self.cfg.requery_interval,
+                    self.cfg.artifact_retry_max,
+                );
+            }
+            s.last_refusal = Some(record(version, &reason));
         }
         (self.on_event)(FollowEvent::Refused {
             version,
@@ -425,64 +659,141 @@ impl<F: FnMut(FollowEvent)> Worker<F> {
         });
     }
 
+    fn save_trust(&self, s: &mut Shared) {
+        let Shared { trust, ring, .. } = s;
+        if let Err(e) = trust.save(&self.cfg.cache_dir, ring) {
+            // Kept in memory; the next verified manifest tries again.
+            tracing::error!(route = %self.cfg.route, "cannot persist the trust state: {e}");
+        }
+    }
+
+    fn offer(
+        &mut self,
+        model: VerifiedModel,
+        signed: SignedManifest,
+        digest: String,
+        from_cache: bool,
+    ) {
+        self.inner.lock().staged.insert(digest.clone());
+        (self.on_event)(FollowEvent::Verified(Box::new(PendingModel {
+            model,
+            signed,
+            digest,
+            from_cache,
+            inner: self.inner.clone(),
+            decided: false,
+        })));
+    }
+
     async fn handle(&mut self, payload: &[u8]) {
         let signed = match SignedManifest::from_json(payload) {
             Ok(s) => s,
-            Err(e) => return self.refuse(None, None, Refusal::Malformed(e.to_string())),
+            Err(e) => return self.refuse(None, None, None, Refusal::Malformed(e.to_string())),
         };
         let peek = signed.body_unverified().ok();
         let (pv, ps) = (
             peek.as_ref().map(|b| b.version),
             peek.as_ref().map(|b| b.artifact_sha256.clone()),
         );
-        if let (Some(v), Some(s)) = (pv, ps.as_ref()) {
-            if self.refused.contains(&(v, s.clone())) {
-                return;
+        let now = now_unix_s();
+        // The chain first: nothing unverified is remembered or acted on.
+        let verified = {
+            let mut s = self.inner.lock();
+            let (adopted, verified) = s.ring.verify(&signed, Some(now));
+            if let Some(a) = adopted {
+                let dropped = s.trust.apply(&a);
+                tracing::info!(
+                    route = %self.cfg.route,
+                    version = a.version,
+                    previous = ?a.previous,
+                    retired = ?a.retired,
+                    "key list adopted"
+                );
+                for r in dropped {
+                    tracing::warn!(route = %r, "rollback floor dropped: its version was signed by a retired key");
+                }
+                self.save_trust(&mut s);
+            }
+            verified
+        };
+        let v = match verified {
+            Ok(v) => v,
+            Err(r) => return self.refuse(pv, ps, None, r),
+        };
+        let digest = signed.body_digest();
+        let (version, sha) = (v.body.version, v.body.artifact_sha256.clone());
+        {
+            let s = self.inner.lock();
+            if s.refusals.blocks(&digest, Instant::now())
+                || s.staged.contains(&digest)
+                || s.current.as_ref().is_some_and(|(_, d)| *d == digest)
+            {
+                return; // refused before, being loaded, or in use: an echo
             }
         }
-        let body = match check_manifest(&self.cfg, &signed) {
-            Ok(b) => b,
-            Err(r) => return self.refuse(pv, ps, r),
-        };
-        if self.current_version().is_some_and(|v| v >= body.version) {
-            return; // not newer: an echo or a replay
+        if let Err(r) = check_body(&self.cfg, &v.body) {
+            return self.refuse(Some(version), Some(sha), Some(&digest), r);
         }
-        let (_, models, _) = cache_paths(&self.cfg.cache_dir);
-        let cached = models.join(&body.artifact_sha256);
-        let result = if cached.is_dir() && check_dir(&cached, &body).is_ok() {
-            // Already have these bytes (a rollback to a model flown before).
-            install(&self.cfg, &signed, &body, None)
+        let floor = self.inner.lock().trust.check_floor(&signed, &v);
+        let raise = match floor {
+            Ok(raise) => raise,
+            Err(r) => return self.refuse(Some(version), Some(sha), Some(&digest), r),
+        };
+        if v.body.is_expired(now) {
+            let r = Refusal::Expired {
+                version,
+                expired_unix_s: v.body.expires_unix_s,
+            };
+            return self.refuse(Some(version), Some(sha), Some(&digest), r);
+        }
+        if raise {
+            // Persisted before a byte is fetched: a replay of anything older is refused
+            // from now on, also after a restart.
+            let mut s = self.inner.lock();
+            s.trust.raise(&signed, &v);
+            self.save_trust(&mut s);
+        }
+        let paths = cache_paths(&self.cfg.cache_dir);
+        let cached = paths.models.join(&v.body.artifact_sha256);
+        let dir = if cached.is_dir() && check_dir(&cached, &v.body).is_ok() {
+            // Already have these bytes (a rollback to a model flown before, a re-signing).
+            Ok(cached)
         } else {
-            match fetch_artifact(&self.session, &self.cfg, &body).await {
+            match fetch_artifact(&self.session, &self.cfg, &v.body).await {
                 Ok(bytes) => {
-                    let sha = sha256_hex(&bytes);
-                    if bytes.len() as u64 != body.artifact_size {
+                    let found = sha256_hex(&bytes);
+                    if bytes.len() as u64 != v.body.artifact_size {
                         Err(Refusal::Truncated {
-                            expected: body.artifact_size,
+                            expected: v.body.artifact_size,
                             got: bytes.len() as u64,
                         })
-                    } else if sha != body.artifact_sha256 {
+                    } else if found != v.body.artifact_sha256 {
                         Err(Refusal::Sha256Mismatch {
-                            expected: body.artifact_sha256.clone(),
-                            found: sha,
+                            expected: v.body.artifact_sha256.clone(),
+                            found,
                         })
                     } else {
-                        install(&self.cfg, &signed, &body, Some(&bytes))
+                        unpack_into_cache(&self.cfg, &v.body, &bytes)
                     }
                 }
                 Err(e) => Err(e),
             }
         };
-        match result {
-            Ok(model) => {
-                tracing::info!(route = %self.cfg.route, version = model.version, sha256 = %model.sha256, "model installed");
-                *self.current.lock().unwrap_or_else(|p| p.into_inner()) = Some(model.clone());
-                (self.on_event)(FollowEvent::Installed {
-                    model: Box::new(model),
-                    from_cache: false,
-                });
+        match dir {
+            Ok(dir) => {
+                tracing::info!(route = %self.cfg.route, version, sha256 = %sha, "model verified: offered for loading");
+                self.inner.lock().refusals.forget(&digest);
+                let model = VerifiedModel {
+                    version,
+                    sha256: sha,
+                    dir,
+                    key_id: v.key_id.clone(),
+                    valid_until_unix_s: v.body.expires_unix_s.min(v.list_expires_unix_s),
+                    body: v.body,
+                };
+                self.offer(model, signed, digest, false);
             }
-            Err(r) => self.refuse(Some(body.version), Some(body.artifact_sha256), r),
+            Err(r) => self.refuse(Some(version), Some(sha), Some(&digest), r),
         }
     }
 
@@ -507,13 +818,48 @@ impl<F: FnMut(FollowEvent)> Worker<F> {
         }
     }
 
+    /// Reports the model in use once when it goes stale.
+    fn check_stale(&mut self) {
+        let status = self.inner.status();
+        let (Some(version), Some(until)) = (status.version, status.valid_until_unix_s) else {
+            return;
+        };
+        if !status.stale(now_unix_s()) {
+            return;
+        }
+        {
+            let mut s = self.inner.lock();
+            if s.stale_reported == Some(version) {
+                return;
+            }
+            s.stale_reported = Some(version);
+        }
+        tracing::warn!(route = %self.cfg.route, version, valid_until_unix_s = until, signer_retired = status.signer_retired, "model in use is stale: flying on, waiting for a fresh manifest");
+        (self.on_event)(FollowEvent::Stale {
+            version,
+            valid_until_unix_s: until,
+        });
+    }
+
     async fn run(mut self, mut stop: tokio::sync::oneshot::Receiver<()>) {
-        if let Some(m) = load_last_good(&self.cfg) {
-            *self.current.lock().unwrap_or_else(|p| p.into_inner()) = Some(m.clone());
-            (self.on_event)(FollowEvent::Installed {
-                model: Box::new(m),
-                from_cache: true,
-            });
+        if let Some((m, signed)) = load_last_good(&self.cfg) {
+            let digest = signed.body_digest();
+            {
+                // The cached model verified when it was installed: its version is a floor
+                // (also when trust.json was lost).
+                let mut s = self.inner.lock();
+                let v = crate::trust::Verified {
+                    body: m.body.clone(),
+                    key_id: m.key_id.clone(),
+                    list_version: 0,
+                    list_expires_unix_s: m.valid_until_unix_s,
+                };
+                if s.trust.check_floor(&signed, &v) == Ok(true) {
+                    s.trust.raise(&signed, &v);
+                    self.save_trust(&mut s);
+                }
+            }
+            self.offer(m, signed, digest, true);
         }
         let sub = match self
             .session
@@ -533,7 +879,10 @@ impl<F: FnMut(FollowEvent)> Worker<F> {
                     Ok(s) => { let p = s.payload().to_bytes().into_owned(); self.handle(&p).await }
                     Err(_) => break,
                 },
-                _ = tick.tick() => self.query().await,
+                _ = tick.tick() => {
+                    self.check_stale();
+                    self.query().await;
+                }
             }
         }
     }
@@ -541,15 +890,15 @@ impl<F: FnMut(FollowEvent)> Worker<F> {
 
 /// A running follower; dropping it stops it.
 pub struct Follower {
-    current: Arc<Mutex<Option<VerifiedModel>>>,
+    inner: Arc<Inner>,
     stop: Option<tokio::sync::oneshot::Sender<()>>,
     thread: Option<std::thread::JoinHandle<()>>,
 }
 
 impl Follower {
     /// Starts following `cfg.route` on `session`; `on_event` is called on the follower's
-    /// thread for every installed or refused model (send it into a channel to hand it to
-    /// another thread).
+    /// thread for every verified, refused or stale model (send it into a channel to hand it
+    /// to another thread; a [`PendingModel`] can be decided on any thread).
     pub fn start(
         session: zenoh::Session,
         cfg: FollowerConfig,
@@ -557,13 +906,38 @@ impl Follower {
     ) -> Result<Self, FollowerError> {
         std::fs::create_dir_all(&cfg.cache_dir)
             .map_err(|e| IoError::new("create dir", &cfg.cache_dir, e))?;
-        let current = Arc::new(Mutex::new(None));
+        let (trust, ring, loaded) = TrustState::load(&cfg.cache_dir, cfg.public_key);
+        match &loaded {
+            Loaded::Ok => tracing::info!(
+                route = %cfg.route,
+                key_list = ?ring.held().map(|h| h.body.version),
+                floor = ?trust.routes.get(&cfg.route).map(|f| f.version),
+                "trust state loaded"
+            ),
+            Loaded::Missing => {}
+            Loaded::MovedAside { to, why } => tracing::warn!(
+                route = %cfg.route,
+                moved_to = %to.display(),
+                "trust state not usable, starting afresh: {why}"
+            ),
+        }
+        let inner = Arc::new(Inner {
+            cache_dir: cfg.cache_dir.clone(),
+            shared: Mutex::new(Shared {
+                current: None,
+                staged: HashSet::new(),
+                refusals: Refusals::new(cfg.refusals_remembered),
+                last_refusal: None,
+                ring,
+                trust,
+                stale_reported: None,
+            }),
+        });
         let (tx, rx) = tokio::sync::oneshot::channel();
         let worker = Worker {
             session,
             cfg,
-            current: current.clone(),
-            refused: HashSet::new(),
+            inner: inner.clone(),
             on_event,
         };
         // Zenoh's own runtime refuses a current-thread Tokio scheduler (dropping the session
@@ -579,18 +953,25 @@ impl Follower {
             .spawn(move || rt.block_on(worker.run(rx)))
             .map_err(|e| FollowerError::Thread(e.to_string()))?;
         Ok(Self {
-            current,
+            inner,
             stop: Some(tx),
             thread: Some(thread),
         })
     }
 
-    /// The model in use now (the last one installed), if any.
+    /// The last good model (the last one committed), if any.
     pub fn current(&self) -> Option<VerifiedModel> {
-        self.current
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .clone()
+        self.inner.lock().current.as_ref().map(|(m, _)| m.clone())
+    }
+
+    /// Where the model in use stands now.
+    pub fn status(&self) -> ModelStatus {
+        self.inner.status()
+    }
+
+    /// A handle that reads [`Self::status`] from another thread.
+    pub fn status_handle(&self) -> StatusHandle {
+        StatusHandle(self.inner.clone())
     }
 }
 
@@ -602,5 +983,67 @@ impl Drop for Follower {
         if let Some(t) = self.thread.take() {
             let _ = t.join();
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn refusal_memory_is_bounded_verified_only_and_backs_off() {
+        let mut r = Refusals::new(3);
+        let now = Instant::now();
+        let final_ = Refusal::WrongBackbone {
+            expected: "a".into(),
+            found: "b".into(),
+        };
+        for d in ["d1", "d2", "d3", "d4"] {
+            r.remember(d, &final_, Duration::ZERO, Duration::ZERO);
+        }
+        // The oldest is forgotten first.
+        assert!(!r.blocks("d1", now));
+        assert!(r.blocks("d2", now) && r.blocks("d4", now));
+        assert_eq!(r.map.len(), 3);
+        // Unverified refusals are never remembered.
+        r.remember(
+            "forged",
+            &Refusal::BadSignature("x".into()),
+            Duration::ZERO,
+            Duration::ZERO,
+        );
+        assert!(!r.blocks("forged", now));
+        // Wrong bytes back off, doubling up to the cap, and are retried after the wait.
+        let bad = Refusal::Sha256Mismatch {
+            expected: "a".into(),
+            found: "b".into(),
+        };
+        let (first, max) = (Duration::from_millis(40), Duration::from_millis(100));
+        r.remember("art", &bad, first, max);
+        assert!(r.blocks("art", Instant::now()));
+        assert_eq!(r.map["art"].wait, first);
+        r.remember("art", &bad, first, max);
+        assert_eq!(r.map["art"].wait, Duration::from_millis(80));
+        r.remember("art", &bad, first, max);
+        assert_eq!(r.map["art"].wait, max);
+        assert!(!r.blocks("art", Instant::now() + max + Duration::from_millis(1)));
+        r.forget("art");
+        assert!(!r.map.contains_key("art"));
+    }
+
+    #[test]
+    fn stale_when_expired_or_retired() {
+        let s = ModelStatus {
+            version: Some(1),
+            valid_until_unix_s: Some(100),
+            ..ModelStatus::default()
+        };
+        assert!(!s.stale(99) && s.stale(100));
+        let r = ModelStatus {
+            signer_retired: true,
+            ..s.clone()
+        };
+        assert!(r.stale(0));
+        assert!(!ModelStatus::default().stale(u64::MAX));
     }
 }

@@ -2,27 +2,41 @@
 //!
 //! Data flow: `skylane registry publish --route R MODEL_DIR` packs the model directory
 //! into a deterministic [`archive`] (its sha256 is the model's identity), stores it in the
-//! content-addressed [`store`] and writes the route's next version as a [`manifest`] signed
-//! with the fleet's ed25519 key ([`signing`]). The registry [`service`] serves the store
-//! over Zenoh: it announces each route's new current manifest, answers queries for it
-//! (late joiners) and serves artifact bytes by sha256 in chunks. On the drone a
-//! [`follower::Follower`] follows its route's manifest, verifies signature, route,
-//! backbone, size and sha256, installs the model in its cache (keeping the last good one)
-//! and hands the verified model directory to the inference service through a callback.
-//! [`fleet`] reads `fleet-config/fleet.toml`; [`net`] builds Zenoh peer configs.
+//! content-addressed [`store`] and writes the route's next version as a [`manifest`] with a
+//! signed expiry, signed by the fleet's online signing key ([`signing`]) and carrying the
+//! [`keylist`] — signed by the fleet's offline root key — that authorises that key. The
+//! registry [`service`] serves the store over Zenoh: it announces each route's new current
+//! manifest, answers queries for it (late joiners) and serves artifact bytes by sha256 in
+//! chunks; it rescans only the files that changed, and skips (and reports) a manifest it
+//! cannot read. On the drone a [`follower::Follower`] follows its route's manifest,
+//! verifies the chain root → key list → signature ([`trust`]), the route, backbone, size,
+//! version (no rollback below what it verified, persisted in its cache) and expiry, fetches
+//! the artifact cut off at the signed size, checks its sha256, unpacks it and offers it to
+//! the inference service, which commits it as the last good model only once it loaded and
+//! answered a probe frame. [`fleet`] reads `fleet-config/fleet.toml`; [`net`] builds Zenoh
+//! peer configs; every number that shapes this behaviour is in [`defaults`].
 
 pub mod archive;
+pub mod defaults;
 pub mod error;
 pub mod fleet;
 pub mod follower;
 pub mod fsutil;
+pub mod keylist;
 pub mod manifest;
 pub mod net;
+pub mod refusal;
 pub mod service;
 pub mod signing;
 pub mod store;
+pub mod trust;
 
-pub use error::{ArchiveError, KeyError, ManifestError, StoreError};
-pub use follower::{FollowEvent, Follower, FollowerConfig, Refusal, VerifiedModel};
+pub use error::{ArchiveError, KeyError, KeyListError, ManifestError, StoreError};
+pub use follower::{
+    FollowEvent, Follower, FollowerConfig, ModelStatus, PendingModel, RefusalRecord, StatusHandle,
+    VerifiedModel,
+};
 pub use manifest::{ManifestBody, SignedManifest};
+pub use refusal::Refusal;
+pub use signing::Signer;
 pub use store::Store;

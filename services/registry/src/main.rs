@@ -1,12 +1,13 @@
 //! `skylane-registry`: the registry service (`serve`), and a stand-alone model follower
-//! (`follow`) that prints what it installs or refuses as JSON lines — what a drone's
+//! (`follow`) that prints what it installs, refuses or finds stale as JSON lines — what a drone's
 //! inference service embeds, runnable alone for checks and benchmarks.
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
+use skylane_registry::defaults::POLL_INTERVAL;
 use skylane_registry::follower::{FollowEvent, Follower, FollowerConfig};
 use skylane_registry::net::{peer_config, Endpoints};
-use skylane_registry::service::{self, ServiceConfig, DEFAULT_POLL_INTERVAL};
+use skylane_registry::service::{self, ServiceConfig};
 use skylane_registry::signing::load_verifying_key;
 use std::path::PathBuf;
 use tracing_subscriber::EnvFilter;
@@ -42,11 +43,12 @@ enum Cmd {
         /// The store folder.
         #[arg(long)]
         store: PathBuf,
-        /// Serve only manifests that verify against this public key (file or key folder).
+        /// Serve only manifests whose chain (key list, signature) verifies against the
+        /// fleet's root public key (root.pub, or the key folder holding it).
         #[arg(long)]
         public_key: Option<PathBuf>,
         /// Store rescan interval, milliseconds.
-        #[arg(long, default_value_t = DEFAULT_POLL_INTERVAL.as_millis() as u64)]
+        #[arg(long, default_value_t = POLL_INTERVAL.as_millis() as u64)]
         poll_ms: u64,
         #[command(flatten)]
         net: Net,
@@ -56,7 +58,7 @@ enum Cmd {
         /// The route to follow.
         #[arg(long)]
         route: String,
-        /// The fleet's public key (file or key folder).
+        /// The fleet's root public key (root.pub, or the key folder holding it).
         #[arg(long)]
         public_key: PathBuf,
         /// sha256 of this drone's backbone.
@@ -93,19 +95,47 @@ async fn shutdown_signal() {
     let _ = tokio::signal::ctrl_c().await;
 }
 
-fn event_json(e: &FollowEvent) -> serde_json::Value {
+fn refused_json(
+    version: &Option<u64>,
+    sha256: &Option<String>,
+    reason: &skylane_registry::Refusal,
+) -> serde_json::Value {
+    serde_json::json!({
+        "event": "refused", "version": version, "sha256": sha256, "kind": reason.kind(),
+        "reason": reason.to_string(), "transient": reason.is_transient(),
+    })
+}
+
+/// The stand-alone follower has no model to load: a verified model is committed at once
+/// and reported as installed.
+fn event_json(e: FollowEvent) -> serde_json::Value {
     match e {
-        FollowEvent::Installed { model, from_cache } => serde_json::json!({
-            "event": "installed", "version": model.version, "sha256": model.sha256,
-            "dir": model.dir, "from_cache": from_cache,
-        }),
+        FollowEvent::Verified(p) => {
+            let (m, from_cache) = (p.model().clone(), p.from_cache());
+            let now = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_secs());
+            match p.commit() {
+                Ok(committed) => serde_json::json!({
+                    "event": if committed { "installed" } else { "superseded" },
+                    "version": m.version, "sha256": m.sha256, "dir": m.dir,
+                    "from_cache": from_cache, "key_id": m.key_id,
+                    "valid_until_unix_s": m.valid_until_unix_s,
+                    "stale": now >= m.valid_until_unix_s,
+                }),
+                Err(reason) => refused_json(&Some(m.version), &Some(m.sha256), &reason),
+            }
+        }
         FollowEvent::Refused {
             version,
             sha256,
             reason,
+        } => refused_json(&version, &sha256, &reason),
+        FollowEvent::Stale {
+            version,
+            valid_until_unix_s,
         } => serde_json::json!({
-            "event": "refused", "version": version, "sha256": sha256,
-            "reason": reason.to_string(), "transient": reason.is_transient(),
+            "event": "stale", "version": version, "valid_until_unix_s": valid_until_unix_s,
         }),
     }
 }
@@ -173,7 +203,7 @@ async fn main() -> anyhow::Result<()> {
                 cfg.requery_interval = std::time::Duration::from_millis(ms.max(1));
             }
             let follower = Follower::start(session.clone(), cfg, |e| {
-                println!("{}", event_json(&e));
+                println!("{}", event_json(e));
             })?;
             shutdown_signal().await;
             drop(follower);

@@ -3,18 +3,23 @@
 //! The signed bytes are [`SIGNING_CONTEXT`] followed by the body's JSON exactly as the
 //! registry wrote it (serde_json, fields in declaration order); the body travels as that
 //! string, so a verifier checks the very bytes that were signed and never depends on
-//! re-serialising JSON the same way.
+//! re-serialising JSON the same way. A signed manifest carries the root-signed key list
+//! that names its signing key ([`crate::keylist`]); [`crate::trust`] verifies the chain.
+//!
+//! Format 2 (this build) added the signed expiry and the key list; format 1 (one fleet key,
+//! no expiry) is refused with a message saying so.
 
 use crate::error::ManifestError;
-use crate::signing::key_id;
-use ed25519_dalek::{Signature, Signer, SigningKey, VerifyingKey};
+use crate::keylist::SignedKeyList;
+use crate::signing::Signer;
+use ed25519_dalek::{Signature, Signer as _, VerifyingKey};
 use serde::{Deserialize, Serialize};
-use skylane_core::wire::{check_version, ModelManifest, MODEL_MANIFEST_VERSION};
+use skylane_core::wire::{check_version, ModelManifest, VersionError, MODEL_MANIFEST_VERSION};
 
 /// Format version of [`SignedManifest`] and [`ManifestBody`].
-pub const SIGNED_MANIFEST_VERSION: u32 = 1;
+pub const SIGNED_MANIFEST_VERSION: u32 = 2;
 /// Domain-separation prefix of every signature.
-pub const SIGNING_CONTEXT: &[u8] = b"skylane signed model manifest v1\n";
+pub const SIGNING_CONTEXT: &[u8] = b"skylane signed model manifest v2\n";
 
 /// What a registry version says about its artifact.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -35,6 +40,9 @@ pub struct ManifestBody {
     pub chunk_size: u64,
     /// Publication time, seconds since the Unix epoch.
     pub published_unix_s: u64,
+    /// After this (seconds since the Unix epoch) the manifest is stale: a drone flying it
+    /// keeps flying and reports `model_stale`; a drone that has not installed it refuses it.
+    pub expires_unix_s: u64,
     /// When this version re-publishes an older one: that version.
     pub rollback_of: Option<u64>,
     /// The model's own manifest (head, backbone, training record).
@@ -48,6 +56,11 @@ impl ManifestBody {
             return 0;
         }
         self.artifact_size.div_ceil(self.chunk_size)
+    }
+
+    /// True once `now_unix_s` has reached the expiry.
+    pub fn is_expired(&self, now_unix_s: u64) -> bool {
+        now_unix_s >= self.expires_unix_s
     }
 }
 
@@ -63,6 +76,15 @@ pub struct SignedManifest {
     pub body: String,
     /// ed25519 signature over `SIGNING_CONTEXT || body`, hex.
     pub signature: String,
+    /// The root-signed key list that authorises `key_id` (not covered by `signature`: it
+    /// carries the root's own).
+    pub key_list: SignedKeyList,
+}
+
+/// Just the format version, read first so an old or future layout gets a clear message.
+#[derive(Deserialize)]
+struct VersionPeek {
+    format_version: u32,
 }
 
 fn signed_bytes(body: &str) -> Vec<u8> {
@@ -72,22 +94,23 @@ fn signed_bytes(body: &str) -> Vec<u8> {
 }
 
 impl SignedManifest {
-    /// Signs `body` with the fleet's secret key.
-    pub fn sign(body: &ManifestBody, key: &SigningKey) -> Result<Self, ManifestError> {
+    /// Signs `body` with the signer's key and embeds its key list.
+    pub fn sign(body: &ManifestBody, signer: &Signer) -> Result<Self, ManifestError> {
         let text =
             serde_json::to_string(body).map_err(|e| ManifestError::Serialise(e.to_string()))?;
-        let sig = key.sign(&signed_bytes(&text));
+        let sig = signer.key.sign(&signed_bytes(&text));
         Ok(Self {
             format_version: SIGNED_MANIFEST_VERSION,
-            key_id: key_id(&key.verifying_key()),
+            key_id: signer.key_id.clone(),
             body: text,
             signature: hex::encode(sig.to_bytes()),
+            key_list: signer.key_list.clone(),
         })
     }
 
-    /// Checks the signature against the fleet's public key and the format versions;
-    /// returns the body.
-    pub fn verify(&self, key: &VerifyingKey) -> Result<ManifestBody, ManifestError> {
+    /// Checks the format versions and the signature against `key` (the signing key the
+    /// key list names; see [`crate::trust`] for the whole chain); returns the body.
+    pub fn verify_signature(&self, key: &VerifyingKey) -> Result<ManifestBody, ManifestError> {
         check_version(
             "signed manifest",
             self.format_version,
@@ -121,13 +144,33 @@ impl SignedManifest {
         serde_json::from_str(&self.body).map_err(|e| ManifestError::Parse(e.to_string()))
     }
 
+    /// sha256 (hex) of the signed body text: the identity of exactly what was signed.
+    pub fn body_digest(&self) -> String {
+        crate::archive::sha256_hex(self.body.as_bytes())
+    }
+
     /// JSON text of the whole signed manifest.
     pub fn to_json(&self) -> Result<String, ManifestError> {
         serde_json::to_string_pretty(self).map_err(|e| ManifestError::Serialise(e.to_string()))
     }
 
-    /// Parses a signed manifest from JSON bytes.
+    /// Parses a signed manifest from JSON bytes; a format version other than
+    /// [`SIGNED_MANIFEST_VERSION`] is refused by name before its layout is read.
     pub fn from_json(bytes: &[u8]) -> Result<Self, ManifestError> {
+        let peek: VersionPeek =
+            serde_json::from_slice(bytes).map_err(|e| ManifestError::Parse(e.to_string()))?;
+        if peek.format_version != SIGNED_MANIFEST_VERSION {
+            return Err(ManifestError::Version(VersionError {
+                what: if peek.format_version == 1 {
+                    "signed manifest (format 1: one fleet key, no expiry; re-publish it with \
+                     this build's two-level keys)"
+                } else {
+                    "signed manifest"
+                },
+                found: peek.format_version,
+                supported: SIGNED_MANIFEST_VERSION,
+            }));
+        }
         serde_json::from_slice(bytes).map_err(|e| ManifestError::Parse(e.to_string()))
     }
 }
@@ -135,6 +178,7 @@ impl SignedManifest {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
+    use ed25519_dalek::SigningKey;
     use skylane_core::wire::{BackboneSpec, HeadKind, Normalisation};
 
     /// A plausible model manifest for tests.
@@ -169,7 +213,8 @@ pub(crate) mod tests {
         }
     }
 
-    fn body() -> ManifestBody {
+    /// A manifest body for route `r1`, version 3.
+    pub fn body() -> ManifestBody {
         ManifestBody {
             format_version: SIGNED_MANIFEST_VERSION,
             route: "r1".into(),
@@ -178,35 +223,58 @@ pub(crate) mod tests {
             artifact_size: 1000,
             chunk_size: 300,
             published_unix_s: 1,
+            expires_unix_s: u64::MAX,
             rollback_of: None,
             model: model_manifest("r1", &"cd".repeat(32), &"ef".repeat(32)),
         }
     }
 
+    /// A signer whose key `seed` is listed (list `version`, valid until `expires`) by `root`.
+    pub fn signer(root: &SigningKey, seed: u8, version: u64, expires: u64) -> Signer {
+        let key = SigningKey::from_bytes(&[seed; 32]);
+        let list = crate::keylist::tests::list_of(root, version, expires, &[&key]);
+        Signer::new(key, list, &root.verifying_key()).expect("signer")
+    }
+
     #[test]
     fn sign_verify_and_tamper() {
-        let sk = SigningKey::from_bytes(&[1u8; 32]);
+        let root = SigningKey::from_bytes(&[7u8; 32]);
+        let s1 = signer(&root, 1, 1, u64::MAX);
         let other = SigningKey::from_bytes(&[2u8; 32]);
         let b = body();
         assert_eq!(b.chunk_count(), 4);
-        let s = SignedManifest::sign(&b, &sk).expect("sign");
+        assert!(!b.is_expired(u64::MAX - 1));
+        let s = SignedManifest::sign(&b, &s1).expect("sign");
+        assert_eq!(s.key_id, s1.key_id);
         let back = SignedManifest::from_json(s.to_json().expect("json").as_bytes()).expect("parse");
-        assert_eq!(back.verify(&sk.verifying_key()).expect("verify"), b);
+        let vk = s1.key.verifying_key();
+        assert_eq!(back.verify_signature(&vk).expect("verify"), b);
         assert!(matches!(
-            back.verify(&other.verifying_key()),
+            back.verify_signature(&other.verifying_key()),
             Err(ManifestError::BadSignature(_))
         ));
         let mut t = back.clone();
         t.body = t.body.replace("\"version\":3", "\"version\":4");
+        assert_ne!(t.body_digest(), back.body_digest());
         assert!(matches!(
-            t.verify(&sk.verifying_key()),
+            t.verify_signature(&vk),
             Err(ManifestError::BadSignature(_))
         ));
         let mut t = back;
         t.signature = "00".into();
         assert!(matches!(
-            t.verify(&sk.verifying_key()),
+            t.verify_signature(&vk),
             Err(ManifestError::BadSignature(_))
         ));
+    }
+
+    #[test]
+    fn format_1_is_refused_by_name() {
+        let v1 = br#"{"format_version":1,"key_id":"ab","body":"{}","signature":"00"}"#;
+        let e = SignedManifest::from_json(v1).expect_err("v1");
+        assert!(
+            e.to_string().contains("format 1") && e.to_string().contains("version 2"),
+            "{e}"
+        );
     }
 }

@@ -9,21 +9,29 @@
 //!   the store is also rescanned every [`ServiceConfig::poll_interval`], so a version
 //!   written while no notification got through is still announced.
 //!
+//! A rescan lists the store's manifest files and reads only those that are new or changed
+//! (by size, mtime and inode: manifests are immutable once written); a file that does not
+//! parse, does not verify or contradicts its name is skipped and logged once with the file
+//! and why — it never stops the rescan or the start-up. With the fleet's root key, a route's
+//! current version is its highest manifest whose signing key the highest key list in the
+//! store holds (what a drone would accept, expiry aside: an expired manifest is served and
+//! logged, drones decide). File reads and signature checks run on Tokio's blocking pool,
+//! never on the runtime's workers.
+//!
 //! All state is on disk; a restarted service announces every route's current version.
 
 use crate::error::StoreError;
-use crate::manifest::SignedManifest;
-use crate::store::Store;
+use crate::keylist::KeyListBody;
+use crate::manifest::{ManifestBody, SignedManifest};
+use crate::store::{read_manifest_file, Skipped, Store};
 use ed25519_dalek::VerifyingKey;
 use skylane_core::keys;
-use std::collections::{BTreeMap, HashMap};
+use std::collections::{BTreeMap, HashMap, HashSet};
+use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
+use std::time::{Duration, SystemTime};
 use zenoh::key_expr::KeyExpr;
 use zenoh::qos::CongestionControl;
-
-/// Default interval between two store rescans.
-pub const DEFAULT_POLL_INTERVAL: Duration = Duration::from_millis(500);
 
 /// Errors of the service.
 #[derive(Debug, thiserror::Error)]
@@ -34,6 +42,9 @@ pub enum ServiceError {
     /// Zenoh failed.
     #[error("zenoh: {0}")]
     Zenoh(String),
+    /// A blocking task failed.
+    #[error("registry task: {0}")]
+    Task(String),
 }
 
 fn zerr(e: impl std::fmt::Display) -> ServiceError {
@@ -49,7 +60,8 @@ pub struct ServiceConfig {
     pub zenoh: zenoh::Config,
     /// Interval between store rescans.
     pub poll_interval: Duration,
-    /// When given, manifests that do not verify against it are not served (and logged).
+    /// The fleet's root public key: when given, manifests whose chain does not verify
+    /// against it are not served (and logged).
     pub public_key: Option<VerifyingKey>,
 }
 
@@ -68,39 +80,244 @@ fn lock(s: &Shared) -> std::sync::MutexGuard<'_, State> {
     s.lock().unwrap_or_else(|p| p.into_inner())
 }
 
-/// Rescans the store; returns the routes whose current version changed.
-fn rescan(
-    store: &Store,
-    state: &Shared,
-    key: Option<&VerifyingKey>,
-) -> Result<Vec<(String, SignedManifest)>, StoreError> {
-    let mut current = BTreeMap::new();
-    let mut objects = HashMap::new();
-    for rv in store.list()? {
-        for b in &rv.versions {
-            objects.insert(b.artifact_sha256.clone(), (b.artifact_size, b.chunk_size));
+/// What identifies a file's content for rescans: its size, mtime and inode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Stamp {
+    len: u64,
+    mtime: Option<SystemTime>,
+    ino: u64,
+}
+
+impl Stamp {
+    fn of(m: &std::fs::Metadata) -> Self {
+        #[cfg(unix)]
+        let ino = std::os::unix::fs::MetadataExt::ino(m);
+        #[cfg(not(unix))]
+        let ino = 0;
+        Self {
+            len: m.len(),
+            mtime: m.modified().ok(),
+            ino,
         }
-        // The highest version that verifies (all of them without a key).
-        for b in rv.versions.iter().rev() {
-            let signed = store.manifest(&rv.route, b.version)?;
-            if let Some(k) = key {
-                if let Err(e) = signed.verify(k) {
-                    tracing::error!(route = %rv.route, version = b.version, "not serving manifest: {e}");
+    }
+}
+
+/// A manifest file that read, parsed and (with a root key) verified.
+#[derive(Debug, Clone)]
+struct Readable {
+    signed: SignedManifest,
+    body: ManifestBody,
+    /// The root-verified key list it carries and its signer's public key (hex), with a
+    /// root key.
+    chain: Option<(KeyListBody, String)>,
+}
+
+#[derive(Debug)]
+struct Seen {
+    stamp: Stamp,
+    outcome: Result<Readable, String>,
+}
+
+/// One rescan's result.
+#[derive(Debug, Default)]
+pub struct Scan {
+    /// Route → (version, manifest) to serve as current.
+    current: BTreeMap<String, (u64, SignedManifest)>,
+    /// Artifact sha256 → (size, chunk size).
+    objects: HashMap<String, (u64, u64)>,
+    /// Files skipped, and why.
+    pub skipped: Vec<Skipped>,
+    /// Manifest files read this time (the others were unchanged).
+    pub files_read: usize,
+}
+
+/// Rescans a store, reading only what changed since the last scan.
+#[derive(Debug)]
+pub struct Scanner {
+    store: Store,
+    root: Option<VerifyingKey>,
+    files: HashMap<PathBuf, Seen>,
+    expired_reported: HashSet<(String, u64)>,
+}
+
+fn read_one(
+    path: &std::path::Path,
+    route: &str,
+    version: u64,
+    root: Option<&VerifyingKey>,
+) -> Result<Readable, String> {
+    let signed = read_manifest_file(path).map_err(|e| match e {
+        StoreError::BadManifest { source, .. } => source.to_string(),
+        other => other.to_string(),
+    })?;
+    let chain = match root {
+        None => None,
+        Some(root) => {
+            let list = signed
+                .key_list
+                .verify(root)
+                .map_err(|e| format!("its key list: {e}"))?;
+            let key = list.key(&signed.key_id).ok_or_else(|| {
+                format!(
+                    "signed by key {}, which its own key list (version {}) does not hold",
+                    signed.key_id, list.version
+                )
+            })?;
+            signed.verify_signature(&key).map_err(|e| e.to_string())?;
+            Some((list, hex::encode(key.to_bytes())))
+        }
+    };
+    let body = signed.body_unverified().map_err(|e| e.to_string())?;
+    if body.version != version || body.route != route {
+        return Err(format!(
+            "holds route {:?} version {}, its file name says {route:?} version {version}",
+            body.route, body.version
+        ));
+    }
+    Ok(Readable {
+        signed,
+        body,
+        chain,
+    })
+}
+
+impl Scanner {
+    /// A scanner of `store`; with `root`, only manifests whose chain verifies are served.
+    pub fn new(store: Store, root: Option<VerifyingKey>) -> Self {
+        Self {
+            store,
+            root,
+            files: HashMap::new(),
+            expired_reported: HashSet::new(),
+        }
+    }
+
+    /// Lists the store, reads what changed, and picks each route's current version. Fails
+    /// only when the store's manifest folder itself cannot be listed.
+    pub fn scan(&mut self) -> Result<Scan, StoreError> {
+        let (files, mut skipped) = self.store.manifest_files()?;
+        let mut out = Scan::default();
+        let mut present = HashSet::new();
+        for f in &files {
+            present.insert(f.path.clone());
+            let stamp = match std::fs::symlink_metadata(&f.path) {
+                Ok(m) if m.is_file() => Stamp::of(&m),
+                Ok(_) => {
+                    skipped.push(Skipped {
+                        path: f.path.clone(),
+                        why: "not a plain file".into(),
+                    });
+                    continue;
+                }
+                Err(e) => {
+                    skipped.push(Skipped {
+                        path: f.path.clone(),
+                        why: format!("cannot stat: {e}"),
+                    });
+                    continue;
+                }
+            };
+            if self.files.get(&f.path).is_some_and(|s| s.stamp == stamp) {
+                continue;
+            }
+            out.files_read += 1;
+            let outcome = read_one(&f.path, &f.route, f.version, self.root.as_ref());
+            if let Err(why) = &outcome {
+                tracing::error!(file = %f.path.display(), "manifest skipped: {why}");
+            }
+            self.files.insert(f.path.clone(), Seen { stamp, outcome });
+        }
+        self.files.retain(|p, _| present.contains(p));
+        // The highest key list in the store decides which signing keys are in force.
+        let top: Option<&KeyListBody> = files
+            .iter()
+            .filter_map(|f| {
+                self.files
+                    .get(&f.path)?
+                    .outcome
+                    .as_ref()
+                    .ok()?
+                    .chain
+                    .as_ref()
+            })
+            .map(|(l, _)| l)
+            .max_by_key(|l| l.version);
+        for f in files.iter().rev() {
+            let Some(seen) = self.files.get(&f.path) else {
+                continue;
+            };
+            let r = match &seen.outcome {
+                Ok(r) => r,
+                Err(why) => {
+                    skipped.push(Skipped {
+                        path: f.path.clone(),
+                        why: why.clone(),
+                    });
+                    continue;
+                }
+            };
+            out.objects.insert(
+                r.body.artifact_sha256.clone(),
+                (r.body.artifact_size, r.body.chunk_size),
+            );
+            if out.current.contains_key(&f.route) {
+                continue;
+            }
+            if let (Some(top), Some((_, key_hex))) = (top, &r.chain) {
+                let in_force = top
+                    .key(&r.signed.key_id)
+                    .is_some_and(|k| hex::encode(k.to_bytes()) == *key_hex);
+                if !in_force {
+                    tracing::warn!(
+                        file = %f.path.display(),
+                        key_id = %r.signed.key_id,
+                        key_list = top.version,
+                        "not serving: its signing key is not in the store's newest key list (retired)"
+                    );
                     continue;
                 }
             }
-            current.insert(rv.route.clone(), (b.version, signed));
-            break;
+            let now = SystemTime::now()
+                .duration_since(SystemTime::UNIX_EPOCH)
+                .map(|d| d.as_secs())
+                .unwrap_or(0);
+            if r.body.is_expired(now) && self.expired_reported.insert((f.route.clone(), f.version))
+            {
+                tracing::warn!(
+                    route = %f.route,
+                    version = f.version,
+                    expired_unix_s = r.body.expires_unix_s,
+                    "current manifest has expired: drones fly it as stale; re-sign it (skylane registry resign)"
+                );
+            }
+            out.current
+                .insert(f.route.clone(), (f.version, r.signed.clone()));
         }
+        out.skipped = skipped;
+        Ok(out)
     }
+}
+
+/// Rescans on the blocking pool and updates what is served; returns the routes whose
+/// current version changed.
+async fn rescan(
+    scanner: &Arc<Mutex<Scanner>>,
+    state: &Shared,
+) -> Result<Vec<(String, SignedManifest)>, ServiceError> {
+    let sc = scanner.clone();
+    let scan =
+        tokio::task::spawn_blocking(move || sc.lock().unwrap_or_else(|p| p.into_inner()).scan())
+            .await
+            .map_err(|e| ServiceError::Task(e.to_string()))??;
     let mut st = lock(state);
-    let changed = current
+    let changed = scan
+        .current
         .iter()
         .filter(|(r, (v, _))| st.current.get(*r).map(|(old, _)| old) != Some(v))
         .map(|(r, (_, m))| (r.clone(), m.clone()))
         .collect();
-    st.current = current;
-    st.objects = objects;
+    st.current = scan.current;
+    st.objects = scan.objects;
     Ok(changed)
 }
 
@@ -135,10 +352,13 @@ pub async fn run(
     cfg: ServiceConfig,
     shutdown: impl std::future::Future<Output = ()>,
 ) -> Result<(), ServiceError> {
-    let store = Store::open(&cfg.store)?;
+    let dir = cfg.store.clone();
+    let store = tokio::task::spawn_blocking(move || Store::open(dir))
+        .await
+        .map_err(|e| ServiceError::Task(e.to_string()))??;
     let session = zenoh::open(cfg.zenoh).await.map_err(zerr)?;
     let state: Shared = Arc::default();
-    let key = cfg.public_key;
+    let scanner = Arc::new(Mutex::new(Scanner::new(store.clone(), cfg.public_key)));
 
     let manifest_q = session
         .declare_queryable(keys::MANIFEST_ALL)
@@ -153,7 +373,7 @@ pub async fn run(
         .await
         .map_err(zerr)?;
 
-    let changed = rescan(&store, &state, key.as_ref())?;
+    let changed = rescan(&scanner, &state).await?;
     tracing::info!(routes = changed.len(), store = %cfg.store.display(), "registry serving");
     announce(&session, changed).await;
 
@@ -191,12 +411,18 @@ pub async fn run(
             let mut parts = ke.rsplit('/');
             let (idx, sha) = (
                 parts.next().and_then(|i| i.parse::<u64>().ok()),
-                parts.next(),
+                parts.next().map(str::to_string),
             );
-            let chunk_size = sha.and_then(|s| lock(&st).objects.get(s).map(|o| o.1));
+            let chunk_size = sha
+                .as_deref()
+                .and_then(|s| lock(&st).objects.get(s).map(|o| o.1));
             let result = match (idx, sha, chunk_size) {
                 (Some(i), Some(sha), Some(cs)) => {
-                    store2.read_chunk(sha, i, cs).map_err(|e| e.to_string())
+                    let s = store2.clone();
+                    tokio::task::spawn_blocking(move || s.read_chunk(&sha, i, cs))
+                        .await
+                        .map_err(|e| e.to_string())
+                        .and_then(|r| r.map_err(|e| e.to_string()))
                 }
                 _ => Ok(None),
             };
@@ -215,13 +441,13 @@ pub async fn run(
     });
 
     let st = state.clone();
-    let store3 = store.clone();
+    let sc = scanner.clone();
     let sess = session.clone();
     let rescanner = tokio::spawn(async move {
         let mut tick = tokio::time::interval(cfg.poll_interval);
         loop {
             tick.tick().await;
-            match rescan(&store3, &st, key.as_ref()) {
+            match rescan(&sc, &st).await {
                 Ok(changed) => announce(&sess, changed).await,
                 Err(e) => tracing::error!("store rescan failed: {e}"),
             }
@@ -233,7 +459,7 @@ pub async fn run(
     let control = tokio::spawn(async move {
         while let Ok(q) = control_q.recv_async().await {
             // Rescan now, announce what changed, answer with what is current.
-            let json = match rescan(&store, &st, key.as_ref()) {
+            let json = match rescan(&scanner, &st).await {
                 Ok(changed) => {
                     announce(&sess, changed).await;
                     current_json(&st)
@@ -275,4 +501,63 @@ pub async fn request_rescan(
         }
     }
     Ok(None)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::manifest::tests::signer;
+    use crate::store::tests::write_model_dir;
+    use ed25519_dalek::SigningKey;
+
+    const DAY: Duration = Duration::from_secs(24 * 3600);
+
+    #[test]
+    fn rescans_read_only_what_changed_and_skip_what_is_corrupt() {
+        let tmp = tempfile::tempdir().expect("tmp");
+        let store = Store::open(tmp.path().join("store")).expect("open");
+        let root = SigningKey::from_bytes(&[30u8; 32]);
+        let k1 = signer(&root, 31, 1, u64::MAX);
+        let m = tmp.path().join("m");
+        write_model_dir(&m, "r1", &"aa".repeat(32), &[1u8; 100]);
+        store.publish("r1", &m, &k1, 64, DAY).expect("v1");
+        store.publish("r1", &m, &k1, 64, DAY).expect("v2");
+        let mut sc = Scanner::new(store.clone(), Some(root.verifying_key()));
+        let s = sc.scan().expect("scan");
+        assert_eq!((s.files_read, s.current["r1"].0), (2, 2));
+        // Nothing changed: nothing read.
+        assert_eq!(sc.scan().expect("scan").files_read, 0);
+        // A corrupt manifest with the highest version: skipped and named, v2 still served.
+        let bad = store.root().join("manifests/r1/00000000000000000003.json");
+        std::fs::write(&bad, b"{ not a manifest").expect("w");
+        let s = sc.scan().expect("scan");
+        assert_eq!((s.files_read, s.current["r1"].0), (1, 2));
+        assert_eq!(s.skipped.len(), 1);
+        assert_eq!(s.skipped[0].path, bad);
+        // Still reported at the next scan, without reading it again.
+        let s = sc.scan().expect("scan");
+        assert_eq!((s.files_read, s.skipped.len()), (0, 1));
+        // Repaired in place (another size): read again and served.
+        std::fs::remove_file(&bad).expect("rm");
+        let rs = store.resign("r1", &k1, DAY).expect("v3");
+        assert_eq!(rs.version, 3);
+        let s = sc.scan().expect("scan");
+        assert_eq!((s.files_read, s.current["r1"].0), (1, 3));
+        assert!(s.skipped.is_empty());
+        // Signed by a stranger's root: not served, the rest is.
+        let other = signer(&SigningKey::from_bytes(&[32u8; 32]), 33, 1, u64::MAX);
+        store.publish("r1", &m, &other, 64, DAY).expect("v4");
+        let s = sc.scan().expect("scan");
+        assert_eq!(s.current["r1"].0, 3);
+        assert!(s.skipped[0].why.contains("root"), "{:?}", s.skipped);
+        // A rotation in the store: the retired key's later manifest is not served.
+        let k2 = signer(&root, 34, 2, u64::MAX);
+        store.resign("r1", &k2, DAY).expect("v5");
+        store.publish("r1", &m, &k1, 64, DAY).expect("v6");
+        let s = sc.scan().expect("scan");
+        assert_eq!(s.current["r1"].0, 5);
+        // Without a root key everything readable is served.
+        let mut open = Scanner::new(store, None);
+        assert_eq!(open.scan().expect("scan").current["r1"].0, 6);
+    }
 }

@@ -9,21 +9,22 @@
 //! written before the manifest that names it. A route's current version is its highest
 //! manifest; a version number is claimed with a hard link, which fails when it exists, so
 //! two publishers never get the same number and versions only grow.
+//!
+//! One unreadable manifest never makes the store unusable: listings skip it and say which
+//! file and why ([`Listing::skipped`]).
 
 use crate::archive::{is_sha256_hex, pack_dir, sha256_hex};
 use crate::error::{IoError, StoreError};
 use crate::fsutil::{create_atomic, sync_dir, write_temp};
 use crate::manifest::{ManifestBody, SignedManifest, SIGNED_MANIFEST_VERSION};
-use ed25519_dalek::SigningKey;
+use crate::signing::Signer;
 use skylane_core::wire::ModelManifest;
 use std::io::{Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
+use std::time::Duration;
 
 /// File name of the model's own manifest inside a model directory.
 pub const MODEL_MANIFEST_FILE: &str = "manifest.json";
-/// Default chunk size artifacts are served in, bytes: small enough for slow radio links,
-/// large enough that a few-MB head moves in tens of requests.
-pub const DEFAULT_CHUNK_SIZE: u64 = 64 * 1024;
 
 /// True for a route name `[a-z0-9_-]+` (what core's `Route` allows; safe in keys and paths).
 pub fn valid_route_name(s: &str) -> bool {
@@ -58,8 +59,37 @@ pub fn read_model_dir(dir: &Path) -> Result<ModelManifest, StoreError> {
 pub struct RouteVersions {
     /// The route.
     pub route: String,
-    /// Every version's body, oldest first (the last is current).
+    /// Every readable version's body, oldest first (the last is current).
     pub versions: Vec<ManifestBody>,
+}
+
+/// A file of the store that was skipped, and why.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Skipped {
+    /// The file (or folder).
+    pub path: PathBuf,
+    /// Why it was skipped.
+    pub why: String,
+}
+
+/// Every route's readable versions, and what could not be read.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Listing {
+    /// Routes with at least one readable version, sorted.
+    pub routes: Vec<RouteVersions>,
+    /// Files and folders skipped.
+    pub skipped: Vec<Skipped>,
+}
+
+/// One manifest file of the store (found by name; not read yet).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ManifestFile {
+    /// Its route.
+    pub route: String,
+    /// Its version (from the file name).
+    pub version: u64,
+    /// The file.
+    pub path: PathBuf,
 }
 
 /// The directory store.
@@ -165,18 +195,55 @@ impl Store {
         };
         let mut v: Vec<u64> = rd
             .filter_map(|e| e.ok())
-            .filter_map(|e| {
-                let name = e.file_name().into_string().ok()?;
-                let stem = name.strip_suffix(".json")?;
-                if stem.len() == 20 && stem.bytes().all(|b| b.is_ascii_digit()) {
-                    stem.parse().ok()
-                } else {
-                    None
-                }
-            })
+            .filter_map(|e| version_of_name(&e.file_name().into_string().ok()?))
             .collect();
         v.sort_unstable();
         Ok(v)
+    }
+
+    /// Every manifest file of every route (by name, not read), sorted by route and
+    /// version; folders that cannot be listed are skipped and reported.
+    pub fn manifest_files(&self) -> Result<(Vec<ManifestFile>, Vec<Skipped>), StoreError> {
+        let mut files = Vec::new();
+        let mut skipped = Vec::new();
+        let dir = self.root.join("manifests");
+        let rd = std::fs::read_dir(&dir).map_err(|e| IoError::new("read dir", &dir, e))?;
+        let mut routes: Vec<String> = rd
+            .filter_map(|e| e.ok())
+            .filter_map(|e| e.file_name().into_string().ok())
+            .filter(|n| valid_route_name(n))
+            .collect();
+        routes.sort();
+        for route in routes {
+            let rdir = dir.join(&route);
+            let rd = match std::fs::read_dir(&rdir) {
+                Ok(rd) => rd,
+                Err(e) if e.kind() == std::io::ErrorKind::NotADirectory => continue,
+                Err(e) => {
+                    skipped.push(Skipped {
+                        path: rdir,
+                        why: format!("cannot list: {e}"),
+                    });
+                    continue;
+                }
+            };
+            let mut vs: Vec<(u64, PathBuf)> = rd
+                .filter_map(|e| e.ok())
+                .filter_map(|e| {
+                    Some((
+                        version_of_name(&e.file_name().into_string().ok()?)?,
+                        e.path(),
+                    ))
+                })
+                .collect();
+            vs.sort();
+            files.extend(vs.into_iter().map(|(version, path)| ManifestFile {
+                route: route.clone(),
+                version,
+                path,
+            }));
+        }
+        Ok((files, skipped))
     }
 
     fn manifest_path(&self, route: &str, version: u64) -> Result<PathBuf, StoreError> {
@@ -186,17 +253,15 @@ impl Store {
     /// The signed manifest of one version.
     pub fn manifest(&self, route: &str, version: u64) -> Result<SignedManifest, StoreError> {
         let p = self.manifest_path(route, version)?;
-        let bytes = std::fs::read(&p).map_err(|e| {
-            if e.kind() == std::io::ErrorKind::NotFound {
+        read_manifest_file(&p).map_err(|e| match e {
+            StoreError::Io(io) if io.source.kind() == std::io::ErrorKind::NotFound => {
                 StoreError::NoSuchVersion {
                     route: route.into(),
                     version,
                 }
-            } else {
-                IoError::new("read", &p, e).into()
             }
-        })?;
-        Ok(SignedManifest::from_json(&bytes)?)
+            other => other,
+        })
     }
 
     /// The current (highest) version's signed manifest of a route.
@@ -207,45 +272,55 @@ impl Store {
         }
     }
 
-    /// Every route with at least one version, sorted.
-    pub fn routes(&self) -> Result<Vec<String>, StoreError> {
-        let dir = self.root.join("manifests");
-        let rd = std::fs::read_dir(&dir).map_err(|e| IoError::new("read dir", &dir, e))?;
-        let mut out: Vec<String> = rd
-            .filter_map(|e| e.ok())
-            .filter_map(|e| e.file_name().into_string().ok())
-            .filter(|n| valid_route_name(n))
-            .collect();
-        out.sort();
-        out.retain(|r| self.versions(r).map(|v| !v.is_empty()).unwrap_or(false));
-        Ok(out)
-    }
-
-    /// Every route's versions (bodies read without verifying signatures).
-    pub fn list(&self) -> Result<Vec<RouteVersions>, StoreError> {
-        let mut out = Vec::new();
-        for route in self.routes()? {
-            let mut versions = Vec::new();
-            for v in self.versions(&route)? {
-                versions.push(self.manifest(&route, v)?.body_unverified()?);
+    /// Every route's readable versions (bodies read without verifying signatures); an
+    /// unreadable manifest is skipped and named in [`Listing::skipped`].
+    pub fn list(&self) -> Result<Listing, StoreError> {
+        let (files, mut skipped) = self.manifest_files()?;
+        let mut routes: Vec<RouteVersions> = Vec::new();
+        for f in files {
+            let body = read_manifest_file(&f.path).and_then(|m| {
+                m.body_unverified()
+                    .map_err(|source| StoreError::BadManifest {
+                        path: f.path.clone(),
+                        source,
+                    })
+            });
+            match body {
+                Ok(b) if b.version == f.version && b.route == f.route => match routes.last_mut() {
+                    Some(r) if r.route == f.route => r.versions.push(b),
+                    _ => routes.push(RouteVersions {
+                        route: f.route.clone(),
+                        versions: vec![b],
+                    }),
+                },
+                Ok(b) => skipped.push(Skipped {
+                    path: f.path,
+                    why: format!(
+                        "holds route {:?} version {}, its name says {:?} version {}",
+                        b.route, b.version, f.route, f.version
+                    ),
+                }),
+                Err(e) => skipped.push(Skipped {
+                    path: f.path,
+                    why: e.to_string(),
+                }),
             }
-            out.push(RouteVersions { route, versions });
         }
-        Ok(out)
+        Ok(Listing { routes, skipped })
     }
 
     /// Signs `body_for(version)` and claims the next version of `route` atomically.
     fn claim_next(
         &self,
         route: &str,
-        key: &SigningKey,
+        signer: &Signer,
         body_for: impl Fn(u64) -> ManifestBody,
     ) -> Result<SignedManifest, StoreError> {
         let dir = self.route_dir(route)?;
         std::fs::create_dir_all(&dir).map_err(|e| IoError::new("create dir", &dir, e))?;
         loop {
             let next = self.versions(route)?.last().copied().unwrap_or(0) + 1;
-            let signed = SignedManifest::sign(&body_for(next), key)?;
+            let signed = SignedManifest::sign(&body_for(next), signer)?;
             let path = self.manifest_path(route, next)?;
             match create_atomic(&path, signed.to_json()?.as_bytes()) {
                 Ok(()) => return Ok(signed),
@@ -255,18 +330,21 @@ impl Store {
         }
     }
 
-    /// Publishes the model in `model_dir` as the next version of `route`: checks that the
-    /// model was trained for `route`, stores its artifact, signs and stores the manifest.
+    /// Publishes the model in `model_dir` as the next version of `route`, valid for
+    /// `expires_in`: checks that the model was trained for `route`, stores its artifact,
+    /// signs and stores the manifest.
     pub fn publish(
         &self,
         route: &str,
         model_dir: &Path,
-        key: &SigningKey,
+        signer: &Signer,
         chunk_size: u64,
+        expires_in: Duration,
     ) -> Result<ManifestBody, StoreError> {
         if !valid_route_name(route) {
             return Err(StoreError::BadRoute(route.into()));
         }
+        let expires = crate::signing::expiry_from_now(expires_in)?;
         let model = read_model_dir(model_dir)?;
         if model.route != route {
             return Err(StoreError::WrongRoute {
@@ -280,7 +358,7 @@ impl Store {
         let size = archive.len() as u64;
         let chunk_size = chunk_size.max(1);
         let published = now_unix_s();
-        let signed = self.claim_next(route, key, |version| ManifestBody {
+        let signed = self.claim_next(route, signer, |version| ManifestBody {
             format_version: SIGNED_MANIFEST_VERSION,
             route: route.into(),
             version,
@@ -288,33 +366,74 @@ impl Store {
             artifact_size: size,
             chunk_size,
             published_unix_s: published,
+            expires_unix_s: expires,
             rollback_of: None,
             model: model.clone(),
         })?;
         Ok(signed.body_unverified()?)
     }
 
-    /// Makes the artifact of `to_version` current again, as a new version (versions only
-    /// grow, so drones can refuse replayed old manifests).
+    /// Makes the artifact of `to_version` current again, as a new version valid for
+    /// `expires_in` (versions only grow, so drones refuse replayed old manifests).
     pub fn rollback(
         &self,
         route: &str,
         to_version: u64,
-        key: &SigningKey,
+        signer: &Signer,
+        expires_in: Duration,
     ) -> Result<ManifestBody, StoreError> {
         let old = self.manifest(route, to_version)?.body_unverified()?;
         if !self.verify_object(&old.artifact_sha256)? {
             return Err(StoreError::CorruptObject(old.artifact_sha256));
         }
+        let expires = crate::signing::expiry_from_now(expires_in)?;
         let published = now_unix_s();
-        let signed = self.claim_next(route, key, |version| ManifestBody {
+        let signed = self.claim_next(route, signer, |version| ManifestBody {
+            format_version: SIGNED_MANIFEST_VERSION,
             version,
             published_unix_s: published,
+            expires_unix_s: expires,
             rollback_of: Some(to_version),
             ..old.clone()
         })?;
         Ok(signed.body_unverified()?)
     }
+
+    /// Re-signs the current version of `route` as a new version (same artifact) with a
+    /// fresh expiry and the signer's key: before manifests expire, and after a key
+    /// rotation. The new version names the old one in `rollback_of`.
+    pub fn resign(
+        &self,
+        route: &str,
+        signer: &Signer,
+        expires_in: Duration,
+    ) -> Result<ManifestBody, StoreError> {
+        let current = self
+            .versions(route)?
+            .last()
+            .copied()
+            .ok_or_else(|| StoreError::NoVersions(route.into()))?;
+        self.rollback(route, current, signer, expires_in)
+    }
+}
+
+/// The version a manifest file name stands for (`<version:020>.json`).
+fn version_of_name(name: &str) -> Option<u64> {
+    let stem = name.strip_suffix(".json")?;
+    if stem.len() == 20 && stem.bytes().all(|b| b.is_ascii_digit()) {
+        stem.parse().ok()
+    } else {
+        None
+    }
+}
+
+/// Reads and parses one manifest file (not verified); errors name the file.
+pub fn read_manifest_file(path: &Path) -> Result<SignedManifest, StoreError> {
+    let bytes = std::fs::read(path).map_err(|e| IoError::new("read", path, e))?;
+    SignedManifest::from_json(&bytes).map_err(|source| StoreError::BadManifest {
+        path: path.to_path_buf(),
+        source,
+    })
 }
 
 #[cfg(test)]
@@ -334,24 +453,45 @@ pub(crate) mod tests {
         .expect("w");
     }
 
+    const DAY: Duration = Duration::from_secs(24 * 3600);
+
+    /// A signer listed by a fixed test root.
+    pub fn test_signer() -> Signer {
+        let root = ed25519_dalek::SigningKey::from_bytes(&[8u8; 32]);
+        crate::manifest::tests::signer(&root, 9, 1, u64::MAX)
+    }
+
     #[test]
     fn publish_versions_rollback_and_checks() {
         let tmp = tempfile::tempdir().expect("tmp");
         let store = Store::open(tmp.path().join("store")).expect("open");
-        let key = SigningKey::from_bytes(&[9u8; 32]);
+        let key = test_signer();
         let m1 = tmp.path().join("m1");
         let m2 = tmp.path().join("m2");
         write_model_dir(&m1, "r1", &"aa".repeat(32), &[1u8; 5000]);
         write_model_dir(&m2, "r1", &"aa".repeat(32), &[2u8; 5000]);
-        let v1 = store.publish("r1", &m1, &key, 1024).expect("v1");
-        let v2 = store.publish("r1", &m2, &key, 1024).expect("v2");
+        let v1 = store.publish("r1", &m1, &key, 1024, DAY).expect("v1");
+        let v2 = store.publish("r1", &m2, &key, 1024, 2 * DAY).expect("v2");
         assert_eq!((v1.version, v2.version), (1, 2));
         assert_ne!(v1.artifact_sha256, v2.artifact_sha256);
-        let rb = store.rollback("r1", 1, &key).expect("rollback");
+        // The signed expiry is the one asked for.
+        let now = now_unix_s();
+        assert!((v1.expires_unix_s as i64 - (now + DAY.as_secs()) as i64).abs() <= 2);
+        assert!(v2.expires_unix_s > v1.expires_unix_s + DAY.as_secs() - 2);
+        let rb = store.rollback("r1", 1, &key, DAY).expect("rollback");
         assert_eq!((rb.version, rb.rollback_of), (3, Some(1)));
         assert_eq!(rb.artifact_sha256, v1.artifact_sha256);
         let cur = store.current("r1").expect("cur").expect("some");
-        assert_eq!(cur.verify(&key.verifying_key()).expect("verify"), rb);
+        assert_eq!(
+            cur.verify_signature(&key.key.verifying_key())
+                .expect("verify"),
+            rb
+        );
+        assert_eq!(cur.key_list, key.key_list);
+        // Re-signing: a new version with the same artifact.
+        let rs = store.resign("r1", &key, 3 * DAY).expect("resign");
+        assert_eq!((rs.version, rs.rollback_of), (4, Some(3)));
+        assert_eq!(rs.artifact_sha256, v1.artifact_sha256);
         // Chunks reassemble the artifact.
         let mut all = Vec::new();
         for i in 0..rb.chunk_count() {
@@ -371,30 +511,88 @@ pub(crate) mod tests {
         let m3 = tmp.path().join("m3");
         write_model_dir(&m3, "r2", &"aa".repeat(32), &[3u8; 10]);
         assert!(matches!(
-            store.publish("r1", &m3, &key, 1024),
+            store.publish("r1", &m3, &key, 1024, DAY),
             Err(StoreError::WrongRoute { .. })
         ));
         assert!(matches!(
-            store.rollback("r1", 9, &key),
+            store.rollback("r1", 9, &key, DAY),
             Err(StoreError::NoSuchVersion { .. })
         ));
         assert!(matches!(
-            store.publish("../x", &m1, &key, 1024),
+            store.publish("../x", &m1, &key, 1024, DAY),
             Err(StoreError::BadRoute(_))
+        ));
+        assert!(matches!(
+            store.publish("r1", &m1, &key, 1024, Duration::ZERO),
+            Err(StoreError::Key(_))
+        ));
+        assert!(matches!(
+            store.resign("r9", &key, DAY),
+            Err(StoreError::NoVersions(_))
         ));
         // Reopen: nothing lost.
         let again = Store::open(tmp.path().join("store")).expect("reopen");
-        assert_eq!(again.versions("r1").expect("v"), vec![1, 2, 3]);
-        assert_eq!(again.list().expect("list")[0].versions.len(), 3);
+        assert_eq!(again.versions("r1").expect("v"), vec![1, 2, 3, 4]);
+        assert_eq!(again.list().expect("list").routes[0].versions.len(), 4);
         // A stray temp file (a crash mid-write) is not a version.
         std::fs::write(
             again
                 .root()
-                .join("manifests/r1/.00000000000000000004.json.tmp-1-0"),
+                .join("manifests/r1/.00000000000000000005.json.tmp-1-0"),
             b"{",
         )
         .expect("w");
-        assert_eq!(again.versions("r1").expect("v"), vec![1, 2, 3]);
+        assert_eq!(again.versions("r1").expect("v"), vec![1, 2, 3, 4]);
+    }
+
+    #[test]
+    fn a_corrupt_manifest_is_skipped_and_named() {
+        let tmp = tempfile::tempdir().expect("tmp");
+        let store = Store::open(tmp.path().join("store")).expect("open");
+        let key = test_signer();
+        let m1 = tmp.path().join("m1");
+        write_model_dir(&m1, "r1", &"aa".repeat(32), &[1u8; 100]);
+        store.publish("r1", &m1, &key, 1024, DAY).expect("v1");
+        store
+            .publish(
+                "r2",
+                &{
+                    let m = tmp.path().join("m2");
+                    write_model_dir(&m, "r2", &"aa".repeat(32), &[2u8; 100]);
+                    m
+                },
+                &key,
+                1024,
+                DAY,
+            )
+            .expect("r2 v1");
+        let bad = store.root().join("manifests/r1/00000000000000000002.json");
+        std::fs::write(&bad, b"{ half a manif").expect("w");
+        // A manifest filed under the wrong version.
+        let wrong = store.root().join("manifests/r1/00000000000000000003.json");
+        std::fs::copy(
+            store.root().join("manifests/r1/00000000000000000001.json"),
+            &wrong,
+        )
+        .expect("cp");
+        let l = store.list().expect("list");
+        assert_eq!(l.routes.len(), 2);
+        assert_eq!(l.routes[0].versions.len(), 1);
+        assert_eq!(l.skipped.len(), 2, "{:?}", l.skipped);
+        assert_eq!(l.skipped[0].path, bad);
+        assert!(
+            l.skipped[0].why.contains("does not parse"),
+            "{}",
+            l.skipped[0].why
+        );
+        assert!(
+            l.skipped[1].why.contains("version 1"),
+            "{}",
+            l.skipped[1].why
+        );
+        // Naming the file in the error of a direct read too.
+        let e = store.manifest("r1", 2).expect_err("corrupt");
+        assert!(e.to_string().contains("00000000000000000002.json"), "{e}");
     }
 
     #[test]
