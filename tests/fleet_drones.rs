@@ -225,7 +225,7 @@ fn rescan(session: &zenoh::Session) {
     );
 }
 
-fn write_manifest(store: &Store, sk: &ed25519_dalek::SigningKey, body: &ManifestBody) {
+fn write_manifest(store: &Store, sk: &skylane_registry::Signer, body: &ManifestBody) {
     let signed = SignedManifest::sign(body, sk).expect("sign");
     let p = store
         .root()
@@ -265,11 +265,12 @@ fn mid_flight_update_rollback_and_refusals_keep_flying() {
 
     let keys = t.join("keys");
     init_keys(&keys);
-    let sk = skylane_registry::signing::load_signing_key(&keys).expect("sk");
+    let sk = skylane_registry::signing::load_signer(&keys).expect("signer");
+    let days = skylane_registry::defaults::MANIFEST_EXPIRY;
     let store_dir = t.join("store");
     let store = Store::open(&store_dir).expect("store");
     let chunk = 16 * 1024;
-    let v1 = store.publish("e2e-b", &m1, &sk, chunk).expect("v1");
+    let v1 = store.publish("e2e-b", &m1, &sk, chunk, days).expect("v1");
     let [reg_ep, tel_ep, my_ep] = free_endpoints();
     let _reg = Proc::start(registry(&store_dir, &reg_ep), false);
     let _tel = Proc::start(telemetry(&routes, &t.join("state"), &tel_ep), false);
@@ -328,7 +329,7 @@ fn mid_flight_update_rollback_and_refusals_keep_flying() {
 
     // A new version mid-flight: flown by both within a second of the publish.
     let t0 = Instant::now();
-    let v2 = store.publish("e2e-b", &m2, &sk, chunk).expect("v2");
+    let v2 = store.publish("e2e-b", &m2, &sk, chunk, days).expect("v2");
     rescan(&session);
     let at = wait_for_model(
         &rx,
@@ -350,7 +351,7 @@ fn mid_flight_update_rollback_and_refusals_keep_flying() {
 
     // Rollback to v1: a new version 3 with v1's sha256, on every drone.
     let t1 = Instant::now();
-    let v3 = store.rollback("e2e-b", 1, &sk).expect("rollback");
+    let v3 = store.rollback("e2e-b", 1, &sk, days).expect("rollback");
     rescan(&session);
     assert_eq!(v3.artifact_sha256, v1.artifact_sha256);
     let at = wait_for_model(
@@ -389,19 +390,26 @@ fn mid_flight_update_rollback_and_refusals_keep_flying() {
             }
         }
     };
-    // 4: signed with another key.
-    let stranger = ed25519_dalek::SigningKey::from_bytes(&[42u8; 32]);
-    store.publish("e2e-b", &m2, &stranger, chunk).expect("v4");
-    refused("bad signature");
+    // 4: signed with a key the fleet's key list does not hold (the genuine list attached).
+    let stranger_key = ed25519_dalek::SigningKey::from_bytes(&[42u8; 32]);
+    let stranger = skylane_registry::Signer {
+        key_id: skylane_registry::signing::key_id(&stranger_key.verifying_key()),
+        key: stranger_key,
+        ..sk.clone()
+    };
+    store
+        .publish("e2e-b", &m2, &stranger, chunk, days)
+        .expect("v4");
+    refused("does not hold");
     // 5: another backbone's model (trained on the other tiny backbone).
     store
-        .publish("e2e-b", &other_backbone, &sk, chunk)
+        .publish("e2e-b", &other_backbone, &sk, chunk, days)
         .expect("v5");
     refused("model needs backbone");
     // 6: another route's model announced under this route.
     let other_store = Store::open(t.join("other-store")).expect("other store");
     let b6 = other_store
-        .publish("e2e-other", &other_route, &sk, chunk)
+        .publish("e2e-other", &other_route, &sk, chunk, days)
         .expect("other");
     store
         .put_object(&std::fs::read(other_store.object_path(&b6.artifact_sha256)).expect("obj"))

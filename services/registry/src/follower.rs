@@ -848,6 +848,10 @@ impl<F: FnMut(FollowEvent)> Worker<F> {
                 // The cached model verified when it was installed: its version is a floor
                 // (also when trust.json was lost).
                 let mut s = self.inner.lock();
+                // Its key list verified too (never lowers the one held).
+                if let Err(e) = s.ring.restore(&signed.key_list) {
+                    tracing::warn!("cached model's key list: {e}");
+                }
                 let v = crate::trust::Verified {
                     body: m.body.clone(),
                     key_id: m.key_id.clone(),

@@ -1,0 +1,180 @@
+//! Install only what loads, through the registry path (publish → follower → inference),
+//! with real processes: a drone follows its route's model in the registry and flies v1;
+//! v2 (a head weights file corrupted before signing) and v3 (a head whose shape is not its
+//! manifest's) pass every signature and hash check but do not load: both are refused
+//! (`load_failed`), v1 keeps flying with no frame unanswered, the cache's last good model
+//! stays v1 while the rollback floor rises to v3, and a restarted drone boots v1 from its
+//! cache, not the broken model the registry still serves.
+
+mod drone_common;
+mod fleet_common;
+mod follow_common;
+
+use drone_common::{summary, unique_id, wait_output};
+use fleet_common::Proc;
+use follow_common::*;
+use skylane_core::wire::FlightState;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+const FLIGHT_WAIT: Duration = Duration::from_secs(120);
+
+/// A copy of model folder `from` in `to`, changed by `edit(head bytes, manifest JSON)`.
+fn broken_copy(
+    from: &Path,
+    to: &Path,
+    edit: impl FnOnce(&mut Vec<u8>, &mut serde_json::Value),
+) -> PathBuf {
+    std::fs::create_dir_all(to).expect("mk");
+    let mut head = std::fs::read(from.join("head.safetensors")).expect("head");
+    let mut manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(from.join("manifest.json")).expect("manifest"))
+            .expect("manifest JSON");
+    edit(&mut head, &mut manifest);
+    std::fs::write(to.join("head.safetensors"), &head).expect("w");
+    std::fs::write(
+        to.join("manifest.json"),
+        serde_json::to_vec_pretty(&manifest).expect("json"),
+    )
+    .expect("w");
+    to.to_path_buf()
+}
+
+/// Waits until a line of `log` holds every one of `what`; returns it.
+fn wait_line(log: &Path, what: &[&str], timeout: Duration) -> String {
+    let deadline = Instant::now() + timeout;
+    loop {
+        if let Some(l) = lines_with(log, what[0])
+            .into_iter()
+            .find(|l| what.iter().all(|w| l.contains(w)))
+        {
+            return l;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "no line with {what:?} in {}:\n{}",
+            log.display(),
+            std::fs::read_to_string(log).unwrap_or_default()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+#[test]
+fn a_signed_model_that_does_not_load_is_refused_the_last_good_one_flies_and_boots() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let t = tmp.path();
+    let home = t.join("home");
+    tiny_store(&home, 5);
+    let routes = t.join("routes");
+    let route_file = straight_route(&routes, "e2e-install", 12.0);
+    let ds = t.join("ds.mcap");
+    collect(&route_file, 1, &ds);
+    let m1 = t.join("m1");
+    train(&home, &ds, &m1, 1);
+    // Corrupted before signing: the head cut in half (the manifest names the cut file's
+    // sha256, so the registry, the signature and every hash agree).
+    let m2 = broken_copy(&m1, &t.join("m2"), |head, m| {
+        head.truncate(head.len() / 2);
+        m["weights_sha256"] = skylane_registry::archive::sha256_hex(head).into();
+    });
+    // A head whose shape is not its manifest's.
+    let m3 = broken_copy(&m1, &t.join("m3"), |_, m| {
+        m["hidden"] = serde_json::json!([7]);
+    });
+
+    let keys = t.join("keys");
+    init_keys(&keys);
+    let [reg_ep] = free_endpoints();
+    let store = t.join("store");
+    let _reg = Proc::start(registry(&store, &reg_ep), false);
+    assert!(publish(&store, &keys, &reg_ep, "e2e-install", &m1).contains("version 1"));
+    let sha1 = skylane_registry::Store::open(&store)
+        .expect("store")
+        .current("e2e-install")
+        .expect("current")
+        .expect("v1")
+        .body_unverified()
+        .expect("body")
+        .artifact_sha256;
+
+    let id = unique_id("install");
+    let cache = t.join("cache");
+    let fly = |log: &Path, stderr: &Path, extra: &[&str]| {
+        drone(&home, &id, log, stderr)
+            .env("SKYLANE_FLEET_CONFIG", "/nonexistent/fleet.toml")
+            .args(["--route", "e2e-install", "--routes-dir"])
+            .arg(&routes)
+            .args(["--registry", &reg_ep, "--public-key"])
+            .arg(&keys)
+            .arg("--cache")
+            .arg(&cache)
+            .arg("--no-telemetry")
+            .args(extra)
+            .spawn()
+            .expect("drone")
+    };
+    let (log1, err1) = (t.join("flight-1.mcap"), t.join("drone-1.log"));
+    let child = fly(&log1, &err1, &["--clock", "real-time", "--max-steps", "80"]);
+    wait_line(&err1, &["model ready", "version=1"], FLIGHT_WAIT);
+    // Mid-flight: v2 and v3, both refused as they fail to load.
+    for (dir, v) in [(&m2, "version=2"), (&m3, "version=3")] {
+        publish(&store, &keys, &reg_ep, "e2e-install", dir);
+        let l = wait_line(
+            &err1,
+            &["model refused: it does not load", v],
+            Duration::from_secs(20),
+        );
+        assert!(l.contains("load_failed"), "{l}");
+    }
+    let (st, out, _) = wait_output(child, FLIGHT_WAIT);
+    let text = std::fs::read_to_string(&err1).unwrap_or_default();
+    assert!(st.success(), "drone failed:\n{text}");
+    let s = summary(&out);
+    assert_eq!(s["commands_refused"], 0, "{s}");
+    // v1 answered every frame from its first command on; no failsafe.
+    let flight = skylane_controller::read_flight_log(&log1).expect("flight log");
+    assert!(flight.commands.len() > 20, "{s}");
+    assert!(
+        flight.commands.iter().all(|(_, c)| c.model_sha256 == sha1),
+        "only v1 flew"
+    );
+    let first = flight.commands[0].1.frame_seq as usize;
+    let states: Vec<FlightState> = flight
+        .telemetry
+        .iter()
+        .skip(first)
+        .map(|s| s.state)
+        .collect();
+    assert!(!states.contains(&FlightState::Failsafe), "{states:?}");
+    assert!(
+        lines_with(&err1, "model ready")
+            .iter()
+            .all(|l| !l.contains("version=2") && !l.contains("version=3")),
+        "{text}"
+    );
+    // The cache: the last good model is v1; the floor is v3 (no replay of v1/v2 later).
+    let current: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(cache.join("current.json")).expect("current.json"))
+            .expect("json");
+    let body: serde_json::Value =
+        serde_json::from_str(current["body"].as_str().expect("body")).expect("body JSON");
+    assert_eq!(body["version"], 1);
+    let trust: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(cache.join("trust.json")).expect("trust.json"))
+            .expect("json");
+    assert_eq!(trust["routes"]["e2e-install"]["version"], 3);
+
+    // Restarted with the registry still serving v3: boots v1 from the cache and flies it.
+    let (log2, err2) = (t.join("flight-2.mcap"), t.join("drone-2.log"));
+    let child = fly(&log2, &err2, &["--max-steps", "8"]);
+    let (st, out, _) = wait_output(child, FLIGHT_WAIT);
+    let text = std::fs::read_to_string(&err2).unwrap_or_default();
+    assert!(st.success(), "restarted drone failed:\n{text}");
+    assert_eq!(summary(&out)["steps"], 8);
+    let l = wait_line(&err2, &["model ready", "version=1"], Duration::from_secs(1));
+    assert!(l.contains("from_cache=true"), "{l}");
+    let flight = skylane_controller::read_flight_log(&log2).expect("flight log");
+    assert_eq!(flight.commands.len(), 8);
+    assert!(flight.commands.iter().all(|(_, c)| c.model_sha256 == sha1));
+}
