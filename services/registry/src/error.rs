@@ -105,13 +105,12 @@ pub enum KeyError {
         want: u32,
     },
     /// The key list does not verify or does not parse.
-    #[error("{path}: {source}")]
+    #[error("{path}: {why}")]
     KeyList {
         /// The key list file.
         path: PathBuf,
         /// Why.
-        #[source]
-        source: KeyListError,
+        why: KeyListError,
     },
     /// The signing key is not in the key list.
     #[error(
@@ -194,13 +193,12 @@ pub enum StoreError {
     #[error(transparent)]
     Manifest(#[from] ManifestError),
     /// A manifest file in the store is unreadable (named).
-    #[error("{path}: {source}")]
+    #[error("{path}: {why}")]
     BadManifest {
         /// The manifest file.
         path: PathBuf,
         /// Why.
-        #[source]
-        source: ManifestError,
+        why: ManifestError,
     },
     /// The signing keys cannot sign (see [`KeyError`]).
     #[error(transparent)]

@@ -147,7 +147,7 @@ fn read_one(
     root: Option<&VerifyingKey>,
 ) -> Result<Readable, String> {
     let signed = read_manifest_file(path).map_err(|e| match e {
-        StoreError::BadManifest { source, .. } => source.to_string(),
+        StoreError::BadManifest { why, .. } => why.to_string(),
         other => other.to_string(),
     })?;
     let chain = match root {

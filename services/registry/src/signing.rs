@@ -247,17 +247,17 @@ fn sign_list(
         },
         root,
     )
-    .map_err(|source| KeyError::KeyList {
+    .map_err(|why| KeyError::KeyList {
         path: PathBuf::from(KEY_LIST_FILE),
-        source,
+        why,
     })
 }
 
 fn write_list(dir: &Path, list: &SignedKeyList) -> Result<PathBuf, KeyError> {
     let path = dir.join(KEY_LIST_FILE);
-    let json = list.to_json().map_err(|source| KeyError::KeyList {
+    let json = list.to_json().map_err(|why| KeyError::KeyList {
         path: path.clone(),
-        source,
+        why,
     })?;
     crate::fsutil::write_atomic(&path, json.as_bytes())?;
     Ok(path)
@@ -335,7 +335,7 @@ pub fn rotate_keys(
     if anchor != root.verifying_key() {
         return Err(KeyError::KeyList {
             path: root_dir.join(ROOT_SECRET_FILE),
-            source: crate::error::KeyListError::BadSignature(format!(
+            why: crate::error::KeyListError::BadSignature(format!(
                 "this root secret (key id {}) is not the fleet's root {} ({})",
                 key_id(&root.verifying_key()),
                 key_id(&anchor),
@@ -378,9 +378,9 @@ fn read_key_bytes(path: &Path) -> Result<[u8; 32], KeyError> {
 fn read_list(dir: &Path, root: &VerifyingKey) -> Result<(SignedKeyList, KeyListBody), KeyError> {
     let path = dir.join(KEY_LIST_FILE);
     let bytes = std::fs::read(&path).map_err(|e| IoError::new("read", &path, e))?;
-    let err = |source| KeyError::KeyList {
+    let err = |why| KeyError::KeyList {
         path: path.clone(),
-        source,
+        why,
     };
     let signed = SignedKeyList::from_json(&bytes).map_err(err)?;
     let body = signed.verify(root).map_err(err)?;
@@ -432,9 +432,9 @@ impl Signer {
         root: &VerifyingKey,
     ) -> Result<Self, KeyError> {
         let path = PathBuf::from(KEY_LIST_FILE);
-        let list = key_list.verify(root).map_err(|source| KeyError::KeyList {
+        let list = key_list.verify(root).map_err(|why| KeyError::KeyList {
             path: path.clone(),
-            source,
+            why,
         })?;
         Self::checked(key, key_list, list, path)
     }

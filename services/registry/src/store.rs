@@ -279,11 +279,10 @@ impl Store {
         let mut routes: Vec<RouteVersions> = Vec::new();
         for f in files {
             let body = read_manifest_file(&f.path).and_then(|m| {
-                m.body_unverified()
-                    .map_err(|source| StoreError::BadManifest {
-                        path: f.path.clone(),
-                        source,
-                    })
+                m.body_unverified().map_err(|why| StoreError::BadManifest {
+                    path: f.path.clone(),
+                    why,
+                })
             });
             match body {
                 Ok(b) if b.version == f.version && b.route == f.route => match routes.last_mut() {
@@ -299,6 +298,10 @@ impl Store {
                         "holds route {:?} version {}, its name says {:?} version {}",
                         b.route, b.version, f.route, f.version
                     ),
+                }),
+                Err(StoreError::BadManifest { why, .. }) => skipped.push(Skipped {
+                    path: f.path,
+                    why: why.to_string(),
                 }),
                 Err(e) => skipped.push(Skipped {
                     path: f.path,
@@ -408,10 +411,13 @@ impl Store {
         signer: &Signer,
         expires_in: Duration,
     ) -> Result<ManifestBody, StoreError> {
+        // The highest readable version (a corrupt file with a higher number is skipped).
         let current = self
-            .versions(route)?
-            .last()
-            .copied()
+            .list()?
+            .routes
+            .into_iter()
+            .find(|r| r.route == route)
+            .and_then(|r| r.versions.last().map(|b| b.version))
             .ok_or_else(|| StoreError::NoVersions(route.into()))?;
         self.rollback(route, current, signer, expires_in)
     }
@@ -430,9 +436,9 @@ fn version_of_name(name: &str) -> Option<u64> {
 /// Reads and parses one manifest file (not verified); errors name the file.
 pub fn read_manifest_file(path: &Path) -> Result<SignedManifest, StoreError> {
     let bytes = std::fs::read(path).map_err(|e| IoError::new("read", path, e))?;
-    SignedManifest::from_json(&bytes).map_err(|source| StoreError::BadManifest {
+    SignedManifest::from_json(&bytes).map_err(|why| StoreError::BadManifest {
         path: path.to_path_buf(),
-        source,
+        why,
     })
 }
 
