@@ -28,7 +28,7 @@ use crate::model::{ArtifactModel, FrameModel};
 use ed25519_dalek::VerifyingKey;
 use skylane_models::{Backbone, Model};
 use skylane_registry::follower::{
-    FollowEvent, Follower, FollowerConfig, ModelStatus, StatusHandle, VerifiedModel,
+    FollowEvent, FollowStatus, Follower, FollowerConfig, StatusHandle, VerifiedModel,
 };
 use std::path::PathBuf;
 use std::sync::mpsc;
@@ -98,7 +98,7 @@ impl Loader {
         let (w, h) = self.frame_size;
         let probe = vec![PROBE_GREY; w as usize * h as usize * 3];
         let yaw = ArtifactModel::new(model.clone(), self.frame_size)
-            .infer(w, h, &probe)
+            .infer(0.0, w, h, &probe)
             .map_err(|e| format!("probe frame: {e}"))?;
         if !yaw.is_finite() {
             return Err(format!(
@@ -269,7 +269,7 @@ impl ModelFeed {
     }
 
     /// Where the model in use stands (stale, last refusal).
-    pub fn status(&self) -> ModelStatus {
+    pub fn status(&self) -> FollowStatus {
         self.follower
             .as_ref()
             .map(Follower::status)

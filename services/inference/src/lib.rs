@@ -16,7 +16,10 @@
 //! wakes only every [`skylane_shm::SIGNAL_CHECK_PERIOD`] to check for SIGTERM. A new model
 //! can be swapped in between two frames through a [`SwapHandle`]: with [`follow`], the
 //! service follows its route's model in the ground registry (signed, checked, cached on
-//! disk as the last good model) and every verified model is handed to it that way.
+//! disk as the last good model once it loaded and answered a probe frame) and every such
+//! model is handed to it that way; each command then carries the follower's model status
+//! (stale manifest, last refusal: [`InferenceService::report_status`]) to the controller,
+//! which puts it in telemetry.
 
 pub mod follow;
 pub mod model;
@@ -142,6 +145,8 @@ pub struct InferenceService {
     swaps_rx: mpsc::Receiver<Box<dyn FrameModel>>,
     swaps_tx: mpsc::Sender<Box<dyn FrameModel>>,
     stats: ServiceStats,
+    /// Where the followed model stands (stale, last refusal), sent with every command.
+    status: Option<skylane_registry::StatusHandle>,
 }
 
 impl std::fmt::Debug for InferenceService {
@@ -173,7 +178,14 @@ impl InferenceService {
             swaps_rx,
             swaps_tx,
             stats: ServiceStats::default(),
+            status: None,
         })
+    }
+
+    /// Sends the model status `status` reports (the registry follower's: stale manifest,
+    /// last refusal) with every command; without it, commands carry none (a fixed model).
+    pub fn report_status(&mut self, status: skylane_registry::StatusHandle) {
+        self.status = Some(status);
     }
 
     /// A handle that swaps the model between two frames.
@@ -218,7 +230,10 @@ impl InferenceService {
         }
         let t0 = Instant::now();
         let h = *sample.user_header();
-        let yaw = match self.model.infer(h.width, h.height, sample.payload()) {
+        let yaw = match self
+            .model
+            .infer(h.time_s, h.width, h.height, sample.payload())
+        {
             Ok(y) => y,
             Err(e) => {
                 self.stats.refused += 1;
@@ -234,8 +249,12 @@ impl InferenceService {
             model_sha256: self.model.sha256().to_string(),
             compute_us: t0.elapsed().as_micros() as u64,
         };
-        self.commands
-            .send(CommandMsg::from_command(&cmd, self.model.version()))?;
+        let msg = CommandMsg::from_command(&cmd, self.model.version());
+        let msg = match &self.status {
+            Some(s) => msg.with_status(&s.wire_status()),
+            None => msg,
+        };
+        self.commands.send(msg)?;
         self.stats.answered += 1;
         Ok(true)
     }

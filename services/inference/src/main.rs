@@ -145,6 +145,9 @@ fn run(a: Args) -> Result<()> {
     if let Some(f) = feed.as_mut() {
         f.forward_to(svc.swap_handle())
             .context("handing new models to the service")?;
+        if let Some(status) = f.status_handle() {
+            svc.report_status(status);
+        }
     }
     let stats = svc.run().context("serving")?;
     tracing::info!(

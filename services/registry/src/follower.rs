@@ -25,7 +25,7 @@
 //! ([`crate::defaults::REFUSALS_REMEMBERED`], oldest forgotten first); an artifact whose
 //! bytes came wrong is fetched again after a growing wait. A model whose manifest (or key
 //! list) expires keeps flying and is reported stale ([`FollowEvent::Stale`],
-//! [`ModelStatus::stale`]): a frozen registry must not ground a fleet.
+//! [`FollowStatus::stale`]): a frozen registry must not ground a fleet.
 //!
 //! Cache layout: `CACHE/current.json` (signed manifest of the last good model),
 //! `CACHE/trust.json` (see [`crate::trust`]), `CACHE/models/<sha256>/` (unpacked
@@ -41,7 +41,7 @@ use crate::trust::{KeyRing, Loaded, TrustState};
 use ed25519_dalek::VerifyingKey;
 use indexmap::IndexMap;
 use skylane_core::keys;
-use skylane_core::wire::ModelManifest;
+use skylane_core::wire::{ModelManifest, ModelRefusal, RefusalKind};
 use std::collections::HashSet;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -134,6 +134,8 @@ pub struct RefusalRecord {
     pub version: Option<u64>,
     /// [`Refusal::kind`].
     pub kind: &'static str,
+    /// [`Refusal::wire_kind`].
+    pub wire_kind: RefusalKind,
     /// The refusal, in words.
     pub reason: String,
     /// When (Unix seconds).
@@ -142,7 +144,7 @@ pub struct RefusalRecord {
 
 /// Where the model in use stands (what telemetry reports).
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
-pub struct ModelStatus {
+pub struct FollowStatus {
     /// Registry version of the last good model, if any.
     pub version: Option<u64>,
     /// Its artifact sha256.
@@ -151,11 +153,12 @@ pub struct ModelStatus {
     pub valid_until_unix_s: Option<u64>,
     /// The key list held no longer holds the key that signed it (rotated since).
     pub signer_retired: bool,
-    /// The last refusal.
+    /// The last refusal since the model in use was installed (passing network or disk
+    /// trouble is not a refusal here).
     pub last_refusal: Option<RefusalRecord>,
 }
 
-impl ModelStatus {
+impl FollowStatus {
     /// True when the model in use flies on an expired manifest or key list, or on a
     /// retired key's signature: it keeps flying, and says so.
     pub fn stale(&self, now_unix_s: u64) -> bool {
@@ -359,24 +362,54 @@ impl Inner {
         self.shared.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    fn status(&self) -> ModelStatus {
+    /// The wire form of the status, without allocating (read once per frame).
+    fn wire_status(&self, now_unix_s: u64) -> skylane_core::wire::ModelStatus {
+        let s = self.lock();
+        let held = s.ring.held().map(|h| &h.body);
+        let stale = s.current.as_ref().is_some_and(|(m, _)| {
+            let (until, retired) = validity(m, held);
+            retired || now_unix_s >= until
+        });
+        skylane_core::wire::ModelStatus {
+            stale,
+            refused: s.last_refusal.as_ref().map(|r| ModelRefusal {
+                version: r.version,
+                kind: r.wire_kind,
+            }),
+        }
+    }
+
+    fn status(&self) -> FollowStatus {
         let s = self.lock();
         let held = s.ring.held().map(|h| &h.body);
         match &s.current {
-            Some((m, _)) => ModelStatus {
-                version: Some(m.version),
-                sha256: Some(m.sha256.clone()),
-                valid_until_unix_s: Some(held.map_or(m.valid_until_unix_s, |l| {
-                    m.valid_until_unix_s.min(l.expires_unix_s)
-                })),
-                signer_retired: held.is_some_and(|l| !l.holds(&m.key_id)),
+            Some((m, _)) => {
+                let (until, retired) = validity(m, held);
+                FollowStatus {
+                    version: Some(m.version),
+                    sha256: Some(m.sha256.clone()),
+                    valid_until_unix_s: Some(until),
+                    signer_retired: retired,
+                    last_refusal: s.last_refusal.clone(),
+                }
+            }
+            None => FollowStatus {
                 last_refusal: s.last_refusal.clone(),
-            },
-            None => ModelStatus {
-                last_refusal: s.last_refusal.clone(),
-                ..ModelStatus::default()
+                ..FollowStatus::default()
             },
         }
+    }
+}
+
+/// Until when the model in use is valid (its manifest's expiry, its key list's, and the
+/// expiry of the list held now), and whether the list held now retired its signer.
+fn validity(m: &VerifiedModel, held: Option<&crate::keylist::KeyListBody>) -> (u64, bool) {
+    match held {
+        Some(l) => (
+            m.valid_until_unix_s.min(l.expires_unix_s),
+            !l.holds(&m.key_id),
+        ),
+        None => (m.valid_until_unix_s, false),
     }
 }
 
@@ -384,6 +417,7 @@ fn record(version: Option<u64>, reason: &Refusal) -> RefusalRecord {
     RefusalRecord {
         version,
         kind: reason.kind(),
+        wire_kind: reason.wire_kind(),
         reason: reason.to_string(),
         at_unix_s: now_unix_s(),
     }
@@ -436,6 +470,7 @@ impl PendingModel {
             return Ok(false);
         }
         s.current = Some((self.model.clone(), self.digest.clone()));
+        s.last_refusal = None;
         let current = cache_paths(&self.inner.cache_dir).current;
         let json = self
             .signed
@@ -480,8 +515,13 @@ impl std::fmt::Debug for StatusHandle {
 
 impl StatusHandle {
     /// Where the model in use stands now.
-    pub fn status(&self) -> ModelStatus {
+    pub fn status(&self) -> FollowStatus {
         self.0.status()
+    }
+
+    /// The same in the wire form telemetry carries (cheap: one lock, no allocation).
+    pub fn wire_status(&self) -> skylane_core::wire::ModelStatus {
+        self.0.wire_status(now_unix_s())
     }
 }
 
@@ -650,7 +690,9 @@ impl<F: FnMut(FollowEvent)> Worker<F> {
                     self.cfg.artifact_retry_max,
                 );
             }
-            s.last_refusal = Some(record(version, &reason));
+            if !reason.is_transient() {
+                s.last_refusal = Some(record(version, &reason));
+            }
         }
         (self.on_event)(FollowEvent::Refused {
             version,
@@ -969,7 +1011,7 @@ impl Follower {
     }
 
     /// Where the model in use stands now.
-    pub fn status(&self) -> ModelStatus {
+    pub fn status(&self) -> FollowStatus {
         self.inner.status()
     }
 
@@ -1037,17 +1079,17 @@ mod tests {
 
     #[test]
     fn stale_when_expired_or_retired() {
-        let s = ModelStatus {
+        let s = FollowStatus {
             version: Some(1),
             valid_until_unix_s: Some(100),
-            ..ModelStatus::default()
+            ..FollowStatus::default()
         };
         assert!(!s.stale(99) && s.stale(100));
-        let r = ModelStatus {
+        let r = FollowStatus {
             signer_retired: true,
             ..s.clone()
         };
         assert!(r.stale(0));
-        assert!(!ModelStatus::default().stale(u64::MAX));
+        assert!(!FollowStatus::default().stale(u64::MAX));
     }
 }

@@ -1,5 +1,7 @@
 //! Why a follower refuses a manifest or its artifact, and what it remembers of it.
 
+use skylane_core::wire::RefusalKind;
+
 /// Why a manifest or artifact was refused.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum Refusal {
@@ -159,6 +161,31 @@ impl Refusal {
             Refusal::LoadFailed(_) => "load_failed",
             Refusal::Fetch(_) => "fetch_failed",
             Refusal::Cache(_) => "cache_failed",
+        }
+    }
+
+    /// The wire form telemetry carries ([`RefusalKind`]): the key-list refusals are all
+    /// `bad_key_list`, a version conflict is a `rollback`, and passing causes `other`.
+    pub fn wire_kind(&self) -> RefusalKind {
+        match self {
+            Refusal::Malformed(_) => RefusalKind::Malformed,
+            Refusal::BadSignature(_) => RefusalKind::BadSignature,
+            Refusal::BadKeyList(_)
+            | Refusal::ExpiredKeyList { .. }
+            | Refusal::KeyListRollback { .. } => RefusalKind::BadKeyList,
+            Refusal::UnknownKey { .. } => RefusalKind::UnknownKey,
+            Refusal::Expired { .. } => RefusalKind::Expired,
+            Refusal::Rollback { .. } | Refusal::VersionConflict(_) => RefusalKind::Rollback,
+            Refusal::WrongRoute { .. } => RefusalKind::WrongRoute,
+            Refusal::WrongBackbone { .. } => RefusalKind::WrongBackbone,
+            Refusal::TooLarge(_) | Refusal::TooManyChunks { .. } | Refusal::Oversized { .. } => {
+                RefusalKind::TooLarge
+            }
+            Refusal::Truncated { .. } => RefusalKind::Truncated,
+            Refusal::Sha256Mismatch { .. } => RefusalKind::Sha256Mismatch,
+            Refusal::BadContent(_) => RefusalKind::BadContent,
+            Refusal::LoadFailed(_) => RefusalKind::LoadFailed,
+            Refusal::Fetch(_) | Refusal::Cache(_) => RefusalKind::Other,
         }
     }
 
