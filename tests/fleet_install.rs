@@ -2,9 +2,11 @@
 //! with real processes: a drone follows its route's model in the registry and flies v1;
 //! v2 (a head weights file corrupted before signing) and v3 (a head whose shape is not its
 //! manifest's) pass every signature and hash check but do not load: both are refused
-//! (`load_failed`), v1 keeps flying with no frame unanswered, the cache's last good model
-//! stays v1 while the rollback floor rises to v3, and a restarted drone boots v1 from its
-//! cache, not the broken model the registry still serves.
+//! (`load_failed`, in every telemetry sample from then on and in the fleet report), v1
+//! keeps flying with no frame unanswered, the cache's last good model stays v1 while the
+//! rollback floor rises to v3, and a restarted drone boots v1 from its cache, not the
+//! broken model the registry still serves. By then v1's signed manifest has expired: the
+//! drone flies it anyway and its telemetry and the report say `stale`.
 
 mod drone_common;
 mod fleet_common;
@@ -13,7 +15,7 @@ mod follow_common;
 use drone_common::{summary, unique_id, wait_output};
 use fleet_common::Proc;
 use follow_common::*;
-use skylane_core::wire::FlightState;
+use skylane_core::wire::{FlightState, ModelRefusal, RefusalKind};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
@@ -85,10 +87,32 @@ fn a_signed_model_that_does_not_load_is_refused_the_last_good_one_flies_and_boot
 
     let keys = t.join("keys");
     init_keys(&keys);
-    let [reg_ep] = free_endpoints();
+    let [reg_ep, tel_ep] = free_endpoints();
     let store = t.join("store");
     let _reg = Proc::start(registry(&store, &reg_ep), false);
-    assert!(publish(&store, &keys, &reg_ep, "e2e-install", &m1).contains("version 1"));
+    let _tel = Proc::start(telemetry(&routes, &t.join("state"), &tel_ep), false);
+    // v1 valid for a short while: the restarted drone below flies it past its expiry.
+    let valid = Duration::from_secs(20);
+    let o = skylane_e2e::skylane()
+        .args([
+            "registry",
+            "publish",
+            "--route",
+            "e2e-install",
+            "--expires-in",
+            "20s",
+        ])
+        .arg("--store")
+        .arg(&store)
+        .arg("--keys")
+        .arg(&keys)
+        .args(["--connect", &reg_ep])
+        .arg(&m1)
+        .env("SKYLANE_FLEET_CONFIG", "/nonexistent/fleet.toml")
+        .output()
+        .expect("publish");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let expires = Instant::now() + valid;
     let sha1 = skylane_registry::Store::open(&store)
         .expect("store")
         .current("e2e-install")
@@ -109,7 +133,7 @@ fn a_signed_model_that_does_not_load_is_refused_the_last_good_one_flies_and_boot
             .arg(&keys)
             .arg("--cache")
             .arg(&cache)
-            .arg("--no-telemetry")
+            .args(["--connect", &tel_ep])
             .args(extra)
             .spawn()
             .expect("drone")
@@ -133,7 +157,8 @@ fn a_signed_model_that_does_not_load_is_refused_the_last_good_one_flies_and_boot
     let s = summary(&out);
     assert_eq!(s["commands_refused"], 0, "{s}");
     // v1 answered every frame from its first command on; no failsafe.
-    let flight = skylane_controller::read_flight_log(&log1).expect("flight log");
+    let flight = skylane_flight::read_flight_log(&log1).expect("flight log");
+    let id1 = flight.info.as_ref().expect("flight info").flight_id.clone();
     assert!(flight.commands.len() > 20, "{s}");
     assert!(
         flight.commands.iter().all(|(_, c)| c.model_sha256 == sha1),
@@ -147,6 +172,30 @@ fn a_signed_model_that_does_not_load_is_refused_the_last_good_one_flies_and_boot
         .map(|s| s.state)
         .collect();
     assert!(!states.contains(&FlightState::Failsafe), "{states:?}");
+    // Telemetry said so: no refusal, then v2's, then v3's, to the last sample (in that
+    // order; the flight may take off after either refusal).
+    let refused = |v| {
+        Some(ModelRefusal {
+            version: Some(v),
+            kind: RefusalKind::LoadFailed,
+        })
+    };
+    let seen: Vec<_> = flight
+        .telemetry
+        .iter()
+        .map(|s| s.model_status.refused)
+        .collect();
+    let rank = |r: &Option<ModelRefusal>| match r {
+        None => 0,
+        r if *r == refused(2) => 1,
+        r if *r == refused(3) => 2,
+        other => panic!("unexpected refusal {other:?}"),
+    };
+    assert!(
+        seen.windows(2).all(|w| rank(&w[0]) <= rank(&w[1])),
+        "{seen:?}"
+    );
+    assert_eq!(seen.last().copied().flatten(), refused(3), "{seen:?}");
     assert!(
         lines_with(&err1, "model ready")
             .iter()
@@ -165,7 +214,9 @@ fn a_signed_model_that_does_not_load_is_refused_the_last_good_one_flies_and_boot
             .expect("json");
     assert_eq!(trust["routes"]["e2e-install"]["version"], 3);
 
-    // Restarted with the registry still serving v3: boots v1 from the cache and flies it.
+    // Restarted with the registry still serving v3, once v1's manifest has expired: boots
+    // v1 from the cache and flies it, stale.
+    std::thread::sleep(expires.saturating_duration_since(Instant::now()) + Duration::from_secs(1));
     let (log2, err2) = (t.join("flight-2.mcap"), t.join("drone-2.log"));
     let child = fly(&log2, &err2, &["--max-steps", "8"]);
     let (st, out, _) = wait_output(child, FLIGHT_WAIT);
@@ -174,7 +225,37 @@ fn a_signed_model_that_does_not_load_is_refused_the_last_good_one_flies_and_boot
     assert_eq!(summary(&out)["steps"], 8);
     let l = wait_line(&err2, &["model ready", "version=1"], Duration::from_secs(1));
     assert!(l.contains("from_cache=true"), "{l}");
-    let flight = skylane_controller::read_flight_log(&log2).expect("flight log");
+    let flight = skylane_flight::read_flight_log(&log2).expect("flight log");
+    let id2 = flight.info.as_ref().expect("flight info").flight_id.clone();
     assert_eq!(flight.commands.len(), 8);
     assert!(flight.commands.iter().all(|(_, c)| c.model_sha256 == sha1));
+    let first = flight.commands[0].1.frame_seq as usize;
+    let stale: Vec<bool> = flight
+        .telemetry
+        .iter()
+        .skip(first)
+        .map(|s| s.model_status.stale)
+        .collect();
+    assert!(
+        !stale.is_empty() && stale.iter().all(|s| *s),
+        "stale: {stale:?}"
+    );
+    // The fleet report: the first flight's last refusal, the second flight stale.
+    std::thread::sleep(Duration::from_millis(500));
+    let rep = report(&tel_ep, &routes, &t.join("report"));
+    let flights = rep["flights"].as_array().expect("flights");
+    assert_eq!(flights.len(), 2, "{rep}");
+    let flight_of = |id: &str| {
+        flights
+            .iter()
+            .find(|f| f["flight_id"] == id)
+            .unwrap_or_else(|| panic!("no flight {id}: {rep}"))
+    };
+    let (first, second) = (flight_of(&id1), flight_of(&id2));
+    assert_eq!(second["model_status"]["stale"], true, "{second}");
+    assert_eq!(
+        first["model_status"]["refused"],
+        serde_json::json!({"version": 3, "kind": "load_failed"}),
+        "{first}"
+    );
 }

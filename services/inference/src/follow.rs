@@ -4,10 +4,9 @@
 //! registry ──zenoh──▶ Follower (skylane-registry: key list, signature, route, backbone,
 //!                     size, version, expiry, sha256) ──FollowEvent::Verified──▶ loader thread
 //! loader: Model::load_with_backbone (the backbone session is reused when the new head was
-//!         trained on the same backbone shape), then one probe frame; only a model that
-//!         answered it is committed (current.json: the last good model a restart boots)
-//!         ──Box<dyn FrameModel>──▶ InferenceService (swapped in between two frames
-//!         through its SwapHandle)
+//!         trained on the same backbone shape) ──Candidate──▶ InferenceService: between two
+//!         frames, on its serving thread, one probe frame; only a model that answered it is
+//!         committed (current.json: the last good model a restart boots) and swapped in
 //! ```
 //!
 //! The drone's own backbone is the default backbone of its model store (`$SKYLANE_HOME`);
@@ -24,7 +23,8 @@
 //! [`ModelFeed::status`] says where the model in use stands (stale, last refusal) for
 //! telemetry.
 
-use crate::model::{ArtifactModel, FrameModel};
+use crate::model::ArtifactModel;
+use crate::Candidate;
 use ed25519_dalek::VerifyingKey;
 use skylane_models::{Backbone, Model};
 use skylane_registry::follower::{
@@ -73,9 +73,6 @@ pub enum FollowError {
     Thread(String),
 }
 
-/// Value of every byte of the probe frame a new model must answer (mid grey).
-pub const PROBE_GREY: u8 = 128;
-
 /// Loads verified models, reusing the backbone session when the shape is the same.
 struct Loader {
     store: skylane_models::Store,
@@ -84,9 +81,8 @@ struct Loader {
 }
 
 impl Loader {
-    /// Loads `v` and runs one probe frame of the camera's size through it; the model
-    /// returned has not seen the probe (a GRU's window starts empty).
-    fn load(&mut self, v: &VerifiedModel) -> Result<Box<dyn FrameModel>, String> {
+    /// Loads `v` (the probe frame comes later, where it will fly).
+    fn load(&mut self, v: &VerifiedModel) -> Result<ArtifactModel, String> {
         let model = match &self.backbone {
             Some(b) if b.spec() == &v.model().backbone => {
                 Model::load_with_backbone(&v.dir, b.clone())
@@ -94,29 +90,70 @@ impl Loader {
             _ => Model::load_with_store(&v.dir, &self.store),
         }
         .map_err(|e| e.to_string())?;
-        let model = Arc::new(model);
-        let (w, h) = self.frame_size;
-        let probe = vec![PROBE_GREY; w as usize * h as usize * 3];
-        let yaw = ArtifactModel::new(model.clone(), self.frame_size)
-            .infer(0.0, w, h, &probe)
-            .map_err(|e| format!("probe frame: {e}"))?;
-        if !yaw.is_finite() {
-            return Err(format!(
-                "probe frame answered with a non-finite yaw ({yaw})"
-            ));
-        }
         self.backbone = Some(model.backbone().clone());
-        Ok(Box::new(
-            ArtifactModel::new(model, self.frame_size)
-                .with_registry_identity(v.sha256.clone(), v.version),
-        ))
+        Ok(ArtifactModel::new(Arc::new(model), self.frame_size)
+            .with_registry_identity(v.sha256.clone(), v.version))
     }
+}
+
+/// The follower's verdict on `pending` once its model answered (or failed) the probe
+/// frame: commit it as the last good model, or reject it. `flying` tracks what flies.
+fn verdict(
+    drone: String,
+    pending: Box<skylane_registry::PendingModel>,
+    flying: Arc<std::sync::Mutex<Option<(u64, String)>>>,
+    load_ms: f64,
+) -> crate::Verdict {
+    Box::new(move |outcome| {
+        let (version, sha256, from_cache) = (
+            pending.model().version,
+            pending.model().sha256.clone(),
+            pending.from_cache(),
+        );
+        let keeping = flying.lock().unwrap_or_else(|p| p.into_inner()).clone();
+        match outcome {
+            Ok(()) => {
+                match pending.commit() {
+                    Ok(true) => {}
+                    Ok(false) => return false, // a newer one is in use
+                    Err(e) => tracing::error!(
+                        drone = %drone,
+                        version,
+                        "model flies but is not the cached last good one: {e}"
+                    ),
+                }
+                tracing::info!(
+                    drone = %drone,
+                    version,
+                    sha256 = %sha256,
+                    from_cache,
+                    load_ms,
+                    "model ready (loaded, probe frame answered): flying it from the next frame"
+                );
+                *flying.lock().unwrap_or_else(|p| p.into_inner()) = Some((version, sha256));
+                true
+            }
+            Err(e) => {
+                let reason = pending.reject(e);
+                tracing::warn!(
+                    drone = %drone,
+                    version,
+                    sha256 = %sha256,
+                    from_cache,
+                    kind = reason.kind(),
+                    keeping = ?keeping,
+                    "model refused: it does not load: {reason}"
+                );
+                false
+            }
+        }
+    })
 }
 
 /// A running model feed: the registry follower and the loader behind it. Dropping it stops
 /// following (the model in use stays in the service).
 pub struct ModelFeed {
-    models: Option<mpsc::Receiver<Box<dyn FrameModel>>>,
+    models: Option<mpsc::Receiver<Candidate>>,
     backbone_sha256: String,
     // Declared last: dropped after the receiver, so the loader's sends fail and it ends.
     follower: Option<Follower>,
@@ -160,7 +197,7 @@ impl ModelFeed {
             fcfg.requery_interval = i;
         }
         let (events_tx, events_rx) = mpsc::channel::<FollowEvent>();
-        let (models_tx, models_rx) = mpsc::channel::<Box<dyn FrameModel>>();
+        let (models_tx, models_rx) = mpsc::channel::<Candidate>();
         let mut loader = Loader {
             store,
             frame_size: cfg.frame_size,
@@ -170,46 +207,33 @@ impl ModelFeed {
         let loader_thread = std::thread::Builder::new()
             .name("model-loader".into())
             .spawn(move || {
-                let mut running: Option<(u64, String)> = None;
+                let flying = Arc::new(std::sync::Mutex::new(None::<(u64, String)>));
                 for ev in events_rx {
                     match ev {
                         FollowEvent::Verified(pending) => {
-                            let (model, from_cache) =
-                                (pending.model().clone(), pending.from_cache());
                             let t0 = std::time::Instant::now();
-                            match loader.load(&model) {
+                            match loader.load(pending.model()) {
                                 Ok(m) => {
-                                    match pending.commit() {
-                                        Ok(true) => {}
-                                        Ok(false) => continue, // a newer one is in use
-                                        Err(e) => tracing::error!(
-                                            drone = %drone,
-                                            version = model.version,
-                                            "model flies but is not the cached last good one: {e}"
-                                        ),
-                                    }
-                                    tracing::info!(
-                                        drone = %drone,
-                                        version = model.version,
-                                        sha256 = %model.sha256,
-                                        from_cache,
-                                        load_ms = t0.elapsed().as_secs_f64() * 1e3,
-                                        "model ready (loaded, probe frame answered): swapping it in before the next frame"
-                                    );
-                                    running = Some((model.version, model.sha256.clone()));
-                                    if models_tx.send(m).is_err() {
+                                    let load_ms = t0.elapsed().as_secs_f64() * 1e3;
+                                    let v = verdict(drone.clone(), pending, flying.clone(), load_ms);
+                                    if models_tx.send(Candidate::new(Box::new(m), Some(v))).is_err() {
                                         return;
                                     }
                                 }
                                 Err(e) => {
+                                    let (version, sha256, from_cache) = (
+                                        pending.model().version,
+                                        pending.model().sha256.clone(),
+                                        pending.from_cache(),
+                                    );
                                     let reason = pending.reject(e);
                                     tracing::warn!(
                                         drone = %drone,
-                                        version = model.version,
-                                        sha256 = %model.sha256,
+                                        version,
+                                        sha256 = %sha256,
                                         from_cache,
                                         kind = reason.kind(),
-                                        keeping = ?running,
+                                        keeping = ?flying.lock().unwrap_or_else(|p| p.into_inner()),
                                         "model refused: it does not load: {reason}"
                                     );
                                 }
@@ -224,7 +248,7 @@ impl ModelFeed {
                             ?version,
                             ?sha256,
                             kind = reason.kind(),
-                            keeping = ?running,
+                            keeping = ?flying.lock().unwrap_or_else(|p| p.into_inner()),
                             "model refused: {reason}"
                         ),
                         FollowEvent::Stale {
@@ -281,9 +305,10 @@ impl ModelFeed {
         self.follower.as_ref().map(Follower::status_handle)
     }
 
-    /// Waits up to `timeout` for the next loaded model. `None` on timeout, or when the feed
-    /// has stopped or was handed to [`Self::forward_to`].
-    pub fn next_model(&self, timeout: Duration) -> Option<Box<dyn FrameModel>> {
+    /// Waits up to `timeout` for the next loaded model (fly it with
+    /// [`Candidate::try_fly`]). `None` on timeout, or when the feed has stopped or was
+    /// handed to [`Self::forward_to`].
+    pub fn next_model(&self, timeout: Duration) -> Option<Candidate> {
         self.models.as_ref()?.recv_timeout(timeout).ok()
     }
 

@@ -114,14 +114,73 @@ pub fn validate_frame(sample: &FrameSample, model_size: (u32, u32)) -> Result<()
     Ok(())
 }
 
-/// Hands a new model to a running service; it takes over between two frames.
+/// Value of every byte of the probe frame a new model must answer (mid grey).
+pub const PROBE_GREY: u8 = 128;
+
+/// Told whether a candidate answered its probe frame (`Err` says why not); returns whether
+/// to fly it (the registry follower's verdict: commit, or reject).
+pub type Verdict = Box<dyn FnOnce(Result<(), String>) -> bool + Send>;
+
+/// A loaded model that flies only once it has answered a probe frame.
+pub struct Candidate {
+    /// The model.
+    pub model: Box<dyn FrameModel>,
+    /// Told the probe's outcome; `None`: fly it if it answers.
+    pub verdict: Option<Verdict>,
+}
+
+impl std::fmt::Debug for Candidate {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Candidate")
+            .field("model", &self.model.sha256())
+            .field("verdict", &self.verdict.is_some())
+            .finish()
+    }
+}
+
+/// Runs one probe frame (every byte [`PROBE_GREY`], the model's input size) through
+/// `model`; `Ok` when it answers with a finite yaw. The model is reset afterwards (a GRU's
+/// window does not keep the probe).
+pub fn probe(model: &mut dyn FrameModel) -> Result<(), String> {
+    let (w, h) = model.input_size();
+    let frame = vec![PROBE_GREY; w as usize * h as usize * 3];
+    let r = match model.infer(0.0, w, h, &frame) {
+        Ok(y) if y.is_finite() => Ok(()),
+        Ok(y) => Err(format!("probe frame answered with a non-finite yaw ({y})")),
+        Err(e) => Err(format!("probe frame: {e}")),
+    };
+    model.reset();
+    r
+}
+
+impl Candidate {
+    /// A candidate with a verdict to tell.
+    pub fn new(model: Box<dyn FrameModel>, verdict: Option<Verdict>) -> Self {
+        Self { model, verdict }
+    }
+
+    /// Probes the model, tells the verdict, and returns the model when it may fly.
+    pub fn try_fly(self) -> Option<Box<dyn FrameModel>> {
+        let mut model = self.model;
+        let outcome = probe(model.as_mut());
+        let fly = match self.verdict {
+            Some(v) => v(outcome.clone()),
+            None => outcome.is_ok(),
+        };
+        (fly && outcome.is_ok()).then_some(model)
+    }
+}
+
+/// Hands a new model to a running service; it takes over between two frames, once it has
+/// answered its probe frame there (on the serving thread, right after a command went out:
+/// nothing else runs the model meanwhile).
 #[derive(Debug, Clone)]
-pub struct SwapHandle(mpsc::Sender<Box<dyn FrameModel>>);
+pub struct SwapHandle(mpsc::Sender<Candidate>);
 
 impl SwapHandle {
-    /// Queues `model`; returns it back if the service has stopped.
-    pub fn swap(&self, model: Box<dyn FrameModel>) -> Result<(), Box<dyn FrameModel>> {
-        self.0.send(model).map_err(|e| e.0)
+    /// Queues `candidate`; returns it back if the service has stopped.
+    pub fn swap(&self, candidate: Candidate) -> Result<(), Candidate> {
+        self.0.send(candidate).map_err(|e| e.0)
     }
 }
 
@@ -142,8 +201,8 @@ pub struct InferenceService {
     frames: FrameReceiver,
     commands: CommandSender,
     model: Box<dyn FrameModel>,
-    swaps_rx: mpsc::Receiver<Box<dyn FrameModel>>,
-    swaps_tx: mpsc::Sender<Box<dyn FrameModel>>,
+    swaps_rx: mpsc::Receiver<Candidate>,
+    swaps_tx: mpsc::Sender<Candidate>,
     stats: ServiceStats,
     /// Where the followed model stands (stale, last refusal), sent with every command.
     status: Option<skylane_registry::StatusHandle>,
@@ -204,14 +263,18 @@ impl InferenceService {
     }
 
     fn apply_swaps(&mut self) {
-        while let Ok(m) = self.swaps_rx.try_recv() {
-            tracing::info!(from = self.model.sha256(), to = m.sha256(), "model swapped");
-            self.model = m;
-            self.stats.swaps += 1;
+        while let Ok(c) = self.swaps_rx.try_recv() {
+            let to = c.model.sha256().to_string();
+            if let Some(m) = c.try_fly() {
+                tracing::info!(from = self.model.sha256(), to, "model swapped");
+                self.model = m;
+                self.stats.swaps += 1;
+            }
         }
     }
 
-    /// Answers one frame if one arrives within `timeout`; `Ok(false)` on timeout.
+    /// Answers one frame if one arrives within `timeout`; `Ok(false)` on timeout. New
+    /// models queued on the [`SwapHandle`] are probed and swapped in after it.
     pub fn serve_one(&mut self, timeout: Duration) -> Result<bool, InferenceError> {
         let Some(mut sample) = self.frames.wait(&self.node, timeout)? else {
             return Ok(false);
@@ -221,12 +284,17 @@ impl InferenceService {
         while let Some(newer) = self.frames.try_receive()? {
             sample = newer;
         }
+        let r = self.answer(sample);
         self.apply_swaps();
+        r.map(|()| true)
+    }
+
+    fn answer(&mut self, sample: FrameSample) -> Result<(), InferenceError> {
         let seq = sample.user_header().seq;
         if let Err(why) = validate_frame(&sample, self.model.input_size()) {
             self.stats.refused += 1;
             tracing::warn!(seq, %why, "frame refused");
-            return Ok(true);
+            return Ok(());
         }
         let t0 = Instant::now();
         let h = *sample.user_header();
@@ -238,7 +306,7 @@ impl InferenceService {
             Err(e) => {
                 self.stats.refused += 1;
                 tracing::warn!(seq, error = %e, "model failed on a frame");
-                return Ok(true);
+                return Ok(());
             }
         };
         drop(sample);
@@ -256,7 +324,7 @@ impl InferenceService {
         };
         self.commands.send(msg)?;
         self.stats.answered += 1;
-        Ok(true)
+        Ok(())
     }
 
     /// Serves frames until SIGINT/SIGTERM. Returns the counters.

@@ -113,8 +113,15 @@ fn run(a: Args) -> Result<()> {
             .context("following the registry")?;
             let t0 = Instant::now();
             let first = loop {
-                if let Some(m) = f.next_model(WAITING_REPORT) {
-                    break m;
+                // The first model answers its probe frame here (nothing flies yet); one
+                // that does not is refused and the wait goes on.
+                match f
+                    .next_model(WAITING_REPORT)
+                    .map(skylane_inference::Candidate::try_fly)
+                {
+                    Some(Some(m)) => break m,
+                    Some(None) => continue,
+                    None => {}
                 }
                 tracing::info!(
                     route = %route,

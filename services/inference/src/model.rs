@@ -26,6 +26,8 @@ pub trait FrameModel: Send {
     }
     /// The frame size it takes: (width, height).
     fn input_size(&self) -> (u32, u32);
+    /// Forgets the frames seen so far (a GRU's window), as at the start of a flight.
+    fn reset(&mut self) {}
     /// The relative yaw (radians) for one RGB8 frame captured at flight time `time_s`,
     /// `width * height * 3` bytes read in place from shared memory (the network's input
     /// conversion is the only copy). A GRU's window is kept by this time, so frames the
@@ -100,6 +102,9 @@ impl FrameModel for ArtifactModel {
     }
     fn input_size(&self) -> (u32, u32) {
         self.frame
+    }
+    fn reset(&mut self) {
+        self.policy.reset();
     }
     fn infer(
         &mut self,

@@ -33,7 +33,7 @@ pub mod trust;
 
 pub use error::{ArchiveError, KeyError, KeyListError, ManifestError, StoreError};
 pub use follower::{
-    FollowEvent, Follower, FollowerConfig, ModelStatus, PendingModel, RefusalRecord, StatusHandle,
+    FollowEvent, FollowStatus, Follower, FollowerConfig, PendingModel, RefusalRecord, StatusHandle,
     VerifiedModel,
 };
 pub use manifest::{ManifestBody, SignedManifest};
