@@ -27,7 +27,7 @@ struct Args {
     /// Follow this route's model in the registry (needs --public-key and --cache).
     #[arg(long, requires_all = ["public_key", "cache"])]
     route: Option<String>,
-    /// The fleet's public key (fleet.pub, or the key folder).
+    /// The fleet's root public key (root.pub, or the key folder holding it).
     #[arg(long)]
     public_key: Option<PathBuf>,
     /// Folder of the last good model (per drone); the drone starts from it with the
@@ -113,8 +113,15 @@ fn run(a: Args) -> Result<()> {
             .context("following the registry")?;
             let t0 = Instant::now();
             let first = loop {
-                if let Some(m) = f.next_model(WAITING_REPORT) {
-                    break m;
+                // The first model answers its probe frame here (nothing flies yet); one
+                // that does not is refused and the wait goes on.
+                match f
+                    .next_model(WAITING_REPORT)
+                    .map(skylane_inference::Candidate::try_fly)
+                {
+                    Some(Some(m)) => break m,
+                    Some(None) => continue,
+                    None => {}
                 }
                 tracing::info!(
                     route = %route,
@@ -145,6 +152,9 @@ fn run(a: Args) -> Result<()> {
     if let Some(f) = feed.as_mut() {
         f.forward_to(svc.swap_handle())
             .context("handing new models to the service")?;
+        if let Some(status) = f.status_handle() {
+            svc.report_status(status);
+        }
     }
     let stats = svc.run().context("serving")?;
     tracing::info!(
