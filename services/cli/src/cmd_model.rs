@@ -50,7 +50,8 @@ pub enum BackboneCmd {
         /// Bins of each activation's histogram.
         #[arg(long, default_value_t = skylane_models::calibrate::DEFAULT_HISTOGRAM_BINS)]
         bins: usize,
-        /// 8-bit type of the activations (u8 is what ONNX Runtime's x86 kernels run fastest).
+        /// 8-bit type of the activations: u8 (post-ReLU tensors at zero point 0) or s8 (as fast
+        /// with ONNX Runtime 1.32 on x86, measured: models/BENCHMARK.md).
         #[arg(long, default_value = "u8")]
         activations: skylane_models::int8::ActivationType,
         /// The fp32 backbone to quantize: sha256, id or fp32 (the default backbone).
