@@ -40,7 +40,8 @@ pub struct ReproduceArgs {
     /// Camera and backbone input height (default 72; the paper's is 288).
     #[arg(long)]
     pub height: Option<u32>,
-    /// The backbone's sha256 in the model store (default: the store's default backbone).
+    /// The backbone: `int8`, `fp32`, an id or a sha256 in the model store (default: the
+    /// store's default, fp32 VGG-16). `int8` needs `skylane backbone quantize` first.
     #[arg(long)]
     pub backbone: Option<String>,
     /// Training epochs (default 100, as in the paper).

@@ -94,7 +94,8 @@ pub struct Settings {
     pub width: u32,
     /// Camera and backbone input height, pixels.
     pub height: u32,
-    /// The backbone: `None` for the store's default, else its sha256.
+    /// The backbone: `None` for the store's default (fp32), else a selector
+    /// (`int8`, `fp32`, an id or a sha256; see `Store::resolve_backbone`).
     pub backbone: Option<String>,
     /// Training epochs.
     pub epochs: usize,
@@ -434,10 +435,10 @@ pub fn run(
         .map_or(0, |d| d.as_secs());
     let store = Store::from_env();
     let stored = match &s.backbone {
-        Some(sha) => store.backbone(sha)?,
+        Some(sel) => store.resolve_backbone(sel)?,
         None => store.default_backbone()?,
     };
-    let backbone_id = skylane_models::store::load_stored(&stored)?.meta.id;
+    let backbone_id = store.backbone_info(&stored)?.id;
     let key = config_key(s.width, s.height, &backbone_id);
     let mut inv = Invocation {
         started_unix_s,
