@@ -188,6 +188,9 @@ pub fn config_key(width: u32, height: u32, backbone_id: &str) -> String {
 /// One invocation of `reproduce` on a configuration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Invocation {
+    /// Its command line.
+    #[serde(default)]
+    pub command: String,
     /// When it started, seconds since the Unix epoch.
     pub started_unix_s: u64,
     /// Wall time, seconds.
@@ -441,6 +444,7 @@ pub fn run(
     let backbone_id = store.backbone_info(&stored)?.id;
     let key = config_key(s.width, s.height, &backbone_id);
     let mut inv = Invocation {
+        command: command.to_string(),
         started_unix_s,
         wall_s: 0.0,
         collected: 0,
@@ -449,19 +453,19 @@ pub fn run(
     };
     let routes = routes(s, routes_dir, work)?;
     let mut rows = Vec::new();
-    // A record written before the work, so an interrupted run still shows on the page.
-    let mut record = match read_json::<RunRecord>(&work.run_record(&key)) {
-        Ok(r) if r.settings == *s => r,
-        _ => RunRecord {
-            key: key.clone(),
-            settings: s.clone(),
-            command: command.to_string(),
-            backbone_id: backbone_id.clone(),
-            backbone_sha256: stored.sha256.clone(),
-            routes: Vec::new(),
-            invocations: Vec::new(),
-        },
-    };
+    // The configuration's record: the latest settings and command; every invocation's work
+    // and wall time is kept (also of earlier invocations with other settings, e.g. a part
+    // of the routes), so the page's wall time is the whole cost of its figures.
+    let mut record = read_json::<RunRecord>(&work.run_record(&key)).unwrap_or(RunRecord {
+        key: key.clone(),
+        settings: s.clone(),
+        command: command.to_string(),
+        backbone_id: backbone_id.clone(),
+        backbone_sha256: stored.sha256.clone(),
+        routes: Vec::new(),
+        invocations: Vec::new(),
+    });
+    record.settings = s.clone();
     record.command = command.to_string();
     let cell_count = routes.len() * s.heads.len();
     let mut cell = 0usize;

@@ -143,8 +143,9 @@ fn section(s: &mut String, work: &Work, rec: &RunRecord, page_dir: &Path) -> Res
     );
     let _ = writeln!(
         s,
-        "Wall time on this machine: {} over {} invocation(s) (collection, features, training and \
-         flights; a second invocation reuses what is current).\n",
+        "Wall time on this machine (2 shared cores): {} over {} invocation(s) of `reproduce` for \
+         this configuration (collection, features, training and flights; an invocation reuses what \
+         is current).\n",
         minutes(wall),
         rec.invocations.len()
     );
