@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
-"""Reference timing for `skylane bench model`: runs an ONNX graph (the one skylane wrote for
-its backbone, same weights) with onnxruntime from Python and prints one JSON line.
+"""Reference timing for `skylane bench model`: runs an ONNX graph (the bytes skylane wrote for
+its fp32 or INT8 backbone) with onnxruntime from Python and prints one JSON line.
 
     python3 models/bench/ort_reference.py GRAPH.onnx --batch 8 --iters 5 --threads 2
 
@@ -44,6 +44,7 @@ def main() -> None:
         out = sess.run(None, {inp.name: x})[0]
         times.append(time.perf_counter() - t0)
     med = statistics.median(times)
+    best = min(times)
     print(json.dumps({
         "onnxruntime": ort.__version__,
         "batch": a.batch,
@@ -52,6 +53,8 @@ def main() -> None:
         "iters": a.iters,
         "ms_per_batch": med * 1e3,
         "ms_per_frame": med * 1e3 / a.batch,
+        "ms_per_frame_min": best * 1e3 / a.batch,
+        "ms_per_frame_runs": [t * 1e3 / a.batch for t in times],
         "output_sum": float(out.astype(np.float64).sum()),
         "output_shape": list(out.shape),
     }))

@@ -109,6 +109,10 @@ pub struct DroneArgs {
     /// Log one camera frame in this many to the flight log (0: none).
     #[arg(long)]
     pub image_every: Option<u64>,
+    /// The drone's backbone: fp32, int8, an id or a sha256 (default: the model store's
+    /// default, fp32). Its inference refuses models trained on another.
+    #[arg(long)]
+    pub backbone: Option<String>,
 }
 
 /// Where a following drone's pieces come from, after flags and fleet.toml.
@@ -225,6 +229,10 @@ pub fn run(a: DroneArgs) -> Result<()> {
         "--frame-height".into(),
         a.height.to_string().into(),
     ];
+    if let Some(b) = &a.backbone {
+        inf.push("--backbone".into());
+        inf.push(b.into());
+    }
     match (&a.model, &follow) {
         (Some(m), _) => {
             inf.push("--model".into());

@@ -30,7 +30,7 @@ pub struct Args {
     /// Follow this route's model in the registry (needs --public-key and --cache).
     #[arg(long, requires_all = ["public_key", "cache"])]
     route: Option<String>,
-    /// The fleet's public key (fleet.pub, or the key folder).
+    /// The fleet's root public key (root.pub, or the key folder holding it).
     #[arg(long)]
     public_key: Option<PathBuf>,
     /// Folder of the last good model (per drone); the drone starts from it with the
@@ -40,9 +40,11 @@ pub struct Args {
     /// Zenoh, to reach the registry (default identity with --certs: the drone id).
     #[command(flatten)]
     zenoh: ZenohArgs,
-    /// This drone's backbone sha256 (default: the model store's default backbone).
-    #[arg(long)]
-    backbone_sha256: Option<String>,
+    /// This drone's backbone: sha256, id, int8 (the INT8 backbone of the store's default)
+    /// or fp32 (default: the model store's default backbone). A model trained on another
+    /// is refused, from the registry and as --model.
+    #[arg(long, visible_alias = "backbone-sha256")]
+    backbone: Option<String>,
     /// Manifest re-query interval, milliseconds (catches missed announcements).
     #[arg(long)]
     requery_ms: Option<u64>,
@@ -63,7 +65,8 @@ pub fn run(a: Args) -> Result<()> {
     // Keeps following (and swapping in new versions) while the service runs.
     let mut feed = None;
     let model = match (&a.model, &a.route) {
-        (Some(dir), _) => skylane_inference::load_model(dir, frame).context("loading the model")?,
+        (Some(dir), _) => skylane_inference::load_model_on(dir, frame, a.backbone.as_deref())
+            .context("loading the model")?,
         (None, Some(route)) => {
             let (Some(pk), Some(cache)) = (&a.public_key, &a.cache) else {
                 bail!("--route needs --public-key and --cache");
@@ -77,7 +80,7 @@ pub fn run(a: Args) -> Result<()> {
                     route: route.clone(),
                     public_key,
                     cache_dir: cache.clone(),
-                    backbone_sha256: a.backbone_sha256.clone(),
+                    backbone_sha256: a.backbone.clone(),
                     frame_size: frame,
                     requery_interval: a.requery_ms.map(Duration::from_millis),
                 },
@@ -87,8 +90,15 @@ pub fn run(a: Args) -> Result<()> {
             .context("following the registry")?;
             let t0 = Instant::now();
             let first = loop {
-                if let Some(m) = f.next_model(WAITING_REPORT) {
-                    break m;
+                // The first model answers its probe frame here (nothing flies yet); one
+                // that does not is refused and the wait goes on.
+                match f
+                    .next_model(WAITING_REPORT)
+                    .map(skylane_inference::Candidate::try_fly)
+                {
+                    Some(Some(m)) => break m,
+                    Some(None) => continue,
+                    None => {}
                 }
                 tracing::info!(
                     route = %route,
@@ -119,6 +129,9 @@ pub fn run(a: Args) -> Result<()> {
     if let Some(f) = feed.as_mut() {
         f.forward_to(svc.swap_handle())
             .context("handing new models to the service")?;
+        if let Some(status) = f.status_handle() {
+            svc.report_status(status);
+        }
     }
     let stats = svc.run().context("serving")?;
     tracing::info!(

@@ -1,27 +1,37 @@
 //! Model following: the drone's inference service takes its model from the ground registry.
 //!
 //! ```text
-//! registry ──zenoh──▶ Follower (skylane-registry: signature, route, backbone, size, sha256,
-//!                     last good model cached on disk) ──FollowEvent──▶ loader thread
+//! registry ──zenoh──▶ Follower (skylane-registry: key list, signature, route, backbone,
+//!                     size, version, expiry, sha256) ──FollowEvent::Verified──▶ loader thread
 //! loader: Model::load_with_backbone (the backbone session is reused when the new head was
-//!         trained on the same backbone shape) ──Box<dyn FrameModel>──▶ InferenceService
-//!         (swapped in between two frames through its SwapHandle)
+//!         trained on the same backbone shape) ──Candidate──▶ InferenceService: between two
+//!         frames, on its serving thread, one probe frame; only a model that answered it is
+//!         committed (current.json: the last good model a restart boots) and swapped in
 //! ```
 //!
-//! The drone's own backbone is the default backbone of its model store (`$SKYLANE_HOME`);
-//! a model trained on another is refused before a byte of it is fetched. At start the last
+//! The drone's own backbone is the one it is started with (`--backbone`: fp32, int8, an id
+//! or a sha256), by default the default backbone of its model store (`$SKYLANE_HOME`); a
+//! model trained on another (an fp32 model on an INT8 drone, or the reverse) is refused
+//! before a byte of it is fetched. At start the last
 //! good model comes from the cache folder, so a drone flies with the registry down. The
 //! model answers under the registry's identity ([`ArtifactModel::with_registry_identity`]):
 //! every yaw command, and so every telemetry sample, carries the artifact sha256 and the
 //! registry version it was computed with — the proof that an update took.
 //!
-//! A model that passes the registry's checks but does not load here (a corrupt head file in
-//! the right archive, say) is refused by the loader; the model in use stays.
+//! A model that passes the registry's checks but does not load here, or does not answer a
+//! probe frame with a finite yaw (a corrupt head file in the right archive, a head whose
+//! shape is not its manifest's), is rejected: the follower remembers it as refused
+//! (`load_failed`), the model in use stays, and the cache keeps the last good model.
+//! [`ModelFeed::status`] says where the model in use stands (stale, last refusal) for
+//! telemetry.
 
-use crate::model::{ArtifactModel, FrameModel};
+use crate::model::ArtifactModel;
+use crate::Candidate;
 use ed25519_dalek::VerifyingKey;
 use skylane_models::{Backbone, Model};
-use skylane_registry::follower::{FollowEvent, Follower, FollowerConfig, VerifiedModel};
+use skylane_registry::follower::{
+    FollowEvent, FollowStatus, Follower, FollowerConfig, StatusHandle, VerifiedModel,
+};
 use std::path::PathBuf;
 use std::sync::mpsc;
 use std::sync::Arc;
@@ -35,11 +45,13 @@ pub struct FollowConfig {
     pub drone_id: String,
     /// The route assigned to the drone.
     pub route: String,
-    /// The fleet's public key.
+    /// The fleet's root public key.
     pub public_key: VerifyingKey,
     /// Folder of the last good model (per drone).
     pub cache_dir: PathBuf,
-    /// The drone's backbone sha256; `None`: the model store's default backbone.
+    /// The drone's backbone: a sha256 or another selector of
+    /// [`skylane_models::Store::resolve_backbone`] (`int8`, `fp32`, an id); `None`: the
+    /// model store's default backbone. Models trained on another are refused.
     pub backbone_sha256: Option<String>,
     /// Camera frame size (width, height) the models answer.
     pub frame_size: (u32, u32),
@@ -73,29 +85,79 @@ struct Loader {
 }
 
 impl Loader {
-    fn load(
-        &mut self,
-        v: &VerifiedModel,
-    ) -> Result<Box<dyn FrameModel>, skylane_models::ModelError> {
+    /// Loads `v` (the probe frame comes later, where it will fly).
+    fn load(&mut self, v: &VerifiedModel) -> Result<ArtifactModel, String> {
         let model = match &self.backbone {
             Some(b) if b.spec() == &v.model().backbone => {
-                Model::load_with_backbone(&v.dir, b.clone())?
+                Model::load_with_backbone(&v.dir, b.clone())
             }
-            _ => Model::load_with_store(&v.dir, &self.store)?,
-        };
-        let model = Arc::new(model);
+            _ => Model::load_with_store(&v.dir, &self.store),
+        }
+        .map_err(|e| e.to_string())?;
         self.backbone = Some(model.backbone().clone());
-        Ok(Box::new(
-            ArtifactModel::new(model, self.frame_size)
-                .with_registry_identity(v.sha256.clone(), v.version),
-        ))
+        Ok(ArtifactModel::new(Arc::new(model), self.frame_size)
+            .with_registry_identity(v.sha256.clone(), v.version))
     }
+}
+
+/// The follower's verdict on `pending` once its model answered (or failed) the probe
+/// frame: commit it as the last good model, or reject it. `flying` tracks what flies.
+fn verdict(
+    drone: String,
+    pending: Box<skylane_registry::PendingModel>,
+    flying: Arc<std::sync::Mutex<Option<(u64, String)>>>,
+    load_ms: f64,
+) -> crate::Verdict {
+    Box::new(move |outcome| {
+        let (version, sha256, from_cache) = (
+            pending.model().version,
+            pending.model().sha256.clone(),
+            pending.from_cache(),
+        );
+        let keeping = flying.lock().unwrap_or_else(|p| p.into_inner()).clone();
+        match outcome {
+            Ok(()) => {
+                match pending.commit() {
+                    Ok(true) => {}
+                    Ok(false) => return false, // a newer one is in use
+                    Err(e) => tracing::error!(
+                        drone = %drone,
+                        version,
+                        "model flies but is not the cached last good one: {e}"
+                    ),
+                }
+                tracing::info!(
+                    drone = %drone,
+                    version,
+                    sha256 = %sha256,
+                    from_cache,
+                    load_ms,
+                    "model ready (loaded, probe frame answered): flying it from the next frame"
+                );
+                *flying.lock().unwrap_or_else(|p| p.into_inner()) = Some((version, sha256));
+                true
+            }
+            Err(e) => {
+                let reason = pending.reject(e);
+                tracing::warn!(
+                    drone = %drone,
+                    version,
+                    sha256 = %sha256,
+                    from_cache,
+                    kind = reason.kind(),
+                    keeping = ?keeping,
+                    "model refused: it does not load: {reason}"
+                );
+                false
+            }
+        }
+    })
 }
 
 /// A running model feed: the registry follower and the loader behind it. Dropping it stops
 /// following (the model in use stays in the service).
 pub struct ModelFeed {
-    models: Option<mpsc::Receiver<Box<dyn FrameModel>>>,
+    models: Option<mpsc::Receiver<Candidate>>,
     backbone_sha256: String,
     // Declared last: dropped after the receiver, so the loader's sends fail and it ends.
     follower: Option<Follower>,
@@ -123,7 +185,7 @@ impl ModelFeed {
         store: skylane_models::Store,
     ) -> Result<Self, FollowError> {
         let backbone_sha256 = match &cfg.backbone_sha256 {
-            Some(s) => store.backbone(s)?.sha256,
+            Some(s) => store.resolve_backbone(s)?.sha256,
             None => store.default_backbone()?.sha256,
         };
         let session = zenoh::open(zenoh)
@@ -139,7 +201,7 @@ impl ModelFeed {
             fcfg.requery_interval = i;
         }
         let (events_tx, events_rx) = mpsc::channel::<FollowEvent>();
-        let (models_tx, models_rx) = mpsc::channel::<Box<dyn FrameModel>>();
+        let (models_tx, models_rx) = mpsc::channel::<Candidate>();
         let mut loader = Loader {
             store,
             frame_size: cfg.frame_size,
@@ -149,33 +211,36 @@ impl ModelFeed {
         let loader_thread = std::thread::Builder::new()
             .name("model-loader".into())
             .spawn(move || {
-                let mut running: Option<(u64, String)> = None;
+                let flying = Arc::new(std::sync::Mutex::new(None::<(u64, String)>));
                 for ev in events_rx {
                     match ev {
-                        FollowEvent::Installed { model, from_cache } => {
+                        FollowEvent::Verified(pending) => {
                             let t0 = std::time::Instant::now();
-                            match loader.load(&model) {
+                            match loader.load(pending.model()) {
                                 Ok(m) => {
-                                    tracing::info!(
-                                        drone = %drone,
-                                        version = model.version,
-                                        sha256 = %model.sha256,
-                                        from_cache,
-                                        load_ms = t0.elapsed().as_secs_f64() * 1e3,
-                                        "model ready: swapping it in before the next frame"
-                                    );
-                                    running = Some((model.version, model.sha256.clone()));
-                                    if models_tx.send(m).is_err() {
+                                    let load_ms = t0.elapsed().as_secs_f64() * 1e3;
+                                    let v = verdict(drone.clone(), pending, flying.clone(), load_ms);
+                                    if models_tx.send(Candidate::new(Box::new(m), Some(v))).is_err() {
                                         return;
                                     }
                                 }
-                                Err(e) => tracing::warn!(
-                                    drone = %drone,
-                                    version = model.version,
-                                    sha256 = %model.sha256,
-                                    keeping = ?running,
-                                    "model refused: it does not load: {e}"
-                                ),
+                                Err(e) => {
+                                    let (version, sha256, from_cache) = (
+                                        pending.model().version,
+                                        pending.model().sha256.clone(),
+                                        pending.from_cache(),
+                                    );
+                                    let reason = pending.reject(e);
+                                    tracing::warn!(
+                                        drone = %drone,
+                                        version,
+                                        sha256 = %sha256,
+                                        from_cache,
+                                        kind = reason.kind(),
+                                        keeping = ?flying.lock().unwrap_or_else(|p| p.into_inner()),
+                                        "model refused: it does not load: {reason}"
+                                    );
+                                }
                             }
                         }
                         FollowEvent::Refused {
@@ -186,8 +251,18 @@ impl ModelFeed {
                             drone = %drone,
                             ?version,
                             ?sha256,
-                            keeping = ?running,
+                            kind = reason.kind(),
+                            keeping = ?flying.lock().unwrap_or_else(|p| p.into_inner()),
                             "model refused: {reason}"
+                        ),
+                        FollowEvent::Stale {
+                            version,
+                            valid_until_unix_s,
+                        } => tracing::warn!(
+                            drone = %drone,
+                            version,
+                            valid_until_unix_s,
+                            "model_stale: the model in use is past its manifest's (or key list's) expiry; flying on"
                         ),
                     }
                 }
@@ -216,14 +291,28 @@ impl ModelFeed {
         &self.backbone_sha256
     }
 
-    /// The model the follower has installed last (verified, maybe not yet loaded).
+    /// The last good model: the last one that loaded and answered its probe frame.
     pub fn installed(&self) -> Option<VerifiedModel> {
         self.follower.as_ref().and_then(Follower::current)
     }
 
-    /// Waits up to `timeout` for the next loaded model. `None` on timeout, or when the feed
-    /// has stopped or was handed to [`Self::forward_to`].
-    pub fn next_model(&self, timeout: Duration) -> Option<Box<dyn FrameModel>> {
+    /// Where the model in use stands (stale, last refusal).
+    pub fn status(&self) -> FollowStatus {
+        self.follower
+            .as_ref()
+            .map(Follower::status)
+            .unwrap_or_default()
+    }
+
+    /// A handle that reads [`Self::status`] from another thread (the service's).
+    pub fn status_handle(&self) -> Option<StatusHandle> {
+        self.follower.as_ref().map(Follower::status_handle)
+    }
+
+    /// Waits up to `timeout` for the next loaded model (fly it with
+    /// [`Candidate::try_fly`]). `None` on timeout, or when the feed has stopped or was
+    /// handed to [`Self::forward_to`].
+    pub fn next_model(&self, timeout: Duration) -> Option<Candidate> {
         self.models.as_ref()?.recv_timeout(timeout).ok()
     }
 
