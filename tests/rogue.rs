@@ -113,6 +113,8 @@ fn main() -> std::process::ExitCode {
                 let h = heard.clone();
                 let _eavesdrop = s
                     .declare_subscriber(skylane_core::keys::TELEMETRY_ALL)
+                    // What the router lets through, not this process's own forged puts.
+                    .allowed_origin(zenoh::sample::Locality::Remote)
                     .callback(move |_| {
                         h.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                     })

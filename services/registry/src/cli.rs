@@ -11,7 +11,6 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use skylane_registry::defaults::POLL_INTERVAL;
 use skylane_registry::follower::{FollowEvent, Follower, FollowerConfig};
-use skylane_registry::defaults::POLL_INTERVAL as DEFAULT_POLL_INTERVAL;
 use skylane_registry::service::{self, ServiceConfig};
 use skylane_registry::signing::load_verifying_key;
 use skylane_zenoh::defaults::{OPERATOR_ID, REGISTRY_ID};

@@ -127,7 +127,9 @@ impl FlightTracker {
 
     /// Takes one sample.
     pub fn push(&mut self, s: &TelemetrySample) -> Pushed {
-        if s.seq >= self.next_seq {
+        // `next_seq` saturates at the largest sequence number: that one, once taken, is a
+        // duplicate like any other already seen.
+        if s.seq >= self.next_seq && self.last_seq != Some(s.seq) {
             if s.seq - self.next_seq > MAX_SEQ_JUMP {
                 return Pushed::Implausible;
             }
