@@ -10,6 +10,10 @@
 //!    registry and verifies it; its controller flies the simulator and reports telemetry);
 //! 6. prints the fleet report and where the JSON, Markdown and route plot are.
 //!
+//! Before the drones take off it prints the operator's dashboard (`http://`) and the
+//! Foxglove feed (`ws://`); both stay up to the end of the flights, and with
+//! `--keep-running S` for S seconds after the report.
+//!
 //! Everything is written under the work folder (default: a fresh folder in the system's
 //! temporary directory); backbone features are cached in the model store as usual.
 
@@ -71,6 +75,41 @@ pub struct DemoArgs {
     /// Camera and backbone input height, pixels (the paper: 288).
     #[arg(long, default_value_t = 72)]
     pub height: u32,
+    /// The operator's dashboard address (a free port instead when this one is taken).
+    #[arg(long, default_value = skylane_telemetry::defaults::HTTP_ADDR)]
+    pub http: String,
+    /// The Foxglove feed's address (a free port instead when this one is taken).
+    #[arg(long, default_value = skylane_telemetry::defaults::FOXGLOVE_ADDR)]
+    pub foxglove: String,
+    /// Keep the ground services (the dashboard and the Foxglove feed) up this many seconds
+    /// after the report (Ctrl-C ends the wait).
+    #[arg(long, default_value_t = 0)]
+    pub keep_running: u64,
+}
+
+/// `want` if it can be listened on now, else a free port on the same host.
+fn listen_addr(want: &str) -> Result<std::net::SocketAddr> {
+    let a: std::net::SocketAddr = want
+        .parse()
+        .with_context(|| format!("{want:?}: expected HOST:PORT"))?;
+    if std::net::TcpListener::bind(a).is_ok() {
+        return Ok(a);
+    }
+    let l = std::net::TcpListener::bind((a.ip(), 0))
+        .with_context(|| format!("finding a free port on {}", a.ip()))?;
+    Ok(l.local_addr()?)
+}
+
+/// Waits up to `limit` until something listens on `a`.
+fn wait_listening(a: std::net::SocketAddr, limit: Duration) -> bool {
+    let t = Instant::now();
+    while t.elapsed() < limit {
+        if std::net::TcpStream::connect_timeout(&a, Duration::from_millis(200)).is_ok() {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    false
 }
 
 fn unix_s() -> u64 {
@@ -161,16 +200,19 @@ fn write_fleet(
     keys: &Path,
     routes: &Path,
     drones: usize,
+    live: (std::net::SocketAddr, std::net::SocketAddr),
 ) -> Result<(PathBuf, FleetConfig)> {
     let q = |p: &Path| serde_json::to_string(&p.display().to_string()).unwrap_or_default();
     let mut text = format!(
-        "# Written by `skylane demo`.\n[keys]\ndir = {}\n\n[zenoh]\nregistry = \"{}\"\ntelemetry = \"{}\"\n\n[registry]\nstore = {}\n\n[telemetry]\nstate_dir = {}\nroutes_dir = {}\n",
+        "# Written by `skylane demo`.\n[keys]\ndir = {}\n\n[zenoh]\nregistry = \"{}\"\ntelemetry = \"{}\"\n\n[registry]\nstore = {}\n\n[telemetry]\nstate_dir = {}\nroutes_dir = {}\nhttp = \"{}\"\nfoxglove = \"{}\"\n",
         q(keys),
         free_endpoint()?,
         free_endpoint()?,
         q(&work.join("registry")),
         q(&work.join("telemetry")),
         q(routes),
+        live.0,
+        live.1,
     );
     for i in 1..=drones {
         text.push_str(&format!(
@@ -326,7 +368,8 @@ pub fn run(a: DemoArgs) -> Result<()> {
 
     // 4. Publish.
     step(4, "publishing the model to the registry, signed");
-    let (fleet_file, fleet) = write_fleet(&work, &keys, &routes, a.drones)?;
+    let live = (listen_addr(&a.http)?, listen_addr(&a.foxglove)?);
+    let (fleet_file, fleet) = write_fleet(&work, &keys, &routes, a.drones, live)?;
     let store = skylane_registry::Store::open(&fleet.registry.store)?;
     let sk = skylane_registry::signing::load_signing_key(&paths.secret)?;
     let body = store.publish(ROUTE_NAME, &model_dir, &sk, fleet.registry.chunk_size)?;
@@ -352,6 +395,20 @@ pub fn run(a: DemoArgs) -> Result<()> {
     let drone_logs = work.join("logs");
     std::fs::create_dir_all(&drone_logs)?;
     start_ground(&fleet, &mut ground, Some(&drone_logs))?;
+    // Where to watch, before the drones take off.
+    if wait_listening(live.0, Duration::from_secs(15)) {
+        eprintln!("  dashboard:     http://{}/  (open it in a browser)", live.0);
+        eprintln!(
+            "  Foxglove feed: ws://{}  (Foxglove: Open connection → Foxglove WebSocket)",
+            live.1
+        );
+    } else {
+        eprintln!(
+            "  the dashboard did not come up on {}: see {}",
+            live.0,
+            drone_logs.join("telemetry.log").display()
+        );
+    }
     let logs = work.join("flights");
     std::fs::create_dir_all(&logs)?;
     let mut drones = Children(Vec::new());
@@ -492,7 +549,6 @@ pub fn run(a: DemoArgs) -> Result<()> {
         }
     }
     let _ = rt.block_on(async { session.close().await });
-    ground.stop(Duration::from_secs(5));
 
     // 6. Report.
     step(6, "the fleet report");
@@ -565,5 +621,18 @@ pub fn run(a: DemoArgs) -> Result<()> {
             String::new()
         }
     );
+    if a.keep_running > 0 {
+        println!(
+            "dashboard http://{}/ and Foxglove feed ws://{} stay up for {} s (Ctrl-C to stop)",
+            live.0, live.1, a.keep_running
+        );
+        rt.block_on(async {
+            tokio::select! {
+                _ = tokio::time::sleep(Duration::from_secs(a.keep_running)) => {}
+                _ = tokio::signal::ctrl_c() => {}
+            }
+        });
+    }
+    ground.stop(Duration::from_secs(5));
     Ok(())
 }

@@ -457,9 +457,25 @@ pub fn start_ground(f: &FleetConfig, children: &mut Children, logs: Option<&Path
     if let Some(c) = &f.zenoh.telemetry_config {
         tel.arg("--zenoh-config").arg(c);
     }
+    // The live view: the dashboard and the Foxglove feed (the service's defaults unless
+    // fleet.toml says).
+    if let Some(h) = &f.telemetry.http {
+        tel.args(["--http", h]);
+    }
+    if let Some(t) = &f.telemetry.http_token_file {
+        tel.arg("--http-token-file").arg(t);
+    }
+    if let Some(x) = &f.telemetry.foxglove {
+        tel.args(["--foxglove", x]);
+    }
     children.0.push((
         "telemetry".into(),
         tel.stdin(Stdio::null())
+            // Its one stdout line (where the live view listens) goes to its log too.
+            .stdout(match logs {
+                Some(_) => log("telemetry-stdout")?,
+                None => Stdio::inherit(),
+            })
             .stderr(log("telemetry")?)
             .spawn()
             .context("start skylane-telemetry")?,
@@ -611,6 +627,22 @@ mod bench {
             #[arg(long, default_value_t = 5.0)]
             seconds: f64,
         },
+        /// The live view at fleet scale: the service's CPU with and without the dashboard,
+        /// and a page in headless Chromium (frame rate, sample-to-page latency).
+        Dashboard {
+            /// Drones.
+            #[arg(long, default_value_t = 1000)]
+            drones: usize,
+            /// Samples per second per drone.
+            #[arg(long, default_value_t = 10.0)]
+            rate_hz: f64,
+            /// Measured seconds per phase.
+            #[arg(long, default_value_t = 20.0)]
+            seconds: f64,
+            /// The Chromium binary.
+            #[arg(long, default_value = "chromium")]
+            browser: std::path::PathBuf,
+        },
         /// Time from `publish` until N followers run the new version.
         Rollout {
             /// Followers.
@@ -630,6 +662,17 @@ mod bench {
                 rate_hz,
                 seconds,
             } => telemetry(&drones, rate_hz, seconds),
+            BenchCmd::Dashboard {
+                drones,
+                rate_hz,
+                seconds,
+                browser,
+            } => crate::bench_dashboard::run(&crate::bench_dashboard::DashboardBench {
+                drones,
+                rate_hz,
+                seconds,
+                browser,
+            }),
             BenchCmd::Rollout {
                 followers,
                 weights_bytes,
@@ -693,6 +736,7 @@ mod bench {
                 .arg(&routes_dir)
                 .arg("--state-dir")
                 .arg(&state)
+                .args(["--http", "off", "--foxglove", "off"])
                 .env("SKYLANE_LOG", "error")
                 .stdin(Stdio::null())
                 .spawn()

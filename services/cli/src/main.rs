@@ -3,6 +3,7 @@
 //! Each subcommand lives in its own module (`cmd_*.rs`) and calls into the library crate
 //! that does the work; this file only parses arguments and dispatches.
 
+mod bench_dashboard;
 mod cmd_bench;
 mod cmd_demo;
 mod cmd_drone;

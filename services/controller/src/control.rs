@@ -25,6 +25,7 @@
 //! [`FailsafeConfig::startup_timeout`] (the model loads).
 
 use crate::telemetry::TelemetryLink;
+use crate::thumbnail::Thumbnails;
 use skylane_core::Route;
 use skylane_flight::{
     Action, Camera, Decision, FlightLogWriter, FlightPlan, Motion, Observer, Pilot, PilotError,
@@ -158,6 +159,8 @@ pub struct Sinks<'a> {
     pub telemetry: Option<&'a TelemetryLink>,
     /// The MCAP flight log.
     pub log: Option<&'a mut FlightLogWriter>,
+    /// Camera thumbnails for the dashboard (published by the telemetry link).
+    pub thumbnails: Option<&'a mut Thumbnails>,
 }
 
 enum Answer {
@@ -437,13 +440,24 @@ fn stop() -> Decision {
     }
 }
 
-/// Publishes every step's sample on the telemetry link.
-struct Publish<'a>(Option<&'a TelemetryLink>);
+/// Publishes every step's sample on the telemetry link, and a camera thumbnail when one
+/// is due.
+struct Publish<'a> {
+    telemetry: Option<&'a TelemetryLink>,
+    thumbnails: Option<&'a mut Thumbnails>,
+}
 
 impl Observer for Publish<'_> {
+    fn wants_frame(&self, _seq: u64) -> bool {
+        self.thumbnails.as_ref().is_some_and(|t| t.due())
+    }
+
     fn on_step(&mut self, step: &StepRecord<'_>) {
-        if let Some(t) = self.0 {
+        if let Some(t) = self.telemetry {
             t.publish(step.sample);
+        }
+        if let (Some(th), Some(frame)) = (self.thumbnails.as_deref_mut(), step.frame) {
+            th.offer(frame, step.width, step.height);
         }
     }
 }
@@ -467,7 +481,10 @@ pub fn fly<C: Camera, M: Motion>(
         motion,
         &mut pilot,
         sinks.log,
-        &mut Publish(sinks.telemetry),
+        &mut Publish {
+            telemetry: sinks.telemetry,
+            thumbnails: sinks.thumbnails,
+        },
     )?;
     let (failsafe_entries, failsafe_steps, commands_refused, frames_unheard) = pilot.counts();
     Ok(FlightSummary {

@@ -11,18 +11,23 @@
 //!   Motion::step(yaw) ◀── iceoryx2 commands ◀── YawCommand ◀─────┘
 //!        │                (ShmPilot: lock-step or real-time clock, failsafe, landing)
 //!        ├──▶ FlightLogWriter  (MCAP: /flight/info, /drone/pose, /drone/command, /drone/telemetry, /camera/image)
-//!        └──▶ TelemetryLink    (Zenoh: skylane/telemetry/<id>, liveliness skylane/alive/drone/<id>)
+//!        ├──▶ TelemetryLink    (Zenoh: skylane/telemetry/<id>, liveliness skylane/alive/drone/<id>)
+//!        └──▶ Thumbnails       (1 Hz: frame → thumbnail thread → JPEG → skylane/thumbnail/<id>)
 //! ```
 //!
 //! [`control`] is the pilot and [`fly`]; [`telemetry`] the Zenoh side with its bounded
-//! in-order buffer.
+//! in-order buffer; [`thumbnail`] the camera thumbnails for the operator's dashboard.
 
 pub mod control;
 pub mod telemetry;
+pub mod thumbnail;
 
 pub use control::{
     fly, Channels, ClockMode, ControlError, ControllerConfig, FailsafeConfig, FlightSummary,
     ShmPilot, Sinks,
 };
 pub use skylane_flight::{Camera, Motion, PlatformError};
-pub use telemetry::{zenoh_config, TelemetryConfig, TelemetryLink, TelemetryStats};
+pub use telemetry::{
+    zenoh_config, TelemetryConfig, TelemetryLink, TelemetryStats, ThumbnailSlot,
+};
+pub use thumbnail::{ThumbnailConfig, Thumbnails};

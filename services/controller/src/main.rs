@@ -6,7 +6,7 @@ use anyhow::{Context, Result};
 use clap::{Parser, ValueEnum};
 use skylane_controller::{
     fly, Channels, ClockMode, ControllerConfig, FailsafeConfig, Sinks, TelemetryConfig,
-    TelemetryLink,
+    TelemetryLink, ThumbnailConfig, Thumbnails,
 };
 use skylane_core::{default_routes_dir, params, Route};
 use skylane_flight::{
@@ -85,6 +85,12 @@ struct Args {
     /// Camera height, pixels.
     #[arg(long, default_value_t = params::IMAGE_HEIGHT)]
     height: u32,
+    /// Camera thumbnails for the dashboard, per second (0: none).
+    #[arg(long, default_value_t = skylane_controller::thumbnail::DEFAULT_THUMBNAIL_HZ)]
+    thumbnail_hz: f64,
+    /// Thumbnail width, pixels.
+    #[arg(long, default_value_t = skylane_controller::thumbnail::DEFAULT_THUMBNAIL_WIDTH)]
+    thumbnail_width: u32,
     /// Seconds to wait at the end for buffered telemetry to go out.
     #[arg(long, default_value_t = 3.0)]
     telemetry_linger_s: f64,
@@ -145,6 +151,18 @@ fn run(a: Args) -> Result<()> {
             },
         )
     });
+    if !(a.thumbnail_hz.is_finite() && a.thumbnail_hz >= 0.0) {
+        anyhow::bail!("--thumbnail-hz must be a non-negative number");
+    }
+    let mut thumbnails = telemetry.as_ref().and_then(|t| {
+        Thumbnails::start(
+            ThumbnailConfig {
+                rate_hz: a.thumbnail_hz,
+                width: a.thumbnail_width,
+            },
+            t.thumbnail_slot(),
+        )
+    });
     let clock = match a.clock {
         Clock::LockStep => ClockMode::LockStep,
         Clock::RealTime => ClockMode::RealTime,
@@ -200,9 +218,13 @@ fn run(a: Args) -> Result<()> {
         Sinks {
             telemetry: telemetry.as_ref(),
             log: log.as_mut(),
+            thumbnails: thumbnails.as_mut(),
         },
     )
     .context("flight")?;
+    // The last thumbnail is encoded and handed to the link before it closes.
+    let thumbs_offered = thumbnails.as_ref().map_or(0, |t| t.offered);
+    drop(thumbnails);
     let log_path = match log {
         Some(l) => Some(l.finish().context("finishing the flight log")?),
         None => None,
@@ -232,6 +254,8 @@ fn run(a: Args) -> Result<()> {
         "telemetry_sent": tstats.map(|t| t.sent),
         "telemetry_dropped": tstats.map(|t| t.dropped),
         "telemetry_undelivered": tstats.map(|t| t.queued),
+        "thumbnails_offered": thumbs_offered,
+        "thumbnails_sent": tstats.map(|t| t.thumbnails_sent),
         "log": log_path,
     });
     println!("{out}");

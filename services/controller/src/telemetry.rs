@@ -105,6 +105,8 @@ pub struct TelemetryStats {
     pub queued: u64,
     /// Whether a subscriber matched at the last check.
     pub matched: bool,
+    /// Camera thumbnails handed to Zenoh.
+    pub thumbnails_sent: u64,
 }
 
 #[derive(Debug)]
@@ -114,6 +116,8 @@ struct Inner {
     capacity: usize,
     stats: TelemetryStats,
     closing: Option<Instant>,
+    /// The newest camera thumbnail not yet sent (only the newest matters).
+    thumbnail: Option<Vec<u8>>,
 }
 
 #[derive(Debug)]
@@ -150,6 +154,7 @@ impl TelemetryLink {
                 capacity: cfg.buffer_capacity.max(1),
                 stats: TelemetryStats::default(),
                 closing: None,
+                thumbnail: None,
             }),
             wake: Condvar::new(),
             matched: AtomicBool::new(false),
@@ -185,6 +190,11 @@ impl TelemetryLink {
         self.shared.notify();
     }
 
+    /// A handle that hands camera thumbnails (JPEG) to this link, from any thread.
+    pub fn thumbnail_slot(&self) -> ThumbnailSlot {
+        ThumbnailSlot(self.shared.clone())
+    }
+
     /// The counters now.
     pub fn stats(&self) -> TelemetryStats {
         let g = self.shared.lock();
@@ -214,6 +224,20 @@ impl Drop for TelemetryLink {
             self.shared.notify();
             let _ = t.join();
         }
+    }
+}
+
+/// Hands camera thumbnails to a [`TelemetryLink`]: the newest replaces one not yet sent.
+/// Thumbnails go out on `keys::thumbnail(id)` with congestion control `Drop` (a slow link
+/// loses thumbnails, never telemetry) and are not buffered while nobody listens.
+#[derive(Debug, Clone)]
+pub struct ThumbnailSlot(Arc<Shared>);
+
+impl ThumbnailSlot {
+    /// Queues a JPEG; never blocks on the network.
+    pub fn publish(&self, jpeg: Vec<u8>) {
+        self.0.lock().thumbnail = Some(jpeg);
+        self.0.notify();
     }
 }
 
@@ -259,6 +283,14 @@ fn sender(shared: &Arc<Shared>, drone_id: &str, cfg: &TelemetryConfig) {
             return;
         }
     };
+    let thumbnails = session
+        .declare_publisher(keys::thumbnail(drone_id))
+        .congestion_control(zenoh::qos::CongestionControl::Drop)
+        .priority(zenoh::qos::Priority::DataLow)
+        .encoding(zenoh::bytes::Encoding::IMAGE_JPEG)
+        .wait()
+        .map_err(|e| tracing::warn!(error = %e, "thumbnail publisher not declared"))
+        .ok();
     let _token = session
         .liveliness()
         .declare_token(keys::drone_alive(drone_id))
@@ -277,9 +309,19 @@ fn sender(shared: &Arc<Shared>, drone_id: &str, cfg: &TelemetryConfig) {
         .ok();
     tracing::info!(%key, "telemetry link up");
     loop {
-        let g = shared.lock();
+        let mut g = shared.lock();
         if should_stop(&g) {
             break;
+        }
+        if let Some(jpeg) = g.thumbnail.take() {
+            drop(g);
+            if let Some(p) = &thumbnails {
+                match p.put(jpeg).wait() {
+                    Ok(()) => shared.lock().stats.thumbnails_sent += 1,
+                    Err(e) => tracing::debug!(error = %e, "thumbnail put failed"),
+                }
+            }
+            continue;
         }
         let matched = publisher
             .matching_status()

@@ -64,3 +64,9 @@ pub const MAX_CROSS_TRACK_M: f64 = 10.0;
 pub const TIME_LIMIT_FACTOR: f64 = 2.0;
 /// ... plus this slack, seconds.
 pub const TIME_LIMIT_SLACK_S: f64 = 30.0;
+
+/// The simulator's Blocks world extends this far beyond the route's bounding box, metres
+/// (its outline on the operator's map: [`crate::Route::world_bounds`]).
+pub const BLOCKS_WORLD_MARGIN_M: f64 = 200.0;
+/// The simulator's Landscape world extends this far beyond the route's bounding box, metres.
+pub const LANDSCAPE_WORLD_MARGIN_M: f64 = 450.0;

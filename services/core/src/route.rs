@@ -210,6 +210,21 @@ impl Route {
         (lo, hi)
     }
 
+    /// The outline of the world the simulator generates for this route: its waypoints'
+    /// bounding box grown by the world kind's margin
+    /// ([`params::BLOCKS_WORLD_MARGIN_M`], [`params::LANDSCAPE_WORLD_MARGIN_M`]): (min, max).
+    pub fn world_bounds(&self) -> (Point2<f64>, Point2<f64>) {
+        let m = match self.world.kind {
+            WorldKind::Blocks => params::BLOCKS_WORLD_MARGIN_M,
+            WorldKind::Landscape => params::LANDSCAPE_WORLD_MARGIN_M,
+        };
+        let (lo, hi) = self.bounds();
+        (
+            Point2::new(lo.x - m, lo.y - m),
+            Point2::new(hi.x + m, hi.y + m),
+        )
+    }
+
     fn validate(&self, path: &Path) -> Result<(), RouteError> {
         let bad = |field: String, reason: String| RouteError::Invalid {
             path: path.to_path_buf(),

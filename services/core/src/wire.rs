@@ -16,6 +16,15 @@ pub const YAW_COMMAND_VERSION: u32 = 1;
 pub const TELEMETRY_VERSION: u32 = 2;
 /// Format version of [`ModelManifest`].
 pub const MODEL_MANIFEST_VERSION: u32 = 1;
+/// Largest camera thumbnail (one JPEG on `keys::thumbnail`) a drone sends or the ground
+/// accepts, bytes.
+pub const THUMBNAIL_MAX_BYTES: usize = 64 * 1024;
+
+/// Whether `bytes` can be one JPEG image: the start-of-image marker first, the end-of-image
+/// marker last (the reader still decodes the header before it trusts the size).
+pub fn is_jpeg(bytes: &[u8]) -> bool {
+    bytes.len() >= 4 && bytes.starts_with(&[0xFF, 0xD8]) && bytes.ends_with(&[0xFF, 0xD9])
+}
 
 /// A payload of a format version this build does not read.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]

@@ -78,6 +78,17 @@ pub struct TelemetrySection {
     pub state_dir: PathBuf,
     /// Route files folder.
     pub routes_dir: PathBuf,
+    /// Where the operator's dashboard listens (`HOST:PORT`, or `off`; default
+    /// `127.0.0.1:8080`).
+    #[serde(default)]
+    pub http: Option<String>,
+    /// A file holding the dashboard's token (required when `http` is not loopback).
+    #[serde(default)]
+    pub http_token_file: Option<PathBuf>,
+    /// Where the Foxglove WebSocket feed listens (`HOST:PORT`, or `off`; default
+    /// `127.0.0.1:8765`).
+    #[serde(default)]
+    pub foxglove: Option<String>,
 }
 
 /// One drone.
@@ -136,6 +147,9 @@ impl FleetConfig {
         c.registry.store = expand(&c.registry.store, base);
         c.telemetry.state_dir = expand(&c.telemetry.state_dir, base);
         c.telemetry.routes_dir = expand(&c.telemetry.routes_dir, base);
+        if let Some(t) = &mut c.telemetry.http_token_file {
+            *t = expand(t, base);
+        }
         for f in [
             &mut c.zenoh.registry_config,
             &mut c.zenoh.telemetry_config,

@@ -54,8 +54,8 @@ impl Default for WorldParams {
     fn default() -> Self {
         Self {
             clearance_m: 4.0,
-            blocks_margin_m: 200.0,
-            landscape_margin_m: 450.0,
+            blocks_margin_m: skylane_core::params::BLOCKS_WORLD_MARGIN_M,
+            landscape_margin_m: skylane_core::params::LANDSCAPE_WORLD_MARGIN_M,
             max_route_span_m: 2000.0,
             blocks_count: 360,
             blocks_scatter_m: 70.0,

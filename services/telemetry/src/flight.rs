@@ -4,7 +4,7 @@
 use crate::report::{FlightReport, ModelSeen, SeqRange};
 use nalgebra::Point2;
 use skylane_core::wire::{FlightState, ModelStatus, TelemetrySample};
-use skylane_core::{Completion, OnlineMetrics, Route};
+use skylane_core::{Completion, OnlineMetrics, Pose, Route};
 
 /// Tracks one flight.
 #[derive(Debug, Clone)]
@@ -29,6 +29,9 @@ pub struct FlightTracker {
     drone_outcome: Option<Completion>,
     /// The model status of the latest sample.
     model_status: ModelStatus,
+    /// The pose of the sample with the highest sequence number (none after a restore: the
+    /// saved report keeps positions, not headings).
+    last_pose: Option<Pose>,
 }
 
 impl FlightTracker {
@@ -52,6 +55,7 @@ impl FlightTracker {
             last_seq: None,
             drone_outcome: None,
             model_status: ModelStatus::default(),
+            last_pose: None,
         }
     }
 
@@ -95,6 +99,7 @@ impl FlightTracker {
             self.state = s.state;
             self.last_time_s = s.time_s;
             self.last_seq = Some(s.seq);
+            self.last_pose = Some(s.pose);
         } else if self.take_from_missing(s.seq) {
             self.late += 1;
         } else {
@@ -144,6 +149,17 @@ impl FlightTracker {
 
     /// The flight's report.
     pub fn report(&self, alive: bool) -> FlightReport {
+        self.report_with(alive, true)
+    }
+
+    /// The flight's report without its flown path (`path` empty): every figure of
+    /// [`FlightTracker::report`], at a cost that does not grow with the flight (the live
+    /// view builds it for every flight several times a second).
+    pub fn report_without_path(&self, alive: bool) -> FlightReport {
+        self.report_with(alive, false)
+    }
+
+    fn report_with(&self, alive: bool, path: bool) -> FlightReport {
         let snap = self.metrics.as_ref().map(|m| m.snapshot());
         FlightReport {
             drone_id: self.drone_id.clone(),
@@ -176,8 +192,23 @@ impl FlightTracker {
             model_status: self.model_status,
             models: self.models.clone(),
             alive,
-            path: self.path.clone(),
+            path: if path { self.path.clone() } else { Vec::new() },
         }
+    }
+
+    /// The latest pose (of the highest sequence number received), if known.
+    pub fn last_pose(&self) -> Option<&Pose> {
+        self.last_pose.as_ref()
+    }
+
+    /// The flown path from index `from` on: `[x, y, time_s]` per sample, in arrival order.
+    pub fn path_from(&self, from: usize) -> &[[f64; 3]] {
+        self.path.get(from..).unwrap_or(&[])
+    }
+
+    /// Samples in the flown path.
+    pub fn path_len(&self) -> usize {
+        self.path.len()
     }
 
     /// Rebuilds a tracker from a saved report: the path is replayed in arrival order, so
@@ -219,6 +250,7 @@ impl FlightTracker {
             last_seq: r.last_seq,
             drone_outcome: r.drone_outcome.clone(),
             model_status: r.model_status,
+            last_pose: None,
         }
     }
 

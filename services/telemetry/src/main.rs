@@ -4,7 +4,8 @@
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use skylane_registry::net::{peer_config, Endpoints};
-use skylane_telemetry::service::{self, TelemetryConfig, DEFAULT_SNAPSHOT_INTERVAL};
+use skylane_telemetry::service::{self, LiveConfig, TelemetryConfig, DEFAULT_SNAPSHOT_INTERVAL};
+use skylane_telemetry::{defaults, http::HttpConfig, live::AlertSettings};
 use skylane_telemetry::simulate::{self, SimSpec};
 use std::path::PathBuf;
 use tracing_subscriber::EnvFilter;
@@ -46,6 +47,23 @@ enum Cmd {
         /// Interval between state saves, milliseconds.
         #[arg(long, default_value_t = DEFAULT_SNAPSHOT_INTERVAL.as_millis() as u64)]
         snapshot_ms: u64,
+        /// Serve the operator's dashboard on ADDR (port 0: any free port), or `off`.
+        /// Another address than loopback needs --http-token-file.
+        #[arg(long, default_value = defaults::HTTP_ADDR)]
+        http: String,
+        /// A file holding the token every dashboard request must carry (required when
+        /// --http is not a loopback address).
+        #[arg(long)]
+        http_token_file: Option<PathBuf>,
+        /// Serve the Foxglove WebSocket feed on ADDR (port 0: any free port), or `off`.
+        #[arg(long, default_value = defaults::FOXGLOVE_ADDR)]
+        foxglove: String,
+        /// Alert when a drone is farther than this from its route, metres.
+        #[arg(long, default_value_t = defaults::ALERT_CROSS_TRACK_M)]
+        alert_cross_track_m: f64,
+        /// Alert when a flight in progress sends nothing for this long, seconds.
+        #[arg(long, default_value_t = defaults::ALERT_GAP_S)]
+        alert_gap_s: f64,
         #[command(flatten)]
         net: Net,
     },
@@ -89,6 +107,25 @@ enum Cmd {
     },
 }
 
+/// `off`, or a socket address.
+fn address(flag: &str, v: &str) -> anyhow::Result<Option<std::net::SocketAddr>> {
+    if v.eq_ignore_ascii_case("off") {
+        return Ok(None);
+    }
+    v.parse()
+        .map(Some)
+        .with_context(|| format!("--{flag} {v:?}: expected HOST:PORT (e.g. 127.0.0.1:8080) or off"))
+}
+
+/// A positive, finite number of a flag.
+fn positive(flag: &str, v: f64) -> anyhow::Result<f64> {
+    if v.is_finite() && v > 0.0 {
+        Ok(v)
+    } else {
+        anyhow::bail!("--{flag} must be a positive number, not {v}")
+    }
+}
+
 async fn shutdown_signal() {
     #[cfg(unix)]
     {
@@ -119,8 +156,23 @@ async fn main() -> anyhow::Result<()> {
             routes_dir,
             state_dir,
             snapshot_ms,
+            http,
+            http_token_file,
+            foxglove,
+            alert_cross_track_m,
+            alert_gap_s,
             net,
         } => {
+            let live = LiveConfig {
+                http: address("http", &http)?
+                    .map(|a| HttpConfig::new(a, http_token_file.as_deref()))
+                    .transpose()?,
+                foxglove: address("foxglove", &foxglove)?,
+                alerts: AlertSettings {
+                    cross_track_m: positive("alert-cross-track-m", alert_cross_track_m)?,
+                    gap_s: positive("alert-gap-s", alert_gap_s)?,
+                },
+            };
             let zenoh = peer_config(
                 net.zenoh_config.as_deref(),
                 &Endpoints {
@@ -133,6 +185,7 @@ async fn main() -> anyhow::Result<()> {
                 routes_dir: routes_dir.unwrap_or_else(skylane_core::default_routes_dir),
                 state_dir,
                 snapshot_interval: std::time::Duration::from_millis(snapshot_ms.max(1)),
+                live,
             };
             service::run(cfg, shutdown_signal()).await?;
         }

@@ -139,7 +139,9 @@ pub struct Aggregate {
 }
 
 impl Aggregate {
-    fn of<'a>(fl: impl Iterator<Item = &'a FlightReport> + Clone) -> Self {
+    /// The aggregate of `fl` (what every level of the report holds: the fleet, a route, a
+    /// drone).
+    pub fn of<'a>(fl: impl Iterator<Item = &'a FlightReport> + Clone) -> Self {
         let done = fl
             .clone()
             .filter(|f| f.completion.as_ref().is_some_and(|c| c.is_completed()));

@@ -1,10 +1,16 @@
-//! The telemetry service: subscribes to every drone's telemetry (`keys::TELEMETRY_ALL`)
-//! and liveliness (`keys::DRONE_ALIVE_ALL`), feeds an [`Aggregator`], answers the fleet
-//! report on `keys::TELEMETRY_REPORT`, and saves it to `STATE/fleet-state.json` (atomic
-//! write) every snapshot interval, from which a restarted service resumes.
+//! The telemetry service: subscribes to every drone's telemetry (`keys::TELEMETRY_ALL`),
+//! liveliness (`keys::DRONE_ALIVE_ALL`) and camera thumbnails (`keys::THUMBNAIL_ALL`),
+//! feeds an [`Aggregator`], answers the fleet report on `keys::TELEMETRY_REPORT`, saves it
+//! to `STATE/fleet-state.json` (atomic write) every snapshot interval, from which a
+//! restarted service resumes, and serves the live view ([`crate::live`]: the dashboard and
+//! the Foxglove feed) from the same aggregator.
 
 use crate::flight::FlightTracker;
+use crate::foxfeed::FoxgloveFeed;
+use crate::http::{Dashboard, HttpServer};
+use crate::live::LiveModel;
 use crate::report::FleetReport;
+use crate::thumbs::Thumbnails;
 use skylane_core::keys;
 use skylane_core::wire::{check_version, TelemetrySample, TELEMETRY_VERSION};
 use skylane_core::Route;
@@ -25,6 +31,12 @@ pub enum TelemetryError {
     /// Zenoh failed.
     #[error("zenoh: {0}")]
     Zenoh(String),
+    /// The dashboard could not start.
+    #[error(transparent)]
+    Http(#[from] crate::http::HttpError),
+    /// The Foxglove feed could not start.
+    #[error(transparent)]
+    Foxglove(#[from] crate::foxfeed::FeedError),
     /// The state file could not be read or written.
     #[error("state {path}: {message}")]
     State {
@@ -67,6 +79,16 @@ pub struct Aggregator {
     alive: BTreeMap<String, bool>,
     rejected: u64,
     changes: u64,
+    /// When each flight's latest sample arrived, milliseconds since the Unix epoch.
+    arrivals: HashMap<(String, String), u64>,
+}
+
+/// Milliseconds since the Unix epoch, now (0 before 1970).
+pub fn unix_ms() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_millis() as u64)
+        .unwrap_or(0)
 }
 
 impl Aggregator {
@@ -79,6 +101,7 @@ impl Aggregator {
             alive: BTreeMap::new(),
             rejected: 0,
             changes: 0,
+            arrivals: HashMap::new(),
         }
     }
 
@@ -113,6 +136,7 @@ impl Aggregator {
         if let Some(t) = self.flights.get_mut(&k) {
             t.push(s);
         }
+        self.arrivals.insert(k, unix_ms());
         self.alive.entry(s.drone_id.clone()).or_insert(false);
         self.changes += 1;
     }
@@ -154,6 +178,43 @@ impl Aggregator {
             })
             .collect();
         FleetReport::build(flights, &self.alive, self.rejected)
+    }
+
+    /// Every flight's tracker, by (drone, flight).
+    pub fn flights(&self) -> impl Iterator<Item = (&(String, String), &FlightTracker)> {
+        self.flights.iter()
+    }
+
+    /// One flight's tracker.
+    pub fn flight(&self, drone_id: &str, flight_id: &str) -> Option<&FlightTracker> {
+        self.flights
+            .get(&(drone_id.to_string(), flight_id.to_string()))
+    }
+
+    /// Whether the drone's liveliness token is present.
+    pub fn is_alive(&self, drone_id: &str) -> bool {
+        self.alive.get(drone_id).copied().unwrap_or(false)
+    }
+
+    /// Every drone seen and whether its liveliness token is present.
+    pub fn liveliness(&self) -> &BTreeMap<String, bool> {
+        &self.alive
+    }
+
+    /// When the latest sample of a flight arrived (ms since the Unix epoch); none for a
+    /// flight restored from the saved state and not heard since.
+    pub fn last_arrival_ms(&self, key: &(String, String)) -> Option<u64> {
+        self.arrivals.get(key).copied()
+    }
+
+    /// The route of that name, if its file was found.
+    pub fn known_route(&self, name: &str) -> Option<&Route> {
+        self.routes.get(name).and_then(Option::as_ref)
+    }
+
+    /// Samples refused so far.
+    pub fn rejected(&self) -> u64 {
+        self.rejected
     }
 
     /// Resumes from a saved report (liveliness starts unknown = not alive).
@@ -232,6 +293,29 @@ pub struct TelemetryConfig {
     pub state_dir: Option<PathBuf>,
     /// Interval between state saves.
     pub snapshot_interval: Duration,
+    /// The dashboard and the Foxglove feed.
+    pub live: LiveConfig,
+}
+
+/// The live view's settings: where the dashboard and the Foxglove feed listen (none: off)
+/// and the alert thresholds.
+#[derive(Debug, Clone, Default)]
+pub struct LiveConfig {
+    /// The dashboard.
+    pub http: Option<crate::http::HttpConfig>,
+    /// The Foxglove WebSocket feed's address.
+    pub foxglove: Option<std::net::SocketAddr>,
+    /// Alert thresholds.
+    pub alerts: crate::live::AlertSettings,
+}
+
+/// Where the live view ended up listening (printed on stdout as one JSON line).
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct LiveAddresses {
+    /// `http://HOST:PORT/`, if the dashboard is on.
+    pub dashboard: Option<String>,
+    /// `ws://HOST:PORT`, if the Foxglove feed is on.
+    pub foxglove: Option<String>,
 }
 
 fn lock(a: &Mutex<Aggregator>) -> std::sync::MutexGuard<'_, Aggregator> {
@@ -303,6 +387,21 @@ pub async fn run(
         })
         .await
         .map_err(zerr)?;
+    let thumbs = Arc::new(Thumbnails::default());
+    let th = thumbs.clone();
+    let _thumbnails = session
+        .declare_subscriber(keys::THUMBNAIL_ALL)
+        .callback(move |s| {
+            let key = s.key_expr().as_str();
+            let id = key.rsplit('/').next().unwrap_or_default();
+            let payload = s.payload().to_bytes();
+            if let Err(e) = th.insert(id, &payload, unix_ms()) {
+                tracing::debug!(key, "thumbnail refused: {e}");
+            }
+        })
+        .await
+        .map_err(zerr)?;
+    let live = LiveView::start(&cfg.live, agg.clone(), thumbs).await?;
     tracing::info!(routes = %cfg.routes_dir.display(), "telemetry listening");
 
     let save = |agg: &Arc<Mutex<Aggregator>>, last: &mut u64| {
@@ -328,9 +427,163 @@ pub async fn run(
             _ = tick.tick() => save(&agg, &mut last),
         }
     }
+    live.stop().await;
     save(&agg, &mut last);
     session.close().await.map_err(zerr)?;
     Ok(())
+}
+
+/// The running live view: the tick thread, the dashboard and the Foxglove feed.
+struct LiveView {
+    stop: Arc<std::sync::atomic::AtomicBool>,
+    ticker: Option<std::thread::JoinHandle<()>>,
+    http_stop: Option<tokio::sync::oneshot::Sender<()>>,
+    http_task: Option<tokio::task::JoinHandle<()>>,
+    feed: Option<Arc<FoxgloveFeed>>,
+}
+
+impl LiveView {
+    /// Starts what `cfg` asks for (nothing when both are off) and prints where it listens.
+    async fn start(
+        cfg: &LiveConfig,
+        agg: Arc<Mutex<Aggregator>>,
+        thumbs: Arc<Thumbnails>,
+    ) -> Result<Self, TelemetryError> {
+        let mut me = Self {
+            stop: Arc::new(std::sync::atomic::AtomicBool::new(false)),
+            ticker: None,
+            http_stop: None,
+            http_task: None,
+            feed: None,
+        };
+        if cfg.http.is_none() && cfg.foxglove.is_none() {
+            return Ok(me);
+        }
+        let model = Arc::new(std::sync::RwLock::new(LiveModel::new(cfg.alerts)));
+        let (events, _) = tokio::sync::broadcast::channel(crate::defaults::EVENT_BACKLOG);
+        let mut addrs = LiveAddresses {
+            dashboard: None,
+            foxglove: None,
+        };
+        if let Some(a) = cfg.foxglove {
+            let feed = FoxgloveFeed::start(a).await?;
+            addrs.foxglove = Some(feed.url());
+            me.feed = Some(Arc::new(feed));
+        }
+        if let Some(h) = &cfg.http {
+            let server = HttpServer::bind(
+                h,
+                Dashboard {
+                    model: model.clone(),
+                    events: events.clone(),
+                    agg: agg.clone(),
+                    thumbs: thumbs.clone(),
+                },
+            )
+            .await?;
+            addrs.dashboard = Some(server.url());
+            let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+            me.http_stop = Some(tx);
+            me.http_task = Some(tokio::spawn(async move {
+                let stop = async {
+                    let _ = rx.await;
+                };
+                if let Err(e) = server.serve(stop).await {
+                    tracing::error!("dashboard: {e}");
+                }
+            }));
+        }
+        if let Some(d) = &addrs.dashboard {
+            tracing::info!("dashboard at {d}");
+        }
+        if let Some(f) = &addrs.foxglove {
+            tracing::info!("Foxglove feed at {f}");
+        }
+        println!(
+            "{}",
+            serde_json::to_string(&addrs).unwrap_or_else(|_| "{}".into())
+        );
+        let stop = me.stop.clone();
+        let feed = me.feed.clone();
+        me.ticker = std::thread::Builder::new()
+            .name("live-view".into())
+            .spawn(move || tick_loop(&stop, &agg, &model, &events, &thumbs, feed.as_deref()))
+            .map_err(|e| tracing::error!("live view thread did not start: {e}"))
+            .ok();
+        Ok(me)
+    }
+
+    async fn stop(mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        if let Some(t) = self.ticker.take() {
+            let _ = tokio::task::spawn_blocking(move || t.join()).await;
+        }
+        if let Some(tx) = self.http_stop.take() {
+            let _ = tx.send(());
+        }
+        if let Some(t) = self.http_task.take() {
+            // Open event streams end when the tick thread's sender is gone; bound the wait.
+            let _ = tokio::time::timeout(Duration::from_secs(2), t).await;
+        }
+        if let Some(f) = self.feed.take() {
+            if let Ok(f) = Arc::try_unwrap(f) {
+                f.stop();
+            }
+        }
+    }
+}
+
+/// Every tick: read the aggregator (one short lock), update the live model, send the
+/// delta to the pages and the Foxglove feed.
+fn tick_loop(
+    stop: &std::sync::atomic::AtomicBool,
+    agg: &Mutex<Aggregator>,
+    model: &std::sync::RwLock<LiveModel>,
+    events: &tokio::sync::broadcast::Sender<crate::http::EventMsg>,
+    thumbs: &Thumbnails,
+    feed: Option<&FoxgloveFeed>,
+) {
+    let tick = crate::defaults::TICK;
+    let mut cursor = HashMap::new();
+    let mut seen_changes = u64::MAX;
+    let mut next = std::time::Instant::now();
+    while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+        next += tick;
+        let now = std::time::Instant::now();
+        if next > now {
+            std::thread::sleep(next - now);
+        } else {
+            next = now;
+        }
+        let reading = {
+            let g = lock(agg);
+            (g.changes() != seen_changes).then(|| crate::live::read(&g, &mut cursor))
+        };
+        let versions = thumbs.versions();
+        let now_ms = unix_ms();
+        let delta = {
+            let mut m = model.write().unwrap_or_else(|p| p.into_inner());
+            match reading {
+                Some(r) => {
+                    seen_changes = r.changes;
+                    m.apply(r, &versions, now_ms)
+                }
+                None => m.apply_idle(&versions, now_ms),
+            }
+        };
+        if events.receiver_count() > 0 {
+            match serde_json::to_string(&delta) {
+                Ok(j) => {
+                    let _ = events.send(Arc::new((delta.tick, j)));
+                }
+                Err(e) => tracing::error!("live delta: {e}"),
+            }
+        }
+        if let Some(f) = feed {
+            let m = model.read().unwrap_or_else(|p| p.into_inner());
+            f.publish(&delta, &m, thumbs);
+        }
+    }
 }
 
 /// Asks a running telemetry service for its report; `None` when none answered in `timeout`.

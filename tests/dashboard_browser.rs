@@ -1,0 +1,213 @@
+//! The operator's dashboard in a real browser: registry, telemetry (dashboard on, with a
+//! token) and three simulated drones whose inference follows a model from the registry (the
+//! real VGG-16 at 64x36 and a trained FCNN), all real processes on loopback; headless
+//! Chromium opens the dashboard over the DevTools protocol and the test reads the live DOM:
+//! - a wrong token is refused, a missing one asked for, the right one lets the page in;
+//! - every drone is listed with its route, its state and the model from the registry;
+//! - positions change between two reads; a camera thumbnail arrives;
+//! - killing one drone's inference raises its failsafe alert; once it has landed its flight
+//!   is listed as finished and replays over the route;
+//! - a sample reaches the page within a second (the page's own figure).
+//!
+//! It saves a screenshot in the target folder (`dashboard.png`).
+
+mod browser_common;
+mod drone_common;
+mod fleet_common;
+mod follow_common;
+
+use browser_common::Browser;
+use drone_common::unique_id;
+use fleet_common::Proc;
+use follow_common::*;
+use skylane_e2e::bin;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// The token the test's dashboard requires.
+const TOKEN: &str = "dashboard-e2e-token-0123456789";
+/// Length of the straight route, metres (seconds of flight at 1 m/s).
+const ROUTE_M: f64 = 30.0;
+
+fn free_addr() -> String {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind");
+    l.local_addr().expect("addr").to_string()
+}
+
+/// The rows of the drone table: drone, route, state, position, model.
+const ROWS: &str = "[...document.querySelectorAll('#drones tbody tr')].map(r => ({drone: r.dataset.drone, route: r.querySelector('.route').textContent, state: r.dataset.state, x: r.dataset.x, y: r.dataset.y, model: r.querySelector('.model').textContent}))";
+
+#[test]
+fn the_dashboard_shows_the_live_fleet_in_a_real_browser() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let t = tmp.path();
+    let home = t.join("home");
+    vgg16_store(&home);
+    let routes = t.join("routes");
+    let route_file = straight_route(&routes, "dash", ROUTE_M);
+    collect(&route_file, 2, &t.join("ds.mcap"));
+    train(&home, &t.join("ds.mcap"), &t.join("m1"), 1);
+    let keys = t.join("keys");
+    init_keys(&keys);
+    let [reg_ep, tel_ep] = free_endpoints();
+    let (http, foxglove) = (free_addr(), free_addr());
+    let token_file = t.join("token");
+    std::fs::write(&token_file, format!("{TOKEN}\n")).expect("token");
+    let store = t.join("store");
+    let _reg = Proc::start(registry(&store, &reg_ep), false);
+    let mut tel = telemetry(&routes, &t.join("state"), &tel_ep);
+    tel.args(["--http", &http, "--foxglove", &foxglove, "--http-token-file"])
+        .arg(&token_file);
+    let _tel = Proc::start(tel, false);
+    let out = publish(&store, &keys, &reg_ep, "dash", &t.join("m1"));
+    assert!(out.contains("version 1"), "{out}");
+
+    let ids = [unique_id("d1"), unique_id("d2"), unique_id("d3")];
+    let mut fleet = format!(
+        "[keys]\ndir = {:?}\n[zenoh]\nregistry = \"{reg_ep}\"\ntelemetry = \"{tel_ep}\"\n[registry]\nstore = {:?}\n[telemetry]\nstate_dir = {:?}\nroutes_dir = {:?}\n",
+        keys.display().to_string(),
+        store.display().to_string(),
+        t.join("state").display().to_string(),
+        routes.display().to_string()
+    );
+    for id in &ids {
+        fleet.push_str(&format!(
+            "[[drone]]\nid = \"{id}\"\nroute = \"dash\"\ncache_dir = {:?}\n",
+            t.join(format!("cache-{id}")).display().to_string()
+        ));
+    }
+    let fleet_file = t.join("fleet.toml");
+    std::fs::write(&fleet_file, fleet).expect("fleet.toml");
+    // Two whole drones, as `skylane fleet up` starts them, on the real-time clock.
+    let mut drones: Vec<Proc> = ids[..2]
+        .iter()
+        .enumerate()
+        .map(|(i, id)| {
+            let mut c = drone(
+                &home,
+                id,
+                &t.join(format!("{id}.mcap")),
+                &t.join(format!("{id}.log")),
+            );
+            c.arg("--fleet")
+                .arg(&fleet_file)
+                .args(["--clock", "real-time", "--start-seed", &(i + 1).to_string()])
+                .env_remove("SKYLANE_ROUTES_DIR");
+            Proc::start(c, false)
+        })
+        .collect();
+    // The third as its two processes, so that its inference can be killed while its
+    // controller flies on (into the failsafe, and lands after 3 s of it).
+    let d3 = &ids[2];
+    let mut inference = Command::new(bin("skylane-inference"));
+    inference
+        .args(["--id", d3, "--frame-width"])
+        .arg(FRAME.0.to_string())
+        .arg("--frame-height")
+        .arg(FRAME.1.to_string())
+        .args(["--route", "dash", "--public-key"])
+        .arg(keys.join("fleet.pub"))
+        .arg("--cache")
+        .arg(t.join("cache-d3"))
+        .args(["--connect", &reg_ep, "--requery-ms", "500"])
+        .env("SKYLANE_HOME", &home)
+        .env("ORT_DYLIB_PATH", ort_library())
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(t.join("d3-inference.log")).expect("log"));
+    let mut inference = Proc::start(inference, false);
+    let mut controller = Command::new(bin("skylane-controller"));
+    controller
+        .args(["--id", d3, "--route", "dash", "--routes-dir"])
+        .arg(&routes)
+        .arg("--log")
+        .arg(t.join("d3.mcap"))
+        .args(["--width", &FRAME.0.to_string(), "--height", &FRAME.1.to_string()])
+        .args(["--clock", "real-time", "--command-timeout-ms", "500"])
+        .args(["--land-after-s", "3", "--image-every", "0", "--connect", &tel_ep])
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(t.join("d3-controller.log")).expect("log"));
+    drones.push(Proc::start(controller, false));
+
+    let base = format!("http://{http}/");
+    let mut b = Browser::start(1400, 1100);
+    // The token: wrong, missing, right.
+    b.goto(&format!("{base}?token=not-the-token-at-all"));
+    let body = b.eval("document.body.innerText");
+    assert!(body.as_str().is_some_and(|s| s.contains("token refused")), "{body}");
+    b.goto(&base);
+    let body = b.eval("document.body.innerText");
+    assert!(body.as_str().is_some_and(|s| s.contains("token required")), "{body}");
+    b.goto(&format!("{base}?token={TOKEN}"));
+    // Redirected to the page itself, the token now in a cookie (not in the address).
+    assert_eq!(b.eval("location.href"), serde_json::json!(base));
+
+    // Every drone, its route and state, and the registry's model.
+    let want: Vec<&str> = ids.iter().map(String::as_str).collect();
+    let expr = format!(
+        "(() => {{ const r = {ROWS}; const want = {want:?}; return want.every(d => r.some(x => x.drone === d && x.route === 'dash' && x.state === 'flying' && x.model.startsWith('v1 '))) ? r : null }})()"
+    );
+    let first = b.wait_for("every drone flying on its route", &expr, Duration::from_secs(120));
+    std::thread::sleep(Duration::from_millis(1500));
+    let second = b.eval(ROWS);
+    for id in &ids {
+        let pos = |v: &serde_json::Value| {
+            v.as_array()
+                .and_then(|a| a.iter().find(|r| r["drone"] == id.as_str()))
+                .map(|r| (r["x"].clone(), r["y"].clone()))
+                .unwrap_or_else(|| panic!("{id} not listed: {v}"))
+        };
+        assert_ne!(pos(&first), pos(&second), "{id}: the position did not change");
+    }
+    // The route's map and figures; a thumbnail from a drone's camera.
+    assert_eq!(b.eval("document.querySelectorAll('#maps canvas').length"), 1);
+    b.wait_for(
+        "a camera thumbnail",
+        "[...document.querySelectorAll('#cameras img')].filter(i => i.complete && i.naturalWidth > 0).length",
+        Duration::from_secs(15),
+    );
+
+    // The inference of the third drone dies: its failsafe alert appears.
+    let killed = Instant::now();
+    inference.kill();
+    let alert = b.wait_for(
+        "the failsafe alert",
+        &format!("document.querySelector('#alerts li[data-kind=\"failsafe\"][data-drone=\"{d3}\"][data-active=\"true\"]')?.innerText"),
+        Duration::from_secs(10),
+    );
+    eprintln!(
+        "failsafe alert on the page {:.1} s after the kill: {alert}",
+        killed.elapsed().as_secs_f64()
+    );
+    b.screenshot(&std::path::PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("dashboard.png"));
+
+    // It lands after 3 s of failsafe: a finished flight that replays over the route.
+    b.wait_for(
+        "the landed drone among the finished flights",
+        &format!("document.querySelector('#finished button[data-drone=\"{d3}\"]')"),
+        Duration::from_secs(20),
+    );
+    b.eval(&format!(
+        "document.querySelector('#finished button[data-drone=\"{d3}\"]').click()"
+    ));
+    let info = b.wait_for(
+        "the replay",
+        "document.querySelector('.replay.on .replay-info')?.textContent",
+        Duration::from_secs(10),
+    );
+    assert!(
+        info.as_str().is_some_and(|s| s.contains(d3.as_str()) && s.contains("landed")),
+        "{info}"
+    );
+    let row_state = b.eval(&format!(
+        "document.querySelector('#drones tr[data-drone=\"{d3}\"]').dataset.state"
+    ));
+    assert_eq!(row_state, "landed_failsafe");
+
+    // The page's own figure: samples reach it within a second.
+    let stats = b.eval("window.skylane.stats()");
+    eprintln!("page figures: {stats}");
+    let p95 = stats["latency_ms_p95"].as_f64().expect("latency measured");
+    assert!(p95 < 1000.0, "sample → page p95 {p95} ms: {stats}");
+    assert!(stats["snapshots"].as_u64() >= Some(1));
+    drop(drones);
+}
