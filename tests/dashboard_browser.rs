@@ -5,8 +5,9 @@
 //! - a wrong token is refused, a missing one asked for, the right one lets the page in;
 //! - every drone is listed with its route, its state and the model from the registry;
 //! - positions change between two reads; a camera thumbnail arrives;
-//! - killing one drone's inference raises its failsafe alert; once it has landed its flight
-//!   is listed as finished and replays over the route;
+//! - killing one drone's inference raises its failsafe alert; once it has landed (the
+//!   failsafe outlasted its limit) its flight is listed as finished and replays over the
+//!   route;
 //! - a sample reaches the page within a second (the page's own figure).
 //!
 //! It saves a screenshot in the target folder (`dashboard.png`).
@@ -55,9 +56,14 @@ fn the_dashboard_shows_the_live_fleet_in_a_real_browser() {
     std::fs::write(&token_file, format!("{TOKEN}\n")).expect("token");
     let store = t.join("store");
     let _reg = Proc::start(registry(&store, &reg_ep), false);
-    let mut tel = telemetry(&routes, &t.join("state"), &tel_ep);
-    tel.args(["--http", &http, "--foxglove", &foxglove, "--http-token-file"])
-        .arg(&token_file);
+    let mut tel = Command::new(bin("skylane-telemetry"));
+    tel.args(["serve", "--listen", &tel_ep, "--snapshot-ms", "100", "--routes-dir"])
+        .arg(&routes)
+        .arg("--state-dir")
+        .arg(t.join("state"))
+        .args(["--http", &http, "--foxglove", &foxglove, "--http-token-file"])
+        .arg(&token_file)
+        .env("SKYLANE_LOG", "warn");
     let _tel = Proc::start(tel, false);
     let out = publish(&store, &keys, &reg_ep, "dash", &t.join("m1"));
     assert!(out.contains("version 1"), "{out}");
@@ -97,7 +103,7 @@ fn the_dashboard_shows_the_live_fleet_in_a_real_browser() {
         })
         .collect();
     // The third as its two processes, so that its inference can be killed while its
-    // controller flies on (into the failsafe, and lands after 3 s of it).
+    // controller flies on (into the failsafe; it lands once that outlasts its limit).
     let d3 = &ids[2];
     let mut inference = Command::new(bin("skylane-inference"));
     inference
@@ -123,7 +129,7 @@ fn the_dashboard_shows_the_live_fleet_in_a_real_browser() {
         .arg(t.join("d3.mcap"))
         .args(["--width", &FRAME.0.to_string(), "--height", &FRAME.1.to_string()])
         .args(["--clock", "real-time", "--command-timeout-ms", "500"])
-        .args(["--land-after-s", "3", "--image-every", "0", "--connect", &tel_ep])
+        .args(["--image-every", "0", "--connect", &tel_ep])
         .stdout(Stdio::null())
         .stderr(std::fs::File::create(t.join("d3-controller.log")).expect("log"));
     drones.push(Proc::start(controller, false));
@@ -180,11 +186,12 @@ fn the_dashboard_shows_the_live_fleet_in_a_real_browser() {
     );
     b.screenshot(&std::path::PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("dashboard.png"));
 
-    // It lands after 3 s of failsafe: a finished flight that replays over the route.
+    // It lands once the failsafe outlasts its limit: a finished flight that replays over
+    // the route.
     b.wait_for(
         "the landed drone among the finished flights",
         &format!("document.querySelector('#finished button[data-drone=\"{d3}\"]')"),
-        Duration::from_secs(20),
+        Duration::from_secs(40),
     );
     b.eval(&format!(
         "document.querySelector('#finished button[data-drone=\"{d3}\"]').click()"
@@ -210,4 +217,25 @@ fn the_dashboard_shows_the_live_fleet_in_a_real_browser() {
     assert!(p95 < 1000.0, "sample → page p95 {p95} ms: {stats}");
     assert!(stats["snapshots"].as_u64() >= Some(1));
     drop(drones);
+}
+
+/// Not a test of its own: saves a screenshot of a running dashboard, for the README
+/// (`SKYLANE_DASHBOARD_URL=http://127.0.0.1:8080/ SKYLANE_SCREENSHOT=docs/img/dashboard.png
+/// cargo test -p skylane-e2e --test dashboard_browser -- --ignored`, while `skylane demo
+/// --keep-running 600` runs).
+#[test]
+#[ignore = "needs a running dashboard: SKYLANE_DASHBOARD_URL"]
+fn screenshot_of_a_running_dashboard() {
+    let url = std::env::var("SKYLANE_DASHBOARD_URL").expect("SKYLANE_DASHBOARD_URL");
+    let out = std::env::var("SKYLANE_SCREENSHOT").expect("SKYLANE_SCREENSHOT");
+    let mut b = Browser::start(1400, 1000);
+    b.goto(&url);
+    b.wait_for(
+        "the fleet on the page",
+        "document.querySelectorAll('#drones tbody tr').length",
+        Duration::from_secs(30),
+    );
+    // Let trails and thumbnails fill in.
+    std::thread::sleep(Duration::from_secs(3));
+    b.screenshot(std::path::Path::new(&out));
 }

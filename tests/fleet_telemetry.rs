@@ -21,6 +21,11 @@ fn telemetry(routes: &Path, state: &Path, ep: &str) -> Proc {
         ep,
         "--snapshot-ms",
         "100",
+        // The live view on any free ports (the defaults may be taken, or by another test).
+        "--http",
+        "127.0.0.1:0",
+        "--foxglove",
+        "127.0.0.1:0",
         "--routes-dir",
     ])
     .arg(routes)

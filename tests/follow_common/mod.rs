@@ -224,6 +224,11 @@ pub fn telemetry(routes: &Path, state: &Path, ep: &str) -> Command {
         ep,
         "--snapshot-ms",
         "100",
+        // The live view on any free ports (the defaults may be taken, or by another test).
+        "--http",
+        "127.0.0.1:0",
+        "--foxglove",
+        "127.0.0.1:0",
         "--routes-dir",
     ])
     .arg(routes)

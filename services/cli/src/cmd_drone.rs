@@ -635,7 +635,20 @@ pub fn bench(a: BenchDroneArgs) -> Result<()> {
     println!(
         "event-driven: zenoh / iceoryx2 = {ratio_med:.1}x at the median, {ratio_p99:.1}x at p99 (target >= 10x at p99)"
     );
+    let (encode_ms, copy_us) = thumbnail_cost(a.width, a.height)?;
+    let step_ms = skylane_core::params::TIME_STEP_S * 1e3;
+    let hz = skylane_controller::thumbnail::DEFAULT_THUMBNAIL_HZ;
+    println!(
+        "camera thumbnail ({}x{} -> {} px wide JPEG): encoded on its own thread in {encode_ms:.2} ms (median), {:.2} % of a core at {hz} Hz; on the control loop only a copy of the frame, {copy_us:.1} µs = {:.3} % of a {step_ms:.0} ms step ({:.1}x the iceoryx2 hand-off's median one-way)",
+        a.width,
+        a.height,
+        skylane_controller::thumbnail::DEFAULT_THUMBNAIL_WIDTH,
+        encode_ms * hz / 10.0,
+        100.0 * copy_us / (step_ms * 1e3),
+        copy_us / (ice_ev.q(0.5) / 2.0)
+    );
     let mut out = serde_json::json!({
+        "thumbnail_encode_ms": encode_ms, "thumbnail_copy_us": copy_us,
         "width": a.width, "height": a.height, "iterations": a.iterations,
         "iceoryx2_event": ice_ev.json(), "iceoryx2_spin": ice_sp.json(),
         "zenoh_event": z_ev.json(), "zenoh_spin": z_sp.json(),
@@ -651,6 +664,34 @@ pub fn bench(a: BenchDroneArgs) -> Result<()> {
             .with_context(|| format!("writing {}", p.display()))?;
     }
     Ok(())
+}
+
+/// The camera thumbnail's cost: (median encode time in ms on the thumbnail thread, median
+/// time of the frame copy the control loop makes in µs), over a rendered-like frame.
+fn thumbnail_cost(width: u32, height: u32) -> Result<(f64, f64)> {
+    const ROUNDS: usize = 31;
+    let rgb: Vec<u8> = (0..width as usize * height as usize * 3)
+        .map(|i| ((i * 7919) % 251) as u8)
+        .collect();
+    let (mut enc, mut copy) = (Vec::new(), Vec::new());
+    for _ in 0..ROUNDS {
+        let t = std::time::Instant::now();
+        let c = std::hint::black_box(rgb.to_vec());
+        copy.push(t.elapsed().as_secs_f64() * 1e6);
+        let t = std::time::Instant::now();
+        skylane_controller::thumbnail::encode(
+            &c,
+            width,
+            height,
+            skylane_controller::thumbnail::DEFAULT_THUMBNAIL_WIDTH,
+        )?;
+        enc.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    let med = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    Ok((med(&mut enc), med(&mut copy)))
 }
 
 /// End-to-end step rate of one drone (render + hand-offs + backbone + head, lock-step,

@@ -580,6 +580,16 @@ fn up(
         list.len(),
         if stand_in { " (stand-ins)" } else { "" }
     );
+    let at = |v: &Option<String>, default: &str| {
+        let a = v.clone().unwrap_or_else(|| default.to_string());
+        (!a.eq_ignore_ascii_case("off")).then_some(a)
+    };
+    if let Some(h) = at(&f.telemetry.http, skylane_telemetry::defaults::HTTP_ADDR) {
+        println!("dashboard: http://{h}/");
+    }
+    if let Some(x) = at(&f.telemetry.foxglove, skylane_telemetry::defaults::FOXGLOVE_ADDR) {
+        println!("Foxglove feed: ws://{x}");
+    }
     let rt = runtime()?;
     rt.block_on(async {
         #[cfg(unix)]
