@@ -26,9 +26,19 @@ pub trait FrameModel: Send {
     }
     /// The frame size it takes: (width, height).
     fn input_size(&self) -> (u32, u32);
-    /// The relative yaw (radians) for one RGB8 frame, `width * height * 3` bytes read in
-    /// place from shared memory (the network's input conversion is the only copy).
-    fn infer(&mut self, width: u32, height: u32, rgb: &[u8]) -> Result<f64, ModelError>;
+    /// Forgets the frames seen so far (a GRU's window), as at the start of a flight.
+    fn reset(&mut self) {}
+    /// The relative yaw (radians) for one RGB8 frame captured at flight time `time_s`,
+    /// `width * height * 3` bytes read in place from shared memory (the network's input
+    /// conversion is the only copy). A GRU's window is kept by this time, so frames the
+    /// service skipped do not change the spacing it was trained on.
+    fn infer(
+        &mut self,
+        time_s: f64,
+        width: u32,
+        height: u32,
+        rgb: &[u8],
+    ) -> Result<f64, ModelError>;
 }
 
 /// A model artifact (frozen backbone + trained head) from `skylane-models`, with a
@@ -93,20 +103,24 @@ impl FrameModel for ArtifactModel {
     fn input_size(&self) -> (u32, u32) {
         self.frame
     }
-    fn infer(&mut self, width: u32, height: u32, rgb: &[u8]) -> Result<f64, ModelError> {
+    fn reset(&mut self) {
+        self.policy.reset();
+    }
+    fn infer(
+        &mut self,
+        time_s: f64,
+        width: u32,
+        height: u32,
+        rgb: &[u8],
+    ) -> Result<f64, ModelError> {
         let err = |e: skylane_models::ModelError| ModelError::Infer(e.to_string());
-        if (width, height) == self.input {
+        let backbone = self.policy.model().backbone().clone();
+        let features = if (width, height) == self.input {
             // The frame is read in place from shared memory; the only copy is the
             // conversion to the backbone's f32 input, exactly as the backbone does it.
             self.nhwc.clear();
             self.nhwc.extend(rgb.iter().map(|&p| f32::from(p)));
-            let features = self
-                .policy
-                .model()
-                .backbone()
-                .run_raw(&self.nhwc, 1)
-                .map_err(err)?;
-            self.policy.step_features(features).map_err(err)
+            backbone.run_raw(&self.nhwc, 1).map_err(err)?
         } else {
             // Another size: the backbone resizes (one copy into an image first).
             let img = image::RgbImage::from_raw(width, height, rgb.to_vec()).ok_or_else(|| {
@@ -115,8 +129,9 @@ impl FrameModel for ArtifactModel {
                     rgb.len()
                 ))
             })?;
-            self.policy.step(&img).map_err(err)
-        }
+            backbone.features(&img).map_err(err)?
+        };
+        self.policy.step_features_at(time_s, features).map_err(err)
     }
 }
 
@@ -126,10 +141,36 @@ pub fn load_model(
     dir: &std::path::Path,
     frame_size: (u32, u32),
 ) -> Result<Box<dyn FrameModel>, ModelError> {
-    let model = skylane_models::Model::load(dir).map_err(|e| ModelError::Load {
+    load_model_on(dir, frame_size, None)
+}
+
+/// As [`load_model`], on the drone's backbone `backbone` (a selector of
+/// [`skylane_models::Store::resolve_backbone`]: sha256, id, `int8`, `fp32`) when given: a
+/// model trained on another backbone is refused, naming both.
+pub fn load_model_on(
+    dir: &std::path::Path,
+    frame_size: (u32, u32),
+    backbone: Option<&str>,
+) -> Result<Box<dyn FrameModel>, ModelError> {
+    let load = |message: String| ModelError::Load {
         dir: dir.to_path_buf(),
-        message: e.to_string(),
-    })?;
+        message,
+    };
+    let store = skylane_models::Store::from_env();
+    let model =
+        skylane_models::Model::load_with_store(dir, &store).map_err(|e| load(e.to_string()))?;
+    if let Some(sel) = backbone {
+        let want = store
+            .resolve_backbone(sel)
+            .map_err(|e| load(format!("the drone's backbone `{sel}`: {e}")))?;
+        let have = &model.manifest().backbone;
+        if have.sha256 != want.sha256 {
+            return Err(load(format!(
+                "trained on backbone {} ({}), but this drone runs {} (`{sel}`)",
+                have.sha256, have.id, want.sha256
+            )));
+        }
+    }
     Ok(Box::new(ArtifactModel::new(
         std::sync::Arc::new(model),
         frame_size,

@@ -28,7 +28,7 @@ pub mod page;
 pub mod paper;
 
 use crate::report::{evaluate, EvalReport};
-use crate::{code_version, EvalConfig, EvalError};
+use crate::{code_version, read_json, write_json, EvalConfig, EvalError};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 use skylane_core::wire::HeadKind;
@@ -94,7 +94,8 @@ pub struct Settings {
     pub width: u32,
     /// Camera and backbone input height, pixels.
     pub height: u32,
-    /// The backbone: `None` for the store's default, else its sha256.
+    /// The backbone: `None` for the store's default (fp32), else a selector
+    /// (`int8`, `fp32`, an id or a sha256; see `Store::resolve_backbone`).
     pub backbone: Option<String>,
     /// Training epochs.
     pub epochs: usize,
@@ -187,6 +188,9 @@ pub fn config_key(width: u32, height: u32, backbone_id: &str) -> String {
 /// One invocation of `reproduce` on a configuration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Invocation {
+    /// Its command line.
+    #[serde(default)]
+    pub command: String,
     /// When it started, seconds since the Unix epoch.
     pub started_unix_s: u64,
     /// Wall time, seconds.
@@ -302,29 +306,6 @@ impl Work {
     pub fn fresh_route(&self, name: &str) -> PathBuf {
         self.dir("routes").join(format!("{name}.toml"))
     }
-}
-
-fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, EvalError> {
-    let bytes = std::fs::read(path).map_err(|source| EvalError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    serde_json::from_slice(&bytes)
-        .map_err(|e| EvalError::Config(format!("{}: {e}", path.display())))
-}
-
-fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<(), EvalError> {
-    let io = |source| EvalError::Io {
-        path: path.to_path_buf(),
-        source,
-    };
-    if let Some(d) = path.parent() {
-        std::fs::create_dir_all(d).map_err(io)?;
-    }
-    let json = serde_json::to_vec_pretty(v).map_err(|e| EvalError::Config(e.to_string()))?;
-    let tmp = path.with_extension("json.partial");
-    std::fs::write(&tmp, json).map_err(io)?;
-    std::fs::rename(&tmp, path).map_err(io)
 }
 
 /// sha256 of a route's file form.
@@ -457,12 +438,13 @@ pub fn run(
         .map_or(0, |d| d.as_secs());
     let store = Store::from_env();
     let stored = match &s.backbone {
-        Some(sha) => store.backbone(sha)?,
+        Some(sel) => store.resolve_backbone(sel)?,
         None => store.default_backbone()?,
     };
-    let backbone_id = skylane_models::store::load_stored(&stored)?.meta.id;
+    let backbone_id = store.backbone_info(&stored)?.id;
     let key = config_key(s.width, s.height, &backbone_id);
     let mut inv = Invocation {
+        command: command.to_string(),
         started_unix_s,
         wall_s: 0.0,
         collected: 0,
@@ -471,19 +453,19 @@ pub fn run(
     };
     let routes = routes(s, routes_dir, work)?;
     let mut rows = Vec::new();
-    // A record written before the work, so an interrupted run still shows on the page.
-    let mut record = match read_json::<RunRecord>(&work.run_record(&key)) {
-        Ok(r) if r.settings == *s => r,
-        _ => RunRecord {
-            key: key.clone(),
-            settings: s.clone(),
-            command: command.to_string(),
-            backbone_id: backbone_id.clone(),
-            backbone_sha256: stored.sha256.clone(),
-            routes: Vec::new(),
-            invocations: Vec::new(),
-        },
-    };
+    // The configuration's record: the latest settings and command; every invocation's work
+    // and wall time is kept (also of earlier invocations with other settings, e.g. a part
+    // of the routes), so the page's wall time is the whole cost of its figures.
+    let mut record = read_json::<RunRecord>(&work.run_record(&key)).unwrap_or(RunRecord {
+        key: key.clone(),
+        settings: s.clone(),
+        command: command.to_string(),
+        backbone_id: backbone_id.clone(),
+        backbone_sha256: stored.sha256.clone(),
+        routes: Vec::new(),
+        invocations: Vec::new(),
+    });
+    record.settings = s.clone();
     record.command = command.to_string();
     let cell_count = routes.len() * s.heads.len();
     let mut cell = 0usize;
