@@ -112,7 +112,7 @@ fn the_dashboard_shows_the_live_fleet_in_a_real_browser() {
         .arg("--frame-height")
         .arg(FRAME.1.to_string())
         .args(["--route", "dash", "--public-key"])
-        .arg(keys.join("fleet.pub"))
+        .arg(&keys)
         .arg("--cache")
         .arg(t.join("cache-d3"))
         .args(["--connect", &reg_ep, "--requery-ms", "500"])

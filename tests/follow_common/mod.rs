@@ -3,6 +3,8 @@
 //! ground services and drones as processes.
 #![allow(dead_code)]
 
+// Not every test that includes this module reads logs.
+#[allow(unused_imports)]
 pub use skylane_e2e::lines_with;
 use skylane_e2e::{bin, skylane};
 use skylane_models::weights::{
