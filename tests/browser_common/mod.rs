@@ -103,7 +103,9 @@ impl Browser {
         let target = b.call(
             None,
             "Target.createTarget",
-            json!({"url": "about:blank", "width": width, "height": height}),
+            // No size here: Chromium refuses one for a tab ("Target position can only be
+            // set for new windows"); the device metrics below set the page's size.
+            json!({"url": "about:blank"}),
         );
         let id = target["targetId"].as_str().expect("target id").to_string();
         let att = b.call(
