@@ -57,13 +57,26 @@ fn the_dashboard_shows_the_live_fleet_in_a_real_browser() {
     let store = t.join("store");
     let _reg = Proc::start(registry(&store, &reg_ep), false);
     let mut tel = Command::new(bin("skylane-telemetry"));
-    tel.args(["serve", "--listen", &tel_ep, "--snapshot-ms", "100", "--routes-dir"])
-        .arg(&routes)
-        .arg("--state-dir")
-        .arg(t.join("state"))
-        .args(["--http", &http, "--foxglove", &foxglove, "--http-token-file"])
-        .arg(&token_file)
-        .env("SKYLANE_LOG", "warn");
+    tel.args([
+        "serve",
+        "--listen",
+        &tel_ep,
+        "--snapshot-ms",
+        "100",
+        "--routes-dir",
+    ])
+    .arg(&routes)
+    .arg("--state-dir")
+    .arg(t.join("state"))
+    .args([
+        "--http",
+        &http,
+        "--foxglove",
+        &foxglove,
+        "--http-token-file",
+    ])
+    .arg(&token_file)
+    .env("SKYLANE_LOG", "warn");
     let _tel = Proc::start(tel, false);
     let out = publish(&store, &keys, &reg_ep, "dash", &t.join("m1"));
     assert!(out.contains("version 1"), "{out}");
@@ -127,7 +140,12 @@ fn the_dashboard_shows_the_live_fleet_in_a_real_browser() {
         .arg(&routes)
         .arg("--log")
         .arg(t.join("d3.mcap"))
-        .args(["--width", &FRAME.0.to_string(), "--height", &FRAME.1.to_string()])
+        .args([
+            "--width",
+            &FRAME.0.to_string(),
+            "--height",
+            &FRAME.1.to_string(),
+        ])
         .args(["--clock", "real-time", "--command-timeout-ms", "500"])
         .args(["--image-every", "0", "--connect", &tel_ep])
         .stdout(Stdio::null())
@@ -139,10 +157,16 @@ fn the_dashboard_shows_the_live_fleet_in_a_real_browser() {
     // The token: wrong, missing, right.
     b.goto(&format!("{base}?token=not-the-token-at-all"));
     let body = b.eval("document.body.innerText");
-    assert!(body.as_str().is_some_and(|s| s.contains("token refused")), "{body}");
+    assert!(
+        body.as_str().is_some_and(|s| s.contains("token refused")),
+        "{body}"
+    );
     b.goto(&base);
     let body = b.eval("document.body.innerText");
-    assert!(body.as_str().is_some_and(|s| s.contains("token required")), "{body}");
+    assert!(
+        body.as_str().is_some_and(|s| s.contains("token required")),
+        "{body}"
+    );
     b.goto(&format!("{base}?token={TOKEN}"));
     // Redirected to the page itself, the token now in a cookie (not in the address).
     assert_eq!(b.eval("location.href"), serde_json::json!(base));
@@ -152,7 +176,11 @@ fn the_dashboard_shows_the_live_fleet_in_a_real_browser() {
     let expr = format!(
         "(() => {{ const r = {ROWS}; const want = {want:?}; return want.every(d => r.some(x => x.drone === d && x.route === 'dash' && x.state === 'flying' && x.model.startsWith('v1 '))) ? r : null }})()"
     );
-    let first = b.wait_for("every drone flying on its route", &expr, Duration::from_secs(120));
+    let first = b.wait_for(
+        "every drone flying on its route",
+        &expr,
+        Duration::from_secs(120),
+    );
     std::thread::sleep(Duration::from_millis(1500));
     let second = b.eval(ROWS);
     for id in &ids {
@@ -162,10 +190,17 @@ fn the_dashboard_shows_the_live_fleet_in_a_real_browser() {
                 .map(|r| (r["x"].clone(), r["y"].clone()))
                 .unwrap_or_else(|| panic!("{id} not listed: {v}"))
         };
-        assert_ne!(pos(&first), pos(&second), "{id}: the position did not change");
+        assert_ne!(
+            pos(&first),
+            pos(&second),
+            "{id}: the position did not change"
+        );
     }
     // The route's map and figures; a thumbnail from a drone's camera.
-    assert_eq!(b.eval("document.querySelectorAll('#maps canvas').length"), 1);
+    assert_eq!(
+        b.eval("document.querySelectorAll('#maps canvas').length"),
+        1
+    );
     b.wait_for(
         "a camera thumbnail",
         "[...document.querySelectorAll('#cameras img')].filter(i => i.complete && i.naturalWidth > 0).length",
@@ -202,7 +237,8 @@ fn the_dashboard_shows_the_live_fleet_in_a_real_browser() {
         Duration::from_secs(10),
     );
     assert!(
-        info.as_str().is_some_and(|s| s.contains(d3.as_str()) && s.contains("landed")),
+        info.as_str()
+            .is_some_and(|s| s.contains(d3.as_str()) && s.contains("landed")),
         "{info}"
     );
     let row_state = b.eval(&format!(

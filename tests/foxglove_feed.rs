@@ -44,10 +44,24 @@ fn foxglove_clients_receive_every_drones_pose_the_routes_and_the_camera() {
     let _tel = Proc::start(c, false);
     // The stand-in fleet: 20 samples a second per drone for 20 s.
     let mut sim = Command::new(bin("skylane-telemetry"));
-    sim.args(["simulate", "--route", "fx", "--rate-hz", "20", "--end-seq", "400"])
-        .args(DRONES.iter().flat_map(|d| ["--id", d]))
-        .args(["--wait-subscriber-ms", "10000", "--connect", &ep, "--routes-dir"])
-        .arg(&routes);
+    sim.args([
+        "simulate",
+        "--route",
+        "fx",
+        "--rate-hz",
+        "20",
+        "--end-seq",
+        "400",
+    ])
+    .args(DRONES.iter().flat_map(|d| ["--id", d]))
+    .args([
+        "--wait-subscriber-ms",
+        "10000",
+        "--connect",
+        &ep,
+        "--routes-dir",
+    ])
+    .arg(&routes);
     let _sim = Proc::start(sim, true);
     // A thumbnail of fx-1, as its controller makes and sends one.
     let rgb: Vec<u8> = (0..128 * 72 * 3).map(|i| (i % 199) as u8).collect();

@@ -76,8 +76,19 @@ fn simulate(b: &DashboardBench, routes: &Path, ep: &str) -> Command {
     let mut c = Command::new(sibling_bin("skylane-telemetry"));
     c.args(["simulate", "--route", "bench", "--prefix", "d", "--drones"])
         .arg(b.drones.to_string())
-        .args(["--rate-hz", &b.rate_hz.to_string(), "--end-seq", &total.to_string()])
-        .args(["--wait-subscriber-ms", "15000", "--connect", ep, "--routes-dir"])
+        .args([
+            "--rate-hz",
+            &b.rate_hz.to_string(),
+            "--end-seq",
+            &total.to_string(),
+        ])
+        .args([
+            "--wait-subscriber-ms",
+            "15000",
+            "--connect",
+            ep,
+            "--routes-dir",
+        ])
         .arg(routes)
         .env("SKYLANE_LOG", "error")
         .stdin(Stdio::null())
@@ -170,7 +181,10 @@ fn median(v: &[f64]) -> f64 {
 
 /// Runs `skylane fleet bench dashboard`.
 pub fn run(b: &DashboardBench) -> Result<()> {
-    if b.drones == 0 || !(b.rate_hz.is_finite() && b.rate_hz > 0.0) || !(b.seconds > 0.0) {
+    if b.drones == 0
+        || !(b.rate_hz.is_finite() && b.rate_hz > 0.0)
+        || !(b.seconds.is_finite() && b.seconds > 0.0)
+    {
         bail!("--drones, --rate-hz and --seconds must be positive");
     }
     let tmp = std::env::temp_dir().join(format!("skylane-bench-dashboard-{}", std::process::id()));
@@ -222,7 +236,12 @@ pub fn run(b: &DashboardBench) -> Result<()> {
             .stdout(Stdio::null())
             .stderr(Stdio::piped())
             .spawn()
-            .with_context(|| format!("start {} (deploy/setup.sh installs Debian's chromium)", b.browser.display()))?;
+            .with_context(|| {
+                format!(
+                    "start {} (deploy/setup.sh installs Debian's chromium)",
+                    b.browser.display()
+                )
+            })?;
         let err = chromium.stderr.take().context("chromium's stderr")?;
         let (tx, rx) = std::sync::mpsc::channel::<serde_json::Value>();
         let reader = std::thread::spawn(move || {
@@ -249,9 +268,13 @@ pub fn run(b: &DashboardBench) -> Result<()> {
                 continue;
             }
             page.fps.push(v["fps"].as_f64().unwrap_or(f64::NAN));
-            page.latency_p95.push(v["latency_ms_p95"].as_f64().unwrap_or(f64::NAN));
-            page.latency_max = page.latency_max.max(v["latency_ms_max"].as_f64().unwrap_or(0.0));
-            page.draw_ms.push(v["draw_ms_mean"].as_f64().unwrap_or(f64::NAN));
+            page.latency_p95
+                .push(v["latency_ms_p95"].as_f64().unwrap_or(f64::NAN));
+            page.latency_max = page
+                .latency_max
+                .max(v["latency_ms_max"].as_f64().unwrap_or(0.0));
+            page.draw_ms
+                .push(v["draw_ms_mean"].as_f64().unwrap_or(f64::NAN));
             page.flights = v["flights"].as_u64().unwrap_or(0);
         }
         let _ = chromium.kill();
@@ -267,7 +290,10 @@ pub fn run(b: &DashboardBench) -> Result<()> {
         live.cpu_cores / base.cpu_cores.max(1e-9)
     );
     if page.fps.is_empty() {
-        bail!("the page logged no figures: is {} a working Chromium?", b.browser.display());
+        bail!(
+            "the page logged no figures: is {} a working Chromium?",
+            b.browser.display()
+        );
     }
     let fps = median(&page.fps);
     let fps_min = page.fps.iter().copied().fold(f64::INFINITY, f64::min);

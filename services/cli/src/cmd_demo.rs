@@ -414,7 +414,10 @@ pub fn run(a: DemoArgs) -> Result<()> {
     start_ground(&fleet, &mut ground, Some(&drone_logs))?;
     // Where to watch, before the drones take off.
     if wait_listening(live.0, Duration::from_secs(15)) {
-        eprintln!("  dashboard:     http://{}/  (open it in a browser)", live.0);
+        eprintln!(
+            "  dashboard:     http://{}/  (open it in a browser)",
+            live.0
+        );
         eprintln!(
             "  Foxglove feed: ws://{}  (Foxglove: Open connection → Foxglove WebSocket)",
             live.1

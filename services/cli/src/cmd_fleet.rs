@@ -747,7 +747,10 @@ fn up(
     if let Some(h) = at(&f.telemetry.http, skylane_telemetry::defaults::HTTP_ADDR) {
         println!("dashboard: http://{h}/");
     }
-    if let Some(x) = at(&f.telemetry.foxglove, skylane_telemetry::defaults::FOXGLOVE_ADDR) {
+    if let Some(x) = at(
+        &f.telemetry.foxglove,
+        skylane_telemetry::defaults::FOXGLOVE_ADDR,
+    ) {
         println!("Foxglove feed: ws://{x}");
     }
     let rt = runtime()?;

@@ -27,7 +27,5 @@ pub use control::{
     ShmPilot, Sinks,
 };
 pub use skylane_flight::{Camera, Motion, PlatformError};
-pub use telemetry::{
-    zenoh_config, TelemetryConfig, TelemetryLink, TelemetryStats, ThumbnailSlot,
-};
+pub use telemetry::{zenoh_config, TelemetryConfig, TelemetryLink, TelemetryStats, ThumbnailSlot};
 pub use thumbnail::{ThumbnailConfig, Thumbnails};

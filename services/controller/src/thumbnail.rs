@@ -65,13 +65,12 @@ pub fn encode(
     height: u32,
     out_width: u32,
 ) -> Result<Vec<u8>, ThumbnailError> {
-    let img = image::RgbImage::from_raw(width, height, rgb.to_vec()).ok_or(
-        ThumbnailError::BadFrame {
+    let img =
+        image::RgbImage::from_raw(width, height, rgb.to_vec()).ok_or(ThumbnailError::BadFrame {
             got: rgb.len(),
             width,
             height,
-        },
-    )?;
+        })?;
     let w = out_width.clamp(1, width.max(1));
     let h = ((u64::from(height) * u64::from(w)) / u64::from(width.max(1))).max(1) as u32;
     let small = if w == width {
@@ -183,8 +182,8 @@ mod tests {
         let jpeg = encode(&rgb, w, h, 160).expect("encode");
         assert!(skylane_core::wire::is_jpeg(&jpeg));
         assert!(jpeg.len() <= skylane_core::wire::THUMBNAIL_MAX_BYTES);
-        let img = image::load_from_memory_with_format(&jpeg, image::ImageFormat::Jpeg)
-            .expect("decodes");
+        let img =
+            image::load_from_memory_with_format(&jpeg, image::ImageFormat::Jpeg).expect("decodes");
         assert_eq!((img.width(), img.height()), (160, 90));
         assert!(matches!(
             encode(&rgb[..10], w, h, 160),

@@ -17,8 +17,8 @@ use crate::defaults;
 use crate::live::{Delta, LiveFlight, LiveModel, RouteShape};
 use crate::thumbs::Thumbnails;
 use foxglove::messages::{
-    ArrowPrimitive, Color, CompressedImage, LinePrimitive, Point3, Pose, PoseInFrame,
-    Quaternion, SceneEntity, SceneUpdate, SpherePrimitive, TextPrimitive, Timestamp, Vector3,
+    ArrowPrimitive, Color, CompressedImage, LinePrimitive, Point3, Pose, PoseInFrame, Quaternion,
+    SceneEntity, SceneUpdate, SpherePrimitive, TextPrimitive, Timestamp, Vector3,
 };
 use foxglove::{Channel, Context, RawChannel, Schema, WebSocketServer, WebSocketServerHandle};
 use skylane_dataset::msgs::{CAMERA_FRAME, WORLD_FRAME};
@@ -100,7 +100,10 @@ impl std::fmt::Debug for FoxgloveFeed {
 }
 
 fn fox_time(unix_ms: u64) -> Timestamp {
-    Timestamp::new((unix_ms / 1000) as u32, ((unix_ms % 1000) * 1_000_000) as u32)
+    Timestamp::new(
+        (unix_ms / 1000) as u32,
+        ((unix_ms % 1000) * 1_000_000) as u32,
+    )
 }
 
 fn rgba(r: f64, g: f64, b: f64, a: f64) -> Color {
@@ -208,7 +211,12 @@ pub fn drone_entity(f: &LiveFlight, now_ms: u64) -> Option<SceneEntity> {
         id: format!("drone/{}", f.drone_id),
         arrows: vec![ArrowPrimitive {
             // The arrow points along the pose's +x; the drone's forward is its heading.
-            pose: Some(fox_pose(p[0], p[1], p[2], p[3] - std::f64::consts::FRAC_PI_2)),
+            pose: Some(fox_pose(
+                p[0],
+                p[1],
+                p[2],
+                p[3] - std::f64::consts::FRAC_PI_2,
+            )),
             shaft_length: 1.2,
             shaft_diameter: 0.25,
             head_length: 0.6,
@@ -326,9 +334,15 @@ impl FoxgloveFeed {
         }
         if self.fleet.has_sinks() {
             let entities: Vec<SceneEntity> = if resend {
-                model.flights().filter_map(|f| drone_entity(f, now)).collect()
+                model
+                    .flights()
+                    .filter_map(|f| drone_entity(f, now))
+                    .collect()
             } else {
-                d.flights.iter().filter_map(|f| drone_entity(f, now)).collect()
+                d.flights
+                    .iter()
+                    .filter_map(|f| drone_entity(f, now))
+                    .collect()
             };
             if !entities.is_empty() {
                 self.fleet.log(&SceneUpdate {
@@ -337,7 +351,7 @@ impl FoxgloveFeed {
                 });
             }
         }
-        for (drone, _) in &d.thumbnails {
+        for drone in d.thumbnails.keys() {
             let Some(t) = thumbs.get(drone) else { continue };
             self.with_drone(drone, |ch| {
                 if ch.camera.has_sinks() {
@@ -352,9 +366,7 @@ impl FoxgloveFeed {
         }
         let mut last = self.last_scene.lock().unwrap_or_else(|p| p.into_inner());
         let due = last.is_none_or(|t| t.elapsed() >= defaults::FOXGLOVE_SCENE_EVERY);
-        if self.routes.has_sinks()
-            && (due || !d.routes.is_empty() || resend)
-        {
+        if self.routes.has_sinks() && (due || !d.routes.is_empty() || resend) {
             self.routes.log(&SceneUpdate {
                 deletions: vec![],
                 entities: model.routes().map(|r| route_entity(r, now)).collect(),

@@ -215,8 +215,14 @@ fn router(dash: Dashboard, guard: Guard) -> Router {
     };
     Router::new()
         .route("/", get(index))
-        .route("/app.js", get(|| asset("text/javascript; charset=utf-8", APP_JS)))
-        .route("/app.css", get(|| asset("text/css; charset=utf-8", APP_CSS)))
+        .route(
+            "/app.js",
+            get(|| asset("text/javascript; charset=utf-8", APP_JS)),
+        )
+        .route(
+            "/app.css",
+            get(|| asset("text/css; charset=utf-8", APP_CSS)),
+        )
         .route("/favicon.svg", get(|| asset("image/svg+xml", FAVICON_SVG)))
         .route("/api/events", get(events))
         .route("/api/live", get(live))
@@ -363,9 +369,7 @@ async fn check(State(g): State<Guard>, req: Request, next: Next) -> Response {
             }
             if in_query {
                 // Keep the token out of the address bar, history and screenshots.
-                let cookie = format!(
-                    "{TOKEN_COOKIE}={want}; HttpOnly; SameSite=Strict; Path=/"
-                );
+                let cookie = format!("{TOKEN_COOKIE}={want}; HttpOnly; SameSite=Strict; Path=/");
                 let to = req.uri().path().to_string();
                 return (
                     StatusCode::SEE_OTHER,
@@ -381,8 +385,7 @@ async fn check(State(g): State<Guard>, req: Request, next: Next) -> Response {
 fn valid_id(s: &str) -> bool {
     !s.is_empty()
         && s.len() <= MAX_ID_LEN
-        && s
-            .bytes()
+        && s.bytes()
             .all(|b| b.is_ascii_alphanumeric() || b"-_.".contains(&b))
 }
 
@@ -572,21 +575,39 @@ mod tests {
 
     #[test]
     fn hosts_and_tokens_are_read_strictly() {
-        for h in ["127.0.0.1:8080", "localhost:1", "LOCALHOST", "[::1]:8080", "127.0.0.2"] {
+        for h in [
+            "127.0.0.1:8080",
+            "localhost:1",
+            "LOCALHOST",
+            "[::1]:8080",
+            "127.0.0.2",
+        ] {
             assert!(loopback_host(h), "{h}");
         }
-        for h in ["", "evil.example:8080", "10.0.0.1:8080", "[::2]:80", "localhost.evil"] {
+        for h in [
+            "",
+            "evil.example:8080",
+            "10.0.0.1:8080",
+            "[::2]:80",
+            "localhost.evil",
+        ] {
             assert!(!loopback_host(h), "{h}");
         }
         let mut h = HeaderMap::new();
-        h.insert(header::COOKIE, HeaderValue::from_static("a=b; skylane_token=xyz"));
+        h.insert(
+            header::COOKIE,
+            HeaderValue::from_static("a=b; skylane_token=xyz"),
+        );
         assert_eq!(presented_token(&h, None), (Some("xyz".into()), false));
         assert_eq!(
             presented_token(&h, Some("x=1&token=qq")),
             (Some("qq".into()), true)
         );
         h.insert(header::AUTHORIZATION, HeaderValue::from_static("Bearer tt"));
-        assert_eq!(presented_token(&h, Some("token=qq")), (Some("tt".into()), false));
+        assert_eq!(
+            presented_token(&h, Some("token=qq")),
+            (Some("tt".into()), false)
+        );
         assert!(valid_id("drone-1.a_b") && !valid_id("") && !valid_id("a/b") && !valid_id("é"));
         assert!(!valid_id(&"a".repeat(MAX_ID_LEN + 1)));
     }

@@ -115,10 +115,10 @@ impl LiveFlight {
         let ended = r.state.is_final();
         let lost = !ended && !r.alive;
         let last_xy = t.last_pose().map(|p| p.xy()).or_else(|| {
-                t.path_from(t.path_len().saturating_sub(1))
-                    .first()
-                    .map(|p| nalgebra::Point2::new(p[0], p[1]))
-            });
+            t.path_from(t.path_len().saturating_sub(1))
+                .first()
+                .map(|p| nalgebra::Point2::new(p[0], p[1]))
+        });
         let model = r.models.last();
         Self {
             drone_id: r.drone_id.clone(),
@@ -423,10 +423,7 @@ pub fn conditions(f: &LiveFlight, s: &AlertSettings, now_ms: u64) -> Vec<(AlertK
         if let Some(x) = f.cross_track_m.filter(|x| *x > s.cross_track_m) {
             out.push((
                 AlertKind::CrossTrack,
-                format!(
-                    "{x:.1} m from the route (over {:.1} m)",
-                    s.cross_track_m
-                ),
+                format!("{x:.1} m from the route (over {:.1} m)", s.cross_track_m),
             ));
         }
     }
@@ -511,7 +508,7 @@ impl AlertBook {
     /// Active alerts first (newest first), then the cleared ones (newest first).
     pub fn all(&self) -> Vec<Alert> {
         let mut v: Vec<Alert> = self.active.values().cloned().collect();
-        v.sort_by(|a, b| b.id.cmp(&a.id));
+        v.sort_by_key(|a| std::cmp::Reverse(a.id));
         v.extend(self.cleared.iter().cloned());
         v
     }
@@ -739,7 +736,11 @@ impl LiveModel {
                 }
             }
             if self.flights.get(&key) != Some(f) {
-                if self.flights.get(&key).is_none_or(|o| o.samples != f.samples) {
+                if self
+                    .flights
+                    .get(&key)
+                    .is_none_or(|o| o.samples != f.samples)
+                {
                     d.newest_sample_ms = d.newest_sample_ms.max(f.last_sample_ms);
                 }
                 d.flights.push(f.clone());
@@ -750,7 +751,9 @@ impl LiveModel {
             d.totals = Some(r.totals.clone());
             self.totals = Some(r.totals);
         }
-        d.alerts = self.alerts.update(&r.flights, &self.settings.alerts, now_ms);
+        d.alerts = self
+            .alerts
+            .update(&r.flights, &self.settings.alerts, now_ms);
         for (drone, v) in thumbnails {
             if self.thumbnails.get(drone) != Some(v) {
                 d.thumbnails.insert(drone.clone(), *v);
@@ -893,7 +896,10 @@ mod tests {
                 .iter()
                 .find(|r| r.drone_id == f.drone_id)
                 .expect("in the report");
-            assert_eq!((f.mwmd_m, f.mctd_m, f.samples), (r.mwmd_m, r.mctd_m, r.samples));
+            assert_eq!(
+                (f.mwmd_m, f.mctd_m, f.samples),
+                (r.mwmd_m, r.mctd_m, r.samples)
+            );
             assert_eq!(f.state, "flying");
         }
         let totals = d.totals.as_ref().expect("totals");
@@ -925,7 +931,10 @@ mod tests {
         let snap = model.snapshot();
         assert_eq!(snap.flights.len(), 2);
         assert_eq!(snap.alerts.len(), 1);
-        assert_eq!(snap.trails.iter().map(|t| t.points.len()).sum::<usize>(), 17);
+        assert_eq!(
+            snap.trails.iter().map(|t| t.points.len()).sum::<usize>(),
+            17
+        );
     }
 
     #[test]
@@ -951,7 +960,11 @@ mod tests {
         let kinds: Vec<AlertKind> = raised.iter().map(|a| a.kind).collect();
         assert_eq!(
             kinds,
-            [AlertKind::Failsafe, AlertKind::ModelRefused, AlertKind::ModelStale]
+            [
+                AlertKind::Failsafe,
+                AlertKind::ModelRefused,
+                AlertKind::ModelStale
+            ]
         );
         assert!(raised[1].message.contains("v4") && raised[1].message.contains("bad_signature"));
         // 3 s later, no new sample: a telemetry gap; the drone's token goes: lost.
@@ -978,7 +991,11 @@ mod tests {
         let cleared: Vec<_> = changed.iter().filter(|a| a.cleared_ms.is_some()).collect();
         assert_eq!(raised.len(), 1);
         assert_eq!(raised[0].kind, AlertKind::Crashed);
-        assert!(raised[0].message.contains("block 3"), "{}", raised[0].message);
+        assert!(
+            raised[0].message.contains("block 3"),
+            "{}",
+            raised[0].message
+        );
         let mut ck: Vec<AlertKind> = cleared.iter().map(|a| a.kind).collect();
         ck.sort();
         assert_eq!(ck, [AlertKind::Failsafe, AlertKind::TelemetryGap]);

@@ -5,8 +5,8 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use skylane_registry::net::{peer_config, Endpoints};
 use skylane_telemetry::service::{self, LiveConfig, TelemetryConfig, DEFAULT_SNAPSHOT_INTERVAL};
-use skylane_telemetry::{defaults, http::HttpConfig, live::AlertSettings};
 use skylane_telemetry::simulate::{self, SimSpec};
+use skylane_telemetry::{defaults, http::HttpConfig, live::AlertSettings};
 use std::path::PathBuf;
 use tracing_subscriber::EnvFilter;
 

@@ -54,12 +54,10 @@ pub fn check(jpeg: &[u8]) -> Result<(u32, u32), ThumbnailError> {
     if !is_jpeg(jpeg) {
         return Err(ThumbnailError::NotJpeg("no JPEG start/end markers".into()));
     }
-    let (w, h) = image::ImageReader::with_format(
-        std::io::Cursor::new(jpeg),
-        image::ImageFormat::Jpeg,
-    )
-    .into_dimensions()
-    .map_err(|e| ThumbnailError::NotJpeg(e.to_string()))?;
+    let (w, h) =
+        image::ImageReader::with_format(std::io::Cursor::new(jpeg), image::ImageFormat::Jpeg)
+            .into_dimensions()
+            .map_err(|e| ThumbnailError::NotJpeg(e.to_string()))?;
     if w == 0 || h == 0 || w > MAX_SIDE_PX || h > MAX_SIDE_PX {
         return Err(ThumbnailError::BadSize(w, h));
     }
@@ -138,7 +136,10 @@ mod tests {
         t.insert("d1", &jpeg(160, 90), 5).expect("valid");
         t.insert("d1", &jpeg(80, 45), 6).expect("valid");
         let got = t.get("d1").expect("kept");
-        assert_eq!((got.width, got.height, got.version, got.arrival_ms), (80, 45, 2, 6));
+        assert_eq!(
+            (got.width, got.height, got.version, got.arrival_ms),
+            (80, 45, 2, 6)
+        );
         assert!(matches!(
             t.insert("d1", b"not a jpeg", 7),
             Err(ThumbnailError::NotJpeg(_))
