@@ -97,7 +97,9 @@ fn simulate(b: &DashboardBench, routes: &Path, ep: &str) -> Command {
 }
 
 fn report_samples(ep: &str) -> Result<u64> {
-    let rt = tokio::runtime::Builder::new_current_thread()
+    // Zenoh refuses Tokio's current-thread scheduler: one worker thread.
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
         .enable_all()
         .build()?;
     rt.block_on(async {
