@@ -3,6 +3,7 @@
 //! ground services and drones as processes.
 #![allow(dead_code)]
 
+// Not every test that includes this module reads logs.
 #[allow(unused_imports)]
 pub use skylane_e2e::lines_with;
 use skylane_e2e::{bin, skylane};
@@ -225,6 +226,11 @@ pub fn telemetry(routes: &Path, state: &Path, ep: &str) -> Command {
         ep,
         "--snapshot-ms",
         "100",
+        // The live view on any free ports (the defaults may be taken, or by another test).
+        "--http",
+        "127.0.0.1:0",
+        "--foxglove",
+        "127.0.0.1:0",
         "--routes-dir",
     ])
     .arg(routes)

@@ -16,6 +16,10 @@
 //!    router's endpoint and the certificate folder; with `--keep-running S` the fleet stays
 //!    up S seconds more, for an outside client to try.
 //!
+//! Before the drones take off it prints the operator's dashboard (`http://`) and the
+//! Foxglove feed (`ws://`); both stay up to the end of the flights, and with
+//! `--keep-running S` for S seconds after the report.
+//!
 //! Everything is written under the work folder (default: a fresh folder in the system's
 //! temporary directory); backbone features are cached in the model store as usual. Every
 //! process is this executable (`skylane router`, `skylane service …`, `skylane drone`):
@@ -103,10 +107,42 @@ pub struct DemoArgs {
     /// Camera and backbone input height, pixels (the paper: 288).
     #[arg(long, default_value_t = 72)]
     pub height: u32,
-    /// Keep the router and the ground services up this many seconds after the report, so
-    /// that an outside client (with a certificate of the printed folder) can try them.
+    /// The operator's dashboard address (a free port instead when this one is taken).
+    #[arg(long, default_value = skylane_telemetry::defaults::HTTP_ADDR)]
+    pub http: String,
+    /// The Foxglove feed's address (a free port instead when this one is taken).
+    #[arg(long, default_value = skylane_telemetry::defaults::FOXGLOVE_ADDR)]
+    pub foxglove: String,
+    /// Keep the router and the ground services (the dashboard and the Foxglove feed
+    /// included) up this many seconds after the report, so that an outside client (with a
+    /// certificate of the printed folder) can try them.
     #[arg(long, value_name = "S", default_value_t = 0)]
     pub keep_running: u64,
+}
+
+/// `want` if it can be listened on now, else a free port on the same host.
+fn listen_addr(want: &str) -> Result<std::net::SocketAddr> {
+    let a: std::net::SocketAddr = want
+        .parse()
+        .with_context(|| format!("{want:?}: expected HOST:PORT"))?;
+    if std::net::TcpListener::bind(a).is_ok() {
+        return Ok(a);
+    }
+    let l = std::net::TcpListener::bind((a.ip(), 0))
+        .with_context(|| format!("finding a free port on {}", a.ip()))?;
+    Ok(l.local_addr()?)
+}
+
+/// Waits up to `limit` until something listens on `a`.
+fn wait_listening(a: std::net::SocketAddr, limit: Duration) -> bool {
+    let t = Instant::now();
+    while t.elapsed() < limit {
+        if std::net::TcpStream::connect_timeout(&a, Duration::from_millis(200)).is_ok() {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    false
 }
 
 fn unix_s() -> u64 {
@@ -132,6 +168,7 @@ fn write_fleet(
     certs: &Path,
     routes: &Path,
     drones: usize,
+    live: (std::net::SocketAddr, std::net::SocketAddr),
 ) -> Result<(PathBuf, FleetConfig)> {
     let q = |p: &Path| serde_json::to_string(&p.display().to_string()).unwrap_or_default();
     let zdir = work.join("zenoh");
@@ -141,7 +178,7 @@ fn write_fleet(
             .with_context(|| format!("writing {}", zdir.join(name).display()))?;
     }
     let mut text = format!(
-        "# Written by `skylane demo`.\n[keys]\ndir = {}\n\n[zenoh]\nrouter = \"tls/127.0.0.1:{}\"\ncerts = {}\nrouter_config = {}\nregistry_config = {}\ntelemetry_config = {}\ndrone_config = {}\noperator_config = {}\n\n[registry]\nstore = {}\n\n[telemetry]\nstate_dir = {}\nroutes_dir = {}\n",
+        "# Written by `skylane demo`.\n[keys]\ndir = {}\n\n[zenoh]\nrouter = \"tls/127.0.0.1:{}\"\ncerts = {}\nrouter_config = {}\nregistry_config = {}\ntelemetry_config = {}\ndrone_config = {}\noperator_config = {}\n\n[registry]\nstore = {}\n\n[telemetry]\nstate_dir = {}\nroutes_dir = {}\nhttp = \"{}\"\nfoxglove = \"{}\"\n",
         q(keys),
         free_port()?,
         q(certs),
@@ -153,6 +190,8 @@ fn write_fleet(
         q(&work.join("registry")),
         q(&work.join("telemetry")),
         q(routes),
+        live.0,
+        live.1,
     );
     for i in 1..=drones {
         text.push_str(&format!(
@@ -317,7 +356,8 @@ pub fn run(a: DemoArgs) -> Result<()> {
 
     // 4. Publish.
     step(4, "publishing the model to the registry, signed");
-    let (fleet_file, fleet) = write_fleet(&work, &keys, &certs, &routes, a.drones)?;
+    let live = (listen_addr(&a.http)?, listen_addr(&a.foxglove)?);
+    let (fleet_file, fleet) = write_fleet(&work, &keys, &certs, &routes, a.drones, live)?;
     let store = skylane_registry::Store::open(&fleet.registry.store)?;
     let signer = skylane_registry::signing::load_signer(&keys)?;
     let body = store.publish(
@@ -368,6 +408,23 @@ pub fn run(a: DemoArgs) -> Result<()> {
     let mut sup = Supervisor::new();
     for spec in local::ground(&fleet, &exe, &Logs::Folder(drone_logs.clone())) {
         sup.start(spec)?;
+    }
+    // Where to watch, before the drones take off.
+    if wait_listening(live.0, Duration::from_secs(15)) {
+        eprintln!(
+            "  dashboard:     http://{}/  (open it in a browser)",
+            live.0
+        );
+        eprintln!(
+            "  Foxglove feed: ws://{}  (Foxglove: Open connection → Foxglove WebSocket)",
+            live.1
+        );
+    } else {
+        eprintln!(
+            "  the dashboard did not come up on {}: see {}",
+            live.0,
+            drone_logs.join("telemetry.log").display()
+        );
     }
     let logs = work.join("flights");
     std::fs::create_dir_all(&logs)?;
@@ -585,6 +642,10 @@ pub fn run(a: DemoArgs) -> Result<()> {
         operator_dir.display()
     );
     if a.keep_running > 0 {
+        println!(
+            "dashboard http://{}/ and Foxglove feed ws://{} stay up too",
+            live.0, live.1
+        );
         println!(
             "keeping the router and the ground services up {} s; try:\n  skylane fleet report --fleet {}\n  (or any Zenoh client over tls/ with a certificate of {}: the access control decides)",
             a.keep_running,

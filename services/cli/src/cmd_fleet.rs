@@ -635,6 +635,19 @@ fn up(
         n,
         if stand_in { " (stand-ins)" } else { "" }
     );
+    let at = |v: &Option<String>, default: &str| {
+        let a = v.clone().unwrap_or_else(|| default.to_string());
+        (!a.eq_ignore_ascii_case("off")).then_some(a)
+    };
+    if let Some(h) = at(&f.telemetry.http, skylane_telemetry::defaults::HTTP_ADDR) {
+        println!("dashboard: http://{h}/");
+    }
+    if let Some(x) = at(
+        &f.telemetry.foxglove,
+        skylane_telemetry::defaults::FOXGLOVE_ADDR,
+    ) {
+        println!("Foxglove feed: ws://{x}");
+    }
     let rt = runtime()?;
     rt.block_on(async {
         loop {
@@ -690,6 +703,22 @@ mod bench {
             #[arg(long, default_value_t = 5.0)]
             seconds: f64,
         },
+        /// The live view at fleet scale: the service's CPU with and without the dashboard,
+        /// and a page in headless Chromium (frame rate, sample-to-page latency).
+        Dashboard {
+            /// Drones.
+            #[arg(long, default_value_t = 1000)]
+            drones: usize,
+            /// Samples per second per drone.
+            #[arg(long, default_value_t = 10.0)]
+            rate_hz: f64,
+            /// Measured seconds per phase.
+            #[arg(long, default_value_t = 20.0)]
+            seconds: f64,
+            /// The Chromium binary.
+            #[arg(long, default_value = "chromium")]
+            browser: std::path::PathBuf,
+        },
         /// Time from `publish` until N followers run the new version.
         Rollout {
             /// Followers.
@@ -709,6 +738,17 @@ mod bench {
                 rate_hz,
                 seconds,
             } => telemetry(&drones, rate_hz, seconds),
+            BenchCmd::Dashboard {
+                drones,
+                rate_hz,
+                seconds,
+                browser,
+            } => crate::bench_dashboard::run(&crate::bench_dashboard::DashboardBench {
+                drones,
+                rate_hz,
+                seconds,
+                browser,
+            }),
             BenchCmd::Rollout {
                 followers,
                 weights_bytes,
@@ -773,7 +813,8 @@ mod bench {
                     .args(["serve", "--listen", &ep, "--routes-dir"])
                     .arg(&routes_dir)
                     .arg("--state-dir")
-                    .arg(&state),
+                    .arg(&state)
+                    .args(["--http", "off", "--foxglove", "off"]),
             )?;
             let pid = kids.pid(tel).context("telemetry is not running")?;
             std::thread::sleep(Duration::from_millis(500));

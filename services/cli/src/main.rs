@@ -4,6 +4,7 @@
 //! that does the work; this file only parses arguments and dispatches.
 
 mod bench_backbone;
+mod bench_dashboard;
 mod cmd_bench;
 mod cmd_certs;
 mod cmd_demo;

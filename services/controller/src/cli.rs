@@ -10,7 +10,7 @@ use anyhow::{Context, Result};
 use clap::{Parser, ValueEnum};
 use skylane_controller::{
     fly, Channels, ClockMode, ControllerConfig, FailsafeConfig, Sinks, TelemetryConfig,
-    TelemetryLink,
+    TelemetryLink, ThumbnailConfig, Thumbnails,
 };
 use skylane_core::{default_routes_dir, params, Route};
 use skylane_flight::{
@@ -88,6 +88,12 @@ pub struct Args {
     /// Camera height, pixels.
     #[arg(long, default_value_t = params::IMAGE_HEIGHT)]
     height: u32,
+    /// Camera thumbnails for the dashboard, per second (0: none).
+    #[arg(long, default_value_t = skylane_controller::thumbnail::DEFAULT_THUMBNAIL_HZ)]
+    thumbnail_hz: f64,
+    /// Thumbnail width, pixels.
+    #[arg(long, default_value_t = skylane_controller::thumbnail::DEFAULT_THUMBNAIL_WIDTH)]
+    thumbnail_width: u32,
     /// Seconds to wait at the end for buffered telemetry to go out.
     #[arg(long, default_value_t = 3.0)]
     telemetry_linger_s: f64,
@@ -138,6 +144,18 @@ pub fn run(a: Args) -> Result<()> {
         ))
     };
     let linger = Duration::from_secs_f64(a.telemetry_linger_s.max(0.0));
+    if !(a.thumbnail_hz.is_finite() && a.thumbnail_hz >= 0.0) {
+        anyhow::bail!("--thumbnail-hz must be a non-negative number");
+    }
+    let mut thumbnails = telemetry.as_ref().and_then(|t| {
+        Thumbnails::start(
+            ThumbnailConfig {
+                rate_hz: a.thumbnail_hz,
+                width: a.thumbnail_width,
+            },
+            t.thumbnail_slot(),
+        )
+    });
     let clock = match a.clock {
         Clock::LockStep => ClockMode::LockStep,
         Clock::RealTime => ClockMode::RealTime,
@@ -193,11 +211,13 @@ pub fn run(a: Args) -> Result<()> {
         Sinks {
             telemetry: telemetry.as_ref(),
             log: log.as_mut(),
+            thumbnails: thumbnails.as_mut(),
         },
     );
     let summary = match flown {
         Ok(s) => s,
         Err(e) => {
+            drop(thumbnails);
             // The samples already flown still go to the ground, the last one included, and
             // the log keeps what was written.
             if let Some(l) = log {
@@ -217,6 +237,9 @@ pub fn run(a: Args) -> Result<()> {
             return Err(anyhow::Error::new(e).context("flight"));
         }
     };
+    // The last thumbnail is encoded and handed to the link before it closes.
+    let thumbs_offered = thumbnails.as_ref().map_or(0, |t| t.offered);
+    drop(thumbnails);
     let log_path = match log {
         Some(l) => Some(l.finish().context("finishing the flight log")?),
         None => None,
@@ -246,6 +269,8 @@ pub fn run(a: Args) -> Result<()> {
         "telemetry_sent": tstats.map(|t| t.sent),
         "telemetry_dropped": tstats.map(|t| t.dropped),
         "telemetry_undelivered": tstats.map(|t| t.queued),
+        "thumbnails_offered": thumbs_offered,
+        "thumbnails_sent": tstats.map(|t| t.thumbnails_sent),
         "log": log_path,
     });
     println!("{out}");

@@ -11,12 +11,13 @@
 //!   Motion::step(yaw) ◀── iceoryx2 commands ◀── YawCommand ◀─────┘
 //!        │                (ShmPilot: lock-step or real-time clock, failsafe, landing)
 //!        ├──▶ FlightLogWriter  (MCAP: /flight/info, /drone/pose, /drone/command, /drone/telemetry, /camera/image)
-//!        └──▶ TelemetryLink    (Zenoh: skylane/telemetry/<id>, liveliness skylane/alive/drone/<id>)
+//!        ├──▶ TelemetryLink    (Zenoh: skylane/telemetry/<id>, liveliness skylane/alive/drone/<id>)
+//!        └──▶ Thumbnails       (1 Hz: frame → thumbnail thread → JPEG → skylane/thumbnail/<id>)
 //! ```
 //!
 //! [`control`] is the pilot and [`fly`]; [`telemetry`] the Zenoh side with its bounded
-//! in-order buffer; [`cli`] the `skylane-controller` command line (also run by `skylane
-//! service controller`).
+//! in-order buffer; [`thumbnail`] the camera thumbnails for the operator's dashboard; [`cli`]
+//! the `skylane-controller` command line (also run by `skylane service controller`).
 
 // The command line names this crate as its binaries do.
 extern crate self as skylane_controller;
@@ -24,10 +25,12 @@ extern crate self as skylane_controller;
 pub mod cli;
 pub mod control;
 pub mod telemetry;
+pub mod thumbnail;
 
 pub use control::{
     fly, Channels, ClockMode, ControlError, ControllerConfig, FailsafeConfig, FlightSummary,
     ShmPilot, Sinks,
 };
 pub use skylane_flight::{Camera, Motion, PlatformError};
-pub use telemetry::{TelemetryConfig, TelemetryLink, TelemetryStats};
+pub use telemetry::{TelemetryConfig, TelemetryLink, TelemetryStats, ThumbnailSlot};
+pub use thumbnail::{ThumbnailConfig, Thumbnails};

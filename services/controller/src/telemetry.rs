@@ -89,6 +89,8 @@ pub struct TelemetryStats {
     pub queued: u64,
     /// Whether a subscriber matched at the last check.
     pub matched: bool,
+    /// Camera thumbnails handed to Zenoh.
+    pub thumbnails_sent: u64,
 }
 
 #[derive(Debug)]
@@ -98,6 +100,8 @@ struct Inner {
     capacity: usize,
     stats: TelemetryStats,
     closing: Option<Instant>,
+    /// The newest camera thumbnail not yet sent (only the newest matters).
+    thumbnail: Option<Vec<u8>>,
 }
 
 #[derive(Debug)]
@@ -160,6 +164,7 @@ impl TelemetryLink {
                 capacity: cfg.buffer_capacity.max(1),
                 stats: TelemetryStats::default(),
                 closing: None,
+                thumbnail: None,
             }),
             wake: Condvar::new(),
             matched: AtomicBool::new(false),
@@ -198,6 +203,11 @@ impl TelemetryLink {
         g.queue.push_back((id, body));
         drop(g);
         self.shared.notify();
+    }
+
+    /// A handle that hands camera thumbnails (JPEG) to this link, from any thread.
+    pub fn thumbnail_slot(&self) -> ThumbnailSlot {
+        ThumbnailSlot(self.shared.clone())
     }
 
     /// The counters now.
@@ -247,6 +257,20 @@ impl Drop for TelemetryLink {
     }
 }
 
+/// Hands camera thumbnails to a [`TelemetryLink`]: the newest replaces one not yet sent.
+/// Thumbnails go out on `keys::thumbnail(id)` with congestion control `Drop` (a slow link
+/// loses thumbnails, never telemetry) and are not buffered while nobody listens.
+#[derive(Debug, Clone)]
+pub struct ThumbnailSlot(Arc<Shared>);
+
+impl ThumbnailSlot {
+    /// Queues a JPEG; never blocks on the network.
+    pub fn publish(&self, jpeg: Vec<u8>) {
+        self.0.lock().thumbnail = Some(jpeg);
+        self.0.notify();
+    }
+}
+
 /// Whether the sender should stop: closing, and either drained or past the linger.
 fn should_stop(g: &Inner) -> bool {
     g.closing
@@ -282,6 +306,14 @@ fn sender(shared: &Arc<Shared>, drone_id: &str, cfg: &TelemetryConfig) {
             return;
         }
     };
+    let thumbnails = session
+        .declare_publisher(keys::thumbnail(drone_id))
+        .congestion_control(zenoh::qos::CongestionControl::Drop)
+        .priority(zenoh::qos::Priority::DataLow)
+        .encoding(zenoh::bytes::Encoding::IMAGE_JPEG)
+        .wait()
+        .map_err(|e| tracing::warn!(error = %e, "thumbnail publisher not declared"))
+        .ok();
     let _token = session
         .liveliness()
         .declare_token(keys::drone_alive(drone_id))
@@ -301,13 +333,22 @@ fn sender(shared: &Arc<Shared>, drone_id: &str, cfg: &TelemetryConfig) {
     tracing::info!(%key, "telemetry link up");
     loop {
         // Look at the buffer under the lock; do everything else without it.
-        let front = {
-            let g = shared.lock();
+        let (front, thumb) = {
+            let mut g = shared.lock();
             if should_stop(&g) {
                 break;
             }
-            g.queue.front().cloned()
+            (g.queue.front().cloned(), g.thumbnail.take())
         };
+        if let Some(jpeg) = thumb {
+            if let Some(p) = &thumbnails {
+                match p.put(jpeg).wait() {
+                    Ok(()) => shared.lock().stats.thumbnails_sent += 1,
+                    Err(e) => tracing::debug!(error = %e, "thumbnail put failed"),
+                }
+            }
+            continue;
+        }
         let matched = shared.matched.load(Ordering::Relaxed);
         match front {
             Some((id, body)) if matched => match publisher.put(body).wait() {
@@ -344,7 +385,8 @@ fn sender(shared: &Arc<Shared>, drone_id: &str, cfg: &TelemetryConfig) {
                 if should_stop(&g) {
                     break;
                 }
-                let idle = g.queue.is_empty() || !shared.matched.load(Ordering::Relaxed);
+                let idle = g.thumbnail.is_none()
+                    && (g.queue.is_empty() || !shared.matched.load(Ordering::Relaxed));
                 if idle {
                     let _ = shared.wake.wait_timeout(g, MATCH_RECHECK);
                 }

@@ -21,6 +21,16 @@ pub const MODEL_MANIFEST_VERSION: u32 = 1;
 /// (and counts) what still comes, so no sender makes the ground parse megabytes.
 pub const MAX_TELEMETRY_SAMPLE_BYTES: usize = 16 * 1024;
 
+/// Largest camera thumbnail (one JPEG on `keys::thumbnail`) a drone sends or the ground
+/// accepts, bytes.
+pub const THUMBNAIL_MAX_BYTES: usize = 64 * 1024;
+
+/// Whether `bytes` can be one JPEG image: the start-of-image marker first, the end-of-image
+/// marker last (the reader still decodes the header before it trusts the size).
+pub fn is_jpeg(bytes: &[u8]) -> bool {
+    bytes.len() >= 4 && bytes.starts_with(&[0xFF, 0xD8]) && bytes.ends_with(&[0xFF, 0xD9])
+}
+
 /// A payload of a format version this build does not read.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[error("{what}: format version {found} is not supported (this build reads version {supported})")]

@@ -64,8 +64,8 @@ pub fn router(f: &FleetConfig, exe: &Path, logs: &Logs) -> ProcessSpec {
         .restart(Restart::Always(Backoff::default()))
 }
 
-/// The registry service of the fleet (announcing only manifests signed with the fleet's key
-/// when its public key is there).
+/// The registry service of the fleet (announcing only manifests whose chain verifies
+/// against the fleet's root key when its root.pub is there).
 pub fn registry(f: &FleetConfig, exe: &Path, logs: &Logs) -> ProcessSpec {
     let mut s = ProcessSpec::new("registry", exe)
         .args(["service", "registry", "serve", "--store"])
@@ -83,18 +83,29 @@ pub fn registry(f: &FleetConfig, exe: &Path, logs: &Logs) -> ProcessSpec {
     .restart(Restart::Always(Backoff::default()))
 }
 
-/// The telemetry service of the fleet.
+/// The telemetry service of the fleet, with its live view (the dashboard and the Foxglove
+/// feed) where fleet.toml puts it (the service's defaults otherwise).
 pub fn telemetry(f: &FleetConfig, exe: &Path, logs: &Logs) -> ProcessSpec {
-    ProcessSpec::new("telemetry", exe)
+    let mut s = ProcessSpec::new("telemetry", exe)
         .args(["service", "telemetry", "serve", "--routes-dir"])
         .arg(&f.telemetry.routes_dir)
         .arg("--state-dir")
-        .arg(&f.telemetry.state_dir)
-        .args(
-            f.zenoh_args(Role::Telemetry, &f.identities.telemetry)
-                .to_args(),
-        )
-        .stdout(Output::Null)
+        .arg(&f.telemetry.state_dir);
+    if let Some(h) = &f.telemetry.http {
+        s = s.args(["--http", h]);
+    }
+    if let Some(t) = &f.telemetry.http_token_file {
+        s = s.arg("--http-token-file").arg(t);
+    }
+    if let Some(x) = &f.telemetry.foxglove {
+        s = s.args(["--foxglove", x]);
+    }
+    s.args(
+        f.zenoh_args(Role::Telemetry, &f.identities.telemetry)
+            .to_args(),
+    )
+    // Its one stdout line (where the live view listens) goes to its log.
+    .stdout(logs.of("telemetry-stdout"))
         .stderr(logs.of("telemetry"))
         .restart(Restart::Always(Backoff::default()))
 }

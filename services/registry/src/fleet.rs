@@ -147,6 +147,17 @@ pub struct TelemetrySection {
     pub state_dir: PathBuf,
     /// Route files folder.
     pub routes_dir: PathBuf,
+    /// Where the operator's dashboard listens (`HOST:PORT`, or `off`; default
+    /// `127.0.0.1:8080`).
+    #[serde(default)]
+    pub http: Option<String>,
+    /// A file holding the dashboard's token (required when `http` is not loopback).
+    #[serde(default)]
+    pub http_token_file: Option<PathBuf>,
+    /// Where the Foxglove WebSocket feed listens (`HOST:PORT`, or `off`; default
+    /// `127.0.0.1:8765`).
+    #[serde(default)]
+    pub foxglove: Option<String>,
 }
 
 /// One drone.
@@ -210,6 +221,9 @@ impl FleetConfig {
         c.telemetry.routes_dir = expand(&c.telemetry.routes_dir, base);
         c.zenoh.certs = expand(&c.zenoh.certs, base);
         c.zenoh.router_config = expand(&c.zenoh.router_config, base);
+        if let Some(t) = &mut c.telemetry.http_token_file {
+            *t = expand(t, base);
+        }
         for f in [
             &mut c.zenoh.registry_config,
             &mut c.zenoh.telemetry_config,
