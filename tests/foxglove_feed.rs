@@ -67,7 +67,9 @@ fn foxglove_clients_receive_every_drones_pose_the_routes_and_the_camera() {
     let rgb: Vec<u8> = (0..128 * 72 * 3).map(|i| (i % 199) as u8).collect();
     let jpeg = skylane_controller::thumbnail::encode(&rgb, 128, 72, 96).expect("jpeg");
     let session = zenoh::open(
-        skylane_controller::zenoh_config(std::slice::from_ref(&ep), &[]).expect("config"),
+        skylane_zenoh::ZenohSettings::connecting_to(std::slice::from_ref(&ep))
+            .build()
+            .expect("config"),
     )
     .wait()
     .expect("zenoh");

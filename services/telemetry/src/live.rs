@@ -879,8 +879,8 @@ mod tests {
         let dir = routes_dir();
         let mut agg = Aggregator::new(dir.path());
         for seq in 0..8 {
-            agg.ingest(&sample("d1", seq, 0.5, FlightState::Flying));
-            agg.ingest(&sample("d2", seq, 3.0, FlightState::Flying));
+            agg.ingest(&sample("d1", seq, 0.5, FlightState::Flying)).expect("ingest");
+            agg.ingest(&sample("d2", seq, 3.0, FlightState::Flying)).expect("ingest");
         }
         agg.set_alive("d1", true);
         agg.set_alive("d2", true);
@@ -920,7 +920,7 @@ mod tests {
         assert!(d.flights.is_empty() && d.trails.is_empty() && d.alerts.is_empty());
         assert!(d.totals.is_none() && d.routes.is_empty());
         // d2 comes back to the route: its alert clears; one new point.
-        agg.ingest(&sample("d2", 8, 0.1, FlightState::Flying));
+        agg.ingest(&sample("d2", 8, 0.1, FlightState::Flying)).expect("ingest");
         let d = model.apply(read(&agg, &mut cursor), &[("d2".into(), 1)], now + 100);
         assert_eq!(d.flights.len(), 1);
         assert_eq!(d.trails.len(), 1);
@@ -949,7 +949,7 @@ mod tests {
                 kind: RefusalKind::BadSignature,
             }),
         };
-        agg.ingest(&s);
+        agg.ingest(&s).expect("ingest");
         agg.set_alive("d1", true);
         let mut book = AlertBook::default();
         let set = AlertSettings::default();
@@ -983,7 +983,7 @@ mod tests {
             position: [0.0, 0.25, 5.0],
             object: "block 3".into(),
         });
-        agg.ingest(&c);
+        agg.ingest(&c).expect("ingest");
         let fl = read(&agg, &mut cursor).flights;
         assert!(fl[0].ended);
         let changed = book.update(&fl, &set, now + 3_100);
