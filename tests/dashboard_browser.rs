@@ -82,22 +82,7 @@ fn the_dashboard_shows_the_live_fleet_in_a_real_browser() {
     assert!(out.contains("version 1"), "{out}");
 
     let ids = [unique_id("d1"), unique_id("d2"), unique_id("d3")];
-    let mut fleet = format!(
-        "[keys]\ndir = {:?}\n[zenoh]\nregistry = \"{reg_ep}\"\ntelemetry = \"{tel_ep}\"\n[registry]\nstore = {:?}\n[telemetry]\nstate_dir = {:?}\nroutes_dir = {:?}\n",
-        keys.display().to_string(),
-        store.display().to_string(),
-        t.join("state").display().to_string(),
-        routes.display().to_string()
-    );
-    for id in &ids {
-        fleet.push_str(&format!(
-            "[[drone]]\nid = \"{id}\"\nroute = \"dash\"\ncache_dir = {:?}\n",
-            t.join(format!("cache-{id}")).display().to_string()
-        ));
-    }
-    let fleet_file = t.join("fleet.toml");
-    std::fs::write(&fleet_file, fleet).expect("fleet.toml");
-    // Two whole drones, as `skylane fleet up` starts them, on the real-time clock.
+    // Two whole drones (`skylane drone`, its two processes), on the real-time clock.
     let mut drones: Vec<Proc> = ids[..2]
         .iter()
         .enumerate()
@@ -108,10 +93,17 @@ fn the_dashboard_shows_the_live_fleet_in_a_real_browser() {
                 &t.join(format!("{id}.mcap")),
                 &t.join(format!("{id}.log")),
             );
-            c.arg("--fleet")
-                .arg(&fleet_file)
-                .args(["--clock", "real-time", "--start-seed", &(i + 1).to_string()])
-                .env_remove("SKYLANE_ROUTES_DIR");
+            // Straight to the test's registry and telemetry service (the router, TLS and
+            // access control are the transport tests' subject: fleet_acl, fleet_netns).
+            c.args(["--route", "dash", "--routes-dir"])
+                .arg(&routes)
+                .arg("--public-key")
+                .arg(&keys)
+                .arg("--cache")
+                .arg(t.join(format!("cache-{id}")))
+                .args(["--registry", &reg_ep, "--connect", &tel_ep])
+                .env("SKYLANE_FLEET_CONFIG", "/nonexistent/fleet.toml")
+                .args(["--clock", "real-time", "--start-seed", &(i + 1).to_string()]);
             Proc::start(c, false)
         })
         .collect();

@@ -326,8 +326,21 @@ fn skylane_drone_restarts_a_killed_inference_and_the_flight_completes() {
         .arg(&f.route)
         .arg("--model")
         .arg(&f.model)
-        .args(["--clock", "real-time", "--no-telemetry", "--command-timeout-ms", "500"])
-        .args(["--width", &W.to_string(), "--height", &H.to_string(), "--image-every", "0"])
+        .args([
+            "--clock",
+            "real-time",
+            "--no-telemetry",
+            "--command-timeout-ms",
+            "500",
+        ])
+        .args([
+            "--width",
+            &W.to_string(),
+            "--height",
+            &H.to_string(),
+            "--image-every",
+            "0",
+        ])
         .arg("--log")
         .arg(&log)
         .env("SKYLANE_FLEET_CONFIG", "/nonexistent/fleet.toml")
@@ -366,11 +379,16 @@ fn skylane_drone_restarts_a_killed_inference_and_the_flight_completes() {
     // Flying, failsafe while the new process loads, flying again to the end.
     let flight = skylane_flight::read_flight_log(&log).expect("flight log");
     let states: Vec<FlightState> = flight.telemetry.iter().map(|t| t.state).collect();
-    let fs = states
+    // (On the real-time clock the first frames may go unanswered while the model loads.)
+    let flying = states
         .iter()
-        .position(|s| *s == FlightState::Failsafe)
-        .expect("a failsafe after the kill");
-    assert!(fs > 0, "{states:?}");
+        .position(|s| *s == FlightState::Flying)
+        .expect("flies");
+    let fs = flying
+        + states[flying..]
+            .iter()
+            .position(|s| *s == FlightState::Failsafe)
+            .expect("a failsafe after the kill");
     assert!(
         states[fs..].contains(&FlightState::Flying),
         "flies again after the restart: {states:?}"

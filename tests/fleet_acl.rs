@@ -90,7 +90,13 @@ fn scenario(zenohd: Option<&Path>) {
         routes: &routes,
         drones: ["drone-1", "drone-2", "drone-3"]
             .iter()
-            .map(|d| (d.to_string(), "r1".to_string(), t.join(format!("cache-{d}"))))
+            .map(|d| {
+                (
+                    d.to_string(),
+                    "r1".to_string(),
+                    t.join(format!("cache-{d}")),
+                )
+            })
             .collect(),
     }
     .write(&t.join("fleet.toml"));
@@ -116,7 +122,12 @@ fn scenario(zenohd: Option<&Path>) {
         .arg(&routes)
         .arg("--state-dir")
         .arg(t.join("state"))
-        .args(zenoh_flags("telemetry", &router, &certs, "skylane-telemetry"))
+        .args(zenoh_flags(
+            "telemetry",
+            &router,
+            &certs,
+            "skylane-telemetry",
+        ))
         .env("SKYLANE_LOG", "warn");
     let _tel = Proc::start(tel, false);
     let first = report(&fleet, &t.join("report0"));
@@ -126,7 +137,13 @@ fn scenario(zenohd: Option<&Path>) {
     let mut f = Command::new(bin("skylane-registry"));
     f.args(["follow", "--route", "r1", "--public-key"])
         .arg(&keys)
-        .args(["--backbone-sha256", BACKBONE, "--requery-ms", "300", "--cache"])
+        .args([
+            "--backbone-sha256",
+            BACKBONE,
+            "--requery-ms",
+            "300",
+            "--cache",
+        ])
         .arg(t.join("cache-follower"))
         .args(zenoh_flags("drone", &router, &certs, "drone-2"))
         .env("SKYLANE_LOG", "warn");
@@ -136,8 +153,12 @@ fn scenario(zenohd: Option<&Path>) {
 
     // Stand-in drones' telemetry gets through.
     let (mut d1, mut d2) = (
-        stand_in(&routes, &router, &certs, "drone-1").spawn().expect("d1"),
-        stand_in(&routes, &router, &certs, "drone-2").spawn().expect("d2"),
+        stand_in(&routes, &router, &certs, "drone-1")
+            .spawn()
+            .expect("d1"),
+        stand_in(&routes, &router, &certs, "drone-2")
+            .spawn()
+            .expect("d2"),
     );
     assert!(d1.wait().expect("d1").success() && d2.wait().expect("d2").success());
 
@@ -156,7 +177,10 @@ fn scenario(zenohd: Option<&Path>) {
         c.args(["connect", "--zenoh-config"]).arg(&ca_only);
         c
     });
-    assert_eq!(no_cert["connected"], false, "no client certificate: {no_cert}");
+    assert_eq!(
+        no_cert["connected"], false,
+        "no client certificate: {no_cert}"
+    );
     let tcp = router.replace("tls/", "tcp/");
     let plain = json_of({
         let mut c = rogue();
@@ -199,8 +223,16 @@ fn scenario(zenohd: Option<&Path>) {
 
     // With drone-1's genuine certificate: the attack, and probes while it holds.
     let mut a = rogue();
-    a.args(["attack", "--victim", "drone-2", "--route", "r1", "--hold-ms", "4000"])
-        .args(zenoh_flags("drone", &router, &certs, "drone-1"));
+    a.args([
+        "attack",
+        "--victim",
+        "drone-2",
+        "--route",
+        "r1",
+        "--hold-ms",
+        "4000",
+    ])
+    .args(zenoh_flags("drone", &router, &certs, "drone-1"));
     let attack = a
         .stdout(std::process::Stdio::piped())
         .spawn()
@@ -223,18 +255,33 @@ fn scenario(zenohd: Option<&Path>) {
             .unwrap_or("{}"),
     )
     .expect("attack json");
-    for (what, p) in [("artifact", &artifact), ("manifest", &manifest), ("report", &rep)] {
+    for (what, p) in [
+        ("artifact", &artifact),
+        ("manifest", &manifest),
+        ("report", &rep),
+    ] {
         let replies = p["replies"].as_array().expect("replies");
-        assert!(!replies.is_empty(), "{what}: the genuine service answered: {p}");
         assert!(
-            replies.iter().all(|r| !r.as_str().unwrap_or("").contains(MARK)),
+            !replies.is_empty(),
+            "{what}: the genuine service answered: {p}"
+        );
+        assert!(
+            replies
+                .iter()
+                .all(|r| !r.as_str().unwrap_or("").contains(MARK)),
             "{what}: a forged answer got through: {p}"
         );
     }
     assert_eq!(attack["connected"], true, "{attack}");
     assert!(attack["puts"].as_u64() > Some(10), "{attack}");
-    assert_eq!(attack["eavesdropped"], 0, "drone-1 heard telemetry: {attack}");
-    assert_eq!(attack["rescan_replies"], 0, "drone-1 made the registry rescan: {attack}");
+    assert_eq!(
+        attack["eavesdropped"], 0,
+        "drone-1 heard telemetry: {attack}"
+    );
+    assert_eq!(
+        attack["rescan_replies"], 0,
+        "drone-1 made the registry rescan: {attack}"
+    );
 
     // A certificate of the fleet's CA for an identity the router does not know.
     let intruder = SecureFleet {
@@ -250,8 +297,16 @@ fn scenario(zenohd: Option<&Path>) {
     .write(&t.join("intruder-fleet.toml"));
     certs_init(&intruder, &[]);
     let mut a = rogue();
-    a.args(["attack", "--victim", "drone-3", "--route", "r1", "--hold-ms", "1500"])
-        .args(zenoh_flags("drone", &router, &certs, "intruder-1"));
+    a.args([
+        "attack",
+        "--victim",
+        "drone-3",
+        "--route",
+        "r1",
+        "--hold-ms",
+        "1500",
+    ])
+    .args(zenoh_flags("drone", &router, &certs, "intruder-1"));
     let unknown = json_of(a);
     assert_eq!(unknown["connected"], true, "{unknown}");
     assert_eq!(unknown["eavesdropped"], 0, "{unknown}");
@@ -288,7 +343,10 @@ fn scenario(zenohd: Option<&Path>) {
         .iter()
         .filter_map(|d| d["drone_id"].as_str())
         .collect();
-    assert!(!drones.contains(&"drone-99") && !drones.contains(&"intruder-1"), "{drones:?}");
+    assert!(
+        !drones.contains(&"drone-99") && !drones.contains(&"intruder-1"),
+        "{drones:?}"
+    );
     assert_eq!(r["rejected_samples"], 0, "{r}");
     // The drone's follower never saw the forged announcements.
     let rx = follower.lines.as_ref().expect("lines");

@@ -56,7 +56,13 @@ fn published_model_reaches_drones_flights_complete_report_matches_logs() {
         routes: &routes,
         drones: ids
             .iter()
-            .map(|id| (id.clone(), "e2e-a".to_string(), t.join(format!("cache-{id}"))))
+            .map(|id| {
+                (
+                    id.clone(),
+                    "e2e-a".to_string(),
+                    t.join(format!("cache-{id}")),
+                )
+            })
             .collect(),
     }
     .write(&t.join("fleet.toml"));
@@ -73,7 +79,11 @@ fn published_model_reaches_drones_flights_complete_report_matches_logs() {
         .output()
         .expect("publish");
     let out = String::from_utf8_lossy(&o.stdout).to_string();
-    assert!(o.status.success(), "{out}{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        o.status.success(),
+        "{out}{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     assert!(out.contains("version 1"), "{out}");
     let sha1 = Store::open(&store)
         .expect("store")

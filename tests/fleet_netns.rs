@@ -74,7 +74,15 @@ impl Net {
         net.names.push(ground.clone());
         ip(&["-n", &ground, "link", "set", "lo", "up"])?;
         ip(&["-n", &ground, "link", "add", "br0", "type", "bridge"])?;
-        ip(&["-n", &ground, "addr", "add", &format!("{GROUND_IP}/24"), "dev", "br0"])?;
+        ip(&[
+            "-n",
+            &ground,
+            "addr",
+            "add",
+            &format!("{GROUND_IP}/24"),
+            "dev",
+            "br0",
+        ])?;
         ip(&["-n", &ground, "link", "set", "br0", "up"])?;
         for (i, m) in members.iter().enumerate() {
             let ns = net.ns(m);
@@ -87,7 +95,15 @@ impl Net {
             ip(&["-n", &ground, "link", "set", &b, "master", "br0"])?;
             ip(&["-n", &ground, "link", "set", &b, "up"])?;
             ip(&["-n", &ns, "link", "set", "lo", "up"])?;
-            ip(&["-n", &ns, "addr", "add", &format!("10.99.0.{}/24", i + 2), "dev", &a])?;
+            ip(&[
+                "-n",
+                &ns,
+                "addr",
+                "add",
+                &format!("10.99.0.{}/24", i + 2),
+                "dev",
+                &a,
+            ])?;
             ip(&["-n", &ns, "link", "set", &a, "up"])?;
         }
         Ok(net)
@@ -150,7 +166,10 @@ fn cannot_run() -> Option<String> {
 /// The report as the fleet's operator sees it, from the ground namespace.
 fn report(net: &Net, fleet: &Path, out: &Path) -> Option<serde_json::Value> {
     let mut c = skylane();
-    c.args(["fleet", "report", "--fleet"]).arg(fleet).arg("--out").arg(out);
+    c.args(["fleet", "report", "--fleet"])
+        .arg(fleet)
+        .arg("--out")
+        .arg(out);
     let o = net.exec("ground", &c).output().ok()?;
     let err = String::from_utf8_lossy(&o.stderr);
     if !o.status.success() || err.contains("no telemetry service answered") {
@@ -183,7 +202,13 @@ fn a_fleet_across_namespaces_flies_and_lets_no_one_in() {
     let keys = t.join("keys");
     init_keys(&keys);
     let store = t.join("store");
-    publish(&store, &keys, &fleet_common::free_endpoint(), "e2e-ns", &t.join("m1"));
+    publish(
+        &store,
+        &keys,
+        &fleet_common::free_endpoint(),
+        "e2e-ns",
+        &t.join("m1"),
+    );
 
     let router = format!("tls/{GROUND_IP}:7447");
     let certs = t.join("certs");
@@ -199,7 +224,13 @@ fn a_fleet_across_namespaces_flies_and_lets_no_one_in() {
         routes: &routes,
         drones: drones
             .iter()
-            .map(|d| (d.to_string(), "e2e-ns".to_string(), t.join(format!("cache-{d}"))))
+            .map(|d| {
+                (
+                    d.to_string(),
+                    "e2e-ns".to_string(),
+                    t.join(format!("cache-{d}")),
+                )
+            })
             .collect(),
     }
     .write(&t.join("fleet.toml"));
@@ -264,7 +295,13 @@ fn a_fleet_across_namespaces_flies_and_lets_no_one_in() {
     let no_cert = json_of(net.exec("rogue", &c));
     assert_eq!(no_cert["connected"], false, "{no_cert}");
     let mut c = rogue();
-    c.args(["connect", "--mode", "client", "--connect", &router.replace("tls/", "tcp/")]);
+    c.args([
+        "connect",
+        "--mode",
+        "client",
+        "--connect",
+        &router.replace("tls/", "tcp/"),
+    ]);
     let plain = json_of(net.exec("rogue", &c));
     assert_eq!(plain["connected"], false, "{plain}");
 
@@ -289,8 +326,16 @@ fn a_fleet_across_namespaces_flies_and_lets_no_one_in() {
     net.link("drone1", 0, false);
     // Meanwhile, from the rogue namespace with drone-1's certificate.
     let mut a = rogue();
-    a.args(["attack", "--victim", "drone-2", "--route", "e2e-ns", "--hold-ms", "3500"])
-        .args(zenoh_flags("drone", &router, &certs, "drone-1"));
+    a.args([
+        "attack",
+        "--victim",
+        "drone-2",
+        "--route",
+        "e2e-ns",
+        "--hold-ms",
+        "3500",
+    ])
+    .args(zenoh_flags("drone", &router, &certs, "drone-1"));
     let attack = net
         .exec("rogue", &a)
         .stdout(Stdio::piped())
@@ -311,23 +356,40 @@ fn a_fleet_across_namespaces_flies_and_lets_no_one_in() {
             .args(zenoh_flags("drone", &router, &certs, id));
         json_of(net.exec(ns, &c))
     };
-    let artifact = probe("drone2", &skylane_core::keys::artifact_chunk(&sha, 0), "drone-2");
+    let artifact = probe(
+        "drone2",
+        &skylane_core::keys::artifact_chunk(&sha, 0),
+        "drone-2",
+    );
     let manifest = probe("drone2", &skylane_core::keys::manifest("e2e-ns"), "drone-2");
-    let rep = probe("ground", skylane_core::keys::TELEMETRY_REPORT, "skylane-operator");
+    let rep = probe(
+        "ground",
+        skylane_core::keys::TELEMETRY_REPORT,
+        "skylane-operator",
+    );
     std::thread::sleep(Duration::from_millis(1000));
     net.link("drone1", 0, true);
     let attack = attack.wait_with_output().expect("attack");
     let attack: serde_json::Value = serde_json::from_str(
-        String::from_utf8_lossy(&attack.stdout).lines().last().unwrap_or("{}"),
+        String::from_utf8_lossy(&attack.stdout)
+            .lines()
+            .last()
+            .unwrap_or("{}"),
     )
     .expect("attack json");
     assert_eq!(attack["connected"], true, "{attack}");
     assert_eq!(attack["eavesdropped"], 0, "{attack}");
-    for (what, p) in [("artifact", &artifact), ("manifest", &manifest), ("report", &rep)] {
+    for (what, p) in [
+        ("artifact", &artifact),
+        ("manifest", &manifest),
+        ("report", &rep),
+    ] {
         let replies = p["replies"].as_array().expect("replies");
         assert!(!replies.is_empty(), "{what}: {p}");
         assert!(
-            replies.iter().all(|r| !r.as_str().unwrap_or("").contains(MARK)),
+            replies
+                .iter()
+                .all(|r| !r.as_str().unwrap_or("").contains(MARK)),
             "{what}: a forged answer got through: {p}"
         );
     }
@@ -351,15 +413,22 @@ fn a_fleet_across_namespaces_flies_and_lets_no_one_in() {
     for id in drones {
         let f = flight_of(&r, id).unwrap_or_else(|| panic!("{id}: {r}"));
         assert_eq!(f["completion"]["status"], "completed", "{f}");
-        assert!(f["mctd_m"].as_f64().is_some() && f["mwmd_m"].as_f64().is_some(), "{f}");
-        // Every step's sample arrived, the cut one's included: none missing.
-        assert_eq!(f["samples"].as_u64(), produced.get(id).copied(), "{id}: {f}");
-        assert_eq!(f["missing_count"], 0, "{id}: {f}");
         assert!(
-            !f["flight_id"].as_str().unwrap_or("").contains(MARK),
+            f["mctd_m"].as_f64().is_some() && f["mwmd_m"].as_f64().is_some(),
             "{f}"
         );
-        assert!(f["model_status"]["refused"].is_null(), "{id} saw a forged manifest: {f}");
+        // Every step's sample arrived, the cut one's included: none missing.
+        assert_eq!(
+            f["samples"].as_u64(),
+            produced.get(id).copied(),
+            "{id}: {f}"
+        );
+        assert_eq!(f["missing_count"], 0, "{id}: {f}");
+        assert!(!f["flight_id"].as_str().unwrap_or("").contains(MARK), "{f}");
+        assert!(
+            f["model_status"]["refused"].is_null(),
+            "{id} saw a forged manifest: {f}"
+        );
     }
     let drone_ids: Vec<&str> = r["drones"]
         .as_array()

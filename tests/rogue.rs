@@ -92,7 +92,9 @@ fn main() -> std::process::ExitCode {
                 let deadline = Instant::now() + Duration::from_secs(3);
                 let mut linked = false;
                 while Instant::now() < deadline && !linked {
-                    linked = s.info().routers_zid().wait().count() + s.info().peers_zid().wait().count() > 0;
+                    linked = s.info().routers_zid().wait().count()
+                        + s.info().peers_zid().wait().count()
+                        > 0;
                     std::thread::sleep(Duration::from_millis(50));
                 }
                 let _ = s.close().wait();
@@ -142,7 +144,9 @@ fn main() -> std::process::ExitCode {
                 let _reports = s
                     .declare_queryable(skylane_core::keys::TELEMETRY_REPORT)
                     .callback(move |q| {
-                        let _ = q.reply(skylane_core::keys::TELEMETRY_REPORT, mark.clone()).wait();
+                        let _ = q
+                            .reply(skylane_core::keys::TELEMETRY_REPORT, mark.clone())
+                            .wait();
                     })
                     .wait()
                     .ok();
@@ -161,7 +165,10 @@ fn main() -> std::process::ExitCode {
                 let mut seq = 0u64;
                 while Instant::now() < until {
                     let _ = s
-                        .put(skylane_core::keys::telemetry(&victim), forged_sample(&victim, seq))
+                        .put(
+                            skylane_core::keys::telemetry(&victim),
+                            forged_sample(&victim, seq),
+                        )
                         .wait();
                     let _ = s
                         .put(
@@ -191,7 +198,8 @@ fn main() -> std::process::ExitCode {
             Err(e) => serde_json::json!({"connected": false, "error": e}),
             Ok(s) => {
                 let deadline = Instant::now() + Duration::from_secs(5);
-                while s.info().routers_zid().wait().count() + s.info().peers_zid().wait().count() == 0
+                while s.info().routers_zid().wait().count() + s.info().peers_zid().wait().count()
+                    == 0
                     && Instant::now() < deadline
                 {
                     std::thread::sleep(Duration::from_millis(20));

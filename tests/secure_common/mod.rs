@@ -120,13 +120,13 @@ pub fn rogue() -> Command {
 pub fn json_of(mut c: Command) -> serde_json::Value {
     let o = c.output().expect("run");
     let out = String::from_utf8_lossy(&o.stdout);
-    let line = out.lines().rev().find(|l| l.starts_with('{')).unwrap_or("{}");
-    serde_json::from_str(line).unwrap_or_else(|e| {
-        panic!(
-            "{c:?}: {e}: {out}{}",
-            String::from_utf8_lossy(&o.stderr)
-        )
-    })
+    let line = out
+        .lines()
+        .rev()
+        .find(|l| l.starts_with('{'))
+        .unwrap_or("{}");
+    serde_json::from_str(line)
+        .unwrap_or_else(|e| panic!("{c:?}: {e}: {out}{}", String::from_utf8_lossy(&o.stderr)))
 }
 
 /// The real `zenohd`: `$ZENOHD`, else on the PATH.

@@ -61,7 +61,14 @@ struct Phase {
 /// The telemetry service, this executable's own (`skylane service telemetry serve`).
 fn serve(exe: &Path, routes: &Path, ep: &str, live: Option<(&str, &str)>) -> ProcessSpec {
     let c = ProcessSpec::new("telemetry", exe)
-        .args(["service", "telemetry", "serve", "--listen", ep, "--routes-dir"])
+        .args([
+            "service",
+            "telemetry",
+            "serve",
+            "--listen",
+            ep,
+            "--routes-dir",
+        ])
         .arg(routes)
         .env("SKYLANE_LOG", "error")
         .stdout(Output::Null);
@@ -74,25 +81,34 @@ fn serve(exe: &Path, routes: &Path, ep: &str, live: Option<(&str, &str)>) -> Pro
 fn simulate(exe: &Path, b: &DashboardBench, routes: &Path, ep: &str) -> Command {
     let total = ((WARM_UP_S + b.seconds) * b.rate_hz).round() as u64;
     let mut c = Command::new(exe);
-    c.args(["service", "telemetry", "simulate", "--route", "bench", "--prefix", "d", "--drones"])
-        .arg(b.drones.to_string())
-        .args([
-            "--rate-hz",
-            &b.rate_hz.to_string(),
-            "--end-seq",
-            &total.to_string(),
-        ])
-        .args([
-            "--wait-subscriber-ms",
-            "15000",
-            "--connect",
-            ep,
-            "--routes-dir",
-        ])
-        .arg(routes)
-        .env("SKYLANE_LOG", "error")
-        .stdin(Stdio::null())
-        .stdout(Stdio::null());
+    c.args([
+        "service",
+        "telemetry",
+        "simulate",
+        "--route",
+        "bench",
+        "--prefix",
+        "d",
+        "--drones",
+    ])
+    .arg(b.drones.to_string())
+    .args([
+        "--rate-hz",
+        &b.rate_hz.to_string(),
+        "--end-seq",
+        &total.to_string(),
+    ])
+    .args([
+        "--wait-subscriber-ms",
+        "15000",
+        "--connect",
+        ep,
+        "--routes-dir",
+    ])
+    .arg(routes)
+    .env("SKYLANE_LOG", "error")
+    .stdin(Stdio::null())
+    .stdout(Stdio::null());
     c
 }
 
@@ -104,7 +120,7 @@ fn report_samples(ep: &str) -> Result<u64> {
         .build()?;
     rt.block_on(async {
         let s = crate::cmd_fleet::open_client(&skylane_zenoh::ZenohSettings::connecting_to(&[
-            ep.to_string(),
+            ep.to_string()
         ]))
         .await?;
         skylane_zenoh::wait_for_peers(&s, 1, Duration::from_secs(5)).await;

@@ -102,12 +102,7 @@ pub fn init_certs(
     }
     let ids = f.identities();
     let mut reqs = vec![Request::router(&ids.router, &router_hosts(f, extra_hosts))];
-    reqs.extend(
-        ids.all()
-            .into_iter()
-            .skip(1)
-            .map(Request::client),
-    );
+    reqs.extend(ids.all().into_iter().skip(1).map(Request::client));
     skylane_zenoh::certs::init_renewing(dir, &reqs, Validity::default(), renew)
         .with_context(|| format!("certificates in {}", dir.display()))
 }

@@ -654,7 +654,11 @@ pub fn run(a: DemoArgs) -> Result<()> {
         );
         let until = Instant::now() + Duration::from_secs(a.keep_running);
         while Instant::now() < until {
-            let _ = sup.wait_events(until.saturating_duration_since(Instant::now()).min(Duration::from_secs(1)));
+            let _ = sup.wait_events(
+                until
+                    .saturating_duration_since(Instant::now())
+                    .min(Duration::from_secs(1)),
+            );
         }
     }
     let _ = rt.block_on(async { session.close().await });

@@ -130,8 +130,10 @@ fn zenoh_for(
     endpoints: &[String],
     fleet: Option<&skylane_registry::fleet::FleetConfig>,
 ) -> Option<ZenohArgs> {
-    let explicit =
-        !a.registry.is_empty() || !a.connect.is_empty() || a.zenoh_config.is_some() || a.certs.is_some();
+    let explicit = !a.registry.is_empty()
+        || !a.connect.is_empty()
+        || a.zenoh_config.is_some()
+        || a.certs.is_some();
     if explicit {
         return Some(ZenohArgs {
             zenoh_config: a.zenoh_config.clone(),
@@ -283,8 +285,14 @@ pub fn run(a: DroneArgs) -> Result<()> {
         v.map(|v| vec![flag.to_string(), v]).unwrap_or_default()
     };
     ctl_cmd = ctl_cmd
-        .args(opt("--command-timeout-ms", a.command_timeout_ms.map(|t| t.to_string())))
-        .args(opt("--startup-timeout-s", a.startup_timeout_s.map(|t| t.to_string())))
+        .args(opt(
+            "--command-timeout-ms",
+            a.command_timeout_ms.map(|t| t.to_string()),
+        ))
+        .args(opt(
+            "--startup-timeout-s",
+            a.startup_timeout_s.map(|t| t.to_string()),
+        ))
         .args(opt("--max-steps", a.max_steps.map(|n| n.to_string())))
         .args(opt("--start-seed", a.start_seed.map(|s| s.to_string())))
         .args(opt("--image-every", a.image_every.map(|n| n.to_string())));
@@ -292,7 +300,10 @@ pub fn run(a: DroneArgs) -> Result<()> {
         z.as_ref().map_or("nowhere".to_string(), |z| {
             let mut s = z.connect.join(", ");
             if let Some(c) = &z.certs {
-                s.push_str(&format!(" (mutual TLS, certificate {})", c.join(&a.id).display()));
+                s.push_str(&format!(
+                    " (mutual TLS, certificate {})",
+                    c.join(&a.id).display()
+                ));
             }
             s
         })
@@ -341,6 +352,10 @@ pub fn run(a: DroneArgs) -> Result<()> {
             eprintln!("drone: {signal}: both processes stopped{restarts}");
             Ok(())
         }
+        DroneEnd::InferenceFailing { status } => bail!(
+            "the inference cannot start: it exited ({status}) {} times in a row as it started (its error is above){restarts}; both processes stopped",
+            skylane_fleet::defaults::INFERENCE_CRASH_LOOP
+        ),
     }
 }
 
@@ -543,10 +558,12 @@ fn bench_zenoh(a: &BenchDroneArgs, spin: bool) -> Result<Rtt> {
     let frame = vec![7u8; len];
     let mut rtts = Vec::with_capacity(a.iterations);
     for i in 0..a.warmup + a.iterations {
-        let t0 = Instant::now();
-        // The frame's bytes go into a Zenoh buffer (the copy this transport needs).
+        // The frame as a render leaves it, in a buffer Zenoh takes by value (no copy in put).
         let mut buf = frame.clone();
         buf[..8].copy_from_slice(&(i as u64).to_le_bytes());
+        // Timing starts, as for iceoryx2, when the frame is complete in the buffer that goes
+        // out: the clone above is the render's work, not the hand-off's.
+        let t0 = Instant::now();
         frame_pub.put(buf).wait().map_err(za)?;
         let got = if spin {
             loop {

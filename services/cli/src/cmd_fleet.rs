@@ -10,8 +10,8 @@ use anyhow::{bail, Context, Result};
 use clap::Subcommand;
 use skylane_fleet::local::{self, Logs};
 use skylane_fleet::{Output, ProcessSpec, Supervisor};
-use skylane_registry::fleet::{default_fleet_file, FleetConfig, Role};
 use skylane_registry::defaults::{KEY_LIST_EXPIRY, MANIFEST_EXPIRY};
+use skylane_registry::fleet::{default_fleet_file, FleetConfig, Role};
 use skylane_registry::signing::{default_root_dir, init_keys, load_signer, rotate_keys};
 use skylane_registry::Store;
 use skylane_zenoh::defaults::OPERATOR_ID;
@@ -438,7 +438,9 @@ pub fn run_registry(cmd: RegistryCmd) -> Result<()> {
                 Err(e) => println!("could not reach the registry at {ep} ({e:#}); it announces the new version when it (re)starts"),
             }
         }
-        Err(e) => println!("not announced ({e:#}); the registry announces the new version on its next rescan"),
+        Err(e) => println!(
+            "not announced ({e:#}); the registry announces the new version on its next rescan"
+        ),
     }
     Ok(())
 }
@@ -601,8 +603,7 @@ fn up(
         );
     }
     let flights = f.telemetry.state_dir.join("..").join("flights");
-    std::fs::create_dir_all(&flights)
-        .with_context(|| format!("creating {}", flights.display()))?;
+    std::fs::create_dir_all(&flights).with_context(|| format!("creating {}", flights.display()))?;
     let stamp = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_secs());
@@ -855,7 +856,8 @@ mod bench {
             let cpu = crate::cmd_bench::cpu_seconds(Some(pid)).unwrap_or(0.0) - cpu0;
             let rep = runtime()?
                 .block_on(async {
-                    let s = open_client(&ZenohSettings::connecting_to(std::slice::from_ref(&ep))).await?;
+                    let s = open_client(&ZenohSettings::connecting_to(std::slice::from_ref(&ep)))
+                        .await?;
                     let r = if wait_for_peers(&s, 1, SERVICE_WAIT).await {
                         skylane_telemetry::service::query_report(&s, Duration::from_secs(10))
                             .await?
@@ -961,19 +963,19 @@ mod bench {
             let id = kids.start(
                 service("registry", &exe)
                     .args([
-                    "follow",
-                    "--route",
-                    "bench",
-                    "--backbone-sha256",
-                    &backbone,
-                    "--connect",
-                    &ep,
-                    "--public-key",
-                ])
-                .arg(&keys)
-                .arg("--cache")
-                .arg(tmp.join(format!("cache-{i}")))
-                .stdout(Output::Pipe),
+                        "follow",
+                        "--route",
+                        "bench",
+                        "--backbone-sha256",
+                        &backbone,
+                        "--connect",
+                        &ep,
+                        "--public-key",
+                    ])
+                    .arg(&keys)
+                    .arg("--cache")
+                    .arg(tmp.join(format!("cache-{i}")))
+                    .stdout(Output::Pipe),
             )?;
             let out = kids.take_stdout(id).context("follower stdout")?;
             let tx = tx.clone();
@@ -1003,7 +1005,8 @@ mod bench {
             )?;
             let t_store = t0.elapsed();
             runtime()?.block_on(async {
-                let s = open_client(&ZenohSettings::connecting_to(std::slice::from_ref(&ep))).await?;
+                let s =
+                    open_client(&ZenohSettings::connecting_to(std::slice::from_ref(&ep))).await?;
                 wait_for_peers(&s, 1, SERVICE_WAIT).await;
                 skylane_registry::service::request_rescan(&s, SERVICE_WAIT).await?;
                 let _ = s.close().await;

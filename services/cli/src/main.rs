@@ -162,7 +162,9 @@ fn main() -> std::process::ExitCode {
         Command::Certs { cmd } => cmd_certs::run(cmd),
         Command::Router(a) => cmd_certs::run_router(a),
         Command::Service { cmd } => match cmd {
-            ServiceCmd::Registry { cmd } => skylane_registry::cli::run(skylane_registry::cli::Cli { cmd }),
+            ServiceCmd::Registry { cmd } => {
+                skylane_registry::cli::run(skylane_registry::cli::Cli { cmd })
+            }
             ServiceCmd::Telemetry { cmd } => {
                 skylane_telemetry::cli::run(skylane_telemetry::cli::Cli { cmd })
             }

@@ -134,7 +134,10 @@ pub fn run(a: Args) -> Result<()> {
         if z.zenoh_config.is_none() && z.connect.is_empty() {
             z.connect = vec![skylane_controller::telemetry::DEFAULT_CONNECT.to_string()];
         }
-        let zenoh = z.settings(&a.id).build().context("telemetry's Zenoh config")?;
+        let zenoh = z
+            .settings(&a.id)
+            .build()
+            .context("telemetry's Zenoh config")?;
         Some(TelemetryLink::start(
             &a.id,
             TelemetryConfig {

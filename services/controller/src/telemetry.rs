@@ -435,7 +435,10 @@ mod tests {
         for seq in 0..8 {
             link.publish(&sample(seq));
         }
-        assert!(t0.elapsed() < Duration::from_millis(200), "publish is a push");
+        assert!(
+            t0.elapsed() < Duration::from_millis(200),
+            "publish is a push"
+        );
         let st = link.close(Duration::from_millis(300));
         assert_eq!((st.sent, st.dropped, st.queued), (0, 3, 5), "{st:?}");
     }

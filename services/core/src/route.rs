@@ -91,8 +91,7 @@ const INLINE: &str = "<inline>";
 /// file name and a Zenoh key chunk).
 pub fn valid_name(s: &str) -> bool {
     !s.is_empty()
-        && s
-            .bytes()
+        && s.bytes()
             .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-' || b == b'_')
 }
 
@@ -509,6 +508,8 @@ waypoints = [[0.0, 0.0], [0.0, 25.0], [18.0, 25.0]]
             Err(RouteError::Invalid { .. })
         ));
         // resolve, for what users type, still takes paths.
-        assert!(Route::resolve(&tmp.path().join("outside.toml").display().to_string(), &dir).is_ok());
+        assert!(
+            Route::resolve(&tmp.path().join("outside.toml").display().to_string(), &dir).is_ok()
+        );
     }
 }

@@ -14,3 +14,8 @@ pub const RESTART_MAX: Duration = Duration::from_secs(3);
 pub const RESTART_RESET_AFTER: Duration = Duration::from_secs(30);
 /// How long a process gets to stop after SIGINT/SIGTERM before it is killed.
 pub const STOP_GRACE: Duration = Duration::from_secs(10);
+/// A drone's inference that dies this many times in a row, each time before it ran
+/// [`RESTART_RESET_AFTER`], is not restarted again: it cannot start (a model that does not
+/// load, a missing folder), and the drone gives up instead of hovering in failsafe until it
+/// lands.
+pub const INFERENCE_CRASH_LOOP: u32 = 3;

@@ -4,10 +4,11 @@
 //! `skylane_core::params::FAILSAFE_LAND_AFTER_S`), and the flight resumes on the new
 //! process's first answer. The flight is over when the controller exits.
 
-use crate::defaults::STOP_GRACE;
+use crate::defaults::{INFERENCE_CRASH_LOOP, RESTART_RESET_AFTER, STOP_GRACE};
 use crate::supervisor::{Backoff, Event, ProcessSpec, Restart, Supervisor, SupervisorError};
 use nix::sys::signal::Signal;
 use std::process::ExitStatus;
+use std::time::Instant;
 
 /// How a drone's flight ended.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -18,6 +19,12 @@ pub enum DroneEnd {
     Interrupted {
         /// The signal.
         signal: &'static str,
+    },
+    /// The inference died [`INFERENCE_CRASH_LOOP`] times in a row soon after it started:
+    /// both processes were stopped.
+    InferenceFailing {
+        /// Its last exit.
+        status: ExitStatus,
     },
 }
 
@@ -41,8 +48,9 @@ pub enum DroneError {
     Signal(std::io::Error),
 }
 
-/// Runs `inference` (restarted whenever it dies) and `controller` (once) until the
-/// controller exits or a signal arrives; `on_start` gets both process ids first.
+/// Runs `inference` (restarted whenever it dies, unless it keeps dying as it starts) and
+/// `controller` (once) until the controller exits or a signal arrives; `on_start` gets both
+/// process ids first.
 pub async fn fly(
     inference: ProcessSpec,
     controller: ProcessSpec,
@@ -55,6 +63,8 @@ pub async fn fly(
     let inf = sup.start(inference.restart(Restart::Always(Backoff::default())))?;
     let ctl = sup.start(controller.restart(Restart::Never))?;
     on_start(sup.pid(inf), sup.pid(ctl));
+    let mut started = Instant::now();
+    let mut quick_deaths = 0u32;
     let end = loop {
         let events = tokio::select! {
             ev = sup.next_events() => ev,
@@ -68,21 +78,45 @@ pub async fn fly(
             }
         };
         let mut done = None;
+        let mut failing = None;
         for e in events {
             match e {
                 Event::Exited { id, status, .. } if id == ctl => done = Some(status),
-                Event::Exited { id, status, restart_in, .. } if id == inf => {
-                    tracing::warn!(
-                        %status,
-                        restart_in_ms = restart_in.map(|d| d.as_millis() as u64),
-                        "inference exited: restarting it; the controller holds its failsafe meanwhile"
-                    );
+                Event::Exited {
+                    id,
+                    status,
+                    restart_in,
+                    ..
+                } if id == inf => {
+                    // Deaths soon after a start, in a row: a process that cannot start.
+                    quick_deaths = if started.elapsed() < RESTART_RESET_AFTER {
+                        quick_deaths + 1
+                    } else {
+                        0
+                    };
+                    if quick_deaths >= INFERENCE_CRASH_LOOP {
+                        tracing::error!(%status, times = quick_deaths, "the inference died as it started, again: giving up");
+                        failing = Some(status);
+                    } else {
+                        tracing::warn!(
+                            %status,
+                            restart_in_ms = restart_in.map(|d| d.as_millis() as u64),
+                            "inference exited: restarting it; the controller holds its failsafe meanwhile"
+                        );
+                    }
                 }
-                Event::Restarted { id, pid, restarts, .. } if id == inf => {
+                Event::Restarted {
+                    id, pid, restarts, ..
+                } if id == inf => {
                     tracing::warn!(pid, restarts, "inference restarted");
+                    started = Instant::now();
                 }
                 _ => {}
             }
+        }
+        if let Some(status) = failing {
+            sup.stop_all(Signal::SIGTERM, STOP_GRACE).await;
+            break DroneEnd::InferenceFailing { status };
         }
         if let Some(st) = done {
             sup.stop(inf, Signal::SIGTERM, STOP_GRACE).await;

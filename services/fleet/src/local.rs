@@ -106,13 +106,17 @@ pub fn telemetry(f: &FleetConfig, exe: &Path, logs: &Logs) -> ProcessSpec {
     )
     // Its one stdout line (where the live view listens) goes to its log.
     .stdout(logs.of("telemetry-stdout"))
-        .stderr(logs.of("telemetry"))
-        .restart(Restart::Always(Backoff::default()))
+    .stderr(logs.of("telemetry"))
+    .restart(Restart::Always(Backoff::default()))
 }
 
 /// The router, the registry and the telemetry service, in the order to start them.
 pub fn ground(f: &FleetConfig, exe: &Path, logs: &Logs) -> Vec<ProcessSpec> {
-    vec![router(f, exe, logs), registry(f, exe, logs), telemetry(f, exe, logs)]
+    vec![
+        router(f, exe, logs),
+        registry(f, exe, logs),
+        telemetry(f, exe, logs),
+    ]
 }
 
 /// `skylane drone` of drone `id` on `route` of the fleet in `fleet_file`: its inference
@@ -157,18 +161,24 @@ mod tests {
         };
         let r = args(&g[0]);
         assert_eq!(r[0], "router");
-        assert!(r.windows(2).any(|w| w[0] == "--listen" && w[1] == "tls/127.0.0.1:17447"));
+        assert!(r
+            .windows(2)
+            .any(|w| w[0] == "--listen" && w[1] == "tls/127.0.0.1:17447"));
         let reg = args(&g[1]);
         assert_eq!(&reg[..3], ["service", "registry", "serve"]);
-        assert!(reg.windows(2).any(|w| w[0] == "--identity" && w[1] == "skylane-registry"));
-        assert!(reg.windows(2).any(|w| w[0] == "--connect" && w[1] == "tls/127.0.0.1:17447"));
+        assert!(reg
+            .windows(2)
+            .any(|w| w[0] == "--identity" && w[1] == "skylane-registry"));
+        assert!(reg
+            .windows(2)
+            .any(|w| w[0] == "--connect" && w[1] == "tls/127.0.0.1:17447"));
         assert!(reg
             .windows(2)
             .any(|w| w[0] == "--zenoh-config" && w[1].ends_with("reg.json5")));
         let tel = args(&g[2]);
-        assert!(tel.windows(2).any(|w| w[0] == "--identity" && w[1] == "skylane-telemetry"));
-        assert!(g
-            .iter()
-            .all(|s| matches!(s.restart, Restart::Always(_))));
+        assert!(tel
+            .windows(2)
+            .any(|w| w[0] == "--identity" && w[1] == "skylane-telemetry"));
+        assert!(g.iter().all(|s| matches!(s.restart, Restart::Always(_))));
     }
 }

@@ -345,7 +345,9 @@ impl Supervisor {
                             _ => None,
                         };
                         match restart_in {
-                            Some(d) => tracing::warn!(name = %p.spec.name, %status, restart_in_ms = d.as_millis() as u64, "exited; restarting"),
+                            Some(d) => {
+                                tracing::warn!(name = %p.spec.name, %status, restart_in_ms = d.as_millis() as u64, "exited; restarting")
+                            }
                             None => tracing::info!(name = %p.spec.name, %status, "exited"),
                         }
                         events.push(Event::Exited {
@@ -551,11 +553,21 @@ mod tests {
             for e in s.wait_events(Duration::from_millis(200)) {
                 match e {
                     Event::Restarted { id, .. } if id == dies => restarted += 1,
-                    Event::Exited { id, status, restart_in, .. } if id == once => {
+                    Event::Exited {
+                        id,
+                        status,
+                        restart_in,
+                        ..
+                    } if id == once => {
                         assert!(restart_in.is_none());
                         once_done = Some(status);
                     }
-                    Event::Exited { id, status, restart_in, .. } if id == dies => {
+                    Event::Exited {
+                        id,
+                        status,
+                        restart_in,
+                        ..
+                    } if id == dies => {
                         assert_eq!(status.code(), Some(3));
                         assert!(restart_in.is_some());
                     }
@@ -574,7 +586,10 @@ mod tests {
         let mut s = Supervisor::new();
         // Ignores SIGTERM: killed after the grace.
         let stubborn = s
-            .start(sh("stubborn", "trap '' TERM; sleep 30").restart(Restart::Always(Backoff::default())))
+            .start(
+                sh("stubborn", "trap '' TERM; sleep 30")
+                    .restart(Restart::Always(Backoff::default())),
+            )
             .expect("start");
         std::thread::sleep(Duration::from_millis(200));
         let t0 = Instant::now();

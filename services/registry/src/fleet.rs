@@ -347,7 +347,11 @@ mod tests {
         assert!(!c.drones.is_empty());
         assert!(c.telemetry.routes_dir.ends_with("routes"));
         assert!(c.zenoh.router.starts_with("tls/"));
-        assert!(c.zenoh.router_config.is_file(), "{}", c.zenoh.router_config.display());
+        assert!(
+            c.zenoh.router_config.is_file(),
+            "{}",
+            c.zenoh.router_config.display()
+        );
         for f in [
             &c.zenoh.registry_config,
             &c.zenoh.telemetry_config,

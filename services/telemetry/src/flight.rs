@@ -431,7 +431,11 @@ mod tests {
         }
         let rep = t.report(true);
         assert_eq!(rep.missing.len(), MAX_GAP_RANGES);
-        assert!(rep.missing_count >= MAX_GAP_RANGES as u64 + 99, "{}", rep.missing_count);
+        assert!(
+            rep.missing_count >= MAX_GAP_RANGES as u64 + 99,
+            "{}",
+            rep.missing_count
+        );
         // A late sample inside the merged gap fills it (counted late, not duplicate).
         let last = *rep.missing.last().expect("gap");
         assert_eq!(t.push(&sample(last.end - 2, 0.0, 0.0)), Pushed::Taken);

@@ -879,8 +879,10 @@ mod tests {
         let dir = routes_dir();
         let mut agg = Aggregator::new(dir.path());
         for seq in 0..8 {
-            agg.ingest(&sample("d1", seq, 0.5, FlightState::Flying)).expect("ingest");
-            agg.ingest(&sample("d2", seq, 3.0, FlightState::Flying)).expect("ingest");
+            agg.ingest(&sample("d1", seq, 0.5, FlightState::Flying))
+                .expect("ingest");
+            agg.ingest(&sample("d2", seq, 3.0, FlightState::Flying))
+                .expect("ingest");
         }
         agg.set_alive("d1", true);
         agg.set_alive("d2", true);
@@ -920,7 +922,8 @@ mod tests {
         assert!(d.flights.is_empty() && d.trails.is_empty() && d.alerts.is_empty());
         assert!(d.totals.is_none() && d.routes.is_empty());
         // d2 comes back to the route: its alert clears; one new point.
-        agg.ingest(&sample("d2", 8, 0.1, FlightState::Flying)).expect("ingest");
+        agg.ingest(&sample("d2", 8, 0.1, FlightState::Flying))
+            .expect("ingest");
         let d = model.apply(read(&agg, &mut cursor), &[("d2".into(), 1)], now + 100);
         assert_eq!(d.flights.len(), 1);
         assert_eq!(d.trails.len(), 1);

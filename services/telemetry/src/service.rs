@@ -191,7 +191,10 @@ impl Aggregator {
                 None
             }
             Err(e) => {
-                tracing::warn!(route = name, "route unknown, flights on it get no metrics: {e}");
+                tracing::warn!(
+                    route = name,
+                    "route unknown, flights on it get no metrics: {e}"
+                );
                 if self.unknown_routes < MAX_UNKNOWN_ROUTES {
                     self.unknown_routes += 1;
                     self.routes.insert(name.into(), None);
@@ -282,10 +285,7 @@ impl Aggregator {
                 u.flights += 1;
             }
         }
-        let pushed = self
-            .flights
-            .get_mut(&k)
-            .map(|t| (t.push(s), t.next_seq()));
+        let pushed = self.flights.get_mut(&k).map(|t| (t.push(s), t.next_seq()));
         match pushed {
             Some((Pushed::Implausible, next)) => {
                 return Err(self.drop_sample(SampleError::ImplausibleSeq { seq: s.seq, next }))
@@ -576,7 +576,11 @@ fn offer(tx: &SyncSender<Input>, overflow: &std::sync::atomic::AtomicU64, input:
 }
 
 /// The ingest thread: drains the queue into the aggregator until every sender is gone.
-fn ingest_loop(rx: Receiver<Input>, agg: Arc<Mutex<Aggregator>>, overflow: Arc<std::sync::atomic::AtomicU64>) {
+fn ingest_loop(
+    rx: Receiver<Input>,
+    agg: Arc<Mutex<Aggregator>>,
+    overflow: Arc<std::sync::atomic::AtomicU64>,
+) {
     for input in rx {
         let mut g = lock(&agg);
         let lost = overflow.swap(0, std::sync::atomic::Ordering::Relaxed);
@@ -654,7 +658,11 @@ pub async fn run(
         }
         if let Some(p) = &sf {
             if let (Some(saved), _) = load_state_or_set_aside(p) {
-                tracing::info!(flights = saved.flights.len(), "resuming from {}", p.display());
+                tracing::info!(
+                    flights = saved.flights.len(),
+                    "resuming from {}",
+                    p.display()
+                );
                 agg.restore(&saved);
             }
         }
@@ -682,7 +690,10 @@ pub async fn run(
             let input = if s.payload().len() > MAX_TELEMETRY_SAMPLE_BYTES {
                 Input::Oversized(s.payload().len())
             } else {
-                Input::Sample(s.key_expr().as_str().to_string(), s.payload().to_bytes().into_owned())
+                Input::Sample(
+                    s.key_expr().as_str().to_string(),
+                    s.payload().to_bytes().into_owned(),
+                )
             };
             offer(&t, &o, input);
         })

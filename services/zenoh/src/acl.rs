@@ -41,7 +41,9 @@ pub enum AclError {
     #[error("identity {0:?}: use [a-z0-9_-]+")]
     BadName(String),
     /// Two identities with the same name.
-    #[error("identity {0:?} is named twice (drones, ground services and operators share one namespace)")]
+    #[error(
+        "identity {0:?} is named twice (drones, ground services and operators share one namespace)"
+    )]
     Duplicate(String),
 }
 
@@ -373,11 +375,7 @@ pub fn router_config(ids: &Identities, at: &RouterPlacement) -> Result<String, A
     );
     let _ = writeln!(s, "{{");
     let _ = writeln!(s, "  mode: \"router\",");
-    let _ = writeln!(
-        s,
-        "  listen: {{ endpoints: {} }},",
-        list(&at.listen)
-    );
+    let _ = writeln!(s, "  listen: {{ endpoints: {} }},", list(&at.listen));
     let _ = writeln!(s, "  connect: {{ endpoints: [] }},");
     let _ = writeln!(
         s,

@@ -22,8 +22,8 @@
 use crate::config::check_private_key;
 use crate::defaults::{CA_VALIDITY_DAYS, CERT_BACKDATE, CERT_VALIDITY_DAYS};
 use rcgen::{
-    BasicConstraints, CertificateParams, DistinguishedName, DnType, ExtendedKeyUsagePurpose,
-    IsCa, Issuer, KeyPair, KeyUsagePurpose,
+    BasicConstraints, CertificateParams, DistinguishedName, DnType, ExtendedKeyUsagePurpose, IsCa,
+    Issuer, KeyPair, KeyUsagePurpose,
 };
 use std::path::{Path, PathBuf};
 
@@ -415,9 +415,7 @@ mod tests {
         #[cfg(unix)]
         {
             use std::os::unix::fs::PermissionsExt;
-            let mode = |p: &Path| {
-                std::fs::metadata(p).expect("meta").permissions().mode() & 0o777
-            };
+            let mode = |p: &Path| std::fs::metadata(p).expect("meta").permissions().mode() & 0o777;
             assert_eq!(mode(&dir), 0o700);
             assert_eq!(mode(&dir.join("drone-1")), 0o700);
             assert_eq!(mode(&dir.join("drone-1").join(KEY_FILE)), 0o600);
@@ -449,7 +447,10 @@ mod tests {
         )
         .expect("copy");
         let e = init(&dir, &more, Validity::default()).expect_err("foreign certificate");
-        assert!(e.to_string().contains("not signed by this folder's CA"), "{e}");
+        assert!(
+            e.to_string().contains("not signed by this folder's CA"),
+            "{e}"
+        );
         // Renewing it issues a new one from this CA.
         init_renewing(&dir, &more, Validity::default(), &["drone-1".into()]).expect("renew");
         init(&dir, &more, Validity::default()).expect("consistent again");

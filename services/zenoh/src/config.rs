@@ -40,7 +40,9 @@ pub enum ZenohConfigError {
         message: String,
     },
     /// A `KEY:VALUE` override without the colon.
-    #[error("zenoh config override {0:?}: write KEY:VALUE, e.g. 'transport/link/tls/enable_mtls:true'")]
+    #[error(
+        "zenoh config override {0:?}: write KEY:VALUE, e.g. 'transport/link/tls/enable_mtls:true'"
+    )]
     Override(String),
     /// A certificate or key file named by the config is missing or unreadable.
     #[error("{field} {path}: {message}")]
@@ -61,7 +63,9 @@ pub enum ZenohConfigError {
         mode: u32,
     },
     /// A private key in a folder others may read or write.
-    #[error("private key folder {path} is open to others (mode {mode:03o}): run `chmod 700 {path}`")]
+    #[error(
+        "private key folder {path} is open to others (mode {mode:03o}): run `chmod 700 {path}`"
+    )]
     FolderPermissions {
         /// The folder.
         path: PathBuf,
@@ -227,8 +231,7 @@ fn json_str(s: &str) -> String {
 }
 
 fn json_list(v: &[String]) -> String {
-    serde_json::Value::Array(v.iter().cloned().map(serde_json::Value::String).collect())
-        .to_string()
+    serde_json::Value::Array(v.iter().cloned().map(serde_json::Value::String).collect()).to_string()
 }
 
 /// Reads a setting back as JSON (`Null` when unset or unknown).
@@ -307,11 +310,31 @@ impl ZenohSettings {
         }
         if let Some(t) = &self.tls {
             let path = |p: &Path| json_str(&p.display().to_string());
-            set(&mut cfg, "transport/link/tls/root_ca_certificate", &path(&t.ca))?;
-            set(&mut cfg, "transport/link/tls/connect_certificate", &path(&t.cert))?;
-            set(&mut cfg, "transport/link/tls/connect_private_key", &path(&t.key))?;
-            set(&mut cfg, "transport/link/tls/listen_certificate", &path(&t.cert))?;
-            set(&mut cfg, "transport/link/tls/listen_private_key", &path(&t.key))?;
+            set(
+                &mut cfg,
+                "transport/link/tls/root_ca_certificate",
+                &path(&t.ca),
+            )?;
+            set(
+                &mut cfg,
+                "transport/link/tls/connect_certificate",
+                &path(&t.cert),
+            )?;
+            set(
+                &mut cfg,
+                "transport/link/tls/connect_private_key",
+                &path(&t.key),
+            )?;
+            set(
+                &mut cfg,
+                "transport/link/tls/listen_certificate",
+                &path(&t.cert),
+            )?;
+            set(
+                &mut cfg,
+                "transport/link/tls/listen_private_key",
+                &path(&t.key),
+            )?;
             set(&mut cfg, "transport/link/tls/enable_mtls", "true")?;
         }
         for (k, v) in &self.overrides {
@@ -419,7 +442,11 @@ pub fn check_private_key(path: &Path) -> Result<(), ZenohConfigError> {
             });
         }
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            let dmode = std::fs::metadata(dir).map_err(tls_err)?.permissions().mode() & 0o777;
+            let dmode = std::fs::metadata(dir)
+                .map_err(tls_err)?
+                .permissions()
+                .mode()
+                & 0o777;
             if dmode & 0o077 != 0 {
                 return Err(ZenohConfigError::FolderPermissions {
                     path: dir.to_path_buf(),
