@@ -17,7 +17,6 @@ mod cmd_route;
 mod cmd_sim;
 
 use clap::{Parser, Subcommand};
-use tracing_subscriber::EnvFilter;
 
 /// GPS-free route following for drone fleets, from camera images alone.
 #[derive(Debug, Parser)]
@@ -136,14 +135,7 @@ fn main() -> std::process::ExitCode {
         Command::Service { .. } | Command::Router(_) => "info",
         _ => "warn",
     };
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            EnvFilter::try_from_env("SKYLANE_LOG").unwrap_or_else(|_| EnvFilter::new(level)),
-        )
-        .with_writer(std::io::stderr)
-        // Colours only on a terminal: logs redirected to files stay plain text.
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .init();
+    skylane_core::process::init_logging(level);
     let result = match cli.command {
         Command::Demo(a) => cmd_demo::run(a),
         Command::Route { cmd } => cmd_route::run(cmd),
@@ -172,11 +164,5 @@ fn main() -> std::process::ExitCode {
             ServiceCmd::Controller(a) => skylane_controller::cli::run(a),
         },
     };
-    match result {
-        Ok(()) => std::process::ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("error: {e:#}");
-            std::process::ExitCode::FAILURE
-        }
-    }
+    skylane_core::process::exit_code(result)
 }

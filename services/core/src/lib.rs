@@ -23,6 +23,7 @@ pub mod keys;
 pub mod label;
 pub mod metrics;
 pub mod params;
+pub mod process;
 pub mod route;
 pub mod wire;
 
