@@ -111,21 +111,7 @@ enum ServiceCmd {
     Controller(skylane_controller::cli::Args),
 }
 
-/// Resolves on Ctrl-C or SIGTERM.
-pub async fn shutdown_signal() {
-    use tokio::signal::unix::{signal, SignalKind};
-    match signal(SignalKind::terminate()) {
-        Ok(mut term) => {
-            tokio::select! {
-                _ = tokio::signal::ctrl_c() => {}
-                _ = term.recv() => {}
-            }
-        }
-        Err(_) => {
-            let _ = tokio::signal::ctrl_c().await;
-        }
-    }
-}
+pub use skylane_core::process::shutdown_signal;
 
 fn main() -> std::process::ExitCode {
     skylane_sim::prepare_headless_process();

@@ -1,6 +1,7 @@
 //! What every skylane executable does around its command line: logs with `tracing` to
 //! standard error (level from `$SKYLANE_LOG`, else the given default; colours only on a
-//! terminal), and turns the command's result into the exit code, printing the error chain.
+//! terminal), turns the command's result into the exit code, printing the error chain, and
+//! tells a long-running service when to stop ([`shutdown_signal`]).
 
 use std::process::ExitCode;
 use tracing_subscriber::EnvFilter;
@@ -36,4 +37,18 @@ pub fn exit_code<E: std::fmt::Display>(result: Result<(), E>) -> ExitCode {
 pub fn service_main<E: std::fmt::Display>(run: impl FnOnce() -> Result<(), E>) -> ExitCode {
     init_logging("info");
     exit_code(run())
+}
+
+/// Resolves on Ctrl-C (SIGINT) or SIGTERM, whichever comes first (Ctrl-C alone where
+/// SIGTERM cannot be watched).
+pub async fn shutdown_signal() {
+    use tokio::signal::unix::{signal, SignalKind};
+    if let Ok(mut term) = signal(SignalKind::terminate()) {
+        tokio::select! {
+            _ = tokio::signal::ctrl_c() => {}
+            _ = term.recv() => {}
+        }
+        return;
+    }
+    let _ = tokio::signal::ctrl_c().await;
 }

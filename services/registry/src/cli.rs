@@ -72,26 +72,6 @@ pub enum Cmd {
     },
 }
 
-async fn shutdown_signal() {
-    #[cfg(unix)]
-    {
-        use tokio::signal::unix::{signal, SignalKind};
-        match signal(SignalKind::terminate()) {
-            Ok(mut term) => {
-                tokio::select! {
-                    _ = tokio::signal::ctrl_c() => {}
-                    _ = term.recv() => {}
-                }
-            }
-            Err(_) => {
-                let _ = tokio::signal::ctrl_c().await;
-            }
-        }
-    }
-    #[cfg(not(unix))]
-    let _ = tokio::signal::ctrl_c().await;
-}
-
 fn refused_json(
     version: &Option<u64>,
     sha256: &Option<String>,
@@ -166,7 +146,7 @@ async fn run_async(cli: Cli) -> anyhow::Result<()> {
                     poll_interval: std::time::Duration::from_millis(poll_ms.max(1)),
                     public_key,
                 },
-                shutdown_signal(),
+                skylane_core::process::shutdown_signal(),
             )
             .await?;
         }
@@ -190,7 +170,7 @@ async fn run_async(cli: Cli) -> anyhow::Result<()> {
             let follower = Follower::start(session.clone(), cfg, |e| {
                 println!("{}", event_json(e));
             })?;
-            shutdown_signal().await;
+            skylane_core::process::shutdown_signal().await;
             drop(follower);
             session
                 .close()

@@ -122,21 +122,6 @@ fn positive(flag: &str, v: f64) -> anyhow::Result<f64> {
     }
 }
 
-async fn shutdown_signal() {
-    #[cfg(unix)]
-    {
-        use tokio::signal::unix::{signal, SignalKind};
-        if let Ok(mut term) = signal(SignalKind::terminate()) {
-            tokio::select! {
-                _ = tokio::signal::ctrl_c() => {}
-                _ = term.recv() => {}
-            }
-            return;
-        }
-    }
-    let _ = tokio::signal::ctrl_c().await;
-}
-
 /// Runs a parsed command line until it is done or Ctrl-C / SIGTERM.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     tokio::runtime::Builder::new_multi_thread()
@@ -177,7 +162,7 @@ async fn run_async(cli: Cli) -> anyhow::Result<()> {
                 snapshot_interval: std::time::Duration::from_millis(snapshot_ms.max(1)),
                 live,
             };
-            service::run(cfg, shutdown_signal()).await?;
+            service::run(cfg, skylane_core::process::shutdown_signal()).await?;
         }
         Cmd::Simulate {
             route,
