@@ -53,6 +53,19 @@ pub const REGISTRY_CONTROL: &str = "skylane/registry/control/reload";
 /// the `skylane-telemetry` crate): `skylane/ground/telemetry/report`.
 pub const TELEMETRY_REPORT: &str = "skylane/ground/telemetry/report";
 
+/// Queryable of the telemetry service answering the live figures per route and model
+/// version ([`crate::rollout::VersionFiguresReply`], JSON), what the registry's rollout
+/// controller gates candidates on: `skylane/ground/telemetry/rollout`.
+pub const TELEMETRY_ROLLOUT: &str = "skylane/ground/telemetry/rollout";
+
+/// A route's rollout state, put by the registry on every change and answered to queries
+/// ([`crate::rollout::RolloutState`], JSON): `skylane/registry/rollout/<route>`.
+pub fn rollout(route: &str) -> String {
+    format!("{ROOT}/registry/rollout/{route}")
+}
+/// Every route's rollout state.
+pub const ROLLOUT_ALL: &str = "skylane/registry/rollout/*";
+
 /// iceoryx2 service carrying camera frames from the controller to inference:
 /// `skylane/<drone_id>/frames`.
 pub fn frames_service(drone_id: &str) -> String {

@@ -24,6 +24,7 @@ pub mod label;
 pub mod metrics;
 pub mod params;
 pub mod process;
+pub mod rollout;
 pub mod route;
 pub mod wire;
 
