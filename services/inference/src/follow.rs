@@ -41,7 +41,7 @@ use zenoh::Wait;
 /// Settings of model following.
 #[derive(Debug, Clone)]
 pub struct FollowConfig {
-    /// The drone (for logs).
+    /// The drone (for logs, and the canary candidates it is named in).
     pub drone_id: String,
     /// The route assigned to the drone.
     pub route: String,
@@ -197,6 +197,7 @@ impl ModelFeed {
             backbone_sha256.clone(),
             cfg.cache_dir.clone(),
         );
+        fcfg.drone_id = Some(cfg.drone_id.clone());
         if let Some(i) = cfg.requery_interval {
             fcfg.requery_interval = i;
         }

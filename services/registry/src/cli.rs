@@ -45,6 +45,14 @@ pub enum Cmd {
         /// Store rescan interval, milliseconds.
         #[arg(long, default_value_t = POLL_INTERVAL.as_millis() as u64)]
         poll_ms: u64,
+        /// The key folder (signing.key, keylist.json): runs the rollout controller, which
+        /// promotes or rolls back canary candidates on telemetry's live figures and signs
+        /// its decisions. Without it candidates wait for `skylane rollout promote|rollback`.
+        #[arg(long)]
+        keys: Option<PathBuf>,
+        /// The rollout gate's settings.
+        #[command(flatten)]
+        gate: GateArgs,
         /// Zenoh (default identity with --certs: skylane-registry).
         #[command(flatten)]
         net: ZenohArgs,
@@ -66,10 +74,51 @@ pub enum Cmd {
         /// Manifest re-query interval, milliseconds.
         #[arg(long)]
         requery_ms: Option<u64>,
+        /// Follow as this drone: install the canary candidates that name it.
+        #[arg(long)]
+        drone_id: Option<String>,
         /// Zenoh (default identity with --certs: skylane-operator; a drone's to follow as it).
         #[command(flatten)]
         net: ZenohArgs,
     },
+}
+
+/// The rollout gate's settings (defaults: `skylane_core::rollout`).
+#[derive(Debug, Clone, clap::Args)]
+pub struct GateArgs {
+    /// Completed canary flights before a candidate can be promoted (K).
+    #[arg(long, default_value_t = skylane_core::rollout::DEFAULT_MIN_COMPLETED)]
+    pub canary_flights: usize,
+    /// Completed flights of the stable version needed to compare with.
+    #[arg(long, default_value_t = skylane_core::rollout::DEFAULT_MIN_STABLE_COMPLETED)]
+    pub stable_flights: usize,
+    /// The candidate's mean MCTD may be at most the stable one's times this...
+    #[arg(long, default_value_t = skylane_core::rollout::DEFAULT_MCTD_FACTOR)]
+    pub mctd_factor: f64,
+    /// ... plus this, metres.
+    #[arg(long, default_value_t = skylane_core::rollout::DEFAULT_MCTD_MARGIN_M)]
+    pub mctd_margin_m: f64,
+}
+
+impl GateArgs {
+    /// The gate (refused: K = 0, a factor or margin that is negative or not finite).
+    pub fn gate(&self) -> anyhow::Result<skylane_core::rollout::Gate> {
+        if self.canary_flights == 0 {
+            anyhow::bail!("--canary-flights must be at least 1");
+        }
+        if !(self.mctd_factor.is_finite() && self.mctd_factor > 0.0) {
+            anyhow::bail!("--mctd-factor must be a positive number");
+        }
+        if !(self.mctd_margin_m.is_finite() && self.mctd_margin_m >= 0.0) {
+            anyhow::bail!("--mctd-margin-m must be a number ≥ 0");
+        }
+        Ok(skylane_core::rollout::Gate {
+            min_completed: self.canary_flights,
+            min_stable_completed: self.stable_flights,
+            mctd_factor: self.mctd_factor,
+            mctd_margin_m: self.mctd_margin_m,
+        })
+    }
 }
 
 fn refused_json(
@@ -132,12 +181,21 @@ async fn run_async(cli: Cli) -> anyhow::Result<()> {
             store,
             public_key,
             poll_ms,
+            keys,
+            gate,
             net,
         } => {
             let public_key = public_key
                 .map(|p| load_verifying_key(&p))
                 .transpose()
                 .context("public key")?;
+            let gate = gate.gate()?;
+            let signer = keys
+                .map(|k| {
+                    skylane_registry::signing::load_signer(&k)
+                        .with_context(|| format!("the signing key in {}", k.display()))
+                })
+                .transpose()?;
             let zenoh = net.settings(REGISTRY_ID).build()?;
             service::run(
                 ServiceConfig {
@@ -145,6 +203,8 @@ async fn run_async(cli: Cli) -> anyhow::Result<()> {
                     zenoh,
                     poll_interval: std::time::Duration::from_millis(poll_ms.max(1)),
                     public_key,
+                    signer,
+                    gate,
                 },
                 skylane_core::process::shutdown_signal(),
             )
@@ -156,6 +216,7 @@ async fn run_async(cli: Cli) -> anyhow::Result<()> {
             backbone_sha256,
             cache,
             requery_ms,
+            drone_id,
             net,
         } => {
             let key = load_verifying_key(&public_key).context("public key")?;
@@ -164,6 +225,7 @@ async fn run_async(cli: Cli) -> anyhow::Result<()> {
                 .await
                 .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
             let mut cfg = FollowerConfig::new(route, key, backbone_sha256, cache);
+            cfg.drone_id = drone_id;
             if let Some(ms) = requery_ms {
                 cfg.requery_interval = std::time::Duration::from_millis(ms.max(1));
             }

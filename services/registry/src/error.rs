@@ -241,4 +241,21 @@ pub enum StoreError {
     /// The route has no version yet.
     #[error("route {0:?} has no published version")]
     NoVersions(String),
+    /// A canary candidate of the route awaits its decision: nothing else may be published,
+    /// rolled back or re-signed on the route until then.
+    #[error("route {route:?} has a candidate pending, version {version} (canary on {drones}): wait for its decision (`skylane rollout status`) or decide it (`skylane rollout promote|rollback --route {route} --version {version}`)")]
+    CandidatePending {
+        /// The route.
+        route: String,
+        /// The candidate's version.
+        version: u64,
+        /// Its drones, comma-separated.
+        drones: String,
+    },
+    /// A canary needs a stable version to keep on the other drones and compare with.
+    #[error("route {0:?} has no published version to keep on the other drones: publish its first version without --canary")]
+    NoStable(String),
+    /// A canary with no drones.
+    #[error("a canary needs at least one drone")]
+    EmptyCanary,
 }

@@ -52,6 +52,9 @@ use std::time::{Duration, Instant};
 pub struct FollowerConfig {
     /// The route assigned to this drone.
     pub route: String,
+    /// This drone's id: a canary candidate is installed only by the drones it names
+    /// (`None`: by none).
+    pub drone_id: Option<String>,
     /// The fleet's root public key (the trust anchor).
     pub public_key: VerifyingKey,
     /// sha256 of this drone's backbone; a model trained on another is refused.
@@ -87,6 +90,7 @@ impl FollowerConfig {
         use crate::defaults as d;
         Self {
             route: route.into(),
+            drone_id: None,
             public_key,
             backbone_sha256: backbone_sha256.into(),
             cache_dir: cache_dir.into(),
@@ -668,6 +672,8 @@ struct Worker<F> {
     cfg: FollowerConfig,
     inner: Arc<Inner>,
     on_event: F,
+    /// The stable version beside the canary candidate offered last, if it was one.
+    beside: Option<u64>,
 }
 
 impl<F: FnMut(FollowEvent)> Worker<F> {
@@ -716,6 +722,9 @@ impl<F: FnMut(FollowEvent)> Worker<F> {
         digest: String,
         from_cache: bool,
     ) {
+        if let Some(c) = &model.body.canary {
+            self.beside = Some(c.stable_version);
+        }
         self.inner.lock().staged.insert(digest.clone());
         (self.on_event)(FollowEvent::Verified(Box::new(PendingModel {
             model,
@@ -772,6 +781,16 @@ impl<F: FnMut(FollowEvent)> Worker<F> {
             {
                 return; // refused before, being loaded, or in use: an echo
             }
+        }
+        // The stable version the registry serves beside the candidate this drone flies (or
+        // is about to): expected, not a replay.
+        if self.beside == Some(version) {
+            return;
+        }
+        if !v.body.is_for(self.cfg.drone_id.as_deref()) {
+            // A canary candidate for other drones of the route: this one keeps its model.
+            tracing::debug!(route = %self.cfg.route, version, "a canary candidate for other drones: not installed");
+            return;
         }
         if let Err(r) = check_body(&self.cfg, &v.body) {
             return self.refuse(Some(version), Some(sha), Some(&digest), r);
@@ -843,6 +862,9 @@ impl<F: FnMut(FollowEvent)> Worker<F> {
         let replies = match self
             .session
             .get(keys::manifest(&self.cfg.route))
+            // Beside a canary candidate the registry answers two manifests on the same
+            // key: keep both (Zenoh would keep only the latest).
+            .consolidation(zenoh::query::ConsolidationMode::None)
             .timeout(self.cfg.query_timeout)
             .await
         {
@@ -884,28 +906,28 @@ impl<F: FnMut(FollowEvent)> Worker<F> {
     }
 
     async fn run(mut self, mut stop: tokio::sync::oneshot::Receiver<()>) {
-        if let Some((m, signed)) = load_last_good(&self.cfg) {
-            let digest = signed.body_digest();
-            {
-                // The cached model verified when it was installed: its version is a floor
-                // (also when trust.json was lost).
-                let mut s = self.inner.lock();
-                // Its key list verified too (never lowers the one held).
-                if let Err(e) = s.ring.restore(&signed.key_list) {
-                    tracing::warn!("cached model's key list: {e}");
-                }
-                let v = crate::trust::Verified {
-                    body: m.body.clone(),
-                    key_id: m.key_id.clone(),
-                    list_version: 0,
-                    list_expires_unix_s: m.valid_until_unix_s,
-                };
-                if s.trust.check_floor(&signed, &v) == Ok(true) {
-                    s.trust.raise(&signed, &v);
-                    self.save_trust(&mut s);
-                }
+        let cached = load_last_good(&self.cfg);
+        self.beside = cached
+            .as_ref()
+            .and_then(|(m, _)| m.body.canary.as_ref().map(|c| c.stable_version));
+        if let Some((m, signed)) = &cached {
+            // The cached model verified when it was installed: its version is a floor
+            // (also when trust.json was lost).
+            let mut s = self.inner.lock();
+            // Its key list verified too (never lowers the one held).
+            if let Err(e) = s.ring.restore(&signed.key_list) {
+                tracing::warn!("cached model's key list: {e}");
             }
-            self.offer(m, signed, digest, true);
+            let v = crate::trust::Verified {
+                body: m.body.clone(),
+                key_id: m.key_id.clone(),
+                list_version: 0,
+                list_expires_unix_s: m.valid_until_unix_s,
+            };
+            if s.trust.check_floor(signed, &v) == Ok(true) {
+                s.trust.raise(signed, &v);
+                self.save_trust(&mut s);
+            }
         }
         let sub = match self
             .session
@@ -915,7 +937,21 @@ impl<F: FnMut(FollowEvent)> Worker<F> {
             Ok(s) => s,
             Err(e) => return tracing::error!("cannot subscribe to manifests: {e}"),
         };
+        // The registry first: a drone that starts flies what the registry serves now when
+        // it answers (a canary candidate rolled back while the drone was down is not flown
+        // again), and its cached model when it does not. The cached model is offered after
+        // a newer one, as the fall-back should the newer one not load.
         self.query().await;
+        if let Some((m, signed)) = cached {
+            let digest = signed.body_digest();
+            let offered = {
+                let s = self.inner.lock();
+                s.staged.contains(&digest) || s.current.as_ref().is_some_and(|(_, d)| *d == digest)
+            };
+            if !offered {
+                self.offer(m, signed, digest, true);
+            }
+        }
         let mut tick = tokio::time::interval(self.cfg.requery_interval);
         tick.tick().await;
         loop {
@@ -985,6 +1021,7 @@ impl Follower {
             cfg,
             inner: inner.clone(),
             on_event,
+            beside: None,
         };
         // Zenoh's own runtime refuses a current-thread Tokio scheduler (dropping the session
         // at the end would panic): one worker thread.

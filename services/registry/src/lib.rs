@@ -30,6 +30,7 @@ pub mod fsutil;
 pub mod keylist;
 pub mod manifest;
 pub mod refusal;
+pub mod rollout;
 pub mod service;
 pub mod signing;
 pub mod store;

@@ -45,6 +45,14 @@ pub struct ManifestBody {
     pub expires_unix_s: u64,
     /// When this version re-publishes an older one: that version.
     pub rollback_of: Option<u64>,
+    /// When this version promotes a canary candidate to every drone of the route: the
+    /// candidate's version.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub promoted_from: Option<u64>,
+    /// A canary candidate: only the drones named install it; the others keep flying
+    /// `stable_version` (see [`crate::rollout`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub canary: Option<Canary>,
     /// The model's own manifest (head, backbone, training record).
     pub model: ModelManifest,
 }
@@ -61,6 +69,28 @@ impl ManifestBody {
     /// True once `now_unix_s` has reached the expiry.
     pub fn is_expired(&self, now_unix_s: u64) -> bool {
         now_unix_s >= self.expires_unix_s
+    }
+}
+
+/// Who flies a canary candidate, signed with it.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Canary {
+    /// The version the other drones of the route keep (and the candidate is compared with).
+    pub stable_version: u64,
+    /// The drones that install the candidate (ids of the fleet file), sorted.
+    pub drones: Vec<String>,
+}
+
+impl ManifestBody {
+    /// True when `drone_id` is to install this version: every drone for a release, only the
+    /// named ones for a canary candidate.
+    pub fn is_for(&self, drone_id: Option<&str>) -> bool {
+        match (&self.canary, drone_id) {
+            (None, _) => true,
+            (Some(c), Some(id)) => c.drones.iter().any(|d| d == id),
+            (Some(_), None) => false,
+        }
     }
 }
 
@@ -225,6 +255,8 @@ pub(crate) mod tests {
             published_unix_s: 1,
             expires_unix_s: u64::MAX,
             rollback_of: None,
+            promoted_from: None,
+            canary: None,
             model: model_manifest("r1", &"cd".repeat(32), &"ef".repeat(32)),
         }
     }

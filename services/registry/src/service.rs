@@ -23,9 +23,12 @@
 use crate::error::StoreError;
 use crate::keylist::KeyListBody;
 use crate::manifest::{ManifestBody, SignedManifest};
+use crate::rollout;
+use crate::signing::Signer;
 use crate::store::{read_manifest_file, Skipped, Store};
 use ed25519_dalek::VerifyingKey;
 use skylane_core::keys;
+use skylane_core::rollout::{Gate, RolloutState, VersionFiguresReply, ROLLOUT_VERSION};
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
@@ -63,6 +66,11 @@ pub struct ServiceConfig {
     /// The fleet's root public key: when given, manifests whose chain does not verify
     /// against it are not served (and logged).
     pub public_key: Option<VerifyingKey>,
+    /// The online signing key: when given, the rollout controller runs (it signs its
+    /// decisions and the versions that carry them out).
+    pub signer: Option<Signer>,
+    /// The rollout gate.
+    pub gate: Gate,
 }
 
 /// What the service serves now.
@@ -70,6 +78,9 @@ pub struct ServiceConfig {
 struct State {
     /// Route → its current signed manifest and version.
     current: BTreeMap<String, (u64, SignedManifest)>,
+    /// Route → the stable manifest served beside a current canary candidate (the drones
+    /// the candidate does not name keep it).
+    stable: BTreeMap<String, SignedManifest>,
     /// Artifact sha256 → (size, chunk size), for every version of every route.
     objects: HashMap<String, (u64, u64)>,
 }
@@ -123,6 +134,8 @@ struct Seen {
 pub struct Scan {
     /// Route → (version, manifest) to serve as current.
     current: BTreeMap<String, (u64, SignedManifest)>,
+    /// Route → the stable manifest served beside a current canary candidate.
+    stable: BTreeMap<String, SignedManifest>,
     /// Artifact sha256 → (size, chunk size).
     objects: HashMap<String, (u64, u64)>,
     /// Files skipped, and why.
@@ -293,6 +306,28 @@ impl Scanner {
             out.current
                 .insert(f.route.clone(), (f.version, r.signed.clone()));
         }
+        // Beside a canary candidate, the version it keeps on the other drones.
+        for (route, (_, m)) in &out.current {
+            let Some(stable) = m
+                .body_unverified()
+                .ok()
+                .and_then(|b| b.canary.map(|c| c.stable_version))
+            else {
+                continue;
+            };
+            let found = files
+                .iter()
+                .find(|f| f.route == *route && f.version == stable)
+                .and_then(|f| self.files.get(&f.path)?.outcome.as_ref().ok());
+            match found {
+                Some(r) => {
+                    out.stable.insert(route.clone(), r.signed.clone());
+                }
+                None => {
+                    tracing::error!(%route, stable, "the candidate's stable version is not readable: only the candidate is served")
+                }
+            }
+        }
         out.skipped = skipped;
         Ok(out)
     }
@@ -317,6 +352,7 @@ async fn rescan(
         .map(|(r, (_, m))| (r.clone(), m.clone()))
         .collect();
     st.current = scan.current;
+    st.stable = scan.stable;
     st.objects = scan.objects;
     Ok(changed)
 }
@@ -384,14 +420,19 @@ pub async fn run(
                 let s = lock(&st);
                 s.current
                     .iter()
-                    .filter_map(|(route, (_, m))| {
+                    .flat_map(|(route, (_, m))| {
                         let k = keys::manifest(route);
-                        let ke = KeyExpr::try_from(k.clone()).ok()?;
-                        if q.key_expr().intersects(&ke) {
-                            Some((k, m.to_json().ok()?))
+                        let hit = KeyExpr::try_from(k.clone())
+                            .is_ok_and(|ke| q.key_expr().intersects(&ke));
+                        // The stable version first, then a candidate beside it.
+                        let ms: Vec<&SignedManifest> = if hit {
+                            s.stable.get(route).into_iter().chain([m]).collect()
                         } else {
-                            None
-                        }
+                            Vec::new()
+                        };
+                        ms.into_iter()
+                            .filter_map(|m| Some((k.clone(), m.to_json().ok()?)))
+                            .collect::<Vec<_>>()
                     })
                     .collect()
             };
@@ -454,6 +495,7 @@ pub async fn run(
         }
     });
 
+    let scanner2 = scanner.clone();
     let st = state.clone();
     let sess = session.clone();
     let control = tokio::spawn(async move {
@@ -472,13 +514,200 @@ pub async fn run(
         }
     });
 
+    let rollout_q = session
+        .declare_queryable(keys::ROLLOUT_ALL)
+        .await
+        .map_err(zerr)?;
+    let rollouts: Arc<Mutex<BTreeMap<String, RolloutState>>> = Arc::default();
+    let ro = rollouts.clone();
+    let rollout_answers = tokio::spawn(async move {
+        while let Ok(q) = rollout_q.recv_async().await {
+            let replies: Vec<(String, String)> = ro
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .iter()
+                .filter_map(|(route, st)| {
+                    let k = keys::rollout(route);
+                    let ke = KeyExpr::try_from(k.clone()).ok()?;
+                    q.key_expr()
+                        .intersects(&ke)
+                        .then(|| Some((k, serde_json::to_string(st).ok()?)))?
+                })
+                .collect();
+            for (k, j) in replies {
+                if let Err(e) = q.reply(k, j).await {
+                    tracing::warn!("rollout reply failed: {e}");
+                }
+            }
+        }
+    });
+    let controller = tokio::spawn(run_rollouts(
+        session.clone(),
+        store.clone(),
+        state.clone(),
+        scanner2,
+        rollouts,
+        cfg.signer,
+        cfg.gate,
+    ));
+
     shutdown.await;
     tracing::info!("registry shutting down");
-    for t in [manifests, artifacts, rescanner, control] {
+    for t in [
+        manifests,
+        artifacts,
+        rescanner,
+        control,
+        rollout_answers,
+        controller,
+    ] {
         t.abort();
     }
     session.close().await.map_err(zerr)?;
     Ok(())
+}
+
+/// Asks the telemetry service for its live figures per route and version; `None` when it
+/// did not answer (or answered something this build does not read).
+pub async fn query_figures(
+    session: &zenoh::Session,
+    timeout: Duration,
+) -> Option<VersionFiguresReply> {
+    let replies = session
+        .get(keys::TELEMETRY_ROLLOUT)
+        .timeout(timeout)
+        .await
+        .ok()?;
+    while let Ok(r) = replies.recv_async().await {
+        let Ok(s) = r.into_result() else { continue };
+        match serde_json::from_slice::<VersionFiguresReply>(&s.payload().to_bytes()) {
+            Ok(f) if f.format_version == ROLLOUT_VERSION => return Some(f),
+            Ok(f) => tracing::warn!(
+                format_version = f.format_version,
+                "telemetry's figures are of a format this build does not read"
+            ),
+            Err(e) => tracing::warn!("telemetry's figures do not parse: {e}"),
+        }
+    }
+    None
+}
+
+/// The rollout controller: every [`rollout::ROLLOUT_POLL`], carries out recorded decisions,
+/// gates each pending candidate on telemetry's live figures (with a signer), and puts each
+/// route's rollout state on `keys::rollout(route)` when it changed.
+async fn run_rollouts(
+    session: zenoh::Session,
+    store: Store,
+    state: Shared,
+    scanner: Arc<Mutex<Scanner>>,
+    rollouts: Arc<Mutex<BTreeMap<String, RolloutState>>>,
+    signer: Option<Signer>,
+    gate: Gate,
+) {
+    let mut tick = tokio::time::interval(rollout::ROLLOUT_POLL);
+    let mut waiting: BTreeMap<String, String> = BTreeMap::new();
+    loop {
+        tick.tick().await;
+        let (routes, pending): (Vec<String>, Vec<String>) = {
+            let s = lock(&state);
+            let routes = s.current.keys().cloned().collect();
+            let pending = s
+                .current
+                .iter()
+                .filter(|(_, (_, m))| m.body_unverified().is_ok_and(|b| b.canary.is_some()))
+                .map(|(r, _)| r.clone())
+                .collect();
+            (routes, pending)
+        };
+        let mut decided = Vec::new();
+        if let (Some(signer), false) = (&signer, pending.is_empty()) {
+            let (st, sg, p) = (store.clone(), signer.clone(), pending.clone());
+            let carried = tokio::task::spawn_blocking(move || rollout::pending_work(&st, &sg, &p))
+                .await
+                .unwrap_or_default();
+            decided.extend(carried);
+            if decided.is_empty() {
+                if let Some(figures) = query_figures(&session, crate::defaults::QUERY_TIMEOUT).await
+                {
+                    for route in &pending {
+                        let (st, sg, r, f) = (
+                            store.clone(),
+                            signer.clone(),
+                            route.clone(),
+                            figures.clone(),
+                        );
+                        let mut w = waiting.get(route).cloned().unwrap_or_default();
+                        let res = tokio::task::spawn_blocking(move || {
+                            let d = rollout::tick(&st, &sg, &gate, &r, &f, &mut w);
+                            (d, w)
+                        })
+                        .await;
+                        match res {
+                            Ok((Ok(Some(d)), _)) => {
+                                waiting.remove(route);
+                                decided.push(d);
+                            }
+                            Ok((Ok(None), w)) => {
+                                waiting.insert(route.clone(), w);
+                            }
+                            Ok((Err(e), _)) => tracing::error!(%route, "rollout gate failed: {e}"),
+                            Err(e) => tracing::error!(%route, "rollout task: {e}"),
+                        }
+                    }
+                } else {
+                    for route in &pending {
+                        waiting.insert(
+                            route.clone(),
+                            "the telemetry service does not answer".into(),
+                        );
+                    }
+                }
+            }
+        }
+        for d in &decided {
+            tracing::info!(
+                candidate = d.candidate_version,
+                decision = %d.decision,
+                version = ?d.applied_version,
+                reason = %d.reason,
+                "rollout decision"
+            );
+        }
+        if !decided.is_empty() {
+            match rescan(&scanner, &state).await {
+                Ok(changed) => announce(&session, changed).await,
+                Err(e) => tracing::error!("store rescan failed: {e}"),
+            }
+        }
+        // Each route's state, put when it changed.
+        let (st, rs, w) = (store.clone(), routes.clone(), waiting.clone());
+        let states = tokio::task::spawn_blocking(move || {
+            rs.iter()
+                .filter_map(|r| {
+                    rollout::state(&st, r, w.get(r).map_or("", String::as_str))
+                        .map_err(|e| tracing::error!(route = %r, "rollout state: {e}"))
+                        .ok()
+                })
+                .collect::<Vec<_>>()
+        })
+        .await
+        .unwrap_or_default();
+        for s in states {
+            let changed = {
+                let mut m = rollouts.lock().unwrap_or_else(|p| p.into_inner());
+                let changed = m.get(&s.route) != Some(&s);
+                m.insert(s.route.clone(), s.clone());
+                changed
+            };
+            if changed {
+                if let Ok(json) = serde_json::to_string(&s) {
+                    if let Err(e) = session.put(keys::rollout(&s.route), json).await {
+                        tracing::warn!(route = %s.route, "rollout state put failed: {e}");
+                    }
+                }
+            }
+        }
+    }
 }
 
 /// Asks a running registry to rescan its store now (what `skylane registry publish` does

@@ -16,7 +16,7 @@
 use crate::archive::{is_sha256_hex, pack_dir, sha256_hex};
 use crate::error::{IoError, StoreError};
 use crate::fsutil::{create_atomic, sync_dir, write_temp};
-use crate::manifest::{ManifestBody, SignedManifest, SIGNED_MANIFEST_VERSION};
+use crate::manifest::{Canary, ManifestBody, SignedManifest, SIGNED_MANIFEST_VERSION};
 use crate::signing::Signer;
 use skylane_core::wire::ModelManifest;
 use std::io::{Read, Seek, SeekFrom};
@@ -334,8 +334,9 @@ impl Store {
     }
 
     /// Publishes the model in `model_dir` as the next version of `route`, valid for
-    /// `expires_in`: checks that the model was trained for `route`, stores its artifact,
-    /// signs and stores the manifest.
+    /// `expires_in`, for every drone of the route: checks that the model was trained for
+    /// `route`, stores its artifact, signs and stores the manifest. Refused while a canary
+    /// candidate of the route awaits its decision.
     pub fn publish(
         &self,
         route: &str,
@@ -344,9 +345,60 @@ impl Store {
         chunk_size: u64,
         expires_in: Duration,
     ) -> Result<ManifestBody, StoreError> {
+        self.publish_with(route, model_dir, signer, chunk_size, expires_in, None)
+    }
+
+    /// Publishes the model in `model_dir` as a canary candidate of `route`: only `drones`
+    /// install it, the others keep the current version (the candidate's stable version).
+    /// Refused when the route has no version yet or a candidate already pending.
+    pub fn publish_canary(
+        &self,
+        route: &str,
+        model_dir: &Path,
+        signer: &Signer,
+        chunk_size: u64,
+        expires_in: Duration,
+        drones: &[String],
+    ) -> Result<ManifestBody, StoreError> {
+        if drones.is_empty() {
+            return Err(StoreError::EmptyCanary);
+        }
         if !valid_route_name(route) {
             return Err(StoreError::BadRoute(route.into()));
         }
+        let stable = self
+            .highest(route)?
+            .ok_or_else(|| StoreError::NoStable(route.into()))?;
+        let mut drones = drones.to_vec();
+        drones.sort();
+        drones.dedup();
+        let canary = Canary {
+            stable_version: stable.version,
+            drones,
+        };
+        self.publish_with(
+            route,
+            model_dir,
+            signer,
+            chunk_size,
+            expires_in,
+            Some(canary),
+        )
+    }
+
+    fn publish_with(
+        &self,
+        route: &str,
+        model_dir: &Path,
+        signer: &Signer,
+        chunk_size: u64,
+        expires_in: Duration,
+        canary: Option<Canary>,
+    ) -> Result<ManifestBody, StoreError> {
+        if !valid_route_name(route) {
+            return Err(StoreError::BadRoute(route.into()));
+        }
+        self.refuse_if_pending(route)?;
         let expires = crate::signing::expiry_from_now(expires_in)?;
         let model = read_model_dir(model_dir)?;
         if model.route != route {
@@ -371,8 +423,57 @@ impl Store {
             published_unix_s: published,
             expires_unix_s: expires,
             rollback_of: None,
+            promoted_from: None,
+            canary: canary.clone(),
             model: model.clone(),
         })?;
+        Ok(signed.body_unverified()?)
+    }
+
+    /// The highest readable version of `route` (a corrupt file with a higher number is
+    /// skipped), if any.
+    pub fn highest(&self, route: &str) -> Result<Option<ManifestBody>, StoreError> {
+        for v in self.versions(route)?.into_iter().rev() {
+            match self
+                .manifest(route, v)
+                .and_then(|m| Ok(m.body_unverified()?))
+            {
+                Ok(b) if b.version == v && b.route == route => return Ok(Some(b)),
+                _ => continue,
+            }
+        }
+        Ok(None)
+    }
+
+    /// The canary candidate of `route` awaiting its decision: the highest version, when it
+    /// is a candidate.
+    pub fn pending_candidate(&self, route: &str) -> Result<Option<ManifestBody>, StoreError> {
+        Ok(self.highest(route)?.filter(|b| b.canary.is_some()))
+    }
+
+    fn refuse_if_pending(&self, route: &str) -> Result<(), StoreError> {
+        match self.pending_candidate(route)? {
+            Some(c) => Err(StoreError::CandidatePending {
+                route: route.into(),
+                version: c.version,
+                drones: c.canary.map(|c| c.drones.join(", ")).unwrap_or_default(),
+            }),
+            None => Ok(()),
+        }
+    }
+
+    /// Writes the next version of `route` as `body_for(version)` (signed, with a fresh
+    /// expiry), whatever is pending: how a rollout decision is carried out.
+    pub(crate) fn write_next(
+        &self,
+        route: &str,
+        signer: &Signer,
+        expires_in: Duration,
+        body_for: impl Fn(u64, u64, u64) -> ManifestBody,
+    ) -> Result<ManifestBody, StoreError> {
+        let expires = crate::signing::expiry_from_now(expires_in)?;
+        let published = now_unix_s();
+        let signed = self.claim_next(route, signer, |v| body_for(v, published, expires))?;
         Ok(signed.body_unverified()?)
     }
 
@@ -385,6 +486,7 @@ impl Store {
         signer: &Signer,
         expires_in: Duration,
     ) -> Result<ManifestBody, StoreError> {
+        self.refuse_if_pending(route)?;
         let old = self.manifest(route, to_version)?.body_unverified()?;
         if !self.verify_object(&old.artifact_sha256)? {
             return Err(StoreError::CorruptObject(old.artifact_sha256));
@@ -397,6 +499,8 @@ impl Store {
             published_unix_s: published,
             expires_unix_s: expires,
             rollback_of: Some(to_version),
+            promoted_from: None,
+            canary: None,
             ..old.clone()
         })?;
         Ok(signed.body_unverified()?)
