@@ -617,6 +617,44 @@
     }
   }
 
+  // Rollouts: polled from /api/rollouts (they change a few times a day, not every tick).
+  async function pollRollouts() {
+    try {
+      const res = await fetch("/api/rollouts");
+      if (res.ok) renderRollouts(await res.json());
+    } catch (_) { /* the connection indicator says so */ }
+  }
+
+  function renderRollouts(r) {
+    const ul = $("rollouts");
+    const sig = JSON.stringify(r);
+    if (ul.dataset.sig === sig) return;
+    ul.dataset.sig = sig;
+    ul.textContent = "";
+    const figs = new Map((r.versions || []).map((v) => [v.route + "/" + v.version, v]));
+    const shown = (r.rollouts || []).filter((x) => x.candidate || (x.decisions || []).length);
+    if (!shown.length) { ul.append(el("li", "o", "none")); return; }
+    for (const x of shown) {
+      const li = el("li");
+      li.dataset.route = x.route;
+      li.append(el("b", null, `${x.route} `), el("span", "o", `stable v${x.stable_version ?? "–"}`));
+      if (x.candidate) {
+        const c = x.candidate, f = figs.get(x.route + "/" + c.version);
+        const d = el("div", "candidate");
+        d.dataset.version = c.version;
+        d.textContent = `candidate v${c.version} on ${c.drones.join(", ")}: ${f ? `${f.completed}/${f.ended} completed, MCTD ${fmt(f.mean_mctd_m)} m` : "no flight yet"}${c.waiting_for ? " · " + c.waiting_for : ""}`;
+        li.append(d);
+      }
+      for (const dcs of (x.decisions || []).slice(-3).reverse()) {
+        const d = el("div", "decision");
+        d.dataset.decision = dcs.decision;
+        d.textContent = `v${dcs.candidate_version} ${dcs.decision.replace("_", " ")} by the ${dcs.by}${dcs.applied_version ? ` → v${dcs.applied_version}` : ""}: ${dcs.reason}`;
+        li.append(d);
+      }
+      ul.append(li);
+    }
+  }
+
   function renderConn() {
     const c = $("conn");
     const since = Date.now() - S.lastMsg;
@@ -732,5 +770,7 @@
 
   legend();
   connect();
+  pollRollouts();
+  setInterval(pollRollouts, 2000);
   requestAnimationFrame(frame);
 })();

@@ -69,3 +69,7 @@ pub const MAX_THUMBNAIL_DRONES: usize = 10_000;
 pub const FOXGLOVE_SCENE_EVERY: Duration = Duration::from_secs(2);
 /// Outgoing messages buffered per Foxglove client before the oldest are dropped.
 pub const FOXGLOVE_BACKLOG: usize = 4_096;
+
+/// A flight counts toward a model version's live figures (the rollout gate's) when the
+/// model it ended on flew it from within this share of its samples.
+pub const VERSION_TAKEOVER_SHARE: f64 = 0.1;

@@ -9,6 +9,7 @@
 //! | `/api/flights/{drone}/{flight}` | one flight's full flown path and figures (replay) |
 //! | `/api/thumbnails/{drone}` | the drone's latest camera thumbnail (JPEG) |
 //! | `/api/report` | the fleet report (JSON), as `skylane fleet report` gets it |
+//! | `/api/rollouts` | each route's rollout (stable version, candidate, decisions) and the live figures per model version (JSON) |
 //!
 //! Read-only: every route answers GET (and HEAD) only; anything else is 405, unknown paths
 //! 404, malformed ids 400. Bound to loopback by default; bound elsewhere it refuses to start
@@ -229,6 +230,7 @@ fn router(dash: Dashboard, guard: Guard) -> Router {
         .route("/api/flights/{drone}/{flight}", get(flight))
         .route("/api/thumbnails/{drone}", get(thumbnail))
         .route("/api/report", get(report))
+        .route("/api/rollouts", get(rollouts))
         .fallback(|| async { plain(StatusCode::NOT_FOUND, "not found") })
         .with_state(state)
         .layer(middleware::from_fn_with_state(guard, check))
@@ -537,6 +539,19 @@ async fn report(State(s): State<AppState>) -> Response {
     let body = tokio::task::spawn_blocking(move || {
         let r = agg.lock().unwrap_or_else(|p| p.into_inner()).report();
         serde_json::to_string(&r).unwrap_or_else(|_| "{}".into())
+    })
+    .await
+    .unwrap_or_else(|_| "{}".into());
+    json(StatusCode::OK, body)
+}
+
+/// Each route's rollout and the live figures per model version.
+async fn rollouts(State(s): State<AppState>) -> Response {
+    let agg = s.dash.agg.clone();
+    let body = tokio::task::spawn_blocking(move || {
+        let g = agg.lock().unwrap_or_else(|p| p.into_inner());
+        serde_json::json!({ "rollouts": g.rollouts(), "versions": g.version_figures().versions })
+            .to_string()
     })
     .await
     .unwrap_or_else(|_| "{}".into());

@@ -5,6 +5,7 @@
 use plotters::prelude::*;
 use serde::{Deserialize, Serialize};
 use skylane_core::metrics::Completion;
+use skylane_core::rollout::{RolloutState, VersionFigures};
 use skylane_core::wire::FlightState;
 use skylane_core::Route;
 use std::collections::BTreeMap;
@@ -284,6 +285,90 @@ pub struct FleetReport {
     pub fleet: Aggregate,
     /// Drones whose liveliness token is present.
     pub drones_alive: usize,
+    /// Live figures per route and model version (the flights that flew only that version):
+    /// what the registry's rollout controller gates canary candidates on.
+    #[serde(default)]
+    pub versions: Vec<VersionFigures>,
+    /// Each route's rollout as the registry last announced it (stable version, candidate
+    /// and its drones, decisions).
+    #[serde(default)]
+    pub rollouts: Vec<RolloutState>,
+}
+
+/// Percentile `p` (0–1) of sorted values, by linear interpolation.
+fn percentile(sorted: &[f64], p: f64) -> Option<f64> {
+    if sorted.is_empty() {
+        return None;
+    }
+    let x = p.clamp(0.0, 1.0) * (sorted.len() - 1) as f64;
+    let (lo, hi) = (x.floor() as usize, x.ceil() as usize);
+    Some(sorted[lo] + (sorted[hi] - sorted[lo]) * (x - lo as f64))
+}
+
+/// The live figures per (route, version) of `flights`. A flight counts for the model it
+/// ended on when that model flew it from within its first
+/// [`crate::defaults::VERSION_TAKEOVER_SHARE`] of samples (a canary drone boots its cached
+/// model and takes the candidate a moment later); one that swapped models later, as a
+/// drone does when a candidate is rolled back mid-flight, counts for none, and so does one
+/// that reported no model. Means and percentiles are over the ended flights.
+pub fn version_figures(flights: &[FlightReport]) -> Vec<VersionFigures> {
+    let mut by: BTreeMap<(String, u64), (String, Vec<&FlightReport>)> = BTreeMap::new();
+    for f in flights {
+        let Some(last) = f.models.last() else {
+            continue;
+        };
+        let Some(v) = last.version else { continue };
+        let took_over = last.first_seq as f64
+            <= crate::defaults::VERSION_TAKEOVER_SHARE * f.next_seq.max(1) as f64;
+        if !took_over {
+            continue;
+        }
+        by.entry((f.route.clone(), v))
+            .or_insert_with(|| (last.sha256.clone(), Vec::new()))
+            .1
+            .push(f);
+    }
+    by.into_iter()
+        .map(|((route, version), (sha256, fl))| {
+            let ended: Vec<&&FlightReport> = fl
+                .iter()
+                .filter(|f| f.outcome.as_deref().is_some_and(|o| o != "in_progress"))
+                .collect();
+            let mut outcomes: BTreeMap<String, usize> = BTreeMap::new();
+            for f in &fl {
+                *outcomes
+                    .entry(f.outcome.clone().unwrap_or_else(|| "in_progress".into()))
+                    .or_default() += 1;
+            }
+            let mut mctd: Vec<f64> = ended.iter().filter_map(|f| f.mctd_m).collect();
+            mctd.sort_by(f64::total_cmp);
+            let mut drones: Vec<String> = fl.iter().map(|f| f.drone_id.clone()).collect();
+            drones.sort();
+            drones.dedup();
+            VersionFigures {
+                route,
+                version,
+                sha256,
+                flights: fl.len(),
+                ended: ended.len(),
+                completed: outcomes.get("completed").copied().unwrap_or(0),
+                mean_mwmd_m: mean(ended.iter().map(|f| f.mwmd_m)),
+                mean_mctd_m: mean(ended.iter().map(|f| f.mctd_m)),
+                mctd_p50_m: percentile(&mctd, 0.5),
+                mctd_p90_m: percentile(&mctd, 0.9),
+                max_cross_track_m: fl
+                    .iter()
+                    .filter_map(|f| f.max_cross_track_m)
+                    .fold(None, |m: Option<f64>, x| Some(m.map_or(x, |m| m.max(x)))),
+                outcomes,
+                drones,
+                ended_flights: ended
+                    .iter()
+                    .map(|f| format!("{}/{}", f.drone_id, f.flight_id))
+                    .collect(),
+            }
+        })
+        .collect()
 }
 
 impl FleetReport {
@@ -333,8 +418,16 @@ impl FleetReport {
             drones_alive: ids.values().filter(|a| **a).count(),
             drones,
             routes,
+            versions: version_figures(&flights),
+            rollouts: Vec::new(),
             flights,
         }
+    }
+
+    /// The report with the registry's rollout states.
+    pub fn with_rollouts(mut self, rollouts: Vec<RolloutState>) -> Self {
+        self.rollouts = rollouts;
+        self
     }
 
     /// The report with its drop counts.
@@ -429,6 +522,30 @@ impl FleetReport {
         if self.dropped.total() > 0 {
             let _ = writeln!(s, "dropped by the service: {}", self.dropped.describe());
         }
+        if !self.versions.is_empty() {
+            let _ = writeln!(s, "model versions ({}):", self.versions.len());
+            for v in &self.versions {
+                let _ = writeln!(
+                    s,
+                    "  {:<12} v{:<4} {} flights={} ended={} completed={}{} MWMD={} MCTD={} (p50 {} p90 {}) drones={}",
+                    v.route,
+                    v.version,
+                    short(&v.sha256),
+                    v.flights,
+                    v.ended,
+                    v.completed,
+                    paren(&failures_of(&v.outcomes)),
+                    f(v.mean_mwmd_m),
+                    f(v.mean_mctd_m),
+                    f(v.mctd_p50_m),
+                    f(v.mctd_p90_m),
+                    v.drones.join(",")
+                );
+            }
+        }
+        for r in &self.rollouts {
+            s.push_str(&rollout_text(r));
+        }
         s
     }
 
@@ -518,6 +635,36 @@ impl FleetReport {
                 models.join(", ")
             );
         }
+        if !self.versions.is_empty() {
+            s.push_str("\n## Model versions\n\nFlights that flew only that version (a flight that swapped models mid-flight counts for none); means and percentiles over ended flights.\n\n| route | version | sha256 | flights | ended | completed | other outcomes | MWMD (m) | MCTD (m) | MCTD p50 (m) | MCTD p90 (m) | drones |\n|---|---:|---|---:|---:|---:|---|---:|---:|---:|---:|---|\n");
+            for v in &self.versions {
+                let fl = failures_of(&v.outcomes);
+                let _ = writeln!(
+                    s,
+                    "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+                    v.route,
+                    v.version,
+                    short(&v.sha256),
+                    v.flights,
+                    v.ended,
+                    v.completed,
+                    if fl.is_empty() { "–".into() } else { fl },
+                    f(v.mean_mwmd_m),
+                    f(v.mean_mctd_m),
+                    f(v.mctd_p50_m),
+                    f(v.mctd_p90_m),
+                    v.drones.join(", ")
+                );
+            }
+        }
+        if !self.rollouts.is_empty() {
+            s.push_str("\n## Rollouts\n\n");
+            for r in &self.rollouts {
+                for line in rollout_text(r).lines() {
+                    let _ = writeln!(s, "- {}", line.trim());
+                }
+            }
+        }
         if !plots.is_empty() {
             s.push_str("\n## Plots\n\n");
             for (route, p) in plots {
@@ -530,6 +677,60 @@ impl FleetReport {
         }
         s
     }
+}
+
+/// Outcome counts other than `completed` and `in_progress`, as `crashed 1, drifted 2`.
+fn failures_of(outcomes: &BTreeMap<String, usize>) -> String {
+    outcomes
+        .iter()
+        .filter(|(k, v)| **v > 0 && k.as_str() != "completed" && k.as_str() != "in_progress")
+        .map(|(k, v)| format!("{k} {v}"))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+/// A route's rollout in lines of text: the stable version, the candidate, each decision.
+pub fn rollout_text(r: &RolloutState) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "rollout of {}: stable v{}",
+        r.route,
+        r.stable_version.map_or("-".into(), |v| v.to_string())
+    );
+    if let Some(c) = &r.candidate {
+        let _ = writeln!(
+            s,
+            "  candidate v{} {} on {} (compared with v{}){}",
+            c.version,
+            short(&c.sha256),
+            c.drones.join(", "),
+            c.stable_version,
+            if c.waiting_for.is_empty() {
+                String::new()
+            } else {
+                format!(": waiting, {}", c.waiting_for)
+            }
+        );
+    }
+    for d in &r.decisions {
+        let _ = writeln!(s, "  {}", decision_line(d));
+    }
+    s
+}
+
+/// One decision in a line: `v2 rolled back by the gate (reason) → v3`.
+pub fn decision_line(d: &skylane_core::rollout::DecisionState) -> String {
+    format!(
+        "v{} {} {} by the {}: {}{}",
+        d.candidate_version,
+        short(&d.candidate_sha256),
+        d.decision,
+        d.by,
+        d.reason,
+        d.applied_version
+            .map_or(String::new(), |v| format!(" → v{v} for every drone"))
+    )
 }
 
 fn short(sha: &str) -> String {
@@ -782,5 +983,84 @@ mod tests {
             serde_json::from_slice(&std::fs::read(&w.json).expect("json")).expect("parse");
         assert_eq!(back, r);
         assert!(r.to_text().contains("fleet: flights=2"));
+    }
+
+    fn flight(
+        drone: &str,
+        id: &str,
+        models: &[(u64, u64)],
+        outcome: &str,
+        mctd: f64,
+    ) -> FlightReport {
+        FlightReport {
+            drone_id: drone.into(),
+            flight_id: id.into(),
+            route: "r".into(),
+            route_known: true,
+            samples: 100,
+            next_seq: 100,
+            last_seq: Some(99),
+            missing: Vec::new(),
+            missing_count: 0,
+            duplicates: 0,
+            late: 0,
+            state: FlightState::Done,
+            last_time_s: 25.0,
+            mwmd_m: Some(mctd),
+            mctd_m: Some(mctd),
+            xtd_m: Some(mctd),
+            max_cross_track_m: Some(mctd * 2.0),
+            waypoints_passed: Some(3),
+            outcome: Some(outcome.into()),
+            completion: None,
+            drone_outcome: None,
+            model_status: Default::default(),
+            models: models
+                .iter()
+                .map(|(v, seq)| ModelSeen {
+                    sha256: format!("{v:064}"),
+                    version: Some(*v),
+                    first_seq: *seq,
+                    first_time_s: *seq as f64 * 0.25,
+                })
+                .collect(),
+            alive: true,
+            path: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn a_flight_counts_for_the_model_that_flew_it_from_the_start() {
+        let fl = vec![
+            flight("d1", "a", &[(1, 0)], "completed", 0.4),
+            flight("d2", "a", &[(1, 0)], "completed", 0.6),
+            // Booted its cached model, took the candidate at sample 3: the candidate's.
+            flight("d3", "a", &[(1, 0), (2, 3)], "drifted", 3.0),
+            // Rolled back mid-flight: neither's.
+            flight("d3", "b", &[(2, 0), (3, 50)], "completed", 1.0),
+            flight("d4", "a", &[(2, 0)], "in_progress", 0.1),
+            // No model at all: none.
+            flight("d4", "b", &[], "completed", 0.1),
+        ];
+        let v = version_figures(&fl);
+        assert_eq!(v.len(), 2);
+        let (v1, v2) = (&v[0], &v[1]);
+        assert_eq!(
+            (v1.version, v1.flights, v1.ended, v1.completed),
+            (1, 2, 2, 2)
+        );
+        assert!((v1.mean_mctd_m.unwrap_or(0.0) - 0.5).abs() < 1e-12);
+        assert!((v1.mctd_p50_m.unwrap_or(0.0) - 0.5).abs() < 1e-12);
+        assert!((v1.mctd_p90_m.unwrap_or(0.0) - 0.58).abs() < 1e-12);
+        assert_eq!(v1.drones, vec!["d1".to_string(), "d2".to_string()]);
+        // v2: one drifted flight ended, one in progress (not in the means).
+        assert_eq!(
+            (v2.version, v2.flights, v2.ended, v2.completed, v2.failed()),
+            (2, 2, 1, 0, 1)
+        );
+        assert_eq!(v2.outcomes.get("drifted"), Some(&1));
+        assert_eq!(v2.mean_mctd_m, Some(3.0));
+        assert_eq!(v2.ended_flights, vec!["d3/a".to_string()]);
+        assert_eq!(v2.max_cross_track_m, Some(6.0));
     }
 }

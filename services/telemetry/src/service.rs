@@ -35,6 +35,7 @@ use crate::live::LiveModel;
 use crate::report::{Dropped, FleetReport};
 use crate::thumbs::Thumbnails;
 use skylane_core::keys;
+use skylane_core::rollout::{RolloutState, VersionFiguresReply, ROLLOUT_VERSION};
 use skylane_core::wire::{
     check_version, TelemetrySample, MAX_TELEMETRY_SAMPLE_BYTES, TELEMETRY_VERSION,
 };
@@ -143,7 +144,13 @@ pub struct Aggregator {
     changes: u64,
     /// When each flight's latest sample arrived, milliseconds since the Unix epoch.
     arrivals: HashMap<(String, String), u64>,
+    /// Each route's rollout as the registry last announced it.
+    rollouts: BTreeMap<String, RolloutState>,
 }
+
+/// Largest rollout state accepted from the registry, bytes (its decisions grow with the
+/// route's history; beyond this it is dropped and logged).
+pub const MAX_ROLLOUT_STATE_BYTES: usize = 256 * 1024;
 
 /// Milliseconds since the Unix epoch, now (0 before 1970).
 pub fn unix_ms() -> u64 {
@@ -172,6 +179,7 @@ impl Aggregator {
             dropped: Dropped::default(),
             changes: 0,
             arrivals: HashMap::new(),
+            rollouts: BTreeMap::new(),
         }
     }
 
@@ -332,6 +340,44 @@ impl Aggregator {
         self.changes += 1;
     }
 
+    /// Records a route's rollout state as the registry announced it on `key`: refused when it
+    /// does not parse, is of another format version, or names another route than its key.
+    pub fn set_rollout(&mut self, key: &str, payload: &[u8]) -> Result<(), String> {
+        if payload.len() > MAX_ROLLOUT_STATE_BYTES {
+            return Err(format!(
+                "{} bytes, over {MAX_ROLLOUT_STATE_BYTES}",
+                payload.len()
+            ));
+        }
+        let st: RolloutState = serde_json::from_slice(payload).map_err(|e| e.to_string())?;
+        check_version("rollout state", st.format_version, ROLLOUT_VERSION)
+            .map_err(|e| e.to_string())?;
+        if key != keys::rollout(&st.route) || !skylane_core::valid_route_name(&st.route) {
+            return Err(format!("route {:?} on key {key}", st.route));
+        }
+        if self.rollouts.get(&st.route) != Some(&st) {
+            self.rollouts.insert(st.route.clone(), st);
+            self.changes += 1;
+        }
+        Ok(())
+    }
+
+    /// Each route's rollout as the registry last announced it.
+    pub fn rollouts(&self) -> Vec<RolloutState> {
+        self.rollouts.values().cloned().collect()
+    }
+
+    /// The live figures per route and model version, for the rollout controller.
+    pub fn version_figures(&self) -> VersionFiguresReply {
+        let flights: Vec<crate::report::FlightReport> =
+            self.flights.values().map(|t| t.report(false)).collect();
+        VersionFiguresReply {
+            format_version: ROLLOUT_VERSION,
+            generated_unix_s: unix_ms() / 1000,
+            versions: crate::report::version_figures(&flights),
+        }
+    }
+
     /// A counter that grows with every change (to skip saving an unchanged state).
     pub fn changes(&self) -> u64 {
         self.changes
@@ -353,6 +399,7 @@ impl Aggregator {
             alive: self.alive.clone(),
             rejected: self.rejected,
             dropped: self.dropped,
+            rollouts: self.rollouts(),
         }
     }
 
@@ -426,6 +473,11 @@ impl Aggregator {
         }
         self.rejected = saved.rejected_samples;
         self.dropped = saved.dropped;
+        for r in &saved.rollouts {
+            if skylane_core::valid_route_name(&r.route) {
+                self.rollouts.insert(r.route.clone(), r.clone());
+            }
+        }
     }
 }
 
@@ -435,11 +487,14 @@ struct ReportParts {
     alive: BTreeMap<String, bool>,
     rejected: u64,
     dropped: Dropped,
+    rollouts: Vec<RolloutState>,
 }
 
 impl ReportParts {
     fn build(self) -> FleetReport {
-        FleetReport::build(self.flights, &self.alive, self.rejected).with_dropped(self.dropped)
+        FleetReport::build(self.flights, &self.alive, self.rejected)
+            .with_dropped(self.dropped)
+            .with_rollouts(self.rollouts)
     }
 }
 
@@ -563,6 +618,8 @@ enum Input {
     /// A sample over the size limit (its size; the bytes are not copied).
     Oversized(usize),
     Alive(String, bool),
+    /// A rollout state from the registry (key, payload).
+    Rollout(String, Vec<u8>),
 }
 
 /// Queues `input`; counts it when the queue is full (Zenoh's threads never wait).
@@ -597,6 +654,11 @@ fn ingest_loop(
             Input::Alive(id, up) => {
                 tracing::info!(drone = %id, alive = up, "liveliness");
                 g.set_alive(&id, up);
+            }
+            Input::Rollout(key, payload) => {
+                if let Err(e) = g.set_rollout(&key, &payload) {
+                    tracing::warn!(key, "rollout state refused: {e}");
+                }
             }
         }
     }
@@ -721,6 +783,46 @@ pub async fn run(
         .declare_queryable(keys::TELEMETRY_REPORT)
         .await
         .map_err(zerr)?;
+    let figures_q = session
+        .declare_queryable(keys::TELEMETRY_ROLLOUT)
+        .await
+        .map_err(zerr)?;
+    let (t, o) = (tx.clone(), overflow.clone());
+    let rollout_input = move |key: &str, payload: &zenoh::bytes::ZBytes| {
+        if payload.len() <= MAX_ROLLOUT_STATE_BYTES {
+            offer(
+                &t,
+                &o,
+                Input::Rollout(key.to_string(), payload.to_bytes().into_owned()),
+            );
+        } else {
+            tracing::warn!(key, bytes = payload.len(), "rollout state too big: dropped");
+        }
+    };
+    let ri = rollout_input.clone();
+    let _rollouts = session
+        .declare_subscriber(keys::ROLLOUT_ALL)
+        .callback(move |s| ri(s.key_expr().as_str(), s.payload()))
+        .await
+        .map_err(zerr)?;
+    // The registry's states as they are now (it puts only changes).
+    {
+        let ri = rollout_input;
+        let sess = session.clone();
+        tokio::spawn(async move {
+            if let Ok(replies) = sess
+                .get(keys::ROLLOUT_ALL)
+                .timeout(Duration::from_secs(3))
+                .await
+            {
+                while let Ok(r) = replies.recv_async().await {
+                    if let Ok(s) = r.into_result() {
+                        ri(s.key_expr().as_str(), s.payload());
+                    }
+                }
+            }
+        });
+    }
     let thumbs = Arc::new(Thumbnails::default());
     let th = thumbs.clone();
     let _thumbnails = session
@@ -756,6 +858,18 @@ pub async fn run(
                     tracing::warn!("report reply failed: {e}");
                 }
             }
+            q = figures_q.recv_async() => {
+                let Ok(q) = q else { break };
+                let a = agg.clone();
+                let json = tokio::task::spawn_blocking(move || {
+                    serde_json::to_string(&lock(&a).version_figures()).unwrap_or_else(|_| "{}".into())
+                })
+                .await
+                .map_err(|e| TelemetryError::Task(e.to_string()))?;
+                if let Err(e) = q.reply(keys::TELEMETRY_ROLLOUT, json).await {
+                    tracing::warn!("figures reply failed: {e}");
+                }
+            }
         }
     }
     live.stop().await;
@@ -763,6 +877,8 @@ pub async fn run(
     drop(telemetry);
     drop(alive);
     drop(report_q);
+    drop(figures_q);
+    drop(_rollouts);
     drop(tx);
     session.close().await.map_err(zerr)?;
     let _ = tokio::task::spawn_blocking(move || ingest.join()).await;
@@ -970,6 +1086,43 @@ mod tests {
 
     fn bytes(drone: &str, seq: u64, version: u32) -> Vec<u8> {
         serde_json::to_vec(&sample(drone, "f", seq, version)).expect("json")
+    }
+
+    #[test]
+    fn rollout_states_are_kept_only_when_they_read_and_match_their_key() {
+        let tmp = tempfile::tempdir().expect("tmp");
+        let mut a = Aggregator::new(tmp.path());
+        let st = RolloutState {
+            format_version: ROLLOUT_VERSION,
+            route: "r1".into(),
+            stable_version: Some(1),
+            candidate: None,
+            decisions: Vec::new(),
+        };
+        let json = serde_json::to_vec(&st).expect("json");
+        assert!(a.set_rollout(&keys::rollout("r1"), &json).is_ok());
+        // On another route's key, of another version, garbage, too big: refused.
+        assert!(a.set_rollout(&keys::rollout("r2"), &json).is_err());
+        let v9 = serde_json::to_vec(&RolloutState {
+            format_version: 9,
+            ..st.clone()
+        })
+        .expect("json");
+        assert!(a.set_rollout(&keys::rollout("r1"), &v9).is_err());
+        assert!(a.set_rollout(&keys::rollout("r1"), b"{").is_err());
+        assert!(a
+            .set_rollout(
+                &keys::rollout("r1"),
+                &vec![b' '; MAX_ROLLOUT_STATE_BYTES + 1]
+            )
+            .is_err());
+        assert_eq!(a.rollouts(), vec![st.clone()]);
+        // Kept in the report, and back after a restart.
+        let rep = a.report();
+        assert_eq!(rep.rollouts, vec![st.clone()]);
+        let mut b = Aggregator::new(tmp.path());
+        b.restore(&rep);
+        assert_eq!(b.rollouts(), vec![st]);
     }
 
     #[test]
