@@ -92,9 +92,15 @@ pub struct DemoArgs {
     /// Keys are made elsewhere (a temporary folder) when it is inside a git repository.
     #[arg(long)]
     pub work: Option<PathBuf>,
-    /// Simulated drones to fly.
-    #[arg(long, default_value_t = 3)]
-    pub drones: usize,
+    /// Simulated drones to fly (default 3; 4 with --rollout).
+    #[arg(long)]
+    pub drones: Option<usize>,
+    /// Fly a canary rollout instead of one flight per drone: model A stable on every
+    /// drone, a poor model B as a canary on one drone (rolled back on its first failed
+    /// flight), a good model C as a canary on half the drones (promoted after the gate's
+    /// completed flights); prints each decision and writes rollout.json.
+    #[arg(long)]
+    pub rollout: bool,
     /// Envelope paths collected besides the optimal one (the paper: 16).
     #[arg(long, default_value_t = 4)]
     pub aux_paths: usize,
@@ -218,10 +224,181 @@ fn fmt_m(v: Option<f64>) -> String {
     v.map_or("-".into(), |v| format!("{v:.2} m"))
 }
 
+/// Issues the certificates, writes the router's access control, starts the router, the
+/// registry and the telemetry service, and prints where the live view is; returns the
+/// supervisor and the process logs folder.
+fn start_ground(
+    fleet: &FleetConfig,
+    certs: &Path,
+    work: &Path,
+    live: (std::net::SocketAddr, std::net::SocketAddr),
+) -> Result<(Supervisor, PathBuf)> {
+    let issued = crate::cmd_certs::init_certs(fleet, certs, &[], &[])?;
+    crate::cmd_certs::write_router_config(
+        fleet,
+        &RouterPlacement {
+            listen: vec![local::router_listen(fleet)],
+            certs_dir: certs.display().to_string(),
+        },
+        &fleet.zenoh.router_config,
+    )?;
+    eprintln!(
+        "  certificates in {} (CA {}, {} identities); router config with access control {}",
+        certs.display(),
+        issued.ca.display(),
+        issued.issued.len(),
+        fleet.zenoh.router_config.display()
+    );
+    crate::cmd_fleet::check_certs(fleet)?;
+    let exe = local::exe()?;
+    let drone_logs = work.join("logs");
+    std::fs::create_dir_all(&drone_logs)?;
+    let mut sup = Supervisor::new();
+    for spec in local::ground(fleet, &exe, &Logs::Folder(drone_logs.clone())) {
+        sup.start(spec)?;
+    }
+    // Where to watch, before the drones take off.
+    if wait_listening(live.0, Duration::from_secs(15)) {
+        eprintln!(
+            "  dashboard:     http://{}/  (open it in a browser)",
+            live.0
+        );
+        eprintln!(
+            "  Foxglove feed: ws://{}  (Foxglove: Open connection → Foxglove WebSocket)",
+            live.1
+        );
+    } else {
+        eprintln!(
+            "  the dashboard did not come up on {}: see {}",
+            live.0,
+            drone_logs.join("telemetry.log").display()
+        );
+    }
+    Ok((sup, drone_logs))
+}
+
+/// A Tokio runtime and the demo's operator session, through the router.
+fn operator_session(fleet: &FleetConfig) -> Result<(tokio::runtime::Runtime, zenoh::Session)> {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .context("tokio runtime")?;
+    // The demo asks for the report as an operator, through the router.
+    let operator = fleet.operator_args().settings(OPERATOR_ID);
+    let session = rt.block_on(async {
+        let s = crate::cmd_fleet::open_client(&operator).await?;
+        wait_for_peers(&s, 1, Duration::from_secs(10)).await;
+        anyhow::Ok(s)
+    })?;
+    Ok((rt, session))
+}
+
+/// What `skylane demo --rollout` flies with, once the models are trained.
+struct RolloutRun<'a> {
+    a: &'a DemoArgs,
+    work: &'a Path,
+    fleet: &'a FleetConfig,
+    fleet_file: &'a Path,
+    certs: &'a Path,
+    routes: &'a Path,
+    store: &'a skylane_registry::Store,
+    signer: &'a skylane_registry::Signer,
+    poor: &'a Path,
+    good: &'a Path,
+    live: (std::net::SocketAddr, std::net::SocketAddr),
+    started: Instant,
+}
+
+/// Steps 5 and 6 of `skylane demo --rollout`.
+fn fly_rollout(r: RolloutRun) -> Result<()> {
+    step(
+        5,
+        &format!(
+            "a canary rollout on {} drones: model A stable; B (poor) then C (good) as canaries, gated on live flights",
+            r.fleet.drones.len()
+        ),
+    );
+    let (mut sup, logs_dir) = start_ground(r.fleet, r.certs, r.work, r.live)?;
+    let exe = local::exe()?;
+    let flights_dir = r.work.join("flights");
+    std::fs::create_dir_all(&flights_dir)?;
+    let (rt, session) = operator_session(r.fleet)?;
+    let plan = crate::cmd_demo_rollout::RolloutPlan {
+        fleet: r.fleet,
+        fleet_file: r.fleet_file,
+        route: ROUTE_NAME,
+        size: (r.a.width, r.a.height),
+        exe: &exe,
+        flights_dir: &flights_dir,
+        logs_dir: &logs_dir,
+        store: r.store,
+        signer: r.signer,
+        poor: r.poor,
+        good: r.good,
+        command_timeout_ms: LOCK_STEP_COMMAND_TIMEOUT_MS,
+    };
+    let (report, summary) = crate::cmd_demo_rollout::fly(&plan, &mut sup, &rt, &session)?;
+    let summary_file = crate::cmd_demo_rollout::write_summary(r.work, &summary)?;
+
+    step(6, "the fleet report");
+    let _ = rt.block_on(async { session.close().await });
+    sup.stop_all_blocking(Signal::SIGTERM, Duration::from_secs(5));
+    let Some(report) = report else {
+        bail!(
+            "the telemetry service did not answer; its saved state is in {}",
+            r.fleet.telemetry.state_dir.display()
+        );
+    };
+    print!("{}", report.to_text());
+    let w = skylane_telemetry::report::write_report(&report, &r.work.join("report"), r.routes)?;
+    println!();
+    for d in &summary.decisions {
+        println!("decision: {}", skylane_telemetry::report::decision_line(d));
+    }
+    let t = &summary.rollback;
+    if let (Some(f), Some(d)) = (&t.flight, t.end_to_decision_s) {
+        println!(
+            "rollback: the failing canary flight {f} ended → decision {d:.2} s → its drone flying the stable model {} (polled every {:.2} s)",
+            t.end_to_drone_s
+                .map_or("not seen".into(), |s| format!("{s:.2} s")),
+            t.resolution_s
+        );
+    }
+    match &summary.stopped_because {
+        None if summary.finished => println!(
+            "the rollout ran to its end in {:.0} s ({:.0} s in all)",
+            summary.fly_s,
+            r.started.elapsed().as_secs_f64()
+        ),
+        why => println!(
+            "the rollout did not run to its end: {}",
+            why.as_deref().unwrap_or("stopped")
+        ),
+    }
+    println!(
+        "rollout: {}; report: {} and {}",
+        summary_file.display(),
+        w.json.display(),
+        w.markdown.display()
+    );
+    if !summary.finished {
+        bail!(
+            "the rollout scenario did not finish (see {})",
+            summary_file.display()
+        );
+    }
+    Ok(())
+}
+
 /// Runs `skylane demo`.
 pub fn run(a: DemoArgs) -> Result<()> {
-    if a.drones == 0 {
+    let n_drones = a.drones.unwrap_or(if a.rollout { 4 } else { 3 });
+    if n_drones == 0 {
         bail!("--drones must be at least 1");
+    }
+    if a.rollout && n_drones < 2 {
+        bail!("--rollout needs at least 2 drones (a canary and the others)");
     }
     let models = ModelStore::from_env();
     let backbone = models.default_backbone().context(
@@ -339,6 +516,45 @@ pub fn run(a: DemoArgs) -> Result<()> {
         },
     };
     let trained = pipeline::train_dataset(&models, &req).context("training")?;
+    // The rollout's other two models: B, poor (one epoch on two envelope paths), and C,
+    // good (trained like A with another seed).
+    let rollout_models = if a.rollout {
+        let mut poor_cfg = skylane_sim::collect::CollectConfig::new(work.join("dataset-poor.mcap"));
+        poor_cfg.aux_paths = 1;
+        poor_cfg.width = a.width;
+        poor_cfg.height = a.height;
+        skylane_sim::collect::collect(&route, &poor_cfg, |_| {})
+            .context("collecting model B's dataset")?;
+        let poor = pipeline::TrainRequest {
+            dataset: work.join("dataset-poor.mcap"),
+            out: work.join("model-b-poor"),
+            train: skylane_models::train::TrainConfig {
+                epochs: 1,
+                progress: false,
+                ..Default::default()
+            },
+            ..req.clone()
+        };
+        let b = pipeline::train_dataset(&models, &poor).context("training model B")?;
+        let good = pipeline::TrainRequest {
+            out: work.join("model-c-good"),
+            train: skylane_models::train::TrainConfig {
+                epochs: a.epochs,
+                seed: skylane_models::train::TrainConfig::default().seed + 1,
+                progress: false,
+                ..Default::default()
+            },
+            ..req.clone()
+        };
+        let c = pipeline::train_dataset(&models, &good).context("training model C")?;
+        eprintln!(
+            "  rollout models: B (poor) {} frames, 1 epoch, validation loss {:.4} rad²; C (good) validation loss {:.4} rad²",
+            b.frames, b.manifest.val_loss, c.manifest.val_loss
+        );
+        Some((poor.out, good.out))
+    } else {
+        None
+    };
     eprintln!(
         "  {} frames; train loss {:.4}, validation loss {:.4} rad²; features {:.0} s{}, training {:.0} s",
         trained.frames,
@@ -357,7 +573,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
     // 4. Publish.
     step(4, "publishing the model to the registry, signed");
     let live = (listen_addr(&a.http)?, listen_addr(&a.foxglove)?);
-    let (fleet_file, fleet) = write_fleet(&work, &keys, &certs, &routes, a.drones, live)?;
+    let (fleet_file, fleet) = write_fleet(&work, &keys, &certs, &routes, n_drones, live)?;
     let store = skylane_registry::Store::open(&fleet.registry.store)?;
     let signer = skylane_registry::signing::load_signer(&keys)?;
     let body = store.publish(
@@ -375,57 +591,34 @@ pub fn run(a: DemoArgs) -> Result<()> {
         body.artifact_size,
         store.root().display()
     );
+    if let Some((poor, good)) = &rollout_models {
+        return fly_rollout(RolloutRun {
+            a: &a,
+            work: &work,
+            fleet: &fleet,
+            fleet_file: &fleet_file,
+            certs: &certs,
+            routes: &routes,
+            store: &store,
+            signer: &signer,
+            poor,
+            good,
+            live,
+            started,
+        });
+    }
 
     // 5. Fly.
     step(
         5,
         &format!(
             "flying {} simulated drones: router, registry, telemetry and drones as processes, every link over mutual TLS through the router",
-            a.drones
+            n_drones
         ),
     );
     let t = Instant::now();
-    let issued = crate::cmd_certs::init_certs(&fleet, &certs, &[], &[])?;
-    crate::cmd_certs::write_router_config(
-        &fleet,
-        &RouterPlacement {
-            listen: vec![local::router_listen(&fleet)],
-            certs_dir: certs.display().to_string(),
-        },
-        &fleet.zenoh.router_config,
-    )?;
-    eprintln!(
-        "  certificates in {} (CA {}, {} identities); router config with access control {}",
-        certs.display(),
-        issued.ca.display(),
-        issued.issued.len(),
-        fleet.zenoh.router_config.display()
-    );
-    crate::cmd_fleet::check_certs(&fleet)?;
+    let (mut sup, drone_logs) = start_ground(&fleet, &certs, &work, live)?;
     let exe = local::exe()?;
-    let drone_logs = work.join("logs");
-    std::fs::create_dir_all(&drone_logs)?;
-    let mut sup = Supervisor::new();
-    for spec in local::ground(&fleet, &exe, &Logs::Folder(drone_logs.clone())) {
-        sup.start(spec)?;
-    }
-    // Where to watch, before the drones take off.
-    if wait_listening(live.0, Duration::from_secs(15)) {
-        eprintln!(
-            "  dashboard:     http://{}/  (open it in a browser)",
-            live.0
-        );
-        eprintln!(
-            "  Foxglove feed: ws://{}  (Foxglove: Open connection → Foxglove WebSocket)",
-            live.1
-        );
-    } else {
-        eprintln!(
-            "  the dashboard did not come up on {}: see {}",
-            live.0,
-            drone_logs.join("telemetry.log").display()
-        );
-    }
     let logs = work.join("flights");
     std::fs::create_dir_all(&logs)?;
     let mut drones: Vec<(String, ProcId)> = Vec::new();
@@ -457,18 +650,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
         fleet.zenoh.router,
         drone_logs.display()
     );
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(1)
-        .enable_all()
-        .build()
-        .context("tokio runtime")?;
-    // The demo asks for the report as an operator, through the router.
-    let operator = fleet.operator_args().settings(OPERATOR_ID);
-    let session = rt.block_on(async {
-        let s = crate::cmd_fleet::open_client(&operator).await?;
-        wait_for_peers(&s, 1, Duration::from_secs(10)).await;
-        anyhow::Ok(s)
-    })?;
+    let (rt, session) = operator_session(&fleet)?;
     let multi = MultiProgress::new();
     let nominal_steps = (route.nominal_time_s() / skylane_core::params::TIME_STEP_S).ceil() as u64;
     let style = ProgressStyle::with_template("  {prefix:<8} [{bar:30}] {pos:>3}/{len} steps {msg}")

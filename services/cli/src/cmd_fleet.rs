@@ -92,6 +92,12 @@ pub enum RegistryCmd {
         /// a drone flying it afterwards reports model_stale.
         #[arg(long, value_parser = humantime::parse_duration)]
         expires_in: Option<Duration>,
+        /// Publish as a canary candidate on N drones of the route (or P% of them, rounded
+        /// up), chosen from the fleet file; the others keep the current version. The
+        /// registry's rollout controller promotes it to every drone or rolls it back on
+        /// its live flights (`skylane rollout status`).
+        #[arg(long, value_name = "N|P%")]
+        canary: Option<String>,
         #[command(flatten)]
         opts: RegistryOpts,
     },
@@ -183,12 +189,12 @@ pub enum FleetCmd {
     },
 }
 
-fn load_fleet(p: Option<&Path>) -> Result<FleetConfig> {
+pub(crate) fn load_fleet(p: Option<&Path>) -> Result<FleetConfig> {
     let path = p.map(Path::to_path_buf).unwrap_or_else(default_fleet_file);
     FleetConfig::load(&path).with_context(|| format!("fleet config {}", path.display()))
 }
 
-fn runtime() -> Result<tokio::runtime::Runtime> {
+pub(crate) fn runtime() -> Result<tokio::runtime::Runtime> {
     tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -309,7 +315,7 @@ pub async fn open_client(s: &skylane_zenoh::ZenohSettings) -> Result<zenoh::Sess
 }
 
 /// Where a client connects, for messages.
-fn target(s: &skylane_zenoh::ZenohSettings) -> String {
+pub(crate) fn target(s: &skylane_zenoh::ZenohSettings) -> String {
     if s.connect.is_empty() {
         "the configured router".to_string()
     } else {
@@ -317,7 +323,7 @@ fn target(s: &skylane_zenoh::ZenohSettings) -> String {
     }
 }
 
-fn notify_registry(s: &skylane_zenoh::ZenohSettings) -> Result<bool> {
+pub(crate) fn notify_registry(s: &skylane_zenoh::ZenohSettings) -> Result<bool> {
     runtime()?.block_on(async {
         let session = open_client(s).await?;
         let reached = wait_for_peers(&session, 1, SERVICE_WAIT).await;
@@ -367,6 +373,48 @@ pub fn run_registry(cmd: RegistryCmd) -> Result<()> {
             route,
             model_dir,
             expires_in,
+            canary: Some(spec),
+            ..
+        } => {
+            let spec: skylane_registry::rollout::CanarySpec = spec.parse()?;
+            let f = fleet.as_ref().map_err(|e| {
+                anyhow::anyhow!("--canary chooses drones from the fleet file: {e:#}")
+            })?;
+            let drones: Vec<String> = f
+                .drones
+                .iter()
+                .filter(|d| d.route == *route)
+                .map(|d| d.id.clone())
+                .collect();
+            let model = skylane_registry::store::read_model_dir(model_dir)?;
+            let chosen = skylane_registry::rollout::choose_drones(
+                route,
+                &drones,
+                spec,
+                &model.weights_sha256,
+            )?;
+            let b = store.publish_canary(
+                route,
+                model_dir,
+                &key()?,
+                chunk,
+                expires_in.unwrap_or(MANIFEST_EXPIRY),
+                &chosen,
+            )?;
+            println!(
+                "canary: version {} goes to {} of the route's {} drone(s) ({}); the others keep version {}",
+                b.version,
+                chosen.len(),
+                drones.len(),
+                chosen.join(", "),
+                b.canary.as_ref().map_or(0, |c| c.stable_version)
+            );
+            b
+        }
+        RegistryCmd::Publish {
+            route,
+            model_dir,
+            expires_in,
             ..
         } => store.publish(
             route,
@@ -393,10 +441,20 @@ pub fn run_registry(cmd: RegistryCmd) -> Result<()> {
                 println!("{}:", rv.route);
                 let last = rv.versions.last().map(|b| b.version);
                 for b in &rv.versions {
-                    let rb = b
+                    let mut rb = b
                         .rollback_of
                         .map(|v| format!(" (rollback to v{v})"))
                         .unwrap_or_default();
+                    if let Some(v) = b.promoted_from {
+                        rb.push_str(&format!(" (promotes candidate v{v})"));
+                    }
+                    if let Some(c) = &b.canary {
+                        rb.push_str(&format!(
+                            " (canary on {}; the others keep v{})",
+                            c.drones.join(", "),
+                            c.stable_version
+                        ));
+                    }
                     let cur = if Some(b.version) == last {
                         "  <- current"
                     } else {

@@ -8,11 +8,13 @@ mod bench_dashboard;
 mod cmd_bench;
 mod cmd_certs;
 mod cmd_demo;
+mod cmd_demo_rollout;
 mod cmd_drone;
 mod cmd_eval;
 mod cmd_fleet;
 mod cmd_model;
 mod cmd_reproduce;
+mod cmd_rollout;
 mod cmd_route;
 mod cmd_sim;
 
@@ -45,6 +47,11 @@ enum Command {
     Registry {
         #[command(subcommand)]
         cmd: cmd_fleet::RegistryCmd,
+    },
+    /// Canary rollouts: where each route's candidate stands, an operator's decision.
+    Rollout {
+        #[command(subcommand)]
+        cmd: cmd_rollout::RolloutCmd,
     },
     /// Closed-loop evaluation of a model in the simulator (Table 2 metrics, baselines, plot).
     Eval(cmd_eval::EvalArgs),
@@ -130,6 +137,7 @@ fn main() -> std::process::ExitCode {
         Command::Score(a) => cmd_model::run_score(a),
         Command::Keys { cmd } => cmd_fleet::run_keys(cmd),
         Command::Registry { cmd } => cmd_fleet::run_registry(cmd),
+        Command::Rollout { cmd } => cmd_rollout::run(cmd),
         Command::Fleet { cmd } => cmd_fleet::run_fleet(cmd),
         Command::Drone(a) => cmd_drone::run(a),
         Command::Eval(a) => cmd_eval::run(a),

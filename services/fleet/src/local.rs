@@ -65,7 +65,8 @@ pub fn router(f: &FleetConfig, exe: &Path, logs: &Logs) -> ProcessSpec {
 }
 
 /// The registry service of the fleet (announcing only manifests whose chain verifies
-/// against the fleet's root key when its root.pub is there).
+/// against the fleet's root key when its root.pub is there; running the rollout controller
+/// when the signing key is there).
 pub fn registry(f: &FleetConfig, exe: &Path, logs: &Logs) -> ProcessSpec {
     let mut s = ProcessSpec::new("registry", exe)
         .args(["service", "registry", "serve", "--store"])
@@ -73,6 +74,14 @@ pub fn registry(f: &FleetConfig, exe: &Path, logs: &Logs) -> ProcessSpec {
     let pubkey = f.keys.dir.join(skylane_registry::signing::PUBLIC_KEY_FILE);
     if pubkey.is_file() {
         s = s.arg("--public-key").arg(pubkey);
+    }
+    // With the online signing key the rollout controller runs (gates canary candidates).
+    if f.keys
+        .dir
+        .join(skylane_registry::signing::SIGNING_KEY_FILE)
+        .is_file()
+    {
+        s = s.arg("--keys").arg(&f.keys.dir);
     }
     s.args(
         f.zenoh_args(Role::Registry, &f.identities.registry)
