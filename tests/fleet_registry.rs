@@ -41,9 +41,18 @@ fn follower(keys: &Path, cache: &Path, route: &str, ep: &str) -> Proc {
 
 /// A follower connecting to every endpoint of `eps`.
 fn follower_at(keys: &Path, cache: &Path, route: &str, eps: &[&str]) -> Proc {
+    follower_as(None, keys, cache, route, eps)
+}
+
+/// A follower following as drone `id` (the canary candidates that name it).
+fn follower_as(id: Option<&str>, keys: &Path, cache: &Path, route: &str, eps: &[&str]) -> Proc {
     let mut c = Command::new(bin("skylane-registry"));
+    if let Some(id) = id {
+        c.args(["follow", "--drone-id", id]);
+    } else {
+        c.arg("follow");
+    }
     c.args([
-        "follow",
         "--route",
         route,
         "--backbone-sha256",
@@ -597,6 +606,61 @@ fn rotated_key_accepted_retired_key_other_root_expired_and_rolled_back_lists_ref
 }
 
 #[test]
+fn a_canary_candidate_reaches_only_its_drones_and_its_rollback_reaches_them_after_a_restart() {
+    use skylane_core::rollout::DecisionKind;
+    let tmp = tempfile::tempdir().expect("tmp");
+    let t = tmp.path();
+    let k = keys_in(t, "keys");
+    let store_dir = t.join("store");
+    let store = Store::open(&store_dir).expect("store");
+    let v1 = store
+        .publish("r1", &model_dir(t, "m1", 1), &k.signer, 16 * 1024, DAYS)
+        .expect("v1");
+    let ep = free_endpoint();
+    let mut reg = registry(&store_dir, &ep);
+    let canary = follower_as(Some("d2"), &k.dir, &t.join("c2"), "r1", &[&ep]);
+    let other = follower_as(Some("d1"), &k.dir, &t.join("c1"), "r1", &[&ep]);
+    installed(&canary, 1);
+    installed(&other, 1);
+    let v2 = store
+        .publish_canary(
+            "r1",
+            &model_dir(t, "m2", 2),
+            &k.signer,
+            16 * 1024,
+            DAYS,
+            &["d2".to_string()],
+        )
+        .expect("v2");
+    assert_eq!(installed(&canary, 2)["sha256"], v2.artifact_sha256.as_str());
+    // The canary drone restarted while the candidate is pending: it boots the candidate and
+    // does not take the stable version served beside it for a replay.
+    drop(canary);
+    let canary = follower_as(Some("d2"), &k.dir, &t.join("c2"), "r1", &[&ep]);
+    assert_eq!(installed(&canary, 2)["sha256"], v2.artifact_sha256.as_str());
+    // An operator's rollback while the registry is down: carried out as version 3 for every
+    // drone once it is back.
+    reg.terminate();
+    let d = skylane_registry::rollout::decide_by_operator(
+        &store,
+        &k.signer,
+        "r1",
+        2,
+        DecisionKind::RolledBack,
+        "test",
+    )
+    .expect("rollback");
+    assert_eq!(d.applied_version, Some(3));
+    let _reg = registry(&store_dir, &ep);
+    assert_eq!(installed(&canary, 3)["sha256"], v1.artifact_sha256.as_str());
+    assert_eq!(installed(&other, 3)["sha256"], v1.artifact_sha256.as_str());
+    // The other drone never fetched the candidate (a follower unpacks into its cache
+    // before it offers a model).
+    assert!(t.join("c2/models").join(&v2.artifact_sha256).is_dir());
+    assert!(!t.join("c1/models").join(&v2.artifact_sha256).exists());
+}
+
+#[test]
 fn a_version_below_the_persisted_floor_is_refused_the_signed_rollback_installs() {
     let tmp = tempfile::tempdir().expect("tmp");
     let t = tmp.path();
@@ -630,12 +694,25 @@ fn a_version_below_the_persisted_floor_is_refused_the_signed_rollback_installs()
     .expect("copy v1");
     let _reg_b = registry(&old_dir, &b_ep);
     let f = follower_at(&k.dir, &cache, "r1", &[&a_ep, &b_ep]);
-    let boot = installed(&f, 2);
+    // The follower asks the registry before it offers its cached model, so the replay's
+    // refusal may come before or after the boot from the cache.
+    let (mut boot, mut r) = (None, None);
+    while boot.is_none() || r.is_none() {
+        let v = f.next_json(WAIT, |v| {
+            (v["event"] == "installed" && v["version"] == 2)
+                || (v["event"] == "refused" && v["version"] == 1 && v["kind"] == "rollback")
+        });
+        if v["event"] == "installed" {
+            boot = Some(v);
+        } else {
+            r = Some(v);
+        }
+    }
+    let (boot, r) = (boot.unwrap_or_default(), r.unwrap_or_default());
     assert_eq!(
         (boot["from_cache"].clone(), boot["sha256"].clone()),
         (true.into(), v2.artifact_sha256.as_str().into())
     );
-    let r = refusal(&f, 1, "rollback");
     assert!(
         r["reason"]
             .as_str()
