@@ -66,16 +66,17 @@ pub enum KeysCmd {
 pub struct RegistryOpts {
     /// fleet.toml (default: $SKYLANE_FLEET_CONFIG or fleet-config/fleet.toml).
     #[arg(long)]
-    fleet: Option<PathBuf>,
+    pub(crate) fleet: Option<PathBuf>,
     /// Store folder (default: fleet.toml's registry.store).
     #[arg(long)]
-    store: Option<PathBuf>,
+    pub(crate) store: Option<PathBuf>,
     /// Key folder with signing.key and keylist.json (default: fleet.toml's keys.dir).
     #[arg(long)]
-    keys: Option<PathBuf>,
-    /// Zenoh, to tell the registry (default: fleet.toml's operator, through its router).
+    pub(crate) keys: Option<PathBuf>,
+    /// Zenoh, to reach the registry and the telemetry service (default: fleet.toml's
+    /// operator, through its router).
     #[command(flatten)]
-    zenoh: ZenohArgs,
+    pub(crate) zenoh: ZenohArgs,
 }
 
 /// `skylane registry ...`

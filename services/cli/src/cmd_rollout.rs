@@ -8,37 +8,20 @@
 //! signed decision by the operator and carry it out, exactly as the registry's controller
 //! does; a version that is not the route's pending candidate is refused.
 
-use crate::cmd_fleet::{client_settings, load_fleet, notify_registry, runtime, target};
+use crate::cmd_fleet::{
+    client_settings, load_fleet, notify_registry, runtime, target, RegistryOpts,
+};
 use anyhow::{bail, Context, Result};
 use clap::Subcommand;
 use skylane_core::rollout::{DecisionKind, RolloutState, VersionFigures, VersionFiguresReply};
 use skylane_registry::rollout;
 use skylane_registry::signing::load_signer;
 use skylane_registry::Store;
-use skylane_zenoh::{wait_for_peers, ZenohArgs};
-use std::path::PathBuf;
+use skylane_zenoh::wait_for_peers;
 use std::time::Duration;
 
 /// How long `status` waits for the telemetry service.
 const FIGURES_WAIT: Duration = Duration::from_secs(3);
-
-/// Options shared by rollout commands.
-#[derive(Debug, clap::Args)]
-pub struct RolloutOpts {
-    /// fleet.toml (default: $SKYLANE_FLEET_CONFIG or fleet-config/fleet.toml).
-    #[arg(long)]
-    fleet: Option<PathBuf>,
-    /// Store folder (default: fleet.toml's registry.store).
-    #[arg(long)]
-    store: Option<PathBuf>,
-    /// Key folder with signing.key and keylist.json (default: fleet.toml's keys.dir).
-    #[arg(long)]
-    keys: Option<PathBuf>,
-    /// Zenoh, to reach the telemetry service and the registry (default: fleet.toml's
-    /// operator, through its router).
-    #[command(flatten)]
-    zenoh: ZenohArgs,
-}
 
 /// `skylane rollout ...`
 #[derive(Debug, Subcommand)]
@@ -54,39 +37,33 @@ pub enum RolloutCmd {
         #[arg(long)]
         json: bool,
         #[command(flatten)]
-        opts: RolloutOpts,
+        opts: RegistryOpts,
     },
     /// Promote the route's pending candidate to every drone now (an operator's decision).
-    Promote {
-        /// The route.
-        #[arg(long)]
-        route: String,
-        /// The candidate's version (refused when it is not the pending candidate).
-        #[arg(long)]
-        version: u64,
-        /// Why (recorded in the signed decision).
-        #[arg(long, default_value = "")]
-        reason: String,
-        #[command(flatten)]
-        opts: RolloutOpts,
-    },
+    Promote(DecideArgs),
     /// Roll the route's pending candidate back now: every drone flies the stable version.
-    Rollback {
-        /// The route.
-        #[arg(long)]
-        route: String,
-        /// The candidate's version (refused when it is not the pending candidate).
-        #[arg(long)]
-        version: u64,
-        /// Why (recorded in the signed decision).
-        #[arg(long, default_value = "")]
-        reason: String,
-        #[command(flatten)]
-        opts: RolloutOpts,
-    },
+    Rollback(DecideArgs),
 }
 
-fn open_store(opts: &RolloutOpts) -> Result<(Store, Result<skylane_registry::fleet::FleetConfig>)> {
+/// An operator's decision about a candidate.
+#[derive(Debug, clap::Args)]
+pub struct DecideArgs {
+    /// The route.
+    #[arg(long)]
+    route: String,
+    /// The candidate's version (refused when it is not the pending candidate).
+    #[arg(long)]
+    version: u64,
+    /// Why (recorded in the signed decision).
+    #[arg(long, default_value = "")]
+    reason: String,
+    #[command(flatten)]
+    opts: RegistryOpts,
+}
+
+fn open_store(
+    opts: &RegistryOpts,
+) -> Result<(Store, Result<skylane_registry::fleet::FleetConfig>)> {
     let fleet = load_fleet(opts.fleet.as_deref());
     let dir = match (&opts.store, &fleet) {
         (Some(s), _) => s.clone(),
@@ -117,12 +94,7 @@ fn fmt_m(v: Option<f64>) -> String {
 }
 
 fn figures_line(what: &str, f: &VersionFigures) -> String {
-    let failed: Vec<String> = f
-        .outcomes
-        .iter()
-        .filter(|(k, v)| **v > 0 && k.as_str() != "completed" && k.as_str() != "in_progress")
-        .map(|(k, v)| format!("{k} {v}"))
-        .collect();
+    let failed = f.failures();
     format!(
         "{what} v{}: {} flights, {} ended, {} completed{}; MWMD {}, MCTD {} (p50 {}, p90 {})",
         f.version,
@@ -132,7 +104,7 @@ fn figures_line(what: &str, f: &VersionFigures) -> String {
         if failed.is_empty() {
             String::new()
         } else {
-            format!(" ({})", failed.join(", "))
+            format!(" ({failed})")
         },
         fmt_m(f.mean_mwmd_m),
         fmt_m(f.mean_mctd_m),
@@ -145,22 +117,12 @@ fn figures_line(what: &str, f: &VersionFigures) -> String {
 pub fn run(cmd: RolloutCmd) -> Result<()> {
     match cmd {
         RolloutCmd::Status { route, json, opts } => status(route, json, &opts),
-        RolloutCmd::Promote {
-            route,
-            version,
-            reason,
-            opts,
-        } => decide(&route, version, DecisionKind::Promoted, &reason, &opts),
-        RolloutCmd::Rollback {
-            route,
-            version,
-            reason,
-            opts,
-        } => decide(&route, version, DecisionKind::RolledBack, &reason, &opts),
+        RolloutCmd::Promote(d) => decide(&d, DecisionKind::Promoted),
+        RolloutCmd::Rollback(d) => decide(&d, DecisionKind::RolledBack),
     }
 }
 
-fn status(only: Option<String>, json: bool, opts: &RolloutOpts) -> Result<()> {
+fn status(only: Option<String>, json: bool, opts: &RegistryOpts) -> Result<()> {
     let (store, fleet) = open_store(opts)?;
     let listing = store.list()?;
     let mut states: Vec<RolloutState> = Vec::new();
@@ -230,13 +192,8 @@ fn status(only: Option<String>, json: bool, opts: &RolloutOpts) -> Result<()> {
     Ok(())
 }
 
-fn decide(
-    route: &str,
-    version: u64,
-    kind: DecisionKind,
-    reason: &str,
-    opts: &RolloutOpts,
-) -> Result<()> {
+fn decide(a: &DecideArgs, kind: DecisionKind) -> Result<()> {
+    let (route, version, reason, opts) = (&a.route, a.version, &a.reason, &a.opts);
     let (store, fleet) = open_store(opts)?;
     let keys = match (&opts.keys, &fleet) {
         (Some(k), _) => k.clone(),

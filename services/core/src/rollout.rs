@@ -70,6 +70,12 @@ impl VersionFigures {
         self.ended - self.completed
     }
 
+    /// The outcomes other than `completed` and `in_progress`, as `crashed 1, drifted 2`
+    /// (empty when none).
+    pub fn failures(&self) -> String {
+        failures_of(&self.outcomes)
+    }
+
     /// Adds `other` (another version number of the same artifact) into `self`: counts and
     /// flight lists add; means are weighted by ended flights; percentiles are not kept.
     pub fn merge(&mut self, other: &VersionFigures) {
@@ -103,6 +109,16 @@ impl VersionFigures {
         self.ended_flights
             .extend(other.ended_flights.iter().cloned());
     }
+}
+
+/// Outcome counts other than `completed` and `in_progress`, as `crashed 1, drifted 2`.
+pub fn failures_of(outcomes: &BTreeMap<String, usize>) -> String {
+    outcomes
+        .iter()
+        .filter(|(k, v)| **v > 0 && k.as_str() != "completed" && k.as_str() != "in_progress")
+        .map(|(k, v)| format!("{k} {v}"))
+        .collect::<Vec<_>>()
+        .join(", ")
 }
 
 /// What the telemetry service answers on `keys::TELEMETRY_ROLLOUT`.
@@ -181,17 +197,9 @@ impl Gate {
     /// when the candidate's mean MCTD is within the bound, else rolls back.
     pub fn evaluate(&self, candidate: &VersionFigures, stable: &VersionFigures) -> Verdict {
         if candidate.failed() > 0 {
-            let what: Vec<String> = candidate
-                .outcomes
-                .iter()
-                .filter(|(k, v)| {
-                    **v > 0 && k.as_str() != "completed" && k.as_str() != "in_progress"
-                })
-                .map(|(k, v)| format!("{k} {v}"))
-                .collect();
             return Verdict::Decide(
                 DecisionKind::RolledBack,
-                format!("a canary flight failed ({})", what.join(", ")),
+                format!("a canary flight failed ({})", candidate.failures()),
             );
         }
         if candidate.completed < self.min_completed {

@@ -534,7 +534,7 @@ impl FleetReport {
                     v.flights,
                     v.ended,
                     v.completed,
-                    paren(&failures_of(&v.outcomes)),
+                    paren(&v.failures()),
                     f(v.mean_mwmd_m),
                     f(v.mean_mctd_m),
                     f(v.mctd_p50_m),
@@ -638,7 +638,7 @@ impl FleetReport {
         if !self.versions.is_empty() {
             s.push_str("\n## Model versions\n\nFlights that flew only that version (a flight that swapped models mid-flight counts for none); means and percentiles over ended flights.\n\n| route | version | sha256 | flights | ended | completed | other outcomes | MWMD (m) | MCTD (m) | MCTD p50 (m) | MCTD p90 (m) | drones |\n|---|---:|---|---:|---:|---:|---|---:|---:|---:|---:|---|\n");
             for v in &self.versions {
-                let fl = failures_of(&v.outcomes);
+                let fl = v.failures();
                 let _ = writeln!(
                     s,
                     "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
@@ -677,16 +677,6 @@ impl FleetReport {
         }
         s
     }
-}
-
-/// Outcome counts other than `completed` and `in_progress`, as `crashed 1, drifted 2`.
-fn failures_of(outcomes: &BTreeMap<String, usize>) -> String {
-    outcomes
-        .iter()
-        .filter(|(k, v)| **v > 0 && k.as_str() != "completed" && k.as_str() != "in_progress")
-        .map(|(k, v)| format!("{k} {v}"))
-        .collect::<Vec<_>>()
-        .join(", ")
 }
 
 /// A route's rollout in lines of text: the stable version, the candidate, each decision.
