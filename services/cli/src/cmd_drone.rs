@@ -377,9 +377,14 @@ pub struct BenchDroneArgs {
     /// TCP port on 127.0.0.1 for the Zenoh loopback pair.
     #[arg(long, default_value_t = 17461)]
     pub zenoh_port: u16,
-    /// A model artifact: also measure the end-to-end step rate against the backbone alone.
+    /// A model artifact (repeatable, e.g. one per backbone: fp32 and int8): also measure
+    /// its end-to-end step rate against its backbone alone (lock-step), and a flight in
+    /// the real-time clock at the control rate (4 Hz): steps/s, failsafe steps, answers/s.
     #[arg(long)]
-    pub model: Option<PathBuf>,
+    pub model: Vec<PathBuf>,
+    /// Steps of the real-time flight per model (at 0.25 s a step).
+    #[arg(long, default_value_t = 40)]
+    pub real_time_steps: u64,
     /// Route for the end-to-end step rate (its world is rendered).
     #[arg(long, default_value = "blocks-1")]
     pub route: String,
@@ -391,9 +396,23 @@ pub struct BenchDroneArgs {
     /// change of load on a shared machine falls on both; the ratio is the median round's.
     #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u64).range(1..))]
     pub rounds: u64,
-    /// Write the figures as JSON here too.
+    /// Print the figures as one JSON object on stdout (the tables go to stderr); per
+    /// model, `end_to_end` holds the backbone's id and sha256 and `real_time` its `step_hz`
+    /// and `failsafe_steps`.
     #[arg(long)]
-    pub json: Option<PathBuf>,
+    pub json: bool,
+    /// Write the JSON object to this file too.
+    #[arg(long, value_name = "FILE")]
+    pub json_out: Option<PathBuf>,
+}
+
+/// A line of the bench's tables: stdout, or stderr when the JSON goes to stdout.
+fn say(a: &BenchDroneArgs, line: String) {
+    if a.json {
+        eprintln!("{line}");
+    } else {
+        println!("{line}");
+    }
 }
 
 /// Round-trip times, microseconds, sorted.
@@ -599,21 +618,24 @@ fn bench_zenoh(a: &BenchDroneArgs, spin: bool) -> Result<Rtt> {
 
 /// Runs `skylane bench drone`.
 pub fn bench(a: BenchDroneArgs) -> Result<()> {
-    println!(
+    say(&a, format!(
         "frame hand-off controller -> inference -> controller, {}x{} RGB ({} bytes), {} round trips each (+{} warm-up)",
         a.width,
         a.height,
         a.width as usize * a.height as usize * 3,
         a.iterations,
         a.warmup
-    );
+    ));
     let ice_ev = bench_iceoryx2(&a, false).context("iceoryx2, event-driven")?;
     let ice_sp = bench_iceoryx2(&a, true).context("iceoryx2, spinning")?;
     let z_ev = bench_zenoh(&a, false).context("zenoh, event-driven")?;
     let z_sp = bench_zenoh(&a, true).context("zenoh, spinning")?;
-    println!(
-        "{:<28} {:>12} {:>12} {:>14} {:>14}",
-        "transport / waiting", "rtt med µs", "rtt p99 µs", "one-way med µs", "one-way p99 µs"
+    say(
+        &a,
+        format!(
+            "{:<28} {:>12} {:>12} {:>14} {:>14}",
+            "transport / waiting", "rtt med µs", "rtt p99 µs", "one-way med µs", "one-way p99 µs"
+        ),
     );
     for (name, r) in [
         ("iceoryx2 event-driven", &ice_ev),
@@ -621,23 +643,26 @@ pub fn bench(a: BenchDroneArgs) -> Result<()> {
         ("zenoh loopback event-driven", &z_ev),
         ("zenoh loopback spinning", &z_sp),
     ] {
-        println!(
-            "{name:<28} {:>12.1} {:>12.1} {:>14.2} {:>14.2}",
-            r.q(0.5),
-            r.q(0.99),
-            r.q(0.5) / 2.0,
-            r.q(0.99) / 2.0
+        say(
+            &a,
+            format!(
+                "{name:<28} {:>12.1} {:>12.1} {:>14.2} {:>14.2}",
+                r.q(0.5),
+                r.q(0.99),
+                r.q(0.5) / 2.0,
+                r.q(0.99) / 2.0
+            ),
         );
     }
     let ratio_p99 = z_ev.q(0.99) / ice_ev.q(0.99);
     let ratio_med = z_ev.q(0.5) / ice_ev.q(0.5);
-    println!(
+    say(&a, format!(
         "event-driven: zenoh / iceoryx2 = {ratio_med:.1}x at the median, {ratio_p99:.1}x at p99 (target >= 10x at p99)"
-    );
+    ));
     let (encode_ms, copy_us) = thumbnail_cost(a.width, a.height)?;
     let step_ms = skylane_core::params::TIME_STEP_S * 1e3;
     let hz = skylane_controller::thumbnail::DEFAULT_THUMBNAIL_HZ;
-    println!(
+    say(&a, format!(
         "camera thumbnail ({}x{} -> {} px wide JPEG): encoded on its own thread in {encode_ms:.2} ms (median), {:.2} % of a core at {hz} Hz; on the control loop only a copy of the frame, {copy_us:.1} µs = {:.3} % of a {step_ms:.0} ms step ({:.1}x the iceoryx2 hand-off's median one-way)",
         a.width,
         a.height,
@@ -645,7 +670,7 @@ pub fn bench(a: BenchDroneArgs) -> Result<()> {
         encode_ms * hz / 10.0,
         100.0 * copy_us / (step_ms * 1e3),
         copy_us / (ice_ev.q(0.5) / 2.0)
-    );
+    ));
     let mut out = serde_json::json!({
         "thumbnail_encode_ms": encode_ms, "thumbnail_copy_us": copy_us,
         "width": a.width, "height": a.height, "iterations": a.iterations,
@@ -654,11 +679,18 @@ pub fn bench(a: BenchDroneArgs) -> Result<()> {
         "zenoh_over_iceoryx2_event_p99": ratio_p99,
         "zenoh_over_iceoryx2_event_median": ratio_med,
     });
-    if let Some(model) = &a.model {
-        let e2e = step_rate(&a, model).context("end-to-end step rate")?;
-        out["end_to_end"] = e2e;
+    let mut per_model = Vec::new();
+    for model in &a.model {
+        per_model.push(
+            step_rate(&a, model)
+                .with_context(|| format!("end-to-end step rate of {}", model.display()))?,
+        );
     }
-    if let Some(p) = &a.json {
+    out["models"] = serde_json::Value::Array(per_model);
+    if a.json {
+        println!("{out}");
+    }
+    if let Some(p) = &a.json_out {
         std::fs::write(p, serde_json::to_vec_pretty(&out)?)
             .with_context(|| format!("writing {}", p.display()))?;
     }
@@ -744,6 +776,8 @@ fn step_rate(a: &BenchDroneArgs, model_dir: &Path) -> Result<serde_json::Value> 
     };
     let stop = Arc::new(AtomicBool::new(false));
     let stop2 = stop.clone();
+    let answered = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let answered2 = answered.clone();
     let id2 = id.clone();
     let m2 = model.clone();
     let inf = std::thread::spawn(move || -> Result<()> {
@@ -751,6 +785,7 @@ fn step_rate(a: &BenchDroneArgs, model_dir: &Path) -> Result<serde_json::Value> 
         let mut svc = skylane_inference::InferenceService::new(&id2, fm, &channels)?;
         while !stop2.load(Ordering::Relaxed) {
             svc.serve_one(Duration::from_millis(200))?;
+            answered2.store(svc.stats().answered, Ordering::Relaxed);
         }
         Ok(())
     });
@@ -802,6 +837,21 @@ fn step_rate(a: &BenchDroneArgs, model_dir: &Path) -> Result<serde_json::Value> 
             t0.elapsed().as_secs_f64() / s.flight.steps.max(1) as f64,
         ));
     }
+    // The real-time clock: one step per 0.25 s of wall time whatever the inference does;
+    // the newest answer steers, none for the timeout is a failsafe step.
+    let rt_cfg = ControllerConfig {
+        clock: ClockMode::RealTime,
+        failsafe: FailsafeConfig::default(),
+        max_steps: Some(a.real_time_steps.max(1)),
+        flight_id: "bench-real-time".into(),
+        ..timed.clone()
+    };
+    let mut motion = SimFlight::new(&route, &world, Start::Nominal)?;
+    let before = answered.load(Ordering::Relaxed);
+    let t0 = Instant::now();
+    let rt = skylane_controller::fly(&rt_cfg, &mut cam, &mut motion, &ch, Default::default())?;
+    let rt_s = t0.elapsed().as_secs_f64();
+    let rt_answered = answered.load(Ordering::Relaxed).saturating_sub(before);
     stop.store(true, Ordering::Relaxed);
     inf.join()
         .map_err(|_| anyhow::anyhow!("inference thread panicked"))??;
@@ -811,7 +861,7 @@ fn step_rate(a: &BenchDroneArgs, model_dir: &Path) -> Result<serde_json::Value> 
     let mut ratios: Vec<f64> = rounds.iter().map(|(b, e)| e / b - 1.0).collect();
     ratios.sort_by(f64::total_cmp);
     let overhead = ratios[ratios.len() / 2];
-    println!(
+    say(a, format!(
         "end to end ({} rounds x {per_round} steps, {}x{}): {:.2} steps/s ({:.1} ms/step); backbone alone {:.2} frames/s ({:.1} ms); overhead {:+.1} % median round (rounds {}) (target <= 5 %)",
         rounds.len(),
         a.width,
@@ -826,9 +876,40 @@ fn step_rate(a: &BenchDroneArgs, model_dir: &Path) -> Result<serde_json::Value> 
             .map(|r| format!("{:+.1}", r * 100.0))
             .collect::<Vec<_>>()
             .join(" ")
-    );
+    ));
+    let steps = rt.flight.steps.max(1);
+    let step_hz = steps as f64 / rt_s;
+    let answer_hz = rt_answered as f64 / rt_s;
+    let step_s = rt_cfg.time_step_s;
+    let bspec = &model.manifest().backbone;
+    say(a, format!(
+        "real time ({} steps at {:.0} ms, {} backbone {} ({}), {} head): {step_hz:.2} steps/s, {} failsafe steps, {} answers ({answer_hz:.2}/s); the backbone alone takes {:.0} ms of the {:.0} ms step ({:.2}x margin){}",
+        steps,
+        step_s * 1e3,
+        bspec.id,
+        &bspec.sha256[..12],
+        format_args!("{}x{}", bspec.input_width, bspec.input_height),
+        model.manifest().head,
+        rt.failsafe_steps,
+        rt_answered,
+        backbone_s * 1e3,
+        step_s * 1e3,
+        step_s / backbone_s,
+        if rt.failsafe_steps == 0 { ": holds the control rate" } else { ": does NOT hold the control rate" }
+    ));
     Ok(serde_json::json!({
-        "rounds": rounds.len(), "steps_per_round": per_round, "step_ms": e2e_s * 1e3,
-        "backbone_ms": backbone_s * 1e3, "overhead_median": overhead, "overhead_rounds": ratios,
+        "model": model_dir, "head": model.manifest().head.to_string(),
+        "backbone": bspec.id, "backbone_sha256": bspec.sha256,
+        "width": a.width, "height": a.height,
+        "lock_step": {
+            "rounds": rounds.len(), "steps_per_round": per_round, "step_ms": e2e_s * 1e3,
+            "backbone_ms": backbone_s * 1e3, "overhead_median": overhead, "overhead_rounds": ratios,
+        },
+        "real_time": {
+            "steps": steps, "seconds": rt_s, "step_hz": step_hz,
+            "failsafe_steps": rt.failsafe_steps, "failsafe_entries": rt.failsafe_entries,
+            "answered": rt_answered, "answer_hz": answer_hz,
+            "margin": step_s / backbone_s,
+        },
     }))
 }
