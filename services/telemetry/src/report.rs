@@ -543,10 +543,17 @@ impl FleetReport {
                 );
             }
         }
-        for r in &self.rollouts {
+        for r in self.rollouts_to_show() {
             s.push_str(&rollout_text(r));
         }
         s
+    }
+
+    /// The routes whose rollout has something to say (a candidate or a decision).
+    fn rollouts_to_show(&self) -> impl Iterator<Item = &RolloutState> {
+        self.rollouts
+            .iter()
+            .filter(|r| r.candidate.is_some() || !r.decisions.is_empty())
     }
 
     /// The report as Markdown.
@@ -657,9 +664,9 @@ impl FleetReport {
                 );
             }
         }
-        if !self.rollouts.is_empty() {
+        if self.rollouts_to_show().next().is_some() {
             s.push_str("\n## Rollouts\n\n");
-            for r in &self.rollouts {
+            for r in self.rollouts_to_show() {
                 for line in rollout_text(r).lines() {
                     let _ = writeln!(s, "- {}", line.trim());
                 }
