@@ -895,7 +895,14 @@ fn step_rate(a: &BenchDroneArgs, model_dir: &Path) -> Result<serde_json::Value> 
         backbone_s * 1e3,
         step_s * 1e3,
         step_s / backbone_s,
-        if rt.failsafe_steps == 0 { ": holds the control rate" } else { ": does NOT hold the control rate" }
+        match (rt.failsafe_steps, rt_answered >= steps) {
+            (0, true) => ": holds the control rate".to_string(),
+            (0, false) => format!(
+                ": no failsafe step, but {} of {steps} steps had no fresh answer (no margin)",
+                steps - rt_answered
+            ),
+            _ => ": does NOT hold the control rate".to_string(),
+        }
     ));
     Ok(serde_json::json!({
         "model": model_dir, "head": model.manifest().head.to_string(),
