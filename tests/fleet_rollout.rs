@@ -93,7 +93,7 @@ fn a_poor_canary_is_rolled_back_a_good_one_promoted_and_restarts_lose_nothing() 
         .env("SKYLANE_HOME", &home)
         .env("ORT_DYLIB_PATH", follow_common::ort_library())
         .stdout(Stdio::piped())
-        .stderr(Stdio::null())
+        .stderr(std::fs::File::create(tmp.path().join("demo.err")).expect("stderr file"))
         .spawn()
         .expect("skylane demo --rollout");
     let stdout = child.stdout.take().expect("stdout");
@@ -144,7 +144,20 @@ fn a_poor_canary_is_rolled_back_a_good_one_promoted_and_restarts_lose_nothing() 
     }
     let status = child.wait().expect("wait");
     let out = lines.join("\n");
-    assert!(status.success(), "demo --rollout failed:\n{out}");
+    let err = std::fs::read_to_string(tmp.path().join("demo.err")).unwrap_or_default();
+    let err_tail: String = err
+        .lines()
+        .rev()
+        .take(15)
+        .collect::<Vec<_>>()
+        .into_iter()
+        .rev()
+        .collect::<Vec<_>>()
+        .join("\n");
+    assert!(
+        status.success(),
+        "demo --rollout failed:\n{out}\n--- stderr (end) ---\n{err_tail}"
+    );
     assert!(
         restarted.is_some(),
         "the ground services were not restarted mid-rollout:\n{out}"

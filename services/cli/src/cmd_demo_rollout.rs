@@ -337,6 +337,12 @@ pub fn fly(
                 }
             }
         }
+        // A decision counts once it is carried out (its record is written first, then the
+        // version that carries it out).
+        let state = state.map(|mut st| {
+            st.decisions.retain(|d| d.applied_version.is_some());
+            st
+        });
         if let Some(st) = &state {
             for d in &st.decisions {
                 if printed_decisions.insert(d.candidate_version) {
