@@ -128,13 +128,9 @@ fn ended(f: &FlightReport) -> bool {
     f.outcome.as_deref().is_some_and(|o| o != "in_progress")
 }
 
-/// The version a flight counts for (its last model, when it took over early), as the
-/// telemetry service counts it.
+/// The version a flight counts for, as the telemetry service counts it.
 fn version_of(f: &FlightReport) -> Option<u64> {
-    let last = f.models.last()?;
-    let took = last.first_seq as f64
-        <= skylane_telemetry::defaults::VERSION_TAKEOVER_SHARE * f.next_seq.max(1) as f64;
-    took.then_some(last.version).flatten()
+    f.counted_model().map(|(v, _)| v)
 }
 
 fn publish_canary(

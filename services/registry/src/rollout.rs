@@ -283,6 +283,7 @@ pub fn decide(
     route: &str,
 ) -> Result<DecisionState, RolloutError> {
     let pending = store.pending_candidate(route)?;
+    let pending_version = pending.as_ref().map(|c| c.version);
     let Some(cand) = pending.filter(|c| c.version == decision.candidate_version) else {
         if let Some(d) = read_decision(store, route, decision.candidate_version)? {
             return Err(RolloutError::AlreadyDecided {
@@ -296,7 +297,7 @@ pub fn decide(
         return Err(RolloutError::NotCandidate {
             route: route.into(),
             version: decision.candidate_version,
-            candidate: store.pending_candidate(route)?.map(|c| c.version),
+            candidate: pending_version,
         });
     };
     let path = record_path(store, route, cand.version);
@@ -525,12 +526,13 @@ pub fn decide_by_operator(
     kind: DecisionKind,
     reason: &str,
 ) -> Result<DecisionState, RolloutError> {
-    let cand = store.pending_candidate(route)?;
-    let Some(cand) = cand.filter(|c| c.version == version) else {
+    let pending = store.pending_candidate(route)?;
+    let pending_version = pending.as_ref().map(|c| c.version);
+    let Some(cand) = pending.filter(|c| c.version == version) else {
         return Err(RolloutError::NotCandidate {
             route: route.into(),
             version,
-            candidate: store.pending_candidate(route)?.map(|c| c.version),
+            candidate: pending_version,
         });
     };
     let stable_version = cand.canary.as_ref().map_or(0, |c| c.stable_version);

@@ -363,9 +363,7 @@ impl Store {
         if drones.is_empty() {
             return Err(StoreError::EmptyCanary);
         }
-        if !valid_route_name(route) {
-            return Err(StoreError::BadRoute(route.into()));
-        }
+        // (A bad route name is refused by the look-up.)
         let stable = self
             .highest(route)?
             .ok_or_else(|| StoreError::NoStable(route.into()))?;

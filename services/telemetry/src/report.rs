@@ -100,6 +100,18 @@ pub struct FlightReport {
     pub path: Vec<[f64; 3]>,
 }
 
+impl FlightReport {
+    /// The model version the flight counts for in the live figures, with its model: the
+    /// model it ended on, when that model flew it from within its first
+    /// [`crate::defaults::VERSION_TAKEOVER_SHARE`] of samples (see [`version_figures`]).
+    pub fn counted_model(&self) -> Option<(u64, &ModelSeen)> {
+        let last = self.models.last()?;
+        let took_over = last.first_seq as f64
+            <= crate::defaults::VERSION_TAKEOVER_SHARE * self.next_seq.max(1) as f64;
+        Some((last.version?, last)).filter(|_| took_over)
+    }
+}
+
 /// Mean of the `Some` values.
 fn mean(v: impl Iterator<Item = Option<f64>>) -> Option<f64> {
     let (mut s, mut n) = (0.0, 0usize);
@@ -314,15 +326,9 @@ fn percentile(sorted: &[f64], p: f64) -> Option<f64> {
 pub fn version_figures(flights: &[FlightReport]) -> Vec<VersionFigures> {
     let mut by: BTreeMap<(String, u64), (String, Vec<&FlightReport>)> = BTreeMap::new();
     for f in flights {
-        let Some(last) = f.models.last() else {
+        let Some((v, last)) = f.counted_model() else {
             continue;
         };
-        let Some(v) = last.version else { continue };
-        let took_over = last.first_seq as f64
-            <= crate::defaults::VERSION_TAKEOVER_SHARE * f.next_seq.max(1) as f64;
-        if !took_over {
-            continue;
-        }
         by.entry((f.route.clone(), v))
             .or_insert_with(|| (last.sha256.clone(), Vec::new()))
             .1
