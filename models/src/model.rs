@@ -310,6 +310,7 @@ mod tests {
             val_loss: 0.2,
             epochs: 1,
             frame_stride: 1,
+            sample_stride: 1,
             created_unix_s: 0,
         }
     }

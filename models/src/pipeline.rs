@@ -109,6 +109,7 @@ pub fn train_dataset(store: &Store, req: &TrainRequest) -> Result<TrainReport, M
         val_loss: last.val,
         epochs: trained.curve.len(),
         frame_stride: req.frame_stride.max(1),
+        sample_stride: req.train.sample_stride.max(1),
         created_unix_s: std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
             .map_or(0, |d| d.as_secs()),

@@ -118,6 +118,10 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Fraction of envelope paths held out for validation.
     pub val_fraction: f64,
+    /// Train and validate on the samples at every this many steps of each path only (1:
+    /// every frame of the feature set). A GRU's windows still take their frames from every
+    /// row, so they stay as consecutive as the features; only the labels thin out.
+    pub sample_stride: u32,
     /// Show a progress bar.
     pub progress: bool,
 }
@@ -131,6 +135,7 @@ impl Default for TrainConfig {
             lr_halve_every: params::LR_HALVE_EVERY_EPOCHS,
             seed: DEFAULT_SEED,
             val_fraction: DEFAULT_VAL_FRACTION,
+            sample_stride: 1,
             progress: true,
         }
     }
@@ -279,12 +284,21 @@ pub fn train(data: &FeatureSet, spec: &HeadSpec, cfg: &TrainConfig) -> Result<Tr
     }
     let paths: BTreeSet<u32> = data.samples.iter().map(|s| s.path).collect();
     let (train_paths, val_paths) = split_paths(&paths, cfg.val_fraction, cfg.seed)?;
+    let sample_stride = cfg.sample_stride.max(1);
+    let sampled = |i: &usize| data.samples[*i].step % sample_stride == 0;
     let train_rows: Vec<usize> = (0..data.samples.len())
         .filter(|&i| train_paths.contains(&data.samples[i].path))
+        .filter(sampled)
         .collect();
     let val_rows: Vec<usize> = (0..data.samples.len())
         .filter(|&i| val_paths.contains(&data.samples[i].path))
+        .filter(sampled)
         .collect();
+    if train_rows.is_empty() {
+        return Err(ModelError::Dataset(format!(
+            "no training sample at sample stride {sample_stride}"
+        )));
+    }
     tracing::info!(
         train_frames = train_rows.len(),
         val_frames = val_rows.len(),
@@ -560,6 +574,40 @@ mod tests {
         };
         let e = train(&data, &spec, &cfg).expect_err("diverge");
         assert!(matches!(e, ModelError::NonFinite { .. }), "{e}");
+    }
+
+    #[test]
+    fn a_sample_stride_thins_the_labels_but_not_the_windows() {
+        // The label of step s is a function of step s-1's features alone: a GRU learns it
+        // only if its window holds the frame before, which a sample stride of 3 never labels.
+        let mut data = synthetic(150, 8, 3);
+        let d = data.dim;
+        for i in (1..data.samples.len()).rev() {
+            if data.samples[i].step == 0 {
+                continue;
+            }
+            let prev = &data.features[(i - 1) * d..i * d];
+            data.samples[i].yaw = (prev[0] - 2.0) * 0.2 + (prev[1] - 2.0) * 0.1;
+        }
+        let spec = HeadSpec {
+            kind: HeadKind::Gru { steps: 2 },
+            hidden: vec![16],
+            dropout: 0.0,
+            feature_dim: d,
+        };
+        let cfg = TrainConfig {
+            sample_stride: 3,
+            ..quick(30)
+        };
+        let t = train(&data, &spec, &cfg).expect("train");
+        let (first, last) = (t.curve[0], *t.last().expect("last"));
+        assert!(last.val < first.val * 0.5, "{first:?} -> {last:?}");
+        // A stride that labels only each path's first step still trains (on those).
+        let one = TrainConfig {
+            sample_stride: 10_000,
+            ..quick(1)
+        };
+        assert!(train(&data, &spec, &one).is_ok());
     }
 
     #[test]

@@ -134,6 +134,7 @@ pub fn write_model(dir: &Path, route: &str, backbone: &str, weights: &[u8]) {
         val_loss: 0.0,
         epochs: 1,
         frame_stride: 1,
+        sample_stride: 1,
         created_unix_s: 0,
     };
     std::fs::write(

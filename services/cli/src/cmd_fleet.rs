@@ -989,6 +989,7 @@ mod bench {
             val_loss: 0.0,
             epochs: 0,
             frame_stride: 1,
+            sample_stride: 1,
             created_unix_s: 0,
         };
         std::fs::write(

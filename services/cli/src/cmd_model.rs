@@ -298,6 +298,10 @@ pub struct TrainArgs {
     /// 0.25 m apart and nearly alike; 2 halves the backbone time.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
     frame_stride: u32,
+    /// Learn from the sample at every N-th of those frames only (1 = all); a GRU's window
+    /// still takes consecutive frames. `skylane reproduce` trains its GRUs with 3.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
+    sample_stride: u32,
 }
 
 /// Runs `skylane train`.
@@ -322,6 +326,7 @@ pub fn run_train(a: TrainArgs) -> Result<()> {
             batch_size: a.batch,
             learning_rate: a.lr,
             seed: a.seed,
+            sample_stride: a.sample_stride,
             ..TrainConfig::default()
         },
     };

@@ -53,6 +53,10 @@ pub struct ReproduceArgs {
     /// The GRU heads train on windows of every N-th frame (default 1: consecutive frames).
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
     pub gru_frame_stride: Option<u32>,
+    /// The GRU heads learn from the window ending at every N-th frame of each path (default
+    /// 3, the FCNN's labels; 1: every window, three times the training time).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
+    pub gru_sample_stride: Option<u32>,
     /// Envelope heading jitter, radians (default 0.3; the paper's 0.1).
     #[arg(long)]
     pub heading_jitter: Option<f64>,
@@ -115,6 +119,7 @@ fn settings(a: &ReproduceArgs) -> Result<Settings> {
     s.epochs = a.epochs.unwrap_or(s.epochs);
     s.fcnn_frame_stride = a.frame_stride.unwrap_or(s.fcnn_frame_stride);
     s.gru_frame_stride = a.gru_frame_stride.unwrap_or(s.gru_frame_stride);
+    s.gru_sample_stride = a.gru_sample_stride.unwrap_or(s.gru_sample_stride);
     s.heading_jitter_rad = a.heading_jitter.unwrap_or(s.heading_jitter_rad);
     s.position_jitter_m = a.position_jitter.unwrap_or(s.position_jitter_m);
     s.random_runs = a.runs.unwrap_or(s.random_runs);
@@ -142,6 +147,10 @@ fn command_line(a: &ReproduceArgs) -> String {
         (
             "--gru-frame-stride",
             a.gru_frame_stride.map(|v| v.to_string()),
+        ),
+        (
+            "--gru-sample-stride",
+            a.gru_sample_stride.map(|v| v.to_string()),
         ),
         ("--heading-jitter", a.heading_jitter.map(|v| v.to_string())),
         (

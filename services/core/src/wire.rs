@@ -318,12 +318,22 @@ pub struct ModelManifest {
     /// field existed read as 1.
     #[serde(default = "one")]
     pub frame_stride: u32,
+    /// Trained (and validated) on the samples at every N-th of those frames only (1: every
+    /// one): a GRU keeps its window of consecutive frames but learns from a window ending at
+    /// every N-th, as many labels as an FCNN at frame stride N. Not written when 1, so
+    /// manifests from before the field keep their bytes and their sha256.
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub sample_stride: u32,
     /// Creation time, seconds since the Unix epoch.
     pub created_unix_s: u64,
 }
 
 fn one() -> u32 {
     1
+}
+
+fn is_one(v: &u32) -> bool {
+    *v == 1
 }
 
 #[cfg(test)]

@@ -239,6 +239,7 @@ pub(crate) mod tests {
             val_loss: 0.02,
             epochs: 3,
             frame_stride: 1,
+            sample_stride: 1,
             created_unix_s: 1_700_000_000,
         }
     }

@@ -62,6 +62,11 @@ pub mod defaults {
     pub const FCNN_FRAME_STRIDE: u32 = 3;
     /// The GRU heads train on windows of consecutive frames, as they fly.
     pub const GRU_FRAME_STRIDE: u32 = 1;
+    /// ...and learn from the window ending at every 3rd frame of each path: the FCNN's
+    /// labels ([`FCNN_FRAME_STRIDE`]), each with its history of consecutive frames. Every
+    /// window would be three times the training time (on blocks-1, 866 s for GRU-2 and
+    /// 1582 s for GRU-4 on 2 cores) for labels a quarter metre apart.
+    pub const GRU_SAMPLE_STRIDE: u32 = 3;
     /// Envelope waypoint jitter, metres per axis, for every route. Wider than the paper's
     /// U[-1, 1] m ([`params::ENVELOPE_POSITION_JITTER_M`]): with the paper's envelope a model
     /// only ever sees headings within about ±0.15 rad of the path on a leg and never learns
@@ -103,6 +108,10 @@ pub struct Settings {
     pub fcnn_frame_stride: u32,
     /// GRU frame stride.
     pub gru_frame_stride: u32,
+    /// GRU sample stride: the GRU heads learn from the window ending at every N-th frame
+    /// (records from before the setting read as 1, what they ran with).
+    #[serde(default = "one")]
+    pub gru_sample_stride: u32,
     /// Envelope waypoint jitter, metres per axis.
     pub position_jitter_m: f64,
     /// Envelope heading jitter, radians.
@@ -133,6 +142,7 @@ impl Default for Settings {
             epochs: d::EPOCHS,
             fcnn_frame_stride: d::FCNN_FRAME_STRIDE,
             gru_frame_stride: d::GRU_FRAME_STRIDE,
+            gru_sample_stride: d::GRU_SAMPLE_STRIDE,
             position_jitter_m: d::POSITION_JITTER_M,
             heading_jitter_rad: d::HEADING_JITTER_RAD,
             collect_seed: d::COLLECT_SEED,
@@ -158,8 +168,12 @@ impl Settings {
                 self.width, self.height
             ));
         }
-        if self.epochs == 0 || self.fcnn_frame_stride == 0 || self.gru_frame_stride == 0 {
-            return bad("--epochs and the frame strides must be at least 1".into());
+        if self.epochs == 0
+            || self.fcnn_frame_stride == 0
+            || self.gru_frame_stride == 0
+            || self.gru_sample_stride == 0
+        {
+            return bad("--epochs and the frame and sample strides must be at least 1".into());
         }
         if self.random_runs == 0 {
             return bad("--runs must be at least 1".into());
@@ -178,6 +192,19 @@ impl Settings {
             HeadKind::Gru { .. } => self.gru_frame_stride,
         }
     }
+
+    /// The sample stride a head learns from (see [`defaults::GRU_SAMPLE_STRIDE`]); the FCNN
+    /// labels every frame of its stride.
+    pub fn sample_stride(&self, head: HeadKind) -> u32 {
+        match head {
+            HeadKind::Fcnn => 1,
+            HeadKind::Gru { .. } => self.gru_sample_stride,
+        }
+    }
+}
+
+fn one() -> u32 {
+    1
 }
 
 /// Where one configuration's results live: `<W>x<H>-<backbone id>`.
@@ -519,9 +546,16 @@ pub fn run(
             let stride = s.frame_stride(head);
             let model_dir = work.model(&key, &route.name, head);
             if !model_is_current(&model_dir, &reader, head, s, stride, &stored.sha256) {
+                let samples = s.sample_stride(head);
                 eprintln!(
-                    "[{}] ({cell}/{cell_count}) training {head} for {} epochs on every {stride} frame(s)",
-                    route.name, s.epochs
+                    "[{}] ({cell}/{cell_count}) training {head} for {} epochs on every {stride} frame(s){}",
+                    route.name,
+                    s.epochs,
+                    if samples > 1 {
+                        format!(", learning from every {samples}")
+                    } else {
+                        String::new()
+                    }
                 );
                 let req = pipeline::TrainRequest {
                     dataset: ds.clone(),
@@ -538,6 +572,7 @@ pub fn run(
                     frame_stride: stride,
                     train: skylane_models::train::TrainConfig {
                         epochs: s.epochs,
+                        sample_stride: samples,
                         ..Default::default()
                     },
                 };
@@ -675,6 +710,7 @@ fn model_is_current(
         && m.backbone.input_height == s.height
         && m.backbone.sha256 == backbone_sha256
         && m.frame_stride == frame_stride
+        && m.sample_stride == s.sample_stride(head)
 }
 
 #[cfg(test)]

@@ -125,8 +125,8 @@ fn section(s: &mut String, work: &Work, rec: &RunRecord, page_dir: &Path) -> Res
         s,
         "Settings, the same for every route: heads {}; {} envelope paths with waypoint jitter \
          ±{} m and heading jitter ±{} rad (seed {}); camera and backbone input {}x{}; {} epochs; \
-         the FCNN on every {} frame(s) of each path, the GRU heads on windows of every {}; one \
-         nominal start and {} random starts per route and head (seeds {}..{}).\n",
+         the FCNN on every {} frame(s) of each path, the GRU heads on windows of every {} \
+         frame(s), one window ending at every {} frame(s); one nominal start and {} random starts per route and head (seeds {}..{}).\n",
         heads.join(", "),
         st.aux_paths,
         st.position_jitter_m,
@@ -137,6 +137,7 @@ fn section(s: &mut String, work: &Work, rec: &RunRecord, page_dir: &Path) -> Res
         st.epochs,
         st.fcnn_frame_stride,
         st.gru_frame_stride,
+        st.gru_sample_stride,
         st.random_runs,
         st.start_seed,
         st.start_seed + st.random_runs as u64 - 1
