@@ -256,8 +256,12 @@ pub struct RunRecord {
     pub key: String,
     /// Its settings.
     pub settings: Settings,
-    /// The command that runs it again.
+    /// The latest invocation's command.
     pub command: String,
+    /// The distinct commands whose flights the record holds, oldest first (the record is
+    /// their union: [`RunRecord::absorb`]); empty in records from before the field.
+    #[serde(default)]
+    pub commands: Vec<String>,
     /// The backbone's id.
     pub backbone_id: String,
     /// The backbone's sha256.
@@ -266,6 +270,51 @@ pub struct RunRecord {
     pub routes: Vec<RouteRow>,
     /// Every invocation, oldest first.
     pub invocations: Vec<Invocation>,
+}
+
+impl RunRecord {
+    /// Takes in an invocation's settings, command and routes. When only the routes and heads
+    /// differ from the record's, it keeps the union (routes in the order first flown, a
+    /// route's row as last flown), so a run over a part of the routes or heads does not drop
+    /// the others' rows from the page; any other change of settings replaces them (the
+    /// evaluations flown with the old ones are then stale, and the page says so).
+    pub fn absorb(&mut self, s: &Settings, command: &str, rows: Vec<RouteRow>) {
+        let scope = |st: &Settings| Settings {
+            routes: Vec::new(),
+            fresh_seeds: Vec::new(),
+            heads: Vec::new(),
+            ..st.clone()
+        };
+        if scope(&self.settings) != scope(s) {
+            self.settings = s.clone();
+            self.routes = rows;
+            self.commands = vec![command.to_string()];
+            self.command = command.to_string();
+            return;
+        }
+        fn union<T: PartialEq + Clone>(old: &mut Vec<T>, new: &[T]) {
+            for v in new {
+                if !old.contains(v) {
+                    old.push(v.clone());
+                }
+            }
+        }
+        union(&mut self.settings.routes, &s.routes);
+        union(&mut self.settings.fresh_seeds, &s.fresh_seeds);
+        union(&mut self.settings.heads, &s.heads);
+        for row in rows {
+            match self.routes.iter_mut().find(|r| r.name == row.name) {
+                Some(r) => *r = row,
+                None => self.routes.push(row),
+            }
+        }
+        if self.commands.is_empty() {
+            self.commands.push(self.command.clone());
+        }
+        self.commands.retain(|c| c != command);
+        self.commands.push(command.to_string());
+        self.command = command.to_string();
+    }
 }
 
 /// The folders of a work folder.
@@ -487,13 +536,12 @@ pub fn run(
         key: key.clone(),
         settings: s.clone(),
         command: command.to_string(),
+        commands: Vec::new(),
         backbone_id: backbone_id.clone(),
         backbone_sha256: stored.sha256.clone(),
         routes: Vec::new(),
         invocations: Vec::new(),
     });
-    record.settings = s.clone();
-    record.command = command.to_string();
     let cell_count = routes.len() * s.heads.len();
     let mut cell = 0usize;
     for (route, fresh) in &routes {
@@ -654,7 +702,7 @@ pub fn run(
         }
     }
     inv.wall_s = started.elapsed().as_secs_f64();
-    record.routes = rows;
+    record.absorb(s, command, rows);
     record.backbone_id = backbone_id;
     record.backbone_sha256 = stored.sha256.clone();
     record.invocations.push(inv.clone());
@@ -734,6 +782,63 @@ mod tests {
             .expect_err("too small")
             .to_string()
             .contains("16x72"));
+    }
+
+    #[test]
+    fn a_record_keeps_the_union_of_routes_and_heads_and_resets_on_other_settings() {
+        let row = |name: &str, images: usize| RouteRow {
+            name: name.into(),
+            world: WorldKind::Blocks,
+            images,
+            length_m: 1.0,
+            sac_rad: 0.0,
+            fresh: false,
+            route_sha256: "r".into(),
+        };
+        let full = Settings::default();
+        let mut rec = RunRecord {
+            key: "k".into(),
+            settings: full.clone(),
+            command: "skylane reproduce".into(),
+            commands: Vec::new(),
+            backbone_id: "b".into(),
+            backbone_sha256: "s".into(),
+            routes: vec![row("blocks-1", 1), row("blocks-2", 2)],
+            invocations: Vec::new(),
+        };
+        // A run over one route and one head keeps the others' rows.
+        let part = Settings {
+            routes: vec!["blocks-2".into()],
+            fresh_seeds: vec![],
+            heads: vec![HeadKind::Fcnn],
+            ..full.clone()
+        };
+        rec.absorb(
+            &part,
+            "skylane reproduce --routes blocks-2",
+            vec![row("blocks-2", 5)],
+        );
+        assert_eq!(rec.settings, full);
+        assert_eq!(rec.routes.len(), 2);
+        assert_eq!(rec.routes[1].images, 5);
+        assert_eq!(
+            rec.commands,
+            ["skylane reproduce", "skylane reproduce --routes blocks-2"]
+        );
+        // A new route is appended.
+        let more = Settings {
+            routes: vec!["my-route".into()],
+            ..part.clone()
+        };
+        rec.absorb(&more, "c3", vec![row("my-route", 3)]);
+        assert_eq!(rec.routes.len(), 3);
+        assert_eq!(rec.settings.routes.len(), 5);
+        // Another setting (epochs) replaces everything.
+        let other = Settings { epochs: 7, ..part };
+        rec.absorb(&other, "c4", vec![row("blocks-2", 9)]);
+        assert_eq!(rec.settings, other);
+        assert_eq!(rec.routes.len(), 1);
+        assert_eq!(rec.commands, ["c4"]);
     }
 
     #[test]

@@ -120,7 +120,23 @@ fn section(s: &mut String, work: &Work, rec: &RunRecord, page_dir: &Path) -> Res
         &rec.backbone_sha256.chars().take(12).collect::<String>()
     );
     let wall: f64 = rec.invocations.iter().map(|i| i.wall_s).sum();
-    let _ = writeln!(s, "Command: `{}`\n", rec.command);
+    match rec.commands.as_slice() {
+        [] => {
+            let _ = writeln!(s, "Command: `{}`\n", rec.command);
+        }
+        [one] => {
+            let _ = writeln!(s, "Command: `{one}`\n");
+        }
+        many => {
+            let list: Vec<String> = many.iter().map(|c| format!("`{c}`")).collect();
+            let _ = writeln!(
+                s,
+                "Commands (each flew a part of the routes or heads below; the settings are the \
+                 same), oldest first: {}\n",
+                list.join("; ")
+            );
+        }
+    }
     let _ = writeln!(
         s,
         "Settings, the same for every route: heads {}; {} envelope paths with waypoint jitter \
