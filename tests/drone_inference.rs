@@ -20,7 +20,7 @@ use skylane_core::{mctd, mwmd, Route};
 use skylane_e2e::{bin, lines_with, skylane};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
-use std::sync::OnceLock;
+use std::sync::{Mutex, MutexGuard, OnceLock};
 use std::time::{Duration, Instant};
 
 /// Two legs (20 m north, 12 m east) in the Blocks world of blocks-1.
@@ -87,6 +87,17 @@ fn fixture() -> &'static Fixture {
     })
 }
 
+/// The machine's cores for one test at a time. The tests of this file run a drone's two
+/// processes each, three of them on the real-time clock, whose flights slip (and, late on
+/// a turn, drift off the route) when other tests' flights share 2 cores with them: every
+/// test that flies holds this for its whole length.
+fn own_the_cores() -> MutexGuard<'static, ()> {
+    static CORES: Mutex<()> = Mutex::new(());
+    CORES
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
 /// A fresh folder for one test's files.
 fn test_dir(tag: &str) -> PathBuf {
     let d = fixture().dir.join(tag);
@@ -145,6 +156,7 @@ fn terminate(mut child: Child, timeout: Duration) -> bool {
 
 #[test]
 fn lock_step_drone_flies_exactly_the_eval_flight() {
+    let _cores = own_the_cores();
     let f = fixture();
     let d = test_dir("equal");
     let eval_out = d.join("eval");
@@ -219,6 +231,7 @@ fn lock_step_drone_flies_exactly_the_eval_flight() {
 
 #[test]
 fn inference_killed_mid_flight_failsafe_then_flies_on_with_a_new_one() {
+    let _cores = own_the_cores();
     let f = fixture();
     let d = test_dir("kill-inference");
     let id = unique_id("killinf");
@@ -316,6 +329,7 @@ fn inference_killed_mid_flight_failsafe_then_flies_on_with_a_new_one() {
 
 #[test]
 fn skylane_drone_restarts_a_killed_inference_and_the_flight_completes() {
+    let _cores = own_the_cores();
     let f = fixture();
     let d = test_dir("drone-restart");
     let id = unique_id("restart");
@@ -426,6 +440,7 @@ fn with_inference(tag: &str) -> WithInference {
 
 #[test]
 fn controller_killed_inference_waits_idle_then_serves_the_next() {
+    let _cores = own_the_cores();
     let WithInference {
         f,
         d,
@@ -476,6 +491,7 @@ fn controller_killed_inference_waits_idle_then_serves_the_next() {
 
 #[test]
 fn frames_of_wrong_size_or_format_are_refused_and_service_goes_on() {
+    let _cores = own_the_cores();
     let WithInference {
         f: _,
         d: _,
@@ -565,6 +581,7 @@ fn frames_of_wrong_size_or_format_are_refused_and_service_goes_on() {
 
 #[test]
 fn a_model_that_fails_to_load_is_a_clear_error() {
+    let _cores = own_the_cores();
     let f = fixture();
     let d = test_dir("bad-model");
     // A copy of the model whose head weights are cut short.
