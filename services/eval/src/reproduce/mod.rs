@@ -273,6 +273,30 @@ pub struct RunRecord {
 }
 
 impl RunRecord {
+    /// Takes in the invocation so far: its settings and routes ([`RunRecord::absorb`]), the
+    /// backbone, and the invocation itself (replacing its earlier checkpoint).
+    fn checkpoint(
+        &mut self,
+        s: &Settings,
+        command: &str,
+        rows: &[RouteRow],
+        inv: &Invocation,
+        backbone_id: &str,
+        backbone_sha256: &str,
+    ) {
+        self.absorb(s, command, rows.to_vec());
+        self.backbone_id = backbone_id.to_string();
+        self.backbone_sha256 = backbone_sha256.to_string();
+        match self.invocations.last_mut() {
+            Some(last)
+                if last.started_unix_s == inv.started_unix_s && last.command == inv.command =>
+            {
+                *last = inv.clone();
+            }
+            _ => self.invocations.push(inv.clone()),
+        }
+    }
+
     /// Takes in an invocation's settings, command and routes. When only the routes and heads
     /// differ from the record's, it keeps the union (routes in the order first flown, a
     /// route's row as last flown), so a run over a part of the routes or heads does not drop
@@ -700,12 +724,16 @@ pub fn run(
                 );
             }
         }
+        // After every route: the record (this invocation's work and time so far) and the
+        // page, so an invocation stopped part-way (a session's end, a crash) loses at most
+        // one route's wall time from the page, and the page shows what is flown so far.
+        inv.wall_s = started.elapsed().as_secs_f64();
+        record.checkpoint(s, command, &rows, &inv, &backbone_id, &stored.sha256);
+        write_json(&work.run_record(&key), &record)?;
+        page::write(work, page_path)?;
     }
     inv.wall_s = started.elapsed().as_secs_f64();
-    record.absorb(s, command, rows);
-    record.backbone_id = backbone_id;
-    record.backbone_sha256 = stored.sha256.clone();
-    record.invocations.push(inv.clone());
+    record.checkpoint(s, command, &rows, &inv, &backbone_id, &stored.sha256);
     write_json(&work.run_record(&key), &record)?;
     page::write(work, page_path)?;
     Ok(Summary {
@@ -839,6 +867,23 @@ mod tests {
         assert_eq!(rec.settings, other);
         assert_eq!(rec.routes.len(), 1);
         assert_eq!(rec.commands, ["c4"]);
+        // An invocation's checkpoints replace each other; the next invocation adds its own.
+        let mut inv = Invocation {
+            command: "c4".into(),
+            started_unix_s: 10,
+            wall_s: 1.0,
+            collected: 0,
+            trained: 0,
+            flown: 1,
+        };
+        rec.checkpoint(&other, "c4", &[row("blocks-2", 9)], &inv, "b", "s");
+        inv.wall_s = 2.0;
+        rec.checkpoint(&other, "c4", &[row("blocks-2", 9)], &inv, "b", "s");
+        assert_eq!(rec.invocations.len(), 1);
+        assert_eq!(rec.invocations[0].wall_s, 2.0);
+        inv.started_unix_s = 20;
+        rec.checkpoint(&other, "c4", &[row("blocks-2", 9)], &inv, "b", "s");
+        assert_eq!(rec.invocations.len(), 2);
     }
 
     #[test]
