@@ -285,7 +285,7 @@ pub fn train(data: &FeatureSet, spec: &HeadSpec, cfg: &TrainConfig) -> Result<Tr
     let paths: BTreeSet<u32> = data.samples.iter().map(|s| s.path).collect();
     let (train_paths, val_paths) = split_paths(&paths, cfg.val_fraction, cfg.seed)?;
     let sample_stride = cfg.sample_stride.max(1);
-    let sampled = |i: &usize| data.samples[*i].step % sample_stride == 0;
+    let sampled = |i: &usize| data.samples[*i].step.is_multiple_of(sample_stride);
     let train_rows: Vec<usize> = (0..data.samples.len())
         .filter(|&i| train_paths.contains(&data.samples[i].path))
         .filter(sampled)
