@@ -1,7 +1,7 @@
 //! `skylane reproduce`: the paper's experiment end to end (`skylane_eval::reproduce`); this
 //! module only turns arguments into its settings.
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::Args;
 use skylane_core::default_routes_dir;
 use skylane_core::wire::HeadKind;
@@ -21,6 +21,10 @@ pub struct ReproduceArgs {
     /// route, FCNN, 4 envelope paths, 20 epochs, 2 random starts.
     #[arg(long)]
     pub quick: bool,
+    /// Only write the results page from what the work folder holds (no collecting, training
+    /// or flying; the settings flags are ignored).
+    #[arg(long)]
+    pub page_only: bool,
     /// Routes, by name under fleet-config/routes or file (default: the four of Table 1).
     #[arg(long, value_delimiter = ',')]
     pub routes: Option<Vec<String>>,
@@ -178,8 +182,15 @@ fn command_line(a: &ReproduceArgs) -> String {
 
 /// Runs `skylane reproduce`.
 pub fn run(a: ReproduceArgs) -> Result<()> {
-    let s = settings(&a)?;
     let work = Work::new(&a.work);
+    if a.page_only {
+        reproduce::page::write(&work, &a.results).with_context(|| {
+            format!("writing {} from {}", a.results.display(), a.work.display())
+        })?;
+        println!("wrote {}", a.results.display());
+        return Ok(());
+    }
+    let s = settings(&a)?;
     let sum = reproduce::run(
         &s,
         &command_line(&a),

@@ -9,7 +9,7 @@
 //! the code version (git commit) that flew each evaluation. An evaluation flown by other
 //! code than this binary's, or missing, is listed as such and left out of the tables.
 
-use super::{outcome_counts, paper, stale_reason, RunRecord, Work};
+use super::{fresh_route_name, outcome_counts, paper, stale_reason, RunRecord, Work};
 use crate::plot::{box_plot, BoxGroup, BoxPanel};
 use crate::report::EvalReport;
 use crate::{code_version, EvalError};
@@ -51,6 +51,24 @@ struct Cell {
     random: bool,
     report: Option<EvalReport>,
     stale: Option<String>,
+}
+
+/// The routes the record's settings name (and their fresh routes) that have no row yet.
+fn pending_routes(rec: &RunRecord) -> Vec<String> {
+    let st = &rec.settings;
+    let names = st
+        .routes
+        .iter()
+        .map(|r| {
+            // A route given as a file is named by its file stem.
+            Path::new(r)
+                .file_stem()
+                .map_or(r.clone(), |s| s.to_string_lossy().into_owned())
+        })
+        .chain(st.fresh_seeds.iter().map(|&seed| fresh_route_name(seed)));
+    names
+        .filter(|n| !rec.routes.iter().any(|r| &r.name == n))
+        .collect()
 }
 
 /// Writes the page for every configuration of `work` to `path`; images go to
@@ -222,6 +240,16 @@ fn section(s: &mut String, work: &Work, rec: &RunRecord, page_dir: &Path) -> Res
             p.map_or("-".into(), |t| format!("{:.2}", t.3)),
             r.sac_rad,
             p.map_or("-".into(), |t| format!("{:.2}", t.4)),
+        );
+    }
+    let pending = pending_routes(rec);
+    if !pending.is_empty() {
+        let _ = writeln!(
+            s,
+            "\n**Not flown yet with these settings:** {} (the invocations so far stopped before \
+             them; `skylane reproduce` with these settings goes on from here). The tables below \
+             cover only the routes above.",
+            pending.join(", ")
         );
     }
 
@@ -472,4 +500,43 @@ fn section(s: &mut String, work: &Work, rec: &RunRecord, page_dir: &Path) -> Res
     }
     let _ = writeln!(s);
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::reproduce::{RouteRow, Settings};
+    use skylane_core::WorldKind;
+
+    #[test]
+    fn routes_of_the_settings_without_a_row_are_pending() {
+        let row = |name: &str| RouteRow {
+            name: name.into(),
+            world: WorldKind::Blocks,
+            images: 1,
+            length_m: 1.0,
+            sac_rad: 0.0,
+            fresh: false,
+            route_sha256: "r".into(),
+        };
+        let settings = Settings {
+            routes: vec!["blocks-1".into(), "/some/where/my-route.toml".into()],
+            fresh_seeds: vec![7],
+            ..Settings::default()
+        };
+        let mut rec = RunRecord {
+            key: "k".into(),
+            settings,
+            command: "c".into(),
+            commands: Vec::new(),
+            backbone_id: "b".into(),
+            backbone_sha256: "s".into(),
+            routes: vec![row("blocks-1")],
+            invocations: Vec::new(),
+        };
+        assert_eq!(pending_routes(&rec), ["my-route", "fresh-blocks-7"]);
+        rec.routes.push(row("my-route"));
+        rec.routes.push(row("fresh-blocks-7"));
+        assert!(pending_routes(&rec).is_empty());
+    }
 }
