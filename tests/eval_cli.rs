@@ -201,8 +201,24 @@ fn reproduce_reuses_only_evaluations_of_this_code() {
     assert!(text.contains("| eval-e2e-a | fcnn | random |"), "{text}");
     assert!(text.contains("Command: `skylane reproduce"), "{text}");
 
+    assert!(!text.contains("Not flown yet"), "{text}");
+
     let again = run_ok(&args);
     assert!(again.contains("flew 0 evaluation(s)"), "{again}");
+    // The page alone, from the work folder: the same page.
+    let alone = dir.path().join("alone/results.md");
+    run_ok(&[
+        "reproduce",
+        "--page-only",
+        "--work",
+        s(&work),
+        "--results",
+        s(&alone),
+    ]);
+    assert_eq!(
+        std::fs::read_to_string(&alone).expect("page"),
+        std::fs::read_to_string(&page).expect("page")
+    );
 
     // Another code version flew the nominal evaluation: it is flown again, the other kept.
     let key = std::fs::read_dir(work.join("eval"))

@@ -60,10 +60,13 @@ fn pending_routes(rec: &RunRecord) -> Vec<String> {
         .routes
         .iter()
         .map(|r| {
-            // A route given as a file is named by its file stem.
-            Path::new(r)
-                .file_stem()
-                .map_or(r.clone(), |s| s.to_string_lossy().into_owned())
+            // A route given as a file is named by its `name`; an unreadable one by its path.
+            let p = Path::new(r);
+            if p.is_file() {
+                skylane_core::Route::load(p).map_or(r.clone(), |route| route.name)
+            } else {
+                r.clone()
+            }
         })
         .chain(st.fresh_seeds.iter().map(|&seed| fresh_route_name(seed)));
     names
@@ -519,8 +522,15 @@ mod tests {
             fresh: false,
             route_sha256: "r".into(),
         };
+        let dir = tempfile::tempdir().expect("tmp");
+        let file = dir.path().join("a.toml");
+        std::fs::write(
+            &file,
+            "name = \"my-route\"\nworld = { kind = \"blocks\", seed = 1 }\nwaypoints = [[0.0, 0.0], [10.0, 0.0]]\n",
+        )
+        .expect("route file");
         let settings = Settings {
-            routes: vec!["blocks-1".into(), "/some/where/my-route.toml".into()],
+            routes: vec!["blocks-1".into(), file.display().to_string()],
             fresh_seeds: vec![7],
             ..Settings::default()
         };
