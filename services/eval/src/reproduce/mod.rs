@@ -732,10 +732,8 @@ pub fn run(
         write_json(&work.run_record(&key), &record)?;
         page::write(work, page_path)?;
     }
-    inv.wall_s = started.elapsed().as_secs_f64();
-    record.checkpoint(s, command, &rows, &inv, &backbone_id, &stored.sha256);
-    write_json(&work.run_record(&key), &record)?;
-    page::write(work, page_path)?;
+    // The last route's checkpoint wrote the record and the page (validated settings name at
+    // least one route).
     Ok(Summary {
         key,
         invocation: inv,
