@@ -73,6 +73,24 @@ fn route_check_accepts_the_repository_routes() {
     );
 }
 
+/// `skylane route info ... | head` with the reader already gone: the command ends with the
+/// shell's status for a closed pipe (141) and prints no panic.
+#[test]
+fn a_closed_stdout_ends_the_command_quietly() {
+    let (reader, writer) = std::io::pipe().expect("pipe");
+    drop(reader);
+    let out = skylane()
+        .args(["route", "info", "blocks-1"])
+        .stdout(writer)
+        .stderr(std::process::Stdio::piped())
+        .output()
+        .expect("run");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(141), "{stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert!(stderr.trim().is_empty(), "nothing on stderr: {stderr}");
+}
+
 /// Each bad input gets a non-zero exit and an error naming the file and the field.
 #[test]
 fn route_check_refuses_each_bad_input() {

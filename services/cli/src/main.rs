@@ -121,6 +121,7 @@ enum ServiceCmd {
 pub use skylane_core::process::shutdown_signal;
 
 fn main() -> std::process::ExitCode {
+    skylane_core::process::quiet_on_closed_stdout();
     skylane_sim::prepare_headless_process();
     let cli = Cli::parse();
     // Services log what they do, as their own binaries do; commands only what goes wrong.

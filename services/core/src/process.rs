@@ -1,7 +1,8 @@
 //! What every skylane executable does around its command line: logs with `tracing` to
 //! standard error (level from `$SKYLANE_LOG`, else the given default; colours only on a
 //! terminal), turns the command's result into the exit code, printing the error chain, and
-//! tells a long-running service when to stop ([`shutdown_signal`]).
+//! tells a long-running service when to stop ([`shutdown_signal`]). A reader that goes away
+//! (`skylane ... | head`) ends the command quietly ([`quiet_on_closed_stdout`]).
 
 use std::process::ExitCode;
 use tracing_subscriber::EnvFilter;
@@ -21,6 +22,38 @@ pub fn init_logging(default_level: &str) {
         .init();
 }
 
+/// Exit status of a command whose standard output was closed under it: 128 + SIGPIPE, what a
+/// shell reports for a Unix tool killed by the signal.
+pub const CLOSED_STDOUT_EXIT: i32 = 141;
+
+/// Makes `println!` on a closed standard output (the reader of a pipe gone, as after
+/// `skylane ... | head`) end the process quietly with [`CLOSED_STDOUT_EXIT`] instead of a panic
+/// message. The process keeps ignoring SIGPIPE (Rust's default), so a socket closed by a peer
+/// stays an error a service handles, never a signal that kills it; every other panic reaches
+/// the previous hook unchanged.
+pub fn quiet_on_closed_stdout() {
+    let previous = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        let payload = info.payload();
+        let message = payload
+            .downcast_ref::<String>()
+            .map(String::as_str)
+            .or_else(|| payload.downcast_ref::<&str>().copied())
+            .unwrap_or("");
+        if is_closed_stdout_panic(message) {
+            std::process::exit(CLOSED_STDOUT_EXIT);
+        }
+        previous(info)
+    }));
+}
+
+/// Whether a panic message is the standard library's for printing to a closed stdout.
+fn is_closed_stdout_panic(message: &str) -> bool {
+    // The standard library writes `failed printing to stdout: {io::Error}`; EPIPE's text is
+    // "Broken pipe" (Rust does not localise strerror).
+    message.starts_with("failed printing to stdout") && message.contains("Broken pipe")
+}
+
 /// The exit code of a command's result; an error is printed with its whole chain
 /// (`{:#}`, as `anyhow` writes it).
 pub fn exit_code<E: std::fmt::Display>(result: Result<(), E>) -> ExitCode {
@@ -35,6 +68,7 @@ pub fn exit_code<E: std::fmt::Display>(result: Result<(), E>) -> ExitCode {
 
 /// A service binary's `main`: logging at `info`, then `run`, then its exit code.
 pub fn service_main<E: std::fmt::Display>(run: impl FnOnce() -> Result<(), E>) -> ExitCode {
+    quiet_on_closed_stdout();
     init_logging("info");
     exit_code(run())
 }
@@ -51,4 +85,25 @@ pub async fn shutdown_signal() {
         return;
     }
     let _ = tokio::signal::ctrl_c().await;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_the_closed_stdout_panic_is_quiet() {
+        // EPIPE as the standard library formats it on Linux.
+        let broken = std::io::Error::from_raw_os_error(32);
+        assert!(is_closed_stdout_panic(&format!(
+            "failed printing to stdout: {broken}"
+        )));
+        assert!(!is_closed_stdout_panic(&format!(
+            "failed printing to stderr: {broken}"
+        )));
+        assert!(!is_closed_stdout_panic(
+            "failed printing to stdout: No space left on device (os error 28)"
+        ));
+        assert!(!is_closed_stdout_panic("index out of bounds"));
+    }
 }
