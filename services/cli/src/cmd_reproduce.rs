@@ -73,7 +73,8 @@ pub struct ReproduceArgs {
     /// Work folder: datasets, models, evaluations (kept between runs to resume).
     #[arg(long, default_value = DEFAULT_WORK)]
     pub work: PathBuf,
-    /// The results page to write (whole, from the work folder).
+    /// The results page to write (whole, from the work folder; a configuration the work
+    /// folder has no record of keeps its section from the page this one replaces).
     #[arg(long, default_value = DEFAULT_RESULTS)]
     pub results: PathBuf,
 }

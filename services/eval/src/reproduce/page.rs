@@ -8,6 +8,11 @@
 //! flights (Fig. 3 style), what the old lenient judge would have called those flights, and
 //! the code version (git commit) that flew each evaluation. An evaluation flown by other
 //! code than this binary's, or missing, is listed as such and left out of the tables.
+//!
+//! A work folder holds datasets and models (gigabytes) and does not travel; the page does. So
+//! a configuration the work folder has no record of keeps its section from the page being
+//! replaced, word for word under a note that says so: losing a work folder, or flying one
+//! configuration on another machine, never deletes another configuration's results.
 
 use super::{fresh_route_name, outcome_counts, paper, stale_reason, RunRecord, Work};
 use crate::plot::{box_plot, BoxGroup, BoxPanel};
@@ -75,7 +80,8 @@ fn pending_routes(rec: &RunRecord) -> Vec<String> {
 }
 
 /// Writes the page for every configuration of `work` to `path`; images go to
-/// `<page folder>/img/results/<config>/`.
+/// `<page folder>/img/results/<config>/`. A section of the page at `path` whose configuration
+/// `work` has no record of is kept, marked as kept, in its place.
 pub fn write(work: &Work, path: &Path) -> Result<(), EvalError> {
     let records = work.run_records()?;
     let page_dir = path
@@ -117,16 +123,81 @@ pub fn write(work: &Work, path: &Path) -> Result<(), EvalError> {
         skylane_core::params::TIME_LIMIT_FACTOR,
         skylane_core::params::TIME_LIMIT_SLACK_S,
     );
-    if records.is_empty() {
+    // The sections of the page being replaced, so that a configuration this work folder has
+    // no record of (flown on another machine, or in a work folder since lost) keeps its
+    // section as the invocation that flew it wrote it.
+    let earlier = match std::fs::read_to_string(path) {
+        Ok(text) => page_sections(&text),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Vec::new(),
+        Err(e) => return Err(io(path, e)),
+    };
+    let mut generated: Vec<(String, String)> = Vec::new();
+    for rec in &records {
+        let mut text = String::new();
+        section(&mut text, work, rec, page_dir)?;
+        generated.push((section_prefix(rec), text));
+    }
+    let mut body = String::new();
+    for (opening, text) in &earlier {
+        match generated
+            .iter()
+            .position(|(p, _)| opening.starts_with(p.as_str()))
+        {
+            Some(i) => body.push_str(&generated.remove(i).1),
+            None => body.push_str(&carried(text)),
+        }
+    }
+    for (_, text) in generated {
+        body.push_str(&text);
+    }
+    if body.is_empty() {
         let _ = writeln!(s, "Nothing has been run in this work folder yet.");
     }
-    for rec in &records {
-        section(&mut s, work, rec, page_dir)?;
-    }
+    s.push_str(&body);
     if let Some(d) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(d).map_err(|e| io(d, e))?;
     }
     std::fs::write(path, s).map_err(|e| io(path, e))
+}
+
+/// The start of the line that opens a configuration's section: its input size and backbone
+/// id (one configuration, one section, whatever the backbone's sha).
+fn section_prefix(rec: &RunRecord) -> String {
+    format!(
+        "## {}x{}, backbone {} (",
+        rec.settings.width, rec.settings.height, rec.backbone_id
+    )
+}
+
+/// The configuration sections of a page: (opening line, whole text of the section). What
+/// comes before the first section (the page's own preamble) is not a section.
+fn page_sections(text: &str) -> Vec<(String, String)> {
+    let mut out: Vec<(String, String)> = Vec::new();
+    for line in text.split_inclusive('\n') {
+        if line.starts_with("## ") {
+            out.push((line.trim_end().to_string(), String::new()));
+        }
+        if let Some((_, body)) = out.last_mut() {
+            body.push_str(line);
+        }
+    }
+    out
+}
+
+/// What a section kept from the page being replaced says of itself, under its opening line.
+const CARRIED_NOTE: &str = "*Kept from the page this one replaced: the work folder it was \
+     written from holds no record of this configuration, so the section stands as the \
+     invocations listed in it wrote it, flown by the code versions named at its end. Write the \
+     page to a new file (`--results`) to leave it out.*";
+
+/// A section of the page being replaced, marked as kept (once).
+fn carried(text: &str) -> String {
+    if text.contains(CARRIED_NOTE) {
+        return text.to_string();
+    }
+    let (opening, rest) = text.split_once('\n').unwrap_or((text, ""));
+    let rest = rest.strip_prefix('\n').unwrap_or(rest);
+    format!("{opening}\n\n{CARRIED_NOTE}\n\n{rest}")
 }
 
 fn section(s: &mut String, work: &Work, rec: &RunRecord, page_dir: &Path) -> Result<(), EvalError> {
@@ -134,10 +205,8 @@ fn section(s: &mut String, work: &Work, rec: &RunRecord, page_dir: &Path) -> Res
     let heads: Vec<String> = st.heads.iter().map(|h| h.to_string()).collect();
     let _ = writeln!(
         s,
-        "## {}x{}, backbone {} (`{}`)\n",
-        st.width,
-        st.height,
-        rec.backbone_id,
+        "{}`{}`)\n",
+        section_prefix(rec),
         &rec.backbone_sha256.chars().take(12).collect::<String>()
     );
     let wall: f64 = rec.invocations.iter().map(|i| i.wall_s).sum();
@@ -158,12 +227,26 @@ fn section(s: &mut String, work: &Work, rec: &RunRecord, page_dir: &Path) -> Res
             );
         }
     }
+    // How each head's training frames are chosen, for the heads this configuration has.
+    let mut sampling = Vec::new();
+    if st.heads.contains(&HeadKind::Fcnn) {
+        sampling.push(format!(
+            "the FCNN on every {} frame(s) of each path",
+            st.fcnn_frame_stride
+        ));
+    }
+    if st.heads.iter().any(|h| *h != HeadKind::Fcnn) {
+        sampling.push(format!(
+            "the GRU heads on windows of every {} frame(s), one window ending at every {} \
+             frame(s)",
+            st.gru_frame_stride, st.gru_sample_stride
+        ));
+    }
     let _ = writeln!(
         s,
         "Settings, the same for every route: heads {}; {} envelope paths with waypoint jitter \
          ±{} m and heading jitter ±{} rad (seed {}); camera and backbone input {}x{}; {} epochs; \
-         the FCNN on every {} frame(s) of each path, the GRU heads on windows of every {} \
-         frame(s), one window ending at every {} frame(s); one nominal start and {} random starts per route and head (seeds {}..{}).\n",
+         {}; one nominal start and {} random starts per route and head (seeds {}..{}).\n",
         heads.join(", "),
         st.aux_paths,
         st.position_jitter_m,
@@ -172,9 +255,7 @@ fn section(s: &mut String, work: &Work, rec: &RunRecord, page_dir: &Path) -> Res
         st.width,
         st.height,
         st.epochs,
-        st.fcnn_frame_stride,
-        st.gru_frame_stride,
-        st.gru_sample_stride,
+        sampling.join(", "),
         st.random_runs,
         st.start_seed,
         st.start_seed + st.random_runs as u64 - 1
@@ -249,8 +330,8 @@ fn section(s: &mut String, work: &Work, rec: &RunRecord, page_dir: &Path) -> Res
     if !pending.is_empty() {
         let _ = writeln!(
             s,
-            "\n**Not flown yet with these settings:** {} (the invocations so far stopped before \
-             them; `skylane reproduce` with these settings goes on from here). The tables below \
+            "\n**Not flown yet with these settings:** {} (not reached by the invocations recorded \
+             so far; `skylane reproduce` with these settings goes on from here). The tables below \
              cover only the routes above.",
             pending.join(", ")
         );
@@ -548,5 +629,87 @@ mod tests {
         rec.routes.push(row("my-route"));
         rec.routes.push(row("fresh-blocks-7"));
         assert!(pending_routes(&rec).is_empty());
+    }
+
+    #[test]
+    fn the_settings_line_names_only_the_heads_of_the_configuration() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let work = Work::new(dir.path().join("work"));
+        let record = |heads: Vec<HeadKind>| RunRecord {
+            key: "k".into(),
+            settings: Settings {
+                heads,
+                ..Settings::default()
+            },
+            command: "c".into(),
+            commands: Vec::new(),
+            backbone_id: "b".into(),
+            backbone_sha256: "s".into(),
+            routes: Vec::new(),
+            invocations: Vec::new(),
+        };
+        // The settings paragraph only: other text of the section may name any head.
+        let text = |heads| {
+            let mut s = String::new();
+            section(&mut s, &work, &record(heads), dir.path()).expect("section");
+            s.lines()
+                .find(|l| l.starts_with("Settings, the same for every route"))
+                .map(str::to_owned)
+                .expect("a settings line")
+        };
+        let fcnn = text(vec![HeadKind::Fcnn]);
+        assert!(fcnn.contains("the FCNN on every"), "{fcnn}");
+        assert!(!fcnn.contains("GRU"), "{fcnn}");
+        let all = text(Settings::default().heads);
+        assert!(
+            all.contains("the FCNN on every") && all.contains("the GRU heads on windows"),
+            "{all}"
+        );
+    }
+    #[test]
+    fn a_configuration_without_a_record_keeps_its_section_and_one_with_a_record_is_rewritten() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let work = Work::new(dir.path().join("work"));
+        let rec = RunRecord {
+            key: "128x72-b".into(),
+            settings: Settings {
+                width: 128,
+                height: 72,
+                routes: Vec::new(),
+                fresh_seeds: Vec::new(),
+                ..Settings::default()
+            },
+            command: "c".into(),
+            commands: Vec::new(),
+            backbone_id: "b".into(),
+            backbone_sha256: "s".into(),
+            routes: Vec::new(),
+            invocations: Vec::new(),
+        };
+        let runs = work.run_record(&rec.key);
+        std::fs::create_dir_all(runs.parent().expect("runs dir")).expect("runs dir");
+        std::fs::write(&runs, serde_json::to_vec(&rec).expect("json")).expect("record");
+        let page = dir.path().join("results.md");
+        std::fs::write(
+            &page,
+            "# Results\n\npreamble\n\n## 64x36, backbone other (`aaa`)\n\nold text A\n\n\
+             ### Table\n\nrow A\n\n## 128x72, backbone b (`old`)\n\nold text B\n",
+        )
+        .expect("old page");
+        write(&work, &page).expect("write");
+        let once = std::fs::read_to_string(&page).expect("page");
+        assert_eq!(once.matches("old text A").count(), 1, "{once}");
+        assert_eq!(once.matches("row A").count(), 1, "{once}");
+        assert_eq!(once.matches(CARRIED_NOTE).count(), 1, "{once}");
+        assert!(!once.contains("old text B"), "{once}");
+        assert!(!once.contains("preamble"), "{once}");
+        let kept = once.find("## 64x36, backbone other").expect("kept section");
+        let new = once
+            .find("## 128x72, backbone b (`s`)")
+            .expect("rewritten section");
+        assert!(kept < new, "the kept section stays in its place: {once}");
+        // Written again, the kept section is kept as it is: one note, no copy.
+        write(&work, &page).expect("write again");
+        assert_eq!(std::fs::read_to_string(&page).expect("page"), once);
     }
 }
