@@ -616,14 +616,8 @@ mod tests {
             ..Settings::default()
         };
         let mut rec = RunRecord {
-            key: "k".into(),
-            settings,
-            command: "c".into(),
-            commands: Vec::new(),
-            backbone_id: "b".into(),
-            backbone_sha256: "s".into(),
             routes: vec![row("blocks-1")],
-            invocations: Vec::new(),
+            ..record(settings)
         };
         assert_eq!(pending_routes(&rec), ["my-route", "fresh-blocks-7"]);
         rec.routes.push(row("my-route"));
@@ -631,22 +625,29 @@ mod tests {
         assert!(pending_routes(&rec).is_empty());
     }
 
-    #[test]
-    fn the_settings_line_names_only_the_heads_of_the_configuration() {
-        let dir = tempfile::tempdir().expect("tmp");
-        let work = Work::new(dir.path().join("work"));
-        let record = |heads: Vec<HeadKind>| RunRecord {
+    /// A record of `settings` with nothing flown (backbone `b`, sha `s`).
+    fn record(settings: Settings) -> RunRecord {
+        RunRecord {
             key: "k".into(),
-            settings: Settings {
-                heads,
-                ..Settings::default()
-            },
+            settings,
             command: "c".into(),
             commands: Vec::new(),
             backbone_id: "b".into(),
             backbone_sha256: "s".into(),
             routes: Vec::new(),
             invocations: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn the_settings_line_names_only_the_heads_of_the_configuration() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let work = Work::new(dir.path().join("work"));
+        let record = |heads: Vec<HeadKind>| {
+            record(Settings {
+                heads,
+                ..Settings::default()
+            })
         };
         // The settings paragraph only: other text of the section may name any head.
         let text = |heads| {
@@ -666,25 +667,20 @@ mod tests {
             "{all}"
         );
     }
+
     #[test]
     fn a_configuration_without_a_record_keeps_its_section_and_one_with_a_record_is_rewritten() {
         let dir = tempfile::tempdir().expect("tmp");
         let work = Work::new(dir.path().join("work"));
         let rec = RunRecord {
             key: "128x72-b".into(),
-            settings: Settings {
+            ..record(Settings {
                 width: 128,
                 height: 72,
                 routes: Vec::new(),
                 fresh_seeds: Vec::new(),
                 ..Settings::default()
-            },
-            command: "c".into(),
-            commands: Vec::new(),
-            backbone_id: "b".into(),
-            backbone_sha256: "s".into(),
-            routes: Vec::new(),
-            invocations: Vec::new(),
+            })
         };
         let runs = work.run_record(&rec.key);
         std::fs::create_dir_all(runs.parent().expect("runs dir")).expect("runs dir");
