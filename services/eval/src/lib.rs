@@ -64,6 +64,14 @@ pub(crate) fn write_json<T: serde::Serialize>(
     path: &std::path::Path,
     v: &T,
 ) -> Result<(), EvalError> {
+    let json = serde_json::to_vec_pretty(v)
+        .map_err(|e| EvalError::Config(format!("{}: {e}", path.display())))?;
+    write_whole(path, &json)
+}
+
+/// Writes a file through a temporary file beside it and a rename (parent folders created),
+/// so a reader, or a writer stopped part-way, never leaves half a file.
+pub(crate) fn write_whole(path: &std::path::Path, bytes: &[u8]) -> Result<(), EvalError> {
     let io = |source| EvalError::Io {
         path: path.to_path_buf(),
         source,
@@ -71,10 +79,10 @@ pub(crate) fn write_json<T: serde::Serialize>(
     if let Some(d) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(d).map_err(io)?;
     }
-    let json = serde_json::to_vec_pretty(v)
-        .map_err(|e| EvalError::Config(format!("{}: {e}", path.display())))?;
-    let tmp = path.with_extension("json.partial");
-    std::fs::write(&tmp, json).map_err(io)?;
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".partial");
+    let tmp = std::path::PathBuf::from(tmp);
+    std::fs::write(&tmp, bytes).map_err(io)?;
     std::fs::rename(&tmp, path).map_err(io)
 }
 

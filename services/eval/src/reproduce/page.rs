@@ -17,7 +17,7 @@
 use super::{fresh_route_name, outcome_counts, paper, stale_reason, RunRecord, Work};
 use crate::plot::{box_plot, BoxGroup, BoxPanel};
 use crate::report::EvalReport;
-use crate::{code_version, EvalError};
+use crate::{code_version, write_whole, EvalError};
 use skylane_core::wire::HeadKind;
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -88,10 +88,6 @@ pub fn write(work: &Work, path: &Path) -> Result<(), EvalError> {
         .parent()
         .filter(|d| !d.as_os_str().is_empty())
         .unwrap_or(Path::new("."));
-    let io = |p: &Path, source| EvalError::Io {
-        path: p.to_path_buf(),
-        source,
-    };
     let mut s = String::new();
     let _ = writeln!(s, "# Results: reproducing Amer et al., Tables 1 and 2\n");
     let now = code_version();
@@ -129,7 +125,12 @@ pub fn write(work: &Work, path: &Path) -> Result<(), EvalError> {
     let earlier = match std::fs::read_to_string(path) {
         Ok(text) => page_sections(&text),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Vec::new(),
-        Err(e) => return Err(io(path, e)),
+        Err(source) => {
+            return Err(EvalError::Io {
+                path: path.to_path_buf(),
+                source,
+            })
+        }
     };
     let mut generated: Vec<(String, String)> = Vec::new();
     for rec in &records {
@@ -154,10 +155,8 @@ pub fn write(work: &Work, path: &Path) -> Result<(), EvalError> {
         let _ = writeln!(s, "Nothing has been run in this work folder yet.");
     }
     s.push_str(&body);
-    if let Some(d) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(d).map_err(|e| io(d, e))?;
-    }
-    std::fs::write(path, s).map_err(|e| io(path, e))
+    // Whole or not at all: the next page keeps its sections from this one.
+    write_whole(path, s.as_bytes())
 }
 
 /// The start of the line that opens a configuration's section: its input size and backbone
@@ -682,9 +681,7 @@ mod tests {
                 ..Settings::default()
             })
         };
-        let runs = work.run_record(&rec.key);
-        std::fs::create_dir_all(runs.parent().expect("runs dir")).expect("runs dir");
-        std::fs::write(&runs, serde_json::to_vec(&rec).expect("json")).expect("record");
+        crate::write_json(&work.run_record(&rec.key), &rec).expect("record");
         let page = dir.path().join("results.md");
         std::fs::write(
             &page,
