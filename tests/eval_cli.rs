@@ -154,9 +154,10 @@ fn eval_report_matches_its_flight_logs_and_refuses_another_routes_model() {
     );
 }
 
-/// `skylane reproduce` on a short route with a tiny plan: the page is written from the work
-/// folder, a second run reuses every evaluation, and an evaluation recorded as flown by
-/// other code is flown again.
+/// `skylane reproduce` on a short route with a tiny plan: the page is written from the
+/// records beside it, a second run reuses every evaluation, an evaluation recorded as flown by
+/// other code is flown again, and with the work folder gone (a new machine) the records alone
+/// stand: nothing is collected, trained or flown.
 #[test]
 fn reproduce_reuses_only_evaluations_of_this_code() {
     let dir = tempfile::tempdir().expect("tmp");
@@ -205,7 +206,9 @@ fn reproduce_reuses_only_evaluations_of_this_code() {
 
     let again = run_ok(&args);
     assert!(again.contains("flew 0 evaluation(s)"), "{again}");
-    // The page alone, from the work folder: the same page.
+    // The records sit beside the page; the page alone, from them: the same page.
+    let records = dir.path().join("docs/results-records");
+    assert!(records.join("runs").is_dir(), "records beside the page");
     let alone = dir.path().join("alone/results.md");
     run_ok(&[
         "reproduce",
@@ -214,6 +217,8 @@ fn reproduce_reuses_only_evaluations_of_this_code() {
         s(&work),
         "--results",
         s(&alone),
+        "--records",
+        s(&records),
     ]);
     assert_eq!(
         std::fs::read_to_string(&alone).expect("page"),
@@ -221,13 +226,17 @@ fn reproduce_reuses_only_evaluations_of_this_code() {
     );
 
     // Another code version flew the nominal evaluation: it is flown again, the other kept.
-    let key = std::fs::read_dir(work.join("eval"))
-        .expect("eval dir")
+    let key = std::fs::read_dir(records.join("eval"))
+        .expect("eval records")
         .flatten()
         .next()
         .expect("a configuration")
         .path();
-    let report = key.join("eval-e2e-a-fcnn-nominal/report.json");
+    let report = key.join("eval-e2e-a-fcnn-nominal.json");
+    assert!(
+        key.join("eval-e2e-a-fcnn-nominal.png").is_file(),
+        "the flights plot is recorded beside the report"
+    );
     let mut r: serde_json::Value =
         serde_json::from_slice(&std::fs::read(&report).expect("report")).expect("json");
     r["code"]["flight_code_sha256"] = serde_json::json!("0".repeat(64));
@@ -237,4 +246,17 @@ fn reproduce_reuses_only_evaluations_of_this_code() {
     let r: serde_json::Value =
         serde_json::from_slice(&std::fs::read(&report).expect("report")).expect("json");
     assert_ne!(r["code"]["flight_code_sha256"], "0".repeat(64));
+
+    // A new machine: no work folder, the records only. Nothing is done again, and the page
+    // still shows both evaluations with their flights.
+    std::fs::remove_dir_all(&work).expect("remove the work folder");
+    let fourth = run_ok(&args);
+    assert!(
+        fourth.contains("collected 0 dataset(s), trained 0 model(s), flew 0 evaluation(s)"),
+        "{fourth}"
+    );
+    let text = std::fs::read_to_string(&page).expect("page");
+    assert!(text.contains("| eval-e2e-a | fcnn | random |"), "{text}");
+    assert!(text.contains("eval-e2e-a-fcnn-nominal.png"), "{text}");
+    assert!(!work.join("datasets").exists(), "nothing collected");
 }

@@ -70,13 +70,20 @@ pub struct ReproduceArgs {
     /// Random starts per route and head, besides the nominal one (default 5).
     #[arg(long)]
     pub runs: Option<usize>,
-    /// Work folder: datasets, models, evaluations (kept between runs to resume).
+    /// Work folder: datasets, models, flight logs (kept between runs to resume).
     #[arg(long, default_value = DEFAULT_WORK)]
     pub work: PathBuf,
-    /// The results page to write (whole, from the work folder; a configuration the work
-    /// folder has no record of keeps its section from the page this one replaces).
+    /// The results page to write (whole, from the records; a configuration with no record
+    /// keeps its section from the page this one replaces).
     #[arg(long, default_value = DEFAULT_RESULTS)]
     pub results: PathBuf,
+    /// The records the page is written from, kept to travel with it: each configuration's
+    /// settings and invocations, every evaluation's report and flights plot (default: beside
+    /// the page, `<page>-records`, e.g. docs/results-records). Evaluations recorded here that
+    /// are current for this code, route and settings are not flown again, even on a machine
+    /// whose work folder is new.
+    #[arg(long)]
+    pub records: Option<PathBuf>,
 }
 
 fn parse_head(s: &str) -> Result<HeadKind> {
@@ -171,6 +178,10 @@ fn command_line(a: &ReproduceArgs) -> String {
             "--results",
             Some(a.results.display().to_string()).filter(|r| r != DEFAULT_RESULTS),
         ),
+        (
+            "--records",
+            a.records.as_ref().map(|r| r.display().to_string()),
+        ),
     ];
     for (k, v) in options
         .iter()
@@ -183,10 +194,14 @@ fn command_line(a: &ReproduceArgs) -> String {
 
 /// Runs `skylane reproduce`.
 pub fn run(a: ReproduceArgs) -> Result<()> {
-    let work = Work::new(&a.work);
+    let records = a
+        .records
+        .clone()
+        .unwrap_or_else(|| reproduce::records_beside(&a.results));
+    let work = Work::new(&a.work, &records);
     if a.page_only {
         reproduce::page::write(&work, &a.results).with_context(|| {
-            format!("writing {} from {}", a.results.display(), a.work.display())
+            format!("writing {} from {}", a.results.display(), records.display())
         })?;
         println!("wrote {}", a.results.display());
         return Ok(());

@@ -12,23 +12,31 @@
 //! WORK/routes/<fresh>.toml                       the generated check route
 //! WORK/datasets/<route>-<W>x<H>-k<K>-j<m>m<rad>rad-s<seed>.mcap
 //! WORK/models/<config>/<route>-<head>/            model artifacts     (config = <W>x<H>-<backbone id>)
-//! WORK/eval/<config>/<route>-<head>-<start>/      report.json, flight logs, flights.png
-//! WORK/runs/<config>.json                         settings, command, invocations, wall time
+//! WORK/eval/<config>/<route>-<head>-<start>/      flight logs (MCAP), flights.png
+//! RECORDS/runs/<config>.json                      settings, command, invocations, wall time
+//! RECORDS/eval/<config>/<route>-<head>-<start>.json  the evaluation's report
+//! RECORDS/eval/<config>/<route>-<head>-<start>.png   its flights (Fig. 3 style)
 //! ```
+//!
+//! The work folder (gigabytes) stays on the machine; the records (kilobytes: everything the
+//! page is written from) sit beside the page ([`records_beside`]) and travel with it, so a
+//! new machine goes on from what another flew.
 //!
 //! A dataset is reused when it holds the route as it is now; a model when its manifest
 //! records this dataset, head, epochs, input size, frame stride and backbone; an evaluation
 //! only when the model, the route file, the settings and the code version of the flight
-//! ([`crate::code_version`]) all match — otherwise it is flown again. The page
-//! ([`page::write`]) is written whole from the work folder: every configuration run so far,
-//! its tables, distributions, plots, settings, command, wall time and the code version that
-//! flew each evaluation.
+//! ([`crate::code_version`]) all match — otherwise it is flown again. Where the work folder
+//! holds no model of a route and head (a new machine), its recorded evaluations stand as long
+//! as the route file, the settings and the code version match: nothing is collected, trained
+//! or flown for it. The page ([`page::write`]) is written whole from the records: every
+//! configuration run so far, its tables, distributions, plots, settings, command, wall time
+//! and the code version that flew each evaluation.
 
 pub mod page;
 pub mod paper;
 
 use crate::report::{evaluate, EvalReport};
-use crate::{code_version, read_json, write_json, EvalConfig, EvalError};
+use crate::{code_version, read_json, write_json, write_whole, EvalConfig, EvalError};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 use skylane_core::wire::HeadKind;
@@ -273,6 +281,18 @@ pub struct RunRecord {
 }
 
 impl RunRecord {
+    /// Whether `s` differs from the record's settings only in the routes and heads (so the
+    /// record's evaluations were flown with `s`'s other settings).
+    pub fn same_scope(&self, s: &Settings) -> bool {
+        let scope = |st: &Settings| Settings {
+            routes: Vec::new(),
+            fresh_seeds: Vec::new(),
+            heads: Vec::new(),
+            ..st.clone()
+        };
+        scope(&self.settings) == scope(s)
+    }
+
     /// Takes in the invocation so far: its settings and routes ([`RunRecord::absorb`]), the
     /// backbone, and the invocation itself (replacing its earlier checkpoint).
     fn checkpoint(
@@ -303,13 +323,7 @@ impl RunRecord {
     /// the others' rows from the page; any other change of settings replaces them (the
     /// evaluations flown with the old ones are then stale, and the page says so).
     pub fn absorb(&mut self, s: &Settings, command: &str, rows: Vec<RouteRow>) {
-        let scope = |st: &Settings| Settings {
-            routes: Vec::new(),
-            fresh_seeds: Vec::new(),
-            heads: Vec::new(),
-            ..st.clone()
-        };
-        if scope(&self.settings) != scope(s) {
+        if !self.same_scope(s) {
             self.settings = s.clone();
             self.routes = rows;
             self.commands = vec![command.to_string()];
@@ -341,31 +355,56 @@ impl RunRecord {
     }
 }
 
-/// The folders of a work folder.
+/// The folders of a work folder and of its records.
 #[derive(Debug, Clone)]
 pub struct Work {
     root: PathBuf,
+    records: PathBuf,
+}
+
+/// The records folder that travels with the results page `page`: `<page folder>/<page
+/// name>-records` (`docs/results.md` → `docs/results-records`).
+pub fn records_beside(page: &Path) -> PathBuf {
+    let stem = page
+        .file_stem()
+        .map_or_else(|| "results".into(), |s| s.to_string_lossy().into_owned());
+    page.with_file_name(format!("{stem}-records"))
+}
+
+/// The name of an evaluation's cell: `<route>-<head>-<start>`.
+fn cell_name(route: &str, head: HeadKind, random: bool) -> String {
+    format!(
+        "{route}-{head}-{}",
+        if random { "random" } else { "nominal" }
+    )
 }
 
 impl Work {
-    /// The work folder at `root`.
-    pub fn new(root: impl Into<PathBuf>) -> Self {
-        Self { root: root.into() }
+    /// The work folder at `root`, its records at `records`.
+    pub fn new(root: impl Into<PathBuf>, records: impl Into<PathBuf>) -> Self {
+        Self {
+            root: root.into(),
+            records: records.into(),
+        }
     }
     /// Its root.
     pub fn root(&self) -> &Path {
         &self.root
+    }
+    /// Its records folder.
+    pub fn records(&self) -> &Path {
+        &self.records
     }
     fn dir(&self, sub: &str) -> PathBuf {
         self.root.join(sub)
     }
     /// The record of a configuration.
     pub fn run_record(&self, key: &str) -> PathBuf {
-        self.dir("runs").join(format!("{key}.json"))
+        self.records.join("runs").join(format!("{key}.json"))
     }
     /// Every configuration recorded, by key.
     pub fn run_records(&self) -> Result<Vec<RunRecord>, EvalError> {
-        let dir = self.dir("runs");
+        let dir = self.records.join("runs");
         let Ok(rd) = std::fs::read_dir(&dir) else {
             return Ok(Vec::new());
         };
@@ -395,12 +434,25 @@ impl Work {
     pub fn model(&self, key: &str, route: &str, head: HeadKind) -> PathBuf {
         self.dir("models").join(key).join(format!("{route}-{head}"))
     }
-    /// The evaluation of a route, head and start in a configuration.
+    /// The flight logs of a route, head and start in a configuration.
     pub fn eval(&self, key: &str, route: &str, head: HeadKind, random: bool) -> PathBuf {
-        self.dir("eval").join(key).join(format!(
-            "{route}-{head}-{}",
-            if random { "random" } else { "nominal" }
-        ))
+        self.dir("eval")
+            .join(key)
+            .join(cell_name(route, head, random))
+    }
+    /// The recorded report of a route, head and start in a configuration.
+    pub fn report(&self, key: &str, route: &str, head: HeadKind, random: bool) -> PathBuf {
+        self.records
+            .join("eval")
+            .join(key)
+            .join(format!("{}.json", cell_name(route, head, random)))
+    }
+    /// The recorded flights plot of a route, head and start in a configuration.
+    pub fn flights_plot(&self, key: &str, route: &str, head: HeadKind, random: bool) -> PathBuf {
+        self.records
+            .join("eval")
+            .join(key)
+            .join(format!("{}.png", cell_name(route, head, random)))
     }
     /// Where fresh routes are written.
     pub fn fresh_route(&self, name: &str) -> PathBuf {
@@ -570,6 +622,31 @@ pub fn run(
     let mut cell = 0usize;
     for (route, fresh) in &routes {
         let rsha = route_sha256(route);
+        // The heads whose evaluations the records settle on their own (no model of them
+        // here to check them against); a route they all settle is not touched at all.
+        let settled: Vec<HeadKind> = s
+            .heads
+            .iter()
+            .copied()
+            .filter(|&head| settled_by_records(work, &record, s, &key, route, &rsha, head))
+            .collect();
+        let recorded_row = record
+            .routes
+            .iter()
+            .find(|r| r.name == route.name && r.route_sha256 == rsha)
+            .cloned();
+        if let (true, Some(row)) = (settled.len() == s.heads.len(), recorded_row) {
+            cell += s.heads.len();
+            eprintln!(
+                "[{}] every evaluation is recorded in {} and current (this code, route and \
+                 settings; this work folder holds no model of it): kept, nothing collected, \
+                 trained or flown",
+                route.name,
+                work.records().display()
+            );
+            rows.push(row);
+            continue;
+        }
         let ds = work.dataset(&route.name, s);
         if !dataset_is_current(&ds, route) {
             eprintln!(
@@ -615,6 +692,13 @@ pub fn run(
         let mut camera = skylane_flight::SimCamera::new(&world, s.width, s.height)?;
         for &head in &s.heads {
             cell += 1;
+            if settled.contains(&head) {
+                eprintln!(
+                    "[{}] ({cell}/{cell_count}) {head}: both evaluations recorded and current; kept",
+                    route.name
+                );
+                continue;
+            }
             let stride = s.frame_stride(head);
             let model_dir = work.model(&key, &route.name, head);
             if !model_is_current(&model_dir, &reader, head, s, stride, &stored.sha256) {
@@ -665,7 +749,8 @@ pub fn run(
             for random in [false, true] {
                 let runs = if random { s.random_runs } else { 1 };
                 let out = work.eval(&key, &route.name, head, random);
-                let cached = EvalReport::read(&out.join("report.json")).ok();
+                let recorded = work.report(&key, &route.name, head, random);
+                let cached = EvalReport::read(&recorded).ok();
                 let stale = match &cached {
                     None => Some("not flown yet".to_string()),
                     Some(r) => stale_reason(r, model.sha256(), &rsha, runs, random, s.start_seed),
@@ -708,7 +793,19 @@ pub fn run(
                         b.finish_and_clear();
                         r.route_sha256 = rsha.clone();
                         r.wall_s = t0.elapsed().as_secs_f64();
-                        r.write(&out.join("report.json"))?;
+                        // The plot goes into the records beside the report, which points
+                        // at it there.
+                        let plot = work.flights_plot(&key, &route.name, head, random);
+                        if let Some(from) = r.plot.take() {
+                            copy_into(&from, &plot)?;
+                            r.plot = Some(plot);
+                        } else if plot.exists() {
+                            std::fs::remove_file(&plot).map_err(|source| EvalError::Io {
+                                path: plot.clone(),
+                                source,
+                            })?;
+                        }
+                        r.write(&recorded)?;
                         inv.flown += 1;
                         r
                     }
@@ -739,6 +836,46 @@ pub fn run(
         invocation: inv,
         page: page_path.to_path_buf(),
     })
+}
+
+/// Whether the records settle `head` on `route` on their own: this work folder holds no
+/// model of it, the record's settings are `s`'s (but for routes and heads), its row holds the
+/// route as it is now, and both its evaluations are current for this route file, these
+/// settings and this code, flown by the same model.
+fn settled_by_records(
+    work: &Work,
+    record: &RunRecord,
+    s: &Settings,
+    key: &str,
+    route: &Route,
+    rsha: &str,
+    head: HeadKind,
+) -> bool {
+    if work.model(key, &route.name, head).exists() || !record.same_scope(s) {
+        return false;
+    }
+    let reports: Vec<EvalReport> = [false, true]
+        .into_iter()
+        .filter_map(|random| EvalReport::read(&work.report(key, &route.name, head, random)).ok())
+        .collect();
+    let [nominal, random] = reports.as_slice() else {
+        return false;
+    };
+    nominal.model_sha256 == random.model_sha256
+        && [(nominal, false, 1), (random, true, s.random_runs)]
+            .into_iter()
+            .all(|(r, rnd, runs)| {
+                stale_reason(r, &r.model_sha256, rsha, runs, rnd, s.start_seed).is_none()
+            })
+}
+
+/// Copies `from` to `to` whole ([`write_whole`]), making `to`'s folder.
+fn copy_into(from: &Path, to: &Path) -> Result<(), EvalError> {
+    let bytes = std::fs::read(from).map_err(|source| EvalError::Io {
+        path: from.to_path_buf(),
+        source,
+    })?;
+    write_whole(to, &bytes)
 }
 
 /// `crashed 1, completed 4` style counts of the outcomes that occurred.
@@ -887,7 +1024,7 @@ mod tests {
     #[test]
     fn a_fresh_route_is_generated_and_written() {
         let dir = tempfile::tempdir().expect("tmp");
-        let work = Work::new(dir.path());
+        let work = Work::new(dir.path(), dir.path().join("records"));
         let s = Settings {
             routes: vec![],
             ..Settings::default()

@@ -1,6 +1,7 @@
-//! The results page, written whole from a work folder: nothing on it is typed by hand.
+//! The results page, written whole from the records of `skylane reproduce`: nothing on it is
+//! typed by hand.
 //!
-//! For every configuration recorded in `WORK/runs/` (input size × backbone), in this order:
+//! For every configuration recorded in `RECORDS/runs/` (input size × backbone), in this order:
 //! the command and settings, the wall time, Table 1, Table 2 over every flight under the
 //! strict judge (completion with its 95 % interval, outcomes, MWMD/MCTD over all and over
 //! completed flights, MCTD median and 90th percentile, the paper's figures, the baselines),
@@ -9,10 +10,11 @@
 //! the code version (git commit) that flew each evaluation. An evaluation flown by other
 //! code than this binary's, or missing, is listed as such and left out of the tables.
 //!
-//! A work folder holds datasets and models (gigabytes) and does not travel; the page does. So
-//! a configuration the work folder has no record of keeps its section from the page being
-//! replaced, word for word under a note that says so: losing a work folder, or flying one
-//! configuration on another machine, never deletes another configuration's results.
+//! The records travel with the page (a work folder's datasets and models do not). A
+//! configuration with no record at all (flown before the records existed, or with records
+//! since lost) keeps its section from the page being replaced, word for word under a note
+//! that says so: losing records, or flying one configuration elsewhere, never deletes another
+//! configuration's results.
 
 use super::{fresh_route_name, outcome_counts, paper, stale_reason, RunRecord, Work};
 use crate::plot::{box_plot, BoxGroup, BoxPanel};
@@ -93,10 +95,11 @@ pub fn write(work: &Work, path: &Path) -> Result<(), EvalError> {
     let now = code_version();
     let _ = writeln!(
         s,
-        "Written whole by `skylane reproduce` from its work folder (`{}`), by the build of commit \
-         `{}`; do not edit it by hand — findings written by hand are in \
+        "Written whole by `skylane reproduce` from its records (`{}`: each configuration's \
+         settings and invocations, and every evaluation's report and flights plot), by the build \
+         of commit `{}`; do not edit it by hand — findings written by hand are in \
          [`findings.md`](findings.md) and quote only figures shown here.\n",
-        work.root().display(),
+        work.records().display(),
         now.git_commit
     );
     let _ = writeln!(
@@ -119,9 +122,9 @@ pub fn write(work: &Work, path: &Path) -> Result<(), EvalError> {
         skylane_core::params::TIME_LIMIT_FACTOR,
         skylane_core::params::TIME_LIMIT_SLACK_S,
     );
-    // The sections of the page being replaced, so that a configuration this work folder has
-    // no record of (flown on another machine, or in a work folder since lost) keeps its
-    // section as the invocation that flew it wrote it.
+    // The sections of the page being replaced, so that a configuration with no record (flown
+    // before the records existed, or with records since lost) keeps its section as the
+    // invocations that flew it wrote it.
     let earlier = match std::fs::read_to_string(path) {
         Ok(text) => page_sections(&text),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Vec::new(),
@@ -152,7 +155,7 @@ pub fn write(work: &Work, path: &Path) -> Result<(), EvalError> {
         body.push_str(&text);
     }
     if body.is_empty() {
-        let _ = writeln!(s, "Nothing has been run in this work folder yet.");
+        let _ = writeln!(s, "Nothing has been recorded in these records yet.");
     }
     s.push_str(&body);
     // Whole or not at all: the next page keeps its sections from this one.
@@ -273,8 +276,7 @@ fn section(s: &mut String, work: &Work, rec: &RunRecord, page_dir: &Path) -> Res
     for r in &rec.routes {
         for &head in &st.heads {
             for random in [false, true] {
-                let dir = work.eval(&rec.key, &r.name, head, random);
-                let report = EvalReport::read(&dir.join("report.json")).ok();
+                let report = EvalReport::read(&work.report(&rec.key, &r.name, head, random)).ok();
                 let runs = if random { st.random_runs } else { 1 };
                 let stale = match &report {
                     None => Some("not flown".to_string()),
@@ -533,10 +535,12 @@ fn section(s: &mut String, work: &Work, rec: &RunRecord, page_dir: &Path) -> Res
         "\n### Flights (Fig. 3 style: waypoints red, the model's flights blue, oracle green, dead reckoning grey)\n"
     );
     for c in &cells {
-        let Some(r) = current(c) else { continue };
-        let Some(plot) = &r.plot else { continue };
+        if current(c).is_none() {
+            continue;
+        }
+        let plot = work.flights_plot(&rec.key, &c.route, c.head, c.random);
         let name = format!("{}-{}-{}.png", c.route, c.head, start_word(c.random));
-        if std::fs::copy(plot, img_dir.join(&name)).is_ok() {
+        if std::fs::copy(&plot, img_dir.join(&name)).is_ok() {
             let _ = writeln!(s, "![{}]({img_rel}/{name})", name.trim_end_matches(".png"));
         }
     }
@@ -641,7 +645,7 @@ mod tests {
     #[test]
     fn the_settings_line_names_only_the_heads_of_the_configuration() {
         let dir = tempfile::tempdir().expect("tmp");
-        let work = Work::new(dir.path().join("work"));
+        let work = Work::new(dir.path().join("work"), dir.path().join("records"));
         let record = |heads: Vec<HeadKind>| {
             record(Settings {
                 heads,
@@ -670,7 +674,7 @@ mod tests {
     #[test]
     fn a_configuration_without_a_record_keeps_its_section_and_one_with_a_record_is_rewritten() {
         let dir = tempfile::tempdir().expect("tmp");
-        let work = Work::new(dir.path().join("work"));
+        let work = Work::new(dir.path().join("work"), dir.path().join("records"));
         let rec = RunRecord {
             key: "128x72-b".into(),
             ..record(Settings {
