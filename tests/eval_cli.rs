@@ -259,4 +259,29 @@ fn reproduce_reuses_only_evaluations_of_this_code() {
     assert!(text.contains("| eval-e2e-a | fcnn | random |"), "{text}");
     assert!(text.contains("eval-e2e-a-fcnn-nominal.png"), "{text}");
     assert!(!work.join("datasets").exists(), "nothing collected");
+
+    // Records flown on another backbone of the same id are refused, not mixed under this
+    // backbone's sha256 (and the record is left as it was).
+    let rec_file = std::fs::read_dir(records.join("runs"))
+        .expect("runs")
+        .flatten()
+        .next()
+        .expect("a record")
+        .path();
+    let mut rec: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&rec_file).expect("record")).expect("json");
+    rec["backbone_sha256"] = serde_json::json!("0".repeat(64));
+    let before = serde_json::to_vec(&rec).expect("json");
+    std::fs::write(&rec_file, &before).expect("write");
+    let refused = skylane().args(args).output().expect("run skylane");
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        !refused.status.success(),
+        "another backbone's records are refused"
+    );
+    assert!(
+        err.contains(&"0".repeat(64)) && err.contains("--records"),
+        "names the recorded backbone and a way out: {err}"
+    );
+    assert_eq!(std::fs::read(&rec_file).expect("record"), before);
 }

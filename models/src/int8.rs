@@ -819,6 +819,71 @@ pub fn verify_stored(store: &Store, b: &StoredBackbone, q: &Int8Weights) -> Resu
     Ok(())
 }
 
+/// Rebuilds the INT8 backbone a manifest records, on any machine: the weights' quantization
+/// is a function of the parent alone, and the manifest holds the calibrated activation
+/// scales and zero points, so the same file (the manifest's sha256) comes out without
+/// calibrating again (which may round differently on another CPU). Refuses, storing
+/// nothing, when the parent is not in `store`, the manifest's scales disagree with its
+/// digest, or the rebuilt file is not the manifest's sha256. Stores the file and the
+/// manifest; returns the stored backbone and whether `int8` now selects it.
+pub fn restore(store: &Store, m: &Int8Manifest) -> Result<(StoredBackbone, bool), ModelError> {
+    skylane_core::wire::check_version("INT8 manifest", m.format_version, INT8_MANIFEST_VERSION)?;
+    let refuse = |message: String| {
+        Err(ModelError::Invalid {
+            what: "INT8 manifest",
+            message,
+        })
+    };
+    let parent = store
+        .backbone(&m.parent_sha256)
+        .map_err(|e| ModelError::Invalid {
+            what: "INT8 manifest",
+            message: format!(
+                "its parent fp32 backbone {} ({}) is not in the store: {e}",
+                m.parent_sha256, m.parent_id
+            ),
+        })?;
+    if m.activation_scales.len() != m.activation_zero_points.len() {
+        return refuse(format!(
+            "{} activation scales but {} zero points",
+            m.activation_scales.len(),
+            m.activation_zero_points.len()
+        ));
+    }
+    let acts = m
+        .activation_scales
+        .iter()
+        .zip(&m.activation_zero_points)
+        .map(|(&scale, &zero_point)| ActQuant { scale, zero_point })
+        .collect();
+    let w = load_stored(&parent)?;
+    let q = Int8Weights::from_parent(&w, &parent.sha256, acts, m.activations)?;
+    if q.scales_digest() != m.scales_sha256 {
+        return refuse(format!(
+            "its activation scales have the digest {}, the manifest says {}",
+            q.scales_digest(),
+            m.scales_sha256
+        ));
+    }
+    let bytes = q.to_safetensors()?;
+    let sha = hex::encode(Sha256::digest(&bytes));
+    if sha != m.sha256 {
+        return refuse(format!(
+            "rebuilt from parent {} it is {sha}, not the manifest's {}",
+            parent.sha256, m.sha256
+        ));
+    }
+    let stored = store.put_backbone(&bytes)?;
+    write_manifest(&stored, m)?;
+    let selected = store
+        .default_backbone()
+        .is_ok_and(|d| d.sha256 == parent.sha256);
+    if selected {
+        store.set_int8(&stored.sha256)?;
+    }
+    Ok((stored, selected))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1006,6 +1071,39 @@ mod tests {
         let mean = cs.iter().sum::<f64>() / cs.len() as f64;
         assert!(mean >= COSINE_TOLERANCE, "{cs:?}");
         assert!(cs.iter().all(|c| *c >= COSINE_MIN_TOLERANCE), "{cs:?}");
+    }
+
+    /// A manifest carries the INT8 backbone to another store (machine): rebuilt from the
+    /// same parent and the recorded scales it is the same file, bit for bit; a manifest whose
+    /// scales were changed, or whose parent the store lacks, is refused and nothing stored.
+    #[test]
+    fn a_manifest_rebuilds_the_same_int8_backbone_in_another_store() {
+        let (dir, _store, parent, r) = tiny_int8([4, 4, 8, 8, 8], 64, 48);
+        let (_other_dir, other) = test_store();
+        let m = &r.manifest;
+        let missing = restore(&other, m).expect_err("no parent yet");
+        assert!(missing.to_string().contains(&parent.sha256), "{missing}");
+        let f = dir.path().join("tiny.safetensors");
+        assert_eq!(
+            other
+                .import_backbone(&f, true)
+                .expect("import")
+                .stored
+                .sha256,
+            parent.sha256
+        );
+        let mut changed = m.clone();
+        changed.activation_scales[2] *= 1.5;
+        let e = restore(&other, &changed).expect_err("changed scales");
+        assert!(e.to_string().contains("digest"), "{e}");
+        assert!(other.backbone(&m.sha256).is_err(), "nothing stored");
+        let (stored, _) = restore(&other, m).expect("restore");
+        assert_eq!(stored.sha256, r.stored.sha256);
+        assert_eq!(
+            std::fs::read(&stored.path).expect("rebuilt"),
+            std::fs::read(&r.stored.path).expect("original")
+        );
+        assert_eq!(read_manifest(&stored).expect("manifest"), *m);
     }
 
     /// The stored sha256 depends on the numbers and preprocessing only: calibrating again

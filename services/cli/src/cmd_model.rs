@@ -64,6 +64,14 @@ pub enum BackboneCmd {
         #[arg(long, default_value_t = 0)]
         threads: usize,
     },
+    /// Store the INT8 backbone a manifest records (`<sha256>.int8.json`, e.g. one that
+    /// `skylane reproduce` keeps in docs/results-records/backbones/), rebuilt from its fp32
+    /// parent and the recorded activation scales: the same file, bit for bit, on any machine,
+    /// without calibrating again. Refused unless it comes out as the manifest's sha256.
+    Restore {
+        /// The manifest (JSON).
+        manifest: PathBuf,
+    },
     /// List the store's backbones: sha256, precision, id, parent, which is the default.
     List,
 }
@@ -159,6 +167,27 @@ pub fn run_backbone(cmd: BackboneCmd) -> Result<()> {
                 m.scales_sha256
             );
             if r.selected_as_int8 {
+                println!("`--backbone int8` now selects it");
+            }
+            Ok(())
+        }
+        BackboneCmd::Restore { manifest } => {
+            let bytes = std::fs::read(&manifest)
+                .with_context(|| format!("reading {}", manifest.display()))?;
+            let m: skylane_models::int8::Int8Manifest = serde_json::from_slice(&bytes)
+                .with_context(|| format!("{} is not an INT8 manifest", manifest.display()))?;
+            let store = Store::from_env();
+            let (stored, selected) =
+                skylane_models::int8::restore(&store, &m).with_context(|| {
+                    format!("restoring the INT8 backbone of {}", manifest.display())
+                })?;
+            println!(
+                "restored {} ({} activations, calibrated on {} frames of {})",
+                m.id, m.activations, m.calibration.frames, m.calibration.route
+            );
+            println!("sha256  {}", stored.sha256);
+            println!("stored  {}", stored.path.display());
+            if selected {
                 println!("`--backbone int8` now selects it");
             }
             Ok(())

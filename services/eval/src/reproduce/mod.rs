@@ -16,6 +16,7 @@
 //! RECORDS/runs/<config>.json                      settings, command, invocations, wall time
 //! RECORDS/eval/<config>/<route>-<head>-<start>.json  the evaluation's report
 //! RECORDS/eval/<config>/<route>-<head>-<start>.png   its flights (Fig. 3 style)
+//! RECORDS/backbones/<sha256>.int8.json           an INT8 backbone's manifest (`skylane backbone restore`)
 //! ```
 //!
 //! The work folder (gigabytes) stays on the machine; the records (kilobytes: everything the
@@ -454,6 +455,12 @@ impl Work {
             .join(key)
             .join(format!("{}.png", cell_name(route, head, random)))
     }
+    /// The recorded manifest of an INT8 backbone the records were flown on.
+    pub fn backbone_manifest(&self, sha256: &str) -> PathBuf {
+        self.records
+            .join("backbones")
+            .join(format!("{sha256}.int8.json"))
+    }
     /// Where fresh routes are written.
     pub fn fresh_route(&self, name: &str) -> PathBuf {
         self.dir("routes").join(format!("{name}.toml"))
@@ -608,16 +615,46 @@ pub fn run(
     // The configuration's record: the latest settings and command; every invocation's work
     // and wall time is kept (also of earlier invocations with other settings, e.g. a part
     // of the routes), so the page's wall time is the whole cost of its figures.
-    let mut record = read_json::<RunRecord>(&work.run_record(&key)).unwrap_or(RunRecord {
-        key: key.clone(),
-        settings: s.clone(),
-        command: command.to_string(),
-        commands: Vec::new(),
-        backbone_id: backbone_id.clone(),
-        backbone_sha256: stored.sha256.clone(),
-        routes: Vec::new(),
-        invocations: Vec::new(),
-    });
+    // A record that is there but unreadable is refused, not replaced: it is the page's data.
+    let record_path = work.run_record(&key);
+    let mut record = if record_path.exists() {
+        read_json::<RunRecord>(&record_path)?
+    } else {
+        RunRecord {
+            key: key.clone(),
+            settings: s.clone(),
+            command: command.to_string(),
+            commands: Vec::new(),
+            backbone_id: backbone_id.clone(),
+            backbone_sha256: stored.sha256.clone(),
+            routes: Vec::new(),
+            invocations: Vec::new(),
+        }
+    };
+    // One configuration, one backbone: rows flown on another file of this id (an INT8
+    // backbone calibrated again, say) would be shown under this one's sha256.
+    if record.backbone_sha256 != stored.sha256 && !record.routes.is_empty() {
+        let kept = work.backbone_manifest(&record.backbone_sha256);
+        return Err(EvalError::Config(format!(
+            "the records of {key} ({}) were flown on backbone {}, but this store's `{}` is {}; \
+             restore that backbone{} or write other records (--records DIR)",
+            record_path.display(),
+            record.backbone_sha256,
+            s.backbone.as_deref().unwrap_or("default"),
+            stored.sha256,
+            if kept.is_file() {
+                format!(" (`skylane backbone restore {}`)", kept.display())
+            } else {
+                String::new()
+            }
+        )));
+    }
+    // An INT8 backbone travels with the records as its manifest, from which
+    // `skylane backbone restore` rebuilds the same file on another machine.
+    let manifest = skylane_models::int8::manifest_path(&stored);
+    if manifest.is_file() {
+        copy_into(&manifest, &work.backbone_manifest(&stored.sha256))?;
+    }
     let cell_count = routes.len() * s.heads.len();
     let mut cell = 0usize;
     for (route, fresh) in &routes {
