@@ -517,7 +517,9 @@ pub fn run(a: DemoArgs) -> Result<()> {
     };
     let trained = pipeline::train_dataset(&models, &req).context("training")?;
     // The rollout's other two models: B, poor (one epoch on two envelope paths), and C,
-    // good (trained like A with another seed).
+    // good: trained like A, on A's data from A's seed, for a fifth more epochs. Not another
+    // seed: how good a model of another seed flies is a draw (on one machine such a C
+    // crashed on a canary start that A flies), and the demo shows the gate, not the draw.
     let rollout_models = if a.rollout {
         let mut poor_cfg = skylane_sim::collect::CollectConfig::new(work.join("dataset-poor.mcap"));
         poor_cfg.aux_paths = 1;
@@ -539,8 +541,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
         let good = pipeline::TrainRequest {
             out: work.join("model-c-good"),
             train: skylane_models::train::TrainConfig {
-                epochs: a.epochs,
-                seed: skylane_models::train::TrainConfig::default().seed + 1,
+                epochs: good_model_epochs(a.epochs),
                 progress: false,
                 ..Default::default()
             },
@@ -846,4 +847,10 @@ pub fn run(a: DemoArgs) -> Result<()> {
     let _ = rt.block_on(async { session.close().await });
     sup.stop_all_blocking(Signal::SIGTERM, Duration::from_secs(5));
     Ok(())
+}
+
+/// Epochs of the rollout's good model C: a fifth more than model A's (at least one more), so
+/// that it is another model that flies like A.
+fn good_model_epochs(a: usize) -> usize {
+    a + (a / 5).max(1)
 }

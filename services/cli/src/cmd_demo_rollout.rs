@@ -4,7 +4,7 @@
 //! route again and again. Once every drone has flown A, model B — valid, signed, but poor
 //! (one epoch on two envelope paths) — goes out as a canary on one drone: the registry's
 //! rollout controller rolls it back on its first failed flight, and the other drones never
-//! load it. Then model C — trained like A, another seed — goes out as a canary on half the
+//! load it. Then model C — trained like A, a fifth more epochs — goes out as a canary on half the
 //! drones and, after the gate's completed flights, is promoted: every drone flies it. Each
 //! decision is printed as it is taken (the version, promoted or rolled back, the reason,
 //! the figures it used); the run ends with the fleet report (which version every flight
@@ -382,7 +382,7 @@ pub fn fly(
                     let (v, chosen) =
                         publish_canary(p, p.good, CanarySpec::Percent(50.0), rt, session)?;
                     println!(
-                        "  publishing model C (trained like A, another seed) as canary v{v} on 50% of the drones: {}",
+                        "  publishing model C (trained like A, a fifth more epochs) as canary v{v} on 50% of the drones: {}",
                         chosen.join(", ")
                     );
                     summary.canary_drones.insert(v, chosen);
