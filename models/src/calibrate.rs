@@ -22,7 +22,7 @@ use crate::backbone::{
 };
 use crate::error::ModelError;
 use crate::int8::{
-    write_manifest, ActQuant, ActivationType, CalibrationRecord, Int8Manifest, Int8Weights,
+    store_int8, ActQuant, ActivationType, CalibrationRecord, Int8Manifest, Int8Weights,
     INT8_MANIFEST_VERSION, WEIGHT_SCHEME,
 };
 use crate::store::{load_stored, Store, StoredBackbone};
@@ -479,10 +479,10 @@ pub fn quantize(
     bar.finish_and_clear();
     let acts = cal.finish(req.method, req.activations)?;
     let q = Int8Weights::from_parent(&w, &parent.sha256, acts, req.activations)?;
-    let stored = store.put_backbone(&q.to_safetensors()?)?;
+    let bytes = q.to_safetensors()?;
     let manifest = Int8Manifest {
         format_version: INT8_MANIFEST_VERSION,
-        sha256: stored.sha256.clone(),
+        sha256: crate::weights::sha256_hex(&bytes),
         id: q.meta.id.clone(),
         parent_sha256: parent.sha256.clone(),
         parent_id: w.meta.id.clone(),
@@ -507,13 +507,7 @@ pub fn quantize(
             .duration_since(std::time::UNIX_EPOCH)
             .map_or(0, |d| d.as_secs()),
     };
-    write_manifest(&stored, &manifest)?;
-    let selected_as_int8 = store
-        .default_backbone()
-        .is_ok_and(|d| d.sha256 == parent.sha256);
-    if selected_as_int8 {
-        store.set_int8(&stored.sha256)?;
-    }
+    let (stored, selected_as_int8) = store_int8(store, &bytes, &manifest)?;
     tracing::info!(sha256 = %stored.sha256, id = %q.meta.id, parent = %parent.sha256,
         frames = cal.frames(), method = %req.method, "INT8 backbone stored");
     Ok(QuantizeReport {

@@ -716,20 +716,43 @@ pub fn write_manifest(b: &StoredBackbone, m: &Int8Manifest) -> Result<(), ModelE
 
 /// Reads the manifest of stored backbone `b`.
 pub fn read_manifest(b: &StoredBackbone) -> Result<Int8Manifest, ModelError> {
-    let p = manifest_path(b);
-    let bytes = std::fs::read(&p).map_err(|e| ModelError::Manifest {
-        path: p.clone(),
+    read_manifest_file(&manifest_path(b))
+}
+
+/// Reads an INT8 manifest from a file (one in the store, or one kept elsewhere for
+/// [`restore`]), refusing an unreadable file, bad JSON or another format version.
+pub fn read_manifest_file(p: &Path) -> Result<Int8Manifest, ModelError> {
+    let bytes = std::fs::read(p).map_err(|e| ModelError::Manifest {
+        path: p.to_path_buf(),
         message: format!(
             "cannot read the INT8 backbone's manifest ({e}); an INT8 backbone is stored with the \
              record of its calibration"
         ),
     })?;
     let m: Int8Manifest = serde_json::from_slice(&bytes).map_err(|e| ModelError::Manifest {
-        path: p.clone(),
+        path: p.to_path_buf(),
         message: e.to_string(),
     })?;
     skylane_core::wire::check_version("INT8 manifest", m.format_version, INT8_MANIFEST_VERSION)?;
     Ok(m)
+}
+
+/// Stores an INT8 backbone's file and manifest and, when its parent is the store's default
+/// backbone, makes it the one `int8` selects; returns the stored backbone and whether it is.
+pub fn store_int8(
+    store: &Store,
+    bytes: &[u8],
+    m: &Int8Manifest,
+) -> Result<(StoredBackbone, bool), ModelError> {
+    let stored = store.put_backbone(bytes)?;
+    write_manifest(&stored, m)?;
+    let selected = store
+        .default_backbone()
+        .is_ok_and(|d| d.sha256 == m.parent_sha256);
+    if selected {
+        store.set_int8(&stored.sha256)?;
+    }
+    Ok((stored, selected))
 }
 
 /// Checks a loaded INT8 backbone `q` (stored as `b`, whose sha256 [`crate::store::load_net`]
@@ -827,7 +850,6 @@ pub fn verify_stored(store: &Store, b: &StoredBackbone, q: &Int8Weights) -> Resu
 /// digest, or the rebuilt file is not the manifest's sha256. Stores the file and the
 /// manifest; returns the stored backbone and whether `int8` now selects it.
 pub fn restore(store: &Store, m: &Int8Manifest) -> Result<(StoredBackbone, bool), ModelError> {
-    skylane_core::wire::check_version("INT8 manifest", m.format_version, INT8_MANIFEST_VERSION)?;
     let refuse = |message: String| {
         Err(ModelError::Invalid {
             what: "INT8 manifest",
@@ -866,22 +888,14 @@ pub fn restore(store: &Store, m: &Int8Manifest) -> Result<(StoredBackbone, bool)
         ));
     }
     let bytes = q.to_safetensors()?;
-    let sha = hex::encode(Sha256::digest(&bytes));
+    let sha = crate::weights::sha256_hex(&bytes);
     if sha != m.sha256 {
         return refuse(format!(
             "rebuilt from parent {} it is {sha}, not the manifest's {}",
             parent.sha256, m.sha256
         ));
     }
-    let stored = store.put_backbone(&bytes)?;
-    write_manifest(&stored, m)?;
-    let selected = store
-        .default_backbone()
-        .is_ok_and(|d| d.sha256 == parent.sha256);
-    if selected {
-        store.set_int8(&stored.sha256)?;
-    }
-    Ok((stored, selected))
+    store_int8(store, &bytes, m)
 }
 
 #[cfg(test)]

@@ -172,10 +172,7 @@ pub fn run_backbone(cmd: BackboneCmd) -> Result<()> {
             Ok(())
         }
         BackboneCmd::Restore { manifest } => {
-            let bytes = std::fs::read(&manifest)
-                .with_context(|| format!("reading {}", manifest.display()))?;
-            let m: skylane_models::int8::Int8Manifest = serde_json::from_slice(&bytes)
-                .with_context(|| format!("{} is not an INT8 manifest", manifest.display()))?;
+            let m = skylane_models::int8::read_manifest_file(&manifest)?;
             let store = Store::from_env();
             let (stored, selected) =
                 skylane_models::int8::restore(&store, &m).with_context(|| {

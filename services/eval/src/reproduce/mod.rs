@@ -443,17 +443,24 @@ impl Work {
     }
     /// The recorded report of a route, head and start in a configuration.
     pub fn report(&self, key: &str, route: &str, head: HeadKind, random: bool) -> PathBuf {
-        self.records
-            .join("eval")
-            .join(key)
-            .join(format!("{}.json", cell_name(route, head, random)))
+        self.recorded_cell(key, route, head, random, "json")
     }
     /// The recorded flights plot of a route, head and start in a configuration.
     pub fn flights_plot(&self, key: &str, route: &str, head: HeadKind, random: bool) -> PathBuf {
+        self.recorded_cell(key, route, head, random, "png")
+    }
+    fn recorded_cell(
+        &self,
+        key: &str,
+        route: &str,
+        head: HeadKind,
+        random: bool,
+        ext: &str,
+    ) -> PathBuf {
         self.records
             .join("eval")
             .join(key)
-            .join(format!("{}.png", cell_name(route, head, random)))
+            .join(format!("{}.{ext}", cell_name(route, head, random)))
     }
     /// The recorded manifest of an INT8 backbone the records were flown on.
     pub fn backbone_manifest(&self, sha256: &str) -> PathBuf {
