@@ -373,20 +373,36 @@ pub fn fly(
                     phase = Phase::Poor { version: v };
                 }
             }
-            (Phase::Poor { version }, _, Some(st)) => {
+            (Phase::Poor { version }, Some(rep), Some(st)) => {
                 if let Some(d) = st.decisions.iter().find(|d| d.candidate_version == version) {
                     if d.decision == DecisionKind::Promoted {
                         summary.stopped_because =
                             Some(format!("the poor model B (v{version}) was promoted"));
                     }
-                    let (v, chosen) =
-                        publish_canary(p, p.good, CanarySpec::Percent(50.0), rt, session)?;
-                    println!(
-                        "  publishing model C (trained like A, a fifth more epochs) as canary v{v} on 50% of the drones: {}",
-                        chosen.join(", ")
-                    );
-                    summary.canary_drones.insert(v, chosen);
-                    phase = Phase::Good { version: v };
+                    // After a rollback, B's canary drones first complete a flight on the
+                    // version it published: the next canary must not overtake it.
+                    let back_on_stable = d.decision != DecisionKind::RolledBack
+                        || summary.canary_drones.get(&version).is_none_or(|ds| {
+                            ds.iter().all(|drone| {
+                                rep.flights.iter().any(|f| {
+                                    &f.drone_id == drone
+                                        && ended(f)
+                                        && f.outcome.as_deref() == Some("completed")
+                                        && f.models.first().and_then(|m| m.version)
+                                            == d.applied_version
+                                })
+                            })
+                        });
+                    if back_on_stable {
+                        let (v, chosen) =
+                            publish_canary(p, p.good, CanarySpec::Percent(50.0), rt, session)?;
+                        println!(
+                            "  publishing model C (trained like A, a fifth more epochs) as canary v{v} on 50% of the drones: {}",
+                            chosen.join(", ")
+                        );
+                        summary.canary_drones.insert(v, chosen);
+                        phase = Phase::Good { version: v };
+                    }
                 }
             }
             (Phase::Good { version }, _, Some(st)) => {
