@@ -9,8 +9,9 @@
 //!   in failsafe within its timeout and flies on when a new inference process starts; under
 //!   `skylane drone` its supervisor starts that new process, and the flight completes), the
 //!   controller killed (the inference waits without spinning a core and serves the next
-//!   controller), frames of the wrong size or pixel format (refused, the service goes on),
-//!   a model that fails to load (a clear error naming the file).
+//!   controller), `skylane drone` itself killed with SIGKILL (its inference and controller
+//!   end too, not left running orphaned), frames of the wrong size or pixel format (refused,
+//!   the service goes on), a model that fails to load (a clear error naming the file).
 
 mod drone_common;
 
@@ -335,48 +336,11 @@ fn skylane_drone_restarts_a_killed_inference_and_the_flight_completes() {
     let id = unique_id("restart");
     let log = d.join("flight.mcap");
     let err = d.join("drone.log");
-    let drone = skylane()
-        .args(["drone", "--id", &id, "--route"])
-        .arg(&f.route)
-        .arg("--model")
-        .arg(&f.model)
-        .args([
-            "--clock",
-            "real-time",
-            "--no-telemetry",
-            "--command-timeout-ms",
-            "500",
-        ])
-        .args([
-            "--width",
-            &W.to_string(),
-            "--height",
-            &H.to_string(),
-            "--image-every",
-            "0",
-        ])
-        .arg("--log")
-        .arg(&log)
-        .env("SKYLANE_FLEET_CONFIG", "/nonexistent/fleet.toml")
-        .env("SKYLANE_LOG", "info")
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(std::fs::File::create(&err).expect("stderr file"))
-        .spawn()
-        .expect("skylane drone");
+    let drone = skylane_drone(f, &id, &log, &err);
     // Once it flies on its model: SIGKILL the inference (its pid from the drone's line).
     wait_for_line(&err, "inference serving", Duration::from_secs(120));
     std::thread::sleep(Duration::from_secs(2));
-    let pid = std::fs::read_to_string(&err)
-        .unwrap_or_default()
-        .lines()
-        .find_map(|l| {
-            l.split("inference pid ")
-                .nth(1)
-                .and_then(|r| r.split(',').next())
-                .and_then(|p| p.trim().parse::<i32>().ok())
-        })
-        .expect("the drone names its inference's pid");
+    let pid = named_pid(&err, "inference pid ");
     nix::sys::signal::kill(
         nix::unistd::Pid::from_raw(pid),
         nix::sys::signal::Signal::SIGKILL,
@@ -410,6 +374,99 @@ fn skylane_drone_restarts_a_killed_inference_and_the_flight_completes() {
     assert!(
         !states.contains(&FlightState::Landing),
         "back before the failsafe landing: {states:?}"
+    );
+}
+
+/// `skylane drone` on the fixture's route and model, real-time, no telemetry, its stderr in
+/// `err` (at info, so it names its processes' pids).
+fn skylane_drone(f: &Fixture, id: &str, log: &Path, err: &Path) -> Child {
+    skylane()
+        .args(["drone", "--id", id, "--route"])
+        .arg(&f.route)
+        .arg("--model")
+        .arg(&f.model)
+        .args([
+            "--clock",
+            "real-time",
+            "--no-telemetry",
+            "--command-timeout-ms",
+            "500",
+        ])
+        .args([
+            "--width",
+            &W.to_string(),
+            "--height",
+            &H.to_string(),
+            "--image-every",
+            "0",
+        ])
+        .arg("--log")
+        .arg(log)
+        .env("SKYLANE_FLEET_CONFIG", "/nonexistent/fleet.toml")
+        .env("SKYLANE_LOG", "info")
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(std::fs::File::create(err).expect("stderr file"))
+        .spawn()
+        .expect("skylane drone")
+}
+
+/// The pid the drone's line `drone: inference pid I, controller pid C, ...` gives after
+/// `what` (`"inference pid "` or `"controller pid "`).
+fn named_pid(err: &Path, what: &str) -> i32 {
+    std::fs::read_to_string(err)
+        .unwrap_or_default()
+        .lines()
+        .find_map(|l| {
+            l.split(what)
+                .nth(1)
+                .and_then(|r| r.split(',').next())
+                .and_then(|p| p.trim().parse::<i32>().ok())
+        })
+        .unwrap_or_else(|| panic!("the drone names its {what}"))
+}
+
+/// Whether `pid` still runs (a zombie waiting for its reaper has ended).
+fn running(pid: i32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .ok()
+        .and_then(|s| {
+            // `pid (comm) state ...`: the state follows the last ')'.
+            s.rsplit_once(')')
+                .and_then(|(_, rest)| rest.split_whitespace().next().map(str::to_string))
+        })
+        .is_some_and(|state| state != "Z" && state != "X")
+}
+
+#[test]
+fn a_drone_killed_with_sigkill_takes_its_inference_and_controller_with_it() {
+    let _cores = own_the_cores();
+    let f = fixture();
+    let d = test_dir("drone-sigkill");
+    let id = unique_id("sigkill");
+    let err = d.join("drone.log");
+    let mut drone = skylane_drone(f, &id, &d.join("flight.mcap"), &err);
+    wait_for_line(&err, "inference serving", Duration::from_secs(120));
+    let inf = named_pid(&err, "inference pid ");
+    let ctl = named_pid(&err, "controller pid ");
+    assert!(running(inf) && running(ctl), "both run before the kill");
+    // SIGKILL: the drone cannot stop them itself.
+    drone.kill().expect("SIGKILL the drone");
+    let _ = drone.wait();
+    let t0 = Instant::now();
+    while (running(inf) || running(ctl)) && t0.elapsed() < Duration::from_secs(20) {
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let left: Vec<i32> = [inf, ctl].into_iter().filter(|p| running(*p)).collect();
+    for p in &left {
+        let _ = nix::sys::signal::kill(
+            nix::unistd::Pid::from_raw(*p),
+            nix::sys::signal::Signal::SIGKILL,
+        );
+    }
+    assert!(
+        left.is_empty(),
+        "still running 20 s after their drone was killed: {left:?} (inference {inf}, controller {ctl})"
     );
 }
 

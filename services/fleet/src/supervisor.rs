@@ -9,7 +9,8 @@
 //! supervisor polls its children every [`crate::defaults::POLL_PERIOD`] (no threads, no
 //! signal handlers of its own) and reports what happened as [`Event`]s; [`Supervisor::stop`]
 //! and [`Supervisor::stop_all`] send a signal, wait a grace period, then kill. Dropping the
-//! supervisor stops every child.
+//! supervisor stops every child, and a supervisor killed outright takes its children with it:
+//! each gets `SIGTERM` from the kernel when the process that started it dies.
 
 use crate::defaults::{POLL_PERIOD, RESTART_INITIAL, RESTART_MAX, RESTART_RESET_AFTER};
 use nix::sys::signal::Signal;
@@ -192,6 +193,7 @@ impl ProcessSpec {
             .stdin(Stdio::null())
             .stdout(self.stdout.stdio()?)
             .stderr(self.stderr.stdio()?);
+        die_with_parent(&mut c);
         c.spawn().map_err(|source| SupervisorError::Spawn {
             name: self.name.clone(),
             program: self.program.clone(),
@@ -254,6 +256,30 @@ struct Supervised {
     next_start: Option<Instant>,
     last_status: Option<ExitStatus>,
     wanted: bool,
+}
+
+/// Makes the child get `SIGTERM` when the process starting it dies, however it dies: a
+/// drone killed with `SIGKILL` cannot stop its inference, so the kernel does.
+///
+/// The signal follows the thread that forked the child; the supervisor's threads are the
+/// main thread or a runtime's workers, which live as long as the process. A parent that
+/// died before the child asked for the signal is caught by the parent-pid check.
+#[allow(unsafe_code)]
+fn die_with_parent(c: &mut Command) {
+    use std::os::unix::process::CommandExt;
+    let parent = nix::unistd::getpid();
+    // SAFETY: the closure runs in the forked child before exec and calls only prctl(2) and
+    // getppid(2), both async-signal-safe; it allocates nothing and takes no lock.
+    unsafe {
+        c.pre_exec(move || {
+            nix::sys::prctl::set_pdeathsig(Signal::SIGTERM)?;
+            if nix::unistd::getppid() != parent {
+                // The supervisor died while starting this child: do not run orphaned.
+                return Err(nix::errno::Errno::ESRCH.into());
+            }
+            Ok(())
+        });
+    }
 }
 
 fn kill(child: &Child, sig: Signal) {
