@@ -3,8 +3,9 @@
 //! where installed — with certificates from `skylane certs init`, and every service a real
 //! process connecting through it over mutual TLS:
 //! - each identity does its job: the registry serves, a drone's follower installs the
-//!   model, stand-in drones' telemetry reaches the telemetry service, an operator gets the
-//!   report;
+//!   model, stand-in drones' telemetry reaches the telemetry service (drone-2's over a link
+//!   that loses two samples, which the telemetry service asks drone-2 for again and gets),
+//!   an operator gets the report;
 //! - nothing else goes: no certificate, a plain TCP link, or a certificate of another CA
 //!   does not connect; with drone-1's certificate, a put on drone-2's telemetry key, a
 //!   manifest announcement, answers to artifact, manifest and report queries, another
@@ -151,16 +152,38 @@ fn scenario(zenohd: Option<&Path>) {
     let v = follower.next_json(WAIT, |v| v["event"] == "installed");
     assert_eq!(v["sha256"], sha.as_str());
 
-    // Stand-in drones' telemetry gets through.
-    let (mut d1, mut d2) = (
-        stand_in(&routes, &router, &certs, "drone-1")
-            .spawn()
-            .expect("d1"),
-        stand_in(&routes, &router, &certs, "drone-2")
-            .spawn()
-            .expect("d2"),
+    // Stand-in drones' telemetry gets through; what drone-2's link lost the telemetry
+    // service asks drone-2 for, through the router, and gets.
+    let d1 = stand_in(&routes, &router, &certs, "drone-1")
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .expect("d1");
+    let d2 = stand_in(&routes, &router, &certs, "drone-2")
+        .args(["--lose", "5", "--lose", "17"])
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .expect("d2");
+    let sim = |c: std::process::Child| {
+        let o = c.wait_with_output().expect("stand-in");
+        assert!(o.status.success(), "stand-in failed");
+        let last = String::from_utf8_lossy(&o.stdout)
+            .lines()
+            .last()
+            .unwrap_or("{}")
+            .to_string();
+        serde_json::from_str::<serde_json::Value>(&last).expect("stand-in json")
+    };
+    let (s1, s2) = (sim(d1), sim(d2));
+    assert_eq!(
+        (&s1["published"], &s1["resent"]),
+        (&40.into(), &0.into()),
+        "{s1}"
     );
-    assert!(d1.wait().expect("d1").success() && d2.wait().expect("d2").success());
+    assert_eq!(
+        (&s2["published"], &s2["resent"]),
+        (&38.into(), &2.into()),
+        "{s2}"
+    );
 
     // No certificate, plain TCP, another CA: no link at all.
     let ca_only = t.join("ca-only.json5");
@@ -336,6 +359,8 @@ fn scenario(zenohd: Option<&Path>) {
     for f in flights {
         assert_eq!(f["samples"], 40, "{f}");
         assert_eq!(f["missing_count"], 0, "{f}");
+        let late = if f["drone_id"] == "drone-2" { 2 } else { 0 };
+        assert_eq!(f["late"], late, "{f}");
     }
     let drones: Vec<&str> = r["drones"]
         .as_array()

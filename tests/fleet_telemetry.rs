@@ -123,6 +123,7 @@ fn metrics_gaps_restart_and_report() {
         finish: true,
         model: None,
         wait_for_subscriber: None,
+        lose: Vec::new(),
     };
     let flights = rep["flights"].as_array().expect("flights");
     assert_eq!(flights.len(), 2, "{text}");

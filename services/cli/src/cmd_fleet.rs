@@ -845,6 +845,7 @@ mod bench {
             finish: false,
             model: None,
             wait_for_subscriber: None,
+            lose: Vec::new(),
         };
         let mut payloads = Vec::new();
         for seq in 0..spec.end_seq {

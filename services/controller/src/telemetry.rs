@@ -11,6 +11,18 @@
 //! the buffer is full the oldest sample is dropped and counted; the ground sees the gap in
 //! `seq` (sequence numbers have no gaps at the sender), never a silent absence.
 //!
+//! ## What the ground missed, put again
+//! Zenoh is reliable hop by hop only: a sample the router took and then lost (its routes
+//! being recomputed while other sessions come and go) is lost although the drone saw it
+//! put. So a sample that was sent is kept a while longer ([`RESEND_WINDOW`] samples), and
+//! the sender subscribes to its own `keys::telemetry_resend`: when the telemetry service
+//! sees a gap in a flight's sequence numbers it asks for the missing ones
+//! ([`ResendRequest`]), and the sender queues again what it still holds, behind the
+//! samples waiting (at most [`MAX_RESEND_SAMPLES`] per request, and never past the
+//! buffer's capacity: fresh samples come first). Only the telemetry service may put on
+//! that key (the router's access control); a request that does not parse is logged and
+//! ignored.
+//!
 //! ## QoS
 //! Zenoh's default congestion control for data is `Drop`: when the transmission queue of a
 //! slow link is full, Zenoh drops the message (large ones first). Telemetry uses
@@ -36,7 +48,7 @@
 //! background for ever (`fleet-config/zenoh/drone.json5`).
 
 use skylane_core::keys;
-use skylane_core::wire::TelemetrySample;
+use skylane_core::wire::{ResendRequest, TelemetrySample, MAX_RESEND_SAMPLES};
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
@@ -46,6 +58,9 @@ use zenoh::Wait;
 
 /// Default capacity of the telemetry buffer, samples: 2,000 s of flight at 4 steps/s.
 pub const DEFAULT_BUFFER_CAPACITY: usize = 8_000;
+/// Samples kept after they were sent, for the ground's resend requests: 600 s of flight at
+/// 4 steps/s (a sample is well under 1 KiB).
+pub const RESEND_WINDOW: usize = 2_400;
 /// Default ground endpoint the drone connects to (no config file, no endpoint given).
 pub const DEFAULT_CONNECT: &str = "tcp/127.0.0.1:7447";
 /// Wait between two attempts to open the Zenoh session.
@@ -91,17 +106,78 @@ pub struct TelemetryStats {
     pub matched: bool,
     /// Camera thumbnails handed to Zenoh.
     pub thumbnails_sent: u64,
+    /// Samples queued again because the ground asked for them (not counted in `sent`).
+    pub resent: u64,
+}
+
+/// One sample waiting to be put.
+#[derive(Debug, Clone)]
+struct Queued {
+    /// The link's own number, to recognise the buffer's front after a put.
+    id: u64,
+    /// Its flight and sequence number; `None` for a sample put again on request (already
+    /// kept in the sent window).
+    origin: Option<(String, u64)>,
+    body: Vec<u8>,
 }
 
 #[derive(Debug)]
 struct Inner {
-    queue: VecDeque<(u64, Vec<u8>)>,
+    queue: VecDeque<Queued>,
+    /// Samples sent, newest last, at most [`RESEND_WINDOW`]: (flight, seq, body).
+    sent: VecDeque<(String, u64, Vec<u8>)>,
     next_id: u64,
     capacity: usize,
     stats: TelemetryStats,
     closing: Option<Instant>,
     /// The newest camera thumbnail not yet sent (only the newest matters).
     thumbnail: Option<Vec<u8>>,
+}
+
+impl Inner {
+    /// A sample was put: out of the buffer (if still at its front), into the sent window.
+    fn sent_front(&mut self, id: u64) {
+        // The sample may have been dropped (buffer full) while it was being put.
+        if self.queue.front().is_none_or(|q| q.id != id) {
+            return;
+        }
+        let Some(q) = self.queue.pop_front() else {
+            return;
+        };
+        if let Some((flight, seq)) = q.origin {
+            self.stats.sent += 1;
+            if self.sent.len() >= RESEND_WINDOW {
+                self.sent.pop_front();
+            }
+            self.sent.push_back((flight, seq, q.body));
+        }
+    }
+
+    /// Queues again the sent samples `req` asks for (within [`MAX_RESEND_SAMPLES`] and the
+    /// buffer's free room); returns how many.
+    fn resend(&mut self, req: &ResendRequest) -> u64 {
+        let room = self.capacity.saturating_sub(self.queue.len()) as u64;
+        let limit = room.min(MAX_RESEND_SAMPLES);
+        let again: Vec<Vec<u8>> = self
+            .sent
+            .iter()
+            .filter(|(f, seq, _)| *f == req.flight_id && req.wants(*seq))
+            .take(limit as usize)
+            .map(|(_, _, b)| b.clone())
+            .collect();
+        let n = again.len() as u64;
+        for body in again {
+            let id = self.next_id;
+            self.next_id += 1;
+            self.queue.push_back(Queued {
+                id,
+                origin: None,
+                body,
+            });
+        }
+        self.stats.resent += n;
+        n
+    }
 }
 
 #[derive(Debug)]
@@ -160,6 +236,7 @@ impl TelemetryLink {
         let shared = Arc::new(Shared {
             inner: Mutex::new(Inner {
                 queue: VecDeque::new(),
+                sent: VecDeque::new(),
                 next_id: 0,
                 capacity: cfg.buffer_capacity.max(1),
                 stats: TelemetryStats::default(),
@@ -195,12 +272,18 @@ impl TelemetryLink {
         };
         let mut g = self.shared.lock();
         if g.queue.len() >= g.capacity {
-            g.queue.pop_front();
-            g.stats.dropped += 1;
+            // A sample put again on request was already delivered once: not a loss.
+            if g.queue.pop_front().is_some_and(|q| q.origin.is_some()) {
+                g.stats.dropped += 1;
+            }
         }
         let id = g.next_id;
         g.next_id += 1;
-        g.queue.push_back((id, body));
+        g.queue.push_back(Queued {
+            id,
+            origin: Some((sample.flight_id.clone(), sample.seq)),
+            body,
+        });
         drop(g);
         self.shared.notify();
     }
@@ -330,6 +413,25 @@ fn sender(shared: &Arc<Shared>, drone_id: &str, cfg: &TelemetryConfig) {
         .wait()
         .map_err(|e| tracing::warn!(error = %e, "matching listener not declared"))
         .ok();
+    let s3 = shared.clone();
+    let _resend = session
+        .declare_subscriber(keys::telemetry_resend(drone_id))
+        .callback(move |sample| {
+            let payload = sample.payload().to_bytes();
+            match ResendRequest::parse(&payload) {
+                Ok(req) => {
+                    let n = s3.lock().resend(&req);
+                    tracing::info!(flight = %req.flight_id, samples = n, "telemetry: the ground asked for missing samples");
+                    if n > 0 {
+                        s3.notify();
+                    }
+                }
+                Err(e) => tracing::warn!("telemetry: resend request ignored: {e}"),
+            }
+        })
+        .wait()
+        .map_err(|e| tracing::warn!(error = %e, "resend subscriber not declared"))
+        .ok();
     tracing::info!(%key, "telemetry link up");
     loop {
         // Look at the buffer under the lock; do everything else without it.
@@ -351,15 +453,8 @@ fn sender(shared: &Arc<Shared>, drone_id: &str, cfg: &TelemetryConfig) {
         }
         let matched = shared.matched.load(Ordering::Relaxed);
         match front {
-            Some((id, body)) if matched => match publisher.put(body).wait() {
-                Ok(()) => {
-                    let mut g = shared.lock();
-                    // The sample may have been dropped (buffer full) while it was being put.
-                    if g.queue.front().is_some_and(|(f, _)| *f == id) {
-                        g.queue.pop_front();
-                    }
-                    g.stats.sent += 1;
-                }
+            Some(q) if matched => match publisher.put(q.body).wait() {
+                Ok(()) => shared.lock().sent_front(q.id),
                 Err(e) => {
                     tracing::warn!(error = %e, "telemetry put failed; keeping the sample");
                     let g = shared.lock();
@@ -416,6 +511,134 @@ mod tests {
             state: skylane_core::wire::FlightState::Flying,
             outcome: None,
         }
+    }
+
+    #[test]
+    fn the_window_keeps_what_was_sent_and_resends_only_what_is_asked() {
+        let mut g = Inner {
+            queue: VecDeque::new(),
+            sent: VecDeque::new(),
+            next_id: 0,
+            capacity: 4,
+            stats: TelemetryStats::default(),
+            closing: None,
+            thumbnail: None,
+        };
+        for seq in 0..(RESEND_WINDOW as u64 + 3) {
+            g.queue.push_back(Queued {
+                id: seq,
+                origin: Some(("f".into(), seq)),
+                body: seq.to_string().into_bytes(),
+            });
+            g.sent_front(seq);
+        }
+        g.next_id = RESEND_WINDOW as u64 + 3;
+        assert_eq!(g.sent.len(), RESEND_WINDOW, "the window is bounded");
+        assert_eq!(g.stats.sent, RESEND_WINDOW as u64 + 3);
+        let ask = |flight: &str, ranges: Vec<[u64; 2]>| ResendRequest {
+            format_version: skylane_core::wire::RESEND_VERSION,
+            flight_id: flight.into(),
+            ranges,
+        };
+        // The oldest left the window; another flight's numbers are not this one's.
+        assert_eq!(g.resend(&ask("f", vec![[0, 3]])), 0);
+        assert_eq!(g.resend(&ask("g", vec![[10, 20]])), 0);
+        assert_eq!(g.resend(&ask("f", vec![[10, 12], [20, 21]])), 3);
+        let again: Vec<&[u8]> = g.queue.iter().map(|q| q.body.as_slice()).collect();
+        assert_eq!(again, [b"10".as_slice(), b"11", b"20"]);
+        // Never past the buffer's room; resent samples sent are not counted as sent again,
+        // nor kept twice.
+        assert_eq!(g.resend(&ask("f", vec![[30, 40]])), 1);
+        assert_eq!(g.stats.resent, 4);
+        while let Some(id) = g.queue.front().map(|q| q.id) {
+            g.sent_front(id);
+        }
+        assert_eq!(g.stats.sent, RESEND_WINDOW as u64 + 3);
+        assert_eq!(g.sent.len(), RESEND_WINDOW);
+    }
+
+    #[test]
+    fn a_resend_request_over_zenoh_brings_the_samples_again() {
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .and_then(|l| l.local_addr())
+            .expect("free port")
+            .port();
+        let endpoint = format!("tcp/127.0.0.1:{port}");
+        let ground = zenoh::open(
+            skylane_zenoh::ZenohSettings {
+                listen: vec![endpoint.clone()],
+                ..Default::default()
+            }
+            .build()
+            .expect("config"),
+        )
+        .wait()
+        .expect("ground session");
+        let (tx, rx) = std::sync::mpsc::channel::<u64>();
+        let _sub = ground
+            .declare_subscriber(keys::telemetry("d"))
+            .callback(move |s| {
+                let v: serde_json::Value =
+                    serde_json::from_slice(&s.payload().to_bytes()).expect("json");
+                let _ = tx.send(v["seq"].as_u64().expect("seq"));
+            })
+            .wait()
+            .expect("subscriber");
+        let link = TelemetryLink::start(
+            "d",
+            TelemetryConfig::new(
+                skylane_zenoh::ZenohSettings::connecting_to(&[endpoint])
+                    .build()
+                    .expect("config"),
+            ),
+        );
+        for seq in 0..6 {
+            link.publish(&sample(seq));
+        }
+        let first: Vec<u64> = (0..6)
+            .map(|_| rx.recv_timeout(Duration::from_secs(20)).expect("sample"))
+            .collect();
+        assert_eq!(first, [0, 1, 2, 3, 4, 5]);
+        // Garbage and another flight's request bring nothing; the ground's request for 1, 2
+        // and 5 brings those. The drone's subscriber may not have reached the ground yet:
+        // ask again until the answer comes (bounded).
+        let resend = keys::telemetry_resend("d");
+        ground.put(resend.as_str(), "not json").wait().expect("put");
+        let other = ResendRequest {
+            format_version: skylane_core::wire::RESEND_VERSION,
+            flight_id: "another".into(),
+            ranges: vec![[0, 6]],
+        };
+        let req = ResendRequest {
+            flight_id: "f".into(),
+            ranges: vec![[1, 3], [5, 6]],
+            ..other.clone()
+        };
+        let mut again = Vec::new();
+        for _ in 0..20 {
+            ground
+                .put(resend.as_str(), serde_json::to_vec(&other).expect("json"))
+                .wait()
+                .expect("put");
+            ground
+                .put(resend.as_str(), serde_json::to_vec(&req).expect("json"))
+                .wait()
+                .expect("put");
+            if let Ok(seq) = rx.recv_timeout(Duration::from_millis(500)) {
+                again.push(seq);
+                break;
+            }
+        }
+        while let Ok(seq) = rx.recv_timeout(Duration::from_millis(500)) {
+            again.push(seq);
+        }
+        assert!(!again.is_empty(), "no sample came again");
+        assert_eq!(again.len() % 3, 0, "{again:?}");
+        for (i, seq) in again.iter().enumerate() {
+            assert_eq!(*seq, [1, 2, 5][i % 3], "{again:?}");
+        }
+        let st = link.close(Duration::from_secs(2));
+        assert_eq!((st.sent, st.resent, st.queued), (6, again.len() as u64, 0));
     }
 
     #[test]

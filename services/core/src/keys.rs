@@ -12,6 +12,15 @@ pub fn telemetry(drone_id: &str) -> String {
 /// Every drone's telemetry.
 pub const TELEMETRY_ALL: &str = "skylane/telemetry/*";
 
+/// Resend requests of the telemetry service to one drone, for telemetry samples the
+/// ground is missing: `skylane/resend/telemetry/<drone_id>` ([`crate::wire::ResendRequest`],
+/// JSON). The drone puts what it still holds again on [`telemetry`].
+pub fn telemetry_resend(drone_id: &str) -> String {
+    format!("{ROOT}/resend/telemetry/{drone_id}")
+}
+/// Every drone's resend requests.
+pub const TELEMETRY_RESEND_ALL: &str = "skylane/resend/telemetry/*";
+
 /// Camera thumbnails of one drone, a small JPEG at a low rate (the operator's dashboard):
 /// `skylane/thumbnail/<drone_id>`.
 pub fn thumbnail(drone_id: &str) -> String {

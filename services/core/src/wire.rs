@@ -21,6 +21,16 @@ pub const MODEL_MANIFEST_VERSION: u32 = 1;
 /// (and counts) what still comes, so no sender makes the ground parse megabytes.
 pub const MAX_TELEMETRY_SAMPLE_BYTES: usize = 16 * 1024;
 
+/// Format version of [`ResendRequest`].
+pub const RESEND_VERSION: u32 = 1;
+/// Largest resend request a drone reads, bytes of JSON (the telemetry service sends at most
+/// [`MAX_RESEND_RANGES`] ranges, well under this).
+pub const MAX_RESEND_REQUEST_BYTES: usize = 8 * 1024;
+/// Most sequence ranges in one resend request; a drone ignores the ones past it.
+pub const MAX_RESEND_RANGES: usize = 64;
+/// Most samples a drone puts again for one resend request, all ranges together.
+pub const MAX_RESEND_SAMPLES: u64 = 1_024;
+
 /// Largest camera thumbnail (one JPEG on `keys::thumbnail`) a drone sends or the ground
 /// accepts, bytes.
 pub const THUMBNAIL_MAX_BYTES: usize = 64 * 1024;
@@ -234,6 +244,46 @@ pub struct TelemetrySample {
     pub outcome: Option<crate::metrics::Completion>,
 }
 
+/// The telemetry service's request that a drone put again the samples of one flight the
+/// ground is missing (they were put, but never arrived: the transport is reliable hop by
+/// hop only). The drone answers from the samples it keeps after sending; what it no longer
+/// holds stays missing, and the ground keeps counting it.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ResendRequest {
+    /// Always [`RESEND_VERSION`] when written by this build.
+    pub format_version: u32,
+    /// The flight the samples belong to.
+    pub flight_id: String,
+    /// Missing sequence numbers as half-open ranges `[start, end)`, at most
+    /// [`MAX_RESEND_RANGES`] of them.
+    pub ranges: Vec<[u64; 2]>,
+}
+
+impl ResendRequest {
+    /// Parses a request as it came on the wire: size, JSON and version checked.
+    pub fn parse(payload: &[u8]) -> Result<Self, String> {
+        if payload.len() > MAX_RESEND_REQUEST_BYTES {
+            return Err(format!(
+                "resend request of {} bytes is over the {MAX_RESEND_REQUEST_BYTES}-byte limit",
+                payload.len()
+            ));
+        }
+        let r: Self =
+            serde_json::from_slice(payload).map_err(|e| format!("resend request: {e}"))?;
+        check_version("resend request", r.format_version, RESEND_VERSION)
+            .map_err(|e| e.to_string())?;
+        Ok(r)
+    }
+
+    /// Whether `seq` is in one of the first [`MAX_RESEND_RANGES`] ranges.
+    pub fn wants(&self, seq: u64) -> bool {
+        self.ranges
+            .iter()
+            .take(MAX_RESEND_RANGES)
+            .any(|[start, end]| *start <= seq && seq < *end)
+    }
+}
+
 /// What kind of regressor head a model has.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "lowercase")]
@@ -339,6 +389,39 @@ fn is_one(v: &u32) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_resend_request_is_checked_before_it_is_believed() {
+        let r = ResendRequest {
+            format_version: RESEND_VERSION,
+            flight_id: "f".into(),
+            ranges: vec![[3, 5], [9, 10]],
+        };
+        let back = ResendRequest::parse(&serde_json::to_vec(&r).expect("ser")).expect("parse");
+        assert_eq!(back, r);
+        assert!(back.wants(3) && back.wants(4) && back.wants(9));
+        assert!(!back.wants(5) && !back.wants(2) && !back.wants(10));
+        // Another version, garbage and a flood are refused with a reason.
+        let v2 = serde_json::to_vec(&ResendRequest {
+            format_version: 2,
+            ..r.clone()
+        })
+        .expect("ser");
+        assert!(ResendRequest::parse(&v2)
+            .expect_err("another version")
+            .contains("format version 2"));
+        assert!(ResendRequest::parse(b"{").is_err());
+        let big = vec![b' '; MAX_RESEND_REQUEST_BYTES + 1];
+        assert!(ResendRequest::parse(&big)
+            .expect_err("too big")
+            .contains("limit"));
+        // Ranges past the cap are not honoured.
+        let many = ResendRequest {
+            ranges: (0..100).map(|i| [i * 10, i * 10 + 1]).collect(),
+            ..r
+        };
+        assert!(many.wants(0) && !many.wants(MAX_RESEND_RANGES as u64 * 10));
+    }
 
     #[test]
     fn telemetry_round_trip_and_version_check() {

@@ -97,6 +97,10 @@ pub enum Cmd {
         /// Wait up to this many milliseconds for the telemetry service to subscribe.
         #[arg(long)]
         wait_subscriber_ms: Option<u64>,
+        /// Stand in for a lossy link: do not put this sequence number the first time, only
+        /// when the telemetry service asks for it again (repeatable).
+        #[arg(long)]
+        lose: Vec<u64>,
         /// Zenoh (default identity with --certs: the first drone id).
         #[command(flatten)]
         net: ZenohArgs,
@@ -176,6 +180,7 @@ async fn run_async(cli: Cli) -> anyhow::Result<()> {
             end_seq,
             finish,
             wait_subscriber_ms,
+            lose,
             net,
         } => {
             let routes_dir = routes_dir.unwrap_or_else(skylane_core::default_routes_dir);
@@ -201,13 +206,14 @@ async fn run_async(cli: Cli) -> anyhow::Result<()> {
                 finish,
                 model: None,
                 wait_for_subscriber: wait_subscriber_ms.map(std::time::Duration::from_millis),
+                lose,
             };
             let stats = simulate::run(&session, &spec)
                 .await
                 .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
             println!(
                 "{}",
-                serde_json::json!({"published": stats.published, "elapsed_s": stats.elapsed_s, "late_ticks": stats.late_ticks})
+                serde_json::json!({"published": stats.published, "elapsed_s": stats.elapsed_s, "late_ticks": stats.late_ticks, "resent": stats.resent})
             );
             session
                 .close()

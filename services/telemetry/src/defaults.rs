@@ -31,6 +31,20 @@ pub const MAX_UNKNOWN_ROUTES: usize = 1024;
 /// and counted (`overload`), so Zenoh's threads never wait on the aggregator.
 pub const INGEST_QUEUE: usize = 65_536;
 
+// Asking drones for what the ground missed (`skylane_core::wire::ResendRequest`).
+
+/// How often the service looks for flights with missing samples to ask their drone for.
+pub const RESEND_CHECK: Duration = Duration::from_secs(1);
+/// A flight's drone is asked again for what is still missing at most this often (the
+/// samples asked for are on their way meanwhile; asking sooner would make duplicates).
+pub const RESEND_RETRY: Duration = Duration::from_secs(3);
+/// Most resend requests per flight; what is still missing after them stays missing.
+pub const MAX_RESEND_ASKS: u32 = 10;
+/// A flight is asked for only while its samples keep coming: its newest arrived within
+/// this. A drone keeps its sent samples for 600 s of flight
+/// (`skylane_controller::telemetry::RESEND_WINDOW`); a flight long over is not asked for.
+pub const RESEND_FRESH: Duration = Duration::from_secs(120);
+
 // The live view.
 
 /// Address the dashboard listens on unless told otherwise (loopback: no token needed).

@@ -185,6 +185,11 @@ impl FlightTracker {
         }
     }
 
+    /// The sequence numbers missing so far, sorted disjoint half-open ranges.
+    pub fn missing(&self) -> &[SeqRange] {
+        &self.missing
+    }
+
     /// The next sequence number expected (one past the highest taken).
     pub fn next_seq(&self) -> u64 {
         self.next_seq

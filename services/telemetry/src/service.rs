@@ -5,6 +5,12 @@
 //! restarted service resumes, and serves the live view ([`crate::live`]: the dashboard and
 //! the Foxglove feed) from the same aggregator.
 //!
+//! ## It asks for what it missed
+//! Zenoh delivers reliably hop by hop only; once a second the service asks each drone whose
+//! flight misses samples (and still sends) to put them again ([`Aggregator::resend_due`],
+//! `skylane_core::wire::ResendRequest` on `keys::telemetry_resend`, bounded by the
+//! `RESEND_*` numbers of [`crate::defaults`]); they come back as late samples.
+//!
 //! ## It trusts nothing it receives
 //! - a sample names its route by name only: the route is the file of that name in the
 //!   routes folder ([`Route::by_name`]), never a path the sender chose;
@@ -26,7 +32,8 @@
 //! copied out.
 
 use crate::defaults::{
-    INGEST_QUEUE, MAX_DRONES, MAX_FLIGHTS_PER_DRONE, MAX_SAMPLES_PER_DRONE, MAX_UNKNOWN_ROUTES,
+    INGEST_QUEUE, MAX_DRONES, MAX_FLIGHTS_PER_DRONE, MAX_RESEND_ASKS, MAX_SAMPLES_PER_DRONE,
+    MAX_UNKNOWN_ROUTES, RESEND_CHECK, RESEND_FRESH, RESEND_RETRY,
 };
 use crate::flight::{FlightTracker, Pushed};
 use crate::foxfeed::FoxgloveFeed;
@@ -37,7 +44,8 @@ use crate::thumbs::Thumbnails;
 use skylane_core::keys;
 use skylane_core::rollout::{RolloutState, VersionFiguresReply, ROLLOUT_VERSION};
 use skylane_core::wire::{
-    check_version, TelemetrySample, MAX_TELEMETRY_SAMPLE_BYTES, TELEMETRY_VERSION,
+    check_version, ResendRequest, TelemetrySample, MAX_RESEND_RANGES, MAX_TELEMETRY_SAMPLE_BYTES,
+    RESEND_VERSION, TELEMETRY_VERSION,
 };
 use skylane_core::{Route, RouteError};
 use std::collections::{BTreeMap, HashMap};
@@ -146,6 +154,8 @@ pub struct Aggregator {
     arrivals: HashMap<(String, String), u64>,
     /// Each route's rollout as the registry last announced it.
     rollouts: BTreeMap<String, RolloutState>,
+    /// Resend requests made per flight: how many, and when the last was (Unix ms).
+    resends: HashMap<(String, String), (u32, u64)>,
 }
 
 /// Largest rollout state accepted from the registry, bytes (its decisions grow with the
@@ -180,6 +190,7 @@ impl Aggregator {
             changes: 0,
             arrivals: HashMap::new(),
             rollouts: BTreeMap::new(),
+            resends: HashMap::new(),
         }
     }
 
@@ -309,6 +320,47 @@ impl Aggregator {
         self.alive.entry(s.drone_id.clone()).or_insert(false);
         self.changes += 1;
         Ok(())
+    }
+
+    /// The resend requests due at `now_ms`, each with the drone to ask: one per flight that
+    /// misses samples, whose samples still arrive (within [`RESEND_FRESH`]), last asked at
+    /// least [`RESEND_RETRY`] ago and fewer than [`MAX_RESEND_ASKS`] times. Each asks for
+    /// the flight's first [`MAX_RESEND_RANGES`] missing ranges.
+    pub fn resend_due(&mut self, now_ms: u64) -> Vec<(String, ResendRequest)> {
+        let fresh = RESEND_FRESH.as_millis() as u64;
+        let retry = RESEND_RETRY.as_millis() as u64;
+        let mut due = Vec::new();
+        for (k, arrived) in &self.arrivals {
+            if now_ms.saturating_sub(*arrived) > fresh {
+                continue;
+            }
+            let Some(t) = self.flights.get(k) else {
+                continue;
+            };
+            if t.missing().is_empty() {
+                continue;
+            }
+            let (asked, last) = self.resends.get(k).copied().unwrap_or((0, 0));
+            if asked >= MAX_RESEND_ASKS || (asked > 0 && now_ms.saturating_sub(last) < retry) {
+                continue;
+            }
+            self.resends.insert(k.clone(), (asked + 1, now_ms));
+            let ranges = t
+                .missing()
+                .iter()
+                .take(MAX_RESEND_RANGES)
+                .map(|r| [r.start, r.end])
+                .collect();
+            due.push((
+                k.0.clone(),
+                ResendRequest {
+                    format_version: RESEND_VERSION,
+                    flight_id: k.1.clone(),
+                    ranges,
+                },
+            ));
+        }
+        due
     }
 
     /// Takes one sample as it came on `key` (JSON); refused and dropped samples are counted.
@@ -842,6 +894,7 @@ pub async fn run(
 
     let mut last = u64::MAX;
     let mut tick = tokio::time::interval(cfg.snapshot_interval);
+    let mut resend_tick = tokio::time::interval(RESEND_CHECK);
     tokio::pin!(shutdown);
     loop {
         tokio::select! {
@@ -851,6 +904,7 @@ pub async fn run(
                     last = save_changed(&agg, p, last).await;
                 }
             }
+            _ = resend_tick.tick() => ask_for_missing(&session, &agg).await,
             q = report_q.recv_async() => {
                 let Ok(q) = q else { break };
                 let json = report_json(&agg).await?;
@@ -886,6 +940,32 @@ pub async fn run(
         save_changed(&agg, p, last).await;
     }
     Ok(())
+}
+
+/// Asks each drone whose flight misses samples to put them again (see
+/// [`Aggregator::resend_due`]); the samples come back on the telemetry key and fill the
+/// gaps as late samples.
+async fn ask_for_missing(session: &zenoh::Session, agg: &Arc<Mutex<Aggregator>>) {
+    let a = agg.clone();
+    let Ok(due) = tokio::task::spawn_blocking(move || lock(&a).resend_due(unix_ms())).await else {
+        return;
+    };
+    for (drone, req) in due {
+        let missing: u64 = req.ranges.iter().map(|[s, e]| e - s).sum();
+        tracing::info!(%drone, flight = %req.flight_id, missing, "asking the drone for missing telemetry");
+        let Ok(body) = serde_json::to_vec(&req) else {
+            continue;
+        };
+        // Default congestion control (drop when the link is full): the service's loop never
+        // waits on a drone, and a lost request is asked again after RESEND_RETRY.
+        if let Err(e) = session
+            .put(keys::telemetry_resend(&drone), body)
+            .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
+            .await
+        {
+            tracing::warn!(%drone, "resend request not sent: {e}");
+        }
+    }
 }
 
 /// The running live view: the tick thread, the dashboard and the Foxglove feed.
@@ -1086,6 +1166,60 @@ mod tests {
 
     fn bytes(drone: &str, seq: u64, version: u32) -> Vec<u8> {
         serde_json::to_vec(&sample(drone, "f", seq, version)).expect("json")
+    }
+
+    #[test]
+    fn a_flight_missing_samples_is_asked_for_boundedly_and_the_answer_fills_it() {
+        let tmp = tempfile::tempdir().expect("tmp");
+        let mut a = Aggregator::new(tmp.path());
+        let now = unix_ms();
+        for seq in [0, 1, 4, 5, 7] {
+            a.ingest(&sample("d1", "f", seq, TELEMETRY_VERSION))
+                .expect("ingest");
+        }
+        // A whole flight asks for nothing.
+        a.ingest(&sample("d2", "g", 0, TELEMETRY_VERSION))
+            .expect("ingest");
+        let due = a.resend_due(now);
+        assert_eq!(due.len(), 1, "{due:?}");
+        assert_eq!(due[0].0, "d1");
+        assert_eq!(due[0].1.flight_id, "f");
+        assert_eq!(due[0].1.ranges, vec![[2, 4], [6, 7]]);
+        // Not again before the retry interval...
+        assert!(a.resend_due(now + 10).is_empty());
+        // ... then again for what is still missing, once a sample came back.
+        a.ingest(&sample("d1", "f", 2, TELEMETRY_VERSION))
+            .expect("late");
+        let retry = RESEND_RETRY.as_millis() as u64;
+        let due = a.resend_due(now + retry);
+        assert_eq!(due[0].1.ranges, vec![[3, 4], [6, 7]]);
+        // At most MAX_RESEND_ASKS times in all.
+        let mut asks = 2;
+        let mut t = now + retry;
+        loop {
+            t += retry;
+            if a.resend_due(t).is_empty() {
+                break;
+            }
+            asks += 1;
+            assert!(asks <= MAX_RESEND_ASKS, "asked {asks} times");
+        }
+        assert_eq!(asks, MAX_RESEND_ASKS);
+        // A flight whose samples stopped coming long ago is not asked for.
+        let mut b = Aggregator::new(tmp.path());
+        for seq in [0, 2] {
+            b.ingest(&sample("d1", "f", seq, TELEMETRY_VERSION))
+                .expect("ingest");
+        }
+        assert!(b
+            .resend_due(unix_ms() + RESEND_FRESH.as_millis() as u64 + 1000)
+            .is_empty());
+        // Once the gaps are filled nothing is asked.
+        b.ingest(&sample("d1", "f", 1, TELEMETRY_VERSION))
+            .expect("late");
+        assert!(b.resend_due(unix_ms()).is_empty());
+        let rep = b.report();
+        assert_eq!((rep.flights[0].missing_count, rep.flights[0].late), (0, 1));
     }
 
     #[test]

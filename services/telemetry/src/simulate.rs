@@ -1,9 +1,15 @@
 //! A stand-in fleet for tests and benchmarks: publishes [`TelemetrySample`]s of N drones
 //! flying along a route's polyline (with a small deterministic weave) at a fixed rate, each
 //! with its liveliness token, exactly as the drone side's publisher does on the wire.
+//!
+//! It can also stand in for a lossy link ([`SimSpec::lose`]): the samples named are not put
+//! the first time, and are put when the ground asks for them again
+//! (`skylane_core::wire::ResendRequest` on `keys::telemetry_resend`), as a drone answers.
 
 use skylane_core::keys;
-use skylane_core::wire::{FlightState, TelemetrySample, TELEMETRY_VERSION};
+use skylane_core::wire::{
+    FlightState, ResendRequest, TelemetrySample, MAX_RESEND_REQUEST_BYTES, TELEMETRY_VERSION,
+};
 use skylane_core::{Pose, Route};
 use std::time::{Duration, Instant};
 use zenoh::qos::CongestionControl;
@@ -33,7 +39,15 @@ pub struct SimSpec {
     /// Before the first sample, wait up to this long until every drone's publisher has a
     /// matching subscriber (so a test's first samples are not sent into the void).
     pub wait_for_subscriber: Option<Duration>,
+    /// Sequence numbers not put the first time (every drone's), only when the ground asks
+    /// for them again; after the last sample the run waits up to [`RESEND_ANSWER_WAIT`]
+    /// until each was asked for.
+    pub lose: Vec<u64>,
 }
+
+/// Longest a run with [`SimSpec::lose`] waits after its last sample for the ground to ask
+/// for the samples it lost.
+pub const RESEND_ANSWER_WAIT: Duration = Duration::from_secs(15);
 
 /// Position at arc length `s` along the route, with the weave.
 pub fn position(route: &Route, s: f64) -> (f64, f64, f64) {
@@ -99,13 +113,23 @@ pub struct SimStats {
     pub elapsed_s: f64,
     /// Ticks that started late by more than one period (the publisher fell behind).
     pub late_ticks: u64,
+    /// Lost samples put again because the ground asked for them.
+    pub resent: u64,
 }
 
 /// Publishes the simulated fleet on `session` (liveliness tokens held while it runs).
 pub async fn run(session: &zenoh::Session, spec: &SimSpec) -> Result<SimStats, zenoh::Error> {
     let mut tokens = Vec::new();
     let mut pubs = Vec::new();
+    let mut asks = Vec::new();
     for d in &spec.drones {
+        if !spec.lose.is_empty() {
+            asks.push(
+                session
+                    .declare_subscriber(keys::telemetry_resend(d))
+                    .await?,
+            );
+        }
         tokens.push(
             session
                 .liveliness()
@@ -139,6 +163,9 @@ pub async fn run(session: &zenoh::Session, spec: &SimSpec) -> Result<SimStats, z
         } else if now - due > period {
             late_ticks += 1;
         }
+        if spec.lose.contains(&seq) {
+            continue;
+        }
         for (d, p) in spec.drones.iter().zip(&pubs) {
             let s = sample(spec, d, seq);
             let json = serde_json::to_vec(&s).map_err(|e| zenoh::Error::from(e.to_string()))?;
@@ -147,10 +174,52 @@ pub async fn run(session: &zenoh::Session, spec: &SimSpec) -> Result<SimStats, z
         }
     }
     let elapsed_s = start.elapsed().as_secs_f64();
+    let resent = answer_resends(spec, &pubs, &asks).await?;
     drop(tokens);
     Ok(SimStats {
         published,
         elapsed_s,
         late_ticks,
+        resent,
     })
+}
+
+/// Puts each lost sample again when the ground asks for it, until each drone's were asked
+/// for or [`RESEND_ANSWER_WAIT`] passed; returns how many were put.
+async fn answer_resends(
+    spec: &SimSpec,
+    pubs: &[zenoh::pubsub::Publisher<'_>],
+    asks: &[zenoh::pubsub::Subscriber<
+        zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>,
+    >],
+) -> Result<u64, zenoh::Error> {
+    let mut resent = 0u64;
+    let deadline = Instant::now() + RESEND_ANSWER_WAIT;
+    for ((d, p), ask) in spec.drones.iter().zip(pubs).zip(asks) {
+        let mut owed: Vec<u64> = spec.lose.clone();
+        while !owed.is_empty() && Instant::now() < deadline {
+            let left = deadline.saturating_duration_since(Instant::now());
+            let Ok(Ok(q)) = tokio::time::timeout(left, ask.recv_async()).await else {
+                break;
+            };
+            let payload = q.payload().to_bytes();
+            if payload.len() > MAX_RESEND_REQUEST_BYTES {
+                continue;
+            }
+            let Ok(req) = ResendRequest::parse(&payload) else {
+                continue;
+            };
+            if req.flight_id != spec.flight_id {
+                continue;
+            }
+            for seq in owed.iter().copied().filter(|s| req.wants(*s)) {
+                let json = serde_json::to_vec(&sample(spec, d, seq))
+                    .map_err(|e| zenoh::Error::from(e.to_string()))?;
+                p.put(json).await?;
+                resent += 1;
+            }
+            owed.retain(|s| !req.wants(*s));
+        }
+    }
+    Ok(resent)
 }

@@ -12,11 +12,13 @@
 //!   holds only the liveliness token `skylane/alive/drone/drone-N`; it subscribes to and
 //!   queries what the registry serves ([`REGISTRY_SERVES`]: manifests, artifact chunks) and
 //!   receives its announcements and replies; it sees that a subscriber takes telemetry
-//!   (without which its publisher would buffer for ever) and nothing else;
+//!   (without which its publisher would buffer for ever), and listens for and receives only
+//!   requests to put its own telemetry again (`skylane/resend/telemetry/drone-N`);
 //! - the **registry** alone puts manifests and answers what [`REGISTRY_SERVES`] names and the
 //!   rescan control;
 //! - the **telemetry** service alone subscribes to telemetry, thumbnails and drones'
-//!   liveliness, and answers the fleet report;
+//!   liveliness, answers the fleet report, and alone asks drones to put again the
+//!   telemetry the ground missed;
 //! - an **operator** queries the fleet report and asks the registry to rescan (what
 //!   `skylane registry publish` sends).
 //!
@@ -299,6 +301,22 @@ pub fn rules(ids: &Identities) -> Vec<Rule> {
             SUBJECT_TELEMETRY,
         ),
         rule(
+            "telemetry-asks-again",
+            "It alone asks a drone to put again the telemetry samples the ground missed...",
+            Ingress,
+            &["put"],
+            &[keys::TELEMETRY_RESEND_ALL],
+            SUBJECT_TELEMETRY,
+        ),
+        rule(
+            "telemetry-sees-askers",
+            "... learning which drones listen for that.",
+            Egress,
+            &["declare_subscriber"],
+            &[keys::TELEMETRY_RESEND_ALL],
+            SUBJECT_TELEMETRY,
+        ),
+        rule(
             "telemetry-follows-rollouts",
             "It follows the registry's rollout states (for the report and the dashboard)...",
             Ingress,
@@ -378,6 +396,7 @@ pub fn rules(ids: &Identities) -> Vec<Rule> {
         let tel = keys::telemetry(d);
         let thumb = keys::thumbnail(d);
         let alive = keys::drone_alive(d);
+        let resend = keys::telemetry_resend(d);
         v.push(rule(
             &format!("{d}-publishes"),
             &format!("{d} puts only its own telemetry and thumbnails..."),
@@ -392,6 +411,22 @@ pub fn rules(ids: &Identities) -> Vec<Rule> {
             Ingress,
             &["liveliness_token"],
             &[&alive],
+            &s,
+        ));
+        v.push(rule(
+            &format!("{d}-listens-for-resends"),
+            "... listens only for requests to put its own telemetry again...",
+            Ingress,
+            &["declare_subscriber"],
+            &[&resend],
+            &s,
+        ));
+        v.push(rule(
+            &format!("{d}-gets-resends"),
+            "... and receives only those.",
+            Egress,
+            &["put"],
+            &[&resend],
             &s,
         ));
     }
@@ -600,6 +635,23 @@ mod tests {
             .flat_map(|r| r.subjects.iter())
             .collect();
         assert_eq!(manifest_putters, [SUBJECT_REGISTRY]);
+        // Resend requests: only the telemetry service puts them, and each drone hears only
+        // its own.
+        let resend_putters: Vec<&String> = puts
+            .iter()
+            .filter(|r| r.key_exprs.iter().any(|k| k.contains("/resend/")))
+            .flat_map(|r| r.subjects.iter())
+            .collect();
+        assert_eq!(resend_putters, [SUBJECT_TELEMETRY]);
+        for d in ["drone-1", "drone-2"] {
+            let heard: Vec<&String> = r
+                .iter()
+                .filter(|r| r.flow == Flow::Egress && r.subjects.contains(&drone_subject(d)))
+                .filter(|r| r.messages.contains(&"put"))
+                .flat_map(|r| r.key_exprs.iter())
+                .collect();
+            assert_eq!(heard, [&keys::telemetry_resend(d)], "{d}");
+        }
     }
 
     #[test]
