@@ -850,27 +850,22 @@ pub fn verify_stored(store: &Store, b: &StoredBackbone, q: &Int8Weights) -> Resu
 /// digest, or the rebuilt file is not the manifest's sha256. Stores the file and the
 /// manifest; returns the stored backbone and whether `int8` now selects it.
 pub fn restore(store: &Store, m: &Int8Manifest) -> Result<(StoredBackbone, bool), ModelError> {
-    let refuse = |message: String| {
-        Err(ModelError::Invalid {
-            what: "INT8 manifest",
-            message,
-        })
+    let refuse = |message: String| ModelError::Invalid {
+        what: "INT8 manifest",
+        message,
     };
-    let parent = store
-        .backbone(&m.parent_sha256)
-        .map_err(|e| ModelError::Invalid {
-            what: "INT8 manifest",
-            message: format!(
-                "its parent fp32 backbone {} ({}) is not in the store: {e}",
-                m.parent_sha256, m.parent_id
-            ),
-        })?;
+    let parent = store.backbone(&m.parent_sha256).map_err(|e| {
+        refuse(format!(
+            "its parent fp32 backbone {} ({}) is not in the store: {e}",
+            m.parent_sha256, m.parent_id
+        ))
+    })?;
     if m.activation_scales.len() != m.activation_zero_points.len() {
-        return refuse(format!(
+        return Err(refuse(format!(
             "{} activation scales but {} zero points",
             m.activation_scales.len(),
             m.activation_zero_points.len()
-        ));
+        )));
     }
     let acts = m
         .activation_scales
@@ -881,19 +876,19 @@ pub fn restore(store: &Store, m: &Int8Manifest) -> Result<(StoredBackbone, bool)
     let w = load_stored(&parent)?;
     let q = Int8Weights::from_parent(&w, &parent.sha256, acts, m.activations)?;
     if q.scales_digest() != m.scales_sha256 {
-        return refuse(format!(
+        return Err(refuse(format!(
             "its activation scales have the digest {}, the manifest says {}",
             q.scales_digest(),
             m.scales_sha256
-        ));
+        )));
     }
     let bytes = q.to_safetensors()?;
     let sha = crate::weights::sha256_hex(&bytes);
     if sha != m.sha256 {
-        return refuse(format!(
+        return Err(refuse(format!(
             "rebuilt from parent {} it is {sha}, not the manifest's {}",
             parent.sha256, m.sha256
-        ));
+        )));
     }
     store_int8(store, &bytes, m)
 }

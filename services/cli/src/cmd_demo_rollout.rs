@@ -128,6 +128,16 @@ fn ended(f: &FlightReport) -> bool {
     f.outcome.as_deref().is_some_and(|o| o != "in_progress")
 }
 
+/// Whether `drone` has completed a flight that started on version `v`.
+fn completed_a_flight_from(rep: &FleetReport, drone: &str, v: Option<u64>) -> bool {
+    rep.flights.iter().any(|f| {
+        f.drone_id == drone
+            && ended(f)
+            && f.outcome.as_deref() == Some("completed")
+            && f.models.first().and_then(|m| m.version) == v
+    })
+}
+
 /// The version a flight counts for, as the telemetry service counts it.
 fn version_of(f: &FlightReport) -> Option<u64> {
     f.counted_model().map(|(v, _)| v)
@@ -383,15 +393,8 @@ pub fn fly(
                     // version it published: the next canary must not overtake it.
                     let back_on_stable = d.decision != DecisionKind::RolledBack
                         || summary.canary_drones.get(&version).is_none_or(|ds| {
-                            ds.iter().all(|drone| {
-                                rep.flights.iter().any(|f| {
-                                    &f.drone_id == drone
-                                        && ended(f)
-                                        && f.outcome.as_deref() == Some("completed")
-                                        && f.models.first().and_then(|m| m.version)
-                                            == d.applied_version
-                                })
-                            })
+                            ds.iter()
+                                .all(|drone| completed_a_flight_from(rep, drone, d.applied_version))
                         });
                     if back_on_stable {
                         let (v, chosen) =
