@@ -7,9 +7,7 @@
 //! (`skylane_core::wire::ResendRequest` on `keys::telemetry_resend`), as a drone answers.
 
 use skylane_core::keys;
-use skylane_core::wire::{
-    FlightState, ResendRequest, TelemetrySample, MAX_RESEND_REQUEST_BYTES, TELEMETRY_VERSION,
-};
+use skylane_core::wire::{FlightState, ResendRequest, TelemetrySample, TELEMETRY_VERSION};
 use skylane_core::{Pose, Route};
 use std::time::{Duration, Instant};
 use zenoh::qos::CongestionControl;
@@ -167,9 +165,7 @@ pub async fn run(session: &zenoh::Session, spec: &SimSpec) -> Result<SimStats, z
             continue;
         }
         for (d, p) in spec.drones.iter().zip(&pubs) {
-            let s = sample(spec, d, seq);
-            let json = serde_json::to_vec(&s).map_err(|e| zenoh::Error::from(e.to_string()))?;
-            p.put(json).await?;
+            put_sample(p, spec, d, seq).await?;
             published += 1;
         }
     }
@@ -182,6 +178,18 @@ pub async fn run(session: &zenoh::Session, spec: &SimSpec) -> Result<SimStats, z
         late_ticks,
         resent,
     })
+}
+
+/// Puts `drone`'s sample `seq` on its publisher, as JSON.
+async fn put_sample(
+    p: &zenoh::pubsub::Publisher<'_>,
+    spec: &SimSpec,
+    drone: &str,
+    seq: u64,
+) -> Result<(), zenoh::Error> {
+    let json = serde_json::to_vec(&sample(spec, drone, seq))
+        .map_err(|e| zenoh::Error::from(e.to_string()))?;
+    p.put(json).await
 }
 
 /// Puts each lost sample again when the ground asks for it, until each drone's were asked
@@ -202,20 +210,15 @@ async fn answer_resends(
             let Ok(Ok(q)) = tokio::time::timeout(left, ask.recv_async()).await else {
                 break;
             };
-            let payload = q.payload().to_bytes();
-            if payload.len() > MAX_RESEND_REQUEST_BYTES {
-                continue;
-            }
-            let Ok(req) = ResendRequest::parse(&payload) else {
+            // `parse` refuses an oversized request before reading it.
+            let Ok(req) = ResendRequest::parse(&q.payload().to_bytes()) else {
                 continue;
             };
             if req.flight_id != spec.flight_id {
                 continue;
             }
             for seq in owed.iter().copied().filter(|s| req.wants(*s)) {
-                let json = serde_json::to_vec(&sample(spec, d, seq))
-                    .map_err(|e| zenoh::Error::from(e.to_string()))?;
-                p.put(json).await?;
+                put_sample(p, spec, d, seq).await?;
                 resent += 1;
             }
             owed.retain(|s| !req.wants(*s));
