@@ -417,8 +417,10 @@ fn sender(shared: &Arc<Shared>, drone_id: &str, cfg: &TelemetryConfig) {
     let _resend = session
         .declare_subscriber(keys::telemetry_resend(drone_id))
         .callback(move |sample| {
-            let payload = sample.payload().to_bytes();
-            match ResendRequest::parse(&payload) {
+            // Refuse a flood before copying it out of the transport.
+            let parsed = ResendRequest::check_size(sample.payload().len())
+                .and_then(|()| ResendRequest::parse(&sample.payload().to_bytes()));
+            match parsed {
                 Ok(req) => {
                     let n = s3.lock().resend(&req);
                     tracing::info!(flight = %req.flight_id, samples = n, "telemetry: the ground asked for missing samples");

@@ -259,19 +259,35 @@ pub struct ResendRequest {
     pub ranges: Vec<[u64; 2]>,
 }
 
+/// Why a resend request was not believed.
+#[derive(Debug, thiserror::Error)]
+pub enum ResendRequestError {
+    /// Larger than [`MAX_RESEND_REQUEST_BYTES`].
+    #[error("resend request of {0} bytes is over the {MAX_RESEND_REQUEST_BYTES}-byte limit")]
+    TooLarge(usize),
+    /// Not a request's JSON.
+    #[error("resend request: {0}")]
+    Json(#[from] serde_json::Error),
+    /// A format version this build does not read.
+    #[error(transparent)]
+    Version(#[from] VersionError),
+}
+
 impl ResendRequest {
-    /// Parses a request as it came on the wire: size, JSON and version checked.
-    pub fn parse(payload: &[u8]) -> Result<Self, String> {
-        if payload.len() > MAX_RESEND_REQUEST_BYTES {
-            return Err(format!(
-                "resend request of {} bytes is over the {MAX_RESEND_REQUEST_BYTES}-byte limit",
-                payload.len()
-            ));
+    /// Refuses a payload of `len` bytes before it is even copied out of the transport.
+    pub fn check_size(len: usize) -> Result<(), ResendRequestError> {
+        if len > MAX_RESEND_REQUEST_BYTES {
+            Err(ResendRequestError::TooLarge(len))
+        } else {
+            Ok(())
         }
-        let r: Self =
-            serde_json::from_slice(payload).map_err(|e| format!("resend request: {e}"))?;
-        check_version("resend request", r.format_version, RESEND_VERSION)
-            .map_err(|e| e.to_string())?;
+    }
+
+    /// Parses a request as it came on the wire: size, JSON and version checked.
+    pub fn parse(payload: &[u8]) -> Result<Self, ResendRequestError> {
+        Self::check_size(payload.len())?;
+        let r: Self = serde_json::from_slice(payload)?;
+        check_version("resend request", r.format_version, RESEND_VERSION)?;
         Ok(r)
     }
 
@@ -409,12 +425,15 @@ mod tests {
         .expect("ser");
         assert!(ResendRequest::parse(&v2)
             .expect_err("another version")
+            .to_string()
             .contains("format version 2"));
         assert!(ResendRequest::parse(b"{").is_err());
         let big = vec![b' '; MAX_RESEND_REQUEST_BYTES + 1];
         assert!(ResendRequest::parse(&big)
             .expect_err("too big")
+            .to_string()
             .contains("limit"));
+        assert!(ResendRequest::check_size(MAX_RESEND_REQUEST_BYTES).is_ok());
         // Ranges past the cap are not honoured.
         let many = ResendRequest {
             ranges: (0..100).map(|i| [i * 10, i * 10 + 1]).collect(),
