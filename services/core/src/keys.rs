@@ -21,6 +21,16 @@ pub fn telemetry_resend(drone_id: &str) -> String {
 /// Every drone's resend requests.
 pub const TELEMETRY_RESEND_ALL: &str = "skylane/resend/telemetry/*";
 
+/// A drone's question at the end of a flight, "what of this flight's telemetry do you
+/// lack?": `skylane/receipt/telemetry/<drone_id>` (a query with a
+/// [`crate::wire::ReceiptQuery`]; the telemetry service answers with a
+/// [`crate::wire::ResendRequest`] that ends in the open range past the newest sample it has).
+pub fn telemetry_receipt(drone_id: &str) -> String {
+    format!("{ROOT}/receipt/telemetry/{drone_id}")
+}
+/// Every drone's receipt queries.
+pub const TELEMETRY_RECEIPT_ALL: &str = "skylane/receipt/telemetry/*";
+
 /// Camera thumbnails of one drone, a small JPEG at a low rate (the operator's dashboard):
 /// `skylane/thumbnail/<drone_id>`.
 pub fn thumbnail(drone_id: &str) -> String {

@@ -291,12 +291,61 @@ impl ResendRequest {
         Ok(r)
     }
 
+    /// The telemetry service's answer to a drone's [`ReceiptQuery`]: the first missing
+    /// ranges of `flight_id` below `next_seq` (one past the newest sample it has; 0 for a
+    /// flight it never heard of), then everything from `next_seq` on.
+    pub fn receipt(flight_id: &str, missing: &[[u64; 2]], next_seq: u64) -> Self {
+        let mut ranges: Vec<[u64; 2]> = missing
+            .iter()
+            .copied()
+            .filter(|[s, e]| s < e && *e <= next_seq)
+            .take(MAX_RESEND_RANGES - 1)
+            .collect();
+        ranges.push([next_seq, u64::MAX]);
+        Self {
+            format_version: RESEND_VERSION,
+            flight_id: flight_id.to_string(),
+            ranges,
+        }
+    }
+
     /// Whether `seq` is in one of the first [`MAX_RESEND_RANGES`] ranges.
     pub fn wants(&self, seq: u64) -> bool {
         self.ranges
             .iter()
             .take(MAX_RESEND_RANGES)
             .any(|[start, end]| *start <= seq && seq < *end)
+    }
+}
+
+/// A drone's question when its flight's telemetry has all been put: which of the flight's
+/// samples the ground lacks (`keys::telemetry_receipt`). The answer is a
+/// [`ResendRequest::receipt`]; a sample lost after the newest one the ground has (the
+/// flight's last samples) is found only this way, since no later sample shows the gap.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ReceiptQuery {
+    /// Always [`RESEND_VERSION`] when written by this build.
+    pub format_version: u32,
+    /// The flight asked about.
+    pub flight_id: String,
+}
+
+impl ReceiptQuery {
+    /// The question about `flight_id`.
+    pub fn new(flight_id: &str) -> Self {
+        Self {
+            format_version: RESEND_VERSION,
+            flight_id: flight_id.to_string(),
+        }
+    }
+
+    /// Parses a query as it came on the wire: size, JSON and version checked (the same
+    /// limits as a [`ResendRequest`]).
+    pub fn parse(payload: &[u8]) -> Result<Self, ResendRequestError> {
+        ResendRequest::check_size(payload.len())?;
+        let q: Self = serde_json::from_slice(payload)?;
+        check_version("receipt query", q.format_version, RESEND_VERSION)?;
+        Ok(q)
     }
 }
 
@@ -440,6 +489,28 @@ mod tests {
             ..r
         };
         assert!(many.wants(0) && !many.wants(MAX_RESEND_RANGES as u64 * 10));
+    }
+
+    #[test]
+    fn a_receipt_asks_for_the_gaps_and_everything_past_the_newest() {
+        let r = ResendRequest::receipt("f", &[[2, 4], [7, 8]], 10);
+        assert_eq!(r.ranges, [[2, 4], [7, 8], [10, u64::MAX]]);
+        assert!(r.wants(3) && r.wants(7) && r.wants(10) && r.wants(u64::MAX - 1));
+        assert!(!r.wants(4) && !r.wants(9));
+        // A flight never heard of: everything. Nonsense ranges are left out.
+        let r = ResendRequest::receipt("g", &[[5, 5], [3, 20]], 0);
+        assert_eq!(r.ranges, [[0, u64::MAX]]);
+        // Many gaps: the open range is kept within the cap.
+        let gaps: Vec<[u64; 2]> = (0..100).map(|i| [i * 2, i * 2 + 1]).collect();
+        let r = ResendRequest::receipt("f", &gaps, 300);
+        assert_eq!(r.ranges.len(), MAX_RESEND_RANGES);
+        assert!(r.wants(300));
+        // The query round-trips and is checked like a request.
+        let q = ReceiptQuery::new("f");
+        let back = ReceiptQuery::parse(&serde_json::to_vec(&q).expect("ser")).expect("parse");
+        assert_eq!(back, q);
+        assert!(ReceiptQuery::parse(br#"{"format_version":9,"flight_id":"f"}"#).is_err());
+        assert!(ReceiptQuery::parse(&vec![b' '; MAX_RESEND_REQUEST_BYTES + 1]).is_err());
     }
 
     #[test]
