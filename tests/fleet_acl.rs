@@ -4,7 +4,8 @@
 //! process connecting through it over mutual TLS:
 //! - each identity does its job: the registry serves, a drone's follower installs the
 //!   model, stand-in drones' telemetry reaches the telemetry service (drone-2's over a link
-//!   that loses two samples, which the telemetry service asks drone-2 for again and gets),
+//!   that loses three samples: two the telemetry service asks drone-2 for again and gets,
+//!   and the flight's last, which drone-2 learns the ground lacks from its receipt query),
 //!   an operator gets the report;
 //! - nothing else goes: no certificate, a plain TCP link, or a certificate of another CA
 //!   does not connect; with drone-1's certificate, a put on drone-2's telemetry key, a
@@ -153,13 +154,14 @@ fn scenario(zenohd: Option<&Path>) {
     assert_eq!(v["sha256"], sha.as_str());
 
     // Stand-in drones' telemetry gets through; what drone-2's link lost the telemetry
-    // service asks drone-2 for, through the router, and gets.
+    // service asks drone-2 for, through the router, and gets; the flight's last sample,
+    // lost too, drone-2 puts again after asking for a receipt.
     let d1 = stand_in(&routes, &router, &certs, "drone-1")
         .stdout(std::process::Stdio::piped())
         .spawn()
         .expect("d1");
     let d2 = stand_in(&routes, &router, &certs, "drone-2")
-        .args(["--lose", "5", "--lose", "17"])
+        .args(["--lose", "5", "--lose", "17", "--lose", "39"])
         .stdout(std::process::Stdio::piped())
         .spawn()
         .expect("d2");
@@ -180,8 +182,8 @@ fn scenario(zenohd: Option<&Path>) {
         "{s1}"
     );
     assert_eq!(
-        (&s2["published"], &s2["resent"]),
-        (&38.into(), &2.into()),
+        (&s2["published"], &s2["resent"], &s2["resent_at_receipt"]),
+        (&37.into(), &3.into(), &1.into()),
         "{s2}"
     );
 
@@ -361,6 +363,8 @@ fn scenario(zenohd: Option<&Path>) {
         assert_eq!(f["missing_count"], 0, "{f}");
         let late = if f["drone_id"] == "drone-2" { 2 } else { 0 };
         assert_eq!(f["late"], late, "{f}");
+        // drone-2's last sample (the one that ends the flight) came after its receipt.
+        assert_eq!(f["state"], "done", "{f}");
     }
     let drones: Vec<&str> = r["drones"]
         .as_array()

@@ -404,6 +404,8 @@ fn a_fleet_across_namespaces_flies_and_lets_no_one_in() {
         assert_eq!(s["outcome"]["status"], "completed", "{id}: {s}\n{log}");
         assert_eq!(s["telemetry_dropped"], 0, "{id}: {s}");
         assert_eq!(s["telemetry_undelivered"], 0, "{id}: {s}");
+        // At close the telemetry service, through the router, said it has every sample.
+        assert_eq!(s["telemetry_confirmed"], true, "{id}: {s}");
         produced.insert(id, s["steps"].as_u64().expect("steps"));
     }
     std::thread::sleep(Duration::from_millis(800));

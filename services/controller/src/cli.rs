@@ -94,8 +94,9 @@ pub struct Args {
     /// Thumbnail width, pixels.
     #[arg(long, default_value_t = skylane_controller::thumbnail::DEFAULT_THUMBNAIL_WIDTH)]
     thumbnail_width: u32,
-    /// Seconds to wait at the end for buffered telemetry to go out.
-    #[arg(long, default_value_t = 3.0)]
+    /// Seconds to wait at the end for buffered telemetry to go out and for the telemetry
+    /// service to confirm it has the whole flight (putting again what it lacks).
+    #[arg(long, default_value_t = skylane_controller::telemetry::DEFAULT_CLOSE_LINGER.as_secs_f64())]
     telemetry_linger_s: f64,
 }
 
@@ -272,6 +273,8 @@ pub fn run(a: Args) -> Result<()> {
         "telemetry_sent": tstats.map(|t| t.sent),
         "telemetry_dropped": tstats.map(|t| t.dropped),
         "telemetry_undelivered": tstats.map(|t| t.queued),
+        "telemetry_resent": tstats.map(|t| t.resent),
+        "telemetry_confirmed": tstats.map(|t| t.confirmed),
         "thumbnails_offered": thumbs_offered,
         "thumbnails_sent": tstats.map(|t| t.thumbnails_sent),
         "log": log_path,

@@ -23,6 +23,17 @@
 //! that key (the router's access control); a request that does not parse is logged and
 //! ignored.
 //!
+//! ## The flight's last samples
+//! A gap shows only when a later sample arrives, so a sample lost after the newest one the
+//! ground has (the flight's last ones) would never be asked for. So when the link closes and
+//! the buffer has drained, the sender asks the telemetry service what it lacks of the
+//! flight (`skylane_zenoh::receipt::ask`); the answer is a
+//! [`ResendRequest`] ending in the open range past the ground's newest sample, and the
+//! sender puts again what it holds of it, then asks again, at most [`MAX_RECEIPT_ROUNDS`]
+//! times and within the linger. An answer asking for nothing the sender holds confirms the
+//! flight ([`TelemetryStats::confirmed`]); no answer (no telemetry service, or the router
+//! refuses) ends the link as before.
+//!
 //! ## QoS
 //! Zenoh's default congestion control for data is `Drop`: when the transmission queue of a
 //! slow link is full, Zenoh drops the message (large ones first). Telemetry uses
@@ -68,8 +79,13 @@ pub const SESSION_RETRY: Duration = Duration::from_millis(500);
 /// Longest the sender sleeps before re-checking the matching status on its own (a matching
 /// listener wakes it at once; this only bounds a missed wake-up).
 pub const MATCH_RECHECK: Duration = Duration::from_millis(500);
-/// Default time [`TelemetryLink::close`] waits for the buffer to drain.
+/// Default time [`TelemetryLink::close`] waits for the buffer to drain and the receipt.
 pub const DEFAULT_CLOSE_LINGER: Duration = Duration::from_secs(3);
+/// Most receipt queries at close (each answered by putting again what the ground lacks).
+pub const MAX_RECEIPT_ROUNDS: u32 = 3;
+/// Longest one receipt query waits for the telemetry service's answer (never past the
+/// linger).
+pub const RECEIPT_TIMEOUT: Duration = Duration::from_secs(1);
 /// How long [`TelemetryLink::close`] waits beyond its linger for the sender to finish (a
 /// put under way, the session closing) before it leaves it behind.
 pub const CLOSE_GRACE: Duration = Duration::from_secs(2);
@@ -108,6 +124,9 @@ pub struct TelemetryStats {
     pub thumbnails_sent: u64,
     /// Samples queued again because the ground asked for them (not counted in `sent`).
     pub resent: u64,
+    /// Whether, at close, the telemetry service answered that it has every sample of the
+    /// flight this link sent (see the module's "The flight's last samples").
+    pub confirmed: bool,
 }
 
 /// One sample waiting to be put.
@@ -130,6 +149,9 @@ struct Inner {
     capacity: usize,
     stats: TelemetryStats,
     closing: Option<Instant>,
+    /// Receipt queries made at close; `None` once they are over (answered, unanswered or
+    /// out of rounds).
+    receipt_rounds: Option<u32>,
     /// The newest camera thumbnail not yet sent (only the newest matters).
     thumbnail: Option<Vec<u8>>,
 }
@@ -241,6 +263,7 @@ impl TelemetryLink {
                 capacity: cfg.buffer_capacity.max(1),
                 stats: TelemetryStats::default(),
                 closing: None,
+                receipt_rounds: Some(0),
                 thumbnail: None,
             }),
             wake: Condvar::new(),
@@ -354,10 +377,67 @@ impl ThumbnailSlot {
     }
 }
 
-/// Whether the sender should stop: closing, and either drained or past the linger.
+/// Whether the sender should stop: closing, and either drained with the receipt queries
+/// over, or past the linger.
 fn should_stop(g: &Inner) -> bool {
-    g.closing
-        .is_some_and(|until| g.queue.is_empty() || Instant::now() >= until)
+    g.closing.is_some_and(|until| {
+        (g.queue.is_empty() && g.receipt_rounds.is_none()) || Instant::now() >= until
+    })
+}
+
+/// Whether it is time for a receipt query: closing, drained, rounds left, before the
+/// linger. Returns the flight to ask about (the newest sent) and how long to wait.
+fn receipt_due(g: &mut Inner) -> Option<(String, Duration)> {
+    let until = g.closing?;
+    if !g.queue.is_empty() {
+        return None;
+    }
+    let rounds = g.receipt_rounds?;
+    let left = until.saturating_duration_since(Instant::now());
+    let flight = g.sent.back().map(|(f, _, _)| f.clone());
+    match flight {
+        Some(f) if rounds < MAX_RECEIPT_ROUNDS && !left.is_zero() => {
+            g.receipt_rounds = Some(rounds + 1);
+            Some((f, left.min(RECEIPT_TIMEOUT)))
+        }
+        _ => {
+            g.receipt_rounds = None;
+            None
+        }
+    }
+}
+
+/// Asks the telemetry service what it lacks of `flight` and queues again what this link
+/// holds of it; ends the receipt queries when the answer asks for nothing held, or when
+/// there is no answer.
+fn ask_receipt(
+    session: &zenoh::Session,
+    shared: &Shared,
+    drone_id: &str,
+    flight: &str,
+    wait: Duration,
+) {
+    let answer = skylane_zenoh::receipt::ask(session, drone_id, flight, wait);
+    let mut g = shared.lock();
+    match answer {
+        Some(req) => {
+            let n = g.resend(&req);
+            if n == 0 {
+                g.stats.confirmed = true;
+                g.receipt_rounds = None;
+            } else {
+                tracing::info!(
+                    flight,
+                    samples = n,
+                    "telemetry: the ground lacked the flight's last samples; putting them again"
+                );
+            }
+        }
+        None => {
+            tracing::debug!(flight, "telemetry: no receipt from the ground");
+            g.receipt_rounds = None;
+        }
+    }
 }
 
 fn sender(shared: &Arc<Shared>, drone_id: &str, cfg: &TelemetryConfig) {
@@ -437,13 +517,23 @@ fn sender(shared: &Arc<Shared>, drone_id: &str, cfg: &TelemetryConfig) {
     tracing::info!(%key, "telemetry link up");
     loop {
         // Look at the buffer under the lock; do everything else without it.
-        let (front, thumb) = {
+        let (front, thumb, receipt) = {
             let mut g = shared.lock();
-            if should_stop(&g) {
+            let receipt = receipt_due(&mut g);
+            if receipt.is_none() && should_stop(&g) {
                 break;
             }
-            (g.queue.front().cloned(), g.thumbnail.take())
+            let thumb = if receipt.is_none() {
+                g.thumbnail.take()
+            } else {
+                None
+            };
+            (g.queue.front().cloned(), thumb, receipt)
         };
+        if let Some((flight, wait)) = receipt {
+            ask_receipt(&session, shared, drone_id, &flight, wait);
+            continue;
+        }
         if let Some(jpeg) = thumb {
             if let Some(p) = &thumbnails {
                 match p.put(jpeg).wait() {
@@ -524,6 +614,7 @@ mod tests {
             capacity: 4,
             stats: TelemetryStats::default(),
             closing: None,
+            receipt_rounds: Some(0),
             thumbnail: None,
         };
         for seq in 0..(RESEND_WINDOW as u64 + 3) {
@@ -641,6 +732,90 @@ mod tests {
         }
         let st = link.close(Duration::from_secs(2));
         assert_eq!((st.sent, st.resent, st.queued), (6, again.len() as u64, 0));
+        // Nobody answers receipts here: the link ends unconfirmed, without waiting.
+        assert!(!st.confirmed);
+    }
+
+    #[test]
+    fn the_flights_last_samples_the_ground_lacks_come_again_at_close() {
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .and_then(|l| l.local_addr())
+            .expect("free port")
+            .port();
+        let endpoint = format!("tcp/127.0.0.1:{port}");
+        let ground = zenoh::open(
+            skylane_zenoh::ZenohSettings {
+                listen: vec![endpoint.clone()],
+                ..Default::default()
+            }
+            .build()
+            .expect("config"),
+        )
+        .wait()
+        .expect("ground session");
+        // The ground "loses" the first arrival of seqs 4 and 5 (the flight's last two) and
+        // keeps what it takes; its receipt answers from what it kept.
+        let kept = Arc::new(Mutex::new(Vec::<u64>::new()));
+        let arrivals = Arc::new(Mutex::new(Vec::<u64>::new()));
+        let (k, a) = (kept.clone(), arrivals.clone());
+        let _sub = ground
+            .declare_subscriber(keys::telemetry("d"))
+            .callback(move |s| {
+                let v: serde_json::Value =
+                    serde_json::from_slice(&s.payload().to_bytes()).expect("json");
+                let seq = v["seq"].as_u64().expect("seq");
+                let mut a = a.lock().expect("arrivals");
+                a.push(seq);
+                if seq < 4 || a.iter().filter(|x| **x == seq).count() > 1 {
+                    k.lock().expect("kept").push(seq);
+                }
+            })
+            .wait()
+            .expect("subscriber");
+        let k = kept.clone();
+        let asked = Arc::new(std::sync::atomic::AtomicU32::new(0));
+        let n = asked.clone();
+        let _receipts = ground
+            .declare_queryable(keys::telemetry_receipt("d"))
+            .callback(move |q| {
+                let body = q
+                    .payload()
+                    .map(|p| p.to_bytes().into_owned())
+                    .unwrap_or_default();
+                let Ok(rq) = skylane_core::wire::ReceiptQuery::parse(&body) else {
+                    return;
+                };
+                n.fetch_add(1, Ordering::Relaxed);
+                let next = k.lock().expect("kept").iter().max().map_or(0, |m| m + 1);
+                let answer = ResendRequest::receipt(&rq.flight_id, &[], next);
+                let _ = q
+                    .reply(
+                        q.key_expr().clone(),
+                        serde_json::to_vec(&answer).expect("json"),
+                    )
+                    .wait();
+            })
+            .wait()
+            .expect("queryable");
+        let link = TelemetryLink::start(
+            "d",
+            TelemetryConfig::new(
+                skylane_zenoh::ZenohSettings::connecting_to(&[endpoint])
+                    .build()
+                    .expect("config"),
+            ),
+        );
+        for seq in 0..6 {
+            link.publish(&sample(seq));
+        }
+        let st = link.close(Duration::from_secs(10));
+        assert!(st.confirmed, "{st:?}");
+        assert_eq!((st.sent, st.resent, st.queued), (6, 2, 0));
+        // Two receipts: one answered by putting 4 and 5 again, one confirming.
+        assert_eq!(asked.load(Ordering::Relaxed), 2);
+        let mut got = kept.lock().expect("kept").clone();
+        got.sort_unstable();
+        assert_eq!(got, [0, 1, 2, 3, 4, 5]);
     }
 
     #[test]

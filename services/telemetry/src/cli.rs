@@ -213,7 +213,7 @@ async fn run_async(cli: Cli) -> anyhow::Result<()> {
                 .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
             println!(
                 "{}",
-                serde_json::json!({"published": stats.published, "elapsed_s": stats.elapsed_s, "late_ticks": stats.late_ticks, "resent": stats.resent})
+                serde_json::json!({"published": stats.published, "elapsed_s": stats.elapsed_s, "late_ticks": stats.late_ticks, "resent": stats.resent, "resent_at_receipt": stats.resent_at_receipt})
             );
             session
                 .close()

@@ -9,7 +9,12 @@
 //! Zenoh delivers reliably hop by hop only; once a second the service asks each drone whose
 //! flight misses samples (and still sends) to put them again ([`Aggregator::resend_due`],
 //! `skylane_core::wire::ResendRequest` on `keys::telemetry_resend`, bounded by the
-//! `RESEND_*` numbers of [`crate::defaults`]); they come back as late samples.
+//! `RESEND_*` numbers of [`crate::defaults`]); they come back as late samples. A drone
+//! closing its link asks in turn what the ground lacks of its flight (a query on
+//! `keys::telemetry_receipt`): the answer ([`Aggregator::receipt`]) names the gaps and
+//! everything past the newest sample the ground has, so the flight's last samples, which
+//! no later sample shows missing, are put again too. The query goes through the ingest
+//! queue behind the samples that came before it, so it is answered from all of them.
 //!
 //! ## It trusts nothing it receives
 //! - a sample names its route by name only: the route is the file of that name in the
@@ -44,8 +49,8 @@ use crate::thumbs::Thumbnails;
 use skylane_core::keys;
 use skylane_core::rollout::{RolloutState, VersionFiguresReply, ROLLOUT_VERSION};
 use skylane_core::wire::{
-    check_version, ResendRequest, TelemetrySample, MAX_RESEND_RANGES, MAX_TELEMETRY_SAMPLE_BYTES,
-    RESEND_VERSION, TELEMETRY_VERSION,
+    check_version, ReceiptQuery, ResendRequest, TelemetrySample, MAX_RESEND_RANGES,
+    MAX_RESEND_REQUEST_BYTES, MAX_TELEMETRY_SAMPLE_BYTES, RESEND_VERSION, TELEMETRY_VERSION,
 };
 use skylane_core::{Route, RouteError};
 use std::collections::{BTreeMap, HashMap};
@@ -54,6 +59,7 @@ use std::path::{Path, PathBuf};
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
+use zenoh::Wait as _;
 
 /// File name of the saved state in the state folder.
 pub const STATE_FILE: &str = "fleet-state.json";
@@ -361,6 +367,21 @@ impl Aggregator {
             ));
         }
         due
+    }
+
+    /// What the service lacks of `drone_id`'s flight `flight_id`: its missing ranges and
+    /// everything past its newest sample (everything for a flight it never heard of). A
+    /// drone asks only about its own flights (the router's access control), and is told
+    /// only about them.
+    pub fn receipt(&self, drone_id: &str, flight_id: &str) -> ResendRequest {
+        let k = (drone_id.to_string(), flight_id.to_string());
+        match self.flights.get(&k) {
+            Some(t) => {
+                let missing: Vec<[u64; 2]> = t.missing().iter().map(|r| [r.start, r.end]).collect();
+                ResendRequest::receipt(flight_id, &missing, t.next_seq())
+            }
+            None => ResendRequest::receipt(flight_id, &[], 0),
+        }
     }
 
     /// Takes one sample as it came on `key` (JSON); refused and dropped samples are counted.
@@ -672,6 +693,8 @@ enum Input {
     Alive(String, bool),
     /// A rollout state from the registry (key, payload).
     Rollout(String, Vec<u8>),
+    /// A drone's receipt query (answered in order behind the samples before it).
+    Receipt(zenoh::query::Query),
 }
 
 /// Queues `input`; counts it when the queue is full (Zenoh's threads never wait).
@@ -712,7 +735,37 @@ fn ingest_loop(
                     tracing::warn!(key, "rollout state refused: {e}");
                 }
             }
+            Input::Receipt(q) => {
+                let answer = receipt_answer(&g, &q);
+                drop(g);
+                answer_receipt(&q, answer);
+            }
         }
+    }
+}
+
+/// The answer to a drone's receipt query, or why there is none. The drone is the one the
+/// key names (the router lets each drone query only its own key).
+fn receipt_answer(agg: &Aggregator, q: &zenoh::query::Query) -> Result<Vec<u8>, String> {
+    let key = q.key_expr().as_str();
+    let drone = key
+        .strip_prefix(keys::TELEMETRY_RECEIPT_ALL.trim_end_matches('*'))
+        .filter(|d| !d.is_empty() && !d.contains(['/', '*', '$']))
+        .ok_or_else(|| format!("receipt query on {key:?}: not one drone's key"))?;
+    let payload = q.payload().map(|p| p.to_bytes()).unwrap_or_default();
+    let rq = ReceiptQuery::parse(&payload).map_err(|e| e.to_string())?;
+    serde_json::to_vec(&agg.receipt(drone, &rq.flight_id)).map_err(|e| e.to_string())
+}
+
+/// Replies to a receipt query (from the ingest thread; a reply is one message, not a wait).
+fn answer_receipt(q: &zenoh::query::Query, answer: Result<Vec<u8>, String>) {
+    match answer {
+        Ok(body) => {
+            if let Err(e) = q.reply(q.key_expr().clone(), body).wait() {
+                tracing::debug!("receipt reply failed: {e}");
+            }
+        }
+        Err(e) => tracing::debug!("receipt query ignored: {e}"),
     }
 }
 
@@ -831,6 +884,19 @@ pub async fn run(
         })
         .await
         .map_err(zerr)?;
+    let (t, o) = (tx.clone(), overflow.clone());
+    let receipts = session
+        .declare_queryable(keys::TELEMETRY_RECEIPT_ALL)
+        .callback(move |q| {
+            // Only the size is looked at here; the ingest thread reads it in turn.
+            if q.payload()
+                .is_none_or(|p| p.len() <= MAX_RESEND_REQUEST_BYTES)
+            {
+                offer(&t, &o, Input::Receipt(q));
+            }
+        })
+        .await
+        .map_err(zerr)?;
     let report_q = session
         .declare_queryable(keys::TELEMETRY_REPORT)
         .await
@@ -929,6 +995,7 @@ pub async fn run(
     live.stop().await;
     // Stop taking input, let the ingest thread drain, save a last time.
     drop(telemetry);
+    drop(receipts);
     drop(alive);
     drop(report_q);
     drop(figures_q);
@@ -1166,6 +1233,28 @@ mod tests {
 
     fn bytes(drone: &str, seq: u64, version: u32) -> Vec<u8> {
         serde_json::to_vec(&sample(drone, "f", seq, version)).expect("json")
+    }
+
+    #[test]
+    fn a_receipt_names_the_gaps_and_everything_past_the_newest_sample() {
+        let tmp = tempfile::tempdir().expect("tmp");
+        let mut a = Aggregator::new(tmp.path());
+        for seq in [0, 1, 4, 5] {
+            a.ingest(&sample("d1", "f", seq, TELEMETRY_VERSION))
+                .expect("ingest");
+        }
+        let r = a.receipt("d1", "f");
+        assert_eq!(r.flight_id, "f");
+        assert_eq!(r.ranges, [[2, 4], [6, u64::MAX]]);
+        // Another drone asking about the same flight id is told about its own (none).
+        assert_eq!(a.receipt("d2", "f").ranges, [[0, u64::MAX]]);
+        assert_eq!(a.receipt("d1", "g").ranges, [[0, u64::MAX]]);
+        // The samples put again fill it.
+        for seq in [2, 3, 6] {
+            a.ingest(&sample("d1", "f", seq, TELEMETRY_VERSION))
+                .expect("ingest");
+        }
+        assert_eq!(a.receipt("d1", "f").ranges, [[7, u64::MAX]]);
     }
 
     #[test]

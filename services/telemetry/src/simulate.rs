@@ -4,7 +4,10 @@
 //!
 //! It can also stand in for a lossy link ([`SimSpec::lose`]): the samples named are not put
 //! the first time, and are put when the ground asks for them again
-//! (`skylane_core::wire::ResendRequest` on `keys::telemetry_resend`), as a drone answers.
+//! (`skylane_core::wire::ResendRequest` on `keys::telemetry_resend`), as a drone answers;
+//! at the end each drone asks the ground what it still lacks
+//! (`skylane_zenoh::receipt::ask`), as a drone closing its link does, which brings the lost
+//! samples after the last one put (no later sample shows them missing).
 
 use skylane_core::keys;
 use skylane_core::wire::{FlightState, ResendRequest, TelemetrySample, TELEMETRY_VERSION};
@@ -39,13 +42,18 @@ pub struct SimSpec {
     pub wait_for_subscriber: Option<Duration>,
     /// Sequence numbers not put the first time (every drone's), only when the ground asks
     /// for them again; after the last sample the run waits up to [`RESEND_ANSWER_WAIT`]
-    /// until each was asked for.
+    /// until each followed by a sample put was asked for, then asks for a receipt (at most
+    /// [`RECEIPT_ROUNDS`] times) for the rest.
     pub lose: Vec<u64>,
 }
 
 /// Longest a run with [`SimSpec::lose`] waits after its last sample for the ground to ask
 /// for the samples it lost.
 pub const RESEND_ANSWER_WAIT: Duration = Duration::from_secs(15);
+/// Receipt queries a drone of a run with [`SimSpec::lose`] makes at the end.
+pub const RECEIPT_ROUNDS: u32 = 3;
+/// Longest one receipt query waits for an answer.
+pub const RECEIPT_WAIT: Duration = Duration::from_secs(2);
 
 /// Position at arc length `s` along the route, with the weave.
 pub fn position(route: &Route, s: f64) -> (f64, f64, f64) {
@@ -111,8 +119,10 @@ pub struct SimStats {
     pub elapsed_s: f64,
     /// Ticks that started late by more than one period (the publisher fell behind).
     pub late_ticks: u64,
-    /// Lost samples put again because the ground asked for them.
+    /// Lost samples put again because the ground asked for them (either way).
     pub resent: u64,
+    /// Of those, the ones put again after a receipt query.
+    pub resent_at_receipt: u64,
 }
 
 /// Publishes the simulated fleet on `session` (liveliness tokens held while it runs).
@@ -170,13 +180,15 @@ pub async fn run(session: &zenoh::Session, spec: &SimSpec) -> Result<SimStats, z
         }
     }
     let elapsed_s = start.elapsed().as_secs_f64();
-    let resent = answer_resends(spec, &pubs, &asks).await?;
+    let (resent_on_request, mut owed) = answer_resends(spec, &pubs, &asks).await?;
+    let resent_at_receipt = answer_receipts(session, spec, &pubs, &mut owed).await?;
     drop(tokens);
     Ok(SimStats {
         published,
         elapsed_s,
         late_ticks,
-        resent,
+        resent: resent_on_request + resent_at_receipt,
+        resent_at_receipt,
     })
 }
 
@@ -192,20 +204,34 @@ async fn put_sample(
     p.put(json).await
 }
 
-/// Puts each lost sample again when the ground asks for it, until each drone's were asked
-/// for or [`RESEND_ANSWER_WAIT`] passed; returns how many were put.
+/// Puts each lost sample again when the ground asks for it, until each drone's that a
+/// later sample shows missing were asked for or [`RESEND_ANSWER_WAIT`] passed; returns how
+/// many were put and what each drone still owes.
 async fn answer_resends(
     spec: &SimSpec,
     pubs: &[zenoh::pubsub::Publisher<'_>],
     asks: &[zenoh::pubsub::Subscriber<
         zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>,
     >],
-) -> Result<u64, zenoh::Error> {
+) -> Result<(u64, Vec<Vec<u64>>), zenoh::Error> {
     let mut resent = 0u64;
     let deadline = Instant::now() + RESEND_ANSWER_WAIT;
+    // The ground can see a gap only below the last sample put.
+    let last_put = (spec.first_seq..spec.end_seq)
+        .rev()
+        .find(|s| !spec.lose.contains(s));
+    let visible = |s: &u64| last_put.is_some_and(|l| *s < l);
+    let mut all_owed = Vec::new();
     for ((d, p), ask) in spec.drones.iter().zip(pubs).zip(asks) {
-        let mut owed: Vec<u64> = spec.lose.clone();
-        while !owed.is_empty() && Instant::now() < deadline {
+        let mut owed: Vec<u64> = spec
+            .lose
+            .iter()
+            .copied()
+            .filter(|s| (spec.first_seq..spec.end_seq).contains(s))
+            .collect();
+        owed.sort_unstable();
+        owed.dedup();
+        while owed.iter().any(visible) && Instant::now() < deadline {
             let left = deadline.saturating_duration_since(Instant::now());
             let Ok(Ok(q)) = tokio::time::timeout(left, ask.recv_async()).await else {
                 break;
@@ -216,6 +242,42 @@ async fn answer_resends(
             };
             if req.flight_id != spec.flight_id {
                 continue;
+            }
+            for seq in owed.iter().copied().filter(|s| req.wants(*s)) {
+                put_sample(p, spec, d, seq).await?;
+                resent += 1;
+            }
+            owed.retain(|s| !req.wants(*s));
+        }
+        all_owed.push(owed);
+    }
+    Ok((resent, all_owed))
+}
+
+/// Each drone that still owes samples asks the ground what it lacks and puts what it owes
+/// of that, until the ground lacks nothing owed, nobody answers, or [`RECEIPT_ROUNDS`];
+/// returns how many were put.
+async fn answer_receipts(
+    session: &zenoh::Session,
+    spec: &SimSpec,
+    pubs: &[zenoh::pubsub::Publisher<'_>],
+    owed: &mut [Vec<u64>],
+) -> Result<u64, zenoh::Error> {
+    let mut resent = 0u64;
+    for ((d, p), owed) in spec.drones.iter().zip(pubs).zip(owed.iter_mut()) {
+        for _ in 0..RECEIPT_ROUNDS {
+            if owed.is_empty() {
+                break;
+            }
+            let (s, drone, flight) = (session.clone(), d.clone(), spec.flight_id.clone());
+            let answer = tokio::task::spawn_blocking(move || {
+                skylane_zenoh::receipt::ask(&s, &drone, &flight, RECEIPT_WAIT)
+            })
+            .await
+            .map_err(|e| zenoh::Error::from(e.to_string()))?;
+            let Some(req) = answer else { break };
+            if !owed.iter().any(|s| req.wants(*s)) {
+                break;
             }
             for seq in owed.iter().copied().filter(|s| req.wants(*s)) {
                 put_sample(p, spec, d, seq).await?;

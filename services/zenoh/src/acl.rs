@@ -12,13 +12,14 @@
 //!   holds only the liveliness token `skylane/alive/drone/drone-N`; it subscribes to and
 //!   queries what the registry serves ([`REGISTRY_SERVES`]: manifests, artifact chunks) and
 //!   receives its announcements and replies; it sees that a subscriber takes telemetry
-//!   (without which its publisher would buffer for ever), and listens for and receives only
-//!   requests to put its own telemetry again (`skylane/resend/telemetry/drone-N`);
+//!   (without which its publisher would buffer for ever), listens for and receives only
+//!   requests to put its own telemetry again (`skylane/resend/telemetry/drone-N`), and asks
+//!   only about its own flights what the ground lacks (`skylane/receipt/telemetry/drone-N`);
 //! - the **registry** alone puts manifests and answers what [`REGISTRY_SERVES`] names and the
 //!   rescan control;
 //! - the **telemetry** service alone subscribes to telemetry, thumbnails and drones'
-//!   liveliness, answers the fleet report, and alone asks drones to put again the
-//!   telemetry the ground missed;
+//!   liveliness, answers the fleet report and the drones' receipt queries, and alone asks
+//!   drones to put again the telemetry the ground missed;
 //! - an **operator** queries the fleet report and asks the registry to rescan (what
 //!   `skylane registry publish` sends).
 //!
@@ -317,6 +318,22 @@ pub fn rules(ids: &Identities) -> Vec<Rule> {
             SUBJECT_TELEMETRY,
         ),
         rule(
+            "telemetry-gives-receipts",
+            "It alone answers a drone's question at the end of a flight, what of its telemetry the ground lacks...",
+            Ingress,
+            &["declare_queryable", "reply"],
+            &[keys::TELEMETRY_RECEIPT_ALL],
+            SUBJECT_TELEMETRY,
+        ),
+        rule(
+            "telemetry-hears-receipts",
+            "... and receives those questions.",
+            Egress,
+            &["query"],
+            &[keys::TELEMETRY_RECEIPT_ALL],
+            SUBJECT_TELEMETRY,
+        ),
+        rule(
             "telemetry-follows-rollouts",
             "It follows the registry's rollout states (for the report and the dashboard)...",
             Ingress,
@@ -397,6 +414,7 @@ pub fn rules(ids: &Identities) -> Vec<Rule> {
         let thumb = keys::thumbnail(d);
         let alive = keys::drone_alive(d);
         let resend = keys::telemetry_resend(d);
+        let receipt = keys::telemetry_receipt(d);
         v.push(rule(
             &format!("{d}-publishes"),
             &format!("{d} puts only its own telemetry and thumbnails..."),
@@ -423,10 +441,26 @@ pub fn rules(ids: &Identities) -> Vec<Rule> {
         ));
         v.push(rule(
             &format!("{d}-gets-resends"),
-            "... and receives only those.",
+            "... and receives only those...",
             Egress,
             &["put"],
             &[&resend],
+            &s,
+        ));
+        v.push(rule(
+            &format!("{d}-asks-for-receipts"),
+            "... asks only about its own flights what the ground lacks...",
+            Ingress,
+            &["query"],
+            &[&receipt],
+            &s,
+        ));
+        v.push(rule(
+            &format!("{d}-gets-receipts"),
+            "... and receives only those answers.",
+            Egress,
+            &["reply", "declare_queryable"],
+            &[&receipt],
             &s,
         ));
     }
@@ -652,6 +686,27 @@ mod tests {
                 .collect();
             assert_eq!(heard, [&keys::telemetry_resend(d)], "{d}");
         }
+        // Receipts: each drone queries only its own key and hears only its answers; only
+        // the telemetry service answers them.
+        for d in ["drone-1", "drone-2"] {
+            let mine = |flow: Flow, msg: &str| -> Vec<&String> {
+                r.iter()
+                    .filter(|r| r.flow == flow && r.subjects.contains(&drone_subject(d)))
+                    .filter(|r| r.messages.contains(&msg))
+                    .flat_map(|r| r.key_exprs.iter())
+                    .filter(|k| k.contains("/receipt/"))
+                    .collect()
+            };
+            assert_eq!(mine(Flow::Ingress, "query"), [&keys::telemetry_receipt(d)]);
+            assert_eq!(mine(Flow::Egress, "reply"), [&keys::telemetry_receipt(d)]);
+        }
+        let answerers: Vec<&String> = r
+            .iter()
+            .filter(|r| r.flow == Flow::Ingress && r.messages.contains(&"reply"))
+            .filter(|r| r.key_exprs.iter().any(|k| k.contains("/receipt/")))
+            .flat_map(|r| r.subjects.iter())
+            .collect();
+        assert_eq!(answerers, [SUBJECT_TELEMETRY]);
     }
 
     #[test]

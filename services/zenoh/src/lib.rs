@@ -14,6 +14,8 @@
 //!                       (key permissions and TLS files checked first)
 //!
 //!  skylane router --config router.json5 ──▶ router::Router (what `zenohd -c` runs)
+//!
+//!  a drone closing a flight ──▶ receipt::ask ──▶ what the telemetry service lacks of it
 //! ```
 //!
 //! [`config`] is the only place a `zenoh::Config` is made: the registry, the telemetry
@@ -24,6 +26,7 @@ pub mod acl;
 pub mod certs;
 pub mod config;
 pub mod defaults;
+pub mod receipt;
 pub mod router;
 
 pub use config::{
