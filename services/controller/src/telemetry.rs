@@ -650,8 +650,8 @@ mod tests {
         assert_eq!(g.sent.len(), RESEND_WINDOW);
     }
 
-    #[test]
-    fn a_resend_request_over_zenoh_brings_the_samples_again() {
+    /// A ground session listening on a free loopback port, and that endpoint.
+    fn ground_session() -> (zenoh::Session, String) {
         let port = std::net::TcpListener::bind("127.0.0.1:0")
             .and_then(|l| l.local_addr())
             .expect("free port")
@@ -667,6 +667,24 @@ mod tests {
         )
         .wait()
         .expect("ground session");
+        (ground, endpoint)
+    }
+
+    /// A link for drone "d" connecting to `endpoint`.
+    fn link_to(endpoint: String) -> TelemetryLink {
+        TelemetryLink::start(
+            "d",
+            TelemetryConfig::new(
+                skylane_zenoh::ZenohSettings::connecting_to(&[endpoint])
+                    .build()
+                    .expect("config"),
+            ),
+        )
+    }
+
+    #[test]
+    fn a_resend_request_over_zenoh_brings_the_samples_again() {
+        let (ground, endpoint) = ground_session();
         let (tx, rx) = std::sync::mpsc::channel::<u64>();
         let _sub = ground
             .declare_subscriber(keys::telemetry("d"))
@@ -677,14 +695,7 @@ mod tests {
             })
             .wait()
             .expect("subscriber");
-        let link = TelemetryLink::start(
-            "d",
-            TelemetryConfig::new(
-                skylane_zenoh::ZenohSettings::connecting_to(&[endpoint])
-                    .build()
-                    .expect("config"),
-            ),
-        );
+        let link = link_to(endpoint);
         for seq in 0..6 {
             link.publish(&sample(seq));
         }
@@ -738,21 +749,7 @@ mod tests {
 
     #[test]
     fn the_flights_last_samples_the_ground_lacks_come_again_at_close() {
-        let port = std::net::TcpListener::bind("127.0.0.1:0")
-            .and_then(|l| l.local_addr())
-            .expect("free port")
-            .port();
-        let endpoint = format!("tcp/127.0.0.1:{port}");
-        let ground = zenoh::open(
-            skylane_zenoh::ZenohSettings {
-                listen: vec![endpoint.clone()],
-                ..Default::default()
-            }
-            .build()
-            .expect("config"),
-        )
-        .wait()
-        .expect("ground session");
+        let (ground, endpoint) = ground_session();
         // The ground "loses" the first arrival of seqs 4 and 5 (the flight's last two) and
         // keeps what it takes; its receipt answers from what it kept.
         let kept = Arc::new(Mutex::new(Vec::<u64>::new()));
@@ -797,14 +794,7 @@ mod tests {
             })
             .wait()
             .expect("queryable");
-        let link = TelemetryLink::start(
-            "d",
-            TelemetryConfig::new(
-                skylane_zenoh::ZenohSettings::connecting_to(&[endpoint])
-                    .build()
-                    .expect("config"),
-            ),
-        );
+        let link = link_to(endpoint);
         for seq in 0..6 {
             link.publish(&sample(seq));
         }
