@@ -743,7 +743,7 @@ mod tests {
         }
         let st = link.close(Duration::from_secs(2));
         assert_eq!((st.sent, st.resent, st.queued), (6, again.len() as u64, 0));
-        // Nobody answers receipts here: the link ends unconfirmed, without waiting.
+        // Nobody answers receipts here: the link ends unconfirmed.
         assert!(!st.confirmed);
     }
 
