@@ -30,7 +30,7 @@
 //! flight (`skylane_zenoh::receipt::ask`); the answer is a
 //! [`ResendRequest`] ending in the open range past the ground's newest sample, and the
 //! sender puts again what it holds of it, then asks again, at most [`MAX_RECEIPT_ROUNDS`]
-//! times and within the linger. An answer asking for nothing the sender holds confirms the
+//! times, each waiting at most [`RECEIPT_TIMEOUT`], and within the linger. An answer asking for nothing the sender holds confirms the
 //! flight ([`TelemetryStats::confirmed`]); no answer (no telemetry service, or the router
 //! refuses) ends the link as before.
 //!
@@ -60,6 +60,7 @@
 
 use skylane_core::keys;
 use skylane_core::wire::{ResendRequest, TelemetrySample, MAX_RESEND_SAMPLES};
+use skylane_zenoh::receipt::{MAX_RECEIPT_ROUNDS, RECEIPT_TIMEOUT};
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
@@ -81,11 +82,6 @@ pub const SESSION_RETRY: Duration = Duration::from_millis(500);
 pub const MATCH_RECHECK: Duration = Duration::from_millis(500);
 /// Default time [`TelemetryLink::close`] waits for the buffer to drain and the receipt.
 pub const DEFAULT_CLOSE_LINGER: Duration = Duration::from_secs(3);
-/// Most receipt queries at close (each answered by putting again what the ground lacks).
-pub const MAX_RECEIPT_ROUNDS: u32 = 3;
-/// Longest one receipt query waits for the telemetry service's answer (never past the
-/// linger).
-pub const RECEIPT_TIMEOUT: Duration = Duration::from_secs(1);
 /// How long [`TelemetryLink::close`] waits beyond its linger for the sender to finish (a
 /// put under way, the session closing) before it leaves it behind.
 pub const CLOSE_GRACE: Duration = Duration::from_secs(2);

@@ -12,6 +12,7 @@
 use skylane_core::keys;
 use skylane_core::wire::{FlightState, ResendRequest, TelemetrySample, TELEMETRY_VERSION};
 use skylane_core::{Pose, Route};
+use skylane_zenoh::receipt::{MAX_RECEIPT_ROUNDS, RECEIPT_TIMEOUT};
 use std::time::{Duration, Instant};
 use zenoh::qos::CongestionControl;
 
@@ -43,17 +44,13 @@ pub struct SimSpec {
     /// Sequence numbers not put the first time (every drone's), only when the ground asks
     /// for them again; after the last sample the run waits up to [`RESEND_ANSWER_WAIT`]
     /// until each followed by a sample put was asked for, then asks for a receipt (at most
-    /// [`RECEIPT_ROUNDS`] times) for the rest.
+    /// [`MAX_RECEIPT_ROUNDS`] times) for the rest.
     pub lose: Vec<u64>,
 }
 
 /// Longest a run with [`SimSpec::lose`] waits after its last sample for the ground to ask
 /// for the samples it lost.
 pub const RESEND_ANSWER_WAIT: Duration = Duration::from_secs(15);
-/// Receipt queries a drone of a run with [`SimSpec::lose`] makes at the end.
-pub const RECEIPT_ROUNDS: u32 = 3;
-/// Longest one receipt query waits for an answer.
-pub const RECEIPT_WAIT: Duration = Duration::from_secs(2);
 
 /// Position at arc length `s` along the route, with the weave.
 pub fn position(route: &Route, s: f64) -> (f64, f64, f64) {
@@ -204,6 +201,23 @@ async fn put_sample(
     p.put(json).await
 }
 
+/// Puts the samples `owed` that `req` asks for, and forgets them; returns how many.
+async fn put_owed(
+    p: &zenoh::pubsub::Publisher<'_>,
+    spec: &SimSpec,
+    drone: &str,
+    owed: &mut Vec<u64>,
+    req: &ResendRequest,
+) -> Result<u64, zenoh::Error> {
+    let mut n = 0;
+    for seq in owed.iter().copied().filter(|s| req.wants(*s)) {
+        put_sample(p, spec, drone, seq).await?;
+        n += 1;
+    }
+    owed.retain(|s| !req.wants(*s));
+    Ok(n)
+}
+
 /// Puts each lost sample again when the ground asks for it, until each drone's that a
 /// later sample shows missing were asked for or [`RESEND_ANSWER_WAIT`] passed; returns how
 /// many were put and what each drone still owes.
@@ -243,11 +257,7 @@ async fn answer_resends(
             if req.flight_id != spec.flight_id {
                 continue;
             }
-            for seq in owed.iter().copied().filter(|s| req.wants(*s)) {
-                put_sample(p, spec, d, seq).await?;
-                resent += 1;
-            }
-            owed.retain(|s| !req.wants(*s));
+            resent += put_owed(p, spec, d, &mut owed, &req).await?;
         }
         all_owed.push(owed);
     }
@@ -255,7 +265,7 @@ async fn answer_resends(
 }
 
 /// Each drone that still owes samples asks the ground what it lacks and puts what it owes
-/// of that, until the ground lacks nothing owed, nobody answers, or [`RECEIPT_ROUNDS`];
+/// of that, until the ground lacks nothing owed, nobody answers, or [`MAX_RECEIPT_ROUNDS`];
 /// returns how many were put.
 async fn answer_receipts(
     session: &zenoh::Session,
@@ -265,13 +275,13 @@ async fn answer_receipts(
 ) -> Result<u64, zenoh::Error> {
     let mut resent = 0u64;
     for ((d, p), owed) in spec.drones.iter().zip(pubs).zip(owed.iter_mut()) {
-        for _ in 0..RECEIPT_ROUNDS {
+        for _ in 0..MAX_RECEIPT_ROUNDS {
             if owed.is_empty() {
                 break;
             }
             let (s, drone, flight) = (session.clone(), d.clone(), spec.flight_id.clone());
             let answer = tokio::task::spawn_blocking(move || {
-                skylane_zenoh::receipt::ask(&s, &drone, &flight, RECEIPT_WAIT)
+                skylane_zenoh::receipt::ask(&s, &drone, &flight, RECEIPT_TIMEOUT)
             })
             .await
             .map_err(|e| zenoh::Error::from(e.to_string()))?;
@@ -279,11 +289,7 @@ async fn answer_receipts(
             if !owed.iter().any(|s| req.wants(*s)) {
                 break;
             }
-            for seq in owed.iter().copied().filter(|s| req.wants(*s)) {
-                put_sample(p, spec, d, seq).await?;
-                resent += 1;
-            }
-            owed.retain(|s| !req.wants(*s));
+            resent += put_owed(p, spec, d, owed, &req).await?;
         }
     }
     Ok(resent)

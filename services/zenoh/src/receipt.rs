@@ -10,6 +10,12 @@ use skylane_core::wire::{ReceiptQuery, ResendRequest};
 use std::time::Duration;
 use zenoh::Wait;
 
+/// Most receipt queries a drone makes at the end of a flight (each answered by putting
+/// again what the ground lacks).
+pub const MAX_RECEIPT_ROUNDS: u32 = 3;
+/// Longest one receipt query waits for the telemetry service's answer.
+pub const RECEIPT_TIMEOUT: Duration = Duration::from_secs(1);
+
 /// Asks the telemetry service what it lacks of `drone_id`'s flight `flight_id`, waiting at
 /// most `wait`. The first answer about that flight that parses; `None` when nobody answers
 /// (no telemetry service, the router refuses the query, the time is up) or no answer
