@@ -132,6 +132,76 @@ pub struct VersionFiguresReply {
     pub versions: Vec<VersionFigures>,
 }
 
+/// Format version of [`GateQuery`] and [`GateFlightsReply`].
+pub const GATE_QUERY_VERSION: u32 = 1;
+/// Most flights one [`GateFlightsReply`] carries; a reply that had more says so
+/// (`truncated`), and the gate then decides nothing on it.
+pub const MAX_GATE_FLIGHTS: usize = 10_000;
+
+/// What the registry's rollout controller asks the telemetry service (JSON, as the query's
+/// payload on `keys::TELEMETRY_ROLLOUT`): the ended flights of one route that flew one of
+/// `sha256s`, by any of `drones` (empty: every drone), that ended at or after
+/// `since_unix_s`. The gate decides on these rows alone; which of them count (the
+/// candidate's canary drones, distinct drones) is the registry's rule, not the telemetry's.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct GateQuery {
+    /// Always [`GATE_QUERY_VERSION`].
+    pub format_version: u32,
+    /// Route.
+    pub route: String,
+    /// Artifact sha256s asked for (the candidate's and the stable version's).
+    pub sha256s: Vec<String>,
+    /// Drones asked for (empty: every drone).
+    pub drones: Vec<String>,
+    /// Only flights that ended at or after this, seconds since the Unix epoch.
+    pub since_unix_s: u64,
+}
+
+/// One ended flight as the ground judged it, for the gate.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct GateFlight {
+    /// Drone (the telemetry key it arrived on, which the router's ACL ties to the drone's
+    /// certificate; never a name inside the payload).
+    pub drone_id: String,
+    /// Flight id the drone gave.
+    pub flight_id: String,
+    /// Route flown.
+    pub route: String,
+    /// Registry version the flight counts for.
+    pub version: u64,
+    /// Artifact sha256 the drone reported running for the whole counted flight.
+    pub sha256: String,
+    /// The outcome the ground judged from the positions (`completed`, `drifted`,
+    /// `missed_waypoint`, `timed_out`, ...; see `Completion::OUTCOMES`).
+    pub outcome: String,
+    /// The outcome the drone itself reported on its last sample, if any (a crash or a
+    /// failsafe landing only the drone sees): it can roll a candidate back, never promote it.
+    pub drone_outcome: Option<String>,
+    /// MWMD, metres.
+    pub mwmd_m: Option<f64>,
+    /// MCTD (the paper's), metres.
+    pub mctd_m: Option<f64>,
+    /// Largest distance to the nearest leg, metres.
+    pub max_cross_track_m: Option<f64>,
+    /// Samples received.
+    pub samples: u64,
+    /// Wall-clock end (when the ground saw the flight end), seconds since the Unix epoch.
+    pub ended_unix_s: u64,
+}
+
+/// What the telemetry service answers to a [`GateQuery`].
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct GateFlightsReply {
+    /// Always [`GATE_QUERY_VERSION`].
+    pub format_version: u32,
+    /// When it was made, seconds since the Unix epoch.
+    pub generated_unix_s: u64,
+    /// The flights asked for, oldest end first, at most [`MAX_GATE_FLIGHTS`].
+    pub flights: Vec<GateFlight>,
+    /// More flights matched than [`MAX_GATE_FLIGHTS`] (the newest were left out).
+    pub truncated: bool,
+}
+
 /// The gate's settings.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Gate {
