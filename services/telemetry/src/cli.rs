@@ -7,8 +7,10 @@
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
-use skylane_telemetry::service::{self, LiveConfig, TelemetryConfig, DEFAULT_SNAPSHOT_INTERVAL};
+use skylane_telemetry::fair::RateLimits;
+use skylane_telemetry::service::{self, LiveConfig, TelemetryConfig, DEFAULT_CHECKPOINT_INTERVAL};
 use skylane_telemetry::simulate::{self, SimSpec};
+use skylane_telemetry::store::DbSpec;
 use skylane_telemetry::{defaults, http::HttpConfig, live::AlertSettings};
 use skylane_zenoh::defaults::TELEMETRY_ID;
 use skylane_zenoh::ZenohArgs;
@@ -35,12 +37,39 @@ pub enum Cmd {
         /// Route files folder.
         #[arg(long, env = "SKYLANE_ROUTES_DIR")]
         routes_dir: Option<PathBuf>,
-        /// State folder (saved report; resumed from on restart).
+        /// State folder (the embedded flight history database `flights.sqlite`; an older
+        /// `fleet-state.json` is imported from it once).
         #[arg(long)]
         state_dir: Option<PathBuf>,
-        /// Interval between state saves, milliseconds.
-        #[arg(long, default_value_t = DEFAULT_SNAPSHOT_INTERVAL.as_millis() as u64)]
-        snapshot_ms: u64,
+        /// The flight history database: `postgres://USER@HOST:PORT/DB`, or an SQLite file
+        /// (default: STATE_DIR/flights.sqlite).
+        #[arg(long)]
+        db: Option<String>,
+        /// Interval between checkpoints of the flights in progress, milliseconds.
+        #[arg(long, alias = "snapshot-ms", default_value_t = DEFAULT_CHECKPOINT_INTERVAL.as_millis() as u64)]
+        checkpoint_ms: u64,
+        /// An ended flight stays in memory (the live view, late samples) this long after its
+        /// last sample, milliseconds.
+        #[arg(long, default_value_t = defaults::FLUSH_QUIET.as_millis() as u64)]
+        ended_linger_ms: u64,
+        /// This service's shard name (its checkpoints and counters in a shared database).
+        #[arg(long, default_value = "main")]
+        shard: String,
+        /// The drones this shard takes, as a key expression chunk (`*`: all; `east-*`).
+        #[arg(long, default_value = "*")]
+        drones: String,
+        /// Samples per second one drone may send, sustained.
+        #[arg(long, default_value_t = defaults::SAMPLE_RATE_PER_DRONE)]
+        sample_rate: f64,
+        /// Samples one drone may send at once above its rate.
+        #[arg(long, default_value_t = defaults::SAMPLE_BURST_PER_DRONE)]
+        sample_burst: f64,
+        /// New flights one drone may start per hour, sustained.
+        #[arg(long, default_value_t = defaults::FLIGHTS_PER_HOUR_PER_DRONE)]
+        flights_per_hour: f64,
+        /// New flights one drone may start at once above its rate.
+        #[arg(long, default_value_t = defaults::FLIGHT_BURST_PER_DRONE)]
+        flight_burst: f64,
         /// Serve the operator's dashboard on ADDR (port 0: any free port), or `off`.
         /// Another address than loopback needs --http-token-file.
         #[arg(long, default_value = defaults::HTTP_ADDR)]
@@ -82,6 +111,16 @@ pub enum Cmd {
         /// Flight id.
         #[arg(long, default_value = "f1")]
         flight: String,
+        /// Fly this many flights one after the other, each to its end and the ground's
+        /// receipt (lock-step), with ids FLIGHT-1 .. FLIGHT-N (1: one flight named FLIGHT).
+        #[arg(long, default_value_t = 1)]
+        flights: u64,
+        /// Report running this model registry version (with --model-sha256).
+        #[arg(long, requires = "model_sha256")]
+        model_version: Option<u64>,
+        /// Report running the model of this artifact sha256 (with --model-version).
+        #[arg(long, requires = "model_version")]
+        model_sha256: Option<String>,
         /// Samples per second per drone.
         #[arg(long, default_value_t = 10.0)]
         rate_hz: f64,
@@ -117,6 +156,33 @@ fn address(flag: &str, v: &str) -> anyhow::Result<Option<std::net::SocketAddr>> 
         .with_context(|| format!("--{flag} {v:?}: expected HOST:PORT (e.g. 127.0.0.1:8080) or off"))
 }
 
+/// A shard name: letters, digits, `-`, `_`.
+fn shard_name(v: &str) -> anyhow::Result<String> {
+    if !v.is_empty()
+        && v.len() <= 64
+        && v.chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+    {
+        Ok(v.to_string())
+    } else {
+        anyhow::bail!("--shard {v:?}: expected 1-64 letters, digits, '-' or '_'")
+    }
+}
+
+/// The drones' key expression chunk: one chunk (no `/`), `*` or a name with `*` in it.
+fn drone_chunk(v: &str) -> anyhow::Result<String> {
+    let ok = !v.is_empty()
+        && v.len() <= 128
+        && v.chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '*' | '.'))
+        && zenoh::key_expr::KeyExpr::try_from(format!("skylane/telemetry/{v}")).is_ok();
+    if ok {
+        Ok(v.to_string())
+    } else {
+        anyhow::bail!("--drones {v:?}: expected one key expression chunk such as * or east-*")
+    }
+}
+
 /// A positive, finite number of a flag.
 fn positive(flag: &str, v: f64) -> anyhow::Result<f64> {
     if v.is_finite() && v > 0.0 {
@@ -140,7 +206,15 @@ async fn run_async(cli: Cli) -> anyhow::Result<()> {
         Cmd::Serve {
             routes_dir,
             state_dir,
-            snapshot_ms,
+            db,
+            checkpoint_ms,
+            ended_linger_ms,
+            shard,
+            drones,
+            sample_rate,
+            sample_burst,
+            flights_per_hour,
+            flight_burst,
             http,
             http_token_file,
             foxglove,
@@ -163,7 +237,17 @@ async fn run_async(cli: Cli) -> anyhow::Result<()> {
                 zenoh,
                 routes_dir: routes_dir.unwrap_or_else(skylane_core::default_routes_dir),
                 state_dir,
-                snapshot_interval: std::time::Duration::from_millis(snapshot_ms.max(1)),
+                db: db.as_deref().map(DbSpec::parse),
+                checkpoint_interval: std::time::Duration::from_millis(checkpoint_ms.max(1)),
+                ended_linger: std::time::Duration::from_millis(ended_linger_ms),
+                limits: RateLimits {
+                    samples_per_s: positive("sample-rate", sample_rate)?,
+                    sample_burst: positive("sample-burst", sample_burst)?,
+                    flights_per_hour: positive("flights-per-hour", flights_per_hour)?,
+                    flight_burst: positive("flight-burst", flight_burst)?,
+                },
+                shard: shard_name(&shard)?,
+                drones: drone_chunk(&drones)?,
                 live,
             };
             service::run(cfg, skylane_core::process::shutdown_signal()).await?;
@@ -175,6 +259,9 @@ async fn run_async(cli: Cli) -> anyhow::Result<()> {
             prefix,
             id,
             flight,
+            flights,
+            model_version,
+            model_sha256,
             rate_hz,
             first_seq,
             end_seq,
@@ -196,21 +283,56 @@ async fn run_async(cli: Cli) -> anyhow::Result<()> {
             let session = zenoh::open(zenoh)
                 .await
                 .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
-            let spec = SimSpec {
+            let mut spec = SimSpec {
                 drones,
                 route,
-                flight_id: flight,
+                flight_id: flight.clone(),
                 rate_hz,
                 first_seq,
                 end_seq,
                 finish,
-                model: None,
+                model: model_version.zip(model_sha256),
                 wait_for_subscriber: wait_subscriber_ms.map(std::time::Duration::from_millis),
                 lose,
             };
-            let stats = simulate::run(&session, &spec)
-                .await
-                .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+            let mut stats = simulate::SimStats {
+                published: 0,
+                elapsed_s: 0.0,
+                late_ticks: 0,
+                resent: 0,
+                resent_at_receipt: 0,
+            };
+            for i in 1..=flights.max(1) {
+                if flights > 1 {
+                    spec.flight_id = format!("{flight}-{i}");
+                }
+                let s = simulate::run(&session, &spec)
+                    .await
+                    .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+                stats.published += s.published;
+                stats.elapsed_s += s.elapsed_s;
+                stats.late_ticks += s.late_ticks;
+                stats.resent += s.resent;
+                stats.resent_at_receipt += s.resent_at_receipt;
+                if flights > 1 {
+                    // Lock-step: the ground's receipt answers behind every sample of the
+                    // flight, so the next flight starts once this one is taken.
+                    for d in &spec.drones {
+                        let (s, drone, f) = (session.clone(), d.clone(), spec.flight_id.clone());
+                        let _ = tokio::task::spawn_blocking(move || {
+                            skylane_zenoh::receipt::ask(
+                                &s,
+                                &drone,
+                                &f,
+                                skylane_zenoh::receipt::RECEIPT_TIMEOUT,
+                            )
+                        })
+                        .await;
+                    }
+                }
+                // Only the first flight waits for the service.
+                spec.wait_for_subscriber = None;
+            }
             println!(
                 "{}",
                 serde_json::json!({"published": stats.published, "elapsed_s": stats.elapsed_s, "late_ticks": stats.late_ticks, "resent": stats.resent, "resent_at_receipt": stats.resent_at_receipt})

@@ -1,4 +1,5 @@
-//! Every number that bounds what the telemetry service keeps, and every number that defines
+//! Every number that bounds what the telemetry service keeps in memory and how fast a drone
+//! may send (rates, not lifetime caps: history goes to the database, [`crate::store`]), and every number that defines
 //! the live view's behaviour (the dashboard, its alerts and the Foxglove feed), named, in one
 //! place. A sender the ground does not trust (a drone with a bug, or a stolen certificate)
 //! can use at most its own share: samples past a limit are dropped and counted in the report
@@ -7,17 +8,65 @@
 
 use std::time::Duration;
 
-/// Default interval between two state saves.
-pub const SNAPSHOT_INTERVAL: Duration = Duration::from_secs(1);
+/// Default interval between two checkpoints of the flights in progress (their new samples
+/// and figures go to the database): a SIGKILL loses at most this much of a flight in
+/// progress, which the drone's resend then fills. Ended flights are written when they end.
+pub const CHECKPOINT_INTERVAL: Duration = Duration::from_secs(1);
+/// An ended flight (its judged outcome is no longer `in_progress`, or the drone's state is
+/// final) stays in memory until no sample of it came for this long, then goes to the
+/// database: the drone's closing receipt exchange and resends arrive meanwhile.
+pub const FLUSH_QUIET: Duration = Duration::from_secs(3);
+/// A flight not heard from for this long is written to the database as it stands (its
+/// outcome as judged, `in_progress` when the judge never ended it) and leaves memory: a
+/// drone keeps its samples for 600 s (`RESEND_WINDOW`), so nothing more can come.
+pub const STALE_FLIGHT: Duration = Duration::from_secs(900);
+/// Ended flights waiting for the database (it is away, or behind); beyond, further ended
+/// flights stay in memory (counted, `db_backlog_full`) until there is room again.
+pub const WRITE_QUEUE: usize = 100_000;
+/// Ended flights written in one transaction (more per commit: fewer fsyncs).
+pub const WRITE_BATCH: usize = 2_000;
+/// Wait between two tries of a database that failed (reconnect, rewrite the batch).
+pub const DB_RETRY: Duration = Duration::from_secs(2);
+/// How long an SQLite statement waits for a lock another process holds before it fails.
+pub const DB_BUSY_TIMEOUT: Duration = Duration::from_secs(5);
+/// File name of the embedded database in the telemetry state folder.
+pub const DB_FILE: &str = "flights.sqlite";
+/// Flown paths are kept this long after their flight ended, then pruned (the flight's row,
+/// its figures, is kept forever).
+pub const PATH_RETENTION: Duration = Duration::from_secs(90 * 24 * 3600);
+/// How often the service prunes paths past [`PATH_RETENTION`].
+pub const PRUNE_EVERY: Duration = Duration::from_secs(3600);
+/// Most flights (with their paths) one fleet report carries; a report asked for more says
+/// so (`truncated`) and keeps the newest. Filters (`--since`, `--route`, ...) narrow it.
+pub const MAX_REPORT_FLIGHTS: usize = 100_000;
+/// Most flown paths one fleet report carries (the newest flights'); the others' rows come
+/// without their path.
+pub const MAX_REPORT_PATHS: usize = 5_000;
+
+// Fair ingest: rates per drone, not lifetime caps.
+
+/// Samples per second one drone may put, sustained: 40, ten times a drone's 4 Hz control
+/// rate (`skylane_core::params` STEP_HZ), so a drone's resends after a dropout fit too.
+pub const SAMPLE_RATE_PER_DRONE: f64 = 40.0;
+/// Samples one drone may put at once above its rate (a whole resend of 2,000 samples, 500 s
+/// of flight at 4 Hz, goes through at once).
+pub const SAMPLE_BURST_PER_DRONE: f64 = 2_000.0;
+/// New flights one drone may start per hour, sustained (one every 30 s).
+pub const FLIGHTS_PER_HOUR_PER_DRONE: f64 = 120.0;
+/// New flights one drone may start at once above its rate.
+pub const FLIGHT_BURST_PER_DRONE: f64 = 20.0;
+/// Samples waiting per drone ahead of the shared ingest queue are bounded by its bucket;
+/// this many drones' buckets are kept (a new drone past it shares one bucket, the
+/// router's ACL admits only the fleet's drones).
+pub const MAX_RATE_BUCKETS: usize = 2 * MAX_DRONES;
 /// Drones tracked (by telemetry or liveliness); samples of further drone ids are dropped.
 /// The router's access control admits only the fleet's drones; this bounds a router
 /// without it.
 pub const MAX_DRONES: usize = 4096;
-/// Flights tracked per drone; samples of a drone's further flights are dropped.
-pub const MAX_FLIGHTS_PER_DRONE: usize = 256;
-/// Samples kept per drone over all its flights (its flown paths): 2,000,000 is about 140 h
-/// of flight at 4 steps/s, 48 MB of path.
-pub const MAX_SAMPLES_PER_DRONE: u64 = 2_000_000;
+/// Flights in progress per drone (a drone flies one at a time; a few overlap while one
+/// ends): samples of further concurrent flights are dropped (counted). Ended flights leave
+/// memory for the database, so this bounds memory, never history.
+pub const MAX_LIVE_FLIGHTS_PER_DRONE: usize = 16;
 /// Gaps (missing sequence ranges) tracked per flight; beyond, a new gap merges into the
 /// last one (the loss is still counted, never less than it was).
 pub const MAX_GAP_RANGES: usize = 4096;

@@ -62,6 +62,17 @@ pub struct FlightTracker {
     /// The pose of the sample with the highest sequence number (none after a restore: the
     /// saved report keeps positions, not headings).
     last_pose: Option<Pose>,
+    /// When the ground first saw the flight end (its judged outcome no longer
+    /// `in_progress`), milliseconds since the Unix epoch.
+    ended_unix_ms: Option<u64>,
+    /// When the ground saw the first sample, ms since the Unix epoch.
+    started_unix_ms: Option<u64>,
+    /// Path points already checkpointed to the database.
+    checkpointed: usize,
+    /// Grows with every sample taken or counted (what the database has is compared by it).
+    generation: u64,
+    /// The generation last checkpointed.
+    checkpointed_generation: Option<u64>,
 }
 
 impl FlightTracker {
@@ -86,7 +97,73 @@ impl FlightTracker {
             drone_outcome: None,
             model_status: ModelStatus::default(),
             last_pose: None,
+            ended_unix_ms: None,
+            started_unix_ms: None,
+            checkpointed: 0,
+            generation: 0,
+            checkpointed_generation: None,
         }
+    }
+
+    /// Notes `now_ms` as the flight's start when it has none yet.
+    pub fn note_start(&mut self, now_ms: u64) {
+        self.started_unix_ms.get_or_insert(now_ms);
+    }
+
+    /// The flight's figures (no path) and its path points not yet checkpointed, when
+    /// anything changed since the last [`FlightTracker::checkpointed`].
+    pub fn checkpoint(&self) -> Option<crate::store::Checkpoint> {
+        if self.checkpointed_generation == Some(self.generation) {
+            return None;
+        }
+        Some(crate::store::Checkpoint {
+            report: self.report_without_path(false),
+            first: self.checkpointed,
+            points: self.path_from(self.checkpointed).to_vec(),
+        })
+    }
+
+    /// Marks the flight checkpointed up to `points` path points, at `generation`.
+    pub fn checkpointed(&mut self, points: usize, generation: u64) {
+        self.checkpointed = self.checkpointed.max(points);
+        self.checkpointed_generation = Some(generation);
+    }
+
+    /// The flight's change counter.
+    pub fn generation(&self) -> u64 {
+        self.generation
+    }
+
+    /// The drone.
+    pub fn drone_id(&self) -> &str {
+        &self.drone_id
+    }
+
+    /// Whether the flight has ended as the ground judges it: its route's judge says so, or
+    /// (no route file here) the drone reported an outcome.
+    pub fn has_ended(&self) -> bool {
+        match &self.metrics {
+            Some(m) => !matches!(m.completion(), Completion::InProgress),
+            None => self.drone_outcome.is_some(),
+        }
+    }
+
+    /// Notes `now_ms` as the flight's end if it has just ended, as judged or by the drone's
+    /// final state (the first time only).
+    pub fn note_end(&mut self, now_ms: u64) {
+        if self.ended_unix_ms.is_none() && (self.has_ended() || self.is_final()) {
+            self.ended_unix_ms = Some(now_ms);
+        }
+    }
+
+    /// When the ground first saw the flight end, ms since the Unix epoch.
+    pub fn ended_unix_ms(&self) -> Option<u64> {
+        self.ended_unix_ms
+    }
+
+    /// Whether the drone's latest sample says the flight is over.
+    pub fn is_final(&self) -> bool {
+        self.state.is_final()
     }
 
     fn take_from_missing(&mut self, seq: u64) -> bool {
@@ -151,9 +228,11 @@ impl FlightTracker {
             self.late = self.late.saturating_add(1);
         } else {
             self.duplicates = self.duplicates.saturating_add(1);
+            self.generation += 1;
             return Pushed::Duplicate;
         }
         self.samples = self.samples.saturating_add(1);
+        self.generation += 1;
         self.record(s);
         Pushed::Taken
     }
@@ -249,6 +328,8 @@ impl FlightTracker {
             models: self.models.clone(),
             alive,
             path: if path { self.path.clone() } else { Vec::new() },
+            ended_unix_ms: self.ended_unix_ms,
+            started_unix_ms: self.started_unix_ms,
         }
     }
 
@@ -295,6 +376,11 @@ impl FlightTracker {
             drone_outcome: r.drone_outcome.clone(),
             model_status: r.model_status,
             last_pose: None,
+            ended_unix_ms: r.ended_unix_ms,
+            started_unix_ms: r.started_unix_ms,
+            checkpointed: r.path.len(),
+            generation: 1,
+            checkpointed_generation: Some(1),
         }
     }
 

@@ -23,13 +23,16 @@ extern crate self as skylane_telemetry;
 
 pub mod cli;
 pub mod defaults;
+pub mod fair;
 pub mod flight;
 pub mod foxfeed;
 pub mod http;
 pub mod live;
+pub mod query;
 pub mod report;
 pub mod service;
 pub mod simulate;
+pub mod store;
 pub mod thumbs;
 
 pub use report::FleetReport;

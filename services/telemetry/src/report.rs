@@ -5,7 +5,10 @@
 use plotters::prelude::*;
 use serde::{Deserialize, Serialize};
 use skylane_core::metrics::Completion;
-use skylane_core::rollout::{RolloutState, VersionFigures};
+use skylane_core::rollout::{
+    GateFlight, GateFlightsReply, GateQuery, RolloutState, VersionFigures, GATE_QUERY_VERSION,
+    MAX_GATE_FLIGHTS,
+};
 use skylane_core::wire::FlightState;
 use skylane_core::Route;
 use std::collections::BTreeMap;
@@ -98,6 +101,13 @@ pub struct FlightReport {
     pub alive: bool,
     /// Flown path: [x, y, time_s] per sample, in arrival order.
     pub path: Vec<[f64; 3]>,
+    /// When the ground first saw the flight end (its judged outcome no longer
+    /// `in_progress`), milliseconds since the Unix epoch; none while it flies.
+    #[serde(default)]
+    pub ended_unix_ms: Option<u64>,
+    /// When the ground saw the flight's first sample, milliseconds since the Unix epoch.
+    #[serde(default)]
+    pub started_unix_ms: Option<u64>,
 }
 
 impl FlightReport {
@@ -109,6 +119,67 @@ impl FlightReport {
         let took_over = last.first_seq as f64
             <= crate::defaults::VERSION_TAKEOVER_SHARE * self.next_seq.max(1) as f64;
         Some((last.version?, last)).filter(|_| took_over)
+    }
+
+    /// Whether the flight has ended as the ground judged it (an outcome other than
+    /// `in_progress`).
+    pub fn has_ended(&self) -> bool {
+        self.outcome.as_deref().is_some_and(|o| o != "in_progress")
+    }
+
+    /// The flight as the rollout gate sees it: none while it flies or when it counts for
+    /// no model version ([`FlightReport::counted_model`]).
+    pub fn gate_flight(&self) -> Option<GateFlight> {
+        if !self.has_ended() {
+            return None;
+        }
+        let (version, model) = self.counted_model()?;
+        Some(GateFlight {
+            drone_id: self.drone_id.clone(),
+            flight_id: self.flight_id.clone(),
+            route: self.route.clone(),
+            version,
+            sha256: model.sha256.clone(),
+            outcome: self.outcome.clone().unwrap_or_default(),
+            drone_outcome: self.drone_outcome.as_ref().map(|c| c.outcome().to_string()),
+            mwmd_m: self.mwmd_m,
+            mctd_m: self.mctd_m,
+            max_cross_track_m: self.max_cross_track_m,
+            samples: self.samples,
+            ended_unix_s: self.ended_unix_ms.unwrap_or(0) / 1000,
+        })
+    }
+}
+
+/// Whether `f` answers the gate's query `q` (its route, one of its models, one of its drones
+/// or any, ended at or after its time).
+pub fn gate_matches(q: &GateQuery, f: &GateFlight) -> bool {
+    f.route == q.route
+        && q.sha256s.iter().any(|s| s == &f.sha256)
+        && (q.drones.is_empty() || q.drones.iter().any(|d| d == &f.drone_id))
+        && f.ended_unix_s >= q.since_unix_s
+}
+
+/// The gate's answer from matching flights: oldest end first, at most
+/// [`MAX_GATE_FLIGHTS`] (then `truncated`).
+pub fn gate_reply(mut flights: Vec<GateFlight>) -> GateFlightsReply {
+    flights.sort_by(|a, b| {
+        (a.ended_unix_s, &a.drone_id, &a.flight_id).cmp(&(
+            b.ended_unix_s,
+            &b.drone_id,
+            &b.flight_id,
+        ))
+    });
+    let truncated = flights.len() > MAX_GATE_FLIGHTS;
+    flights.truncate(MAX_GATE_FLIGHTS);
+    GateFlightsReply {
+        format_version: GATE_QUERY_VERSION,
+        generated_unix_s: std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_secs())
+            .unwrap_or(0),
+        flights,
+        truncated,
     }
 }
 
@@ -238,6 +309,16 @@ pub struct Dropped {
     pub not_finite: u64,
     /// The ingest queue was full (the service fell behind).
     pub overload: u64,
+    /// Over the drone's sample or flight rate (`crate::fair`): throttled, not cut off.
+    #[serde(default)]
+    pub throttled: u64,
+    /// Of a flight that had ended and was written already.
+    #[serde(default)]
+    pub after_end: u64,
+    /// New flights while too many ended ones wait for the database
+    /// (`crate::defaults::WRITE_QUEUE`).
+    #[serde(default)]
+    pub db_backlog: u64,
 }
 
 impl Dropped {
@@ -251,6 +332,9 @@ impl Dropped {
             self.implausible_seq,
             self.not_finite,
             self.overload,
+            self.throttled,
+            self.after_end,
+            self.db_backlog,
         ]
         .iter()
         .fold(0u64, |n, v| n.saturating_add(*v))
@@ -266,6 +350,9 @@ impl Dropped {
             ("implausible seq", self.implausible_seq),
             ("not finite", self.not_finite),
             ("overload", self.overload),
+            ("throttled", self.throttled),
+            ("after end", self.after_end),
+            ("database backlog", self.db_backlog),
         ]
         .iter()
         .filter(|(_, v)| *v > 0)
@@ -305,6 +392,37 @@ pub struct FleetReport {
     /// and its drones, decisions).
     #[serde(default)]
     pub rollouts: Vec<RolloutState>,
+    /// Samples throttled per drone (over its rate; see `crate::fair`).
+    #[serde(default)]
+    pub throttled: BTreeMap<String, u64>,
+    /// More flights matched than one report carries (the newest were kept).
+    #[serde(default)]
+    pub truncated: bool,
+    /// The flight history database, as the service sees it.
+    #[serde(default)]
+    pub history: Option<HistoryStatus>,
+    /// What the database holds, when asked (`skylane fleet report --storage`).
+    #[serde(default)]
+    pub storage: Option<crate::store::StorageStats>,
+}
+
+/// The flight history database, as the service sees it (in the report).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct HistoryStatus {
+    /// The database.
+    pub db: String,
+    /// Whether the last write succeeded.
+    pub up: bool,
+    /// The last error, if the database is away.
+    pub last_error: Option<String>,
+    /// Ended flights waiting in memory for the database.
+    pub waiting: usize,
+    /// Ended flights written since the service started.
+    pub written: u64,
+    /// Writes that failed since the service started (each retried).
+    pub failed_writes: u64,
+    /// Flights in memory (in progress, or ended and lingering for late samples).
+    pub in_memory: usize,
 }
 
 /// Percentile `p` (0–1) of sorted values, by linear interpolation.
@@ -426,6 +544,10 @@ impl FleetReport {
             routes,
             versions: version_figures(&flights),
             rollouts: Vec::new(),
+            throttled: BTreeMap::new(),
+            truncated: false,
+            history: None,
+            storage: None,
             flights,
         }
     }
@@ -1029,7 +1151,59 @@ mod tests {
                 .collect(),
             alive: true,
             path: Vec::new(),
+            ended_unix_ms: (outcome != "in_progress").then_some(1_000_000),
+            started_unix_ms: Some(900_000),
         }
+    }
+
+    #[test]
+    fn the_gate_gets_the_ended_flights_of_its_route_models_and_drones() {
+        let fl = vec![
+            flight("d1", "a", &[(1, 0)], "completed", 0.4),
+            flight("d2", "a", &[(2, 0)], "drifted", 3.0),
+            // Still flying: not the gate's.
+            flight("d3", "a", &[(2, 0)], "in_progress", 0.1),
+            // Rolled back mid-flight: counts for no version.
+            flight("d3", "b", &[(2, 0), (3, 50)], "completed", 1.0),
+        ];
+        let q = GateQuery {
+            format_version: GATE_QUERY_VERSION,
+            route: "r".into(),
+            sha256s: vec![format!("{:064}", 2)],
+            drones: Vec::new(),
+            since_unix_s: 0,
+        };
+        let got: Vec<GateFlight> = fl
+            .iter()
+            .filter_map(FlightReport::gate_flight)
+            .filter(|g| gate_matches(&q, g))
+            .collect();
+        assert_eq!(got.len(), 1);
+        assert_eq!((got[0].drone_id.as_str(), got[0].version), ("d2", 2));
+        assert_eq!(got[0].outcome, "drifted");
+        assert_eq!(got[0].ended_unix_s, 1000);
+        // Another drone asked for, a later start, another route: nothing.
+        for q2 in [
+            GateQuery {
+                drones: vec!["d1".into()],
+                ..q.clone()
+            },
+            GateQuery {
+                since_unix_s: 1001,
+                ..q.clone()
+            },
+            GateQuery {
+                route: "x".into(),
+                ..q.clone()
+            },
+        ] {
+            assert!(fl
+                .iter()
+                .filter_map(FlightReport::gate_flight)
+                .all(|g| !gate_matches(&q2, &g)));
+        }
+        let r = gate_reply(got);
+        assert!(!r.truncated && r.format_version == GATE_QUERY_VERSION);
     }
 
     #[test]

@@ -1,9 +1,19 @@
-//! The telemetry service: subscribes to every drone's telemetry (`keys::TELEMETRY_ALL`),
-//! liveliness (`keys::DRONE_ALIVE_ALL`) and camera thumbnails (`keys::THUMBNAIL_ALL`),
-//! feeds an [`Aggregator`], answers the fleet report on `keys::TELEMETRY_REPORT`, saves it
-//! to `STATE/fleet-state.json` (atomic write) every snapshot interval, from which a
-//! restarted service resumes, and serves the live view ([`crate::live`]: the dashboard and
-//! the Foxglove feed) from the same aggregator.
+//! The telemetry service: subscribes to its drones' telemetry (`skylane/telemetry/<drones>`,
+//! every drone by default, one key expression per shard), liveliness and camera thumbnails,
+//! feeds an [`Aggregator`] with the flights in progress, and keeps the history in a
+//! database ([`crate::store`]): a writer thread ([`history_loop`]) commits every ended flight
+//! as a row (with its path) and checkpoints the flights in progress every checkpoint
+//! interval, from which a restarted service resumes. It answers the fleet report on
+//! `keys::TELEMETRY_REPORT` ([`ReportQuery`]: the flights in memory and the database's) and
+//! the rollout gate on `keys::TELEMETRY_ROLLOUT` ([`GateQuery`]), and serves the live view
+//! ([`crate::live`]: the dashboard and the Foxglove feed) from the same aggregator.
+//!
+//! ## Memory is bounded by the flights in progress
+//! An ended flight stays in memory only until it is written and quiet for the linger time
+//! (late samples, the live view); while the database is away the ended flights wait in
+//! memory, at most [`WRITE_QUEUE`] of them (further new flights are then dropped and
+//! counted, `db_backlog`), and are written when it returns. There is no lifetime cap:
+//! a drone's rates are ([`crate::fair`]).
 //!
 //! ## It asks for what it missed
 //! Zenoh delivers reliably hop by hop only; once a second the service asks each drone whose
@@ -21,50 +31,58 @@
 //!   routes folder ([`Route::by_name`]), never a path the sender chose;
 //! - a sample bigger than [`MAX_TELEMETRY_SAMPLE_BYTES`] is dropped unread; one on another
 //!   drone's key, of an unknown version, unparsable or with a non-finite number is refused;
-//! - new drones, a drone's flights and its samples are capped ([`crate::defaults`]); what is
-//!   over a cap is dropped;
+//! - new drones are capped ([`MAX_DRONES`]); a drone's samples and new flights are rated
+//!   per drone ([`crate::fair`]): over its rate it is throttled and counted, never cut off;
 //! - sequence numbers cannot overflow, and an absurd jump is refused, not counted as loss;
 //! - every refusal and drop is counted in the report ([`FleetReport::rejected_samples`],
 //!   [`Dropped`]) and logged at 1, 2, 4, 8, ... of a kind (a flood does not flood the log);
-//! - a state file that does not parse is moved aside (`fleet-state.json.corrupt-<time>`)
-//!   with the reason logged, and the service starts empty.
+//! - an older version's state file that does not parse is moved aside
+//!   (`fleet-state.json.corrupt-<time>`) with the reason logged; a database file that is
+//!   not one stops the start, naming it, and is never replaced.
 //!
 //! ## Nothing slow on the runtime's workers
 //! Zenoh's callbacks only check a sample's size and queue it ([`INGEST_QUEUE`]); one ingest
 //! thread parses and aggregates (reading a route file the first time a route is named).
-//! Report queries and state saves (building the whole report, JSON, the write and its fsync)
-//! run on Tokio's blocking pool, holding the aggregator's lock only while the flights are
-//! copied out.
+//! Report and gate queries run on Tokio's blocking pool, holding the aggregator's lock only
+//! while the flights in memory are copied out (the database is read without it); the
+//! writer thread holds it only to take what is due and to mark it written.
 
 use crate::defaults::{
-    INGEST_QUEUE, MAX_DRONES, MAX_FLIGHTS_PER_DRONE, MAX_RESEND_ASKS, MAX_SAMPLES_PER_DRONE,
-    MAX_UNKNOWN_ROUTES, RESEND_CHECK, RESEND_FRESH, RESEND_RETRY,
+    INGEST_QUEUE, MAX_DRONES, MAX_LIVE_FLIGHTS_PER_DRONE, MAX_RESEND_ASKS, MAX_UNKNOWN_ROUTES,
+    RESEND_CHECK, RESEND_FRESH, RESEND_RETRY, STALE_FLIGHT, WRITE_QUEUE,
 };
+use crate::fair::{Bucket, RateLimits, SampleGate};
 use crate::flight::{FlightTracker, Pushed};
 use crate::foxfeed::FoxgloveFeed;
 use crate::http::{Dashboard, HttpServer};
 use crate::live::LiveModel;
-use crate::report::{Dropped, FleetReport};
+use crate::report::{Dropped, FleetReport, FlightReport};
+use crate::store::{Checkpoint, DbSpec, FlightFilter, Store};
 use crate::thumbs::Thumbnails;
 use skylane_core::keys;
-use skylane_core::rollout::{RolloutState, VersionFiguresReply, ROLLOUT_VERSION};
+use skylane_core::rollout::{
+    GateFlight, GateFlightsReply, GateQuery, RolloutState, VersionFiguresReply, GATE_QUERY_VERSION,
+    ROLLOUT_VERSION,
+};
 use skylane_core::wire::{
     check_version, ReceiptQuery, ResendRequest, TelemetrySample, MAX_RESEND_RANGES,
     MAX_RESEND_REQUEST_BYTES, MAX_TELEMETRY_SAMPLE_BYTES, RESEND_VERSION, TELEMETRY_VERSION,
 };
 use skylane_core::{Route, RouteError};
-use std::collections::{BTreeMap, HashMap};
-use std::io::Write;
+use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
 use std::path::{Path, PathBuf};
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 use zenoh::Wait as _;
 
-/// File name of the saved state in the state folder.
+/// File name of the JSON state older versions saved in the state folder: imported into the
+/// database once on first start, then renamed `fleet-state.json.imported-<time>`.
 pub const STATE_FILE: &str = "fleet-state.json";
-/// Default interval between two state saves.
-pub const DEFAULT_SNAPSHOT_INTERVAL: Duration = crate::defaults::SNAPSHOT_INTERVAL;
+/// Default interval between two checkpoints.
+pub const DEFAULT_CHECKPOINT_INTERVAL: Duration = crate::defaults::CHECKPOINT_INTERVAL;
+/// Flights that left memory remembered (so a late sample of one is not a new flight).
+pub const RECENT_ENDED: usize = 65_536;
 
 /// Errors of the service.
 #[derive(Debug, thiserror::Error)]
@@ -78,6 +96,9 @@ pub enum TelemetryError {
     /// The Foxglove feed could not start.
     #[error(transparent)]
     Foxglove(#[from] crate::foxfeed::FeedError),
+    /// The flight history database failed.
+    #[error(transparent)]
+    Store(#[from] crate::store::StoreError),
     /// The state file could not be read or written.
     #[error("state {path}: {message}")]
     State {
@@ -137,11 +158,56 @@ pub enum SampleError {
     },
 }
 
-/// What the aggregator knows of one drone: its flights and samples so far.
-#[derive(Debug, Clone, Copy, Default)]
+/// What the aggregator knows of one drone: its flights in memory and its new-flight rate.
+#[derive(Debug, Clone, Copy)]
 struct DroneUse {
-    flights: usize,
-    samples: u64,
+    live_flights: usize,
+    new_flights: Bucket,
+}
+
+/// Asks the database whether a flight ended and was written already (drone, flight).
+pub type HistoryProbe = Box<dyn FnMut(&str, &str) -> bool + Send>;
+
+/// A [`HistoryProbe`], for `Debug`.
+struct Probe(Option<HistoryProbe>);
+
+impl std::fmt::Debug for Probe {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(if self.0.is_some() {
+            "Probe(db)"
+        } else {
+            "Probe(none)"
+        })
+    }
+}
+
+/// What is due for the database now ([`Aggregator::due`]).
+#[derive(Debug, Default)]
+pub struct Due {
+    /// Ended flights (with their paths) to write as rows, each with its change counter.
+    pub rows: Vec<(FlightReport, u64)>,
+    /// Flights in progress to checkpoint, each with its change counter.
+    pub checkpoints: Vec<(Checkpoint, u64)>,
+    /// The counters changed (save the service state).
+    pub state: Option<ServiceState>,
+}
+
+/// The service's own counters and the registry's rollout states, saved per shard.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ServiceState {
+    /// Samples refused.
+    pub rejected: u64,
+    /// Samples dropped, by reason.
+    pub dropped: Dropped,
+    /// Samples throttled per drone.
+    #[serde(default)]
+    pub throttled: BTreeMap<String, u64>,
+    /// Rollout states.
+    #[serde(default)]
+    pub rollouts: Vec<RolloutState>,
+    /// Drones seen.
+    #[serde(default)]
+    pub drones: Vec<String>,
 }
 
 /// Every flight's tracker, liveliness, and the route files.
@@ -162,6 +228,21 @@ pub struct Aggregator {
     rollouts: BTreeMap<String, RolloutState>,
     /// Resend requests made per flight: how many, and when the last was (Unix ms).
     resends: HashMap<(String, String), (u32, u64)>,
+    /// The per-drone rates.
+    limits: RateLimits,
+    /// Samples throttled per drone (over its sample or flight rate).
+    throttled: BTreeMap<String, u64>,
+    /// Flights that left memory for the database, newest last (bounded by
+    /// [`RECENT_ENDED`]).
+    recent_ended: VecDeque<(String, String)>,
+    recent_set: HashSet<(String, String)>,
+    /// Asks the database about a flight not in memory.
+    probe: Probe,
+    /// Each flight's change counter when its row was last written.
+    written: HashMap<(String, String), u64>,
+    /// Counter changes when the service state was last saved.
+    state_saved: u64,
+    state_changes: u64,
 }
 
 /// Largest rollout state accepted from the registry, bytes (its decisions grow with the
@@ -197,7 +278,37 @@ impl Aggregator {
             arrivals: HashMap::new(),
             rollouts: BTreeMap::new(),
             resends: HashMap::new(),
+            limits: RateLimits::default(),
+            throttled: BTreeMap::new(),
+            recent_ended: VecDeque::new(),
+            recent_set: HashSet::new(),
+            probe: Probe(None),
+            written: HashMap::new(),
+            state_saved: 0,
+            state_changes: 1,
         }
+    }
+
+    /// The aggregator with these per-drone rates.
+    pub fn with_limits(mut self, limits: RateLimits) -> Self {
+        self.limits = limits;
+        self
+    }
+
+    /// Asks `probe` whether a flight not in memory already ended and was written (its late
+    /// samples are then dropped, counted `after_end`, rather than starting it again).
+    pub fn set_history_probe(&mut self, probe: HistoryProbe) {
+        self.probe = Probe(Some(probe));
+    }
+
+    /// Counts `n` samples of `drone` throttled before they reached the queue.
+    pub fn count_throttled(&mut self, drone: &str, n: u64) {
+        self.dropped.throttled = self.dropped.throttled.saturating_add(n);
+        if self.drones.contains_key(drone) || self.throttled.len() < MAX_DRONES {
+            *self.throttled.entry(drone.to_string()).or_default() += n;
+        }
+        self.changes += 1;
+        self.state_changes += 1;
     }
 
     /// The route `name` of the routes folder, or none (a bad name, no such file).
@@ -237,7 +348,15 @@ impl Aggregator {
         if self.drones.len() >= MAX_DRONES {
             return false;
         }
-        self.drones.insert(id.to_string(), DroneUse::default());
+        let l = self.limits;
+        self.drones.insert(
+            id.to_string(),
+            DroneUse {
+                live_flights: 0,
+                new_flights: Bucket::new(l.flights_per_hour / 3600.0, l.flight_burst, unix_ms()),
+            },
+        );
+        self.state_changes += 1;
         true
     }
 
@@ -250,6 +369,18 @@ impl Aggregator {
             SampleError::OverLimit("flights") => {
                 self.dropped.unknown_flights += 1;
                 self.dropped.unknown_flights
+            }
+            SampleError::OverLimit("flight rate") => {
+                self.dropped.throttled += 1;
+                self.dropped.throttled
+            }
+            SampleError::OverLimit("ended") => {
+                self.dropped.after_end += 1;
+                self.dropped.after_end
+            }
+            SampleError::OverLimit("database backlog") => {
+                self.dropped.db_backlog += 1;
+                self.dropped.db_backlog
             }
             SampleError::OverLimit(_) => {
                 self.dropped.over_budget += 1;
@@ -273,10 +404,45 @@ impl Aggregator {
             }
         };
         self.changes += 1;
+        self.state_changes += 1;
         if worth_logging(count) {
             tracing::warn!(count, "telemetry refused: {e}");
         }
         e
+    }
+
+    /// Whether flight `k` left memory already (ended and written): asks the database the
+    /// first time.
+    fn already_ended(&mut self, k: &(String, String)) -> bool {
+        if self.recent_set.contains(k) {
+            return true;
+        }
+        let found = self.probe.0.as_mut().is_some_and(|p| p(&k.0, &k.1));
+        if found {
+            self.remember_ended(k.clone());
+        }
+        found
+    }
+
+    fn remember_ended(&mut self, k: (String, String)) {
+        if self.recent_set.insert(k.clone()) {
+            self.recent_ended.push_back(k);
+            while self.recent_ended.len() > RECENT_ENDED {
+                if let Some(old) = self.recent_ended.pop_front() {
+                    self.recent_set.remove(&old);
+                }
+            }
+        }
+    }
+
+    /// Ended flights in memory not yet written to the database.
+    pub fn unwritten(&self) -> usize {
+        self.flights
+            .iter()
+            .filter(|(k, t)| {
+                t.ended_unix_ms().is_some() && self.written.get(*k) != Some(&t.generation())
+            })
+            .count()
     }
 
     /// Takes one parsed sample (within the service's limits).
@@ -292,22 +458,37 @@ impl Aggregator {
         if !self.admit_drone(&s.drone_id) {
             return Err(self.drop_sample(SampleError::OverLimit("drones")));
         }
-        let usage = self.drones.get(&s.drone_id).copied().unwrap_or_default();
-        if usage.samples >= MAX_SAMPLES_PER_DRONE {
-            return Err(self.drop_sample(SampleError::OverLimit("samples of the drone")));
-        }
         let k = (s.drone_id.clone(), s.flight_id.clone());
+        let now = unix_ms();
         if !self.flights.contains_key(&k) {
-            if usage.flights >= MAX_FLIGHTS_PER_DRONE {
+            if self.already_ended(&k) {
+                return Err(self.drop_sample(SampleError::OverLimit("ended")));
+            }
+            let live = self.drones.get(&s.drone_id).map_or(0, |u| u.live_flights);
+            if live >= MAX_LIVE_FLIGHTS_PER_DRONE {
                 return Err(self.drop_sample(SampleError::OverLimit("flights")));
             }
+            if self.flights.len() >= WRITE_QUEUE && self.unwritten() >= WRITE_QUEUE {
+                return Err(self.drop_sample(SampleError::OverLimit("database backlog")));
+            }
+            let allowed = self
+                .drones
+                .get_mut(&s.drone_id)
+                .is_some_and(|u| u.new_flights.take(now));
+            if !allowed {
+                *self.throttled.entry(s.drone_id.clone()).or_default() += 1;
+                let e = self.drop_sample(SampleError::OverLimit("flight rate"));
+                if worth_logging(self.throttled.get(&s.drone_id).copied().unwrap_or(0)) {
+                    tracing::warn!(drone = %s.drone_id, "drone over its flight rate: new flight throttled");
+                }
+                return Err(e);
+            }
             let route = self.route(&s.route);
-            self.flights.insert(
-                k.clone(),
-                FlightTracker::new(&s.drone_id, &s.flight_id, &s.route, route.as_ref()),
-            );
+            let mut t = FlightTracker::new(&s.drone_id, &s.flight_id, &s.route, route.as_ref());
+            t.note_start(now);
+            self.flights.insert(k.clone(), t);
             if let Some(u) = self.drones.get_mut(&s.drone_id) {
-                u.flights += 1;
+                u.live_flights += 1;
             }
         }
         let pushed = self.flights.get_mut(&k).map(|t| (t.push(s), t.next_seq()));
@@ -315,14 +496,12 @@ impl Aggregator {
             Some((Pushed::Implausible, next)) => {
                 return Err(self.drop_sample(SampleError::ImplausibleSeq { seq: s.seq, next }))
             }
-            Some((Pushed::Taken, _)) => {
-                if let Some(u) = self.drones.get_mut(&s.drone_id) {
-                    u.samples += 1;
-                }
-            }
             _ => {}
         }
-        self.arrivals.insert(k, unix_ms());
+        if let Some(t) = self.flights.get_mut(&k) {
+            t.note_end(now);
+        }
+        self.arrivals.insert(k, now);
         self.alive.entry(s.drone_id.clone()).or_insert(false);
         self.changes += 1;
         Ok(())
@@ -401,6 +580,92 @@ impl Aggregator {
     pub fn count_overload(&mut self, n: u64) {
         self.dropped.overload += n;
         self.changes += 1;
+        self.state_changes += 1;
+    }
+
+    /// What is due for the database at `now_ms`: the rows of ended flights (and of flights
+    /// not heard from for [`STALE_FLIGHT`]) that changed since written, the checkpoints of
+    /// the flights in progress that changed, and the service state when it changed.
+    pub fn due(&self, now_ms: u64) -> Due {
+        let stale = STALE_FLIGHT.as_millis() as u64;
+        let mut due = Due::default();
+        for (k, t) in &self.flights {
+            let quiet = now_ms.saturating_sub(self.arrivals.get(k).copied().unwrap_or(0));
+            let ended = t.ended_unix_ms().is_some() || t.is_final() || quiet >= stale;
+            if ended {
+                if self.written.get(k) != Some(&t.generation()) {
+                    let mut r = t.report(false);
+                    r.ended_unix_ms.get_or_insert(now_ms);
+                    due.rows.push((r, t.generation()));
+                }
+            } else if let Some(c) = t.checkpoint() {
+                due.checkpoints.push((c, t.generation()));
+            }
+        }
+        if self.state_changes != self.state_saved {
+            due.state = Some(self.service_state());
+        }
+        due
+    }
+
+    /// The service state to save.
+    pub fn service_state(&self) -> ServiceState {
+        ServiceState {
+            rejected: self.rejected,
+            dropped: self.dropped,
+            throttled: self.throttled.clone(),
+            rollouts: self.rollouts(),
+            drones: self.alive.keys().cloned().collect(),
+        }
+    }
+
+    /// Marks what [`Aggregator::due`] gave as written (the database committed it).
+    pub fn mark_written(&mut self, due: &Due) {
+        for (r, gen) in &due.rows {
+            self.written
+                .insert((r.drone_id.clone(), r.flight_id.clone()), *gen);
+        }
+        for (c, gen) in &due.checkpoints {
+            let k = (c.report.drone_id.clone(), c.report.flight_id.clone());
+            if let Some(t) = self.flights.get_mut(&k) {
+                t.checkpointed(c.first + c.points.len(), *gen);
+            }
+        }
+        if due.state.is_some() {
+            // Changes made since the state was read are saved next time.
+            self.state_saved = self.state_changes;
+        }
+    }
+
+    /// Removes from memory the flights written and quiet for `linger_ms` (ended) or
+    /// [`STALE_FLIGHT`] (never ended); how many.
+    pub fn evict(&mut self, now_ms: u64, linger_ms: u64) -> usize {
+        let stale = STALE_FLIGHT.as_millis() as u64;
+        let gone: Vec<(String, String)> = self
+            .flights
+            .iter()
+            .filter(|(k, t)| {
+                let quiet = now_ms.saturating_sub(self.arrivals.get(*k).copied().unwrap_or(0));
+                let ended = t.ended_unix_ms().is_some() || t.is_final();
+                self.written.get(*k) == Some(&t.generation())
+                    && ((ended && quiet >= linger_ms) || quiet >= stale)
+            })
+            .map(|(k, _)| k.clone())
+            .collect();
+        for k in &gone {
+            self.flights.remove(k);
+            self.arrivals.remove(k);
+            self.resends.remove(k);
+            self.written.remove(k);
+            if let Some(u) = self.drones.get_mut(&k.0) {
+                u.live_flights = u.live_flights.saturating_sub(1);
+            }
+            self.remember_ended(k.clone());
+        }
+        if !gone.is_empty() {
+            self.changes += 1;
+        }
+        gone.len()
     }
 
     /// Records a drone's liveliness (a new drone within [`MAX_DRONES`]).
@@ -431,6 +696,7 @@ impl Aggregator {
         if self.rollouts.get(&st.route) != Some(&st) {
             self.rollouts.insert(st.route.clone(), st);
             self.changes += 1;
+            self.state_changes += 1;
         }
         Ok(())
     }
@@ -451,6 +717,40 @@ impl Aggregator {
         }
     }
 
+    /// The ended flights in memory that answer the rollout gate's query `q` (see
+    /// [`crate::report::FlightReport::gate_flight`]); the database holds the others.
+    pub fn gate_flights_in_memory(&self, q: &GateQuery) -> Vec<GateFlight> {
+        self.flights
+            .values()
+            .filter(|t| t.route() == q.route && t.ended_unix_ms().is_some())
+            .filter_map(|t| t.report_without_path(false).gate_flight())
+            .filter(|g| crate::report::gate_matches(q, g))
+            .collect()
+    }
+
+    /// The answer to the gate's query from memory alone (no database).
+    pub fn gate_flights(&self, q: &GateQuery) -> GateFlightsReply {
+        crate::report::gate_reply(self.gate_flights_in_memory(q))
+    }
+
+    /// The flights in memory that pass `filter`, with their paths when it asks.
+    pub fn flights_matching(&self, filter: &FlightFilter) -> Vec<FlightReport> {
+        self.flights
+            .values()
+            .map(|t| t.report_without_path(self.is_alive(t.drone_id())))
+            .filter(|r| filter.matches(r))
+            .map(
+                |r| match (filter.paths, self.flight(&r.drone_id, &r.flight_id)) {
+                    (true, Some(t)) => FlightReport {
+                        path: t.path_from(0).to_vec(),
+                        ..r
+                    },
+                    _ => r,
+                },
+            )
+            .collect()
+    }
+
     /// A counter that grows with every change (to skip saving an unchanged state).
     pub fn changes(&self) -> u64 {
         self.changes
@@ -460,6 +760,9 @@ impl Aggregator {
     /// hold the aggregator: the flights' paths).
     fn parts(&self) -> ReportParts {
         ReportParts {
+            in_memory: 0,
+            unwritten: 0,
+            throttled: self.throttled.clone(),
             flights: self
                 .flights
                 .values()
@@ -476,9 +779,23 @@ impl Aggregator {
         }
     }
 
-    /// The fleet report now.
+    /// The fleet report now (of the flights in memory).
     pub fn report(&self) -> FleetReport {
         self.parts().build()
+    }
+
+    /// What a report of the flights in memory that pass `filter` needs.
+    fn parts_matching(&self, filter: &FlightFilter) -> ReportParts {
+        ReportParts {
+            throttled: self.throttled.clone(),
+            flights: self.flights_matching(filter),
+            alive: self.alive.clone(),
+            rejected: self.rejected,
+            dropped: self.dropped,
+            rollouts: self.rollouts(),
+            in_memory: 0,
+            unwritten: 0,
+        }
     }
 
     /// Every flight's tracker, by (drone, flight).
@@ -518,26 +835,51 @@ impl Aggregator {
         self.rejected
     }
 
-    /// Resumes from a saved report (liveliness starts unknown = not alive), within the
-    /// service's limits.
+    /// Resumes a flight in progress from its checkpoint (or an imported state), within the
+    /// service's limits; its arrival clock starts now.
+    pub fn restore_flight(&mut self, f: &FlightReport) {
+        if !self.admit_drone(&f.drone_id) {
+            return;
+        }
+        let k = (f.drone_id.clone(), f.flight_id.clone());
+        if self.flights.contains_key(&k) {
+            return;
+        }
+        let route = self.route(&f.route);
+        let t = FlightTracker::restore(f, route.as_ref());
+        if let Some(u) = self.drones.get_mut(&f.drone_id) {
+            u.live_flights += 1;
+        }
+        self.flights.insert(k.clone(), t);
+        self.arrivals.insert(k, unix_ms());
+        self.alive.entry(f.drone_id.clone()).or_insert(false);
+        self.changes += 1;
+    }
+
+    /// Resumes the service's counters and rollout states.
+    pub fn restore_state(&mut self, st: &ServiceState) {
+        self.rejected = st.rejected;
+        self.dropped = st.dropped;
+        self.throttled = st.throttled.clone();
+        for d in &st.drones {
+            if self.admit_drone(d) {
+                self.alive.entry(d.clone()).or_insert(false);
+            }
+        }
+        for r in &st.rollouts {
+            if skylane_core::valid_route_name(&r.route) {
+                self.rollouts.insert(r.route.clone(), r.clone());
+            }
+        }
+        self.state_saved = self.state_changes;
+    }
+
+    /// Resumes from a saved report (the JSON state of older versions; liveliness starts
+    /// unknown = not alive), within the service's limits: every flight in memory (the
+    /// caller writes the ended ones to the database).
     pub fn restore(&mut self, saved: &FleetReport) {
         for f in &saved.flights {
-            if !self.admit_drone(&f.drone_id) {
-                continue;
-            }
-            let usage = self.drones.get(&f.drone_id).copied().unwrap_or_default();
-            if usage.flights >= MAX_FLIGHTS_PER_DRONE {
-                continue;
-            }
-            let route = self.route(&f.route);
-            let t = FlightTracker::restore(f, route.as_ref());
-            if let Some(u) = self.drones.get_mut(&f.drone_id) {
-                u.flights += 1;
-                u.samples = u.samples.saturating_add(t.samples());
-            }
-            self.flights
-                .insert((f.drone_id.clone(), f.flight_id.clone()), t);
-            self.alive.entry(f.drone_id.clone()).or_insert(false);
+            self.restore_flight(f);
         }
         for d in &saved.drones {
             if self.admit_drone(&d.drone_id) {
@@ -551,11 +893,20 @@ impl Aggregator {
                 self.rollouts.insert(r.route.clone(), r.clone());
             }
         }
+        self.state_changes += 1;
+    }
+
+    /// Samples throttled per drone.
+    pub fn throttled(&self) -> &BTreeMap<String, u64> {
+        &self.throttled
     }
 }
 
 /// A report's parts, copied out of the aggregator.
 struct ReportParts {
+    in_memory: usize,
+    unwritten: usize,
+    throttled: BTreeMap<String, u64>,
     flights: Vec<crate::report::FlightReport>,
     alive: BTreeMap<String, bool>,
     rejected: u64,
@@ -565,9 +916,11 @@ struct ReportParts {
 
 impl ReportParts {
     fn build(self) -> FleetReport {
-        FleetReport::build(self.flights, &self.alive, self.rejected)
+        let mut r = FleetReport::build(self.flights, &self.alive, self.rejected)
             .with_dropped(self.dropped)
-            .with_rollouts(self.rollouts)
+            .with_rollouts(self.rollouts);
+        r.throttled = self.throttled;
+        r
     }
 }
 
@@ -629,22 +982,6 @@ pub fn load_state_or_set_aside(path: &Path) -> (Option<FleetReport>, Option<Path
     }
 }
 
-/// Saves a state atomically (temp file, fsync, rename).
-pub fn save_state(path: &Path, report: &FleetReport) -> Result<(), TelemetryError> {
-    let err = |m: String| TelemetryError::State {
-        path: path.into(),
-        message: m,
-    };
-    let bytes = serde_json::to_vec(report).map_err(|e| err(e.to_string()))?;
-    let tmp = path.with_extension(format!("tmp-{}", std::process::id()));
-    let mut f = std::fs::File::create(&tmp).map_err(|e| err(e.to_string()))?;
-    f.write_all(&bytes)
-        .and_then(|_| f.sync_all())
-        .map_err(|e| err(e.to_string()))?;
-    std::fs::rename(&tmp, path).map_err(|e| err(e.to_string()))?;
-    Ok(())
-}
-
 /// Settings of the service.
 #[derive(Debug)]
 pub struct TelemetryConfig {
@@ -652,10 +989,23 @@ pub struct TelemetryConfig {
     pub zenoh: zenoh::Config,
     /// Route files folder.
     pub routes_dir: PathBuf,
-    /// Where to save the state (and resume from); none: memory only.
+    /// The state folder (the embedded database's file, an older JSON state to import);
+    /// none and no `db`: memory only.
     pub state_dir: Option<PathBuf>,
-    /// Interval between state saves.
-    pub snapshot_interval: Duration,
+    /// The flight history database (none: `STATE/flights.sqlite`).
+    pub db: Option<DbSpec>,
+    /// Interval between checkpoints of the flights in progress.
+    pub checkpoint_interval: Duration,
+    /// How long an ended flight stays in memory after its last sample (for late samples and
+    /// the live view) once written.
+    pub ended_linger: Duration,
+    /// The per-drone rates.
+    pub limits: RateLimits,
+    /// This service's shard name (its checkpoints and counters in a shared database).
+    pub shard: String,
+    /// The drone ids this shard takes: a key expression chunk such as `*` (all) or
+    /// `east-*`, appended to the telemetry, liveliness and receipt keys.
+    pub drones: String,
     /// The dashboard and the Foxglove feed.
     pub live: LiveConfig,
 }
@@ -712,12 +1062,21 @@ fn ingest_loop(
     rx: Receiver<Input>,
     agg: Arc<Mutex<Aggregator>>,
     overflow: Arc<std::sync::atomic::AtomicU64>,
+    gate: &SampleGate,
+    receipts: Option<Arc<Receipts>>,
 ) {
+    let mut last_throttle_check = std::time::Instant::now();
     for input in rx {
         let mut g = lock(&agg);
         let lost = overflow.swap(0, std::sync::atomic::Ordering::Relaxed);
         if lost > 0 {
             g.count_overload(lost);
+        }
+        if last_throttle_check.elapsed() >= Duration::from_millis(100) {
+            last_throttle_check = std::time::Instant::now();
+            for (drone, n) in gate.take_throttled() {
+                g.count_throttled(&drone, n);
+            }
         }
         match input {
             Input::Sample(key, payload) => {
@@ -738,9 +1097,48 @@ fn ingest_loop(
             Input::Receipt(q) => {
                 let answer = receipt_answer(&g, &q);
                 drop(g);
-                answer_receipt(&q, answer);
+                match &receipts {
+                    // Answered once what it covers is committed: a drone told "nothing
+                    // missing" never has its flight lost by a crash of the service.
+                    Some(r) if r.defer(q.clone(), answer.clone()) => {}
+                    _ => answer_receipt(&q, answer),
+                }
             }
         }
+    }
+}
+
+/// Most receipt answers waiting for a commit; beyond, one is answered at once.
+pub const MAX_DEFERRED_RECEIPTS: usize = 4096;
+
+/// Receipt answers waiting for the history writer's next commit, and the wake-up that makes
+/// it commit at once.
+struct Receipts {
+    waiting: Mutex<Vec<(zenoh::query::Query, Result<Vec<u8>, String>)>>,
+    wake: Mutex<SyncSender<()>>,
+}
+
+impl Receipts {
+    /// Queues an answer for after the next commit and wakes the writer; false when the
+    /// queue is full (answer it now).
+    fn defer(&self, q: zenoh::query::Query, answer: Result<Vec<u8>, String>) -> bool {
+        let mut w = self.waiting.lock().unwrap_or_else(|p| p.into_inner());
+        if w.len() >= MAX_DEFERRED_RECEIPTS {
+            return false;
+        }
+        w.push((q, answer));
+        drop(w);
+        let _ = self
+            .wake
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .try_send(());
+        true
+    }
+
+    /// The answers queued so far.
+    fn take(&self) -> Vec<(zenoh::query::Query, Result<Vec<u8>, String>)> {
+        std::mem::take(&mut *self.waiting.lock().unwrap_or_else(|p| p.into_inner()))
     }
 }
 
@@ -769,40 +1167,533 @@ fn answer_receipt(q: &zenoh::query::Query, answer: Result<Vec<u8>, String>) {
     }
 }
 
-/// The report as JSON, built on the blocking pool.
-async fn report_json(agg: &Arc<Mutex<Aggregator>>) -> Result<String, TelemetryError> {
-    let a = agg.clone();
-    tokio::task::spawn_blocking(move || {
-        let parts = lock(&a).parts();
-        serde_json::to_string(&parts.build()).unwrap_or_else(|_| "{}".into())
-    })
-    .await
-    .map_err(|e| TelemetryError::Task(e.to_string()))
+/// Largest gate query accepted, bytes (a route, two sha256s and a canary's drones fit in a
+/// few kB).
+pub const MAX_GATE_QUERY_BYTES: usize = 64 * 1024;
+
+/// The answer to a query on `keys::TELEMETRY_ROLLOUT`: without a payload, the live figures
+/// per route and version ([`VersionFiguresReply`], as before); with one, a [`GateQuery`]
+/// answered with the ended flights that match ([`GateFlightsReply`]). A payload that is not
+/// a gate query of this format version is refused with the reason.
+pub fn rollout_answer(agg: &Aggregator, payload: Option<&[u8]>) -> Result<String, String> {
+    let payload = payload.filter(|p| !p.is_empty());
+    let Some(p) = payload else {
+        return serde_json::to_string(&agg.version_figures()).map_err(|e| e.to_string());
+    };
+    let q = parse_gate_query(p)?;
+    serde_json::to_string(&agg.gate_flights(&q)).map_err(|e| e.to_string())
 }
 
-/// Saves the state if it changed since `last` (on the blocking pool); returns the change
-/// counter saved.
-async fn save_changed(agg: &Arc<Mutex<Aggregator>>, path: &Path, last: u64) -> u64 {
-    let a = agg.clone();
-    let p = path.to_path_buf();
-    tokio::task::spawn_blocking(move || {
-        let (parts, changes) = {
-            let g = lock(&a);
-            if g.changes() == last {
-                return last;
-            }
-            (g.parts(), g.changes())
+/// The history database as the service holds it: the writer's status, and a connection for
+/// queries (reopened when it broke).
+struct History {
+    spec: DbSpec,
+    reader: Mutex<Option<Store>>,
+    status: Mutex<crate::report::HistoryStatus>,
+}
+
+impl History {
+    /// Runs `f` on the query connection (opening it when needed).
+    fn read<T>(
+        &self,
+        f: impl FnOnce(&mut Store) -> Result<T, crate::store::StoreError>,
+    ) -> Result<T, crate::store::StoreError> {
+        let mut g = self.reader.lock().unwrap_or_else(|p| p.into_inner());
+        if g.as_ref().is_none_or(Store::is_broken) {
+            *g = Some(Store::open(&self.spec, false)?);
+        }
+        let Some(st) = g.as_mut() else {
+            return Err(crate::store::StoreError::Db {
+                db: self.spec.describe(),
+                message: "not open".into(),
+            });
         };
-        match save_state(&p, &parts.build()) {
-            Ok(()) => changes,
-            Err(e) => {
-                tracing::error!("{e}");
-                last
+        let r = f(st);
+        if r.is_err() {
+            // Reopen on the next query (the database may have gone and come back).
+            *g = None;
+        }
+        r
+    }
+}
+
+/// What `skylane fleet report` asks on `keys::TELEMETRY_REPORT` (JSON payload; none: every
+/// flight, as before).
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ReportQuery {
+    /// Which flights.
+    #[serde(default)]
+    pub filter: FlightFilter,
+    /// Whether to add what the database holds.
+    #[serde(default)]
+    pub storage: bool,
+}
+
+/// Largest report query accepted, bytes.
+pub const MAX_REPORT_QUERY_BYTES: usize = 16 * 1024;
+
+/// The report for `q`: the flights in memory and those in the database that pass its
+/// filter (each once), with the service's counters and the database's status.
+fn build_report(agg: &Mutex<Aggregator>, hist: Option<&History>, q: &ReportQuery) -> FleetReport {
+    let (mut parts, memory_keys) = {
+        let g = lock(agg);
+        let mut parts = g.parts_matching(&q.filter);
+        let keys: HashSet<(String, String)> = parts
+            .flights
+            .iter()
+            .map(|f| (f.drone_id.clone(), f.flight_id.clone()))
+            .collect();
+        parts.in_memory = g.flights.len();
+        parts.unwritten = g.unwritten();
+        (parts, keys)
+    };
+    let mut truncated = false;
+    let mut storage = None;
+    let mut status = None;
+    if let Some(h) = hist {
+        let limit = crate::defaults::MAX_REPORT_FLIGHTS.saturating_sub(parts.flights.len());
+        match h.read(|st| st.flights(&q.filter, limit, crate::defaults::MAX_REPORT_PATHS)) {
+            Ok((rows, cut)) => {
+                truncated = cut;
+                let mut rows: Vec<FlightReport> = rows
+                    .into_iter()
+                    .filter(|r| !memory_keys.contains(&(r.drone_id.clone(), r.flight_id.clone())))
+                    .map(|r| FlightReport {
+                        alive: parts.alive.get(&r.drone_id).copied().unwrap_or(false),
+                        ..r
+                    })
+                    .collect();
+                rows.append(&mut parts.flights);
+                parts.flights = rows;
+            }
+            Err(e) => tracing::error!("report: {e}"),
+        }
+        if q.storage {
+            match h.read(|st| st.storage()) {
+                Ok(s) => storage = Some(s),
+                Err(e) => tracing::error!("report storage: {e}"),
             }
         }
-    })
-    .await
-    .unwrap_or(last)
+        let mut s = h.status.lock().unwrap_or_else(|p| p.into_inner()).clone();
+        s.in_memory = parts.in_memory;
+        s.waiting = parts.unwritten;
+        status = Some(s);
+    }
+    let mut r = parts.build();
+    r.truncated = truncated;
+    r.history = status;
+    r.storage = storage;
+    r
+}
+
+/// The gate's answer: the ended flights in memory and in the database that match (each
+/// once; memory's figures win, they may have grown since written).
+fn gate_answer(
+    agg: &Mutex<Aggregator>,
+    hist: Option<&History>,
+    q: &GateQuery,
+) -> Result<GateFlightsReply, String> {
+    let mut flights = lock(agg).gate_flights_in_memory(q);
+    if let Some(h) = hist {
+        let keys: HashSet<(String, String)> = flights
+            .iter()
+            .map(|f| (f.drone_id.clone(), f.flight_id.clone()))
+            .collect();
+        let rows = h.read(|st| st.gate(q)).map_err(|e| e.to_string())?;
+        flights.extend(
+            rows.into_iter()
+                .filter(|f| !keys.contains(&(f.drone_id.clone(), f.flight_id.clone()))),
+        );
+    }
+    Ok(crate::report::gate_reply(flights))
+}
+
+/// The answer on `keys::TELEMETRY_ROLLOUT` with the database (see [`rollout_answer`]).
+fn rollout_answer_db(
+    agg: &Mutex<Aggregator>,
+    hist: Option<&History>,
+    payload: Option<&[u8]>,
+) -> Result<String, String> {
+    let payload = payload.filter(|p| !p.is_empty());
+    let Some(p) = payload else {
+        let rep = build_report(agg, hist, &ReportQuery::default());
+        return serde_json::to_string(&VersionFiguresReply {
+            format_version: ROLLOUT_VERSION,
+            generated_unix_s: unix_ms() / 1000,
+            versions: rep.versions,
+        })
+        .map_err(|e| e.to_string());
+    };
+    let q = parse_gate_query(p)?;
+    serde_json::to_string(&gate_answer(agg, hist, &q)?).map_err(|e| e.to_string())
+}
+
+/// A gate query's payload, checked.
+fn parse_gate_query(p: &[u8]) -> Result<GateQuery, String> {
+    if p.len() > MAX_GATE_QUERY_BYTES {
+        return Err(format!(
+            "gate query of {} bytes (the limit is {MAX_GATE_QUERY_BYTES})",
+            p.len()
+        ));
+    }
+    let q: GateQuery = serde_json::from_slice(p).map_err(|e| format!("not a gate query: {e}"))?;
+    check_version("gate query", q.format_version, GATE_QUERY_VERSION).map_err(|e| e.to_string())?;
+    Ok(q)
+}
+
+/// The fleet report read straight from the database, without a running service: every
+/// shard's ended flights (and the flights in progress as last checkpointed) that pass
+/// `filter`, and every shard's counters added up.
+pub fn report_from_db(
+    spec: &DbSpec,
+    filter: &FlightFilter,
+    storage: bool,
+) -> Result<FleetReport, TelemetryError> {
+    let mut st = Store::open(spec, false)?;
+    let (mut flights, truncated) = st.flights(
+        filter,
+        crate::defaults::MAX_REPORT_FLIGHTS,
+        crate::defaults::MAX_REPORT_PATHS,
+    )?;
+    let mut state = ServiceState::default();
+    let mut rollouts: BTreeMap<String, RolloutState> = BTreeMap::new();
+    let mut shards = Vec::new();
+    for (shard, json) in st.service_states()? {
+        match serde_json::from_str::<ServiceState>(&json) {
+            Ok(s) => {
+                state.rejected += s.rejected;
+                state.dropped = add_dropped(state.dropped, s.dropped);
+                for (d, n) in s.throttled {
+                    *state.throttled.entry(d).or_default() += n;
+                }
+                for r in s.rollouts {
+                    rollouts.insert(r.route.clone(), r);
+                }
+                state.drones.extend(s.drones);
+                shards.push(shard);
+            }
+            Err(e) => tracing::warn!(
+                shard,
+                db = st.name(),
+                "saved service state does not read: {e}"
+            ),
+        }
+    }
+    let keys: HashSet<(String, String)> = flights
+        .iter()
+        .map(|f| (f.drone_id.clone(), f.flight_id.clone()))
+        .collect();
+    for s in &shards {
+        for f in st.in_progress(s)? {
+            if !keys.contains(&(f.drone_id.clone(), f.flight_id.clone())) && filter.matches(&f) {
+                let f = if filter.paths {
+                    f
+                } else {
+                    FlightReport {
+                        path: Vec::new(),
+                        ..f
+                    }
+                };
+                flights.push(f);
+            }
+        }
+    }
+    let alive: BTreeMap<String, bool> = state.drones.iter().map(|d| (d.clone(), false)).collect();
+    let mut r = FleetReport::build(flights, &alive, state.rejected)
+        .with_dropped(state.dropped)
+        .with_rollouts(rollouts.into_values().collect());
+    r.throttled = state.throttled;
+    r.truncated = truncated;
+    if storage {
+        r.storage = Some(st.storage()?);
+    }
+    Ok(r)
+}
+
+fn add_dropped(a: Dropped, b: Dropped) -> Dropped {
+    Dropped {
+        oversized: a.oversized + b.oversized,
+        unknown_drones: a.unknown_drones + b.unknown_drones,
+        unknown_flights: a.unknown_flights + b.unknown_flights,
+        over_budget: a.over_budget + b.over_budget,
+        implausible_seq: a.implausible_seq + b.implausible_seq,
+        not_finite: a.not_finite + b.not_finite,
+        overload: a.overload + b.overload,
+        throttled: a.throttled + b.throttled,
+        after_end: a.after_end + b.after_end,
+        db_backlog: a.db_backlog + b.db_backlog,
+    }
+}
+
+/// Asks a running telemetry service for the report of the flights `q` selects; `None`
+/// when none answered in `timeout`.
+pub async fn query_report_with(
+    session: &zenoh::Session,
+    q: &ReportQuery,
+    timeout: Duration,
+) -> Result<Option<FleetReport>, TelemetryError> {
+    let body = serde_json::to_vec(q).map_err(zerr)?;
+    let replies = session
+        .get(keys::TELEMETRY_REPORT)
+        .payload(body)
+        .timeout(timeout)
+        .await
+        .map_err(zerr)?;
+    while let Ok(r) = replies.recv_async().await {
+        match r.into_result() {
+            Ok(s) => {
+                let rep: FleetReport =
+                    serde_json::from_slice(&s.payload().to_bytes()).map_err(zerr)?;
+                return Ok(Some(rep));
+            }
+            Err(e) => {
+                return Err(TelemetryError::Zenoh(format!(
+                    "the telemetry service refused the report query: {}",
+                    String::from_utf8_lossy(&e.payload().to_bytes())
+                )))
+            }
+        }
+    }
+    Ok(None)
+}
+
+/// One round of the history writer: what is due goes to the database in one transaction;
+/// once committed it is marked written, and ended flights quiet long enough leave memory.
+/// A failed write leaves everything in memory for the next round (the bounded queue).
+fn history_round(
+    agg: &Mutex<Aggregator>,
+    store: &mut Option<Store>,
+    hist: &History,
+    shard: &str,
+    linger_ms: u64,
+    receipts: &Receipts,
+) {
+    let now = unix_ms();
+    // The receipts queued before `due` is read: what they answered is in it.
+    let answers = receipts.take();
+    let due = lock(agg).due(now);
+    let nothing = due.rows.is_empty() && due.checkpoints.is_empty() && due.state.is_none();
+    if nothing {
+        lock(agg).evict(now, linger_ms);
+        for (q, a) in answers {
+            answer_receipt(&q, a);
+        }
+        return;
+    }
+    if store.as_ref().is_none_or(Store::is_broken) {
+        match Store::open(&hist.spec, true) {
+            Ok(s) => {
+                tracing::info!(db = %hist.spec.describe(), "flight history database open");
+                *store = Some(s);
+            }
+            Err(e) => {
+                note_failure(hist, &e.to_string());
+                // Not answered: the drone asks again (and keeps its samples meanwhile).
+                return;
+            }
+        }
+    }
+    let Some(st) = store.as_mut() else { return };
+    let rows: Vec<FlightReport> = due.rows.iter().map(|(r, _)| r.clone()).collect();
+    let cps: Vec<Checkpoint> = due.checkpoints.iter().map(|(c, _)| c.clone()).collect();
+    let res = st
+        .write(shard, &rows, &cps)
+        .and_then(|()| match &due.state {
+            Some(state) => {
+                let json = serde_json::to_string(state).unwrap_or_else(|_| "{}".into());
+                st.set_service_state(shard, &json)
+            }
+            None => Ok(()),
+        });
+    match res {
+        Ok(()) => {
+            let mut g = lock(agg);
+            g.mark_written(&due);
+            g.evict(now, linger_ms);
+            drop(g);
+            let mut s = hist.status.lock().unwrap_or_else(|p| p.into_inner());
+            if !s.up {
+                tracing::info!(db = %hist.spec.describe(), "flight history database back: writing");
+            }
+            s.up = true;
+            s.last_error = None;
+            s.written += rows.len() as u64;
+            drop(s);
+            for (q, a) in answers {
+                answer_receipt(&q, a);
+            }
+        }
+        Err(e) => {
+            note_failure(hist, &e.to_string());
+            *store = None;
+        }
+    }
+}
+
+fn note_failure(hist: &History, e: &str) {
+    let mut s = hist.status.lock().unwrap_or_else(|p| p.into_inner());
+    s.failed_writes += 1;
+    if s.up || s.last_error.is_none() || worth_logging(s.failed_writes) {
+        tracing::error!("flight history not written (kept in memory, retried): {e}");
+    }
+    s.up = false;
+    s.last_error = Some(e.to_string());
+}
+
+/// The history writer thread: a round every `interval` (waiting [`crate::defaults::DB_RETRY`]
+/// after a failure), path pruning every [`crate::defaults::PRUNE_EVERY`], and a last round
+/// when told to stop.
+#[allow(clippy::too_many_arguments)]
+fn history_loop(
+    agg: Arc<Mutex<Aggregator>>,
+    mut store: Option<Store>,
+    hist: Arc<History>,
+    shard: String,
+    interval: Duration,
+    linger: Duration,
+    stop: Arc<std::sync::atomic::AtomicBool>,
+    receipts: Arc<Receipts>,
+    wake: Receiver<()>,
+) {
+    let linger_ms = linger.as_millis() as u64;
+    let mut last_prune: Option<std::time::Instant> = None;
+    loop {
+        let stopping = stop.load(std::sync::atomic::Ordering::Relaxed);
+        history_round(&agg, &mut store, &hist, &shard, linger_ms, &receipts);
+        if stopping {
+            break;
+        }
+        if last_prune.is_none_or(|t| t.elapsed() >= crate::defaults::PRUNE_EVERY) {
+            if let Some(st) = store.as_mut() {
+                let before =
+                    unix_ms().saturating_sub(crate::defaults::PATH_RETENTION.as_millis() as u64);
+                match st.prune_paths(before) {
+                    Ok(n) if n > 0 => {
+                        tracing::info!(paths = n, "pruned flown paths past their retention")
+                    }
+                    Ok(_) => {}
+                    Err(e) => tracing::warn!("pruning paths: {e}"),
+                }
+                last_prune = Some(std::time::Instant::now());
+            }
+        }
+        let up = hist.status.lock().map(|s| s.up).unwrap_or(true);
+        let wait = if up {
+            interval
+        } else {
+            crate::defaults::DB_RETRY.max(interval)
+        };
+        // Until the interval is over, a receipt wants a commit, or a stop (checked often).
+        let until = std::time::Instant::now() + wait;
+        while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+            let left = until.saturating_duration_since(std::time::Instant::now());
+            if left.is_zero() {
+                break;
+            }
+            match wake.recv_timeout(left.min(Duration::from_millis(50))) {
+                Ok(()) if up => break,
+                Ok(()) | Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
+                Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
+                    std::thread::sleep(left.min(Duration::from_millis(50)))
+                }
+            }
+        }
+    }
+}
+
+/// Opens the history at start: the database (creating the SQLite file), the older JSON
+/// state imported once, the flights in progress and the counters resumed. A PostgreSQL that
+/// does not answer is retried by the writer meanwhile; any other failure (a file that is not
+/// a database, a newer schema, a read-only folder) stops the start, naming the database.
+fn open_history(
+    agg: &mut Aggregator,
+    spec: &DbSpec,
+    state_dir: Option<&Path>,
+    shard: &str,
+) -> Result<Option<Store>, TelemetryError> {
+    let mut store = match Store::open(spec, true) {
+        Ok(s) => s,
+        Err(e @ crate::store::StoreError::Db { .. }) if matches!(spec, DbSpec::Postgres(_)) => {
+            tracing::error!(
+                "{e}: starting without it, retrying every {:?}",
+                crate::defaults::DB_RETRY
+            );
+            return Ok(None);
+        }
+        Err(e) => return Err(e.into()),
+    };
+    if let Some(st) = store.service_state(shard)? {
+        match serde_json::from_str::<ServiceState>(&st) {
+            Ok(s) => agg.restore_state(&s),
+            Err(e) => tracing::error!(
+                db = store.name(),
+                "saved service state does not read, counters start at 0: {e}"
+            ),
+        }
+    }
+    let resumed = store.in_progress(shard)?;
+    if !resumed.is_empty() {
+        tracing::info!(
+            flights = resumed.len(),
+            db = store.name(),
+            "resuming flights in progress"
+        );
+    }
+    for f in &resumed {
+        agg.restore_flight(f);
+    }
+    if let Some(d) = state_dir {
+        import_json_state(agg, &mut store, &d.join(STATE_FILE), shard)?;
+    }
+    Ok(Some(store))
+}
+
+/// Imports the JSON state of an older version once: its ended flights become rows, its
+/// flights in progress resume in memory, its counters carry on; the file is then renamed
+/// `fleet-state.json.imported-<time>` (kept, never deleted). One that does not parse is
+/// moved aside as before.
+fn import_json_state(
+    agg: &mut Aggregator,
+    store: &mut Store,
+    path: &Path,
+    shard: &str,
+) -> Result<(), TelemetryError> {
+    let (Some(saved), _) = load_state_or_set_aside(path) else {
+        return Ok(());
+    };
+    let at = saved.generated_unix_s.saturating_mul(1000);
+    let (ended, live): (Vec<FlightReport>, Vec<FlightReport>) = saved
+        .flights
+        .iter()
+        .cloned()
+        .map(|mut f| {
+            if f.has_ended() || f.state.is_final() {
+                f.ended_unix_ms.get_or_insert(at);
+            }
+            f
+        })
+        .partition(|f| f.ended_unix_ms.is_some());
+    store.write(shard, &ended, &[])?;
+    let rest = FleetReport {
+        flights: live,
+        ..saved.clone()
+    };
+    agg.restore(&rest);
+    let stamp = unix_ms() / 1000;
+    let mut to = path.as_os_str().to_owned();
+    to.push(format!(".imported-{stamp}"));
+    std::fs::rename(path, &to).map_err(|e| TelemetryError::State {
+        path: path.into(),
+        message: format!("imported into {}, but cannot be renamed: {e}", store.name()),
+    })?;
+    tracing::info!(
+        ended = ended.len(),
+        in_progress = rest.flights.len(),
+        db = store.name(),
+        renamed = %PathBuf::from(&to).display(),
+        "imported the JSON state of an older version"
+    );
+    Ok(())
 }
 
 /// Runs the service until `shutdown` resolves; saves the state a last time on the way out.
@@ -810,50 +1701,104 @@ pub async fn run(
     cfg: TelemetryConfig,
     shutdown: impl std::future::Future<Output = ()>,
 ) -> Result<(), TelemetryError> {
-    let state_file = cfg.state_dir.as_ref().map(|d| d.join(STATE_FILE));
     let routes_dir = cfg.routes_dir.clone();
-    let (state_dir, sf) = (cfg.state_dir.clone(), state_file.clone());
-    // Reading (and maybe moving aside) the saved state and the routes: file work, off the
-    // runtime's workers.
-    let agg = tokio::task::spawn_blocking(move || -> Result<Aggregator, TelemetryError> {
-        let mut agg = Aggregator::new(&routes_dir);
-        if let Some(d) = &state_dir {
-            std::fs::create_dir_all(d).map_err(|e| TelemetryError::State {
-                path: d.clone(),
-                message: e.to_string(),
-            })?;
-        }
-        if let Some(p) = &sf {
-            if let (Some(saved), _) = load_state_or_set_aside(p) {
-                tracing::info!(
-                    flights = saved.flights.len(),
-                    "resuming from {}",
-                    p.display()
-                );
-                agg.restore(&saved);
+    let state_dir = cfg.state_dir.clone();
+    let spec = cfg.db.clone().or_else(|| {
+        cfg.state_dir
+            .as_ref()
+            .map(|d| DbSpec::Sqlite(d.join(crate::defaults::DB_FILE)))
+    });
+    let (limits, shard) = (cfg.limits, cfg.shard.clone());
+    let sp = spec.clone();
+    // Opening the database, importing an older state, resuming: file and network work,
+    // off the runtime's workers.
+    let (agg, store) = tokio::task::spawn_blocking(
+        move || -> Result<(Aggregator, Option<Store>), TelemetryError> {
+            let mut agg = Aggregator::new(&routes_dir).with_limits(limits);
+            if let Some(d) = &state_dir {
+                std::fs::create_dir_all(d).map_err(|e| TelemetryError::State {
+                    path: d.clone(),
+                    message: e.to_string(),
+                })?;
             }
-        }
-        Ok(agg)
-    })
+            let store = match &sp {
+                Some(spec) => open_history(&mut agg, spec, state_dir.as_deref(), &shard)?,
+                None => None,
+            };
+            Ok((agg, store))
+        },
+    )
     .await
     .map_err(|e| TelemetryError::Task(e.to_string()))??;
+    let hist = spec.map(|spec| {
+        Arc::new(History {
+            status: Mutex::new(crate::report::HistoryStatus {
+                db: spec.describe(),
+                up: store.is_some(),
+                ..Default::default()
+            }),
+            spec,
+            reader: Mutex::new(None),
+        })
+    });
     let agg = Arc::new(Mutex::new(agg));
+    if let Some(h) = &hist {
+        let h = h.clone();
+        lock(&agg).set_history_probe(Box::new(move |d: &str, f: &str| {
+            h.read(|st| st.has_flight(d, f)).unwrap_or(false)
+        }));
+    }
+    let history_stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let mut receipts = None;
+    let history = match &hist {
+        Some(h) => {
+            let (wake_tx, wake_rx) = sync_channel::<()>(1);
+            let r = Arc::new(Receipts {
+                waiting: Mutex::new(Vec::new()),
+                wake: Mutex::new(wake_tx),
+            });
+            receipts = Some(r.clone());
+            let (a, h, stop) = (agg.clone(), h.clone(), history_stop.clone());
+            let (shard, every, linger) =
+                (cfg.shard.clone(), cfg.checkpoint_interval, cfg.ended_linger);
+            Some(
+                std::thread::Builder::new()
+                    .name("telemetry-history".into())
+                    .spawn(move || {
+                        history_loop(a, store, h, shard, every, linger, stop, r, wake_rx)
+                    })
+                    .map_err(|e| TelemetryError::Task(e.to_string()))?,
+            )
+        }
+        None => None,
+    };
+    let gate = Arc::new(SampleGate::new(cfg.limits));
     let (tx, rx) = sync_channel::<Input>(INGEST_QUEUE);
     let overflow = Arc::new(std::sync::atomic::AtomicU64::new(0));
     let ingest = {
-        let (a, o) = (agg.clone(), overflow.clone());
+        let (a, o, g, r) = (
+            agg.clone(),
+            overflow.clone(),
+            gate.clone(),
+            receipts.clone(),
+        );
         std::thread::Builder::new()
             .name("telemetry-ingest".into())
-            .spawn(move || ingest_loop(rx, a, o))
+            .spawn(move || ingest_loop(rx, a, o, &g, r))
             .map_err(|e| TelemetryError::Task(e.to_string()))?
     };
     let session = zenoh::open(cfg.zenoh).await.map_err(zerr)?;
 
-    let (t, o) = (tx.clone(), overflow.clone());
+    let (t, o, g) = (tx.clone(), overflow.clone(), gate.clone());
     let telemetry = session
-        .declare_subscriber(keys::TELEMETRY_ALL)
+        .declare_subscriber(format!("skylane/telemetry/{}", cfg.drones))
         .callback(move |s| {
-            // Only the size is looked at here; a too-big payload is not even copied.
+            // Only the key and the size are looked at here: a drone over its rate is
+            // throttled before the shared queue, a too-big payload is not even copied.
+            let drone = s.key_expr().as_str().rsplit('/').next().unwrap_or_default();
+            if !g.admit(drone, unix_ms()) {
+                return;
+            }
             let input = if s.payload().len() > MAX_TELEMETRY_SAMPLE_BYTES {
                 Input::Oversized(s.payload().len())
             } else {
@@ -869,7 +1814,7 @@ pub async fn run(
     let (t, o) = (tx.clone(), overflow.clone());
     let alive = session
         .liveliness()
-        .declare_subscriber(keys::DRONE_ALIVE_ALL)
+        .declare_subscriber(format!("skylane/alive/drone/{}", cfg.drones))
         .history(true)
         .callback(move |s| {
             let id = s
@@ -886,7 +1831,7 @@ pub async fn run(
         .map_err(zerr)?;
     let (t, o) = (tx.clone(), overflow.clone());
     let receipts = session
-        .declare_queryable(keys::TELEMETRY_RECEIPT_ALL)
+        .declare_queryable(format!("skylane/receipt/telemetry/{}", cfg.drones))
         .callback(move |q| {
             // Only the size is looked at here; the ingest thread reads it in turn.
             if q.payload()
@@ -958,36 +1903,57 @@ pub async fn run(
     let live = LiveView::start(&cfg.live, agg.clone(), thumbs).await?;
     tracing::info!(routes = %cfg.routes_dir.display(), "telemetry listening");
 
-    let mut last = u64::MAX;
-    let mut tick = tokio::time::interval(cfg.snapshot_interval);
     let mut resend_tick = tokio::time::interval(RESEND_CHECK);
     tokio::pin!(shutdown);
     loop {
         tokio::select! {
             _ = &mut shutdown => break,
-            _ = tick.tick() => {
-                if let Some(p) = &state_file {
-                    last = save_changed(&agg, p, last).await;
-                }
-            }
             _ = resend_tick.tick() => ask_for_missing(&session, &agg).await,
             q = report_q.recv_async() => {
                 let Ok(q) = q else { break };
-                let json = report_json(&agg).await?;
-                if let Err(e) = q.reply(keys::TELEMETRY_REPORT, json).await {
-                    tracing::warn!("report reply failed: {e}");
+                let payload = q.payload().map(|p| p.to_bytes().into_owned()).filter(|p| !p.is_empty());
+                let rq = match payload {
+                    None => Ok(ReportQuery { filter: FlightFilter { paths: true, ..Default::default() }, storage: false }),
+                    Some(p) if p.len() > MAX_REPORT_QUERY_BYTES => Err(format!("report query of {} bytes (the limit is {MAX_REPORT_QUERY_BYTES})", p.len())),
+                    Some(p) => serde_json::from_slice::<ReportQuery>(&p).map_err(|e| format!("not a report query: {e}")),
+                };
+                match rq {
+                    Ok(rq) => {
+                        let (a, h) = (agg.clone(), hist.clone());
+                        let json = tokio::task::spawn_blocking(move || {
+                            serde_json::to_string(&build_report(&a, h.as_deref(), &rq)).unwrap_or_else(|_| "{}".into())
+                        })
+                        .await
+                        .map_err(|e| TelemetryError::Task(e.to_string()))?;
+                        if let Err(e) = q.reply(keys::TELEMETRY_REPORT, json).await {
+                            tracing::warn!("report reply failed: {e}");
+                        }
+                    }
+                    Err(e) => {
+                        tracing::warn!("report query refused: {e}");
+                        let _ = q.reply_err(e).await;
+                    }
                 }
             }
             q = figures_q.recv_async() => {
                 let Ok(q) = q else { break };
-                let a = agg.clone();
-                let json = tokio::task::spawn_blocking(move || {
-                    serde_json::to_string(&lock(&a).version_figures()).unwrap_or_else(|_| "{}".into())
-                })
+                let (a, h) = (agg.clone(), hist.clone());
+                let payload = q.payload().map(|p| p.to_bytes().into_owned());
+                let answer = tokio::task::spawn_blocking(move || rollout_answer_db(&a, h.as_deref(), payload.as_deref()))
                 .await
                 .map_err(|e| TelemetryError::Task(e.to_string()))?;
-                if let Err(e) = q.reply(keys::TELEMETRY_ROLLOUT, json).await {
-                    tracing::warn!("figures reply failed: {e}");
+                match answer {
+                    Ok(json) => {
+                        if let Err(e) = q.reply(keys::TELEMETRY_ROLLOUT, json).await {
+                            tracing::warn!("figures reply failed: {e}");
+                        }
+                    }
+                    Err(e) => {
+                        tracing::warn!("rollout query refused: {e}");
+                        if let Err(e) = q.reply_err(e).await {
+                            tracing::debug!("rollout query error reply failed: {e}");
+                        }
+                    }
                 }
             }
         }
@@ -1003,8 +1969,10 @@ pub async fn run(
     drop(tx);
     session.close().await.map_err(zerr)?;
     let _ = tokio::task::spawn_blocking(move || ingest.join()).await;
-    if let Some(p) = &state_file {
-        save_changed(&agg, p, last).await;
+    // A last round of the writer: everything ended and every checkpoint.
+    history_stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    if let Some(h) = history {
+        let _ = tokio::task::spawn_blocking(move || h.join()).await;
     }
     Ok(())
 }
@@ -1236,6 +2204,55 @@ mod tests {
     }
 
     #[test]
+    fn the_rollout_queryable_answers_gate_queries_and_payloadless_ones_as_before() {
+        let tmp = tempfile::tempdir().expect("tmp");
+        let mut a = Aggregator::new(tmp.path());
+        for (drone, flight, crash) in [("d1", "f1", true), ("d2", "f1", false)] {
+            for seq in 0..3 {
+                let mut s = sample(drone, flight, seq, TELEMETRY_VERSION);
+                s.model_sha256 = Some("ab".repeat(32));
+                s.model_version = Some(2);
+                if crash && seq == 2 {
+                    s.state = FlightState::Crashed;
+                    s.outcome = Some(skylane_core::Completion::Crashed {
+                        time_s: 2.0,
+                        position: [0.0, 2.0, 5.0],
+                        object: "ground".into(),
+                    });
+                }
+                a.ingest(&s).expect("ingest");
+            }
+        }
+        let q = GateQuery {
+            format_version: GATE_QUERY_VERSION,
+            route: "nowhere".into(),
+            sha256s: vec!["ab".repeat(32)],
+            drones: Vec::new(),
+            since_unix_s: 0,
+        };
+        let json =
+            rollout_answer(&a, Some(&serde_json::to_vec(&q).expect("json"))).expect("answer");
+        let r: GateFlightsReply = serde_json::from_str(&json).expect("reply");
+        // Only the ended flight (d2's still flies); the drone's own claim is kept apart.
+        assert_eq!(r.flights.len(), 1, "{r:?}");
+        let f = &r.flights[0];
+        assert_eq!((f.drone_id.as_str(), f.version, f.samples), ("d1", 2, 3));
+        assert_eq!(f.drone_outcome.as_deref(), Some("crashed"));
+        assert!(f.ended_unix_s > 0);
+        // No payload: the figures as before.
+        let old: VersionFiguresReply =
+            serde_json::from_str(&rollout_answer(&a, None).expect("figures")).expect("figures");
+        assert_eq!(old.format_version, ROLLOUT_VERSION);
+        // Garbage and other versions are refused.
+        assert!(rollout_answer(&a, Some(b"{")).is_err());
+        let q9 = GateQuery {
+            format_version: 9,
+            ..q
+        };
+        assert!(rollout_answer(&a, Some(&serde_json::to_vec(&q9).expect("json"))).is_err());
+    }
+
+    #[test]
     fn a_receipt_names_the_gaps_and_everything_past_the_newest_sample() {
         let tmp = tempfile::tempdir().expect("tmp");
         let mut a = Aggregator::new(tmp.path());
@@ -1380,11 +2397,9 @@ mod tests {
         );
         // Unknown route: tracked, no metrics.
         assert!(!r.flights[0].route_known && r.flights[0].mctd_m.is_none());
-        // Save and resume.
-        let p = tmp.path().join(STATE_FILE);
-        save_state(&p, &r).expect("save");
+        // Resume from a report (an older version's JSON state).
         let mut b = Aggregator::new(tmp.path());
-        b.restore(&load_state(&p).expect("load").expect("some"));
+        b.restore(&r);
         assert_eq!(b.report().flights, r.flights);
     }
 
@@ -1430,8 +2445,8 @@ mod tests {
     fn drones_flights_and_sizes_are_capped_and_counted() {
         let tmp = tempfile::tempdir().expect("tmp");
         let mut a = Aggregator::new(tmp.path());
-        // Flights per drone.
-        for i in 0..MAX_FLIGHTS_PER_DRONE + 3 {
+        // Flights in progress per drone.
+        for i in 0..MAX_LIVE_FLIGHTS_PER_DRONE + 3 {
             let _ = a.ingest(&sample("d1", &format!("f{i}"), 0, TELEMETRY_VERSION));
         }
         // Drones.
@@ -1462,6 +2477,50 @@ mod tests {
         assert_eq!(r.dropped.not_finite, 1);
         assert_eq!(r.drones.len(), MAX_DRONES);
         assert!(r.to_text().contains("dropped by the service"));
+    }
+
+    #[test]
+    fn no_lifetime_cap_ended_flights_leave_memory_and_the_flight_rate_throttles_not_cuts_off() {
+        let tmp = tempfile::tempdir().expect("tmp");
+        let limits = RateLimits {
+            flights_per_hour: 3600.0 * 1000.0,
+            flight_burst: 1000.0,
+            ..Default::default()
+        };
+        let mut a = Aggregator::new(tmp.path()).with_limits(limits);
+        // 300 flights, more than the old lifetime cap of 256, each ended and written.
+        for i in 0..300 {
+            let f = format!("f{i}");
+            let mut s = sample("d1", &f, 0, TELEMETRY_VERSION);
+            s.state = FlightState::Done;
+            a.ingest(&s).expect("ingest");
+            let due = a.due(unix_ms());
+            assert_eq!(due.rows.len(), 1, "flight {i} due");
+            a.mark_written(&due);
+            assert_eq!(a.evict(unix_ms() + 1, 0), 1);
+        }
+        assert_eq!(a.flights().count(), 0);
+        assert_eq!(a.report().dropped.total(), 0);
+        // A late sample of an evicted flight is not a new flight.
+        assert!(a.ingest(&sample("d1", "f7", 1, TELEMETRY_VERSION)).is_err());
+        assert_eq!(a.report().dropped.after_end, 1);
+        // At the default rate: the burst, then throttled and counted, never cut off for good.
+        let mut b = Aggregator::new(tmp.path());
+        let mut ok = 0;
+        for i in 0..30 {
+            let mut s = sample("d2", &format!("g{i}"), 0, TELEMETRY_VERSION);
+            s.state = FlightState::Done;
+            if b.ingest(&s).is_ok() {
+                ok += 1;
+            }
+            let due = b.due(unix_ms());
+            b.mark_written(&due);
+            b.evict(unix_ms() + 1, 0);
+        }
+        assert_eq!(ok, crate::defaults::FLIGHT_BURST_PER_DRONE as usize);
+        let r = b.report();
+        assert_eq!(r.dropped.throttled, 30 - ok as u64);
+        assert_eq!(r.throttled.get("d2").copied(), Some(30 - ok as u64));
     }
 
     #[test]
