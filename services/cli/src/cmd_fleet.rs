@@ -147,12 +147,52 @@ pub enum FleetCmd {
         /// router).
         #[command(flatten)]
         zenoh: ZenohArgs,
-        /// Read this saved state instead of asking the running service.
+        /// Read this saved state (an older version's JSON) instead of asking the running
+        /// service.
         #[arg(long)]
         state: Option<PathBuf>,
+        /// Read the flight history database itself instead of asking the running service:
+        /// an SQLite file or `postgres://...` (without a service answering, fleet.toml's
+        /// `[telemetry] db` or `<state_dir>/flights.sqlite` is read).
+        #[arg(long)]
+        db: Option<String>,
         /// Output folder (default: <telemetry state_dir>/report).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Only flights that ended at or after this: a date (2026-12-01), a UTC time
+        /// (2026-12-01T08:00Z) or a duration back from now (7d, 12h).
+        #[arg(long)]
+        since: Option<String>,
+        /// Only flights that ended before this (same forms as --since).
+        #[arg(long)]
+        until: Option<String>,
+        /// Only this route.
+        #[arg(long)]
+        route: Option<String>,
+        /// Only this drone.
+        #[arg(long)]
+        drone: Option<String>,
+        /// Only flights that count for this model version.
+        #[arg(long)]
+        model_version: Option<u64>,
+        /// Only this outcome (completed, crashed, missed_waypoint, drifted, timed_out,
+        /// landed_failsafe, in_progress).
+        #[arg(long)]
+        outcome: Option<String>,
+        /// What to print: text (and write JSON, Markdown and the plots), or json,
+        /// markdown, csv on stdout (files only with --out).
+        #[arg(long, value_enum, default_value_t = ReportFormat::Text)]
+        format: ReportFormat,
+        /// Same as --format json.
+        #[arg(long)]
+        json: bool,
+        /// Per route, model version and period: flights, completion rate, MWMD, MCTD
+        /// p50/p90; writes a PNG of MCTD over time per route.
+        #[arg(long, value_enum)]
+        trend: Option<skylane_telemetry::query::Period>,
+        /// Show what the database holds: rows, bytes, the oldest path kept.
+        #[arg(long)]
+        storage: bool,
     },
     /// Start the router, registry, telemetry and the fleet's drones on this machine, every
     /// link over mutual TLS through the router and its access control (certificates:
@@ -511,8 +551,47 @@ pub fn run_fleet(cmd: FleetCmd) -> Result<()> {
             fleet,
             zenoh,
             state,
+            db,
             out,
-        } => report(fleet.as_deref(), &zenoh, state, out),
+            since,
+            until,
+            route,
+            drone,
+            model_version,
+            outcome,
+            format,
+            json,
+            trend,
+            storage,
+        } => {
+            let now = skylane_telemetry::service::unix_ms();
+            let time = |flag: &str, v: &Option<String>| {
+                v.as_deref()
+                    .map(|v| skylane_telemetry::query::parse_time(flag, v, now))
+                    .transpose()
+            };
+            if let Some(o) = &outcome {
+                let known = skylane_core::Completion::OUTCOMES.contains(&o.as_str()) || o == "in_progress";
+                if !known {
+                    bail!("--outcome {o:?}: expected one of {}, in_progress", skylane_core::Completion::OUTCOMES.join(", "));
+                }
+            }
+            let filter = skylane_telemetry::store::FlightFilter {
+                since_unix_ms: time("--since", &since)?,
+                until_unix_ms: time("--until", &until)?,
+                route,
+                drone,
+                model_version,
+                outcome,
+                paths: format == ReportFormat::Text && trend.is_none() && !storage,
+            };
+            let format = if json { ReportFormat::Json } else { format };
+            report(
+                fleet.as_deref(),
+                &zenoh,
+                ReportArgs { state, db, out, filter, format, trend, storage },
+            )
+        }
         FleetCmd::Up {
             fleet,
             drones,
@@ -533,27 +612,68 @@ pub fn run_fleet(cmd: FleetCmd) -> Result<()> {
     }
 }
 
-fn report(
-    fleet: Option<&Path>,
-    zenoh: &ZenohArgs,
+/// What `skylane fleet report` prints.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ReportFormat {
+    /// Text tables (and the JSON, Markdown and plot files).
+    Text,
+    /// The report as JSON.
+    Json,
+    /// The report as Markdown.
+    Markdown,
+    /// One row per flight (or per trend row).
+    Csv,
+}
+
+/// `skylane fleet report`'s arguments past fleet.toml and Zenoh.
+struct ReportArgs {
     state: Option<PathBuf>,
+    db: Option<String>,
     out: Option<PathBuf>,
-) -> Result<()> {
+    filter: skylane_telemetry::store::FlightFilter,
+    format: ReportFormat,
+    trend: Option<skylane_telemetry::query::Period>,
+    storage: bool,
+}
+
+/// The database fleet.toml names: `[telemetry] db`, else `<state_dir>/flights.sqlite`.
+fn fleet_db(f: &FleetConfig) -> skylane_telemetry::store::DbSpec {
+    match &f.telemetry.db {
+        Some(d) => skylane_telemetry::store::DbSpec::parse(d),
+        None => skylane_telemetry::store::DbSpec::Sqlite(
+            f.telemetry.state_dir.join(skylane_telemetry::defaults::DB_FILE),
+        ),
+    }
+}
+
+fn report(fleet: Option<&Path>, zenoh: &ZenohArgs, a: ReportArgs) -> Result<()> {
+    use skylane_telemetry::service::{report_from_db, ReportQuery};
+    use skylane_telemetry::store::DbSpec;
     let f = load_fleet(fleet);
     let routes_dir = f
         .as_ref()
         .map(|f| f.telemetry.routes_dir.clone())
         .unwrap_or_else(|_| skylane_core::default_routes_dir());
-    let rep = if let Some(s) = &state {
-        skylane_telemetry::service::load_state(s)?
-            .with_context(|| format!("{} does not exist", s.display()))?
+    let query = ReportQuery {
+        filter: a.filter.clone(),
+        storage: a.storage,
+    };
+    let rep = if let Some(s) = &a.state {
+        let r = skylane_telemetry::service::load_state(s)?
+            .with_context(|| format!("{} does not exist", s.display()))?;
+        let flights = r.flights.iter().filter(|x| a.filter.matches(x)).cloned().collect();
+        skylane_telemetry::FleetReport { flights, ..r }
+    } else if let Some(d) = &a.db {
+        let spec = DbSpec::parse(d);
+        report_from_db(&spec, &a.filter, a.storage)
+            .with_context(|| format!("reading the flight history {}", spec.describe()))?
     } else {
         let client = client_settings(zenoh, &f)?;
         let ep = target(&client);
         let got = runtime()?.block_on(async {
             let session = open_client(&client).await?;
             let r = if wait_for_peers(&session, 1, SERVICE_WAIT).await {
-                skylane_telemetry::service::query_report(&session, SERVICE_WAIT).await?
+                skylane_telemetry::service::query_report_with(&session, &query, SERVICE_WAIT).await?
             } else {
                 None
             };
@@ -563,39 +683,75 @@ fn report(
         match got {
             Some(r) => r,
             None => {
-                // Fall back to the state the service saved last.
-                let saved = f.as_ref().ok().map(|f| {
-                    f.telemetry
-                        .state_dir
-                        .join(skylane_telemetry::service::STATE_FILE)
-                });
-                match saved
-                    .as_deref()
-                    .map(skylane_telemetry::service::load_state)
-                    .transpose()?
-                    .flatten()
-                {
-                    Some(r) => {
-                        eprintln!(
-                            "no telemetry service answered at {ep}; using its last saved state"
-                        );
-                        r
-                    }
-                    None => bail!("no telemetry service answered at {ep} and no saved state found"),
-                }
+                // Read the database the service writes.
+                let spec = f
+                    .as_ref()
+                    .ok()
+                    .map(fleet_db)
+                    .with_context(|| format!("no telemetry service answered at {ep}, and no fleet.toml names its database (--db)"))?;
+                eprintln!("no telemetry service answered at {ep}; reading its database {}", spec.describe());
+                report_from_db(&spec, &a.filter, a.storage)
+                    .with_context(|| format!("no telemetry service answered at {ep}, and its database {} does not read", spec.describe()))?
             }
         }
     };
-    let out = match (out, &f) {
-        (Some(o), _) => o,
+    let out_dir = match (&a.out, &f) {
+        (Some(o), _) => o.clone(),
         (None, Ok(f)) => f.telemetry.state_dir.join("report"),
         (None, Err(_)) => PathBuf::from("fleet-report"),
     };
-    print!("{}", rep.to_text());
-    let w = skylane_telemetry::report::write_report(&rep, &out, &routes_dir)?;
-    println!("wrote {} and {}", w.json.display(), w.markdown.display());
-    for (route, p) in &w.plots {
-        println!("plot of route {route}: {}", p.display());
+    if a.storage {
+        let s = rep
+            .storage
+            .as_ref()
+            .context("the telemetry service has no flight history database (memory only)")?;
+        if a.format == ReportFormat::Json {
+            println!("{}", serde_json::to_string_pretty(s)?);
+        } else {
+            let when = |v: Option<u64>| v.map_or("-".to_string(), skylane_telemetry::query::date_of);
+            println!("database: {} ({}, schema {})", s.db, s.engine, s.schema_version);
+            println!("flights (rows): {}", s.flights);
+            println!("paths kept: {} ({} bytes compressed), oldest from {}", s.paths, s.path_bytes, when(s.oldest_path_unix_ms));
+            println!("flights in progress checkpointed: {}", s.in_progress);
+            println!("bytes on disk: {}", s.bytes);
+            println!("oldest flight: {}", when(s.oldest_flight_unix_ms));
+            println!("paths are kept {} days", s.path_retention_s / 86_400);
+        }
+        return Ok(());
+    }
+    if let Some(period) = a.trend {
+        let rows = skylane_telemetry::query::trend(&rep.flights, period);
+        match a.format {
+            ReportFormat::Json => println!("{}", serde_json::to_string_pretty(&rows)?),
+            ReportFormat::Csv => print!("{}", skylane_telemetry::query::trend_table(&rows, "csv")),
+            ReportFormat::Markdown => print!("{}", skylane_telemetry::query::trend_table(&rows, "markdown")),
+            ReportFormat::Text => print!("{}", skylane_telemetry::query::trend_table(&rows, "text")),
+        }
+        std::fs::create_dir_all(&out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
+        let png = out_dir.join("trend-mctd.png");
+        skylane_telemetry::query::plot_trend(&rows, &png)?;
+        eprintln!("plot of MCTD over time per route: {}", png.display());
+        return Ok(());
+    }
+    match a.format {
+        ReportFormat::Json => println!("{}", serde_json::to_string_pretty(&rep)?),
+        ReportFormat::Csv => print!("{}", skylane_telemetry::query::flights_csv(&rep)),
+        ReportFormat::Markdown => print!("{}", rep.to_markdown(&[])),
+        ReportFormat::Text => {
+            print!("{}", rep.to_text());
+            if rep.truncated {
+                println!("(more flights matched than one report carries: the newest {} are shown; narrow it with --since, --route, ...)", rep.flights.len());
+            }
+            let w = skylane_telemetry::report::write_report(&rep, &out_dir, &routes_dir)?;
+            println!("wrote {} and {}", w.json.display(), w.markdown.display());
+            for (route, p) in &w.plots {
+                println!("plot of route {route}: {}", p.display());
+            }
+        }
+    }
+    if a.format != ReportFormat::Text && a.out.is_some() {
+        let w = skylane_telemetry::report::write_report(&rep, &out_dir, &routes_dir)?;
+        eprintln!("wrote {} and {}", w.json.display(), w.markdown.display());
     }
     Ok(())
 }
@@ -779,6 +935,33 @@ mod bench {
             #[arg(long, default_value = "chromium")]
             browser: std::path::PathBuf,
         },
+        /// The flight history under a long soak, in this process (the aggregator and the
+        /// database, no Zenoh): D drones fly F flights each, interleaved as in real time,
+        /// checkpointed and written as the service does. Prints ingest samples/s per core,
+        /// database bytes per flight, p99 time from a flight's last sample to its committed
+        /// row, and RSS at start and end.
+        Soak {
+            /// Drones.
+            #[arg(long, default_value_t = 1000)]
+            drones: usize,
+            /// Flights per drone.
+            #[arg(long, default_value_t = 10)]
+            flights: usize,
+            /// Samples per flight (40: a 10 s flight at 4 Hz).
+            #[arg(long, default_value_t = 40)]
+            samples: u64,
+            /// Samples per second per drone (the simulated clock: one checkpoint per
+            /// simulated second).
+            #[arg(long, default_value_t = 4.0)]
+            rate_hz: f64,
+            /// The database (default: an SQLite file in a temporary folder; or
+            /// `postgres://...`).
+            #[arg(long)]
+            db: Option<String>,
+            /// Print one JSON object.
+            #[arg(long)]
+            json: bool,
+        },
         /// Time from `publish` until N followers run the new version.
         Rollout {
             /// Followers.
@@ -813,6 +996,14 @@ mod bench {
                 followers,
                 weights_bytes,
             } => rollout(followers, weights_bytes),
+            BenchCmd::Soak {
+                drones,
+                flights,
+                samples,
+                rate_hz,
+                db,
+                json,
+            } => soak(drones, flights, samples, rate_hz, db.as_deref(), json),
         }
     }
 
@@ -939,6 +1130,132 @@ mod bench {
             );
             kids.stop_all_blocking(Signal::SIGTERM, Duration::from_secs(5));
         }
+        let _ = std::fs::remove_dir_all(&tmp);
+        Ok(())
+    }
+
+    /// Resident memory of this process, kB.
+    fn rss_kb() -> u64 {
+        std::fs::read_to_string("/proc/self/status")
+            .ok()
+            .and_then(|s| {
+                s.lines()
+                    .find_map(|l| l.strip_prefix("VmRSS:"))
+                    .and_then(|v| v.split_whitespace().next())
+                    .and_then(|v| v.parse().ok())
+            })
+            .unwrap_or(0)
+    }
+
+    fn soak(drones: usize, flights: usize, samples: u64, rate_hz: f64, db: Option<&str>, json: bool) -> Result<()> {
+        use skylane_telemetry::store::{DbSpec, Store};
+        if drones == 0 || flights == 0 || samples == 0 || !(rate_hz.is_finite() && rate_hz > 0.0) {
+            bail!("--drones, --flights, --samples and --rate-hz must be positive");
+        }
+        let tmp = tempfile_dir()?;
+        let route = bench_route(&tmp)?;
+        let routes_dir = tmp.join("routes");
+        let spec = match db {
+            Some(d) => DbSpec::parse(d),
+            None => DbSpec::Sqlite(tmp.join("soak.sqlite")),
+        };
+        let mut store = Store::open(&spec, true).with_context(|| spec.describe())?;
+        let ids: Vec<String> = (1..=drones).map(|i| format!("soak-{i}")).collect();
+        let mut sim = SimSpec {
+            drones: Vec::new(),
+            route,
+            flight_id: String::new(),
+            rate_hz,
+            first_seq: 0,
+            end_seq: samples,
+            finish: true,
+            model: Some((1, "ab".repeat(32))),
+            wait_for_subscriber: None,
+            lose: Vec::new(),
+        };
+        let limits = skylane_telemetry::fair::RateLimits {
+            flights_per_hour: 1e12,
+            flight_burst: 1e9,
+            ..Default::default()
+        };
+        let mut agg = skylane_telemetry::Aggregator::new(&routes_dir).with_limits(limits);
+        let rss_start = rss_kb();
+        let pid = std::process::id();
+        let cpu0 = crate::cmd_bench::cpu_seconds(Some(pid)).unwrap_or(0.0);
+        let t0 = Instant::now();
+        let per_second = rate_hz.round().max(1.0) as u64;
+        let mut last_sample: std::collections::HashMap<(String, String), Instant> = Default::default();
+        let mut latencies: Vec<f64> = Vec::new();
+        let mut ingested = 0u64;
+        let mut rss_peak = rss_start;
+        // Each drone flies its flights back to back; all drones in step, one simulated
+        // second (rate_hz samples each) between two history rounds, as the service's
+        // checkpoint interval of 1 s.
+        for f in 0..flights {
+            sim.flight_id = format!("f{f}");
+            let mut seq = 0;
+            while seq < samples {
+                let end = (seq + per_second).min(samples);
+                for s in seq..end {
+                    for d in &ids {
+                        let body = serde_json::to_vec(&sample(&sim, d, s))?;
+                        let _ = agg.ingest_bytes(&skylane_core::keys::telemetry(d), &body);
+                        ingested += 1;
+                        if s + 1 == samples {
+                            last_sample.insert((d.clone(), sim.flight_id.clone()), Instant::now());
+                        }
+                    }
+                }
+                seq = end;
+                let due = agg.due(skylane_telemetry::service::unix_ms());
+                store.write("soak", &due.rows.iter().map(|(r, _)| r.clone()).collect::<Vec<_>>(), &due.checkpoints.iter().map(|(c, _)| c.clone()).collect::<Vec<_>>())?;
+                let committed = Instant::now();
+                for (r, _) in &due.rows {
+                    if let Some(t) = last_sample.remove(&(r.drone_id.clone(), r.flight_id.clone())) {
+                        latencies.push(committed.duration_since(t).as_secs_f64());
+                    }
+                }
+                agg.mark_written(&due);
+                agg.evict(skylane_telemetry::service::unix_ms() + 10_000, 0);
+                rss_peak = rss_peak.max(rss_kb());
+            }
+        }
+        let wall = t0.elapsed().as_secs_f64();
+        let cpu = crate::cmd_bench::cpu_seconds(Some(pid)).unwrap_or(0.0) - cpu0;
+        let rss_end = rss_kb();
+        let st = store.storage()?;
+        latencies.sort_by(f64::total_cmp);
+        let p = |q: f64| latencies.get(((latencies.len() as f64 - 1.0) * q).round().max(0.0) as usize).copied().unwrap_or(f64::NAN);
+        let per_core = ingested as f64 / cpu.max(1e-9);
+        let out = serde_json::json!({
+            "engine": spec.engine(),
+            "db": spec.describe(),
+            "drones": drones,
+            "flights_per_drone": flights,
+            "samples_per_flight": samples,
+            "samples": ingested,
+            "flights_written": st.flights,
+            "wall_s": wall,
+            "cpu_s": cpu,
+            "ingest_samples_per_s_per_core": per_core,
+            "db_bytes": st.bytes,
+            "db_bytes_per_flight": st.bytes as f64 / st.flights.max(1) as f64,
+            "last_sample_to_committed_row_p50_s": p(0.5),
+            "last_sample_to_committed_row_p99_s": p(0.99),
+            "rss_start_kb": rss_start,
+            "rss_peak_kb": rss_peak,
+            "rss_end_kb": rss_end,
+            "goal_samples_per_s": 40_000,
+        });
+        if json {
+            println!("{out}");
+        } else {
+            println!(
+                "{} ({}): {drones} drones x {flights} flights x {samples} samples = {ingested} samples in {cpu:.2} CPU s ({wall:.2} s wall): {per_core:.0} samples/s per core (goal 40000); {} rows, {:.0} bytes per flight; last sample -> committed row p50 {:.3} s, p99 {:.3} s; RSS {rss_start} kB -> peak {rss_peak} kB -> end {rss_end} kB",
+                spec.engine(), spec.describe(), st.flights, st.bytes as f64 / st.flights.max(1) as f64, p(0.5), p(0.99)
+            );
+        }
+        drop(store);
         let _ = std::fs::remove_dir_all(&tmp);
         Ok(())
     }

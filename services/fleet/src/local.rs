@@ -109,6 +109,9 @@ pub fn telemetry(f: &FleetConfig, exe: &Path, logs: &Logs) -> ProcessSpec {
     if let Some(x) = &f.telemetry.foxglove {
         s = s.args(["--foxglove", x]);
     }
+    if let Some(d) = &f.telemetry.db {
+        s = s.args(["--db", d]);
+    }
     s.args(
         f.zenoh_args(Role::Telemetry, &f.identities.telemetry)
             .to_args(),

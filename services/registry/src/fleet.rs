@@ -158,6 +158,24 @@ pub struct TelemetrySection {
     /// `127.0.0.1:8765`).
     #[serde(default)]
     pub foxglove: Option<String>,
+    /// The flight history database: `postgres://USER@HOST:PORT/DB`, or an SQLite file
+    /// (default: `<state_dir>/flights.sqlite`, the embedded default).
+    #[serde(default)]
+    pub db: Option<String>,
+    /// Telemetry shards, each a service taking its own part of the fleet and writing to the
+    /// one `db` (PostgreSQL); none: one service takes every drone.
+    #[serde(default, rename = "shard")]
+    pub shards: Vec<TelemetryShard>,
+}
+
+/// One telemetry shard (`[[telemetry.shard]]`).
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct TelemetryShard {
+    /// Its name (its checkpoints and counters in the database): `[A-Za-z0-9_-]+`.
+    pub name: String,
+    /// The drone ids it takes, as one key expression chunk (`east-*`).
+    pub drones: String,
 }
 
 /// One drone.
@@ -219,6 +237,11 @@ impl FleetConfig {
         c.registry.store = expand(&c.registry.store, base);
         c.telemetry.state_dir = expand(&c.telemetry.state_dir, base);
         c.telemetry.routes_dir = expand(&c.telemetry.routes_dir, base);
+        if let Some(d) = &mut c.telemetry.db {
+            if !d.starts_with("postgres://") && !d.starts_with("postgresql://") {
+                *d = expand(Path::new(d.as_str()), base).display().to_string();
+            }
+        }
         c.zenoh.certs = expand(&c.zenoh.certs, base);
         c.zenoh.router_config = expand(&c.zenoh.router_config, base);
         if let Some(t) = &mut c.telemetry.http_token_file {
