@@ -464,7 +464,13 @@ impl Aggregator {
             if self.already_ended(&k) {
                 return Err(self.drop_sample(SampleError::OverLimit("ended")));
             }
-            let live = self.drones.get(&s.drone_id).map_or(0, |u| u.live_flights);
+            // Flights of the drone still in progress (ended ones lingering do not count).
+            let live = self
+                .flights
+                .range((s.drone_id.clone(), String::new())..)
+                .take_while(|((d, _), _)| d == &s.drone_id)
+                .filter(|(_, t)| t.ended_unix_ms().is_none())
+                .count();
             if live >= MAX_LIVE_FLIGHTS_PER_DRONE {
                 return Err(self.drop_sample(SampleError::OverLimit("flights")));
             }

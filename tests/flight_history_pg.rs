@@ -1,0 +1,210 @@
+//! The flight history on PostgreSQL (Debian's, `deploy/setup.sh --system` installs it): a
+//! throwaway cluster of the test's own (initdb and pg_ctl in a temporary folder, run as the
+//! `postgres` user when the test runs as root, on a free loopback port; stopped and removed
+//! at the end). Two telemetry shards, each subscribed to half the drones, write to it; one
+//! `skylane fleet report` is the union of what each drone flew; a shard killed with SIGKILL
+//! and started again loses nothing ended.
+
+mod fleet_common;
+
+use fleet_common::*;
+use skylane_e2e::{bin, skylane};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+/// Where Debian puts PostgreSQL's server programs.
+fn pg_bin(name: &str) -> PathBuf {
+    let mut found: Vec<PathBuf> = std::fs::read_dir("/usr/lib/postgresql")
+        .map(|d| {
+            d.filter_map(Result::ok)
+                .map(|e| e.path().join("bin").join(name))
+                .filter(|p| p.is_file())
+                .collect()
+        })
+        .unwrap_or_default();
+    found.sort();
+    found.pop().unwrap_or_else(|| {
+        panic!("this test needs PostgreSQL's {name} (Debian's postgresql package): run deploy/setup.sh --system (apt-get install postgresql)")
+    })
+}
+
+/// A throwaway PostgreSQL cluster, stopped and removed when dropped.
+struct Cluster {
+    dir: tempfile::TempDir,
+    port: u16,
+    user: Option<&'static str>,
+}
+
+impl Cluster {
+    fn cmd(&self, program: PathBuf) -> Command {
+        match self.user {
+            Some(u) => {
+                let mut c = Command::new("runuser");
+                c.args(["-u", u, "--"]).arg(program);
+                c
+            }
+            None => Command::new(program),
+        }
+    }
+
+    fn start() -> Self {
+        let dir = tempfile::tempdir().expect("tmp");
+        // /proc/self belongs to this process's user.
+        let root = std::os::unix::fs::MetadataExt::uid(&std::fs::metadata("/proc/self").expect("/proc/self")) == 0;
+        let user = root.then_some("postgres");
+        if root {
+            let ok = Command::new("chown")
+                .args(["-R", "postgres:postgres"])
+                .arg(dir.path())
+                .status()
+                .is_ok_and(|s| s.success());
+            assert!(ok, "chown to the postgres user (Debian's postgresql package creates it)");
+        }
+        let l = std::net::TcpListener::bind("127.0.0.1:0").expect("port");
+        let port = l.local_addr().expect("addr").port();
+        drop(l);
+        let me = Self { dir, port, user };
+        let data = me.dir.path().join("data");
+        let out = me
+            .cmd(pg_bin("initdb"))
+            .args(["-U", "postgres", "--auth=trust", "-D"])
+            .arg(&data)
+            .output()
+            .expect("initdb");
+        assert!(out.status.success(), "initdb: {}", String::from_utf8_lossy(&out.stderr));
+        let out = me
+            .cmd(pg_bin("pg_ctl"))
+            .arg("-D")
+            .arg(&data)
+            .arg("-l")
+            .arg(me.dir.path().join("log"))
+            .arg("-o")
+            .arg(format!(
+                "-p {port} -k {} -c listen_addresses=127.0.0.1",
+                me.dir.path().display()
+            ))
+            .args(["-w", "start"])
+            .output()
+            .expect("pg_ctl start");
+        assert!(out.status.success(), "pg_ctl start: {}", String::from_utf8_lossy(&out.stderr));
+        me
+    }
+
+    fn url(&self) -> String {
+        format!("postgres://postgres@127.0.0.1:{}/postgres", self.port)
+    }
+}
+
+impl Drop for Cluster {
+    fn drop(&mut self) {
+        let _ = self
+            .cmd(pg_bin("pg_ctl"))
+            .arg("-D")
+            .arg(self.dir.path().join("data"))
+            .args(["-m", "immediate", "-w", "stop"])
+            .output();
+    }
+}
+
+fn shard(routes: &Path, state: &Path, ep: &str, name: &str, drones: &str, db: &str) -> Proc {
+    let mut c = Command::new(bin("skylane-telemetry"));
+    c.arg("serve")
+        .args(["--listen", ep])
+        .args(["--checkpoint-ms", "100", "--ended-linger-ms", "200", "--http", "off", "--foxglove", "off"])
+        .args(["--shard", name, "--drones", drones, "--db", db])
+        .args(["--flights-per-hour", "10000000", "--flight-burst", "100000"])
+        .args(["--sample-rate", "100000", "--sample-burst", "100000", "--routes-dir"])
+        .arg(routes)
+        .arg("--state-dir")
+        .arg(state);
+    Proc::start(c, false)
+}
+
+fn fly(routes: &Path, eps: &[&str], ids: &[&str], flight: &str, flights: u64) {
+    let mut c = Command::new(bin("skylane-telemetry"));
+    c.args(["simulate", "--route", "t1", "--flight", flight, "--flights"])
+        .arg(flights.to_string())
+        .args(["--end-seq", "10", "--finish", "--rate-hz", "200"])
+        .args(["--wait-subscriber-ms", "10000", "--routes-dir"])
+        .arg(routes);
+    for ep in eps {
+        c.args(["--connect", ep]);
+    }
+    for id in ids {
+        c.args(["--id", id]);
+    }
+    let out = c.output().expect("simulate");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+}
+
+/// (drone, flight) of every flight `skylane fleet report --db URL --json` reports.
+fn reported(db: &str, tmp: &Path) -> Vec<(String, String, u64)> {
+    let out = skylane()
+        .args(["fleet", "report", "--db", db, "--json"])
+        .env("SKYLANE_FLEET_CONFIG", tmp.join("none.toml"))
+        .output()
+        .expect("report");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let rep: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+    let mut v: Vec<(String, String, u64)> = rep["flights"]
+        .as_array()
+        .expect("flights")
+        .iter()
+        .filter(|f| f["outcome"] != "in_progress")
+        .map(|f| {
+            (
+                f["drone_id"].as_str().unwrap_or_default().to_string(),
+                f["flight_id"].as_str().unwrap_or_default().to_string(),
+                f["samples"].as_u64().unwrap_or(0),
+            )
+        })
+        .collect();
+    v.sort();
+    v
+}
+
+fn wait_for(db: &str, tmp: &Path, n: usize) -> Vec<(String, String, u64)> {
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        let r = reported(db, tmp);
+        if r.len() >= n || Instant::now() > deadline {
+            return r;
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    }
+}
+
+#[test]
+fn two_shards_write_one_postgres_and_the_report_is_the_union() {
+    let pg = Cluster::start();
+    let db = pg.url();
+    let tmp = tempfile::tempdir().expect("tmp");
+    let routes = write_route(tmp.path(), "t1");
+    let (e1, e2) = (free_endpoint(), free_endpoint());
+    // Shard east takes the east-* drones, west the west-* drones; the stand-in fleet
+    // connects to both.
+    let _east = shard(&routes, &tmp.path().join("east"), &e1, "east", "east-*", &db);
+    let mut west = shard(&routes, &tmp.path().join("west"), &e2, "west", "west-*", &db);
+    std::thread::sleep(Duration::from_millis(500));
+    fly(&routes, &[&e1, &e2], &["east-1", "east-2", "west-1", "west-2"], "a", 5);
+    let first = wait_for(&db, tmp.path(), 20);
+    let expect: Vec<(String, String, u64)> = ["east-1", "east-2", "west-1", "west-2"]
+        .iter()
+        .flat_map(|d| (1..=5).map(move |i| (d.to_string(), format!("a-{i}"), 10)))
+        .collect::<std::collections::BTreeSet<_>>()
+        .into_iter()
+        .collect();
+    assert_eq!(first, expect, "the union of what each drone flew, each flight once");
+    // The west shard crashes and comes back: nothing ended is lost, nothing doubled.
+    west.kill();
+    west = shard(&routes, &tmp.path().join("west"), &e2, "west", "west-*", &db);
+    std::thread::sleep(Duration::from_millis(500));
+    fly(&routes, &[&e1, &e2], &["east-1", "west-1"], "b", 3);
+    let second = wait_for(&db, tmp.path(), 26);
+    assert_eq!(second.len(), 26, "{second:?}");
+    for f in &first {
+        assert!(second.contains(f), "{f:?} kept");
+    }
+    drop(west);
+}
