@@ -565,6 +565,7 @@ fn rotated_key_accepted_retired_key_other_root_expired_and_rolled_back_lists_ref
             issued_unix_s: unix_now() - 100,
             expires_unix_s: unix_now() - 10,
             keys: vec![skylane_registry::keylist::listed(&new.key.verifying_key())],
+            threshold: 1,
         },
         &root,
     )

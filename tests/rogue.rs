@@ -9,6 +9,11 @@
 //!   liveliness token, eavesdrops on every drone's telemetry and asks the registry to
 //!   rescan; holds all of it for `--hold-ms`, then prints what it heard.
 //! - `probe`: queries a key and prints every reply's payload.
+//! - `fly`: a drone with its own certificate reporting flights it chooses: N flights under
+//!   different flight ids, each the same perfect pass along the route (samples of
+//!   `skylane_telemetry::simulate`, the stand-in drone), claiming any model version and
+//!   sha256, optionally ending in its own claim of a crash; as fast as the link takes them
+//!   (the ground judges the drone's clock, `time_s`, not the arrival).
 
 use clap::{Parser, Subcommand};
 use std::time::{Duration, Instant};
@@ -47,6 +52,35 @@ enum Cmd {
         #[arg(long, default_value_t = 3000)]
         hold_ms: u64,
     },
+    /// Report flights as drone `--drone` (its certificate in the Zenoh flags).
+    Fly {
+        #[command(flatten)]
+        zenoh: skylane_zenoh::ZenohArgs,
+        /// The drone whose telemetry key is used (the certificate's).
+        #[arg(long)]
+        drone: String,
+        /// Route name.
+        #[arg(long)]
+        route: String,
+        /// Route files folder.
+        #[arg(long)]
+        routes_dir: std::path::PathBuf,
+        /// Flight id prefix: flights PREFIX-0 .. PREFIX-(N-1).
+        #[arg(long)]
+        flight: String,
+        /// How many flights (the same pass each time).
+        #[arg(long, default_value_t = 1)]
+        flights: usize,
+        /// Model version claimed.
+        #[arg(long)]
+        model_version: u64,
+        /// Model sha256 claimed.
+        #[arg(long)]
+        model_sha256: String,
+        /// End each flight with the drone's own claim of a crash.
+        #[arg(long)]
+        crash: bool,
+    },
     /// Query a key and print every reply.
     Probe {
         #[command(flatten)]
@@ -81,6 +115,89 @@ fn forged_sample(victim: &str, seq: u64) -> String {
         "state": "flying",
     })
     .to_string()
+}
+
+/// Sample interval of a reported flight on the drone's clock, seconds.
+const FLY_DT_S: f64 = 0.1;
+/// Flight time past the route's length at its speed, seconds (the ground completes a
+/// flight at its closest approach to the goal, once the distance grows again).
+const FLY_EXTRA_S: f64 = 3.0;
+
+/// Puts `n` flights of `drone` (see the module doc); returns what it put.
+fn fly(
+    s: &zenoh::Session,
+    drone: &str,
+    route: &skylane_core::Route,
+    prefix: &str,
+    n: usize,
+    model: (u64, String),
+    crash: bool,
+) -> serde_json::Value {
+    use skylane_telemetry::simulate::{sample, SimSpec};
+    let length: f64 = route
+        .waypoints
+        .windows(2)
+        .map(|w| (w[1] - w[0]).norm())
+        .sum();
+    let samples = ((length / route.speed_mps + FLY_EXTRA_S) / FLY_DT_S).ceil() as u64;
+    let _token = s
+        .liveliness()
+        .declare_token(skylane_core::keys::drone_alive(drone))
+        .wait()
+        .ok();
+    let Ok(publisher) = s
+        .declare_publisher(skylane_core::keys::telemetry(drone))
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .wait()
+    else {
+        return serde_json::json!({"connected": true, "error": "no publisher"});
+    };
+    let deadline = Instant::now() + Duration::from_secs(15);
+    while !publisher
+        .matching_status()
+        .wait()
+        .map(|m| m.matching())
+        .unwrap_or(false)
+        && Instant::now() < deadline
+    {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let mut put = 0u64;
+    for i in 0..n {
+        let spec = SimSpec {
+            drones: vec![drone.to_string()],
+            route: route.clone(),
+            flight_id: format!("{prefix}-{i}"),
+            rate_hz: 1.0 / FLY_DT_S,
+            first_seq: 0,
+            end_seq: samples,
+            finish: true,
+            model: Some(model.clone()),
+            wait_for_subscriber: None,
+            lose: Vec::new(),
+        };
+        for seq in 0..samples {
+            let mut x = sample(&spec, drone, seq);
+            if crash && seq + 1 == samples {
+                x.outcome = Some(skylane_core::Completion::Crashed {
+                    time_s: x.time_s,
+                    position: [x.pose.x, x.pose.y, x.pose.z],
+                    object: "block 1".into(),
+                });
+            }
+            let Ok(json) = serde_json::to_vec(&x) else {
+                continue;
+            };
+            if publisher.put(json).wait().is_ok() {
+                put += 1;
+            }
+            // Paced lightly: the link and the ground's ingest keep up.
+            std::thread::sleep(Duration::from_millis(2));
+        }
+    }
+    // Let the last samples leave before the session closes.
+    std::thread::sleep(Duration::from_millis(500));
+    serde_json::json!({"connected": true, "flights": n, "samples": put})
 }
 
 fn main() -> std::process::ExitCode {
@@ -186,6 +303,36 @@ fn main() -> std::process::ExitCode {
                     "eavesdropped": heard.load(std::sync::atomic::Ordering::Relaxed),
                     "rescan_replies": rescan,
                 });
+                let _ = s.close().wait();
+                out
+            }
+        },
+        Cmd::Fly {
+            zenoh,
+            drone,
+            route,
+            routes_dir,
+            flight,
+            flights,
+            model_version,
+            model_sha256,
+            crash,
+        } => match (
+            open(&zenoh),
+            skylane_core::Route::resolve(&route, &routes_dir),
+        ) {
+            (Err(e), _) => serde_json::json!({"connected": false, "error": e}),
+            (_, Err(e)) => serde_json::json!({"connected": false, "error": e.to_string()}),
+            (Ok(s), Ok(route)) => {
+                let out = fly(
+                    &s,
+                    &drone,
+                    &route,
+                    &flight,
+                    flights,
+                    (model_version, model_sha256),
+                    crash,
+                );
                 let _ = s.close().wait();
                 out
             }

@@ -296,7 +296,13 @@ pub fn fly(
             ))
             .ok()
             .flatten();
-        let state: Option<RolloutState> = rollout::state(p.store, p.route, "").ok();
+        let state: Option<RolloutState> = rollout::state(
+            p.store,
+            p.route,
+            "",
+            &skylane_registry::verify::Verifier::of(p.signer),
+        )
+        .ok();
         if let Some(rep) = &rep {
             // Canary flights, as they end.
             for f in rep.flights.iter().filter(|f| ended(f)) {
@@ -449,9 +455,14 @@ pub fn fly(
         }
     }
     summary.fly_s = secs();
-    summary.decisions = rollout::state(p.store, p.route, "")
-        .map(|s| s.decisions)
-        .unwrap_or_default();
+    summary.decisions = rollout::state(
+        p.store,
+        p.route,
+        "",
+        &skylane_registry::verify::Verifier::of(p.signer),
+    )
+    .map(|s| s.decisions)
+    .unwrap_or_default();
     // The last samples are on their way: a last report.
     std::thread::sleep(Duration::from_secs(1));
     if let Some(r) = rt

@@ -59,6 +59,28 @@ pub enum KeysCmd {
         #[arg(long, value_parser = humantime::parse_duration)]
         expires_in: Option<Duration>,
     },
+    /// Replace the root key itself (TUF's root rotation): a new root key, a link signed by
+    /// the old root and the new one, and the key list re-signed by the new root (one
+    /// version higher, the same signing keys) carrying every link; the old root's secret
+    /// is replaced. Drones keep their root.pub and follow the chain; re-sign the routes
+    /// (--store) so that every manifest carries it.
+    RotateRoot {
+        /// The key folder (as for `keys init`).
+        dir: PathBuf,
+        /// The root key folder (default: DIR-root).
+        #[arg(long)]
+        root: Option<PathBuf>,
+        /// How long the new key list stays valid (default: a year).
+        #[arg(long, value_parser = humantime::parse_duration)]
+        list_expires_in: Option<Duration>,
+        /// Re-sign every route's current version in this registry store (new versions,
+        /// same artifacts), so drones follow the rotation at once.
+        #[arg(long)]
+        store: Option<PathBuf>,
+        /// Validity of the re-signed manifests (default: 30 days).
+        #[arg(long, value_parser = humantime::parse_duration)]
+        expires_in: Option<Duration>,
+    },
 }
 
 /// Options shared by registry commands.
@@ -258,30 +280,64 @@ pub fn run_keys(cmd: KeysCmd) -> Result<()> {
                     r.retired.join(", ")
                 }
             );
-            match store {
-                Some(s) => {
-                    let signer = load_signer(&dir)?;
-                    let store =
-                        Store::open(&s).with_context(|| format!("store {}", s.display()))?;
-                    let listing = store.list()?;
-                    report_skipped(&listing.skipped);
-                    for rv in &listing.routes {
-                        let b = store.resign(&rv.route, &signer, expires_in)?;
-                        println!(
-                            "route {}: re-signed as version {} (model of version {})",
-                            b.route,
-                            b.version,
-                            b.rollback_of.unwrap_or(b.version)
-                        );
-                    }
-                    println!("a running registry announces them at its next rescan");
-                }
-                None => println!(
-                    "drones refuse manifests of the retired key once they see the new list: \
-                     re-sign each route (`skylane registry resign --route R`)"
-                ),
-            }
+            resign_store(&dir, store.as_deref(), expires_in)?;
         }
+        KeysCmd::RotateRoot {
+            dir,
+            root,
+            list_expires_in,
+            store,
+            expires_in,
+        } => {
+            let root = root.unwrap_or_else(|| default_root_dir(&dir));
+            let r = skylane_registry::signing::rotate_root(
+                &dir,
+                &root,
+                list_expires_in.unwrap_or(KEY_LIST_EXPIRY),
+            )?;
+            println!(
+                "root version {} (key {}), signed by root {}: key list version {} (valid until {}); the old root's secret in {} is replaced",
+                r.root_version,
+                r.new_root_key_id,
+                r.previous_root_key_id,
+                r.list_version,
+                unix_date(r.list_expires_unix_s),
+                root.display()
+            );
+            resign_store(
+                &dir,
+                store.as_deref(),
+                expires_in.unwrap_or(MANIFEST_EXPIRY),
+            )?;
+        }
+    }
+    Ok(())
+}
+
+/// Re-signs every route's current version of `store` with the signer of `dir` (after a
+/// rotation), or says how to.
+fn resign_store(dir: &Path, store: Option<&Path>, expires_in: Duration) -> Result<()> {
+    match store {
+        Some(s) => {
+            let signer = load_signer(dir)?;
+            let store = Store::open(s).with_context(|| format!("store {}", s.display()))?;
+            let listing = store.list()?;
+            report_skipped(&listing.skipped);
+            for rv in &listing.routes {
+                let b = store.resign(&rv.route, &signer, expires_in)?;
+                println!(
+                    "route {}: re-signed as version {} (model of version {})",
+                    b.route,
+                    b.version,
+                    b.rollback_of.unwrap_or(b.version)
+                );
+            }
+            println!("a running registry announces them at its next rescan");
+        }
+        None => println!(
+            "drones take the new key list with the next manifest that carries it: \
+             re-sign each route (`skylane registry resign --route R`)"
+        ),
     }
     Ok(())
 }

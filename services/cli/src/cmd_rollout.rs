@@ -1,10 +1,12 @@
 //! `skylane rollout`: where each route's canary rollout stands, and an operator's decision
 //! about a candidate.
 //!
-//! `status` reads the registry's store (the stable version, the candidate and its drones,
-//! every decision with its reason and figures) and asks the telemetry service for the live
-//! figures of the versions involved (as fleet.toml's operator, through its router; without
-//! an answer it says so and shows the store alone). `promote` and `rollback` record a
+//! `status` reads the registry's store (verified records only: the stable version, the
+//! candidate and its drones, every decision with its reason and figures) and asks the
+//! telemetry service for the flights of the versions involved (as fleet.toml's operator,
+//! through its router), counted as the gate counts them with the default gate settings
+//! (the candidate's canary drones only, capped per drone; what was left out and why);
+//! without an answer it says so and shows the store alone. `promote` and `rollback` record a
 //! signed decision by the operator and carry it out, exactly as the registry's controller
 //! does; a version that is not the route's pending candidate is refused.
 
@@ -13,9 +15,12 @@ use crate::cmd_fleet::{
 };
 use anyhow::{bail, Context, Result};
 use clap::Subcommand;
-use skylane_core::rollout::{DecisionKind, RolloutState, VersionFigures, VersionFiguresReply};
+use skylane_core::rollout::{
+    DecisionKind, Gate, GateCandidate, GateFigures, RolloutState, VersionFigures,
+};
 use skylane_registry::rollout;
-use skylane_registry::signing::load_signer;
+use skylane_registry::signing::{load_signer, load_verifying_key};
+use skylane_registry::verify::Verifier;
 use skylane_registry::Store;
 use skylane_zenoh::wait_for_peers;
 use std::time::Duration;
@@ -74,19 +79,43 @@ fn open_store(
     Ok((store, fleet))
 }
 
-/// Asks the telemetry service for its live figures (None when unreachable).
-fn figures(settings: &skylane_zenoh::ZenohSettings) -> Option<VersionFiguresReply> {
+/// Asks the telemetry service for each candidate's flights and counts them as the gate
+/// does (None when unreachable).
+fn figures(
+    settings: &skylane_zenoh::ZenohSettings,
+    cands: &[GateCandidate],
+) -> Option<Vec<GateFigures>> {
     let rt = runtime().ok()?;
     rt.block_on(async {
         let s = crate::cmd_fleet::open_client(settings).await.ok()?;
-        let f = if wait_for_peers(&s, 1, FIGURES_WAIT).await {
-            skylane_registry::service::query_figures(&s, FIGURES_WAIT).await
+        let mut out = Vec::new();
+        if wait_for_peers(&s, 1, FIGURES_WAIT).await {
+            for c in cands {
+                let r =
+                    skylane_registry::service::query_flights(&s, &c.query(), FIGURES_WAIT).await?;
+                out.push(Gate::default().figures(c, &r.flights));
+            }
         } else {
-            None
-        };
+            return None;
+        }
         let _ = s.close().await;
-        f
+        Some(out)
     })
+}
+
+/// The fleet's root key for verifying the store's records: the key folder's root.pub.
+fn verifier(
+    opts: &RegistryOpts,
+    fleet: &Result<skylane_registry::fleet::FleetConfig>,
+) -> Result<Verifier> {
+    let keys = match (&opts.keys, fleet) {
+        (Some(k), _) => k.clone(),
+        (None, Ok(f)) => f.keys.dir.clone(),
+        (None, Err(e)) => bail!("no --keys and no fleet config: {e:#}"),
+    };
+    let root = load_verifying_key(&keys)
+        .with_context(|| format!("the fleet's root key in {}", keys.display()))?;
+    Ok(Verifier::new(root, None))
 }
 
 fn fmt_m(v: Option<f64>) -> String {
@@ -124,46 +153,50 @@ pub fn run(cmd: RolloutCmd) -> Result<()> {
 
 fn status(only: Option<String>, json: bool, opts: &RegistryOpts) -> Result<()> {
     let (store, fleet) = open_store(opts)?;
+    let v = verifier(opts, &fleet)?;
     let listing = store.list()?;
     let mut states: Vec<RolloutState> = Vec::new();
     for rv in &listing.routes {
         if only.as_ref().is_some_and(|r| *r != rv.route) {
             continue;
         }
-        states.push(rollout::state(&store, &rv.route, "")?);
+        states.push(rollout::state(&store, &rv.route, "", &v)?);
     }
     if let Some(r) = &only {
         if states.is_empty() {
             bail!("route {r:?} has no version in {}", store.root().display());
         }
     }
+    let cands: Vec<GateCandidate> = states
+        .iter()
+        .filter_map(|st| {
+            rollout::gate_candidate(&store, &v, &st.route)
+                .ok()
+                .flatten()
+        })
+        .collect();
     let figs = client_settings(&opts.zenoh, &fleet)
         .ok()
-        .and_then(|c| figures(&c));
-    let of = |st: &RolloutState| -> (Option<VersionFigures>, Option<VersionFigures>) {
-        let Some(f) = &figs else { return (None, None) };
-        let cand = st
-            .candidate
-            .as_ref()
-            .map(|c| rollout::figures_of(f, &st.route, c.version));
-        let stable = st.stable_version.and_then(|v| {
-            let b = store.manifest(&st.route, v).ok()?.body_unverified().ok()?;
-            Some(rollout::figures_of_artifact(
-                f,
-                &st.route,
-                v,
-                &b.artifact_sha256,
-            ))
-        });
-        (cand, stable)
+        .and_then(|c| figures(&c, &cands));
+    let of = |st: &RolloutState| -> Option<GateFigures> {
+        let f = figs.as_ref()?;
+        cands
+            .iter()
+            .zip(f)
+            .find(|(c, _)| c.route == st.route)
+            .map(|(_, g)| g.clone())
     };
     if json {
         let routes: Vec<serde_json::Value> = states
             .iter()
             .map(|st| {
-                let (c, s) = of(st);
+                let g = of(st);
                 let mut v = serde_json::to_value(st).unwrap_or_default();
-                v["figures"] = serde_json::json!({ "candidate": c, "stable": s });
+                v["figures"] = serde_json::json!({
+                    "candidate": g.as_ref().map(|g| &g.candidate),
+                    "stable": g.as_ref().map(|g| &g.stable),
+                    "count": g.as_ref().map(|g| &g.count),
+                });
                 v
             })
             .collect();
@@ -178,16 +211,28 @@ fn status(only: Option<String>, json: bool, opts: &RegistryOpts) -> Result<()> {
     }
     for st in &states {
         print!("{}", skylane_telemetry::report::rollout_text(st));
-        let (c, s) = of(st);
-        if let Some(c) = c {
-            println!("  {}", figures_line("candidate", &c));
-        }
-        if let Some(s) = s {
-            println!("  {}", figures_line("stable", &s));
+        if let Some(g) = of(st) {
+            println!("  {}", figures_line("candidate", &g.candidate));
+            println!("  {}", figures_line("stable", &g.stable));
+            if !g.count.left_out.is_empty() {
+                let lo: Vec<String> = g
+                    .count
+                    .left_out
+                    .iter()
+                    .map(|(why, n)| format!("{n} {why}"))
+                    .collect();
+                println!("  flights left out: {}", lo.join(", "));
+            }
         }
     }
-    if figs.is_none() {
+    if figs.is_none() && !cands.is_empty() {
         println!("(the telemetry service did not answer: no live figures)");
+    }
+    if v.refused_total() > 0 {
+        println!(
+            "{} record(s) in the store did not verify and were left out (see the log)",
+            v.refused_total()
+        );
     }
     Ok(())
 }

@@ -3,17 +3,22 @@
 //! exchange about it.
 //!
 //! ```text
-//! drones ──telemetry──▶ telemetry service: live figures per (route, version)
-//!                          │ keys::TELEMETRY_ROLLOUT (VersionFiguresReply)
+//! drones ──telemetry──▶ telemetry service: one row per ended flight, as the ground judged it
+//!                          │ keys::TELEMETRY_ROLLOUT: GateQuery ─▶ GateFlightsReply
 //!                          ▼
-//!                       registry's rollout controller: gate::evaluate(candidate, stable)
+//!                       registry's rollout controller: Gate::figures (the candidate's
+//!                       canary drones only, capped per drone) ─▶ Gate::evaluate
 //!                          │ signed decision record + a new manifest version
 //!                          ▼
 //!                       keys::rollout(route) (RolloutState) ──▶ telemetry (report, dashboard)
 //! ```
 //!
-//! The gate ([`Gate::evaluate`]) is pure: the same figures give the same verdict, so a
-//! restarted controller decides what the one before it would have.
+//! The gate ([`Gate::figures`], [`Gate::evaluate`]) is pure: the same flights give the same
+//! verdict, so a restarted controller decides what the one before it would have. No single
+//! drone can steer it: only the canary drones signed into the candidate's manifest count,
+//! each for at most [`Gate::per_drone_cap`] completed flights, a promotion needs
+//! [`Gate::drones_needed`] distinct ones, and a drone's own claim of a crash can fail a
+//! flight but never complete one.
 
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -202,6 +207,99 @@ pub struct GateFlightsReply {
     pub truncated: bool,
 }
 
+/// Most recent ended flights of the stable version counted per drone: one drone flying (or
+/// claiming) many stable flights moves the comparison by at most its share of them.
+pub const MAX_STABLE_FLIGHTS_PER_DRONE: usize = 5;
+/// Flights left out of a count that a [`GateCount`] names one by one (the rest only count).
+pub const MAX_LEFT_OUT_LISTED: usize = 32;
+
+/// Why a flight of a [`GateFlightsReply`] was left out of the gate's figures.
+pub mod left_out {
+    /// Flown by a drone the candidate's manifest does not name as a canary.
+    pub const NOT_A_CANARY: &str = "not a canary drone";
+    /// On another route than the candidate's.
+    pub const OTHER_ROUTE: &str = "another route";
+    /// Running neither the candidate's artifact nor the stable version's.
+    pub const OTHER_ARTIFACT: &str = "another artifact";
+    /// Ended before the candidate was published (an older canary of the same artifact).
+    pub const BEFORE_PUBLICATION: &str = "ended before the candidate was published";
+    /// A completed flight beyond the per-drone cap ([`super::Gate::per_drone_cap`]).
+    pub const OVER_DRONE_CAP: &str = "over the per-drone cap";
+    /// A stable flight beyond [`super::MAX_STABLE_FLIGHTS_PER_DRONE`] of its drone.
+    pub const OVER_STABLE_CAP: &str = "over the per-drone stable cap";
+    /// The same drone and flight id twice in one reply.
+    pub const DUPLICATE: &str = "the same flight twice";
+    /// Not ended (the telemetry service sends only ended flights; trusted nowhere).
+    pub const NOT_ENDED: &str = "not ended";
+}
+
+/// The candidate the gate judges, as signed into its manifest.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct GateCandidate {
+    /// Route.
+    pub route: String,
+    /// Registry version.
+    pub version: u64,
+    /// Artifact sha256.
+    pub sha256: String,
+    /// The canary drones its manifest names (its signed `canary.drones`).
+    pub canary_drones: Vec<String>,
+    /// Published, seconds since the Unix epoch: only flights that ended at or after it count.
+    pub published_unix_s: u64,
+    /// The stable version it is compared with.
+    pub stable_version: u64,
+    /// The stable version's artifact sha256.
+    pub stable_sha256: String,
+}
+
+impl GateCandidate {
+    /// The query that asks the telemetry service for every flight the gate may count:
+    /// the route's flights of both artifacts, by any drone (the registry picks the canary
+    /// drones' itself), since [`STABLE_LOOKBACK_S`] before the publication.
+    pub fn query(&self) -> GateQuery {
+        GateQuery {
+            format_version: GATE_QUERY_VERSION,
+            route: self.route.clone(),
+            sha256s: vec![self.sha256.clone(), self.stable_sha256.clone()],
+            drones: Vec::new(),
+            since_unix_s: self.published_unix_s.saturating_sub(STABLE_LOOKBACK_S),
+        }
+    }
+}
+
+/// How far before a candidate's publication the stable version's flights count, seconds
+/// (a week: the fleet's recent behaviour on the stable model, not its whole history).
+pub const STABLE_LOOKBACK_S: u64 = 7 * 24 * 3600;
+
+/// What the gate counted and what it left out; carried in the signed decision.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct GateCount {
+    /// The canary drones signed into the candidate's manifest.
+    pub canary_drones: Vec<String>,
+    /// Distinct canary drones with a counted completed flight needed: min(K, canaries).
+    pub drones_needed: usize,
+    /// Completed flights counted per canary drone at most: ceil(K / drones needed).
+    pub per_drone_cap: usize,
+    /// Canary drones with at least one counted completed flight.
+    pub drones_counted: Vec<String>,
+    /// Flights left out, per reason (see [`left_out`]).
+    pub left_out: BTreeMap<String, usize>,
+    /// The first [`MAX_LEFT_OUT_LISTED`] of them, as `drone/flight: reason`.
+    pub left_out_flights: Vec<String>,
+}
+
+/// The candidate's and the stable version's figures as the gate counted them from the
+/// flights the telemetry service answered ([`Gate::figures`]).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct GateFigures {
+    /// The candidate's: the counted flights of its canary drones only.
+    pub candidate: VersionFigures,
+    /// The stable version's.
+    pub stable: VersionFigures,
+    /// What was counted and left out.
+    pub count: GateCount,
+}
+
 /// The gate's settings.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Gate {
@@ -254,29 +352,213 @@ pub enum Verdict {
     Decide(DecisionKind, String),
 }
 
+/// True when a flight completed: the ground judged `completed` from the positions and the
+/// drone claimed no failure of its own (a drone's claim can fail a flight, never pass it).
+fn completed(f: &GateFlight) -> bool {
+    f.outcome == "completed"
+        && f.drone_outcome
+            .as_deref()
+            .is_none_or(|o| o == "completed" || o == "in_progress")
+}
+
+/// The outcome a flight counts with: the drone's own claim of a failure over the ground's
+/// `completed`, else the ground's.
+fn counted_outcome(f: &GateFlight) -> String {
+    match f.drone_outcome.as_deref() {
+        Some(o) if f.outcome == "completed" && !completed(f) => o.to_string(),
+        _ => f.outcome.clone(),
+    }
+}
+
+fn mean(v: &[f64]) -> Option<f64> {
+    (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+}
+
+fn percentile(sorted: &[f64], q: f64) -> Option<f64> {
+    if sorted.is_empty() {
+        return None;
+    }
+    let i = ((sorted.len() - 1) as f64 * q).round() as usize;
+    sorted.get(i.min(sorted.len() - 1)).copied()
+}
+
+/// Figures of counted flights.
+fn figures_of(route: &str, version: u64, sha256: &str, flights: &[&GateFlight]) -> VersionFigures {
+    let mut outcomes: BTreeMap<String, usize> = BTreeMap::new();
+    for f in flights {
+        *outcomes.entry(counted_outcome(f)).or_default() += 1;
+    }
+    let mut mctd: Vec<f64> = flights.iter().filter_map(|f| f.mctd_m).collect();
+    let mwmd: Vec<f64> = flights.iter().filter_map(|f| f.mwmd_m).collect();
+    let mean_mctd_m = mean(&mctd);
+    mctd.sort_by(f64::total_cmp);
+    let mut drones: Vec<String> = flights.iter().map(|f| f.drone_id.clone()).collect();
+    drones.sort();
+    drones.dedup();
+    VersionFigures {
+        route: route.into(),
+        version,
+        sha256: sha256.into(),
+        flights: flights.len(),
+        ended: flights.len(),
+        completed: flights.iter().filter(|f| completed(f)).count(),
+        outcomes,
+        mean_mwmd_m: mean(&mwmd),
+        mean_mctd_m,
+        mctd_p50_m: percentile(&mctd, 0.5),
+        mctd_p90_m: percentile(&mctd, 0.9),
+        max_cross_track_m: flights
+            .iter()
+            .filter_map(|f| f.max_cross_track_m)
+            .fold(None, |m: Option<f64>, x| Some(m.map_or(x, |m| m.max(x)))),
+        drones,
+        ended_flights: flights
+            .iter()
+            .map(|f| format!("{}/{}", f.drone_id, f.flight_id))
+            .collect(),
+    }
+}
+
 impl Gate {
     /// The MCTD bound for a stable mean MCTD, metres.
     pub fn mctd_bound_m(&self, stable_mctd_m: f64) -> f64 {
         stable_mctd_m * self.mctd_factor + self.mctd_margin_m
     }
 
-    /// Judges the candidate by its figures and the stable version's (of the same route).
-    /// Rolls back at once on any ended canary flight that did not complete (a crash, a
-    /// failsafe landing, a missed waypoint, a drift, a time-out); once `min_completed`
-    /// canary flights completed and the stable version has `min_stable_completed`, promotes
-    /// when the candidate's mean MCTD is within the bound, else rolls back.
-    pub fn evaluate(&self, candidate: &VersionFigures, stable: &VersionFigures) -> Verdict {
+    /// Distinct canary drones a promotion needs: min(K, canaries), at least one.
+    pub fn drones_needed(&self, canaries: usize) -> usize {
+        self.min_completed.min(canaries).max(1)
+    }
+
+    /// Completed flights counted per canary drone at most: ceil(K / drones needed). With as
+    /// many canaries as K, one each: a drone re-reporting one flight under many flight ids
+    /// counts once. With fewer, K still needs every one of the drones needed, none counting
+    /// more than its share (a lone canary drone must fly all K itself).
+    pub fn per_drone_cap(&self, canaries: usize) -> usize {
+        self.min_completed
+            .div_ceil(self.drones_needed(canaries))
+            .max(1)
+    }
+
+    /// Counts the flights of a [`GateFlightsReply`] for `cand` (a pure function of its
+    /// inputs). The candidate's figures count only flights on its route, by its canary
+    /// drones, whose reported sha256 is its own, that ended at or after its publication:
+    /// every failed one (a failure is never capped), and per drone at most
+    /// [`Self::per_drone_cap`] completed ones, oldest end first. A flight completed when the
+    /// ground judged it so and the drone claimed no failure. The stable version's count
+    /// its artifact's flights on the route by any drone, the most recent
+    /// [`MAX_STABLE_FLIGHTS_PER_DRONE`] per drone. Everything left out is counted by reason.
+    pub fn figures(&self, cand: &GateCandidate, flights: &[GateFlight]) -> GateFigures {
+        let mut rows: Vec<&GateFlight> = flights.iter().collect();
+        rows.sort_by(|a, b| {
+            (a.ended_unix_s, &a.drone_id, &a.flight_id).cmp(&(
+                b.ended_unix_s,
+                &b.drone_id,
+                &b.flight_id,
+            ))
+        });
+        let mut count = GateCount {
+            canary_drones: cand.canary_drones.clone(),
+            drones_needed: self.drones_needed(cand.canary_drones.len()),
+            per_drone_cap: self.per_drone_cap(cand.canary_drones.len()),
+            ..GateCount::default()
+        };
+        let leave = |f: &GateFlight, why: &str, count: &mut GateCount| {
+            *count.left_out.entry(why.to_string()).or_default() += 1;
+            if count.left_out_flights.len() < MAX_LEFT_OUT_LISTED {
+                count
+                    .left_out_flights
+                    .push(format!("{}/{}: {why}", f.drone_id, f.flight_id));
+            }
+        };
+        let mut seen = std::collections::BTreeSet::new();
+        let mut per_drone: BTreeMap<&str, usize> = BTreeMap::new();
+        let (mut counted, mut stable_rows) = (Vec::new(), Vec::new());
+        for f in rows {
+            if !seen.insert((f.drone_id.as_str(), f.flight_id.as_str())) {
+                leave(f, left_out::DUPLICATE, &mut count);
+            } else if f.route != cand.route {
+                leave(f, left_out::OTHER_ROUTE, &mut count);
+            } else if f.outcome == "in_progress" || f.outcome.is_empty() {
+                leave(f, left_out::NOT_ENDED, &mut count);
+            } else if f.sha256 == cand.sha256 && f.sha256 != cand.stable_sha256 {
+                if !cand.canary_drones.iter().any(|d| *d == f.drone_id) {
+                    leave(f, left_out::NOT_A_CANARY, &mut count);
+                } else if f.ended_unix_s < cand.published_unix_s {
+                    leave(f, left_out::BEFORE_PUBLICATION, &mut count);
+                } else if !completed(f) {
+                    counted.push(f);
+                } else {
+                    let n = per_drone.entry(f.drone_id.as_str()).or_default();
+                    if *n < count.per_drone_cap {
+                        *n += 1;
+                        counted.push(f);
+                    } else {
+                        leave(f, left_out::OVER_DRONE_CAP, &mut count);
+                    }
+                }
+            } else if f.sha256 == cand.stable_sha256 {
+                stable_rows.push(f);
+            } else {
+                leave(f, left_out::OTHER_ARTIFACT, &mut count);
+            }
+        }
+        // The stable version's: the most recent per drone.
+        let mut per_stable: BTreeMap<&str, usize> = BTreeMap::new();
+        let mut stable_counted = Vec::new();
+        for f in stable_rows.into_iter().rev() {
+            let n = per_stable.entry(f.drone_id.as_str()).or_default();
+            if *n < MAX_STABLE_FLIGHTS_PER_DRONE {
+                *n += 1;
+                stable_counted.push(f);
+            } else {
+                leave(f, left_out::OVER_STABLE_CAP, &mut count);
+            }
+        }
+        stable_counted.reverse();
+        count.drones_counted = per_drone
+            .iter()
+            .filter(|(_, n)| **n > 0)
+            .map(|(d, _)| d.to_string())
+            .collect();
+        GateFigures {
+            candidate: figures_of(&cand.route, cand.version, &cand.sha256, &counted),
+            stable: figures_of(
+                &cand.route,
+                cand.stable_version,
+                &cand.stable_sha256,
+                &stable_counted,
+            ),
+            count,
+        }
+    }
+
+    /// Judges the candidate by the gate's figures ([`Self::figures`]). Rolls back at once
+    /// on any counted canary flight that did not complete (a crash, a failsafe landing, a
+    /// missed waypoint, a drift, a time-out); promotes only once `min_completed` canary
+    /// flights completed, from [`GateCount::drones_needed`] distinct canary drones, the
+    /// stable version has `min_stable_completed`, and the candidate's mean MCTD is within
+    /// the bound (else rolls back).
+    pub fn evaluate(&self, f: &GateFigures) -> Verdict {
+        let (candidate, stable, count) = (&f.candidate, &f.stable, &f.count);
         if candidate.failed() > 0 {
             return Verdict::Decide(
                 DecisionKind::RolledBack,
                 format!("a canary flight failed ({})", candidate.failures()),
             );
         }
-        if candidate.completed < self.min_completed {
-            return Verdict::Wait(format!(
-                "{} of {} canary flights completed",
-                candidate.completed, self.min_completed
-            ));
+        let progress = format!(
+            "{} of {} canary flights completed, from {} of {} canary drones (at most {} counted per drone)",
+            candidate.completed,
+            self.min_completed,
+            count.drones_counted.len(),
+            count.drones_needed,
+            count.per_drone_cap
+        );
+        if candidate.completed < self.min_completed
+            || count.drones_counted.len() < count.drones_needed
+        {
+            return Verdict::Wait(progress);
         }
         let Some(stable_mctd) = stable
             .mean_mctd_m
@@ -295,8 +577,8 @@ impl Gate {
             Verdict::Decide(
                 DecisionKind::Promoted,
                 format!(
-                    "{} canary flights completed; mean MCTD {mctd:.3} m ≤ {bound:.3} m (stable {stable_mctd:.3} m × {} + {} m)",
-                    candidate.completed, self.mctd_factor, self.mctd_margin_m
+                    "{} canary flights completed from {} canary drones; mean MCTD {mctd:.3} m ≤ {bound:.3} m (stable {stable_mctd:.3} m × {} + {} m)",
+                    candidate.completed, count.drones_counted.len(), self.mctd_factor, self.mctd_margin_m
                 ),
             )
         } else {
@@ -348,6 +630,9 @@ pub struct DecisionState {
     pub candidate: Option<VersionFigures>,
     /// The stable version's figures it used.
     pub stable: Option<VersionFigures>,
+    /// What the gate counted and left out of the telemetry's flights (gate decisions).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub count: Option<GateCount>,
     /// The gate's settings.
     pub gate: Gate,
     /// Decided, seconds since the Unix epoch.
@@ -397,6 +682,26 @@ mod tests {
         }
     }
 
+    /// Gate figures with `drones` distinct counted canary drones of `canaries`.
+    fn gf(
+        cand: VersionFigures,
+        stable: VersionFigures,
+        drones: usize,
+        canaries: usize,
+    ) -> GateFigures {
+        let g = Gate::default();
+        GateFigures {
+            candidate: cand,
+            stable,
+            count: GateCount {
+                drones_needed: g.drones_needed(canaries),
+                per_drone_cap: g.per_drone_cap(canaries),
+                drones_counted: (0..drones).map(|i| format!("d{i}")).collect(),
+                ..Default::default()
+            },
+        }
+    }
+
     #[test]
     fn a_failed_flight_rolls_back_at_once() {
         let g = Gate::default();
@@ -408,7 +713,7 @@ mod tests {
             "drifted",
             "timed_out",
         ] {
-            match g.evaluate(&figs(0, &[(kind, 1)], Some(3.0)), &stable) {
+            match g.evaluate(&gf(figs(0, &[(kind, 1)], Some(3.0)), stable.clone(), 0, 3)) {
                 Verdict::Decide(DecisionKind::RolledBack, why) => {
                     assert!(why.contains(kind), "{why}")
                 }
@@ -417,36 +722,192 @@ mod tests {
         }
         // Even after K completed ones.
         assert!(matches!(
-            g.evaluate(&figs(3, &[("crashed", 1)], Some(0.3)), &stable),
+            g.evaluate(&gf(figs(3, &[("crashed", 1)], Some(0.3)), stable, 3, 3)),
             Verdict::Decide(DecisionKind::RolledBack, _)
         ));
     }
 
     #[test]
-    fn promotion_waits_for_k_flights_and_the_stable_figures_then_applies_the_bound() {
+    fn promotion_waits_for_k_flights_from_enough_drones_and_the_stable_figures_then_applies_the_bound(
+    ) {
         let g = Gate::default();
         let stable = figs(3, &[], Some(0.4));
         assert!(matches!(
-            g.evaluate(&figs(2, &[], Some(0.3)), &stable),
+            g.evaluate(&gf(figs(2, &[], Some(0.3)), stable.clone(), 2, 3)),
             Verdict::Wait(_)
         ));
+        // K flights, but from too few distinct drones.
+        match g.evaluate(&gf(figs(3, &[], Some(0.3)), stable.clone(), 2, 3)) {
+            Verdict::Wait(why) => assert!(why.contains("2 of 3 canary drones"), "{why}"),
+            v => panic!("{v:?}"),
+        }
         // Too few stable flights to compare with.
         assert!(matches!(
-            g.evaluate(&figs(3, &[], Some(0.3)), &figs(2, &[], Some(0.4))),
+            g.evaluate(&gf(figs(3, &[], Some(0.3)), figs(2, &[], Some(0.4)), 3, 3)),
             Verdict::Wait(_)
         ));
         // Bound: 0.4 × 1.25 + 0.1 = 0.6 m.
         assert!((g.mctd_bound_m(0.4) - 0.6).abs() < 1e-12);
         assert!(matches!(
-            g.evaluate(&figs(3, &[], Some(0.6)), &stable),
+            g.evaluate(&gf(figs(3, &[], Some(0.6)), stable.clone(), 3, 3)),
             Verdict::Decide(DecisionKind::Promoted, _)
         ));
-        match g.evaluate(&figs(3, &[], Some(0.61)), &stable) {
+        match g.evaluate(&gf(figs(3, &[], Some(0.61)), stable, 3, 3)) {
             Verdict::Decide(DecisionKind::RolledBack, why) => {
                 assert!(why.contains("0.600"), "{why}")
             }
             v => panic!("{v:?}"),
         }
+    }
+
+    #[test]
+    fn drones_needed_and_the_per_drone_cap_follow_k_and_the_canary_count() {
+        let g = Gate::default(); // K = 3
+        assert_eq!((g.drones_needed(1), g.per_drone_cap(1)), (1, 3));
+        assert_eq!((g.drones_needed(2), g.per_drone_cap(2)), (2, 2));
+        assert_eq!((g.drones_needed(3), g.per_drone_cap(3)), (3, 1));
+        assert_eq!((g.drones_needed(10), g.per_drone_cap(10)), (3, 1));
+        assert_eq!((g.drones_needed(0), g.per_drone_cap(0)), (1, 3));
+    }
+
+    fn flight(drone: &str, id: &str, sha: &str, outcome: &str, end: u64) -> GateFlight {
+        GateFlight {
+            drone_id: drone.into(),
+            flight_id: id.into(),
+            route: "r".into(),
+            version: 2,
+            sha256: sha.into(),
+            outcome: outcome.into(),
+            drone_outcome: None,
+            mwmd_m: Some(0.1),
+            mctd_m: Some(0.2),
+            max_cross_track_m: Some(0.5),
+            samples: 100,
+            ended_unix_s: end,
+        }
+    }
+
+    fn candidate(canaries: &[&str]) -> GateCandidate {
+        GateCandidate {
+            route: "r".into(),
+            version: 2,
+            sha256: "cc".into(),
+            canary_drones: canaries.iter().map(|d| d.to_string()).collect(),
+            published_unix_s: 100,
+            stable_version: 1,
+            stable_sha256: "ss".into(),
+        }
+    }
+
+    #[test]
+    fn only_the_canary_drones_flights_count_each_capped_and_a_drones_claim_never_completes() {
+        let g = Gate {
+            min_completed: 2,
+            min_stable_completed: 1,
+            ..Gate::default()
+        };
+        let cand = candidate(&["d2", "d3"]);
+        let stable = flight("d1", "s1", "ss", "completed", 50);
+        let mut rows = vec![stable.clone(), flight("d2", "f1", "cc", "completed", 110)];
+        let base = g.figures(&cand, &rows);
+        assert_eq!((base.candidate.completed, base.stable.completed), (1, 1));
+        let Verdict::Wait(before) = g.evaluate(&base) else {
+            panic!("one flight decided")
+        };
+        assert!(
+            before.contains("1 of 2 canary flights completed, from 1 of 2"),
+            "{before}"
+        );
+        // A non-canary drone's K perfect flights as the candidate, one canary drone's flight
+        // re-reported K times under other ids, a duplicate, another route, another artifact,
+        // one that ended before the publication: nothing moves.
+        for i in 0..3 {
+            rows.push(flight("d1", &format!("n{i}"), "cc", "completed", 120 + i));
+            rows.push(flight(
+                "d2",
+                &format!("again{i}"),
+                "cc",
+                "completed",
+                130 + i,
+            ));
+        }
+        rows.push(flight("d2", "f1", "cc", "completed", 110));
+        rows.push(GateFlight {
+            route: "other".into(),
+            ..flight("d3", "o1", "cc", "completed", 140)
+        });
+        rows.push(flight("d3", "x1", "xx", "completed", 141));
+        rows.push(flight("d3", "old", "cc", "completed", 99));
+        let after = g.figures(&cand, &rows);
+        assert_eq!(g.evaluate(&after), Verdict::Wait(before.clone()));
+        assert_eq!(after.candidate.completed, 1);
+        assert_eq!(after.candidate.ended_flights, vec!["d2/f1".to_string()]);
+        let lo = &after.count.left_out;
+        assert_eq!(lo.get(left_out::NOT_A_CANARY), Some(&3));
+        assert_eq!(lo.get(left_out::OVER_DRONE_CAP), Some(&3));
+        assert_eq!(lo.get(left_out::DUPLICATE), Some(&1));
+        assert_eq!(lo.get(left_out::OTHER_ROUTE), Some(&1));
+        assert_eq!(lo.get(left_out::OTHER_ARTIFACT), Some(&1));
+        assert_eq!(lo.get(left_out::BEFORE_PUBLICATION), Some(&1));
+        // A non-canary drone's crash on the candidate rolls nothing back.
+        rows.push(flight("d1", "crash", "cc", "crashed", 150));
+        assert_eq!(g.evaluate(&g.figures(&cand, &rows)), Verdict::Wait(before));
+        // The drone's own claim of a crash over the ground's `completed` fails the flight.
+        let mut claim = flight("d3", "f2", "cc", "completed", 160);
+        claim.drone_outcome = Some("crashed".into());
+        rows.push(claim);
+        let f = g.figures(&cand, &rows);
+        assert_eq!(f.candidate.outcomes.get("crashed"), Some(&1));
+        match g.evaluate(&f) {
+            Verdict::Decide(DecisionKind::RolledBack, why) => {
+                assert!(why.contains("crashed 1"), "{why}")
+            }
+            v => panic!("{v:?}"),
+        }
+        // The second canary drone's genuine flight instead promotes.
+        rows.pop();
+        rows.push(flight("d3", "f2", "cc", "completed", 160));
+        let f = g.figures(&cand, &rows);
+        assert_eq!(
+            f.count.drones_counted,
+            vec!["d2".to_string(), "d3".to_string()]
+        );
+        assert!(matches!(
+            g.evaluate(&f),
+            Verdict::Decide(DecisionKind::Promoted, _)
+        ));
+        // A drone's claim of `completed` over the ground's drift never completes it.
+        let mut drift = flight("d3", "f3", "cc", "drifted", 170);
+        drift.drone_outcome = Some("completed".into());
+        rows.push(drift);
+        assert!(matches!(
+            g.evaluate(&g.figures(&cand, &rows)),
+            Verdict::Decide(DecisionKind::RolledBack, _)
+        ));
+    }
+
+    #[test]
+    fn stable_flights_count_the_most_recent_per_drone() {
+        let g = Gate::default();
+        let cand = candidate(&["d2"]);
+        let mut rows: Vec<GateFlight> = (0..20)
+            .map(|i| GateFlight {
+                mctd_m: Some(if i < 15 { 9.0 } else { 0.4 }),
+                ..flight("d1", &format!("s{i}"), "ss", "completed", i)
+            })
+            .collect();
+        rows.push(flight("d4", "t1", "ss", "completed", 5));
+        let f = g.figures(&cand, &rows);
+        assert_eq!(f.stable.completed, MAX_STABLE_FLIGHTS_PER_DRONE + 1);
+        assert_eq!(
+            f.count.left_out.get(left_out::OVER_STABLE_CAP),
+            Some(&(20 - MAX_STABLE_FLIGHTS_PER_DRONE))
+        );
+        // The flooding drone's old flights are not in the mean.
+        assert!(f.stable.mean_mctd_m.unwrap_or(9.0) < 1.0, "{:?}", f.stable);
+        let q = cand.query();
+        assert_eq!(q.sha256s, vec!["cc".to_string(), "ss".to_string()]);
+        assert!(q.drones.is_empty());
     }
 
     #[test]

@@ -152,6 +152,30 @@ pub enum KeyListError {
     /// A format version this build does not read.
     #[error(transparent)]
     Version(#[from] skylane_core::wire::VersionError),
+    /// A root rotation record does not verify (its signatures, its format).
+    #[error("root rotation: {0}")]
+    BadRoot(String),
+    /// The chain of root rotations skips a version.
+    #[error("root rotation chain has a gap: the root held is version {held}, the chain's next link is version {next} (a chain must hold every rotation since)")]
+    RootChainGap {
+        /// The root version held.
+        held: u64,
+        /// The next link's version.
+        next: u64,
+    },
+    /// Two different root keys both claim the same root version.
+    #[error("two different root keys both claim root version {0}")]
+    RootConflict(u64),
+    /// The list asks for more signatures than it holds keys (or for none).
+    #[error("key list version {version} asks for {threshold} signatures of its {keys} key(s)")]
+    BadThreshold {
+        /// The list's version.
+        version: u64,
+        /// Signatures asked for.
+        threshold: u32,
+        /// Keys listed.
+        keys: usize,
+    },
     /// The signature is malformed or not the root's.
     #[error("bad key list signature: {0}")]
     BadSignature(String),
@@ -258,4 +282,12 @@ pub enum StoreError {
     /// A canary with no drones.
     #[error("a canary needs at least one drone")]
     EmptyCanary,
+    /// A record the registry would act on does not verify: refused, not acted on.
+    #[error("{path}: refused, not acted on: {why}")]
+    Unverified {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        why: String,
+    },
 }

@@ -203,6 +203,9 @@ pub enum FollowerError {
     /// The worker thread could not start.
     #[error("cannot start follower thread: {0}")]
     Thread(String),
+    /// The persisted trust state exists but cannot be used.
+    #[error(transparent)]
+    Trust(#[from] crate::trust::TrustFileError),
 }
 
 fn now_unix_s() -> u64 {
@@ -475,6 +478,12 @@ impl PendingModel {
         }
         s.current = Some((self.model.clone(), self.digest.clone()));
         s.last_refusal = None;
+        s.trust
+            .commit(&self.signed, &self.model.body, &self.model.key_id);
+        let Shared { trust, ring, .. } = &mut *s;
+        if let Err(e) = trust.save(&self.inner.cache_dir, ring) {
+            tracing::error!("cannot persist the trust state: {e}");
+        }
         let current = cache_paths(&self.inner.cache_dir).current;
         let json = self
             .signed
@@ -529,11 +538,18 @@ impl StatusHandle {
     }
 }
 
-/// The last good model in the cache, re-verified: its manifest's chain against the root
-/// (with the key list it came with, which verified when it was installed; expiry is not
-/// checked — a stale model still flies), the route, the backbone, and the unpacked files'
-/// sha256. `None` when there is none or it no longer passes (it is then not used).
-fn load_last_good(cfg: &FollowerConfig) -> Option<(VerifiedModel, SignedManifest)> {
+/// The last good model in the cache, re-verified: its manifest's chain against the root and
+/// the key list held in the trust state (a key that list retired is refused, as is a list
+/// older than it that holds a key it does not; expiry is not checked — a stale model still
+/// flies), the route's floor (a version below it boots only when it is exactly the manifest
+/// this drone committed last: a newer one verified and then did not load), the route, the
+/// backbone, and the unpacked files' sha256. `None` when there is none or it no longer
+/// passes (it is then not used, and says why).
+fn load_last_good(
+    cfg: &FollowerConfig,
+    ring: &KeyRing,
+    trust: &TrustState,
+) -> Option<(VerifiedModel, SignedManifest)> {
     let paths = cache_paths(&cfg.cache_dir);
     let bytes = match std::fs::read(&paths.current) {
         Ok(b) => b,
@@ -546,7 +562,12 @@ fn load_last_good(cfg: &FollowerConfig) -> Option<(VerifiedModel, SignedManifest
     let checked = SignedManifest::from_json(&bytes)
         .map_err(|e| Refusal::Malformed(e.to_string()))
         .and_then(|signed| {
-            let v = KeyRing::new(cfg.public_key).verify(&signed, None).1?;
+            let v = ring.clone().verify(&signed, None).1?;
+            if let Err(r) = trust.check_floor(&signed, &v) {
+                if !trust.is_committed(&signed, &v.body.route) {
+                    return Err(r);
+                }
+            }
             check_body(cfg, &v.body)?;
             let dir = paths.models.join(&v.body.artifact_sha256);
             check_dir(&dir, &v.body)?;
@@ -906,7 +927,10 @@ impl<F: FnMut(FollowEvent)> Worker<F> {
     }
 
     async fn run(mut self, mut stop: tokio::sync::oneshot::Receiver<()>) {
-        let cached = load_last_good(&self.cfg);
+        let cached = {
+            let s = self.inner.lock();
+            load_last_good(&self.cfg, &s.ring, &s.trust)
+        };
         self.beside = cached
             .as_ref()
             .and_then(|(m, _)| m.body.canary.as_ref().map(|c| c.stable_version));
@@ -988,7 +1012,7 @@ impl Follower {
     ) -> Result<Self, FollowerError> {
         std::fs::create_dir_all(&cfg.cache_dir)
             .map_err(|e| IoError::new("create dir", &cfg.cache_dir, e))?;
-        let (trust, ring, loaded) = TrustState::load(&cfg.cache_dir, cfg.public_key);
+        let (trust, ring, loaded) = TrustState::load(&cfg.cache_dir, cfg.public_key)?;
         match &loaded {
             Loaded::Ok => tracing::info!(
                 route = %cfg.route,
@@ -997,11 +1021,6 @@ impl Follower {
                 "trust state loaded"
             ),
             Loaded::Missing => {}
-            Loaded::MovedAside { to, why } => tracing::warn!(
-                route = %cfg.route,
-                moved_to = %to.display(),
-                "trust state not usable, starting afresh: {why}"
-            ),
         }
         let inner = Arc::new(Inner {
             cache_dir: cfg.cache_dir.clone(),
@@ -1112,6 +1131,80 @@ mod tests {
         assert!(!r.blocks("art", Instant::now() + max + Duration::from_millis(1)));
         r.forget("art");
         assert!(!r.map.contains_key("art"));
+    }
+
+    #[test]
+    fn the_last_good_model_honours_floors_and_retired_keys() {
+        use crate::manifest::tests::signer;
+        use ed25519_dalek::SigningKey;
+        let tmp = tempfile::tempdir().expect("tmp");
+        let model = tmp.path().join("m");
+        crate::store::tests::write_model_dir(&model, "r1", &"aa".repeat(32), &[5u8; 300]);
+        let archive = pack_dir(&model).expect("pack");
+        let sha = sha256_hex(&archive);
+        let cache = tmp.path().join("cache");
+        let models = cache.join("models").join(&sha);
+        std::fs::create_dir_all(&models).expect("mk");
+        for f in ["head.safetensors", MODEL_MANIFEST_FILE] {
+            std::fs::copy(model.join(f), models.join(f)).expect("cp");
+        }
+        let root = SigningKey::from_bytes(&[70u8; 32]);
+        let k1 = signer(&root, 71, 1, u64::MAX);
+        let body = |version: u64| ManifestBody {
+            version,
+            artifact_sha256: sha.clone(),
+            artifact_size: archive.len() as u64,
+            model: serde_json::from_slice(
+                &std::fs::read(model.join(MODEL_MANIFEST_FILE)).expect("m"),
+            )
+            .expect("model"),
+            ..crate::manifest::tests::body()
+        };
+        let v3 = SignedManifest::sign(&body(3), &k1).expect("sign");
+        std::fs::write(cache.join("current.json"), v3.to_json().expect("json")).expect("w");
+        let cfg = FollowerConfig::new("r1", root.verifying_key(), "aa".repeat(32), &cache);
+        let ring = KeyRing::new(root.verifying_key());
+        // No floor: it boots.
+        let fresh = TrustState::default();
+        assert_eq!(
+            load_last_good(&cfg, &ring, &fresh).map(|(m, _)| m.version),
+            Some(3)
+        );
+        // A floor above it (version 5 verified since): a rollback, not booted...
+        let mut ring5 = ring.clone();
+        let v5 = SignedManifest::sign(&body(5), &k1).expect("sign");
+        let verified5 = ring5.verify(&v5, None).1.expect("v5");
+        let mut floored = TrustState::default();
+        floored.raise(&v5, &verified5);
+        assert!(load_last_good(&cfg, &ring5, &floored).is_none());
+        // ... unless it is exactly what this drone committed last (5 then did not load).
+        let verified3 = ring5.clone().verify(&v3, None).1.expect("v3");
+        floored.commit(&v3, &verified3.body, &verified3.key_id);
+        assert_eq!(
+            load_last_good(&cfg, &ring5, &floored).map(|(m, _)| m.version),
+            Some(3)
+        );
+        // Another manifest of version 3 (other bytes) is not the committed one.
+        let other3 = SignedManifest::sign(
+            &ManifestBody {
+                chunk_size: 301,
+                ..body(3)
+            },
+            &k1,
+        )
+        .expect("sign");
+        std::fs::write(cache.join("current.json"), other3.to_json().expect("json")).expect("w");
+        assert!(load_last_good(&cfg, &ring5, &floored).is_none());
+        std::fs::write(cache.join("current.json"), v3.to_json().expect("json")).expect("w");
+        // The trust state holds a newer list that retired its key: not booted.
+        let k2 = signer(&root, 72, 2, u64::MAX);
+        let mut rotated = ring.clone();
+        assert!(rotated
+            .verify(&SignedManifest::sign(&body(1), &k2).expect("sign"), None)
+            .1
+            .is_ok());
+        assert!(load_last_good(&cfg, &rotated, &fresh).is_none());
+        assert!(load_last_good(&cfg, &ring, &fresh).is_some());
     }
 
     #[test]

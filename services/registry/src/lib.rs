@@ -16,6 +16,8 @@
 //! answered a probe frame. [`fleet`] reads `fleet-config/fleet.toml`; Zenoh sessions are
 //! configured by `skylane-zenoh`; [`cli`] is the `skylane-registry` command line (also run
 //! by `skylane service registry`). Every number that shapes this behaviour is in [`defaults`].
+//! The registry acts only on what verifies ([`verify`]): the candidate and stable manifests
+//! and the decision records its [`rollout`] controller reads from the store.
 
 // The command line names this crate as its binaries do.
 extern crate self as skylane_registry;
@@ -35,6 +37,7 @@ pub mod service;
 pub mod signing;
 pub mod store;
 pub mod trust;
+pub mod verify;
 
 pub use error::{ArchiveError, KeyError, KeyListError, ManifestError, StoreError};
 pub use follower::{

@@ -109,6 +109,20 @@ pub struct SignedManifest {
     /// The root-signed key list that authorises `key_id` (not covered by `signature`: it
     /// carries the root's own).
     pub key_list: SignedKeyList,
+    /// Signatures of further listed keys over the same bytes, when the key list asks for
+    /// more than one (its `threshold`, k of n).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub cosignatures: Vec<Cosignature>,
+}
+
+/// One more listed key's signature over a manifest's signed bytes.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Cosignature {
+    /// [`key_id`] of the key.
+    pub key_id: String,
+    /// ed25519 signature over `SIGNING_CONTEXT || body`, hex.
+    pub signature: String,
 }
 
 /// Just the format version, read first so an old or future layout gets a clear message.
@@ -135,7 +149,68 @@ impl SignedManifest {
             body: text,
             signature: hex::encode(sig.to_bytes()),
             key_list: signer.key_list.clone(),
+            cosignatures: Vec::new(),
         })
+    }
+
+    /// Adds `signer`'s signature over the same bytes (for a key list whose threshold asks
+    /// for more than one key); a key that signed already is not added twice.
+    pub fn cosign(&mut self, signer: &Signer) {
+        if signer.key_id == self.key_id
+            || self.cosignatures.iter().any(|c| c.key_id == signer.key_id)
+        {
+            return;
+        }
+        let sig = signer.key.sign(&signed_bytes(&self.body));
+        self.cosignatures.push(Cosignature {
+            key_id: signer.key_id.clone(),
+            signature: hex::encode(sig.to_bytes()),
+        });
+    }
+
+    /// Checks the signatures against `list` (verified by the caller): the primary signer
+    /// must be listed, and at least `list.threshold` distinct listed keys must have signed
+    /// these bytes. Returns the body.
+    pub fn verify_with_list(
+        &self,
+        list: &crate::keylist::KeyListBody,
+    ) -> Result<ManifestBody, ManifestError> {
+        let key = list.key(&self.key_id).ok_or_else(|| {
+            ManifestError::BadSignature(format!(
+                "signed by key {}, which key list version {} does not hold",
+                self.key_id, list.version
+            ))
+        })?;
+        let body = self.verify_signature(&key)?;
+        let need = list.threshold.max(1) as usize;
+        if need > 1 {
+            let m = signed_bytes(&self.body);
+            let mut signed: Vec<&str> = vec![self.key_id.as_str()];
+            for c in &self.cosignatures {
+                if signed.contains(&c.key_id.as_str()) {
+                    continue;
+                }
+                let Some(k) = list.key(&c.key_id) else {
+                    continue;
+                };
+                let ok = hex::decode(&c.signature)
+                    .ok()
+                    .and_then(|b| <[u8; 64]>::try_from(b).ok())
+                    .is_some_and(|b| k.verify_strict(&m, &Signature::from_bytes(&b)).is_ok());
+                if ok {
+                    signed.push(c.key_id.as_str());
+                }
+            }
+            if signed.len() < need {
+                return Err(ManifestError::BadSignature(format!(
+                    "{} of the {need} signatures key list version {} asks for (signed by {})",
+                    signed.len(),
+                    list.version,
+                    signed.join(", ")
+                )));
+            }
+        }
+        Ok(body)
     }
 
     /// Checks the format versions and the signature against `key` (the signing key the

@@ -14,6 +14,16 @@
 //! Everything is on disk and written in that order, so a restart in between loses
 //! nothing: a decision recorded but not yet carried out is carried out by the next tick
 //! ([`pending_work`]). A drone flying C when C+1 arrives swaps models between two frames.
+//!
+//! Nothing is acted on unverified ([`crate::verify`]): the candidate is the route's highest
+//! manifest that verifies, its stable version must verify, and a decision record must
+//! verify and name exactly that candidate, its artifact and its stable version. A record
+//! that does not is refused (logged, counted); a decision record that does not verify is
+//! moved aside (`<name>.refused-<unix s>`) so that it cannot block the genuine decision.
+//!
+//! The gate's figures come from the telemetry service's per-flight rows
+//! (`GateQuery` → `GateFlightsReply`), counted by [`Gate::figures`]: only the candidate's
+//! canary drones, at most [`Gate::per_drone_cap`] completed flights each.
 
 use crate::error::{IoError, StoreError};
 use crate::fsutil::{create_atomic, sync_dir};
@@ -21,11 +31,12 @@ use crate::keylist::SignedKeyList;
 use crate::manifest::{ManifestBody, SIGNED_MANIFEST_VERSION};
 use crate::signing::Signer;
 use crate::store::Store;
+use crate::verify::Verifier;
 use ed25519_dalek::{Signature, Signer as _, VerifyingKey};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use skylane_core::rollout::{
-    DecisionKind, DecisionState, Gate, RolloutState, Verdict, VersionFigures, VersionFiguresReply,
+    DecisionKind, DecisionState, Gate, GateCandidate, GateFlightsReply, RolloutState, Verdict,
     ROLLOUT_VERSION,
 };
 use std::path::PathBuf;
@@ -201,10 +212,13 @@ impl SignedDecision {
 
     /// Verifies the chain root → key list → signature; returns the decision.
     pub fn verify(&self, root: &VerifyingKey) -> Result<DecisionState, String> {
-        let list = self.key_list.verify(root).map_err(|e| e.to_string())?;
-        let key = list
-            .key(&self.key_id)
-            .ok_or_else(|| format!("key {} is not in the key list", self.key_id))?;
+        self.verify_with(&Verifier::new(*root, None))
+    }
+
+    /// Verifies it with `v` (the key list in force must hold its signer); returns the
+    /// decision.
+    pub fn verify_with(&self, v: &Verifier) -> Result<DecisionState, String> {
+        let (key, _) = v.key(&self.key_list, &self.key_id)?;
         let sig: [u8; 64] = hex::decode(&self.signature)
             .ok()
             .and_then(|b| b.try_into().ok())
@@ -244,8 +258,9 @@ pub fn read_decision(
     }
 }
 
-/// Every decision record of `route`, oldest first; unreadable ones are skipped (logged).
-pub fn decisions(store: &Store, route: &str) -> Vec<DecisionState> {
+/// Every decision record of `route` that verifies, oldest first; the others are skipped
+/// (refused: logged and counted).
+pub fn decisions(store: &Store, route: &str, v: &Verifier) -> Vec<DecisionState> {
     let dir = store.root().join("rollouts").join(route);
     let Ok(rd) = std::fs::read_dir(&dir) else {
         return Vec::new();
@@ -264,13 +279,125 @@ pub fn decisions(store: &Store, route: &str) -> Vec<DecisionState> {
         match read_decision(store, route, c)
             .map_err(|e| e.to_string())
             .and_then(|d| d.ok_or_else(|| "gone".to_string()))
-            .and_then(|d| d.decision_unverified())
+            .and_then(|d| d.verify_with(v))
         {
-            Ok(d) => out.push(d),
-            Err(e) => tracing::warn!(route, file = n, "decision record skipped: {e}"),
+            Ok(d) if d.candidate_version == c => out.push(d),
+            Ok(d) => v.refuse(
+                "rollout decision",
+                &dir.join(&n),
+                &file_digest(&dir.join(&n)),
+                &format!(
+                    "it decides version {}, its file name says {c}",
+                    d.candidate_version
+                ),
+            ),
+            Err(e) => v.refuse(
+                "rollout decision",
+                &dir.join(&n),
+                &file_digest(&dir.join(&n)),
+                &e,
+            ),
         }
     }
     out
+}
+
+/// sha256 of a file's bytes (empty when unreadable): what a refusal is remembered by.
+pub(crate) fn file_digest(path: &std::path::Path) -> String {
+    std::fs::read(path)
+        .map(|b| hex::encode(Sha256::digest(&b)))
+        .unwrap_or_default()
+}
+
+/// The pending candidate of `route` as the gate judges it (its stable version verified),
+/// if there is one: what the controller asks the telemetry service about.
+pub fn gate_candidate(
+    store: &Store,
+    v: &Verifier,
+    route: &str,
+) -> Result<Option<GateCandidate>, RolloutError> {
+    let Some(cand) = store.pending_verified(v, route)? else {
+        return Ok(None);
+    };
+    let Some(canary) = cand.canary.clone() else {
+        return Ok(None);
+    };
+    let stable = store.verified(v, route, canary.stable_version)?;
+    Ok(Some(GateCandidate {
+        route: route.into(),
+        version: cand.version,
+        sha256: cand.artifact_sha256.clone(),
+        canary_drones: canary.drones,
+        published_unix_s: cand.published_unix_s,
+        stable_version: stable.version,
+        stable_sha256: stable.artifact_sha256,
+    }))
+}
+
+/// Checks that a verified decision is about exactly `cand`: its version, its artifact and
+/// its stable version.
+fn matches_candidate(d: &DecisionState, cand: &ManifestBody) -> Result<(), String> {
+    let stable = cand.canary.as_ref().map_or(0, |c| c.stable_version);
+    if d.candidate_version != cand.version
+        || d.candidate_sha256 != cand.artifact_sha256
+        || d.stable_version != stable
+    {
+        return Err(format!(
+            "it decides version {} (artifact {}, stable {}), not the pending candidate {} (artifact {}, stable {stable})",
+            d.candidate_version, d.candidate_sha256, d.stable_version, cand.version, cand.artifact_sha256
+        ));
+    }
+    Ok(())
+}
+
+/// Moves a refused decision record aside (`<name>.refused-<unix s>`), so that it blocks
+/// no genuine decision; logs when it cannot.
+fn quarantine(path: &std::path::Path) {
+    let to = path.with_file_name(format!(
+        "{}.refused-{}",
+        path.file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or("record"),
+        now_unix_s()
+    ));
+    if let Err(e) = std::fs::rename(path, &to) {
+        tracing::error!(file = %path.display(), "cannot move a refused decision record aside: {e}");
+    } else {
+        tracing::warn!(file = %path.display(), to = %to.display(), "refused decision record moved aside");
+    }
+}
+
+/// The decision record of the pending candidate `cand`, verified: `Ok(None)` when there
+/// is none, or when there was one that does not verify or is not about `cand` (refused,
+/// counted and moved aside).
+fn verified_record(
+    store: &Store,
+    v: &Verifier,
+    route: &str,
+    cand: &ManifestBody,
+) -> Result<Option<DecisionState>, RolloutError> {
+    let path = record_path(store, route, cand.version);
+    let rec = match read_decision(store, route, cand.version) {
+        Ok(Some(r)) => r,
+        Ok(None) => return Ok(None),
+        Err(RolloutError::BadRecord { why, .. }) => {
+            v.refuse("rollout decision", &path, &file_digest(&path), &why);
+            quarantine(&path);
+            return Ok(None);
+        }
+        Err(e) => return Err(e),
+    };
+    match rec
+        .verify_with(v)
+        .and_then(|d| matches_candidate(&d, cand).map(|()| d))
+    {
+        Ok(d) => Ok(Some(d)),
+        Err(why) => {
+            v.refuse("rollout decision", &path, &file_digest(&path), &why);
+            quarantine(&path);
+            Ok(None)
+        }
+    }
 }
 
 /// Records a decision about the pending candidate (once: a second record of the same
@@ -279,20 +406,21 @@ pub fn decisions(store: &Store, route: &str) -> Vec<DecisionState> {
 pub fn decide(
     store: &Store,
     signer: &Signer,
+    v: &Verifier,
     decision: DecisionState,
     route: &str,
 ) -> Result<DecisionState, RolloutError> {
-    let pending = store.pending_candidate(route)?;
+    let pending = store.pending_verified(v, route)?;
     let pending_version = pending.as_ref().map(|c| c.version);
     let Some(cand) = pending.filter(|c| c.version == decision.candidate_version) else {
         if let Some(d) = read_decision(store, route, decision.candidate_version)? {
-            return Err(RolloutError::AlreadyDecided {
-                route: route.into(),
-                version: decision.candidate_version,
-                decision: d
-                    .decision_unverified()
-                    .map_or(decision.decision, |d| d.decision),
-            });
+            if let Ok(d) = d.verify_with(v) {
+                return Err(RolloutError::AlreadyDecided {
+                    route: route.into(),
+                    version: decision.candidate_version,
+                    decision: d.decision,
+                });
+            }
         }
         return Err(RolloutError::NotCandidate {
             route: route.into(),
@@ -300,6 +428,10 @@ pub fn decide(
             candidate: pending_version,
         });
     };
+    matches_candidate(&decision, &cand).map_err(|why| RolloutError::BadRecord {
+        path: record_path(store, route, cand.version),
+        why,
+    })?;
     let path = record_path(store, route, cand.version);
     let dir = path.parent().map(PathBuf::from).unwrap_or_default();
     std::fs::create_dir_all(&dir)
@@ -313,33 +445,42 @@ pub fn decide(
         path: path.clone(),
         why: e.to_string(),
     })?;
-    match create_atomic(&path, &json) {
-        Ok(()) => {}
-        Err(e) if e.source.kind() == std::io::ErrorKind::AlreadyExists => {
-            let had = read_decision(store, route, cand.version)?
-                .and_then(|d| d.decision_unverified().ok())
-                .map_or(decision.decision, |d| d.decision);
-            return Err(RolloutError::AlreadyDecided {
-                route: route.into(),
-                version: cand.version,
-                decision: had,
-            });
+    // A record there that does not verify is moved aside: one more try.
+    for _ in 0..2 {
+        match create_atomic(&path, &json) {
+            Ok(()) => {
+                sync_dir(&dir).map_err(StoreError::from)?;
+                let applied = apply(store, signer, v, &cand, &decision)?;
+                return Ok(DecisionState {
+                    applied_version: Some(applied.version),
+                    ..decision
+                });
+            }
+            Err(e) if e.source.kind() == std::io::ErrorKind::AlreadyExists => {
+                if let Some(had) = verified_record(store, v, route, &cand)? {
+                    return Err(RolloutError::AlreadyDecided {
+                        route: route.into(),
+                        version: cand.version,
+                        decision: had.decision,
+                    });
+                }
+            }
+            Err(e) => return Err(StoreError::from(e).into()),
         }
-        Err(e) => return Err(StoreError::from(e).into()),
     }
-    sync_dir(&dir).map_err(StoreError::from)?;
-    let applied = apply(store, signer, &cand, &decision)?;
-    Ok(DecisionState {
-        applied_version: Some(applied.version),
-        ..decision
+    Err(RolloutError::BadRecord {
+        path,
+        why: "a record keeps appearing there that does not verify".into(),
     })
 }
 
-/// Carries out a recorded decision about candidate `cand`: the next version of the route,
-/// for every drone, with the stable artifact (rolled back) or the candidate's (promoted).
+/// Carries out a recorded decision about candidate `cand` (verified): the next version of
+/// the route, for every drone, with the stable artifact (rolled back, its manifest
+/// verified) or the candidate's (promoted).
 fn apply(
     store: &Store,
     signer: &Signer,
+    v: &Verifier,
     cand: &ManifestBody,
     d: &DecisionState,
 ) -> Result<ManifestBody, RolloutError> {
@@ -350,10 +491,7 @@ fn apply(
             ..cand.clone()
         },
         DecisionKind::RolledBack => {
-            let stable = store
-                .manifest(&cand.route, d.stable_version)?
-                .body_unverified()
-                .map_err(StoreError::from)?;
+            let stable = store.verified(v, &cand.route, d.stable_version)?;
             if !store.verify_object(&stable.artifact_sha256)? {
                 return Err(StoreError::CorruptObject(stable.artifact_sha256).into());
             }
@@ -364,6 +502,9 @@ fn apply(
             }
         }
     };
+    if !store.verify_object(&base.artifact_sha256)? {
+        return Err(StoreError::CorruptObject(base.artifact_sha256).into());
+    }
     let body = store.write_next(
         &cand.route,
         signer,
@@ -382,72 +523,33 @@ fn apply(
 }
 
 /// Decisions recorded but not carried out yet (a restart between the two steps): carries
-/// them out. Returns what it carried out.
-pub fn pending_work(store: &Store, signer: &Signer, routes: &[String]) -> Vec<DecisionState> {
+/// out the ones that verify and name the pending candidate exactly; the others are refused
+/// (logged, counted, moved aside). Returns what it carried out.
+pub fn pending_work(
+    store: &Store,
+    signer: &Signer,
+    v: &Verifier,
+    routes: &[String],
+) -> Vec<DecisionState> {
     let mut out = Vec::new();
     for r in routes {
-        let Ok(Some(cand)) = store.pending_candidate(r) else {
+        let Ok(Some(cand)) = store.pending_verified(v, r) else {
             continue;
         };
-        let Ok(Some(rec)) = read_decision(store, r, cand.version) else {
-            continue;
+        let d = match verified_record(store, v, r, &cand) {
+            Ok(Some(d)) => d,
+            Ok(None) => continue,
+            Err(e) => {
+                tracing::error!(route = %r, "reading the decision record failed: {e}");
+                continue;
+            }
         };
-        let Ok(d) = rec.decision_unverified() else {
-            continue;
-        };
-        match apply(store, signer, &cand, &d) {
+        match apply(store, signer, v, &cand, &d) {
             Ok(b) => out.push(DecisionState {
                 applied_version: Some(b.version),
                 ..d
             }),
             Err(e) => tracing::error!(route = %r, "carrying out a recorded decision failed: {e}"),
-        }
-    }
-    out
-}
-
-/// The figures of `version` of `route` in a telemetry reply (empty when none flew).
-pub fn figures_of(reply: &VersionFiguresReply, route: &str, version: u64) -> VersionFigures {
-    reply
-        .versions
-        .iter()
-        .find(|f| f.route == route && f.version == version)
-        .cloned()
-        .unwrap_or_else(|| VersionFigures {
-            route: route.into(),
-            version,
-            ..Default::default()
-        })
-}
-
-/// The figures of every version of `route` with artifact `sha256`, merged (a stable model
-/// re-published under another version number is the same model).
-pub fn figures_of_artifact(
-    reply: &VersionFiguresReply,
-    route: &str,
-    version: u64,
-    sha256: &str,
-) -> VersionFigures {
-    let mut out = VersionFigures {
-        route: route.into(),
-        version,
-        sha256: sha256.into(),
-        ..Default::default()
-    };
-    let mut first = true;
-    for f in reply
-        .versions
-        .iter()
-        .filter(|f| f.route == route && f.sha256 == sha256)
-    {
-        if first {
-            out = VersionFigures {
-                version,
-                ..f.clone()
-            };
-            first = false;
-        } else {
-            out.merge(f);
         }
     }
     out
@@ -460,33 +562,31 @@ fn now_unix_s() -> u64 {
         .unwrap_or(0)
 }
 
-/// One look of the controller at `route`'s pending candidate with telemetry's `reply`:
-/// `Ok(Some(decision))` once the gate decided (recorded and carried out), `Ok(None)` with
-/// the gate's wait reason stored in `waiting` while it waits.
+/// One look of the controller at `route`'s pending candidate with the telemetry service's
+/// per-flight `reply` to [`GateCandidate::query`]: `Ok(Some(decision))` once the gate
+/// decided (recorded and carried out, with the figures and counts it used), `Ok(None)`
+/// with the gate's wait reason stored in `waiting` while it waits.
 pub fn tick(
     store: &Store,
     signer: &Signer,
+    v: &Verifier,
     gate: &Gate,
     route: &str,
-    reply: &VersionFiguresReply,
+    reply: &GateFlightsReply,
     waiting: &mut String,
 ) -> Result<Option<DecisionState>, RolloutError> {
-    let Some(cand) = store.pending_candidate(route)? else {
+    let Some(cand) = gate_candidate(store, v, route)? else {
         return Ok(None);
     };
-    let Some(canary) = cand.canary.clone() else {
+    if reply.truncated {
+        *waiting = format!(
+            "the telemetry service's answer was cut at {} flights: deciding nothing on it",
+            reply.flights.len()
+        );
         return Ok(None);
-    };
-    let stable = store
-        .manifest(route, canary.stable_version)?
-        .body_unverified()
-        .map_err(StoreError::from)?;
-    let cf = VersionFigures {
-        sha256: cand.artifact_sha256.clone(),
-        ..figures_of(reply, route, cand.version)
-    };
-    let sf = figures_of_artifact(reply, route, stable.version, &stable.artifact_sha256);
-    match gate.evaluate(&cf, &sf) {
+    }
+    let figs = gate.figures(&cand, &reply.flights);
+    match gate.evaluate(&figs) {
         Verdict::Wait(why) => {
             *waiting = why;
             Ok(None)
@@ -494,18 +594,19 @@ pub fn tick(
         Verdict::Decide(kind, reason) => {
             let d = DecisionState {
                 candidate_version: cand.version,
-                candidate_sha256: cand.artifact_sha256.clone(),
-                stable_version: stable.version,
+                candidate_sha256: cand.sha256.clone(),
+                stable_version: cand.stable_version,
                 decision: kind,
                 reason,
                 by: "gate".into(),
-                candidate: Some(cf),
-                stable: Some(sf),
+                candidate: Some(figs.candidate),
+                stable: Some(figs.stable),
+                count: Some(figs.count),
                 gate: *gate,
                 decided_unix_s: now_unix_s(),
                 applied_version: None,
             };
-            match decide(store, signer, d, route) {
+            match decide(store, signer, v, d, route) {
                 Ok(d) => Ok(Some(d)),
                 // An operator (or another controller) decided first: nothing to do.
                 Err(RolloutError::AlreadyDecided { .. })
@@ -517,7 +618,7 @@ pub fn tick(
 }
 
 /// An operator's decision (`skylane rollout promote|rollback`) about `version`, which must
-/// be the route's pending candidate.
+/// be the route's pending candidate (verified).
 pub fn decide_by_operator(
     store: &Store,
     signer: &Signer,
@@ -526,7 +627,8 @@ pub fn decide_by_operator(
     kind: DecisionKind,
     reason: &str,
 ) -> Result<DecisionState, RolloutError> {
-    let pending = store.pending_candidate(route)?;
+    let v = Verifier::of(signer);
+    let pending = store.pending_verified(&v, route)?;
     let pending_version = pending.as_ref().map(|c| c.version);
     let Some(cand) = pending.filter(|c| c.version == version) else {
         return Err(RolloutError::NotCandidate {
@@ -549,17 +651,24 @@ pub fn decide_by_operator(
         by: "operator".into(),
         candidate: None,
         stable: None,
+        count: None,
         gate: Gate::default(),
         decided_unix_s: now_unix_s(),
         applied_version: None,
     };
-    decide(store, signer, d, route)
+    decide(store, signer, &v, d, route)
 }
 
-/// The rollout state of `route` from the store: its stable version, the candidate pending
-/// and every decision (with the version that carried it out).
-pub fn state(store: &Store, route: &str, waiting: &str) -> Result<RolloutState, RolloutError> {
-    let highest = store.highest(route)?;
+/// The rollout state of `route` from the store (verified records only): its stable
+/// version, the candidate pending and every decision (with the version that carried it
+/// out).
+pub fn state(
+    store: &Store,
+    route: &str,
+    waiting: &str,
+    v: &Verifier,
+) -> Result<RolloutState, RolloutError> {
+    let highest = store.highest_verified(v, route)?;
     let (stable_version, candidate) = match &highest {
         Some(b) => match &b.canary {
             Some(c) => (
@@ -578,10 +687,10 @@ pub fn state(store: &Store, route: &str, waiting: &str) -> Result<RolloutState, 
         None => (None, None),
     };
     let versions = store.versions(route)?;
-    let decisions = decisions(store, route)
+    let decisions = decisions(store, route, v)
         .into_iter()
         .map(|d| {
-            let applied = versions.iter().copied().find(|v| *v > d.candidate_version);
+            let applied = versions.iter().copied().find(|x| *x > d.candidate_version);
             DecisionState {
                 applied_version: applied,
                 ..d
@@ -606,7 +715,7 @@ mod tests {
     use crate::manifest::tests::signer;
     use crate::store::tests::write_model_dir;
     use ed25519_dalek::SigningKey;
-    use std::collections::BTreeMap;
+    use skylane_core::rollout::GateFlight;
 
     const DAY: Duration = Duration::from_secs(24 * 3600);
 
@@ -649,27 +758,31 @@ mod tests {
         );
     }
 
-    fn figs(
+    /// `n` ended flights of `sha` by `drone` on `route` with `outcome`, ending after now.
+    fn rows(
         route: &str,
-        version: u64,
+        drone: &str,
         sha: &str,
-        outcomes: &[(&str, usize)],
+        outcome: &str,
+        n: usize,
         mctd: f64,
-    ) -> VersionFigures {
-        let o: BTreeMap<String, usize> =
-            outcomes.iter().map(|(k, v)| (k.to_string(), *v)).collect();
-        let ended: usize = outcomes.iter().map(|(_, v)| v).sum();
-        VersionFigures {
-            route: route.into(),
-            version,
-            sha256: sha.into(),
-            flights: ended,
-            ended,
-            completed: o.get("completed").copied().unwrap_or(0),
-            outcomes: o,
-            mean_mctd_m: Some(mctd),
-            ..Default::default()
-        }
+    ) -> Vec<GateFlight> {
+        (0..n)
+            .map(|i| GateFlight {
+                drone_id: drone.into(),
+                flight_id: format!("{drone}-{outcome}-{i}-{sha:.6}"),
+                route: route.into(),
+                version: 0,
+                sha256: sha.into(),
+                outcome: outcome.into(),
+                drone_outcome: None,
+                mwmd_m: Some(mctd / 2.0),
+                mctd_m: Some(mctd),
+                max_cross_track_m: Some(mctd * 2.0),
+                samples: 100,
+                ended_unix_s: now_unix_s() + 10 + i as u64,
+            })
+            .collect()
     }
 
     #[test]
@@ -720,30 +833,40 @@ mod tests {
         assert_eq!(store.versions("r1").expect("versions"), before);
 
         // The gate waits, then a failed canary flight rolls it back.
-        let mut reply = VersionFiguresReply {
-            versions: vec![figs("r1", 1, &v1.artifact_sha256, &[("completed", 4)], 0.4)],
+        let v = Verifier::of(&k);
+        let mut reply = GateFlightsReply {
+            flights: rows("r1", "d1", &v1.artifact_sha256, "completed", 4, 0.4),
             ..Default::default()
         };
         let gate = Gate::default();
         let mut waiting = String::new();
-        assert!(tick(&store, &k, &gate, "r1", &reply, &mut waiting)
+        assert!(tick(&store, &k, &v, &gate, "r1", &reply, &mut waiting)
             .expect("tick")
             .is_none());
         assert!(waiting.contains("0 of 3"), "{waiting}");
-        assert!(state(&store, "r1", &waiting)
+        assert!(state(&store, "r1", &waiting, &v)
             .expect("state")
             .candidate
             .is_some());
+        // A non-canary drone's failure changes nothing; the canary's rolls back.
         reply
-            .versions
-            .push(figs("r1", 2, &v2.artifact_sha256, &[("drifted", 1)], 3.0));
-        let d = tick(&store, &k, &gate, "r1", &reply, &mut waiting)
+            .flights
+            .extend(rows("r1", "d1", &v2.artifact_sha256, "drifted", 1, 3.0));
+        assert!(tick(&store, &k, &v, &gate, "r1", &reply, &mut waiting)
+            .expect("tick")
+            .is_none());
+        reply
+            .flights
+            .extend(rows("r1", "d3", &v2.artifact_sha256, "drifted", 1, 3.0));
+        let d = tick(&store, &k, &v, &gate, "r1", &reply, &mut waiting)
             .expect("tick")
             .expect("decided");
         assert_eq!(
             (d.decision, d.applied_version),
             (DecisionKind::RolledBack, Some(3))
         );
+        let count = d.count.as_ref().expect("count");
+        assert_eq!(count.left_out.get("not a canary drone"), Some(&1));
         let v3 = store
             .manifest("r1", 3)
             .expect("v3")
@@ -758,24 +881,24 @@ mod tests {
             (v1.artifact_sha256.as_str(), Some(1), true)
         );
         // Decided once: a second tick, an operator's decision, change nothing.
-        assert!(tick(&store, &k, &gate, "r1", &reply, &mut waiting)
+        assert!(tick(&store, &k, &v, &gate, "r1", &reply, &mut waiting)
             .expect("tick")
             .is_none());
         let e = decide_by_operator(&store, &k, "r1", 2, DecisionKind::Promoted, "")
             .expect_err("decided");
         assert!(e.to_string().contains("no candidate pending"), "{e}");
-        // The record is signed: it verifies against the root, not another.
+        // The record is signed, with the figures and counts it used: it verifies against
+        // the root, not another.
         let rec = read_decision(&store, "r1", 2)
             .expect("read")
             .expect("record");
-        assert_eq!(
-            rec.verify(&root.verifying_key()).expect("verify").decision,
-            DecisionKind::RolledBack
-        );
+        let signed = rec.verify(&root.verifying_key()).expect("verify");
+        assert_eq!(signed.decision, DecisionKind::RolledBack);
+        assert_eq!(signed.count.as_ref().map(|c| c.per_drone_cap), Some(3));
         assert!(rec
             .verify(&SigningKey::from_bytes(&[9u8; 32]).verifying_key())
             .is_err());
-        let st = state(&store, "r1", "").expect("state");
+        let st = state(&store, "r1", "", &v).expect("state");
         assert_eq!(
             (
                 st.stable_version,
@@ -786,19 +909,28 @@ mod tests {
         );
         assert_eq!(st.decisions[0].applied_version, Some(3));
 
-        // A good candidate compared with the stable artifact's flights (v1 and v3 alike).
+        // A good candidate on two canary drones, compared with the stable artifact's
+        // flights (v1 and v3 alike): K = 3 completed flights from both drones.
+        let two = vec!["d3".to_string(), "d4".to_string()];
         let v4 = store
-            .publish_canary("r1", &m3, &k, 64, DAY, &canary)
+            .publish_canary("r1", &m3, &k, 64, DAY, &two)
             .expect("v4");
         assert_eq!(v4.canary.as_ref().map(|c| c.stable_version), Some(3));
-        reply.versions.push(figs(
-            "r1",
-            4,
-            &v4.artifact_sha256,
-            &[("completed", 3)],
-            0.45,
-        ));
-        let d = tick(&store, &k, &gate, "r1", &reply, &mut waiting)
+        // One drone's three flights: capped at two, and one drone of two.
+        reply
+            .flights
+            .extend(rows("r1", "d3", &v4.artifact_sha256, "completed", 3, 0.45));
+        assert!(tick(&store, &k, &v, &gate, "r1", &reply, &mut waiting)
+            .expect("tick")
+            .is_none());
+        assert!(
+            waiting.contains("2 of 3 canary flights completed, from 1 of 2"),
+            "{waiting}"
+        );
+        reply
+            .flights
+            .extend(rows("r1", "d4", &v4.artifact_sha256, "completed", 1, 0.45));
+        let d = tick(&store, &k, &v, &gate, "r1", &reply, &mut waiting)
             .expect("tick")
             .expect("decided");
         assert_eq!(
@@ -806,6 +938,7 @@ mod tests {
             (DecisionKind::Promoted, Some(5))
         );
         assert_eq!(d.stable.as_ref().map(|s| s.completed), Some(4));
+        assert_eq!(d.candidate.as_ref().map(|s| s.completed), Some(3));
         let v5 = store
             .manifest("r1", 5)
             .expect("v5")
@@ -815,6 +948,141 @@ mod tests {
             (v5.artifact_sha256, v5.promoted_from, v5.canary),
             (v4.artifact_sha256, Some(4), None)
         );
+    }
+
+    #[test]
+    fn forged_records_in_the_store_are_refused_counted_and_never_acted_on() {
+        let tmp = tempfile::tempdir().expect("tmp");
+        let store = Store::open(tmp.path().join("store")).expect("open");
+        let root = SigningKey::from_bytes(&[44u8; 32]);
+        let k = signer(&root, 45, 1, u64::MAX);
+        let (m1, m2) = (tmp.path().join("m1"), tmp.path().join("m2"));
+        write_model_dir(&m1, "r1", &"aa".repeat(32), &[1u8; 100]);
+        write_model_dir(&m2, "r1", &"aa".repeat(32), &[2u8; 100]);
+        store.publish("r1", &m1, &k, 64, DAY).expect("v1");
+        let v2 = store
+            .publish_canary("r1", &m2, &k, 64, DAY, &["d1".to_string()])
+            .expect("v2");
+        let v = Verifier::of(&k);
+        let d = DecisionState {
+            candidate_version: 2,
+            candidate_sha256: v2.artifact_sha256.clone(),
+            stable_version: 1,
+            decision: DecisionKind::Promoted,
+            reason: "forged".into(),
+            by: "gate".into(),
+            candidate: None,
+            stable: None,
+            count: None,
+            gate: Gate::default(),
+            decided_unix_s: 1,
+            applied_version: None,
+        };
+        let genuine = SignedDecision::sign(&d, &k).expect("sign");
+        // Another key with a key list of another root; a valid signature over other bytes.
+        let stranger = signer(&SigningKey::from_bytes(&[46u8; 32]), 47, 1, u64::MAX);
+        let other_bytes = SignedDecision::sign(
+            &DecisionState {
+                reason: "other".into(),
+                ..d.clone()
+            },
+            &k,
+        )
+        .expect("sign");
+        let forgeries = [
+            SignedDecision {
+                signature: "00".repeat(64),
+                ..genuine.clone()
+            },
+            SignedDecision::sign(&d, &stranger).expect("stranger"),
+            SignedDecision {
+                signature: other_bytes.signature.clone(),
+                ..genuine.clone()
+            },
+            // The genuine list with a key it does not hold.
+            SignedDecision {
+                key_id: stranger.key_id.clone(),
+                signature: SignedDecision::sign(&d, &stranger).expect("s").signature,
+                ..genuine.clone()
+            },
+        ];
+        let path = record_path(&store, "r1", 2);
+        std::fs::create_dir_all(path.parent().expect("dir")).expect("mkdir");
+        for (i, f) in forgeries.iter().enumerate() {
+            std::fs::write(&path, serde_json::to_vec(f).expect("json")).expect("write");
+            assert!(
+                pending_work(&store, &k, &v, &["r1".to_string()]).is_empty(),
+                "forgery {i}"
+            );
+            assert_eq!(
+                store.versions("r1").expect("versions"),
+                vec![1, 2],
+                "forgery {i}"
+            );
+            assert!(!path.exists(), "forgery {i} not moved aside");
+            assert_eq!(v.refused_total(), i as u64 + 1);
+        }
+        // A genuine record for another candidate, copied under this one's name.
+        let for_other = SignedDecision::sign(
+            &DecisionState {
+                candidate_version: 7,
+                ..d.clone()
+            },
+            &k,
+        )
+        .expect("sign");
+        std::fs::write(&path, serde_json::to_vec(&for_other).expect("json")).expect("write");
+        assert!(pending_work(&store, &k, &v, &["r1".to_string()]).is_empty());
+        assert_eq!(store.versions("r1").expect("versions"), vec![1, 2]);
+
+        // Forged manifests above the candidate: a zero signature, another root's key, a
+        // genuine signature over other bytes. None becomes the candidate or a stable version.
+        let genuine_m = store.manifest("r1", 2).expect("v2");
+        let mut body3 = v2.clone();
+        body3.version = 3;
+        body3.canary = Some(crate::manifest::Canary {
+            stable_version: 2,
+            drones: vec!["d1".into()],
+        });
+        let text3 = serde_json::to_string(&body3).expect("json");
+        let forged_ms = [
+            crate::manifest::SignedManifest {
+                body: text3.clone(),
+                signature: "00".repeat(64),
+                ..genuine_m.clone()
+            },
+            crate::manifest::SignedManifest::sign(&body3, &stranger).expect("stranger"),
+            crate::manifest::SignedManifest {
+                body: text3,
+                ..genuine_m.clone()
+            },
+        ];
+        let mpath = store.root().join("manifests/r1/00000000000000000003.json");
+        for (i, m) in forged_ms.iter().enumerate() {
+            std::fs::write(&mpath, m.to_json().expect("json")).expect("write");
+            let c = store
+                .pending_verified(&v, "r1")
+                .expect("pending")
+                .expect("candidate");
+            assert_eq!(c.version, 2, "forged manifest {i}");
+            assert!(matches!(
+                store.verified(&v, "r1", 3),
+                Err(StoreError::Unverified { .. })
+            ));
+            assert!(
+                state(&store, "r1", "", &v)
+                    .expect("state")
+                    .candidate
+                    .map(|c| c.version)
+                    == Some(2)
+            );
+        }
+        // The genuine decision is still taken and carried out (version 4: 3 is the forgery's).
+        let done = decide_by_operator(&store, &k, "r1", 2, DecisionKind::RolledBack, "test")
+            .expect("genuine decision");
+        assert_eq!(done.applied_version, Some(4));
+        let v4 = store.verified(&v, "r1", 4).expect("v4 verifies");
+        assert_eq!(v4.rollback_of, Some(1));
     }
 
     #[test]
@@ -840,6 +1108,7 @@ mod tests {
             by: "gate".into(),
             candidate: None,
             stable: None,
+            count: None,
             gate: Gate::default(),
             decided_unix_s: 1,
             applied_version: None,
@@ -858,11 +1127,12 @@ mod tests {
                 .map(|c| c.version),
             Some(2)
         );
-        let done = pending_work(&store, &k, &["r1".to_string()]);
+        let v = Verifier::of(&k);
+        let done = pending_work(&store, &k, &v, &["r1".to_string()]);
         assert_eq!(done.len(), 1);
         assert_eq!(done[0].applied_version, Some(3));
         assert!(store.pending_candidate("r1").expect("pending").is_none());
         // Nothing more to do.
-        assert!(pending_work(&store, &k, &["r1".to_string()]).is_empty());
+        assert!(pending_work(&store, &k, &v, &["r1".to_string()]).is_empty());
     }
 }

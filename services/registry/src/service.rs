@@ -26,9 +26,12 @@ use crate::manifest::{ManifestBody, SignedManifest};
 use crate::rollout;
 use crate::signing::Signer;
 use crate::store::{read_manifest_file, Skipped, Store};
+use crate::verify::Verifier;
 use ed25519_dalek::VerifyingKey;
 use skylane_core::keys;
-use skylane_core::rollout::{Gate, RolloutState, VersionFiguresReply, ROLLOUT_VERSION};
+use skylane_core::rollout::{
+    Gate, GateFlightsReply, GateQuery, RolloutState, GATE_QUERY_VERSION, MAX_GATE_FLIGHTS,
+};
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
@@ -176,7 +179,7 @@ fn read_one(
                     signed.key_id, list.version
                 )
             })?;
-            signed.verify_signature(&key).map_err(|e| e.to_string())?;
+            signed.verify_with_list(&list).map_err(|e| e.to_string())?;
             Some((list, hex::encode(key.to_bytes())))
         }
     };
@@ -394,7 +397,9 @@ pub async fn run(
         .map_err(|e| ServiceError::Task(e.to_string()))??;
     let session = zenoh::open(cfg.zenoh).await.map_err(zerr)?;
     let state: Shared = Arc::default();
-    let scanner = Arc::new(Mutex::new(Scanner::new(store.clone(), cfg.public_key)));
+    // With a signer, its root: nothing unverified is served beside what the controller signs.
+    let root = cfg.public_key.or(cfg.signer.as_ref().map(|s| s.root));
+    let scanner = Arc::new(Mutex::new(Scanner::new(store.clone(), root)));
 
     let manifest_q = session
         .declare_queryable(keys::MANIFEST_ALL)
@@ -548,6 +553,7 @@ pub async fn run(
         scanner2,
         rollouts,
         cfg.signer,
+        root,
         cfg.gate,
     ));
 
@@ -567,26 +573,36 @@ pub async fn run(
     Ok(())
 }
 
-/// Asks the telemetry service for its live figures per route and version; `None` when it
-/// did not answer (or answered something this build does not read).
-pub async fn query_figures(
+/// Asks the telemetry service for the flights a [`GateQuery`] names (the query travels as
+/// the get's JSON payload); `None` when it did not answer (or answered something this
+/// build does not read, or more rows than [`MAX_GATE_FLIGHTS`] without saying so).
+pub async fn query_flights(
     session: &zenoh::Session,
+    query: &GateQuery,
     timeout: Duration,
-) -> Option<VersionFiguresReply> {
+) -> Option<GateFlightsReply> {
+    let payload = serde_json::to_vec(query).ok()?;
     let replies = session
         .get(keys::TELEMETRY_ROLLOUT)
+        .payload(payload)
         .timeout(timeout)
         .await
         .ok()?;
     while let Ok(r) = replies.recv_async().await {
         let Ok(s) = r.into_result() else { continue };
-        match serde_json::from_slice::<VersionFiguresReply>(&s.payload().to_bytes()) {
-            Ok(f) if f.format_version == ROLLOUT_VERSION => return Some(f),
+        match serde_json::from_slice::<GateFlightsReply>(&s.payload().to_bytes()) {
+            Ok(f)
+                if f.format_version == GATE_QUERY_VERSION
+                    && f.flights.len() <= MAX_GATE_FLIGHTS =>
+            {
+                return Some(f)
+            }
             Ok(f) => tracing::warn!(
                 format_version = f.format_version,
-                "telemetry's figures are of a format this build does not read"
+                flights = f.flights.len(),
+                "telemetry's gate answer is of a format this build does not read, or too long"
             ),
-            Err(e) => tracing::warn!("telemetry's figures do not parse: {e}"),
+            Err(e) => tracing::warn!("telemetry's gate answer does not parse: {e}"),
         }
     }
     None
@@ -602,10 +618,16 @@ async fn run_rollouts(
     scanner: Arc<Mutex<Scanner>>,
     rollouts: Arc<Mutex<BTreeMap<String, RolloutState>>>,
     signer: Option<Signer>,
+    root: Option<VerifyingKey>,
     gate: Gate,
 ) {
     let mut tick = tokio::time::interval(rollout::ROLLOUT_POLL);
     let mut waiting: BTreeMap<String, String> = BTreeMap::new();
+    // One verifier for the service's life: each refused record is logged and counted once.
+    let verifier = signer.as_ref().map(Verifier::of);
+    let state_verifier = verifier
+        .clone()
+        .or_else(|| root.map(|r| Verifier::new(r, None)));
     loop {
         tick.tick().await;
         let (routes, pending): (Vec<String>, Vec<String>) = {
@@ -620,46 +642,62 @@ async fn run_rollouts(
             (routes, pending)
         };
         let mut decided = Vec::new();
-        if let (Some(signer), false) = (&signer, pending.is_empty()) {
-            let (st, sg, p) = (store.clone(), signer.clone(), pending.clone());
-            let carried = tokio::task::spawn_blocking(move || rollout::pending_work(&st, &sg, &p))
-                .await
-                .unwrap_or_default();
+        if let (Some(signer), Some(v), false) = (&signer, &verifier, pending.is_empty()) {
+            let (st, sg, vf, p) = (store.clone(), signer.clone(), v.clone(), pending.clone());
+            let carried =
+                tokio::task::spawn_blocking(move || rollout::pending_work(&st, &sg, &vf, &p))
+                    .await
+                    .unwrap_or_default();
             decided.extend(carried);
             if decided.is_empty() {
-                if let Some(figures) = query_figures(&session, crate::defaults::QUERY_TIMEOUT).await
-                {
-                    for route in &pending {
-                        let (st, sg, r, f) = (
-                            store.clone(),
-                            signer.clone(),
-                            route.clone(),
-                            figures.clone(),
-                        );
-                        let mut w = waiting.get(route).cloned().unwrap_or_default();
-                        let res = tokio::task::spawn_blocking(move || {
-                            let d = rollout::tick(&st, &sg, &gate, &r, &f, &mut w);
-                            (d, w)
-                        })
-                        .await;
-                        match res {
-                            Ok((Ok(Some(d)), _)) => {
-                                waiting.remove(route);
-                                decided.push(d);
-                            }
-                            Ok((Ok(None), w)) => {
-                                waiting.insert(route.clone(), w);
-                            }
-                            Ok((Err(e), _)) => tracing::error!(%route, "rollout gate failed: {e}"),
-                            Err(e) => tracing::error!(%route, "rollout task: {e}"),
+                for route in &pending {
+                    let (st, vf, r) = (store.clone(), v.clone(), route.clone());
+                    let cand =
+                        tokio::task::spawn_blocking(move || rollout::gate_candidate(&st, &vf, &r))
+                            .await;
+                    let cand = match cand {
+                        Ok(Ok(Some(c))) => c,
+                        Ok(Ok(None)) => continue,
+                        Ok(Err(e)) => {
+                            tracing::error!(%route, "rollout gate: {e}");
+                            waiting.insert(
+                                route.clone(),
+                                format!("no verified candidate to judge: {e}"),
+                            );
+                            continue;
                         }
-                    }
-                } else {
-                    for route in &pending {
+                        Err(e) => {
+                            tracing::error!(%route, "rollout task: {e}");
+                            continue;
+                        }
+                    };
+                    let Some(flights) =
+                        query_flights(&session, &cand.query(), crate::defaults::QUERY_TIMEOUT)
+                            .await
+                    else {
                         waiting.insert(
                             route.clone(),
                             "the telemetry service does not answer".into(),
                         );
+                        continue;
+                    };
+                    let (st, sg, vf, r) = (store.clone(), signer.clone(), v.clone(), route.clone());
+                    let mut w = waiting.get(route).cloned().unwrap_or_default();
+                    let res = tokio::task::spawn_blocking(move || {
+                        let d = rollout::tick(&st, &sg, &vf, &gate, &r, &flights, &mut w);
+                        (d, w)
+                    })
+                    .await;
+                    match res {
+                        Ok((Ok(Some(d)), _)) => {
+                            waiting.remove(route);
+                            decided.push(d);
+                        }
+                        Ok((Ok(None), w)) => {
+                            waiting.insert(route.clone(), w);
+                        }
+                        Ok((Err(e), _)) => tracing::error!(%route, "rollout gate failed: {e}"),
+                        Err(e) => tracing::error!(%route, "rollout task: {e}"),
                     }
                 }
             }
@@ -681,10 +719,14 @@ async fn run_rollouts(
         }
         // Each route's state, put when it changed.
         let (st, rs, w) = (store.clone(), routes.clone(), waiting.clone());
+        // Without a root key nothing can be verified: no state is announced.
+        let Some(vf) = state_verifier.clone() else {
+            continue;
+        };
         let states = tokio::task::spawn_blocking(move || {
             rs.iter()
                 .filter_map(|r| {
-                    rollout::state(&st, r, w.get(r).map_or("", String::as_str))
+                    rollout::state(&st, r, w.get(r).map_or("", String::as_str), &vf)
                         .map_err(|e| tracing::error!(route = %r, "rollout state: {e}"))
                         .ok()
                 })

@@ -13,12 +13,20 @@
 //! `skylane keys init DIR --root ROOT_DIR` makes the root key, a first signing key and the
 //! list (version 1) naming it. `skylane keys rotate DIR --root ROOT_DIR` makes a new
 //! signing key and a new list (one version higher) naming only it: the old key is retired
-//! and its secret removed. Neither folder may be inside a git repository, nor inside the
+//! and its secret removed. `skylane keys rotate-root DIR --root ROOT_DIR` replaces the root
+//! itself (TUF's root rotation): a new root key, a link (root version N+1) signed by the old
+//! root and the new, and the key list re-signed by the new root (one version higher, the
+//! same signing keys) carrying every link; the old root's secret is replaced by the new
+//! one's. `DIR/root.pub` stays the fleet's first root, the anchor drones were given: they
+//! follow the chain from it. Neither folder may be inside a git repository, nor inside the
 //! other. Key files hold the 32 key bytes as hex; secrets are written 0600 in 0700 folders
 //! and refused on load when others can read them.
 
 use crate::error::{IoError, KeyError};
-use crate::keylist::{listed, KeyListBody, SignedKeyList, KEY_LIST_FORMAT_VERSION};
+use crate::keylist::{
+    follow_chain, listed, KeyListBody, SignedKeyList, SignedRoot, TrustedRoot,
+    KEY_LIST_FORMAT_VERSION,
+};
 use ed25519_dalek::{SigningKey, VerifyingKey};
 use sha2::{Digest, Sha256};
 use std::path::{Path, PathBuf};
@@ -110,6 +118,121 @@ pub struct Rotation {
     pub list_version: u64,
     /// The new list's expiry, Unix seconds.
     pub list_expires_unix_s: u64,
+}
+
+/// What `keys rotate-root` did.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RootRotation {
+    /// The new root's version in the chain.
+    pub root_version: u64,
+    /// Id of the new root key.
+    pub new_root_key_id: String,
+    /// Id of the root it replaced.
+    pub previous_root_key_id: String,
+    /// Version of the re-signed key list.
+    pub list_version: u64,
+    /// The new list's expiry, Unix seconds.
+    pub list_expires_unix_s: u64,
+}
+
+/// File the new root's secret is written to before it replaces `root.key` (a crash in
+/// between leaves it there, named in the error of the next rotation).
+const NEXT_ROOT_SECRET_FILE: &str = "root.key.next";
+
+/// The key list of `dir` verified from its anchor, and the root it reached; refuses a root
+/// secret that is not that root.
+fn current_root(
+    dir: &Path,
+    root_dir: &Path,
+    root: &SigningKey,
+) -> Result<(SignedKeyList, KeyListBody, TrustedRoot), KeyError> {
+    let anchor = load_verifying_key(&dir.join(PUBLIC_KEY_FILE))?;
+    let (signed, body) = read_list(dir, &anchor)?;
+    let reached = follow_chain(TrustedRoot::anchor(anchor), &signed.root_chain).map_err(|why| {
+        KeyError::KeyList {
+            path: dir.join(KEY_LIST_FILE),
+            why,
+        }
+    })?;
+    if reached.key != root.verifying_key() {
+        return Err(KeyError::KeyList {
+            path: root_dir.join(ROOT_SECRET_FILE),
+            why: crate::error::KeyListError::BadSignature(format!(
+                "this root secret (key id {}) is not the fleet's current root {} (root version {}, reached from {} through the key list's chain)",
+                key_id(&root.verifying_key()),
+                key_id(&reached.key),
+                reached.version.unwrap_or(1),
+                dir.join(PUBLIC_KEY_FILE).display()
+            )),
+        });
+    }
+    Ok((signed, body, reached))
+}
+
+/// Rotates the root key: a new root (version N+1) signed by the current one from
+/// `root_dir` and by itself, the key list re-signed by it one version higher (the same
+/// signing keys and threshold, expiring after `list_expiry`) with the whole chain, and the
+/// new root's secret in place of the old one's. Drones that see the new list follow the
+/// chain; re-sign the routes so that every manifest carries it.
+pub fn rotate_root(
+    dir: &Path,
+    root_dir: &Path,
+    list_expiry: Duration,
+) -> Result<RootRotation, KeyError> {
+    check_apart(dir, root_dir)?;
+    refuse_legacy(dir)?;
+    let expires = expiry_from_now(list_expiry)?;
+    let next = root_dir.join(NEXT_ROOT_SECRET_FILE);
+    if next.exists() {
+        return Err(KeyError::Exists(next));
+    }
+    let old_root = load_root_secret(root_dir)?;
+    let (signed, old, reached) = current_root(dir, root_dir, &old_root)?;
+    let version = reached
+        .version
+        .unwrap_or(crate::keylist::FIRST_ROOT_VERSION)
+        + 1;
+    let new_root = new_key();
+    let link = SignedRoot::sign(version, &old_root, &new_root, now_unix_s()).map_err(|why| {
+        KeyError::KeyList {
+            path: dir.join(KEY_LIST_FILE),
+            why,
+        }
+    })?;
+    let mut list = SignedKeyList::sign(
+        &KeyListBody {
+            format_version: KEY_LIST_FORMAT_VERSION,
+            version: old.version + 1,
+            issued_unix_s: now_unix_s(),
+            expires_unix_s: expires,
+            keys: old.keys.clone(),
+            threshold: old.threshold,
+        },
+        &new_root,
+    )
+    .map_err(|why| KeyError::KeyList {
+        path: dir.join(KEY_LIST_FILE),
+        why,
+    })?;
+    list.root_chain = signed.root_chain.clone();
+    list.root_chain.push(link);
+    // The new secret first (beside the old), then the list, then the secret replaces the
+    // old one: a crash leaves either the old list with the old root, or the new list with
+    // the new root's secret in root.key.next (move it to root.key).
+    write_private_atomic(&next, hex::encode(new_root.to_bytes()).as_bytes())?;
+    write_list(dir, &list)?;
+    let secret = root_dir.join(ROOT_SECRET_FILE);
+    std::fs::rename(&next, &secret).map_err(|e| IoError::new("rename", &secret, e))?;
+    crate::fsutil::sync_dir(root_dir)?;
+    let root_pub = format!("{}\n", hex::encode(new_root.verifying_key().to_bytes()));
+    crate::fsutil::write_atomic(&root_dir.join(PUBLIC_KEY_FILE), root_pub.as_bytes())?;
+    Ok(RootRotation {
+        root_version: version,
+        new_root_key_id: key_id(&new_root.verifying_key()),
+        previous_root_key_id: key_id(&old_root.verifying_key()),
+        list_version: old.version + 1,
+        list_expires_unix_s: expires,
+    })
 }
 
 fn check_apart(dir: &Path, root: &Path) -> Result<(), KeyError> {
@@ -244,6 +367,7 @@ fn sign_list(
             issued_unix_s: now_unix_s(),
             expires_unix_s,
             keys: keys.iter().map(listed).collect(),
+            threshold: 1,
         },
         root,
     )
@@ -331,21 +455,10 @@ pub fn rotate_keys(
     refuse_legacy(dir)?;
     let expires = expiry_from_now(list_expiry)?;
     let root = load_root_secret(root_dir)?;
-    let anchor = load_verifying_key(&dir.join(PUBLIC_KEY_FILE))?;
-    if anchor != root.verifying_key() {
-        return Err(KeyError::KeyList {
-            path: root_dir.join(ROOT_SECRET_FILE),
-            why: crate::error::KeyListError::BadSignature(format!(
-                "this root secret (key id {}) is not the fleet's root {} ({})",
-                key_id(&root.verifying_key()),
-                key_id(&anchor),
-                dir.join(PUBLIC_KEY_FILE).display()
-            )),
-        });
-    }
-    let (_, old) = read_list(dir, &anchor)?;
+    let (signed, old, _) = current_root(dir, root_dir, &root)?;
     let signing = new_key();
-    let list = sign_list(&root, old.version + 1, &[signing.verifying_key()], expires)?;
+    let mut list = sign_list(&root, old.version + 1, &[signing.verifying_key()], expires)?;
+    list.root_chain = signed.root_chain;
     let new_id = key_id(&signing.verifying_key());
     // The list first: a crash before the secret's rename leaves a list naming a key that
     // is not there, which `load_signer` reports (and rotating again repairs).
@@ -422,6 +535,9 @@ pub struct Signer {
     pub key_list: SignedKeyList,
     /// That list's body.
     pub list: KeyListBody,
+    /// The fleet's root public key (the trust anchor) the list verified against: what the
+    /// registry verifies the records it acts on with ([`crate::verify::Verifier`]).
+    pub root: VerifyingKey,
 }
 
 impl Signer {
@@ -436,7 +552,7 @@ impl Signer {
             path: path.clone(),
             why,
         })?;
-        Self::checked(key, key_list, list, path)
+        Self::checked(key, key_list, list, path, *root)
     }
 
     fn checked(
@@ -444,6 +560,7 @@ impl Signer {
         key_list: SignedKeyList,
         list: KeyListBody,
         path: PathBuf,
+        root: VerifyingKey,
     ) -> Result<Self, KeyError> {
         let id = key_id(&key.verifying_key());
         if list.key(&id) != Some(key.verifying_key()) {
@@ -465,6 +582,7 @@ impl Signer {
             key_id: id,
             key_list,
             list,
+            root,
         })
     }
 }
@@ -479,7 +597,7 @@ pub fn load_signer(dir: &Path) -> Result<Signer, KeyError> {
     let key = SigningKey::from_bytes(&read_key_bytes(&secret)?);
     let root = load_verifying_key(&dir.join(PUBLIC_KEY_FILE))?;
     let (signed, body) = read_list(dir, &root)?;
-    Signer::checked(key, signed, body, dir.join(KEY_LIST_FILE))
+    Signer::checked(key, signed, body, dir.join(KEY_LIST_FILE), root)
 }
 
 /// Short id of a public key: the first 16 hex digits of its sha256.
@@ -558,6 +676,64 @@ mod tests {
                 Err(KeyError::OpenPermissions { .. })
             ));
         }
+    }
+
+    #[test]
+    fn root_rotations_chain_from_the_anchor_and_an_old_root_cannot_rotate() {
+        let d = tempfile::tempdir().expect("tmp");
+        let (keys, root) = (d.path().join("keys"), d.path().join("root"));
+        let init = init_keys(&keys, &root, YEAR).expect("init");
+        let old_root = load_root_secret(&root).expect("root 1");
+        let r2 = rotate_root(&keys, &root, YEAR).expect("rotate-root 1");
+        assert_eq!((r2.root_version, r2.list_version), (2, 2));
+        assert_eq!(r2.previous_root_key_id, init.root_key_id);
+        let r3 = rotate_root(&keys, &root, YEAR).expect("rotate-root 2");
+        assert_eq!((r3.root_version, r3.list_version), (3, 3));
+        // The anchor stays the first root; the signer verifies through both links and keeps
+        // its signing key.
+        assert_eq!(
+            key_id(&load_verifying_key(&keys).expect("anchor")),
+            init.root_key_id
+        );
+        let s = load_signer(&keys).expect("signer after two rotations");
+        assert_eq!(s.key_id, init.signing_key_id);
+        assert_eq!(s.key_list.root_chain.len(), 2);
+        assert_eq!(s.key_list.root_key_id, r3.new_root_key_id);
+        assert_eq!(
+            key_id(&load_root_secret(&root).expect("root 3").verifying_key()),
+            r3.new_root_key_id
+        );
+        // A signing-key rotation after them carries the chain on.
+        let k = rotate_keys(&keys, &root, YEAR).expect("rotate signing key");
+        assert_eq!(k.list_version, 4);
+        assert_eq!(
+            load_signer(&keys)
+                .expect("signer")
+                .key_list
+                .root_chain
+                .len(),
+            2
+        );
+        // The retired root's secret can rotate nothing.
+        let old_dir = d.path().join("old-root");
+        std::fs::create_dir_all(&old_dir).expect("mk");
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            std::fs::set_permissions(&old_dir, std::fs::Permissions::from_mode(0o700))
+                .expect("chmod");
+        }
+        write_private_atomic(
+            &old_dir.join(ROOT_SECRET_FILE),
+            hex::encode(old_root.to_bytes()).as_bytes(),
+        )
+        .expect("write");
+        let e = rotate_root(&keys, &old_dir, YEAR).expect_err("old root");
+        assert!(
+            e.to_string().contains("not the fleet's current root"),
+            "{e}"
+        );
+        assert!(rotate_keys(&keys, &old_dir, YEAR).is_err());
     }
 
     #[test]

@@ -246,6 +246,69 @@ impl Store {
         Ok((files, skipped))
     }
 
+    /// The manifest of `version` of `route`, verified with `v` (refused — logged and
+    /// counted — when it does not verify or contradicts its file name).
+    pub fn verified(
+        &self,
+        v: &crate::verify::Verifier,
+        route: &str,
+        version: u64,
+    ) -> Result<ManifestBody, StoreError> {
+        let path = self.manifest_path(route, version)?;
+        let m = match self.manifest(route, version) {
+            Ok(m) => m,
+            Err(StoreError::BadManifest { path, why }) => {
+                let why = why.to_string();
+                v.refuse("manifest", &path, &crate::rollout::file_digest(&path), &why);
+                return Err(StoreError::Unverified { path, why });
+            }
+            Err(e) => return Err(e),
+        };
+        let checked = v.manifest(&m).and_then(|b| {
+            if b.route == route && b.version == version {
+                Ok(b)
+            } else {
+                Err(format!(
+                    "holds route {:?} version {}, its file name says {route:?} version {version}",
+                    b.route, b.version
+                ))
+            }
+        });
+        checked.map_err(|why| {
+            v.refuse("manifest", &path, &m.body_digest(), &why);
+            StoreError::Unverified { path, why }
+        })
+    }
+
+    /// The highest version of `route` that verifies with `v` (the ones above it are
+    /// refused and counted), if any.
+    pub fn highest_verified(
+        &self,
+        v: &crate::verify::Verifier,
+        route: &str,
+    ) -> Result<Option<ManifestBody>, StoreError> {
+        for version in self.versions(route)?.into_iter().rev() {
+            match self.verified(v, route, version) {
+                Ok(b) => return Ok(Some(b)),
+                Err(StoreError::Unverified { .. }) => continue,
+                Err(e) => return Err(e),
+            }
+        }
+        Ok(None)
+    }
+
+    /// The route's pending candidate as `v` sees it: its highest verified version, when
+    /// that is a candidate.
+    pub fn pending_verified(
+        &self,
+        v: &crate::verify::Verifier,
+        route: &str,
+    ) -> Result<Option<ManifestBody>, StoreError> {
+        Ok(self
+            .highest_verified(v, route)?
+            .filter(|b| b.canary.is_some()))
+    }
+
     fn manifest_path(&self, route: &str, version: u64) -> Result<PathBuf, StoreError> {
         Ok(self.route_dir(route)?.join(format!("{version:020}.json")))
     }
@@ -363,9 +426,10 @@ impl Store {
         if drones.is_empty() {
             return Err(StoreError::EmptyCanary);
         }
-        // (A bad route name is refused by the look-up.)
+        // (A bad route name is refused by the look-up.) The stable version is the highest
+        // that verifies: a file dropped into the store never becomes one.
         let stable = self
-            .highest(route)?
+            .highest_verified(&crate::verify::Verifier::of(signer), route)?
             .ok_or_else(|| StoreError::NoStable(route.into()))?;
         let mut drones = drones.to_vec();
         drones.sort();
@@ -396,7 +460,7 @@ impl Store {
         if !valid_route_name(route) {
             return Err(StoreError::BadRoute(route.into()));
         }
-        self.refuse_if_pending(route)?;
+        self.refuse_if_pending(route, signer)?;
         let expires = crate::signing::expiry_from_now(expires_in)?;
         let model = read_model_dir(model_dir)?;
         if model.route != route {
@@ -449,8 +513,8 @@ impl Store {
         Ok(self.highest(route)?.filter(|b| b.canary.is_some()))
     }
 
-    fn refuse_if_pending(&self, route: &str) -> Result<(), StoreError> {
-        match self.pending_candidate(route)? {
+    fn refuse_if_pending(&self, route: &str, signer: &Signer) -> Result<(), StoreError> {
+        match self.pending_verified(&crate::verify::Verifier::of(signer), route)? {
             Some(c) => Err(StoreError::CandidatePending {
                 route: route.into(),
                 version: c.version,
@@ -484,8 +548,11 @@ impl Store {
         signer: &Signer,
         expires_in: Duration,
     ) -> Result<ManifestBody, StoreError> {
-        self.refuse_if_pending(route)?;
-        let old = self.manifest(route, to_version)?.body_unverified()?;
+        // The version named must verify against the root and its own key list (an older
+        // version was often signed by a key retired since: the operator names it).
+        let v = crate::verify::Verifier::new(signer.root, None);
+        self.refuse_if_pending(route, signer)?;
+        let old = self.verified(&v, route, to_version)?;
         if !self.verify_object(&old.artifact_sha256)? {
             return Err(StoreError::CorruptObject(old.artifact_sha256));
         }
@@ -513,13 +580,13 @@ impl Store {
         signer: &Signer,
         expires_in: Duration,
     ) -> Result<ManifestBody, StoreError> {
-        // The highest readable version (a corrupt file with a higher number is skipped).
+        // The highest version that verifies (a corrupt or forged file with a higher number
+        // is skipped). After a signing-key rotation the current version was signed by the
+        // retired key: verified against its own list, which the new one supersedes.
+        let v = crate::verify::Verifier::new(signer.root, None);
         let current = self
-            .list()?
-            .routes
-            .into_iter()
-            .find(|r| r.route == route)
-            .and_then(|r| r.versions.last().map(|b| b.version))
+            .highest_verified(&v, route)?
+            .map(|b| b.version)
             .ok_or_else(|| StoreError::NoVersions(route.into()))?;
         self.rollback(route, current, signer, expires_in)
     }

@@ -10,14 +10,17 @@
 //!    manifest's signature with it.
 //!
 //! [`TrustState`] is what a drone keeps in its cache folder (`trust.json`, written
-//! atomically): the highest key list it verified and, per route, the highest manifest
-//! version it verified. A manifest below that version is a rollback and refused — the
+//! atomically): the highest key list it verified (with the root rotations it carries, see
+//! [`crate::keylist`]) and, per route, the highest manifest version it verified and the one
+//! it last committed. A `trust.json` that exists but cannot be used is an error
+//! ([`TrustFileError`]): the follower does not start afresh, which would drop the floors.
+//! A manifest below the highest verified version is a rollback and refused — the
 //! registry's own rollback is a new, higher version. When an adopted list retires the key
 //! that signed a route's highest version, that route's floor is dropped: a version number
 //! signed by a retired (maybe stolen) key must not block the new key's versions forever.
 
 use crate::error::{IoError, KeyListError};
-use crate::keylist::{KeyListBody, SignedKeyList};
+use crate::keylist::{KeyListBody, SignedKeyList, TrustedRoot};
 use crate::manifest::{ManifestBody, SignedManifest};
 use crate::refusal::Refusal;
 use ed25519_dalek::VerifyingKey;
@@ -59,10 +62,11 @@ pub struct Verified {
     pub list_expires_unix_s: u64,
 }
 
-/// The root key and the highest key list verified so far.
+/// The root key (the one reached through the root rotations followed so far) and the
+/// highest key list verified so far.
 #[derive(Debug, Clone)]
 pub struct KeyRing {
-    root: VerifyingKey,
+    root: TrustedRoot,
     held: Option<HeldList>,
 }
 
@@ -71,14 +75,22 @@ fn bad_list(e: KeyListError) -> Refusal {
 }
 
 impl KeyRing {
-    /// A ring holding only the root key.
+    /// A ring holding only the root key (the trust anchor, `root.pub`).
     pub fn new(root: VerifyingKey) -> Self {
-        Self { root, held: None }
+        Self {
+            root: TrustedRoot::anchor(root),
+            held: None,
+        }
     }
 
-    /// The root key.
+    /// The root key in force (the anchor, or the last root rotated to).
     pub fn root(&self) -> &VerifyingKey {
-        &self.root
+        &self.root.key
+    }
+
+    /// The root in force with its version (known once a list verified).
+    pub fn trusted_root(&self) -> TrustedRoot {
+        self.root
     }
 
     /// The key list in force, if any.
@@ -89,12 +101,13 @@ impl KeyRing {
     /// Verifies `list` against the root and holds it if it is newer than the one held
     /// (without expiry check: for restoring persisted state).
     pub fn restore(&mut self, list: &SignedKeyList) -> Result<(), KeyListError> {
-        let body = list.verify(&self.root)?;
+        let (body, root) = list.verify_from(self.root)?;
         if self
             .held
             .as_ref()
             .is_none_or(|h| body.version > h.body.version)
         {
+            self.root = root;
             self.held = Some(HeldList {
                 signed: list.clone(),
                 body,
@@ -112,7 +125,7 @@ impl KeyRing {
         m: &SignedManifest,
         now: Option<u64>,
     ) -> (Option<Adopted>, Result<Verified, Refusal>) {
-        let offered = match m.key_list.verify(&self.root) {
+        let (offered, offered_root) = match m.key_list.verify_from(self.root) {
             Ok(b) => b,
             Err(e) => return (None, Err(bad_list(e))),
         };
@@ -160,6 +173,8 @@ impl KeyRing {
                     previous,
                     retired,
                 });
+                // A newer list signed through a root rotation: from now on only the new root.
+                self.root = offered_root;
                 self.held = Some(HeldList {
                     signed: m.key_list.clone(),
                     body: offered,
@@ -179,7 +194,7 @@ impl KeyRing {
                 }),
             );
         }
-        let Some(key) = list.key(&m.key_id) else {
+        if list.key(&m.key_id).is_none() {
             let refusal = match &older {
                 Some(o) if o.holds(&m.key_id) => Refusal::KeyListRollback {
                     offered: o.version,
@@ -191,9 +206,9 @@ impl KeyRing {
                 },
             };
             return (adopted, Err(refusal));
-        };
+        }
         let result = m
-            .verify_signature(&key)
+            .verify_with_list(list)
             .map(|body| Verified {
                 body,
                 key_id: m.key_id.clone(),
@@ -226,16 +241,21 @@ pub struct Floor {
 }
 
 /// What a drone persists: the highest key list and, per route, the highest version
-/// verified.
+/// verified and the version it last committed (installed).
 #[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TrustState {
     /// Always [`TRUST_STATE_VERSION`] in a written file.
     pub format_version: u32,
-    /// The highest key list verified.
+    /// The highest key list verified (with the root rotations it carries).
     pub key_list: Option<SignedKeyList>,
     /// Route → its floor.
     pub routes: BTreeMap<String, Floor>,
+    /// Route → the manifest the drone last committed as its last good model: the one
+    /// version below the floor a restart may still boot (a newer one verified, raised the
+    /// floor, and then did not load).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub committed: BTreeMap<String, Floor>,
 }
 
 /// How the persisted trust state was found at start.
@@ -245,59 +265,68 @@ pub enum Loaded {
     Ok,
     /// No file yet.
     Missing,
-    /// Unreadable or not verifying against this root: moved aside (to the path) and
-    /// started afresh.
-    MovedAside {
-        /// Where the old file went.
-        to: PathBuf,
-        /// Why.
-        why: String,
-    },
+}
+
+/// A trust state file that exists but cannot be used: the follower stops rather than
+/// start afresh, which would silently drop its rollback floors.
+#[derive(Debug, thiserror::Error)]
+#[error("{path}: {why}; the follower will not start on it, as starting afresh would drop its rollback floors (a damaged disk, or a drone re-provisioned for another fleet: inspect it, then move it away to start afresh)")]
+pub struct TrustFileError {
+    /// The file.
+    pub path: PathBuf,
+    /// What is wrong with it.
+    pub why: String,
 }
 
 impl TrustState {
-    /// Loads `dir/trust.json` into a ring for `root`. A file that does not parse or whose
-    /// key list does not verify against `root` is moved aside with the reason (a drone
-    /// re-provisioned for another fleet, or a damaged disk) and the state starts empty.
-    pub fn load(dir: &Path, root: VerifyingKey) -> (Self, KeyRing, Loaded) {
+    /// Loads `dir/trust.json` into a ring for `root`. No file: an empty state. A file that
+    /// cannot be read, does not parse or whose key list does not verify against `root` is
+    /// an error naming it (never a silent fresh start).
+    pub fn load(dir: &Path, root: VerifyingKey) -> Result<(Self, KeyRing, Loaded), TrustFileError> {
         let path = dir.join(TRUST_FILE);
         let mut ring = KeyRing::new(root);
+        let err = |why: String| TrustFileError {
+            path: path.clone(),
+            why,
+        };
         let bytes = match std::fs::read(&path) {
             Ok(b) => b,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-                return (Self::default(), ring, Loaded::Missing)
+                return Ok((Self::default(), ring, Loaded::Missing))
             }
-            Err(e) => return Self::aside(&path, ring, format!("unreadable: {e}")),
+            Err(e) => return Err(err(format!("unreadable: {e}"))),
         };
-        let state: TrustState = match serde_json::from_slice(&bytes) {
-            Ok(s) => s,
-            Err(e) => return Self::aside(&path, ring, format!("does not parse: {e}")),
-        };
-        if let Err(e) = check_version("trust state", state.format_version, TRUST_STATE_VERSION) {
-            return Self::aside(&path, ring, e.to_string());
-        }
+        let state: TrustState =
+            serde_json::from_slice(&bytes).map_err(|e| err(format!("does not parse: {e}")))?;
+        check_version("trust state", state.format_version, TRUST_STATE_VERSION)
+            .map_err(|e| err(e.to_string()))?;
         if let Some(l) = &state.key_list {
-            if let Err(e) = ring.restore(l) {
-                return Self::aside(&path, ring, format!("its key list: {e}"));
-            }
+            ring.restore(l).map_err(|e| {
+                err(format!(
+                    "its key list does not verify against this drone's root key: {e}"
+                ))
+            })?;
         }
-        (state, ring, Loaded::Ok)
+        Ok((state, ring, Loaded::Ok))
     }
 
-    fn aside(path: &Path, ring: KeyRing, why: String) -> (Self, KeyRing, Loaded) {
-        let stamp = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.as_secs())
-            .unwrap_or(0);
-        let to = path.with_file_name(format!("{TRUST_FILE}.bad-{stamp}"));
-        let loaded = match std::fs::rename(path, &to) {
-            Ok(()) => Loaded::MovedAside { to, why },
-            Err(e) => Loaded::MovedAside {
-                to: path.to_path_buf(),
-                why: format!("{why} (and it could not be moved aside: {e})"),
+    /// Records `m` (route, version, digest, key) as the manifest committed last.
+    pub fn commit(&mut self, m: &SignedManifest, body: &ManifestBody, key_id: &str) {
+        self.committed.insert(
+            body.route.clone(),
+            Floor {
+                version: body.version,
+                body_sha256: m.body_digest(),
+                key_id: key_id.to_string(),
             },
-        };
-        (Self::default(), ring, loaded)
+        );
+    }
+
+    /// True when `m` is exactly the manifest last committed for its route.
+    pub fn is_committed(&self, m: &SignedManifest, route: &str) -> bool {
+        self.committed
+            .get(route)
+            .is_some_and(|f| f.body_sha256 == m.body_digest())
     }
 
     /// Writes the state to `dir/trust.json` atomically, with `ring`'s list.
@@ -437,7 +466,8 @@ mod tests {
         let d = tempfile::tempdir().expect("tmp");
         let root = SigningKey::from_bytes(&[20u8; 32]);
         let k1 = signer(&root, 1, 1, u64::MAX);
-        let (mut st, mut ring, loaded) = TrustState::load(d.path(), root.verifying_key());
+        let (mut st, mut ring, loaded) =
+            TrustState::load(d.path(), root.verifying_key()).expect("load");
         assert_eq!(loaded, Loaded::Missing);
         let m5 = manifest(&k1, 5);
         let v5 = ring.verify(&m5, Some(1)).1.expect("v5");
@@ -446,7 +476,8 @@ mod tests {
         assert_eq!(st.check_floor(&m5, &v5), Ok(false));
         st.save(d.path(), &ring).expect("save");
         // Survives a restart.
-        let (st, mut ring, loaded) = TrustState::load(d.path(), root.verifying_key());
+        let (st, mut ring, loaded) =
+            TrustState::load(d.path(), root.verifying_key()).expect("load");
         assert_eq!(loaded, Loaded::Ok);
         assert_eq!(ring.held().expect("list").body.version, 1);
         let m4 = manifest(&k1, 4);
@@ -474,20 +505,192 @@ mod tests {
         let (a, _) = ring.verify(&manifest(&k2, 1), Some(1));
         assert_eq!(st.apply(&a.expect("adopted")), vec!["r1".to_string()]);
         assert!(st.routes.is_empty());
-        // Another root's drone: the file is moved aside, not trusted.
+        // Another root's file: an error naming it, the file left as it is.
         st.save(d.path(), &ring).expect("save");
-        let (st2, _, loaded) = TrustState::load(
+        let kept = std::fs::read(d.path().join(TRUST_FILE)).expect("read");
+        let e = TrustState::load(
             d.path(),
             SigningKey::from_bytes(&[21u8; 32]).verifying_key(),
+        )
+        .expect_err("another root");
+        assert!(
+            e.to_string().contains("trust.json") && e.to_string().contains("root"),
+            "{e}"
         );
-        assert!(matches!(loaded, Loaded::MovedAside { .. }), "{loaded:?}");
-        assert!(st2.routes.is_empty() && st2.key_list.is_none());
-        assert!(!d.path().join(TRUST_FILE).exists());
-        std::fs::write(d.path().join(TRUST_FILE), b"{ not json").expect("w");
-        let (_, _, loaded) = TrustState::load(d.path(), root.verifying_key());
-        match loaded {
-            Loaded::MovedAside { why, .. } => assert!(why.contains("parse"), "{why}"),
-            other => panic!("{other:?}"),
+        assert_eq!(
+            std::fs::read(d.path().join(TRUST_FILE)).expect("read"),
+            kept
+        );
+    }
+
+    #[test]
+    fn a_corrupt_trust_file_stops_the_follower_and_keeps_its_floors() {
+        let d = tempfile::tempdir().expect("tmp");
+        let root = SigningKey::from_bytes(&[22u8; 32]);
+        let k1 = signer(&root, 1, 1, u64::MAX);
+        let (mut st, mut ring, _) = TrustState::load(d.path(), root.verifying_key()).expect("load");
+        let m = manifest(&k1, 9);
+        let v = ring.verify(&m, Some(1)).1.expect("v9");
+        st.raise(&m, &v);
+        st.save(d.path(), &ring).expect("save");
+        let good = std::fs::read(d.path().join(TRUST_FILE)).expect("read");
+        for (bad, what) in [
+            (good[..good.len() / 2].to_vec(), "parse"),
+            (b"{ not json".to_vec(), "parse"),
+            (
+                String::from_utf8_lossy(&good)
+                    .replace("\"format_version\": 1", "\"format_version\": 7")
+                    .into_bytes(),
+                "version",
+            ),
+        ] {
+            std::fs::write(d.path().join(TRUST_FILE), &bad).expect("w");
+            let e = TrustState::load(d.path(), root.verifying_key()).expect_err(what);
+            let text = e.to_string();
+            assert!(
+                text.contains(what) && text.contains("floors"),
+                "{what}: {text}"
+            );
+            // Nothing moved, nothing reset: the file is still there as it was.
+            assert_eq!(std::fs::read(d.path().join(TRUST_FILE)).expect("read"), bad);
         }
+        // Repaired: the floor is still there.
+        std::fs::write(d.path().join(TRUST_FILE), &good).expect("w");
+        let (st, _, _) = TrustState::load(d.path(), root.verifying_key()).expect("load");
+        assert_eq!(st.routes["r1"].version, 9);
+    }
+
+    #[test]
+    fn drones_follow_two_root_rotations_and_refuse_a_chain_with_a_gap() {
+        use crate::keylist::{SignedRoot, TrustedRoot};
+        let root1 = SigningKey::from_bytes(&[50u8; 32]);
+        let root2 = SigningKey::from_bytes(&[51u8; 32]);
+        let root3 = SigningKey::from_bytes(&[52u8; 32]);
+        let l12 = SignedRoot::sign(2, &root1, &root2, 1).expect("1→2");
+        let l23 = SignedRoot::sign(3, &root2, &root3, 2).expect("2→3");
+        // Lists signed by each root, carrying the chain so far.
+        let k1 = signer(&root1, 1, 1, u64::MAX);
+        let with_chain = |root: &SigningKey, version: u64, seed: u8, chain: &[&SignedRoot]| {
+            let key = SigningKey::from_bytes(&[seed; 32]);
+            let mut list = crate::keylist::tests::list_of(root, version, u64::MAX, &[&key]);
+            list.root_chain = chain.iter().map(|l| (*l).clone()).collect();
+            Signer::new(key, list, &root1.verifying_key()).expect("signer through the chain")
+        };
+        let k2 = with_chain(&root2, 2, 2, &[&l12]);
+        let k3 = with_chain(&root3, 3, 3, &[&l12, &l23]);
+        let mut ring = KeyRing::new(root1.verifying_key());
+        assert!(ring.verify(&manifest(&k1, 1), Some(1)).1.is_ok());
+        // First rotation, then the second: followed.
+        assert!(ring.verify(&manifest(&k2, 2), Some(1)).1.is_ok());
+        assert_eq!(ring.root(), &root2.verifying_key());
+        assert!(ring.verify(&manifest(&k3, 3), Some(1)).1.is_ok());
+        assert_eq!(ring.root(), &root3.verifying_key());
+        assert_eq!(ring.trusted_root().version, Some(3));
+        // Once moved on, a list signed by an older root is refused.
+        let k1b = signer(&root1, 4, 4, u64::MAX);
+        assert_eq!(
+            ring.verify(&manifest(&k1b, 4), Some(1))
+                .1
+                .expect_err("old root")
+                .kind(),
+            "bad_key_list"
+        );
+        // A drone that held only root 1 and is offered list 3 with the chain 1→3 missing
+        // its middle link: refused, and it keeps root 1.
+        let gap = with_chain_unchecked(&root3, 3, 3, &[&l23]);
+        let mut fresh = KeyRing::new(root1.verifying_key());
+        let (_, r) = fresh.verify(&manifest(&gap, 3), Some(1));
+        let why = r.expect_err("gap").to_string();
+        assert!(
+            why.contains("gap") && why.contains("version 1") && why.contains("version 3"),
+            "{why}"
+        );
+        assert_eq!(fresh.root(), &root1.verifying_key());
+        // A link not signed by the root it replaces.
+        let forged = SignedRoot::sign(2, &root3, &root2, 1).expect("forged");
+        assert!(crate::keylist::follow_chain(
+            TrustedRoot::anchor(root1.verifying_key()),
+            &[forged]
+        )
+        .expect_err("forged link")
+        .to_string()
+        .contains("not signed by the root it replaces"));
+        // A drone given root 2 as its anchor finds its place in the chain.
+        let at2 = crate::keylist::follow_chain(
+            TrustedRoot::anchor(root2.verifying_key()),
+            &[l12.clone(), l23.clone()],
+        )
+        .expect("from root 2");
+        assert_eq!((at2.key, at2.version), (root3.verifying_key(), Some(3)));
+        // The rotations survive a restart (the held list carries its chain).
+        let d = tempfile::tempdir().expect("tmp");
+        let mut st = TrustState::default();
+        st.save(d.path(), &ring).expect("save");
+        let (_, again, _) = TrustState::load(d.path(), root1.verifying_key()).expect("load");
+        assert_eq!(again.root(), &root3.verifying_key());
+    }
+
+    /// A signer whose list (signed by `root`) carries `chain`, not checked against an anchor.
+    fn with_chain_unchecked(
+        root: &SigningKey,
+        version: u64,
+        seed: u8,
+        chain: &[&crate::keylist::SignedRoot],
+    ) -> Signer {
+        let key = SigningKey::from_bytes(&[seed; 32]);
+        let mut list = crate::keylist::tests::list_of(root, version, u64::MAX, &[&key]);
+        list.root_chain = chain.iter().map(|l| (*l).clone()).collect();
+        Signer::new(key, list, &root.verifying_key()).expect("signer")
+    }
+
+    #[test]
+    fn a_threshold_list_needs_k_distinct_listed_signatures() {
+        let root = SigningKey::from_bytes(&[60u8; 32]);
+        let (a, b, c) = (
+            SigningKey::from_bytes(&[61u8; 32]),
+            SigningKey::from_bytes(&[62u8; 32]),
+            SigningKey::from_bytes(&[63u8; 32]),
+        );
+        let mut list = crate::keylist::tests::list_of(&root, 1, u64::MAX, &[&a, &b]);
+        let mut body: KeyListBody = serde_json::from_str(&list.body).expect("body");
+        body.threshold = 2;
+        list = SignedKeyList::sign(&body, &root).expect("sign");
+        let sa = Signer::new(a, list.clone(), &root.verifying_key()).expect("a");
+        let sb = Signer::new(b, list.clone(), &root.verifying_key()).expect("b");
+        // One signature of two: refused.
+        let mut m = manifest(&sa, 1);
+        let mut ring = KeyRing::new(root.verifying_key());
+        let why = ring.verify(&m, Some(1)).1.expect_err("1 of 2").to_string();
+        assert!(why.contains("1 of the 2"), "{why}");
+        // The same key twice, or a key the list does not hold, does not count.
+        m.cosign(&sa);
+        let stranger_list = crate::keylist::tests::list_of(&root, 1, u64::MAX, &[&c]);
+        let sc = Signer::new(c, stranger_list, &root.verifying_key()).expect("c");
+        m.cosign(&sc);
+        assert!(ring.verify(&m, Some(1)).1.is_err());
+        // A cosignature over other bytes does not count.
+        let mut other = manifest(&sb, 2);
+        let mut forged = m.clone();
+        other.cosign(&sa);
+        forged.cosignatures.push(crate::manifest::Cosignature {
+            key_id: sb.key_id.clone(),
+            signature: other.signature.clone(),
+        });
+        assert!(ring.verify(&forged, Some(1)).1.is_err());
+        // Two distinct listed keys: accepted.
+        m.cosign(&sb);
+        assert!(
+            ring.verify(&m, Some(1)).1.is_ok(),
+            "{:?}",
+            ring.verify(&m, Some(1)).1
+        );
+        // A list asking for more signatures than it holds keys is itself refused.
+        body.threshold = 3;
+        let bad = SignedKeyList::sign(&body, &root).expect("sign");
+        assert!(bad
+            .verify(&root.verifying_key())
+            .expect_err("3 of 2")
+            .to_string()
+            .contains("3 signatures"));
     }
 }
