@@ -4,9 +4,14 @@
 use anyhow::{bail, Context, Result};
 use clap::Subcommand;
 use skylane_registry::fleet::FleetConfig;
-use skylane_zenoh::acl::{router_config, RouterPlacement};
-use skylane_zenoh::certs::{InitReport, Request, Validity};
-use skylane_zenoh::router::{Router, RouterArgs};
+use skylane_zenoh::acl::{router_config_with, RouterPlacement};
+use skylane_zenoh::certs::{Generations, InitReport, Request, Validity};
+use skylane_zenoh::router::RouterArgs;
+
+/// The dashboard's HTTPS identity (`skylane-telemetry serve --http-tls DIR/skylane-dashboard`):
+/// a TLS server's certificate from the fleet's CA for the router's host names, serverAuth
+/// only — it is no Zenoh identity (the router's access control knows no such subject).
+pub const DASHBOARD_ID: &str = "skylane-dashboard";
 use std::path::{Path, PathBuf};
 
 /// `skylane certs ...`
@@ -29,9 +34,29 @@ pub enum CertsCmd {
         /// zenoh.router host already).
         #[arg(long = "router-host", value_name = "HOST")]
         router_hosts: Vec<String>,
-        /// Re-issue this identity's certificate even if it has one (repeatable).
+        /// Re-issue this identity's certificate even if it has one (repeatable). The old
+        /// certificate is revoked: its generation is passed, and the router's regenerated
+        /// access control admits only the new one.
         #[arg(long, value_name = "NAME")]
         renew: Vec<String>,
+        /// Write the router's configuration here instead of fleet.toml's zenoh.router_config.
+        #[arg(long, value_name = "FILE")]
+        router_config: Option<PathBuf>,
+    },
+    /// Revoke an identity's certificate (a drone's that was stolen, say): its generation is
+    /// raised, its certificate and key leave the folder, and the router's configuration is
+    /// regenerated without it; a running `skylane router` reloads it within
+    /// skylane_zenoh::defaults::REVOCATION_WITHIN (10 s). `skylane certs init` then issues
+    /// the identity a new certificate.
+    Revoke {
+        /// The identity (e.g. drone-2).
+        id: String,
+        /// Certificate folder (default: fleet.toml's zenoh.certs).
+        #[arg(long)]
+        dir: Option<PathBuf>,
+        /// fleet.toml (default: $SKYLANE_FLEET_CONFIG or fleet-config/fleet.toml).
+        #[arg(long)]
+        fleet: Option<PathBuf>,
         /// Write the router's configuration here instead of fleet.toml's zenoh.router_config.
         #[arg(long, value_name = "FILE")]
         router_config: Option<PathBuf>,
@@ -50,6 +75,10 @@ pub enum CertsCmd {
         /// Where the router listens (repeatable).
         #[arg(long, value_name = "ENDPOINT", default_values_t = vec![skylane_zenoh::defaults::DEPLOY_LISTEN.to_string()])]
         listen: Vec<String>,
+        /// The issuing machine's certificate folder, whose generations (revocations) the
+        /// access control follows (default: fleet.toml's zenoh.certs, when it has them).
+        #[arg(long, value_name = "DIR")]
+        certs: Option<PathBuf>,
     },
 }
 
@@ -101,15 +130,33 @@ pub fn init_certs(
         );
     }
     let ids = f.identities();
-    let mut reqs = vec![Request::router(&ids.router, &router_hosts(f, extra_hosts))];
+    let hosts = router_hosts(f, extra_hosts);
+    let mut reqs = vec![Request::router(&ids.router, &hosts)];
     reqs.extend(ids.all().into_iter().skip(1).map(Request::client));
+    reqs.push(Request::server(DASHBOARD_ID, &hosts));
     skylane_zenoh::certs::init_renewing(dir, &reqs, Validity::default(), renew)
         .with_context(|| format!("certificates in {}", dir.display()))
 }
 
-/// Writes the router configuration fleet `f` generates for `at` to `path`.
+/// The certificate generations of `dir` (none when it has no table).
+pub fn generations(dir: &Path) -> Result<Generations> {
+    Generations::load(dir).with_context(|| format!("certificates in {}", dir.display()))
+}
+
+/// Writes the router configuration fleet `f` generates for `at` to `path`, following the
+/// generations (revocations) of fleet.toml's certificate folder.
 pub fn write_router_config(f: &FleetConfig, at: &RouterPlacement, path: &Path) -> Result<()> {
-    let text = router_config(&f.identities(), at)?;
+    write_router_config_for(f, at, &generations(&f.zenoh.certs)?, path)
+}
+
+/// [`write_router_config`] with the generations `gens`.
+pub fn write_router_config_for(
+    f: &FleetConfig,
+    at: &RouterPlacement,
+    gens: &Generations,
+    path: &Path,
+) -> Result<()> {
+    let text = router_config_with(&f.identities(), at, gens)?;
     if let Some(d) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
     }
@@ -143,7 +190,7 @@ pub fn run(cmd: CertsCmd) -> Result<()> {
                 );
             }
             let out = rc.unwrap_or_else(|| f.zenoh.router_config.clone());
-            write_router_config(&f, &RouterPlacement::default(), &out)?;
+            write_router_config_for(&f, &RouterPlacement::default(), &generations(&dir)?, &out)?;
             println!(
                 "router configuration (access control from {}): {}",
                 fleet_file.display(),
@@ -155,20 +202,50 @@ pub fn run(cmd: CertsCmd) -> Result<()> {
                 dir.display()
             );
         }
+        CertsCmd::Revoke {
+            id,
+            dir,
+            fleet,
+            router_config: rc,
+        } => {
+            let (_, f) = load_fleet(fleet.as_deref())?;
+            let dir = dir.unwrap_or_else(|| f.zenoh.certs.clone());
+            if !f.identities().all().contains(&id.as_str()) {
+                bail!("{id} is no identity of the fleet (fleet.toml names the router, the ground services, the operators and the drones)");
+            }
+            let r = skylane_zenoh::certs::revoke(&dir, &id)
+                .with_context(|| format!("revoking {id} in {}", dir.display()))?;
+            let out = rc.unwrap_or_else(|| f.zenoh.router_config.clone());
+            write_router_config_for(&f, &RouterPlacement::default(), &generations(&dir)?, &out)?;
+            println!(
+                "revoked {} (generation {} now; the router admits only {:?}); router configuration: {}",
+                r.name,
+                r.generation,
+                r.common_name,
+                out.display()
+            );
+            println!(
+                "a running `skylane router` refuses the old certificate within {} s (zenohd: restart it); `skylane certs init` issues {} a new one",
+                skylane_zenoh::defaults::REVOCATION_WITHIN.as_secs(),
+                r.name
+            );
+        }
         CertsCmd::RouterConfig {
             fleet,
             out,
             certs_dir,
             listen,
+            certs,
         } => {
             let (_, f) = load_fleet(fleet.as_deref())?;
+            let gens = generations(certs.as_deref().unwrap_or(&f.zenoh.certs))?;
             let at = RouterPlacement { listen, certs_dir };
             match out {
                 Some(p) => {
-                    write_router_config(&f, &at, &p)?;
+                    write_router_config_for(&f, &at, &gens, &p)?;
                     println!("wrote {}", p.display());
                 }
-                None => print!("{}", router_config(&f.identities(), &at)?),
+                None => print!("{}", router_config_with(&f.identities(), &at, &gens)?),
             }
         }
     }
@@ -183,17 +260,17 @@ pub fn run_router(a: RouterArgs) -> Result<()> {
         .build()
         .context("tokio runtime")?;
     rt.block_on(async {
-        let r = Router::start(&settings)
-            .await
-            .with_context(|| format!("router from {}", a.config.display()))?;
-        eprintln!(
-            "router {} listening on {} (config {})",
-            r.zid(),
-            r.listening().join(", "),
-            a.config.display()
-        );
-        crate::shutdown_signal().await;
-        r.close().await?;
+        // It reloads its file when the file changes (a revocation regenerates it).
+        skylane_zenoh::router::run_reloading(&settings, crate::shutdown_signal(), |r| {
+            eprintln!(
+                "router {} listening on {} (config {})",
+                r.zid(),
+                r.listening().join(", "),
+                a.config.display()
+            );
+        })
+        .await
+        .with_context(|| format!("router from {}", a.config.display()))?;
         anyhow::Ok(())
     })
 }
@@ -226,7 +303,8 @@ mod tests {
             shipped.canonicalize().expect("shipped")
         );
         let generated =
-            router_config(&f.identities(), &RouterPlacement::default()).expect("generate");
+            skylane_zenoh::acl::router_config(&f.identities(), &RouterPlacement::default())
+                .expect("generate");
         let on_disk = std::fs::read_to_string(&shipped).expect("router.json5");
         assert!(
             on_disk == generated,

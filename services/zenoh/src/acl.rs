@@ -28,7 +28,7 @@
 //! name — is dropped by the router. The generated text is deterministic: a test checks that
 //! `deploy/zenohd/router.json5` is what `fleet-config/fleet.toml` generates.
 
-use crate::certs::{valid_name, CA_CERT_FILE, CERT_FILE, KEY_FILE};
+use crate::certs::{valid_name, Generations, CA_CERT_FILE, CERT_FILE, KEY_FILE};
 use crate::defaults::ROUTER_MAX_MESSAGE_BYTES;
 use skylane_core::keys;
 use std::fmt::Write as _;
@@ -171,20 +171,34 @@ pub fn drone_subject(id: &str) -> String {
     format!("drone-{id}")
 }
 
-/// The subjects: (id, certificate common names).
+/// The subjects: (id, certificate common names), every identity at generation 0.
 pub fn subjects(ids: &Identities) -> Vec<(String, Vec<String>)> {
+    subjects_with(ids, &Generations::default())
+}
+
+/// The subjects: (id, certificate common names), each identity named by the common name of
+/// its current generation ([`Generations::common_name`]): a revoked or renewed
+/// certificate's older name is in no subject, so the default-deny policy drops all it sends.
+pub fn subjects_with(ids: &Identities, gens: &Generations) -> Vec<(String, Vec<String>)> {
+    let cn = |id: &String| gens.common_name(id);
     let mut v = vec![
-        (SUBJECT_REGISTRY.to_string(), vec![ids.registry.clone()]),
-        (SUBJECT_TELEMETRY.to_string(), vec![ids.telemetry.clone()]),
+        (SUBJECT_REGISTRY.to_string(), vec![cn(&ids.registry)]),
+        (SUBJECT_TELEMETRY.to_string(), vec![cn(&ids.telemetry)]),
     ];
     if !ids.operators.is_empty() {
-        v.push((SUBJECT_OPERATORS.to_string(), ids.operators.clone()));
+        v.push((
+            SUBJECT_OPERATORS.to_string(),
+            ids.operators.iter().map(cn).collect(),
+        ));
     }
     if !ids.drones.is_empty() {
-        v.push((SUBJECT_DRONES.to_string(), ids.drones.clone()));
+        v.push((
+            SUBJECT_DRONES.to_string(),
+            ids.drones.iter().map(cn).collect(),
+        ));
     }
     for d in &ids.drones {
-        v.push((drone_subject(d), vec![d.clone()]));
+        v.push((drone_subject(d), vec![cn(d)]));
     }
     v
 }
@@ -467,6 +481,26 @@ pub fn rules(ids: &Identities) -> Vec<Rule> {
     v
 }
 
+/// The router's size caps on puts: (filter id, key expression, most bytes of payload and
+/// attachment). A drone's telemetry sample is under
+/// [`MAX_TELEMETRY_SAMPLE_BYTES`](skylane_core::wire::MAX_TELEMETRY_SAMPLE_BYTES), its
+/// thumbnail under [`THUMBNAIL_MAX_BYTES`](skylane_core::wire::THUMBNAIL_MAX_BYTES): a
+/// stolen drone certificate cannot make the router carry more to the ground.
+pub fn size_limits() -> [(&'static str, &'static str, usize); 2] {
+    [
+        (
+            "telemetry-size",
+            keys::TELEMETRY_ALL,
+            skylane_core::wire::MAX_TELEMETRY_SAMPLE_BYTES,
+        ),
+        (
+            "thumbnail-size",
+            keys::THUMBNAIL_ALL,
+            skylane_core::wire::THUMBNAIL_MAX_BYTES,
+        ),
+    ]
+}
+
 fn q(s: &str) -> String {
     serde_json::Value::String(s.to_string()).to_string()
 }
@@ -479,6 +513,17 @@ fn list(v: &[String]) -> String {
 /// The router's configuration (json5, with comments) for `ids`, listening and finding its
 /// certificates as `at` says.
 pub fn router_config(ids: &Identities, at: &RouterPlacement) -> Result<String, AclError> {
+    router_config_with(ids, at, &Generations::default())
+}
+
+/// [`router_config`] with the certificate generations of the fleet's certificate folder
+/// (`skylane certs init` and `certs revoke` write it so): only each identity's current
+/// certificate is admitted.
+pub fn router_config_with(
+    ids: &Identities,
+    at: &RouterPlacement,
+    gens: &Generations,
+) -> Result<String, AclError> {
     ids.validate()?;
     let certs = at.certs_dir.trim_end_matches('/');
     let file = |rel: &str| q(&format!("{certs}/{rel}"));
@@ -547,15 +592,17 @@ pub fn router_config(ids: &Identities, at: &RouterPlacement) -> Result<String, A
     let _ = writeln!(s, "  }},");
     let _ = writeln!(
         s,
-        "  // Telemetry samples are small: bigger puts on telemetry keys are dropped here."
+        "  // Telemetry samples and thumbnails are small: bigger puts on their keys are dropped here\n  // (payload and attachment together), before they reach the telemetry service."
     );
     let _ = writeln!(s, "  low_pass_filter: [");
-    let _ = writeln!(
-        s,
-        "    {{ id: \"telemetry-size\", flows: [\"ingress\"], messages: [\"put\"], key_exprs: [{}], size_limit: {} }},",
-        q(keys::TELEMETRY_ALL),
-        skylane_core::wire::MAX_TELEMETRY_SAMPLE_BYTES
-    );
+    for (id, key, limit) in size_limits() {
+        let _ = writeln!(
+            s,
+            "    {{ id: {}, flows: [\"ingress\"], messages: [\"put\"], key_exprs: [{}], size_limit: {limit} }},",
+            q(id),
+            q(key),
+        );
+    }
     let _ = writeln!(s, "  ],");
     let _ = writeln!(s, "  access_control: {{");
     let _ = writeln!(s, "    enabled: true,");
@@ -583,7 +630,7 @@ pub fn router_config(ids: &Identities, at: &RouterPlacement) -> Result<String, A
         "    // Identities are certificate common names, over TLS links only."
     );
     let _ = writeln!(s, "    subjects: [");
-    for (id, cns) in subjects(ids) {
+    for (id, cns) in subjects_with(ids, gens) {
         let _ = writeln!(
             s,
             "      {{ id: {}, cert_common_names: {}, link_protocols: [\"tls\"] }},",
@@ -707,6 +754,32 @@ mod tests {
             .flat_map(|r| r.subjects.iter())
             .collect();
         assert_eq!(answerers, [SUBJECT_TELEMETRY]);
+    }
+
+    #[test]
+    fn only_the_current_generation_of_a_certificate_is_a_subject() {
+        let mut g = Generations::default();
+        g.raise("drone-2");
+        g.raise("drone-2");
+        let s = subjects_with(&ids(), &g);
+        let names = |id: &str| -> Vec<String> {
+            s.iter()
+                .find(|(i, _)| i == id)
+                .map(|(_, c)| c.clone())
+                .unwrap_or_default()
+        };
+        assert_eq!(names(&drone_subject("drone-2")), ["drone-2.g2"]);
+        assert_eq!(names(&drone_subject("drone-1")), ["drone-1"]);
+        assert_eq!(names(SUBJECT_DRONES), ["drone-1", "drone-2.g2"]);
+        let text = router_config_with(&ids(), &RouterPlacement::default(), &g).expect("gen");
+        assert!(text.contains("\"drone-2.g2\"") && !text.contains("[\"drone-2\"]"));
+        zenoh::Config::from_json5(&text).expect("zenoh reads it");
+        // Thumbnails are capped like telemetry.
+        assert!(text.contains(&format!(
+            "key_exprs: [\"{}\"], size_limit: {}",
+            keys::THUMBNAIL_ALL,
+            skylane_core::wire::THUMBNAIL_MAX_BYTES
+        )));
     }
 
     #[test]

@@ -14,6 +14,20 @@
 //! missing, so adding a drone is one line in fleet.toml and the same command again. An
 //! existing certificate is kept only if it names its identity and verifies against the CA.
 //!
+//! ## Revocation: a generation in the common name
+//!
+//! Zenoh's TLS links (1.x) read no revocation list, but its access control names subjects by
+//! certificate common name. So every identity has a **generation** (`DIR/generations.json`,
+//! 0 when absent) and its certificate's common name carries it: `drone-2` at generation 0,
+//! `drone-2.g3` at generation 3 ([`Generations::common_name`]; `.` is not in an identity,
+//! so no identity's name is another's common name). The router's access control lists only
+//! the current generation's common name ([`crate::acl::router_config_with`]). [`revoke`]
+//! (`skylane certs revoke ID`) and a renewal (`certs init --renew ID`) raise the generation:
+//! the old certificate still completes a TLS handshake with the fleet's CA, but the router
+//! knows no subject of its name, and its default-deny policy drops every message of it —
+//! it can neither put telemetry nor read a manifest. A running `skylane router` reloads the
+//! regenerated configuration within [`crate::defaults::REVOCATION_WITHIN`].
+//!
 //! Keys are ECDSA P-256 (what every TLS stack speaks). The router's certificate is a TLS
 //! server's (extended key usage serverAuth, with the host names and addresses clients dial
 //! as subject alternative names: drones check them); every other one is a client's
@@ -37,6 +51,62 @@ pub const CERT_FILE: &str = "cert.pem";
 pub const KEY_FILE: &str = "key.pem";
 /// Common name of the fleet's CA.
 pub const CA_COMMON_NAME: &str = "skylane fleet CA";
+/// The certificate generation of every identity ([`Generations`]), in the certificate
+/// folder.
+pub const GENERATIONS_FILE: &str = "generations.json";
+
+/// Each identity's certificate generation: raised by a revocation or a renewal, carried in
+/// the certificate's common name, and the only one the router's access control knows.
+#[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(transparent)]
+pub struct Generations(pub std::collections::BTreeMap<String, u32>);
+
+impl Generations {
+    /// The generation of `id` (0 if never raised).
+    pub fn of(&self, id: &str) -> u32 {
+        self.0.get(id).copied().unwrap_or(0)
+    }
+
+    /// The common name of `id`'s current certificate: `id` at generation 0, `id.gN` after.
+    pub fn common_name(&self, id: &str) -> String {
+        match self.of(id) {
+            0 => id.to_string(),
+            n => format!("{id}.g{n}"),
+        }
+    }
+
+    /// Raises `id`'s generation; returns the new one.
+    pub fn raise(&mut self, id: &str) -> u32 {
+        let g = self.0.entry(id.to_string()).or_insert(0);
+        *g = g.saturating_add(1);
+        *g
+    }
+
+    /// The generations of the certificate folder `dir` (none yet: all 0). A file that does
+    /// not parse is an error, never an empty table: that would admit revoked certificates
+    /// again.
+    pub fn load(dir: &Path) -> Result<Self, CertError> {
+        let p = dir.join(GENERATIONS_FILE);
+        match std::fs::read_to_string(&p) {
+            Ok(t) => serde_json::from_str(&t).map_err(|e| CertError::Crypto {
+                path: p.clone(),
+                message: format!("not a generations table ({e}); restore it from a backup: without it revoked certificates would be valid again"),
+            }),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(Self::default()),
+            Err(e) => Err(CertError::Io { path: p, source: e }),
+        }
+    }
+
+    /// Writes the table to `dir` (atomically).
+    pub fn save(&self, dir: &Path) -> Result<(), CertError> {
+        let p = dir.join(GENERATIONS_FILE);
+        let text = serde_json::to_string_pretty(self).map_err(|e| CertError::Crypto {
+            path: p.clone(),
+            message: e.to_string(),
+        })?;
+        write_file(&p, text.as_bytes(), 0o644)
+    }
+}
 
 /// Errors making or reading certificates.
 #[derive(Debug, thiserror::Error)]
@@ -99,6 +169,12 @@ pub enum Role {
     },
     /// A client of the router (ground service, operator, drone).
     Client,
+    /// A TLS server other than the router (the dashboard's HTTPS), reached at these names:
+    /// serverAuth only, so it is no client of the router and cannot pose as one.
+    Server {
+        /// Subject alternative names (DNS names or IP addresses).
+        hosts: Vec<String>,
+    },
 }
 
 /// One certificate to have.
@@ -116,6 +192,16 @@ impl Request {
         Self {
             name: name.to_string(),
             role: Role::Client,
+        }
+    }
+
+    /// A TLS server's certificate for `name` (not the router's), reached at `hosts`.
+    pub fn server(name: &str, hosts: &[String]) -> Self {
+        Self {
+            name: name.to_string(),
+            role: Role::Server {
+                hosts: hosts.to_vec(),
+            },
         }
     }
 
@@ -269,8 +355,9 @@ fn ca(dir: &Path, validity: Validity) -> Result<(String, KeyPair, bool), CertErr
     Ok((cert.pem(), key, true))
 }
 
-/// Whether the certificate at `path` is `name`'s and was signed by the CA in `ca_pem`.
-fn check_existing(path: &Path, name: &str, ca_pem: &str) -> Result<(), CertError> {
+/// Whether the certificate at `path` is `name`'s (common name `cn`, its current generation)
+/// and was signed by the CA in `ca_pem`.
+fn check_existing(path: &Path, name: &str, want_cn: &str, ca_pem: &str) -> Result<(), CertError> {
     let foreign = |m: String| CertError::Foreign {
         path: path.to_path_buf(),
         name: name.to_string(),
@@ -288,8 +375,10 @@ fn check_existing(path: &Path, name: &str, ca_pem: &str) -> Result<(), CertError
         .next()
         .and_then(|c| c.as_str().ok())
         .unwrap_or_default();
-    if cn != name {
-        return Err(foreign(format!("its common name is {cn:?}, not {name:?}")));
+    if cn != want_cn {
+        return Err(foreign(format!(
+            "its common name is {cn:?}, not {want_cn:?} (a revoked generation, or another identity's)"
+        )));
     }
     let (_, ca_pem) = x509_parser::pem::parse_x509_pem(ca_pem.as_bytes())
         .map_err(|e| foreign(format!("the CA certificate is not PEM: {e}")))?;
@@ -323,15 +412,30 @@ pub fn init_renewing(
     private_dir(dir)?;
     let (ca_pem, ca_key, ca_new) = ca(dir, validity)?;
     let ca_path = dir.join(CA_CERT_FILE);
+    // A renewal makes the old certificate useless: its generation is passed. Saved before
+    // anything is issued, so a failure half-way never leaves a new certificate at an old
+    // generation.
+    let mut gens = Generations::load(dir)?;
+    let renewing: Vec<&Request> = requests
+        .iter()
+        .filter(|r| renew.contains(&r.name))
+        .collect();
+    if !renewing.is_empty() {
+        for r in &renewing {
+            gens.raise(&r.name);
+        }
+        gens.save(dir)?;
+    }
     let issuer = Issuer::from_ca_cert_pem(&ca_pem, &ca_key).map_err(crypto(&ca_path))?;
     let mut issued = Vec::new();
     for r in requests {
         let idir = dir.join(&r.name);
         let cert_path = idir.join(CERT_FILE);
         let key_path = idir.join(KEY_FILE);
+        let cn = gens.common_name(&r.name);
         if cert_path.is_file() && key_path.is_file() && !renew.contains(&r.name) {
             check_private_key(&key_path)?;
-            check_existing(&cert_path, &r.name, &ca_pem)?;
+            check_existing(&cert_path, &r.name, &cn, &ca_pem)?;
             issued.push(Issued {
                 name: r.name.clone(),
                 dir: idir,
@@ -343,11 +447,11 @@ pub fn init_renewing(
         let key =
             KeyPair::generate_for(&rcgen::PKCS_ECDSA_P256_SHA256).map_err(crypto(&key_path))?;
         let hosts = match &r.role {
-            Role::Router { hosts } => hosts.clone(),
+            Role::Router { hosts } | Role::Server { hosts } => hosts.clone(),
             Role::Client => Vec::new(),
         };
         let mut p = CertificateParams::new(hosts).map_err(crypto(&cert_path))?;
-        p.distinguished_name = dn(&r.name);
+        p.distinguished_name = dn(&cn);
         p.is_ca = IsCa::ExplicitNoCa;
         p.key_usages = vec![KeyUsagePurpose::DigitalSignature];
         p.extended_key_usages = match r.role {
@@ -356,6 +460,7 @@ pub fn init_renewing(
                 ExtendedKeyUsagePurpose::ClientAuth,
             ],
             Role::Client => vec![ExtendedKeyUsagePurpose::ClientAuth],
+            Role::Server { .. } => vec![ExtendedKeyUsagePurpose::ServerAuth],
         };
         p.use_authority_key_identifier_extension = true;
         (p.not_before, p.not_after) = window(validity.cert_days);
@@ -372,6 +477,55 @@ pub fn init_renewing(
         ca: ca_path,
         ca_new,
         issued,
+    })
+}
+
+/// What [`revoke`] did.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Revoked {
+    /// The identity.
+    pub name: String,
+    /// Its generation now (the revoked certificate had the one before).
+    pub generation: u32,
+    /// The common name the router admits from now on (no certificate has it until the next
+    /// `certs init`).
+    pub common_name: String,
+}
+
+/// Revokes `name`'s certificate in the folder `dir`: raises its generation (so the router's
+/// regenerated access control no longer knows the old common name) and removes its
+/// certificate and key from the folder, so that they are not copied out again; the next
+/// [`init`] issues a certificate of the new generation. `name` must have a certificate here
+/// or a generation already (a typo is refused, not recorded).
+pub fn revoke(dir: &Path, name: &str) -> Result<Revoked, CertError> {
+    if !valid_name(name) || name == CA_KEY_DIR {
+        return Err(CertError::BadName(name.to_string()));
+    }
+    let idir = dir.join(name);
+    let mut gens = Generations::load(dir)?;
+    if !idir.join(CERT_FILE).is_file() && gens.of(name) == 0 {
+        return Err(CertError::Io {
+            path: idir.join(CERT_FILE),
+            source: std::io::Error::new(
+                std::io::ErrorKind::NotFound,
+                format!("{name} has no certificate in this folder to revoke"),
+            ),
+        });
+    }
+    let generation = gens.raise(name);
+    gens.save(dir)?;
+    for f in [CERT_FILE, KEY_FILE] {
+        let p = idir.join(f);
+        match std::fs::remove_file(&p) {
+            Ok(()) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => return Err(CertError::Io { path: p, source: e }),
+        }
+    }
+    Ok(Revoked {
+        name: name.to_string(),
+        generation,
+        common_name: gens.common_name(name),
     })
 }
 
@@ -451,9 +605,31 @@ mod tests {
             e.to_string().contains("not signed by this folder's CA"),
             "{e}"
         );
-        // Renewing it issues a new one from this CA.
+        // Renewing it issues a new one from this CA, of the next generation.
         init_renewing(&dir, &more, Validity::default(), &["drone-1".into()]).expect("renew");
         init(&dir, &more, Validity::default()).expect("consistent again");
+        assert_eq!(
+            common_name(&dir.join("drone-1").join(CERT_FILE)).expect("cn"),
+            "drone-1.g1"
+        );
+        // Revoking drone-2: its files go, its generation rises; init issues generation 2's.
+        let old2 = dir.join("drone-2").join(CERT_FILE);
+        let kept = tmp.path().join("drone-2-old.pem");
+        std::fs::copy(&old2, &kept).expect("keep a copy, as a stolen drone would");
+        let r = revoke(&dir, "drone-2").expect("revoke");
+        assert_eq!((r.generation, r.common_name.as_str()), (1, "drone-2.g1"));
+        assert!(!old2.exists() && !dir.join("drone-2").join(KEY_FILE).exists());
+        assert_eq!(Generations::load(&dir).expect("gens").of("drone-2"), 1);
+        init(&dir, &more, Validity::default()).expect("reissue");
+        assert_eq!(common_name(&old2).expect("cn"), "drone-2.g1");
+        // The old certificate, put back, is refused as of a revoked generation.
+        std::fs::copy(&kept, &old2).expect("put back");
+        let e = init(&dir, &more, Validity::default()).expect_err("old generation");
+        assert!(e.to_string().contains("revoked generation"), "{e}");
+        assert!(matches!(revoke(&dir, "nobody"), Err(CertError::Io { .. })));
+        // A corrupt table is an error, not a reset.
+        std::fs::write(dir.join(GENERATIONS_FILE), "{not json").expect("corrupt");
+        assert!(Generations::load(&dir).is_err());
         assert!(matches!(
             init(&dir, &[Request::client("Drone 1")], Validity::default()),
             Err(CertError::BadName(_))

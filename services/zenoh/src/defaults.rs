@@ -36,3 +36,18 @@ pub const CERT_BACKDATE: Duration = Duration::from_secs(3600);
 /// is 64 KiB by default, a telemetry sample under 1 KiB; a peer cannot make the router
 /// reassemble more than this.
 pub const ROUTER_MAX_MESSAGE_BYTES: u64 = 16 * 1024 * 1024;
+
+/// How often a running `skylane router` looks at its configuration file: when the file's
+/// text changed (`skylane certs init`, `certs revoke` regenerate it) and still makes a valid
+/// configuration, the router closes and opens again with it; a file that does not parse is
+/// logged and the running configuration kept.
+pub const ROUTER_RELOAD_CHECK: Duration = Duration::from_secs(1);
+/// A reloading router retries opening its listeners (the old ones are being released) for
+/// up to this.
+pub const ROUTER_REOPEN_WITHIN: Duration = Duration::from_secs(5);
+/// A certificate revoked (`skylane certs revoke ID`, `certs init --renew ID`) is refused by a
+/// running `skylane router` within this of the command: one [`ROUTER_RELOAD_CHECK`], the
+/// reopening ([`ROUTER_REOPEN_WITHIN`] at most) and the revoked session's messages being
+/// dropped from then on (its link is cut by the reload; reconnecting, it is admitted to
+/// nothing). `zenohd` does not reload its file: restart it (deploy/systemd's path unit).
+pub const REVOCATION_WITHIN: Duration = Duration::from_secs(10);

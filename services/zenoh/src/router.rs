@@ -121,6 +121,58 @@ impl Router {
     }
 }
 
+/// Runs the router of `settings` until `shutdown`, reloading it when its configuration file
+/// changes: every [`ROUTER_RELOAD_CHECK`](crate::defaults::ROUTER_RELOAD_CHECK) the file is
+/// read; new text that builds a valid configuration closes the router and opens it again
+/// with it (how a revoked certificate's access ends: [`crate::certs::revoke`]); text that
+/// does not is logged and the running router kept. `on_start` hears each start.
+pub async fn run_reloading(
+    settings: &ZenohSettings,
+    shutdown: impl std::future::Future<Output = ()>,
+    mut on_start: impl FnMut(&Router),
+) -> Result<(), RouterError> {
+    use crate::defaults::{ROUTER_RELOAD_CHECK, ROUTER_REOPEN_WITHIN};
+    let read = |p: &Option<PathBuf>| p.as_ref().and_then(|p| std::fs::read(p).ok());
+    let mut loaded = read(&settings.file);
+    let mut router = Router::start(settings).await?;
+    on_start(&router);
+    tokio::pin!(shutdown);
+    let mut tick = tokio::time::interval(ROUTER_RELOAD_CHECK);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        tokio::select! {
+            () = &mut shutdown => break,
+            _ = tick.tick() => {}
+        }
+        let now = read(&settings.file);
+        if now.is_none() || now == loaded {
+            continue;
+        }
+        loaded = now;
+        if let Err(e) = settings.build() {
+            tracing::error!(
+                "router configuration changed but is not valid; keeping the running one: {e}"
+            );
+            continue;
+        }
+        tracing::info!("router configuration changed: reloading");
+        router.close().await?;
+        let deadline = tokio::time::Instant::now() + ROUTER_REOPEN_WITHIN;
+        router = loop {
+            match Router::start(settings).await {
+                Ok(r) => break r,
+                Err(e) if tokio::time::Instant::now() < deadline => {
+                    tracing::debug!("router reopening: {e}");
+                    tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+                }
+                Err(e) => return Err(e),
+            }
+        };
+        on_start(&router);
+    }
+    router.close().await
+}
+
 fn collect(v: &serde_json::Value, out: &mut Vec<String>) {
     match v {
         serde_json::Value::String(s) => out.push(s.clone()),
