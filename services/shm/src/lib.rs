@@ -18,6 +18,12 @@
 //!
 //! [`open_node`] removes the shared memory of dead nodes (killed processes) before it
 //! opens anything, so a restart after `kill -9` works.
+//!
+//! Each channel admits **one publisher** ([`MAX_PUBLISHERS`]): frames come from the
+//! controller alone, commands from the inference alone. A second process that tries to
+//! publish — a stale controller or inference still alive, or anything else on the drone —
+//! is refused with [`ShmError::PublisherTaken`], naming the channel, instead of mixing its
+//! frames or commands into the flight.
 
 mod types;
 
@@ -74,6 +80,10 @@ impl Default for ChannelConfig {
 pub const DEFAULT_FRAME_BUFFER: usize = 2;
 /// Default subscriber buffer of the commands service.
 pub const DEFAULT_COMMAND_BUFFER: usize = 8;
+/// Publishers each channel admits: one (the controller publishes frames, the inference
+/// publishes commands). A dead publisher's port is removed by [`open_node`]'s clean-up of
+/// dead nodes, so a restarted process gets the channel back; a live second one is refused.
+pub const MAX_PUBLISHERS: usize = 1;
 /// Longest single kernel wait; between waits the process checks for SIGINT/SIGTERM. It is
 /// not a poll period for data: data wakes the waiter at once.
 pub const SIGNAL_CHECK_PERIOD: Duration = Duration::from_millis(250);
@@ -105,9 +115,34 @@ pub enum ShmError {
         /// The maximum.
         max: usize,
     },
+    /// The channel already has its one publisher: another live process publishes on it.
+    #[error("the iceoryx2 channel {service:?} already has its publisher ({who}); a second one is refused: stop the other process (a stale {who} still running?) and start this one again")]
+    PublisherTaken {
+        /// The channel's service name.
+        service: String,
+        /// Whose the channel is (`the controller`, `the inference`).
+        who: &'static str,
+    },
     /// SIGINT or SIGTERM was received while waiting.
     #[error("termination requested")]
     Terminated,
+}
+
+/// Maps a publisher creation error: the channel taken is [`ShmError::PublisherTaken`].
+fn publisher_err<'a>(
+    op: &'static str,
+    service: &'a str,
+    who: &'static str,
+) -> impl FnOnce(iceoryx2::port::publisher::PublisherCreateError) -> ShmError + 'a {
+    move |e| match e {
+        iceoryx2::port::publisher::PublisherCreateError::ExceedsMaxSupportedPublishers => {
+            ShmError::PublisherTaken {
+                service: service.to_string(),
+                who,
+            }
+        }
+        e => ipc_err(op)(&e),
+    }
 }
 
 fn ipc_err(op: &'static str) -> impl FnOnce(&dyn std::fmt::Debug) -> ShmError {
@@ -232,7 +267,7 @@ fn frame_service(
             .subscriber_max_buffer_size(cfg.frame_buffer)
             .subscriber_max_borrowed_samples(2)
             .history_size(0)
-            .max_publishers(2)
+            .max_publishers(MAX_PUBLISHERS)
             .max_subscribers(4)
             .open_or_create()
     )
@@ -250,7 +285,7 @@ fn command_service(
             .enable_safe_overflow(true)
             .subscriber_max_buffer_size(cfg.command_buffer)
             .history_size(0)
-            .max_publishers(4)
+            .max_publishers(MAX_PUBLISHERS)
             .max_subscribers(4)
             .open_or_create()
     )
@@ -276,14 +311,17 @@ impl FrameSender {
     pub fn open(node: &Node<Ipc>, service: &str, cfg: &ChannelConfig) -> Result<Self, ShmError> {
         let name = service_name(service)?;
         let svc = frame_service(node, &name, cfg)?;
-        let publisher = ipc!(
-            "frames publisher creation",
-            svc.publisher_builder()
-                .initial_max_slice_len(cfg.max_frame_bytes)
-                .allocation_strategy(AllocationStrategy::Static)
-                .max_loaned_samples(2)
-                .create()
-        )?;
+        let publisher = svc
+            .publisher_builder()
+            .initial_max_slice_len(cfg.max_frame_bytes)
+            .allocation_strategy(AllocationStrategy::Static)
+            .max_loaned_samples(2)
+            .create()
+            .map_err(publisher_err(
+                "frames publisher creation",
+                service,
+                "the controller",
+            ))?;
         let notifier = ipc!(
             "frames notifier creation",
             event_service(node, &name)?.notifier_builder().create()
@@ -442,10 +480,11 @@ impl CommandSender {
     pub fn open(node: &Node<Ipc>, service: &str, cfg: &ChannelConfig) -> Result<Self, ShmError> {
         let name = service_name(service)?;
         let svc = command_service(node, &name, cfg)?;
-        let publisher = ipc!(
+        let publisher = svc.publisher_builder().create().map_err(publisher_err(
             "commands publisher creation",
-            svc.publisher_builder().create()
-        )?;
+            service,
+            "the inference",
+        ))?;
         let notifier = ipc!(
             "commands notifier creation",
             event_service(node, &name)?.notifier_builder().create()
@@ -642,5 +681,47 @@ mod tests {
             .expect("wait")
             .expect("cmd");
         assert_eq!(got.to_command().expect("decode"), cmd);
+    }
+
+    #[test]
+    fn each_channel_admits_one_publisher_and_a_second_is_refused_clearly() {
+        let id = unique("shmone");
+        let cfg = ChannelConfig {
+            max_frame_bytes: 12,
+            ..ChannelConfig::default()
+        };
+        // Two nodes: what two processes of one drone would hold.
+        let (controller, _) = open_node("shm-one-a").expect("node a");
+        let (stale, _) = open_node("shm-one-b").expect("node b");
+        let _frames = FrameSender::for_drone(&controller, &id, &cfg).expect("first frames");
+        let e = FrameSender::for_drone(&stale, &id, &cfg).expect_err("second frames publisher");
+        assert!(
+            matches!(
+                &e,
+                ShmError::PublisherTaken {
+                    who: "the controller",
+                    ..
+                }
+            ),
+            "{e}"
+        );
+        assert!(e.to_string().contains(&keys::frames_service(&id)), "{e}");
+        let _cmds = CommandSender::for_drone(&controller, &id, &cfg).expect("first commands");
+        let e = CommandSender::for_drone(&stale, &id, &cfg).expect_err("second commands");
+        assert!(
+            matches!(
+                &e,
+                ShmError::PublisherTaken {
+                    who: "the inference",
+                    ..
+                }
+            ),
+            "{e}"
+        );
+        // Subscribers are not limited to one.
+        let _rx = FrameReceiver::for_drone(&stale, &id, &cfg).expect("subscriber");
+        // Once the first publisher is gone, the channel takes a new one.
+        drop(_frames);
+        let _again = FrameSender::for_drone(&stale, &id, &cfg).expect("publisher again");
     }
 }
