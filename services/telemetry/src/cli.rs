@@ -9,7 +9,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use skylane_telemetry::service::{self, LiveConfig, TelemetryConfig, DEFAULT_SNAPSHOT_INTERVAL};
 use skylane_telemetry::simulate::{self, SimSpec};
-use skylane_telemetry::{defaults, http::HttpConfig, live::AlertSettings};
+use skylane_telemetry::{defaults, foxfeed::FeedConfig, http::HttpConfig, live::AlertSettings};
 use skylane_zenoh::defaults::TELEMETRY_ID;
 use skylane_zenoh::ZenohArgs;
 use std::path::PathBuf;
@@ -49,9 +49,28 @@ pub enum Cmd {
         /// --http is not a loopback address).
         #[arg(long)]
         http_token_file: Option<PathBuf>,
+        /// Serve the dashboard over HTTPS with DIR/cert.pem and DIR/key.pem (e.g. the
+        /// `skylane-dashboard` folder `skylane certs init` issues from the fleet's CA).
+        #[arg(long, value_name = "DIR")]
+        http_tls: Option<PathBuf>,
+        /// A dashboard session (what the token exchanges for) lasts this long, seconds.
+        #[arg(long, default_value_t = defaults::HTTP_SESSION_TTL.as_secs())]
+        http_session_s: u64,
         /// Serve the Foxglove WebSocket feed on ADDR (port 0: any free port), or `off`.
+        /// Another address than loopback needs --foxglove-token-file.
         #[arg(long, default_value = defaults::FOXGLOVE_ADDR)]
         foxglove: String,
+        /// A file holding the token every Foxglove client must present
+        /// (`ws://HOST:PORT/?token=TOKEN` or `Authorization: Bearer TOKEN`).
+        #[arg(long)]
+        foxglove_token_file: Option<PathBuf>,
+        /// Another origin whose pages may open the Foxglove feed (repeatable; Foxglove's
+        /// own app origins and native clients, which send none, always may).
+        #[arg(long = "foxglove-origin", value_name = "ORIGIN")]
+        foxglove_origins: Vec<String>,
+        /// Most Foxglove clients at once.
+        #[arg(long, default_value_t = defaults::FOXGLOVE_MAX_CLIENTS)]
+        foxglove_max_clients: usize,
         /// Alert when a drone is farther than this from its route, metres.
         #[arg(long, default_value_t = defaults::ALERT_CROSS_TRACK_M)]
         alert_cross_track_m: f64,
@@ -143,16 +162,35 @@ async fn run_async(cli: Cli) -> anyhow::Result<()> {
             snapshot_ms,
             http,
             http_token_file,
+            http_tls,
+            http_session_s,
             foxglove,
+            foxglove_token_file,
+            foxglove_origins,
+            foxglove_max_clients,
             alert_cross_track_m,
             alert_gap_s,
             net,
         } => {
             let live = LiveConfig {
                 http: address("http", &http)?
-                    .map(|a| HttpConfig::new(a, http_token_file.as_deref()))
+                    .map(|a| {
+                        HttpConfig::new(a, http_token_file.as_deref()).map(|c| {
+                            c.with_tls(http_tls.clone())
+                                .with_session_ttl(std::time::Duration::from_secs(http_session_s))
+                        })
+                    })
                     .transpose()?,
-                foxglove: address("foxglove", &foxglove)?,
+                foxglove: address("foxglove", &foxglove)?
+                    .map(|a| {
+                        FeedConfig::new(
+                            a,
+                            foxglove_token_file.as_deref(),
+                            &foxglove_origins,
+                            foxglove_max_clients,
+                        )
+                    })
+                    .transpose()?,
                 alerts: AlertSettings {
                     cross_track_m: positive("alert-cross-track-m", alert_cross_track_m)?,
                     gap_s: positive("alert-gap-s", alert_gap_s)?,

@@ -87,3 +87,45 @@ pub const FOXGLOVE_BACKLOG: usize = 4_096;
 /// A flight counts toward a model version's live figures (the rollout gate's) when the
 /// model it ended on flew it from within this share of its samples.
 pub const VERSION_TAKEOVER_SHARE: f64 = 0.1;
+
+// Who may open the live view (issue 30): the Foxglove feed's door and the dashboard's
+// sessions and connections.
+
+/// Most Foxglove clients served at once; one more is answered 503 before the upgrade. An
+/// operator opens a few panels' worth of connections; each client costs a copy of every
+/// message it subscribes to (up to [`FOXGLOVE_BACKLOG`] queued).
+pub const FOXGLOVE_MAX_CLIENTS: usize = 8;
+/// Connections to the Foxglove feed still sending their upgrade request; more are closed at
+/// once (a slow or idle opener cannot hold the door).
+pub const FOXGLOVE_MAX_PENDING: usize = 32;
+/// A Foxglove client must have sent its whole upgrade request within this; it is closed
+/// otherwise.
+pub const FOXGLOVE_HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(5);
+/// Longest upgrade request (request line and headers) the feed reads, bytes; a browser's is
+/// under 2 KiB.
+pub const FOXGLOVE_MAX_REQUEST_HEAD: usize = 8 * 1024;
+/// The origins whose pages may open the Foxglove feed besides native clients (which send no
+/// `Origin`): Foxglove's web app (`https://app.foxglove.dev`, the address the `foxglove`
+/// SDK's own app links open) and its former address (`https://studio.foxglove.dev`). Any
+/// other page's WebSocket — the browser always names the page's origin in the upgrade — is
+/// refused with 403. Add more with `--foxglove-origin`.
+pub const FOXGLOVE_ORIGINS: &[&str] = &["https://app.foxglove.dev", "https://studio.foxglove.dev"];
+
+/// How long a dashboard session lasts: the token, presented once, exchanges for a random
+/// session id in a cookie that expires after this (an operator's shift); then the token is
+/// asked for again.
+pub const HTTP_SESSION_TTL: Duration = Duration::from_secs(12 * 3600);
+/// Dashboard sessions kept at once; past it the oldest is forgotten (its page asks for the
+/// token again). Bounds what repeated logins can make the service hold.
+pub const HTTP_MAX_SESSIONS: usize = 1024;
+/// Random bytes of a session id (hex in the cookie): 256 bits, never guessed.
+pub const HTTP_SESSION_ID_BYTES: usize = 32;
+/// Most dashboard connections open at once (pages' event streams, their assets, API
+/// clients); one more is closed at once. Above [`MAX_EVENT_CLIENTS`] so that pages at their
+/// limit still load their assets.
+pub const HTTP_MAX_CONNECTIONS: usize = 128;
+/// A dashboard connection must have sent a request's headers within this (from its opening,
+/// or from the end of its previous request); a slow sender is closed.
+pub const HTTP_HEADER_TIMEOUT: Duration = Duration::from_secs(10);
+/// A TLS handshake of the dashboard (`--http-tls`) must end within this.
+pub const HTTP_TLS_HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(10);

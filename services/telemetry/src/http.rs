@@ -13,10 +13,21 @@
 //!
 //! Read-only: every route answers GET (and HEAD) only; anything else is 405, unknown paths
 //! 404, malformed ids 400. Bound to loopback by default; bound elsewhere it refuses to start
-//! without a token (`--http-token-file`), and with a token every request must carry it — as
-//! `Authorization: Bearer TOKEN`, the `skylane_token` cookie, or `?token=TOKEN` (which sets
-//! the cookie and redirects to the same path without it). Without a token, requests must
-//! name a loopback host (no DNS rebinding from a web page elsewhere).
+//! without a token (`--http-token-file`). With a token every request must carry it as
+//! `Authorization: Bearer TOKEN` (scripts), or belong to a **session**: the page opened
+//! once as `?token=TOKEN` gets a random session id ([`defaults::HTTP_SESSION_ID_BYTES`])
+//! in the `skylane_session` cookie (`HttpOnly; SameSite=Strict`, `Secure` under TLS,
+//! expiring after [`defaults::HTTP_SESSION_TTL`] or `--http-session-s`) and is redirected
+//! to the same path without the token. The cookie is never the token: a copied cookie is
+//! worth one session until it expires, and the token stays out of the browser's storage.
+//! Without a token, requests must name a loopback host (no DNS rebinding from a web page
+//! elsewhere).
+//!
+//! The server is axum's router on hyper connections this module accepts itself, so that it
+//! can bound them: at most [`defaults::HTTP_MAX_CONNECTIONS`] open (one more is closed at
+//! once), request headers within [`defaults::HTTP_HEADER_TIMEOUT`], and optionally TLS
+//! (`--http-tls DIR`: `DIR/cert.pem` and `DIR/key.pem`, e.g. the `skylane-dashboard`
+//! identity `skylane certs init` issues from the fleet's CA).
 
 use crate::defaults;
 use crate::live::LiveModel;
@@ -29,6 +40,7 @@ use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use axum::Router;
+use std::collections::HashMap;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -36,8 +48,8 @@ use std::sync::{Arc, Mutex, RwLock};
 use subtle::ConstantTimeEq;
 use tokio::sync::broadcast;
 
-/// Name of the cookie that carries the token.
-pub const TOKEN_COOKIE: &str = "skylane_token";
+/// Name of the cookie that carries a dashboard session's id (never the token).
+pub const SESSION_COOKIE: &str = "skylane_session";
 /// Longest drone or flight id in a URL.
 pub const MAX_ID_LEN: usize = 128;
 
@@ -61,6 +73,14 @@ pub enum HttpError {
         /// What is wrong.
         message: String,
     },
+    /// The TLS certificate or key of `--http-tls` could not be used.
+    #[error("--http-tls {path}: {message}")]
+    Tls {
+        /// The file or folder.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
     /// The address could not be bound.
     #[error("dashboard: cannot listen on {addr}: {source} (choose another with --http ADDR, or --http off)")]
     Bind {
@@ -78,6 +98,10 @@ pub struct HttpConfig {
     pub addr: SocketAddr,
     /// The token every request must carry, if any.
     pub token: Option<String>,
+    /// A folder with `cert.pem` (the chain) and `key.pem`: serve HTTPS.
+    pub tls: Option<PathBuf>,
+    /// How long a session lasts.
+    pub session_ttl: std::time::Duration,
 }
 
 impl HttpConfig {
@@ -92,7 +116,130 @@ impl HttpConfig {
         if token.is_none() && !addr.ip().is_loopback() {
             return Err(HttpError::TokenRequired(addr));
         }
-        Ok(Self { addr, token })
+        Ok(Self {
+            addr,
+            token,
+            tls: None,
+            session_ttl: defaults::HTTP_SESSION_TTL,
+        })
+    }
+
+    /// Serves HTTPS with the certificate and key in `dir` (checked when the server binds).
+    pub fn with_tls(mut self, dir: Option<PathBuf>) -> Self {
+        self.tls = dir;
+        self
+    }
+
+    /// Sessions last `ttl` (at least one second).
+    pub fn with_session_ttl(mut self, ttl: std::time::Duration) -> Self {
+        self.session_ttl = ttl.max(std::time::Duration::from_secs(1));
+        self
+    }
+}
+
+/// The TLS crypto provider of the live view's doors: *ring*, the one Zenoh's TLS links
+/// already build (the workspace builds no aws-lc-rs). rustls 0.23.48 deprecates it only
+/// because it offers no post-quantum key exchange; the dashboard's HTTPS and the Foxglove
+/// feed's loopback link do not need one.
+pub(crate) fn crypto_provider() -> std::sync::Arc<rustls::crypto::CryptoProvider> {
+    #[allow(deprecated)]
+    std::sync::Arc::new(rustls::crypto::ring::default_provider())
+}
+
+/// The TLS acceptor of `dir` (`cert.pem`, `key.pem`; the key's permissions checked as every
+/// skylane process checks its keys).
+pub fn tls_acceptor(dir: &Path) -> Result<tokio_rustls::TlsAcceptor, HttpError> {
+    use rustls::pki_types::pem::PemObject;
+    use rustls::pki_types::{CertificateDer, PrivateKeyDer};
+    let cert_path = dir.join(skylane_zenoh::certs::CERT_FILE);
+    let key_path = dir.join(skylane_zenoh::certs::KEY_FILE);
+    let bad = |path: &Path, message: String| HttpError::Tls {
+        path: path.to_path_buf(),
+        message,
+    };
+    skylane_zenoh::check_private_key(&key_path).map_err(|e| bad(&key_path, e.to_string()))?;
+    let certs: Vec<CertificateDer<'static>> = CertificateDer::pem_file_iter(&cert_path)
+        .map_err(|e| bad(&cert_path, e.to_string()))?
+        .collect::<Result<_, _>>()
+        .map_err(|e| bad(&cert_path, e.to_string()))?;
+    if certs.is_empty() {
+        return Err(bad(&cert_path, "no certificate in it".into()));
+    }
+    let key = PrivateKeyDer::from_pem_file(&key_path).map_err(|e| bad(&key_path, e.to_string()))?;
+    let mut cfg = rustls::ServerConfig::builder_with_provider(crypto_provider())
+        .with_safe_default_protocol_versions()
+        .map_err(|e| bad(dir, e.to_string()))?
+        .with_no_client_auth()
+        .with_single_cert(certs, key)
+        .map_err(|e| bad(dir, e.to_string()))?;
+    cfg.alpn_protocols = vec![b"http/1.1".to_vec()];
+    Ok(tokio_rustls::TlsAcceptor::from(std::sync::Arc::new(cfg)))
+}
+
+/// The dashboard's sessions: random ids, each with its expiry.
+#[derive(Debug)]
+pub struct Sessions {
+    ttl: std::time::Duration,
+    live: Mutex<HashMap<String, std::time::Instant>>,
+}
+
+impl Sessions {
+    /// No sessions; each new one lasts `ttl`.
+    pub fn new(ttl: std::time::Duration) -> Self {
+        Self {
+            ttl,
+            live: Mutex::new(HashMap::new()),
+        }
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, HashMap<String, std::time::Instant>> {
+        self.live.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// A new session's id (hex of [`defaults::HTTP_SESSION_ID_BYTES`] random bytes from
+    /// the operating system's generator, through `rand`'s thread generator). Past
+    /// [`defaults::HTTP_MAX_SESSIONS`] the expired ones go first, then the oldest.
+    pub fn open(&self) -> String {
+        use rand::RngCore;
+        let mut b = [0u8; defaults::HTTP_SESSION_ID_BYTES];
+        rand::rng().fill_bytes(&mut b);
+        let id: String = b.iter().map(|x| format!("{x:02x}")).collect();
+        let now = std::time::Instant::now();
+        let mut g = self.lock();
+        if g.len() >= defaults::HTTP_MAX_SESSIONS {
+            g.retain(|_, exp| *exp > now);
+        }
+        while g.len() >= defaults::HTTP_MAX_SESSIONS {
+            let Some(oldest) = g.iter().min_by_key(|(_, e)| **e).map(|(k, _)| k.clone()) else {
+                break;
+            };
+            g.remove(&oldest);
+        }
+        g.insert(id.clone(), now + self.ttl);
+        id
+    }
+
+    /// Whether `id` is a session that has not expired (an expired one is forgotten).
+    pub fn valid(&self, id: &str) -> bool {
+        let now = std::time::Instant::now();
+        let mut g = self.lock();
+        match g.get(id) {
+            Some(exp) if *exp > now => true,
+            Some(_) => {
+                g.remove(id);
+                false
+            }
+            None => false,
+        }
+    }
+
+    /// The `Set-Cookie` value of session `id` (`Secure` when served over TLS).
+    pub fn cookie(&self, id: &str, secure: bool) -> String {
+        format!(
+            "{SESSION_COOKIE}={id}; HttpOnly; SameSite=Strict; Path=/; Max-Age={}{}",
+            self.ttl.as_secs(),
+            if secure { "; Secure" } else { "" }
+        )
     }
 }
 
@@ -146,6 +293,8 @@ struct AppState {
 #[derive(Clone)]
 struct Guard {
     token: Option<Arc<str>>,
+    sessions: Arc<Sessions>,
+    secure: bool,
 }
 
 /// The dashboard, listening.
@@ -153,6 +302,7 @@ pub struct HttpServer {
     listener: tokio::net::TcpListener,
     addr: SocketAddr,
     router: Router,
+    tls: Option<tokio_rustls::TlsAcceptor>,
 }
 
 impl std::fmt::Debug for HttpServer {
@@ -166,6 +316,7 @@ impl std::fmt::Debug for HttpServer {
 impl HttpServer {
     /// Binds the dashboard's address.
     pub async fn bind(cfg: &HttpConfig, dash: Dashboard) -> Result<Self, HttpError> {
+        let tls = cfg.tls.as_deref().map(tls_acceptor).transpose()?;
         let listener = tokio::net::TcpListener::bind(cfg.addr)
             .await
             .map_err(|source| HttpError::Bind {
@@ -183,8 +334,11 @@ impl HttpServer {
                 dash,
                 Guard {
                     token: cfg.token.as_deref().map(Arc::from),
+                    sessions: Arc::new(Sessions::new(cfg.session_ttl)),
+                    secure: tls.is_some(),
                 },
             ),
+            tls,
         })
     }
 
@@ -193,19 +347,80 @@ impl HttpServer {
         self.addr
     }
 
-    /// `http://HOST:PORT/`.
+    /// `http://HOST:PORT/` (`https://` under TLS).
     pub fn url(&self) -> String {
-        format!("http://{}/", self.addr)
+        let scheme = if self.tls.is_some() { "https" } else { "http" };
+        format!("{scheme}://{}/", self.addr)
     }
 
-    /// Serves until `shutdown` resolves.
+    /// Serves until `shutdown` resolves (then the open connections are closed): at most
+    /// [`defaults::HTTP_MAX_CONNECTIONS`] connections, each sending its request headers
+    /// within [`defaults::HTTP_HEADER_TIMEOUT`].
     pub async fn serve(
         self,
         shutdown: impl std::future::Future<Output = ()> + Send + 'static,
     ) -> std::io::Result<()> {
-        axum::serve(self.listener, self.router)
-            .with_graceful_shutdown(shutdown)
-            .await
+        let Self {
+            listener,
+            router,
+            tls,
+            ..
+        } = self;
+        let slots = Arc::new(tokio::sync::Semaphore::new(defaults::HTTP_MAX_CONNECTIONS));
+        let mut conns = tokio::task::JoinSet::new();
+        tokio::pin!(shutdown);
+        loop {
+            let (stream, peer) = tokio::select! {
+                () = &mut shutdown => break,
+                a = listener.accept() => match a {
+                    Ok(x) => x,
+                    Err(e) => {
+                        // Out of file descriptors and the like: wait rather than spin.
+                        tracing::warn!("dashboard: accept: {e}");
+                        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+                        continue;
+                    }
+                },
+            };
+            while conns.try_join_next().is_some() {}
+            let Ok(slot) = slots.clone().try_acquire_owned() else {
+                tracing::debug!(%peer, "dashboard: connection cap reached; closing");
+                drop(stream);
+                continue;
+            };
+            let svc = hyper_util::service::TowerToHyperService::new(router.clone());
+            let tls = tls.clone();
+            conns.spawn(async move {
+                let _slot = slot;
+                let mut http = hyper::server::conn::http1::Builder::new();
+                http.timer(hyper_util::rt::TokioTimer::new())
+                    .header_read_timeout(defaults::HTTP_HEADER_TIMEOUT);
+                let done = match tls {
+                    None => {
+                        http.serve_connection(hyper_util::rt::TokioIo::new(stream), svc)
+                            .await
+                    }
+                    Some(acc) => {
+                        let Ok(Ok(s)) = tokio::time::timeout(
+                            defaults::HTTP_TLS_HANDSHAKE_TIMEOUT,
+                            acc.accept(stream),
+                        )
+                        .await
+                        else {
+                            tracing::debug!(%peer, "dashboard: TLS handshake failed");
+                            return;
+                        };
+                        http.serve_connection(hyper_util::rt::TokioIo::new(s), svc)
+                            .await
+                    }
+                };
+                if let Err(e) = done {
+                    tracing::debug!(%peer, "dashboard connection: {e}");
+                }
+            });
+        }
+        conns.shutdown().await;
+        Ok(())
     }
 }
 
@@ -304,32 +519,56 @@ pub fn loopback_host(host: &str) -> bool {
             .is_ok_and(|ip| ip.is_loopback())
 }
 
-/// The token a request carries: Authorization header, cookie, or `token` query parameter
-/// (the last says so: the page's URL had it).
-fn presented_token(headers: &HeaderMap, query: Option<&str>) -> (Option<String>, bool) {
+/// What a request presents: the token (Authorization header, or the `token` query
+/// parameter: the page's URL had it) or a session id (the cookie).
+#[derive(Debug, Clone, PartialEq, Eq)]
+enum Presented {
+    /// `Authorization: Bearer TOKEN`.
+    Bearer(String),
+    /// `?token=TOKEN`.
+    Query(String),
+    /// The session cookie.
+    Session(String),
+    /// Nothing.
+    Nothing,
+}
+
+fn presented(headers: &HeaderMap, query: Option<&str>) -> Presented {
     if let Some(t) = headers
         .get(header::AUTHORIZATION)
         .and_then(|v| v.to_str().ok())
         .and_then(|v| v.strip_prefix("Bearer "))
     {
-        return (Some(t.trim().to_string()), false);
+        return Presented::Bearer(t.trim().to_string());
     }
     if let Some(q) = query {
         for pair in q.split('&') {
             if let Some(v) = pair.strip_prefix("token=") {
-                return (Some(v.to_string()), true);
+                return Presented::Query(v.to_string());
             }
         }
     }
     for c in headers.get_all(header::COOKIE) {
         let Ok(c) = c.to_str() else { continue };
         for part in c.split(';') {
-            if let Some(v) = part.trim().strip_prefix(&format!("{TOKEN_COOKIE}=")) {
-                return (Some(v.to_string()), false);
+            if let Some(v) = part.trim().strip_prefix(&format!("{SESSION_COOKIE}=")) {
+                return Presented::Session(v.to_string());
             }
         }
     }
-    (None, false)
+    Presented::Nothing
+}
+
+fn unauthorized(body: &'static str) -> Response {
+    (
+        StatusCode::UNAUTHORIZED,
+        [
+            (header::CONTENT_TYPE, "text/plain; charset=utf-8"),
+            (header::WWW_AUTHENTICATE, "Bearer"),
+        ],
+        body,
+    )
+        .into_response()
 }
 
 async fn check(State(g): State<Guard>, req: Request, next: Next) -> Response {
@@ -349,37 +588,34 @@ async fn check(State(g): State<Guard>, req: Request, next: Next) -> Response {
             next.run(req).await
         }
         Some(want) => {
-            let (got, in_query) = presented_token(req.headers(), req.uri().query());
-            let ok = got
-                .as_deref()
-                .is_some_and(|t| bool::from(t.as_bytes().ct_eq(want.as_bytes())));
-            if !ok {
-                let body = if got.is_some() {
-                    "token refused"
-                } else {
-                    "token required: open the dashboard as http://HOST:PORT/?token=TOKEN"
-                };
-                return (
-                    StatusCode::UNAUTHORIZED,
-                    [
-                        (header::CONTENT_TYPE, "text/plain; charset=utf-8"),
-                        (header::WWW_AUTHENTICATE, "Bearer"),
-                    ],
-                    body,
-                )
-                    .into_response();
+            let is_token = |t: &str| bool::from(t.as_bytes().ct_eq(want.as_bytes()));
+            match presented(req.headers(), req.uri().query()) {
+                Presented::Bearer(t) if is_token(&t) => next.run(req).await,
+                Presented::Query(t) if is_token(&t) => {
+                    // A session for this page; the token leaves the address bar, history
+                    // and screenshots, and never enters the browser's cookie jar.
+                    let id = g.sessions.open();
+                    let cookie = g.sessions.cookie(&id, g.secure);
+                    let to = req.uri().path().to_string();
+                    (
+                        StatusCode::SEE_OTHER,
+                        [
+                            (header::SET_COOKIE, cookie),
+                            (header::LOCATION, to),
+                            (header::CACHE_CONTROL, "no-store".to_string()),
+                        ],
+                    )
+                        .into_response()
+                }
+                Presented::Session(id) if g.sessions.valid(&id) => next.run(req).await,
+                Presented::Session(_) => unauthorized(
+                    "session expired: open the dashboard again as /?token=TOKEN (token required)",
+                ),
+                Presented::Bearer(_) | Presented::Query(_) => unauthorized("token refused"),
+                Presented::Nothing => unauthorized(
+                    "token required: open the dashboard as http://HOST:PORT/?token=TOKEN",
+                ),
             }
-            if in_query {
-                // Keep the token out of the address bar, history and screenshots.
-                let cookie = format!("{TOKEN_COOKIE}={want}; HttpOnly; SameSite=Strict; Path=/");
-                let to = req.uri().path().to_string();
-                return (
-                    StatusCode::SEE_OTHER,
-                    [(header::SET_COOKIE, cookie), (header::LOCATION, to)],
-                )
-                    .into_response();
-            }
-            next.run(req).await
         }
     }
 }
@@ -611,19 +847,51 @@ mod tests {
         let mut h = HeaderMap::new();
         h.insert(
             header::COOKIE,
-            HeaderValue::from_static("a=b; skylane_token=xyz"),
+            HeaderValue::from_static("a=b; skylane_session=xyz"),
         );
-        assert_eq!(presented_token(&h, None), (Some("xyz".into()), false));
+        assert_eq!(presented(&h, None), Presented::Session("xyz".into()));
         assert_eq!(
-            presented_token(&h, Some("x=1&token=qq")),
-            (Some("qq".into()), true)
+            presented(&h, Some("x=1&token=qq")),
+            Presented::Query("qq".into())
         );
         h.insert(header::AUTHORIZATION, HeaderValue::from_static("Bearer tt"));
         assert_eq!(
-            presented_token(&h, Some("token=qq")),
-            (Some("tt".into()), false)
+            presented(&h, Some("token=qq")),
+            Presented::Bearer("tt".into())
         );
+        // The old cookie that carried the token itself is no longer read.
+        let mut old = HeaderMap::new();
+        old.insert(
+            header::COOKIE,
+            HeaderValue::from_static("skylane_token=xyz"),
+        );
+        assert_eq!(presented(&old, None), Presented::Nothing);
         assert!(valid_id("drone-1.a_b") && !valid_id("") && !valid_id("a/b") && !valid_id("é"));
         assert!(!valid_id(&"a".repeat(MAX_ID_LEN + 1)));
+    }
+
+    #[test]
+    fn sessions_are_random_bounded_and_expire() {
+        let s = Sessions::new(std::time::Duration::from_millis(150));
+        let a = s.open();
+        let b = s.open();
+        assert_ne!(a, b);
+        assert_eq!(a.len(), 2 * defaults::HTTP_SESSION_ID_BYTES);
+        assert!(s.valid(&a) && s.valid(&b) && !s.valid("0123"));
+        let c = s.cookie(&a, true);
+        assert!(
+            c.contains("HttpOnly") && c.contains("SameSite=Strict") && c.ends_with("; Secure"),
+            "{c}"
+        );
+        assert!(!s.cookie(&a, false).contains("Secure"));
+        std::thread::sleep(std::time::Duration::from_millis(200));
+        assert!(!s.valid(&a), "expired");
+        let s = Sessions::new(std::time::Duration::from_secs(60));
+        let first = s.open();
+        for _ in 0..defaults::HTTP_MAX_SESSIONS {
+            s.open();
+        }
+        assert!(!s.valid(&first), "the oldest goes past the cap");
+        assert_eq!(s.lock().len(), defaults::HTTP_MAX_SESSIONS);
     }
 }

@@ -666,8 +666,8 @@ pub struct TelemetryConfig {
 pub struct LiveConfig {
     /// The dashboard.
     pub http: Option<crate::http::HttpConfig>,
-    /// The Foxglove WebSocket feed's address.
-    pub foxglove: Option<std::net::SocketAddr>,
+    /// The Foxglove WebSocket feed's address and door.
+    pub foxglove: Option<crate::foxfeed::FeedConfig>,
     /// Alert thresholds.
     pub alerts: crate::live::AlertSettings,
 }
@@ -1067,7 +1067,7 @@ impl LiveView {
             dashboard: None,
             foxglove: None,
         };
-        if let Some(a) = cfg.foxglove {
+        if let Some(a) = &cfg.foxglove {
             let feed = FoxgloveFeed::start(a).await?;
             addrs.foxglove = Some(feed.url());
             me.feed = Some(Arc::new(feed));
