@@ -145,3 +145,57 @@ fn zenoh_unreachable_buffers_telemetry_then_delivers_in_order() {
     assert_eq!(s["telemetry_dropped"], 0, "{s}");
     let _ = session.close().wait();
 }
+
+/// A drone's frame channel admits one publisher (issue 30): while its controller flies, a
+/// second, stale controller of the same drone is refused at start with an error naming the
+/// channel, and the first flies on; a second command publisher (a stale inference) is
+/// refused the same way.
+#[test]
+fn a_second_frame_or_command_publisher_of_a_drone_is_refused() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let id = unique_id("one");
+    let route = write_route(dir.path(), "straight", 30.0);
+    let pilot = Pilot::new(&id);
+    let first = controller(&id, &route, &dir.path().join("a.mcap"))
+        .args([
+            "--no-telemetry",
+            "--max-steps",
+            "6",
+            "--command-timeout-ms",
+            "5000",
+        ])
+        .spawn()
+        .expect("controller");
+    let h = pilot
+        .next_frame(Duration::from_secs(30))
+        .expect("first frame");
+    pilot.answer(h.seq, 0.0);
+    // The stale second process.
+    let second = controller(&id, &route, &dir.path().join("b.mcap"))
+        .args(["--no-telemetry", "--max-steps", "6"])
+        .spawn()
+        .expect("second controller");
+    let (st, _, err) = wait_output(second, Duration::from_secs(30));
+    assert!(!st.success(), "a second controller must not start: {err}");
+    assert!(
+        err.contains("already has its publisher")
+            && err.contains(&skylane_core::keys::frames_service(&id)),
+        "{err}"
+    );
+    // A stale inference: a second command publisher.
+    let cfg = skylane_shm::ChannelConfig::default();
+    let (node, _) = skylane_shm::open_node("test-stale-inference").expect("node");
+    let e = skylane_shm::CommandSender::for_drone(&node, &id, &cfg).expect_err("second");
+    assert!(
+        matches!(e, skylane_shm::ShmError::PublisherTaken { .. }),
+        "{e}"
+    );
+    // The first flies its flight.
+    for _ in 1..6 {
+        let h = pilot.next_frame(Duration::from_secs(30)).expect("frame");
+        pilot.answer(h.seq, 0.0);
+    }
+    let (st, out, err) = wait_output(first, Duration::from_secs(60));
+    assert!(st.success(), "{err}");
+    assert_eq!(summary(&out)["steps"], 6);
+}

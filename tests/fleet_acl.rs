@@ -399,3 +399,76 @@ fn the_real_zenohd_enforces_the_same_file() {
     };
     scenario(Some(&z));
 }
+
+/// The router caps thumbnails as it caps telemetry (issue 30): through the shipped config,
+/// a drone's thumbnail over `skylane_core::wire::THUMBNAIL_MAX_BYTES` on its own key is
+/// dropped at the router — the telemetry service's identity, subscribed, never gets it —
+/// while one at the limit and a small one arrive.
+#[test]
+fn the_router_drops_oversized_thumbnails() {
+    use zenoh::Wait;
+    let tmp = tempfile::tempdir().expect("tmp");
+    let t = tmp.path();
+    let router = free_tls_endpoint();
+    let certs = t.join("certs");
+    let fleet = SecureFleet {
+        router: &router,
+        certs: &certs,
+        router_config: &t.join("router-unused.json5"),
+        keys: &t.join("keys"),
+        store: &t.join("store"),
+        state: &t.join("state"),
+        routes: &t.join("routes"),
+        drones: ["drone-1", "drone-2", "drone-3"]
+            .iter()
+            .map(|d| {
+                (
+                    d.to_string(),
+                    "r1".to_string(),
+                    t.join(format!("cache-{d}")),
+                )
+            })
+            .collect(),
+    }
+    .write(&t.join("fleet.toml"));
+    certs_init(&fleet, &[]);
+    let _router = Proc::start(router_command(None, &router, &certs), false);
+    let session = |role: &str, id: &str| {
+        let s = skylane_zenoh::ZenohSettings {
+            file: Some(role_config(role)),
+            connect: vec![router.clone()],
+            tls: Some(skylane_zenoh::TlsIdentity::in_folder(&certs, id)),
+            ..Default::default()
+        };
+        zenoh::open(s.build().expect("config"))
+            .wait()
+            .expect("zenoh")
+    };
+    let ground = session("telemetry", "skylane-telemetry");
+    let got = std::sync::Arc::new(std::sync::Mutex::new(Vec::<usize>::new()));
+    let g = got.clone();
+    let _sub = ground
+        .declare_subscriber(skylane_core::keys::THUMBNAIL_ALL)
+        .callback(move |s| g.lock().expect("lock").push(s.payload().len()))
+        .wait()
+        .expect("subscriber");
+    let drone = session("drone", "drone-1");
+    let key = skylane_core::keys::thumbnail("drone-1");
+    let max = skylane_core::wire::THUMBNAIL_MAX_BYTES;
+    // Wait for the route: small puts until one arrives.
+    let deadline = Instant::now() + WAIT;
+    while got.lock().expect("lock").is_empty() {
+        assert!(Instant::now() < deadline, "no thumbnail through the router");
+        drone.put(&key, vec![1u8; 100]).wait().expect("put");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    got.lock().expect("lock").clear();
+    for len in [max + 1, 4 * max, max, 100] {
+        drone.put(&key, vec![7u8; len]).wait().expect("put");
+        std::thread::sleep(Duration::from_millis(300));
+    }
+    std::thread::sleep(Duration::from_millis(700));
+    assert_eq!(*got.lock().expect("lock"), vec![max, 100]);
+    let _ = drone.close().wait();
+    let _ = ground.close().wait();
+}
