@@ -441,3 +441,20 @@ pub fn bench(a: BenchSimArgs) -> Result<()> {
     }
     Ok(())
 }
+
+/// `skylane sim …`.
+#[derive(Debug, clap::Subcommand)]
+pub enum SimCmd {
+    /// The route's world and the simulator's flight model behind MAVLink (ArduCopter's
+    /// GUIDED rules: HEARTBEAT, SYS_STATUS, LOCAL_POSITION_NED, ATTITUDE,
+    /// GLOBAL_POSITION_INT, COMMAND_ACK; SET_MODE, arming, NAV_TAKEOFF, NAV_LAND,
+    /// SET_POSITION_TARGET_LOCAL_NED), its camera as RTP/UDP with `--rtp`.
+    Vehicle(skylane_vehicle::cli::Args),
+}
+
+/// Runs `skylane sim …`.
+pub fn run_sim(cmd: SimCmd) -> Result<()> {
+    match cmd {
+        SimCmd::Vehicle(a) => skylane_vehicle::cli::run(a),
+    }
+}

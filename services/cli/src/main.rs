@@ -63,6 +63,12 @@ enum Command {
     Collect(cmd_sim::CollectArgs),
     /// Render one simulator frame of a route's world to an image.
     Render(cmd_sim::RenderArgs),
+    /// The simulator as something else: `skylane sim vehicle` (a MAVLink vehicle).
+    Sim {
+        /// What to run.
+        #[command(subcommand)]
+        cmd: cmd_sim::SimCmd,
+    },
     /// Benchmarks (figures and ratios against a baseline of the same run).
     Bench {
         #[command(subcommand)]
@@ -146,6 +152,7 @@ fn main() -> std::process::ExitCode {
         Command::Bench { cmd } => cmd_bench::run(cmd),
         Command::Collect(a) => cmd_sim::run_collect(a),
         Command::Render(a) => cmd_sim::run_render(a),
+        Command::Sim { cmd } => cmd_sim::run_sim(cmd),
         Command::Certs { cmd } => cmd_certs::run(cmd),
         Command::Router(a) => cmd_certs::run_router(a),
         Command::Service { cmd } => match cmd {

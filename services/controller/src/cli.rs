@@ -8,9 +8,10 @@
 
 use anyhow::{Context, Result};
 use clap::{Parser, ValueEnum};
+use skylane_controller::airframe::{AnyCamera, AnyMotion};
 use skylane_controller::{
-    fly, Channels, ClockMode, ControllerConfig, FailsafeConfig, Sinks, TelemetryConfig,
-    TelemetryLink, ThumbnailConfig, Thumbnails,
+    fly_guarded, Channels, ClockMode, ControllerConfig, FailsafeConfig, PlatformGuard, Sinks,
+    TelemetryConfig, TelemetryLink, ThumbnailConfig, Thumbnails,
 };
 use skylane_core::{default_routes_dir, params, Route};
 use skylane_flight::{
@@ -98,6 +99,28 @@ pub struct Args {
     /// service to confirm it has the whole flight (putting again what it lacks).
     #[arg(long, default_value_t = skylane_controller::telemetry::DEFAULT_CLOSE_LINGER.as_secs_f64())]
     telemetry_linger_s: f64,
+    /// Fly an autopilot over MAVLink instead of the simulator: `mavlink:udpin:0.0.0.0:14550`,
+    /// `tcp:HOST:PORT`, `serial:/dev/ttyACM0:921600` (take-off in GUIDED, velocity + yaw
+    /// setpoints, LAND at the end).
+    #[arg(long, value_name = "ENDPOINT")]
+    autopilot: Option<String>,
+    /// MAVLink 2 signing key for the autopilot link, 64 hex digits.
+    #[arg(long, env = "SKYLANE_MAVLINK_KEY", hide_env_values = true)]
+    mavlink_key: Option<String>,
+    /// Take the pose from GLOBAL_POSITION_INT converted from this origin (LAT,LON,ALT of the
+    /// route frame's 0,0,0) instead of LOCAL_POSITION_NED.
+    #[arg(long, value_name = "LAT,LON,ALT")]
+    origin: Option<skylane_autopilot::GeoOrigin>,
+    /// The camera: a GStreamer pipeline ending in an appsink (default: the simulator's).
+    #[arg(long, value_name = "PIPELINE")]
+    camera: Option<String>,
+    /// A camera frame counts only if it arrived this long after the capture began
+    /// (lock-step over a live stream: the frame after the step), milliseconds.
+    #[arg(long, default_value_t = 0)]
+    camera_settle_ms: u64,
+    /// No new camera frame for this long: the camera has stalled (failsafe), milliseconds.
+    #[arg(long, default_value_t = skylane_camera::defaults::STALL_TIMEOUT.as_millis() as u64)]
+    camera_stall_ms: u64,
 }
 
 /// Flies the flight; with telemetry, the link drains its buffer (up to the linger) however
@@ -110,12 +133,77 @@ pub fn run(a: Args) -> Result<()> {
         .flight_id
         .clone()
         .unwrap_or_else(|| format!("{}-{}", a.id, unix_ns() / 1_000_000_000));
-    let world = skylane_sim::World::generate(&route).context("world")?;
-    let mut motion = SimFlight::new(&route, &world, start).context("simulated flight")?;
-    let mut camera = SimCamera::new(&world, a.width, a.height).context("simulated camera")?;
     if !(a.land_after_s.is_finite() && a.land_after_s >= 0.0) {
         anyhow::bail!("--land-after-s must be a non-negative number of seconds");
     }
+    let clock = match a.clock {
+        Clock::LockStep => ClockMode::LockStep,
+        Clock::RealTime => ClockMode::RealTime,
+    };
+    // The simulator's world only where the simulator flies or films.
+    let world = if a.autopilot.is_none() || a.camera.is_none() {
+        Some(skylane_sim::World::generate(&route).context("world")?)
+    } else {
+        None
+    };
+    let mut camera = match (&a.camera, &world) {
+        (Some(p), _) => {
+            let mut cc = skylane_camera::CameraConfig::new(a.width, a.height);
+            cc.settle = Duration::from_millis(a.camera_settle_ms);
+            cc.stall_timeout = Duration::from_millis(a.camera_stall_ms);
+            AnyCamera::Gst(Box::new(
+                skylane_camera::GstCamera::start(p, cc).context("--camera")?,
+            ))
+        }
+        (None, Some(w)) => AnyCamera::Sim(
+            SimCamera::new(w, a.width, a.height).context("simulated camera")?,
+        ),
+        (None, None) => anyhow::bail!("no camera"),
+    };
+    let mut monitor = None;
+    let mut motion = match (&a.autopilot, &world) {
+        (Some(ep), _) => {
+            let endpoint: skylane_autopilot::Endpoint = ep.parse()?;
+            let link_cfg = skylane_autopilot::LinkConfig {
+                signing_key: a
+                    .mavlink_key
+                    .as_deref()
+                    .map(skylane_autopilot::link::parse_signing_key)
+                    .transpose()?,
+            };
+            let link = skylane_autopilot::Link::open(&endpoint, &link_cfg)
+                .with_context(|| format!("--autopilot {ep}"))?;
+            let settings = skylane_autopilot::FlightSettings::for_route(
+                &route,
+                a.origin
+                    .map_or(skylane_autopilot::PoseSource::LocalNed, skylane_autopilot::PoseSource::Global),
+                match clock {
+                    ClockMode::LockStep => skylane_autopilot::Pacing::StopAndGo,
+                    ClockMode::RealTime => skylane_autopilot::Pacing::RealTime,
+                },
+            );
+            tracing::info!(autopilot = %endpoint, "taking off over MAVLink");
+            let flight = skylane_autopilot::MavlinkFlight::take_off(link, settings)
+                .with_context(|| format!("take-off over MAVLink ({endpoint})"))?;
+            monitor = Some(flight.link().monitor());
+            AnyMotion::Mavlink(Box::new(flight))
+        }
+        (None, Some(w)) => {
+            AnyMotion::Sim(SimFlight::new(&route, w, start).context("simulated flight")?)
+        }
+        (None, None) => anyhow::bail!("no motion"),
+    };
+    let time_step_s = match &motion {
+        AnyMotion::Sim(m) => m.time_step_s(),
+        AnyMotion::Mavlink(_) => params::TIME_STEP_S,
+    };
+    let guard = PlatformGuard {
+        link: monitor.map(|m| {
+            std::sync::Arc::new(move || m.fault())
+                as std::sync::Arc<dyn Fn() -> Option<String> + Send + Sync>
+        }),
+        camera_faults_failsafe: a.camera.is_some(),
+    };
     let channels = ChannelConfig {
         max_frame_bytes: a.width as usize * a.height as usize * 3,
         ..ChannelConfig::default()
@@ -160,16 +248,12 @@ pub fn run(a: Args) -> Result<()> {
             t.thumbnail_slot(),
         )
     });
-    let clock = match a.clock {
-        Clock::LockStep => ClockMode::LockStep,
-        Clock::RealTime => ClockMode::RealTime,
-    };
     let cfg = ControllerConfig {
         drone_id: a.id.clone(),
         flight_id: flight_id.clone(),
         route: route.clone(),
         clock,
-        time_step_s: motion.time_step_s(),
+        time_step_s,
         failsafe: FailsafeConfig {
             command_timeout: a
                 .command_timeout_ms
@@ -203,7 +287,7 @@ pub fn run(a: Args) -> Result<()> {
         None => None,
     };
     tracing::info!(drone = %a.id, flight = %flight_id, route = %route.name, clock = clock.name(), "take-off");
-    let flown = fly(
+    let flown = fly_guarded(
         &cfg,
         &mut camera,
         &mut motion,
@@ -217,7 +301,21 @@ pub fn run(a: Args) -> Result<()> {
             log: log.as_mut(),
             thumbnails: thumbnails.as_mut(),
         },
+        guard,
     );
+    // The route's end over MAVLink: land (a failsafe landing is already down).
+    // However the flight ended (completed, judged off the route, stopped, failed), an
+    // airframe in the air lands; one already down (a failsafe landing) just confirms it.
+    let landed = match &mut motion {
+        AnyMotion::Mavlink(m) => {
+            let r = m.land();
+            if let Err(e) = &r {
+                tracing::error!(error = %e, "landing at the route's end failed");
+            }
+            Some(r.is_ok())
+        }
+        AnyMotion::Sim(_) => None,
+    };
     let summary = match flown {
         Ok(s) => s,
         Err(e) => {
@@ -270,6 +368,11 @@ pub fn run(a: Args) -> Result<()> {
         "failsafe_steps": summary.failsafe_steps,
         "commands_refused": summary.commands_refused,
         "frames_unheard": summary.frames_unheard,
+        "link_lost_steps": summary.link_lost_steps,
+        "camera_fault_steps": summary.camera_fault_steps,
+        "autopilot": a.autopilot,
+        "landed": landed,
+        "setpoints": match &motion { AnyMotion::Mavlink(m) => Some(m.setpoints()), _ => None },
         "telemetry_sent": tstats.map(|t| t.sent),
         "telemetry_dropped": tstats.map(|t| t.dropped),
         "telemetry_undelivered": tstats.map(|t| t.queued),

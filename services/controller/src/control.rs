@@ -23,6 +23,12 @@
 //! began; [`skylane_core::params::FAILSAFE_LAND_AFTER_S`]) lands the drone: it descends and
 //! the flight ends `landed_failsafe`. Before the first command the wait is
 //! [`FailsafeConfig::startup_timeout`] (the model loads).
+//!
+//! A real airframe adds two failsafes of its own ([`PlatformGuard`]): a lost autopilot link
+//! (no frame goes out, the hold is sent each step; an alert is logged) and a camera that
+//! fails or stalls (no frame goes out at all, so no old frame is ever answered as a new
+//! one). Both hover and land after the same limit, and fly on when the link or the camera
+//! is back.
 
 use crate::telemetry::TelemetryLink;
 use crate::thumbnail::Thumbnails;
@@ -96,6 +102,25 @@ impl Default for FailsafeConfig {
     }
 }
 
+/// The airframe's own health, checked every step (see the module's documentation).
+#[derive(Clone, Default)]
+pub struct PlatformGuard {
+    /// `Some(why)` while the airframe's link is lost (e.g. no HEARTBEAT from the autopilot).
+    pub link: Option<std::sync::Arc<dyn Fn() -> Option<String> + Send + Sync>>,
+    /// A camera error holds the failsafe instead of ending the flight (a live camera,
+    /// whose stalls and pipeline errors are faults of the airframe, not of the code).
+    pub camera_faults_failsafe: bool,
+}
+
+impl std::fmt::Debug for PlatformGuard {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PlatformGuard")
+            .field("link", &self.link.is_some())
+            .field("camera_faults_failsafe", &self.camera_faults_failsafe)
+            .finish()
+    }
+}
+
 /// Everything the controller needs besides the airframe and the channels.
 #[derive(Debug, Clone)]
 pub struct ControllerConfig {
@@ -128,6 +153,10 @@ pub struct FlightSummary {
     pub commands_refused: u64,
     /// Frames published while no inference process subscribed.
     pub frames_unheard: u64,
+    /// Steps the airframe's link was lost.
+    pub link_lost_steps: u64,
+    /// Steps the camera failed or stalled.
+    pub camera_fault_steps: u64,
 }
 
 /// Errors of the controller's pilot and flight.
@@ -189,6 +218,20 @@ pub struct ShmPilot<'a> {
     failsafe: Failsafe,
     refused: u64,
     unheard: u64,
+    guard: PlatformGuard,
+    link_lost: Option<String>,
+    link_lost_steps: u64,
+    camera_fault_steps: u64,
+}
+
+/// What publishing a frame came to.
+enum Published {
+    /// The frame went out.
+    Sent,
+    /// A signal arrived.
+    Stop,
+    /// The camera failed or stalled: no frame went out.
+    CameraFault(String),
 }
 
 impl std::fmt::Debug for ShmPilot<'_> {
@@ -212,7 +255,17 @@ impl<'a> ShmPilot<'a> {
             failsafe: Failsafe::default(),
             refused: 0,
             unheard: 0,
+            guard: PlatformGuard::default(),
+            link_lost: None,
+            link_lost_steps: 0,
+            camera_fault_steps: 0,
         }
+    }
+
+    /// The same pilot watching the airframe's own health.
+    pub fn with_guard(mut self, guard: PlatformGuard) -> Self {
+        self.guard = guard;
+        self
     }
 
     /// How long a frame's answer is waited for: the start-up timeout until the first
@@ -318,22 +371,32 @@ impl<'a> ShmPilot<'a> {
     }
 
     /// Publishes frame `seq` (the camera renders into the loan); in lock-step, offers it
-    /// again while no inference process hears it. `Ok(false)`: a signal arrived.
+    /// again while no inference process hears it.
     fn publish(
         &mut self,
         ctx: &StepContext<'_>,
         camera: &mut dyn Camera,
-    ) -> Result<bool, PilotError> {
+    ) -> Result<Published, PilotError> {
         let (w, h) = (camera.width(), camera.height());
         let len = camera.frame_len();
         let header = FrameHeader::rgb8(ctx.seq, ctx.time_s, w, h);
-        let send = |camera: &mut dyn Camera| -> Result<usize, PilotError> {
-            Ok(self
+        let live = self.guard.camera_faults_failsafe;
+        // Ok(Err(why)): the camera failed (a live camera's fault, not the flight's end).
+        let send = |camera: &mut dyn Camera| -> Result<Result<usize, String>, PilotError> {
+            match self
                 .ch
                 .frames
-                .send_with(header, len, |buf| camera.capture(ctx.pose, buf))??)
+                .send_with(header, len, |buf| camera.capture(ctx.pose, buf))?
+            {
+                Ok(n) => Ok(Ok(n)),
+                Err(skylane_flight::PlatformError::Camera(why)) if live => Ok(Err(why)),
+                Err(e) => Err(e.into()),
+            }
         };
-        let mut reached = send(camera)?;
+        let mut reached = match send(camera)? {
+            Ok(n) => n,
+            Err(why) => return Ok(Published::CameraFault(why)),
+        };
         if reached == 0 {
             self.unheard += 1;
             if self.cfg.clock == ClockMode::LockStep {
@@ -343,14 +406,17 @@ impl<'a> ShmPilot<'a> {
                 let deadline = Instant::now() + self.answer_timeout();
                 while reached == 0 && Instant::now() < deadline {
                     if skylane_shm::check_termination(self.ch.node).is_err() {
-                        return Ok(false);
+                        return Ok(Published::Stop);
                     }
                     std::thread::sleep(UNHEARD_RESEND_PERIOD);
-                    reached = send(camera)?;
+                    reached = match send(camera)? {
+                        Ok(n) => n,
+                        Err(why) => return Ok(Published::CameraFault(why)),
+                    };
                 }
             }
         }
-        Ok(true)
+        Ok(Published::Sent)
     }
 
     fn counts(&self) -> (u64, u64, u64, u64) {
@@ -369,12 +435,44 @@ impl Pilot for ShmPilot<'_> {
         ctx: &StepContext<'_>,
         camera: &mut dyn Camera,
     ) -> Result<Decision, PilotError> {
-        if skylane_shm::check_termination(self.ch.node).is_err() || !self.publish(ctx, camera)? {
+        if skylane_shm::check_termination(self.ch.node).is_err() {
             return Ok(stop());
         }
-        let answer = match self.cfg.clock {
-            ClockMode::LockStep => self.wait_lock_step(ctx.seq),
-            ClockMode::RealTime => self.wait_real_time(),
+        // The airframe's link first: with it lost, no frame goes out (its pose is unknown)
+        // and the hold is sent each step.
+        let link = self.guard.link.as_ref().and_then(|f| f());
+        match (&link, &self.link_lost) {
+            (Some(why), None) => {
+                tracing::error!(alert = "autopilot_link_lost", seq = ctx.seq, "ALERT: {why}: failsafe")
+            }
+            (None, Some(was)) => {
+                tracing::warn!(seq = ctx.seq, "autopilot link back (it was: {was})")
+            }
+            _ => {}
+        }
+        self.link_lost.clone_from(&link);
+        let fault = match link {
+            Some(why) => {
+                self.link_lost_steps += 1;
+                Some(why)
+            }
+            None => match self.publish(ctx, camera)? {
+                Published::Stop => return Ok(stop()),
+                Published::Sent => None,
+                Published::CameraFault(why) => {
+                    self.camera_fault_steps += 1;
+                    tracing::warn!(seq = ctx.seq, "camera: {why}");
+                    Some(why)
+                }
+            },
+        };
+        let answer = match (&fault, self.cfg.clock) {
+            (None, ClockMode::LockStep) => self.wait_lock_step(ctx.seq),
+            (None, ClockMode::RealTime) => self.wait_real_time(),
+            // A fault in real time still keeps the clock (and drains what arrives: answers
+            // to frames from before the fault do not fly).
+            (Some(_), ClockMode::RealTime) => self.wait_real_time().map(|_| Answer::None),
+            (Some(_), ClockMode::LockStep) => Ok(Answer::None),
         };
         // SIGINT/SIGTERM seen while waiting (iceoryx2 reports a signal once).
         let answer = match answer {
@@ -382,12 +480,14 @@ impl Pilot for ShmPilot<'_> {
             other => other?,
         };
         let now = Instant::now();
+        let fault_why = fault.unwrap_or_default();
         let (yaw, received, why) = match answer {
             Answer::Finite(r) => {
                 self.last_finite_at = Some(now);
                 (Some(r.command.yaw_rad), Some(r), "")
             }
             Answer::NonFinite(r) => (None, Some(r), "non-finite yaw command"),
+            Answer::None if !fault_why.is_empty() => (None, None, fault_why.as_str()),
             Answer::None => match (self.cfg.clock, self.last_finite_at) {
                 // Real time: no new command this step but a recent one: fly straight on.
                 (ClockMode::RealTime, Some(t))
@@ -471,10 +571,23 @@ pub fn fly<C: Camera, M: Motion>(
     ch: &Channels<'_>,
     sinks: Sinks<'_>,
 ) -> Result<FlightSummary, ControlError> {
+    fly_guarded(cfg, camera, motion, ch, sinks, PlatformGuard::default())
+}
+
+/// [`fly`] on an airframe with health of its own: a lost link or a faulty camera holds the
+/// failsafe (see the module's documentation).
+pub fn fly_guarded<C: Camera, M: Motion>(
+    cfg: &ControllerConfig,
+    camera: &mut C,
+    motion: &mut M,
+    ch: &Channels<'_>,
+    sinks: Sinks<'_>,
+    guard: PlatformGuard,
+) -> Result<FlightSummary, ControlError> {
     let mut plan = FlightPlan::for_route(&cfg.drone_id, &cfg.flight_id, &cfg.route);
     plan.time_step_s = cfg.time_step_s;
     plan.max_steps = cfg.max_steps;
-    let mut pilot = ShmPilot::new(cfg, ch);
+    let mut pilot = ShmPilot::new(cfg, ch).with_guard(guard);
     let flight = skylane_flight::fly(
         &plan,
         camera,
@@ -493,5 +606,7 @@ pub fn fly<C: Camera, M: Motion>(
         failsafe_steps,
         commands_refused,
         frames_unheard,
+        link_lost_steps: pilot.link_lost_steps,
+        camera_fault_steps: pilot.camera_fault_steps,
     })
 }

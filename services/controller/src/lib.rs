@@ -1,8 +1,8 @@
 //! # skylane-controller
 //!
 //! The drone's controller process. It owns the airframe — a [`Camera`] and a [`Motion`],
-//! implemented by the built-in simulator ([`skylane_flight::sim`]) and, later, by a real
-//! airframe — and flies a route in the one flight loop of [`skylane_flight`], with the yaw
+//! implemented by the built-in simulator ([`skylane_flight::sim`]), or an autopilot over
+//! MAVLink ([`skylane_autopilot`]) and a camera from GStreamer ([`skylane_camera`]) — and flies a route in the one flight loop of [`skylane_flight`], with the yaw
 //! commands the inference process computes from its frames:
 //!
 //! ```text
@@ -22,14 +22,15 @@
 // The command line names this crate as its binaries do.
 extern crate self as skylane_controller;
 
+pub mod airframe;
 pub mod cli;
 pub mod control;
 pub mod telemetry;
 pub mod thumbnail;
 
 pub use control::{
-    fly, Channels, ClockMode, ControlError, ControllerConfig, FailsafeConfig, FlightSummary,
-    ShmPilot, Sinks,
+    fly, fly_guarded, Channels, ClockMode, ControlError, ControllerConfig, FailsafeConfig,
+    FlightSummary, PlatformGuard, ShmPilot, Sinks,
 };
 pub use skylane_flight::{Camera, Motion, PlatformError};
 pub use telemetry::{TelemetryConfig, TelemetryLink, TelemetryStats, ThumbnailSlot};

@@ -171,6 +171,14 @@ pub struct DroneEntry {
     /// Folder of its last good model; default `<state>/drones/<id>`.
     #[serde(default)]
     pub cache_dir: Option<PathBuf>,
+    /// Its autopilot over MAVLink (`mavlink:udpin:0.0.0.0:14550`, `tcp:HOST:PORT`,
+    /// `serial:/dev/ttyACM0:921600`); default: the built-in simulator flies it.
+    #[serde(default)]
+    pub autopilot: Option<String>,
+    /// Its camera: a GStreamer pipeline ending in an appsink; default: the simulator's
+    /// camera renders its frames.
+    #[serde(default)]
+    pub camera: Option<String>,
 }
 
 /// The whole fleet.toml.
