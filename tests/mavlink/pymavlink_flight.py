@@ -42,7 +42,14 @@ def ack(m, command, timeout=5.0):
     return wait(m, "COMMAND_ACK", lambda a: a.command == command, timeout)
 
 
+def drain(m):
+    """Drops what is already buffered, so that the next message read is current."""
+    while m.recv_match(blocking=False) is not None:
+        pass
+
+
 def local(m, timeout=5.0):
+    drain(m)
     return wait(m, "LOCAL_POSITION_NED", timeout=timeout)
 
 
@@ -123,6 +130,7 @@ while time.time() - t0 < 2.0:
 velocity(m, 0.0, 0.0, yaw)
 time.sleep(0.5)
 after = local(m)
+drain(m)
 att = wait(m, "ATTITUDE")
 dn, de = after.x - before.x, after.y - before.y
 if not (1.5 < dn < 2.7 and 1.5 < de < 2.7):
