@@ -328,45 +328,49 @@ fn mavproxy_shows_mode_armed_state_and_position() {
     let d = test_dir("mavproxy");
     let route = repo_root().join("fleet-config/routes/blocks-1.toml");
     let v = Vehicle::start(&d, &route, &[]);
-    // MAVProxy non-interactive: commands run one after another, then it is stopped.
-    let cmds = "set moddebug 1; mode GUIDED; arm throttle; takeoff 5; status LOCAL_POSITION_NED; status HEARTBEAT";
+    // MAVProxy as a ground station watching the vehicle (non-interactive, bounded), while
+    // pymavlink, a second client, flies it: MAVProxy must show the mode changes, the armed
+    // state and the positions, decoded from the vehicle's own messages.
     let log = d.join("mavproxy.out");
     let mut child = Command::new(python())
         .args(["-m", "MAVProxy.mavproxy", "--master"])
         .arg(v.url())
-        .args(["--daemon", "--non-interactive", "--nowait", "--streamrate=-1"])
+        .args(["--daemon", "--non-interactive", "--streamrate=-1"])
         .arg(format!("--state-basedir={}", d.display()))
-        .arg(format!("--cmd={cmds}"))
+        .arg("--cmd=watch LOCAL_POSITION_NED")
+        .current_dir(&d)
         .stdin(Stdio::null())
         .stdout(std::fs::File::create(&log).expect("log"))
-        .stderr(Stdio::piped())
+        .stderr(Stdio::null())
         .spawn()
         .expect("mavproxy");
-    // Bounded: read its output until every fact shows, or 60 s.
-    let t0 = Instant::now();
-    let facts = ["GUIDED", "ARMED", "LOCAL_POSITION_NED"];
-    let mut text = String::new();
-    while t0.elapsed() < Duration::from_secs(60) {
-        text = std::fs::read_to_string(&log).unwrap_or_default();
-        if facts.iter().all(|f| text.contains(f)) && text.contains("Got COMMAND_ACK: NAV_TAKEOFF") {
-            break;
-        }
-        std::thread::sleep(Duration::from_millis(200));
-    }
+    assert!(
+        wait_for_text(&log, "Mode STABILIZE", Duration::from_secs(30)),
+        "MAVProxy did not see the vehicle:\n{}",
+        std::fs::read_to_string(&log).unwrap_or_default()
+    );
+    let out = Command::new(python())
+        .arg(repo_root().join("tests/mavlink/pymavlink_flight.py"))
+        .arg(v.url())
+        .env("MAVLINK20", "1")
+        .output()
+        .expect("python3");
+    std::thread::sleep(Duration::from_secs(1));
     let _ = child.kill();
     let _ = child.wait();
-    for f in facts {
-        assert!(text.contains(f), "MAVProxy did not show {f}:\n{text}\nvehicle:\n{}", v.log());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stdout));
+    let text = std::fs::read_to_string(&log).unwrap_or_default();
+    for f in ["Mode GUIDED", "ARMED", "DISARMED", "Mode LAND"] {
+        assert!(text.contains(f), "MAVProxy did not show {f:?}:\n{text}");
     }
-    assert!(
-        text.contains("Got COMMAND_ACK: NAV_TAKEOFF: ACCEPTED"),
-        "take-off not accepted:\n{text}"
-    );
-    // Its position line: LOCAL_POSITION_NED {… z : -…}, climbing.
-    assert!(
-        text.lines().any(|l| l.contains("LOCAL_POSITION_NED {") && l.contains("z :")),
-        "no position in MAVProxy's output:\n{text}"
-    );
+    // Its position lines: LOCAL_POSITION_NED {… z : …}; one of them in the air.
+    let up = text
+        .lines()
+        .filter(|l| l.contains("LOCAL_POSITION_NED {"))
+        .filter_map(|l| l.split("z : ").nth(1))
+        .filter_map(|z| z.split(',').next()?.trim().parse::<f64>().ok())
+        .any(|z| z < -5.0);
+    assert!(up, "no airborne position in MAVProxy's output:\n{text}");
 }
 
 #[test]
