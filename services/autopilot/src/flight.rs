@@ -214,8 +214,10 @@ impl MavlinkFlight {
     /// Stop-and-go: waits for a LOCAL_POSITION_NED after `since` that shows the hold.
     fn confirm_hold(&self, since: Instant) {
         let held = self.link.wait_for(defaults::HOLD_CONFIRM_TIMEOUT, |st| {
+            // The position shows the hold, and the attitude after it is in too.
             st.local
                 .filter(|l| l.at > since && l.vel[0].hypot(l.vel[1]) < defaults::HOLD_SPEED_MPS)
+                .filter(|_| st.yaw.is_some_and(|y| y.1 > since))
                 .map(|_| ())
         });
         if held.is_none() {

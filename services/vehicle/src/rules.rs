@@ -623,8 +623,12 @@ mod tests {
         c.advance(t0 + 1.0);
         assert!((c.position().y - 2.0).abs() < 1e-9, "{:?}", c.position());
         c.advance(t0 + 10.0);
-        // Stopped 3 s after the setpoint.
-        assert!((c.position().y - 6.0).abs() < 1e-6, "{:?}", c.position());
+        // Stopped 3 s after the setpoint (to a sub-step of the integration).
+        assert!(
+            (c.position().y - 6.0).abs() <= 2.0 * 2.0 * defaults::SUBSTEP_S + 1e-9,
+            "{:?}",
+            c.position()
+        );
         assert!((c.position().z - 10.0).abs() < 1e-9);
     }
 
