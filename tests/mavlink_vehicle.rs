@@ -143,10 +143,21 @@ impl Vehicle {
     fn start(dir: &Path, route: &Path, extra: &[&str]) -> Self {
         let err = dir.join("vehicle.err");
         let child = skylane()
-            .args(["sim", "vehicle", "--mavlink", "tcpin:127.0.0.1:0", "--route"])
+            .args([
+                "sim",
+                "vehicle",
+                "--mavlink",
+                "tcpin:127.0.0.1:0",
+                "--route",
+            ])
             .arg(route)
             .args(["--width", &W.to_string(), "--height", &H.to_string()])
-            .args(["--camera-hz", &CAMERA_HZ.to_string(), "--max-seconds", "600"])
+            .args([
+                "--camera-hz",
+                &CAMERA_HZ.to_string(),
+                "--max-seconds",
+                "600",
+            ])
             .args(extra)
             .env("SKYLANE_LOG", "info")
             .stdin(Stdio::null())
@@ -248,7 +259,13 @@ fn drone(f: &Fixture, id: &str, log: &Path, extra: &[String]) -> Command {
 
 /// `skylane drone` with the fixture's model, lock-step, small frames, telemetry to the
 /// telemetry service at `telemetry` (none: no telemetry).
-fn drone_to(f: &Fixture, id: &str, log: &Path, extra: &[String], telemetry: Option<&str>) -> Command {
+fn drone_to(
+    f: &Fixture,
+    id: &str,
+    log: &Path,
+    extra: &[String],
+    telemetry: Option<&str>,
+) -> Command {
     let mut c = skylane();
     c.arg("drone");
     match telemetry {
@@ -358,7 +375,11 @@ fn mavproxy_shows_mode_armed_state_and_position() {
     std::thread::sleep(Duration::from_secs(1));
     let _ = child.kill();
     let _ = child.wait();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stdout));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
     let text = std::fs::read_to_string(&log).unwrap_or_default();
     for f in ["Mode GUIDED", "ARMED", "DISARMED", "Mode LAND"] {
         assert!(text.contains(f), "MAVProxy did not show {f:?}:\n{text}");
@@ -422,7 +443,11 @@ fn skylane_drone_flies_the_demo_route_over_mavlink_and_gstreamer() {
     .expect("drone");
     let st = wait_child(c, Duration::from_secs(420), "MAVLink drone", &err);
     let stderr = std::fs::read_to_string(&err).unwrap_or_default();
-    assert!(st.success(), "MAVLink drone failed:\n{stderr}\nvehicle:\n{}", v.log());
+    assert!(
+        st.success(),
+        "MAVLink drone failed:\n{stderr}\nvehicle:\n{}",
+        v.log()
+    );
     let s = controller_summary(&std::fs::read_to_string(&out).unwrap_or_default());
     assert_eq!(s["outcome"]["status"], "completed", "{s}\n{stderr}");
     assert_eq!(s["landed"], true, "landed at the route's end: {s}");
@@ -447,7 +472,12 @@ fn skylane_drone_flies_the_demo_route_over_mavlink_and_gstreamer() {
         assert_eq!(x["completion"]["status"], "completed", "{x}");
     }
     let num = |x: &serde_json::Value, k: &str| x[k].as_f64().unwrap_or(f64::NAN);
-    let (bm, bc, mm, mc) = (num(&b, "mwmd_m"), num(&b, "mctd_m"), num(&m, "mwmd_m"), num(&m, "mctd_m"));
+    let (bm, bc, mm, mc) = (
+        num(&b, "mwmd_m"),
+        num(&b, "mctd_m"),
+        num(&m, "mwmd_m"),
+        num(&m, "mctd_m"),
+    );
     // The report agrees with the drone's own log.
     let (lm, lc, n) = metrics(&f.route, &log);
     eprintln!(
@@ -465,16 +495,23 @@ fn a_vehicle_that_refuses_arming_is_a_clear_error() {
     let d = test_dir("refuse");
     let v = Vehicle::start(&d, &f.route, &["--refuse-arming", "Compass not calibrated"]);
     let err = d.join("drone.err");
-    let c = drone(f, &unique_id("mvr"), &d.join("x.mcap"), &["--autopilot".into(), v.url()])
-        .stdout(Stdio::null())
-        .stderr(std::fs::File::create(&err).expect("err"))
-        .spawn()
-        .expect("drone");
+    let c = drone(
+        f,
+        &unique_id("mvr"),
+        &d.join("x.mcap"),
+        &["--autopilot".into(), v.url()],
+    )
+    .stdout(Stdio::null())
+    .stderr(std::fs::File::create(&err).expect("err"))
+    .spawn()
+    .expect("drone");
     let st = wait_child(c, Duration::from_secs(120), "refused drone", &err);
     let text = std::fs::read_to_string(&err).unwrap_or_default();
     assert!(!st.success(), "{text}");
     assert!(
-        text.contains("refused arming") && text.contains("MAV_RESULT_FAILED") && text.contains("PreArm: Compass not calibrated"),
+        text.contains("refused arming")
+            && text.contains("MAV_RESULT_FAILED")
+            && text.contains("PreArm: Compass not calibrated"),
         "not a clear error:\n{text}"
     );
 }
@@ -521,20 +558,35 @@ fn the_link_cut_mid_flight_is_a_failsafe_that_resumes_when_the_link_returns() {
     let d = test_dir("cut-resume");
     // A long limit: the link comes back before it.
     let (c, err, out, v) = fly_over_mavlink(f, &d, &["--land-after-s".into(), "60".into()]);
-    assert!(wait_for_text(&err, "airborne in GUIDED", Duration::from_secs(120)), "{}", std::fs::read_to_string(&err).unwrap_or_default());
+    assert!(
+        wait_for_text(&err, "airborne in GUIDED", Duration::from_secs(120)),
+        "{}",
+        std::fs::read_to_string(&err).unwrap_or_default()
+    );
     std::thread::sleep(Duration::from_secs(4));
     nix::sys::signal::kill(v.pid(), nix::sys::signal::Signal::SIGSTOP).expect("SIGSTOP");
     let alerted = wait_for_text(&err, "ALERT: autopilot link lost", Duration::from_secs(15));
     nix::sys::signal::kill(v.pid(), nix::sys::signal::Signal::SIGCONT).expect("SIGCONT");
-    assert!(alerted, "no alert:\n{}", std::fs::read_to_string(&err).unwrap_or_default());
-    assert!(wait_for_text(&err, "autopilot link back", Duration::from_secs(15)));
+    assert!(
+        alerted,
+        "no alert:\n{}",
+        std::fs::read_to_string(&err).unwrap_or_default()
+    );
+    assert!(wait_for_text(
+        &err,
+        "autopilot link back",
+        Duration::from_secs(15)
+    ));
     let st = wait_child(c, Duration::from_secs(420), "drone", &err);
     let text = std::fs::read_to_string(&err).unwrap_or_default();
     assert!(st.success(), "{text}");
     let s = controller_summary(&std::fs::read_to_string(&out).unwrap_or_default());
     assert!(s["link_lost_steps"].as_u64().unwrap_or(0) > 0, "{s}");
     assert!(s["failsafe_entries"].as_u64().unwrap_or(0) >= 1, "{s}");
-    assert_eq!(s["outcome"]["status"], "completed", "resumed and completed: {s}\n{text}");
+    assert_eq!(
+        s["outcome"]["status"], "completed",
+        "resumed and completed: {s}\n{text}"
+    );
     assert_eq!(s["landed"], true, "{s}");
 }
 
@@ -544,7 +596,11 @@ fn the_link_cut_past_the_limit_lands_the_drone() {
     let f = fixture();
     let d = test_dir("cut-land");
     let (c, err, out, v) = fly_over_mavlink(f, &d, &["--land-after-s".into(), "2".into()]);
-    assert!(wait_for_text(&err, "airborne in GUIDED", Duration::from_secs(120)));
+    assert!(wait_for_text(
+        &err,
+        "airborne in GUIDED",
+        Duration::from_secs(120)
+    ));
     std::thread::sleep(Duration::from_secs(3));
     nix::sys::signal::kill(v.pid(), nix::sys::signal::Signal::SIGSTOP).expect("SIGSTOP");
     let alerted = wait_for_text(&err, "ALERT: autopilot link lost", Duration::from_secs(15));
@@ -595,7 +651,10 @@ fn a_camera_that_ends_mid_flight_is_a_failsafe_never_a_stale_frame() {
     let text = std::fs::read_to_string(&err).unwrap_or_default();
     assert!(st.success(), "{text}");
     let s = controller_summary(&std::fs::read_to_string(&out).unwrap_or_default());
-    assert!(s["camera_fault_steps"].as_u64().unwrap_or(0) > 0, "{s}\n{text}");
+    assert!(
+        s["camera_fault_steps"].as_u64().unwrap_or(0) > 0,
+        "{s}\n{text}"
+    );
     assert_eq!(s["outcome"]["status"], "landed_failsafe", "{s}\n{text}");
     assert!(text.contains("camera:"), "{text}");
 }

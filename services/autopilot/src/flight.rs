@@ -91,7 +91,9 @@ pub fn pose_of(st: &LinkState, source: &PoseSource) -> Option<Pose> {
         }
         PoseSource::Global(o) => {
             let g = st.global?;
-            Some(pose_from_global(o, g.lat_e7, g.lon_e7, g.alt_mm, g.hdg_cdeg))
+            Some(pose_from_global(
+                o, g.lat_e7, g.lon_e7, g.alt_mm, g.hdg_cdeg,
+            ))
         }
     }
 }
@@ -115,7 +117,13 @@ impl MavlinkFlight {
                     defaults::STATE_TIMEOUT
                 ))
             })?;
-        tracing::info!(x = start.x, y = start.y, z = start.z, yaw = start.yaw, "autopilot: vehicle found");
+        tracing::info!(
+            x = start.x,
+            y = start.y,
+            z = start.z,
+            yaw = start.yaw,
+            "autopilot: vehicle found"
+        );
         link.set_mode(defaults::COPTER_MODE_GUIDED, "GUIDED")?;
         link.command_accepted(
             "arming (MAV_CMD_COMPONENT_ARM_DISARM)",
@@ -123,7 +131,11 @@ impl MavlinkFlight {
             [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
         )?;
         link.wait_for(defaults::STATE_TIMEOUT, |st| st.armed.then_some(()))
-            .ok_or_else(|| AutopilotError::Timeout("the vehicle accepted arming but its HEARTBEAT does not show it armed".into()))?;
+            .ok_or_else(|| {
+                AutopilotError::Timeout(
+                    "the vehicle accepted arming but its HEARTBEAT does not show it armed".into(),
+                )
+            })?;
         let climb = cfg.altitude_m - start.z;
         if climb > defaults::TAKEOFF_TOLERANCE_M {
             link.command_accepted(
@@ -186,8 +198,8 @@ impl MavlinkFlight {
         let climb = ((self.cfg.altitude_m - up) * defaults::ALTITUDE_GAIN_PER_S)
             .clamp(-defaults::MAX_CLIMB_MPS, defaults::MAX_CLIMB_MPS);
         let v = heading_vector(self.heading) * speed;
-        let msg = ap::MavMessage::SET_POSITION_TARGET_LOCAL_NED(
-            ap::SET_POSITION_TARGET_LOCAL_NED_DATA {
+        let msg =
+            ap::MavMessage::SET_POSITION_TARGET_LOCAL_NED(ap::SET_POSITION_TARGET_LOCAL_NED_DATA {
                 time_boot_ms: 0,
                 target_system: sys,
                 target_component: comp,
@@ -201,8 +213,7 @@ impl MavlinkFlight {
                 vz: -climb as f32,
                 yaw: self.heading as f32,
                 ..Default::default()
-            },
-        );
+            });
         self.link
             .send("SET_POSITION_TARGET_LOCAL_NED", &msg)
             .map_err(motion_err)?;
@@ -278,7 +289,8 @@ impl MavlinkFlight {
 
 impl Motion for MavlinkFlight {
     fn pose(&self) -> Pose {
-        self.estimate().unwrap_or_else(|| Pose::new(f64::NAN, f64::NAN, self.cfg.altitude_m, self.heading))
+        self.estimate()
+            .unwrap_or_else(|| Pose::new(f64::NAN, f64::NAN, self.cfg.altitude_m, self.heading))
     }
 
     fn step(&mut self, yaw_rad: f64, dt_s: f64) -> Result<Moved, PlatformError> {
@@ -311,10 +323,7 @@ impl Motion for MavlinkFlight {
             self.wait_step(t0, dt_s);
         }
         match self.moved() {
-            Ok(m) => Ok(Moved {
-                contact: None,
-                ..m
-            }),
+            Ok(m) => Ok(Moved { contact: None, ..m }),
             Err(e) => Err(e),
         }
     }

@@ -85,13 +85,24 @@ pub fn pose_from_ned(north: f64, east: f64, down: f64, yaw: f64) -> Pose {
 
 /// The route-frame pose of GLOBAL_POSITION_INT's fields (1e-7 degrees, millimetres above
 /// sea level, heading in centidegrees) from `origin`.
-pub fn pose_from_global(origin: &GeoOrigin, lat_e7: i32, lon_e7: i32, alt_mm: i32, hdg_cdeg: u16) -> Pose {
+pub fn pose_from_global(
+    origin: &GeoOrigin,
+    lat_e7: i32,
+    lon_e7: i32,
+    alt_mm: i32,
+    hdg_cdeg: u16,
+) -> Pose {
     let (e, n, u) = origin.to_enu(
         f64::from(lat_e7) * 1e-7,
         f64::from(lon_e7) * 1e-7,
         f64::from(alt_mm) * 1e-3,
     );
-    Pose::new(e, n, u, wrap_angle((f64::from(hdg_cdeg) / 100.0).to_radians()))
+    Pose::new(
+        e,
+        n,
+        u,
+        wrap_angle((f64::from(hdg_cdeg) / 100.0).to_radians()),
+    )
 }
 
 #[cfg(test)]

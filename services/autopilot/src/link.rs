@@ -240,7 +240,9 @@ fn absorb(st: &mut LinkState, h: &MavHeader, msg: &ap::MavMessage, now: Instant)
             st.target = Some((h.system_id.min(255) as u8, h.component_id));
             st.last_heartbeat = Some(now);
             st.custom_mode = hb.custom_mode;
-            st.armed = hb.base_mode.contains(ap::MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
+            st.armed = hb
+                .base_mode
+                .contains(ap::MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
             st.heartbeats += 1;
         }
         M::LOCAL_POSITION_NED(p) => {
@@ -274,7 +276,12 @@ fn absorb(st: &mut LinkState, h: &MavHeader, msg: &ap::MavMessage, now: Instant)
             }
         }
         M::STATUSTEXT(t) => {
-            let text = t.text.to_str().unwrap_or("").trim_end_matches('\0').to_string();
+            let text = t
+                .text
+                .to_str()
+                .unwrap_or("")
+                .trim_end_matches('\0')
+                .to_string();
             tracing::info!(severity = ?t.severity, "autopilot: {text}");
             st.statustext.push_back(text);
             while st.statustext.len() > defaults::STATUSTEXT_KEPT {
@@ -400,7 +407,11 @@ impl Link {
     }
 
     /// Waits until `f` answers `Some`, or the timeout.
-    pub fn wait_for<T>(&self, timeout: Duration, mut f: impl FnMut(&LinkState) -> Option<T>) -> Option<T> {
+    pub fn wait_for<T>(
+        &self,
+        timeout: Duration,
+        mut f: impl FnMut(&LinkState) -> Option<T>,
+    ) -> Option<T> {
         let deadline = Instant::now() + timeout;
         let mut st = self.shared.lock();
         loop {
@@ -577,7 +588,14 @@ mod tests {
             let e: Endpoint = given.parse().expect(given);
             assert_eq!(e.address(), want);
         }
-        for bad in ["", "tcp", "tcp:host", "ftp:a:1", "udpin::1", "serial:/dev/x:fast"] {
+        for bad in [
+            "",
+            "tcp",
+            "tcp:host",
+            "ftp:a:1",
+            "udpin::1",
+            "serial:/dev/x:fast",
+        ] {
             assert!(bad.parse::<Endpoint>().is_err(), "{bad}");
         }
     }

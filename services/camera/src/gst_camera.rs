@@ -150,13 +150,21 @@ impl GstCamera {
                         return Err(gst::FlowError::Error);
                     };
                     let st = caps.structure(0).ok_or(gst::FlowError::NotNegotiated)?;
-                    let w = st.get::<i32>("width").map_err(|_| gst::FlowError::NotNegotiated)?;
-                    let h = st.get::<i32>("height").map_err(|_| gst::FlowError::NotNegotiated)?;
+                    let w = st
+                        .get::<i32>("width")
+                        .map_err(|_| gst::FlowError::NotNegotiated)?;
+                    let h = st
+                        .get::<i32>("height")
+                        .map_err(|_| gst::FlowError::NotNegotiated)?;
                     let (w, h) = (w.max(0) as usize, h.max(0) as usize);
                     let map = buffer.map_readable().map_err(|_| gst::FlowError::Error)?;
                     // GStreamer pads RGB rows to 4 bytes.
                     let stride = (w * 3).div_ceil(4) * 4;
-                    let stride = if map.len() == w * 3 * h { w * 3 } else { stride };
+                    let stride = if map.len() == w * 3 * h {
+                        w * 3
+                    } else {
+                        stride
+                    };
                     let Some(pixels) = unpad(map.as_slice(), w, h, stride) else {
                         return Err(gst::FlowError::Error);
                     };
@@ -187,7 +195,10 @@ impl GstCamera {
             .map_err(|e| CameraError::Start {
                 pipeline: pipeline.to_string(),
                 message: bus
-                    .timed_pop_filtered(gst::ClockTime::from_mseconds(500), &[gst::MessageType::Error])
+                    .timed_pop_filtered(
+                        gst::ClockTime::from_mseconds(500),
+                        &[gst::MessageType::Error],
+                    )
                     .and_then(|m| match m.view() {
                         gst::MessageView::Error(err) => Some(err.error().to_string()),
                         _ => None,
@@ -258,7 +269,11 @@ impl GstCamera {
 
     /// Waits for a frame newer than the last one handed out that arrived at or after
     /// `not_before`; returns its info and pixels (as delivered), and marks it handed out.
-    fn wait_frame(&mut self, not_before: Instant, timeout: Duration) -> Result<(FrameInfo, Vec<u8>), String> {
+    fn wait_frame(
+        &mut self,
+        not_before: Instant,
+        timeout: Duration,
+    ) -> Result<(FrameInfo, Vec<u8>), String> {
         let deadline = Instant::now() + timeout;
         let last_seq = self.last.map_or(0, |f| f.seq);
         let mut n = self.shared.lock();
@@ -383,7 +398,10 @@ mod tests {
             }
         }
         let e = err.expect("the ended stream must fail the capture");
-        assert!(e.to_string().contains("ended") || e.to_string().contains("stalled"), "{e}");
+        assert!(
+            e.to_string().contains("ended") || e.to_string().contains("stalled"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -41,7 +41,9 @@ pub enum CameraError {
         hint: String,
     },
     /// The pipeline has no appsink.
-    #[error("camera pipeline {0:?} has no appsink: end it in `! video/x-raw,format=RGB ! appsink`")]
+    #[error(
+        "camera pipeline {0:?} has no appsink: end it in `! video/x-raw,format=RGB ! appsink`"
+    )]
     NoAppsink(String),
     /// The pipeline would not play.
     #[error("camera pipeline {pipeline:?} would not start: {message}")]
@@ -59,16 +61,47 @@ pub enum CameraError {
 /// The Debian package that ships a GStreamer element, for error messages.
 pub fn package_of(element: &str) -> Option<&'static str> {
     let good = [
-        "udpsrc", "udpsink", "rtpjitterbuffer", "rtpvrawpay", "rtpvrawdepay", "rtpjpegpay",
-        "rtpjpegdepay", "rtph264depay", "rtph264pay", "v4l2src", "jpegdec", "jpegenc",
-        "souphttpsrc", "rtspsrc", "matroskademux", "qtdemux",
+        "udpsrc",
+        "udpsink",
+        "rtpjitterbuffer",
+        "rtpvrawpay",
+        "rtpvrawdepay",
+        "rtpjpegpay",
+        "rtpjpegdepay",
+        "rtph264depay",
+        "rtph264pay",
+        "v4l2src",
+        "jpegdec",
+        "jpegenc",
+        "souphttpsrc",
+        "rtspsrc",
+        "matroskademux",
+        "qtdemux",
     ];
     let base = [
-        "appsink", "appsrc", "videoconvert", "videoscale", "videorate", "videotestsrc",
-        "decodebin", "uridecodebin", "playbin", "tcpclientsrc", "tcpserversrc",
+        "appsink",
+        "appsrc",
+        "videoconvert",
+        "videoscale",
+        "videorate",
+        "videotestsrc",
+        "decodebin",
+        "uridecodebin",
+        "playbin",
+        "tcpclientsrc",
+        "tcpserversrc",
     ];
     let bad = ["h264parse", "nvh264dec", "kmssink", "srtsrc"];
-    let core = ["fakesink", "fakesrc", "queue", "tee", "filesrc", "filesink", "identity", "capsfilter"];
+    let core = [
+        "fakesink",
+        "fakesrc",
+        "queue",
+        "tee",
+        "filesrc",
+        "filesink",
+        "identity",
+        "capsfilter",
+    ];
     if good.contains(&element) {
         Some("gstreamer1.0-plugins-good")
     } else if base.contains(&element) {

@@ -88,7 +88,7 @@ impl RtpPublisher {
         let mut buf = gst::Buffer::from_slice(rgb.to_vec());
         if let Some(b) = buf.get_mut() {
             b.set_pts(gst::ClockTime::from_nseconds(
-                self.t0.elapsed().as_nanos() as u64,
+                self.t0.elapsed().as_nanos() as u64
             ));
         }
         self.src

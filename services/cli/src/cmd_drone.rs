@@ -672,11 +672,11 @@ fn bench_zenoh(a: &BenchDroneArgs, spin: bool) -> Result<Rtt> {
 
 /// `skylane bench drone --autopilot`: command latency over MAVLink.
 fn bench_mavlink(a: &BenchDroneArgs, ep: &str) -> Result<serde_json::Value> {
+    use skylane_flight::Motion;
     use skylane_shm::{
         ChannelConfig, CommandMsg, CommandReceiver, CommandSender, FrameHeader, FrameReceiver,
         FrameSender,
     };
-    use skylane_flight::Motion;
     use std::time::Instant;
     let endpoint: skylane_autopilot::Endpoint = ep.parse()?;
     let route = skylane_core::Route::resolve(&a.route, &skylane_core::default_routes_dir())
@@ -737,11 +737,15 @@ fn bench_mavlink(a: &BenchDroneArgs, ep: &str) -> Result<serde_json::Value> {
     let step_s = skylane_core::params::TIME_STEP_S;
     for i in 0..total {
         let mut t0 = Instant::now();
-        frames.send_with(FrameHeader::rgb8(i as u64, 0.0, a.width, a.height), len, |buf| {
-            buf[0] = i as u8;
-            t0 = Instant::now();
-            Ok::<(), std::convert::Infallible>(())
-        })??;
+        frames.send_with(
+            FrameHeader::rgb8(i as u64, 0.0, a.width, a.height),
+            len,
+            |buf| {
+                buf[0] = i as u8;
+                t0 = Instant::now();
+                Ok::<(), std::convert::Infallible>(())
+            },
+        )??;
         let c = cmds
             .wait(&node, Duration::from_secs(10))?
             .context("no command within 10 s")?;

@@ -155,9 +155,9 @@ pub fn run(a: Args) -> Result<()> {
                 skylane_camera::GstCamera::start(p, cc).context("--camera")?,
             ))
         }
-        (None, Some(w)) => AnyCamera::Sim(
-            SimCamera::new(w, a.width, a.height).context("simulated camera")?,
-        ),
+        (None, Some(w)) => {
+            AnyCamera::Sim(SimCamera::new(w, a.width, a.height).context("simulated camera")?)
+        }
         (None, None) => anyhow::bail!("no camera"),
     };
     let mut monitor = None;
@@ -175,8 +175,10 @@ pub fn run(a: Args) -> Result<()> {
                 .with_context(|| format!("--autopilot {ep}"))?;
             let settings = skylane_autopilot::FlightSettings::for_route(
                 &route,
-                a.origin
-                    .map_or(skylane_autopilot::PoseSource::LocalNed, skylane_autopilot::PoseSource::Global),
+                a.origin.map_or(
+                    skylane_autopilot::PoseSource::LocalNed,
+                    skylane_autopilot::PoseSource::Global,
+                ),
                 match clock {
                     ClockMode::LockStep => skylane_autopilot::Pacing::StopAndGo,
                     ClockMode::RealTime => skylane_autopilot::Pacing::RealTime,

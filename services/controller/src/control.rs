@@ -443,7 +443,11 @@ impl Pilot for ShmPilot<'_> {
         let link = self.guard.link.as_ref().and_then(|f| f());
         match (&link, &self.link_lost) {
             (Some(why), None) => {
-                tracing::error!(alert = "autopilot_link_lost", seq = ctx.seq, "ALERT: {why}: failsafe")
+                tracing::error!(
+                    alert = "autopilot_link_lost",
+                    seq = ctx.seq,
+                    "ALERT: {why}: failsafe"
+                )
             }
             (None, Some(was)) => {
                 tracing::warn!(seq = ctx.seq, "autopilot link back (it was: {was})")

@@ -79,7 +79,11 @@ pub fn run(a: Args) -> Result<()> {
     let start = Start::from_seed(a.start_seed).pose(&route);
     // The ground under the start: sweep down from the flight height.
     let from = nalgebra::Point3::new(start.x, start.y, route.altitude_m);
-    let to = nalgebra::Point3::new(start.x, start.y, route.altitude_m - defaults::GROUND_PROBE_M);
+    let to = nalgebra::Point3::new(
+        start.x,
+        start.y,
+        route.altitude_m - defaults::GROUND_PROBE_M,
+    );
     let ground_z = collider
         .sweep(&from, &to)
         .map(|c| c.position.z)
@@ -132,8 +136,8 @@ pub fn run(a: Args) -> Result<()> {
         Some(c) => Some(camera_thread(world, c, pose.clone(), stop.clone())?),
         None => None,
     };
-    let listener = std::net::TcpListener::bind(listen)
-        .with_context(|| format!("listening on {listen}"))?;
+    let listener =
+        std::net::TcpListener::bind(listen).with_context(|| format!("listening on {listen}"))?;
     eprintln!(
         "vehicle: MAVLink on tcp:{}",
         listener.local_addr().unwrap_or(listen)
@@ -167,7 +171,8 @@ fn camera_thread(
         .name("vehicle-camera".into())
         .spawn(move || -> Result<u64> {
             let setup = (|| -> Result<_> {
-                let r = skylane_sim::Renderer::new(&world, c.width, c.height).context("renderer")?;
+                let r =
+                    skylane_sim::Renderer::new(&world, c.width, c.height).context("renderer")?;
                 let p = skylane_camera::RtpPublisher::new(c.dest, c.width, c.height)
                     .context("RTP publisher")?;
                 Ok((r, p))
@@ -187,7 +192,9 @@ fn camera_thread(
             let mut buf = vec![0u8; c.width as usize * c.height as usize * 3];
             let mut next = Instant::now();
             while !stop.load(Ordering::Relaxed) {
-                let p = *pose.lock().map_err(|_| anyhow::anyhow!("pose lock poisoned"))?;
+                let p = *pose
+                    .lock()
+                    .map_err(|_| anyhow::anyhow!("pose lock poisoned"))?;
                 renderer.render_into(&p, &mut buf).context("render")?;
                 if let Err(e) = publisher.push(&buf) {
                     tracing::warn!(error = %e, "frame not streamed");
@@ -206,7 +213,9 @@ fn camera_thread(
     match ready_rx.recv() {
         Ok(Ok(())) => Ok(t),
         Ok(Err(e)) => Err(e.context("the vehicle's camera")),
-        Err(_) => Err(anyhow::anyhow!("the vehicle's camera thread ended at start")),
+        Err(_) => Err(anyhow::anyhow!(
+            "the vehicle's camera thread ended at start"
+        )),
     }
 }
 

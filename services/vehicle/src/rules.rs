@@ -556,10 +556,20 @@ mod tests {
     fn airborne(alt: f32) -> Copter {
         let mut c = copter();
         assert_eq!(c.set_mode(true, 4), MavResult::MAV_RESULT_ACCEPTED);
-        assert_eq!(result(&c.command(0.0, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, ARM)), MavResult::MAV_RESULT_ACCEPTED);
-        assert_eq!(result(&c.command(0.0, MavCmd::MAV_CMD_NAV_TAKEOFF, takeoff(alt))), MavResult::MAV_RESULT_ACCEPTED);
+        assert_eq!(
+            result(&c.command(0.0, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, ARM)),
+            MavResult::MAV_RESULT_ACCEPTED
+        );
+        assert_eq!(
+            result(&c.command(0.0, MavCmd::MAV_CMD_NAV_TAKEOFF, takeoff(alt))),
+            MavResult::MAV_RESULT_ACCEPTED
+        );
         c.advance(30.0);
-        assert!((c.position().z - f64::from(alt)).abs() < 1e-9, "{:?}", c.position());
+        assert!(
+            (c.position().z - f64::from(alt)).abs() < 1e-9,
+            "{:?}",
+            c.position()
+        );
         c
     }
 
@@ -568,9 +578,15 @@ mod tests {
         let mut c = copter();
         assert!(!c.setpoint(0.1, &velocity(1.0, 0.0, 0.0)));
         c.set_mode(true, 4);
-        assert!(!c.setpoint(0.2, &velocity(1.0, 0.0, 0.0)), "GUIDED but disarmed");
+        assert!(
+            !c.setpoint(0.2, &velocity(1.0, 0.0, 0.0)),
+            "GUIDED but disarmed"
+        );
         c.command(0.3, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, ARM);
-        assert!(!c.setpoint(0.4, &velocity(1.0, 0.0, 0.0)), "armed on the ground");
+        assert!(
+            !c.setpoint(0.4, &velocity(1.0, 0.0, 0.0)),
+            "armed on the ground"
+        );
         c.advance(5.0);
         assert_eq!(c.position(), Point3::new(0.0, 0.0, 0.0));
         assert_eq!(c.setpoints_dropped, 3);
@@ -581,7 +597,10 @@ mod tests {
         let mut c = copter();
         c.set_mode(true, 4);
         for _ in 0..2 {
-            assert_eq!(result(&c.command(0.0, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, ARM)), MavResult::MAV_RESULT_ACCEPTED);
+            assert_eq!(
+                result(&c.command(0.0, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, ARM)),
+                MavResult::MAV_RESULT_ACCEPTED
+            );
         }
         assert!(c.armed());
     }
@@ -590,9 +609,15 @@ mod tests {
     fn a_takeoff_while_flying_or_disarmed_fails() {
         let mut c = copter();
         c.set_mode(true, 4);
-        assert_eq!(result(&c.command(0.0, MavCmd::MAV_CMD_NAV_TAKEOFF, takeoff(10.0))), MavResult::MAV_RESULT_FAILED);
+        assert_eq!(
+            result(&c.command(0.0, MavCmd::MAV_CMD_NAV_TAKEOFF, takeoff(10.0))),
+            MavResult::MAV_RESULT_FAILED
+        );
         let mut c = airborne(10.0);
-        assert_eq!(result(&c.command(31.0, MavCmd::MAV_CMD_NAV_TAKEOFF, takeoff(20.0))), MavResult::MAV_RESULT_FAILED);
+        assert_eq!(
+            result(&c.command(31.0, MavCmd::MAV_CMD_NAV_TAKEOFF, takeoff(20.0))),
+            MavResult::MAV_RESULT_FAILED
+        );
     }
 
     #[test]
@@ -601,7 +626,9 @@ mod tests {
         c.cfg.refuse_arming = Some("Compass not calibrated".into());
         let r = c.command(0.0, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, ARM);
         assert_eq!(result(&r), MavResult::MAV_RESULT_FAILED);
-        assert!(matches!(&r[0], Reply::Text { text, .. } if text == "PreArm: Compass not calibrated"));
+        assert!(
+            matches!(&r[0], Reply::Text { text, .. } if text == "PreArm: Compass not calibrated")
+        );
         assert!(!c.armed());
     }
 
@@ -612,7 +639,11 @@ mod tests {
         assert_eq!(c.set_mode(true, 99), MavResult::MAV_RESULT_FAILED);
         assert_eq!(c.set_mode(true, 9), MavResult::MAV_RESULT_ACCEPTED);
         let r = c.command(0.0, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, ARM);
-        assert_eq!(result(&r), MavResult::MAV_RESULT_FAILED, "LAND is not armable");
+        assert_eq!(
+            result(&r),
+            MavResult::MAV_RESULT_FAILED,
+            "LAND is not armable"
+        );
     }
 
     #[test]
@@ -648,7 +679,10 @@ mod tests {
     fn land_descends_and_disarms() {
         let mut c = airborne(5.0);
         let t0 = c.time_s();
-        assert_eq!(result(&c.command(t0, MavCmd::MAV_CMD_NAV_LAND, [0.0; 7])), MavResult::MAV_RESULT_ACCEPTED);
+        assert_eq!(
+            result(&c.command(t0, MavCmd::MAV_CMD_NAV_LAND, [0.0; 7])),
+            MavResult::MAV_RESULT_ACCEPTED
+        );
         assert_eq!(c.mode(), Mode::Land);
         c.advance(t0 + 5.0 / params::LANDING_DESCENT_MPS + 1.0);
         assert!(c.on_ground() && !c.armed(), "{:?}", c.position());
@@ -661,7 +695,11 @@ mod tests {
         let t = c.time_s();
         let r = c.command(t, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, [0.0; 7]);
         assert_eq!(result(&r), MavResult::MAV_RESULT_FAILED);
-        let r = c.command(t, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, [0.0, defaults::FORCE_DISARM_MAGIC, 0.0, 0.0, 0.0, 0.0, 0.0]);
+        let r = c.command(
+            t,
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+            [0.0, defaults::FORCE_DISARM_MAGIC, 0.0, 0.0, 0.0, 0.0, 0.0],
+        );
         assert_eq!(result(&r), MavResult::MAV_RESULT_ACCEPTED);
     }
 }

@@ -6,7 +6,7 @@ use crate::defaults;
 use crate::rules::{AckFor, Copter, Reply, Setpoint};
 use anyhow::{Context, Result};
 use mavlink::dialects::ardupilotmega as ap;
-use mavlink::{MavHeader, MavlinkVersion, MavlinkReader};
+use mavlink::{MavHeader, MavlinkReader, MavlinkVersion};
 use skylane_autopilot::GeoOrigin;
 use skylane_core::Pose;
 use std::io::Write;
@@ -83,7 +83,10 @@ impl SimClock {
         let gap = now.duration_since(self.last);
         self.last = now;
         if gap > defaults::MAX_LOOP_GAP {
-            tracing::warn!(gap_s = gap.as_secs_f64(), "the vehicle was stopped: its world stood still");
+            tracing::warn!(
+                gap_s = gap.as_secs_f64(),
+                "the vehicle was stopped: its world stood still"
+            );
         } else {
             self.t += gap.as_secs_f64();
         }
@@ -105,9 +108,7 @@ struct Client {
 }
 
 fn signing(key: Option<[u8; 32]>) -> Option<mavlink::SigningData> {
-    key.map(|k| {
-        mavlink::SigningData::from_config(mavlink::SigningConfig::new(k, 0, true, false))
-    })
+    key.map(|k| mavlink::SigningData::from_config(mavlink::SigningConfig::new(k, 0, true, false)))
 }
 
 impl Client {
@@ -119,7 +120,15 @@ impl Client {
         };
         self.sequence = self.sequence.wrapping_add(1);
         let mut buf = Vec::with_capacity(300);
-        if mavlink::write_versioned_msg_signed(&mut buf, MavlinkVersion::V2, header, msg, self.signing.as_ref()).is_err() {
+        if mavlink::write_versioned_msg_signed(
+            &mut buf,
+            MavlinkVersion::V2,
+            header,
+            msg,
+            self.signing.as_ref(),
+        )
+        .is_err()
+        {
             return false;
         }
         self.stream.write_all(&buf).is_ok()
@@ -174,13 +183,27 @@ impl mavlink::MessageData for SetModeAck {
     fn ser(&self, _version: MavlinkVersion, payload: &mut [u8]) -> usize {
         // command u16, result u8; extensions: progress u8, result_param2 i32,
         // target_system u8, target_component u8.
-        let bytes = [11, 0, self.result, 0, 0, 0, 0, 0, self.target_system, self.target_component];
+        let bytes = [
+            11,
+            0,
+            self.result,
+            0,
+            0,
+            0,
+            0,
+            0,
+            self.target_system,
+            self.target_component,
+        ];
         payload[..bytes.len()].copy_from_slice(&bytes);
         // MAVLink 2 drops trailing zero bytes of the payload.
         bytes.iter().rposition(|b| *b != 0).map_or(1, |i| i + 1)
     }
 
-    fn deser(_version: MavlinkVersion, _payload: &[u8]) -> Result<Self, mavlink::error::ParserError> {
+    fn deser(
+        _version: MavlinkVersion,
+        _payload: &[u8],
+    ) -> Result<Self, mavlink::error::ParserError> {
         Err(mavlink::error::ParserError::UnknownMessage { id: 77 })
     }
 }
@@ -278,7 +301,12 @@ fn sys_status() -> ap::MavMessage {
     })
 }
 
-fn accept_loop(listener: TcpListener, events: mpsc::Sender<Event>, stop: Arc<AtomicBool>, key: Option<[u8; 32]>) {
+fn accept_loop(
+    listener: TcpListener,
+    events: mpsc::Sender<Event>,
+    stop: Arc<AtomicBool>,
+    key: Option<[u8; 32]>,
+) {
     let mut next_id = 0u64;
     while !stop.load(Ordering::Relaxed) {
         match listener.accept() {
@@ -289,7 +317,9 @@ fn accept_loop(listener: TcpListener, events: mpsc::Sender<Event>, stop: Arc<Ato
                 let _ = stream.set_nodelay(true);
                 let _ = stream.set_nonblocking(false);
                 let _ = stream.set_write_timeout(Some(defaults::WRITE_TIMEOUT));
-                let Ok(reader) = stream.try_clone() else { continue };
+                let Ok(reader) = stream.try_clone() else {
+                    continue;
+                };
                 if events.send(Event::Connected(id, stream)).is_err() {
                     return;
                 }
@@ -313,7 +343,9 @@ fn accept_loop(listener: TcpListener, events: mpsc::Sender<Event>, stop: Arc<Ato
                                     return;
                                 }
                                 // Unknown ids, bad CRCs, unsigned messages with signing on.
-                                Err(e) => tracing::debug!(client = id, error = %e, "message rejected"),
+                                Err(e) => {
+                                    tracing::debug!(client = id, error = %e, "message rejected")
+                                }
                             }
                         }
                     });
@@ -384,12 +416,16 @@ pub fn serve(
                     ap::MavMessage::COMMAND_LONG(c) if for_us(c.target_system) => copter.command(
                         t,
                         c.command,
-                        [c.param1, c.param2, c.param3, c.param4, c.param5, c.param6, c.param7],
+                        [
+                            c.param1, c.param2, c.param3, c.param4, c.param5, c.param6, c.param7,
+                        ],
                     ),
                     ap::MavMessage::COMMAND_INT(c) if for_us(c.target_system) => copter.command(
                         t,
                         c.command,
-                        [c.param1, c.param2, c.param3, c.param4, c.x as f32, c.y as f32, c.z],
+                        [
+                            c.param1, c.param2, c.param3, c.param4, c.x as f32, c.y as f32, c.z,
+                        ],
                     ),
                     // SET_MODE is deprecated but pymavlink and MAVProxy still send it, and
                     // ArduPilot still takes it.
@@ -454,7 +490,11 @@ pub fn serve(
             *p = Pose::new(q.x, q.y, q.z, copter.yaw());
         }
         if now >= next_tel {
-            out_to.extend(telemetry(&copter, &cfg.origin, boot_ms()).into_iter().map(|m| (None, m)));
+            out_to.extend(
+                telemetry(&copter, &cfg.origin, boot_ms())
+                    .into_iter()
+                    .map(|m| (None, m)),
+            );
             next_tel += period;
             if next_tel < now {
                 next_tel = now + period;
@@ -463,7 +503,10 @@ pub fn serve(
                 crash_said = true;
                 let text = format!("Crash: Disarming ({})", copter.crashed().unwrap_or(""));
                 tracing::warn!("{text}");
-                out_to.push((None, statustext(ap::MavSeverity::MAV_SEVERITY_EMERGENCY, &text)));
+                out_to.push((
+                    None,
+                    statustext(ap::MavSeverity::MAV_SEVERITY_EMERGENCY, &text),
+                ));
             }
         }
         if now >= next_hb {
@@ -501,7 +544,9 @@ pub fn serve(
 mod tests {
     use super::*;
     use crate::rules::CopterConfig;
-    use skylane_autopilot::{Endpoint, FlightSettings, Link, LinkConfig, MavlinkFlight, Pacing, PoseSource};
+    use skylane_autopilot::{
+        Endpoint, FlightSettings, Link, LinkConfig, MavlinkFlight, Pacing, PoseSource,
+    };
     use skylane_flight::Motion;
 
     /// skylane's own MAVLink platform against the vehicle, in one process over loopback TCP:
@@ -543,7 +588,10 @@ mod tests {
         };
         let mut f = MavlinkFlight::take_off(link, settings).expect("take-off");
         let p0 = f.pose();
-        assert!((p0.x - 3.0).abs() < 1e-4 && (p0.y + 2.0).abs() < 1e-4, "{p0:?}");
+        assert!(
+            (p0.x - 3.0).abs() < 1e-4 && (p0.y + 2.0).abs() < 1e-4,
+            "{p0:?}"
+        );
         assert!((p0.z - 4.0).abs() < 0.11, "{p0:?}");
         let dt = 0.25;
         for _ in 0..4 {
