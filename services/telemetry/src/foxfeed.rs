@@ -259,7 +259,7 @@ pub fn parse_upgrade(head: &[u8]) -> Option<UpgradeRequest> {
 pub fn admit(req: &UpgradeRequest, cfg: &FeedConfig) -> Result<(), Refusal> {
     if let Some(o) = &req.origin {
         let norm = o.trim_end_matches('/').to_ascii_lowercase();
-        if !cfg.origins.iter().any(|a| *a == norm) {
+        if !cfg.origins.contains(&norm) {
             return Err(Refusal::Origin(o.clone()));
         }
     }
