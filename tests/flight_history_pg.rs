@@ -151,7 +151,8 @@ fn reported(db: &str, tmp: &Path) -> Vec<(String, String, u64)> {
         .as_array()
         .expect("flights")
         .iter()
-        .filter(|f| f["outcome"] != "in_progress")
+        // The ended flights (the stand-in's short flights end by the drone's final state).
+        .filter(|f| f["ended_unix_ms"].is_u64())
         .map(|f| {
             (
                 f["drone_id"].as_str().unwrap_or_default().to_string(),
@@ -182,10 +183,10 @@ fn two_shards_write_one_postgres_and_the_report_is_the_union() {
     let tmp = tempfile::tempdir().expect("tmp");
     let routes = write_route(tmp.path(), "t1");
     let (e1, e2) = (free_endpoint(), free_endpoint());
-    // Shard east takes the east-* drones, west the west-* drones; the stand-in fleet
+    // Shard east takes the east-$* drones, west the west-$* drones; the stand-in fleet
     // connects to both.
-    let _east = shard(&routes, &tmp.path().join("east"), &e1, "east", "east-*", &db);
-    let mut west = shard(&routes, &tmp.path().join("west"), &e2, "west", "west-*", &db);
+    let _east = shard(&routes, &tmp.path().join("east"), &e1, "east", "east-$*", &db);
+    let mut west = shard(&routes, &tmp.path().join("west"), &e2, "west", "west-$*", &db);
     std::thread::sleep(Duration::from_millis(500));
     fly(&routes, &[&e1, &e2], &["east-1", "east-2", "west-1", "west-2"], "a", 5);
     let first = wait_for(&db, tmp.path(), 20);
@@ -198,7 +199,7 @@ fn two_shards_write_one_postgres_and_the_report_is_the_union() {
     assert_eq!(first, expect, "the union of what each drone flew, each flight once");
     // The west shard crashes and comes back: nothing ended is lost, nothing doubled.
     west.kill();
-    west = shard(&routes, &tmp.path().join("west"), &e2, "west", "west-*", &db);
+    west = shard(&routes, &tmp.path().join("west"), &e2, "west", "west-$*", &db);
     std::thread::sleep(Duration::from_millis(500));
     fly(&routes, &[&e1, &e2], &["east-1", "west-1"], "b", 3);
     let second = wait_for(&db, tmp.path(), 26);

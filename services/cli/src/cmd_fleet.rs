@@ -646,8 +646,22 @@ fn fleet_db(f: &FleetConfig) -> skylane_telemetry::store::DbSpec {
     }
 }
 
+/// The report read from the database, on a thread of its own (the PostgreSQL client runs
+/// its own runtime, which cannot start inside this one's).
+fn read_db(
+    spec: &skylane_telemetry::store::DbSpec,
+    filter: &skylane_telemetry::store::FlightFilter,
+    storage: bool,
+) -> Result<skylane_telemetry::FleetReport> {
+    let (spec, filter) = (spec.clone(), filter.clone());
+    std::thread::spawn(move || skylane_telemetry::service::report_from_db(&spec, &filter, storage))
+        .join()
+        .map_err(|_| anyhow::anyhow!("the database reader panicked"))?
+        .map_err(anyhow::Error::from)
+}
+
 fn report(fleet: Option<&Path>, zenoh: &ZenohArgs, a: ReportArgs) -> Result<()> {
-    use skylane_telemetry::service::{report_from_db, ReportQuery};
+    use skylane_telemetry::service::ReportQuery;
     use skylane_telemetry::store::DbSpec;
     let f = load_fleet(fleet);
     let routes_dir = f
@@ -665,7 +679,7 @@ fn report(fleet: Option<&Path>, zenoh: &ZenohArgs, a: ReportArgs) -> Result<()> 
         skylane_telemetry::FleetReport { flights, ..r }
     } else if let Some(d) = &a.db {
         let spec = DbSpec::parse(d);
-        report_from_db(&spec, &a.filter, a.storage)
+        read_db(&spec, &a.filter, a.storage)
             .with_context(|| format!("reading the flight history {}", spec.describe()))?
     } else {
         let client = client_settings(zenoh, &f)?;
@@ -690,7 +704,7 @@ fn report(fleet: Option<&Path>, zenoh: &ZenohArgs, a: ReportArgs) -> Result<()> 
                     .map(fleet_db)
                     .with_context(|| format!("no telemetry service answered at {ep}, and no fleet.toml names its database (--db)"))?;
                 eprintln!("no telemetry service answered at {ep}; reading its database {}", spec.describe());
-                report_from_db(&spec, &a.filter, a.storage)
+                read_db(&spec, &a.filter, a.storage)
                     .with_context(|| format!("no telemetry service answered at {ep}, and its database {} does not read", spec.describe()))?
             }
         }

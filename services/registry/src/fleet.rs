@@ -174,7 +174,7 @@ pub struct TelemetrySection {
 pub struct TelemetryShard {
     /// Its name (its checkpoints and counters in the database): `[A-Za-z0-9_-]+`.
     pub name: String,
-    /// The drone ids it takes, as one key expression chunk (`east-*`).
+    /// The drone ids it takes, as one key expression chunk (`east-$*`).
     pub drones: String,
 }
 

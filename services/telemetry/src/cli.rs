@@ -169,17 +169,18 @@ fn shard_name(v: &str) -> anyhow::Result<String> {
     }
 }
 
-/// The drones' key expression chunk: one chunk (no `/`), `*` or a name with `*` in it.
+/// The drones' key expression chunk: one chunk (no `/`), `*`, or a name with Zenoh's
+/// sub-chunk wildcard `$*` in it (`east-$*`).
 fn drone_chunk(v: &str) -> anyhow::Result<String> {
     let ok = !v.is_empty()
         && v.len() <= 128
         && v.chars()
-            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '*' | '.'))
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '*' | '.' | '$'))
         && zenoh::key_expr::KeyExpr::try_from(format!("skylane/telemetry/{v}")).is_ok();
     if ok {
         Ok(v.to_string())
     } else {
-        anyhow::bail!("--drones {v:?}: expected one key expression chunk such as * or east-*")
+        anyhow::bail!("--drones {v:?}: expected one key expression chunk such as * or east-$*")
     }
 }
 

@@ -1010,7 +1010,7 @@ pub struct TelemetryConfig {
     /// This service's shard name (its checkpoints and counters in a shared database).
     pub shard: String,
     /// The drone ids this shard takes: a key expression chunk such as `*` (all) or
-    /// `east-*`, appended to the telemetry, liveliness and receipt keys.
+    /// `east-$*`, appended to the telemetry, liveliness and receipt keys.
     pub drones: String,
     /// The dashboard and the Foxglove feed.
     pub live: LiveConfig,
@@ -1980,6 +1980,9 @@ pub async fn run(
     if let Some(h) = history {
         let _ = tokio::task::spawn_blocking(move || h.join()).await;
     }
+    // The database connections close off the runtime's threads (the PostgreSQL client
+    // blocks on its own runtime when it closes).
+    let _ = tokio::task::spawn_blocking(move || drop((agg, hist))).await;
     Ok(())
 }
 

@@ -33,6 +33,9 @@ use skylane_core::rollout::{GateFlight, GateQuery};
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 
+/// The PostgreSQL advisory lock the migrations hold (any number unique to skylane).
+const PG_MIGRATION_LOCK: i64 = 0x736b_796c_616e;
+
 /// Schema version this binary writes (the newest migration).
 pub const SCHEMA_VERSION: i64 = 1;
 
@@ -317,7 +320,7 @@ impl Postgres {
         cfg.connect_timeout(crate::defaults::DB_BUSY_TIMEOUT);
         let client = cfg
             .connect(postgres::NoTls)
-            .map_err(|e| StoreError::db(&name, format!("cannot connect: {e}")))?;
+            .map_err(|e| StoreError::db(&name, format!("cannot connect: {}", pg_err(e))))?;
         Ok(Self { name, client })
     }
 
@@ -333,6 +336,17 @@ impl Postgres {
                 }
             })
             .collect()
+    }
+}
+
+/// A PostgreSQL error with the server's message (its `Display` alone says only `db error`).
+fn pg_err(e: postgres::Error) -> String {
+    match e.as_db_error() {
+        Some(d) => format!("{} ({}): {}", d.message(), d.code().code(), d.detail().unwrap_or("")),
+        None => match std::error::Error::source(&e) {
+            Some(src) => format!("{e}: {src}"),
+            None => e.to_string(),
+        },
     }
 }
 
@@ -362,7 +376,7 @@ impl Sql for Postgres {
         let p = Self::params(params);
         let refs: Vec<&(dyn postgres::types::ToSql + Sync)> =
             p.iter().map(|b| b.as_ref()).collect();
-        self.client.execute(sql, &refs).map_err(|e| e.to_string())
+        self.client.execute(sql, &refs).map_err(pg_err)
     }
     fn query(
         &mut self,
@@ -373,13 +387,13 @@ impl Sql for Postgres {
         let p = Self::params(params);
         let refs: Vec<&(dyn postgres::types::ToSql + Sync)> =
             p.iter().map(|b| b.as_ref()).collect();
-        for r in self.client.query(sql, &refs).map_err(|e| e.to_string())? {
+        for r in self.client.query(sql, &refs).map_err(pg_err)? {
             each(&r)?;
         }
         Ok(())
     }
     fn script(&mut self, sql: &str) -> Result<(), String> {
-        self.client.batch_execute(sql).map_err(|e| e.to_string())
+        self.client.batch_execute(sql).map_err(pg_err)
     }
     fn bytes(&mut self) -> Result<u64, String> {
         let mut n = 0i64;
@@ -601,6 +615,23 @@ impl Store {
     }
 
     fn migrate(&mut self) -> Result<(), StoreError> {
+        let pg = self.sql.engine() == "postgres";
+        if pg {
+            // Shards starting together migrate one at a time.
+            self.sql
+                .script(&format!("SELECT pg_advisory_lock({PG_MIGRATION_LOCK})"))
+                .map_err(|e| self.err(e))?;
+        }
+        let r = self.migrate_locked();
+        if pg {
+            let _ = self
+                .sql
+                .script(&format!("SELECT pg_advisory_unlock({PG_MIGRATION_LOCK})"));
+        }
+        r
+    }
+
+    fn migrate_locked(&mut self) -> Result<(), StoreError> {
         self.sql
             .script(
                 "CREATE TABLE IF NOT EXISTS skylane_schema (version BIGINT NOT NULL PRIMARY KEY, applied_unix_ms BIGINT NOT NULL)",
