@@ -54,14 +54,28 @@ fn telemetry_cmd(routes: &Path, state: &Path, ep: &str, extra: &[&str]) -> Comma
 }
 
 /// `skylane-telemetry simulate` of `drones` flying `flights` flights of `samples` samples.
-fn simulate(routes: &Path, ep: &str, ids: &[&str], flight: &str, flights: u64, samples: u64, rate_hz: f64) -> Command {
+fn simulate(
+    routes: &Path,
+    ep: &str,
+    ids: &[&str],
+    flight: &str,
+    flights: u64,
+    samples: u64,
+    rate_hz: f64,
+) -> Command {
     let mut c = Command::new(bin("skylane-telemetry"));
     c.args(["simulate", "--route", "t1", "--flight", flight, "--flights"])
         .arg(flights.to_string())
         .args(["--end-seq", &samples.to_string(), "--finish", "--rate-hz"])
         .arg(rate_hz.to_string())
         .args(["--model-version", "3", "--model-sha256", &"cd".repeat(32)])
-        .args(["--wait-subscriber-ms", "10000", "--connect", ep, "--routes-dir"])
+        .args([
+            "--wait-subscriber-ms",
+            "10000",
+            "--connect",
+            ep,
+            "--routes-dir",
+        ])
         .arg(routes);
     for id in ids {
         c.args(["--id", id]);
@@ -121,7 +135,8 @@ fn report_json(ep: &str, routes: &Path, tmp: &Path, args: &[&str]) -> serde_json
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stdout)))
+    serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stdout)))
 }
 
 fn python3() -> &'static str {
@@ -153,26 +168,36 @@ fn a_thousand_flights_are_a_thousand_rows_memory_stays_flat_and_sql_agrees_with_
     std::thread::sleep(Duration::from_millis(800));
     let rss_1000 = rss_kb(pid);
     let growth = rss_1000 as f64 / rss_100 as f64 - 1.0;
-    eprintln!("RSS after 100 flights {rss_100} kB, after 1000 {rss_1000} kB ({:+.1} %)", growth * 100.0);
+    eprintln!(
+        "RSS after 100 flights {rss_100} kB, after 1000 {rss_1000} kB ({:+.1} %)",
+        growth * 100.0
+    );
     assert!(growth.abs() <= 0.10, "RSS {rss_100} kB -> {rss_1000} kB");
 
     // The report: 1,000 flights of drone-1, each once.
     let rep = report_json(&ep, &routes, tmp.path(), &["--drone", "drone-1", "--json"]);
     let flights = rep["flights"].as_array().expect("flights");
     assert_eq!(flights.len(), 1000);
-    let mut ids: Vec<&str> = flights.iter().map(|f| f["flight_id"].as_str().expect("id")).collect();
+    let mut ids: Vec<&str> = flights
+        .iter()
+        .map(|f| f["flight_id"].as_str().expect("id"))
+        .collect();
     ids.sort_unstable();
     ids.dedup();
     assert_eq!(ids.len(), 1000);
-    assert!(flights.iter().all(|f| f["samples"] == 5 && f["missing_count"] == 0));
+    assert!(flights
+        .iter()
+        .all(|f| f["samples"] == 5 && f["missing_count"] == 0));
     assert_eq!(rep["dropped"]["throttled"], 0);
     // Another drone's filter: none.
     let none = report_json(&ep, &routes, tmp.path(), &["--drone", "drone-2", "--json"]);
     assert_eq!(none["flights"].as_array().map(Vec::len), Some(0));
 
     // The documented 7-day query with python3's sqlite3, against the report's trend.
-    let doc = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/flight-history.md"))
-        .expect("docs/flight-history.md");
+    let doc = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/flight-history.md"),
+    )
+    .expect("docs/flight-history.md");
     let sql = doc
         .split("```sql")
         .nth(1)
@@ -182,27 +207,54 @@ fn a_thousand_flights_are_a_thousand_rows_memory_stays_flat_and_sql_agrees_with_
     let script = format!(
         "import sqlite3, json, sys\ndb = sqlite3.connect('file:' + sys.argv[1] + '?mode=ro', uri=True)\nprint(json.dumps([list(r[:3]) for r in db.execute({sql:?})]))\n"
     );
-    let out = Command::new(python3()).arg("-c").arg(&script).arg(&db).output().expect("python3");
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let py: Vec<(String, Option<u64>, u64)> = serde_json::from_slice(&out.stdout).expect("python rows");
+    let out = Command::new(python3())
+        .arg("-c")
+        .arg(&script)
+        .arg(&db)
+        .output()
+        .expect("python3");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let py: Vec<(String, Option<u64>, u64)> =
+        serde_json::from_slice(&out.stdout).expect("python rows");
     assert_eq!(py, vec![("t1".to_string(), Some(3), 1000)]);
     let out_dir = tmp.path().join("trend");
     let od = out_dir.display().to_string();
-    let trend = report_json(&ep, &routes, tmp.path(), &["--since", "7d", "--trend", "week", "--format", "json", "--out", &od]);
+    let trend = report_json(
+        &ep,
+        &routes,
+        tmp.path(),
+        &[
+            "--since", "7d", "--trend", "week", "--format", "json", "--out", &od,
+        ],
+    );
     let mut by: std::collections::BTreeMap<(String, Option<u64>), u64> = Default::default();
     for r in trend.as_array().expect("trend rows") {
-        *by.entry((r["route"].as_str().expect("route").to_string(), r["model_version"].as_u64()))
-            .or_default() += r["flights"].as_u64().expect("flights");
+        *by.entry((
+            r["route"].as_str().expect("route").to_string(),
+            r["model_version"].as_u64(),
+        ))
+        .or_default() += r["flights"].as_u64().expect("flights");
     }
     let from_py: std::collections::BTreeMap<(String, Option<u64>), u64> =
         py.into_iter().map(|(r, v, n)| ((r, v), n)).collect();
     assert_eq!(by, from_py);
-    assert!(std::fs::metadata(out_dir.join("trend-mctd.png")).expect("trend plot").len() > 1000);
+    assert!(
+        std::fs::metadata(out_dir.join("trend-mctd.png"))
+            .expect("trend plot")
+            .len()
+            > 1000
+    );
     drop(tel);
 }
 
 /// The flights of the database, by flight id: (samples, missing, MCTD bits, MWMD bits).
-fn db_flights(db: &Path) -> std::collections::BTreeMap<String, (u64, u64, Option<u64>, Option<u64>)> {
+fn db_flights(
+    db: &Path,
+) -> std::collections::BTreeMap<String, (u64, u64, Option<u64>, Option<u64>)> {
     let mut s = Store::open(&DbSpec::Sqlite(db.to_path_buf()), false).expect("open");
     s.flights(&FlightFilter::default(), 1_000_000, 0)
         .expect("flights")
@@ -211,7 +263,12 @@ fn db_flights(db: &Path) -> std::collections::BTreeMap<String, (u64, u64, Option
         .map(|f| {
             (
                 f.flight_id.clone(),
-                (f.samples, f.missing_count, f.mctd_m.map(f64::to_bits), f.mwmd_m.map(f64::to_bits)),
+                (
+                    f.samples,
+                    f.missing_count,
+                    f.mctd_m.map(f64::to_bits),
+                    f.mwmd_m.map(f64::to_bits),
+                ),
             )
         })
         .collect()
@@ -246,11 +303,17 @@ fn sigkill_mid_stream_the_supervisor_restarts_it_and_nothing_ended_is_lost_or_do
         .stderr(std::process::Stdio::null())
         .spawn()
         .expect("simulate");
-    assert!(wait_rows(&db, 10, Duration::from_secs(20)) >= 10, "flights before the kill");
+    assert!(
+        wait_rows(&db, 10, Duration::from_secs(20)) >= 10,
+        "flights before the kill"
+    );
     let pid = sup.pid(id).expect("pid");
     let before = db_flights(&db);
-    nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid as i32), nix::sys::signal::Signal::SIGKILL)
-        .expect("SIGKILL");
+    nix::sys::signal::kill(
+        nix::unistd::Pid::from_raw(pid as i32),
+        nix::sys::signal::Signal::SIGKILL,
+    )
+    .expect("SIGKILL");
     // The supervisor sees the exit and starts it again.
     let deadline = Instant::now() + Duration::from_secs(20);
     let mut restarted = false;
@@ -266,13 +329,23 @@ fn sigkill_mid_stream_the_supervisor_restarts_it_and_nothing_ended_is_lost_or_do
     while sim.try_wait().expect("wait").is_none() && Instant::now() < deadline {
         let _ = sup.wait_events(Duration::from_millis(200));
     }
-    assert!(sim.try_wait().expect("wait").is_some(), "the stand-in finished");
+    assert!(
+        sim.try_wait().expect("wait").is_some(),
+        "the stand-in finished"
+    );
     std::thread::sleep(Duration::from_millis(1500));
     let after = db_flights(&db);
     for (f, figs) in &before {
-        assert_eq!(after.get(f), Some(figs), "flight {f} ended before the kill: the same after");
+        assert_eq!(
+            after.get(f),
+            Some(figs),
+            "flight {f} ended before the kill: the same after"
+        );
     }
-    assert!(after.len() > before.len(), "flights after the restart were written too");
+    assert!(
+        after.len() > before.len(),
+        "flights after the restart were written too"
+    );
     // The report: each flight once.
     let rep = report_json(&ep, &routes, tmp.path(), &["--json"]);
     let ids: Vec<&str> = rep["flights"]
@@ -299,15 +372,33 @@ fn a_drone_flooding_at_twenty_times_its_rate_costs_the_others_nothing() {
     let ep = free_endpoint();
     // A rate of 50 samples/s per drone, a burst of 50.
     let mut c = Command::new(bin("skylane-telemetry"));
-    c.args(["serve", "--listen", &ep, "--http", "off", "--foxglove", "off"])
-        .args(["--sample-rate", "50", "--sample-burst", "50", "--routes-dir"])
-        .arg(&routes)
-        .arg("--state-dir")
-        .arg(&state);
+    c.args([
+        "serve",
+        "--listen",
+        &ep,
+        "--http",
+        "off",
+        "--foxglove",
+        "off",
+    ])
+    .args([
+        "--sample-rate",
+        "50",
+        "--sample-burst",
+        "50",
+        "--routes-dir",
+    ])
+    .arg(&routes)
+    .arg("--state-dir")
+    .arg(&state);
     let _tel = Proc::start(c, false);
     // Two drones at their rate (25 Hz, 4 s) and one at 20x it (1,000 Hz), at once.
-    let mut a = simulate(&routes, &ep, &["good-1", "good-2"], "g", 1, 100, 25.0).spawn().expect("good");
-    let mut b = simulate(&routes, &ep, &["flood-1"], "x", 1, 4000, 1000.0).spawn().expect("flood");
+    let mut a = simulate(&routes, &ep, &["good-1", "good-2"], "g", 1, 100, 25.0)
+        .spawn()
+        .expect("good");
+    let mut b = simulate(&routes, &ep, &["flood-1"], "x", 1, 4000, 1000.0)
+        .spawn()
+        .expect("flood");
     assert!(a.wait().expect("good").success());
     assert!(b.wait().expect("flood").success());
     std::thread::sleep(Duration::from_millis(500));
@@ -315,11 +406,18 @@ fn a_drone_flooding_at_twenty_times_its_rate_costs_the_others_nothing() {
     for f in rep["flights"].as_array().expect("flights") {
         let d = f["drone_id"].as_str().expect("drone");
         if d.starts_with("good") {
-            assert_eq!((f["samples"].as_u64(), f["missing_count"].as_u64()), (Some(100), Some(0)), "{d} lost samples");
+            assert_eq!(
+                (f["samples"].as_u64(), f["missing_count"].as_u64()),
+                (Some(100), Some(0)),
+                "{d} lost samples"
+            );
         }
     }
     let throttled = rep["throttled"]["flood-1"].as_u64().unwrap_or(0);
-    assert!(throttled > 2000, "the flood is throttled and counted: {throttled}");
+    assert!(
+        throttled > 2000,
+        "the flood is throttled and counted: {throttled}"
+    );
     assert!(rep["throttled"].get("good-1").is_none() && rep["throttled"].get("good-2").is_none());
     assert_eq!(rep["dropped"]["overload"], 0);
 }

@@ -51,7 +51,9 @@ impl Cluster {
     fn start() -> Self {
         let dir = tempfile::tempdir().expect("tmp");
         // /proc/self belongs to this process's user.
-        let root = std::os::unix::fs::MetadataExt::uid(&std::fs::metadata("/proc/self").expect("/proc/self")) == 0;
+        let root = std::os::unix::fs::MetadataExt::uid(
+            &std::fs::metadata("/proc/self").expect("/proc/self"),
+        ) == 0;
         let user = root.then_some("postgres");
         if root {
             let ok = Command::new("chown")
@@ -59,7 +61,10 @@ impl Cluster {
                 .arg(dir.path())
                 .status()
                 .is_ok_and(|s| s.success());
-            assert!(ok, "chown to the postgres user (Debian's postgresql package creates it)");
+            assert!(
+                ok,
+                "chown to the postgres user (Debian's postgresql package creates it)"
+            );
         }
         let l = std::net::TcpListener::bind("127.0.0.1:0").expect("port");
         let port = l.local_addr().expect("addr").port();
@@ -72,7 +77,11 @@ impl Cluster {
             .arg(&data)
             .output()
             .expect("initdb");
-        assert!(out.status.success(), "initdb: {}", String::from_utf8_lossy(&out.stderr));
+        assert!(
+            out.status.success(),
+            "initdb: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
         let out = me
             .cmd(pg_bin("pg_ctl"))
             .arg("-D")
@@ -87,7 +96,11 @@ impl Cluster {
             .args(["-w", "start"])
             .output()
             .expect("pg_ctl start");
-        assert!(out.status.success(), "pg_ctl start: {}", String::from_utf8_lossy(&out.stderr));
+        assert!(
+            out.status.success(),
+            "pg_ctl start: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
         me
     }
 
@@ -111,10 +124,25 @@ fn shard(routes: &Path, state: &Path, ep: &str, name: &str, drones: &str, db: &s
     let mut c = Command::new(bin("skylane-telemetry"));
     c.arg("serve")
         .args(["--listen", ep])
-        .args(["--checkpoint-ms", "100", "--ended-linger-ms", "200", "--http", "off", "--foxglove", "off"])
+        .args([
+            "--checkpoint-ms",
+            "100",
+            "--ended-linger-ms",
+            "200",
+            "--http",
+            "off",
+            "--foxglove",
+            "off",
+        ])
         .args(["--shard", name, "--drones", drones, "--db", db])
         .args(["--flights-per-hour", "10000000", "--flight-burst", "100000"])
-        .args(["--sample-rate", "100000", "--sample-burst", "100000", "--routes-dir"])
+        .args([
+            "--sample-rate",
+            "100000",
+            "--sample-burst",
+            "100000",
+            "--routes-dir",
+        ])
         .arg(routes)
         .arg("--state-dir")
         .arg(state);
@@ -135,7 +163,11 @@ fn fly(routes: &Path, eps: &[&str], ids: &[&str], flight: &str, flights: u64) {
         c.args(["--id", id]);
     }
     let out = c.output().expect("simulate");
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 }
 
 /// (drone, flight) of every flight `skylane fleet report --db URL --json` reports.
@@ -145,7 +177,11 @@ fn reported(db: &str, tmp: &Path) -> Vec<(String, String, u64)> {
         .env("SKYLANE_FLEET_CONFIG", tmp.join("none.toml"))
         .output()
         .expect("report");
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let rep: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
     let mut v: Vec<(String, String, u64)> = rep["flights"]
         .as_array()
@@ -185,10 +221,30 @@ fn two_shards_write_one_postgres_and_the_report_is_the_union() {
     let (e1, e2) = (free_endpoint(), free_endpoint());
     // Shard east takes the east-$* drones, west the west-$* drones; the stand-in fleet
     // connects to both.
-    let _east = shard(&routes, &tmp.path().join("east"), &e1, "east", "east-$*", &db);
-    let mut west = shard(&routes, &tmp.path().join("west"), &e2, "west", "west-$*", &db);
+    let _east = shard(
+        &routes,
+        &tmp.path().join("east"),
+        &e1,
+        "east",
+        "east-$*",
+        &db,
+    );
+    let mut west = shard(
+        &routes,
+        &tmp.path().join("west"),
+        &e2,
+        "west",
+        "west-$*",
+        &db,
+    );
     std::thread::sleep(Duration::from_millis(500));
-    fly(&routes, &[&e1, &e2], &["east-1", "east-2", "west-1", "west-2"], "a", 5);
+    fly(
+        &routes,
+        &[&e1, &e2],
+        &["east-1", "east-2", "west-1", "west-2"],
+        "a",
+        5,
+    );
     let first = wait_for(&db, tmp.path(), 20);
     let expect: Vec<(String, String, u64)> = ["east-1", "east-2", "west-1", "west-2"]
         .iter()
@@ -196,10 +252,20 @@ fn two_shards_write_one_postgres_and_the_report_is_the_union() {
         .collect::<std::collections::BTreeSet<_>>()
         .into_iter()
         .collect();
-    assert_eq!(first, expect, "the union of what each drone flew, each flight once");
+    assert_eq!(
+        first, expect,
+        "the union of what each drone flew, each flight once"
+    );
     // The west shard crashes and comes back: nothing ended is lost, nothing doubled.
     west.kill();
-    west = shard(&routes, &tmp.path().join("west"), &e2, "west", "west-$*", &db);
+    west = shard(
+        &routes,
+        &tmp.path().join("west"),
+        &e2,
+        "west",
+        "west-$*",
+        &db,
+    );
     std::thread::sleep(Duration::from_millis(500));
     fly(&routes, &[&e1, &e2], &["east-1", "west-1"], "b", 3);
     let second = wait_for(&db, tmp.path(), 26);

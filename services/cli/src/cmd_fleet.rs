@@ -571,9 +571,13 @@ pub fn run_fleet(cmd: FleetCmd) -> Result<()> {
                     .transpose()
             };
             if let Some(o) = &outcome {
-                let known = skylane_core::Completion::OUTCOMES.contains(&o.as_str()) || o == "in_progress";
+                let known =
+                    skylane_core::Completion::OUTCOMES.contains(&o.as_str()) || o == "in_progress";
                 if !known {
-                    bail!("--outcome {o:?}: expected one of {}, in_progress", skylane_core::Completion::OUTCOMES.join(", "));
+                    bail!(
+                        "--outcome {o:?}: expected one of {}, in_progress",
+                        skylane_core::Completion::OUTCOMES.join(", ")
+                    );
                 }
             }
             let filter = skylane_telemetry::store::FlightFilter {
@@ -589,7 +593,15 @@ pub fn run_fleet(cmd: FleetCmd) -> Result<()> {
             report(
                 fleet.as_deref(),
                 &zenoh,
-                ReportArgs { state, db, out, filter, format, trend, storage },
+                ReportArgs {
+                    state,
+                    db,
+                    out,
+                    filter,
+                    format,
+                    trend,
+                    storage,
+                },
             )
         }
         FleetCmd::Up {
@@ -641,7 +653,9 @@ fn fleet_db(f: &FleetConfig) -> skylane_telemetry::store::DbSpec {
     match &f.telemetry.db {
         Some(d) => skylane_telemetry::store::DbSpec::parse(d),
         None => skylane_telemetry::store::DbSpec::Sqlite(
-            f.telemetry.state_dir.join(skylane_telemetry::defaults::DB_FILE),
+            f.telemetry
+                .state_dir
+                .join(skylane_telemetry::defaults::DB_FILE),
         ),
     }
 }
@@ -675,7 +689,12 @@ fn report(fleet: Option<&Path>, zenoh: &ZenohArgs, a: ReportArgs) -> Result<()> 
     let rep = if let Some(s) = &a.state {
         let r = skylane_telemetry::service::load_state(s)?
             .with_context(|| format!("{} does not exist", s.display()))?;
-        let flights = r.flights.iter().filter(|x| a.filter.matches(x)).cloned().collect();
+        let flights = r
+            .flights
+            .iter()
+            .filter(|x| a.filter.matches(x))
+            .cloned()
+            .collect();
         skylane_telemetry::FleetReport { flights, ..r }
     } else if let Some(d) = &a.db {
         let spec = DbSpec::parse(d);
@@ -687,7 +706,8 @@ fn report(fleet: Option<&Path>, zenoh: &ZenohArgs, a: ReportArgs) -> Result<()> 
         let got = runtime()?.block_on(async {
             let session = open_client(&client).await?;
             let r = if wait_for_peers(&session, 1, SERVICE_WAIT).await {
-                skylane_telemetry::service::query_report_with(&session, &query, SERVICE_WAIT).await?
+                skylane_telemetry::service::query_report_with(&session, &query, SERVICE_WAIT)
+                    .await?
             } else {
                 None
             };
@@ -703,9 +723,16 @@ fn report(fleet: Option<&Path>, zenoh: &ZenohArgs, a: ReportArgs) -> Result<()> 
                     .ok()
                     .map(fleet_db)
                     .with_context(|| format!("no telemetry service answered at {ep}, and no fleet.toml names its database (--db)"))?;
-                eprintln!("no telemetry service answered at {ep}; reading its database {}", spec.describe());
-                read_db(&spec, &a.filter, a.storage)
-                    .with_context(|| format!("no telemetry service answered at {ep}, and its database {} does not read", spec.describe()))?
+                eprintln!(
+                    "no telemetry service answered at {ep}; reading its database {}",
+                    spec.describe()
+                );
+                read_db(&spec, &a.filter, a.storage).with_context(|| {
+                    format!(
+                        "no telemetry service answered at {ep}, and its database {} does not read",
+                        spec.describe()
+                    )
+                })?
             }
         }
     };
@@ -722,10 +749,19 @@ fn report(fleet: Option<&Path>, zenoh: &ZenohArgs, a: ReportArgs) -> Result<()> 
         if a.format == ReportFormat::Json {
             println!("{}", serde_json::to_string_pretty(s)?);
         } else {
-            let when = |v: Option<u64>| v.map_or("-".to_string(), skylane_telemetry::query::date_of);
-            println!("database: {} ({}, schema {})", s.db, s.engine, s.schema_version);
+            let when =
+                |v: Option<u64>| v.map_or("-".to_string(), skylane_telemetry::query::date_of);
+            println!(
+                "database: {} ({}, schema {})",
+                s.db, s.engine, s.schema_version
+            );
             println!("flights (rows): {}", s.flights);
-            println!("paths kept: {} ({} bytes compressed), oldest from {}", s.paths, s.path_bytes, when(s.oldest_path_unix_ms));
+            println!(
+                "paths kept: {} ({} bytes compressed), oldest from {}",
+                s.paths,
+                s.path_bytes,
+                when(s.oldest_path_unix_ms)
+            );
             println!("flights in progress checkpointed: {}", s.in_progress);
             println!("bytes on disk: {}", s.bytes);
             println!("oldest flight: {}", when(s.oldest_flight_unix_ms));
@@ -738,10 +774,16 @@ fn report(fleet: Option<&Path>, zenoh: &ZenohArgs, a: ReportArgs) -> Result<()> 
         match a.format {
             ReportFormat::Json => println!("{}", serde_json::to_string_pretty(&rows)?),
             ReportFormat::Csv => print!("{}", skylane_telemetry::query::trend_table(&rows, "csv")),
-            ReportFormat::Markdown => print!("{}", skylane_telemetry::query::trend_table(&rows, "markdown")),
-            ReportFormat::Text => print!("{}", skylane_telemetry::query::trend_table(&rows, "text")),
+            ReportFormat::Markdown => print!(
+                "{}",
+                skylane_telemetry::query::trend_table(&rows, "markdown")
+            ),
+            ReportFormat::Text => {
+                print!("{}", skylane_telemetry::query::trend_table(&rows, "text"))
+            }
         }
-        std::fs::create_dir_all(&out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
+        std::fs::create_dir_all(&out_dir)
+            .with_context(|| format!("creating {}", out_dir.display()))?;
         let png = out_dir.join("trend-mctd.png");
         skylane_telemetry::query::plot_trend(&rows, &png)?;
         eprintln!("plot of MCTD over time per route: {}", png.display());
@@ -1161,7 +1203,14 @@ mod bench {
             .unwrap_or(0)
     }
 
-    fn soak(drones: usize, flights: usize, samples: u64, rate_hz: f64, db: Option<&str>, json: bool) -> Result<()> {
+    fn soak(
+        drones: usize,
+        flights: usize,
+        samples: u64,
+        rate_hz: f64,
+        db: Option<&str>,
+        json: bool,
+    ) -> Result<()> {
         use skylane_telemetry::store::{DbSpec, Store};
         if drones == 0 || flights == 0 || samples == 0 || !(rate_hz.is_finite() && rate_hz > 0.0) {
             bail!("--drones, --flights, --samples and --rate-hz must be positive");
@@ -1198,7 +1247,8 @@ mod bench {
         let cpu0 = crate::cmd_bench::cpu_seconds(Some(pid)).unwrap_or(0.0);
         let t0 = Instant::now();
         let per_second = rate_hz.round().max(1.0) as u64;
-        let mut last_sample: std::collections::HashMap<(String, String), Instant> = Default::default();
+        let mut last_sample: std::collections::HashMap<(String, String), Instant> =
+            Default::default();
         let mut latencies: Vec<f64> = Vec::new();
         let mut ingested = 0u64;
         let mut rss_peak = rss_start;
@@ -1222,10 +1272,18 @@ mod bench {
                 }
                 seq = end;
                 let due = agg.due(skylane_telemetry::service::unix_ms());
-                store.write("soak", &due.rows.iter().map(|(r, _)| r.clone()).collect::<Vec<_>>(), &due.checkpoints.iter().map(|(c, _)| c.clone()).collect::<Vec<_>>())?;
+                store.write(
+                    "soak",
+                    &due.rows.iter().map(|(r, _)| r.clone()).collect::<Vec<_>>(),
+                    &due.checkpoints
+                        .iter()
+                        .map(|(c, _)| c.clone())
+                        .collect::<Vec<_>>(),
+                )?;
                 let committed = Instant::now();
                 for (r, _) in &due.rows {
-                    if let Some(t) = last_sample.remove(&(r.drone_id.clone(), r.flight_id.clone())) {
+                    if let Some(t) = last_sample.remove(&(r.drone_id.clone(), r.flight_id.clone()))
+                    {
                         latencies.push(committed.duration_since(t).as_secs_f64());
                     }
                 }
@@ -1239,7 +1297,12 @@ mod bench {
         let rss_end = rss_kb();
         let st = store.storage()?;
         latencies.sort_by(f64::total_cmp);
-        let p = |q: f64| latencies.get(((latencies.len() as f64 - 1.0) * q).round().max(0.0) as usize).copied().unwrap_or(f64::NAN);
+        let p = |q: f64| {
+            latencies
+                .get(((latencies.len() as f64 - 1.0) * q).round().max(0.0) as usize)
+                .copied()
+                .unwrap_or(f64::NAN)
+        };
         let per_core = ingested as f64 / cpu.max(1e-9);
         let out = serde_json::json!({
             "engine": spec.engine(),

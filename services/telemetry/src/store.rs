@@ -342,7 +342,12 @@ impl Postgres {
 /// A PostgreSQL error with the server's message (its `Display` alone says only `db error`).
 fn pg_err(e: postgres::Error) -> String {
     match e.as_db_error() {
-        Some(d) => format!("{} ({}): {}", d.message(), d.code().code(), d.detail().unwrap_or("")),
+        Some(d) => format!(
+            "{} ({}): {}",
+            d.message(),
+            d.code().code(),
+            d.detail().unwrap_or("")
+        ),
         None => match std::error::Error::source(&e) {
             Some(src) => format!("{e}: {src}"),
             None => e.to_string(),
