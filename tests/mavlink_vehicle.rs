@@ -45,7 +45,6 @@ const CAMERA_HZ: f64 = 20.0;
 const SETTLE_MS: u64 = 110;
 
 struct Fixture {
-    dir: PathBuf,
     route: PathBuf,
     model: PathBuf,
 }
@@ -95,7 +94,7 @@ fn fixture() -> &'static Fixture {
                 .arg("--out")
                 .arg(&model),
         );
-        Fixture { dir, route, model }
+        Fixture { route, model }
     })
 }
 
