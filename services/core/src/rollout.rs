@@ -482,7 +482,7 @@ impl Gate {
             } else if f.outcome == "in_progress" || f.outcome.is_empty() {
                 leave(f, left_out::NOT_ENDED, &mut count);
             } else if f.sha256 == cand.sha256 && f.sha256 != cand.stable_sha256 {
-                if !cand.canary_drones.iter().any(|d| *d == f.drone_id) {
+                if !cand.canary_drones.contains(&f.drone_id) {
                     leave(f, left_out::NOT_A_CANARY, &mut count);
                 } else if f.ended_unix_s < cand.published_unix_s {
                     leave(f, left_out::BEFORE_PUBLICATION, &mut count);

@@ -552,8 +552,10 @@ pub async fn run(
         state.clone(),
         scanner2,
         rollouts,
-        cfg.signer,
-        root,
+        ControllerKeys {
+            signer: cfg.signer,
+            root,
+        },
         cfg.gate,
     ));
 
@@ -608,6 +610,14 @@ pub async fn query_flights(
     None
 }
 
+/// What the rollout controller signs with and verifies against.
+struct ControllerKeys {
+    /// The online signing key (without it the controller decides nothing).
+    signer: Option<Signer>,
+    /// The fleet's root key (without it no rollout state is announced).
+    root: Option<VerifyingKey>,
+}
+
 /// The rollout controller: every [`rollout::ROLLOUT_POLL`], carries out recorded decisions,
 /// gates each pending candidate on telemetry's live figures (with a signer), and puts each
 /// route's rollout state on `keys::rollout(route)` when it changed.
@@ -617,10 +627,10 @@ async fn run_rollouts(
     state: Shared,
     scanner: Arc<Mutex<Scanner>>,
     rollouts: Arc<Mutex<BTreeMap<String, RolloutState>>>,
-    signer: Option<Signer>,
-    root: Option<VerifyingKey>,
+    keys: ControllerKeys,
     gate: Gate,
 ) {
+    let ControllerKeys { signer, root } = keys;
     let mut tick = tokio::time::interval(rollout::ROLLOUT_POLL);
     let mut waiting: BTreeMap<String, String> = BTreeMap::new();
     // One verifier for the service's life: each refused record is logged and counted once.
