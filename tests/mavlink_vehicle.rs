@@ -487,7 +487,10 @@ fn skylane_drone_flies_the_demo_route_over_mavlink_and_gstreamer() {
     // both flights completed, so every waypoint was passed within 2 m.
     let within = |a: f64, b: f64| (a - b).abs() <= 0.2 * b;
     assert!(within(mc, bc), "MCTD {mc} vs built-in {bc}");
-    assert!(mm.is_finite() && bm.is_finite(), "MWMD {mm} / built-in {bm}");
+    assert!(
+        mm.is_finite() && bm.is_finite(),
+        "MWMD {mm} / built-in {bm}"
+    );
 }
 
 #[test]
