@@ -139,9 +139,11 @@ struct Vehicle {
 }
 
 impl Vehicle {
+    // The child moves into the returned Vehicle, whose Drop kills and waits for it.
+    #[allow(clippy::zombie_processes)]
     fn start(dir: &Path, route: &Path, extra: &[&str]) -> Self {
         let err = dir.join("vehicle.err");
-        let child = skylane()
+        let mut child = skylane()
             .args([
                 "sim",
                 "vehicle",
@@ -179,10 +181,11 @@ impl Vehicle {
                     err,
                 };
             }
-            assert!(
-                t0.elapsed() < Duration::from_secs(60),
-                "the vehicle did not listen within 60 s:\n{s}"
-            );
+            if t0.elapsed() >= Duration::from_secs(60) {
+                let _ = child.kill();
+                let _ = child.wait();
+                panic!("the vehicle did not listen within 60 s:\n{s}");
+            }
             std::thread::sleep(Duration::from_millis(50));
         }
     }

@@ -158,6 +158,8 @@ pub enum RegistryCmd {
 }
 
 /// `skylane fleet ...`
+// Parsed once per run from the command line: the size of its largest variant costs nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Subcommand)]
 pub enum FleetCmd {
     /// Print the fleet accuracy report and write JSON, Markdown and a PNG per route.

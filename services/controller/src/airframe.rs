@@ -7,6 +7,9 @@ use skylane_core::Pose;
 use skylane_flight::{Camera, Motion, Moved, PlatformError, SimCamera, SimFlight};
 
 /// The motion: the simulator's, or the autopilot's.
+// One value per flight, held for the whole flight: its size costs nothing, and the
+// simulator's variant, the one every lock-step step calls, stays unboxed.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug)]
 pub enum AnyMotion {
     /// The built-in simulator.
@@ -43,6 +46,8 @@ impl Motion for AnyMotion {
 }
 
 /// The camera: the simulator's renderer, or a GStreamer pipeline.
+// As for [`AnyMotion`]: one per flight, the simulator's variant unboxed.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug)]
 pub enum AnyCamera {
     /// The simulator renders the world at the pose.

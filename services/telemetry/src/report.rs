@@ -1158,7 +1158,7 @@ mod tests {
 
     #[test]
     fn the_gate_gets_the_ended_flights_of_its_route_models_and_drones() {
-        let fl = vec![
+        let fl = [
             flight("d1", "a", &[(1, 0)], "completed", 0.4),
             flight("d2", "a", &[(2, 0)], "drifted", 3.0),
             // Still flying: not the gate's.

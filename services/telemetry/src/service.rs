@@ -498,11 +498,8 @@ impl Aggregator {
             }
         }
         let pushed = self.flights.get_mut(&k).map(|t| (t.push(s), t.next_seq()));
-        match pushed {
-            Some((Pushed::Implausible, next)) => {
-                return Err(self.drop_sample(SampleError::ImplausibleSeq { seq: s.seq, next }))
-            }
-            _ => {}
+        if let Some((Pushed::Implausible, next)) = pushed {
+            return Err(self.drop_sample(SampleError::ImplausibleSeq { seq: s.seq, next }));
         }
         if let Some(t) = self.flights.get_mut(&k) {
             t.note_end(now);
@@ -1119,8 +1116,11 @@ pub const MAX_DEFERRED_RECEIPTS: usize = 4096;
 
 /// Receipt answers waiting for the history writer's next commit, and the wake-up that makes
 /// it commit at once.
+/// A receipt query and the answer (or the refusal) it gets once the history has committed.
+type DeferredReceipt = (zenoh::query::Query, Result<Vec<u8>, String>);
+
 struct Receipts {
-    waiting: Mutex<Vec<(zenoh::query::Query, Result<Vec<u8>, String>)>>,
+    waiting: Mutex<Vec<DeferredReceipt>>,
     wake: Mutex<SyncSender<()>>,
 }
 
@@ -1445,22 +1445,20 @@ pub async fn query_report_with(
         .timeout(timeout)
         .await
         .map_err(zerr)?;
-    while let Ok(r) = replies.recv_async().await {
-        match r.into_result() {
-            Ok(s) => {
-                let rep: FleetReport =
-                    serde_json::from_slice(&s.payload().to_bytes()).map_err(zerr)?;
-                return Ok(Some(rep));
-            }
-            Err(e) => {
-                return Err(TelemetryError::Zenoh(format!(
-                    "the telemetry service refused the report query: {}",
-                    String::from_utf8_lossy(&e.payload().to_bytes())
-                )))
-            }
+    // The first reply decides: the report, or the service's refusal.
+    let Ok(r) = replies.recv_async().await else {
+        return Ok(None);
+    };
+    match r.into_result() {
+        Ok(s) => {
+            let rep: FleetReport = serde_json::from_slice(&s.payload().to_bytes()).map_err(zerr)?;
+            Ok(Some(rep))
         }
+        Err(e) => Err(TelemetryError::Zenoh(format!(
+            "the telemetry service refused the report query: {}",
+            String::from_utf8_lossy(&e.payload().to_bytes())
+        ))),
     }
-    Ok(None)
 }
 
 /// One round of the history writer: what is due goes to the database in one transaction;

@@ -96,7 +96,7 @@ impl SimClock {
 
 enum Event {
     Connected(u64, TcpStream),
-    Message(u64, MavHeader, ap::MavMessage),
+    Message(u64, MavHeader, Box<ap::MavMessage>),
     Gone(u64),
 }
 
@@ -333,7 +333,7 @@ fn accept_loop(
                         while !st.load(Ordering::Relaxed) {
                             match r.read_any_message_signed::<ap::MavMessage>(sign.as_ref()) {
                                 Ok((h, m)) => {
-                                    if ev.send(Event::Message(id, h, m)).is_err() {
+                                    if ev.send(Event::Message(id, h, Box::new(m))).is_err() {
                                         return;
                                     }
                                 }
@@ -412,7 +412,7 @@ pub fn serve(
             Ok(Event::Message(id, h, m)) => {
                 sum.messages_in += 1;
                 let t = clock.now();
-                let replies = match &m {
+                let replies = match m.as_ref() {
                     ap::MavMessage::COMMAND_LONG(c) if for_us(c.target_system) => copter.command(
                         t,
                         c.command,
