@@ -1212,7 +1212,8 @@ mod tests {
         s.write("main", &[a.clone(), b.clone()], &[])
             .expect("write");
         // The same flight again replaces its row: never counted twice.
-        s.write("main", std::slice::from_ref(&a), &[]).expect("again");
+        s.write("main", std::slice::from_ref(&a), &[])
+            .expect("again");
         let (all, cut) = s
             .flights(
                 &FlightFilter {
