@@ -170,15 +170,16 @@ fn fly(
             flight_id: format!("{prefix}-{i}"),
             rate_hz: 1.0 / FLY_DT_S,
             first_seq: 0,
-            end_seq: samples,
+            // A crash ends the flight where it happens: halfway, the route not flown out.
+            end_seq: if crash { (samples / 2).max(1) } else { samples },
             finish: true,
             model: Some(model.clone()),
             wait_for_subscriber: None,
             lose: Vec::new(),
         };
-        for seq in 0..samples {
+        for seq in 0..spec.end_seq {
             let mut x = sample(&spec, drone, seq);
-            if crash && seq + 1 == samples {
+            if crash && seq + 1 == spec.end_seq {
                 x.outcome = Some(skylane_core::Completion::Crashed {
                     time_s: x.time_s,
                     position: [x.pose.x, x.pose.y, x.pose.z],
