@@ -394,13 +394,13 @@ fn section(s: &mut String, work: &Work, rec: &RunRecord, page_dir: &Path) -> Res
     // Averages over the paper's routes.
     let _ = writeln!(
         s,
-        "\n### Averages over the paper's routes (all flights)\n\nOurs: the mean over routes of each route's all-flight mean; the paper's over the same routes where it reports a figure (its GRU-4 has none for path 4, whose flight drifted away).\n"
+        "\n### Averages over the paper's routes (all flights)\n\nOurs: the mean over routes of each route's all-flight mean. The paper's: its Table 2 \"Average\" row as printed, and beside it our recomputation, the mean of its per-route figures over the same routes where it reports one (its GRU-4 has none for path 4, whose flight drifted away); the two differ where the paper rounded. The printed average is shown only where we flew all of the paper's routes.\n"
     );
     let _ = writeln!(
         s,
-        "| head | start | routes (ours / paper) | flights completed | MWMD ours | MWMD paper | MCTD ours | MCTD paper |"
+        "| head | start | routes (ours / paper) | flights completed | MWMD ours | MWMD paper (printed) | MWMD paper (recomputed) | MCTD ours | MCTD paper (printed) | MCTD paper (recomputed) |"
     );
-    let _ = writeln!(s, "|---|---|---|---|---:|---:|---:|---:|");
+    let _ = writeln!(s, "|---|---|---|---|---:|---:|---:|---:|---:|---:|");
     for &head in &st.heads {
         for random in [false, true] {
             let mut ours = (0.0, 0.0, 0usize);
@@ -427,15 +427,21 @@ fn section(s: &mut String, work: &Work, rec: &RunRecord, page_dir: &Path) -> Res
             let avg = |t: (f64, f64, usize), i: usize| {
                 (t.2 > 0).then(|| if i == 0 { t.0 } else { t.1 } / t.2 as f64)
             };
+            // The printed average is over all of the paper's routes: shown only beside ours
+            // over all of them too.
+            let printed = paper::table2_average(random, &head.to_string())
+                .filter(|_| ours.2 == paper::TABLE1.len());
             let _ = writeln!(
                 s,
-                "| {head} | {} | {} / {} | {done}/{flights} | {} | {} | {} | {} |",
+                "| {head} | {} | {} / {} | {done}/{flights} | {} | {} | {} | {} | {} | {} |",
                 start_word(random),
                 ours.2,
                 theirs.2,
                 f2(avg(ours, 0)),
+                printed.map_or("-", |p| p.0),
                 f2(avg(theirs, 0)),
                 f2(avg(ours, 1)),
+                printed.map_or("-", |p| p.1),
                 f2(avg(theirs, 1)),
             );
         }

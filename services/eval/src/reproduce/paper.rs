@@ -96,6 +96,29 @@ pub const TABLE2: &[(&str, bool, [Option<f64>; 6])] = &[
     ),
 ];
 
+/// Table 2's "Average" rows exactly as the paper prints them (random start →
+/// [MWMD FCNN, GRU-2, GRU-4, MCTD FCNN, GRU-2, GRU-4]), kept as text so that the page shows
+/// them digit for digit (the paper rounds unevenly: 0.945, 1.7, 1.9). They are not always
+/// the mean of its own per-route figures (GRU-2 nominal MCTD: 2.01 printed, 2.02 recomputed).
+pub const TABLE2_AVERAGES: &[(bool, [&str; 6])] = &[
+    (false, ["0.93", "1.67", "2.07", "1.32", "2.01", "2.75"]),
+    (true, ["0.945", "1.7", "1.9", "1.42", "2.06", "2.95"]),
+];
+
+/// The paper's printed averages (MWMD, MCTD) for a start and head, as printed.
+pub fn table2_average(random_start: bool, head: &str) -> Option<(&'static str, &'static str)> {
+    let col = match head {
+        "fcnn" => 0,
+        "gru2" => 1,
+        "gru4" => 2,
+        _ => return None,
+    };
+    TABLE2_AVERAGES
+        .iter()
+        .find(|t| t.0 == random_start)
+        .map(|t| (t.1[col], t.1[col + 3]))
+}
+
 /// The paper's (MWMD, MCTD) for a route, start and head (`fcnn`, `gru2`, `gru4`).
 pub fn table2(route: &str, random_start: bool, head: &str) -> (Option<f64>, Option<f64>) {
     let col = match head {
@@ -113,4 +136,50 @@ pub fn table2(route: &str, random_start: bool, head: &str) -> (Option<f64>, Opti
 /// The paper's Table 1 row of a route.
 pub fn table1(route: &str) -> Option<&'static (&'static str, &'static str, u32, f64, f64)> {
     TABLE1.iter().find(|t| t.0 == route)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The printed averages are transcribed as printed: each is near the mean of the
+    /// paper's own per-route figures (the paper rounds, and its GRU-4 random MWMD, 1.9, is
+    /// 0.06 below the mean 1.96 of its three routes), and the lookup finds each column.
+    #[test]
+    fn printed_averages_are_near_the_papers_own_means() {
+        let routes = ["blocks-1", "blocks-2", "landscape-3", "landscape-4"];
+        for random in [false, true] {
+            for head in ["fcnn", "gru2", "gru4"] {
+                let (m, c) = table2_average(random, head).expect("a printed average");
+                let mean = |i: usize| {
+                    let v: Vec<f64> = routes
+                        .iter()
+                        .filter_map(|r| {
+                            let t = table2(r, random, head);
+                            if i == 0 {
+                                t.0
+                            } else {
+                                t.1
+                            }
+                        })
+                        .collect();
+                    v.iter().sum::<f64>() / v.len() as f64
+                };
+                let pm: f64 = m.parse().expect("a number");
+                let pc: f64 = c.parse().expect("a number");
+                assert!(
+                    (pm - mean(0)).abs() < 0.07,
+                    "{head} {random}: MWMD {m} vs {}",
+                    mean(0)
+                );
+                assert!(
+                    (pc - mean(1)).abs() < 0.07,
+                    "{head} {random}: MCTD {c} vs {}",
+                    mean(1)
+                );
+            }
+        }
+        assert_eq!(table2_average(true, "gru4"), Some(("1.9", "2.95")));
+        assert_eq!(table2_average(false, "other"), None);
+    }
 }
