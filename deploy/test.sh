@@ -3,6 +3,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash deploy/setup.sh --system
+# Every figure README's results summary and docs/findings.md quote is on the page or a
+# BENCHMARK.md (cheap: before the long build).
+bash deploy/check-figures.sh
 cargo build --workspace --all-targets --locked
 # The backbone weights and ONNX Runtime into the model store, imported by the binary just built.
 target="${CARGO_TARGET_DIR:-target}"
