@@ -288,6 +288,25 @@ fn drone_to(
     c
 }
 
+/// Each waypoint's nearest approach in a flight log, metres, with the step index of that
+/// approach and the number of poses: where two flights' MWMD part.
+fn per_waypoint(route: &Path, log: &Path) -> (Vec<(f64, usize)>, usize) {
+    let flight = skylane_flight::read_flight_log(log).expect("flight log");
+    let pos = flight.positions();
+    let r = Route::load(route).expect("route");
+    let near = r
+        .waypoints
+        .iter()
+        .map(|w| {
+            pos.iter()
+                .enumerate()
+                .map(|(i, p)| ((p - w).norm(), i))
+                .fold((f64::INFINITY, 0), |a, b| if b.0 < a.0 { b } else { a })
+        })
+        .collect();
+    (near, pos.len())
+}
+
 /// MWMD and MCTD of a flight log, against the route.
 fn metrics(route: &Path, log: &Path) -> (f64, f64, usize) {
     let flight = skylane_flight::read_flight_log(log).expect("flight log");
@@ -484,6 +503,18 @@ fn skylane_drone_flies_the_demo_route_over_mavlink_and_gstreamer() {
     let (lm, lc, n) = metrics(&f.route, &log);
     eprintln!(
         "fleet report: built-in MWMD {bm:.3} m MCTD {bc:.3} m; MAVLink + GStreamer MWMD {mm:.3} m MCTD {mc:.3} m ({n} poses; its log: {lm:.3} / {lc:.3})"
+    );
+    let fmt = |(v, n): (Vec<(f64, usize)>, usize)| {
+        let parts: Vec<String> = v
+            .iter()
+            .map(|(d, i)| format!("{d:.3} m at pose {i}"))
+            .collect();
+        format!("[{}] of {n} poses", parts.join(", "))
+    };
+    eprintln!(
+        "nearest approach per waypoint: built-in {}; MAVLink {}",
+        fmt(per_waypoint(&f.route, &base_log)),
+        fmt(per_waypoint(&f.route, &log))
     );
     // MCTD within 20 % of the built-in flight's. MWMD is printed, not asserted: over
     // MAVLink it came out 0.41-0.44 m against 0.30 m built in (issue 31 is open on it);
