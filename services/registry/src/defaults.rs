@@ -20,8 +20,16 @@ pub const MANIFEST_EXPIRY: Duration = Duration::from_secs(30 * 24 * 3600);
 /// --list-expires-in`); rotate (or re-issue) before then.
 pub const KEY_LIST_EXPIRY: Duration = Duration::from_secs(365 * 24 * 3600);
 
-/// Wait for one chunk reply.
+/// Wait for one chunk reply (each chunk is its own query with its own timeout: there is no
+/// deadline for a whole artifact, which a slow link fetches slowly).
 pub const CHUNK_TIMEOUT: Duration = Duration::from_secs(5);
+/// Times a chunk without a reply is asked for again before the fetch gives up for this
+/// manifest query (the chunks that came back are kept: the next query asks only for the
+/// rest). Four more tries of [`CHUNK_TIMEOUT`] ride out a link down for about 20 s.
+pub const CHUNK_RETRIES: u32 = 4;
+/// Pause before chunks without a reply are asked for again (an error reply comes back at
+/// once: without it the tries would be spent in a burst).
+pub const CHUNK_RETRY_WAIT: Duration = Duration::from_millis(250);
 /// Wait for the answer to a manifest query.
 pub const QUERY_TIMEOUT: Duration = Duration::from_secs(2);
 /// Interval between two manifest queries of a follower.
