@@ -259,3 +259,51 @@ fn a_signed_model_that_does_not_load_is_refused_the_last_good_one_flies_and_boot
         "{first}"
     );
 }
+
+/// A drone whose registry is unreachable (nothing listens on its endpoint) and whose cache
+/// is empty has no model: it waits its named wait for the inference to answer the probe
+/// frame, then refuses to take off, says why, and flies no step (no failsafe flight, no
+/// flight log).
+#[test]
+fn a_drone_whose_registry_is_unreachable_refuses_to_take_off() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let t = tmp.path();
+    let home = t.join("home");
+    vgg16_store(&home);
+    let routes = t.join("routes");
+    straight_route(&routes, "e2e-unreachable", 12.0);
+    let keys = t.join("keys");
+    init_keys(&keys);
+    let unreachable = fleet_common::free_endpoint();
+    let (log, err) = (t.join("flight.mcap"), t.join("drone.log"));
+    let started = Instant::now();
+    let child = drone(&home, &unique_id("unreachable"), &log, &err)
+        .env("SKYLANE_FLEET_CONFIG", "/nonexistent/fleet.toml")
+        .args(["--route", "e2e-unreachable", "--routes-dir"])
+        .arg(&routes)
+        .args(["--registry", &unreachable, "--public-key"])
+        .arg(&keys)
+        .arg("--cache")
+        .arg(t.join("cache"))
+        .args(["--no-telemetry", "--clock", "real-time"])
+        .args(["--startup-timeout-s", "4"])
+        .spawn()
+        .expect("drone");
+    let (st, out, _) = wait_output(child, Duration::from_secs(90));
+    let text = std::fs::read_to_string(&err).unwrap_or_default();
+    assert!(!st.success(), "a drone without a model must not fly:\n{text}");
+    assert!(
+        text.contains("refusing to take off")
+            && text.contains("no inference process listened for frames within")
+            && text.contains("is its registry reachable?"),
+        "the reason, in words:\n{text}"
+    );
+    let s = summary(&out);
+    assert_eq!(s["outcome"]["status"], "not_ready", "{s}");
+    assert_eq!(s["outcome"]["kind"], "none_listening", "{s}");
+    assert_eq!(s["steps"], 0, "{s}");
+    assert!(!text.contains("failsafe"), "no failsafe flight:\n{text}");
+    assert!(!log.exists(), "no flight log for a flight not flown");
+    // The named wait, not the default two minutes (start-up of both processes included).
+    assert!(started.elapsed() < Duration::from_secs(60), "{:?}", started.elapsed());
+}

@@ -12,6 +12,12 @@
 //!   is held and delivered, every sequence number accounted for (none missing, none left
 //!   undelivered by the drone).
 //!
+//! The drones fly the real-time clock (the link cut must fall mid-flight) at 64x36, each
+//! taking off only once its inference answered the pre-flight probe frame (its model fetched
+//! over the namespace link, chunk by chunk with retries). The load this assumes: the CPU
+//! answers a 64x36 frame within the 500 ms command timeout at least once every 10 s (the
+//! failsafe's landing limit), which holds with `stress-ng --cpu 2` beside it on 2 cores.
+//!
 //! Needs root and iproute2 (CI has both: `deploy/setup.sh` installs iproute2); elsewhere it
 //! says why and skips.
 

@@ -114,12 +114,23 @@ impl Pilot {
         }
     }
 
-    /// Waits for the next frame; returns its header.
+    /// Waits for the next frame of the flight; returns its header. The controller's
+    /// pre-flight probe frames are answered (a finite yaw of 0), as an inference process
+    /// answers them, and not returned.
     pub fn next_frame(&self, timeout: Duration) -> Option<skylane_shm::FrameHeader> {
-        self.frames
-            .wait(&self.node, timeout)
-            .expect("frame wait")
-            .map(|s| *s.user_header())
+        let deadline = std::time::Instant::now() + timeout;
+        loop {
+            let left = deadline.saturating_duration_since(std::time::Instant::now());
+            let h = self
+                .frames
+                .wait(&self.node, left)
+                .expect("frame wait")
+                .map(|s| *s.user_header())?;
+            if h.seq != skylane_shm::PROBE_FRAME_SEQ {
+                return Some(h);
+            }
+            self.answer(h.seq, 0.0);
+        }
     }
 
     /// Answers frame `seq` with `yaw`.

@@ -91,8 +91,9 @@ pub struct DroneArgs {
     /// Failsafe timeout, milliseconds.
     #[arg(long)]
     pub command_timeout_ms: Option<u64>,
-    /// Wait for the first command (model load or fetch), seconds.
-    #[arg(long)]
+    /// Wait before take-off for the inference to answer a probe frame (its model fetched,
+    /// verified and loaded), seconds; none by then: the drone does not take off.
+    #[arg(long, visible_alias = "ready-timeout-s")]
     pub startup_timeout_s: Option<u64>,
     /// Stop after this many steps.
     #[arg(long)]

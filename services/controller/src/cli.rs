@@ -10,7 +10,8 @@ use anyhow::{Context, Result};
 use clap::{Parser, ValueEnum};
 use skylane_controller::airframe::{AnyCamera, AnyMotion};
 use skylane_controller::{
-    fly_guarded, Channels, ClockMode, ControllerConfig, FailsafeConfig, PlatformGuard, Sinks,
+    fly_guarded, wait_ready, Channels, ClockMode, ControllerConfig, FailsafeConfig, NotReady,
+    PlatformGuard, Sinks,
     TelemetryConfig, TelemetryLink, ThumbnailConfig, Thumbnails,
 };
 use skylane_core::{default_routes_dir, params, Route};
@@ -70,8 +71,11 @@ pub struct Args {
     /// (default: 500 in real time, 10000 in lock-step, where simulated time waits).
     #[arg(long)]
     command_timeout_ms: Option<u64>,
-    /// Wait for the first command (model load), seconds.
-    #[arg(long, default_value_t = skylane_controller::control::DEFAULT_STARTUP_TIMEOUT.as_secs())]
+    /// Wait before take-off for the inference to answer a probe frame (its model verified,
+    /// loaded and answering), seconds; none by then: the drone does not take off (exit
+    /// status 1, the reason on stderr and in the JSON line). Also the wait for the first
+    /// command under the lock-step clock.
+    #[arg(long, visible_alias = "ready-timeout-s", default_value_t = skylane_controller::control::DEFAULT_STARTUP_TIMEOUT.as_secs())]
     startup_timeout_s: u64,
     /// A failsafe longer than this lands the drone, seconds.
     #[arg(long, default_value_t = params::FAILSAFE_LAND_AFTER_S)]
@@ -160,6 +164,55 @@ pub fn run(a: Args) -> Result<()> {
         }
         (None, None) => anyhow::bail!("no camera"),
     };
+    let channels = ChannelConfig {
+        max_frame_bytes: a.width as usize * a.height as usize * 3,
+        ..ChannelConfig::default()
+    };
+    let (node, cleaned) =
+        skylane_shm::open_node(&format!("skylane-controller-{}", a.id)).context("iceoryx2 node")?;
+    if cleaned > 0 {
+        tracing::info!(cleaned, "cleaned up shared memory of dead processes");
+    }
+    let frames = FrameSender::for_drone(&node, &a.id, &channels).context("frames service")?;
+    let commands =
+        CommandReceiver::for_drone(&node, &a.id, &channels).context("commands service")?;
+    // Ready before take-off: the inference answers a probe frame, or the drone stays down.
+    let ready_timeout = Duration::from_secs(a.startup_timeout_s);
+    match wait_ready(
+        &Channels {
+            node: &node,
+            frames: &frames,
+            commands: &commands,
+        },
+        a.width,
+        a.height,
+        ready_timeout,
+    ) {
+        Ok(r) => tracing::info!(
+            drone = %a.id,
+            model = %r.model_sha256,
+            version = ?r.model_version,
+            waited_s = r.waited.as_secs_f64(),
+            "inference ready: probe frame answered"
+        ),
+        Err(NotReady::Stopped) => {
+            tracing::info!(drone = %a.id, "stopped before take-off");
+            return Ok(());
+        }
+        Err(e) => {
+            let out = serde_json::json!({
+                "drone_id": a.id,
+                "flight_id": flight_id,
+                "route": route.name,
+                "clock": clock.name(),
+                "outcome": {"status": "not_ready", "kind": e.kind(), "reason": e.to_string()},
+                "steps": 0,
+            });
+            println!("{out}");
+            tracing::error!(drone = %a.id, "{e}");
+            return Err(anyhow::Error::new(e).context(format!("drone {}", a.id)));
+        }
+    }
     let mut monitor = None;
     let mut motion = match (&a.autopilot, &world) {
         (Some(ep), _) => {
@@ -206,18 +259,6 @@ pub fn run(a: Args) -> Result<()> {
         }),
         camera_faults_failsafe: a.camera.is_some(),
     };
-    let channels = ChannelConfig {
-        max_frame_bytes: a.width as usize * a.height as usize * 3,
-        ..ChannelConfig::default()
-    };
-    let (node, cleaned) =
-        skylane_shm::open_node(&format!("skylane-controller-{}", a.id)).context("iceoryx2 node")?;
-    if cleaned > 0 {
-        tracing::info!(cleaned, "cleaned up shared memory of dead processes");
-    }
-    let frames = FrameSender::for_drone(&node, &a.id, &channels).context("frames service")?;
-    let commands =
-        CommandReceiver::for_drone(&node, &a.id, &channels).context("commands service")?;
     let telemetry = if a.no_telemetry {
         None
     } else {

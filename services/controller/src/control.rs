@@ -14,6 +14,15 @@
 //!   straight on (a relative yaw of 0) while the last finite command is younger than the
 //!   timeout.
 //!
+//! ## Ready before take-off
+//! [`wait_ready`] runs before the drone takes off: it sends one probe frame (mid grey,
+//! [`PROBE_FRAME_SEQ`]) until a finite command answers it — the inference process listens
+//! only once it has a verified model loaded and answering its own probe frame, and this
+//! answer proves the whole path, shared memory both ways included. None within the wait
+//! ([`FailsafeConfig::startup_timeout`], by default [`DEFAULT_STARTUP_TIMEOUT`]): the drone
+//! does not take off, and says why ([`NotReady`]); it never flies a failsafe from its first
+//! step.
+//!
 //! ## Failsafe
 //! When no finite command arrives within [`FailsafeConfig::command_timeout`] (the inference
 //! process died, hangs, or answers NaN/inf), the drone holds its heading and hovers, reports
@@ -37,7 +46,9 @@ use skylane_flight::{
     Action, Camera, Decision, FlightLogWriter, FlightPlan, Motion, Observer, Pilot, PilotError,
     Received, StepContext, StepRecord,
 };
-use skylane_shm::{CommandReceiver, FrameHeader, FrameSender, IpcNode, ShmError};
+use skylane_shm::{
+    CommandReceiver, FrameHeader, FrameSender, IpcNode, ShmError, PROBE_FRAME_SEQ,
+};
 use std::time::{Duration, Instant};
 
 /// Default failsafe timeout: no finite command for this long → hover. Two steps of the
@@ -48,8 +59,18 @@ pub const DEFAULT_COMMAND_TIMEOUT: Duration = Duration::from_millis(500);
 /// a 512x288 frame takes over a second on 2 CPU cores, and a loaded machine must not change
 /// a lock-step flight.
 pub const DEFAULT_LOCK_STEP_COMMAND_TIMEOUT: Duration = Duration::from_secs(10);
-/// Default wait for the first command (model load, backbone warm-up on a cold CPU).
+/// Default wait before take-off for the inference to answer the probe frame (its model
+/// fetched from the registry, verified, loaded, warmed up on a cold CPU), and then for the
+/// first command under the lock-step clock.
 pub const DEFAULT_STARTUP_TIMEOUT: Duration = Duration::from_secs(120);
+/// Value of every byte of the pre-flight probe frame (mid grey, as the inference's own probe
+/// of a new model).
+pub const PROBE_FRAME_GREY: u8 = 128;
+/// Before take-off: how often a probe frame that an inference process heard but did not
+/// answer is sent again (it may have been restarted, or dropped it for a newer model).
+pub const PROBE_RESEND_PERIOD: Duration = Duration::from_secs(1);
+/// Before take-off: how often the wait for the inference is reported in the log.
+pub const READY_REPORT_PERIOD: Duration = Duration::from_secs(10);
 /// Lock-step: how often a frame that reached no inference process is offered again.
 pub const UNHEARD_RESEND_PERIOD: Duration = Duration::from_millis(20);
 
@@ -170,6 +191,149 @@ pub enum ControlError {
     Flight(#[from] skylane_flight::FlightError),
 }
 
+/// The inference answered the probe frame: the drone may take off.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Ready {
+    /// How long the wait took.
+    pub waited: Duration,
+    /// The model that answered (artifact or model sha256).
+    pub model_sha256: String,
+    /// Its registry version, for a model from the registry.
+    pub model_version: Option<u64>,
+}
+
+/// Why the drone does not take off.
+#[derive(Debug, thiserror::Error)]
+pub enum NotReady {
+    /// No inference process subscribed to the frames within the wait.
+    #[error(
+        "refusing to take off: no inference process listened for frames within {:.1} s (it \
+         listens once it has a verified model loaded: none cached, and none fetched — is \
+         its registry reachable?)",
+        waited.as_secs_f64()
+    )]
+    NoneListening {
+        /// The wait.
+        waited: Duration,
+    },
+    /// An inference process listened but answered no probe frame with a finite yaw.
+    #[error(
+        "refusing to take off: the inference process answered no probe frame with a finite \
+         yaw within {:.1} s ({why})",
+        waited.as_secs_f64()
+    )]
+    NoAnswer {
+        /// The wait.
+        waited: Duration,
+        /// What came back, if anything.
+        why: String,
+    },
+    /// SIGINT/SIGTERM arrived during the wait.
+    #[error("stopped before take-off")]
+    Stopped,
+    /// Shared memory.
+    #[error(transparent)]
+    Shm(#[from] ShmError),
+}
+
+impl NotReady {
+    /// A short name for the summary (`none_listening`, `no_answer`, `stopped`, `shm`).
+    pub fn kind(&self) -> &'static str {
+        match self {
+            NotReady::NoneListening { .. } => "none_listening",
+            NotReady::NoAnswer { .. } => "no_answer",
+            NotReady::Stopped => "stopped",
+            NotReady::Shm(_) => "shm",
+        }
+    }
+}
+
+/// Before take-off: sends the probe frame ([`PROBE_FRAME_SEQ`], every byte
+/// [`PROBE_FRAME_GREY`], `width` x `height`) until a finite command answers it, or `timeout`
+/// passes (see the module's documentation). Commands answering other frames (of an earlier
+/// flight) are dropped.
+pub fn wait_ready(
+    ch: &Channels<'_>,
+    width: u32,
+    height: u32,
+    timeout: Duration,
+) -> Result<Ready, NotReady> {
+    let t0 = Instant::now();
+    let deadline = t0 + timeout;
+    let len = width as usize * height as usize * 3;
+    let mut heard = false;
+    let mut why = String::from("no command came back");
+    let mut next_send = t0;
+    let mut next_report = t0 + READY_REPORT_PERIOD;
+    loop {
+        if skylane_shm::check_termination(ch.node).is_err() {
+            return Err(NotReady::Stopped);
+        }
+        let now = Instant::now();
+        if now >= deadline {
+            let waited = now.duration_since(t0);
+            return Err(if heard {
+                NotReady::NoAnswer { waited, why }
+            } else {
+                NotReady::NoneListening { waited }
+            });
+        }
+        if now >= next_report {
+            tracing::info!(
+                waited_s = now.duration_since(t0).as_secs(),
+                limit_s = timeout.as_secs(),
+                inference_listening = heard,
+                "waiting for the inference to answer the probe frame before take-off"
+            );
+            next_report = now + READY_REPORT_PERIOD;
+        }
+        if now >= next_send {
+            let header = FrameHeader::rgb8(PROBE_FRAME_SEQ, 0.0, width, height);
+            let reached = ch
+                .frames
+                .send_with(header, len, |buf| {
+                    buf.fill(PROBE_FRAME_GREY);
+                    Ok::<(), std::convert::Infallible>(())
+                })?
+                .unwrap_or(0);
+            heard |= reached > 0;
+            next_send = now
+                + if reached > 0 {
+                    PROBE_RESEND_PERIOD
+                } else {
+                    UNHEARD_RESEND_PERIOD
+                };
+        }
+        let left = next_send.min(deadline).saturating_duration_since(Instant::now());
+        let msg = match ch.commands.wait(ch.node, left) {
+            Ok(Some(m)) => m,
+            Ok(None) => continue,
+            Err(ShmError::Terminated) => return Err(NotReady::Stopped),
+            Err(e) => return Err(e.into()),
+        };
+        let cmd = match msg.to_command() {
+            Ok(c) => c,
+            Err(e) => {
+                why = format!("an undecodable command: {e}");
+                continue;
+            }
+        };
+        if cmd.frame_seq != PROBE_FRAME_SEQ {
+            tracing::debug!(got = cmd.frame_seq, "a command of an earlier flight dropped");
+            continue;
+        }
+        if !cmd.yaw_rad.is_finite() {
+            why = format!("it answered with a non-finite yaw ({})", cmd.yaw_rad);
+            continue;
+        }
+        return Ok(Ready {
+            waited: t0.elapsed(),
+            model_sha256: cmd.model_sha256,
+            model_version: msg.model_version(),
+        });
+    }
+}
+
 /// The iceoryx2 side of the controller.
 #[derive(Debug)]
 pub struct Channels<'a> {
@@ -282,6 +446,9 @@ impl<'a> ShmPilot<'a> {
     /// and drops undecodable ones.
     fn decode(&mut self, msg: &skylane_shm::CommandMsg) -> Option<Received> {
         match msg.to_command() {
+            // A late answer to the pre-flight probe (sent again while the first was being
+            // answered): not a command for this flight.
+            Ok(command) if command.frame_seq == PROBE_FRAME_SEQ => None,
             Ok(command) => Some(Received {
                 command,
                 model_version: msg.model_version(),

@@ -29,8 +29,8 @@ pub mod telemetry;
 pub mod thumbnail;
 
 pub use control::{
-    fly, fly_guarded, Channels, ClockMode, ControlError, ControllerConfig, FailsafeConfig,
-    FlightSummary, PlatformGuard, ShmPilot, Sinks,
+    fly, fly_guarded, wait_ready, Channels, ClockMode, ControlError, ControllerConfig,
+    FailsafeConfig, FlightSummary, NotReady, PlatformGuard, Ready, ShmPilot, Sinks,
 };
 pub use skylane_flight::{Camera, Motion, PlatformError};
 pub use telemetry::{TelemetryConfig, TelemetryLink, TelemetryStats, ThumbnailSlot};

@@ -12,6 +12,8 @@
 //! iceoryx2 commands: CommandMsg { frame_seq, yaw, model sha256, compute µs }
 //! ```
 //!
+//! The controller's pre-flight probe frame ([`skylane_shm::PROBE_FRAME_SEQ`]) is answered
+//! like any other, and the model is reset after it (nothing of it stays in a GRU's window).
 //! The service sleeps in the kernel between frames (iceoryx2 events): with no controller it
 //! wakes only every [`skylane_shm::SIGNAL_CHECK_PERIOD`] to check for SIGTERM. A new model
 //! can be swapped in between two frames through a [`SwapHandle`]: with [`follow`], the
@@ -315,6 +317,12 @@ impl InferenceService {
             }
         };
         drop(sample);
+        if seq == skylane_shm::PROBE_FRAME_SEQ {
+            // The controller's pre-flight probe: answered, and not kept (a GRU's window
+            // starts empty at the first frame of the flight).
+            self.model.reset();
+            tracing::info!(model = self.model.sha256(), "pre-flight probe frame answered");
+        }
         let cmd = YawCommand {
             format_version: YAW_COMMAND_VERSION,
             frame_seq: seq,

@@ -29,7 +29,7 @@ mod types;
 
 pub use types::{
     unix_ns, CommandDecodeError, CommandMsg, FrameHeader, FRAME_FORMAT_VERSION, PIXEL_FORMAT_RGB8,
-    SHA256_HEX_LEN,
+    PROBE_FRAME_SEQ, SHA256_HEX_LEN,
 };
 
 use iceoryx2::port::listener::Listener;

@@ -15,6 +15,12 @@ use skylane_core::wire::{ModelRefusal, ModelStatus, RefusalKind, YawCommand, YAW
 pub const FRAME_FORMAT_VERSION: u32 = 1;
 /// Pixel format code: 8-bit RGB, rows top to bottom, no padding (`width * 3` bytes a row).
 pub const PIXEL_FORMAT_RGB8: u32 = 1;
+/// Sequence number of the pre-flight probe frame: before take-off the controller sends one
+/// frame with it and flies only once a finite command answers it (the inference has a
+/// verified model loaded and answering). No flight reaches it (one step a nanosecond would
+/// take 584 years); the inference resets its model after answering it, so a GRU's window
+/// does not keep it.
+pub const PROBE_FRAME_SEQ: u64 = u64::MAX;
 /// Length of a sha256 in lowercase hex.
 pub const SHA256_HEX_LEN: usize = 64;
 
