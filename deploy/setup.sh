@@ -14,6 +14,8 @@
 # Needs root (or sudo) for the system packages; everything else goes under $SKYLANE_HOME.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+# shellcheck source=deploy/steps.sh
+source deploy/steps.sh
 
 need_pkgs=()
 for p in mesa-vulkan-drivers libvulkan1 libfontconfig1-dev fonts-dejavu-core unzip iproute2 chromium \
@@ -23,10 +25,13 @@ for p in mesa-vulkan-drivers libvulkan1 libfontconfig1-dev fonts-dejavu-core unz
   dpkg -s "$p" >/dev/null 2>&1 || need_pkgs+=("$p")
 done
 if [ ${#need_pkgs[@]} -gt 0 ]; then
-  echo "setup: installing ${need_pkgs[*]}"
   SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
-  $SUDO apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${need_pkgs[@]}" >/dev/null
+  step "apt: package lists (apt-get update)"
+  $SUDO apt-get update
+  step "apt: installing ${#need_pkgs[@]} Debian packages (with their dependencies): ${need_pkgs[*]}"
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -q -o Dpkg::Progress-Fancy=0 "${need_pkgs[@]}"
+else
+  echo "setup: the Debian packages are installed already"
 fi
 
 # pymavlink and MAVProxy, the reference MAVLink implementation and a real ground station,
@@ -34,13 +39,15 @@ fi
 # this venv's python, or $SKYLANE_MAVLINK_PYTHON).
 venv="${SKYLANE_HOME:-$HOME/.skylane}/mavlink-venv"
 if ! "$venv/bin/python3" -c 'import pymavlink, MAVProxy' >/dev/null 2>&1; then
-  echo "setup: pymavlink and MAVProxy into $venv"
+  step "pip: pymavlink and MAVProxy (PyPI wheels) into the venv $venv"
   python3 -m venv "$venv"
-  "$venv/bin/pip" install -q pymavlink MAVProxy
+  "$venv/bin/pip" install --progress-bar on pymavlink MAVProxy
 fi
 
 # `--system`: only the system packages (the test command imports the weights itself with
 # the binary it builds).
 if [ "${1:-}" != "--system" ]; then
-  bash models/setup-weights.sh
+  step "the model store: ONNX Runtime and the VGG-16 weights (models/setup-weights.sh)"
+  STEPS_TAG="setup-weights" bash models/setup-weights.sh
 fi
+steps_done
