@@ -291,7 +291,10 @@ fn a_drone_whose_registry_is_unreachable_refuses_to_take_off() {
         .expect("drone");
     let (st, out, _) = wait_output(child, Duration::from_secs(90));
     let text = std::fs::read_to_string(&err).unwrap_or_default();
-    assert!(!st.success(), "a drone without a model must not fly:\n{text}");
+    assert!(
+        !st.success(),
+        "a drone without a model must not fly:\n{text}"
+    );
     assert!(
         text.contains("refusing to take off")
             && text.contains("no inference process listened for frames within")
@@ -305,5 +308,9 @@ fn a_drone_whose_registry_is_unreachable_refuses_to_take_off() {
     assert!(!text.contains("failsafe"), "no failsafe flight:\n{text}");
     assert!(!log.exists(), "no flight log for a flight not flown");
     // The named wait, not the default two minutes (start-up of both processes included).
-    assert!(started.elapsed() < Duration::from_secs(60), "{:?}", started.elapsed());
+    assert!(
+        started.elapsed() < Duration::from_secs(60),
+        "{:?}",
+        started.elapsed()
+    );
 }

@@ -11,8 +11,7 @@ use clap::{Parser, ValueEnum};
 use skylane_controller::airframe::{AnyCamera, AnyMotion};
 use skylane_controller::{
     fly_guarded, wait_ready, Channels, ClockMode, ControllerConfig, FailsafeConfig, NotReady,
-    PlatformGuard, Sinks,
-    TelemetryConfig, TelemetryLink, ThumbnailConfig, Thumbnails,
+    PlatformGuard, Sinks, TelemetryConfig, TelemetryLink, ThumbnailConfig, Thumbnails,
 };
 use skylane_core::{default_routes_dir, params, Route};
 use skylane_flight::{

@@ -46,9 +46,7 @@ use skylane_flight::{
     Action, Camera, Decision, FlightLogWriter, FlightPlan, Motion, Observer, Pilot, PilotError,
     Received, StepContext, StepRecord,
 };
-use skylane_shm::{
-    CommandReceiver, FrameHeader, FrameSender, IpcNode, ShmError, PROBE_FRAME_SEQ,
-};
+use skylane_shm::{CommandReceiver, FrameHeader, FrameSender, IpcNode, ShmError, PROBE_FRAME_SEQ};
 use std::time::{Duration, Instant};
 
 /// Default failsafe timeout: no finite command for this long → hover. Two steps of the
@@ -304,7 +302,9 @@ pub fn wait_ready(
                     UNHEARD_RESEND_PERIOD
                 };
         }
-        let left = next_send.min(deadline).saturating_duration_since(Instant::now());
+        let left = next_send
+            .min(deadline)
+            .saturating_duration_since(Instant::now());
         let msg = match ch.commands.wait(ch.node, left) {
             Ok(Some(m)) => m,
             Ok(None) => continue,
@@ -319,7 +319,10 @@ pub fn wait_ready(
             }
         };
         if cmd.frame_seq != PROBE_FRAME_SEQ {
-            tracing::debug!(got = cmd.frame_seq, "a command of an earlier flight dropped");
+            tracing::debug!(
+                got = cmd.frame_seq,
+                "a command of an earlier flight dropped"
+            );
             continue;
         }
         if !cmd.yaw_rad.is_finite() {

@@ -321,7 +321,10 @@ impl InferenceService {
             // The controller's pre-flight probe: answered, and not kept (a GRU's window
             // starts empty at the first frame of the flight).
             self.model.reset();
-            tracing::info!(model = self.model.sha256(), "pre-flight probe frame answered");
+            tracing::info!(
+                model = self.model.sha256(),
+                "pre-flight probe frame answered"
+            );
         }
         let cmd = YawCommand {
             format_version: YAW_COMMAND_VERSION,

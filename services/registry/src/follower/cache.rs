@@ -110,7 +110,6 @@ pub(super) fn unpack_into_cache(
     Ok(final_dir)
 }
 
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -188,5 +187,4 @@ mod tests {
         assert!(load_last_good(&cfg, &rotated, &fresh).is_none());
         assert!(load_last_good(&cfg, &ring, &fresh).is_some());
     }
-
 }

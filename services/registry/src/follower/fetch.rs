@@ -247,7 +247,10 @@ mod tests {
             ..b.clone()
         }));
         p.chunks[1] = Some(vec![2; 4]);
-        assert_eq!(p.assemble(), [[1u8; 4].as_slice(), &[2; 4], &[3; 2]].concat());
+        assert_eq!(
+            p.assemble(),
+            [[1u8; 4].as_slice(), &[2; 4], &[3; 2]].concat()
+        );
     }
 
     use std::collections::HashMap;

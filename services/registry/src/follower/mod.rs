@@ -42,21 +42,17 @@ use cache::cache_paths;
 use verify::Refusals;
 use worker::Worker;
 
-use crate::archive::sha256_hex;
-use crate::error::{ArchiveError, IoError};
+use crate::error::IoError;
 use crate::fsutil::write_atomic;
 use crate::manifest::{ManifestBody, SignedManifest};
 pub use crate::refusal::{Refusal, Retention};
-use crate::store::MODEL_MANIFEST_FILE;
 use crate::trust::{KeyRing, Loaded, TrustState};
 use ed25519_dalek::VerifyingKey;
-use indexmap::IndexMap;
-use skylane_core::keys;
 use skylane_core::wire::{ModelManifest, ModelRefusal, RefusalKind};
 use std::collections::HashSet;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::{Arc, Mutex, MutexGuard};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 /// Settings of a follower.
 #[derive(Debug, Clone)]
@@ -520,7 +516,6 @@ impl Drop for Follower {
         }
     }
 }
-
 
 #[cfg(test)]
 mod tests {

@@ -98,7 +98,13 @@ impl Refusals {
             .is_some_and(|r| r.retry_at.is_none_or(|t| now < t))
     }
 
-    pub(super) fn remember(&mut self, digest: &str, r: &Refusal, first_wait: Duration, max_wait: Duration) {
+    pub(super) fn remember(
+        &mut self,
+        digest: &str,
+        r: &Refusal,
+        first_wait: Duration,
+        max_wait: Duration,
+    ) {
         let entry = match r.retention() {
             Retention::Never => return,
             Retention::Final => Remembered {
@@ -126,7 +132,6 @@ impl Refusals {
         self.map.shift_remove(digest);
     }
 }
-
 
 #[cfg(test)]
 mod tests {
@@ -172,5 +177,4 @@ mod tests {
         r.forget("art");
         assert!(!r.map.contains_key("art"));
     }
-
 }

@@ -321,4 +321,3 @@ impl<F: FnMut(FollowEvent)> Worker<F> {
         }
     }
 }
-
