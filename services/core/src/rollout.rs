@@ -654,6 +654,11 @@ pub struct RolloutState {
     pub candidate: Option<CandidateState>,
     /// Every decision taken on the route, oldest first.
     pub decisions: Vec<DecisionState>,
+    /// Records in the registry's store that did not verify against the key list and were
+    /// refused, never acted on (decision records, manifests, key lists; counted since the
+    /// registry started, each file once).
+    #[serde(default)]
+    pub refused_records: u64,
 }
 
 #[cfg(test)]

@@ -703,6 +703,7 @@ pub fn state(
         stable_version,
         candidate,
         decisions,
+        refused_records: v.refused_total(),
     })
 }
 
@@ -1021,6 +1022,11 @@ mod tests {
             );
             assert!(!path.exists(), "forgery {i} not moved aside");
             assert_eq!(v.refused_total(), i as u64 + 1);
+            // The announced state carries the count.
+            assert_eq!(
+                state(&store, "r1", "", &v).expect("state").refused_records,
+                i as u64 + 1
+            );
         }
         // A genuine record for another candidate, copied under this one's name.
         let for_other = SignedDecision::sign(

@@ -24,6 +24,8 @@
   const MAX_CAMERAS = 8;         // camera tiles
   const MAX_FINISHED = 30;       // finished flights listed
   const MAX_ALERTS = 100;        // alerts listed
+  const MAX_HISTORY_ROWS = 60;   // history panel: trend rows shown (newest day first)
+  const HISTORY_POLL_MS = 10000; // history panel: how often the database's figures are read
   const LABELS_UP_TO = 30;       // drone ids drawn on a map with at most this many drones
   const REPLAY_SPEED = 8;        // replay: flight seconds per wall-clock second
   const STALE_MS = 2000;         // no message for this long: the connection is stale
@@ -655,6 +657,48 @@
     }
   }
 
+  // History: polled from /api/history (the flight history database: the daily trend per
+  // route and model version, as `skylane fleet report --trend day`, and recent flights).
+  async function pollHistory() {
+    try {
+      const res = await fetch("/api/history");
+      if (res.ok) renderHistory(await res.json());
+      else $("history-note").textContent = res.status === 404 ? "memory only: no flight history database" : "the flight history database is away";
+    } catch (_) { /* the connection indicator says so */ }
+  }
+
+  function renderHistory(h) {
+    const body = $("history-trend").querySelector("tbody");
+    const sig = JSON.stringify(h);
+    if (body.dataset.sig === sig) return;
+    body.dataset.sig = sig;
+    body.textContent = "";
+    $("history-note").textContent = `${h.flights} ended flights in the last 30 days${h.truncated ? " (cut: skylane fleet report --trend day has them all)" : ""}`;
+    const rows = (h.trend || []).slice().reverse().slice(0, MAX_HISTORY_ROWS);
+    if (!rows.length) {
+      const tr = el("tr");
+      tr.append(el("td", "o", "no ended flight yet"));
+      body.append(tr);
+    }
+    for (const r of rows) {
+      const tr = el("tr");
+      tr.dataset.route = r.route;
+      const cells = [r.route, r.model_version != null ? "v" + r.model_version : "–", r.period, String(r.flights),
+        `${r.completed} (${(100 * r.completion_rate).toFixed(0)} %)`, fmt(r.mean_mwmd_m), fmt(r.mctd_p50_m), fmt(r.mctd_p90_m)];
+      for (const c of cells) tr.append(el("td", null, c));
+      body.append(tr);
+    }
+    const ul = $("history-recent");
+    ul.textContent = "";
+    if (!(h.recent || []).length) ul.append(el("li", "o", "none yet"));
+    for (const f of h.recent || []) {
+      const li = el("li");
+      const at = f.ended_unix_ms ? new Date(f.ended_unix_ms).toISOString().replace("T", " ").slice(0, 19) + " UTC" : "–";
+      li.append(el("b", null, f.drone_id + " "), el("span", "o", `${f.route} · ${f.flight_id} · ${f.outcome || "–"} · MCTD ${fmt(f.mctd_m)} m · ${at}`));
+      ul.append(li);
+    }
+  }
+
   function renderConn() {
     const c = $("conn");
     const since = Date.now() - S.lastMsg;
@@ -772,5 +816,7 @@
   connect();
   pollRollouts();
   setInterval(pollRollouts, 2000);
+  pollHistory();
+  setInterval(pollHistory, HISTORY_POLL_MS);
   requestAnimationFrame(frame);
 })();

@@ -334,44 +334,7 @@ async fn run_async(cli: Cli) -> anyhow::Result<()> {
                 wait_for_subscriber: wait_subscriber_ms.map(std::time::Duration::from_millis),
                 lose,
             };
-            let mut stats = simulate::SimStats {
-                published: 0,
-                elapsed_s: 0.0,
-                late_ticks: 0,
-                resent: 0,
-                resent_at_receipt: 0,
-            };
-            for i in 1..=flights.max(1) {
-                if flights > 1 {
-                    spec.flight_id = format!("{flight}-{i}");
-                }
-                let s = simulate::run(&session, &spec)
-                    .await
-                    .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
-                stats.published += s.published;
-                stats.elapsed_s += s.elapsed_s;
-                stats.late_ticks += s.late_ticks;
-                stats.resent += s.resent;
-                stats.resent_at_receipt += s.resent_at_receipt;
-                if flights > 1 {
-                    // Lock-step: the ground's receipt answers behind every sample of the
-                    // flight, so the next flight starts once this one is taken.
-                    for d in &spec.drones {
-                        let (s, drone, f) = (session.clone(), d.clone(), spec.flight_id.clone());
-                        let _ = tokio::task::spawn_blocking(move || {
-                            skylane_zenoh::receipt::ask(
-                                &s,
-                                &drone,
-                                &f,
-                                skylane_zenoh::receipt::RECEIPT_TIMEOUT,
-                            )
-                        })
-                        .await;
-                    }
-                }
-                // Only the first flight waits for the service.
-                spec.wait_for_subscriber = None;
-            }
+            let stats = fly_flights(&session, &mut spec, &flight, flights).await?;
             println!(
                 "{}",
                 serde_json::json!({"published": stats.published, "elapsed_s": stats.elapsed_s, "late_ticks": stats.late_ticks, "resent": stats.resent, "resent_at_receipt": stats.resent_at_receipt})
@@ -383,4 +346,53 @@ async fn run_async(cli: Cli) -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+/// Flies `flights` flights of `spec` one after the other (ids `FLIGHT-1` .. `FLIGHT-N`; one:
+/// `FLIGHT`), each to its end and the ground's receipt (lock-step); their figures added up.
+async fn fly_flights(
+    session: &zenoh::Session,
+    spec: &mut SimSpec,
+    flight: &str,
+    flights: u64,
+) -> anyhow::Result<simulate::SimStats> {
+    let mut stats = simulate::SimStats {
+        published: 0,
+        elapsed_s: 0.0,
+        late_ticks: 0,
+        resent: 0,
+        resent_at_receipt: 0,
+    };
+    for i in 1..=flights.max(1) {
+        if flights > 1 {
+            spec.flight_id = format!("{flight}-{i}");
+        }
+        let s = simulate::run(session, spec)
+            .await
+            .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+        stats.published += s.published;
+        stats.elapsed_s += s.elapsed_s;
+        stats.late_ticks += s.late_ticks;
+        stats.resent += s.resent;
+        stats.resent_at_receipt += s.resent_at_receipt;
+        if flights > 1 {
+            // Lock-step: the ground's receipt answers behind every sample of the
+            // flight, so the next flight starts once this one is taken.
+            for d in &spec.drones {
+                let (s, drone, f) = (session.clone(), d.clone(), spec.flight_id.clone());
+                let _ = tokio::task::spawn_blocking(move || {
+                    skylane_zenoh::receipt::ask(
+                        &s,
+                        &drone,
+                        &f,
+                        skylane_zenoh::receipt::RECEIPT_TIMEOUT,
+                    )
+                })
+                .await;
+            }
+        }
+        // Only the first flight waits for the service.
+        spec.wait_for_subscriber = None;
+    }
+    Ok(stats)
 }

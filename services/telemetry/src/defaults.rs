@@ -12,9 +12,18 @@ use std::time::Duration;
 /// and figures go to the database): a SIGKILL loses at most this much of a flight in
 /// progress, which the drone's resend then fills. Ended flights are written when they end.
 pub const CHECKPOINT_INTERVAL: Duration = Duration::from_secs(1);
-/// An ended flight (its judged outcome is no longer `in_progress`, or the drone's state is
-/// final) stays in memory until no sample of it came for this long, then goes to the
-/// database: the drone's closing receipt exchange and resends arrive meanwhile.
+/// How long a flight the ground judged completed from its positions waits for the drone's
+/// final sample before the ground closes it anyway (a drone that went silent, or one that
+/// never marks its last sample). A skylane drone marks the sample on which it judges the
+/// flight over (it judges with the same rules), so it normally closes at once; the wait
+/// covers that sample lost and put again: the drone's closing receipt rounds
+/// (`skylane_zenoh::receipt`, 3 x 1 s) and one resend round ([`RESEND_RETRY`]), with room.
+/// Until then the flight is not an ended flight: no row, not in the rollout gate's figures,
+/// so a crash the drone claims on its last sample is never read as completed.
+pub const FLIGHT_CLOSE_GRACE: Duration = Duration::from_secs(10);
+/// An ended flight (the ground closed it: see [`FLIGHT_CLOSE_GRACE`]) stays in memory
+/// until no sample of it came for this long, then goes to the database: the drone's
+/// closing receipt exchange and resends arrive meanwhile.
 pub const FLUSH_QUIET: Duration = Duration::from_secs(3);
 /// A flight not heard from for this long is written to the database as it stands (its
 /// outcome as judged, `in_progress` when the judge never ended it) and leaves memory: a
@@ -178,3 +187,10 @@ pub const HTTP_MAX_CONNECTIONS: usize = 128;
 pub const HTTP_HEADER_TIMEOUT: Duration = Duration::from_secs(10);
 /// A TLS handshake of the dashboard (`--http-tls`) must end within this.
 pub const HTTP_TLS_HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(10);
+/// Days of daily trend the dashboard's history panel shows (per route and model version).
+pub const HISTORY_PANEL_DAYS: u64 = 30;
+/// Most ended flights the history panel reads for its trend (a month of a large fleet is
+/// more: the panel then says it is cut, and `skylane fleet report --trend day` has them all).
+pub const HISTORY_PANEL_FLIGHTS: usize = 20_000;
+/// Recent ended flights the history panel lists.
+pub const HISTORY_PANEL_RECENT: usize = 20;

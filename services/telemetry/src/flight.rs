@@ -1,7 +1,7 @@
 //! One flight as the ground sees it: its samples' sequence numbers (gaps, duplicates, late
 //! arrivals), its online MCTD/MWMD against the route, its flown path and the models it ran.
 
-use crate::defaults::{MAX_GAP_RANGES, MAX_SEQ_JUMP};
+use crate::defaults::{FLIGHT_CLOSE_GRACE, MAX_GAP_RANGES, MAX_SEQ_JUMP};
 use crate::report::{FlightReport, ModelSeen, SeqRange};
 use nalgebra::Point2;
 use skylane_core::wire::{FlightState, ModelStatus, TelemetrySample};
@@ -62,8 +62,11 @@ pub struct FlightTracker {
     /// The pose of the sample with the highest sequence number (none after a restore: the
     /// saved report keeps positions, not headings).
     last_pose: Option<Pose>,
-    /// When the ground first saw the flight end (its judged outcome no longer
-    /// `in_progress`), milliseconds since the Unix epoch.
+    /// When the ground first judged the flight over from its positions (its judged outcome
+    /// no longer `in_progress`), milliseconds since the Unix epoch.
+    judged_unix_ms: Option<u64>,
+    /// When the ground closed the flight ([`FlightTracker::note_end`]), milliseconds since
+    /// the Unix epoch: from then on it is an ended flight (a row, the gate's figures).
     ended_unix_ms: Option<u64>,
     /// When the ground saw the first sample, ms since the Unix epoch.
     started_unix_ms: Option<u64>,
@@ -97,6 +100,7 @@ impl FlightTracker {
             drone_outcome: None,
             model_status: ModelStatus::default(),
             last_pose: None,
+            judged_unix_ms: None,
             ended_unix_ms: None,
             started_unix_ms: None,
             checkpointed: 0,
@@ -148,15 +152,49 @@ impl FlightTracker {
         }
     }
 
-    /// Notes `now_ms` as the flight's end if it has just ended, as judged or by the drone's
-    /// final state (the first time only).
+    /// Closes the flight at `now_ms` when it is over (the first time only):
+    /// - the drone's latest sample says so (its final state: the flight's last sample, with
+    ///   the drone's own outcome on it), or
+    /// - the ground judged a failure from the positions (a drone's claim cannot make a
+    ///   failed flight complete, so there is nothing to wait for), or
+    /// - the ground judged it completed at least [`FLIGHT_CLOSE_GRACE`] ago and the drone
+    ///   never sent its final sample (it went silent, or it is not a skylane drone).
+    ///
+    /// A flight the ground judged completed stays open until then: a crash the drone claims
+    /// on its last sample (a collision only it can see), which may come after the sample
+    /// that made the ground judge it completed, is the flight's before anyone reads it as
+    /// completed (the rollout gate, the database's row).
     pub fn note_end(&mut self, now_ms: u64) {
-        if self.ended_unix_ms.is_none() && (self.has_ended() || self.is_final()) {
+        if self.judged_unix_ms.is_none() && self.has_ended() {
+            self.judged_unix_ms = Some(now_ms);
+        }
+        if self.ended_unix_ms.is_some() {
+            return;
+        }
+        let failed = self.has_ended() && !self.judged_completed();
+        let grace_over = self
+            .judged_unix_ms
+            .is_some_and(|j| now_ms.saturating_sub(j) >= FLIGHT_CLOSE_GRACE.as_millis() as u64);
+        if self.is_final() || failed || grace_over {
             self.ended_unix_ms = Some(now_ms);
         }
     }
 
-    /// When the ground first saw the flight end, ms since the Unix epoch.
+    /// Whether the ground judged the flight over but has not closed it yet (it waits for
+    /// the drone's final sample, at most [`FLIGHT_CLOSE_GRACE`]).
+    pub fn awaits_close(&self) -> bool {
+        self.ended_unix_ms.is_none() && self.has_ended()
+    }
+
+    /// Whether the ground's judgement from the positions is `completed`.
+    fn judged_completed(&self) -> bool {
+        self.metrics
+            .as_ref()
+            .is_some_and(|m| matches!(m.completion(), Completion::Completed { .. }))
+    }
+
+    /// When the ground closed the flight ([`FlightTracker::note_end`]), ms since the Unix
+    /// epoch; none while it flies or waits for its final sample.
     pub fn ended_unix_ms(&self) -> Option<u64> {
         self.ended_unix_ms
     }
@@ -376,6 +414,8 @@ impl FlightTracker {
             drone_outcome: r.drone_outcome.clone(),
             model_status: r.model_status,
             last_pose: None,
+            // Judged again at the next `note_end`: the grace starts over after a restart.
+            judged_unix_ms: r.ended_unix_ms,
             ended_unix_ms: r.ended_unix_ms,
             started_unix_ms: r.started_unix_ms,
             checkpointed: r.path.len(),
@@ -531,5 +571,61 @@ mod tests {
         let last = *rep.missing.last().expect("gap");
         assert_eq!(t.push(&sample(last.end - 2, 0.0, 0.0)), Pushed::Taken);
         assert_eq!(t.report(true).late, 1);
+    }
+
+    /// Flies the test route out along x = 0 at 0.5 m a sample, past its goal to y = 12 m:
+    /// the ground judges it completed once the goal falls behind (y = 10.5 m).
+    fn fly_out(t: &mut FlightTracker, now_ms: u64, until_seq: u64) {
+        for seq in 0..until_seq {
+            let mut s = sample(seq, 0.0, seq as f64 * 0.5);
+            s.time_s = seq as f64 * 0.1;
+            t.push(&s);
+            t.note_end(now_ms);
+        }
+    }
+
+    #[test]
+    fn a_crash_claimed_after_the_ground_judged_completed_is_the_flights_before_it_closes() {
+        let r = route();
+        let now = 1_000_000;
+        let mut t = FlightTracker::new("d1", "f1", "r", Some(&r));
+        fly_out(&mut t, now, 24);
+        // Judged completed from the positions, but not closed: the drone's final sample (and
+        // any claim on it) has not come.
+        assert_eq!(t.report(false).outcome.as_deref(), Some("completed"));
+        assert!(t.awaits_close() && t.ended_unix_ms().is_none());
+        // Its last sample: a crash only the drone saw.
+        let mut last = sample(24, 0.0, 12.0);
+        last.time_s = 2.4;
+        last.state = FlightState::Crashed;
+        last.outcome = Some(Completion::Crashed {
+            time_s: 2.4,
+            position: [0.0, 12.0, 5.0],
+            object: "block 3".into(),
+        });
+        t.push(&last);
+        t.note_end(now + 500);
+        assert_eq!(t.ended_unix_ms(), Some(now + 500));
+        let g = t.report(false).gate_flight().expect("gate flight");
+        assert_eq!(g.drone_outcome.as_deref(), Some("crashed"));
+        assert_eq!(g.ended_unix_s, (now + 500) / 1000);
+
+        // A drone that goes silent after the judgement: closed once the grace is over.
+        let grace = FLIGHT_CLOSE_GRACE.as_millis() as u64;
+        let mut u = FlightTracker::new("d1", "f2", "r", Some(&r));
+        fly_out(&mut u, now, 24);
+        u.note_end(now + grace - 1);
+        assert!(u.ended_unix_ms().is_none());
+        u.note_end(now + grace);
+        assert_eq!(u.ended_unix_ms(), Some(now + grace));
+        assert!(!u.awaits_close());
+
+        // A failure judged from the positions closes at once: a claim could not complete it.
+        let mut d = FlightTracker::new("d1", "f3", "r", Some(&r));
+        d.push(&sample(0, 0.0, 0.0));
+        d.push(&sample(1, 100.0, 1.0));
+        d.note_end(now);
+        assert_eq!(d.report(false).outcome.as_deref(), Some("drifted"));
+        assert_eq!(d.ended_unix_ms(), Some(now));
     }
 }

@@ -282,6 +282,27 @@ pub struct Dashboard {
     pub agg: Arc<Mutex<Aggregator>>,
     /// Latest thumbnails.
     pub thumbs: Arc<Thumbnails>,
+    /// The history panel's figures from the flight history database (none: memory only).
+    pub history: Option<HistoryPanelFn>,
+}
+
+/// Reads the history panel's figures ([`HistoryPanel`]) from the database (a blocking call:
+/// it runs on Tokio's blocking pool).
+pub type HistoryPanelFn = Arc<dyn Fn() -> Result<HistoryPanel, String> + Send + Sync + 'static>;
+
+/// The dashboard's history panel (`/api/history`): the daily trend per route and model
+/// version over the last [`defaults::HISTORY_PANEL_DAYS`] days, the same figures as
+/// `skylane fleet report --trend day`, and the most recent ended flights.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct HistoryPanel {
+    /// One row per route, model version and day, oldest day first.
+    pub trend: Vec<crate::query::TrendRow>,
+    /// The last [`defaults::HISTORY_PANEL_RECENT`] ended flights, newest first (no paths).
+    pub recent: Vec<crate::report::FlightReport>,
+    /// Ended flights the trend is made of (at most [`defaults::HISTORY_PANEL_FLIGHTS`]).
+    pub flights: usize,
+    /// Whether more flights ended in the period than the panel reads.
+    pub truncated: bool,
 }
 
 #[derive(Clone)]
@@ -446,6 +467,7 @@ fn router(dash: Dashboard, guard: Guard) -> Router {
         .route("/api/thumbnails/{drone}", get(thumbnail))
         .route("/api/report", get(report))
         .route("/api/rollouts", get(rollouts))
+        .route("/api/history", get(history))
         .fallback(|| async { plain(StatusCode::NOT_FOUND, "not found") })
         .with_state(state)
         .layer(middleware::from_fn_with_state(guard, check))
@@ -779,6 +801,33 @@ async fn report(State(s): State<AppState>) -> Response {
     .await
     .unwrap_or_else(|_| "{}".into());
     json(StatusCode::OK, body)
+}
+
+/// The history panel's figures, from the database.
+async fn history(State(s): State<AppState>) -> Response {
+    let Some(read) = s.dash.history.clone() else {
+        return plain(
+            StatusCode::NOT_FOUND,
+            "no flight history: the service keeps flights in memory only",
+        );
+    };
+    match tokio::task::spawn_blocking(move || read()).await {
+        Ok(Ok(panel)) => json(
+            StatusCode::OK,
+            serde_json::to_string(&panel).unwrap_or_else(|_| "{}".into()),
+        ),
+        Ok(Err(e)) => {
+            tracing::warn!("history panel: {e}");
+            plain(
+                StatusCode::SERVICE_UNAVAILABLE,
+                "the flight history database is away (see the service's log)",
+            )
+        }
+        Err(_) => plain(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            "history panel task failed",
+        ),
+    }
 }
 
 /// Each route's rollout and the live figures per model version.

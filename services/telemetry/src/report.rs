@@ -2,7 +2,6 @@
 //! telemetry service saves and answers, and what `skylane fleet report` prints and writes
 //! (JSON, Markdown, one PNG per route with every flown path over the waypoints).
 
-use plotters::prelude::*;
 use serde::{Deserialize, Serialize};
 use skylane_core::metrics::Completion;
 use skylane_core::rollout::{
@@ -10,10 +9,12 @@ use skylane_core::rollout::{
     MAX_GATE_FLIGHTS,
 };
 use skylane_core::wire::FlightState;
-use skylane_core::Route;
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
-use std::path::{Path, PathBuf};
+
+mod files;
+pub use files::{plot_route, write_report, ReportError, WrittenReport};
+use std::path::PathBuf;
 
 /// Format version of [`FleetReport`] (2: the strict judge's outcomes, the paper's MCTD,
 /// means over all and over completed flights).
@@ -101,8 +102,9 @@ pub struct FlightReport {
     pub alive: bool,
     /// Flown path: [x, y, time_s] per sample, in arrival order.
     pub path: Vec<[f64; 3]>,
-    /// When the ground first saw the flight end (its judged outcome no longer
-    /// `in_progress`), milliseconds since the Unix epoch; none while it flies.
+    /// When the ground closed the flight (the drone's final sample, a failure judged, or
+    /// [`crate::defaults::FLIGHT_CLOSE_GRACE`] after it judged it completed), milliseconds
+    /// since the Unix epoch; none while it flies or waits for its final sample.
     #[serde(default)]
     pub ended_unix_ms: Option<u64>,
     /// When the ground saw the flight's first sample, milliseconds since the Unix epoch.
@@ -425,6 +427,25 @@ pub struct HistoryStatus {
     pub in_memory: usize,
 }
 
+impl HistoryStatus {
+    /// One line (two when it is away: the error): the database, up or away, what waits.
+    pub fn to_text(&self) -> String {
+        let mut s = format!(
+            "flight history: {} {}; {} written, {} ended waiting in memory, {} in memory, {} failed writes\n",
+            self.db,
+            if self.up { "up" } else { "AWAY (kept in memory, retried)" },
+            self.written,
+            self.waiting,
+            self.in_memory,
+            self.failed_writes
+        );
+        if let Some(e) = self.last_error.as_ref().filter(|_| !self.up) {
+            s.push_str(&format!("  last error: {e}\n"));
+        }
+        s
+    }
+}
+
 /// Percentile `p` (0–1) of sorted values, by linear interpolation.
 fn percentile(sorted: &[f64], p: f64) -> Option<f64> {
     if sorted.is_empty() {
@@ -649,6 +670,9 @@ impl FleetReport {
         );
         if self.dropped.total() > 0 {
             let _ = writeln!(s, "dropped by the service: {}", self.dropped.describe());
+        }
+        if let Some(h) = &self.history {
+            s.push_str(&h.to_text());
         }
         if !self.versions.is_empty() {
             let _ = writeln!(s, "model versions ({}):", self.versions.len());
@@ -883,181 +907,13 @@ pub fn state_word(s: FlightState) -> &'static str {
     }
 }
 
-/// Errors writing report files.
-#[derive(Debug, thiserror::Error)]
-pub enum ReportError {
-    /// A file could not be written.
-    #[error("write {path}: {source}")]
-    Io {
-        /// The file.
-        path: PathBuf,
-        /// The error.
-        source: std::io::Error,
-    },
-    /// Drawing failed.
-    #[error("plot {path}: {message}")]
-    Plot {
-        /// The file.
-        path: PathBuf,
-        /// What failed.
-        message: String,
-    },
-    /// Serialising failed.
-    #[error("json: {0}")]
-    Json(String),
-}
-
-/// Files written by [`write_report`].
-#[derive(Debug, Clone, PartialEq)]
-pub struct WrittenReport {
-    /// report.json
-    pub json: PathBuf,
-    /// report.md
-    pub markdown: PathBuf,
-    /// (route, png) per route.
-    pub plots: Vec<(String, PathBuf)>,
-}
-
-/// Draws every flown path of `route_name` over its waypoints (waypoints red, paths blue
-/// shades) into `path`.
-pub fn plot_route(
-    path: &Path,
-    route_name: &str,
-    route: Option<&Route>,
-    flights: &[&FlightReport],
-) -> Result<(), ReportError> {
-    let perr = |m: String| ReportError::Plot {
-        path: path.to_path_buf(),
-        message: m,
-    };
-    let mut xs: Vec<f64> = Vec::new();
-    let mut ys: Vec<f64> = Vec::new();
-    if let Some(r) = route {
-        xs.extend(r.waypoints.iter().map(|w| w.x));
-        ys.extend(r.waypoints.iter().map(|w| w.y));
-    }
-    for f in flights {
-        xs.extend(f.path.iter().map(|p| p[0]));
-        ys.extend(f.path.iter().map(|p| p[1]));
-    }
-    let lo = |v: &[f64]| {
-        v.iter()
-            .copied()
-            .filter(|x| x.is_finite())
-            .fold(f64::INFINITY, f64::min)
-    };
-    let hi = |v: &[f64]| {
-        v.iter()
-            .copied()
-            .filter(|x| x.is_finite())
-            .fold(f64::NEG_INFINITY, f64::max)
-    };
-    let (mut x0, mut x1, mut y0, mut y1) = (lo(&xs), hi(&xs), lo(&ys), hi(&ys));
-    if !(x0.is_finite() && y0.is_finite()) {
-        (x0, x1, y0, y1) = (-1.0, 1.0, -1.0, 1.0);
-    }
-    // Equal scale on both axes, with a margin.
-    let span = (x1 - x0).max(y1 - y0).max(1.0) * 1.1;
-    let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
-    let (x0, x1, y0, y1) = (
-        cx - span / 2.0,
-        cx + span / 2.0,
-        cy - span / 2.0,
-        cy + span / 2.0,
-    );
-    let root = BitMapBackend::new(path, PLOT_SIZE).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| perr(e.to_string()))?;
-    let mut chart = ChartBuilder::on(&root)
-        .caption(
-            format!("route {route_name}: {} flight(s)", flights.len()),
-            ("sans-serif", 24),
-        )
-        .margin(15)
-        .x_label_area_size(40)
-        .y_label_area_size(50)
-        .build_cartesian_2d(x0..x1, y0..y1)
-        .map_err(|e| perr(e.to_string()))?;
-    chart
-        .configure_mesh()
-        .x_desc("x east (m)")
-        .y_desc("y north (m)")
-        .draw()
-        .map_err(|e| perr(e.to_string()))?;
-    for (i, f) in flights.iter().enumerate() {
-        let shade = RGBColor(0, (60 + (i * 47) % 150) as u8, 255 - ((i * 31) % 120) as u8);
-        let pts: Vec<(f64, f64)> = f.path.iter().map(|p| (p[0], p[1])).collect();
-        chart
-            .draw_series(LineSeries::new(pts, shade.stroke_width(2)))
-            .map_err(|e| perr(e.to_string()))?
-            .label(format!("{} {}", f.drone_id, f.flight_id))
-            .legend(move |(x, y)| {
-                PathElement::new(vec![(x, y), (x + 20, y)], shade.stroke_width(2))
-            });
-    }
-    if let Some(r) = route {
-        let w: Vec<(f64, f64)> = r.waypoints.iter().map(|p| (p.x, p.y)).collect();
-        chart
-            .draw_series(LineSeries::new(w.clone(), RED.stroke_width(1)))
-            .map_err(|e| perr(e.to_string()))?;
-        chart
-            .draw_series(w.into_iter().map(|p| Circle::new(p, 5, RED.filled())))
-            .map_err(|e| perr(e.to_string()))?
-            .label("waypoints")
-            .legend(|(x, y)| Circle::new((x + 10, y), 5, RED.filled()));
-    }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()
-        .map_err(|e| perr(e.to_string()))?;
-    root.present().map_err(|e| perr(e.to_string()))?;
-    Ok(())
-}
-
-/// Writes `report.json`, `report.md` and `<route>.png` per route into `out_dir`; route
-/// files are looked up in `routes_dir` (a route not found is plotted without waypoints).
-pub fn write_report(
-    report: &FleetReport,
-    out_dir: &Path,
-    routes_dir: &Path,
-) -> Result<WrittenReport, ReportError> {
-    let io = |path: &Path| {
-        let path = path.to_path_buf();
-        move |source| ReportError::Io { path, source }
-    };
-    std::fs::create_dir_all(out_dir).map_err(io(out_dir))?;
-    let mut plots = Vec::new();
-    for r in &report.routes {
-        let route = Route::resolve(&r.route, routes_dir).ok();
-        let flights: Vec<&FlightReport> = report
-            .flights
-            .iter()
-            .filter(|f| f.route == r.route)
-            .collect();
-        let p = out_dir.join(format!("{}.png", r.route));
-        plot_route(&p, &r.route, route.as_ref(), &flights)?;
-        plots.push((r.route.clone(), p));
-    }
-    let json = out_dir.join("report.json");
-    let text =
-        serde_json::to_string_pretty(report).map_err(|e| ReportError::Json(e.to_string()))?;
-    std::fs::write(&json, text).map_err(io(&json))?;
-    let markdown = out_dir.join("report.md");
-    std::fs::write(&markdown, report.to_markdown(&plots)).map_err(io(&markdown))?;
-    Ok(WrittenReport {
-        json,
-        markdown,
-        plots,
-    })
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::flight::FlightTracker;
     use nalgebra::Point2;
     use skylane_core::wire::{TelemetrySample, TELEMETRY_VERSION};
+    use skylane_core::Route;
     use skylane_core::{Pose, WorldKind, WorldSpec};
 
     #[test]
@@ -1239,5 +1095,37 @@ mod tests {
         assert_eq!(v2.mean_mctd_m, Some(3.0));
         assert_eq!(v2.ended_flights, vec!["d3/a".to_string()]);
         assert_eq!(v2.max_cross_track_m, Some(6.0));
+    }
+
+    #[test]
+    fn the_text_report_says_where_the_history_is_and_whether_it_is_away() {
+        let mut r = FleetReport::build(Vec::new(), &BTreeMap::new(), 0);
+        r.history = Some(HistoryStatus {
+            db: "/state/flights.sqlite".into(),
+            up: true,
+            written: 12,
+            waiting: 0,
+            in_memory: 3,
+            ..Default::default()
+        });
+        let t = r.to_text();
+        assert!(
+            t.contains("flight history: /state/flights.sqlite up; 12 written"),
+            "{t}"
+        );
+        assert!(!t.contains("last error"), "{t}");
+        r.history = Some(HistoryStatus {
+            up: false,
+            waiting: 7,
+            failed_writes: 2,
+            last_error: Some("database or disk is full".into()),
+            ..r.history.clone().expect("status")
+        });
+        let t = r.to_text();
+        assert!(
+            t.contains("AWAY") && t.contains("7 ended waiting in memory"),
+            "{t}"
+        );
+        assert!(t.contains("last error: database or disk is full"), "{t}");
     }
 }
