@@ -113,6 +113,8 @@ pub(super) fn unpack_into_cache(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::archive::{pack_dir, sha256_hex};
+    use crate::store::MODEL_MANIFEST_FILE;
 
     #[test]
     fn the_last_good_model_honours_floors_and_retired_keys() {
