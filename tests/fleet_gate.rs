@@ -11,9 +11,11 @@
 //! - drone-1 (not a canary) reports K perfect flights as the candidate, and
 //! - drone-2 re-reports its perfect flight K times under other flight ids:
 //!   the candidate is neither promoted nor moved closer (the gate's word, the store and the
-//!   decisions are exactly as before). Then drone-3, the other canary, crashes (its own
-//!   claim): the gate rolls the candidate back, and the signed decision carries the figures
-//!   it used and what it left out.
+//!   decisions are exactly as before). Then drone-3, the other canary, flies the route out
+//!   and claims a crash on its last sample, held back 3 s after the samples that made the
+//!   ground judge the flight completed (the race a gate reading that judgement would lose:
+//!   it would promote): the gate rolls the candidate back, and the signed decision carries
+//!   the figures it used and what it left out.
 
 mod fleet_common;
 mod follow_common;
@@ -264,7 +266,8 @@ fn no_single_drone_steers_the_gate_and_the_real_canarys_crash_rolls_it_back() {
         assert_eq!(store.versions("r1").expect("versions"), vec![1, 2]);
     }
 
-    // The other canary drone's crash (its own claim) rolls the candidate back.
+    // The other canary drone's crash (its own claim, on the last sample of a route flown
+    // out) rolls the candidate back; the flight is never read as completed meanwhile.
     net.fly("drone-3", "crash", 1, 2, &sha2, true);
     let after = net.rollout_until("rolled back", |s| {
         s["decisions"].as_array().is_some_and(|d| d.len() == 1)

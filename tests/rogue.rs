@@ -122,6 +122,10 @@ const FLY_DT_S: f64 = 0.1;
 /// Flight time past the route's length at its speed, seconds (the ground completes a
 /// flight at its closest approach to the goal, once the distance grows again).
 const FLY_EXTRA_S: f64 = 3.0;
+/// How long a crashing flight's last sample (the drone's claim) is held back after the rest
+/// of the flight: many of the rollout controller's looks (every 0.5 s), well within the
+/// ground's wait for a final sample (`skylane_telemetry::defaults::FLIGHT_CLOSE_GRACE`).
+const CLAIM_HOLD: Duration = Duration::from_secs(3);
 
 /// Puts `n` flights of `drone` (see the module doc); returns what it put.
 fn fly(
@@ -170,8 +174,7 @@ fn fly(
             flight_id: format!("{prefix}-{i}"),
             rate_hz: 1.0 / FLY_DT_S,
             first_seq: 0,
-            // A crash ends the flight where it happens: halfway, the route not flown out.
-            end_seq: if crash { (samples / 2).max(1) } else { samples },
+            end_seq: samples,
             finish: true,
             model: Some(model.clone()),
             wait_for_subscriber: None,
@@ -180,6 +183,11 @@ fn fly(
         for seq in 0..spec.end_seq {
             let mut x = sample(&spec, drone, seq);
             if crash && seq + 1 == spec.end_seq {
+                // The race, on purpose: the route is flown out (the ground judged the flight
+                // completed from its positions samples ago) and the crash only the drone saw
+                // comes on its last sample, held back past several of the gate's looks.
+                std::thread::sleep(CLAIM_HOLD);
+                x.state = skylane_core::wire::FlightState::Crashed;
                 x.outcome = Some(skylane_core::Completion::Crashed {
                     time_s: x.time_s,
                     position: [x.pose.x, x.pose.y, x.pose.z],
