@@ -150,6 +150,22 @@ pub fn read_manifest(dir: &Path) -> Result<(ModelManifest, String), ModelError> 
 /// Loads and checks an artifact folder (the backbone is checked by the caller, see
 /// [`crate::Model::load`]).
 pub fn load(dir: &Path) -> Result<Artifact, ModelError> {
+    let (manifest, sha256, ts) = load_tensors(dir)?;
+    let spec = spec_of(&manifest);
+    let head = from_tensors(&spec, ts)?;
+    Ok(Artifact {
+        manifest,
+        sha256,
+        spec,
+        head,
+    })
+}
+
+/// Reads and checks an artifact folder's manifest and every tensor of its head, by name
+/// (what a warm start begins from; [`load`] builds the network from them).
+pub fn load_tensors(
+    dir: &Path,
+) -> Result<(ModelManifest, String, HashMap<String, Tensor>), ModelError> {
     let (manifest, sha256) = read_manifest(dir)?;
     let wpath: PathBuf = dir.join(WEIGHTS_FILE);
     let bytes = std::fs::read(&wpath).map_err(|e| ModelError::io(&wpath, e))?;
@@ -198,11 +214,5 @@ pub fn load(dir: &Path) -> Result<Artifact, ModelError> {
         }
         ts.insert(name, Tensor::from_vec(v, s, &Device::Cpu)?);
     }
-    let head = from_tensors(&spec, ts)?;
-    Ok(Artifact {
-        manifest,
-        sha256,
-        spec,
-        head,
-    })
+    Ok((manifest, sha256, ts))
 }

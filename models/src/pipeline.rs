@@ -7,7 +7,8 @@ use crate::error::ModelError;
 use crate::features::cached_features;
 use crate::heads::HeadSpec;
 use crate::store::Store;
-use crate::train::{train, write_curve_csv, write_curve_png, TrainConfig};
+use crate::train::{train_warm, write_curve_csv, write_curve_png, TrainConfig};
+use std::collections::HashMap;
 use skylane_core::wire::{HeadKind, ModelManifest, MODEL_MANIFEST_VERSION};
 use skylane_dataset::DatasetReader;
 use std::path::{Path, PathBuf};
@@ -66,36 +67,206 @@ pub struct TrainReport {
 
 /// Trains a head on a dataset and writes the artifact to `req.out`.
 pub fn train_dataset(store: &Store, req: &TrainRequest) -> Result<TrainReport, ModelError> {
+    train_datasets(store, req, &[], None)
+}
+
+/// File name, inside an artifact folder, of the [`TrainingRecord`] of a model trained on
+/// several datasets or warm-started from another model.
+pub const TRAINING_RECORD_FILE: &str = "training.json";
+/// Format version of [`TrainingRecord`].
+pub const TRAINING_RECORD_VERSION: u32 = 1;
+/// Path indices of the `i`-th extra dataset (`i` from 1) are shifted by `i` times this when
+/// the datasets' frames are trained on together, so paths of different datasets never
+/// merge into one (an envelope dataset has at most a few dozen paths, a flights dataset one
+/// per flight).
+pub const DATASET_PATH_STRIDE: u32 = 1 << 20;
+/// Most datasets one training run takes (so shifted path indices stay within `u32`).
+pub const MAX_DATASETS: usize = 1024;
+
+/// One dataset a model learnt from.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct TrainedOn {
+    /// The dataset file as given.
+    pub file: String,
+    /// Its sha256 (hex).
+    pub sha256: String,
+    /// Frames it gave (at the model's frame stride).
+    pub frames: usize,
+    /// Added to its path indices in training.
+    pub path_offset: u32,
+    /// The flights its frames came from (empty for an envelope dataset).
+    pub flights: Vec<skylane_dataset::provenance::FlightSource>,
+}
+
+/// What a model learnt from, written as [`TRAINING_RECORD_FILE`] beside its manifest when it
+/// was trained on more than one dataset or warm-started. The manifest's `dataset_sha256` is
+/// then [`TrainingRecord::digest`] of it, so the manifest's own sha256 pins every dataset
+/// and flight it learnt from (the manifest's layout is the flight code's and stays as it is).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct TrainingRecord {
+    /// [`TRAINING_RECORD_VERSION`].
+    pub format_version: u32,
+    /// The datasets, the first one first.
+    pub datasets: Vec<TrainedOn>,
+    /// The model it was warm-started from: its artifact sha256, if any.
+    pub init_model_sha256: Option<String>,
+}
+
+impl TrainingRecord {
+    /// sha256 (hex) of the record's compact JSON: what the manifest's `dataset_sha256` holds.
+    pub fn digest(&self) -> Result<String, ModelError> {
+        let json = serde_json::to_vec(self).map_err(|e| ModelError::Invalid {
+            what: "training record",
+            message: e.to_string(),
+        })?;
+        Ok(crate::weights::sha256_hex(&json))
+    }
+
+    /// Reads an artifact folder's record, if it has one.
+    pub fn read(dir: &Path) -> Result<Option<Self>, ModelError> {
+        let path = dir.join(TRAINING_RECORD_FILE);
+        if !path.exists() {
+            return Ok(None);
+        }
+        let bytes = std::fs::read(&path).map_err(|e| ModelError::io(&path, e))?;
+        let r: Self = serde_json::from_slice(&bytes).map_err(|e| ModelError::Manifest {
+            path: path.clone(),
+            message: e.to_string(),
+        })?;
+        skylane_core::wire::check_version(
+            "training record",
+            r.format_version,
+            TRAINING_RECORD_VERSION,
+        )?;
+        Ok(Some(r))
+    }
+}
+
+/// Trains a head on `req.dataset` and the `extra` datasets together (same route; each
+/// dataset's paths kept apart, see [`DATASET_PATH_STRIDE`]), warm-started from the model
+/// artifact `init` when given (same head, sizes and backbone: `req.head`, `req.hidden` and
+/// `req.dropout` must agree with it or be left out), and writes the artifact to `req.out`.
+/// With extra datasets or a warm start, the artifact holds a [`TrainingRecord`].
+pub fn train_datasets(
+    store: &Store,
+    req: &TrainRequest,
+    extra: &[PathBuf],
+    init: Option<&Path>,
+) -> Result<TrainReport, ModelError> {
+    if extra.len() + 1 > MAX_DATASETS {
+        return Err(ModelError::Dataset(format!(
+            "{} datasets: at most {MAX_DATASETS} train one model",
+            extra.len() + 1
+        )));
+    }
     let reader =
         DatasetReader::open(&req.dataset).map_err(|e| ModelError::Dataset(e.to_string()))?;
+    let mut others = Vec::with_capacity(extra.len());
+    for p in extra {
+        let r = DatasetReader::open(p).map_err(|e| ModelError::Dataset(e.to_string()))?;
+        if r.meta().route_name != reader.meta().route_name {
+            return Err(ModelError::Dataset(format!(
+                "{} is a dataset of route `{}`, {} of route `{}`: one model learns one route",
+                p.display(),
+                r.meta().route_name,
+                req.dataset.display(),
+                reader.meta().route_name
+            )));
+        }
+        others.push(r);
+    }
     let stored = match &req.backbone_sha256 {
         Some(s) => store.resolve_backbone(s)?,
         None => store.default_backbone()?,
     };
     let backbone = Backbone::from_store(store, &stored, req.backbone)?;
+    let warm = match init {
+        Some(dir) => Some(warm_start_from(dir, req, &backbone, &reader)?),
+        None => None,
+    };
     let t0 = Instant::now();
-    let (set, cached, cache_path) = cached_features(
+    let (mut set, mut cached, cache_path) = cached_features(
         store,
         &reader,
         &backbone,
         req.frame_stride,
         req.train.progress,
     )?;
-    let features_s = t0.elapsed().as_secs_f64();
     tracing::info!(cache = %cache_path.display(), cached, frames = set.samples.len(), "features");
-    let mut spec = HeadSpec::default_for(req.head, backbone.feature_dim());
-    if let Some(h) = &req.hidden {
-        spec.hidden = h.clone();
+    let mut trained_on = vec![TrainedOn {
+        file: req.dataset.display().to_string(),
+        sha256: reader.sha256().to_string(),
+        frames: set.samples.len(),
+        path_offset: 0,
+        flights: skylane_dataset::provenance::flight_sources(reader.meta())
+            .map_err(|e| ModelError::Dataset(format!("{}: {e}", req.dataset.display())))?,
+    }];
+    for (i, (r, p)) in others.iter().zip(extra).enumerate() {
+        let (s, c, cache) =
+            cached_features(store, r, &backbone, req.frame_stride, req.train.progress)?;
+        tracing::info!(cache = %cache.display(), cached = c, frames = s.samples.len(), "features");
+        cached &= c;
+        let offset = (i as u32 + 1) * DATASET_PATH_STRIDE;
+        if let Some(bad) = s.samples.iter().find(|x| x.path >= DATASET_PATH_STRIDE) {
+            return Err(ModelError::Dataset(format!(
+                "{}: path index {} (at most {} per dataset)",
+                p.display(),
+                bad.path,
+                DATASET_PATH_STRIDE - 1
+            )));
+        }
+        if s.dim != set.dim {
+            return Err(ModelError::Dataset(format!(
+                "{}: {} features per frame, {} has {}",
+                p.display(),
+                s.dim,
+                req.dataset.display(),
+                set.dim
+            )));
+        }
+        trained_on.push(TrainedOn {
+            file: p.display().to_string(),
+            sha256: r.sha256().to_string(),
+            frames: s.samples.len(),
+            path_offset: offset,
+            flights: skylane_dataset::provenance::flight_sources(r.meta())
+                .map_err(|e| ModelError::Dataset(format!("{}: {e}", p.display())))?,
+        });
+        set.features.extend_from_slice(&s.features);
+        set.samples.extend(s.samples.into_iter().map(|mut x| {
+            x.path += offset;
+            x
+        }));
     }
-    if let Some(d) = req.dropout {
-        spec.dropout = d;
-    }
+    let features_s = t0.elapsed().as_secs_f64();
+    let (spec, init_tensors, init_sha) = match warm {
+        Some((spec, t, sha)) => (spec, Some(t), Some(sha)),
+        None => {
+            let mut spec = HeadSpec::default_for(req.head, backbone.feature_dim());
+            if let Some(h) = &req.hidden {
+                spec.hidden = h.clone();
+            }
+            if let Some(d) = req.dropout {
+                spec.dropout = d;
+            }
+            (spec, None, None)
+        }
+    };
     let t1 = Instant::now();
-    let trained = train(&set, &spec, &req.train)?;
+    let trained = train_warm(&set, &spec, &req.train, init_tensors.as_ref())?;
     let train_s = t1.elapsed().as_secs_f64();
     let last = *trained
         .last()
         .ok_or_else(|| ModelError::Dataset("no epoch trained".into()))?;
+    let record = (trained_on.len() > 1 || init_sha.is_some()).then(|| TrainingRecord {
+        format_version: TRAINING_RECORD_VERSION,
+        datasets: trained_on,
+        init_model_sha256: init_sha,
+    });
+    let dataset_sha256 = match &record {
+        Some(r) => r.digest()?,
+        None => reader.sha256().to_string(),
+    };
     let manifest = ModelManifest {
         format_version: MODEL_MANIFEST_VERSION,
         route: reader.meta().route_name.clone(),
@@ -103,7 +274,7 @@ pub fn train_dataset(store: &Store, req: &TrainRequest) -> Result<TrainReport, M
         hidden: spec.hidden.clone(),
         dropout: spec.dropout,
         backbone: backbone.spec().clone(),
-        dataset_sha256: reader.sha256().to_string(),
+        dataset_sha256,
         weights_sha256: String::new(),
         train_loss: last.train,
         val_loss: last.val,
@@ -114,6 +285,22 @@ pub fn train_dataset(store: &Store, req: &TrainRequest) -> Result<TrainReport, M
             .duration_since(std::time::UNIX_EPOCH)
             .map_or(0, |d| d.as_secs()),
     };
+    std::fs::create_dir_all(&req.out).map_err(|e| ModelError::io(&req.out, e))?;
+    let record_path = req.out.join(TRAINING_RECORD_FILE);
+    match &record {
+        Some(r) => {
+            let json = serde_json::to_vec_pretty(r).map_err(|e| ModelError::Invalid {
+                what: "training record",
+                message: e.to_string(),
+            })?;
+            crate::store::write_atomic(&record_path, &json)?;
+        }
+        // A folder trained again on one dataset keeps no stale record of an earlier run.
+        None if record_path.exists() => {
+            std::fs::remove_file(&record_path).map_err(|e| ModelError::io(&record_path, e))?
+        }
+        None => {}
+    }
     let (manifest, sha256) = artifact::save(&req.out, &manifest, &trained.tensors())?;
     write_curve_csv(&req.out.join(CURVE_CSV), &trained.curve)?;
     if let Err(e) = write_curve_png(&req.out.join(CURVE_PNG), &trained.curve) {
@@ -130,6 +317,67 @@ pub fn train_dataset(store: &Store, req: &TrainRequest) -> Result<TrainReport, M
         train_s,
         val_paths: trained.val_paths.clone(),
     })
+}
+
+/// The head spec, tensors and artifact sha256 of the model a warm start begins from,
+/// checked against what is asked for and the backbone it will train on.
+fn warm_start_from(
+    dir: &Path,
+    req: &TrainRequest,
+    backbone: &Backbone,
+    reader: &DatasetReader,
+) -> Result<(HeadSpec, HashMap<String, candle_core::Tensor>, String), ModelError> {
+    let (m, sha, tensors) = artifact::load_tensors(dir)?;
+    let bad = |message: String| ModelError::Invalid {
+        what: "warm start",
+        message: format!("{}: {message}", dir.display()),
+    };
+    if m.route != reader.meta().route_name {
+        return Err(bad(format!(
+            "the model was trained for route `{}`, the datasets are of `{}`",
+            m.route,
+            reader.meta().route_name
+        )));
+    }
+    if m.backbone != *backbone.spec() {
+        return Err(bad(format!(
+            "the model's backbone is {} at {}x{} grid {:?}, this training's is {} at {}x{} grid {:?}",
+            m.backbone.sha256,
+            m.backbone.input_width,
+            m.backbone.input_height,
+            m.backbone.feature_grid,
+            backbone.spec().sha256,
+            backbone.spec().input_width,
+            backbone.spec().input_height,
+            backbone.spec().feature_grid
+        )));
+    }
+    let spec = artifact::spec_of(&m);
+    if spec.kind != req.head {
+        return Err(bad(format!(
+            "the model is a {} head, {} was asked for",
+            spec.kind, req.head
+        )));
+    }
+    if req.hidden.as_ref().is_some_and(|h| *h != spec.hidden) {
+        return Err(bad(format!(
+            "the model's hidden sizes are {:?}, {:?} were asked for",
+            spec.hidden, req.hidden
+        )));
+    }
+    if req.dropout.is_some_and(|d| d != spec.dropout) {
+        return Err(bad(format!(
+            "the model's dropout is {}, {:?} was asked for",
+            spec.dropout, req.dropout
+        )));
+    }
+    if m.frame_stride.max(1) != req.frame_stride.max(1) {
+        return Err(bad(format!(
+            "the model flies frames {} apart, this training takes every {}",
+            m.frame_stride, req.frame_stride
+        )));
+    }
+    Ok((spec, tensors, sha))
 }
 
 /// Whether `dir` looks like a model artifact folder.
@@ -277,6 +525,157 @@ mod tests {
             }
         }
         w.finish().expect("finish");
+    }
+
+    #[test]
+    fn several_datasets_and_a_warm_start_are_recorded_beside_the_manifest() {
+        let (dir, store) = test_store();
+        let wf = dir.path().join("tiny.safetensors");
+        std::fs::write(
+            &wf,
+            tiny_weights([3, 4, 4, 6, 6], 17)
+                .to_safetensors()
+                .expect("st"),
+        )
+        .expect("w");
+        store.import_backbone(&wf, true).expect("import");
+        let a = dir.path().join("a.mcap");
+        write_dataset(&a, 3, 10);
+        // A second dataset of the same route whose metadata names the flight it came from.
+        let b = dir.path().join("b.mcap");
+        {
+            let mut m = meta(64, 32);
+            let src = skylane_dataset::provenance::FlightSource {
+                path: 1,
+                drone_id: "d".into(),
+                flight_id: "f1".into(),
+                log_file: "f1.mcap".into(),
+                log_sha256: "ab".repeat(32),
+                model_sha256: "cd".repeat(32),
+                frames: 8,
+                pose_source: skylane_dataset::provenance::PoseSource::SimulatorTruth,
+                truncated: false,
+            };
+            m.extra.insert(
+                skylane_dataset::provenance::META_EXTRA_FLIGHTS.into(),
+                serde_json::to_string(&vec![src]).expect("json"),
+            );
+            let mut w = DatasetWriter::create(&b, &m).expect("create");
+            for s in 0..8u32 {
+                w.write(&Frame {
+                    path: 1,
+                    step: s * 2,
+                    time_s: f64::from(s) * 0.5,
+                    pose: Pose::new(1.0, f64::from(s), 5.0, 0.3),
+                    label: FrameLabel {
+                        yaw_rad: -0.2,
+                        next_waypoint: 1,
+                    },
+                    image: image::RgbImage::from_pixel(64, 32, image::Rgb([40, 90, 200])),
+                })
+                .expect("write");
+            }
+            w.finish().expect("finish");
+        }
+        let req = TrainRequest {
+            dataset: a.clone(),
+            head: HeadKind::Fcnn,
+            hidden: Some(vec![8]),
+            dropout: None,
+            out: dir.path().join("m0"),
+            backbone: BackboneConfig {
+                input_width: 64,
+                input_height: 32,
+                grid: [1, 2],
+                threads: 1,
+            },
+            backbone_sha256: None,
+            frame_stride: 1,
+            train: TrainConfig {
+                epochs: 2,
+                progress: false,
+                ..TrainConfig::default()
+            },
+        };
+        let r0 = train_dataset(&store, &req).expect("train on one");
+        assert!(TrainingRecord::read(&req.out).expect("read").is_none());
+        assert_eq!(r0.manifest.dataset_sha256, sha256_file(&a));
+        // Both datasets, warm-started from the first model.
+        let req1 = TrainRequest {
+            out: dir.path().join("m1"),
+            hidden: None,
+            ..req.clone()
+        };
+        let r1 = train_datasets(&store, &req1, std::slice::from_ref(&b), Some(&req.out))
+            .expect("train on two");
+        assert_eq!(r1.frames, 30 + 8);
+        let rec = TrainingRecord::read(&req1.out)
+            .expect("read")
+            .expect("a record");
+        assert_eq!(rec.datasets.len(), 2);
+        assert_eq!(rec.datasets[1].path_offset, DATASET_PATH_STRIDE);
+        assert_eq!(rec.datasets[1].frames, 8);
+        assert_eq!(rec.datasets[1].flights[0].flight_id, "f1");
+        assert_eq!(rec.init_model_sha256.as_deref(), Some(r0.sha256.as_str()));
+        assert_eq!(r1.manifest.dataset_sha256, rec.digest().expect("digest"));
+        assert_eq!(r1.manifest.hidden, vec![8], "the initial model's sizes");
+        // The artifact loads and flies.
+        let model = Model::load_with_store(&req1.out, &store).expect("load");
+        assert_eq!(model.sha256(), r1.sha256);
+        // A warm start of another head, or of other sizes, is refused by name.
+        let e = train_datasets(
+            &store,
+            &TrainRequest {
+                head: HeadKind::Gru { steps: 2 },
+                out: dir.path().join("m2"),
+                ..req.clone()
+            },
+            &[],
+            Some(&req.out),
+        )
+        .expect_err("other head");
+        assert!(e.to_string().contains("head"), "{e}");
+        let e = train_datasets(
+            &store,
+            &TrainRequest {
+                hidden: Some(vec![4]),
+                out: dir.path().join("m2"),
+                ..req.clone()
+            },
+            &[],
+            Some(&req.out),
+        )
+        .expect_err("other sizes");
+        assert!(e.to_string().contains("hidden"), "{e}");
+        // A dataset of another route is refused by name.
+        let c = dir.path().join("c.mcap");
+        {
+            let mut m = meta(64, 32);
+            m.route_name = "elsewhere".into();
+            let mut w = DatasetWriter::create(&c, &m).expect("create");
+            w.write(&Frame {
+                path: 0,
+                step: 0,
+                time_s: 0.0,
+                pose: Pose::new(0.0, 0.0, 5.0, 0.0),
+                label: FrameLabel {
+                    yaw_rad: 0.0,
+                    next_waypoint: 1,
+                },
+                image: image::RgbImage::new(64, 32),
+            })
+            .expect("write");
+            w.finish().expect("finish");
+        }
+        let e = train_datasets(&store, &req1, &[c], None).expect_err("other route");
+        assert!(e.to_string().contains("elsewhere"), "{e}");
+        // Trained again on one dataset, the folder keeps no stale record.
+        train_dataset(&store, &req1).expect("again");
+        assert!(TrainingRecord::read(&req1.out).expect("read").is_none());
+    }
+
+    fn sha256_file(p: &Path) -> String {
+        skylane_dataset::sha256_file(p).expect("sha")
     }
 
     #[test]

@@ -265,6 +265,19 @@ fn eval_mse(
 
 /// Trains a head of `spec` on `data`.
 pub fn train(data: &FeatureSet, spec: &HeadSpec, cfg: &TrainConfig) -> Result<Trained, ModelError> {
+    train_warm(data, spec, cfg, None)
+}
+
+/// Trains a head of `spec` on `data`, starting from `init`'s tensors (a trained head of the
+/// same spec, by name: every tensor, its standardisation included, so the head starts out
+/// computing exactly what it computed before) or, with `None`, from a fresh initialisation
+/// and the training rows' standardisation ([`train`]).
+pub fn train_warm(
+    data: &FeatureSet,
+    spec: &HeadSpec,
+    cfg: &TrainConfig,
+    init: Option<&HashMap<String, Tensor>>,
+) -> Result<Trained, ModelError> {
     data.validate()?;
     spec.validate()?;
     if spec.feature_dim != data.dim {
@@ -324,6 +337,9 @@ pub fn train(data: &FeatureSet, spec: &HeadSpec, cfg: &TrainConfig) -> Result<Tr
         .collect();
 
     let vars = init_varmap(spec, &mean_f, &std_f, cfg.seed)?;
+    if let Some(init) = init {
+        warm_start(&vars, spec, init)?;
+    }
     let net = HeadNet::build(
         spec,
         &VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu),
@@ -414,6 +430,48 @@ pub fn train(data: &FeatureSet, spec: &HeadSpec, cfg: &TrainConfig) -> Result<Tr
         train_paths,
         val_paths,
     })
+}
+
+/// Overwrites every variable of `vars` (a head of `spec`) with the tensor of the same name
+/// in `init`, which must hold exactly the spec's tensors at their shapes.
+fn warm_start(
+    vars: &VarMap,
+    spec: &HeadSpec,
+    init: &HashMap<String, Tensor>,
+) -> Result<(), ModelError> {
+    let expected = spec.tensors();
+    if init.len() != expected.len() {
+        return Err(ModelError::Invalid {
+            what: "warm start",
+            message: format!(
+                "the initial head has {} tensors, a {} head of this spec has {}",
+                init.len(),
+                spec.kind,
+                expected.len()
+            ),
+        });
+    }
+    let data = vars.data().lock().map_err(|_| ModelError::Invalid {
+        what: "varmap",
+        message: "poisoned".into(),
+    })?;
+    for (name, shape, _) in expected {
+        let t = init
+            .get(&name)
+            .ok_or_else(|| ModelError::MissingTensor(name.clone()))?;
+        if t.dims() != shape.as_slice() {
+            return Err(ModelError::Shape {
+                name,
+                found: t.dims().to_vec(),
+                expected: format!("{shape:?}"),
+            });
+        }
+        let var = data
+            .get(&name)
+            .ok_or_else(|| ModelError::MissingTensor(name.clone()))?;
+        var.set(&t.to_dtype(DType::F32)?)?;
+    }
+    Ok(())
 }
 
 /// Writes the loss curve as CSV (`epoch,train_mse,val_mse,lr,seconds`).
@@ -544,6 +602,52 @@ mod tests {
             let t2 = train(&data, &spec, &quick(15)).expect("train");
             assert_eq!(t2.last().expect("l").val, last.val, "same seed, same run");
         }
+    }
+
+    #[test]
+    fn a_warm_start_begins_where_the_initial_head_ended() {
+        let data = synthetic(120, 16, 1);
+        let spec = HeadSpec {
+            kind: HeadKind::Fcnn,
+            hidden: vec![32],
+            dropout: 0.0,
+            feature_dim: 16,
+        };
+        let first = train(&data, &spec, &quick(15)).expect("train");
+        let init = first.tensors();
+        // Zero epochs are refused, so compare the first epoch's validation loss: a warm start
+        // begins at the trained head's loss, far below a fresh start's first epoch.
+        let warm = train_warm(&data, &spec, &quick(1), Some(&init)).expect("warm");
+        let cold = train(&data, &spec, &quick(1)).expect("cold");
+        let trained_val = first.last().expect("last").val;
+        let warm_val = warm.curve[0].val;
+        assert!(
+            warm_val < cold.curve[0].val * 0.5,
+            "warm {warm_val} vs cold {}",
+            cold.curve[0].val
+        );
+        assert!(warm_val < trained_val * 2.0, "{warm_val} vs {trained_val}");
+        // The standardisation is the initial head's, not recomputed.
+        let t = warm.tensors();
+        let same = |n: &str| {
+            let a = t[n].flatten_all().and_then(|x| x.to_vec1::<f32>()).expect("a");
+            let b = init[n].flatten_all().and_then(|x| x.to_vec1::<f32>()).expect("b");
+            a == b
+        };
+        assert!(same("input.mean") && same("input.std"));
+        // A head of another spec is refused by name.
+        let other = HeadSpec {
+            hidden: vec![8],
+            ..spec.clone()
+        };
+        let e = train_warm(&data, &other, &quick(1), Some(&init)).expect_err("shape");
+        assert!(matches!(e, ModelError::Shape { .. }), "{e}");
+        let gru = HeadSpec {
+            kind: HeadKind::Gru { steps: 2 },
+            hidden: vec![16],
+            ..spec
+        };
+        assert!(train_warm(&data, &gru, &quick(1), Some(&init)).is_err());
     }
 
     #[test]

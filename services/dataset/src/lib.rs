@@ -21,6 +21,7 @@
 
 pub mod log;
 pub mod msgs;
+pub mod provenance;
 
 pub use log::{LogWriter, TopicKind};
 

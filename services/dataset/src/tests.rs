@@ -1,6 +1,11 @@
 use super::*;
 use skylane_core::{Route, WorldKind, WorldSpec};
 
+/// A dataset description for other modules' tests.
+pub(crate) fn meta_for_tests() -> DatasetMeta {
+    meta(8, 4)
+}
+
 fn meta(w: u32, h: u32) -> DatasetMeta {
     let route = Route::new(
         "t",
