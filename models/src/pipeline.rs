@@ -8,9 +8,9 @@ use crate::features::cached_features;
 use crate::heads::HeadSpec;
 use crate::store::Store;
 use crate::train::{train_warm, write_curve_csv, write_curve_png, TrainConfig};
-use std::collections::HashMap;
 use skylane_core::wire::{HeadKind, ModelManifest, MODEL_MANIFEST_VERSION};
 use skylane_dataset::DatasetReader;
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 

@@ -630,8 +630,14 @@ mod tests {
         // The standardisation is the initial head's, not recomputed.
         let t = warm.tensors();
         let same = |n: &str| {
-            let a = t[n].flatten_all().and_then(|x| x.to_vec1::<f32>()).expect("a");
-            let b = init[n].flatten_all().and_then(|x| x.to_vec1::<f32>()).expect("b");
+            let a = t[n]
+                .flatten_all()
+                .and_then(|x| x.to_vec1::<f32>())
+                .expect("a");
+            let b = init[n]
+                .flatten_all()
+                .and_then(|x| x.to_vec1::<f32>())
+                .expect("b");
             a == b
         };
         assert!(same("input.mean") && same("input.std"));

@@ -160,10 +160,7 @@ pub fn dataset_from_flights(
         META_EXTRA_FLIGHTS.to_string(),
         serde_json::to_string(&sources).map_err(|e| FlywheelError::Config(e.to_string()))?,
     );
-    extra.insert(
-        "world_kind".into(),
-        route.world.kind.to_string(),
-    );
+    extra.insert("world_kind".into(), route.world.kind.to_string());
     extra.insert("world_seed".into(), route.world.seed.to_string());
     let meta = DatasetMeta {
         format_version: skylane_dataset::DATASET_FORMAT_VERSION,
@@ -239,15 +236,20 @@ mod tests {
             start: Pose::new(1.0, 0.0, 5.0, 0.0),
             start_unix_ns: 1_700_000_000_000_000_000,
         };
-        let mut log = FlightLogWriter::create(path, &info, FlightLogConfig::default())
-            .expect("create");
+        let mut log =
+            FlightLogWriter::create(path, &info, FlightLogConfig::default()).expect("create");
         let mut poses = Vec::new();
         for k in 0..60u64 {
             let t = k as f64 * 0.25;
             let pose = if k < 40 {
                 Pose::new(1.0, k as f64 * 0.25, 5.0, 0.05)
             } else {
-                Pose::new(1.0 + (k - 40) as f64 * 0.25, 10.5, 5.0, std::f64::consts::FRAC_PI_2)
+                Pose::new(
+                    1.0 + (k - 40) as f64 * 0.25,
+                    10.5,
+                    5.0,
+                    std::f64::consts::FRAC_PI_2,
+                )
             };
             poses.push(pose);
             log.write_pose(t, &pose).expect("pose");
@@ -285,7 +287,10 @@ mod tests {
         let f = read_flight_frames(&a).expect("read");
         assert_eq!(f.frames.len(), 30);
         assert_eq!(f.frames[3].step, 6);
-        assert_eq!((f.frames[3].pose.x, f.frames[3].pose.y), (poses[6].x, poses[6].y));
+        assert_eq!(
+            (f.frames[3].pose.x, f.frames[3].pose.y),
+            (poses[6].x, poses[6].y)
+        );
         assert!((f.frames[3].command_rad - 0.06).abs() < 1e-12);
         assert_eq!(f.model_sha256, "ee".repeat(32));
         assert!(!f.truncated);
@@ -317,7 +322,11 @@ mod tests {
             }
             // The image is the flight's (JPEG of a flat grey: close to its value).
             let v = f64::from(fr.image.get_pixel(3, 3)[0]);
-            assert!((v - f64::from((fr.step * 4) as u8)).abs() <= 3.0, "step {}", fr.step);
+            assert!(
+                (v - f64::from((fr.step * 4) as u8)).abs() <= 3.0,
+                "step {}",
+                fr.step
+            );
         }
         assert!(frames.iter().any(|f| f.path == 2 && f.step == 55));
     }
@@ -332,7 +341,10 @@ mod tests {
         write_log(&other, &route("elsewhere"), 2, 16, 8);
         let out = dir.path().join("ds.mcap");
         let e = dataset_from_flights(&r, &[a.clone(), other.clone()], &out).expect_err("route");
-        assert!(e.to_string().contains("elsewhere") && e.to_string().contains("other.mcap"), "{e}");
+        assert!(
+            e.to_string().contains("elsewhere") && e.to_string().contains("other.mcap"),
+            "{e}"
+        );
         let big = dir.path().join("big.mcap");
         write_log(&big, &r, 2, 32, 8);
         let e = dataset_from_flights(&r, &[a.clone(), big], &out).expect_err("size");
@@ -364,7 +376,11 @@ mod tests {
         std::fs::write(&cut, &bytes[..bytes.len() * 2 / 3]).expect("w");
         let f = read_flight_frames(&cut).expect("cut log reads");
         assert!(f.truncated);
-        assert!(!f.frames.is_empty() && f.frames.len() < 60, "{}", f.frames.len());
+        assert!(
+            !f.frames.is_empty() && f.frames.len() < 60,
+            "{}",
+            f.frames.len()
+        );
         let built = dataset_from_flights(&r, &[cut], &dir.path().join("d.mcap")).expect("build");
         assert!(built.flights[0].truncated);
     }

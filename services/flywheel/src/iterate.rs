@@ -321,11 +321,20 @@ pub fn flywheel(
             "model",
             |_, _| {},
         )?;
-        Ok(compare(&rep.per_run, &oracle.per_run, &rep.stats, &oracle.stats))
+        Ok(compare(
+            &rep.per_run,
+            &oracle.per_run,
+            &rep.stats,
+            &oracle.stats,
+        ))
     };
     let t0 = Instant::now();
     progress(&Stage::Evaluating(0));
-    let ev0 = evaluate(model0.clone(), &req.out.join("iter-0").join("eval"), &mut camera)?;
+    let ev0 = evaluate(
+        model0.clone(),
+        &req.out.join("iter-0").join("eval"),
+        &mut camera,
+    )?;
     let rec0 = IterationRecord {
         format_version: FLYWHEEL_RECORD_VERSION,
         iteration: 0,
@@ -452,7 +461,8 @@ fn finish_iteration(
     progress: &mut dyn FnMut(&Stage),
 ) -> Result<(), FlywheelError> {
     write_json(
-        &out.join(format!("iter-{}", rec.iteration)).join("record.json"),
+        &out.join(format!("iter-{}", rec.iteration))
+            .join("record.json"),
         &rec,
     )?;
     record.iterations.push(rec.clone());

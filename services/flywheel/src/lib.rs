@@ -23,7 +23,9 @@ pub mod iterate;
 
 pub use flights::{read_flight_frames, FlightFrames, KeptFrame};
 pub use from_flights::{dataset_from_flights, FromFlights};
-pub use iterate::{flywheel, FlywheelRecord, FlywheelRequest, FlywheelSettings, IterationRecord, Stage};
+pub use iterate::{
+    flywheel, FlywheelRecord, FlywheelRequest, FlywheelSettings, IterationRecord, Stage,
+};
 
 use std::path::PathBuf;
 
