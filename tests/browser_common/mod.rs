@@ -16,7 +16,7 @@ use base64::Engine;
 use futures_util::{SinkExt, StreamExt};
 use serde_json::{json, Value};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Stdio};
 use std::time::{Duration, Instant};
 use tokio_tungstenite::tungstenite::Message;
 
@@ -46,31 +46,21 @@ impl Browser {
     /// page.
     pub fn start(width: u32, height: u32) -> Self {
         let profile = tempfile::tempdir().expect("profile folder");
-        let child = Command::new(chromium_bin())
-            .args([
-                "--headless",
-                "--no-sandbox",
-                "--disable-gpu",
-                "--no-first-run",
-                "--no-default-browser-check",
-                "--disable-background-networking",
-                "--disable-component-update",
-                "--disable-sync",
-                "--disable-extensions",
-                "--disable-background-timer-throttling",
-                "--disable-renderer-backgrounding",
-                "--disable-backgrounding-occluded-windows",
-                "--remote-debugging-port=0",
-                "--remote-debugging-address=127.0.0.1",
-            ])
-            .arg(format!("--window-size={width},{height}"))
-            .arg(format!("--user-data-dir={}", profile.path().display()))
-            .arg("about:blank")
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .expect("start chromium (deploy/setup.sh installs Debian's chromium)");
+        let child = skylane_fleet::browser::headless_chromium(
+            &chromium_bin(),
+            profile.path(),
+            width,
+            height,
+        )
+        .args([
+            "--disable-backgrounding-occluded-windows",
+            "--remote-debugging-port=0",
+            "--remote-debugging-address=127.0.0.1",
+        ])
+        .arg("about:blank")
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("start chromium (deploy/setup.sh installs Debian's chromium)");
         // Chromium writes its DevTools port and browser path here once it listens.
         let port_file = profile.path().join("DevToolsActivePort");
         let deadline = Instant::now() + Duration::from_secs(30);

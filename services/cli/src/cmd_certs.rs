@@ -1,17 +1,14 @@
 //! `skylane certs` and `skylane router`: the fleet's certificates and the router's
-//! configuration (access control generated from fleet.toml), and the router itself.
+//! configuration (access control generated from fleet.toml, by `skylane_fleet::certs`),
+//! and the router itself.
 
 use anyhow::{bail, Context, Result};
 use clap::Subcommand;
+use skylane_fleet::certs::{generations, init_certs, write_router_config_for};
 use skylane_registry::fleet::FleetConfig;
 use skylane_zenoh::acl::{router_config_with, RouterPlacement};
-use skylane_zenoh::certs::{Generations, InitReport, Request, Validity};
 use skylane_zenoh::router::RouterArgs;
 
-/// The dashboard's HTTPS identity (`skylane-telemetry serve --http-tls DIR/skylane-dashboard`):
-/// a TLS server's certificate from the fleet's CA for the router's host names, serverAuth
-/// only — it is no Zenoh identity (the router's access control knows no such subject).
-pub const DASHBOARD_ID: &str = "skylane-dashboard";
 use std::path::{Path, PathBuf};
 
 /// `skylane certs ...`
@@ -88,79 +85,6 @@ fn load_fleet(p: Option<&Path>) -> Result<(PathBuf, FleetConfig)> {
         .unwrap_or_else(skylane_registry::fleet::default_fleet_file);
     let f = FleetConfig::load(&path).with_context(|| format!("fleet config {}", path.display()))?;
     Ok((path, f))
-}
-
-/// The host of a `proto/host:port` endpoint (brackets of an IPv6 address removed).
-pub fn endpoint_host(ep: &str) -> Option<String> {
-    let addr = ep.split_once('/')?.1;
-    let addr = addr.split(['?', '#']).next().unwrap_or(addr);
-    let host = match addr.strip_prefix('[') {
-        Some(rest) => rest.split(']').next()?,
-        None => addr.rsplit_once(':').map_or(addr, |(h, _)| h),
-    };
-    (!host.is_empty() && host != "0.0.0.0" && host != "::").then(|| host.to_string())
-}
-
-/// The names and addresses in the router's certificate: loopback, fleet.toml's router host
-/// and `extra`.
-pub fn router_hosts(f: &FleetConfig, extra: &[String]) -> Vec<String> {
-    let mut v: Vec<String> = ["localhost", "127.0.0.1", "::1"]
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
-    v.extend(endpoint_host(&f.zenoh.router));
-    v.extend(extra.iter().cloned());
-    let mut seen = std::collections::HashSet::new();
-    v.retain(|h| seen.insert(h.clone()));
-    v
-}
-
-/// Issues the fleet's certificates in `dir` (see `skylane certs init`).
-pub fn init_certs(
-    f: &FleetConfig,
-    dir: &Path,
-    extra_hosts: &[String],
-    renew: &[String],
-) -> Result<InitReport> {
-    if let Some(repo) = skylane_registry::signing::enclosing_repository(dir) {
-        bail!(
-            "{} is inside the git repository {}: private keys must not be; choose a folder outside it",
-            dir.display(),
-            repo.display()
-        );
-    }
-    let ids = f.identities();
-    let hosts = router_hosts(f, extra_hosts);
-    let mut reqs = vec![Request::router(&ids.router, &hosts)];
-    reqs.extend(ids.all().into_iter().skip(1).map(Request::client));
-    reqs.push(Request::server(DASHBOARD_ID, &hosts));
-    skylane_zenoh::certs::init_renewing(dir, &reqs, Validity::default(), renew)
-        .with_context(|| format!("certificates in {}", dir.display()))
-}
-
-/// The certificate generations of `dir` (none when it has no table).
-pub fn generations(dir: &Path) -> Result<Generations> {
-    Generations::load(dir).with_context(|| format!("certificates in {}", dir.display()))
-}
-
-/// Writes the router configuration fleet `f` generates for `at` to `path`, following the
-/// generations (revocations) of fleet.toml's certificate folder.
-pub fn write_router_config(f: &FleetConfig, at: &RouterPlacement, path: &Path) -> Result<()> {
-    write_router_config_for(f, at, &generations(&f.zenoh.certs)?, path)
-}
-
-/// [`write_router_config`] with the generations `gens`.
-pub fn write_router_config_for(
-    f: &FleetConfig,
-    at: &RouterPlacement,
-    gens: &Generations,
-    path: &Path,
-) -> Result<()> {
-    let text = router_config_with(&f.identities(), at, gens)?;
-    if let Some(d) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
-    }
-    std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
 }
 
 /// Runs `skylane certs`.
@@ -278,20 +202,6 @@ pub fn run_router(a: RouterArgs) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn endpoint_hosts() {
-        assert_eq!(
-            endpoint_host("tls/127.0.0.1:7447").as_deref(),
-            Some("127.0.0.1")
-        );
-        assert_eq!(
-            endpoint_host("tls/router.example:7447#iface=eth0").as_deref(),
-            Some("router.example")
-        );
-        assert_eq!(endpoint_host("tls/[::1]:7447").as_deref(), Some("::1"));
-        assert_eq!(endpoint_host("tls/0.0.0.0:7447"), None);
-    }
 
     #[test]
     fn the_shipped_router_config_is_what_the_shipped_fleet_file_generates() {

@@ -10,9 +10,8 @@
 //! signed decision by the operator and carry it out, exactly as the registry's controller
 //! does; a version that is not the route's pending candidate is refused.
 
-use crate::cmd_fleet::{
-    client_settings, load_fleet, notify_registry, runtime, target, RegistryOpts,
-};
+use crate::cmd_client::{client_settings, load_fleet, notify_registry, runtime, target};
+use crate::cmd_registry::RegistryOpts;
 use anyhow::{bail, Context, Result};
 use clap::Subcommand;
 use skylane_core::rollout::{
@@ -87,7 +86,7 @@ fn figures(
 ) -> Option<Vec<GateFigures>> {
     let rt = runtime().ok()?;
     rt.block_on(async {
-        let s = crate::cmd_fleet::open_client(settings).await.ok()?;
+        let s = crate::cmd_client::open_client(settings).await.ok()?;
         let mut out = Vec::new();
         if wait_for_peers(&s, 1, FIGURES_WAIT).await {
             for c in cands {

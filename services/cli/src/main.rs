@@ -3,16 +3,17 @@
 //! Each subcommand lives in its own module (`cmd_*.rs`) and calls into the library crate
 //! that does the work; this file only parses arguments and dispatches.
 
-mod bench_backbone;
-mod bench_dashboard;
 mod cmd_bench;
 mod cmd_certs;
+mod cmd_client;
 mod cmd_demo;
-mod cmd_demo_rollout;
 mod cmd_drone;
 mod cmd_eval;
 mod cmd_fleet;
+mod cmd_fleet_report;
+mod cmd_keys;
 mod cmd_model;
+mod cmd_registry;
 mod cmd_reproduce;
 mod cmd_rollout;
 mod cmd_route;
@@ -32,7 +33,7 @@ struct Cli {
 enum Command {
     /// The whole system on built-in defaults, no arguments needed: keys, a small dataset,
     /// an FCNN, publish it, fly three simulated drones, the fleet report (a few minutes).
-    Demo(cmd_demo::DemoArgs),
+    Demo(skylane_demo::Settings),
     /// Inspect and validate route files.
     Route {
         #[command(subcommand)]
@@ -41,12 +42,12 @@ enum Command {
     /// The fleet's signing keys.
     Keys {
         #[command(subcommand)]
-        cmd: cmd_fleet::KeysCmd,
+        cmd: cmd_keys::KeysCmd,
     },
     /// Publish, roll back and list signed per-route models.
     Registry {
         #[command(subcommand)]
-        cmd: cmd_fleet::RegistryCmd,
+        cmd: cmd_registry::RegistryCmd,
     },
     /// Canary rollouts: where each route's candidate stands, an operator's decision.
     Rollout {
@@ -142,8 +143,8 @@ fn main() -> std::process::ExitCode {
         Command::Backbone { cmd } => cmd_model::run_backbone(cmd),
         Command::Train(a) => cmd_model::run_train(a),
         Command::Score(a) => cmd_model::run_score(a),
-        Command::Keys { cmd } => cmd_fleet::run_keys(cmd),
-        Command::Registry { cmd } => cmd_fleet::run_registry(cmd),
+        Command::Keys { cmd } => cmd_keys::run_keys(cmd),
+        Command::Registry { cmd } => cmd_registry::run_registry(cmd),
         Command::Rollout { cmd } => cmd_rollout::run(cmd),
         Command::Fleet { cmd } => cmd_fleet::run_fleet(cmd),
         Command::Drone(a) => cmd_drone::run(a),

@@ -3,7 +3,9 @@
 //! How skylane runs its processes: one [`supervisor::Supervisor`] (children restarted with
 //! backoff, stopped with a signal then a kill) behind `skylane drone` ([`drone`]: the
 //! inference restarted while the controller flies on), `skylane fleet up` and `skylane
-//! demo` ([`local`]: router, registry, telemetry, drones).
+//! demo` ([`local`]: router, registry, telemetry, drones), and the certificates and the
+//! router configuration such a fleet needs ([`certs`]); and the one headless Chromium
+//! launch ([`browser`]).
 //!
 //! ```text
 //!  skylane fleet up / demo ──▶ Supervisor ─┬─▶ skylane router --config router.json5 (restarted)
@@ -19,6 +21,8 @@
 //! (kept for systemd), so a machine that built `skylane` has everything. [`defaults`] holds
 //! the supervisor's numbers.
 
+pub mod browser;
+pub mod certs;
 pub mod defaults;
 pub mod drone;
 pub mod local;

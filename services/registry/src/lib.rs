@@ -39,6 +39,15 @@ pub mod store;
 pub mod trust;
 pub mod verify;
 
+/// Seconds since the Unix epoch (0 on a clock set before it): the time every expiry and
+/// record of the registry is stamped with.
+pub fn now_unix_s() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0)
+}
+
 pub use error::{ArchiveError, KeyError, KeyListError, ManifestError, StoreError};
 pub use follower::{
     FollowEvent, FollowStatus, Follower, FollowerConfig, PendingModel, RefusalRecord, StatusHandle,

@@ -29,6 +29,7 @@ use crate::error::{IoError, StoreError};
 use crate::fsutil::{create_atomic, sync_dir};
 use crate::keylist::SignedKeyList;
 use crate::manifest::{ManifestBody, SIGNED_MANIFEST_VERSION};
+use crate::now_unix_s;
 use crate::signing::Signer;
 use crate::store::Store;
 use crate::verify::Verifier;
@@ -166,6 +167,26 @@ pub fn choose_drones(
     let mut out: Vec<String> = ranked.into_iter().take(n).map(|(_, d)| d.clone()).collect();
     out.sort();
     Ok(out)
+}
+
+/// The canary of the model in `model_dir` on `route` of fleet `f`: the route's drones (in
+/// fleet.toml's order) and those of them `spec` chooses ([`choose_drones`], on the model's
+/// weights' sha256). What `skylane registry publish --canary` and the demo's rollout publish.
+pub fn choose_fleet_drones(
+    f: &crate::fleet::FleetConfig,
+    route: &str,
+    model_dir: &std::path::Path,
+    spec: CanarySpec,
+) -> Result<(Vec<String>, Vec<String>), RolloutError> {
+    let drones: Vec<String> = f
+        .drones
+        .iter()
+        .filter(|d| d.route == route)
+        .map(|d| d.id.clone())
+        .collect();
+    let model = crate::store::read_model_dir(model_dir)?;
+    let chosen = choose_drones(route, &drones, spec, &model.weights_sha256)?;
+    Ok((drones, chosen))
 }
 
 /// A decision with its ed25519 signature, as stored.
@@ -553,13 +574,6 @@ pub fn pending_work(
         }
     }
     out
-}
-
-fn now_unix_s() -> u64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_secs())
-        .unwrap_or(0)
 }
 
 /// One look of the controller at `route`'s pending candidate with the telemetry service's

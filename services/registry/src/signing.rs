@@ -27,6 +27,7 @@ use crate::keylist::{
     follow_chain, listed, KeyListBody, SignedKeyList, SignedRoot, TrustedRoot,
     KEY_LIST_FORMAT_VERSION,
 };
+use crate::now_unix_s;
 use ed25519_dalek::{SigningKey, VerifyingKey};
 use sha2::{Digest, Sha256};
 use std::path::{Path, PathBuf};
@@ -71,13 +72,6 @@ pub fn default_root_dir(dir: &Path) -> PathBuf {
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_else(|| "keys".into());
     dir.with_file_name(format!("{name}-root"))
-}
-
-fn now_unix_s() -> u64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_secs())
-        .unwrap_or(0)
 }
 
 /// `now + d` in Unix seconds, refusing a zero or absurd duration.

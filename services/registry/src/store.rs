@@ -17,6 +17,7 @@ use crate::archive::{is_sha256_hex, pack_dir, sha256_hex};
 use crate::error::{IoError, StoreError};
 use crate::fsutil::{create_atomic, sync_dir, write_temp};
 use crate::manifest::{Canary, ManifestBody, SignedManifest, SIGNED_MANIFEST_VERSION};
+use crate::now_unix_s;
 use crate::signing::Signer;
 use skylane_core::wire::ModelManifest;
 use std::io::{Read, Seek, SeekFrom};
@@ -96,13 +97,6 @@ pub struct ManifestFile {
 #[derive(Debug, Clone)]
 pub struct Store {
     root: PathBuf,
-}
-
-fn now_unix_s() -> u64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_secs())
-        .unwrap_or(0)
 }
 
 impl Store {

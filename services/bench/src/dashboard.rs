@@ -119,7 +119,7 @@ fn report_samples(ep: &str) -> Result<u64> {
         .enable_all()
         .build()?;
     rt.block_on(async {
-        let s = crate::cmd_fleet::open_client(&skylane_zenoh::ZenohSettings::connecting_to(&[
+        let s = crate::open_client(&skylane_zenoh::ZenohSettings::connecting_to(&[
             ep.to_string()
         ]))
         .await?;
@@ -149,12 +149,12 @@ fn phase(
         .context("start the stand-in fleet")?;
     let start = Instant::now();
     std::thread::sleep(Duration::from_secs_f64(WARM_UP_S));
-    let cpu0 = crate::cmd_bench::cpu_seconds(Some(pid)).unwrap_or(0.0);
+    let cpu0 = crate::procfs::cpu_seconds(Some(pid)).unwrap_or(0.0);
     let t0 = Instant::now();
     during(t0 + Duration::from_secs_f64(b.seconds))?;
     let left = Duration::from_secs_f64(b.seconds).saturating_sub(t0.elapsed());
     std::thread::sleep(left);
-    let cpu = crate::cmd_bench::cpu_seconds(Some(pid)).unwrap_or(0.0) - cpu0;
+    let cpu = crate::procfs::cpu_seconds(Some(pid)).unwrap_or(0.0) - cpu0;
     let wall_s = t0.elapsed().as_secs_f64();
     let st = sim.wait().context("the stand-in fleet")?;
     if !st.success() {
@@ -178,15 +178,6 @@ struct PageFigures {
     latency_max: f64,
     draw_ms: Vec<f64>,
     flights: u64,
-}
-
-fn median(v: &[f64]) -> f64 {
-    let mut s: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
-    if s.is_empty() {
-        return f64::NAN;
-    }
-    s.sort_by(f64::total_cmp);
-    s[s.len() / 2]
 }
 
 /// Runs `skylane fleet bench dashboard`.
@@ -223,35 +214,18 @@ pub fn run(b: &DashboardBench) -> Result<()> {
     let live = phase(b, &routes, Some((&http, &fox)), |end| {
         let profile = tmp.join("browser-profile");
         std::fs::create_dir_all(&profile)?;
-        let mut chromium = Command::new(&b.browser)
-            .args([
-                "--headless",
-                "--no-sandbox",
-                "--disable-gpu",
-                "--no-first-run",
-                "--no-default-browser-check",
-                "--disable-background-networking",
-                "--disable-component-update",
-                "--disable-sync",
-                "--disable-extensions",
-                "--disable-background-timer-throttling",
-                "--disable-renderer-backgrounding",
-                "--window-size=1400,1000",
-                "--enable-logging=stderr",
-                "--v=0",
-            ])
-            .arg(format!("--user-data-dir={}", profile.display()))
-            .arg(format!("http://{http}/?bench"))
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped())
-            .spawn()
-            .with_context(|| {
-                format!(
-                    "start {} (deploy/setup.sh installs Debian's chromium)",
-                    b.browser.display()
-                )
-            })?;
+        let mut chromium =
+            skylane_fleet::browser::headless_chromium(&b.browser, &profile, 1400, 1000)
+                .args(["--enable-logging=stderr", "--v=0"])
+                .arg(format!("http://{http}/?bench"))
+                .stderr(Stdio::piped())
+                .spawn()
+                .with_context(|| {
+                    format!(
+                        "start {} (deploy/setup.sh installs Debian's chromium)",
+                        b.browser.display()
+                    )
+                })?;
         let err = chromium.stderr.take().context("chromium's stderr")?;
         let (tx, rx) = std::sync::mpsc::channel::<serde_json::Value>();
         let reader = std::thread::spawn(move || {
@@ -305,15 +279,15 @@ pub fn run(b: &DashboardBench) -> Result<()> {
             b.browser.display()
         );
     }
-    let fps = median(&page.fps);
+    let fps = crate::median(&page.fps);
     let fps_min = page.fps.iter().copied().fold(f64::INFINITY, f64::min);
-    let lat = median(&page.latency_p95);
+    let lat = crate::median(&page.latency_p95);
     println!(
         "page in headless Chromium ({} flights on the map): {:.0} fps median ({:.0} lowest second), draw {:.1} ms a frame; sample → page p95 {:.0} ms (median over {} s), worst {:.0} ms",
         page.flights,
         fps,
         fps_min,
-        median(&page.draw_ms),
+        crate::median(&page.draw_ms),
         lat,
         page.fps.len(),
         page.latency_max

@@ -138,11 +138,6 @@ pub fn default_python(store: &Store) -> String {
     }
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
-
 /// A deterministic batch (value i = (i · 7919) mod 256, as the reference script fills it).
 fn pattern(n: usize) -> Vec<f32> {
     (0..n).map(|i| ((i as u64 * 7919) % 256) as f32).collect()
@@ -187,7 +182,7 @@ impl Runs {
     }
 
     fn median(&self) -> Option<f64> {
-        (!self.failed && !self.ms.is_empty()).then(|| median(self.ms.clone()))
+        (!self.failed && !self.ms.is_empty()).then(|| crate::median(&self.ms))
     }
 }
 

@@ -1,0 +1,712 @@
+//! `skylane bench drone`: the frame hand-off controller -> inference -> controller
+//! (iceoryx2 against Zenoh, event-driven and spinning), the camera thumbnail's cost, the
+//! end-to-end step rate of a model against its backbone alone, and the command latency
+//! over MAVLink.
+
+use anyhow::{bail, Context, Result};
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+/// `skylane bench drone`.
+#[derive(Debug, clap::Args)]
+pub struct DroneBench {
+    /// Timed round trips per transport and waiting mode.
+    #[arg(long, default_value_t = 2000)]
+    pub iterations: usize,
+    /// Untimed round trips first.
+    #[arg(long, default_value_t = 200)]
+    pub warmup: usize,
+    /// Frame width, pixels.
+    #[arg(long, default_value_t = skylane_core::params::IMAGE_WIDTH)]
+    pub width: u32,
+    /// Frame height, pixels.
+    #[arg(long, default_value_t = skylane_core::params::IMAGE_HEIGHT)]
+    pub height: u32,
+    /// TCP port on 127.0.0.1 for the Zenoh loopback pair.
+    #[arg(long, default_value_t = 17461)]
+    pub zenoh_port: u16,
+    /// A model artifact (repeatable, e.g. one per backbone: fp32 and int8): also measure
+    /// its end-to-end step rate against its backbone alone (lock-step), and a flight in
+    /// the real-time clock at the control rate (4 Hz): steps/s, failsafe steps, answers/s.
+    #[arg(long)]
+    pub model: Vec<PathBuf>,
+    /// Steps of the real-time flight per model (at 0.25 s a step).
+    #[arg(long, default_value_t = 40)]
+    pub real_time_steps: u64,
+    /// Route for the end-to-end step rate (its world is rendered).
+    #[arg(long, default_value = "blocks-1")]
+    pub route: String,
+    /// Steps timed for the end-to-end rate (and frames for the backbone alone), split
+    /// over --rounds.
+    #[arg(long, default_value_t = 100)]
+    pub steps: u64,
+    /// Rounds that alternate the backbone alone and the end-to-end flight, so that a
+    /// change of load on a shared machine falls on both; the ratio is the median round's.
+    #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u64).range(1..))]
+    pub rounds: u64,
+    /// Print the figures as one JSON object on stdout (the tables go to stderr); per
+    /// model, `end_to_end` holds the backbone's id and sha256 and `real_time` its `step_hz`
+    /// and `failsafe_steps`.
+    #[arg(long)]
+    pub json: bool,
+    /// Write the JSON object to this file too.
+    #[arg(long, value_name = "FILE")]
+    pub json_out: Option<PathBuf>,
+    /// Measure the command latency over MAVLink instead: take off on this autopilot
+    /// (e.g. `tcp:127.0.0.1:5760`, a `skylane sim vehicle`), then frame → (iceoryx2 echo
+    /// as the model) → command → SET_POSITION_TARGET_LOCAL_NED on the wire, and setpoint →
+    /// the vehicle's LOCAL_POSITION_NED showing it applied; p50/p99; then land.
+    #[arg(long, value_name = "ENDPOINT")]
+    pub autopilot: Option<String>,
+    /// Timed commands over MAVLink (with --autopilot).
+    #[arg(long, default_value_t = 200)]
+    pub autopilot_iterations: usize,
+}
+
+/// A line of the bench's tables: stdout, or stderr when the JSON goes to stdout.
+fn say(a: &DroneBench, line: String) {
+    if a.json {
+        eprintln!("{line}");
+    } else {
+        println!("{line}");
+    }
+}
+
+/// Round-trip times, microseconds, sorted.
+#[derive(Debug, Clone)]
+struct Rtt(Vec<f64>);
+
+impl Rtt {
+    fn new(mut v: Vec<f64>) -> Self {
+        v.sort_by(f64::total_cmp);
+        Self(v)
+    }
+    fn q(&self, p: f64) -> f64 {
+        if self.0.is_empty() {
+            return f64::NAN;
+        }
+        let i = ((self.0.len() - 1) as f64 * p).round() as usize;
+        self.0[i.min(self.0.len() - 1)]
+    }
+    fn json(&self) -> serde_json::Value {
+        serde_json::json!({
+            "rtt_median_us": self.q(0.5), "rtt_p99_us": self.q(0.99),
+            "one_way_median_us": self.q(0.5) / 2.0, "one_way_p99_us": self.q(0.99) / 2.0,
+            "samples": self.0.len(),
+        })
+    }
+}
+
+/// iceoryx2 round trips: frame out (zero-copy loan), command back.
+fn bench_iceoryx2(a: &DroneBench, spin: bool) -> Result<Rtt> {
+    use skylane_shm::{
+        ChannelConfig, CommandMsg, CommandReceiver, CommandSender, FrameHeader, FrameReceiver,
+        FrameSender,
+    };
+    use std::time::Instant;
+    let id = format!(
+        "bench-{}-{}",
+        std::process::id(),
+        if spin { "spin" } else { "event" }
+    );
+    let len = a.width as usize * a.height as usize * 3;
+    let cfg = ChannelConfig {
+        max_frame_bytes: len,
+        ..ChannelConfig::default()
+    };
+    let total = a.warmup + a.iterations;
+    let ready = std::sync::Arc::new(std::sync::Barrier::new(2));
+    let r2 = ready.clone();
+    let id2 = id.clone();
+    // The "inference" side: read the header and the pixels in place, answer.
+    let echo = std::thread::spawn(move || -> Result<()> {
+        let (node, _) = skylane_shm::open_node("bench-echo")?;
+        let frames = FrameReceiver::for_drone(&node, &id2, &cfg)?;
+        let cmds = CommandSender::for_drone(&node, &id2, &cfg)?;
+        r2.wait();
+        for _ in 0..total {
+            let f = if spin {
+                frames.spin(Duration::from_secs(10))?
+            } else {
+                frames.wait(&node, Duration::from_secs(10))?
+            };
+            let f = f.context("echo: no frame within 10 s")?;
+            let h = *f.user_header();
+            let px = f.payload();
+            let touch = px.first().copied().unwrap_or(0) ^ px.last().copied().unwrap_or(0);
+            drop(f);
+            cmds.send(CommandMsg::from_command(
+                &skylane_core::wire::YawCommand {
+                    format_version: skylane_core::wire::YAW_COMMAND_VERSION,
+                    frame_seq: h.seq,
+                    yaw_rad: f64::from(touch),
+                    model_sha256: String::new(),
+                    compute_us: 0,
+                },
+                None,
+            ))?;
+        }
+        Ok(())
+    });
+    let (node, _) = skylane_shm::open_node("bench-controller")?;
+    let frames = FrameSender::for_drone(&node, &id, &cfg)?;
+    let cmds = CommandReceiver::for_drone(&node, &id, &cfg)?;
+    ready.wait();
+    // Let the echo side connect before the first frame.
+    std::thread::sleep(Duration::from_millis(100));
+    let mut rtts = Vec::with_capacity(a.iterations);
+    for i in 0..total {
+        let mut t0 = Instant::now();
+        let header = FrameHeader::rgb8(i as u64, 0.0, a.width, a.height);
+        frames.send_with(header, len, |buf| {
+            buf[0] = i as u8;
+            // Timing starts when the frame is complete in the loan (what a render leaves).
+            t0 = Instant::now();
+            Ok::<(), std::convert::Infallible>(())
+        })??;
+        let c = if spin {
+            cmds.spin(Duration::from_secs(10))?
+        } else {
+            cmds.wait(&node, Duration::from_secs(10))?
+        };
+        let c = c.context("no command within 10 s")?;
+        let dt = t0.elapsed().as_secs_f64() * 1e6;
+        if c.frame_seq != i as u64 {
+            bail!("answer to frame {} for frame {i}", c.frame_seq);
+        }
+        if i >= a.warmup {
+            rtts.push(dt);
+        }
+    }
+    echo.join()
+        .map_err(|_| anyhow::anyhow!("echo thread panicked"))??;
+    Ok(Rtt::new(rtts))
+}
+
+/// Zenoh round trips on loopback TCP between two peer sessions: the same frame bytes out,
+/// a command back.
+fn bench_zenoh(a: &DroneBench, spin: bool) -> Result<Rtt> {
+    use std::time::Instant;
+    use zenoh::Wait;
+    let ep = format!("tcp/127.0.0.1:{}", a.zenoh_port + u16::from(spin));
+    let za = |e| anyhow::anyhow!("zenoh: {e}");
+    let cfg_a = skylane_zenoh::ZenohSettings {
+        listen: vec![ep.clone()],
+        ..Default::default()
+    }
+    .build()?;
+    let cfg_b = skylane_zenoh::ZenohSettings::connecting_to(std::slice::from_ref(&ep)).build()?;
+    let sa = zenoh::open(cfg_a).wait().map_err(za)?;
+    let sb = zenoh::open(cfg_b).wait().map_err(za)?;
+    let kf = format!("skylane/bench/{}/frames", std::process::id());
+    let kc = format!("skylane/bench/{}/commands", std::process::id());
+    let cmd_pub = sb
+        .declare_publisher(kc.clone())
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .wait()
+        .map_err(za)?;
+    // The "inference" side answers in its subscriber callback.
+    let _echo = sb
+        .declare_subscriber(kf.clone())
+        .callback(move |s| {
+            let px = s.payload().to_bytes();
+            let seq = px
+                .get(..8)
+                .map_or(0, |b| u64::from_le_bytes(b.try_into().unwrap_or([0; 8])));
+            let _ = cmd_pub.put(seq.to_le_bytes().to_vec()).wait();
+        })
+        .wait()
+        .map_err(za)?;
+    let answers = sa.declare_subscriber(kc).wait().map_err(za)?;
+    let frame_pub = sa
+        .declare_publisher(kf)
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .wait()
+        .map_err(za)?;
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while !frame_pub.matching_status().wait().map_err(za)?.matching() {
+        if Instant::now() > deadline {
+            bail!("zenoh peers did not connect on {ep}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let len = a.width as usize * a.height as usize * 3;
+    let frame = vec![7u8; len];
+    let mut rtts = Vec::with_capacity(a.iterations);
+    for i in 0..a.warmup + a.iterations {
+        // The frame as a render leaves it, in a buffer Zenoh takes by value (no copy in put).
+        let mut buf = frame.clone();
+        buf[..8].copy_from_slice(&(i as u64).to_le_bytes());
+        // Timing starts, as for iceoryx2, when the frame is complete in the buffer that goes
+        // out: the clone above is the render's work, not the hand-off's.
+        let t0 = Instant::now();
+        frame_pub.put(buf).wait().map_err(za)?;
+        let got = if spin {
+            loop {
+                if let Some(s) = answers.try_recv().map_err(za)? {
+                    break s;
+                }
+                if Instant::now() > t0 + Duration::from_secs(10) {
+                    bail!("no zenoh answer within 10 s");
+                }
+                std::hint::spin_loop();
+            }
+        } else {
+            answers
+                .recv_timeout(Duration::from_secs(10))
+                .map_err(za)?
+                .context("no zenoh answer within 10 s")?
+        };
+        let dt = t0.elapsed().as_secs_f64() * 1e6;
+        let seq = got.payload().to_bytes().get(..8).map_or(u64::MAX, |b| {
+            u64::from_le_bytes(b.try_into().unwrap_or([0xff; 8]))
+        });
+        if seq != i as u64 {
+            bail!("zenoh answer to frame {seq} for frame {i}");
+        }
+        if i >= a.warmup {
+            rtts.push(dt);
+        }
+    }
+    let _ = sb.close().wait();
+    let _ = sa.close().wait();
+    Ok(Rtt::new(rtts))
+}
+
+/// `skylane bench drone --autopilot`: command latency over MAVLink.
+fn bench_mavlink(a: &DroneBench, ep: &str) -> Result<serde_json::Value> {
+    use skylane_flight::Motion;
+    use skylane_shm::{
+        ChannelConfig, CommandMsg, CommandReceiver, CommandSender, FrameHeader, FrameReceiver,
+        FrameSender,
+    };
+    use std::time::Instant;
+    let endpoint: skylane_autopilot::Endpoint = ep.parse()?;
+    let route = skylane_core::Route::resolve(&a.route, &skylane_core::default_routes_dir())
+        .with_context(|| format!("route {}", a.route))?;
+    let link = skylane_autopilot::Link::open(&endpoint, &Default::default())?;
+    let settings = skylane_autopilot::FlightSettings::for_route(
+        &route,
+        skylane_autopilot::PoseSource::LocalNed,
+        skylane_autopilot::Pacing::RealTime,
+    );
+    let mut flight = skylane_autopilot::MavlinkFlight::take_off(link, settings)
+        .with_context(|| format!("take-off on {endpoint}"))?;
+    let id = format!("bench-mav-{}", std::process::id());
+    let len = a.width as usize * a.height as usize * 3;
+    let cfg = ChannelConfig {
+        max_frame_bytes: len,
+        ..ChannelConfig::default()
+    };
+    let total = a.autopilot_iterations + a.autopilot_iterations / 10;
+    let warm = total - a.autopilot_iterations;
+    let id2 = id.clone();
+    let ready = std::sync::Arc::new(std::sync::Barrier::new(2));
+    let r2 = ready.clone();
+    // The "inference": answers each frame with a small turn, alternating left and right so
+    // that every setpoint changes the velocity's direction.
+    let echo = std::thread::spawn(move || -> Result<()> {
+        let (node, _) = skylane_shm::open_node("bench-mav-echo")?;
+        let frames = FrameReceiver::for_drone(&node, &id2, &cfg)?;
+        let cmds = CommandSender::for_drone(&node, &id2, &cfg)?;
+        r2.wait();
+        for _ in 0..total {
+            let f = frames
+                .wait(&node, Duration::from_secs(10))?
+                .context("echo: no frame within 10 s")?;
+            let h = *f.user_header();
+            drop(f);
+            let yaw = if h.seq % 2 == 0 { 0.05 } else { -0.05 };
+            cmds.send(CommandMsg::from_command(
+                &skylane_core::wire::YawCommand {
+                    format_version: skylane_core::wire::YAW_COMMAND_VERSION,
+                    frame_seq: h.seq,
+                    yaw_rad: yaw,
+                    model_sha256: String::new(),
+                    compute_us: 0,
+                },
+                None,
+            ))?;
+        }
+        Ok(())
+    });
+    let (node, _) = skylane_shm::open_node("bench-mav-controller")?;
+    let frames = FrameSender::for_drone(&node, &id, &cfg)?;
+    let cmds = CommandReceiver::for_drone(&node, &id, &cfg)?;
+    ready.wait();
+    std::thread::sleep(Duration::from_millis(100));
+    let (mut to_wire, mut to_applied) = (Vec::new(), Vec::new());
+    let mut unconfirmed = 0usize;
+    let step_s = skylane_core::params::TIME_STEP_S;
+    for i in 0..total {
+        let mut t0 = Instant::now();
+        frames.send_with(
+            FrameHeader::rgb8(i as u64, 0.0, a.width, a.height),
+            len,
+            |buf| {
+                buf[0] = i as u8;
+                t0 = Instant::now();
+                Ok::<(), std::convert::Infallible>(())
+            },
+        )??;
+        let c = cmds
+            .wait(&node, Duration::from_secs(10))?
+            .context("no command within 10 s")?;
+        let yaw = c.to_command()?.yaw_rad;
+        flight.step(yaw, step_s)?;
+        let sent = flight.last_setpoint_at().context("no setpoint sent")?;
+        let heading = flight.heading();
+        // The vehicle shows the setpoint applied: a position report after it whose
+        // velocity points along the new heading.
+        let applied = flight.link().wait_for(Duration::from_secs(1), |st| {
+            st.local.filter(|l| l.at > sent).and_then(|l| {
+                let dir = l.vel[1].atan2(l.vel[0]);
+                let off = skylane_core::wrap_angle(dir - heading).abs();
+                (l.vel[0].hypot(l.vel[1]) > 0.5 && off < 0.01).then_some(l.at)
+            })
+        });
+        if i >= warm {
+            to_wire.push(sent.duration_since(t0).as_secs_f64() * 1e6);
+            match applied {
+                Some(t) => to_applied.push(t.duration_since(sent).as_secs_f64() * 1e6),
+                None => unconfirmed += 1,
+            }
+        }
+    }
+    echo.join()
+        .map_err(|_| anyhow::anyhow!("echo thread panicked"))??;
+    flight.land().context("landing after the bench")?;
+    let (w, ap) = (Rtt::new(to_wire), Rtt::new(to_applied));
+    say(a, format!(
+        "MAVLink command latency on {endpoint} ({} commands, iceoryx2 echo as the model): frame -> SET_POSITION_TARGET_LOCAL_NED on the wire p50 {:.0} µs, p99 {:.0} µs; setpoint -> the vehicle's LOCAL_POSITION_NED showing it applied p50 {:.1} ms, p99 {:.1} ms ({} not seen within 1 s)",
+        a.autopilot_iterations,
+        w.q(0.5),
+        w.q(0.99),
+        ap.q(0.5) / 1e3,
+        ap.q(0.99) / 1e3,
+        unconfirmed
+    ));
+    Ok(serde_json::json!({
+        "autopilot": endpoint.to_string(),
+        "commands": a.autopilot_iterations,
+        "frame_to_setpoint_p50_us": w.q(0.5), "frame_to_setpoint_p99_us": w.q(0.99),
+        "setpoint_to_applied_p50_us": ap.q(0.5), "setpoint_to_applied_p99_us": ap.q(0.99),
+        "unconfirmed": unconfirmed,
+    }))
+}
+
+/// Runs `skylane bench drone`.
+pub fn run(a: DroneBench) -> Result<()> {
+    if let Some(ep) = a.autopilot.clone() {
+        let out = bench_mavlink(&a, &ep)?;
+        if a.json {
+            println!("{out}");
+        }
+        if let Some(p) = &a.json_out {
+            std::fs::write(p, serde_json::to_vec_pretty(&out)?)
+                .with_context(|| format!("writing {}", p.display()))?;
+        }
+        return Ok(());
+    }
+    say(&a, format!(
+        "frame hand-off controller -> inference -> controller, {}x{} RGB ({} bytes), {} round trips each (+{} warm-up)",
+        a.width,
+        a.height,
+        a.width as usize * a.height as usize * 3,
+        a.iterations,
+        a.warmup
+    ));
+    let ice_ev = bench_iceoryx2(&a, false).context("iceoryx2, event-driven")?;
+    let ice_sp = bench_iceoryx2(&a, true).context("iceoryx2, spinning")?;
+    let z_ev = bench_zenoh(&a, false).context("zenoh, event-driven")?;
+    let z_sp = bench_zenoh(&a, true).context("zenoh, spinning")?;
+    say(
+        &a,
+        format!(
+            "{:<28} {:>12} {:>12} {:>14} {:>14}",
+            "transport / waiting", "rtt med µs", "rtt p99 µs", "one-way med µs", "one-way p99 µs"
+        ),
+    );
+    for (name, r) in [
+        ("iceoryx2 event-driven", &ice_ev),
+        ("iceoryx2 spinning", &ice_sp),
+        ("zenoh loopback event-driven", &z_ev),
+        ("zenoh loopback spinning", &z_sp),
+    ] {
+        say(
+            &a,
+            format!(
+                "{name:<28} {:>12.1} {:>12.1} {:>14.2} {:>14.2}",
+                r.q(0.5),
+                r.q(0.99),
+                r.q(0.5) / 2.0,
+                r.q(0.99) / 2.0
+            ),
+        );
+    }
+    let ratio_p99 = z_ev.q(0.99) / ice_ev.q(0.99);
+    let ratio_med = z_ev.q(0.5) / ice_ev.q(0.5);
+    say(&a, format!(
+        "event-driven: zenoh / iceoryx2 = {ratio_med:.1}x at the median, {ratio_p99:.1}x at p99 (target >= 10x at p99)"
+    ));
+    let (encode_ms, copy_us) = thumbnail_cost(a.width, a.height)?;
+    let step_ms = skylane_core::params::TIME_STEP_S * 1e3;
+    let hz = skylane_controller::thumbnail::DEFAULT_THUMBNAIL_HZ;
+    say(&a, format!(
+        "camera thumbnail ({}x{} -> {} px wide JPEG): encoded on its own thread in {encode_ms:.2} ms (median), {:.2} % of a core at {hz} Hz; on the control loop only a copy of the frame, {copy_us:.1} µs = {:.3} % of a {step_ms:.0} ms step ({:.1}x the iceoryx2 hand-off's median one-way)",
+        a.width,
+        a.height,
+        skylane_controller::thumbnail::DEFAULT_THUMBNAIL_WIDTH,
+        encode_ms * hz / 10.0,
+        100.0 * copy_us / (step_ms * 1e3),
+        copy_us / (ice_ev.q(0.5) / 2.0)
+    ));
+    let mut out = serde_json::json!({
+        "thumbnail_encode_ms": encode_ms, "thumbnail_copy_us": copy_us,
+        "width": a.width, "height": a.height, "iterations": a.iterations,
+        "iceoryx2_event": ice_ev.json(), "iceoryx2_spin": ice_sp.json(),
+        "zenoh_event": z_ev.json(), "zenoh_spin": z_sp.json(),
+        "zenoh_over_iceoryx2_event_p99": ratio_p99,
+        "zenoh_over_iceoryx2_event_median": ratio_med,
+    });
+    let mut per_model = Vec::new();
+    for model in &a.model {
+        per_model.push(
+            step_rate(&a, model)
+                .with_context(|| format!("end-to-end step rate of {}", model.display()))?,
+        );
+    }
+    out["models"] = serde_json::Value::Array(per_model);
+    if a.json {
+        println!("{out}");
+    }
+    if let Some(p) = &a.json_out {
+        std::fs::write(p, serde_json::to_vec_pretty(&out)?)
+            .with_context(|| format!("writing {}", p.display()))?;
+    }
+    Ok(())
+}
+
+/// The camera thumbnail's cost: (median encode time in ms on the thumbnail thread, median
+/// time of the frame copy the control loop makes in µs), over a rendered-like frame.
+fn thumbnail_cost(width: u32, height: u32) -> Result<(f64, f64)> {
+    const ROUNDS: usize = 31;
+    let rgb: Vec<u8> = (0..width as usize * height as usize * 3)
+        .map(|i| ((i * 7919) % 251) as u8)
+        .collect();
+    let (mut enc, mut copy) = (Vec::new(), Vec::new());
+    for _ in 0..ROUNDS {
+        let t = std::time::Instant::now();
+        let c = std::hint::black_box(rgb.to_vec());
+        copy.push(t.elapsed().as_secs_f64() * 1e6);
+        let t = std::time::Instant::now();
+        skylane_controller::thumbnail::encode(
+            &c,
+            width,
+            height,
+            skylane_controller::thumbnail::DEFAULT_THUMBNAIL_WIDTH,
+        )?;
+        enc.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    let med = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    Ok((med(&mut enc), med(&mut copy)))
+}
+
+/// End-to-end step rate of one drone (render + hand-offs + backbone + head, lock-step,
+/// inference on its own thread over the real iceoryx2 services) against the backbone
+/// alone on the same frames.
+fn step_rate(a: &DroneBench, model_dir: &Path) -> Result<serde_json::Value> {
+    use skylane_controller::{ClockMode, ControllerConfig, FailsafeConfig};
+    use skylane_flight::{Camera, Motion, SimCamera, SimFlight, Start};
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::Arc;
+    use std::time::Instant;
+    let route = skylane_core::Route::resolve(&a.route, &skylane_core::default_routes_dir())
+        .with_context(|| format!("route {}", a.route))?;
+    let frame = (a.width, a.height);
+    let model = Arc::new(skylane_models::Model::load(model_dir).context("loading the model")?);
+
+    // Baseline: the backbone alone, on frames rendered beforehand.
+    let world = skylane_sim::World::generate(&route)?;
+    let mut cam = SimCamera::new(&world, a.width, a.height)?;
+    let mut motion = SimFlight::new(&route, &world, Start::Nominal)?;
+    let mut frames = Vec::new();
+    for _ in 0..8 {
+        let mut buf = vec![0u8; cam.frame_len()];
+        let p = motion.pose();
+        cam.capture(&p, &mut buf)?;
+        frames.push(image::RgbImage::from_raw(a.width, a.height, buf).context("frame")?);
+        let dt = motion.time_step_s();
+        motion.step(0.0, dt)?;
+    }
+    let backbone = model.backbone().clone();
+    let t0 = Instant::now();
+    for f in frames.iter().take(3) {
+        backbone.features(f)?;
+    }
+    let warm_s = t0.elapsed().as_secs_f64() / 3.0;
+    let per_round = (a.steps / a.rounds).max(1);
+    // Lock-step waits for every answer: the failsafe timeout must not cut even a very slow
+    // backbone short, or the figure would count hover steps.
+    let failsafe = FailsafeConfig {
+        command_timeout: ClockMode::LockStep
+            .default_command_timeout()
+            .max(Duration::from_secs_f64(warm_s * 20.0 + 1.0)),
+        ..FailsafeConfig::default()
+    };
+
+    // End to end: controller loop + inference service, as on the drone.
+    let id = format!("bench-e2e-{}", std::process::id());
+    let channels = skylane_shm::ChannelConfig {
+        max_frame_bytes: a.width as usize * a.height as usize * 3,
+        ..skylane_shm::ChannelConfig::default()
+    };
+    let stop = Arc::new(AtomicBool::new(false));
+    let stop2 = stop.clone();
+    let answered = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let answered2 = answered.clone();
+    let id2 = id.clone();
+    let m2 = model.clone();
+    let inf = std::thread::spawn(move || -> Result<()> {
+        let fm = Box::new(skylane_inference::model::ArtifactModel::new(m2, frame));
+        let mut svc = skylane_inference::InferenceService::new(&id2, fm, &channels)?;
+        while !stop2.load(Ordering::Relaxed) {
+            svc.serve_one(Duration::from_millis(200))?;
+            answered2.store(svc.stats().answered, Ordering::Relaxed);
+        }
+        Ok(())
+    });
+    let (node, _) = skylane_shm::open_node("bench-e2e-controller")?;
+    let fs = skylane_shm::FrameSender::for_drone(&node, &id, &channels)?;
+    let cr = skylane_shm::CommandReceiver::for_drone(&node, &id, &channels)?;
+    let mut motion = SimFlight::new(&route, &world, Start::Nominal)?;
+    let cfg = ControllerConfig {
+        drone_id: id.clone(),
+        flight_id: "bench".into(),
+        route: route.clone(),
+        clock: ClockMode::LockStep,
+        time_step_s: motion.time_step_s(),
+        failsafe,
+        max_steps: Some(3),
+    };
+    let ch = skylane_controller::Channels {
+        node: &node,
+        frames: &fs,
+        commands: &cr,
+    };
+    // Warm-up flight (inference connects, sessions warm), then the timed one.
+    skylane_controller::fly(&cfg, &mut cam, &mut motion, &ch, Default::default())?;
+    let timed = ControllerConfig {
+        max_steps: Some(per_round),
+        ..cfg
+    };
+    // Rounds: the backbone alone on the pre-rendered frames, then a flight of as many steps.
+    let mut rounds = Vec::new();
+    for _ in 0..a.rounds {
+        let t0 = Instant::now();
+        for i in 0..per_round {
+            backbone.features(&frames[i as usize % frames.len()])?;
+        }
+        let bb = t0.elapsed().as_secs_f64() / per_round as f64;
+        let mut motion = SimFlight::new(&route, &world, Start::Nominal)?;
+        let t0 = Instant::now();
+        let s = skylane_controller::fly(&timed, &mut cam, &mut motion, &ch, Default::default())?;
+        if s.failsafe_steps > 0 {
+            bail!(
+                "{} of {} timed steps were failsafe (no answer within {:?}): the figure would not be the step rate",
+                s.failsafe_steps,
+                s.flight.steps,
+                timed.failsafe.command_timeout
+            );
+        }
+        rounds.push((
+            bb,
+            t0.elapsed().as_secs_f64() / s.flight.steps.max(1) as f64,
+        ));
+    }
+    // The real-time clock: one step per 0.25 s of wall time whatever the inference does;
+    // the newest answer steers, none for the timeout is a failsafe step.
+    let rt_cfg = ControllerConfig {
+        clock: ClockMode::RealTime,
+        failsafe: FailsafeConfig::default(),
+        max_steps: Some(a.real_time_steps.max(1)),
+        flight_id: "bench-real-time".into(),
+        ..timed.clone()
+    };
+    let mut motion = SimFlight::new(&route, &world, Start::Nominal)?;
+    let before = answered.load(Ordering::Relaxed);
+    let t0 = Instant::now();
+    let rt = skylane_controller::fly(&rt_cfg, &mut cam, &mut motion, &ch, Default::default())?;
+    let rt_s = t0.elapsed().as_secs_f64();
+    let rt_answered = answered.load(Ordering::Relaxed).saturating_sub(before);
+    stop.store(true, Ordering::Relaxed);
+    inf.join()
+        .map_err(|_| anyhow::anyhow!("inference thread panicked"))??;
+    let n = rounds.len() as f64;
+    let backbone_s = rounds.iter().map(|r| r.0).sum::<f64>() / n;
+    let e2e_s = rounds.iter().map(|r| r.1).sum::<f64>() / n;
+    let mut ratios: Vec<f64> = rounds.iter().map(|(b, e)| e / b - 1.0).collect();
+    ratios.sort_by(f64::total_cmp);
+    let overhead = ratios[ratios.len() / 2];
+    say(a, format!(
+        "end to end ({} rounds x {per_round} steps, {}x{}): {:.2} steps/s ({:.1} ms/step); backbone alone {:.2} frames/s ({:.1} ms); overhead {:+.1} % median round (rounds {}) (target <= 5 %)",
+        rounds.len(),
+        a.width,
+        a.height,
+        1.0 / e2e_s,
+        e2e_s * 1e3,
+        1.0 / backbone_s,
+        backbone_s * 1e3,
+        overhead * 100.0,
+        ratios
+            .iter()
+            .map(|r| format!("{:+.1}", r * 100.0))
+            .collect::<Vec<_>>()
+            .join(" ")
+    ));
+    let steps = rt.flight.steps.max(1);
+    let step_hz = steps as f64 / rt_s;
+    let answer_hz = rt_answered as f64 / rt_s;
+    let step_s = rt_cfg.time_step_s;
+    let bspec = &model.manifest().backbone;
+    say(a, format!(
+        "real time ({} steps at {:.0} ms, {} backbone {} ({}), {} head): {step_hz:.2} steps/s, {} failsafe steps, {} answers ({answer_hz:.2}/s); the backbone alone takes {:.0} ms of the {:.0} ms step ({:.2}x margin){}",
+        steps,
+        step_s * 1e3,
+        bspec.id,
+        &bspec.sha256[..12],
+        format_args!("{}x{}", bspec.input_width, bspec.input_height),
+        model.manifest().head,
+        rt.failsafe_steps,
+        rt_answered,
+        backbone_s * 1e3,
+        step_s * 1e3,
+        step_s / backbone_s,
+        match (rt.failsafe_steps, rt_answered >= steps) {
+            (0, true) => ": holds the control rate".to_string(),
+            (0, false) => format!(
+                ": no failsafe step, but {} of {steps} steps had no fresh answer (no margin)",
+                steps - rt_answered
+            ),
+            _ => ": does NOT hold the control rate".to_string(),
+        }
+    ));
+    Ok(serde_json::json!({
+        "model": model_dir, "head": model.manifest().head.to_string(),
+        "backbone": bspec.id, "backbone_sha256": bspec.sha256,
+        "width": a.width, "height": a.height,
+        "lock_step": {
+            "rounds": rounds.len(), "steps_per_round": per_round, "step_ms": e2e_s * 1e3,
+            "backbone_ms": backbone_s * 1e3, "overhead_median": overhead, "overhead_rounds": ratios,
+        },
+        "real_time": {
+            "steps": steps, "seconds": rt_s, "step_hz": step_hz,
+            "failsafe_steps": rt.failsafe_steps, "failsafe_entries": rt.failsafe_entries,
+            "answered": rt_answered, "answer_hz": answer_hz,
+            "margin": step_s / backbone_s,
+        },
+    }))
+}

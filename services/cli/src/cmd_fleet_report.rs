@@ -1,0 +1,196 @@
+//! `skylane fleet report`: the fleet accuracy report, from the running telemetry service,
+//! a saved state or the flight history database.
+
+use crate::cmd_client::{client_settings, load_fleet, open_client, runtime, target, SERVICE_WAIT};
+use anyhow::{Context, Result};
+use skylane_registry::fleet::FleetConfig;
+use skylane_zenoh::{wait_for_peers, ZenohArgs};
+use std::path::{Path, PathBuf};
+
+/// What `skylane fleet report` prints.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ReportFormat {
+    /// Text tables (and the JSON, Markdown and plot files).
+    Text,
+    /// The report as JSON.
+    Json,
+    /// The report as Markdown.
+    Markdown,
+    /// One row per flight (or per trend row).
+    Csv,
+}
+
+/// `skylane fleet report`'s arguments past fleet.toml and Zenoh.
+pub(crate) struct ReportArgs {
+    pub(crate) state: Option<PathBuf>,
+    pub(crate) db: Option<String>,
+    pub(crate) out: Option<PathBuf>,
+    pub(crate) filter: skylane_telemetry::store::FlightFilter,
+    pub(crate) format: ReportFormat,
+    pub(crate) trend: Option<skylane_telemetry::query::Period>,
+    pub(crate) storage: bool,
+}
+
+/// The database fleet.toml names: `[telemetry] db`, else `<state_dir>/flights.sqlite`.
+fn fleet_db(f: &FleetConfig) -> skylane_telemetry::store::DbSpec {
+    match &f.telemetry.db {
+        Some(d) => skylane_telemetry::store::DbSpec::parse(d),
+        None => skylane_telemetry::store::DbSpec::Sqlite(
+            f.telemetry
+                .state_dir
+                .join(skylane_telemetry::defaults::DB_FILE),
+        ),
+    }
+}
+
+/// The report read from the database, on a thread of its own (the PostgreSQL client runs
+/// its own runtime, which cannot start inside this one's).
+fn read_db(
+    spec: &skylane_telemetry::store::DbSpec,
+    filter: &skylane_telemetry::store::FlightFilter,
+    storage: bool,
+) -> Result<skylane_telemetry::FleetReport> {
+    let (spec, filter) = (spec.clone(), filter.clone());
+    std::thread::spawn(move || skylane_telemetry::service::report_from_db(&spec, &filter, storage))
+        .join()
+        .map_err(|_| anyhow::anyhow!("the database reader panicked"))?
+        .map_err(anyhow::Error::from)
+}
+
+pub(crate) fn report(fleet: Option<&Path>, zenoh: &ZenohArgs, a: ReportArgs) -> Result<()> {
+    use skylane_telemetry::service::ReportQuery;
+    use skylane_telemetry::store::DbSpec;
+    let f = load_fleet(fleet);
+    let routes_dir = f
+        .as_ref()
+        .map(|f| f.telemetry.routes_dir.clone())
+        .unwrap_or_else(|_| skylane_core::default_routes_dir());
+    let query = ReportQuery {
+        filter: a.filter.clone(),
+        storage: a.storage,
+    };
+    let rep = if let Some(s) = &a.state {
+        let r = skylane_telemetry::service::load_state(s)?
+            .with_context(|| format!("{} does not exist", s.display()))?;
+        let flights = r
+            .flights
+            .iter()
+            .filter(|x| a.filter.matches(x))
+            .cloned()
+            .collect();
+        skylane_telemetry::FleetReport { flights, ..r }
+    } else if let Some(d) = &a.db {
+        let spec = DbSpec::parse(d);
+        read_db(&spec, &a.filter, a.storage)
+            .with_context(|| format!("reading the flight history {}", spec.describe()))?
+    } else {
+        let client = client_settings(zenoh, &f)?;
+        let ep = target(&client);
+        let got = runtime()?.block_on(async {
+            let session = open_client(&client).await?;
+            let r = if wait_for_peers(&session, 1, SERVICE_WAIT).await {
+                skylane_telemetry::service::query_report_with(&session, &query, SERVICE_WAIT)
+                    .await?
+            } else {
+                None
+            };
+            let _ = session.close().await;
+            anyhow::Ok(r)
+        })?;
+        match got {
+            Some(r) => r,
+            None => {
+                // Read the database the service writes.
+                let spec = f
+                    .as_ref()
+                    .ok()
+                    .map(fleet_db)
+                    .with_context(|| format!("no telemetry service answered at {ep}, and no fleet.toml names its database (--db)"))?;
+                eprintln!(
+                    "no telemetry service answered at {ep}; reading its database {}",
+                    spec.describe()
+                );
+                read_db(&spec, &a.filter, a.storage).with_context(|| {
+                    format!(
+                        "no telemetry service answered at {ep}, and its database {} does not read",
+                        spec.describe()
+                    )
+                })?
+            }
+        }
+    };
+    let out_dir = match (&a.out, &f) {
+        (Some(o), _) => o.clone(),
+        (None, Ok(f)) => f.telemetry.state_dir.join("report"),
+        (None, Err(_)) => PathBuf::from("fleet-report"),
+    };
+    if a.storage {
+        let s = rep
+            .storage
+            .as_ref()
+            .context("the telemetry service has no flight history database (memory only)")?;
+        if a.format == ReportFormat::Json {
+            println!("{}", serde_json::to_string_pretty(s)?);
+        } else {
+            let when =
+                |v: Option<u64>| v.map_or("-".to_string(), skylane_telemetry::query::date_of);
+            println!(
+                "database: {} ({}, schema {})",
+                s.db, s.engine, s.schema_version
+            );
+            println!("flights (rows): {}", s.flights);
+            println!(
+                "paths kept: {} ({} bytes compressed), oldest from {}",
+                s.paths,
+                s.path_bytes,
+                when(s.oldest_path_unix_ms)
+            );
+            println!("flights in progress checkpointed: {}", s.in_progress);
+            println!("bytes on disk: {}", s.bytes);
+            println!("oldest flight: {}", when(s.oldest_flight_unix_ms));
+            println!("paths are kept {} days", s.path_retention_s / 86_400);
+        }
+        return Ok(());
+    }
+    if let Some(period) = a.trend {
+        let rows = skylane_telemetry::query::trend(&rep.flights, period);
+        match a.format {
+            ReportFormat::Json => println!("{}", serde_json::to_string_pretty(&rows)?),
+            ReportFormat::Csv => print!("{}", skylane_telemetry::query::trend_table(&rows, "csv")),
+            ReportFormat::Markdown => print!(
+                "{}",
+                skylane_telemetry::query::trend_table(&rows, "markdown")
+            ),
+            ReportFormat::Text => {
+                print!("{}", skylane_telemetry::query::trend_table(&rows, "text"))
+            }
+        }
+        std::fs::create_dir_all(&out_dir)
+            .with_context(|| format!("creating {}", out_dir.display()))?;
+        let png = out_dir.join("trend-mctd.png");
+        skylane_telemetry::query::plot_trend(&rows, &png)?;
+        eprintln!("plot of MCTD over time per route: {}", png.display());
+        return Ok(());
+    }
+    match a.format {
+        ReportFormat::Json => println!("{}", serde_json::to_string_pretty(&rep)?),
+        ReportFormat::Csv => print!("{}", skylane_telemetry::query::flights_csv(&rep)),
+        ReportFormat::Markdown => print!("{}", rep.to_markdown(&[])),
+        ReportFormat::Text => {
+            print!("{}", rep.to_text());
+            if rep.truncated {
+                println!("(more flights matched than one report carries: the newest {} are shown; narrow it with --since, --route, ...)", rep.flights.len());
+            }
+            let w = skylane_telemetry::report::write_report(&rep, &out_dir, &routes_dir)?;
+            println!("wrote {} and {}", w.json.display(), w.markdown.display());
+            for (route, p) in &w.plots {
+                println!("plot of route {route}: {}", p.display());
+            }
+        }
+    }
+    if a.format != ReportFormat::Text && a.out.is_some() {
+        let w = skylane_telemetry::report::write_report(&rep, &out_dir, &routes_dir)?;
+        eprintln!("wrote {} and {}", w.json.display(), w.markdown.display());
+    }
+    Ok(())
+}
