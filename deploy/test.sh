@@ -3,6 +3,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash deploy/setup.sh --system
+# The layers first (cheap): no crate imports what ARCHITECTURE.md says it must never.
+bash deploy/check-layers.sh
 cargo build --workspace --all-targets --locked
 # The backbone weights and ONNX Runtime into the model store, imported by the binary just built.
 target="${CARGO_TARGET_DIR:-target}"
