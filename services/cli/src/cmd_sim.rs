@@ -3,8 +3,8 @@
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use skylane_bench::sim::parse_renderers;
 use indicatif::{ProgressBar, ProgressStyle};
+use skylane_bench::sim::parse_renderers;
 use skylane_core::{default_routes_dir, params, Pose, Route};
 use skylane_sim::collect::{collect, CollectConfig};
 use skylane_sim::{Renderer, World};

@@ -156,11 +156,11 @@ mod tests {
     fn drones_default_per_scenario_and_are_checked() {
         let s =
             |args: &[&str]| Cli::parse_from(std::iter::once("demo").chain(args.iter().copied())).s;
-        assert_eq!(s(&[]).drones().unwrap(), 3);
-        assert_eq!(s(&["--rollout"]).drones().unwrap(), 4);
+        assert_eq!(s(&[]).drones().expect("3"), 3);
+        assert_eq!(s(&["--rollout"]).drones().expect("4"), 4);
         assert!(s(&["--drones", "0"]).drones().is_err());
         assert!(s(&["--rollout", "--drones", "1"]).drones().is_err());
-        assert_eq!(s(&["--drones", "2", "--rollout"]).drones().unwrap(), 2);
+        assert_eq!(s(&["--drones", "2", "--rollout"]).drones().expect("2"), 2);
     }
 
     #[test]
