@@ -230,14 +230,8 @@ pub fn run(a: DroneArgs) -> Result<()> {
         zenoh_for(&a, &a.connect, fleet_ok)
     };
     let log = a.log.clone().unwrap_or_else(|| {
-        PathBuf::from("flights").join(format!(
-            "{}-{}.mcap",
-            a.id,
-            std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .map(|d| d.as_secs())
-                .unwrap_or(0)
-        ))
+        let at = skylane_registry::now_unix_s();
+        PathBuf::from("flights").join(format!("{}-{at}.mcap", a.id))
     });
     if let Some(dir) = log.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
