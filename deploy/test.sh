@@ -6,6 +6,8 @@ bash deploy/setup.sh --system
 # Every figure README's results summary and docs/findings.md quote is on the page or a
 # BENCHMARK.md (cheap: before the long build).
 bash deploy/check-figures.sh
+# The layers first (cheap): no crate imports what ARCHITECTURE.md says it must never.
+bash deploy/check-layers.sh
 cargo build --workspace --all-targets --locked
 # The backbone weights and ONNX Runtime into the model store, imported by the binary just built.
 target="${CARGO_TARGET_DIR:-target}"
