@@ -6,7 +6,7 @@ use clap::{Args, Subcommand};
 use skylane_core::wire::HeadKind;
 use skylane_models::backbone::BackboneConfig;
 use skylane_models::calibrate::{quantize, CalibrationMethod, QuantizeRequest};
-use skylane_models::pipeline::{train_dataset, TrainRequest};
+use skylane_models::pipeline::{train_datasets, TrainRequest};
 use skylane_models::train::TrainConfig;
 use skylane_models::Store;
 use std::path::PathBuf;
@@ -270,9 +270,16 @@ pub fn run_score(a: ScoreArgs) -> Result<()> {
 /// `skylane train`.
 #[derive(Debug, Args)]
 pub struct TrainArgs {
-    /// The MCAP dataset (from `skylane collect`).
+    /// The MCAP dataset (from `skylane collect` or `skylane dataset from-flights`); repeat
+    /// to train on several of one route together (the first is the main one, e.g. the
+    /// envelope's). With more than one, or with --init, the artifact's training.json names
+    /// every dataset and flight it learnt from, and the manifest's dataset_sha256 pins it.
+    #[arg(long, required = true)]
+    dataset: Vec<PathBuf>,
+    /// Warm-start from this model artifact (same route, head, sizes, backbone and frame
+    /// stride): every tensor of its head, its standardisation included, is the start.
     #[arg(long)]
-    dataset: PathBuf,
+    init: Option<PathBuf>,
     /// The head: fcnn, gru2 or gru4.
     #[arg(long, value_parser = parse_head)]
     head: HeadKind,
@@ -324,8 +331,11 @@ pub struct TrainArgs {
 /// Runs `skylane train`.
 pub fn run_train(a: TrainArgs) -> Result<()> {
     let store = Store::from_env();
+    let Some((first, extra)) = a.dataset.split_first() else {
+        bail!("--dataset is required");
+    };
     let req = TrainRequest {
-        dataset: a.dataset.clone(),
+        dataset: first.clone(),
         head: a.head,
         hidden: a.hidden,
         dropout: a.dropout,
@@ -347,8 +357,14 @@ pub fn run_train(a: TrainArgs) -> Result<()> {
             ..TrainConfig::default()
         },
     };
-    let r = train_dataset(&store, &req)
-        .with_context(|| format!("training {} on {}", a.head, a.dataset.display()))?;
+    let names = a
+        .dataset
+        .iter()
+        .map(|d| d.display().to_string())
+        .collect::<Vec<_>>()
+        .join(", ");
+    let r = train_datasets(&store, &req, extra, a.init.as_deref())
+        .with_context(|| format!("training {} on {names}", a.head))?;
     println!(
         "model {} ({} on route {}), {} frames, features {} in {:.1} s, training {:.1} s",
         r.sha256,
@@ -367,6 +383,20 @@ pub fn run_train(a: TrainArgs) -> Result<()> {
         "final MSE: train {:.5} rad², validation {:.5} rad² (held-out paths {:?})",
         r.manifest.train_loss, r.manifest.val_loss, r.val_paths
     );
+    if let Some(rec) = skylane_models::pipeline::TrainingRecord::read(&r.dir)? {
+        for d in &rec.datasets {
+            println!(
+                "learnt from {} ({} frames, sha256 {}, {} flights)",
+                d.file,
+                d.frames,
+                d.sha256,
+                d.flights.len()
+            );
+        }
+        if let Some(i) = &rec.init_model_sha256 {
+            println!("warm-started from model {i}");
+        }
+    }
     println!("written to {}", r.dir.display());
     Ok(())
 }

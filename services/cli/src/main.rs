@@ -12,6 +12,8 @@ mod cmd_eval;
 mod cmd_fleet;
 mod cmd_fleet_report;
 mod cmd_keys;
+mod cmd_flights;
+mod cmd_flywheel;
 mod cmd_model;
 mod cmd_registry;
 mod cmd_reproduce;
@@ -82,6 +84,13 @@ enum Command {
     },
     /// Train a regressor head on a dataset's cached backbone features.
     Train(cmd_model::TrainArgs),
+    /// Datasets from flight logs: `skylane dataset from-flights`.
+    Dataset {
+        #[command(subcommand)]
+        cmd: cmd_flights::DatasetCmd,
+    },
+    /// Teach a route's model from its own flights: fly, label, retrain, evaluate, repeat.
+    Flywheel(cmd_flywheel::FlywheelArgs),
     /// Open-loop errors of a model on a dataset: legs against turns, the optimal path.
     Score(cmd_model::ScoreArgs),
     /// Fleet report, local fleet, fleet benchmarks.
@@ -142,6 +151,8 @@ fn main() -> std::process::ExitCode {
         Command::Route { cmd } => cmd_route::run(cmd),
         Command::Backbone { cmd } => cmd_model::run_backbone(cmd),
         Command::Train(a) => cmd_model::run_train(a),
+        Command::Dataset { cmd } => cmd_flights::run(cmd),
+        Command::Flywheel(a) => cmd_flywheel::run(a),
         Command::Score(a) => cmd_model::run_score(a),
         Command::Keys { cmd } => cmd_keys::run_keys(cmd),
         Command::Registry { cmd } => cmd_registry::run_registry(cmd),

@@ -1,0 +1,242 @@
+//! End-to-end: the flywheel's pieces on a short route with the real VGG-16 backbone.
+//! `skylane collect` → `skylane train` → `skylane eval` (random starts: the model's own
+//! flights) → `skylane dataset from-flights` (their kept frames, labelled from the logged
+//! poses) → `skylane train` on the envelope and the flights, warm-started → `skylane eval`
+//! of the new model; then one iteration of `skylane flywheel`, whose record must agree with
+//! the flight logs it names.
+
+use skylane_core::{mctd, Route};
+use skylane_e2e::skylane;
+use std::path::{Path, PathBuf};
+
+/// One corner (15 m north, 10 m east) in the blocks world.
+const ROUTE: &str = r#"
+name = "flywheel-e2e"
+world = { kind = "blocks", seed = 1 }
+waypoints = [[-18.49, -52.72], [-18.49, -37.72], [-8.49, -37.72]]
+"#;
+
+fn run_ok(args: &[&str]) -> String {
+    let out = skylane().args(args).output().expect("run skylane");
+    assert!(
+        out.status.success(),
+        "skylane {}: {}",
+        args.join(" "),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().expect("utf-8 temp path")
+}
+
+fn json(p: &Path) -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(p).unwrap_or_else(|e| panic!("{}: {e}", p.display())))
+        .expect("JSON")
+}
+
+#[test]
+fn flights_become_a_dataset_a_warm_retraining_and_a_flywheel_iteration() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let route_file = dir.path().join("r.toml");
+    std::fs::write(&route_file, ROUTE).expect("route");
+    let route = Route::load(&route_file).expect("route");
+    let env = dir.path().join("env.mcap");
+    let m0 = dir.path().join("m0");
+    run_ok(&[
+        "collect",
+        "--route",
+        s(&route_file),
+        "--aux-paths",
+        "2",
+        "--width",
+        "128",
+        "--height",
+        "72",
+        "--out",
+        s(&env),
+    ]);
+    run_ok(&[
+        "train",
+        "--dataset",
+        s(&env),
+        "--head",
+        "fcnn",
+        "--input",
+        "128x72",
+        "--epochs",
+        "5",
+        "--out",
+        s(&m0),
+    ]);
+    assert!(
+        !m0.join("training.json").exists(),
+        "one dataset, no warm start: no record"
+    );
+
+    // The model's own flights from two random starts.
+    let ev0 = dir.path().join("eval0");
+    run_ok(&[
+        "eval",
+        "--route",
+        s(&route_file),
+        "--model",
+        s(&m0),
+        "--runs",
+        "2",
+        "--random-start",
+        "--seed",
+        "7",
+        "--out",
+        s(&ev0),
+    ]);
+    let logs: Vec<PathBuf> = (0..2)
+        .map(|i| ev0.join(format!("model-run{i}.mcap")))
+        .collect();
+    let kept: u64 = logs
+        .iter()
+        .map(|l| skylane_flight::read_flight_log(l).expect("log").images)
+        .sum();
+    assert!(kept >= 4, "the flights kept {kept} frames");
+
+    // Their kept frames, labelled.
+    let flights_ds = dir.path().join("flights.mcap");
+    let out = run_ok(&[
+        "dataset",
+        "from-flights",
+        "--route",
+        s(&route_file),
+        "--flights",
+        s(&logs[0]),
+        s(&logs[1]),
+        "--out",
+        s(&flights_ds),
+    ]);
+    assert!(out.contains(&format!("{kept} frames")), "{out}");
+    let reader = skylane_dataset::DatasetReader::open(&flights_ds).expect("dataset");
+    assert_eq!(reader.len() as u64, kept);
+    let sources = skylane_dataset::provenance::flight_sources(reader.meta()).expect("sources");
+    assert_eq!(sources.len(), 2);
+    let m0_sha = skylane_models::artifact::read_manifest(&m0).expect("m0").1;
+    for (i, src) in sources.iter().enumerate() {
+        assert_eq!(src.path, i as u32 + 1);
+        assert_eq!(
+            src.model_sha256, m0_sha,
+            "the flights name the model that flew them"
+        );
+        assert_eq!(
+            src.log_sha256,
+            skylane_dataset::sha256_file(&logs[i]).expect("sha")
+        );
+    }
+
+    // Retrained on the envelope and the flights, warm-started from m0.
+    let m1 = dir.path().join("m1");
+    let out = run_ok(&[
+        "train",
+        "--dataset",
+        s(&env),
+        "--dataset",
+        s(&flights_ds),
+        "--init",
+        s(&m0),
+        "--head",
+        "fcnn",
+        "--input",
+        "128x72",
+        "--epochs",
+        "3",
+        "--out",
+        s(&m1),
+    ]);
+    assert!(out.contains("warm-started from model"), "{out}");
+    let rec = json(&m1.join("training.json"));
+    assert_eq!(rec["init_model_sha256"], m0_sha.as_str());
+    assert_eq!(rec["datasets"].as_array().expect("datasets").len(), 2);
+    assert_eq!(
+        rec["datasets"][1]["flights"]
+            .as_array()
+            .expect("flights")
+            .len(),
+        2
+    );
+    let (man, _) = skylane_models::artifact::read_manifest(&m1).expect("m1");
+    let record: skylane_models::pipeline::TrainingRecord =
+        serde_json::from_value(rec).expect("record");
+    assert_eq!(man.dataset_sha256, record.digest().expect("digest"));
+    let ev1 = dir.path().join("eval1");
+    run_ok(&[
+        "eval",
+        "--route",
+        s(&route_file),
+        "--model",
+        s(&m1),
+        "--runs",
+        "1",
+        "--out",
+        s(&ev1),
+    ]);
+    assert!(
+        json(&ev1.join("report.json"))["per_run"][0]["steps"]
+            .as_u64()
+            .expect("steps")
+            > 10
+    );
+
+    // One flywheel iteration: its figures are those of the flight logs it names.
+    let fw = dir.path().join("fw");
+    let out = run_ok(&[
+        "flywheel",
+        "--route",
+        s(&route_file),
+        "--model",
+        s(&m0),
+        "--envelope",
+        s(&env),
+        "--iterations",
+        "1",
+        "--train-flights",
+        "2",
+        "--eval-flights",
+        "1",
+        "--epochs",
+        "2",
+        "--image-every",
+        "2",
+        "--out",
+        s(&fw),
+    ]);
+    assert!(out.contains("iteration 1:"), "{out}");
+    let fwr = json(&fw.join("flywheel.json"));
+    let its = fwr["iterations"].as_array().expect("iterations");
+    assert_eq!(its.len(), 2);
+    assert_eq!(its[0]["model_sha256"], m0_sha.as_str());
+    let it1 = &its[1];
+    let retr = &it1["retraining"];
+    assert_eq!(retr["trained_on"].as_array().expect("trained_on").len(), 2);
+    let ds =
+        skylane_dataset::DatasetReader::open(Path::new(retr["dataset"].as_str().expect("dataset")))
+            .expect("flywheel dataset");
+    assert_eq!(
+        ds.len() as u64,
+        retr["dataset_frames"].as_u64().expect("frames")
+    );
+    for f in it1["train_flights"].as_array().expect("train flights") {
+        let log = skylane_flight::read_flight_log(Path::new(f["log"].as_str().expect("log")))
+            .expect("log");
+        // Every other step's frame is kept (--image-every 2).
+        let steps = log.poses.len() as u64 - 1;
+        assert_eq!(log.images, steps.div_ceil(2), "kept frames");
+    }
+    let e = &it1["evaluation"]["flights"][0];
+    let pos = skylane_eval::run::read_log_positions(Path::new(e["log"].as_str().expect("log")))
+        .expect("eval log");
+    let m = mctd(&route.waypoints, &pos).expect("mctd");
+    assert!((m - e["mctd_m"].as_f64().expect("mctd")).abs() < 1e-6);
+    let model1 = PathBuf::from(it1["model"].as_str().expect("model"));
+    let (m1m, m1sha) = skylane_models::artifact::read_manifest(&model1).expect("flywheel model");
+    assert_eq!(m1sha, it1["model_sha256"].as_str().expect("sha"));
+    assert_eq!(m1m.route, "flywheel-e2e");
+    assert!(it1["total_s"].as_f64().expect("time") > 0.0);
+}
