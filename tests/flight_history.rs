@@ -10,6 +10,10 @@
 //!   in the report with the same figures, none twice;
 //! - a drone flooding its key at 20x the rate: the other drones lose 0 samples, the flood
 //!   is throttled and counted.
+//! - faults of the database: a full disk mid-run and a read-only one at start (a tmpfs the
+//!   test mounts, so it needs root), and a database file another process holds locked: the service stays
+//!   up, its report names the database and the error, ended flights wait in memory (never
+//!   answered as written), and once the fault is gone every one is written, once.
 
 mod fleet_common;
 
@@ -420,4 +424,337 @@ fn a_drone_flooding_at_twenty_times_its_rate_costs_the_others_nothing() {
     );
     assert!(rep["throttled"].get("good-1").is_none() && rep["throttled"].get("good-2").is_none());
     assert_eq!(rep["dropped"]["overload"], 0);
+}
+
+/// A tmpfs of `size` the test mounts at `dir` (it needs root), unmounted when dropped.
+struct Tmpfs(std::path::PathBuf);
+
+impl Tmpfs {
+    fn mount(dir: &Path, size: &str) -> Self {
+        std::fs::create_dir_all(dir).expect("mkdir");
+        let out = Command::new("mount")
+            .args(["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs"])
+            .arg(dir)
+            .output()
+            .expect("mount");
+        assert!(
+            out.status.success(),
+            "mounting a tmpfs at {} (this test needs root): {}",
+            dir.display(),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        Self(dir.to_path_buf())
+    }
+
+    fn remount(&self, opts: &str) {
+        let out = Command::new("mount")
+            .args(["-o", &format!("remount,{opts}")])
+            .arg(&self.0)
+            .output()
+            .expect("mount");
+        assert!(
+            out.status.success(),
+            "remount {opts}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+}
+
+impl Drop for Tmpfs {
+    fn drop(&mut self) {
+        let _ = Command::new("umount").arg("-l").arg(&self.0).status();
+    }
+}
+
+/// Fills the file system of `path` with one file until it is full.
+fn fill(path: &Path) {
+    use std::io::Write as _;
+    let mut f = std::fs::File::create(path).expect("filler");
+    let chunk = vec![0u8; 16 * 1024];
+    while f.write_all(&chunk).is_ok() {}
+    let _ = f.sync_all();
+}
+
+/// The service's view of its database (the report's `history`), polled until `pred` holds
+/// or `limit` passes; the last one seen.
+fn wait_history(
+    ep: &str,
+    routes: &Path,
+    tmp: &Path,
+    limit: Duration,
+    pred: impl Fn(&serde_json::Value) -> bool,
+) -> serde_json::Value {
+    let deadline = Instant::now() + limit;
+    loop {
+        let h = report_json(ep, routes, tmp, &["--drone", "nobody", "--json"])["history"].clone();
+        if pred(&h) || Instant::now() >= deadline {
+            return h;
+        }
+        std::thread::sleep(Duration::from_millis(300));
+    }
+}
+
+/// Every flight in the database once, each with all `samples` of its samples.
+fn all_written_once(db: &Path, flights: usize, samples: u64) {
+    let got = db_flights(db);
+    assert_eq!(got.len(), flights, "{:?}", got.keys().collect::<Vec<_>>());
+    for (f, (n, missing, _, _)) in &got {
+        assert_eq!((*n, *missing), (samples, 0), "flight {f}");
+    }
+}
+
+#[test]
+fn a_full_or_read_only_disk_keeps_ended_flights_waiting_names_the_database_and_catches_up() {
+    const SAMPLES: u64 = 400;
+    let tmp = tempfile::tempdir().expect("tmp");
+    let routes = write_route(tmp.path(), "t1");
+    let state = tmp.path().join("state");
+    let disk = Tmpfs::mount(&state, "8m");
+    let db = state.join("flights.sqlite");
+    let dbs = db.display().to_string();
+    let ep = free_endpoint();
+    let mut tel = Proc::start(telemetry_cmd(&routes, &state, &ep, &[]), false);
+    run_ok(simulate(
+        &routes,
+        &ep,
+        &["drone-1"],
+        "a",
+        5,
+        SAMPLES,
+        4000.0,
+    ));
+    assert_eq!(wait_rows(&db, 5, Duration::from_secs(20)), 5);
+
+    // The disk fills up. Flights go on, one at a time, until the database cannot grow (the
+    // write-ahead log may hold a few first).
+    let filler = state.join("filler");
+    fill(&filler);
+    let mut flown = 5;
+    let mut away = serde_json::Value::Null;
+    for i in 0..30 {
+        run_ok(simulate(
+            &routes,
+            &ep,
+            &["drone-1"],
+            &format!("full{i}"),
+            1,
+            SAMPLES,
+            4000.0,
+        ));
+        flown += 1;
+        away = wait_history(&ep, &routes, tmp.path(), Duration::from_secs(3), |h| {
+            h["up"] == false
+        });
+        if away["up"] == false {
+            break;
+        }
+    }
+    assert_eq!(
+        away["up"], false,
+        "the full disk was never noticed: {away:#}"
+    );
+    let err = away["last_error"].as_str().unwrap_or_default().to_string();
+    assert!(err.contains(&dbs), "the error names the database: {err}");
+    assert!(
+        tel.child.try_wait().expect("wait").is_none(),
+        "the service died"
+    );
+    // Two more while it is full: they wait in memory, counted.
+    run_ok(simulate(
+        &routes,
+        &ep,
+        &["drone-1"],
+        "fullx",
+        2,
+        SAMPLES,
+        4000.0,
+    ));
+    flown += 2;
+    let h = wait_history(&ep, &routes, tmp.path(), Duration::from_secs(10), |h| {
+        h["waiting"].as_u64() >= Some(2)
+    });
+    assert!(
+        h["waiting"].as_u64() >= Some(2) && h["up"] == false,
+        "{h:#}"
+    );
+    eprintln!("disk full: {h}");
+    // Room again: everything is written, once.
+    std::fs::remove_file(&filler).expect("rm filler");
+    assert_eq!(wait_rows(&db, flown, Duration::from_secs(30)), flown);
+    let h = wait_history(&ep, &routes, tmp.path(), Duration::from_secs(10), |h| {
+        h["up"] == true && h["waiting"] == 0
+    });
+    assert!(h["up"] == true && h["waiting"] == 0, "{h:#}");
+
+    assert!(
+        tel.child.try_wait().expect("wait").is_none(),
+        "the service died"
+    );
+    all_written_once(&db, flown as usize, SAMPLES);
+    tel.terminate();
+
+    // A read-only file system at start (Linux refuses to remount one read-only while a
+    // file on it is open for writing): the service stops with an error naming the database.
+    disk.remount("ro");
+    let mut c = telemetry_cmd(&routes, &state, &ep, &[]);
+    c.stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped());
+    let mut ro = c.spawn().expect("spawn");
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while ro.try_wait().expect("wait").is_none() && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let status = ro.try_wait().expect("wait");
+    if status.is_none() {
+        let _ = ro.kill();
+    }
+    let out = ro.wait_with_output().expect("output");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        status.is_some_and(|s| !s.success()),
+        "the service started on a read-only database: {stderr}"
+    );
+    eprintln!("read-only: {}", stderr.trim());
+    assert!(
+        stderr.contains(&dbs),
+        "the error names the database: {stderr}"
+    );
+    // Writable again: it starts, and the history is all there.
+    disk.remount("rw");
+    let _tel = Proc::start(telemetry_cmd(&routes, &state, &ep, &[]), false);
+    let rep = wait_report(&ep, &routes, tmp.path(), flown as usize);
+    assert_eq!(rep, flown as usize);
+    drop(_tel);
+    drop(disk);
+}
+
+/// Flights in the running service's report, polled until there are `n` (or 20 s pass).
+fn wait_report(ep: &str, routes: &Path, tmp: &Path, n: usize) -> usize {
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        let got = skylane()
+            .args(["fleet", "report", "--connect", ep, "--json"])
+            .env("SKYLANE_FLEET_CONFIG", tmp.join("none.toml"))
+            .env("SKYLANE_ROUTES_DIR", routes)
+            .output()
+            .ok()
+            .filter(|o| o.status.success())
+            .and_then(|o| serde_json::from_slice::<serde_json::Value>(&o.stdout).ok())
+            .and_then(|r| r["flights"].as_array().map(Vec::len))
+            .unwrap_or(0);
+        if got >= n || Instant::now() >= deadline {
+            return got;
+        }
+        std::thread::sleep(Duration::from_millis(300));
+    }
+}
+
+#[test]
+fn a_database_file_another_process_holds_locked_delays_the_writes_and_loses_nothing() {
+    use std::io::{BufRead as _, Write as _};
+    let tmp = tempfile::tempdir().expect("tmp");
+    let routes = write_route(tmp.path(), "t1");
+    let state = tmp.path().join("state");
+    let db = state.join("flights.sqlite");
+    let ep = free_endpoint();
+    let mut tel = Proc::start(telemetry_cmd(&routes, &state, &ep, &[]), false);
+    run_ok(simulate(&routes, &ep, &["drone-1"], "a", 3, 20, 400.0));
+    assert_eq!(wait_rows(&db, 3, Duration::from_secs(20)), 3);
+    // Another process (python3's sqlite3) takes the write lock and keeps it.
+    let mut locker = Command::new(python3())
+        .arg("-c")
+        .arg("import sqlite3, sys\ndb = sqlite3.connect(sys.argv[1], isolation_level=None)\ndb.execute('BEGIN EXCLUSIVE')\nprint('locked', flush=True)\nsys.stdin.read()\n")
+        .arg(&db)
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .expect("python3");
+    let mut line = String::new();
+    std::io::BufReader::new(locker.stdout.take().expect("stdout"))
+        .read_line(&mut line)
+        .expect("read");
+    assert_eq!(line.trim(), "locked");
+    run_ok(simulate(&routes, &ep, &["drone-1"], "b", 3, 20, 400.0));
+    let h = wait_history(&ep, &routes, tmp.path(), Duration::from_secs(30), |h| {
+        h["up"] == false && h["waiting"] == 3
+    });
+    assert!(h["up"] == false && h["waiting"] == 3, "{h:#}");
+    let err = h["last_error"].as_str().unwrap_or_default();
+    assert!(
+        err.contains(&db.display().to_string()) && err.contains("locked"),
+        "{h:#}"
+    );
+    eprintln!("locked: {h}");
+    assert_eq!(rows(&db), 3);
+    // The lock goes: the flights that waited are written.
+    if let Some(mut i) = locker.stdin.take() {
+        let _ = i.write_all(b"");
+    }
+    assert!(locker.wait().expect("python3").success());
+    assert_eq!(wait_rows(&db, 6, Duration::from_secs(30)), 6);
+    assert!(
+        tel.child.try_wait().expect("wait").is_none(),
+        "the service died"
+    );
+    all_written_once(&db, 6, 20);
+    tel.terminate();
+}
+
+/// One HTTP/1.1 GET over a fresh loopback connection: (status, body).
+fn http_get(addr: &str, path: &str) -> (u16, String) {
+    use std::io::{Read as _, Write as _};
+    let mut s = std::net::TcpStream::connect(addr).expect("connect");
+    s.set_read_timeout(Some(Duration::from_secs(10)))
+        .expect("timeout");
+    let req = format!("GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n");
+    s.write_all(req.as_bytes()).expect("write");
+    let mut raw = String::new();
+    let _ = s.read_to_string(&mut raw);
+    let (head, body) = raw.split_once("\r\n\r\n").unwrap_or((&raw, ""));
+    let status = head
+        .split_whitespace()
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .unwrap_or(0);
+    (status, body.to_string())
+}
+
+#[test]
+fn the_dashboards_history_panel_shows_the_databases_trend_and_recent_flights() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let routes = write_route(tmp.path(), "t1");
+    let state = tmp.path().join("state");
+    let db = state.join("flights.sqlite");
+    let ep = free_endpoint();
+    let mut c = Command::new(bin("skylane-telemetry"));
+    c.args(["serve", "--listen", &ep, "--http", "127.0.0.1:0"])
+        .args(["--foxglove", "off", "--ended-linger-ms", "200"])
+        .arg("--routes-dir")
+        .arg(&routes)
+        .arg("--state-dir")
+        .arg(&state);
+    let tel = Proc::start(c, true);
+    let addrs = tel.next_json(Duration::from_secs(30), |v| v.get("dashboard").is_some());
+    let url = addrs["dashboard"].as_str().expect("dashboard").to_string();
+    let addr = url.trim_start_matches("http://").trim_end_matches('/');
+    run_ok(simulate(&routes, &ep, &["drone-1"], "h", 4, 20, 400.0));
+    assert_eq!(wait_rows(&db, 4, Duration::from_secs(20)), 4);
+    let (st, body) = http_get(addr, "/api/history");
+    assert_eq!(st, 200, "{body}");
+    let h: serde_json::Value = serde_json::from_str(&body).expect("json");
+    let trend = h["trend"].as_array().expect("trend");
+    assert_eq!(trend.len(), 1, "{h:#}");
+    assert_eq!(trend[0]["route"], "t1");
+    assert_eq!(trend[0]["model_version"], 3);
+    assert_eq!(trend[0]["flights"], 4);
+    let recent = h["recent"].as_array().expect("recent");
+    assert_eq!(recent.len(), 4, "{h:#}");
+    assert!(recent
+        .windows(2)
+        .all(|w| w[0]["ended_unix_ms"].as_u64() >= w[1]["ended_unix_ms"].as_u64()));
+    // The page has the panel.
+    let (st, page) = http_get(addr, "/");
+    assert_eq!(st, 200);
+    assert!(page.contains("id=\"history-trend\""), "{page}");
+    drop(tel);
 }

@@ -3,7 +3,9 @@
 //! `postgres` user when the test runs as root, on a free loopback port; stopped and removed
 //! at the end). Two telemetry shards, each subscribed to half the drones, write to it; one
 //! `skylane fleet report` is the union of what each drone flew; a shard killed with SIGKILL
-//! and started again loses nothing ended.
+//! and started again loses nothing ended. PostgreSQL stopped mid-run: the service stays up,
+//! says the database is away (naming it), keeps the ended flights waiting in memory, and
+//! writes every one once PostgreSQL is back.
 
 mod fleet_common;
 
@@ -82,16 +84,23 @@ impl Cluster {
             "initdb: {}",
             String::from_utf8_lossy(&out.stderr)
         );
-        let out = me
+        me.pg_start();
+        me
+    }
+
+    /// `pg_ctl start` of the cluster's data folder, on its port.
+    fn pg_start(&self) {
+        let out = self
             .cmd(pg_bin("pg_ctl"))
             .arg("-D")
-            .arg(&data)
+            .arg(self.dir.path().join("data"))
             .arg("-l")
-            .arg(me.dir.path().join("log"))
+            .arg(self.dir.path().join("log"))
             .arg("-o")
             .arg(format!(
-                "-p {port} -k {} -c listen_addresses=127.0.0.1",
-                me.dir.path().display()
+                "-p {} -k {} -c listen_addresses=127.0.0.1",
+                self.port,
+                self.dir.path().display()
             ))
             .args(["-w", "start"])
             .output()
@@ -101,7 +110,22 @@ impl Cluster {
             "pg_ctl start: {}",
             String::from_utf8_lossy(&out.stderr)
         );
-        me
+    }
+
+    /// `pg_ctl stop -m fast`: the server goes, every connection is cut.
+    fn pg_stop(&self) {
+        let out = self
+            .cmd(pg_bin("pg_ctl"))
+            .arg("-D")
+            .arg(self.dir.path().join("data"))
+            .args(["-m", "fast", "-w", "stop"])
+            .output()
+            .expect("pg_ctl stop");
+        assert!(
+            out.status.success(),
+            "pg_ctl stop: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
     }
 
     fn url(&self) -> String {
@@ -274,4 +298,79 @@ fn two_shards_write_one_postgres_and_the_report_is_the_union() {
         assert!(second.contains(f), "{f:?} kept");
     }
     drop(west);
+}
+
+/// The running service's view of its database (its report's `history`), polled until
+/// `pred` holds or 30 s pass.
+fn history_until(
+    ep: &str,
+    tmp: &Path,
+    pred: impl Fn(&serde_json::Value) -> bool,
+) -> serde_json::Value {
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        let h = skylane()
+            .args([
+                "fleet",
+                "report",
+                "--connect",
+                ep,
+                "--drone",
+                "nobody",
+                "--json",
+            ])
+            .env("SKYLANE_FLEET_CONFIG", tmp.join("none.toml"))
+            .output()
+            .ok()
+            .filter(|o| o.status.success())
+            .and_then(|o| serde_json::from_slice::<serde_json::Value>(&o.stdout).ok())
+            .map(|r| r["history"].clone())
+            .unwrap_or_default();
+        if pred(&h) || Instant::now() > deadline {
+            return h;
+        }
+        std::thread::sleep(Duration::from_millis(300));
+    }
+}
+
+#[test]
+fn postgres_lost_mid_run_the_ended_flights_wait_and_are_written_when_it_returns() {
+    let pg = Cluster::start();
+    let db = pg.url();
+    let tmp = tempfile::tempdir().expect("tmp");
+    let routes = write_route(tmp.path(), "t1");
+    let ep = free_endpoint();
+    let mut tel = shard(&routes, &tmp.path().join("main"), &ep, "main", "*", &db);
+    std::thread::sleep(Duration::from_millis(500));
+    fly(&routes, &[&ep], &["drone-1"], "a", 3);
+    assert_eq!(wait_for(&db, tmp.path(), 3).len(), 3);
+    // PostgreSQL goes away mid-run.
+    pg.pg_stop();
+    fly(&routes, &[&ep], &["drone-1"], "b", 3);
+    let h = history_until(&ep, tmp.path(), |h| h["up"] == false && h["waiting"] == 3);
+    assert!(h["up"] == false && h["waiting"] == 3, "{h:#}");
+    let named = format!("127.0.0.1:{}", pg.port);
+    assert!(
+        h["last_error"]
+            .as_str()
+            .unwrap_or_default()
+            .contains(&named),
+        "the error names the database: {h:#}"
+    );
+    eprintln!("postgres away: {h}");
+    assert!(
+        tel.child.try_wait().expect("wait").is_none(),
+        "the service died"
+    );
+    // Back: every flight written once, the ones that waited too.
+    pg.pg_start();
+    let all = wait_for(&db, tmp.path(), 6);
+    let expect: Vec<(String, String, u64)> = ["a", "b"]
+        .iter()
+        .flat_map(|p| (1..=3).map(move |i| ("drone-1".to_string(), format!("{p}-{i}"), 10)))
+        .collect();
+    assert_eq!(all, expect);
+    let h = history_until(&ep, tmp.path(), |h| h["up"] == true && h["waiting"] == 0);
+    assert!(h["up"] == true && h["waiting"] == 0, "{h:#}");
+    tel.terminate();
 }

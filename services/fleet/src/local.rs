@@ -93,21 +93,64 @@ pub fn registry(f: &FleetConfig, exe: &Path, logs: &Logs) -> ProcessSpec {
 }
 
 /// The telemetry service of the fleet, with its live view (the dashboard and the Foxglove
-/// feed) where fleet.toml puts it (the service's defaults otherwise).
+/// feed) where fleet.toml puts it (the service's defaults otherwise). With
+/// `[[telemetry.shard]]` entries, see [`telemetry_shards`].
 pub fn telemetry(f: &FleetConfig, exe: &Path, logs: &Logs) -> ProcessSpec {
-    let mut s = ProcessSpec::new("telemetry", exe)
+    telemetry_spec(f, exe, logs, None, true)
+}
+
+/// One telemetry service per `[[telemetry.shard]]` of fleet.toml, each taking its drones
+/// and writing to the one `db`, each with its own state folder (`<state_dir>/<name>`); the
+/// first serves the live view (the dashboard and the Foxglove feed, of its drones), the
+/// others none (one address each is all fleet.toml names). None without shards.
+pub fn telemetry_shards(f: &FleetConfig, exe: &Path, logs: &Logs) -> Vec<ProcessSpec> {
+    f.telemetry
+        .shards
+        .iter()
+        .enumerate()
+        .map(|(i, sh)| telemetry_spec(f, exe, logs, Some(sh), i == 0))
+        .collect()
+}
+
+fn telemetry_spec(
+    f: &FleetConfig,
+    exe: &Path,
+    logs: &Logs,
+    shard: Option<&skylane_registry::fleet::TelemetryShard>,
+    live: bool,
+) -> ProcessSpec {
+    let name = shard.map_or("telemetry".to_string(), |sh| {
+        format!("telemetry-{}", sh.name)
+    });
+    let state = shard.map_or(f.telemetry.state_dir.clone(), |sh| {
+        f.telemetry.state_dir.join(&sh.name)
+    });
+    let mut s = ProcessSpec::new(&name, exe)
         .args(["service", "telemetry", "serve", "--routes-dir"])
         .arg(&f.telemetry.routes_dir)
         .arg("--state-dir")
-        .arg(&f.telemetry.state_dir);
-    if let Some(h) = &f.telemetry.http {
-        s = s.args(["--http", h]);
+        .arg(&state);
+    if let Some(sh) = shard {
+        s = s.args(["--shard", &sh.name, "--drones", &sh.drones]);
     }
-    if let Some(t) = &f.telemetry.http_token_file {
-        s = s.arg("--http-token-file").arg(t);
-    }
-    if let Some(x) = &f.telemetry.foxglove {
-        s = s.args(["--foxglove", x]);
+    if !live {
+        s = s.args(["--http", "off", "--foxglove", "off"]);
+    } else {
+        if let Some(h) = &f.telemetry.http {
+            s = s.args(["--http", h]);
+        }
+        if let Some(t) = &f.telemetry.http_token_file {
+            s = s.arg("--http-token-file").arg(t);
+        }
+        if let Some(t) = &f.telemetry.http_tls {
+            s = s.arg("--http-tls").arg(t);
+        }
+        if let Some(x) = &f.telemetry.foxglove {
+            s = s.args(["--foxglove", x]);
+        }
+        if let Some(t) = &f.telemetry.foxglove_token_file {
+            s = s.arg("--foxglove-token-file").arg(t);
+        }
     }
     if let Some(d) = &f.telemetry.db {
         s = s.args(["--db", d]);
@@ -117,18 +160,21 @@ pub fn telemetry(f: &FleetConfig, exe: &Path, logs: &Logs) -> ProcessSpec {
             .to_args(),
     )
     // Its one stdout line (where the live view listens) goes to its log.
-    .stdout(logs.of("telemetry-stdout"))
-    .stderr(logs.of("telemetry"))
+    .stdout(logs.of(&format!("{name}-stdout")))
+    .stderr(logs.of(&name))
     .restart(Restart::Always(Backoff::default()))
 }
 
-/// The router, the registry and the telemetry service, in the order to start them.
+/// The router, the registry and the telemetry service (or its shards), in the order to
+/// start them.
 pub fn ground(f: &FleetConfig, exe: &Path, logs: &Logs) -> Vec<ProcessSpec> {
-    vec![
-        router(f, exe, logs),
-        registry(f, exe, logs),
-        telemetry(f, exe, logs),
-    ]
+    let mut g = vec![router(f, exe, logs), registry(f, exe, logs)];
+    if f.telemetry.shards.is_empty() {
+        g.push(telemetry(f, exe, logs));
+    } else {
+        g.extend(telemetry_shards(f, exe, logs));
+    }
+    g
 }
 
 /// `skylane drone` of drone `id` on `route` of the fleet in `fleet_file`: its inference
@@ -192,5 +238,38 @@ mod tests {
             .windows(2)
             .any(|w| w[0] == "--identity" && w[1] == "skylane-telemetry"));
         assert!(g.iter().all(|s| matches!(s.restart, Restart::Always(_))));
+    }
+
+    #[test]
+    fn the_live_view_keys_reach_the_service_and_each_shard_is_a_service() {
+        let tmp = tempfile::tempdir().expect("tmp");
+        let head = "[keys]\ndir='k'\n[zenoh]\nrouter='tls/127.0.0.1:17447'\ncerts='c'\nrouter_config='r.json5'\n[registry]\nstore='s'\n[telemetry]\nstate_dir='t'\nroutes_dir='r'\nhttp_tls='dash'\nfoxglove='0.0.0.0:8765'\nfoxglove_token_file='fox.token'\n";
+        let args = |s: &ProcessSpec| -> Vec<String> {
+            s.args
+                .iter()
+                .map(|a| a.to_string_lossy().into_owned())
+                .collect()
+        };
+        let has =
+            |a: &[String], k: &str, v: &str| a.windows(2).any(|w| w[0] == k && w[1].ends_with(v));
+        let exe = PathBuf::from("/opt/skylane");
+        let logs = Logs::Folder(tmp.path().to_path_buf());
+        let f = FleetConfig::from_toml_str(head, tmp.path(), tmp.path()).expect("fleet");
+        let tel = args(&telemetry(&f, &exe, &logs));
+        assert!(has(&tel, "--http-tls", "dash"), "{tel:?}");
+        assert!(has(&tel, "--foxglove-token-file", "fox.token"), "{tel:?}");
+        let text = format!("{head}db='postgres://u@127.0.0.1:5/f'\n[[telemetry.shard]]\nname='east'\ndrones='east-$*'\n[[telemetry.shard]]\nname='west'\ndrones='west-$*'\n");
+        let f = FleetConfig::from_toml_str(&text, tmp.path(), tmp.path()).expect("fleet");
+        let g = ground(&f, &exe, &logs);
+        assert_eq!(g.len(), 4);
+        let (east, west) = (args(&g[2]), args(&g[3]));
+        assert!(has(&east, "--shard", "east") && has(&east, "--drones", "east-$*"));
+        assert!(has(&west, "--shard", "west") && has(&west, "--drones", "west-$*"));
+        assert!(has(&east, "--state-dir", "t/east") && has(&west, "--state-dir", "t/west"));
+        assert!(has(&east, "--db", "postgres://u@127.0.0.1:5/f") && has(&west, "--db", "/f"));
+        // One live view: the first shard's; the other serves none (no port taken twice).
+        assert!(has(&east, "--foxglove-token-file", "fox.token"));
+        assert!(has(&west, "--http", "off") && has(&west, "--foxglove", "off"));
+        assert_ne!(g[2].name, g[3].name);
     }
 }

@@ -154,10 +154,17 @@ pub struct TelemetrySection {
     /// A file holding the dashboard's token (required when `http` is not loopback).
     #[serde(default)]
     pub http_token_file: Option<PathBuf>,
+    /// Serve the dashboard over HTTPS with `DIR/cert.pem` and `DIR/key.pem` (the
+    /// `skylane-dashboard` folder `skylane certs init` issues); default plain HTTP.
+    #[serde(default)]
+    pub http_tls: Option<PathBuf>,
     /// Where the Foxglove WebSocket feed listens (`HOST:PORT`, or `off`; default
     /// `127.0.0.1:8765`).
     #[serde(default)]
     pub foxglove: Option<String>,
+    /// A file holding the Foxglove feed's token (required when `foxglove` is not loopback).
+    #[serde(default)]
+    pub foxglove_token_file: Option<PathBuf>,
     /// The flight history database: `postgres://USER@HOST:PORT/DB`, or an SQLite file
     /// (default: `<state_dir>/flights.sqlite`, the embedded default).
     #[serde(default)]
@@ -252,8 +259,52 @@ impl FleetConfig {
         }
         c.zenoh.certs = expand(&c.zenoh.certs, base);
         c.zenoh.router_config = expand(&c.zenoh.router_config, base);
-        if let Some(t) = &mut c.telemetry.http_token_file {
+        for t in [
+            &mut c.telemetry.http_token_file,
+            &mut c.telemetry.http_tls,
+            &mut c.telemetry.foxglove_token_file,
+        ]
+        .into_iter()
+        .flatten()
+        {
             *t = expand(t, base);
+        }
+        let postgres = c
+            .telemetry
+            .db
+            .as_deref()
+            .is_some_and(|d| d.starts_with("postgres://") || d.starts_with("postgresql://"));
+        let mut shard_names = std::collections::HashSet::new();
+        for sh in &c.telemetry.shards {
+            let ok_name = !sh.name.is_empty()
+                && sh.name.len() <= 64
+                && sh
+                    .name
+                    .chars()
+                    .all(|ch| ch.is_ascii_alphanumeric() || ch == '-' || ch == '_');
+            if !ok_name {
+                return Err(invalid(format!(
+                    "telemetry.shard name {:?}: use 1-64 of [A-Za-z0-9_-]",
+                    sh.name
+                )));
+            }
+            if !shard_names.insert(sh.name.clone()) {
+                return Err(invalid(format!(
+                    "telemetry.shard name {:?} appears twice",
+                    sh.name
+                )));
+            }
+            if sh.drones.is_empty() || sh.drones.contains('/') {
+                return Err(invalid(format!(
+                    "telemetry.shard {:?} drones {:?}: one key expression chunk such as east-$*",
+                    sh.name, sh.drones
+                )));
+            }
+        }
+        if !c.telemetry.shards.is_empty() && !postgres {
+            return Err(invalid(
+                "[[telemetry.shard]] needs telemetry.db = \"postgres://...\" (the shards write to one database)".into(),
+            ));
         }
         for f in [
             &mut c.zenoh.registry_config,
@@ -392,6 +443,41 @@ mod tests {
             let f = f.as_ref().expect("a config per role");
             zenoh::Config::from_file(f).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
         }
+    }
+
+    #[test]
+    fn telemetry_live_view_keys_and_shards_are_read_and_checked() {
+        let base = Path::new("/x");
+        let head = "[keys]\ndir='k'\n[zenoh]\nrouter='tls/127.0.0.1:1'\ncerts='c'\nrouter_config='r.json5'\n[registry]\nstore='s'\n[telemetry]\nstate_dir='t'\nroutes_dir='r'\n";
+        let c = FleetConfig::from_toml_str(
+            &format!("{head}http_tls='tls/dash'\nfoxglove_token_file='fox.token'\ndb='postgres://u@127.0.0.1:5/f'\n[[telemetry.shard]]\nname='east'\ndrones='east-$*'\n[[telemetry.shard]]\nname='west'\ndrones='west-$*'\n"),
+            base,
+            base,
+        )
+        .expect("ok");
+        assert_eq!(c.telemetry.http_tls, Some(PathBuf::from("/x/tls/dash")));
+        assert_eq!(
+            c.telemetry.foxglove_token_file,
+            Some(PathBuf::from("/x/fox.token"))
+        );
+        assert_eq!(c.telemetry.shards.len(), 2);
+        let bad = |tail: &str| {
+            FleetConfig::from_toml_str(&format!("{head}{tail}"), base, base)
+                .expect_err(tail)
+                .to_string()
+        };
+        // Shards write to one PostgreSQL; names are unique and plain; drones one chunk.
+        assert!(bad("[[telemetry.shard]]\nname='east'\ndrones='east-$*'\n").contains("postgres"));
+        let pg = "db='postgres://u@127.0.0.1:5/f'\n";
+        assert!(bad(&format!("{pg}[[telemetry.shard]]\nname='a'\ndrones='a-$*'\n[[telemetry.shard]]\nname='a'\ndrones='b-$*'\n")).contains("twice"));
+        assert!(bad(&format!(
+            "{pg}[[telemetry.shard]]\nname='a/b'\ndrones='a-$*'\n"
+        ))
+        .contains("name"));
+        assert!(bad(&format!(
+            "{pg}[[telemetry.shard]]\nname='a'\ndrones='a/b'\n"
+        ))
+        .contains("chunk"));
     }
 
     #[test]
