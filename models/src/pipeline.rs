@@ -258,7 +258,7 @@ pub fn train_datasets(
     let last = *trained
         .last()
         .ok_or_else(|| ModelError::Dataset("no epoch trained".into()))?;
-    let record = (trained_on.len() > 1 || init_sha.is_some()).then(|| TrainingRecord {
+    let record = (trained_on.len() > 1 || init_sha.is_some()).then_some(TrainingRecord {
         format_version: TRAINING_RECORD_VERSION,
         datasets: trained_on,
         init_model_sha256: init_sha,

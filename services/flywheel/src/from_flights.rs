@@ -354,7 +354,7 @@ mod tests {
         let none = dir.path().join("none.mcap");
         write_log(&none, &r, 1_000, 16, 8);
         // (every 1000th step of 60 keeps step 0 only)
-        let built = dataset_from_flights(&r, &[none.clone()], &out).expect("one frame");
+        let built = dataset_from_flights(&r, std::slice::from_ref(&none), &out).expect("one frame");
         assert_eq!(built.summary.frames, 1);
         let e = dataset_from_flights(&r, &[], &out).expect_err("none");
         assert!(e.to_string().contains("no flight logs"), "{e}");

@@ -325,7 +325,7 @@ pub(super) fn history_panel(hist: &History) -> Result<crate::http::HistoryPanel,
         .filter(|f| f.ended_unix_ms.is_some())
         .cloned()
         .collect();
-    recent.sort_by(|a, b| b.ended_unix_ms.cmp(&a.ended_unix_ms));
+    recent.sort_by_key(|f| std::cmp::Reverse(f.ended_unix_ms));
     recent.truncate(HISTORY_PANEL_RECENT);
     Ok(crate::http::HistoryPanel {
         trend,
