@@ -116,7 +116,7 @@ pub fn run(a: FlywheelArgs) -> Result<()> {
     );
     if let Some(last) = record.iterations.last().filter(|r| r.iteration > 0) {
         println!(
-            "to let the canary gate judge it on the fleet: skylane registry publish --route {} --model {} --canary 1",
+            "to let the canary gate judge it on the fleet: skylane registry publish --route {} {} --canary 1",
             record.route,
             last.model.display()
         );
