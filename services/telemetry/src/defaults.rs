@@ -194,3 +194,7 @@ pub const HISTORY_PANEL_DAYS: u64 = 30;
 pub const HISTORY_PANEL_FLIGHTS: usize = 20_000;
 /// Recent ended flights the history panel lists.
 pub const HISTORY_PANEL_RECENT: usize = 20;
+/// How long one reading of the history panel serves every dashboard that asks: with many
+/// viewers polling, the database is read once per this period, not once per viewer (the
+/// dashboard polls every 10 s).
+pub const HISTORY_PANEL_FRESH: std::time::Duration = std::time::Duration::from_secs(5);

@@ -387,9 +387,7 @@ pub async fn run(
         })
         .await
         .map_err(zerr)?;
-    let panel = hist
-        .clone()
-        .map(|h| -> crate::http::HistoryPanelFn { Arc::new(move || answers::history_panel(&h)) });
+    let panel = hist.clone().map(answers::cached_history_panel);
     let live = LiveView::start(&cfg.live, agg.clone(), thumbs, panel).await?;
     tracing::info!(routes = %cfg.routes_dir.display(), "telemetry listening");
 

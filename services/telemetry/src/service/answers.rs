@@ -306,6 +306,24 @@ pub async fn query_report(
     Ok(None)
 }
 
+/// [`history_panel`] behind a cache shared by every dashboard: a reading younger than
+/// [`crate::defaults::HISTORY_PANEL_FRESH`] is served again instead of reading the database.
+pub(super) fn cached_history_panel(hist: std::sync::Arc<History>) -> crate::http::HistoryPanelFn {
+    let last: std::sync::Mutex<Option<(std::time::Instant, crate::http::HistoryPanel)>> =
+        std::sync::Mutex::new(None);
+    std::sync::Arc::new(move || {
+        let mut g = last.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some((at, panel)) = g.as_ref() {
+            if at.elapsed() < crate::defaults::HISTORY_PANEL_FRESH {
+                return Ok(panel.clone());
+            }
+        }
+        let panel = history_panel(&hist)?;
+        *g = Some((std::time::Instant::now(), panel.clone()));
+        Ok(panel)
+    })
+}
+
 /// The dashboard's history panel from the database: the daily trend of the last
 /// [`crate::defaults::HISTORY_PANEL_DAYS`] days (as `skylane fleet report --trend day`) and
 /// the most recent ended flights.
