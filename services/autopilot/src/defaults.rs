@@ -58,3 +58,7 @@ pub const OUR_COMPONENT_ID: u8 = 191;
 pub const SIGNING_LINK_ID: u8 = 1;
 /// Reader thread: how long a blocked receive waits before checking for shutdown.
 pub const READ_POLL: Duration = Duration::from_millis(100);
+/// A closed outgoing TCP link (the autopilot, or a MAVLink router in between, restarted) is
+/// opened again this often: fast enough to be back well inside [`LINK_LOST_AFTER`]'s
+/// failsafe hold, slow enough not to spin on a peer that is down.
+pub const RECONNECT_WAIT: Duration = Duration::from_millis(500);

@@ -8,7 +8,7 @@ use mavlink::dialects::ardupilotmega as ap;
 use mavlink::{MavConnection, MavHeader};
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard, RwLock};
 use std::time::{Duration, Instant};
 
 /// A MAVLink endpoint in the `mavlink` crate's address syntax (`tcpout:`, `tcpin:`,
@@ -21,6 +21,13 @@ impl Endpoint {
     /// The address as the `mavlink` crate takes it.
     pub fn address(&self) -> &str {
         &self.0
+    }
+
+    /// Whether the link is an outgoing TCP connection, the one kind that is opened again
+    /// when the peer closes it (UDP has no connection; a serial device stays open; a
+    /// `tcpin:` listener waits for its client).
+    pub fn is_tcp_out(&self) -> bool {
+        self.0.starts_with("tcpout:")
     }
 
     /// Whether the link can carry MAVLink 2 signing (every MAVLink 2 link can; a serial
@@ -135,6 +142,8 @@ pub struct LinkState {
     pub statustext: VecDeque<String>,
     /// Messages that could not be parsed (unknown ids, bad CRC, unsigned with signing on).
     pub rejected: u64,
+    /// Times the connection was opened again after the peer closed it (TCP).
+    pub reconnects: u64,
 }
 
 impl LinkState {
@@ -145,6 +154,8 @@ impl LinkState {
 }
 
 struct Shared {
+    /// The connection in use: replaced when a closed TCP connection is opened again.
+    conn: RwLock<Arc<Conn>>,
     state: Mutex<LinkState>,
     changed: Condvar,
     stop: AtomicBool,
@@ -153,6 +164,10 @@ struct Shared {
 impl Shared {
     fn lock(&self) -> MutexGuard<'_, LinkState> {
         self.state.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    fn conn(&self) -> Arc<Conn> {
+        self.conn.read().unwrap_or_else(|p| p.into_inner()).clone()
     }
 }
 
@@ -191,7 +206,6 @@ type Conn = mavlink::Connection<ap::MavMessage>;
 /// The link: a connection, its reader and heartbeat threads, the vehicle's state.
 pub struct Link {
     endpoint: Endpoint,
-    conn: Arc<Conn>,
     shared: Arc<Shared>,
     threads: Vec<std::thread::JoinHandle<()>>,
     lost_after: Duration,
@@ -292,64 +306,119 @@ fn absorb(st: &mut LinkState, h: &MavHeader, msg: &ap::MavMessage, now: Instant)
     }
 }
 
+/// Opens one connection to the endpoint: MAVLink 2 out, any version in, signing if asked.
+fn connect(endpoint: &Endpoint, cfg: &LinkConfig) -> std::io::Result<Conn> {
+    let mut conn: Conn = mavlink::connect(endpoint.address())?;
+    conn.set_protocol_version(mavlink::MavlinkVersion::V2);
+    conn.set_allow_recv_any_version(true);
+    if let Some(key) = cfg.signing_key {
+        conn.setup_signing(Some(mavlink::SigningConfig::new(
+            key,
+            defaults::SIGNING_LINK_ID,
+            true,
+            false,
+        )));
+    }
+    Ok(conn)
+}
+
+/// Whether a read error means the peer closed the connection (as opposed to a read that
+/// timed out, or one bad message).
+fn is_closed(e: &std::io::Error) -> bool {
+    use std::io::ErrorKind as K;
+    matches!(
+        e.kind(),
+        K::UnexpectedEof
+            | K::ConnectionReset
+            | K::ConnectionAborted
+            | K::BrokenPipe
+            | K::NotConnected
+    )
+}
+
+/// The reader thread: every message into the link's state until the link is dropped; a
+/// closed outgoing TCP connection is opened again every [`defaults::RECONNECT_WAIT`] (the
+/// link-lost failsafe acts meanwhile, from the missing HEARTBEATs).
+fn receive(shared: &Shared, endpoint: &Endpoint, cfg: &LinkConfig) {
+    let mut conn = shared.conn();
+    while !shared.stop.load(Ordering::Relaxed) {
+        match conn.recv() {
+            Ok((h, msg)) => {
+                let mut st = shared.lock();
+                absorb(&mut st, &h, &msg, Instant::now());
+                drop(st);
+                shared.changed.notify_all();
+            }
+            Err(mavlink::error::MessageReadError::Io(e))
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock
+                        | std::io::ErrorKind::TimedOut
+                        | std::io::ErrorKind::Interrupted
+                ) => {}
+            Err(mavlink::error::MessageReadError::Io(e))
+                if is_closed(&e) && endpoint.is_tcp_out() =>
+            {
+                tracing::warn!(%endpoint, error = %e, "autopilot link closed; opening it again");
+                match reconnect(shared, endpoint, cfg) {
+                    Some(c) => conn = c,
+                    None => return,
+                }
+            }
+            Err(mavlink::error::MessageReadError::Io(e)) => {
+                tracing::warn!(error = %e, "autopilot link read failed");
+                std::thread::sleep(defaults::READ_POLL);
+            }
+            Err(e) => {
+                shared.lock().rejected += 1;
+                tracing::debug!(error = %e, "MAVLink message rejected");
+            }
+        }
+    }
+}
+
+/// Opens the connection again until it opens (`Some`, now the link's) or the link is
+/// dropped (`None`).
+fn reconnect(shared: &Shared, endpoint: &Endpoint, cfg: &LinkConfig) -> Option<Arc<Conn>> {
+    let mut tries = 0u64;
+    while !shared.stop.load(Ordering::Relaxed) {
+        std::thread::sleep(defaults::RECONNECT_WAIT);
+        tries += 1;
+        match connect(endpoint, cfg) {
+            Ok(c) => {
+                let c = Arc::new(c);
+                *shared.conn.write().unwrap_or_else(|p| p.into_inner()) = c.clone();
+                shared.lock().reconnects += 1;
+                tracing::info!(%endpoint, tries, "autopilot link open again");
+                return Some(c);
+            }
+            Err(e) => tracing::debug!(%endpoint, error = %e, tries, "autopilot link still closed"),
+        }
+    }
+    None
+}
+
 impl Link {
     /// Opens the link and starts its threads. Does not wait for the autopilot: see
     /// [`Link::wait_heartbeat`].
     pub fn open(endpoint: &Endpoint, cfg: &LinkConfig) -> Result<Self, AutopilotError> {
-        let mut conn: Conn =
-            mavlink::connect(endpoint.address()).map_err(|source| AutopilotError::Open {
-                endpoint: endpoint.to_string(),
-                source,
-            })?;
-        conn.set_protocol_version(mavlink::MavlinkVersion::V2);
-        conn.set_allow_recv_any_version(true);
-        if let Some(key) = cfg.signing_key {
-            conn.setup_signing(Some(mavlink::SigningConfig::new(
-                key,
-                defaults::SIGNING_LINK_ID,
-                true,
-                false,
-            )));
-        }
-        let conn = Arc::new(conn);
+        let conn = connect(endpoint, cfg).map_err(|source| AutopilotError::Open {
+            endpoint: endpoint.to_string(),
+            source,
+        })?;
         let shared = Arc::new(Shared {
+            conn: RwLock::new(Arc::new(conn)),
             state: Mutex::new(LinkState::default()),
             changed: Condvar::new(),
             stop: AtomicBool::new(false),
         });
         let mut threads = Vec::new();
         {
-            let (conn, shared) = (conn.clone(), shared.clone());
+            let (shared, ep, cfg) = (shared.clone(), endpoint.clone(), cfg.clone());
             threads.push(
                 std::thread::Builder::new()
                     .name("mavlink-rx".into())
-                    .spawn(move || {
-                        while !shared.stop.load(Ordering::Relaxed) {
-                            match conn.recv() {
-                                Ok((h, msg)) => {
-                                    let mut st = shared.lock();
-                                    absorb(&mut st, &h, &msg, Instant::now());
-                                    drop(st);
-                                    shared.changed.notify_all();
-                                }
-                                Err(mavlink::error::MessageReadError::Io(e))
-                                    if matches!(
-                                        e.kind(),
-                                        std::io::ErrorKind::WouldBlock
-                                            | std::io::ErrorKind::TimedOut
-                                            | std::io::ErrorKind::Interrupted
-                                    ) => {}
-                                Err(mavlink::error::MessageReadError::Io(e)) => {
-                                    tracing::warn!(error = %e, "autopilot link read failed");
-                                    std::thread::sleep(defaults::READ_POLL);
-                                }
-                                Err(e) => {
-                                    shared.lock().rejected += 1;
-                                    tracing::debug!(error = %e, "MAVLink message rejected");
-                                }
-                            }
-                        }
-                    })
+                    .spawn(move || receive(&shared, &ep, &cfg))
                     .map_err(|e| AutopilotError::Open {
                         endpoint: endpoint.to_string(),
                         source: e,
@@ -357,7 +426,7 @@ impl Link {
             );
         }
         {
-            let (conn, shared) = (conn.clone(), shared.clone());
+            let shared = shared.clone();
             threads.push(
                 std::thread::Builder::new()
                     .name("mavlink-heartbeat".into())
@@ -365,7 +434,7 @@ impl Link {
                         let mut next = Instant::now();
                         while !shared.stop.load(Ordering::Relaxed) {
                             if Instant::now() >= next {
-                                if let Err(e) = conn.send(&header(), &our_heartbeat()) {
+                                if let Err(e) = shared.conn().send(&header(), &our_heartbeat()) {
                                     tracing::debug!(error = %e, "HEARTBEAT not sent");
                                 }
                                 next += defaults::HEARTBEAT_PERIOD;
@@ -381,7 +450,6 @@ impl Link {
         }
         Ok(Self {
             endpoint: endpoint.clone(),
-            conn,
             shared,
             threads,
             lost_after: defaults::LINK_LOST_AFTER,
@@ -442,7 +510,8 @@ impl Link {
 
     /// Sends one message.
     pub fn send(&self, what: &'static str, msg: &ap::MavMessage) -> Result<(), AutopilotError> {
-        self.conn
+        self.shared
+            .conn()
             .send(&header(), msg)
             .map(|_| ())
             .map_err(|e| AutopilotError::Send {
@@ -630,5 +699,57 @@ mod tests {
         assert_eq!(st.target, Some((1, 1)));
         assert!(st.armed);
         assert_eq!(st.custom_mode, 4);
+    }
+
+    fn autopilot_heartbeat() -> ap::MavMessage {
+        ap::MavMessage::HEARTBEAT(ap::HEARTBEAT_DATA {
+            custom_mode: defaults::COPTER_MODE_GUIDED,
+            mavtype: ap::MavType::MAV_TYPE_QUADROTOR,
+            autopilot: ap::MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
+            base_mode: ap::MavModeFlag::empty(),
+            system_status: ap::MavState::MAV_STATE_STANDBY,
+            mavlink_version: 3,
+        })
+    }
+
+    #[test]
+    fn a_tcp_link_the_autopilot_closes_is_opened_again() {
+        // The autopilot's side: a listener that serves two connections, five HEARTBEATs
+        // each, and closes each one (as a restarted autopilot or MAVLink router does).
+        let listener = std::net::TcpListener::bind("127.0.0.1:0").expect("bind");
+        let port = listener.local_addr().expect("addr").port();
+        let server = std::thread::spawn(move || {
+            let h = MavHeader {
+                system_id: 1,
+                component_id: 1,
+                sequence: 0,
+            };
+            for _ in 0..2 {
+                let (mut s, _) = listener.accept().expect("accept");
+                for _ in 0..5 {
+                    mavlink::write_versioned_msg(
+                        &mut s,
+                        mavlink::MavlinkVersion::V2,
+                        h,
+                        &autopilot_heartbeat(),
+                    )
+                    .expect("write");
+                    std::thread::sleep(Duration::from_millis(50));
+                }
+            }
+        });
+        let ep: Endpoint = format!("tcp:127.0.0.1:{port}").parse().expect("endpoint");
+        let link = Link::open(&ep, &LinkConfig::default()).expect("open");
+        let back = link.wait_for(Duration::from_secs(10), |st| {
+            (st.reconnects >= 1 && st.heartbeats >= 6).then_some(())
+        });
+        let st = link.state();
+        assert!(
+            back.is_some(),
+            "not heard again after the close: {} reconnects, {} heartbeats",
+            st.reconnects,
+            st.heartbeats
+        );
+        server.join().expect("server");
     }
 }
