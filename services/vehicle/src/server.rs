@@ -553,6 +553,76 @@ mod tests {
     /// take-off in GUIDED, stop-and-go steps of exactly speed x step, LAND.
     #[test]
     fn the_platform_takes_off_flies_steps_and_lands() {
+        fly_steps_and_land(|port| format!("tcp:127.0.0.1:{port}"));
+    }
+
+    /// The same flight over a serial link: the platform opens `serial:` on one side of a
+    /// pseudo-terminal pair whose other side the test bridges to the vehicle's TCP port (as
+    /// a telemetry radio or a UART to the flight controller would carry it).
+    #[test]
+    fn the_platform_flies_over_a_serial_link() {
+        fly_steps_and_land(|port| {
+            let tty = pty_bridge(port);
+            format!("serial:{tty}:921600")
+        });
+    }
+
+    /// A pseudo-terminal pair in raw mode whose master side is copied both ways to the
+    /// vehicle on `port`; the slave side's path. The bridge's threads end with the test.
+    #[allow(unsafe_code)] // openpty and termios have no safe wrapper in the workspace's crates
+    fn pty_bridge(port: u16) -> String {
+        use std::io::{Read, Write};
+        use std::os::fd::FromRawFd;
+        let (mut master, mut slave) = (-1, -1);
+        // SAFETY: openpty writes two descriptors; null name, termios and winsize are allowed.
+        let rc = unsafe {
+            libc::openpty(
+                &mut master,
+                &mut slave,
+                std::ptr::null_mut(),
+                std::ptr::null(),
+                std::ptr::null(),
+            )
+        };
+        assert_eq!(rc, 0, "openpty: {}", std::io::Error::last_os_error());
+        // SAFETY: `slave` is an open terminal; raw mode (no echo, no line editing) as a
+        // serial port to an autopilot is, before anyone writes to it.
+        unsafe {
+            let mut t: libc::termios = std::mem::zeroed();
+            assert_eq!(libc::tcgetattr(slave, &mut t), 0);
+            libc::cfmakeraw(&mut t);
+            assert_eq!(libc::tcsetattr(slave, libc::TCSANOW, &t), 0);
+        }
+        let path = std::fs::read_link(format!("/proc/self/fd/{slave}")).expect("pty name");
+        // The slave stays open (leaked) for the test's life: without it the master reads
+        // EIO until the platform opens its side.
+        // SAFETY: `master` is an open descriptor this function owns from here.
+        let mut m_in = unsafe { std::fs::File::from_raw_fd(master) };
+        let mut m_out = m_in.try_clone().expect("dup master");
+        let mut tcp_in = std::net::TcpStream::connect(("127.0.0.1", port)).expect("connect");
+        let mut tcp_out = tcp_in.try_clone().expect("dup tcp");
+        std::thread::spawn(move || {
+            let mut buf = [0u8; 4096];
+            while let Ok(n @ 1..) = m_in.read(&mut buf) {
+                if tcp_out.write_all(&buf[..n]).is_err() {
+                    break;
+                }
+            }
+        });
+        std::thread::spawn(move || {
+            let mut buf = [0u8; 4096];
+            while let Ok(n @ 1..) = tcp_in.read(&mut buf) {
+                if m_out.write_all(&buf[..n]).is_err() {
+                    break;
+                }
+            }
+        });
+        path.to_string_lossy().into_owned()
+    }
+
+    /// Take-off, four steps north, a clamped turn and LAND against a vehicle served on a
+    /// loopback port, over the endpoint `endpoint(port)` gives.
+    fn fly_steps_and_land(endpoint: impl FnOnce(u16) -> String) {
         let listener = TcpListener::bind("127.0.0.1:0").expect("bind");
         let port = listener.local_addr().expect("addr").port();
         let copter = Copter::new(
@@ -577,7 +647,7 @@ mod tests {
         let pose = Arc::new(Mutex::new(Pose::new(0.0, 0.0, 0.0, 0.0)));
         let (st, p2) = (stop.clone(), pose.clone());
         let server = std::thread::spawn(move || serve(copter, &cfg, listener, st, p2));
-        let ep: Endpoint = format!("tcp:127.0.0.1:{port}").parse().expect("endpoint");
+        let ep: Endpoint = endpoint(port).parse().expect("endpoint");
         let link = Link::open(&ep, &LinkConfig::default()).expect("link");
         let settings = FlightSettings {
             altitude_m: 4.0,
