@@ -620,9 +620,15 @@ mod tests {
         path.to_string_lossy().into_owned()
     }
 
-    /// Take-off, four steps north, a clamped turn and LAND against a vehicle served on a
-    /// loopback port, over the endpoint `endpoint(port)` gives.
-    fn fly_steps_and_land(endpoint: impl FnOnce(u16) -> String) {
+    /// A vehicle served on a loopback port (3, -2 on the ground), signing with `key` if
+    /// given: its port, its stop flag and its thread.
+    fn start_vehicle(
+        key: Option<[u8; 32]>,
+    ) -> (
+        u16,
+        Arc<AtomicBool>,
+        std::thread::JoinHandle<Result<ServerSummary>>,
+    ) {
         let listener = TcpListener::bind("127.0.0.1:0").expect("bind");
         let port = listener.local_addr().expect("addr").port();
         let copter = Copter::new(
@@ -639,7 +645,7 @@ mod tests {
         let cfg = ServerConfig {
             origin: defaults::DEFAULT_ORIGIN.parse().expect("origin"),
             telemetry_hz: 50.0,
-            signing_key: None,
+            signing_key: key,
             camera: None,
             max_duration: Some(Duration::from_secs(120)),
         };
@@ -647,8 +653,45 @@ mod tests {
         let pose = Arc::new(Mutex::new(Pose::new(0.0, 0.0, 0.0, 0.0)));
         let (st, p2) = (stop.clone(), pose.clone());
         let server = std::thread::spawn(move || serve(copter, &cfg, listener, st, p2));
+        (port, stop, server)
+    }
+
+    /// Both ends signing with one key: the same flight, every message signed.
+    #[test]
+    fn the_platform_flies_over_a_signed_link() {
+        fly(|port| format!("tcp:127.0.0.1:{port}"), Some([7u8; 32]));
+    }
+
+    /// A link with another key (or none) hears nothing the vehicle sends as the autopilot's,
+    /// and the vehicle takes none of its commands.
+    #[test]
+    fn a_link_with_the_wrong_signing_key_hears_no_autopilot() {
+        let (port, stop, server) = start_vehicle(Some([7u8; 32]));
+        let ep: Endpoint = format!("tcp:127.0.0.1:{port}").parse().expect("endpoint");
+        let wrong = LinkConfig {
+            signing_key: Some([8u8; 32]),
+        };
+        let link = Link::open(&ep, &wrong).expect("link");
+        assert!(link.wait_heartbeat(Duration::from_secs(3)).is_err());
+        drop(link);
+        stop.store(true, Ordering::Relaxed);
+        let sum = server.join().expect("server").expect("serve");
+        // It connected and sent its (wrongly signed) HEARTBEATs: the vehicle took none.
+        assert!(sum.clients >= 1, "{sum:?}");
+        assert_eq!(sum.messages_in, 0, "{sum:?}");
+    }
+
+    /// Take-off, four steps north, a clamped turn and LAND against a vehicle served on a
+    /// loopback port, over the endpoint `endpoint(port)` gives.
+    fn fly_steps_and_land(endpoint: impl FnOnce(u16) -> String) {
+        fly(endpoint, None);
+    }
+
+    /// [`fly_steps_and_land`] with both ends signing with `key` if given.
+    fn fly(endpoint: impl FnOnce(u16) -> String, key: Option<[u8; 32]>) {
+        let (port, stop, server) = start_vehicle(key);
         let ep: Endpoint = endpoint(port).parse().expect("endpoint");
-        let link = Link::open(&ep, &LinkConfig::default()).expect("link");
+        let link = Link::open(&ep, &LinkConfig { signing_key: key }).expect("link");
         let settings = FlightSettings {
             altitude_m: 4.0,
             speed_mps: 2.0,
