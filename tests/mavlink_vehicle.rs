@@ -516,15 +516,13 @@ fn skylane_drone_flies_the_demo_route_over_mavlink_and_gstreamer() {
         fmt(per_waypoint(&f.route, &base_log)),
         fmt(per_waypoint(&f.route, &log))
     );
-    // MCTD within 20 % of the built-in flight's. MWMD is printed, not asserted: over
-    // MAVLink it came out 0.41-0.44 m against 0.30 m built in (issue 31 is open on it);
-    // both flights completed, so every waypoint was passed within 2 m.
+    // MWMD and MCTD within 20 % of the built-in flight's. With stop-and-go steps as
+    // position targets the two flights came out the same flight (2026-12-22, three runs:
+    // MWMD 0.379 m and MCTD 0.902 m in the report for both); with timed velocity steps
+    // they parted at the corners (MWMD 0.473 m against 0.379 m).
     let within = |a: f64, b: f64| (a - b).abs() <= 0.2 * b;
     assert!(within(mc, bc), "MCTD {mc} vs built-in {bc}");
-    assert!(
-        mm.is_finite() && bm.is_finite(),
-        "MWMD {mm} / built-in {bm}"
-    );
+    assert!(within(mm, bm), "MWMD {mm} vs built-in {bm}");
 }
 
 #[test]

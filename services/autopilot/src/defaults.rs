@@ -37,8 +37,20 @@ pub const TAKEOFF_TOLERANCE_M: f64 = 0.1;
 /// Wait for the landing at the route's end (descent from the route's altitude at the
 /// vehicle's land speed, plus margin).
 pub const LAND_TIMEOUT: Duration = Duration::from_secs(90);
-/// Stop-and-go steps: wait this long for the position that shows the hold was applied.
-pub const HOLD_CONFIRM_TIMEOUT: Duration = Duration::from_millis(500);
+/// `SET_POSITION_TARGET_LOCAL_NED.type_mask` for "position + yaw" (the stop-and-go step):
+/// position used (bits 0-2 clear), velocity ignored (bits 3-5, 0x038), acceleration ignored
+/// (bits 6-8, 0x1C0), yaw used (bit 10 clear), yaw rate ignored (bit 11, 0x800): 0x9F8 =
+/// 2552, ArduPilot's documented "position + yaw" combination for GUIDED.
+pub const POSITION_YAW_MASK: u16 = 0x09F8;
+/// Stop-and-go steps: a step's target counts as reached within this distance, metres (4 %
+/// of the paper's 0.25 m step; ArduCopter's position controller settles to centimetres,
+/// the simulator's vehicle arrives exactly).
+pub const STEP_REACHED_M: f64 = 0.01;
+/// ... and within this of the heading, radians (0.3 degrees).
+pub const STEP_YAW_REACHED_RAD: f64 = 0.005;
+/// Stop-and-go steps: the wait for the target beyond the step's own time (a real
+/// airframe accelerates, flies and brakes; the simulator's vehicle arrives at once).
+pub const STEP_REACH_MARGIN: Duration = Duration::from_millis(1500);
 /// A reported horizontal speed below this, m/s, shows the vehicle holds.
 pub const HOLD_SPEED_MPS: f64 = 0.01;
 /// Altitude correction in the velocity setpoint: vertical speed per metre of altitude

@@ -13,12 +13,16 @@
 //! ## Pacing
 //! - [`Pacing::RealTime`]: the controller's real-time clock already waits out each step;
 //!   the setpoint goes out and the step returns the newest estimate at once.
-//! - [`Pacing::StopAndGo`]: for the lock-step clock. The setpoint is flown for exactly one
-//!   step of wall time, then a hold (velocity zero, same yaw) is sent and the step returns
-//!   once the vehicle reports that it holds; the vehicle waits in the hover while the model
-//!   answers the next frame. On a vehicle that stops at once (the simulator's vehicle), the
-//!   flight is the simulator's own flight; on a real airframe it is a slow, jerky one, which
-//!   is why real airframes fly the real-time clock.
+//! - [`Pacing::StopAndGo`]: for the lock-step clock. A step is one position target instead
+//!   of a velocity: one step's length (speed x step) ahead of the vehicle's estimate along
+//!   the new heading, at the route's altitude, with the heading as the yaw target
+//!   (`MAV_FRAME_LOCAL_OFFSET_NED`, type mask [`defaults::POSITION_YAW_MASK`]); the step
+//!   returns once the estimate shows the vehicle there, facing the heading and holding. The
+//!   vehicle waits at the target while the model answers the next frame. Every step is
+//!   then the simulator's own step length whatever the delays on the way (a timed velocity
+//!   followed by a hold gave steps of 0.224-0.2765 m for 0.25 m, as the hold reached the
+//!   vehicle after a delay that varied); on a real airframe it is a slow, jerky flight,
+//!   which is why real airframes fly the real-time clock.
 
 use crate::defaults;
 use crate::geo::{pose_from_global, pose_from_ned, PoseSource};
@@ -222,18 +226,63 @@ impl MavlinkFlight {
         Ok(())
     }
 
-    /// Stop-and-go: waits for a LOCAL_POSITION_NED after `since` that shows the hold.
-    fn confirm_hold(&self, since: Instant) {
-        let held = self.link.wait_for(defaults::HOLD_CONFIRM_TIMEOUT, |st| {
-            // The position shows the hold, and the attitude after it is in too.
-            st.local
-                .filter(|l| l.at > since && l.vel[0].hypot(l.vel[1]) < defaults::HOLD_SPEED_MPS)
-                .filter(|_| st.yaw.is_some_and(|y| y.1 > since))
+    /// Stop-and-go: one position target a step's length ahead along the heading (see the
+    /// module's documentation), then waits for an estimate that shows the vehicle there,
+    /// facing the heading and holding.
+    fn step_to(&mut self, dt_s: f64) -> Result<(), PlatformError> {
+        let st = self.link.state();
+        let (sys, comp) = st.target.unwrap_or((1, 1));
+        let here = pose_of(&st, &self.cfg.pose)
+            .ok_or_else(|| motion_err("no position estimate from the autopilot"))?;
+        let d = heading_vector(self.heading) * (self.cfg.speed_mps * dt_s);
+        let (tx, ty) = (here.x + d.x, here.y + d.y);
+        let msg =
+            ap::MavMessage::SET_POSITION_TARGET_LOCAL_NED(ap::SET_POSITION_TARGET_LOCAL_NED_DATA {
+                time_boot_ms: 0,
+                target_system: sys,
+                target_component: comp,
+                coordinate_frame: ap::MavFrame::MAV_FRAME_LOCAL_OFFSET_NED,
+                type_mask: ap::PositionTargetTypemask::from_bits_truncate(
+                    defaults::POSITION_YAW_MASK,
+                ),
+                // Offsets north, east, down from where the vehicle is.
+                x: d.y as f32,
+                y: d.x as f32,
+                z: -(self.cfg.altitude_m - here.z) as f32,
+                yaw: self.heading as f32,
+                ..Default::default()
+            });
+        let sent = Instant::now();
+        self.link
+            .send("SET_POSITION_TARGET_LOCAL_NED", &msg)
+            .map_err(motion_err)?;
+        self.setpoints += 1;
+        self.last_setpoint_at = Some(sent);
+        let heading = self.heading;
+        let source = self.cfg.pose;
+        let wait = Duration::from_secs_f64(dt_s) + defaults::STEP_REACH_MARGIN;
+        let there = self.link.wait_for(wait, |st| {
+            let fresh = match source {
+                PoseSource::LocalNed => st.local.is_some_and(|l| {
+                    l.at > sent && l.vel[0].hypot(l.vel[1]) < defaults::HOLD_SPEED_MPS
+                }),
+                PoseSource::Global(_) => st.global.is_some_and(|g| g.at > sent),
+            } && st.yaw.is_some_and(|y| y.1 > sent);
+            pose_of(st, &source)
+                .filter(|p| {
+                    fresh
+                        && (p.x - tx).hypot(p.y - ty) <= defaults::STEP_REACHED_M
+                        && wrap_angle(p.yaw - heading).abs() <= defaults::STEP_YAW_REACHED_RAD
+                })
                 .map(|_| ())
         });
-        if held.is_none() {
-            tracing::debug!("no position showing the hold within the wait");
+        if there.is_none() {
+            tracing::debug!(
+                "no estimate showing the step's target reached within {:?}",
+                wait
+            );
         }
+        Ok(())
     }
 
     /// Where the vehicle is now, or a contact if it disarmed in flight (ArduPilot's crash
@@ -301,13 +350,9 @@ impl Motion for MavlinkFlight {
             0.0
         };
         self.heading = wrap_angle(self.heading + turn);
-        let t0 = Instant::now();
-        self.setpoint(self.cfg.speed_mps)?;
-        if self.cfg.pacing == Pacing::StopAndGo {
-            self.wait_step(t0, dt_s);
-            let hold_at = Instant::now();
-            self.setpoint(0.0)?;
-            self.confirm_hold(hold_at);
+        match self.cfg.pacing {
+            Pacing::RealTime => self.setpoint(self.cfg.speed_mps)?,
+            Pacing::StopAndGo => self.step_to(dt_s)?,
         }
         self.moved()
     }

@@ -711,8 +711,8 @@ mod tests {
             f.step(0.0, dt).expect("step");
         }
         let p1 = f.pose();
-        // Four steps north at 2 m/s: 2 m, to the vehicle's timing (a few ms a step).
-        assert!((p1.y - p0.y - 2.0).abs() < 0.1, "{p0:?} -> {p1:?}");
+        // Four steps north at 2 m/s: 2 m, each step a position target of its length.
+        assert!((p1.y - p0.y - 2.0).abs() < 0.02, "{p0:?} -> {p1:?}");
         assert!((p1.x - p0.x).abs() < 1e-3, "{p1:?}");
         // A turn: clamped to the yaw rate limit, then flown along the new heading.
         f.step(1.0, dt).expect("turn");
@@ -724,6 +724,7 @@ mod tests {
         assert!(!f.link().state().armed);
         stop.store(true, Ordering::Relaxed);
         let sum = server.join().expect("server").expect("serve");
-        assert!(sum.setpoints.0 >= 10, "{sum:?}");
+        // One position target per step (four steps and the turn).
+        assert!(sum.setpoints.0 >= 5, "{sum:?}");
     }
 }
