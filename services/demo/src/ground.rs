@@ -7,7 +7,10 @@ use crate::{LOCK_STEP_COMMAND_TIMEOUT_MS, QUERY_WAIT, ROUTE_NAME};
 use anyhow::{Context, Result};
 use skylane_fleet::local::{self, Logs};
 use skylane_fleet::{Output, ProcId, Supervisor};
-use skylane_registry::fleet::FleetConfig;
+use skylane_registry::fleet::{
+    DroneEntry, FleetConfig, IdentitiesSection, KeysSection, RegistrySection, TelemetrySection,
+    ZenohSection,
+};
 use skylane_telemetry::report::FleetReport;
 use skylane_zenoh::acl::RouterPlacement;
 use skylane_zenoh::defaults::OPERATOR_ID;
@@ -80,35 +83,52 @@ pub(crate) fn write_fleet(
     live: (SocketAddr, SocketAddr),
 ) -> Result<(PathBuf, FleetConfig)> {
     let work = &dirs.work;
-    let q = |p: &Path| serde_json::to_string(&p.display().to_string()).unwrap_or_default();
     let zdir = work.join("zenoh");
     std::fs::create_dir_all(&zdir).with_context(|| format!("creating {}", zdir.display()))?;
     for (name, text) in ROLE_CONFIGS {
         std::fs::write(zdir.join(name), text)
             .with_context(|| format!("writing {}", zdir.join(name).display()))?;
     }
-    let mut text = format!(
-        "# Written by `skylane demo`.\n[keys]\ndir = {}\n\n[zenoh]\nrouter = \"tls/127.0.0.1:{}\"\ncerts = {}\nrouter_config = {}\nregistry_config = {}\ntelemetry_config = {}\ndrone_config = {}\noperator_config = {}\n\n[registry]\nstore = {}\n\n[telemetry]\nstate_dir = {}\nroutes_dir = {}\nhttp = \"{}\"\nfoxglove = \"{}\"\n",
-        q(&dirs.keys),
-        free_port()?,
-        q(&dirs.certs),
-        q(&zdir.join("router.json5")),
-        q(&zdir.join("registry.json5")),
-        q(&zdir.join("telemetry.json5")),
-        q(&zdir.join("drone.json5")),
-        q(&zdir.join("operator.json5")),
-        q(&work.join("registry")),
-        q(&work.join("telemetry")),
-        q(&dirs.routes),
-        live.0,
-        live.1,
-    );
-    for i in 1..=drones {
-        text.push_str(&format!(
-            "\n[[drone]]\nid = \"drone-{i}\"\nroute = \"{ROUTE_NAME}\"\ncache_dir = {}\n",
-            q(&work.join("drones").join(format!("drone-{i}")))
-        ));
-    }
+    let fleet = FleetConfig {
+        keys: KeysSection {
+            dir: dirs.keys.clone(),
+        },
+        zenoh: ZenohSection {
+            router: format!("tls/127.0.0.1:{}", free_port()?),
+            certs: dirs.certs.clone(),
+            router_config: zdir.join("router.json5"),
+            registry_config: Some(zdir.join("registry.json5")),
+            telemetry_config: Some(zdir.join("telemetry.json5")),
+            drone_config: Some(zdir.join("drone.json5")),
+            operator_config: Some(zdir.join("operator.json5")),
+        },
+        registry: RegistrySection {
+            store: work.join("registry"),
+            chunk_size: skylane_registry::defaults::CHUNK_SIZE,
+        },
+        telemetry: TelemetrySection {
+            state_dir: work.join("telemetry"),
+            routes_dir: dirs.routes.clone(),
+            http: Some(live.0.to_string()),
+            http_token_file: None,
+            http_tls: None,
+            foxglove: Some(live.1.to_string()),
+            foxglove_token_file: None,
+            db: None,
+            shards: Vec::new(),
+        },
+        identities: IdentitiesSection::default(),
+        drones: (1..=drones)
+            .map(|i| DroneEntry {
+                id: format!("drone-{i}"),
+                route: ROUTE_NAME.into(),
+                cache_dir: Some(work.join("drones").join(format!("drone-{i}"))),
+                autopilot: None,
+                camera: None,
+            })
+            .collect(),
+    };
+    let text = format!("# Written by `skylane demo`.\n{}", fleet.to_toml_string()?);
     let path = work.join("fleet.toml");
     std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
     let f = FleetConfig::load(&path)?;

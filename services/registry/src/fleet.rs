@@ -6,7 +6,7 @@
 //! Paths may start with `~/` (the home folder); relative paths are relative to the folder
 //! holding fleet.toml. Unknown keys are an error.
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
 /// Errors reading fleet.toml.
@@ -28,10 +28,13 @@ pub enum FleetError {
         /// What is wrong.
         message: String,
     },
+    /// The configuration could not be written as TOML.
+    #[error("writing fleet.toml: {0}")]
+    Serialize(#[from] toml::ser::Error),
 }
 
 /// Key locations.
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct KeysSection {
     /// Key folder (see [`crate::signing`]): `root.pub` (every drone and the registry),
@@ -41,7 +44,7 @@ pub struct KeysSection {
 }
 
 /// How every process reaches the fleet's Zenoh router.
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct ZenohSection {
     /// The router every process connects to, e.g. `tls/127.0.0.1:7447`.
@@ -52,22 +55,22 @@ pub struct ZenohSection {
     /// The router's configuration; its access control is generated from this file.
     pub router_config: PathBuf,
     /// Zenoh config of the registry service (json5; relative paths allowed).
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub registry_config: Option<PathBuf>,
     /// Zenoh config of the telemetry service.
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub telemetry_config: Option<PathBuf>,
     /// Zenoh config of both processes of every drone.
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub drone_config: Option<PathBuf>,
     /// Zenoh config of the command line's clients (`fleet report`, `registry publish`).
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub operator_config: Option<PathBuf>,
 }
 
 /// The ground's identities: certificate common names, and subjects in the router's access
 /// control (drones are named by their ids).
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct IdentitiesSection {
     /// The router.
@@ -125,7 +128,7 @@ pub enum Role {
 }
 
 /// Registry settings.
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct RegistrySection {
     /// The store folder.
@@ -140,7 +143,7 @@ fn default_chunk() -> u64 {
 }
 
 /// Telemetry settings.
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct TelemetrySection {
     /// Folder the service keeps its state and report in.
@@ -149,34 +152,34 @@ pub struct TelemetrySection {
     pub routes_dir: PathBuf,
     /// Where the operator's dashboard listens (`HOST:PORT`, or `off`; default
     /// `127.0.0.1:8080`).
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub http: Option<String>,
     /// A file holding the dashboard's token (required when `http` is not loopback).
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub http_token_file: Option<PathBuf>,
     /// Serve the dashboard over HTTPS with `DIR/cert.pem` and `DIR/key.pem` (the
     /// `skylane-dashboard` folder `skylane certs init` issues); default plain HTTP.
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub http_tls: Option<PathBuf>,
     /// Where the Foxglove WebSocket feed listens (`HOST:PORT`, or `off`; default
     /// `127.0.0.1:8765`).
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub foxglove: Option<String>,
     /// A file holding the Foxglove feed's token (required when `foxglove` is not loopback).
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub foxglove_token_file: Option<PathBuf>,
     /// The flight history database: `postgres://USER@HOST:PORT/DB`, or an SQLite file
     /// (default: `<state_dir>/flights.sqlite`, the embedded default).
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub db: Option<String>,
     /// Telemetry shards, each a service taking its own part of the fleet and writing to the
     /// one `db` (PostgreSQL); none: one service takes every drone.
-    #[serde(default, rename = "shard")]
+    #[serde(default, rename = "shard", skip_serializing_if = "Vec::is_empty")]
     pub shards: Vec<TelemetryShard>,
 }
 
 /// One telemetry shard (`[[telemetry.shard]]`).
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct TelemetryShard {
     /// Its name (its checkpoints and counters in the database): `[A-Za-z0-9_-]+`.
@@ -186,7 +189,7 @@ pub struct TelemetryShard {
 }
 
 /// One drone.
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct DroneEntry {
     /// Unique id (used in Zenoh keys: `[a-z0-9_-]+`).
@@ -194,20 +197,20 @@ pub struct DroneEntry {
     /// The route it is assigned.
     pub route: String,
     /// Folder of its last good model; default `<state>/drones/<id>`.
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub cache_dir: Option<PathBuf>,
     /// Its autopilot over MAVLink (`mavlink:udpin:0.0.0.0:14550`, `tcp:HOST:PORT`,
     /// `serial:/dev/ttyACM0:921600`); default: the built-in simulator flies it.
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub autopilot: Option<String>,
     /// Its camera: a GStreamer pipeline ending in an appsink; default: the simulator's
     /// camera renders its frames.
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub camera: Option<String>,
 }
 
 /// The whole fleet.toml.
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct FleetConfig {
     /// Keys.
@@ -222,7 +225,7 @@ pub struct FleetConfig {
     #[serde(default)]
     pub identities: IdentitiesSection,
     /// Drones.
-    #[serde(default, rename = "drone")]
+    #[serde(default, rename = "drone", skip_serializing_if = "Vec::is_empty")]
     pub drones: Vec<DroneEntry>,
 }
 
@@ -336,6 +339,13 @@ impl FleetConfig {
             .validate()
             .map_err(|e| invalid(format!("identities: {e}")))?;
         Ok(c)
+    }
+
+    /// The configuration as fleet.toml text (what [`FleetConfig::load`] reads back equal
+    /// when every path in it is absolute): the one writer of the schema, beside its one
+    /// reader.
+    pub fn to_toml_string(&self) -> Result<String, FleetError> {
+        Ok(toml::to_string(self)?)
     }
 
     /// Loads fleet.toml.
@@ -478,6 +488,73 @@ mod tests {
             "{pg}[[telemetry.shard]]\nname='a'\ndrones='a/b'\n"
         ))
         .contains("chunk"));
+    }
+
+    #[test]
+    fn a_written_config_reads_back_equal() {
+        let base = Path::new("/x");
+        let p = |s: &str| PathBuf::from(format!("/abs/{s}"));
+        let c = FleetConfig {
+            keys: KeysSection { dir: p("keys") },
+            zenoh: ZenohSection {
+                router: "tls/127.0.0.1:7447".into(),
+                certs: p("certs"),
+                router_config: p("router.json5"),
+                registry_config: Some(p("registry.json5")),
+                telemetry_config: None,
+                drone_config: Some(p("drone.json5")),
+                operator_config: Some(p("operator.json5")),
+            },
+            registry: RegistrySection {
+                store: p("store"),
+                chunk_size: 4096,
+            },
+            telemetry: TelemetrySection {
+                state_dir: p("state"),
+                routes_dir: p("routes"),
+                http: Some("127.0.0.1:8080".into()),
+                http_token_file: None,
+                http_tls: Some(p("tls")),
+                foxglove: Some("off".into()),
+                foxglove_token_file: Some(p("fox.token")),
+                db: Some("postgres://u@127.0.0.1:5432/f".into()),
+                shards: vec![TelemetryShard {
+                    name: "east".into(),
+                    drones: "east-$*".into(),
+                }],
+            },
+            identities: IdentitiesSection {
+                operators: vec!["op-a".into(), "op-b".into()],
+                ..Default::default()
+            },
+            drones: vec![
+                DroneEntry {
+                    id: "drone-1".into(),
+                    route: "square".into(),
+                    cache_dir: Some(p("drones/drone-1")),
+                    autopilot: Some("tcp:127.0.0.1:5760".into()),
+                    camera: None,
+                },
+                DroneEntry {
+                    id: "drone-2".into(),
+                    route: "square".into(),
+                    cache_dir: None,
+                    autopilot: None,
+                    camera: Some("videotestsrc ! appsink".into()),
+                },
+            ],
+        };
+        let text = c.to_toml_string().expect("serialise");
+        let back = FleetConfig::from_toml_str(&text, base, base).expect(&text);
+        assert_eq!(back, c, "{text}");
+        // The repository's file too: read, written, read again gives the same value.
+        let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fleet-config/fleet.toml");
+        let c = FleetConfig::load(&repo).expect("fleet.toml");
+        let text = c.to_toml_string().expect("serialise");
+        assert_eq!(
+            FleetConfig::from_toml_str(&text, base, base).expect(&text),
+            c
+        );
     }
 
     #[test]
