@@ -2,7 +2,8 @@
 //!
 //! How skylane runs its processes: one [`supervisor::Supervisor`] (children restarted with
 //! backoff, stopped with a signal then a kill) behind `skylane drone` ([`drone`]: the
-//! inference restarted while the controller flies on), `skylane fleet up` and `skylane
+//! inference restarted while the controller flies on; [`drone_args`]: its flags and its two
+//! processes' command lines), `skylane fleet up` and `skylane
 //! demo` ([`local`]: router, registry, telemetry, drones), and the certificates and the
 //! router configuration such a fleet needs ([`certs`]); and the one headless Chromium
 //! launch ([`browser`]).
@@ -25,6 +26,7 @@ pub mod browser;
 pub mod certs;
 pub mod defaults;
 pub mod drone;
+pub mod drone_args;
 pub mod local;
 pub mod supervisor;
 
