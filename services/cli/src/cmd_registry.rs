@@ -7,9 +7,9 @@ use anyhow::{bail, Context, Result};
 use clap::Subcommand;
 use skylane_registry::defaults::MANIFEST_EXPIRY;
 use skylane_registry::signing::load_signer;
-use skylane_registry::Store;
+use skylane_registry::{ManifestBody, Store};
 use skylane_zenoh::ZenohArgs;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 /// Options shared by registry commands.
@@ -122,31 +122,15 @@ pub fn run_registry(cmd: RegistryCmd) -> Result<()> {
             expires_in,
             canary: Some(spec),
             ..
-        } => {
-            let spec: skylane_registry::rollout::CanarySpec = spec.parse()?;
-            let f = fleet.as_ref().map_err(|e| {
-                anyhow::anyhow!("--canary chooses drones from the fleet file: {e:#}")
-            })?;
-            let (drones, chosen) =
-                skylane_registry::rollout::choose_fleet_drones(f, route, model_dir, spec)?;
-            let b = store.publish_canary(
-                route,
-                model_dir,
-                &key()?,
-                chunk,
-                expires_in.unwrap_or(MANIFEST_EXPIRY),
-                &chosen,
-            )?;
-            println!(
-                "canary: version {} goes to {} of the route's {} drone(s) ({}); the others keep version {}",
-                b.version,
-                chosen.len(),
-                drones.len(),
-                chosen.join(", "),
-                b.canary.as_ref().map_or(0, |c| c.stable_version)
-            );
-            b
-        }
+        } => publish_canary(
+            &store,
+            &fleet,
+            route,
+            model_dir,
+            spec,
+            (&key()?, chunk),
+            expires_in.unwrap_or(MANIFEST_EXPIRY),
+        )?,
         RegistryCmd::Publish {
             route,
             model_dir,
@@ -168,52 +152,7 @@ pub fn run_registry(cmd: RegistryCmd) -> Result<()> {
         RegistryCmd::Resign {
             route, expires_in, ..
         } => store.resign(route, &key()?, expires_in.unwrap_or(MANIFEST_EXPIRY))?,
-        RegistryCmd::List { .. } => {
-            let listing = store.list()?;
-            let now = std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .map_or(0, |d| d.as_secs());
-            for rv in &listing.routes {
-                println!("{}:", rv.route);
-                let last = rv.versions.last().map(|b| b.version);
-                for b in &rv.versions {
-                    let mut rb = b
-                        .rollback_of
-                        .map(|v| format!(" (rollback to v{v})"))
-                        .unwrap_or_default();
-                    if let Some(v) = b.promoted_from {
-                        rb.push_str(&format!(" (promotes candidate v{v})"));
-                    }
-                    if let Some(c) = &b.canary {
-                        rb.push_str(&format!(
-                            " (canary on {}; the others keep v{})",
-                            c.drones.join(", "),
-                            c.stable_version
-                        ));
-                    }
-                    let cur = if Some(b.version) == last {
-                        "  <- current"
-                    } else {
-                        ""
-                    };
-                    let exp = if b.is_expired(now) {
-                        " EXPIRED".to_string()
-                    } else {
-                        format!(" until {}", unix_date(b.expires_unix_s))
-                    };
-                    println!(
-                        "  v{:<4} {} {:>9} B  {} {}{exp}{rb}{cur}",
-                        b.version,
-                        b.artifact_sha256,
-                        b.artifact_size,
-                        b.model.head,
-                        b.model.backbone.id
-                    );
-                }
-            }
-            report_skipped(&listing.skipped);
-            return Ok(());
-        }
+        RegistryCmd::List { .. } => return print_listing(&store),
     };
     println!(
         "{action}: route {} version {} sha256 {} ({} bytes), valid until {}",
@@ -223,6 +162,84 @@ pub fn run_registry(cmd: RegistryCmd) -> Result<()> {
         body.artifact_size,
         unix_date(body.expires_unix_s)
     );
+    announce(client);
+    Ok(())
+}
+
+/// `registry list`: every route's versions, the current one marked.
+fn print_listing(store: &Store) -> Result<()> {
+    let listing = store.list()?;
+    let now = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
+    for rv in &listing.routes {
+        println!("{}:", rv.route);
+        let last = rv.versions.last().map(|b| b.version);
+        for b in &rv.versions {
+            let mut rb = b
+                .rollback_of
+                .map(|v| format!(" (rollback to v{v})"))
+                .unwrap_or_default();
+            if let Some(v) = b.promoted_from {
+                rb.push_str(&format!(" (promotes candidate v{v})"));
+            }
+            if let Some(c) = &b.canary {
+                rb.push_str(&format!(
+                    " (canary on {}; the others keep v{})",
+                    c.drones.join(", "),
+                    c.stable_version
+                ));
+            }
+            let cur = if Some(b.version) == last {
+                "  <- current"
+            } else {
+                ""
+            };
+            let exp = if b.is_expired(now) {
+                " EXPIRED".to_string()
+            } else {
+                format!(" until {}", unix_date(b.expires_unix_s))
+            };
+            println!(
+                "  v{:<4} {} {:>9} B  {} {}{exp}{rb}{cur}",
+                b.version, b.artifact_sha256, b.artifact_size, b.model.head, b.model.backbone.id
+            );
+        }
+    }
+    report_skipped(&listing.skipped);
+    Ok(())
+}
+
+/// `registry publish --canary`: the drones chosen from the fleet file get the candidate.
+fn publish_canary(
+    store: &Store,
+    fleet: &Result<skylane_registry::fleet::FleetConfig>,
+    route: &str,
+    model_dir: &Path,
+    spec: &str,
+    (key, chunk): (&skylane_registry::Signer, u64),
+    expires: Duration,
+) -> Result<ManifestBody> {
+    let spec: skylane_registry::rollout::CanarySpec = spec.parse()?;
+    let f = fleet
+        .as_ref()
+        .map_err(|e| anyhow::anyhow!("--canary chooses drones from the fleet file: {e:#}"))?;
+    let (drones, chosen) =
+        skylane_registry::rollout::choose_fleet_drones(f, route, model_dir, spec)?;
+    let b = store.publish_canary(route, model_dir, key, chunk, expires, &chosen)?;
+    println!(
+        "canary: version {} goes to {} of the route's {} drone(s) ({}); the others keep version {}",
+        b.version,
+        chosen.len(),
+        drones.len(),
+        chosen.join(", "),
+        b.canary.as_ref().map_or(0, |c| c.stable_version)
+    );
+    Ok(b)
+}
+
+/// Tells the registry service a new version is there (it also finds it on its next rescan).
+fn announce(client: Result<skylane_zenoh::ZenohSettings>) {
     match client {
         Ok(c) => {
             let ep = target(&c);
@@ -236,5 +253,4 @@ pub fn run_registry(cmd: RegistryCmd) -> Result<()> {
             "not announced ({e:#}); the registry announces the new version on its next rescan"
         ),
     }
-    Ok(())
 }
