@@ -2,9 +2,9 @@
 //! configuration (access control generated from fleet.toml, by `skylane_fleet::certs`),
 //! and the router itself.
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use clap::Subcommand;
-use skylane_fleet::certs::{generations, init_certs, write_router_config_for};
+use skylane_fleet::certs::{generations, init_certs, write_router_config_for, CertsError};
 use skylane_registry::fleet::FleetConfig;
 use skylane_zenoh::acl::{router_config_with, RouterPlacement};
 use skylane_zenoh::router::RouterArgs;
@@ -134,13 +134,11 @@ pub fn run(cmd: CertsCmd) -> Result<()> {
         } => {
             let (_, f) = load_fleet(fleet.as_deref())?;
             let dir = dir.unwrap_or_else(|| f.zenoh.certs.clone());
-            if !f.identities().all().contains(&id.as_str()) {
-                bail!("{id} is no identity of the fleet (fleet.toml names the router, the ground services, the operators and the drones)");
-            }
-            let r = skylane_zenoh::certs::revoke(&dir, &id)
-                .with_context(|| format!("revoking {id} in {}", dir.display()))?;
             let out = rc.unwrap_or_else(|| f.zenoh.router_config.clone());
-            write_router_config_for(&f, &RouterPlacement::default(), &generations(&dir)?, &out)?;
+            let r = match skylane_fleet::certs::revoke(&f, &dir, &id, &out) {
+                Err(e @ CertsError::UnknownIdentity(_)) => return Err(e.into()),
+                r => r.with_context(|| format!("revoking {id} in {}", dir.display()))?,
+            };
             println!(
                 "revoked {} (generation {} now; the router admits only {:?}); router configuration: {}",
                 r.name,
@@ -197,35 +195,4 @@ pub fn run_router(a: RouterArgs) -> Result<()> {
         .with_context(|| format!("router from {}", a.config.display()))?;
         anyhow::Ok(())
     })
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn the_shipped_router_config_is_what_the_shipped_fleet_file_generates() {
-        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
-        let f = FleetConfig::load(&root.join("fleet-config/fleet.toml")).expect("fleet.toml");
-        let shipped = root.join("deploy/zenohd/router.json5");
-        assert_eq!(
-            f.zenoh.router_config.canonicalize().expect("router_config"),
-            shipped.canonicalize().expect("shipped")
-        );
-        let generated =
-            skylane_zenoh::acl::router_config(&f.identities(), &RouterPlacement::default())
-                .expect("generate");
-        let on_disk = std::fs::read_to_string(&shipped).expect("router.json5");
-        assert!(
-            on_disk == generated,
-            "deploy/zenohd/router.json5 is not what fleet-config/fleet.toml generates: run `skylane certs router-config --out deploy/zenohd/router.json5`"
-        );
-        for d in &f.drones {
-            assert!(
-                on_disk.contains(&format!("\"{}\"", skylane_core::keys::telemetry(&d.id))),
-                "{} has its own rule",
-                d.id
-            );
-        }
-    }
 }

@@ -5,9 +5,9 @@ use crate::cmd_client::{load_fleet, runtime};
 use crate::cmd_fleet_report::{report, ReportArgs, ReportFormat};
 use anyhow::{bail, Context, Result};
 use clap::Subcommand;
-use skylane_fleet::local::{self, Logs};
-use skylane_fleet::{Output, ProcessSpec, Supervisor};
-use skylane_registry::fleet::{default_fleet_file, Role};
+use skylane_fleet::local::{self, Flyer, Logs};
+use skylane_fleet::Supervisor;
+use skylane_registry::fleet::default_fleet_file;
 use skylane_zenoh::ZenohArgs;
 use std::path::{Path, PathBuf};
 
@@ -207,38 +207,20 @@ fn up(
         sup.start(spec)?;
     }
     let n = drones.unwrap_or(f.drones.len());
-    if n > 0 && f.drones.is_empty() {
-        bail!("fleet.toml lists no drones");
-    }
-    if n > f.drones.len() {
-        bail!(
-            "--drones {n}: fleet.toml lists {} (each drone needs its entry, certificate and access-control rules: add entries, then `skylane certs init`)",
-            f.drones.len()
-        );
-    }
-    let flights = f.telemetry.state_dir.join("..").join("flights");
+    let flyer = if stand_in {
+        Flyer::StandIn {
+            samples: stand_in_samples,
+        }
+    } else {
+        Flyer::Drone {
+            camera,
+            backbone: backbone.map(str::to_string),
+        }
+    };
+    let specs = local::drones(&f, &fleet_file, n, &flyer, &exe)?;
+    let flights = local::flights_dir(&f);
     std::fs::create_dir_all(&flights).with_context(|| format!("creating {}", flights.display()))?;
-    let stamp = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |d| d.as_secs());
-    for d in f.drones.iter().take(n) {
-        let spec = if stand_in {
-            ProcessSpec::new(&format!("stand-in {}", d.id), &exe)
-                .args(["service", "telemetry", "simulate", "--route", &d.route])
-                .args(["--id", &d.id, "--wait-subscriber-ms", "5000"])
-                .args(["--end-seq", &stand_in_samples.to_string(), "--finish"])
-                .arg("--routes-dir")
-                .arg(&f.telemetry.routes_dir)
-                .args(f.zenoh_args(Role::Drone, &d.id).to_args())
-                .stdout(Output::Null)
-        } else {
-            let log = flights.join(format!("{}-{stamp}.mcap", d.id));
-            let mut spec = local::drone(&fleet_file, &d.id, &d.route, camera, &log, &exe);
-            if let Some(b) = backbone {
-                spec = spec.args(["--backbone", b]);
-            }
-            spec
-        };
+    for spec in specs {
         sup.start(spec)
             .context("start a drone (use --stand-in to fly simulated telemetry instead)")?;
     }

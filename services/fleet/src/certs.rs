@@ -34,6 +34,9 @@ pub enum CertsError {
         /// Why.
         source: CertError,
     },
+    /// An identity fleet.toml does not name.
+    #[error("{0} is no identity of the fleet (fleet.toml names the router, the ground services, the operators and the drones)")]
+    UnknownIdentity(String),
     /// Generating the router's access control failed.
     #[error("the router's access control: {0}")]
     Acl(#[from] AclError),
@@ -191,6 +194,26 @@ pub fn check_certs(f: &FleetConfig) -> Result<(), CertsError> {
     Ok(())
 }
 
+/// Revokes identity `id` of fleet `f` in the certificate folder `dir` (its next
+/// generation is the only one the router admits) and writes the router configuration to
+/// `out`. An id fleet.toml does not name is refused.
+pub fn revoke(
+    f: &FleetConfig,
+    dir: &Path,
+    id: &str,
+    out: &Path,
+) -> Result<skylane_zenoh::certs::Revoked, CertsError> {
+    if !f.identities().all().contains(&id) {
+        return Err(CertsError::UnknownIdentity(id.to_string()));
+    }
+    let r = skylane_zenoh::certs::revoke(dir, id).map_err(|source| CertsError::Certs {
+        dir: dir.to_path_buf(),
+        source,
+    })?;
+    write_router_config_for(f, &RouterPlacement::default(), &generations(dir)?, out)?;
+    Ok(r)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -218,5 +241,42 @@ mod tests {
             matches!(err, Err(CertsError::InsideRepository { .. })),
             "{err:?}"
         );
+    }
+
+    #[test]
+    fn the_shipped_router_config_is_what_the_shipped_fleet_file_generates() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+        let f = FleetConfig::load(&root.join("fleet-config/fleet.toml")).expect("fleet.toml");
+        let shipped = root.join("deploy/zenohd/router.json5");
+        assert_eq!(
+            f.zenoh.router_config.canonicalize().expect("router_config"),
+            shipped.canonicalize().expect("shipped")
+        );
+        let generated =
+            skylane_zenoh::acl::router_config(&f.identities(), &RouterPlacement::default())
+                .expect("generate");
+        let on_disk = std::fs::read_to_string(&shipped).expect("router.json5");
+        assert!(
+            on_disk == generated,
+            "deploy/zenohd/router.json5 is not what fleet-config/fleet.toml generates: run `skylane certs router-config --out deploy/zenohd/router.json5`"
+        );
+        for d in &f.drones {
+            assert!(
+                on_disk.contains(&format!("\"{}\"", skylane_core::keys::telemetry(&d.id))),
+                "{} has its own rule",
+                d.id
+            );
+        }
+    }
+
+    #[test]
+    fn only_an_identity_of_the_fleet_is_revoked() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+        let f = FleetConfig::load(&root.join("fleet-config/fleet.toml")).expect("fleet.toml");
+        let tmp = tempfile::tempdir().expect("tmp");
+        let out = tmp.path().join("router.json5");
+        let e = revoke(&f, tmp.path(), "stranger", &out).expect_err("no such identity");
+        assert!(matches!(e, CertsError::UnknownIdentity(_)), "{e}");
+        assert!(!out.exists(), "nothing written for a refused revocation");
     }
 }

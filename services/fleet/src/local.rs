@@ -15,6 +15,17 @@ pub enum LocalError {
     /// This executable cannot be found.
     #[error("locating this executable: {0}")]
     Exe(std::io::Error),
+    /// Drones were asked for and fleet.toml lists none.
+    #[error("fleet.toml lists no drones")]
+    NoDrones,
+    /// More drones were asked for than fleet.toml lists.
+    #[error("--drones {asked}: fleet.toml lists {listed} (each drone needs its entry, certificate and access-control rules: add entries, then `skylane certs init`)")]
+    TooManyDrones {
+        /// Drones asked for.
+        asked: usize,
+        /// Drones in fleet.toml.
+        listed: usize,
+    },
 }
 
 /// This executable: every process of the fleet runs it.
@@ -198,6 +209,79 @@ pub fn drone(
         .arg(log)
 }
 
+/// A stand-in for drone `id` on `route`: `skylane service telemetry simulate`, sending
+/// `samples` simulated telemetry samples as that drone (its certificate, through the
+/// router) and finishing its flight, instead of flying one.
+pub fn stand_in(f: &FleetConfig, id: &str, route: &str, samples: u64, exe: &Path) -> ProcessSpec {
+    ProcessSpec::new(&format!("stand-in {id}"), exe)
+        .args(["service", "telemetry", "simulate", "--route", route])
+        .args(["--id", id, "--wait-subscriber-ms", "5000"])
+        .args(["--end-seq", &samples.to_string(), "--finish"])
+        .arg("--routes-dir")
+        .arg(&f.telemetry.routes_dir)
+        .args(f.zenoh_args(Role::Drone, id).to_args())
+        .stdout(Output::Null)
+}
+
+/// What flies for each drone of `skylane fleet up`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Flyer {
+    /// `skylane drone` with a simulated camera of (width, height) and this backbone (the
+    /// model store's default if none).
+    Drone {
+        /// Camera size, pixels.
+        camera: (u32, u32),
+        /// The backbone flag.
+        backbone: Option<String>,
+    },
+    /// A telemetry stand-in sending this many samples ([`stand_in`]).
+    StandIn {
+        /// Samples per drone.
+        samples: u64,
+    },
+}
+
+/// The processes of the first `n` drones of fleet `f` (read from `fleet_file`), each
+/// flying as `flyer` says; a drone's flight log goes to `<state_dir>/../flights/<id>-<unix
+/// seconds>.mcap` (the folder must exist). Each drone needs its fleet.toml entry (its
+/// certificate and access-control rules), so `n` may not exceed them.
+pub fn drones(
+    f: &FleetConfig,
+    fleet_file: &Path,
+    n: usize,
+    flyer: &Flyer,
+    exe: &Path,
+) -> Result<Vec<ProcessSpec>, LocalError> {
+    if n > 0 && f.drones.is_empty() {
+        return Err(LocalError::NoDrones);
+    }
+    if n > f.drones.len() {
+        return Err(LocalError::TooManyDrones {
+            asked: n,
+            listed: f.drones.len(),
+        });
+    }
+    let stamp = skylane_registry::now_unix_s();
+    let flights = flights_dir(f);
+    let spec = |d: &skylane_registry::fleet::DroneEntry| match flyer {
+        Flyer::StandIn { samples } => stand_in(f, &d.id, &d.route, *samples, exe),
+        Flyer::Drone { camera, backbone } => {
+            let log = flights.join(format!("{}-{stamp}.mcap", d.id));
+            let s = drone(fleet_file, &d.id, &d.route, *camera, &log, exe);
+            match backbone {
+                Some(b) => s.args(["--backbone", b.as_str()]),
+                None => s,
+            }
+        }
+    };
+    Ok(f.drones.iter().take(n).map(spec).collect())
+}
+
+/// The folder `skylane fleet up`'s drones log their flights to.
+pub fn flights_dir(f: &FleetConfig) -> PathBuf {
+    f.telemetry.state_dir.join("..").join("flights")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -271,5 +355,42 @@ mod tests {
         assert!(has(&east, "--foxglove-token-file", "fox.token"));
         assert!(has(&west, "--http", "off") && has(&west, "--foxglove", "off"));
         assert_ne!(g[2].name, g[3].name);
+    }
+
+    #[test]
+    fn fleet_up_flies_each_listed_drone_or_its_stand_in_and_no_more() {
+        let tmp = tempfile::tempdir().expect("tmp");
+        let text = "[keys]\ndir='k'\n[zenoh]\nrouter='tls/127.0.0.1:17447'\ncerts='c'\nrouter_config='r.json5'\n[registry]\nstore='s'\n[telemetry]\nstate_dir='t'\nroutes_dir='r'\n[[drone]]\nid='d1'\nroute='x'\n[[drone]]\nid='d2'\nroute='y'\n";
+        let f = FleetConfig::from_toml_str(text, tmp.path(), tmp.path()).expect("fleet");
+        let exe = PathBuf::from("/opt/skylane");
+        let file = tmp.path().join("fleet.toml");
+        let args = |s: &ProcessSpec| -> Vec<String> {
+            s.args
+                .iter()
+                .map(|a| a.to_string_lossy().into_owned())
+                .collect()
+        };
+        let fly = Flyer::Drone {
+            camera: (64, 36),
+            backbone: Some("int8".into()),
+        };
+        let d = drones(&f, &file, 2, &fly, &exe).expect("two drones");
+        assert_eq!(d.len(), 2);
+        let a = args(&d[1]);
+        assert_eq!(&a[..5], ["drone", "--id", "d2", "--route", "y"]);
+        assert!(a.windows(2).any(|w| w[0] == "--backbone" && w[1] == "int8"));
+        assert!(a
+            .windows(2)
+            .any(|w| w[0] == "--log" && w[1].contains("flights/d2-")));
+        let s = drones(&f, &file, 1, &Flyer::StandIn { samples: 9 }, &exe).expect("one");
+        let a = args(&s[0]);
+        assert_eq!(&a[..3], ["service", "telemetry", "simulate"]);
+        assert!(a.windows(2).any(|w| w[0] == "--end-seq" && w[1] == "9"));
+        assert!(a.windows(2).any(|w| w[0] == "--identity" && w[1] == "d1"));
+        let e = drones(&f, &file, 3, &fly, &exe).expect_err("three");
+        assert!(
+            e.to_string().contains("--drones 3: fleet.toml lists 2"),
+            "{e}"
+        );
     }
 }
