@@ -33,6 +33,7 @@
 //! configuration run so far, its tables, distributions, plots, settings, command, wall time
 //! and the code version that flew each evaluation.
 
+pub mod args;
 pub mod page;
 pub mod paper;
 
