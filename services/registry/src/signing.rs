@@ -30,6 +30,7 @@ use crate::keylist::{
 use crate::now_unix_s;
 use ed25519_dalek::{SigningKey, VerifyingKey};
 use sha2::{Digest, Sha256};
+use skylane_zenoh::secret::{self, SecretError};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
@@ -269,79 +270,42 @@ fn refuse_legacy(dir: &Path) -> Result<(), KeyError> {
     Ok(())
 }
 
-fn private_dir(dir: &Path) -> Result<(), KeyError> {
-    let mut b = std::fs::DirBuilder::new();
-    b.recursive(true);
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::DirBuilderExt;
-        b.mode(0o700);
+/// A secret-file error as a key error (an open file or folder names the mode to set).
+fn secret_error(e: SecretError) -> KeyError {
+    match e {
+        SecretError::Io { op, path, source } => KeyError::Io(IoError::new(op, path, source)),
+        SecretError::OpenFile { path, mode } => KeyError::OpenPermissions {
+            path,
+            mode,
+            want: secret::PRIVATE_FILE_MODE,
+        },
+        SecretError::OpenFolder { path, mode } => KeyError::OpenPermissions {
+            path,
+            mode,
+            want: secret::PRIVATE_DIR_MODE,
+        },
+        SecretError::NotAFile { path } => KeyError::Io(IoError::new(
+            "read",
+            path,
+            std::io::Error::new(std::io::ErrorKind::InvalidInput, "not a file"),
+        )),
     }
-    b.create(dir)
-        .map_err(|e| IoError::new("create dir", dir, e))?;
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::PermissionsExt;
-        std::fs::set_permissions(dir, std::fs::Permissions::from_mode(0o700))
-            .map_err(|e| IoError::new("chmod", dir, e))?;
-    }
-    Ok(())
 }
 
-/// Writes a secret atomically: a fresh 0600 temp file beside `path`, fsync, rename (which
-/// replaces), fsync the folder.
-fn write_private_atomic(path: &Path, bytes: &[u8]) -> Result<(), IoError> {
-    use std::io::Write;
-    let dir = path.parent().unwrap_or(Path::new("."));
-    let nonce: u64 = rand::random();
-    let tmp = dir.join(format!(".secret.tmp-{}-{nonce:016x}", std::process::id()));
-    let mut opts = std::fs::OpenOptions::new();
-    opts.write(true).create_new(true);
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::OpenOptionsExt;
-        opts.mode(0o600);
-    }
-    let mut f = opts
-        .open(&tmp)
-        .map_err(|e| IoError::new("create", &tmp, e))?;
-    let written = f
-        .write_all(bytes)
-        .and_then(|_| f.write_all(b"\n"))
-        .and_then(|_| f.sync_all());
-    drop(f);
-    if let Err(e) = written.and_then(|_| std::fs::rename(&tmp, path)) {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(IoError::new("write", path, e));
-    }
-    crate::fsutil::sync_dir(dir)
+fn private_dir(dir: &Path) -> Result<(), KeyError> {
+    secret::private_dir(dir).map_err(secret_error)
+}
+
+/// Writes a secret key file (hex and a newline) atomically, 0600 ([`secret::write_private`]).
+fn write_private_atomic(path: &Path, bytes: &[u8]) -> Result<(), KeyError> {
+    let mut line = bytes.to_vec();
+    line.push(b'\n');
+    secret::write_private(path, &line).map_err(secret_error)
 }
 
 /// Refuses a secret key file (or its folder) that others can read or write.
 fn check_private(path: &Path) -> Result<(), KeyError> {
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::PermissionsExt;
-        let parent = path.parent().filter(|p| !p.as_os_str().is_empty());
-        for (p, want) in [(Some(path), 0o600), (parent, 0o700)] {
-            let Some(p) = p else { continue };
-            let mode = std::fs::metadata(p)
-                .map_err(|e| IoError::new("stat", p, e))?
-                .permissions()
-                .mode()
-                & 0o777;
-            if mode & 0o077 != 0 {
-                return Err(KeyError::OpenPermissions {
-                    path: p.to_path_buf(),
-                    mode,
-                    want,
-                });
-            }
-        }
-    }
-    #[cfg(not(unix))]
-    let _ = path;
-    Ok(())
+    secret::check_private(path).map_err(secret_error)
 }
 
 fn new_key() -> SigningKey {

@@ -130,6 +130,9 @@ pub enum CertError {
     /// A key others may read, or another TLS file problem.
     #[error(transparent)]
     Key(#[from] crate::config::ZenohConfigError),
+    /// A private key or its folder could not be written.
+    #[error(transparent)]
+    Secret(#[from] crate::secret::SecretError),
     /// An identity that cannot name a certificate (and a folder).
     #[error("identity {0:?}: use [a-z0-9_-]+")]
     BadName(String),
@@ -267,25 +270,11 @@ pub fn valid_name(name: &str) -> bool {
 
 /// Creates `dir` (and parents) as a folder only its owner may enter: 0700.
 fn private_dir(dir: &Path) -> Result<(), CertError> {
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::{DirBuilderExt, PermissionsExt};
-        if !dir.is_dir() {
-            std::fs::DirBuilder::new()
-                .recursive(true)
-                .mode(0o700)
-                .create(dir)
-                .map_err(io(dir))?;
-        }
-        // An existing folder (made by hand, or by an umask) is closed too.
-        std::fs::set_permissions(dir, std::fs::Permissions::from_mode(0o700)).map_err(io(dir))?;
-    }
-    #[cfg(not(unix))]
-    std::fs::create_dir_all(dir).map_err(io(dir))?;
-    Ok(())
+    Ok(crate::secret::private_dir(dir)?)
 }
 
-/// Writes `bytes` to `path` via a temporary file and a rename, with `mode` (unix).
+/// Writes a public file (a certificate, the generations table) via a temporary file and a
+/// rename, with `mode` (unix); secrets go through [`crate::secret::write_private`].
 fn write_file(path: &Path, bytes: &[u8], mode: u32) -> Result<(), CertError> {
     use std::io::Write;
     let tmp = path.with_extension(format!("tmp-{}", std::process::id()));
@@ -350,7 +339,7 @@ fn ca(dir: &Path, validity: Validity) -> Result<(String, KeyPair, bool), CertErr
     ];
     (p.not_before, p.not_after) = window(validity.ca_days);
     let cert = p.self_signed(&key).map_err(crypto(&cert_path))?;
-    write_file(&key_path, key.serialize_pem().as_bytes(), 0o600)?;
+    crate::secret::write_private(&key_path, key.serialize_pem().as_bytes())?;
     write_file(&cert_path, cert.pem().as_bytes(), 0o644)?;
     Ok((cert.pem(), key, true))
 }
@@ -465,7 +454,7 @@ pub fn init_renewing(
         p.use_authority_key_identifier_extension = true;
         (p.not_before, p.not_after) = window(validity.cert_days);
         let cert = p.signed_by(&key, &issuer).map_err(crypto(&cert_path))?;
-        write_file(&key_path, key.serialize_pem().as_bytes(), 0o600)?;
+        crate::secret::write_private(&key_path, key.serialize_pem().as_bytes())?;
         write_file(&cert_path, cert.pem().as_bytes(), 0o644)?;
         issued.push(Issued {
             name: r.name.clone(),

@@ -418,44 +418,20 @@ pub fn check_tls(cfg: &zenoh::Config) -> Result<(), ZenohConfigError> {
 /// Checks that `path` is a private key file only its owner can read, in a folder open to
 /// no one else (what `skylane certs init` writes: 0600 in 0700).
 pub fn check_private_key(path: &Path) -> Result<(), ZenohConfigError> {
-    let tls_err = |e: std::io::Error| ZenohConfigError::TlsFile {
+    use crate::secret::SecretError;
+    let tls_file = |message: String| ZenohConfigError::TlsFile {
         field: "private key".into(),
         path: path.to_path_buf(),
-        message: e.to_string(),
+        message,
     };
-    let meta = std::fs::metadata(path).map_err(tls_err)?;
-    if !meta.is_file() {
-        return Err(ZenohConfigError::TlsFile {
-            field: "private key".into(),
-            path: path.to_path_buf(),
-            message: "not a file".into(),
-        });
-    }
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::PermissionsExt;
-        let mode = meta.permissions().mode() & 0o777;
-        if mode & 0o077 != 0 {
-            return Err(ZenohConfigError::KeyPermissions {
-                path: path.to_path_buf(),
-                mode,
-            });
+    crate::secret::check_private(path).map_err(|e| match e {
+        SecretError::Io { source, .. } => tls_file(source.to_string()),
+        SecretError::NotAFile { .. } => tls_file("not a file".into()),
+        SecretError::OpenFile { path, mode } => ZenohConfigError::KeyPermissions { path, mode },
+        SecretError::OpenFolder { path, mode } => {
+            ZenohConfigError::FolderPermissions { path, mode }
         }
-        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            let dmode = std::fs::metadata(dir)
-                .map_err(tls_err)?
-                .permissions()
-                .mode()
-                & 0o777;
-            if dmode & 0o077 != 0 {
-                return Err(ZenohConfigError::FolderPermissions {
-                    path: dir.to_path_buf(),
-                    mode: dmode,
-                });
-            }
-        }
-    }
-    Ok(())
+    })
 }
 
 /// Waits until `session` has at least `n` Zenoh peers or routers connected, or `timeout`

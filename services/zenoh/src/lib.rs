@@ -28,6 +28,7 @@ pub mod config;
 pub mod defaults;
 pub mod receipt;
 pub mod router;
+pub mod secret;
 
 pub use config::{
     check_private_key, wait_for_peers, Mode, TlsIdentity, ZenohArgs, ZenohConfigError,
