@@ -3,6 +3,7 @@
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
+use skylane_bench::model::parse_pair;
 use skylane_core::wire::HeadKind;
 use skylane_models::backbone::BackboneConfig;
 use skylane_models::calibrate::{quantize, CalibrationMethod, QuantizeRequest};
@@ -84,12 +85,12 @@ pub enum MethodArg {
 
 /// Runs a backbone subcommand.
 pub fn run_backbone(cmd: BackboneCmd) -> Result<()> {
+    let store = Store::from_env();
     match cmd {
         BackboneCmd::Import {
             file,
             trust_unknown,
         } => {
-            let store = Store::from_env();
             let b = store
                 .import_backbone(&file, trust_unknown)
                 .with_context(|| format!("importing {}", file.display()))?;
@@ -109,7 +110,6 @@ pub fn run_backbone(cmd: BackboneCmd) -> Result<()> {
             input,
             threads,
         } => {
-            let store = Store::from_env();
             let parent_b = store
                 .resolve_backbone(&parent)
                 .with_context(|| format!("the fp32 backbone `{parent}`"))?;
@@ -170,7 +170,6 @@ pub fn run_backbone(cmd: BackboneCmd) -> Result<()> {
         }
         BackboneCmd::Restore { manifest } => {
             let m = skylane_models::int8::read_manifest_file(&manifest)?;
-            let store = Store::from_env();
             let (stored, selected) =
                 skylane_models::int8::restore(&store, &m).with_context(|| {
                     format!("restoring the INT8 backbone of {}", manifest.display())
@@ -187,7 +186,6 @@ pub fn run_backbone(cmd: BackboneCmd) -> Result<()> {
             Ok(())
         }
         BackboneCmd::List => {
-            let store = Store::from_env();
             let default = store.default_backbone().ok().map(|b| b.sha256);
             let int8 = store.int8_backbone().ok().map(|b| b.sha256);
             let all = store.list_backbones()?;
@@ -217,8 +215,6 @@ pub fn run_backbone(cmd: BackboneCmd) -> Result<()> {
         }
     }
 }
-
-use skylane_bench::model::parse_pair;
 
 fn parse_head(s: &str) -> Result<HeadKind, String> {
     match s {
