@@ -14,7 +14,7 @@ use crate::heads::{from_tensors, HeadNet, HeadSpec};
 use crate::store::write_atomic;
 use crate::weights::{f32_bytes, f32_tensor, sha256_hex};
 use candle_core::{Device, Tensor};
-use safetensors::tensor::{Dtype, TensorView};
+use safetensors::tensor::Dtype;
 use safetensors::SafeTensors;
 use skylane_core::wire::{check_version, ModelManifest, MODEL_MANIFEST_VERSION};
 use std::collections::HashMap;
@@ -52,23 +52,11 @@ pub fn spec_of(m: &ModelManifest) -> HeadSpec {
 pub fn tensors_to_safetensors(
     ts: &[(String, Vec<usize>, Vec<f32>)],
 ) -> Result<Vec<u8>, ModelError> {
-    let bytes: Vec<Vec<u8>> = ts.iter().map(|(_, _, d)| f32_bytes(d)).collect();
-    let views = ts
+    let raw: Vec<crate::tensorfile::RawTensor> = ts
         .iter()
-        .zip(&bytes)
-        .map(|((n, s, _), b)| {
-            TensorView::new(Dtype::F32, s.clone(), b)
-                .map(|v| (n.clone(), v))
-                .map_err(|e| ModelError::Invalid {
-                    what: "tensor",
-                    message: format!("{n}: {e}"),
-                })
-        })
-        .collect::<Result<Vec<_>, _>>()?;
-    safetensors::serialize(views, None).map_err(|e| ModelError::Invalid {
-        what: "safetensors",
-        message: e.to_string(),
-    })
+        .map(|(n, s, d)| (n.clone(), Dtype::F32, s.clone(), f32_bytes(d)))
+        .collect();
+    crate::tensorfile::to_safetensors(&raw)
 }
 
 /// Writes an artifact: the head's tensors (every tensor of the manifest's spec, by name)

@@ -48,12 +48,11 @@ use crate::weights::{
     conv_macs, f32_bytes, f32_tensor, torchvision_names, BackboneWeights, ConvLayer, KERNEL,
     METADATA_KEY, VGG16_BLOCKS, VGG16_CONVS,
 };
-use safetensors::tensor::{Dtype, TensorView};
+use safetensors::tensor::Dtype;
 use safetensors::SafeTensors;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use skylane_core::wire::Normalisation;
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 /// The `format` an INT8 backbone's metadata declares.
@@ -452,26 +451,7 @@ impl Int8Weights {
             f32_bytes(&scales),
         ));
         bytes.push((ACT_ZERO_POINT.into(), Dtype::I32, vec![scales.len()], zps));
-        let views = bytes
-            .iter()
-            .map(|(n, d, s, b)| {
-                TensorView::new(*d, s.clone(), b)
-                    .map(|v| (n.clone(), v))
-                    .map_err(|e| ModelError::Invalid {
-                        what: "tensor",
-                        message: format!("{n}: {e}"),
-                    })
-            })
-            .collect::<Result<Vec<_>, _>>()?;
-        let meta = serde_json::to_string(&self.meta).map_err(|e| ModelError::Invalid {
-            what: "metadata",
-            message: e.to_string(),
-        })?;
-        let md = HashMap::from([(METADATA_KEY.to_string(), meta)]);
-        safetensors::serialize(views, Some(md)).map_err(|e| ModelError::Invalid {
-            what: "safetensors",
-            message: e.to_string(),
-        })
+        crate::tensorfile::to_safetensors_with(&bytes, METADATA_KEY, &self.meta)
     }
 
     /// Reads an INT8 backbone's safetensors (`path` names the file in errors) and

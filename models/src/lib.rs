@@ -37,6 +37,7 @@ pub mod onnx;
 pub mod pipeline;
 mod proto;
 pub mod store;
+pub mod tensorfile;
 pub mod train;
 pub mod verify;
 pub mod weights;

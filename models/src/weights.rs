@@ -17,7 +17,7 @@
 
 use crate::error::ModelError;
 use crate::onnx::read_initializers;
-use safetensors::tensor::{Dtype, TensorView};
+use safetensors::tensor::Dtype;
 use safetensors::SafeTensors;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
@@ -328,7 +328,7 @@ impl BackboneWeights {
     /// Serialises to safetensors (torchvision names, skylane metadata). The bytes are
     /// deterministic, so their sha256 identifies the weights.
     pub fn to_safetensors(&self) -> Result<Vec<u8>, ModelError> {
-        let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = self
+        let raw: Vec<crate::tensorfile::RawTensor> = self
             .convs
             .iter()
             .enumerate()
@@ -337,33 +337,15 @@ impl BackboneWeights {
                 [
                     (
                         wn,
+                        Dtype::F32,
                         vec![c.out_ch, c.in_ch, KERNEL, KERNEL],
                         f32_bytes(&c.weight),
                     ),
-                    (bn, vec![c.out_ch], f32_bytes(&c.bias)),
+                    (bn, Dtype::F32, vec![c.out_ch], f32_bytes(&c.bias)),
                 ]
             })
             .collect();
-        let views = bytes
-            .iter()
-            .map(|(n, s, b)| {
-                TensorView::new(Dtype::F32, s.clone(), b)
-                    .map(|v| (n.clone(), v))
-                    .map_err(|e| ModelError::Invalid {
-                        what: "tensor",
-                        message: format!("{n}: {e}"),
-                    })
-            })
-            .collect::<Result<Vec<_>, _>>()?;
-        let meta = serde_json::to_string(&self.meta).map_err(|e| ModelError::Invalid {
-            what: "metadata",
-            message: e.to_string(),
-        })?;
-        let md = HashMap::from([(METADATA_KEY.to_string(), meta)]);
-        safetensors::serialize(views, Some(md)).map_err(|e| ModelError::Invalid {
-            what: "safetensors",
-            message: e.to_string(),
-        })
+        crate::tensorfile::to_safetensors_with(&raw, METADATA_KEY, &self.meta)
     }
 }
 
@@ -461,6 +443,7 @@ pub(crate) mod tests {
     use super::*;
     use crate::onnx::GraphBuilder;
     use rand::{Rng, SeedableRng};
+    use safetensors::tensor::TensorView;
 
     /// A VGG-shaped network with small channel widths and random weights.
     pub(crate) fn tiny_weights(widths: [usize; 5], seed: u64) -> BackboneWeights {
