@@ -5,7 +5,7 @@
 //! another route is refused by name.
 
 use skylane_core::{mctd, mwmd, Route};
-use skylane_e2e::skylane;
+use skylane_e2e::{arg, skylane, skylane_ok};
 use std::path::Path;
 
 /// Two legs (20 m north, 15 m east) in the blocks world.
@@ -22,21 +22,6 @@ world = { kind = "blocks", seed = 1 }
 waypoints = [[-18.49, -52.72], [-18.49, -37.72]]
 "#;
 
-fn run_ok(args: &[&str]) -> String {
-    let out = skylane().args(args).output().expect("run skylane");
-    assert!(
-        out.status.success(),
-        "skylane {}: {}",
-        args.join(" "),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().expect("utf-8 temp path")
-}
-
 #[test]
 fn eval_report_matches_its_flight_logs_and_refuses_another_routes_model() {
     let dir = tempfile::tempdir().expect("tmp");
@@ -47,10 +32,10 @@ fn eval_report_matches_its_flight_logs_and_refuses_another_routes_model() {
     let ds = dir.path().join("a.mcap");
     let model = dir.path().join("model-a");
     let out = dir.path().join("eval");
-    run_ok(&[
+    skylane_ok(&[
         "collect",
         "--route",
-        s(&route_a),
+        arg(&route_a),
         "--aux-paths",
         "3",
         "--width",
@@ -58,12 +43,12 @@ fn eval_report_matches_its_flight_logs_and_refuses_another_routes_model() {
         "--height",
         "72",
         "--out",
-        s(&ds),
+        arg(&ds),
     ]);
-    run_ok(&[
+    skylane_ok(&[
         "train",
         "--dataset",
-        s(&ds),
+        arg(&ds),
         "--head",
         "fcnn",
         "--input",
@@ -71,17 +56,17 @@ fn eval_report_matches_its_flight_logs_and_refuses_another_routes_model() {
         "--epochs",
         "5",
         "--out",
-        s(&model),
+        arg(&model),
     ]);
-    run_ok(&[
+    skylane_ok(&[
         "eval",
         "--route",
-        s(&route_a),
+        arg(&route_a),
         "--model",
-        s(&model),
+        arg(&model),
         "--random-start",
         "--out",
-        s(&out),
+        arg(&out),
     ]);
 
     let report: serde_json::Value =
@@ -135,11 +120,11 @@ fn eval_report_matches_its_flight_logs_and_refuses_another_routes_model() {
         .args([
             "eval",
             "--route",
-            s(&route_b),
+            arg(&route_b),
             "--model",
-            s(&model),
+            arg(&model),
             "--out",
-            s(&dir.path().join("eval-b")),
+            arg(&dir.path().join("eval-b")),
         ])
         .output()
         .expect("run skylane");
@@ -168,7 +153,7 @@ fn reproduce_reuses_only_evaluations_of_this_code() {
     let args = [
         "reproduce",
         "--routes",
-        s(&route),
+        arg(&route),
         "--fresh",
         "none",
         "--heads",
@@ -184,9 +169,9 @@ fn reproduce_reuses_only_evaluations_of_this_code() {
         "--runs",
         "1",
         "--work",
-        s(&work),
+        arg(&work),
         "--results",
-        s(&page),
+        arg(&page),
     ];
     let first = skylane().args(args).output().expect("run skylane");
     let err = String::from_utf8_lossy(&first.stderr);
@@ -204,21 +189,21 @@ fn reproduce_reuses_only_evaluations_of_this_code() {
 
     assert!(!text.contains("Not flown yet"), "{text}");
 
-    let again = run_ok(&args);
+    let again = skylane_ok(&args);
     assert!(again.contains("flew 0 evaluation(s)"), "{again}");
     // The records sit beside the page; the page alone, from them: the same page.
     let records = dir.path().join("docs/results-records");
     assert!(records.join("runs").is_dir(), "records beside the page");
     let alone = dir.path().join("alone/results.md");
-    run_ok(&[
+    skylane_ok(&[
         "reproduce",
         "--page-only",
         "--work",
-        s(&work),
+        arg(&work),
         "--results",
-        s(&alone),
+        arg(&alone),
         "--records",
-        s(&records),
+        arg(&records),
     ]);
     assert_eq!(
         std::fs::read_to_string(&alone).expect("page"),
@@ -241,7 +226,7 @@ fn reproduce_reuses_only_evaluations_of_this_code() {
         serde_json::from_slice(&std::fs::read(&report).expect("report")).expect("json");
     r["code"]["flight_code_sha256"] = serde_json::json!("0".repeat(64));
     std::fs::write(&report, serde_json::to_vec(&r).expect("json")).expect("write");
-    let third = run_ok(&args);
+    let third = skylane_ok(&args);
     assert!(third.contains("flew 1 evaluation(s)"), "{third}");
     let r: serde_json::Value =
         serde_json::from_slice(&std::fs::read(&report).expect("report")).expect("json");
@@ -250,7 +235,7 @@ fn reproduce_reuses_only_evaluations_of_this_code() {
     // A new machine: no work folder, the records only. Nothing is done again, and the page
     // still shows both evaluations with their flights.
     std::fs::remove_dir_all(&work).expect("remove the work folder");
-    let fourth = run_ok(&args);
+    let fourth = skylane_ok(&args);
     assert!(
         fourth.contains("collected 0 dataset(s), trained 0 model(s), flew 0 evaluation(s)"),
         "{fourth}"

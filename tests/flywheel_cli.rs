@@ -6,7 +6,7 @@
 //! the flight logs it names.
 
 use skylane_core::{mctd, Route};
-use skylane_e2e::skylane;
+use skylane_e2e::{arg, skylane, skylane_ok};
 use std::path::{Path, PathBuf};
 
 /// One corner (15 m north, 10 m east) in the blocks world.
@@ -15,21 +15,6 @@ name = "flywheel-e2e"
 world = { kind = "blocks", seed = 1 }
 waypoints = [[-18.49, -52.72], [-18.49, -37.72], [-8.49, -37.72]]
 "#;
-
-fn run_ok(args: &[&str]) -> String {
-    let out = skylane().args(args).output().expect("run skylane");
-    assert!(
-        out.status.success(),
-        "skylane {}: {}",
-        args.join(" "),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().expect("utf-8 temp path")
-}
 
 fn json(p: &Path) -> serde_json::Value {
     serde_json::from_slice(&std::fs::read(p).unwrap_or_else(|e| panic!("{}: {e}", p.display())))
@@ -44,10 +29,10 @@ fn flights_become_a_dataset_a_warm_retraining_and_a_flywheel_iteration() {
     let route = Route::load(&route_file).expect("route");
     let env = dir.path().join("env.mcap");
     let m0 = dir.path().join("m0");
-    run_ok(&[
+    skylane_ok(&[
         "collect",
         "--route",
-        s(&route_file),
+        arg(&route_file),
         "--aux-paths",
         "2",
         "--width",
@@ -55,12 +40,12 @@ fn flights_become_a_dataset_a_warm_retraining_and_a_flywheel_iteration() {
         "--height",
         "72",
         "--out",
-        s(&env),
+        arg(&env),
     ]);
-    run_ok(&[
+    skylane_ok(&[
         "train",
         "--dataset",
-        s(&env),
+        arg(&env),
         "--head",
         "fcnn",
         "--input",
@@ -68,7 +53,7 @@ fn flights_become_a_dataset_a_warm_retraining_and_a_flywheel_iteration() {
         "--epochs",
         "5",
         "--out",
-        s(&m0),
+        arg(&m0),
     ]);
     assert!(
         !m0.join("training.json").exists(),
@@ -77,19 +62,19 @@ fn flights_become_a_dataset_a_warm_retraining_and_a_flywheel_iteration() {
 
     // The model's own flights from two random starts.
     let ev0 = dir.path().join("eval0");
-    run_ok(&[
+    skylane_ok(&[
         "eval",
         "--route",
-        s(&route_file),
+        arg(&route_file),
         "--model",
-        s(&m0),
+        arg(&m0),
         "--runs",
         "2",
         "--random-start",
         "--seed",
         "7",
         "--out",
-        s(&ev0),
+        arg(&ev0),
     ]);
     let logs: Vec<PathBuf> = (0..2)
         .map(|i| ev0.join(format!("model-run{i}.mcap")))
@@ -102,16 +87,16 @@ fn flights_become_a_dataset_a_warm_retraining_and_a_flywheel_iteration() {
 
     // Their kept frames, labelled.
     let flights_ds = dir.path().join("flights.mcap");
-    let out = run_ok(&[
+    let out = skylane_ok(&[
         "dataset",
         "from-flights",
         "--route",
-        s(&route_file),
+        arg(&route_file),
         "--flights",
-        s(&logs[0]),
-        s(&logs[1]),
+        arg(&logs[0]),
+        arg(&logs[1]),
         "--out",
-        s(&flights_ds),
+        arg(&flights_ds),
     ]);
     assert!(out.contains(&format!("{kept} frames")), "{out}");
     let reader = skylane_dataset::DatasetReader::open(&flights_ds).expect("dataset");
@@ -133,14 +118,14 @@ fn flights_become_a_dataset_a_warm_retraining_and_a_flywheel_iteration() {
 
     // Retrained on the envelope and the flights, warm-started from m0.
     let m1 = dir.path().join("m1");
-    let out = run_ok(&[
+    let out = skylane_ok(&[
         "train",
         "--dataset",
-        s(&env),
+        arg(&env),
         "--dataset",
-        s(&flights_ds),
+        arg(&flights_ds),
         "--init",
-        s(&m0),
+        arg(&m0),
         "--head",
         "fcnn",
         "--input",
@@ -148,7 +133,7 @@ fn flights_become_a_dataset_a_warm_retraining_and_a_flywheel_iteration() {
         "--epochs",
         "3",
         "--out",
-        s(&m1),
+        arg(&m1),
     ]);
     assert!(out.contains("warm-started from model"), "{out}");
     let rec = json(&m1.join("training.json"));
@@ -166,16 +151,16 @@ fn flights_become_a_dataset_a_warm_retraining_and_a_flywheel_iteration() {
         serde_json::from_value(rec).expect("record");
     assert_eq!(man.dataset_sha256, record.digest().expect("digest"));
     let ev1 = dir.path().join("eval1");
-    run_ok(&[
+    skylane_ok(&[
         "eval",
         "--route",
-        s(&route_file),
+        arg(&route_file),
         "--model",
-        s(&m1),
+        arg(&m1),
         "--runs",
         "1",
         "--out",
-        s(&ev1),
+        arg(&ev1),
     ]);
     assert!(
         json(&ev1.join("report.json"))["per_run"][0]["steps"]
@@ -186,14 +171,14 @@ fn flights_become_a_dataset_a_warm_retraining_and_a_flywheel_iteration() {
 
     // One flywheel iteration: its figures are those of the flight logs it names.
     let fw = dir.path().join("fw");
-    let out = run_ok(&[
+    let out = skylane_ok(&[
         "flywheel",
         "--route",
-        s(&route_file),
+        arg(&route_file),
         "--model",
-        s(&m0),
+        arg(&m0),
         "--envelope",
-        s(&env),
+        arg(&env),
         "--iterations",
         "1",
         "--train-flights",
@@ -205,7 +190,7 @@ fn flights_become_a_dataset_a_warm_retraining_and_a_flywheel_iteration() {
         "--image-every",
         "2",
         "--out",
-        s(&fw),
+        arg(&fw),
     ]);
     assert!(out.contains("iteration 1:"), "{out}");
     let fwr = json(&fw.join("flywheel.json"));

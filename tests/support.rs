@@ -36,6 +36,24 @@ pub fn skylane() -> Command {
     c
 }
 
+/// Runs `skylane ARGS` ([`skylane`]) and returns its standard output; a failure panics with
+/// its standard error.
+pub fn skylane_ok(args: &[&str]) -> String {
+    let out = skylane().args(args).output().expect("run skylane");
+    assert!(
+        out.status.success(),
+        "skylane {}: {}",
+        args.join(" "),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// A temporary path as a command-line argument.
+pub fn arg(p: &std::path::Path) -> &str {
+    p.to_str().expect("utf-8 temp path")
+}
+
 /// Lines of a file that contain `what`.
 pub fn lines_with(path: &Path, what: &str) -> Vec<String> {
     std::fs::read_to_string(path)
