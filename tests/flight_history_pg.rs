@@ -374,3 +374,20 @@ fn postgres_lost_mid_run_the_ended_flights_wait_and_are_written_when_it_returns(
     assert!(h["up"] == true && h["waiting"] == 0, "{h:#}");
     tel.terminate();
 }
+
+/// A checkpoint is a few multi-row statements for every flight in progress, not a round
+/// trip per flight: on PostgreSQL, checkpoints of more flights than one statement carries
+/// (one flight named twice in a write) come back whole, as on SQLite (the same check runs
+/// in the telemetry unit tests).
+#[test]
+fn postgres_checkpoints_of_many_flights_in_one_write_come_back() {
+    let pg = Cluster::start();
+    let spec = skylane_telemetry::store::DbSpec::parse(&pg.url());
+    let n = skylane_telemetry::defaults::CHECKPOINT_ROWS_PER_STATEMENT * 2 + 7;
+    let t = Instant::now();
+    skylane_telemetry::store::checkpoint_batch_round_trip(&spec, n).expect("round trip");
+    eprintln!(
+        "{n} flights checkpointed twice and read back on PostgreSQL in {:.2} s",
+        t.elapsed().as_secs_f64()
+    );
+}

@@ -34,6 +34,11 @@ pub const STALE_FLIGHT: Duration = Duration::from_secs(900);
 pub const WRITE_QUEUE: usize = 100_000;
 /// Ended flights written in one transaction (more per commit: fewer fsyncs).
 pub const WRITE_BATCH: usize = 2_000;
+/// Rows per multi-row statement of a checkpoint (the flights in progress are written in
+/// one `INSERT ... VALUES (...), (...)` per this many, not one statement each): five
+/// parameters a row, so 5,000 parameters a statement, well under SQLite's 32,766 and
+/// PostgreSQL's 65,535 bind parameters.
+pub const CHECKPOINT_ROWS_PER_STATEMENT: usize = 1_000;
 /// Wait between two tries of a database that failed (reconnect, rewrite the batch).
 pub const DB_RETRY: Duration = Duration::from_secs(2);
 /// How long an SQLite statement waits for a lock another process holds before it fails.

@@ -282,6 +282,17 @@ fn i64_of(v: u64) -> i64 {
     i64::try_from(v).unwrap_or(i64::MAX)
 }
 
+/// `($1, $2, ...), ($n+1, ...)`: `rows` tuples of `cols` numbered parameters.
+fn values_list(rows: usize, cols: usize) -> String {
+    (0..rows)
+        .map(|r| {
+            let ps: Vec<String> = (1..=cols).map(|c| format!("${}", r * cols + c)).collect();
+            format!("({})", ps.join(", "))
+        })
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
 /// The flight history: the logic over one [`Sql`] connection.
 pub struct Store {
     sql: Box<dyn Sql>,
@@ -435,10 +446,7 @@ impl Store {
             for f in ended {
                 me.put_flight(shard, f)?;
             }
-            for c in checkpoints {
-                me.put_checkpoint(shard, c)?;
-            }
-            Ok(())
+            me.put_checkpoints(shard, checkpoints)
         })
     }
 
@@ -518,39 +526,76 @@ impl Store {
         Ok(())
     }
 
-    fn put_checkpoint(&mut self, shard: &str, c: &Checkpoint) -> Result<(), StoreError> {
-        let report = serde_json::to_string(&c.report).map_err(|e| self.err(e))?;
-        let key = [
-            Val::T(Some(c.report.drone_id.clone())),
-            Val::T(Some(c.report.flight_id.clone())),
-        ];
-        self.sql
-            .exec(
-                "INSERT INTO in_progress (drone_id, flight_id, shard, saved_unix_ms, report) VALUES ($1, $2, $3, $4, $5) \
+    /// The checkpoints of the flights in progress: a few multi-row statements for all of
+    /// them (one `INSERT ... VALUES (...), (...) ON CONFLICT ... DO UPDATE` per
+    /// [`crate::defaults::CHECKPOINT_ROWS_PER_STATEMENT`] rows into `in_progress`, the same
+    /// into `in_progress_paths`), not a round trip per flight. A flight named twice keeps
+    /// its last checkpoint (one statement may not update a row twice on PostgreSQL); SQLite
+    /// and PostgreSQL run the same statements.
+    fn put_checkpoints(&mut self, shard: &str, cps: &[Checkpoint]) -> Result<(), StoreError> {
+        use crate::defaults::CHECKPOINT_ROWS_PER_STATEMENT as PER;
+        use std::collections::HashMap;
+        if cps.is_empty() {
+            return Ok(());
+        }
+        let saved = i64_of(crate::service::unix_ms());
+        // The last checkpoint of each flight, and of each (flight, chunk), in first-seen order.
+        let mut rows: Vec<[Val; 5]> = Vec::new();
+        let mut row_at: HashMap<(&str, &str), usize> = HashMap::new();
+        let mut chunks: Vec<[Val; 5]> = Vec::new();
+        let mut chunk_at: HashMap<(&str, &str, usize), usize> = HashMap::new();
+        for c in cps {
+            let (d, f) = (c.report.drone_id.as_str(), c.report.flight_id.as_str());
+            let report = serde_json::to_string(&c.report).map_err(|e| self.err(e))?;
+            let row = [
+                Val::T(Some(d.to_string())),
+                Val::T(Some(f.to_string())),
+                Val::T(Some(shard.to_string())),
+                Val::I(Some(saved)),
+                Val::T(Some(report)),
+            ];
+            match row_at.get(&(d, f)) {
+                Some(&i) => rows[i] = row,
+                None => {
+                    row_at.insert((d, f), rows.len());
+                    rows.push(row);
+                }
+            }
+            if c.points.is_empty() {
+                continue;
+            }
+            let chunk = [
+                Val::T(Some(d.to_string())),
+                Val::T(Some(f.to_string())),
+                Val::I(Some(c.first as i64)),
+                Val::I(Some(c.points.len() as i64)),
+                Val::B(Some(encode_path(&c.points))),
+            ];
+            match chunk_at.get(&(d, f, c.first)) {
+                Some(&i) => chunks[i] = chunk,
+                None => {
+                    chunk_at.insert((d, f, c.first), chunks.len());
+                    chunks.push(chunk);
+                }
+            }
+        }
+        for part in rows.chunks(PER) {
+            let sql = format!(
+                "INSERT INTO in_progress (drone_id, flight_id, shard, saved_unix_ms, report) VALUES {} \
                  ON CONFLICT (drone_id, flight_id) DO UPDATE SET shard = excluded.shard, saved_unix_ms = excluded.saved_unix_ms, report = excluded.report",
-                &[
-                    key[0].clone(),
-                    key[1].clone(),
-                    Val::T(Some(shard.to_string())),
-                    Val::I(Some(i64_of(crate::service::unix_ms()))),
-                    Val::T(Some(report)),
-                ],
-            )
-            .map_err(|e| self.err(e))?;
-        if !c.points.is_empty() {
-            self.sql
-                .exec(
-                    "INSERT INTO in_progress_paths (drone_id, flight_id, first, points, path) VALUES ($1, $2, $3, $4, $5) \
-                     ON CONFLICT (drone_id, flight_id, first) DO UPDATE SET points = excluded.points, path = excluded.path",
-                    &[
-                        key[0].clone(),
-                        key[1].clone(),
-                        Val::I(Some(c.first as i64)),
-                        Val::I(Some(c.points.len() as i64)),
-                        Val::B(Some(encode_path(&c.points))),
-                    ],
-                )
-                .map_err(|e| self.err(e))?;
+                values_list(part.len(), 5)
+            );
+            let params: Vec<Val> = part.iter().flatten().cloned().collect();
+            self.sql.exec(&sql, &params).map_err(|e| self.err(e))?;
+        }
+        for part in chunks.chunks(PER) {
+            let sql = format!(
+                "INSERT INTO in_progress_paths (drone_id, flight_id, first, points, path) VALUES {} \
+                 ON CONFLICT (drone_id, flight_id, first) DO UPDATE SET points = excluded.points, path = excluded.path",
+                values_list(part.len(), 5)
+            );
+            let params: Vec<Val> = part.iter().flatten().cloned().collect();
+            self.sql.exec(&sql, &params).map_err(|e| self.err(e))?;
         }
         Ok(())
     }
@@ -866,6 +911,107 @@ impl Store {
     }
 }
 
+/// Writes checkpoints of `n` flights in progress of one drone in one [`Store::write`] (the
+/// first flight named twice, its second checkpoint a longer path), then a second chunk
+/// for each, and checks that [`Store::in_progress`] gives back every flight once with its
+/// whole path; removes what it wrote. A check both engines run (the SQLite unit test, the
+/// PostgreSQL e2e test); an error says what differed.
+pub fn checkpoint_batch_round_trip(spec: &DbSpec, n: usize) -> Result<(), String> {
+    use skylane_core::wire::FlightState;
+    let mut st = Store::open(spec, true).map_err(|e| e.to_string())?;
+    let shard = "checkpoint-batch-check";
+    let report = |i: usize| FlightReport {
+        drone_id: "batch-drone".into(),
+        flight_id: format!("f{i:06}"),
+        route: "r".into(),
+        route_known: false,
+        samples: 2,
+        next_seq: 2,
+        last_seq: Some(1),
+        missing: Vec::new(),
+        missing_count: 0,
+        duplicates: 0,
+        late: 0,
+        state: FlightState::Flying,
+        last_time_s: 0.5,
+        mwmd_m: None,
+        mctd_m: None,
+        xtd_m: None,
+        max_cross_track_m: None,
+        waypoints_passed: None,
+        outcome: None,
+        completion: None,
+        drone_outcome: None,
+        model_status: Default::default(),
+        models: Vec::new(),
+        alive: true,
+        path: Vec::new(),
+        ended_unix_ms: None,
+        started_unix_ms: Some(1_000),
+    };
+    let point = |i: usize, k: usize| [i as f64, k as f64, 0.5];
+    let mut first: Vec<Checkpoint> = (0..n)
+        .map(|i| Checkpoint {
+            report: report(i),
+            first: 0,
+            points: vec![point(i, 0)],
+        })
+        .collect();
+    // Flight 0 again in the same write: its last checkpoint wins.
+    first.push(Checkpoint {
+        report: FlightReport {
+            samples: 3,
+            ..report(0)
+        },
+        first: 0,
+        points: vec![point(0, 0), point(0, 1)],
+    });
+    st.write(shard, &[], &first).map_err(|e| e.to_string())?;
+    let second: Vec<Checkpoint> = (0..n)
+        .map(|i| {
+            let at = if i == 0 { 2 } else { 1 };
+            Checkpoint {
+                report: FlightReport {
+                    samples: at as u64 + 1,
+                    ..report(i)
+                },
+                first: at,
+                points: vec![point(i, at)],
+            }
+        })
+        .collect();
+    st.write(shard, &[], &second).map_err(|e| e.to_string())?;
+    let back = st.in_progress(shard).map_err(|e| e.to_string())?;
+    let cleanup = |st: &mut Store| {
+        st.sql.exec(
+            "DELETE FROM in_progress_paths WHERE drone_id = 'batch-drone'",
+            &[],
+        )?;
+        st.sql.exec(
+            "DELETE FROM in_progress WHERE shard = $1",
+            &[Val::T(Some(shard.into()))],
+        )
+    };
+    cleanup(&mut st)?;
+    if back.len() != n {
+        return Err(format!(
+            "{} flights in progress back, {n} written",
+            back.len()
+        ));
+    }
+    for (i, f) in back.iter().enumerate() {
+        let len = if i == 0 { 3 } else { 2 };
+        let want: Vec<[f64; 3]> = (0..len).map(|k| point(i, k)).collect();
+        if f.flight_id != format!("f{i:06}") || f.path != want || f.samples != len as u64 {
+            return Err(format!(
+                "flight {}: {} samples, path {:?}; expected f{i:06}, {len} samples, path {want:?}",
+                f.flight_id, f.samples, f.path
+            ));
+        }
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1074,6 +1220,17 @@ mod tests {
         assert_eq!((st.flights, st.paths, st.in_progress), (3, 2, 0));
         assert_eq!(st.oldest_path_unix_ms, Some(20_000));
         assert!(st.bytes > 0);
+    }
+
+    /// Checkpoints of more flights than one statement carries, one flight named twice:
+    /// every flight's last checkpoint comes back whole, the same on both engines
+    /// (`tests/flight_history_pg.rs` runs [`checkpoint_batch_round_trip`] on PostgreSQL).
+    #[test]
+    fn sqlite_checkpoints_of_many_flights_in_one_write_come_back() {
+        let tmp = tempfile::tempdir().expect("tmp");
+        let spec = DbSpec::Sqlite(tmp.path().join("f.sqlite"));
+        let n = crate::defaults::CHECKPOINT_ROWS_PER_STATEMENT * 2 + 7;
+        checkpoint_batch_round_trip(&spec, n).expect("round trip");
     }
 
     #[test]
