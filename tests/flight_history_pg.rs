@@ -2,8 +2,10 @@
 //! throwaway cluster of the test's own (initdb and pg_ctl in a temporary folder, run as the
 //! `postgres` user when the test runs as root, on a free loopback port; stopped and removed
 //! at the end). Two telemetry shards, each subscribed to half the drones, write to it; one
-//! `skylane fleet report` is the union of what each drone flew; a shard killed with SIGKILL
-//! and started again loses nothing ended. PostgreSQL stopped mid-run: the service stays up,
+//! `skylane fleet report` is the union of what each drone flew (read from the database, and
+//! through Zenoh with every shard asked: each shard's flights in progress too, and a shard
+//! that did not answer named); a shard killed with SIGKILL and started again loses nothing
+//! ended. PostgreSQL stopped mid-run: the service stays up,
 //! says the database is away (naming it), keeps the ended flights waiting in memory, and
 //! writes every one once PostgreSQL is back.
 
@@ -174,11 +176,20 @@ fn shard(routes: &Path, state: &Path, ep: &str, name: &str, drones: &str, db: &s
 }
 
 fn fly(routes: &Path, eps: &[&str], ids: &[&str], flight: &str, flights: u64) {
+    fly_with(routes, eps, ids, flight, flights, true)
+}
+
+/// `finish`: the last sample says the flight is over; without, the flights stay in
+/// progress (in the memory of the shard that takes the drone).
+fn fly_with(routes: &Path, eps: &[&str], ids: &[&str], flight: &str, flights: u64, finish: bool) {
     let mut c = Command::new(bin("skylane-telemetry"));
     c.args(["simulate", "--route", "t1", "--flight", flight, "--flights"])
         .arg(flights.to_string())
-        .args(["--end-seq", "10", "--finish", "--rate-hz", "200"])
-        .args(["--wait-subscriber-ms", "10000", "--routes-dir"])
+        .args(["--end-seq", "10", "--rate-hz", "200"]);
+    if finish {
+        c.arg("--finish");
+    }
+    c.args(["--wait-subscriber-ms", "10000", "--routes-dir"])
         .arg(routes);
     for ep in eps {
         c.args(["--connect", ep]);
@@ -223,6 +234,63 @@ fn reported(db: &str, tmp: &Path) -> Vec<(String, String, u64)> {
         .collect();
     v.sort();
     v
+}
+
+/// What one `skylane fleet report --connect E1 --connect E2 --json` says, every running
+/// shard asked: the ended flights (drone, flight, samples), the flights in progress
+/// (drone, flight) and the report's shard coverage.
+struct Live {
+    ended: Vec<(String, String, u64)>,
+    in_progress: Vec<(String, String)>,
+    shards: serde_json::Value,
+}
+
+fn live_report(eps: &[&str], tmp: &Path) -> Option<Live> {
+    let mut c = skylane();
+    c.args(["fleet", "report", "--json"]);
+    for ep in eps {
+        c.args(["--connect", ep]);
+    }
+    let out = c
+        .env("SKYLANE_FLEET_CONFIG", tmp.join("none.toml"))
+        .output()
+        .expect("report");
+    if !out.status.success() {
+        eprintln!("report: {}", String::from_utf8_lossy(&out.stderr));
+        return None;
+    }
+    let rep: serde_json::Value = serde_json::from_slice(&out.stdout).ok()?;
+    let (mut ended, mut in_progress) = (Vec::new(), Vec::new());
+    for f in rep["flights"].as_array()? {
+        let (d, id) = (
+            f["drone_id"].as_str().unwrap_or_default().to_string(),
+            f["flight_id"].as_str().unwrap_or_default().to_string(),
+        );
+        if f["ended_unix_ms"].is_u64() {
+            ended.push((d, id, f["samples"].as_u64().unwrap_or(0)));
+        } else {
+            in_progress.push((d, id));
+        }
+    }
+    ended.sort();
+    in_progress.sort();
+    Some(Live {
+        ended,
+        in_progress,
+        shards: rep["shards"].clone(),
+    })
+}
+
+/// [`live_report`] polled until `pred` holds or 30 s pass (the last one then).
+fn live_until(eps: &[&str], tmp: &Path, pred: impl Fn(&Live) -> bool) -> Live {
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        let r = live_report(eps, tmp);
+        if r.as_ref().is_some_and(&pred) || Instant::now() > deadline {
+            return r.expect("a report from the running shards");
+        }
+        std::thread::sleep(Duration::from_millis(300));
+    }
 }
 
 fn wait_for(db: &str, tmp: &Path, n: usize) -> Vec<(String, String, u64)> {
@@ -280,8 +348,45 @@ fn two_shards_write_one_postgres_and_the_report_is_the_union() {
         first, expect,
         "the union of what each drone flew, each flight once"
     );
-    // The west shard crashes and comes back: nothing ended is lost, nothing doubled.
+    // One report through Zenoh, both shards asked: the same ended flights, and each
+    // shard's own flights in progress (east-1's only east has, west-1's only west).
+    let eps = [e1.as_str(), e2.as_str()];
+    fly_with(&routes, &eps, &["east-1", "west-1"], "p", 1, false);
+    let both = |l: &Live| {
+        l.in_progress.iter().any(|(d, _)| d == "east-1")
+            && l.in_progress.iter().any(|(d, _)| d == "west-1")
+    };
+    let live = live_until(&eps, tmp.path(), both);
+    assert!(
+        both(&live),
+        "both shards' flights in progress: {:?}",
+        live.in_progress
+    );
+    assert_eq!(live.in_progress.len(), 2, "{:?}", live.in_progress);
+    assert_eq!(live.ended, expect, "the union, each flight once");
+    assert_eq!(
+        live.shards,
+        serde_json::json!({"answered": ["east", "west"], "not_answered": []})
+    );
+    // The west shard crashes: the report names it, every ended flight is still there
+    // (from the database), and east's flight in progress.
     west.kill();
+    let live = live_until(&eps, tmp.path(), |l| {
+        l.shards["not_answered"] == serde_json::json!(["west"])
+    });
+    assert_eq!(
+        live.shards,
+        serde_json::json!({"answered": ["east"], "not_answered": ["west"]})
+    );
+    assert_eq!(live.ended, expect, "nothing ended lost with west away");
+    assert_eq!(
+        live.in_progress
+            .iter()
+            .map(|(d, _)| d.as_str())
+            .collect::<Vec<_>>(),
+        ["east-1"]
+    );
+    // It comes back: nothing ended is lost, nothing doubled.
     west = shard(
         &routes,
         &tmp.path().join("west"),
@@ -297,6 +402,18 @@ fn two_shards_write_one_postgres_and_the_report_is_the_union() {
     for f in &first {
         assert!(second.contains(f), "{f:?} kept");
     }
+    // Through Zenoh again, both shards up: the same 26, each once, both flights in
+    // progress (west's resumed from its checkpoint).
+    let live = live_until(&eps, tmp.path(), |l| l.ended.len() >= 26 && both(l));
+    assert_eq!(
+        live.ended, second,
+        "the union through Zenoh equals the database"
+    );
+    assert!(both(&live), "{:?}", live.in_progress);
+    assert_eq!(
+        live.shards,
+        serde_json::json!({"answered": ["east", "west"], "not_answered": []})
+    );
     drop(west);
 }
 

@@ -86,11 +86,26 @@ pub(crate) fn report(fleet: Option<&Path>, zenoh: &ZenohArgs, a: ReportArgs) -> 
     } else {
         let client = client_settings(zenoh, &f)?;
         let ep = target(&client);
+        // Every shard fleet.toml names answers (or is named as not answering).
+        let shards: Vec<String> = f
+            .as_ref()
+            .map(|f| f.telemetry.shards.iter().map(|s| s.name.clone()).collect())
+            .unwrap_or_default();
         let got = runtime()?.block_on(async {
             let session = open_client(&client).await?;
             let r = if wait_for_peers(&session, 1, SERVICE_WAIT).await {
-                skylane_telemetry::service::query_report_with(&session, &query, SERVICE_WAIT)
-                    .await?
+                // Several endpoints (one per shard, no router between): give each a
+                // moment to connect too, so that every shard is asked.
+                if client.connect.len() > 1 {
+                    wait_for_peers(&session, client.connect.len(), SERVICE_WAIT).await;
+                }
+                skylane_telemetry::service::query_report_with(
+                    &session,
+                    &query,
+                    SERVICE_WAIT,
+                    &shards,
+                )
+                .await?
             } else {
                 None
             };

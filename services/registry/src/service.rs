@@ -575,9 +575,12 @@ pub async fn run(
     Ok(())
 }
 
-/// Asks the telemetry service for the flights a [`GateQuery`] names (the query travels as
-/// the get's JSON payload); `None` when it did not answer (or answered something this
-/// build does not read, or more rows than [`MAX_GATE_FLIGHTS`] without saying so).
+/// Asks every telemetry service (each shard of the fleet) for the flights a [`GateQuery`]
+/// names (the query travels as the get's JSON payload) and gives the union of their
+/// answers, each flight once ([`union_of_answers`]): the shards share the ended flights'
+/// database, but each holds the flights it has not written yet. `None` when none answered
+/// (or every answer was something this build does not read, or more rows than
+/// [`MAX_GATE_FLIGHTS`] without saying so).
 pub async fn query_flights(
     session: &zenoh::Session,
     query: &GateQuery,
@@ -587,9 +590,13 @@ pub async fn query_flights(
     let replies = session
         .get(keys::TELEMETRY_ROLLOUT)
         .payload(payload)
+        // Every shard's queryable, and every answer kept (all come on one key).
+        .target(zenoh::query::QueryTarget::All)
+        .consolidation(zenoh::query::ConsolidationMode::None)
         .timeout(timeout)
         .await
         .ok()?;
+    let mut answers = Vec::new();
     while let Ok(r) = replies.recv_async().await {
         let Ok(s) = r.into_result() else { continue };
         match serde_json::from_slice::<GateFlightsReply>(&s.payload().to_bytes()) {
@@ -597,7 +604,7 @@ pub async fn query_flights(
                 if f.format_version == GATE_QUERY_VERSION
                     && f.flights.len() <= MAX_GATE_FLIGHTS =>
             {
-                return Some(f)
+                answers.push(f)
             }
             Ok(f) => tracing::warn!(
                 format_version = f.format_version,
@@ -607,7 +614,52 @@ pub async fn query_flights(
             Err(e) => tracing::warn!("telemetry's gate answer does not parse: {e}"),
         }
     }
-    None
+    union_of_answers(answers)
+}
+
+/// The union of several telemetry shards' answers to one [`GateQuery`]: every flight once
+/// (a flight two shards report, one from its memory and one from the shared database,
+/// counts once: the copy with more samples, whose figures are the newest), oldest end
+/// first, at most [`MAX_GATE_FLIGHTS`] (truncated when any answer was, or the union is
+/// longer). `None` when there is no answer.
+pub fn union_of_answers(answers: Vec<GateFlightsReply>) -> Option<GateFlightsReply> {
+    use std::collections::btree_map::Entry;
+    let format_version = answers.first()?.format_version;
+    let generated_unix_s = answers
+        .iter()
+        .map(|r| r.generated_unix_s)
+        .max()
+        .unwrap_or(0);
+    let mut truncated = answers.iter().any(|r| r.truncated);
+    let mut by_key: BTreeMap<(String, String), skylane_core::rollout::GateFlight> = BTreeMap::new();
+    for f in answers.into_iter().flat_map(|r| r.flights) {
+        match by_key.entry((f.drone_id.clone(), f.flight_id.clone())) {
+            Entry::Vacant(v) => {
+                v.insert(f);
+            }
+            Entry::Occupied(mut o) => {
+                if f.samples > o.get().samples {
+                    o.insert(f);
+                }
+            }
+        }
+    }
+    let mut flights: Vec<_> = by_key.into_values().collect();
+    flights.sort_by(|a, b| {
+        (a.ended_unix_s, &a.drone_id, &a.flight_id).cmp(&(
+            b.ended_unix_s,
+            &b.drone_id,
+            &b.flight_id,
+        ))
+    });
+    truncated |= flights.len() > MAX_GATE_FLIGHTS;
+    flights.truncate(MAX_GATE_FLIGHTS);
+    Some(GateFlightsReply {
+        format_version,
+        generated_unix_s,
+        flights,
+        truncated,
+    })
 }
 
 /// What the rollout controller signs with and verifies against.
@@ -787,6 +839,50 @@ pub async fn request_rescan(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_union_of_shard_gate_answers_counts_each_flight_once_oldest_first() {
+        let f = |d: &str, id: &str, samples: u64, end: u64| skylane_core::rollout::GateFlight {
+            drone_id: d.into(),
+            flight_id: id.into(),
+            route: "r".into(),
+            version: 2,
+            sha256: "ab".into(),
+            outcome: "completed".into(),
+            drone_outcome: None,
+            mwmd_m: Some(0.1),
+            mctd_m: Some(0.2),
+            max_cross_track_m: Some(0.3),
+            samples,
+            ended_unix_s: end,
+        };
+        let reply = |flights| GateFlightsReply {
+            format_version: GATE_QUERY_VERSION,
+            generated_unix_s: 5,
+            flights,
+            truncated: false,
+        };
+        assert_eq!(union_of_answers(Vec::new()), None);
+        // East answers its drone's flight from memory (more samples than the database's
+        // copy west read), and both answer the shared database's flight.
+        let east = reply(vec![f("e1", "a", 12, 20), f("w1", "b", 10, 10)]);
+        let west = reply(vec![
+            f("e1", "a", 10, 20),
+            f("w1", "b", 10, 10),
+            f("w1", "c", 8, 30),
+        ]);
+        let u = union_of_answers(vec![east, west]).expect("union");
+        let got: Vec<(&str, &str, u64)> = u
+            .flights
+            .iter()
+            .map(|x| (x.drone_id.as_str(), x.flight_id.as_str(), x.samples))
+            .collect();
+        assert_eq!(got, [("w1", "b", 10), ("e1", "a", 12), ("w1", "c", 8)]);
+        assert!(!u.truncated);
+        let mut cut = reply(Vec::new());
+        cut.truncated = true;
+        assert!(union_of_answers(vec![cut]).expect("one").truncated);
+    }
     use crate::manifest::tests::signer;
     use crate::store::tests::write_model_dir;
     use ed25519_dalek::SigningKey;

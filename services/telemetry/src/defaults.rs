@@ -75,8 +75,11 @@ pub const FLIGHT_BURST_PER_DRONE: f64 = 20.0;
 pub const MAX_RATE_BUCKETS: usize = 2 * MAX_DRONES;
 /// Drones tracked (by telemetry or liveliness); samples of further drone ids are dropped.
 /// The router's access control admits only the fleet's drones; this bounds a router
-/// without it.
-pub const MAX_DRONES: usize = 4096;
+/// without it. 16,384: room for the 10,000-drone goal (4 Hz each) with margin. What a
+/// tracked drone costs is small beside its flight in progress (a map entry, a flight-rate
+/// bucket, and two sample-rate buckets' room in `MAX_RATE_BUCKETS`); the soak's RSS per
+/// drone in flight is in services/telemetry/BENCHMARK.md.
+pub const MAX_DRONES: usize = 16_384;
 /// Flights in progress per drone (a drone flies one at a time; a few overlap while one
 /// ends): samples of further concurrent flights are dropped (counted). Ended flights leave
 /// memory for the database, so this bounds memory, never history.

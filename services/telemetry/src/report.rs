@@ -13,7 +13,9 @@ use std::collections::BTreeMap;
 use std::fmt::Write as _;
 
 mod files;
+mod shards;
 pub use files::{plot_route, write_report, ReportError, WrittenReport};
+pub use shards::merge_shard_reports;
 use std::path::PathBuf;
 
 /// Format version of [`FleetReport`] (2: the strict judge's outcomes, the paper's MCTD,
@@ -406,6 +408,23 @@ pub struct FleetReport {
     /// What the database holds, when asked (`skylane fleet report --storage`).
     #[serde(default)]
     pub storage: Option<crate::store::StorageStats>,
+    /// Which telemetry shards the report covers (none: a service without a database, or a
+    /// report read from the database alone).
+    #[serde(default)]
+    pub shards: Option<ShardCoverage>,
+}
+
+/// Which telemetry shards a report covers: every shard shares the ended flights (one
+/// database), but the flights in progress are in the memory of the shard that takes the
+/// drone, so a shard that did not answer leaves its flights in progress out.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct ShardCoverage {
+    /// The shards whose reports are in this one (their flights in progress included).
+    pub answered: Vec<String>,
+    /// The shards known (fleet.toml's `[[telemetry.shard]]`, or a shard that saved its
+    /// counters in the database) that did not answer: their ended flights are counted (from
+    /// the database), their flights in progress and their counters are not.
+    pub not_answered: Vec<String>,
 }
 
 /// The flight history database, as the service sees it (in the report).
@@ -569,6 +588,7 @@ impl FleetReport {
             truncated: false,
             history: None,
             storage: None,
+            shards: None,
             flights,
         }
     }
@@ -673,6 +693,18 @@ impl FleetReport {
         }
         if let Some(h) = &self.history {
             s.push_str(&h.to_text());
+        }
+        if let Some(c) = &self.shards {
+            let _ = write!(s, "telemetry shards answered: {}", c.answered.join(", "));
+            if c.not_answered.is_empty() {
+                s.push('\n');
+            } else {
+                let _ = writeln!(
+                    s,
+                    "; NOT answered: {} (their ended flights are counted from the database, their flights in progress and counters are not)",
+                    c.not_answered.join(", ")
+                );
+            }
         }
         if !self.versions.is_empty() {
             let _ = writeln!(s, "model versions ({}):", self.versions.len());

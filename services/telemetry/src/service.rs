@@ -71,6 +71,7 @@ pub use aggregator::SampleError;
 pub use aggregator::ServiceState;
 pub use aggregator::MAX_ROLLOUT_STATE_BYTES;
 pub use aggregator::RECENT_ENDED;
+pub(crate) use answers::add_dropped;
 use answers::build_report;
 pub use answers::query_report;
 pub use answers::query_report_with;
@@ -239,6 +240,7 @@ async fn open(cfg: &TelemetryConfig) -> Result<Opened, TelemetryError> {
                 ..Default::default()
             }),
             spec,
+            shard: cfg.shard.clone(),
             reader: Mutex::new(None),
         })
     });

@@ -848,6 +848,22 @@ impl Store {
         Ok(out)
     }
 
+    /// The names of the shards that saved their counters here, sorted.
+    pub fn shard_names(&mut self) -> Result<Vec<String>, StoreError> {
+        let mut out = Vec::new();
+        self.sql
+            .query(
+                "SELECT shard FROM service_state ORDER BY shard",
+                &[],
+                &mut |r| {
+                    out.push(r.text(0)?.unwrap_or_default());
+                    Ok(())
+                },
+            )
+            .map_err(|e| self.err(e))?;
+        Ok(out)
+    }
+
     /// Saves shard `shard`'s counters and rollout states (JSON).
     pub fn set_service_state(&mut self, shard: &str, state: &str) -> Result<(), StoreError> {
         self.sql

@@ -82,6 +82,7 @@ pub(super) fn build_report(
     let mut truncated = false;
     let mut storage = None;
     let mut status = None;
+    let mut shards = None;
     if let Some(h) = hist {
         let limit = crate::defaults::MAX_REPORT_FLIGHTS.saturating_sub(parts.flights.len());
         match h.read(|st| st.flights(&q.filter, limit, crate::defaults::MAX_REPORT_PATHS)) {
@@ -110,11 +111,24 @@ pub(super) fn build_report(
         s.in_memory = parts.in_memory;
         s.waiting = parts.unwritten;
         status = Some(s);
+        // The other shards the database knows: their flights in progress are not here.
+        let others = match h.read(|st| st.shard_names()) {
+            Ok(names) => names.into_iter().filter(|n| n != &h.shard).collect(),
+            Err(e) => {
+                tracing::error!("report shards: {e}");
+                Vec::new()
+            }
+        };
+        shards = Some(crate::report::ShardCoverage {
+            answered: vec![h.shard.clone()],
+            not_answered: others,
+        });
     }
     let mut r = parts.build();
     r.truncated = truncated;
     r.history = status;
     r.storage = storage;
+    r.shards = shards;
     r
 }
 
@@ -242,7 +256,7 @@ pub fn report_from_db(
     Ok(r)
 }
 
-pub(super) fn add_dropped(a: Dropped, b: Dropped) -> Dropped {
+pub(crate) fn add_dropped(a: Dropped, b: Dropped) -> Dropped {
     Dropped {
         oversized: a.oversized + b.oversized,
         unknown_drones: a.unknown_drones + b.unknown_drones,
@@ -257,34 +271,46 @@ pub(super) fn add_dropped(a: Dropped, b: Dropped) -> Dropped {
     }
 }
 
-/// Asks a running telemetry service for the report of the flights `q` selects; `None`
-/// when none answered in `timeout`.
+/// Asks every running telemetry service (each shard of the fleet) for the report of the
+/// flights `q` selects and merges their answers ([`crate::report::merge_shard_reports`]:
+/// each flight once; `expected` names the shards fleet.toml lists, so one that did not
+/// answer is named); `None` when none answered in `timeout`. When every service that
+/// answered refused the query, the refusal is the error.
 pub async fn query_report_with(
     session: &zenoh::Session,
     q: &ReportQuery,
     timeout: Duration,
+    expected: &[String],
 ) -> Result<Option<FleetReport>, TelemetryError> {
     let body = serde_json::to_vec(q).map_err(zerr)?;
     let replies = session
         .get(keys::TELEMETRY_REPORT)
         .payload(body)
+        // Every shard's queryable, and every answer kept (all come on one key).
+        .target(zenoh::query::QueryTarget::All)
+        .consolidation(zenoh::query::ConsolidationMode::None)
         .timeout(timeout)
         .await
         .map_err(zerr)?;
-    // The first reply decides: the report, or the service's refusal.
-    let Ok(r) = replies.recv_async().await else {
-        return Ok(None);
-    };
-    match r.into_result() {
-        Ok(s) => {
-            let rep: FleetReport = serde_json::from_slice(&s.payload().to_bytes()).map_err(zerr)?;
-            Ok(Some(rep))
+    let mut reports = Vec::new();
+    let mut refused = None;
+    while let Ok(r) = replies.recv_async().await {
+        match r.into_result() {
+            Ok(s) => match serde_json::from_slice::<FleetReport>(&s.payload().to_bytes()) {
+                Ok(rep) => reports.push(rep),
+                Err(e) => tracing::warn!("a telemetry service's report does not parse: {e}"),
+            },
+            Err(e) => refused = Some(String::from_utf8_lossy(&e.payload().to_bytes()).into_owned()),
         }
-        Err(e) => Err(TelemetryError::Zenoh(format!(
-            "the telemetry service refused the report query: {}",
-            String::from_utf8_lossy(&e.payload().to_bytes())
-        ))),
     }
+    if reports.is_empty() {
+        if let Some(e) = refused {
+            return Err(TelemetryError::Zenoh(format!(
+                "the telemetry service refused the report query: {e}"
+            )));
+        }
+    }
+    Ok(crate::report::merge_shard_reports(reports, expected))
 }
 
 /// Asks a running telemetry service for its report; `None` when none answered in `timeout`.

@@ -70,6 +70,8 @@ pub fn load_state_or_set_aside(path: &Path) -> (Option<FleetReport>, Option<Path
 /// queries (reopened when it broke).
 pub(super) struct History {
     pub(super) spec: DbSpec,
+    /// This service's shard (its name in the reports it answers).
+    pub(super) shard: String,
     pub(super) reader: Mutex<Option<Store>>,
     pub(super) status: Mutex<crate::report::HistoryStatus>,
 }
