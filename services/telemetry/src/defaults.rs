@@ -34,6 +34,11 @@ pub const STALE_FLIGHT: Duration = Duration::from_secs(900);
 pub const WRITE_QUEUE: usize = 100_000;
 /// Ended flights written in one transaction (more per commit: fewer fsyncs).
 pub const WRITE_BATCH: usize = 2_000;
+/// Rows per multi-row statement of a checkpoint (the flights in progress are written in
+/// one `INSERT ... VALUES (...), (...)` per this many, not one statement each): five
+/// parameters a row, so 5,000 parameters a statement, well under SQLite's 32,766 and
+/// PostgreSQL's 65,535 bind parameters.
+pub const CHECKPOINT_ROWS_PER_STATEMENT: usize = 1_000;
 /// Wait between two tries of a database that failed (reconnect, rewrite the batch).
 pub const DB_RETRY: Duration = Duration::from_secs(2);
 /// How long an SQLite statement waits for a lock another process holds before it fails.
@@ -70,8 +75,11 @@ pub const FLIGHT_BURST_PER_DRONE: f64 = 20.0;
 pub const MAX_RATE_BUCKETS: usize = 2 * MAX_DRONES;
 /// Drones tracked (by telemetry or liveliness); samples of further drone ids are dropped.
 /// The router's access control admits only the fleet's drones; this bounds a router
-/// without it.
-pub const MAX_DRONES: usize = 4096;
+/// without it. 16,384: room for the 10,000-drone goal (4 Hz each) with margin. What a
+/// tracked drone costs is small beside its flight in progress (a map entry, a flight-rate
+/// bucket, and two sample-rate buckets' room in `MAX_RATE_BUCKETS`); the soak's RSS per
+/// drone in flight is in services/telemetry/BENCHMARK.md.
+pub const MAX_DRONES: usize = 16_384;
 /// Flights in progress per drone (a drone flies one at a time; a few overlap while one
 /// ends): samples of further concurrent flights are dropped (counted). Ended flights leave
 /// memory for the database, so this bounds memory, never history.
