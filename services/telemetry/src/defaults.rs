@@ -198,3 +198,11 @@ pub const HISTORY_PANEL_RECENT: usize = 20;
 /// viewers polling, the database is read once per this period, not once per viewer (the
 /// dashboard polls every 10 s).
 pub const HISTORY_PANEL_FRESH: std::time::Duration = std::time::Duration::from_secs(5);
+
+/// Most flight-log uploads one drone may have in progress on the ground at once (each a
+/// part file as large as its log): a drone cannot fill the ground's disk with offers it
+/// never finishes.
+pub const MAX_PENDING_UPLOADS_PER_DRONE: usize = 4;
+/// Upload queries waiting for the upload thread; beyond, a query is dropped unanswered
+/// and the drone asks again after its retry pause (`skylane_zenoh::defaults`).
+pub const UPLOAD_QUEUE: usize = 64;

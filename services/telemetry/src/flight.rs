@@ -368,6 +368,7 @@ impl FlightTracker {
             path: if path { self.path.clone() } else { Vec::new() },
             ended_unix_ms: self.ended_unix_ms,
             started_unix_ms: self.started_unix_ms,
+            log: None,
         }
     }
 

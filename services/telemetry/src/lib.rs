@@ -34,6 +34,7 @@ pub mod service;
 pub mod simulate;
 pub mod store;
 pub mod thumbs;
+pub mod upload;
 
 pub use report::FleetReport;
 pub use service::{Aggregator, LiveConfig, TelemetryConfig};

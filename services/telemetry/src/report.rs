@@ -110,6 +110,24 @@ pub struct FlightReport {
     /// When the ground saw the flight's first sample, milliseconds since the Unix epoch.
     #[serde(default)]
     pub started_unix_ms: Option<u64>,
+    /// The flight log the drone uploaded (`skylane flights upload`), verified and kept
+    /// beside the flight's row; none until one is.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub log: Option<UploadedLog>,
+}
+
+/// A flight's uploaded log, as the flight history records it (table `flight_logs`).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct UploadedLog {
+    /// The file, relative to the telemetry state folder
+    /// (`flight-logs/<drone_id>/<flight_id>.mcap`).
+    pub file: String,
+    /// Its size, bytes.
+    pub bytes: u64,
+    /// Its sha256, hex (verified whole and per chunk on arrival).
+    pub sha256: String,
+    /// When the upload completed, milliseconds since the Unix epoch.
+    pub uploaded_unix_ms: u64,
 }
 
 impl FlightReport {
@@ -1009,6 +1027,7 @@ mod tests {
             path: Vec::new(),
             ended_unix_ms: (outcome != "in_progress").then_some(1_000_000),
             started_unix_ms: Some(900_000),
+            log: None,
         }
     }
 

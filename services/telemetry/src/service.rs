@@ -364,6 +364,8 @@ pub async fn run(
         })
         .await
         .map_err(zerr)?;
+    let (uploads_q, upload_thread) =
+        take_uploads(&session, cfg.state_dir.clone(), &cfg.drones, &hist).await?;
     let report_q = session
         .declare_queryable(keys::TELEMETRY_REPORT)
         .await
@@ -411,6 +413,10 @@ pub async fn run(
     // Stop taking input, let the ingest thread drain, save a last time.
     drop(telemetry);
     drop(receipts);
+    drop(uploads_q);
+    if let Some(t) = upload_thread {
+        let _ = tokio::task::spawn_blocking(move || t.join()).await;
+    }
     drop(alive);
     drop(report_q);
     drop(figures_q);
@@ -427,6 +433,76 @@ pub async fn run(
     // blocks on its own runtime when it closes).
     let _ = tokio::task::spawn_blocking(move || drop((agg, hist))).await;
     Ok(())
+}
+
+/// Answers the drones' flight-log uploads (`skylane_zenoh::upload`) when the service has
+/// a state folder and a flight history: the queryable, and the one thread that verifies
+/// and stores ([`crate::upload::Uploads`]) behind a bounded queue (a query that finds it
+/// full is dropped unanswered; the drone asks again).
+async fn take_uploads(
+    session: &zenoh::Session,
+    state_dir: Option<PathBuf>,
+    drones: &str,
+    hist: &Option<Arc<History>>,
+) -> Result<
+    (
+        Option<zenoh::query::Queryable<()>>,
+        Option<std::thread::JoinHandle<()>>,
+    ),
+    TelemetryError,
+> {
+    let (Some(dir), Some(h)) = (state_dir, hist.clone()) else {
+        tracing::info!("no state folder or no flight history: flight-log uploads off");
+        return Ok((None, None));
+    };
+    let (tx, rx) = sync_channel::<zenoh::query::Query>(crate::defaults::UPLOAD_QUEUE);
+    let most = skylane_zenoh::defaults::MAX_UPLOAD_OFFER_BYTES
+        .max(skylane_zenoh::defaults::MAX_UPLOAD_CHUNK_BYTES as usize);
+    let q = session
+        .declare_queryable(skylane_zenoh::upload::uploads_of(drones))
+        .callback(move |q| {
+            let n = q.payload().map_or(0, |p| p.len());
+            if n > most {
+                tracing::warn!(key = %q.key_expr(), bytes = n, "upload query too big: dropped");
+                return;
+            }
+            if tx.try_send(q).is_err() {
+                tracing::debug!("upload queue full: query dropped (the drone asks again)");
+            }
+        })
+        .await
+        .map_err(zerr)?;
+    let t = std::thread::Builder::new()
+        .name("telemetry-uploads".into())
+        .spawn(move || {
+            use zenoh::Wait;
+            let mut uploads = crate::upload::Uploads::new(&dir);
+            for q in rx {
+                let key = q.key_expr().as_str().to_string();
+                let payload = q
+                    .payload()
+                    .map(|p| p.to_bytes().into_owned())
+                    .unwrap_or_default();
+                let answer = h
+                    .read(|st| Ok(uploads.answer(&key, &payload, st)))
+                    .unwrap_or_else(|e| Err(format!("flight history: {e}")));
+                let sent = match answer {
+                    Ok(status) => match serde_json::to_vec(&status) {
+                        Ok(body) => q.reply(q.key_expr().clone(), body).wait(),
+                        Err(e) => q.reply_err(e.to_string()).wait(),
+                    },
+                    Err(why) => {
+                        tracing::warn!(%key, "upload refused: {why}");
+                        q.reply_err(why).wait()
+                    }
+                };
+                if let Err(e) = sent {
+                    tracing::debug!(%key, "upload reply failed: {e}");
+                }
+            }
+        })
+        .map_err(|e| TelemetryError::Task(e.to_string()))?;
+    Ok((Some(q), Some(t)))
 }
 
 /// Follows the registry's rollout states (the subscription, kept while the service runs)

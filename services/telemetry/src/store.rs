@@ -27,6 +27,7 @@
 //! not answer, a schema newer than this binary knows.
 
 use crate::report::FlightReport;
+use crate::report::UploadedLog;
 use serde::{Deserialize, Serialize};
 use skylane_core::rollout::{GateFlight, GateQuery};
 use std::io::{Read, Write};
@@ -40,14 +41,21 @@ pub use sql::{RowGet, Sql, Val};
 const PG_MIGRATION_LOCK: i64 = 0x736b_796c_616e;
 
 /// Schema version this binary writes (the newest migration).
-pub const SCHEMA_VERSION: i64 = 1;
+pub const SCHEMA_VERSION: i64 = 2;
 
 /// The migrations, oldest first: (version, SQLite script, PostgreSQL script).
-const MIGRATIONS: &[(i64, &str, &str)] = &[(
-    1,
-    include_str!("../migrations/sqlite/0001_flight_history.sql"),
-    include_str!("../migrations/postgres/0001_flight_history.sql"),
-)];
+const MIGRATIONS: &[(i64, &str, &str)] = &[
+    (
+        1,
+        include_str!("../migrations/sqlite/0001_flight_history.sql"),
+        include_str!("../migrations/postgres/0001_flight_history.sql"),
+    ),
+    (
+        2,
+        include_str!("../migrations/sqlite/0002_flight_logs.sql"),
+        include_str!("../migrations/postgres/0002_flight_logs.sql"),
+    ),
+];
 
 /// Errors of the flight history database; each names the database.
 #[derive(Debug, thiserror::Error)]
@@ -277,6 +285,22 @@ const FLIGHT_COLUMNS: &str =
     "drone_id, flight_id, route, route_known, model_version, model_sha256, \
     started_unix_ms, ended_unix_ms, outcome, outcome_detail, drone_outcome, mwmd_m, mctd_m, xtd_m, \
     max_cross_track_m, waypoints_passed, samples, missing, late, duplicates, shard, report";
+
+/// The columns of a flight's uploaded log, beside a `flights` row (none: no log).
+const LOG_COLUMNS: &str = "(SELECT l.file FROM flight_logs l WHERE l.drone_id = flights.drone_id AND l.flight_id = flights.flight_id), (SELECT l.bytes FROM flight_logs l WHERE l.drone_id = flights.drone_id AND l.flight_id = flights.flight_id), (SELECT l.sha256 FROM flight_logs l WHERE l.drone_id = flights.drone_id AND l.flight_id = flights.flight_id), (SELECT l.uploaded_unix_ms FROM flight_logs l WHERE l.drone_id = flights.drone_id AND l.flight_id = flights.flight_id)";
+
+/// The uploaded log in columns `at..at+4` (file, bytes, sha256, uploaded_unix_ms).
+fn log_of_row(r: &dyn RowGet, at: usize) -> Result<Option<UploadedLog>, String> {
+    let Some(file) = r.text(at)? else {
+        return Ok(None);
+    };
+    Ok(Some(UploadedLog {
+        file,
+        bytes: r.int(at + 1)?.unwrap_or(0).max(0) as u64,
+        sha256: r.text(at + 2)?.unwrap_or_default(),
+        uploaded_unix_ms: r.int(at + 3)?.unwrap_or(0).max(0) as u64,
+    }))
+}
 
 fn i64_of(v: u64) -> i64 {
     i64::try_from(v).unwrap_or(i64::MAX)
@@ -620,6 +644,50 @@ impl Store {
         Ok(found)
     }
 
+    /// The uploaded log of flight `flight` of `drone`, if any.
+    pub fn flight_log(
+        &mut self,
+        drone: &str,
+        flight: &str,
+    ) -> Result<Option<UploadedLog>, StoreError> {
+        let mut found = None;
+        self.sql
+            .query(
+                "SELECT file, bytes, sha256, uploaded_unix_ms FROM flight_logs WHERE drone_id = $1 AND flight_id = $2",
+                &[Val::T(Some(drone.into())), Val::T(Some(flight.into()))],
+                &mut |r| {
+                    found = log_of_row(r, 0)?;
+                    Ok(())
+                },
+            )
+            .map_err(|e| self.err(e))?;
+        Ok(found)
+    }
+
+    /// Records `log` as the uploaded log of flight `flight` of `drone` (replacing one
+    /// recorded before).
+    pub fn record_flight_log(
+        &mut self,
+        drone: &str,
+        flight: &str,
+        log: &UploadedLog,
+    ) -> Result<(), StoreError> {
+        self.sql
+            .exec(
+                "INSERT INTO flight_logs (drone_id, flight_id, file, bytes, sha256, uploaded_unix_ms) VALUES ($1, $2, $3, $4, $5, $6) ON CONFLICT (drone_id, flight_id) DO UPDATE SET file = excluded.file, bytes = excluded.bytes, sha256 = excluded.sha256, uploaded_unix_ms = excluded.uploaded_unix_ms",
+                &[
+                    Val::T(Some(drone.into())),
+                    Val::T(Some(flight.into())),
+                    Val::T(Some(log.file.clone())),
+                    Val::I(Some(i64_of(log.bytes))),
+                    Val::T(Some(log.sha256.clone())),
+                    Val::I(Some(i64_of(log.uploaded_unix_ms))),
+                ],
+            )
+            .map_err(|e| self.err(e))?;
+        Ok(())
+    }
+
     /// The ended flights that pass `filter`, oldest end first, at most `limit` (the newest
     /// kept: then the bool is true); their paths when the filter asks, for the newest
     /// `max_paths` of them.
@@ -660,7 +728,7 @@ impl Store {
         };
         params.push(Val::I(Some(limit as i64 + 1)));
         let sql = format!(
-            "SELECT drone_id, flight_id, report, ended_unix_ms, started_unix_ms FROM flights {cond} ORDER BY ended_unix_ms DESC, drone_id DESC, flight_id DESC LIMIT ${}",
+            "SELECT drone_id, flight_id, report, ended_unix_ms, started_unix_ms, {LOG_COLUMNS} FROM flights {cond} ORDER BY ended_unix_ms DESC, drone_id DESC, flight_id DESC LIMIT ${}",
             params.len()
         );
         let db = self.sql.name().to_string();
@@ -676,6 +744,7 @@ impl Store {
                         .map_err(|e| format!("flight {d}/{f}: its report does not read: {e}"))?;
                 rep.ended_unix_ms = r.int(3)?.map(|v| v.max(0) as u64);
                 rep.started_unix_ms = r.int(4)?.map(|v| v.max(0) as u64);
+                rep.log = log_of_row(r, 5)?;
                 rep.alive = false;
                 out.push(rep);
                 Ok(())
@@ -905,6 +974,7 @@ mod tests {
             path: vec![[0.0, 0.0, 0.0], [0.1, 1.0, 0.25], [0.2, 2.0, 0.5]],
             ended_unix_ms: Some(ended_ms),
             started_unix_ms: Some(ended_ms.saturating_sub(500)),
+            log: None,
         }
     }
 
@@ -925,6 +995,39 @@ mod tests {
             DbSpec::parse("/x/f.sqlite"),
             DbSpec::Sqlite("/x/f.sqlite".into())
         );
+    }
+
+    #[test]
+    fn a_flight_row_knows_its_uploaded_log() {
+        let tmp = tempfile::tempdir().expect("tmp");
+        let spec = DbSpec::Sqlite(tmp.path().join("f.sqlite"));
+        let mut s = Store::open(&spec, true).expect("open");
+        let a = flight("d1", "f1", "r1", 10_000, "completed");
+        let b = flight("d2", "f1", "r1", 20_000, "completed");
+        s.write("main", &[a.clone(), b.clone()], &[])
+            .expect("write");
+        assert_eq!(s.flight_log("d1", "f1").expect("none yet"), None);
+        let log = UploadedLog {
+            file: "flight-logs/d1/f1.mcap".into(),
+            bytes: 1234,
+            sha256: "ab".repeat(32),
+            uploaded_unix_ms: 30_000,
+        };
+        s.record_flight_log("d1", "f1", &log).expect("record");
+        assert_eq!(s.flight_log("d1", "f1").expect("read"), Some(log.clone()));
+        // The rows come back with it; a row rewritten later (late samples) keeps it.
+        s.write("main", std::slice::from_ref(&a), &[])
+            .expect("again");
+        let (all, _) = s.flights(&FlightFilter::default(), 10, 0).expect("all");
+        let logs: Vec<Option<&UploadedLog>> = all.iter().map(|f| f.log.as_ref()).collect();
+        assert_eq!(logs, vec![Some(&log), None]);
+        // Recording again replaces it (one log per flight).
+        let newer = UploadedLog {
+            bytes: 99,
+            ..log.clone()
+        };
+        s.record_flight_log("d1", "f1", &newer).expect("replace");
+        assert_eq!(s.flight_log("d1", "f1").expect("read"), Some(newer));
     }
 
     #[test]

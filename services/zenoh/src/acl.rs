@@ -14,11 +14,14 @@
 //!   receives its announcements and replies; it sees that a subscriber takes telemetry
 //!   (without which its publisher would buffer for ever), listens for and receives only
 //!   requests to put its own telemetry again (`skylane/resend/telemetry/drone-N`), and asks
-//!   only about its own flights what the ground lacks (`skylane/receipt/telemetry/drone-N`);
+//!   only about its own flights what the ground lacks (`skylane/receipt/telemetry/drone-N`),
+//!   and uploads flight logs only under its own id (`skylane/upload/flight/drone-N/**`,
+//!   [`crate::upload`]);
 //! - the **registry** alone puts manifests and answers what [`REGISTRY_SERVES`] names and the
 //!   rescan control;
 //! - the **telemetry** service alone subscribes to telemetry, thumbnails and drones'
-//!   liveliness, answers the fleet report and the drones' receipt queries, and alone asks
+//!   liveliness, answers the fleet report, the drones' receipt queries and their flight-log
+//!   uploads, and alone asks
 //!   drones to put again the telemetry the ground missed;
 //! - an **operator** queries the fleet report and asks the registry to rescan (what
 //!   `skylane registry publish` sends).
@@ -348,6 +351,22 @@ pub fn rules(ids: &Identities) -> Vec<Rule> {
             SUBJECT_TELEMETRY,
         ),
         rule(
+            "telemetry-takes-uploads",
+            "It alone answers the drones' flight-log uploads (offers and chunks)...",
+            Ingress,
+            &["declare_queryable", "reply"],
+            &[crate::upload::UPLOADS_ALL],
+            SUBJECT_TELEMETRY,
+        ),
+        rule(
+            "telemetry-hears-uploads",
+            "... and receives them.",
+            Egress,
+            &["query"],
+            &[crate::upload::UPLOADS_ALL],
+            SUBJECT_TELEMETRY,
+        ),
+        rule(
             "telemetry-follows-rollouts",
             "It follows the registry's rollout states (for the report and the dashboard)...",
             Ingress,
@@ -429,6 +448,7 @@ pub fn rules(ids: &Identities) -> Vec<Rule> {
         let alive = keys::drone_alive(d);
         let resend = keys::telemetry_resend(d);
         let receipt = keys::telemetry_receipt(d);
+        let uploads = crate::upload::drone_uploads(d);
         v.push(rule(
             &format!("{d}-publishes"),
             &format!("{d} puts only its own telemetry and thumbnails..."),
@@ -475,6 +495,22 @@ pub fn rules(ids: &Identities) -> Vec<Rule> {
             Egress,
             &["reply", "declare_queryable"],
             &[&receipt],
+            &s,
+        ));
+        v.push(rule(
+            &format!("{d}-uploads-logs"),
+            "... uploads flight logs only under its own id...",
+            Ingress,
+            &["query"],
+            &[&uploads],
+            &s,
+        ));
+        v.push(rule(
+            &format!("{d}-hears-upload-status"),
+            "... and receives only the answers about those.",
+            Egress,
+            &["reply", "declare_queryable"],
+            &[&uploads],
             &s,
         ));
     }
@@ -754,6 +790,25 @@ mod tests {
             .flat_map(|r| r.subjects.iter())
             .collect();
         assert_eq!(answerers, [SUBJECT_TELEMETRY]);
+        // Uploads: each drone queries only under its own id; only the telemetry service
+        // answers them.
+        for d in ["drone-1", "drone-2"] {
+            let queries: Vec<&String> = r
+                .iter()
+                .filter(|r| r.flow == Flow::Ingress && r.subjects.contains(&drone_subject(d)))
+                .filter(|r| r.messages.contains(&"query"))
+                .flat_map(|r| r.key_exprs.iter())
+                .filter(|k| k.contains("/upload/"))
+                .collect();
+            assert_eq!(queries, [&crate::upload::drone_uploads(d)], "{d}");
+        }
+        let upload_answerers: Vec<&String> = r
+            .iter()
+            .filter(|r| r.flow == Flow::Ingress && r.messages.contains(&"reply"))
+            .filter(|r| r.key_exprs.iter().any(|k| k.contains("/upload/")))
+            .flat_map(|r| r.subjects.iter())
+            .collect();
+        assert_eq!(upload_answerers, [SUBJECT_TELEMETRY]);
     }
 
     #[test]

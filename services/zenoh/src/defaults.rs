@@ -51,3 +51,39 @@ pub const ROUTER_REOPEN_WITHIN: Duration = Duration::from_secs(5);
 /// dropped from then on (its link is cut by the reload; reconnecting, it is admitted to
 /// nothing). `zenohd` does not reload its file: restart it (deploy/systemd's path unit).
 pub const REVOCATION_WITHIN: Duration = Duration::from_secs(10);
+
+/// Largest flight log a drone uploads and the ground takes, bytes. A drone's MCAP flight
+/// log with every 8th frame kept as JPEG at the backbone's input size is a few MB for a
+/// flight of minutes; 64 MiB leaves room for long flights while bounding what one upload
+/// may make the ground store.
+pub const MAX_FLIGHT_LOG_BYTES: u64 = 64 * 1024 * 1024;
+/// Chunk size of a flight-log upload unless told otherwise, bytes: the registry's artifact
+/// chunk size, small enough to be one Zenoh message and resent cheaply after a cut.
+pub const UPLOAD_CHUNK_BYTES: u64 = 64 * 1024;
+/// Smallest chunk the ground accepts in an upload offer, bytes: with
+/// [`MAX_FLIGHT_LOG_BYTES`] it bounds the chunk count (and the offer's list of hashes).
+pub const MIN_UPLOAD_CHUNK_BYTES: u64 = 16 * 1024;
+/// Largest chunk the ground accepts, bytes (well under [`ROUTER_MAX_MESSAGE_BYTES`]).
+pub const MAX_UPLOAD_CHUNK_BYTES: u64 = 1024 * 1024;
+/// Most chunks of one upload: [`MAX_FLIGHT_LOG_BYTES`] in [`MIN_UPLOAD_CHUNK_BYTES`] chunks.
+pub const MAX_UPLOAD_CHUNKS: u64 = MAX_FLIGHT_LOG_BYTES / MIN_UPLOAD_CHUNK_BYTES;
+/// Largest upload offer, bytes of JSON: [`MAX_UPLOAD_CHUNKS`] hashes of 64 hex digits with
+/// their quotes and commas, and the rest of the offer.
+pub const MAX_UPLOAD_OFFER_BYTES: usize = 512 * 1024;
+/// Largest upload status the drone reads, bytes of JSON (at most half of
+/// [`MAX_UPLOAD_CHUNKS`] missing ranges).
+pub const MAX_UPLOAD_STATUS_BYTES: usize = 256 * 1024;
+/// Default rate of a flight-log upload, bytes a second: a quarter of a 64 Mbit/s link, so a
+/// drone uploading after landing leaves room for the fleet's telemetry on a shared link.
+pub const UPLOAD_RATE_BYTES_PER_S: u64 = 2 * 1024 * 1024;
+/// Longest the uploader waits for the ground's answer to one offer or chunk; no answer
+/// (link cut, router restarting, ground busy) is tried again.
+pub const UPLOAD_REPLY_TIMEOUT: Duration = Duration::from_secs(3);
+/// Pause before asking again after an unanswered offer or chunk.
+pub const UPLOAD_RETRY_PAUSE: Duration = Duration::from_millis(500);
+/// An upload that has not completed within this gives up (a re-run resumes it).
+pub const UPLOAD_GIVE_UP_AFTER: Duration = Duration::from_secs(300);
+/// Most times the ground may refuse one chunk (its sha256 or length wrong) before the
+/// uploader gives up: a chunk corrupted on the way is sent again, a log changing under the
+/// uploader is not sent for ever.
+pub const MAX_CHUNK_REFUSALS: u32 = 5;

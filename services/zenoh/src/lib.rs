@@ -16,6 +16,7 @@
 //!  skylane router --config router.json5 ──▶ router::Router (what `zenohd -c` runs)
 //!
 //!  a drone closing a flight ──▶ receipt::ask ──▶ what the telemetry service lacks of it
+//!  a drone's flight log ──▶ upload::upload ──▶ verified chunks to the telemetry service
 //! ```
 //!
 //! [`config`] is the only place a `zenoh::Config` is made: the registry, the telemetry
@@ -28,6 +29,7 @@ pub mod config;
 pub mod defaults;
 pub mod receipt;
 pub mod router;
+pub mod upload;
 
 pub use config::{
     check_private_key, wait_for_peers, Mode, TlsIdentity, ZenohArgs, ZenohConfigError,

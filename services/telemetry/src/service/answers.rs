@@ -87,6 +87,19 @@ pub(super) fn build_report(
         match h.read(|st| st.flights(&q.filter, limit, crate::defaults::MAX_REPORT_PATHS)) {
             Ok((rows, cut)) => {
                 truncated = cut;
+                // A flight still in memory shows the log its row has.
+                let logs: std::collections::HashMap<(String, String), crate::report::UploadedLog> =
+                    rows.iter()
+                        .filter_map(|r| {
+                            let l = r.log.clone()?;
+                            Some(((r.drone_id.clone(), r.flight_id.clone()), l))
+                        })
+                        .collect();
+                for f in parts.flights.iter_mut() {
+                    if let Some(l) = logs.get(&(f.drone_id.clone(), f.flight_id.clone())) {
+                        f.log = Some(l.clone());
+                    }
+                }
                 let mut rows: Vec<FlightReport> = rows
                     .into_iter()
                     .filter(|r| !memory_keys.contains(&(r.drone_id.clone(), r.flight_id.clone())))
