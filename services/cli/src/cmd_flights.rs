@@ -1,5 +1,7 @@
 //! `skylane dataset from-flights`: a dataset of the states a route's flights visited, each
-//! kept frame labelled by the label rule from its logged pose (crate `skylane-flywheel`).
+//! kept frame labelled by the label rule from its logged pose (crate `skylane-flywheel`);
+//! `skylane flights upload`: a drone's flight log to the ground over Zenoh
+//! (`skylane_zenoh::upload`; the ground's side is the telemetry service's).
 
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
@@ -63,6 +65,91 @@ pub fn run(cmd: DatasetCmd) -> Result<()> {
                 built.summary.bytes,
                 built.summary.sha256
             );
+            Ok(())
+        }
+    }
+}
+
+/// A drone's flight logs.
+#[derive(Debug, Subcommand)]
+pub enum FlightsCmd {
+    /// Send a flight log (MCAP, kept frames included) to the ground's telemetry service in
+    /// verified chunks: resumable (a re-run sends only what the ground lacks), paced, at
+    /// most `skylane_zenoh::defaults::MAX_FLIGHT_LOG_BYTES`. Prints one JSON line.
+    Upload(UploadArgs),
+}
+
+/// Arguments of `skylane flights upload`.
+#[derive(Debug, Args)]
+pub struct UploadArgs {
+    /// The flight log (what the controller wrote).
+    #[arg(long)]
+    flight_log: PathBuf,
+    /// The drone (default: the one the log names); the Zenoh identity unless --identity.
+    #[arg(long)]
+    drone: Option<String>,
+    /// The flight (default: the one the log names).
+    #[arg(long)]
+    flight: Option<String>,
+    /// Chunk size, bytes.
+    #[arg(long, default_value_t = skylane_zenoh::defaults::UPLOAD_CHUNK_BYTES)]
+    chunk_bytes: u64,
+    /// Most bytes a second.
+    #[arg(long, default_value_t = skylane_zenoh::defaults::UPLOAD_RATE_BYTES_PER_S)]
+    rate_bytes_per_s: u64,
+    /// Give up after this many seconds (a re-run resumes).
+    #[arg(long, default_value_t = skylane_zenoh::defaults::UPLOAD_GIVE_UP_AFTER.as_secs())]
+    give_up_s: u64,
+    /// Zenoh (as the drone: its certificate).
+    #[command(flatten)]
+    net: skylane_zenoh::ZenohArgs,
+}
+
+/// Runs a `skylane flights` subcommand.
+pub fn run_flights(cmd: FlightsCmd) -> Result<()> {
+    match cmd {
+        FlightsCmd::Upload(a) => {
+            let path = &a.flight_log;
+            let size = std::fs::metadata(path)
+                .with_context(|| format!("flight log {}", path.display()))?
+                .len();
+            let max = skylane_zenoh::defaults::MAX_FLIGHT_LOG_BYTES;
+            if size > max {
+                anyhow::bail!(
+                    "flight log {}: {size} bytes, the limit is {max}",
+                    path.display()
+                );
+            }
+            let data =
+                std::fs::read(path).with_context(|| format!("flight log {}", path.display()))?;
+            let (log_drone, log_flight) = skylane_telemetry::upload::log_names(&data)
+                .map_err(|e| anyhow::anyhow!("flight log {}: {e}", path.display()))?;
+            let drone = a.drone.clone().unwrap_or(log_drone);
+            let flight = a.flight.clone().unwrap_or(log_flight);
+            let opts = skylane_zenoh::upload::UploadOptions {
+                chunk_bytes: a.chunk_bytes,
+                rate_bytes_per_s: a.rate_bytes_per_s,
+                give_up_after: std::time::Duration::from_secs(a.give_up_s),
+                ..Default::default()
+            };
+            let settings = a.net.settings(&drone);
+            let summary = crate::cmd_client::runtime()?.block_on(async {
+                let session = crate::cmd_client::open_client(&settings).await?;
+                let (s, d, f) = (session.clone(), drone.clone(), flight.clone());
+                let r = tokio::task::spawn_blocking(move || {
+                    skylane_zenoh::upload::upload(&s, &d, &f, &data, &opts)
+                })
+                .await
+                .context("upload task")?;
+                let _ = session.close().await;
+                r.with_context(|| {
+                    format!(
+                        "uploading {} (flight {flight} of drone {drone})",
+                        path.display()
+                    )
+                })
+            })?;
+            println!("{}", serde_json::to_string(&summary)?);
             Ok(())
         }
     }

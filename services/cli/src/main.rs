@@ -89,6 +89,11 @@ enum Command {
         #[command(subcommand)]
         cmd: cmd_flights::DatasetCmd,
     },
+    /// A drone's flight logs: `skylane flights upload`.
+    Flights {
+        #[command(subcommand)]
+        cmd: cmd_flights::FlightsCmd,
+    },
     /// Teach a route's model from its own flights: fly, label, retrain, evaluate, repeat.
     Flywheel(cmd_flywheel::FlywheelArgs),
     /// Open-loop errors of a model on a dataset: legs against turns, the optimal path.
@@ -152,6 +157,7 @@ fn main() -> std::process::ExitCode {
         Command::Backbone { cmd } => cmd_model::run_backbone(cmd),
         Command::Train(a) => cmd_model::run_train(a),
         Command::Dataset { cmd } => cmd_flights::run(cmd),
+        Command::Flights { cmd } => cmd_flights::run_flights(cmd),
         Command::Flywheel(a) => cmd_flywheel::run(a),
         Command::Score(a) => cmd_model::run_score(a),
         Command::Keys { cmd } => cmd_keys::run_keys(cmd),
