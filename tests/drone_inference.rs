@@ -685,3 +685,67 @@ fn a_model_that_fails_to_load_is_a_clear_error() {
     assert!(err.contains("missing"), "error names the folder: {err}");
     assert!(!err.contains("panicked"), "{err}");
 }
+
+/// The JSON figures of a command latency under `obj`: p50 ≤ p99 ≤ max, all finite and
+/// positive; returns the sample count.
+fn latency_of(obj: &serde_json::Value, what: &str) -> u64 {
+    let f = |k: &str| {
+        obj[format!("command_latency_{k}_ms")]
+            .as_f64()
+            .unwrap_or_else(|| panic!("{what}: command_latency_{k}_ms missing: {obj}"))
+    };
+    let (p50, p99, max) = (f("p50"), f("p99"), f("max"));
+    assert!(
+        p50.is_finite() && p50 > 0.0 && p50 <= p99 && p99 <= max && max.is_finite(),
+        "{what}: p50 {p50} p99 {p99} max {max}"
+    );
+    obj["command_latency_samples"]
+        .as_u64()
+        .unwrap_or_else(|| panic!("{what}: command_latency_samples missing: {obj}"))
+}
+
+/// `skylane bench drone --model … --json`: the command latency (frame published → its
+/// command received by the controller) beside the step figures, over the lock-step rounds
+/// (every step answered once) and the real-time flight.
+#[test]
+fn bench_drone_reports_the_command_latency_beside_the_step() {
+    let f = fixture();
+    let _cores = own_the_cores();
+    let port = 30000 + (std::process::id() % 10000) as u16 * 2;
+    let out = run_ok(
+        skylane()
+            .args(["bench", "drone", "--json", "--width"])
+            .arg(W.to_string())
+            .arg("--height")
+            .arg(H.to_string())
+            .arg("--route")
+            .arg(&f.route)
+            .arg("--model")
+            .arg(&f.model)
+            .args(["--steps", "6", "--rounds", "2", "--real-time-steps", "8"])
+            .args(["--iterations", "20", "--warmup", "5", "--zenoh-port"])
+            .arg(port.to_string()),
+    );
+    let j: serde_json::Value = serde_json::from_str(out.lines().last().unwrap_or_default())
+        .unwrap_or_else(|e| panic!("bench JSON: {e}: {out}"));
+    let m = &j["models"][0];
+    let lock = &m["lock_step"];
+    let steps =
+        lock["rounds"].as_u64().expect("rounds") * lock["steps_per_round"].as_u64().expect("steps");
+    assert_eq!(steps, 6, "{lock}");
+    assert_eq!(
+        latency_of(lock, "lock_step"),
+        steps,
+        "one answer per lock-step step: {lock}"
+    );
+    // Lock-step: each latency is inside its step, which is bounded by the failsafe timeout.
+    assert!(
+        lock["command_latency_max_ms"].as_f64().unwrap_or(f64::MAX) < 10_000.0,
+        "{lock}"
+    );
+    let rt = &m["real_time"];
+    let answered = latency_of(rt, "real_time");
+    let steps = rt["steps"].as_u64().expect("steps");
+    assert!((1..=steps).contains(&answered), "{rt}");
+    assert_eq!(rt["failsafe_steps"], 0, "{rt}");
+}

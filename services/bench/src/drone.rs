@@ -45,8 +45,10 @@ pub struct DroneBench {
     #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u64).range(1..))]
     pub rounds: u64,
     /// Print the figures as one JSON object on stdout (the tables go to stderr); per
-    /// model, `end_to_end` holds the backbone's id and sha256 and `real_time` its `step_hz`
-    /// and `failsafe_steps`.
+    /// model (`models`) the backbone's id and sha256, `lock_step` (`step_ms`,
+    /// `backbone_ms`, `overhead_median`) and `real_time` (`step_hz`, `failsafe_steps`), each
+    /// with the command latency, frame published -> command received
+    /// (`command_latency_p50_ms`, `_p99_ms`, `_max_ms`, `_samples`).
     #[arg(long)]
     pub json: bool,
     /// Write the JSON object to this file too.
@@ -82,11 +84,7 @@ impl Rtt {
         Self(v)
     }
     fn q(&self, p: f64) -> f64 {
-        if self.0.is_empty() {
-            return f64::NAN;
-        }
-        let i = ((self.0.len() - 1) as f64 * p).round() as usize;
-        self.0[i.min(self.0.len() - 1)]
+        crate::percentile(&self.0, p)
     }
     fn json(&self) -> serde_json::Value {
         serde_json::json!({
@@ -605,6 +603,7 @@ fn step_rate(a: &DroneBench, model_dir: &Path) -> Result<serde_json::Value> {
     };
     // Rounds: the backbone alone on the pre-rendered frames, then a flight of as many steps.
     let mut rounds = Vec::new();
+    let mut lock_latency_us = Vec::new();
     for _ in 0..a.rounds {
         let t0 = Instant::now();
         for i in 0..per_round {
@@ -622,6 +621,7 @@ fn step_rate(a: &DroneBench, model_dir: &Path) -> Result<serde_json::Value> {
                 timed.failsafe.command_timeout
             );
         }
+        lock_latency_us.extend_from_slice(&s.command_latency_us);
         rounds.push((
             bb,
             t0.elapsed().as_secs_f64() / s.flight.steps.max(1) as f64,
@@ -651,8 +651,10 @@ fn step_rate(a: &DroneBench, model_dir: &Path) -> Result<serde_json::Value> {
     let mut ratios: Vec<f64> = rounds.iter().map(|(b, e)| e / b - 1.0).collect();
     ratios.sort_by(f64::total_cmp);
     let overhead = ratios[ratios.len() / 2];
+    let lock_latency = crate::Spread::of(&lock_latency_us).scaled(1e-3);
+    let rt_latency = crate::Spread::of(&rt.command_latency_us).scaled(1e-3);
     say(a, format!(
-        "end to end ({} rounds x {per_round} steps, {}x{}): {:.2} steps/s ({:.1} ms/step); backbone alone {:.2} frames/s ({:.1} ms); overhead {:+.1} % median round (rounds {}) (target <= 5 %)",
+        "end to end ({} rounds x {per_round} steps, {}x{}): {:.2} steps/s ({:.1} ms/step); backbone alone {:.2} frames/s ({:.1} ms); overhead {:+.1} % median round (rounds {}) (target <= 5 %); {}",
         rounds.len(),
         a.width,
         a.height,
@@ -665,7 +667,8 @@ fn step_rate(a: &DroneBench, model_dir: &Path) -> Result<serde_json::Value> {
             .iter()
             .map(|r| format!("{:+.1}", r * 100.0))
             .collect::<Vec<_>>()
-            .join(" ")
+            .join(" "),
+        latency_text(&lock_latency)
     ));
     let steps = rt.flight.steps.max(1);
     let step_hz = steps as f64 / rt_s;
@@ -673,7 +676,7 @@ fn step_rate(a: &DroneBench, model_dir: &Path) -> Result<serde_json::Value> {
     let step_s = rt_cfg.time_step_s;
     let bspec = &model.manifest().backbone;
     say(a, format!(
-        "real time ({} steps at {:.0} ms, {} backbone {} ({}), {} head): {step_hz:.2} steps/s, {} failsafe steps, {} answers ({answer_hz:.2}/s); the backbone alone takes {:.0} ms of the {:.0} ms step ({:.2}x margin){}",
+        "real time ({} steps at {:.0} ms, {} backbone {} ({}), {} head): {step_hz:.2} steps/s, {} failsafe steps, {} answers ({answer_hz:.2}/s); {}; the backbone alone takes {:.0} ms of the {:.0} ms step ({:.2}x margin){}",
         steps,
         step_s * 1e3,
         bspec.id,
@@ -682,6 +685,7 @@ fn step_rate(a: &DroneBench, model_dir: &Path) -> Result<serde_json::Value> {
         model.manifest().head,
         rt.failsafe_steps,
         rt_answered,
+        latency_text(&rt_latency),
         backbone_s * 1e3,
         step_s * 1e3,
         step_s / backbone_s,
@@ -694,7 +698,7 @@ fn step_rate(a: &DroneBench, model_dir: &Path) -> Result<serde_json::Value> {
             _ => ": does NOT hold the control rate".to_string(),
         }
     ));
-    Ok(serde_json::json!({
+    let mut out = serde_json::json!({
         "model": model_dir, "head": model.manifest().head.to_string(),
         "backbone": bspec.id, "backbone_sha256": bspec.sha256,
         "width": a.width, "height": a.height,
@@ -708,5 +712,21 @@ fn step_rate(a: &DroneBench, model_dir: &Path) -> Result<serde_json::Value> {
             "answered": rt_answered, "answer_hz": answer_hz,
             "margin": step_s / backbone_s,
         },
-    }))
+    });
+    lock_latency.put(&mut out["lock_step"], COMMAND_LATENCY_KEY, "ms");
+    rt_latency.put(&mut out["real_time"], COMMAND_LATENCY_KEY, "ms");
+    Ok(out)
+}
+
+/// The JSON keys of the command latency (frame published → its command received by the
+/// controller): `command_latency_{p50,p99,max}_ms` and `command_latency_samples`, in a
+/// model's `lock_step` and `real_time`.
+pub const COMMAND_LATENCY_KEY: &str = "command_latency";
+
+/// The command latency as the tables print it.
+fn latency_text(l: &crate::Spread) -> String {
+    format!(
+        "command latency (frame published -> command received, {} answers) p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms",
+        l.samples, l.p50, l.p99, l.max
+    )
 }

@@ -341,12 +341,7 @@ fn soak(
     let rss_end = crate::procfs::rss_kb();
     let st = store.storage()?;
     latencies.sort_by(f64::total_cmp);
-    let p = |q: f64| {
-        latencies
-            .get(((latencies.len() as f64 - 1.0) * q).round().max(0.0) as usize)
-            .copied()
-            .unwrap_or(f64::NAN)
-    };
+    let p = |q: f64| crate::percentile(&latencies, q);
     let per_core = ingested as f64 / cpu.max(1e-9);
     let out = serde_json::json!({
         "engine": spec.engine(),

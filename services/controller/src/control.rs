@@ -71,6 +71,10 @@ pub const PROBE_RESEND_PERIOD: Duration = Duration::from_secs(1);
 pub const READY_REPORT_PERIOD: Duration = Duration::from_secs(10);
 /// Lock-step: how often a frame that reached no inference process is offered again.
 pub const UNHEARD_RESEND_PERIOD: Duration = Duration::from_millis(20);
+/// The command latency (frame published → its command received) is measured for answers to
+/// the newest this many frames: in real time an answer older than that is long stale (16
+/// steps of 0.25 s), and the kept publish times stay a fixed, small table.
+pub const LATENCY_FRAMES_KEPT: usize = 16;
 
 /// How the controller paces the flight.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -176,6 +180,11 @@ pub struct FlightSummary {
     pub link_lost_steps: u64,
     /// Steps the camera failed or stalled.
     pub camera_fault_steps: u64,
+    /// The command latency of each answered frame, in the order the answers came:
+    /// microseconds from the frame published (the loan sent, the last offer of an unheard
+    /// frame) to its command received by the controller (first answer per frame; an
+    /// undecodable one is not an answer; see [`LATENCY_FRAMES_KEPT`]).
+    pub command_latency_us: Vec<f64>,
 }
 
 /// Errors of the controller's pilot and flight.
@@ -389,6 +398,9 @@ pub struct ShmPilot<'a> {
     link_lost: Option<String>,
     link_lost_steps: u64,
     camera_fault_steps: u64,
+    /// Publish times of the newest frames not yet answered, oldest first.
+    published: std::collections::VecDeque<(u64, Instant)>,
+    latency_us: Vec<f64>,
 }
 
 /// What publishing a frame came to.
@@ -426,6 +438,30 @@ impl<'a> ShmPilot<'a> {
             link_lost: None,
             link_lost_steps: 0,
             camera_fault_steps: 0,
+            published: std::collections::VecDeque::with_capacity(LATENCY_FRAMES_KEPT),
+            latency_us: Vec::new(),
+        }
+    }
+
+    /// Frame `seq` went out now (again, for a re-offered frame: the latest offer counts).
+    fn mark_published(&mut self, seq: u64) {
+        let now = Instant::now();
+        if let Some(e) = self.published.iter_mut().find(|(s, _)| *s == seq) {
+            e.1 = now;
+            return;
+        }
+        if self.published.len() == LATENCY_FRAMES_KEPT {
+            self.published.pop_front();
+        }
+        self.published.push_back((seq, now));
+    }
+
+    /// A command answering frame `seq` was received now: its latency, once per frame.
+    fn mark_answered(&mut self, seq: u64) {
+        if let Some(i) = self.published.iter().position(|(s, _)| *s == seq) {
+            if let Some((_, at)) = self.published.remove(i) {
+                self.latency_us.push(at.elapsed().as_secs_f64() * 1e6);
+            }
         }
     }
 
@@ -452,11 +488,14 @@ impl<'a> ShmPilot<'a> {
             // A late answer to the pre-flight probe (sent again while the first was being
             // answered): not a command for this flight.
             Ok(command) if command.frame_seq == PROBE_FRAME_SEQ => None,
-            Ok(command) => Some(Received {
-                command,
-                model_version: msg.model_version(),
-                model_status: msg.model_status(),
-            }),
+            Ok(command) => {
+                self.mark_answered(command.frame_seq);
+                Some(Received {
+                    command,
+                    model_version: msg.model_version(),
+                    model_status: msg.model_status(),
+                })
+            }
             Err(e) => {
                 self.refused += 1;
                 tracing::warn!(error = %e, "command refused");
@@ -586,6 +625,7 @@ impl<'a> ShmPilot<'a> {
                 }
             }
         }
+        self.mark_published(ctx.seq);
         Ok(Published::Sent)
     }
 
@@ -782,5 +822,6 @@ pub fn fly_guarded<C: Camera, M: Motion>(
         frames_unheard,
         link_lost_steps: pilot.link_lost_steps,
         camera_fault_steps: pilot.camera_fault_steps,
+        command_latency_us: pilot.latency_us,
     })
 }
