@@ -697,3 +697,84 @@ fn a_camera_that_ends_mid_flight_is_a_failsafe_never_a_stale_frame() {
     assert_eq!(s["outcome"]["status"], "landed_failsafe", "{s}\n{text}");
     assert!(text.contains("camera:"), "{text}");
 }
+
+/// `skylane bench drone --autopilot mavlink:sim`: the bench starts its own `skylane sim
+/// vehicle` on loopback, times frame → setpoint on the wire and setpoint → applied over
+/// MAVLink (p50 ≤ p99 ≤ max), lands, and stops the vehicle (its port refuses afterwards).
+#[test]
+fn bench_drone_times_commands_over_mavlink_against_its_own_vehicle() {
+    let _cores = own_the_cores();
+    let dir = test_dir("bench");
+    let route = dir.join("mavlink-demo.toml");
+    std::fs::write(&route, ROUTE).expect("route");
+    let out = run_ok(
+        skylane()
+            .args(["bench", "drone", "--autopilot", "mavlink:sim"])
+            .args(["--autopilot-iterations", "20", "--json", "--width"])
+            .arg(W.to_string())
+            .arg("--height")
+            .arg(H.to_string())
+            .arg("--route")
+            .arg(&route),
+    );
+    let j: serde_json::Value = serde_json::from_str(out.lines().last().unwrap_or_default())
+        .unwrap_or_else(|e| panic!("bench JSON: {e}: {out}"));
+    assert_eq!(j["commands"], 20, "{j}");
+    assert_eq!(
+        j["vehicle"], "skylane sim vehicle, started by the bench",
+        "{j}"
+    );
+    let f = |k: &str| j[k].as_f64().unwrap_or_else(|| panic!("{k} missing: {j}"));
+    for what in ["frame_to_setpoint", "setpoint_to_applied"] {
+        let (p50, p99, max) = (
+            f(&format!("{what}_p50_us")),
+            f(&format!("{what}_p99_us")),
+            f(&format!("{what}_max_us")),
+        );
+        assert!(
+            p50 > 0.0 && p50 <= p99 && p99 <= max && max.is_finite(),
+            "{what}: {j}"
+        );
+    }
+    assert_eq!(j["frame_to_setpoint_samples"], 20, "{j}");
+    let applied = j["setpoint_to_applied_samples"].as_u64().expect("samples");
+    assert_eq!(
+        applied + j["unconfirmed"].as_u64().expect("unconfirmed"),
+        20,
+        "{j}"
+    );
+    // Shown applied within the bench's 1 s wait, so under a second.
+    assert!(f("setpoint_to_applied_max_us") < 1e6, "{j}");
+    let port: u16 = j["autopilot"]
+        .as_str()
+        .and_then(|a| a.rsplit(':').next())
+        .and_then(|p| p.parse().ok())
+        .unwrap_or_else(|| panic!("autopilot endpoint: {j}"));
+    assert!(
+        std::net::TcpStream::connect(("127.0.0.1", port)).is_err(),
+        "the bench's vehicle still listens on {port}"
+    );
+}
+
+/// The bench's own vehicle that cannot start (no such route): a clear error with its log,
+/// not a wait.
+#[test]
+fn bench_drone_says_why_its_own_vehicle_did_not_start() {
+    let dir = test_dir("bench-no-route");
+    let missing = dir.join("no-such-route.toml");
+    let t0 = Instant::now();
+    let out = skylane()
+        .args(["bench", "drone", "--autopilot", "mavlink:sim", "--route"])
+        .arg(&missing)
+        .output()
+        .expect("skylane bench drone");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert!(
+        err.contains("the bench's own vehicle")
+            && err.contains("exited")
+            && err.contains("no-such-route"),
+        "{err}"
+    );
+    assert!(t0.elapsed() < Duration::from_secs(60), "{err}");
+}

@@ -55,9 +55,11 @@ pub struct DroneBench {
     #[arg(long, value_name = "FILE")]
     pub json_out: Option<PathBuf>,
     /// Measure the command latency over MAVLink instead: take off on this autopilot
-    /// (e.g. `tcp:127.0.0.1:5760`, a `skylane sim vehicle`), then frame → (iceoryx2 echo
-    /// as the model) → command → SET_POSITION_TARGET_LOCAL_NED on the wire, and setpoint →
-    /// the vehicle's LOCAL_POSITION_NED showing it applied; p50/p99; then land.
+    /// (e.g. `mavlink:tcp:127.0.0.1:5760`, a `skylane sim vehicle`; `mavlink:sim`: the
+    /// bench starts its own `skylane sim vehicle` on 127.0.0.1 for --route and stops it at
+    /// the end), then frame → (iceoryx2 echo as the model) → command →
+    /// SET_POSITION_TARGET_LOCAL_NED on the wire, and setpoint → the vehicle's
+    /// LOCAL_POSITION_NED showing it applied; p50/p99/max; then land.
     #[arg(long, value_name = "ENDPOINT")]
     pub autopilot: Option<String>,
     /// Timed commands over MAVLink (with --autopilot).
@@ -66,7 +68,7 @@ pub struct DroneBench {
 }
 
 /// A line of the bench's tables: stdout, or stderr when the JSON goes to stdout.
-fn say(a: &DroneBench, line: String) {
+pub(crate) fn say(a: &DroneBench, line: String) {
     if a.json {
         eprintln!("{line}");
     } else {
@@ -271,132 +273,10 @@ fn bench_zenoh(a: &DroneBench, spin: bool) -> Result<Rtt> {
     Ok(Rtt::new(rtts))
 }
 
-/// `skylane bench drone --autopilot`: command latency over MAVLink.
-fn bench_mavlink(a: &DroneBench, ep: &str) -> Result<serde_json::Value> {
-    use skylane_flight::Motion;
-    use skylane_shm::{
-        ChannelConfig, CommandMsg, CommandReceiver, CommandSender, FrameHeader, FrameReceiver,
-        FrameSender,
-    };
-    use std::time::Instant;
-    let endpoint: skylane_autopilot::Endpoint = ep.parse()?;
-    let route = skylane_core::Route::resolve(&a.route, &skylane_core::default_routes_dir())
-        .with_context(|| format!("route {}", a.route))?;
-    let link = skylane_autopilot::Link::open(&endpoint, &Default::default())?;
-    let settings = skylane_autopilot::FlightSettings::for_route(
-        &route,
-        skylane_autopilot::PoseSource::LocalNed,
-        skylane_autopilot::Pacing::RealTime,
-    );
-    let mut flight = skylane_autopilot::MavlinkFlight::take_off(link, settings)
-        .with_context(|| format!("take-off on {endpoint}"))?;
-    let id = format!("bench-mav-{}", std::process::id());
-    let len = a.width as usize * a.height as usize * 3;
-    let cfg = ChannelConfig {
-        max_frame_bytes: len,
-        ..ChannelConfig::default()
-    };
-    let total = a.autopilot_iterations + a.autopilot_iterations / 10;
-    let warm = total - a.autopilot_iterations;
-    let id2 = id.clone();
-    let ready = std::sync::Arc::new(std::sync::Barrier::new(2));
-    let r2 = ready.clone();
-    // The "inference": answers each frame with a small turn, alternating left and right so
-    // that every setpoint changes the velocity's direction.
-    let echo = std::thread::spawn(move || -> Result<()> {
-        let (node, _) = skylane_shm::open_node("bench-mav-echo")?;
-        let frames = FrameReceiver::for_drone(&node, &id2, &cfg)?;
-        let cmds = CommandSender::for_drone(&node, &id2, &cfg)?;
-        r2.wait();
-        for _ in 0..total {
-            let f = frames
-                .wait(&node, Duration::from_secs(10))?
-                .context("echo: no frame within 10 s")?;
-            let h = *f.user_header();
-            drop(f);
-            let yaw = if h.seq % 2 == 0 { 0.05 } else { -0.05 };
-            cmds.send(CommandMsg::from_command(
-                &skylane_core::wire::YawCommand {
-                    format_version: skylane_core::wire::YAW_COMMAND_VERSION,
-                    frame_seq: h.seq,
-                    yaw_rad: yaw,
-                    model_sha256: String::new(),
-                    compute_us: 0,
-                },
-                None,
-            ))?;
-        }
-        Ok(())
-    });
-    let (node, _) = skylane_shm::open_node("bench-mav-controller")?;
-    let frames = FrameSender::for_drone(&node, &id, &cfg)?;
-    let cmds = CommandReceiver::for_drone(&node, &id, &cfg)?;
-    ready.wait();
-    std::thread::sleep(Duration::from_millis(100));
-    let (mut to_wire, mut to_applied) = (Vec::new(), Vec::new());
-    let mut unconfirmed = 0usize;
-    let step_s = skylane_core::params::TIME_STEP_S;
-    for i in 0..total {
-        let mut t0 = Instant::now();
-        frames.send_with(
-            FrameHeader::rgb8(i as u64, 0.0, a.width, a.height),
-            len,
-            |buf| {
-                buf[0] = i as u8;
-                t0 = Instant::now();
-                Ok::<(), std::convert::Infallible>(())
-            },
-        )??;
-        let c = cmds
-            .wait(&node, Duration::from_secs(10))?
-            .context("no command within 10 s")?;
-        let yaw = c.to_command()?.yaw_rad;
-        flight.step(yaw, step_s)?;
-        let sent = flight.last_setpoint_at().context("no setpoint sent")?;
-        let heading = flight.heading();
-        // The vehicle shows the setpoint applied: a position report after it whose
-        // velocity points along the new heading.
-        let applied = flight.link().wait_for(Duration::from_secs(1), |st| {
-            st.local.filter(|l| l.at > sent).and_then(|l| {
-                let dir = l.vel[1].atan2(l.vel[0]);
-                let off = skylane_core::wrap_angle(dir - heading).abs();
-                (l.vel[0].hypot(l.vel[1]) > 0.5 && off < 0.01).then_some(l.at)
-            })
-        });
-        if i >= warm {
-            to_wire.push(sent.duration_since(t0).as_secs_f64() * 1e6);
-            match applied {
-                Some(t) => to_applied.push(t.duration_since(sent).as_secs_f64() * 1e6),
-                None => unconfirmed += 1,
-            }
-        }
-    }
-    echo.join()
-        .map_err(|_| anyhow::anyhow!("echo thread panicked"))??;
-    flight.land().context("landing after the bench")?;
-    let (w, ap) = (Rtt::new(to_wire), Rtt::new(to_applied));
-    say(a, format!(
-        "MAVLink command latency on {endpoint} ({} commands, iceoryx2 echo as the model): frame -> SET_POSITION_TARGET_LOCAL_NED on the wire p50 {:.0} µs, p99 {:.0} µs; setpoint -> the vehicle's LOCAL_POSITION_NED showing it applied p50 {:.1} ms, p99 {:.1} ms ({} not seen within 1 s)",
-        a.autopilot_iterations,
-        w.q(0.5),
-        w.q(0.99),
-        ap.q(0.5) / 1e3,
-        ap.q(0.99) / 1e3,
-        unconfirmed
-    ));
-    Ok(serde_json::json!({
-        "autopilot": endpoint.to_string(),
-        "commands": a.autopilot_iterations,
-        "frame_to_setpoint_p50_us": w.q(0.5), "frame_to_setpoint_p99_us": w.q(0.99),
-        "setpoint_to_applied_p50_us": ap.q(0.5), "setpoint_to_applied_p99_us": ap.q(0.99),
-        "unconfirmed": unconfirmed,
-    }))
-}
-
 /// Runs `skylane bench drone`.
 pub fn run(a: DroneBench) -> Result<()> {
     if let Some(ep) = a.autopilot.clone() {
-        let out = bench_mavlink(&a, &ep)?;
+        let out = crate::mavlink::bench(&a, &ep)?;
         if a.json {
             println!("{out}");
         }

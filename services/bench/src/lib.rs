@@ -11,6 +11,7 @@ pub mod backbone;
 pub mod dashboard;
 pub mod drone;
 pub mod fleet;
+pub mod mavlink;
 pub mod model;
 pub mod procfs;
 pub mod sim;
