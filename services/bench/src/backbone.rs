@@ -368,27 +368,19 @@ fn cell(v: Option<f64>, prec: usize) -> String {
         .map_or_else(|| "-".to_string(), |x| format!("{x:.prec$}"))
 }
 
-/// Runs the backbone bench; returns the JSON object it measured.
-pub fn run(b: &BackboneBench) -> Result<Value> {
-    let store = Store::from_env();
-    let fp32 = store
-        .default_backbone()
-        .context("bench model needs the real backbone: run models/setup-weights.sh")?;
-    let StoredNet::Fp32(w) = load_net(&fp32)? else {
-        anyhow::bail!("the default backbone {} is not fp32", fp32.sha256);
-    };
-    let lib = skylane_models::backbone::init_runtime(&store)?;
-    say!(b, "onnxruntime library {}", lib.display());
-    say!(b, "fp32 backbone {} sha256 {}", w.meta.id, fp32.sha256);
-    let int8: Option<(StoredBackbone, StoredNet, Int8Manifest)> = match store
-        .resolve_backbone(&b.int8)
-    {
+/// The INT8 backbone `b.int8` names, verified, with its manifest; `None` (said) when the
+/// store has none.
+fn load_int8(
+    b: &BackboneBench,
+    store: &Store,
+) -> Result<Option<(StoredBackbone, StoredNet, Int8Manifest)>> {
+    match store.resolve_backbone(&b.int8) {
         Ok(s) => {
             let net = load_net(&s)?;
             let StoredNet::Int8(q) = &net else {
                 anyhow::bail!("--int8 {}: {} is not an INT8 backbone", b.int8, s.sha256);
             };
-            verify_stored(&store, &s, q)?;
+            verify_stored(store, &s, q)?;
             let m = read_manifest(&s)?;
             say!(
                     b,
@@ -402,37 +394,43 @@ pub fn run(b: &BackboneBench) -> Result<Value> {
                     m.calibration.input_size[1],
                     m.calibration.method
                 );
-            Some((s, net, m))
+            Ok(Some((s, net, m)))
         }
         Err(e) => {
             say!(b, "INT8 backbone: none ({e}); INT8 figures are null");
-            None
+            Ok(None)
         }
-    };
-    if b.cosine_only {
-        return cosine_only(b, &store, &fp32, int8.as_ref());
     }
-    let python = PythonRef::probe(&b.python, &b.script);
-    match &python {
-        Ok(p) => say!(b, "python reference: onnxruntime {} ({})", p.version, p.exe),
-        Err(e) => say!(
-            b,
-            "python reference: UNAVAILABLE ({e}); python figures are null (install: bash models/bench/setup-python.sh)"
-        ),
+}
+
+/// The operators ONNX Runtime makes of the INT8 graph file `g`, counted per type (said,
+/// and as the JSON's `int8_graph_ops`).
+fn int8_graph_ops(b: &BackboneBench, store: &Store, g: &Path, tmp: &Path) -> Result<Value> {
+    let bytes = std::fs::read(g)?;
+    let ops = skylane_models::backbone::optimized_ops(store, &bytes, tmp)?;
+    let mut counts: Vec<(String, usize)> = Vec::new();
+    for o in &ops {
+        match counts.iter_mut().find(|(n, _)| *n == o.op_type) {
+            Some((_, c)) => *c += 1,
+            None => counts.push((o.op_type.clone(), 1)),
+        }
     }
-    let peak = skylane_models::backbone::measured_peak_gflops(&store)?;
     say!(
         b,
-        "measured peak: {peak:.1} GFLOP/s (f32 matmul 2048² in ONNX Runtime, all cores)"
+        "INT8 graph as ONNX Runtime runs it: {}",
+        counts
+            .iter()
+            .map(|(n, c)| format!("{c} {n}"))
+            .collect::<Vec<_>>()
+            .join(", ")
     );
-    let (held, held_words, held_json) = held_out(b, int8.as_ref().map(|(_, _, m)| m))?;
-    say!(b, "cosine frames: {held_words}");
-    let tmp = std::env::temp_dir().join(format!("skylane-bench-{}", std::process::id()));
-    std::fs::create_dir_all(&tmp)?;
-    let fp32_id = w.meta.id.clone();
-    let fp32_net = StoredNet::Fp32(w);
-    let batches = [1usize, b.batch.max(1)];
-    let mut out = Map::new();
+    Ok(Value::Object(
+        counts.into_iter().map(|(n, c)| (n, json!(c))).collect(),
+    ))
+}
+
+/// The table's header line.
+fn say_header(b: &BackboneBench) {
     say!(
         b,
         "{:>8} {:>5} {:>9} {:>7} {:>9} {:>7} | {:>9} {:>7} {:>9} {:>7} | {:>7} {:>8} {:>8}",
@@ -450,157 +448,129 @@ pub fn run(b: &BackboneBench) -> Result<Value> {
         "cos mean",
         "cos min"
     );
-    for &(wd, ht) in &b.sizes {
-        let cfg = BackboneConfig {
-            input_width: wd,
-            input_height: ht,
-            grid: DEFAULT_FEATURE_GRID,
-            threads: b.threads,
-        };
-        let fp_bb = Backbone::from_store(&store, &fp32, cfg)?;
-        let fp_graph = tmp.join(format!("fp32-{wd}x{ht}.onnx"));
-        std::fs::write(&fp_graph, graph_of(&fp32_net, &cfg)?)?;
-        let q_side = match &int8 {
-            Some((s, net, _)) => {
-                let StoredNet::Int8(q) = net else {
-                    unreachable!("checked above")
-                };
-                let bb = Backbone::new_int8(&store, q, &s.sha256, cfg)?;
-                let g = tmp.join(format!("int8-{wd}x{ht}.onnx"));
-                std::fs::write(&g, graph_of(net, &cfg)?)?;
-                Some((bb, g))
+}
+
+/// One input size as [`measure_batch`] times it: both backbones and their graph files.
+struct Sides<'a> {
+    wd: u32,
+    ht: u32,
+    fp: &'a Backbone,
+    fp_graph: &'a Path,
+    q: Option<&'a (Backbone, PathBuf)>,
+    held: &'a HeldOut,
+    python: &'a std::result::Result<PythonRef, String>,
+    macs: f64,
+}
+
+/// Times one batch size of one input size, all four sides in rounds; its figures into
+/// `size` (keys with `suffix`: "" for batch 1, "_batch" for the larger one; the cosine on
+/// the batch-1 pass only) and its line of the table.
+fn measure_batch(
+    b: &BackboneBench,
+    s: &Sides<'_>,
+    batch: usize,
+    suffix: &str,
+    size: &mut Map<String, Value>,
+) -> Result<()> {
+    let (wd, ht, macs) = (s.wd, s.ht, s.macs);
+    let first = suffix.is_empty();
+    let x = pattern(batch * (wd * ht * 3) as usize);
+    let py = |g: &Path| -> Option<(Vec<f64>, f64)> {
+        let p = s.python.as_ref().ok()?;
+        match p.run(g, batch, b.iters, b.threads) {
+            Ok(r) => Some(r),
+            Err(e) => {
+                eprintln!("python reference failed on {}: {e}", g.display());
+                None
             }
-            None => None,
-        };
-        if let (Some((_, g)), false) = (&q_side, out.contains_key("int8_graph_ops")) {
-            let bytes = std::fs::read(g)?;
-            let ops = skylane_models::backbone::optimized_ops(&store, &bytes, &tmp)?;
-            let mut counts: Vec<(String, usize)> = Vec::new();
-            for o in &ops {
-                match counts.iter_mut().find(|(n, _)| *n == o.op_type) {
-                    Some((_, c)) => *c += 1,
-                    None => counts.push((o.op_type.clone(), 1)),
-                }
-            }
-            say!(
-                b,
-                "INT8 graph as ONNX Runtime runs it: {}",
-                counts
-                    .iter()
-                    .map(|(n, c)| format!("{c} {n}"))
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            );
-            out.insert(
-                "int8_graph_ops".into(),
-                Value::Object(counts.into_iter().map(|(n, c)| (n, json!(c))).collect()),
-            );
         }
-        let macs = fp_bb.macs_per_frame() as f64;
-        let mut size = Map::new();
-        for (bi, &batch) in batches.iter().enumerate() {
-            let x = pattern(batch * (wd * ht * 3) as usize);
-            let py = |g: &Path| -> Option<(Vec<f64>, f64)> {
-                let p = python.as_ref().ok()?;
-                match p.run(g, batch, b.iters, b.threads) {
-                    Ok(r) => Some(r),
-                    Err(e) => {
-                        eprintln!("python reference failed on {}: {e}", g.display());
-                        None
-                    }
-                }
-            };
-            let (mut fp, mut py_fp, mut q, mut py_q) = (
-                Runs::default(),
-                Runs::default(),
-                Runs::default(),
-                Runs::default(),
-            );
-            for _ in 0..b.rounds.max(1) {
-                fp.add(Some(time_runs(&fp_bb, &x, batch, b.iters)?));
-                py_fp.add(py(&fp_graph));
-                if let Some((bb, g)) = &q_side {
-                    q.add(Some(time_runs(bb, &x, batch, b.iters)?));
-                    py_q.add(py(g));
-                }
-            }
-            let fp_ms = fp.best().unwrap_or(f64::NAN);
-            let q_ms = q.best();
-            let rel = |py: &Runs, mine: &Runs| -> Option<f64> {
-                let (ps, s) = (py.sum?, mine.sum?);
-                Some((ps - s).abs() / s.abs().max(1e-12))
-            };
-            let fp_ratio = py_fp.best().map(|pm| pm / fp_ms);
-            let q_ratio = match (py_q.best(), q_ms) {
-                (Some(pm), Some(m)) => Some(pm / m),
-                _ => None,
-            };
-            let speedup = q_ms.map(|m| fp_ms / m);
-            let suffix = if bi == 0 { "" } else { "_batch" };
-            for (key, runs) in [
-                ("fp32_ms", &fp),
-                ("int8_ms", &q),
-                ("python_fp32_ms", &py_fp),
-                ("python_int8_ms", &py_q),
-            ] {
-                size.insert(format!("{key}{suffix}"), opt(runs.best()));
-                size.insert(format!("{key}{suffix}_median"), opt(runs.median()));
-            }
-            size.insert(format!("fp32_ratio_python{suffix}"), opt(fp_ratio));
-            size.insert(format!("int8_ratio_python{suffix}"), opt(q_ratio));
-            size.insert(format!("int8_speedup{suffix}"), opt(speedup));
-            size.insert(
-                format!("fp32_gflops{suffix}"),
-                opt(Some(2.0 * macs / (fp_ms / 1e3) / 1e9)),
-            );
-            size.insert(
-                format!("int8_gops{suffix}"),
-                opt(q_ms.map(|m| 2.0 * macs / (m / 1e3) / 1e9)),
-            );
-            size.insert(
-                format!("fp32_output_rel_diff_python{suffix}"),
-                opt(rel(&py_fp, &fp)),
-            );
-            size.insert(
-                format!("int8_output_rel_diff_python{suffix}"),
-                opt(rel(&py_q, &q)),
-            );
-            let (py_fp, py_q) = (py_fp.best(), py_q.best());
-            let (cos_mean, cos_min) = if bi == 0 {
-                match &q_side {
-                    Some((qbb, _)) => {
-                        let (mean, min) =
-                            mean_min(&cosines(&fp_bb, qbb, &held.frames(wd, ht)?, b.batch)?);
-                        (Some(mean), Some(min))
-                    }
-                    None => (None, None),
-                }
-            } else {
-                (None, None)
-            };
-            if bi == 0 {
-                size.insert("int8_cosine".into(), opt(cos_mean));
-                size.insert("int8_cosine_min".into(), opt(cos_min));
-            }
-            say!(
-                b,
-                "{:>8} {batch:>5} {fp_ms:>9.1} {:>7.1} {:>9} {:>7} | {:>9} {:>7} {:>9} {:>7} | {:>7} {:>8} {:>8}",
-                format!("{wd}x{ht}"),
-                2.0 * macs / (fp_ms / 1e3) / 1e9,
-                cell(py_fp, 1),
-                cell(fp_ratio, 3),
-                cell(q_ms, 1),
-                cell(q_ms.map(|m| 2.0 * macs / (m / 1e3) / 1e9), 1),
-                cell(py_q, 1),
-                cell(q_ratio, 3),
-                cell(speedup, 2),
-                cell(cos_mean, 4),
-                cell(cos_min, 4)
-            );
+    };
+    let (mut fp, mut py_fp, mut q, mut py_q) = (
+        Runs::default(),
+        Runs::default(),
+        Runs::default(),
+        Runs::default(),
+    );
+    for _ in 0..b.rounds.max(1) {
+        fp.add(Some(time_runs(s.fp, &x, batch, b.iters)?));
+        py_fp.add(py(s.fp_graph));
+        if let Some((bb, g)) = s.q {
+            q.add(Some(time_runs(bb, &x, batch, b.iters)?));
+            py_q.add(py(g));
         }
-        out.insert(format!("{wd}x{ht}"), Value::Object(size));
     }
-    let _ = std::fs::remove_dir_all(&tmp);
+    let fp_ms = fp.best().unwrap_or(f64::NAN);
+    let q_ms = q.best();
+    let rel = |py: &Runs, mine: &Runs| -> Option<f64> {
+        let (ps, s) = (py.sum?, mine.sum?);
+        Some((ps - s).abs() / s.abs().max(1e-12))
+    };
+    let fp_ratio = py_fp.best().map(|pm| pm / fp_ms);
+    let q_ratio = match (py_q.best(), q_ms) {
+        (Some(pm), Some(m)) => Some(pm / m),
+        _ => None,
+    };
+    let speedup = q_ms.map(|m| fp_ms / m);
+    for (key, runs) in [
+        ("fp32_ms", &fp),
+        ("int8_ms", &q),
+        ("python_fp32_ms", &py_fp),
+        ("python_int8_ms", &py_q),
+    ] {
+        size.insert(format!("{key}{suffix}"), opt(runs.best()));
+        size.insert(format!("{key}{suffix}_median"), opt(runs.median()));
+    }
+    size.insert(format!("fp32_ratio_python{suffix}"), opt(fp_ratio));
+    size.insert(format!("int8_ratio_python{suffix}"), opt(q_ratio));
+    size.insert(format!("int8_speedup{suffix}"), opt(speedup));
+    size.insert(
+        format!("fp32_gflops{suffix}"),
+        opt(Some(2.0 * macs / (fp_ms / 1e3) / 1e9)),
+    );
+    size.insert(
+        format!("int8_gops{suffix}"),
+        opt(q_ms.map(|m| 2.0 * macs / (m / 1e3) / 1e9)),
+    );
+    size.insert(
+        format!("fp32_output_rel_diff_python{suffix}"),
+        opt(rel(&py_fp, &fp)),
+    );
+    size.insert(
+        format!("int8_output_rel_diff_python{suffix}"),
+        opt(rel(&py_q, &q)),
+    );
+    let (py_fp, py_q) = (py_fp.best(), py_q.best());
+    let (cos_mean, cos_min) = match (first, s.q) {
+        (true, Some((qbb, _))) => {
+            let (mean, min) = mean_min(&cosines(s.fp, qbb, &s.held.frames(wd, ht)?, b.batch)?);
+            (Some(mean), Some(min))
+        }
+        _ => (None, None),
+    };
+    if first {
+        size.insert("int8_cosine".into(), opt(cos_mean));
+        size.insert("int8_cosine_min".into(), opt(cos_min));
+    }
+    say!(
+        b,
+        "{:>8} {batch:>5} {fp_ms:>9.1} {:>7.1} {:>9} {:>7} | {:>9} {:>7} {:>9} {:>7} | {:>7} {:>8} {:>8}",
+        format!("{wd}x{ht}"),
+        2.0 * macs / (fp_ms / 1e3) / 1e9,
+        cell(py_fp, 1),
+        cell(fp_ratio, 3),
+        cell(q_ms, 1),
+        cell(q_ms.map(|m| 2.0 * macs / (m / 1e3) / 1e9), 1),
+        cell(py_q, 1),
+        cell(q_ratio, 3),
+        cell(speedup, 2),
+        cell(cos_mean, 4),
+        cell(cos_min, 4)
+    );
+    Ok(())
+}
+
+/// The closing lines of the table, and the run's settings into `out`.
+fn say_method(b: &BackboneBench, out: &mut Map<String, Value>) {
     say!(
         b,
         "ratio = python ms / skylane ms (target ≥ {TARGET_PYTHON_RATIO}); speedup = fp32 ms / int8 ms (target ≥ {TARGET_INT8_SPEEDUP} at 512x288); cos = cosine of INT8 to fp32 features per held-out frame (target ≥ {TARGET_COSINE}); GOP/s counts the convolutions' 2·MACs"
@@ -625,6 +595,88 @@ pub fn run(b: &BackboneBench) -> Result<Value> {
         "statistic".into(),
         json!("best run per side (medians: *_median)"),
     );
+}
+
+/// Runs the backbone bench; returns the JSON object it measured.
+pub fn run(b: &BackboneBench) -> Result<Value> {
+    let store = Store::from_env();
+    let fp32 = store
+        .default_backbone()
+        .context("bench model needs the real backbone: run models/setup-weights.sh")?;
+    let StoredNet::Fp32(w) = load_net(&fp32)? else {
+        anyhow::bail!("the default backbone {} is not fp32", fp32.sha256);
+    };
+    let lib = skylane_models::backbone::init_runtime(&store)?;
+    say!(b, "onnxruntime library {}", lib.display());
+    say!(b, "fp32 backbone {} sha256 {}", w.meta.id, fp32.sha256);
+    let int8 = load_int8(b, &store)?;
+    if b.cosine_only {
+        return cosine_only(b, &store, &fp32, int8.as_ref());
+    }
+    let python = PythonRef::probe(&b.python, &b.script);
+    match &python {
+        Ok(p) => say!(b, "python reference: onnxruntime {} ({})", p.version, p.exe),
+        Err(e) => say!(
+            b,
+            "python reference: UNAVAILABLE ({e}); python figures are null (install: bash models/bench/setup-python.sh)"
+        ),
+    }
+    let peak = skylane_models::backbone::measured_peak_gflops(&store)?;
+    say!(
+        b,
+        "measured peak: {peak:.1} GFLOP/s (f32 matmul 2048² in ONNX Runtime, all cores)"
+    );
+    let (held, held_words, held_json) = held_out(b, int8.as_ref().map(|(_, _, m)| m))?;
+    say!(b, "cosine frames: {held_words}");
+    let tmp = std::env::temp_dir().join(format!("skylane-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp)?;
+    let fp32_id = w.meta.id.clone();
+    let fp32_net = StoredNet::Fp32(w);
+    let mut out = Map::new();
+    say_header(b);
+    for &(wd, ht) in &b.sizes {
+        let cfg = BackboneConfig {
+            input_width: wd,
+            input_height: ht,
+            grid: DEFAULT_FEATURE_GRID,
+            threads: b.threads,
+        };
+        let fp_bb = Backbone::from_store(&store, &fp32, cfg)?;
+        let fp_graph = tmp.join(format!("fp32-{wd}x{ht}.onnx"));
+        std::fs::write(&fp_graph, graph_of(&fp32_net, &cfg)?)?;
+        let q_side = match &int8 {
+            Some((s, net, _)) => {
+                let StoredNet::Int8(q) = net else {
+                    unreachable!("checked above")
+                };
+                let bb = Backbone::new_int8(&store, q, &s.sha256, cfg)?;
+                let g = tmp.join(format!("int8-{wd}x{ht}.onnx"));
+                std::fs::write(&g, graph_of(net, &cfg)?)?;
+                Some((bb, g))
+            }
+            None => None,
+        };
+        if let (Some((_, g)), false) = (&q_side, out.contains_key("int8_graph_ops")) {
+            let ops = int8_graph_ops(b, &store, g, &tmp)?;
+            out.insert("int8_graph_ops".into(), ops);
+        }
+        let sides = Sides {
+            wd,
+            ht,
+            fp: &fp_bb,
+            fp_graph: &fp_graph,
+            q: q_side.as_ref(),
+            held: &held,
+            python: &python,
+            macs: fp_bb.macs_per_frame() as f64,
+        };
+        let mut size = Map::new();
+        measure_batch(b, &sides, 1, "", &mut size)?;
+        measure_batch(b, &sides, b.batch.max(1), "_batch", &mut size)?;
+        out.insert(format!("{wd}x{ht}"), Value::Object(size));
+    }
+    let _ = std::fs::remove_dir_all(&tmp);
+    say_method(b, &mut out);
     out.insert("peak_gflops".into(), json!(peak));
     out.insert(
         "python".into(),

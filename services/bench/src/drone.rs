@@ -393,13 +393,161 @@ fn thumbnail_cost(width: u32, height: u32) -> Result<(f64, f64)> {
     Ok((med(&mut enc), med(&mut copy)))
 }
 
+/// The backbone alone on frames rendered beforehand: the step rate's baseline.
+struct Baseline {
+    backbone: std::sync::Arc<skylane_models::backbone::Backbone>,
+    frames: Vec<image::RgbImage>,
+}
+
+impl Baseline {
+    /// Frames rendered along the first steps straight on from the route's nominal start.
+    const FRAMES: usize = 8;
+
+    /// Renders the frames with `cam` in `world`.
+    fn render(
+        a: &DroneBench,
+        route: &skylane_core::Route,
+        world: &skylane_sim::World,
+        cam: &mut skylane_flight::SimCamera,
+        backbone: std::sync::Arc<skylane_models::backbone::Backbone>,
+    ) -> Result<Self> {
+        use skylane_flight::{Camera, Motion, SimFlight, Start};
+        let mut motion = SimFlight::new(route, world, Start::Nominal)?;
+        let mut frames = Vec::new();
+        for _ in 0..Self::FRAMES {
+            let mut buf = vec![0u8; cam.frame_len()];
+            let p = motion.pose();
+            cam.capture(&p, &mut buf)?;
+            frames.push(image::RgbImage::from_raw(a.width, a.height, buf).context("frame")?);
+            let dt = motion.time_step_s();
+            motion.step(0.0, dt)?;
+        }
+        Ok(Self { backbone, frames })
+    }
+
+    /// Mean seconds per frame of the backbone over `n` frames (the rendered ones in turn).
+    fn seconds_per_frame(&self, n: u64) -> Result<f64> {
+        let t0 = std::time::Instant::now();
+        for i in 0..n {
+            self.backbone
+                .features(&self.frames[i as usize % self.frames.len()])?;
+        }
+        Ok(t0.elapsed().as_secs_f64() / n.max(1) as f64)
+    }
+}
+
+/// The inference service on its own thread, as on the drone, until `stop`; `answered`
+/// follows its count of answers.
+struct InferenceThread {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    answered: std::sync::Arc<std::sync::atomic::AtomicU64>,
+    handle: std::thread::JoinHandle<Result<()>>,
+}
+
+impl InferenceThread {
+    fn spawn(
+        id: String,
+        model: std::sync::Arc<skylane_models::Model>,
+        frame: (u32, u32),
+        channels: skylane_shm::ChannelConfig,
+    ) -> Self {
+        use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+        use std::sync::Arc;
+        let stop = Arc::new(AtomicBool::new(false));
+        let answered = Arc::new(AtomicU64::new(0));
+        let (stop2, answered2) = (stop.clone(), answered.clone());
+        let handle = std::thread::spawn(move || -> Result<()> {
+            let fm = Box::new(skylane_inference::model::ArtifactModel::new(model, frame));
+            let mut svc = skylane_inference::InferenceService::new(&id, fm, &channels)?;
+            while !stop2.load(Ordering::Relaxed) {
+                svc.serve_one(Duration::from_millis(200))?;
+                answered2.store(svc.stats().answered, Ordering::Relaxed);
+            }
+            Ok(())
+        });
+        Self {
+            stop,
+            answered,
+            handle,
+        }
+    }
+
+    /// Answers so far.
+    fn answered(&self) -> u64 {
+        self.answered.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    /// Stops the service and waits for its thread.
+    fn stop(self) -> Result<()> {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        self.handle
+            .join()
+            .map_err(|_| anyhow::anyhow!("inference thread panicked"))?
+    }
+}
+
+/// Per lock-step round: (backbone seconds per frame, end-to-end seconds per step).
+type Rounds = Vec<(f64, f64)>;
+
+/// The lock-step rounds: the backbone alone for a round's steps, then a flight of as many
+/// steps (`timed`); per round (backbone s/frame, end-to-end s/step), and every timed step's
+/// command latency in µs.
+fn lock_step_rounds(
+    rounds: u64,
+    timed: &skylane_controller::ControllerConfig,
+    cam: &mut skylane_flight::SimCamera,
+    ch: &skylane_controller::Channels<'_>,
+    base: &Baseline,
+    route: &skylane_core::Route,
+    world: &skylane_sim::World,
+) -> Result<(Rounds, Vec<f64>)> {
+    use skylane_flight::{SimFlight, Start};
+    let per_round = timed.max_steps.unwrap_or(1);
+    let mut out = Vec::new();
+    let mut latency_us = Vec::new();
+    for _ in 0..rounds {
+        let bb = base.seconds_per_frame(per_round)?;
+        let mut motion = SimFlight::new(route, world, Start::Nominal)?;
+        let t0 = std::time::Instant::now();
+        let s = skylane_controller::fly(timed, cam, &mut motion, ch, Default::default())?;
+        if s.failsafe_steps > 0 {
+            bail!(
+                "{} of {} timed steps were failsafe (no answer within {:?}): the figure would not be the step rate",
+                s.failsafe_steps,
+                s.flight.steps,
+                timed.failsafe.command_timeout
+            );
+        }
+        latency_us.extend_from_slice(&s.command_latency_us);
+        out.push((
+            bb,
+            t0.elapsed().as_secs_f64() / s.flight.steps.max(1) as f64,
+        ));
+    }
+    Ok((out, latency_us))
+}
+
+/// What [`step_rate`] measured, for [`step_report`].
+struct StepMeasured {
+    /// Per lock-step round: (backbone s/frame, end-to-end s/step).
+    rounds: Rounds,
+    per_round: u64,
+    /// The lock-step steps' command latency, µs.
+    lock_latency_us: Vec<f64>,
+    /// The real-time flight, its wall seconds and the answers during it.
+    rt: skylane_controller::FlightSummary,
+    rt_s: f64,
+    rt_answered: u64,
+    /// The real-time clock's step, seconds.
+    step_s: f64,
+}
+
 /// End-to-end step rate of one drone (render + hand-offs + backbone + head, lock-step,
 /// inference on its own thread over the real iceoryx2 services) against the backbone
 /// alone on the same frames.
 fn step_rate(a: &DroneBench, model_dir: &Path) -> Result<serde_json::Value> {
     use skylane_controller::{ClockMode, ControllerConfig, FailsafeConfig};
-    use skylane_flight::{Camera, Motion, SimCamera, SimFlight, Start};
-    use std::sync::atomic::{AtomicBool, Ordering};
+    use skylane_flight::{SimCamera, SimFlight, Start};
     use std::sync::Arc;
     use std::time::Instant;
     let route = skylane_core::Route::resolve(&a.route, &skylane_core::default_routes_dir())
@@ -410,22 +558,8 @@ fn step_rate(a: &DroneBench, model_dir: &Path) -> Result<serde_json::Value> {
     // Baseline: the backbone alone, on frames rendered beforehand.
     let world = skylane_sim::World::generate(&route)?;
     let mut cam = SimCamera::new(&world, a.width, a.height)?;
-    let mut motion = SimFlight::new(&route, &world, Start::Nominal)?;
-    let mut frames = Vec::new();
-    for _ in 0..8 {
-        let mut buf = vec![0u8; cam.frame_len()];
-        let p = motion.pose();
-        cam.capture(&p, &mut buf)?;
-        frames.push(image::RgbImage::from_raw(a.width, a.height, buf).context("frame")?);
-        let dt = motion.time_step_s();
-        motion.step(0.0, dt)?;
-    }
-    let backbone = model.backbone().clone();
-    let t0 = Instant::now();
-    for f in frames.iter().take(3) {
-        backbone.features(f)?;
-    }
-    let warm_s = t0.elapsed().as_secs_f64() / 3.0;
+    let base = Baseline::render(a, &route, &world, &mut cam, model.backbone().clone())?;
+    let warm_s = base.seconds_per_frame(3)?;
     let per_round = (a.steps / a.rounds).max(1);
     // Lock-step waits for every answer: the failsafe timeout must not cut even a very slow
     // backbone short, or the figure would count hover steps.
@@ -442,21 +576,7 @@ fn step_rate(a: &DroneBench, model_dir: &Path) -> Result<serde_json::Value> {
         max_frame_bytes: a.width as usize * a.height as usize * 3,
         ..skylane_shm::ChannelConfig::default()
     };
-    let stop = Arc::new(AtomicBool::new(false));
-    let stop2 = stop.clone();
-    let answered = Arc::new(std::sync::atomic::AtomicU64::new(0));
-    let answered2 = answered.clone();
-    let id2 = id.clone();
-    let m2 = model.clone();
-    let inf = std::thread::spawn(move || -> Result<()> {
-        let fm = Box::new(skylane_inference::model::ArtifactModel::new(m2, frame));
-        let mut svc = skylane_inference::InferenceService::new(&id2, fm, &channels)?;
-        while !stop2.load(Ordering::Relaxed) {
-            svc.serve_one(Duration::from_millis(200))?;
-            answered2.store(svc.stats().answered, Ordering::Relaxed);
-        }
-        Ok(())
-    });
+    let inf = InferenceThread::spawn(id.clone(), model.clone(), frame, channels);
     let (node, _) = skylane_shm::open_node("bench-e2e-controller")?;
     let fs = skylane_shm::FrameSender::for_drone(&node, &id, &channels)?;
     let cr = skylane_shm::CommandReceiver::for_drone(&node, &id, &channels)?;
@@ -482,31 +602,8 @@ fn step_rate(a: &DroneBench, model_dir: &Path) -> Result<serde_json::Value> {
         ..cfg
     };
     // Rounds: the backbone alone on the pre-rendered frames, then a flight of as many steps.
-    let mut rounds = Vec::new();
-    let mut lock_latency_us = Vec::new();
-    for _ in 0..a.rounds {
-        let t0 = Instant::now();
-        for i in 0..per_round {
-            backbone.features(&frames[i as usize % frames.len()])?;
-        }
-        let bb = t0.elapsed().as_secs_f64() / per_round as f64;
-        let mut motion = SimFlight::new(&route, &world, Start::Nominal)?;
-        let t0 = Instant::now();
-        let s = skylane_controller::fly(&timed, &mut cam, &mut motion, &ch, Default::default())?;
-        if s.failsafe_steps > 0 {
-            bail!(
-                "{} of {} timed steps were failsafe (no answer within {:?}): the figure would not be the step rate",
-                s.failsafe_steps,
-                s.flight.steps,
-                timed.failsafe.command_timeout
-            );
-        }
-        lock_latency_us.extend_from_slice(&s.command_latency_us);
-        rounds.push((
-            bb,
-            t0.elapsed().as_secs_f64() / s.flight.steps.max(1) as f64,
-        ));
-    }
+    let (rounds, lock_latency_us) =
+        lock_step_rounds(a.rounds, &timed, &mut cam, &ch, &base, &route, &world)?;
     // The real-time clock: one step per 0.25 s of wall time whatever the inference does;
     // the newest answer steers, none for the timeout is a failsafe step.
     let rt_cfg = ControllerConfig {
@@ -517,21 +614,40 @@ fn step_rate(a: &DroneBench, model_dir: &Path) -> Result<serde_json::Value> {
         ..timed.clone()
     };
     let mut motion = SimFlight::new(&route, &world, Start::Nominal)?;
-    let before = answered.load(Ordering::Relaxed);
+    let before = inf.answered();
     let t0 = Instant::now();
     let rt = skylane_controller::fly(&rt_cfg, &mut cam, &mut motion, &ch, Default::default())?;
     let rt_s = t0.elapsed().as_secs_f64();
-    let rt_answered = answered.load(Ordering::Relaxed).saturating_sub(before);
-    stop.store(true, Ordering::Relaxed);
-    inf.join()
-        .map_err(|_| anyhow::anyhow!("inference thread panicked"))??;
+    let rt_answered = inf.answered().saturating_sub(before);
+    inf.stop()?;
+    let m = StepMeasured {
+        rounds,
+        per_round,
+        lock_latency_us,
+        rt,
+        rt_s,
+        rt_answered,
+        step_s: rt_cfg.time_step_s,
+    };
+    Ok(step_report(a, model_dir, &model, &m))
+}
+
+/// Prints the step rate's two lines and returns its JSON object.
+fn step_report(
+    a: &DroneBench,
+    model_dir: &Path,
+    model: &skylane_models::Model,
+    m: &StepMeasured,
+) -> serde_json::Value {
+    let (rounds, per_round, rt) = (&m.rounds, m.per_round, &m.rt);
+    let (rt_s, rt_answered, step_s) = (m.rt_s, m.rt_answered, m.step_s);
     let n = rounds.len() as f64;
     let backbone_s = rounds.iter().map(|r| r.0).sum::<f64>() / n;
     let e2e_s = rounds.iter().map(|r| r.1).sum::<f64>() / n;
     let mut ratios: Vec<f64> = rounds.iter().map(|(b, e)| e / b - 1.0).collect();
     ratios.sort_by(f64::total_cmp);
     let overhead = ratios[ratios.len() / 2];
-    let lock_latency = crate::Spread::of(&lock_latency_us).scaled(1e-3);
+    let lock_latency = crate::Spread::of(&m.lock_latency_us).scaled(1e-3);
     let rt_latency = crate::Spread::of(&rt.command_latency_us).scaled(1e-3);
     say(a, format!(
         "end to end ({} rounds x {per_round} steps, {}x{}): {:.2} steps/s ({:.1} ms/step); backbone alone {:.2} frames/s ({:.1} ms); overhead {:+.1} % median round (rounds {}) (target <= 5 %); {}",
@@ -553,7 +669,6 @@ fn step_rate(a: &DroneBench, model_dir: &Path) -> Result<serde_json::Value> {
     let steps = rt.flight.steps.max(1);
     let step_hz = steps as f64 / rt_s;
     let answer_hz = rt_answered as f64 / rt_s;
-    let step_s = rt_cfg.time_step_s;
     let bspec = &model.manifest().backbone;
     say(a, format!(
         "real time ({} steps at {:.0} ms, {} backbone {} ({}), {} head): {step_hz:.2} steps/s, {} failsafe steps, {} answers ({answer_hz:.2}/s); {}; the backbone alone takes {:.0} ms of the {:.0} ms step ({:.2}x margin){}",
@@ -595,7 +710,7 @@ fn step_rate(a: &DroneBench, model_dir: &Path) -> Result<serde_json::Value> {
     });
     lock_latency.put(&mut out["lock_step"], COMMAND_LATENCY_KEY, "ms");
     rt_latency.put(&mut out["real_time"], COMMAND_LATENCY_KEY, "ms");
-    Ok(out)
+    out
 }
 
 /// The JSON keys of the command latency (frame published → its command received by the
