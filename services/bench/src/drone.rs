@@ -720,6 +720,9 @@ pub const COMMAND_LATENCY_KEY: &str = "command_latency";
 
 /// The command latency as the tables print it.
 fn latency_text(l: &crate::Spread) -> String {
+    if l.samples == 0 {
+        return "command latency (frame published -> command received): no answers".into();
+    }
     format!(
         "command latency (frame published -> command received, {} answers) p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms",
         l.samples, l.p50, l.p99, l.max
