@@ -45,17 +45,21 @@ pub struct DroneBench {
     #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u64).range(1..))]
     pub rounds: u64,
     /// Print the figures as one JSON object on stdout (the tables go to stderr); per
-    /// model, `end_to_end` holds the backbone's id and sha256 and `real_time` its `step_hz`
-    /// and `failsafe_steps`.
+    /// model (`models`) the backbone's id and sha256, `lock_step` (`step_ms`,
+    /// `backbone_ms`, `overhead_median`) and `real_time` (`step_hz`, `failsafe_steps`), each
+    /// with the command latency, frame published -> command received
+    /// (`command_latency_p50_ms`, `_p99_ms`, `_max_ms`, `_samples`).
     #[arg(long)]
     pub json: bool,
     /// Write the JSON object to this file too.
     #[arg(long, value_name = "FILE")]
     pub json_out: Option<PathBuf>,
     /// Measure the command latency over MAVLink instead: take off on this autopilot
-    /// (e.g. `tcp:127.0.0.1:5760`, a `skylane sim vehicle`), then frame → (iceoryx2 echo
-    /// as the model) → command → SET_POSITION_TARGET_LOCAL_NED on the wire, and setpoint →
-    /// the vehicle's LOCAL_POSITION_NED showing it applied; p50/p99; then land.
+    /// (e.g. `mavlink:tcp:127.0.0.1:5760`, a `skylane sim vehicle`; `mavlink:sim`: the
+    /// bench starts its own `skylane sim vehicle` on 127.0.0.1 for --route and stops it at
+    /// the end), then frame → (iceoryx2 echo as the model) → command →
+    /// SET_POSITION_TARGET_LOCAL_NED on the wire, and setpoint → the vehicle's
+    /// LOCAL_POSITION_NED showing it applied; p50/p99/max; then land.
     #[arg(long, value_name = "ENDPOINT")]
     pub autopilot: Option<String>,
     /// Timed commands over MAVLink (with --autopilot).
@@ -64,7 +68,7 @@ pub struct DroneBench {
 }
 
 /// A line of the bench's tables: stdout, or stderr when the JSON goes to stdout.
-fn say(a: &DroneBench, line: String) {
+pub(crate) fn say(a: &DroneBench, line: String) {
     if a.json {
         eprintln!("{line}");
     } else {
@@ -82,11 +86,7 @@ impl Rtt {
         Self(v)
     }
     fn q(&self, p: f64) -> f64 {
-        if self.0.is_empty() {
-            return f64::NAN;
-        }
-        let i = ((self.0.len() - 1) as f64 * p).round() as usize;
-        self.0[i.min(self.0.len() - 1)]
+        crate::percentile(&self.0, p)
     }
     fn json(&self) -> serde_json::Value {
         serde_json::json!({
@@ -273,132 +273,10 @@ fn bench_zenoh(a: &DroneBench, spin: bool) -> Result<Rtt> {
     Ok(Rtt::new(rtts))
 }
 
-/// `skylane bench drone --autopilot`: command latency over MAVLink.
-fn bench_mavlink(a: &DroneBench, ep: &str) -> Result<serde_json::Value> {
-    use skylane_flight::Motion;
-    use skylane_shm::{
-        ChannelConfig, CommandMsg, CommandReceiver, CommandSender, FrameHeader, FrameReceiver,
-        FrameSender,
-    };
-    use std::time::Instant;
-    let endpoint: skylane_autopilot::Endpoint = ep.parse()?;
-    let route = skylane_core::Route::resolve(&a.route, &skylane_core::default_routes_dir())
-        .with_context(|| format!("route {}", a.route))?;
-    let link = skylane_autopilot::Link::open(&endpoint, &Default::default())?;
-    let settings = skylane_autopilot::FlightSettings::for_route(
-        &route,
-        skylane_autopilot::PoseSource::LocalNed,
-        skylane_autopilot::Pacing::RealTime,
-    );
-    let mut flight = skylane_autopilot::MavlinkFlight::take_off(link, settings)
-        .with_context(|| format!("take-off on {endpoint}"))?;
-    let id = format!("bench-mav-{}", std::process::id());
-    let len = a.width as usize * a.height as usize * 3;
-    let cfg = ChannelConfig {
-        max_frame_bytes: len,
-        ..ChannelConfig::default()
-    };
-    let total = a.autopilot_iterations + a.autopilot_iterations / 10;
-    let warm = total - a.autopilot_iterations;
-    let id2 = id.clone();
-    let ready = std::sync::Arc::new(std::sync::Barrier::new(2));
-    let r2 = ready.clone();
-    // The "inference": answers each frame with a small turn, alternating left and right so
-    // that every setpoint changes the velocity's direction.
-    let echo = std::thread::spawn(move || -> Result<()> {
-        let (node, _) = skylane_shm::open_node("bench-mav-echo")?;
-        let frames = FrameReceiver::for_drone(&node, &id2, &cfg)?;
-        let cmds = CommandSender::for_drone(&node, &id2, &cfg)?;
-        r2.wait();
-        for _ in 0..total {
-            let f = frames
-                .wait(&node, Duration::from_secs(10))?
-                .context("echo: no frame within 10 s")?;
-            let h = *f.user_header();
-            drop(f);
-            let yaw = if h.seq % 2 == 0 { 0.05 } else { -0.05 };
-            cmds.send(CommandMsg::from_command(
-                &skylane_core::wire::YawCommand {
-                    format_version: skylane_core::wire::YAW_COMMAND_VERSION,
-                    frame_seq: h.seq,
-                    yaw_rad: yaw,
-                    model_sha256: String::new(),
-                    compute_us: 0,
-                },
-                None,
-            ))?;
-        }
-        Ok(())
-    });
-    let (node, _) = skylane_shm::open_node("bench-mav-controller")?;
-    let frames = FrameSender::for_drone(&node, &id, &cfg)?;
-    let cmds = CommandReceiver::for_drone(&node, &id, &cfg)?;
-    ready.wait();
-    std::thread::sleep(Duration::from_millis(100));
-    let (mut to_wire, mut to_applied) = (Vec::new(), Vec::new());
-    let mut unconfirmed = 0usize;
-    let step_s = skylane_core::params::TIME_STEP_S;
-    for i in 0..total {
-        let mut t0 = Instant::now();
-        frames.send_with(
-            FrameHeader::rgb8(i as u64, 0.0, a.width, a.height),
-            len,
-            |buf| {
-                buf[0] = i as u8;
-                t0 = Instant::now();
-                Ok::<(), std::convert::Infallible>(())
-            },
-        )??;
-        let c = cmds
-            .wait(&node, Duration::from_secs(10))?
-            .context("no command within 10 s")?;
-        let yaw = c.to_command()?.yaw_rad;
-        flight.step(yaw, step_s)?;
-        let sent = flight.last_setpoint_at().context("no setpoint sent")?;
-        let heading = flight.heading();
-        // The vehicle shows the setpoint applied: a position report after it whose
-        // velocity points along the new heading.
-        let applied = flight.link().wait_for(Duration::from_secs(1), |st| {
-            st.local.filter(|l| l.at > sent).and_then(|l| {
-                let dir = l.vel[1].atan2(l.vel[0]);
-                let off = skylane_core::wrap_angle(dir - heading).abs();
-                (l.vel[0].hypot(l.vel[1]) > 0.5 && off < 0.01).then_some(l.at)
-            })
-        });
-        if i >= warm {
-            to_wire.push(sent.duration_since(t0).as_secs_f64() * 1e6);
-            match applied {
-                Some(t) => to_applied.push(t.duration_since(sent).as_secs_f64() * 1e6),
-                None => unconfirmed += 1,
-            }
-        }
-    }
-    echo.join()
-        .map_err(|_| anyhow::anyhow!("echo thread panicked"))??;
-    flight.land().context("landing after the bench")?;
-    let (w, ap) = (Rtt::new(to_wire), Rtt::new(to_applied));
-    say(a, format!(
-        "MAVLink command latency on {endpoint} ({} commands, iceoryx2 echo as the model): frame -> SET_POSITION_TARGET_LOCAL_NED on the wire p50 {:.0} µs, p99 {:.0} µs; setpoint -> the vehicle's LOCAL_POSITION_NED showing it applied p50 {:.1} ms, p99 {:.1} ms ({} not seen within 1 s)",
-        a.autopilot_iterations,
-        w.q(0.5),
-        w.q(0.99),
-        ap.q(0.5) / 1e3,
-        ap.q(0.99) / 1e3,
-        unconfirmed
-    ));
-    Ok(serde_json::json!({
-        "autopilot": endpoint.to_string(),
-        "commands": a.autopilot_iterations,
-        "frame_to_setpoint_p50_us": w.q(0.5), "frame_to_setpoint_p99_us": w.q(0.99),
-        "setpoint_to_applied_p50_us": ap.q(0.5), "setpoint_to_applied_p99_us": ap.q(0.99),
-        "unconfirmed": unconfirmed,
-    }))
-}
-
 /// Runs `skylane bench drone`.
 pub fn run(a: DroneBench) -> Result<()> {
     if let Some(ep) = a.autopilot.clone() {
-        let out = bench_mavlink(&a, &ep)?;
+        let out = crate::mavlink::bench(&a, &ep)?;
         if a.json {
             println!("{out}");
         }
@@ -515,13 +393,161 @@ fn thumbnail_cost(width: u32, height: u32) -> Result<(f64, f64)> {
     Ok((med(&mut enc), med(&mut copy)))
 }
 
+/// The backbone alone on frames rendered beforehand: the step rate's baseline.
+struct Baseline {
+    backbone: std::sync::Arc<skylane_models::backbone::Backbone>,
+    frames: Vec<image::RgbImage>,
+}
+
+impl Baseline {
+    /// Frames rendered along the first steps straight on from the route's nominal start.
+    const FRAMES: usize = 8;
+
+    /// Renders the frames with `cam` in `world`.
+    fn render(
+        a: &DroneBench,
+        route: &skylane_core::Route,
+        world: &skylane_sim::World,
+        cam: &mut skylane_flight::SimCamera,
+        backbone: std::sync::Arc<skylane_models::backbone::Backbone>,
+    ) -> Result<Self> {
+        use skylane_flight::{Camera, Motion, SimFlight, Start};
+        let mut motion = SimFlight::new(route, world, Start::Nominal)?;
+        let mut frames = Vec::new();
+        for _ in 0..Self::FRAMES {
+            let mut buf = vec![0u8; cam.frame_len()];
+            let p = motion.pose();
+            cam.capture(&p, &mut buf)?;
+            frames.push(image::RgbImage::from_raw(a.width, a.height, buf).context("frame")?);
+            let dt = motion.time_step_s();
+            motion.step(0.0, dt)?;
+        }
+        Ok(Self { backbone, frames })
+    }
+
+    /// Mean seconds per frame of the backbone over `n` frames (the rendered ones in turn).
+    fn seconds_per_frame(&self, n: u64) -> Result<f64> {
+        let t0 = std::time::Instant::now();
+        for i in 0..n {
+            self.backbone
+                .features(&self.frames[i as usize % self.frames.len()])?;
+        }
+        Ok(t0.elapsed().as_secs_f64() / n.max(1) as f64)
+    }
+}
+
+/// The inference service on its own thread, as on the drone, until `stop`; `answered`
+/// follows its count of answers.
+struct InferenceThread {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    answered: std::sync::Arc<std::sync::atomic::AtomicU64>,
+    handle: std::thread::JoinHandle<Result<()>>,
+}
+
+impl InferenceThread {
+    fn spawn(
+        id: String,
+        model: std::sync::Arc<skylane_models::Model>,
+        frame: (u32, u32),
+        channels: skylane_shm::ChannelConfig,
+    ) -> Self {
+        use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+        use std::sync::Arc;
+        let stop = Arc::new(AtomicBool::new(false));
+        let answered = Arc::new(AtomicU64::new(0));
+        let (stop2, answered2) = (stop.clone(), answered.clone());
+        let handle = std::thread::spawn(move || -> Result<()> {
+            let fm = Box::new(skylane_inference::model::ArtifactModel::new(model, frame));
+            let mut svc = skylane_inference::InferenceService::new(&id, fm, &channels)?;
+            while !stop2.load(Ordering::Relaxed) {
+                svc.serve_one(Duration::from_millis(200))?;
+                answered2.store(svc.stats().answered, Ordering::Relaxed);
+            }
+            Ok(())
+        });
+        Self {
+            stop,
+            answered,
+            handle,
+        }
+    }
+
+    /// Answers so far.
+    fn answered(&self) -> u64 {
+        self.answered.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    /// Stops the service and waits for its thread.
+    fn stop(self) -> Result<()> {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        self.handle
+            .join()
+            .map_err(|_| anyhow::anyhow!("inference thread panicked"))?
+    }
+}
+
+/// Per lock-step round: (backbone seconds per frame, end-to-end seconds per step).
+type Rounds = Vec<(f64, f64)>;
+
+/// The lock-step rounds: the backbone alone for a round's steps, then a flight of as many
+/// steps (`timed`); per round (backbone s/frame, end-to-end s/step), and every timed step's
+/// command latency in µs.
+fn lock_step_rounds(
+    rounds: u64,
+    timed: &skylane_controller::ControllerConfig,
+    cam: &mut skylane_flight::SimCamera,
+    ch: &skylane_controller::Channels<'_>,
+    base: &Baseline,
+    route: &skylane_core::Route,
+    world: &skylane_sim::World,
+) -> Result<(Rounds, Vec<f64>)> {
+    use skylane_flight::{SimFlight, Start};
+    let per_round = timed.max_steps.unwrap_or(1);
+    let mut out = Vec::new();
+    let mut latency_us = Vec::new();
+    for _ in 0..rounds {
+        let bb = base.seconds_per_frame(per_round)?;
+        let mut motion = SimFlight::new(route, world, Start::Nominal)?;
+        let t0 = std::time::Instant::now();
+        let s = skylane_controller::fly(timed, cam, &mut motion, ch, Default::default())?;
+        if s.failsafe_steps > 0 {
+            bail!(
+                "{} of {} timed steps were failsafe (no answer within {:?}): the figure would not be the step rate",
+                s.failsafe_steps,
+                s.flight.steps,
+                timed.failsafe.command_timeout
+            );
+        }
+        latency_us.extend_from_slice(&s.command_latency_us);
+        out.push((
+            bb,
+            t0.elapsed().as_secs_f64() / s.flight.steps.max(1) as f64,
+        ));
+    }
+    Ok((out, latency_us))
+}
+
+/// What [`step_rate`] measured, for [`step_report`].
+struct StepMeasured {
+    /// Per lock-step round: (backbone s/frame, end-to-end s/step).
+    rounds: Rounds,
+    per_round: u64,
+    /// The lock-step steps' command latency, µs.
+    lock_latency_us: Vec<f64>,
+    /// The real-time flight, its wall seconds and the answers during it.
+    rt: skylane_controller::FlightSummary,
+    rt_s: f64,
+    rt_answered: u64,
+    /// The real-time clock's step, seconds.
+    step_s: f64,
+}
+
 /// End-to-end step rate of one drone (render + hand-offs + backbone + head, lock-step,
 /// inference on its own thread over the real iceoryx2 services) against the backbone
 /// alone on the same frames.
 fn step_rate(a: &DroneBench, model_dir: &Path) -> Result<serde_json::Value> {
     use skylane_controller::{ClockMode, ControllerConfig, FailsafeConfig};
-    use skylane_flight::{Camera, Motion, SimCamera, SimFlight, Start};
-    use std::sync::atomic::{AtomicBool, Ordering};
+    use skylane_flight::{SimCamera, SimFlight, Start};
     use std::sync::Arc;
     use std::time::Instant;
     let route = skylane_core::Route::resolve(&a.route, &skylane_core::default_routes_dir())
@@ -532,22 +558,8 @@ fn step_rate(a: &DroneBench, model_dir: &Path) -> Result<serde_json::Value> {
     // Baseline: the backbone alone, on frames rendered beforehand.
     let world = skylane_sim::World::generate(&route)?;
     let mut cam = SimCamera::new(&world, a.width, a.height)?;
-    let mut motion = SimFlight::new(&route, &world, Start::Nominal)?;
-    let mut frames = Vec::new();
-    for _ in 0..8 {
-        let mut buf = vec![0u8; cam.frame_len()];
-        let p = motion.pose();
-        cam.capture(&p, &mut buf)?;
-        frames.push(image::RgbImage::from_raw(a.width, a.height, buf).context("frame")?);
-        let dt = motion.time_step_s();
-        motion.step(0.0, dt)?;
-    }
-    let backbone = model.backbone().clone();
-    let t0 = Instant::now();
-    for f in frames.iter().take(3) {
-        backbone.features(f)?;
-    }
-    let warm_s = t0.elapsed().as_secs_f64() / 3.0;
+    let base = Baseline::render(a, &route, &world, &mut cam, model.backbone().clone())?;
+    let warm_s = base.seconds_per_frame(3)?;
     let per_round = (a.steps / a.rounds).max(1);
     // Lock-step waits for every answer: the failsafe timeout must not cut even a very slow
     // backbone short, or the figure would count hover steps.
@@ -564,21 +576,7 @@ fn step_rate(a: &DroneBench, model_dir: &Path) -> Result<serde_json::Value> {
         max_frame_bytes: a.width as usize * a.height as usize * 3,
         ..skylane_shm::ChannelConfig::default()
     };
-    let stop = Arc::new(AtomicBool::new(false));
-    let stop2 = stop.clone();
-    let answered = Arc::new(std::sync::atomic::AtomicU64::new(0));
-    let answered2 = answered.clone();
-    let id2 = id.clone();
-    let m2 = model.clone();
-    let inf = std::thread::spawn(move || -> Result<()> {
-        let fm = Box::new(skylane_inference::model::ArtifactModel::new(m2, frame));
-        let mut svc = skylane_inference::InferenceService::new(&id2, fm, &channels)?;
-        while !stop2.load(Ordering::Relaxed) {
-            svc.serve_one(Duration::from_millis(200))?;
-            answered2.store(svc.stats().answered, Ordering::Relaxed);
-        }
-        Ok(())
-    });
+    let inf = InferenceThread::spawn(id.clone(), model.clone(), frame, channels);
     let (node, _) = skylane_shm::open_node("bench-e2e-controller")?;
     let fs = skylane_shm::FrameSender::for_drone(&node, &id, &channels)?;
     let cr = skylane_shm::CommandReceiver::for_drone(&node, &id, &channels)?;
@@ -604,29 +602,8 @@ fn step_rate(a: &DroneBench, model_dir: &Path) -> Result<serde_json::Value> {
         ..cfg
     };
     // Rounds: the backbone alone on the pre-rendered frames, then a flight of as many steps.
-    let mut rounds = Vec::new();
-    for _ in 0..a.rounds {
-        let t0 = Instant::now();
-        for i in 0..per_round {
-            backbone.features(&frames[i as usize % frames.len()])?;
-        }
-        let bb = t0.elapsed().as_secs_f64() / per_round as f64;
-        let mut motion = SimFlight::new(&route, &world, Start::Nominal)?;
-        let t0 = Instant::now();
-        let s = skylane_controller::fly(&timed, &mut cam, &mut motion, &ch, Default::default())?;
-        if s.failsafe_steps > 0 {
-            bail!(
-                "{} of {} timed steps were failsafe (no answer within {:?}): the figure would not be the step rate",
-                s.failsafe_steps,
-                s.flight.steps,
-                timed.failsafe.command_timeout
-            );
-        }
-        rounds.push((
-            bb,
-            t0.elapsed().as_secs_f64() / s.flight.steps.max(1) as f64,
-        ));
-    }
+    let (rounds, lock_latency_us) =
+        lock_step_rounds(a.rounds, &timed, &mut cam, &ch, &base, &route, &world)?;
     // The real-time clock: one step per 0.25 s of wall time whatever the inference does;
     // the newest answer steers, none for the timeout is a failsafe step.
     let rt_cfg = ControllerConfig {
@@ -637,22 +614,43 @@ fn step_rate(a: &DroneBench, model_dir: &Path) -> Result<serde_json::Value> {
         ..timed.clone()
     };
     let mut motion = SimFlight::new(&route, &world, Start::Nominal)?;
-    let before = answered.load(Ordering::Relaxed);
+    let before = inf.answered();
     let t0 = Instant::now();
     let rt = skylane_controller::fly(&rt_cfg, &mut cam, &mut motion, &ch, Default::default())?;
     let rt_s = t0.elapsed().as_secs_f64();
-    let rt_answered = answered.load(Ordering::Relaxed).saturating_sub(before);
-    stop.store(true, Ordering::Relaxed);
-    inf.join()
-        .map_err(|_| anyhow::anyhow!("inference thread panicked"))??;
+    let rt_answered = inf.answered().saturating_sub(before);
+    inf.stop()?;
+    let m = StepMeasured {
+        rounds,
+        per_round,
+        lock_latency_us,
+        rt,
+        rt_s,
+        rt_answered,
+        step_s: rt_cfg.time_step_s,
+    };
+    Ok(step_report(a, model_dir, &model, &m))
+}
+
+/// Prints the step rate's two lines and returns its JSON object.
+fn step_report(
+    a: &DroneBench,
+    model_dir: &Path,
+    model: &skylane_models::Model,
+    m: &StepMeasured,
+) -> serde_json::Value {
+    let (rounds, per_round, rt) = (&m.rounds, m.per_round, &m.rt);
+    let (rt_s, rt_answered, step_s) = (m.rt_s, m.rt_answered, m.step_s);
     let n = rounds.len() as f64;
     let backbone_s = rounds.iter().map(|r| r.0).sum::<f64>() / n;
     let e2e_s = rounds.iter().map(|r| r.1).sum::<f64>() / n;
     let mut ratios: Vec<f64> = rounds.iter().map(|(b, e)| e / b - 1.0).collect();
     ratios.sort_by(f64::total_cmp);
     let overhead = ratios[ratios.len() / 2];
+    let lock_latency = crate::Spread::of(&m.lock_latency_us).scaled(1e-3);
+    let rt_latency = crate::Spread::of(&rt.command_latency_us).scaled(1e-3);
     say(a, format!(
-        "end to end ({} rounds x {per_round} steps, {}x{}): {:.2} steps/s ({:.1} ms/step); backbone alone {:.2} frames/s ({:.1} ms); overhead {:+.1} % median round (rounds {}) (target <= 5 %)",
+        "end to end ({} rounds x {per_round} steps, {}x{}): {:.2} steps/s ({:.1} ms/step); backbone alone {:.2} frames/s ({:.1} ms); overhead {:+.1} % median round (rounds {}) (target <= 5 %); {}",
         rounds.len(),
         a.width,
         a.height,
@@ -665,15 +663,15 @@ fn step_rate(a: &DroneBench, model_dir: &Path) -> Result<serde_json::Value> {
             .iter()
             .map(|r| format!("{:+.1}", r * 100.0))
             .collect::<Vec<_>>()
-            .join(" ")
+            .join(" "),
+        latency_text(&lock_latency)
     ));
     let steps = rt.flight.steps.max(1);
     let step_hz = steps as f64 / rt_s;
     let answer_hz = rt_answered as f64 / rt_s;
-    let step_s = rt_cfg.time_step_s;
     let bspec = &model.manifest().backbone;
     say(a, format!(
-        "real time ({} steps at {:.0} ms, {} backbone {} ({}), {} head): {step_hz:.2} steps/s, {} failsafe steps, {} answers ({answer_hz:.2}/s); the backbone alone takes {:.0} ms of the {:.0} ms step ({:.2}x margin){}",
+        "real time ({} steps at {:.0} ms, {} backbone {} ({}), {} head): {step_hz:.2} steps/s, {} failsafe steps, {} answers ({answer_hz:.2}/s); {}; the backbone alone takes {:.0} ms of the {:.0} ms step ({:.2}x margin){}",
         steps,
         step_s * 1e3,
         bspec.id,
@@ -682,6 +680,7 @@ fn step_rate(a: &DroneBench, model_dir: &Path) -> Result<serde_json::Value> {
         model.manifest().head,
         rt.failsafe_steps,
         rt_answered,
+        latency_text(&rt_latency),
         backbone_s * 1e3,
         step_s * 1e3,
         step_s / backbone_s,
@@ -694,7 +693,7 @@ fn step_rate(a: &DroneBench, model_dir: &Path) -> Result<serde_json::Value> {
             _ => ": does NOT hold the control rate".to_string(),
         }
     ));
-    Ok(serde_json::json!({
+    let mut out = serde_json::json!({
         "model": model_dir, "head": model.manifest().head.to_string(),
         "backbone": bspec.id, "backbone_sha256": bspec.sha256,
         "width": a.width, "height": a.height,
@@ -708,5 +707,24 @@ fn step_rate(a: &DroneBench, model_dir: &Path) -> Result<serde_json::Value> {
             "answered": rt_answered, "answer_hz": answer_hz,
             "margin": step_s / backbone_s,
         },
-    }))
+    });
+    lock_latency.put(&mut out["lock_step"], COMMAND_LATENCY_KEY, "ms");
+    rt_latency.put(&mut out["real_time"], COMMAND_LATENCY_KEY, "ms");
+    out
+}
+
+/// The JSON keys of the command latency (frame published → its command received by the
+/// controller): `command_latency_{p50,p99,max}_ms` and `command_latency_samples`, in a
+/// model's `lock_step` and `real_time`.
+pub const COMMAND_LATENCY_KEY: &str = "command_latency";
+
+/// The command latency as the tables print it.
+fn latency_text(l: &crate::Spread) -> String {
+    if l.samples == 0 {
+        return "command latency (frame published -> command received): no answers".into();
+    }
+    format!(
+        "command latency (frame published -> command received, {} answers) p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms",
+        l.samples, l.p50, l.p99, l.max
+    )
 }
