@@ -6,7 +6,7 @@
 //! the flight logs it names.
 
 use skylane_core::{mctd, Route};
-use skylane_e2e::{arg, skylane, skylane_ok};
+use skylane_e2e::{arg, skylane_ok};
 use std::path::{Path, PathBuf};
 
 /// One corner (15 m north, 10 m east) in the blocks world.

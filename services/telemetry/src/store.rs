@@ -1033,6 +1033,7 @@ pub fn checkpoint_batch_round_trip(spec: &DbSpec, n: usize) -> Result<(), String
         path: Vec::new(),
         ended_unix_ms: None,
         started_unix_ms: Some(1_000),
+        log: None,
     };
     let point = |i: usize, k: usize| [i as f64, k as f64, 0.5];
     let mut first: Vec<Checkpoint> = (0..n)
