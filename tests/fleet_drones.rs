@@ -27,7 +27,9 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 use zenoh::Wait;
 
-const FLIGHT_WAIT: Duration = Duration::from_secs(60);
+/// A flight, and the first drone's upload after it (the ground writes the flight's row a
+/// few seconds after its last sample).
+const FLIGHT_WAIT: Duration = Duration::from_secs(90);
 
 #[test]
 fn published_model_reaches_drones_flights_complete_report_matches_logs() {
@@ -94,20 +96,23 @@ fn published_model_reaches_drones_flights_complete_report_matches_logs() {
         .expect("body")
         .artifact_sha256;
 
+    // The first drone uploads its flight log after landing.
     let children: Vec<_> = ids
         .iter()
         .map(|id| {
-            drone(
+            let mut c = drone(
                 &home,
                 id,
                 &t.join(format!("{id}.mcap")),
                 &t.join(format!("{id}.log")),
-            )
-            .arg("--fleet")
-            .arg(&fleet_file)
-            .env_remove("SKYLANE_ROUTES_DIR")
-            .spawn()
-            .expect("drone")
+            );
+            c.arg("--fleet")
+                .arg(&fleet_file)
+                .env_remove("SKYLANE_ROUTES_DIR");
+            if id == &ids[0] {
+                c.arg("--upload");
+            }
+            c.spawn().expect("drone")
         })
         .collect();
     for (id, c) in ids.iter().zip(children) {
@@ -181,6 +186,18 @@ fn published_model_reaches_drones_flights_complete_report_matches_logs() {
             got("mwmd_m")
         );
         assert!(log.commands.iter().all(|(_, c)| c.model_sha256 == sha1));
+        // The first drone's log went up after landing, verified; the second's did not.
+        let bytes = std::fs::read(t.join(format!("{id}.mcap"))).expect("log bytes");
+        if id == &ids[0] {
+            assert_eq!(
+                f["log"]["sha256"],
+                skylane_zenoh::upload::sha256_hex(&bytes).as_str(),
+                "{f}"
+            );
+            assert_eq!(f["log"]["bytes"], bytes.len() as u64, "{f}");
+        } else {
+            assert!(f.get("log").is_none(), "{f}");
+        }
     }
 
     // The whole ground down (router, registry, telemetry): a drone restarts and flies its

@@ -1,10 +1,12 @@
 //! End-to-end: the operator's guide, docs/operating.md, runs as written. `deploy/run-guide.sh`
 //! extracts its `sh` blocks and runs them in order in a fresh home folder with the `skylane`
 //! just built first on PATH: a fleet folder, keys and certificates, a route collected and
-//! trained, the ground up, a model published and flown by three drones, a canary promoted by
-//! the gate, the report, a rollback, key rotation and a certificate revoked and re-issued.
-//! Checks that every block ran and that the guide's claims held: the gate decided the
-//! canary, and the report counted the flights.
+//! trained, the ground up, a model published and flown by three drones that upload their
+//! flight logs, the next model trained on those flights and canaried, the gate's decision,
+//! the report, a rollback, key rotation and a certificate revoked and re-issued. Checks that
+//! every block ran and that the guide's claims held: the three uploaded flights became a
+//! dataset, the canary warm-started from v1 learnt from it, the gate decided the canary, and
+//! the report counted the flights.
 
 use skylane_e2e::{bin, repo_root};
 use std::process::Command;
@@ -49,6 +51,18 @@ fn the_operators_guide_runs_as_written() {
     assert!(
         stdout.contains("run-guide: every block ran"),
         "{}",
+        tail(&stdout)
+    );
+    // Step 6: the ground's copies of the three flights became one dataset, and v2 learnt
+    // from it, warm-started from v1.
+    let flight_paths = stdout
+        .lines()
+        .filter(|l| l.starts_with("path ") && l.contains("frames of flight"))
+        .count();
+    assert_eq!(flight_paths, 3, "the three uploaded flights:\n{}", tail(&stdout));
+    assert!(
+        stdout.contains("warm-started from model"),
+        "v2 was not warm-started:\n{}",
         tail(&stdout)
     );
     // Step 6: the gate decided the canary on its flights (promoted or rolled back, as it

@@ -13,6 +13,7 @@ pub fn run(a: DroneArgs) -> Result<()> {
     let launch = skylane_fleet::drone_args::launch(&a, &exe)?;
     eprintln!("{}", launch.summary);
     let log = launch.log;
+    let upload = launch.upload;
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
@@ -37,7 +38,10 @@ pub fn run(a: DroneArgs) -> Result<()> {
     match run.end {
         DroneEnd::Flown(st) if st.success() => {
             eprintln!("drone: flight done{restarts}, log {}", log.display());
-            Ok(())
+            match upload {
+                Some(net) => upload_after_landing(&log, &net),
+                None => Ok(()),
+            }
         }
         DroneEnd::Flown(st) => bail!("controller failed ({st}){restarts}"),
         DroneEnd::Interrupted { signal } => {
@@ -49,4 +53,24 @@ pub fn run(a: DroneArgs) -> Result<()> {
             skylane_fleet::defaults::INFERENCE_CRASH_LOOP
         ),
     }
+}
+
+/// Uploads the flight log of a flight that ended well (`--upload`, fleet.toml's
+/// `upload_after_landing`); a failure says how to resume.
+fn upload_after_landing(log: &std::path::Path, net: &skylane_zenoh::ZenohArgs) -> Result<()> {
+    let opts = skylane_zenoh::upload::UploadOptions {
+        flight_end_wait: skylane_zenoh::defaults::UPLOAD_FLIGHT_END_WAIT,
+        ..Default::default()
+    };
+    let s = crate::cmd_flights::upload_log(log, None, None, &opts, net).with_context(|| {
+        format!(
+            "the flight is done but its log did not reach the ground (a re-run of `skylane flights upload --flight-log {}` resumes)",
+            log.display()
+        )
+    })?;
+    eprintln!(
+        "drone: flight log uploaded ({} bytes, {} chunks sent, {} held already)",
+        s.bytes, s.sent, s.held_before
+    );
+    Ok(())
 }

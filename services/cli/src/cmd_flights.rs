@@ -109,48 +109,60 @@ pub struct UploadArgs {
 pub fn run_flights(cmd: FlightsCmd) -> Result<()> {
     match cmd {
         FlightsCmd::Upload(a) => {
-            let path = &a.flight_log;
-            let size = std::fs::metadata(path)
-                .with_context(|| format!("flight log {}", path.display()))?
-                .len();
-            let max = skylane_zenoh::defaults::MAX_FLIGHT_LOG_BYTES;
-            if size > max {
-                anyhow::bail!(
-                    "flight log {}: {size} bytes, the limit is {max}",
-                    path.display()
-                );
-            }
-            let data =
-                std::fs::read(path).with_context(|| format!("flight log {}", path.display()))?;
-            let (log_drone, log_flight) = skylane_telemetry::upload::log_names(&data)
-                .map_err(|e| anyhow::anyhow!("flight log {}: {e}", path.display()))?;
-            let drone = a.drone.clone().unwrap_or(log_drone);
-            let flight = a.flight.clone().unwrap_or(log_flight);
             let opts = skylane_zenoh::upload::UploadOptions {
                 chunk_bytes: a.chunk_bytes,
                 rate_bytes_per_s: a.rate_bytes_per_s,
                 give_up_after: std::time::Duration::from_secs(a.give_up_s),
                 ..Default::default()
             };
-            let settings = a.net.settings(&drone);
-            let summary = crate::cmd_client::runtime()?.block_on(async {
-                let session = crate::cmd_client::open_client(&settings).await?;
-                let (s, d, f) = (session.clone(), drone.clone(), flight.clone());
-                let r = tokio::task::spawn_blocking(move || {
-                    skylane_zenoh::upload::upload(&s, &d, &f, &data, &opts)
-                })
-                .await
-                .context("upload task")?;
-                let _ = session.close().await;
-                r.with_context(|| {
-                    format!(
-                        "uploading {} (flight {flight} of drone {drone})",
-                        path.display()
-                    )
-                })
-            })?;
+            let summary = upload_log(&a.flight_log, a.drone, a.flight, &opts, &a.net)?;
             println!("{}", serde_json::to_string(&summary)?);
             Ok(())
         }
     }
+}
+
+/// Uploads the flight log at `path` over Zenoh (`net`, as the drone): as drone `drone` and
+/// flight `flight`, each by default the one the log names. `skylane flights upload`, and
+/// `skylane drone` after a flight when its upload is on.
+pub(crate) fn upload_log(
+    path: &std::path::Path,
+    drone: Option<String>,
+    flight: Option<String>,
+    opts: &skylane_zenoh::upload::UploadOptions,
+    net: &skylane_zenoh::ZenohArgs,
+) -> Result<skylane_zenoh::upload::UploadSummary> {
+    let size = std::fs::metadata(path)
+        .with_context(|| format!("flight log {}", path.display()))?
+        .len();
+    let max = skylane_zenoh::defaults::MAX_FLIGHT_LOG_BYTES;
+    if size > max {
+        anyhow::bail!(
+            "flight log {}: {size} bytes, the limit is {max}",
+            path.display()
+        );
+    }
+    let data = std::fs::read(path).with_context(|| format!("flight log {}", path.display()))?;
+    let (log_drone, log_flight) = skylane_telemetry::upload::log_names(&data)
+        .map_err(|e| anyhow::anyhow!("flight log {}: {e}", path.display()))?;
+    let drone = drone.unwrap_or(log_drone);
+    let flight = flight.unwrap_or(log_flight);
+    let settings = net.settings(&drone);
+    let opts = *opts;
+    crate::cmd_client::runtime()?.block_on(async {
+        let session = crate::cmd_client::open_client(&settings).await?;
+        let (s, d, f) = (session.clone(), drone.clone(), flight.clone());
+        let r = tokio::task::spawn_blocking(move || {
+            skylane_zenoh::upload::upload(&s, &d, &f, &data, &opts)
+        })
+        .await
+        .context("upload task")?;
+        let _ = session.close().await;
+        r.with_context(|| {
+            format!(
+                "uploading {} (flight {flight} of drone {drone})",
+                path.display()
+            )
+        })
+    })
 }

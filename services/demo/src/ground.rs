@@ -125,6 +125,7 @@ pub(crate) fn write_fleet(
                 cache_dir: Some(work.join("drones").join(format!("drone-{i}"))),
                 autopilot: None,
                 camera: None,
+                upload_after_landing: false,
             })
             .collect(),
     };

@@ -45,6 +45,9 @@ pub enum DroneArgsError {
         /// Why fleet.toml did not load.
         source: Arc<FleetError>,
     },
+    /// The flight log is to be uploaded but the drone has no link to the ground.
+    #[error("--upload (or fleet.toml's upload_after_landing) needs the telemetry link to the ground; not with --no-telemetry")]
+    UploadWithoutLink,
     /// The flight log's folder cannot be made.
     #[error("creating {}: {source}", dir.display())]
     LogDir {
@@ -130,6 +133,11 @@ pub struct DroneArgs {
     /// Do not publish telemetry.
     #[arg(long)]
     pub no_telemetry: bool,
+    /// After a flight that ends well, upload its flight log to the ground's telemetry
+    /// service through the telemetry's Zenoh link, as `skylane flights upload` does
+    /// (default: fleet.toml's `upload_after_landing` for this drone).
+    #[arg(long)]
+    pub upload: bool,
     /// Failsafe timeout, milliseconds.
     #[arg(long)]
     pub command_timeout_ms: Option<u64>,
@@ -201,6 +209,9 @@ pub struct DroneLaunch {
     pub controller: ProcessSpec,
     /// The flight log the controller writes.
     pub log: PathBuf,
+    /// Where the flight log goes after a flight that ends well (the telemetry's Zenoh
+    /// link), when it is uploaded (`--upload`, fleet.toml's `upload_after_landing`).
+    pub upload: Option<ZenohArgs>,
     /// One line saying where the model and the telemetry go (for the operator).
     pub summary: String,
 }
@@ -450,6 +461,14 @@ pub fn launch(a: &DroneArgs, exe: &Path) -> Result<DroneLaunch, DroneArgsError> 
     } else {
         zenoh_for(a, &a.connect, fleet.ok())
     };
+    let upload = match (
+        a.upload || entry.as_ref().is_some_and(|e| e.upload_after_landing),
+        &ctl_zenoh,
+    ) {
+        (false, _) => None,
+        (true, Some(z)) => Some(z.clone()),
+        (true, None) => return Err(DroneArgsError::UploadWithoutLink),
+    };
     let log = a.log.clone().unwrap_or_else(|| {
         let at = skylane_registry::now_unix_s();
         PathBuf::from("flights").join(format!("{}-{at}.mcap", a.id))
@@ -488,6 +507,7 @@ pub fn launch(a: &DroneArgs, exe: &Path) -> Result<DroneLaunch, DroneArgsError> 
             entry.as_ref(),
         ),
         log,
+        upload,
         summary,
     })
 }
@@ -568,6 +588,20 @@ mod tests {
             "{}",
             l.summary
         );
+        assert!(l.upload.is_none(), "no upload unless asked");
+        // fleet.toml's switch, or the flag: the log goes up the telemetry's link.
+        let mut on = f.clone();
+        on.drones[0].upload_after_landing = true;
+        let on_file = tmp.path().join("fleet.toml");
+        std::fs::write(&on_file, on.to_toml_string().expect("toml")).expect("write");
+        let mut flags = vec!["--fleet", on_file.to_str().expect("utf-8"), "--id", &d.id];
+        flags.extend(["--log", log.to_str().expect("utf-8")]);
+        let up = launch(&args(&flags), &exe).expect("launch").upload;
+        let up = up.expect("fleet.toml's upload_after_landing");
+        assert_eq!(up.identity.as_deref(), Some(d.id.as_str()), "{up:?}");
+        let mut flags = vec!["--fleet", fleet.to_str().expect("utf-8"), "--id", &d.id];
+        flags.extend(["--log", log.to_str().expect("utf-8"), "--upload"]);
+        assert!(launch(&args(&flags), &exe).expect("launch").upload.is_some());
     }
 
     #[test]
@@ -613,6 +647,11 @@ mod tests {
             ),
             "{e}"
         );
+        // An upload needs the link to the ground.
+        let mut no_link = flags.clone();
+        no_link.push("--upload");
+        let e = launch(&args(&no_link), Path::new("/opt/skylane")).expect_err("no link");
+        assert!(matches!(e, DroneArgsError::UploadWithoutLink), "{e}");
         // No route and a drone fleet.toml does not know.
         let e = launch(&args(&base[..2]), Path::new("/opt/skylane")).expect_err("no route");
         assert!(matches!(e, DroneArgsError::NoRoute { .. }), "{e}");

@@ -207,6 +207,10 @@ pub struct DroneEntry {
     /// camera renders its frames.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub camera: Option<String>,
+    /// After a flight that ends well, `skylane drone` uploads its flight log to the
+    /// ground's telemetry service (as `skylane flights upload` does); default: no.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub upload_after_landing: bool,
 }
 
 /// The whole fleet.toml.
@@ -534,6 +538,7 @@ mod tests {
                     cache_dir: Some(p("drones/drone-1")),
                     autopilot: Some("tcp:127.0.0.1:5760".into()),
                     camera: None,
+                    upload_after_landing: true,
                 },
                 DroneEntry {
                     id: "drone-2".into(),
@@ -541,6 +546,7 @@ mod tests {
                     cache_dir: None,
                     autopilot: None,
                     camera: Some("videotestsrc ! appsink".into()),
+                    upload_after_landing: false,
                 },
             ],
         };

@@ -186,7 +186,8 @@ impl Uploads {
         }
         if !rows.has_flight(drone, flight).map_err(|e| e.to_string())? {
             return Err(format!(
-                "the flight history has no ended flight {flight} of drone {drone}"
+                "{} {flight} of drone {drone}",
+                skylane_zenoh::upload::NOT_AN_ENDED_FLIGHT
             ));
         }
         let id = (drone.to_string(), flight.to_string());

@@ -83,6 +83,11 @@ pub const UPLOAD_REPLY_TIMEOUT: Duration = Duration::from_secs(3);
 pub const UPLOAD_RETRY_PAUSE: Duration = Duration::from_millis(500);
 /// An upload that has not completed within this gives up (a re-run resumes it).
 pub const UPLOAD_GIVE_UP_AFTER: Duration = Duration::from_secs(300);
+/// How long `skylane drone`'s upload after landing offers a log the ground has no ended
+/// flight for yet (refused with [`crate::upload::NOT_AN_ENDED_FLIGHT`]) before it gives up:
+/// the ground closes a flight and writes its row a few seconds after its last sample (the
+/// telemetry service's close grace of 10 s and flush quiet of 3 s, with room).
+pub const UPLOAD_FLIGHT_END_WAIT: Duration = Duration::from_secs(60);
 /// Most times the ground may refuse one chunk (its sha256 or length wrong) before the
 /// uploader gives up: a chunk corrupted on the way is sent again, a log changing under the
 /// uploader is not sent for ever.

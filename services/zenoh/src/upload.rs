@@ -376,6 +376,10 @@ pub fn missing_ranges(have: &[bool]) -> Vec<[u64; 2]> {
     out
 }
 
+/// How the ground's refusal of an offer begins when its flight history has no ended flight
+/// of that id (yet: the ground writes a flight's row a few seconds after its last sample).
+pub const NOT_AN_ENDED_FLIGHT: &str = "the flight history has no ended flight";
+
 /// How an upload runs.
 #[derive(Debug, Clone, Copy)]
 pub struct UploadOptions {
@@ -387,17 +391,22 @@ pub struct UploadOptions {
     pub reply_timeout: Duration,
     /// Give up after this.
     pub give_up_after: Duration,
+    /// Offer again for this long while the ground answers that it has no ended flight of
+    /// that id ([`NOT_AN_ENDED_FLIGHT`]): an upload right after landing (zero: refused at
+    /// once).
+    pub flight_end_wait: Duration,
 }
 
 impl Default for UploadOptions {
     /// [`UPLOAD_CHUNK_BYTES`], [`UPLOAD_RATE_BYTES_PER_S`], [`UPLOAD_REPLY_TIMEOUT`],
-    /// [`UPLOAD_GIVE_UP_AFTER`].
+    /// [`UPLOAD_GIVE_UP_AFTER`]; no wait for the flight to end.
     fn default() -> Self {
         Self {
             chunk_bytes: UPLOAD_CHUNK_BYTES,
             rate_bytes_per_s: UPLOAD_RATE_BYTES_PER_S,
             reply_timeout: UPLOAD_REPLY_TIMEOUT,
             give_up_after: UPLOAD_GIVE_UP_AFTER,
+            flight_end_wait: Duration::ZERO,
         }
     }
 }
@@ -518,7 +527,20 @@ fn offer_until_answered(
 ) -> Result<UploadStatus, UploadError> {
     loop {
         *offers += 1;
-        if let Some(s) = send_offer(session, offer, opts.reply_timeout)? {
+        let answer = match send_offer(session, offer, opts.reply_timeout) {
+            // The ground has not written the flight's row yet: offer again while allowed.
+            Err(UploadError::Refused(why))
+                if why.starts_with(NOT_AN_ENDED_FLIGHT)
+                    && started.elapsed() + UPLOAD_RETRY_PAUSE < opts.flight_end_wait
+                    && started.elapsed() + UPLOAD_RETRY_PAUSE < opts.give_up_after =>
+            {
+                tracing::info!(flight = %offer.flight_id, "the ground has not ended the flight yet; offering again");
+                std::thread::sleep(UPLOAD_RETRY_PAUSE);
+                continue;
+            }
+            other => other?,
+        };
+        if let Some(s) = answer {
             if s.flight_id != offer.flight_id || s.chunks != offer.chunks() {
                 return Err(UploadError::Malformed {
                     what: "upload status",
