@@ -662,10 +662,13 @@ fn a_camera_that_ends_mid_flight_is_a_failsafe_never_a_stale_frame() {
     let v = Vehicle::start(&d, &f.route, &[]);
     let err = d.join("drone.err");
     let out = d.join("drone.out");
-    // A live test source that ends after 200 frames (10 s): the camera fails, the drone holds,
-    // then lands after the limit.
+    // A live test source that ends after 100 frames (5 s from the camera's start, take-off
+    // included: the stop-and-go flight of this garbage-seeing model drifts off the route
+    // about 7 s after take-off, so the camera must end well before that; ending before
+    // take-off is a camera fault on the first step, the same failsafe): the camera fails,
+    // the drone holds, then lands after the limit.
     let pipeline = format!(
-        "videotestsrc is-live=true num-buffers=200 ! video/x-raw,width={W},height={H},framerate=20/1 ! videoconvert ! video/x-raw,format=RGB ! appsink"
+        "videotestsrc is-live=true num-buffers=100 ! video/x-raw,width={W},height={H},framerate=20/1 ! videoconvert ! video/x-raw,format=RGB ! appsink"
     );
     let c = drone(
         f,

@@ -59,7 +59,12 @@ fn the_operators_guide_runs_as_written() {
         .lines()
         .filter(|l| l.starts_with("path ") && l.contains("frames of flight"))
         .count();
-    assert_eq!(flight_paths, 3, "the three uploaded flights:\n{}", tail(&stdout));
+    assert_eq!(
+        flight_paths,
+        3,
+        "the three uploaded flights:\n{}",
+        tail(&stdout)
+    );
     assert!(
         stdout.contains("warm-started from model"),
         "v2 was not warm-started:\n{}",

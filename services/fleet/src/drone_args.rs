@@ -601,7 +601,10 @@ mod tests {
         assert_eq!(up.identity.as_deref(), Some(d.id.as_str()), "{up:?}");
         let mut flags = vec!["--fleet", fleet.to_str().expect("utf-8"), "--id", &d.id];
         flags.extend(["--log", log.to_str().expect("utf-8"), "--upload"]);
-        assert!(launch(&args(&flags), &exe).expect("launch").upload.is_some());
+        assert!(launch(&args(&flags), &exe)
+            .expect("launch")
+            .upload
+            .is_some());
     }
 
     #[test]
