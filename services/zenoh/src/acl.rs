@@ -206,315 +206,356 @@ pub fn subjects_with(ids: &Identities, gens: &Generations) -> Vec<(String, Vec<S
     v
 }
 
-/// Every rule of the fleet, in file order.
+/// Every rule of the fleet, in file order: the registry's, the telemetry service's, the
+/// operators' (when there are any), every drone's in common, then each drone's own.
 pub fn rules(ids: &Identities) -> Vec<Rule> {
-    use Flow::{Egress, Ingress};
-    let serves: Vec<&str> = REGISTRY_SERVES.to_vec();
-    let mut serves_and_control = serves.clone();
-    serves_and_control.push(keys::REGISTRY_CONTROL);
-    let samples = [keys::TELEMETRY_ALL, keys::THUMBNAIL_ALL];
-    let mut v = vec![
-        rule(
-            "registry-serves",
-            "The registry alone announces manifests and answers manifest and artifact queries.",
-            Ingress,
-            &["put", "declare_queryable", "reply"],
-            &serves,
-            SUBJECT_REGISTRY,
-        ),
-        rule(
-            "registry-control",
-            "... and answers the rescan control (`skylane registry publish`).",
-            Ingress,
-            &["declare_queryable", "reply"],
-            &[keys::REGISTRY_CONTROL],
-            SUBJECT_REGISTRY,
-        ),
-        rule(
-            "registry-hears",
-            "It receives the queries addressed to it and learns who subscribes to its announcements.",
-            Egress,
-            &["query", "declare_subscriber"],
-            &serves_and_control,
-            SUBJECT_REGISTRY,
-        ),
-        rule(
-            "registry-rollouts",
-            "It announces each route's rollout state (candidate, decisions) and answers queries for it...",
-            Ingress,
-            &["put", "declare_queryable", "reply"],
-            &[keys::ROLLOUT_ALL],
-            SUBJECT_REGISTRY,
-        ),
-        rule(
-            "registry-rollouts-heard",
-            "... receiving those queries and learning who subscribes.",
-            Egress,
-            &["query", "declare_subscriber"],
-            &[keys::ROLLOUT_ALL],
-            SUBJECT_REGISTRY,
-        ),
-        rule(
-            "registry-asks-figures",
-            "Its rollout controller asks the telemetry service for the live figures per model version...",
-            Ingress,
-            &["query"],
-            &[keys::TELEMETRY_ROLLOUT],
-            SUBJECT_REGISTRY,
-        ),
-        rule(
-            "registry-gets-figures",
-            "... and receives the answer.",
-            Egress,
-            &["reply", "declare_queryable"],
-            &[keys::TELEMETRY_ROLLOUT],
-            SUBJECT_REGISTRY,
-        ),
-        rule(
-            "telemetry-subscribes",
-            "The telemetry service alone subscribes to every drone's telemetry and thumbnails...",
-            Ingress,
-            &["declare_subscriber"],
-            &samples,
-            SUBJECT_TELEMETRY,
-        ),
-        rule(
-            "telemetry-receives",
-            "... and receives them.",
-            Egress,
-            &["put"],
-            &samples,
-            SUBJECT_TELEMETRY,
-        ),
-        rule(
-            "telemetry-watches",
-            "It watches every drone's liveliness token...",
-            Ingress,
-            &["declare_liveliness_subscriber", "liveliness_query"],
-            &[keys::DRONE_ALIVE_ALL],
-            SUBJECT_TELEMETRY,
-        ),
-        rule(
-            "telemetry-sees-tokens",
-            "... and sees them come and go.",
-            Egress,
-            &["liveliness_token"],
-            &[keys::DRONE_ALIVE_ALL],
-            SUBJECT_TELEMETRY,
-        ),
-        rule(
-            "telemetry-answers",
-            "It alone answers the fleet report and the live figures per model version...",
-            Ingress,
-            &["declare_queryable", "reply"],
-            &[keys::TELEMETRY_REPORT, keys::TELEMETRY_ROLLOUT],
-            SUBJECT_TELEMETRY,
-        ),
-        rule(
-            "telemetry-hears",
-            "... and receives their queries.",
-            Egress,
-            &["query"],
-            &[keys::TELEMETRY_REPORT, keys::TELEMETRY_ROLLOUT],
-            SUBJECT_TELEMETRY,
-        ),
-        rule(
-            "telemetry-asks-again",
-            "It alone asks a drone to put again the telemetry samples the ground missed...",
-            Ingress,
-            &["put"],
-            &[keys::TELEMETRY_RESEND_ALL],
-            SUBJECT_TELEMETRY,
-        ),
-        rule(
-            "telemetry-sees-askers",
-            "... learning which drones listen for that.",
-            Egress,
-            &["declare_subscriber"],
-            &[keys::TELEMETRY_RESEND_ALL],
-            SUBJECT_TELEMETRY,
-        ),
-        rule(
-            "telemetry-gives-receipts",
-            "It alone answers a drone's question at the end of a flight, what of its telemetry the ground lacks...",
-            Ingress,
-            &["declare_queryable", "reply"],
-            &[keys::TELEMETRY_RECEIPT_ALL],
-            SUBJECT_TELEMETRY,
-        ),
-        rule(
-            "telemetry-hears-receipts",
-            "... and receives those questions.",
-            Egress,
-            &["query"],
-            &[keys::TELEMETRY_RECEIPT_ALL],
-            SUBJECT_TELEMETRY,
-        ),
-        rule(
-            "telemetry-takes-uploads",
-            "It alone answers the drones' flight-log uploads (offers and chunks)...",
-            Ingress,
-            &["declare_queryable", "reply"],
-            &[crate::upload::UPLOADS_ALL],
-            SUBJECT_TELEMETRY,
-        ),
-        rule(
-            "telemetry-hears-uploads",
-            "... and receives them.",
-            Egress,
-            &["query"],
-            &[crate::upload::UPLOADS_ALL],
-            SUBJECT_TELEMETRY,
-        ),
-        rule(
-            "telemetry-follows-rollouts",
-            "It follows the registry's rollout states (for the report and the dashboard)...",
-            Ingress,
-            &["declare_subscriber", "query"],
-            &[keys::ROLLOUT_ALL],
-            SUBJECT_TELEMETRY,
-        ),
-        rule(
-            "telemetry-gets-rollouts",
-            "... and receives them.",
-            Egress,
-            &["put", "reply", "declare_queryable"],
-            &[keys::ROLLOUT_ALL],
-            SUBJECT_TELEMETRY,
-        ),
-    ];
+    let mut v = registry_rules();
+    v.extend(telemetry_rules());
     if !ids.operators.is_empty() {
-        v.extend([
-            rule(
-                "operators-ask",
-                "Operators query the fleet report, the live figures per model version and the rollout states, and ask the registry to rescan...",
-                Ingress,
-                &["query"],
-                &[
-                    keys::TELEMETRY_REPORT,
-                    keys::TELEMETRY_ROLLOUT,
-                    keys::ROLLOUT_ALL,
-                    keys::REGISTRY_CONTROL,
-                ],
-                SUBJECT_OPERATORS,
-            ),
-            rule(
-                "operators-hear",
-                "... and receive the answers.",
-                Egress,
-                &["reply", "declare_queryable"],
-                &[
-                    keys::TELEMETRY_REPORT,
-                    keys::TELEMETRY_ROLLOUT,
-                    keys::ROLLOUT_ALL,
-                    keys::REGISTRY_CONTROL,
-                ],
-                SUBJECT_OPERATORS,
-            ),
-        ]);
+        v.extend(operator_rules());
     }
     if !ids.drones.is_empty() {
-        v.extend([
-            rule(
-                "drones-read-models",
-                "Every drone subscribes to and queries what the registry serves...",
-                Ingress,
-                &["declare_subscriber", "query"],
-                &serves,
-                SUBJECT_DRONES,
-            ),
-            rule(
-                "drones-receive-models",
-                "... and receives its announcements and answers.",
-                Egress,
-                &["put", "reply", "declare_queryable"],
-                &serves,
-                SUBJECT_DRONES,
-            ),
-            rule(
-                "drones-see-listeners",
-                "A drone learns that the ground subscribes to telemetry (its publisher sends only then).",
-                Egress,
-                &["declare_subscriber"],
-                &samples,
-                SUBJECT_DRONES,
-            ),
-        ]);
+        v.extend(fleet_drone_rules());
     }
     for d in &ids.drones {
-        let s = drone_subject(d);
-        let tel = keys::telemetry(d);
-        let thumb = keys::thumbnail(d);
-        let alive = keys::drone_alive(d);
-        let resend = keys::telemetry_resend(d);
-        let receipt = keys::telemetry_receipt(d);
-        let uploads = crate::upload::drone_uploads(d);
-        v.push(rule(
+        v.extend(drone_rules(d));
+    }
+    v
+}
+
+/// What the registry serves, with its rescan control.
+fn serves_and_control() -> Vec<&'static str> {
+    let mut v = REGISTRY_SERVES.to_vec();
+    v.push(keys::REGISTRY_CONTROL);
+    v
+}
+
+/// The drones' telemetry and thumbnail samples, every drone.
+const SAMPLES: [&str; 2] = [keys::TELEMETRY_ALL, keys::THUMBNAIL_ALL];
+
+/// The registry: serving models, the rollout states, asking for the live figures.
+fn registry_rules() -> Vec<Rule> {
+    use Flow::{Egress, Ingress};
+    vec![
+    rule(
+        "registry-serves",
+        "The registry alone announces manifests and answers manifest and artifact queries.",
+        Ingress,
+        &["put", "declare_queryable", "reply"],
+        REGISTRY_SERVES,
+        SUBJECT_REGISTRY,
+    ),
+    rule(
+        "registry-control",
+        "... and answers the rescan control (`skylane registry publish`).",
+        Ingress,
+        &["declare_queryable", "reply"],
+        &[keys::REGISTRY_CONTROL],
+        SUBJECT_REGISTRY,
+    ),
+    rule(
+        "registry-hears",
+        "It receives the queries addressed to it and learns who subscribes to its announcements.",
+        Egress,
+        &["query", "declare_subscriber"],
+        &serves_and_control(),
+        SUBJECT_REGISTRY,
+    ),
+    rule(
+        "registry-rollouts",
+        "It announces each route's rollout state (candidate, decisions) and answers queries for it...",
+        Ingress,
+        &["put", "declare_queryable", "reply"],
+        &[keys::ROLLOUT_ALL],
+        SUBJECT_REGISTRY,
+    ),
+    rule(
+        "registry-rollouts-heard",
+        "... receiving those queries and learning who subscribes.",
+        Egress,
+        &["query", "declare_subscriber"],
+        &[keys::ROLLOUT_ALL],
+        SUBJECT_REGISTRY,
+    ),
+    rule(
+        "registry-asks-figures",
+        "Its rollout controller asks the telemetry service for the live figures per model version...",
+        Ingress,
+        &["query"],
+        &[keys::TELEMETRY_ROLLOUT],
+        SUBJECT_REGISTRY,
+    ),
+    rule(
+        "registry-gets-figures",
+        "... and receives the answer.",
+        Egress,
+        &["reply", "declare_queryable"],
+        &[keys::TELEMETRY_ROLLOUT],
+        SUBJECT_REGISTRY,
+    ),
+    ]
+}
+
+/// The telemetry service: the drones' samples, liveliness, resends, receipts, uploads, the
+/// report and the live figures, following the rollouts.
+fn telemetry_rules() -> Vec<Rule> {
+    use Flow::{Egress, Ingress};
+    vec![
+    rule(
+        "telemetry-subscribes",
+        "The telemetry service alone subscribes to every drone's telemetry and thumbnails...",
+        Ingress,
+        &["declare_subscriber"],
+        &SAMPLES,
+        SUBJECT_TELEMETRY,
+    ),
+    rule(
+        "telemetry-receives",
+        "... and receives them.",
+        Egress,
+        &["put"],
+        &SAMPLES,
+        SUBJECT_TELEMETRY,
+    ),
+    rule(
+        "telemetry-watches",
+        "It watches every drone's liveliness token...",
+        Ingress,
+        &["declare_liveliness_subscriber", "liveliness_query"],
+        &[keys::DRONE_ALIVE_ALL],
+        SUBJECT_TELEMETRY,
+    ),
+    rule(
+        "telemetry-sees-tokens",
+        "... and sees them come and go.",
+        Egress,
+        &["liveliness_token"],
+        &[keys::DRONE_ALIVE_ALL],
+        SUBJECT_TELEMETRY,
+    ),
+    rule(
+        "telemetry-answers",
+        "It alone answers the fleet report and the live figures per model version...",
+        Ingress,
+        &["declare_queryable", "reply"],
+        &[keys::TELEMETRY_REPORT, keys::TELEMETRY_ROLLOUT],
+        SUBJECT_TELEMETRY,
+    ),
+    rule(
+        "telemetry-hears",
+        "... and receives their queries.",
+        Egress,
+        &["query"],
+        &[keys::TELEMETRY_REPORT, keys::TELEMETRY_ROLLOUT],
+        SUBJECT_TELEMETRY,
+    ),
+    rule(
+        "telemetry-asks-again",
+        "It alone asks a drone to put again the telemetry samples the ground missed...",
+        Ingress,
+        &["put"],
+        &[keys::TELEMETRY_RESEND_ALL],
+        SUBJECT_TELEMETRY,
+    ),
+    rule(
+        "telemetry-sees-askers",
+        "... learning which drones listen for that.",
+        Egress,
+        &["declare_subscriber"],
+        &[keys::TELEMETRY_RESEND_ALL],
+        SUBJECT_TELEMETRY,
+    ),
+    rule(
+        "telemetry-gives-receipts",
+        "It alone answers a drone's question at the end of a flight, what of its telemetry the ground lacks...",
+        Ingress,
+        &["declare_queryable", "reply"],
+        &[keys::TELEMETRY_RECEIPT_ALL],
+        SUBJECT_TELEMETRY,
+    ),
+    rule(
+        "telemetry-hears-receipts",
+        "... and receives those questions.",
+        Egress,
+        &["query"],
+        &[keys::TELEMETRY_RECEIPT_ALL],
+        SUBJECT_TELEMETRY,
+    ),
+    rule(
+        "telemetry-takes-uploads",
+        "It alone answers the drones' flight-log uploads (offers and chunks)...",
+        Ingress,
+        &["declare_queryable", "reply"],
+        &[crate::upload::UPLOADS_ALL],
+        SUBJECT_TELEMETRY,
+    ),
+    rule(
+        "telemetry-hears-uploads",
+        "... and receives them.",
+        Egress,
+        &["query"],
+        &[crate::upload::UPLOADS_ALL],
+        SUBJECT_TELEMETRY,
+    ),
+    rule(
+        "telemetry-follows-rollouts",
+        "It follows the registry's rollout states (for the report and the dashboard)...",
+        Ingress,
+        &["declare_subscriber", "query"],
+        &[keys::ROLLOUT_ALL],
+        SUBJECT_TELEMETRY,
+    ),
+    rule(
+        "telemetry-gets-rollouts",
+        "... and receives them.",
+        Egress,
+        &["put", "reply", "declare_queryable"],
+        &[keys::ROLLOUT_ALL],
+        SUBJECT_TELEMETRY,
+    ),
+    ]
+}
+
+/// The operators: asking for the report, the figures and the rollout states, and for a rescan.
+fn operator_rules() -> Vec<Rule> {
+    use Flow::{Egress, Ingress};
+    vec![
+    rule(
+        "operators-ask",
+        "Operators query the fleet report, the live figures per model version and the rollout states, and ask the registry to rescan...",
+        Ingress,
+        &["query"],
+        &[
+            keys::TELEMETRY_REPORT,
+            keys::TELEMETRY_ROLLOUT,
+            keys::ROLLOUT_ALL,
+            keys::REGISTRY_CONTROL,
+        ],
+        SUBJECT_OPERATORS,
+    ),
+    rule(
+        "operators-hear",
+        "... and receive the answers.",
+        Egress,
+        &["reply", "declare_queryable"],
+        &[
+            keys::TELEMETRY_REPORT,
+            keys::TELEMETRY_ROLLOUT,
+            keys::ROLLOUT_ALL,
+            keys::REGISTRY_CONTROL,
+        ],
+        SUBJECT_OPERATORS,
+    ),
+    ]
+}
+
+/// What every drone may do: read the registry's models, see that the ground listens.
+fn fleet_drone_rules() -> Vec<Rule> {
+    use Flow::{Egress, Ingress};
+    vec![
+    rule(
+        "drones-read-models",
+        "Every drone subscribes to and queries what the registry serves...",
+        Ingress,
+        &["declare_subscriber", "query"],
+        REGISTRY_SERVES,
+        SUBJECT_DRONES,
+    ),
+    rule(
+        "drones-receive-models",
+        "... and receives its announcements and answers.",
+        Egress,
+        &["put", "reply", "declare_queryable"],
+        REGISTRY_SERVES,
+        SUBJECT_DRONES,
+    ),
+    rule(
+        "drones-see-listeners",
+        "A drone learns that the ground subscribes to telemetry (its publisher sends only then).",
+        Egress,
+        &["declare_subscriber"],
+        &SAMPLES,
+        SUBJECT_DRONES,
+    ),
+    ]
+}
+
+/// What one drone may do, on its own keys only.
+fn drone_rules(d: &str) -> Vec<Rule> {
+    use Flow::{Egress, Ingress};
+    let s = drone_subject(d);
+    let tel = keys::telemetry(d);
+    let thumb = keys::thumbnail(d);
+    let alive = keys::drone_alive(d);
+    let resend = keys::telemetry_resend(d);
+    let receipt = keys::telemetry_receipt(d);
+    let uploads = crate::upload::drone_uploads(d);
+    vec![
+        rule(
             &format!("{d}-publishes"),
             &format!("{d} puts only its own telemetry and thumbnails..."),
             Ingress,
             &["put"],
             &[&tel, &thumb],
             &s,
-        ));
-        v.push(rule(
+        ),
+        rule(
             &format!("{d}-alive"),
             "... and holds only its own liveliness token.",
             Ingress,
             &["liveliness_token"],
             &[&alive],
             &s,
-        ));
-        v.push(rule(
+        ),
+        rule(
             &format!("{d}-listens-for-resends"),
             "... listens only for requests to put its own telemetry again...",
             Ingress,
             &["declare_subscriber"],
             &[&resend],
             &s,
-        ));
-        v.push(rule(
+        ),
+        rule(
             &format!("{d}-gets-resends"),
             "... and receives only those...",
             Egress,
             &["put"],
             &[&resend],
             &s,
-        ));
-        v.push(rule(
+        ),
+        rule(
             &format!("{d}-asks-for-receipts"),
             "... asks only about its own flights what the ground lacks...",
             Ingress,
             &["query"],
             &[&receipt],
             &s,
-        ));
-        v.push(rule(
+        ),
+        rule(
             &format!("{d}-gets-receipts"),
             "... and receives only those answers.",
             Egress,
             &["reply", "declare_queryable"],
             &[&receipt],
             &s,
-        ));
-        v.push(rule(
+        ),
+        rule(
             &format!("{d}-uploads-logs"),
             "... uploads flight logs only under its own id...",
             Ingress,
             &["query"],
             &[&uploads],
             &s,
-        ));
-        v.push(rule(
+        ),
+        rule(
             &format!("{d}-hears-upload-status"),
             "... and receives only the answers about those.",
             Egress,
             &["reply", "declare_queryable"],
             &[&uploads],
             &s,
-        ));
-    }
-    v
+        ),
+    ]
 }
 
 /// The router's size caps on puts: (filter id, key expression, most bytes of payload and
