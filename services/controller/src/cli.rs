@@ -10,8 +10,9 @@ use anyhow::{Context, Result};
 use clap::{Parser, ValueEnum};
 use skylane_controller::airframe::{AnyCamera, AnyMotion};
 use skylane_controller::{
-    fly_guarded, wait_ready, Channels, ClockMode, ControllerConfig, FailsafeConfig, NotReady,
-    PlatformGuard, Sinks, TelemetryConfig, TelemetryLink, ThumbnailConfig, Thumbnails,
+    fly_guarded, wait_ready, Channels, ClockMode, ControllerConfig, FailsafeConfig, FlightSummary,
+    NotReady, PlatformGuard, Sinks, TelemetryConfig, TelemetryLink, TelemetryStats,
+    ThumbnailConfig, Thumbnails,
 };
 use skylane_core::{default_routes_dir, params, Route};
 use skylane_flight::{
@@ -149,21 +150,8 @@ pub fn run(a: Args) -> Result<()> {
     } else {
         None
     };
-    let mut camera = match (&a.camera, &world) {
-        (Some(p), _) => {
-            let mut cc = skylane_camera::CameraConfig::new(a.width, a.height);
-            cc.settle = Duration::from_millis(a.camera_settle_ms);
-            cc.stall_timeout = Duration::from_millis(a.camera_stall_ms);
-            AnyCamera::Gst(Box::new(
-                skylane_camera::GstCamera::start(p, cc).context("--camera")?,
-            ))
-        }
-        (None, Some(w)) => {
-            AnyCamera::Sim(SimCamera::new(w, a.width, a.height).context("simulated camera")?)
-        }
-        (None, None) => anyhow::bail!("no camera"),
-    };
-    let channels = ChannelConfig {
+    let mut camera = open_camera(&a, world.as_ref())?;
+    let channel_cfg = ChannelConfig {
         max_frame_bytes: a.width as usize * a.height as usize * 3,
         ..ChannelConfig::default()
     };
@@ -172,111 +160,28 @@ pub fn run(a: Args) -> Result<()> {
     if cleaned > 0 {
         tracing::info!(cleaned, "cleaned up shared memory of dead processes");
     }
-    let frames = FrameSender::for_drone(&node, &a.id, &channels).context("frames service")?;
+    let frames = FrameSender::for_drone(&node, &a.id, &channel_cfg).context("frames service")?;
     let commands =
-        CommandReceiver::for_drone(&node, &a.id, &channels).context("commands service")?;
+        CommandReceiver::for_drone(&node, &a.id, &channel_cfg).context("commands service")?;
     // Ready before take-off: the inference answers a probe frame, or the drone stays down.
-    let ready_timeout = Duration::from_secs(a.startup_timeout_s);
-    match wait_ready(
-        &Channels {
-            node: &node,
-            frames: &frames,
-            commands: &commands,
-        },
-        a.width,
-        a.height,
-        ready_timeout,
-    ) {
-        Ok(r) => tracing::info!(
-            drone = %a.id,
-            model = %r.model_sha256,
-            version = ?r.model_version,
-            waited_s = r.waited.as_secs_f64(),
-            "inference ready: probe frame answered"
-        ),
-        Err(NotReady::Stopped) => {
-            tracing::info!(drone = %a.id, "stopped before take-off");
-            return Ok(());
-        }
-        Err(e) => {
-            let out = serde_json::json!({
-                "drone_id": a.id,
-                "flight_id": flight_id,
-                "route": route.name,
-                "clock": clock.name(),
-                "outcome": {"status": "not_ready", "kind": e.kind(), "reason": e.to_string()},
-                "steps": 0,
-            });
-            println!("{out}");
-            tracing::error!(drone = %a.id, "{e}");
-            return Err(anyhow::Error::new(e).context(format!("drone {}", a.id)));
-        }
-    }
-    let mut monitor = None;
-    let mut motion = match (&a.autopilot, &world) {
-        (Some(ep), _) => {
-            let endpoint: skylane_autopilot::Endpoint = ep.parse()?;
-            let link_cfg = skylane_autopilot::LinkConfig {
-                signing_key: a
-                    .mavlink_key
-                    .as_deref()
-                    .map(skylane_autopilot::link::parse_signing_key)
-                    .transpose()?,
-            };
-            let link = skylane_autopilot::Link::open(&endpoint, &link_cfg)
-                .with_context(|| format!("--autopilot {ep}"))?;
-            let settings = skylane_autopilot::FlightSettings::for_route(
-                &route,
-                a.origin.map_or(
-                    skylane_autopilot::PoseSource::LocalNed,
-                    skylane_autopilot::PoseSource::Global,
-                ),
-                match clock {
-                    ClockMode::LockStep => skylane_autopilot::Pacing::StopAndGo,
-                    ClockMode::RealTime => skylane_autopilot::Pacing::RealTime,
-                },
-            );
-            tracing::info!(autopilot = %endpoint, "taking off over MAVLink");
-            let flight = skylane_autopilot::MavlinkFlight::take_off(link, settings)
-                .with_context(|| format!("take-off over MAVLink ({endpoint})"))?;
-            monitor = Some(flight.link().monitor());
-            AnyMotion::Mavlink(Box::new(flight))
-        }
-        (None, Some(w)) => {
-            AnyMotion::Sim(SimFlight::new(&route, w, start).context("simulated flight")?)
-        }
-        (None, None) => anyhow::bail!("no motion"),
+    let channels = Channels {
+        node: &node,
+        frames: &frames,
+        commands: &commands,
     };
+    if !wait_for_inference(&a, &channels, &flight_id, &route.name, clock)? {
+        return Ok(());
+    }
+    let (mut motion, monitor) = open_motion(&a, &route, world.as_ref(), clock, start)?;
     let time_step_s = match &motion {
         AnyMotion::Sim(m) => m.time_step_s(),
         AnyMotion::Mavlink(_) => params::TIME_STEP_S,
     };
     let guard = PlatformGuard {
-        link: monitor.map(|m| {
-            std::sync::Arc::new(move || m.fault())
-                as std::sync::Arc<dyn Fn() -> Option<String> + Send + Sync>
-        }),
+        link: monitor,
         camera_faults_failsafe: a.camera.is_some(),
     };
-    let telemetry = if a.no_telemetry {
-        None
-    } else {
-        let mut z = a.zenoh.clone();
-        if z.zenoh_config.is_none() && z.connect.is_empty() {
-            z.connect = vec![skylane_controller::telemetry::DEFAULT_CONNECT.to_string()];
-        }
-        let zenoh = z
-            .settings(&a.id)
-            .build()
-            .context("telemetry's Zenoh config")?;
-        Some(TelemetryLink::start(
-            &a.id,
-            TelemetryConfig {
-                zenoh,
-                buffer_capacity: a.telemetry_buffer,
-            },
-        ))
-    };
+    let telemetry = start_telemetry(&a)?;
     let linger = Duration::from_secs_f64(a.telemetry_linger_s.max(0.0));
     if !(a.thumbnail_hz.is_finite() && a.thumbnail_hz >= 0.0) {
         anyhow::bail!("--thumbnail-hz must be a non-negative number");
@@ -305,39 +210,13 @@ pub fn run(a: Args) -> Result<()> {
         },
         max_steps: a.max_steps,
     };
-    let mut log = match &a.log {
-        Some(p) => Some(
-            FlightLogWriter::create(
-                p,
-                &FlightInfo {
-                    log_version: skylane_flight::log::FLIGHT_LOG_VERSION,
-                    drone_id: a.id.clone(),
-                    flight_id: flight_id.clone(),
-                    route_toml: route.to_toml(),
-                    clock: clock.name().to_string(),
-                    time_step_s: cfg.time_step_s,
-                    start: skylane_flight::Motion::pose(&motion),
-                    start_unix_ns: unix_ns(),
-                },
-                FlightLogConfig {
-                    image_every: a.image_every,
-                    ..FlightLogConfig::default()
-                },
-            )
-            .context("flight log")?,
-        ),
-        None => None,
-    };
+    let mut log = open_log(&a, &flight_id, &route, &cfg, &motion)?;
     tracing::info!(drone = %a.id, flight = %flight_id, route = %route.name, clock = clock.name(), "take-off");
     let flown = fly_guarded(
         &cfg,
         &mut camera,
         &mut motion,
-        &Channels {
-            node: &node,
-            frames: &frames,
-            commands: &commands,
-        },
+        &channels,
         Sinks {
             telemetry: telemetry.as_ref(),
             log: log.as_mut(),
@@ -345,19 +224,7 @@ pub fn run(a: Args) -> Result<()> {
         },
         guard,
     );
-    // The route's end over MAVLink: land (a failsafe landing is already down).
-    // However the flight ended (completed, judged off the route, stopped, failed), an
-    // airframe in the air lands; one already down (a failsafe landing) just confirms it.
-    let landed = match &mut motion {
-        AnyMotion::Mavlink(m) => {
-            let r = m.land();
-            if let Err(e) = &r {
-                tracing::error!(error = %e, "landing at the route's end failed");
-            }
-            Some(r.is_ok())
-        }
-        AnyMotion::Sim(_) => None,
-    };
+    let landed = land(&mut motion);
     let summary = match flown {
         Ok(s) => s,
         Err(e) => {
@@ -389,16 +256,220 @@ pub fn run(a: Args) -> Result<()> {
         None => None,
     };
     let tstats = telemetry.map(|t| t.close(linger));
+    let out = summary_json(
+        &a,
+        &flight_id,
+        &route.name,
+        clock,
+        &summary,
+        &motion,
+        SummaryExtras {
+            landed,
+            telemetry: tstats,
+            thumbnails_offered: thumbs_offered,
+            log: log_path,
+        },
+    )?;
+    println!("{out}");
+    tracing::info!(steps = summary.flight.steps, "flight over");
+    Ok(())
+}
+
+/// The camera: the GStreamer pipeline of `--camera`, else the simulator's.
+fn open_camera(a: &Args, world: Option<&skylane_sim::World>) -> Result<AnyCamera> {
+    Ok(match (&a.camera, world) {
+        (Some(p), _) => {
+            let mut cc = skylane_camera::CameraConfig::new(a.width, a.height);
+            cc.settle = Duration::from_millis(a.camera_settle_ms);
+            cc.stall_timeout = Duration::from_millis(a.camera_stall_ms);
+            AnyCamera::Gst(Box::new(
+                skylane_camera::GstCamera::start(p, cc).context("--camera")?,
+            ))
+        }
+        (None, Some(w)) => {
+            AnyCamera::Sim(SimCamera::new(w, a.width, a.height).context("simulated camera")?)
+        }
+        (None, None) => anyhow::bail!("no camera"),
+    })
+}
+
+/// Waits for the inference to answer a probe frame. `Ok(true)`: ready, take off;
+/// `Ok(false)`: stopped before take-off; not ready in time: the JSON line on stdout and the
+/// error.
+fn wait_for_inference(
+    a: &Args,
+    channels: &Channels<'_>,
+    flight_id: &str,
+    route: &str,
+    clock: ClockMode,
+) -> Result<bool> {
+    match wait_ready(
+        channels,
+        a.width,
+        a.height,
+        Duration::from_secs(a.startup_timeout_s),
+    ) {
+        Ok(r) => {
+            tracing::info!(
+                drone = %a.id,
+                model = %r.model_sha256,
+                version = ?r.model_version,
+                waited_s = r.waited.as_secs_f64(),
+                "inference ready: probe frame answered"
+            );
+            Ok(true)
+        }
+        Err(NotReady::Stopped) => {
+            tracing::info!(drone = %a.id, "stopped before take-off");
+            Ok(false)
+        }
+        Err(e) => {
+            let out = serde_json::json!({
+                "drone_id": a.id,
+                "flight_id": flight_id,
+                "route": route,
+                "clock": clock.name(),
+                "outcome": {"status": "not_ready", "kind": e.kind(), "reason": e.to_string()},
+                "steps": 0,
+            });
+            println!("{out}");
+            tracing::error!(drone = %a.id, "{e}");
+            Err(anyhow::Error::new(e).context(format!("drone {}", a.id)))
+        }
+    }
+}
+
+/// The autopilot link's fault check, for the platform guard.
+type LinkFault = std::sync::Arc<dyn Fn() -> Option<String> + Send + Sync>;
+
+/// The motion: take-off over MAVLink with `--autopilot` (with the link's fault check), else
+/// the simulated flight from `start`.
+fn open_motion(
+    a: &Args,
+    route: &Route,
+    world: Option<&skylane_sim::World>,
+    clock: ClockMode,
+    start: Start,
+) -> Result<(AnyMotion, Option<LinkFault>)> {
+    match (&a.autopilot, world) {
+        (Some(ep), _) => {
+            let endpoint: skylane_autopilot::Endpoint = ep.parse()?;
+            let link_cfg = skylane_autopilot::LinkConfig {
+                signing_key: a
+                    .mavlink_key
+                    .as_deref()
+                    .map(skylane_autopilot::link::parse_signing_key)
+                    .transpose()?,
+            };
+            let link = skylane_autopilot::Link::open(&endpoint, &link_cfg)
+                .with_context(|| format!("--autopilot {ep}"))?;
+            let settings = skylane_autopilot::FlightSettings::for_route(
+                route,
+                a.origin.map_or(
+                    skylane_autopilot::PoseSource::LocalNed,
+                    skylane_autopilot::PoseSource::Global,
+                ),
+                match clock {
+                    ClockMode::LockStep => skylane_autopilot::Pacing::StopAndGo,
+                    ClockMode::RealTime => skylane_autopilot::Pacing::RealTime,
+                },
+            );
+            tracing::info!(autopilot = %endpoint, "taking off over MAVLink");
+            let flight = skylane_autopilot::MavlinkFlight::take_off(link, settings)
+                .with_context(|| format!("take-off over MAVLink ({endpoint})"))?;
+            let m = flight.link().monitor();
+            let fault: LinkFault = std::sync::Arc::new(move || m.fault());
+            Ok((AnyMotion::Mavlink(Box::new(flight)), Some(fault)))
+        }
+        (None, Some(w)) => Ok((
+            AnyMotion::Sim(SimFlight::new(route, w, start).context("simulated flight")?),
+            None,
+        )),
+        (None, None) => anyhow::bail!("no motion"),
+    }
+}
+
+/// The telemetry link (none with `--no-telemetry`); default connect: the local router.
+fn start_telemetry(a: &Args) -> Result<Option<TelemetryLink>> {
+    if a.no_telemetry {
+        return Ok(None);
+    }
+    let mut z = a.zenoh.clone();
+    if z.zenoh_config.is_none() && z.connect.is_empty() {
+        z.connect = vec![skylane_controller::telemetry::DEFAULT_CONNECT.to_string()];
+    }
+    let zenoh = z
+        .settings(&a.id)
+        .build()
+        .context("telemetry's Zenoh config")?;
+    Ok(Some(TelemetryLink::start(
+        &a.id,
+        TelemetryConfig {
+            zenoh,
+            buffer_capacity: a.telemetry_buffer,
+        },
+    )))
+}
+
+/// The MCAP flight log of `--log`, its header from the flight about to start.
+fn open_log(
+    a: &Args,
+    flight_id: &str,
+    route: &Route,
+    cfg: &ControllerConfig,
+    motion: &AnyMotion,
+) -> Result<Option<FlightLogWriter>> {
+    let Some(p) = &a.log else {
+        return Ok(None);
+    };
+    let info = FlightInfo {
+        log_version: skylane_flight::log::FLIGHT_LOG_VERSION,
+        drone_id: a.id.clone(),
+        flight_id: flight_id.to_string(),
+        route_toml: route.to_toml(),
+        clock: cfg.clock.name().to_string(),
+        time_step_s: cfg.time_step_s,
+        start: skylane_flight::Motion::pose(motion),
+        start_unix_ns: unix_ns(),
+    };
+    let config = FlightLogConfig {
+        image_every: a.image_every,
+        ..FlightLogConfig::default()
+    };
+    Ok(Some(
+        FlightLogWriter::create(p, &info, config).context("flight log")?,
+    ))
+}
+
+/// What the end of a flight adds to its summary line.
+struct SummaryExtras {
+    landed: Option<bool>,
+    telemetry: Option<TelemetryStats>,
+    thumbnails_offered: u64,
+    log: Option<PathBuf>,
+}
+
+/// The one-line JSON summary of a flown flight.
+fn summary_json(
+    a: &Args,
+    flight_id: &str,
+    route: &str,
+    clock: ClockMode,
+    summary: &FlightSummary,
+    motion: &AnyMotion,
+    x: SummaryExtras,
+) -> Result<serde_json::Value> {
     let m = &summary.flight.metrics;
     let outcome = match summary.flight.ended {
         Ended::Judged => serde_json::to_value(&m.completion)?,
         Ended::Stopped => serde_json::json!({"status": "stopped"}),
         Ended::StepLimit => serde_json::json!({"status": "step_limit"}),
     };
-    let out = serde_json::json!({
+    let tstats = x.telemetry;
+    Ok(serde_json::json!({
         "drone_id": a.id,
         "flight_id": flight_id,
-        "route": route.name,
+        "route": route,
         "clock": clock.name(),
         "outcome": outcome,
         "steps": summary.flight.steps,
@@ -413,18 +484,31 @@ pub fn run(a: Args) -> Result<()> {
         "link_lost_steps": summary.link_lost_steps,
         "camera_fault_steps": summary.camera_fault_steps,
         "autopilot": a.autopilot,
-        "landed": landed,
-        "setpoints": match &motion { AnyMotion::Mavlink(m) => Some(m.setpoints()), _ => None },
+        "landed": x.landed,
+        "setpoints": match motion { AnyMotion::Mavlink(m) => Some(m.setpoints()), _ => None },
         "telemetry_sent": tstats.map(|t| t.sent),
         "telemetry_dropped": tstats.map(|t| t.dropped),
         "telemetry_undelivered": tstats.map(|t| t.queued),
         "telemetry_resent": tstats.map(|t| t.resent),
         "telemetry_confirmed": tstats.map(|t| t.confirmed),
-        "thumbnails_offered": thumbs_offered,
+        "thumbnails_offered": x.thumbnails_offered,
         "thumbnails_sent": tstats.map(|t| t.thumbnails_sent),
-        "log": log_path,
-    });
-    println!("{out}");
-    tracing::info!(steps = summary.flight.steps, "flight over");
-    Ok(())
+        "log": x.log,
+    }))
+}
+
+/// The route's end over MAVLink: however the flight ended (completed, judged off the route,
+/// stopped, failed), an airframe in the air lands; one already down (a failsafe landing)
+/// just confirms it. `None` for the simulator.
+fn land(motion: &mut AnyMotion) -> Option<bool> {
+    match motion {
+        AnyMotion::Mavlink(m) => {
+            let r = m.land();
+            if let Err(e) = &r {
+                tracing::error!(error = %e, "landing at the route's end failed");
+            }
+            Some(r.is_ok())
+        }
+        AnyMotion::Sim(_) => None,
+    }
 }
