@@ -620,49 +620,7 @@ pub fn run(
     };
     let routes = routes(s, routes_dir, work)?;
     let mut rows = Vec::new();
-    // The configuration's record: the latest settings and command; every invocation's work
-    // and wall time is kept (also of earlier invocations with other settings, e.g. a part
-    // of the routes), so the page's wall time is the whole cost of its figures.
-    // A record that is there but unreadable is refused, not replaced: it is the page's data.
-    let record_path = work.run_record(&key);
-    let mut record = if record_path.exists() {
-        read_json::<RunRecord>(&record_path)?
-    } else {
-        RunRecord {
-            key: key.clone(),
-            settings: s.clone(),
-            command: command.to_string(),
-            commands: Vec::new(),
-            backbone_id: backbone_id.clone(),
-            backbone_sha256: stored.sha256.clone(),
-            routes: Vec::new(),
-            invocations: Vec::new(),
-        }
-    };
-    // One configuration, one backbone: rows flown on another file of this id (an INT8
-    // backbone calibrated again, say) would be shown under this one's sha256.
-    if record.backbone_sha256 != stored.sha256 && !record.routes.is_empty() {
-        let kept = work.backbone_manifest(&record.backbone_sha256);
-        return Err(EvalError::Config(format!(
-            "the records of {key} ({}) were flown on backbone {}, but this store's `{}` is {}; \
-             restore that backbone{} or write other records (--records DIR)",
-            record_path.display(),
-            record.backbone_sha256,
-            s.backbone.as_deref().unwrap_or("default"),
-            stored.sha256,
-            if kept.is_file() {
-                format!(" (`skylane backbone restore {}`)", kept.display())
-            } else {
-                String::new()
-            }
-        )));
-    }
-    // An INT8 backbone travels with the records as its manifest, from which
-    // `skylane backbone restore` rebuilds the same file on another machine.
-    let manifest = skylane_models::int8::manifest_path(&stored);
-    if manifest.is_file() {
-        copy_into(&manifest, &work.backbone_manifest(&stored.sha256))?;
-    }
+    let mut record = open_record(s, command, work, &key, &backbone_id, &stored)?;
     let cell_count = routes.len() * s.heads.len();
     let mut cell = 0usize;
     for (route, fresh) in &routes {
@@ -694,32 +652,7 @@ pub fn run(
         }
         let ds = work.dataset(&route.name, s);
         if !dataset_is_current(&ds, route) {
-            eprintln!(
-                "[{}] collecting {} envelope paths at {}x{}",
-                route.name, s.aux_paths, s.width, s.height
-            );
-            if let Some(d) = ds.parent() {
-                std::fs::create_dir_all(d).map_err(|source| EvalError::Io {
-                    path: d.to_path_buf(),
-                    source,
-                })?;
-            }
-            let mut cfg = skylane_sim::collect::CollectConfig::new(&ds);
-            cfg.aux_paths = s.aux_paths;
-            cfg.width = s.width;
-            cfg.height = s.height;
-            cfg.seed = s.collect_seed;
-            cfg.jitter = skylane_sim::EnvelopeJitter {
-                position_m: s.position_jitter_m,
-                heading_rad: s.heading_jitter_rad,
-            };
-            let b = bar("collect", 0);
-            let sum = skylane_sim::collect::collect(route, &cfg, |p| {
-                b.set_length(p.frames_total);
-                b.set_position(p.frames_done);
-            })?;
-            b.finish_and_clear();
-            eprintln!("[{}] {sum}", route.name);
+            collect_dataset(s, route, &ds)?;
             inv.collected += 1;
         }
         let reader = skylane_dataset::DatasetReader::open(&ds)
@@ -747,124 +680,29 @@ pub fn run(
             let stride = s.frame_stride(head);
             let model_dir = work.model(&key, &route.name, head);
             if !model_is_current(&model_dir, &reader, head, s, stride, &stored.sha256) {
-                let samples = s.sample_stride(head);
-                eprintln!(
-                    "[{}] ({cell}/{cell_count}) training {head} for {} epochs on every {stride} frame(s){}",
-                    route.name,
-                    s.epochs,
-                    if samples > 1 {
-                        format!(", learning from every {samples}")
-                    } else {
-                        String::new()
-                    }
-                );
-                let req = pipeline::TrainRequest {
-                    dataset: ds.clone(),
+                train_head(
+                    s,
+                    &store,
+                    route,
                     head,
-                    hidden: None,
-                    dropout: None,
-                    out: model_dir.clone(),
-                    backbone: BackboneConfig {
-                        input_width: s.width,
-                        input_height: s.height,
-                        ..BackboneConfig::default()
-                    },
-                    backbone_sha256: Some(stored.sha256.clone()),
-                    frame_stride: stride,
-                    train: skylane_models::train::TrainConfig {
-                        epochs: s.epochs,
-                        sample_stride: samples,
-                        ..Default::default()
-                    },
-                };
-                let r = pipeline::train_dataset(&store, &req)?;
+                    &ds,
+                    &model_dir,
+                    &stored.sha256,
+                    (cell, cell_count),
+                )?;
                 inv.trained += 1;
-                eprintln!(
-                    "[{}] {head}: train loss {:.4}, val loss {:.4} ({} frames; features {:.0} s{}, training {:.0} s)",
-                    route.name,
-                    r.manifest.train_loss,
-                    r.manifest.val_loss,
-                    r.frames,
-                    r.features_s,
-                    if r.features_cached { " cached" } else { "" },
-                    r.train_s
-                );
             }
             let model = Arc::new(skylane_models::Model::load_with_store(&model_dir, &store)?);
-            for random in [false, true] {
-                let runs = if random { s.random_runs } else { 1 };
-                let out = work.eval(&key, &route.name, head, random);
-                let recorded = work.report(&key, &route.name, head, random);
-                let cached = EvalReport::read(&recorded).ok();
-                let stale = match &cached {
-                    None => Some("not flown yet".to_string()),
-                    Some(r) => stale_reason(r, model.sha256(), &rsha, runs, random, s.start_seed),
-                };
-                let start = if random { "random" } else { "nominal" };
-                let rep = match (cached, stale) {
-                    (Some(r), None) => r,
-                    (_, why) => {
-                        let why = why.unwrap_or_default();
-                        eprintln!(
-                            "[{}] ({cell}/{cell_count}) flying {head} from the {start} start ({runs} flight(s) + baselines): {why}",
-                            route.name
-                        );
-                        if out.exists() {
-                            std::fs::remove_dir_all(&out).map_err(|source| EvalError::Io {
-                                path: out.clone(),
-                                source,
-                            })?;
-                        }
-                        let mut cfg = EvalConfig::for_route(route);
-                        cfg.runs = runs;
-                        cfg.random_start = random;
-                        cfg.seed = s.start_seed;
-                        cfg.compare_lenient = true;
-                        let b = bar("eval", (runs * 3) as u64);
-                        let t0 = Instant::now();
-                        let mut r = evaluate(
-                            route,
-                            &world,
-                            &model_dir,
-                            model.clone(),
-                            &mut camera,
-                            &cfg,
-                            &out,
-                            &mut |pilot, i, _, rr| {
-                                b.inc(1);
-                                b.set_message(format!("{pilot} {i}: {}", rr.completion.describe()));
-                            },
-                        )?;
-                        b.finish_and_clear();
-                        r.route_sha256 = rsha.clone();
-                        r.wall_s = t0.elapsed().as_secs_f64();
-                        // The plot goes into the records beside the report, which points
-                        // at it there.
-                        let plot = work.flights_plot(&key, &route.name, head, random);
-                        if let Some(from) = r.plot.take() {
-                            copy_into(&from, &plot)?;
-                            r.plot = Some(plot);
-                        } else if plot.exists() {
-                            std::fs::remove_file(&plot).map_err(|source| EvalError::Io {
-                                path: plot.clone(),
-                                source,
-                            })?;
-                        }
-                        r.write(&recorded)?;
-                        inv.flown += 1;
-                        r
-                    }
-                };
-                eprintln!(
-                    "[{}] {head} {start}: {}/{} completed ({}), MWMD {} m, MCTD {} m over all flights",
-                    route.name,
-                    rep.stats.completed,
-                    rep.stats.runs,
-                    outcome_counts(&rep.stats.outcomes),
-                    fmt(rep.stats.mwmd_all_m),
-                    fmt(rep.stats.mctd_all_m)
-                );
-            }
+            inv.flown += evaluate_head(
+                s,
+                work,
+                (route, &rsha, &key),
+                head,
+                (cell, cell_count),
+                &world,
+                (&model_dir, &model),
+                &mut camera,
+            )?;
         }
         // After every route: the record (this invocation's work and time so far) and the
         // page, so an invocation stopped part-way (a session's end, a crash) loses at most
@@ -881,6 +719,300 @@ pub fn run(
         invocation: inv,
         page: page_path.to_path_buf(),
     })
+}
+
+/// Both evaluations of a trained head (`model`, from `model_dir`) on `route` (its sha256,
+/// the configuration's key): the nominal start and the random starts, each kept when its
+/// record is current and flown otherwise; gives how many were flown.
+#[allow(clippy::too_many_arguments)]
+fn evaluate_head(
+    s: &Settings,
+    work: &Work,
+    (route, rsha, key): (&Route, &str, &str),
+    head: HeadKind,
+    at: (usize, usize),
+    world: &skylane_sim::World,
+    (model_dir, model): (&Path, &Arc<skylane_models::Model>),
+    camera: &mut skylane_flight::SimCamera,
+) -> Result<usize, EvalError> {
+    let mut flown = 0;
+    for random in [false, true] {
+        let runs = if random { s.random_runs } else { 1 };
+        let recorded = work.report(key, &route.name, head, random);
+        let cached = EvalReport::read(&recorded).ok();
+        let stale = match &cached {
+            None => Some("not flown yet".to_string()),
+            Some(r) => stale_reason(r, model.sha256(), rsha, runs, random, s.start_seed),
+        };
+        let start = if random { "random" } else { "nominal" };
+        let rep = match (cached, stale) {
+            (Some(r), None) => r,
+            (_, why) => {
+                let cell = Cell {
+                    route,
+                    rsha,
+                    head,
+                    random,
+                    runs,
+                    key,
+                    at,
+                };
+                let r = fly_cell(
+                    s,
+                    work,
+                    &cell,
+                    world,
+                    model_dir,
+                    model,
+                    camera,
+                    &why.unwrap_or_default(),
+                )?;
+                flown += 1;
+                r
+            }
+        };
+        eprintln!(
+            "[{}] {head} {start}: {}/{} completed ({}), MWMD {} m, MCTD {} m over all flights",
+            route.name,
+            rep.stats.completed,
+            rep.stats.runs,
+            outcome_counts(&rep.stats.outcomes),
+            fmt(rep.stats.mwmd_all_m),
+            fmt(rep.stats.mctd_all_m)
+        );
+    }
+    Ok(flown)
+}
+
+/// The configuration's record, or a new one: the latest settings and command; every
+/// invocation's work and wall time is kept (also of earlier invocations with other
+/// settings, e.g. a part of the routes), so the page's wall time is the whole cost of its
+/// figures. A record that is there but unreadable is refused, not replaced: it is the
+/// page's data; so is one flown on another backbone of this id. An INT8 backbone's
+/// manifest is kept beside the records.
+fn open_record(
+    s: &Settings,
+    command: &str,
+    work: &Work,
+    key: &str,
+    backbone_id: &str,
+    stored: &skylane_models::store::StoredBackbone,
+) -> Result<RunRecord, EvalError> {
+    let record_path = work.run_record(key);
+    let record = if record_path.exists() {
+        read_json::<RunRecord>(&record_path)?
+    } else {
+        RunRecord {
+            key: key.to_string(),
+            settings: s.clone(),
+            command: command.to_string(),
+            commands: Vec::new(),
+            backbone_id: backbone_id.to_string(),
+            backbone_sha256: stored.sha256.clone(),
+            routes: Vec::new(),
+            invocations: Vec::new(),
+        }
+    };
+    // One configuration, one backbone: rows flown on another file of this id (an INT8
+    // backbone calibrated again, say) would be shown under this one's sha256.
+    if record.backbone_sha256 != stored.sha256 && !record.routes.is_empty() {
+        let kept = work.backbone_manifest(&record.backbone_sha256);
+        return Err(EvalError::Config(format!(
+            "the records of {key} ({}) were flown on backbone {}, but this store's `{}` is {}; \
+             restore that backbone{} or write other records (--records DIR)",
+            record_path.display(),
+            record.backbone_sha256,
+            s.backbone.as_deref().unwrap_or("default"),
+            stored.sha256,
+            if kept.is_file() {
+                format!(" (`skylane backbone restore {}`)", kept.display())
+            } else {
+                String::new()
+            }
+        )));
+    }
+    // An INT8 backbone travels with the records as its manifest, from which
+    // `skylane backbone restore` rebuilds the same file on another machine.
+    let manifest = skylane_models::int8::manifest_path(stored);
+    if manifest.is_file() {
+        copy_into(&manifest, &work.backbone_manifest(&stored.sha256))?;
+    }
+    Ok(record)
+}
+
+/// Collects `route`'s envelope dataset into `ds` with `s`'s settings.
+fn collect_dataset(s: &Settings, route: &Route, ds: &Path) -> Result<(), EvalError> {
+    eprintln!(
+        "[{}] collecting {} envelope paths at {}x{}",
+        route.name, s.aux_paths, s.width, s.height
+    );
+    if let Some(d) = ds.parent() {
+        std::fs::create_dir_all(d).map_err(|source| EvalError::Io {
+            path: d.to_path_buf(),
+            source,
+        })?;
+    }
+    let mut cfg = skylane_sim::collect::CollectConfig::new(ds);
+    cfg.aux_paths = s.aux_paths;
+    cfg.width = s.width;
+    cfg.height = s.height;
+    cfg.seed = s.collect_seed;
+    cfg.jitter = skylane_sim::EnvelopeJitter {
+        position_m: s.position_jitter_m,
+        heading_rad: s.heading_jitter_rad,
+    };
+    let b = bar("collect", 0);
+    let sum = skylane_sim::collect::collect(route, &cfg, |p| {
+        b.set_length(p.frames_total);
+        b.set_position(p.frames_done);
+    })?;
+    b.finish_and_clear();
+    eprintln!("[{}] {sum}", route.name);
+    Ok(())
+}
+
+/// Trains `head` on `ds` into `model_dir` with `s`'s settings on the backbone
+/// `backbone_sha256`; `at`: (this cell, cells in all), for the progress lines.
+#[allow(clippy::too_many_arguments)]
+fn train_head(
+    s: &Settings,
+    store: &Store,
+    route: &Route,
+    head: HeadKind,
+    ds: &Path,
+    model_dir: &Path,
+    backbone_sha256: &str,
+    at: (usize, usize),
+) -> Result<(), EvalError> {
+    let (cell, cell_count) = at;
+    let stride = s.frame_stride(head);
+    let samples = s.sample_stride(head);
+    eprintln!(
+        "[{}] ({cell}/{cell_count}) training {head} for {} epochs on every {stride} frame(s){}",
+        route.name,
+        s.epochs,
+        if samples > 1 {
+            format!(", learning from every {samples}")
+        } else {
+            String::new()
+        }
+    );
+    let req = pipeline::TrainRequest {
+        dataset: ds.to_path_buf(),
+        head,
+        hidden: None,
+        dropout: None,
+        out: model_dir.to_path_buf(),
+        backbone: BackboneConfig {
+            input_width: s.width,
+            input_height: s.height,
+            ..BackboneConfig::default()
+        },
+        backbone_sha256: Some(backbone_sha256.to_string()),
+        frame_stride: stride,
+        train: skylane_models::train::TrainConfig {
+            epochs: s.epochs,
+            sample_stride: samples,
+            ..Default::default()
+        },
+    };
+    let r = pipeline::train_dataset(store, &req)?;
+    eprintln!(
+        "[{}] {head}: train loss {:.4}, val loss {:.4} ({} frames; features {:.0} s{}, training {:.0} s)",
+        route.name,
+        r.manifest.train_loss,
+        r.manifest.val_loss,
+        r.frames,
+        r.features_s,
+        if r.features_cached { " cached" } else { "" },
+        r.train_s
+    );
+    Ok(())
+}
+
+/// One evaluation of a configuration: a head on a route from the nominal or random starts.
+struct Cell<'a> {
+    route: &'a Route,
+    rsha: &'a str,
+    head: HeadKind,
+    random: bool,
+    runs: usize,
+    key: &'a str,
+    /// (this cell, cells in all), for the progress lines.
+    at: (usize, usize),
+}
+
+/// Flies a cell (its earlier flights removed first) and writes its report and plot into the
+/// records; `why`: why it is flown (for the progress line).
+#[allow(clippy::too_many_arguments)]
+fn fly_cell(
+    s: &Settings,
+    work: &Work,
+    c: &Cell<'_>,
+    world: &skylane_sim::World,
+    model_dir: &Path,
+    model: &Arc<skylane_models::Model>,
+    camera: &mut skylane_flight::SimCamera,
+    why: &str,
+) -> Result<EvalReport, EvalError> {
+    let Cell {
+        route,
+        rsha,
+        head,
+        random,
+        runs,
+        key,
+        at: (cell, cell_count),
+    } = *c;
+    let start = if random { "random" } else { "nominal" };
+    let out = work.eval(key, &route.name, head, random);
+    let recorded = work.report(key, &route.name, head, random);
+    eprintln!(
+        "[{}] ({cell}/{cell_count}) flying {head} from the {start} start ({runs} flight(s) + baselines): {why}",
+        route.name
+    );
+    if out.exists() {
+        std::fs::remove_dir_all(&out).map_err(|source| EvalError::Io {
+            path: out.clone(),
+            source,
+        })?;
+    }
+    let mut cfg = EvalConfig::for_route(route);
+    cfg.runs = runs;
+    cfg.random_start = random;
+    cfg.seed = s.start_seed;
+    cfg.compare_lenient = true;
+    let b = bar("eval", (runs * 3) as u64);
+    let t0 = Instant::now();
+    let mut r = evaluate(
+        route,
+        world,
+        model_dir,
+        model.clone(),
+        camera,
+        &cfg,
+        &out,
+        &mut |pilot, i, _, rr| {
+            b.inc(1);
+            b.set_message(format!("{pilot} {i}: {}", rr.completion.describe()));
+        },
+    )?;
+    b.finish_and_clear();
+    r.route_sha256 = rsha.to_string();
+    r.wall_s = t0.elapsed().as_secs_f64();
+    // The plot goes into the records beside the report, which points at it there.
+    let plot = work.flights_plot(key, &route.name, head, random);
+    if let Some(from) = r.plot.take() {
+        copy_into(&from, &plot)?;
+        r.plot = Some(plot);
+    } else if plot.exists() {
+        std::fs::remove_file(&plot).map_err(|source| EvalError::Io {
+            path: plot.clone(),
+            source,
+        })?;
+    }
+    r.write(&recorded)?;
+    Ok(r)
 }
 
 /// Whether the records settle `head` on `route` on their own: this work folder holds no
