@@ -16,7 +16,7 @@
 //! that says so: losing records, or flying one configuration elsewhere, never deletes another
 //! configuration's results.
 
-use super::{fresh_route_name, outcome_counts, paper, stale_reason, RunRecord, Work};
+use super::{fresh_route_name, outcome_counts, paper, stale_reason, RunRecord, Settings, Work};
 use crate::plot::{box_plot, BoxGroup, BoxPanel};
 use crate::report::EvalReport;
 use crate::{code_version, write_whole, EvalError};
@@ -202,7 +202,32 @@ fn carried(text: &str) -> String {
     format!("{opening}\n\n{CARRIED_NOTE}\n\n{rest}")
 }
 
+/// A configuration's section of the page: its settings and cost, Table 1, Table 2, the
+/// averages, the strict judge against the old one, the distributions, the flights and the
+/// code that flew them.
 fn section(s: &mut String, work: &Work, rec: &RunRecord, page_dir: &Path) -> Result<(), EvalError> {
+    header(s, rec);
+    let cells = cells(work, rec);
+    table1(s, rec);
+    table2(s, &cells);
+    averages(s, &rec.settings, &cells);
+    old_judge(s, &cells);
+    // Distributions and flights.
+    let img_rel = format!("img/results/{}", rec.key);
+    let img_dir = page_dir.join(&img_rel);
+    std::fs::create_dir_all(&img_dir).map_err(|source| EvalError::Io {
+        path: img_dir.clone(),
+        source,
+    })?;
+    distributions(s, rec, &cells, &img_rel, &img_dir)?;
+    flights(s, work, rec, &cells, &img_rel, &img_dir);
+    provenance(s, &cells);
+    let _ = writeln!(s);
+    Ok(())
+}
+
+/// The section's opening line, its command(s), settings and wall time.
+fn header(s: &mut String, rec: &RunRecord) {
     let st = &rec.settings;
     let heads: Vec<String> = st.heads.iter().map(|h| h.to_string()).collect();
     let _ = writeln!(
@@ -270,8 +295,11 @@ fn section(s: &mut String, work: &Work, rec: &RunRecord, page_dir: &Path) -> Res
         minutes(wall),
         rec.invocations.len()
     );
+}
 
-    // The cells of this configuration.
+/// Every evaluation of the configuration, with its report where it is current.
+fn cells(work: &Work, rec: &RunRecord) -> Vec<Cell> {
+    let st = &rec.settings;
     let mut cells = Vec::new();
     for r in &rec.routes {
         for &head in &st.heads {
@@ -300,11 +328,16 @@ fn section(s: &mut String, work: &Work, rec: &RunRecord, page_dir: &Path) -> Res
             }
         }
     }
-    fn current(c: &Cell) -> Option<&EvalReport> {
-        c.stale.is_none().then_some(c.report.as_ref()).flatten()
-    }
+    cells
+}
 
-    // Table 1.
+/// A cell's report, where it is current.
+fn current(c: &Cell) -> Option<&EvalReport> {
+    c.stale.is_none().then_some(c.report.as_ref()).flatten()
+}
+
+/// Table 1: the routes, ours beside the paper's; the routes not flown yet.
+fn table1(s: &mut String, rec: &RunRecord) {
     let _ = writeln!(s, "### Table 1: routes\n");
     let _ = writeln!(
         s,
@@ -337,8 +370,10 @@ fn section(s: &mut String, work: &Work, rec: &RunRecord, page_dir: &Path) -> Res
             pending.join(", ")
         );
     }
+}
 
-    // Table 2.
+/// Table 2: the closed-loop errors of every current evaluation.
+fn table2(s: &mut String, cells: &[Cell]) {
     let _ = writeln!(
         s,
         "\n### Table 2: closed-loop errors (metres) of every flight\n"
@@ -351,7 +386,7 @@ fn section(s: &mut String, work: &Work, rec: &RunRecord, page_dir: &Path) -> Res
         s,
         "|---|---|---|---|---|---:|---:|---:|---:|---:|---:|---|---|---|"
     );
-    for c in &cells {
+    for c in cells {
         let Some(r) = current(c) else { continue };
         let (pm, pc) = if c.fresh {
             (None, None)
@@ -390,8 +425,10 @@ fn section(s: &mut String, work: &Work, rec: &RunRecord, page_dir: &Path) -> Res
             base("dead-reckoning"),
         );
     }
+}
 
-    // Averages over the paper's routes.
+/// The averages over the paper's routes, ours beside the paper's printed and recomputed.
+fn averages(s: &mut String, st: &Settings, cells: &[Cell]) {
     let _ = writeln!(
         s,
         "\n### Averages over the paper's routes (all flights)\n\nOurs: the mean over routes of each route's all-flight mean. The paper's: its Table 2 \"Average\" row as printed, and beside it our recomputation, the mean of its per-route figures over the same routes where it reports one (its GRU-4 has none for path 4, whose flight drifted away); the two differ where the paper rounded. The printed average is shown only where we flew all of the paper's routes.\n"
@@ -446,11 +483,13 @@ fn section(s: &mut String, work: &Work, rec: &RunRecord, page_dir: &Path) -> Res
             );
         }
     }
+}
 
-    // The old judge.
+/// The failed flights the old, lenient judge would have called completed.
+fn old_judge(s: &mut String, cells: &[Cell]) {
     let mut lenient_rows = Vec::new();
     let mut failed = 0usize;
-    for c in &cells {
+    for c in cells {
         let Some(r) = current(c) else { continue };
         for run in r.per_run.iter().filter(|x| !x.completed) {
             failed += 1;
@@ -482,14 +521,16 @@ fn section(s: &mut String, work: &Work, rec: &RunRecord, page_dir: &Path) -> Res
     for row in &lenient_rows {
         let _ = writeln!(s, "- {row}");
     }
+}
 
-    // Distributions and flights.
-    let img_rel = format!("img/results/{}", rec.key);
-    let img_dir = page_dir.join(&img_rel);
-    std::fs::create_dir_all(&img_dir).map_err(|source| EvalError::Io {
-        path: img_dir.clone(),
-        source,
-    })?;
+/// Box plots of every flight's MWMD and MCTD per route and head.
+fn distributions(
+    s: &mut String,
+    rec: &RunRecord,
+    cells: &[Cell],
+    img_rel: &str,
+    img_dir: &Path,
+) -> Result<(), EvalError> {
     let _ = writeln!(
         s,
         "\n### Distributions: every flight of each head (nominal and random starts)\n"
@@ -536,11 +577,23 @@ fn section(s: &mut String, work: &Work, rec: &RunRecord, page_dir: &Path) -> Res
         )?;
         let _ = writeln!(s, "![{} distributions]({img_rel}/{name})", r.name);
     }
+    Ok(())
+}
+
+/// Every current evaluation's flights plot, copied beside the page.
+fn flights(
+    s: &mut String,
+    work: &Work,
+    rec: &RunRecord,
+    cells: &[Cell],
+    img_rel: &str,
+    img_dir: &Path,
+) {
     let _ = writeln!(
         s,
         "\n### Flights (Fig. 3 style: waypoints red, the model's flights blue, oracle green, dead reckoning grey)\n"
     );
-    for c in &cells {
+    for c in cells {
         if current(c).is_none() {
             continue;
         }
@@ -550,15 +603,17 @@ fn section(s: &mut String, work: &Work, rec: &RunRecord, page_dir: &Path) -> Res
             let _ = writeln!(s, "![{}]({img_rel}/{name})", name.trim_end_matches(".png"));
         }
     }
+}
 
-    // Provenance.
+/// Every evaluation with the code that flew it, and why one is left out.
+fn provenance(s: &mut String, cells: &[Cell]) {
     let _ = writeln!(s, "\n### Evaluations and the code that flew them\n");
     let _ = writeln!(
         s,
         "| route | head | start | flights | wall | git commit | flight code sha256 | status |"
     );
     let _ = writeln!(s, "|---|---|---|---:|---:|---|---|---|");
-    for c in &cells {
+    for c in cells {
         let (flights, wall, commit, code) =
             c.report
                 .as_ref()
@@ -591,8 +646,6 @@ fn section(s: &mut String, work: &Work, rec: &RunRecord, page_dir: &Path) -> Res
                 .map_or("current".to_string(), |w| format!("left out: {w}")),
         );
     }
-    let _ = writeln!(s);
-    Ok(())
 }
 
 #[cfg(test)]
