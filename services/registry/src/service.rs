@@ -418,139 +418,31 @@ pub async fn run(
     tracing::info!(routes = changed.len(), store = %cfg.store.display(), "registry serving");
     announce(&session, changed).await;
 
-    let st = state.clone();
-    let manifests = tokio::spawn(async move {
-        while let Ok(q) = manifest_q.recv_async().await {
-            let replies: Vec<(String, String)> = {
-                let s = lock(&st);
-                s.current
-                    .iter()
-                    .flat_map(|(route, (_, m))| {
-                        let k = keys::manifest(route);
-                        let hit = KeyExpr::try_from(k.clone())
-                            .is_ok_and(|ke| q.key_expr().intersects(&ke));
-                        // The stable version first, then a candidate beside it.
-                        let ms: Vec<&SignedManifest> = if hit {
-                            s.stable.get(route).into_iter().chain([m]).collect()
-                        } else {
-                            Vec::new()
-                        };
-                        ms.into_iter()
-                            .filter_map(|m| Some((k.clone(), m.to_json().ok()?)))
-                            .collect::<Vec<_>>()
-                    })
-                    .collect()
-            };
-            for (k, j) in replies {
-                if let Err(e) = q.reply(k, j).await {
-                    tracing::warn!("manifest reply failed: {e}");
-                }
-            }
-        }
-    });
-
-    let st = state.clone();
-    let store2 = store.clone();
-    let artifacts = tokio::spawn(async move {
-        while let Ok(q) = artifact_q.recv_async().await {
-            let ke = q.key_expr().as_str().to_string();
-            let mut parts = ke.rsplit('/');
-            let (idx, sha) = (
-                parts.next().and_then(|i| i.parse::<u64>().ok()),
-                parts.next().map(str::to_string),
-            );
-            let chunk_size = sha
-                .as_deref()
-                .and_then(|s| lock(&st).objects.get(s).map(|o| o.1));
-            let result = match (idx, sha, chunk_size) {
-                (Some(i), Some(sha), Some(cs)) => {
-                    let s = store2.clone();
-                    tokio::task::spawn_blocking(move || s.read_chunk(&sha, i, cs))
-                        .await
-                        .map_err(|e| e.to_string())
-                        .and_then(|r| r.map_err(|e| e.to_string()))
-                }
-                _ => Ok(None),
-            };
-            let r = match result {
-                Ok(Some(bytes)) => q.reply(q.key_expr().clone(), bytes).await,
-                Ok(None) => q.reply_err("no such artifact chunk").await,
-                Err(e) => {
-                    tracing::error!("reading {ke}: {e}");
-                    q.reply_err("registry store error").await
-                }
-            };
-            if let Err(e) = r {
-                tracing::warn!("artifact reply failed: {e}");
-            }
-        }
-    });
-
-    let st = state.clone();
-    let sc = scanner.clone();
-    let sess = session.clone();
-    let rescanner = tokio::spawn(async move {
-        let mut tick = tokio::time::interval(cfg.poll_interval);
-        loop {
-            tick.tick().await;
-            match rescan(&sc, &st).await {
-                Ok(changed) => announce(&sess, changed).await,
-                Err(e) => tracing::error!("store rescan failed: {e}"),
-            }
-        }
-    });
-
-    let scanner2 = scanner.clone();
-    let st = state.clone();
-    let sess = session.clone();
-    let control = tokio::spawn(async move {
-        while let Ok(q) = control_q.recv_async().await {
-            // Rescan now, announce what changed, answer with what is current.
-            let json = match rescan(&scanner, &st).await {
-                Ok(changed) => {
-                    announce(&sess, changed).await;
-                    current_json(&st)
-                }
-                Err(e) => serde_json::json!({ "error": e.to_string() }).to_string(),
-            };
-            if let Err(e) = q.reply(keys::REGISTRY_CONTROL, json).await {
-                tracing::warn!("control reply failed: {e}");
-            }
-        }
-    });
-
+    let manifests = tokio::spawn(answer_manifests(manifest_q, state.clone()));
+    let artifacts = tokio::spawn(answer_artifacts(artifact_q, state.clone(), store.clone()));
+    let rescanner = tokio::spawn(rescan_every(
+        cfg.poll_interval,
+        scanner.clone(),
+        state.clone(),
+        session.clone(),
+    ));
+    let control = tokio::spawn(answer_control(
+        control_q,
+        scanner.clone(),
+        state.clone(),
+        session.clone(),
+    ));
     let rollout_q = session
         .declare_queryable(keys::ROLLOUT_ALL)
         .await
         .map_err(zerr)?;
     let rollouts: Arc<Mutex<BTreeMap<String, RolloutState>>> = Arc::default();
-    let ro = rollouts.clone();
-    let rollout_answers = tokio::spawn(async move {
-        while let Ok(q) = rollout_q.recv_async().await {
-            let replies: Vec<(String, String)> = ro
-                .lock()
-                .unwrap_or_else(|p| p.into_inner())
-                .iter()
-                .filter_map(|(route, st)| {
-                    let k = keys::rollout(route);
-                    let ke = KeyExpr::try_from(k.clone()).ok()?;
-                    q.key_expr()
-                        .intersects(&ke)
-                        .then(|| Some((k, serde_json::to_string(st).ok()?)))?
-                })
-                .collect();
-            for (k, j) in replies {
-                if let Err(e) = q.reply(k, j).await {
-                    tracing::warn!("rollout reply failed: {e}");
-                }
-            }
-        }
-    });
+    let rollout_answers = tokio::spawn(answer_rollouts(rollout_q, rollouts.clone()));
     let controller = tokio::spawn(run_rollouts(
         session.clone(),
         store.clone(),
         state.clone(),
-        scanner2,
+        scanner,
         rollouts,
         ControllerKeys {
             signer: cfg.signer,
@@ -573,6 +465,135 @@ pub async fn run(
     }
     session.close().await.map_err(zerr)?;
     Ok(())
+}
+
+/// A queryable with Zenoh's default (FIFO channel) handler.
+type Queries = zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>;
+
+/// Answers manifest queries: per route the stable version first, then a candidate beside it.
+async fn answer_manifests(manifest_q: Queries, st: Shared) {
+    while let Ok(q) = manifest_q.recv_async().await {
+        let replies: Vec<(String, String)> = {
+            let s = lock(&st);
+            s.current
+                .iter()
+                .flat_map(|(route, (_, m))| {
+                    let k = keys::manifest(route);
+                    let hit =
+                        KeyExpr::try_from(k.clone()).is_ok_and(|ke| q.key_expr().intersects(&ke));
+                    // The stable version first, then a candidate beside it.
+                    let ms: Vec<&SignedManifest> = if hit {
+                        s.stable.get(route).into_iter().chain([m]).collect()
+                    } else {
+                        Vec::new()
+                    };
+                    ms.into_iter()
+                        .filter_map(|m| Some((k.clone(), m.to_json().ok()?)))
+                        .collect::<Vec<_>>()
+                })
+                .collect()
+        };
+        for (k, j) in replies {
+            if let Err(e) = q.reply(k, j).await {
+                tracing::warn!("manifest reply failed: {e}");
+            }
+        }
+    }
+}
+
+/// Answers artifact chunk queries (`…/artifact/<sha256>/<index>`) from the store, read on
+/// the blocking pool; an object the registry does not serve is no such chunk.
+async fn answer_artifacts(artifact_q: Queries, st: Shared, store2: Store) {
+    while let Ok(q) = artifact_q.recv_async().await {
+        let ke = q.key_expr().as_str().to_string();
+        let mut parts = ke.rsplit('/');
+        let (idx, sha) = (
+            parts.next().and_then(|i| i.parse::<u64>().ok()),
+            parts.next().map(str::to_string),
+        );
+        let chunk_size = sha
+            .as_deref()
+            .and_then(|s| lock(&st).objects.get(s).map(|o| o.1));
+        let result = match (idx, sha, chunk_size) {
+            (Some(i), Some(sha), Some(cs)) => {
+                let s = store2.clone();
+                tokio::task::spawn_blocking(move || s.read_chunk(&sha, i, cs))
+                    .await
+                    .map_err(|e| e.to_string())
+                    .and_then(|r| r.map_err(|e| e.to_string()))
+            }
+            _ => Ok(None),
+        };
+        let r = match result {
+            Ok(Some(bytes)) => q.reply(q.key_expr().clone(), bytes).await,
+            Ok(None) => q.reply_err("no such artifact chunk").await,
+            Err(e) => {
+                tracing::error!("reading {ke}: {e}");
+                q.reply_err("registry store error").await
+            }
+        };
+        if let Err(e) = r {
+            tracing::warn!("artifact reply failed: {e}");
+        }
+    }
+}
+
+/// Rescans the store every `period` and announces what changed.
+async fn rescan_every(period: Duration, sc: Arc<Mutex<Scanner>>, st: Shared, sess: zenoh::Session) {
+    let mut tick = tokio::time::interval(period);
+    loop {
+        tick.tick().await;
+        match rescan(&sc, &st).await {
+            Ok(changed) => announce(&sess, changed).await,
+            Err(e) => tracing::error!("store rescan failed: {e}"),
+        }
+    }
+}
+
+/// Answers the rescan control (`skylane registry publish`): rescan now, announce what
+/// changed, answer with what is current.
+async fn answer_control(
+    control_q: Queries,
+    scanner: Arc<Mutex<Scanner>>,
+    st: Shared,
+    sess: zenoh::Session,
+) {
+    while let Ok(q) = control_q.recv_async().await {
+        // Rescan now, announce what changed, answer with what is current.
+        let json = match rescan(&scanner, &st).await {
+            Ok(changed) => {
+                announce(&sess, changed).await;
+                current_json(&st)
+            }
+            Err(e) => serde_json::json!({ "error": e.to_string() }).to_string(),
+        };
+        if let Err(e) = q.reply(keys::REGISTRY_CONTROL, json).await {
+            tracing::warn!("control reply failed: {e}");
+        }
+    }
+}
+
+/// Answers rollout state queries from the controller's states.
+async fn answer_rollouts(rollout_q: Queries, ro: Arc<Mutex<BTreeMap<String, RolloutState>>>) {
+    while let Ok(q) = rollout_q.recv_async().await {
+        let replies: Vec<(String, String)> = ro
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .iter()
+            .filter_map(|(route, st)| {
+                let k = keys::rollout(route);
+                let ke = KeyExpr::try_from(k.clone()).ok()?;
+                q.key_expr()
+                    .intersects(&ke)
+                    .then(|| Some((k, serde_json::to_string(st).ok()?)))?
+            })
+            .collect();
+        for (k, j) in replies {
+            if let Err(e) = q.reply(k, j).await {
+                tracing::warn!("rollout reply failed: {e}");
+            }
+        }
+    }
 }
 
 /// Asks every telemetry service (each shard of the fleet) for the flights a [`GateQuery`]
