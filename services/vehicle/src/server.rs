@@ -365,6 +365,53 @@ fn for_us(target_system: u8) -> bool {
     target_system == 0 || target_system == defaults::SYSTEM_ID
 }
 
+/// What the vehicle does with a message addressed to it (commands, mode changes, setpoints)
+/// and what it answers; anything else is ignored.
+fn dispatch(copter: &mut Copter, t: f64, m: &ap::MavMessage) -> Vec<Reply> {
+    match m {
+        ap::MavMessage::COMMAND_LONG(c) if for_us(c.target_system) => copter.command(
+            t,
+            c.command,
+            [
+                c.param1, c.param2, c.param3, c.param4, c.param5, c.param6, c.param7,
+            ],
+        ),
+        ap::MavMessage::COMMAND_INT(c) if for_us(c.target_system) => copter.command(
+            t,
+            c.command,
+            [
+                c.param1, c.param2, c.param3, c.param4, c.x as f32, c.y as f32, c.z,
+            ],
+        ),
+        // SET_MODE is deprecated but pymavlink and MAVProxy still send it, and
+        // ArduPilot still takes it.
+        #[allow(deprecated)]
+        ap::MavMessage::SET_MODE(s) if for_us(s.target_system) => {
+            copter.advance(t);
+            let r = copter.set_mode(s.base_mode.bits() & 1 != 0, s.custom_mode);
+            vec![Reply::Ack {
+                command: AckFor::SetMode,
+                result: r,
+            }]
+        }
+        ap::MavMessage::SET_POSITION_TARGET_LOCAL_NED(s) if for_us(s.target_system) => {
+            copter.setpoint(
+                t,
+                &Setpoint {
+                    frame: s.coordinate_frame as u8,
+                    type_mask: s.type_mask.bits(),
+                    pos: [s.x, s.y, s.z],
+                    vel: [s.vx, s.vy, s.vz],
+                    yaw: s.yaw,
+                    yaw_rate: s.yaw_rate,
+                },
+            );
+            Vec::new()
+        }
+        _ => Vec::new(),
+    }
+}
+
 /// Serves `copter` to the clients of `listener` until `stop` (or the configured duration);
 /// `pose` is updated for the camera thread after every message and tick.
 pub fn serve(
@@ -412,48 +459,7 @@ pub fn serve(
             Ok(Event::Message(id, h, m)) => {
                 sum.messages_in += 1;
                 let t = clock.now();
-                let replies = match m.as_ref() {
-                    ap::MavMessage::COMMAND_LONG(c) if for_us(c.target_system) => copter.command(
-                        t,
-                        c.command,
-                        [
-                            c.param1, c.param2, c.param3, c.param4, c.param5, c.param6, c.param7,
-                        ],
-                    ),
-                    ap::MavMessage::COMMAND_INT(c) if for_us(c.target_system) => copter.command(
-                        t,
-                        c.command,
-                        [
-                            c.param1, c.param2, c.param3, c.param4, c.x as f32, c.y as f32, c.z,
-                        ],
-                    ),
-                    // SET_MODE is deprecated but pymavlink and MAVProxy still send it, and
-                    // ArduPilot still takes it.
-                    #[allow(deprecated)]
-                    ap::MavMessage::SET_MODE(s) if for_us(s.target_system) => {
-                        copter.advance(t);
-                        let r = copter.set_mode(s.base_mode.bits() & 1 != 0, s.custom_mode);
-                        vec![Reply::Ack {
-                            command: AckFor::SetMode,
-                            result: r,
-                        }]
-                    }
-                    ap::MavMessage::SET_POSITION_TARGET_LOCAL_NED(s) if for_us(s.target_system) => {
-                        copter.setpoint(
-                            t,
-                            &Setpoint {
-                                frame: s.coordinate_frame as u8,
-                                type_mask: s.type_mask.bits(),
-                                pos: [s.x, s.y, s.z],
-                                vel: [s.vx, s.vy, s.vz],
-                                yaw: s.yaw,
-                                yaw_rate: s.yaw_rate,
-                            },
-                        );
-                        Vec::new()
-                    }
-                    _ => Vec::new(),
-                };
+                let replies = dispatch(&mut copter, t, &m);
                 for r in replies {
                     match r {
                         Reply::Ack { command, result } => {
