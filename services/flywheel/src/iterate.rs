@@ -15,9 +15,10 @@
 use crate::from_flights::dataset_from_flights;
 use crate::{defaults as d, FlywheelError};
 use serde::{Deserialize, Serialize};
+use skylane_core::wire::ModelManifest;
 use skylane_core::Route;
 use skylane_eval::pilots::{ModelPilot, OraclePilot};
-use skylane_eval::report::{fly_runs, RunReport};
+use skylane_eval::report::{fly_runs, PilotReport, RunReport};
 use skylane_eval::{EvalConfig, SeriesStats};
 use skylane_flight::SimCamera;
 use skylane_models::pipeline::{train_datasets, TrainRequest};
@@ -253,23 +254,9 @@ pub fn flywheel(
     progress: &mut dyn FnMut(&Stage),
 ) -> Result<FlywheelRecord, FlywheelError> {
     let s = &req.settings;
-    s.validate()?;
-    if req.envelope.is_none() && s.train_flights < 2 {
-        return Err(FlywheelError::Config(
-            "without an envelope dataset at least two training flights are needed (one is held out for validation)".into(),
-        ));
-    }
     let route = &req.route;
-    let model0 = Arc::new(Model::load_with_store(&req.model, store)?);
+    let model0 = initial_model(store, req)?;
     let m0 = model0.manifest().clone();
-    if m0.route != route.name {
-        return Err(FlywheelError::Config(format!(
-            "model {} was trained for route `{}`, not `{}`",
-            req.model.display(),
-            m0.route,
-            route.name
-        )));
-    }
     let (w, h) = (m0.backbone.input_width, m0.backbone.input_height);
     let world = World::generate(route)?;
     let mut camera = SimCamera::new(&world, w, h)?;
@@ -305,32 +292,16 @@ pub fn flywheel(
         iterations: Vec::new(),
         code: skylane_eval::code_version(),
     };
-    let evaluate = |model: Arc<Model>,
-                    dir: &Path,
-                    camera: &mut SimCamera|
-     -> Result<Evaluation, FlywheelError> {
-        let sha = model.sha256().to_string();
-        let (rep, _) = fly_runs(
-            route,
-            &world,
-            camera,
-            &mut ModelPilot::new(model),
-            &sha,
-            &eval_cfg,
-            dir,
-            "model",
-            |_, _| {},
-        )?;
-        Ok(compare(
-            &rep.per_run,
-            &oracle.per_run,
-            &rep.stats,
-            &oracle.stats,
-        ))
+    let wheel = Wheel {
+        store,
+        req,
+        world: &world,
+        eval_cfg,
+        oracle,
     };
     let t0 = Instant::now();
     progress(&Stage::Evaluating(0));
-    let ev0 = evaluate(
+    let ev0 = wheel.evaluate(
         model0.clone(),
         &req.out.join("iter-0").join("eval"),
         &mut camera,
@@ -353,21 +324,95 @@ pub fn flywheel(
     let mut current = (req.model.clone(), model0);
     let mut flight_sets: Vec<PathBuf> = Vec::new();
     for k in 1..=s.iterations {
-        let dir = req.out.join(format!("iter-{k}"));
+        let (rec, next) = wheel.iteration(k, &current, &mut flight_sets, &mut camera, progress)?;
+        finish_iteration(&req.out, &mut record, rec, progress)?;
+        current = next;
+    }
+    Ok(record)
+}
+
+/// The request's checked settings and its initial model, trained for the request's route.
+fn initial_model(store: &Store, req: &FlywheelRequest) -> Result<Arc<Model>, FlywheelError> {
+    req.settings.validate()?;
+    if req.envelope.is_none() && req.settings.train_flights < 2 {
+        return Err(FlywheelError::Config(
+            "without an envelope dataset at least two training flights are needed (one is held out for validation)".into(),
+        ));
+    }
+    let model0 = Arc::new(Model::load_with_store(&req.model, store)?);
+    let trained_for = &model0.manifest().route;
+    if *trained_for != req.route.name {
+        return Err(FlywheelError::Config(format!(
+            "model {} was trained for route `{}`, not `{}`",
+            req.model.display(),
+            trained_for,
+            req.route.name
+        )));
+    }
+    Ok(model0)
+}
+
+/// What every iteration shares: the request, the route's world and the evaluation starts
+/// with the oracle's flights from them.
+struct Wheel<'a> {
+    store: &'a Store,
+    req: &'a FlywheelRequest,
+    world: &'a World,
+    eval_cfg: EvalConfig,
+    oracle: PilotReport,
+}
+
+impl Wheel<'_> {
+    /// Flies `model` from the evaluation starts (logs under `dir`) and compares it with the
+    /// oracle from the same starts.
+    fn evaluate(
+        &self,
+        model: Arc<Model>,
+        dir: &Path,
+        camera: &mut SimCamera,
+    ) -> Result<Evaluation, FlywheelError> {
+        let sha = model.sha256().to_string();
+        let (rep, _) = fly_runs(
+            &self.req.route,
+            self.world,
+            camera,
+            &mut ModelPilot::new(model),
+            &sha,
+            &self.eval_cfg,
+            dir,
+            "model",
+            |_, _| {},
+        )?;
+        Ok(compare(
+            &rep.per_run,
+            &self.oracle.per_run,
+            &rep.stats,
+            &self.oracle.stats,
+        ))
+    }
+
+    /// Iteration `k`: the current model (its folder and itself) flies the training
+    /// flights, they are labelled into a dataset (kept in `flight_sets` when aggregating),
+    /// the head is retrained from the current one and evaluated. Gives the iteration's
+    /// record and the new current model.
+    fn iteration(
+        &self,
+        k: usize,
+        current: &(PathBuf, Arc<Model>),
+        flight_sets: &mut Vec<PathBuf>,
+        camera: &mut SimCamera,
+        progress: &mut dyn FnMut(&Stage),
+    ) -> Result<(IterationRecord, (PathBuf, Arc<Model>)), FlywheelError> {
+        let (s, route) = (&self.req.settings, &self.req.route);
+        let dir = self.req.out.join(format!("iter-{k}"));
         let t_start = Instant::now();
         progress(&Stage::Flying(k));
-        let mut fly_cfg = EvalConfig::for_route(route);
-        fly_cfg.runs = s.train_flights;
-        fly_cfg.random_start = true;
-        fly_cfg.seed = s
-            .train_seed
-            .wrapping_add(((k - 1) * s.train_flights) as u64);
-        fly_cfg.log.image_every = s.image_every;
+        let fly_cfg = training_flights(route, s, k);
         let sha = current.1.sha256().to_string();
         let (flown, _) = fly_runs(
             route,
-            &world,
-            &mut camera,
+            self.world,
+            camera,
             &mut ModelPilot::new(current.1.clone()),
             &sha,
             &fly_cfg,
@@ -388,41 +433,20 @@ pub fn flywheel(
         flight_sets.push(ds_path.clone());
         progress(&Stage::Retraining(k));
         let t2 = Instant::now();
-        let (base, extra): (PathBuf, Vec<PathBuf>) = match &req.envelope {
+        let (base, extra): (PathBuf, Vec<PathBuf>) = match &self.req.envelope {
             Some(e) => (e.clone(), flight_sets.clone()),
             None => (flight_sets[0].clone(), flight_sets[1..].to_vec()),
         };
-        let cm = current.1.manifest();
         let model_dir = dir.join("model");
-        let treq = TrainRequest {
-            dataset: base.clone(),
-            head: cm.head,
-            hidden: None,
-            dropout: None,
-            out: model_dir.clone(),
-            backbone: BackboneConfig {
-                input_width: cm.backbone.input_width,
-                input_height: cm.backbone.input_height,
-                grid: cm.backbone.feature_grid,
-                threads: s.threads,
-            },
-            backbone_sha256: Some(cm.backbone.sha256.clone()),
-            frame_stride: cm.frame_stride.max(1),
-            train: TrainConfig {
-                epochs: s.epochs,
-                sample_stride: cm.sample_stride.max(1),
-                progress: false,
-                ..TrainConfig::default()
-            },
-        };
-        let tr = train_datasets(store, &treq, &extra, Some(current.0.as_path()))?;
+        let treq = retrain_request(current.1.manifest(), &base, &model_dir, s);
+        let tr = train_datasets(self.store, &treq, &extra, Some(current.0.as_path()))?;
         let retrain_s = t2.elapsed().as_secs_f64();
         let mut trained_on = vec![base];
         trained_on.extend(extra);
-        let next = Arc::new(Model::load_with_store(&model_dir, store)?);
+        let next = Arc::new(Model::load_with_store(&model_dir, self.store)?);
         progress(&Stage::Evaluating(k));
         let t3 = Instant::now();
-        let ev = evaluate(next.clone(), &dir.join("eval"), &mut camera)?;
+        let ev = self.evaluate(next.clone(), &dir.join("eval"), camera)?;
         let eval_s = t3.elapsed().as_secs_f64();
         let rec = IterationRecord {
             format_version: FLYWHEEL_RECORD_VERSION,
@@ -448,10 +472,52 @@ pub fn flywheel(
             eval_s,
             total_s: t_start.elapsed().as_secs_f64(),
         };
-        finish_iteration(&req.out, &mut record, rec, progress)?;
-        current = (model_dir, next);
+        Ok((rec, (model_dir, next)))
     }
-    Ok(record)
+}
+
+/// Iteration `k`'s training flights: `s.train_flights` random starts, seeds after those of
+/// the iterations before, frames kept every `s.image_every` steps.
+fn training_flights(route: &Route, s: &FlywheelSettings, k: usize) -> EvalConfig {
+    let mut fly_cfg = EvalConfig::for_route(route);
+    fly_cfg.runs = s.train_flights;
+    fly_cfg.random_start = true;
+    fly_cfg.seed = s
+        .train_seed
+        .wrapping_add(((k - 1) * s.train_flights) as u64);
+    fly_cfg.log.image_every = s.image_every;
+    fly_cfg
+}
+
+/// Retraining the current model's head (`cm`: its manifest) on `dataset` into `out`: the
+/// same backbone, input, head and strides, `s`'s epochs and threads.
+fn retrain_request(
+    cm: &ModelManifest,
+    dataset: &Path,
+    out: &Path,
+    s: &FlywheelSettings,
+) -> TrainRequest {
+    TrainRequest {
+        dataset: dataset.to_path_buf(),
+        head: cm.head,
+        hidden: None,
+        dropout: None,
+        out: out.to_path_buf(),
+        backbone: BackboneConfig {
+            input_width: cm.backbone.input_width,
+            input_height: cm.backbone.input_height,
+            grid: cm.backbone.feature_grid,
+            threads: s.threads,
+        },
+        backbone_sha256: Some(cm.backbone.sha256.clone()),
+        frame_stride: cm.frame_stride.max(1),
+        train: TrainConfig {
+            epochs: s.epochs,
+            sample_stride: cm.sample_stride.max(1),
+            progress: false,
+            ..TrainConfig::default()
+        },
+    }
 }
 
 fn finish_iteration(
