@@ -59,7 +59,6 @@ fn read_db(
 
 pub(crate) fn report(fleet: Option<&Path>, zenoh: &ZenohArgs, a: ReportArgs) -> Result<()> {
     use skylane_telemetry::service::ReportQuery;
-    use skylane_telemetry::store::DbSpec;
     let f = load_fleet(fleet);
     let routes_dir = f
         .as_ref()
@@ -69,71 +68,7 @@ pub(crate) fn report(fleet: Option<&Path>, zenoh: &ZenohArgs, a: ReportArgs) -> 
         filter: a.filter.clone(),
         storage: a.storage,
     };
-    let rep = if let Some(s) = &a.state {
-        let r = skylane_telemetry::service::load_state(s)?
-            .with_context(|| format!("{} does not exist", s.display()))?;
-        let flights = r
-            .flights
-            .iter()
-            .filter(|x| a.filter.matches(x))
-            .cloned()
-            .collect();
-        skylane_telemetry::FleetReport { flights, ..r }
-    } else if let Some(d) = &a.db {
-        let spec = DbSpec::parse(d);
-        read_db(&spec, &a.filter, a.storage)
-            .with_context(|| format!("reading the flight history {}", spec.describe()))?
-    } else {
-        let client = client_settings(zenoh, &f)?;
-        let ep = target(&client);
-        // Every shard fleet.toml names answers (or is named as not answering).
-        let shards: Vec<String> = f
-            .as_ref()
-            .map(|f| f.telemetry.shards.iter().map(|s| s.name.clone()).collect())
-            .unwrap_or_default();
-        let got = runtime()?.block_on(async {
-            let session = open_client(&client).await?;
-            let r = if wait_for_peers(&session, 1, SERVICE_WAIT).await {
-                // Several endpoints (one per shard, no router between): give each a
-                // moment to connect too, so that every shard is asked.
-                if client.connect.len() > 1 {
-                    wait_for_peers(&session, client.connect.len(), SERVICE_WAIT).await;
-                }
-                skylane_telemetry::service::query_report_with(
-                    &session,
-                    &query,
-                    SERVICE_WAIT,
-                    &shards,
-                )
-                .await?
-            } else {
-                None
-            };
-            let _ = session.close().await;
-            anyhow::Ok(r)
-        })?;
-        match got {
-            Some(r) => r,
-            None => {
-                // Read the database the service writes.
-                let spec = f
-                    .as_ref()
-                    .ok()
-                    .map(fleet_db)
-                    .with_context(|| format!("no telemetry service answered at {ep}, and no fleet.toml names its database (--db)"))?;
-                eprintln!(
-                    "no telemetry service answered at {ep}; reading its database {}",
-                    spec.describe()
-                );
-                read_db(&spec, &a.filter, a.storage).with_context(|| {
-                    format!(
-                        "no telemetry service answered at {ep}, and its database {} does not read",
-                        spec.describe()
-                    )
-                })?
-            }
-        }
-    };
+    let rep = fetch_report(zenoh, &a, &f, &query)?;
     let out_dir = match (&a.out, &f) {
         (Some(o), _) => o.clone(),
         (None, Ok(f)) => f.telemetry.state_dir.join("report"),
@@ -144,27 +79,7 @@ pub(crate) fn report(fleet: Option<&Path>, zenoh: &ZenohArgs, a: ReportArgs) -> 
             .storage
             .as_ref()
             .context("the telemetry service has no flight history database (memory only)")?;
-        if a.format == ReportFormat::Json {
-            println!("{}", serde_json::to_string_pretty(s)?);
-        } else {
-            let when =
-                |v: Option<u64>| v.map_or("-".to_string(), skylane_telemetry::query::date_of);
-            println!(
-                "database: {} ({}, schema {})",
-                s.db, s.engine, s.schema_version
-            );
-            println!("flights (rows): {}", s.flights);
-            println!(
-                "paths kept: {} ({} bytes compressed), oldest from {}",
-                s.paths,
-                s.path_bytes,
-                when(s.oldest_path_unix_ms)
-            );
-            println!("flights in progress checkpointed: {}", s.in_progress);
-            println!("bytes on disk: {}", s.bytes);
-            println!("oldest flight: {}", when(s.oldest_flight_unix_ms));
-            println!("paths are kept {} days", s.path_retention_s / 86_400);
-        }
+        print_storage(s, a.format)?;
         return Ok(());
     }
     if let Some(period) = a.trend {
@@ -206,6 +121,107 @@ pub(crate) fn report(fleet: Option<&Path>, zenoh: &ZenohArgs, a: ReportArgs) -> 
     if a.format != ReportFormat::Text && a.out.is_some() {
         let w = skylane_telemetry::report::write_report(&rep, &out_dir, &routes_dir)?;
         eprintln!("wrote {} and {}", w.json.display(), w.markdown.display());
+    }
+    Ok(())
+}
+
+/// The report: from a state file (`--state`), a database (`--db`), or the telemetry
+/// service(s) over Zenoh, falling back to the database fleet.toml names when none answers.
+fn fetch_report(
+    zenoh: &ZenohArgs,
+    a: &ReportArgs,
+    f: &Result<FleetConfig>,
+    query: &skylane_telemetry::service::ReportQuery,
+) -> Result<skylane_telemetry::FleetReport> {
+    use skylane_telemetry::store::DbSpec;
+    Ok(if let Some(s) = &a.state {
+        let r = skylane_telemetry::service::load_state(s)?
+            .with_context(|| format!("{} does not exist", s.display()))?;
+        let flights = r
+            .flights
+            .iter()
+            .filter(|x| a.filter.matches(x))
+            .cloned()
+            .collect();
+        skylane_telemetry::FleetReport { flights, ..r }
+    } else if let Some(d) = &a.db {
+        let spec = DbSpec::parse(d);
+        read_db(&spec, &a.filter, a.storage)
+            .with_context(|| format!("reading the flight history {}", spec.describe()))?
+    } else {
+        let client = client_settings(zenoh, f)?;
+        let ep = target(&client);
+        // Every shard fleet.toml names answers (or is named as not answering).
+        let shards: Vec<String> = f
+            .as_ref()
+            .map(|f| f.telemetry.shards.iter().map(|s| s.name.clone()).collect())
+            .unwrap_or_default();
+        let got = runtime()?.block_on(async {
+            let session = open_client(&client).await?;
+            let r = if wait_for_peers(&session, 1, SERVICE_WAIT).await {
+                // Several endpoints (one per shard, no router between): give each a
+                // moment to connect too, so that every shard is asked.
+                if client.connect.len() > 1 {
+                    wait_for_peers(&session, client.connect.len(), SERVICE_WAIT).await;
+                }
+                skylane_telemetry::service::query_report_with(
+                    &session,
+                    query,
+                    SERVICE_WAIT,
+                    &shards,
+                )
+                .await?
+            } else {
+                None
+            };
+            let _ = session.close().await;
+            anyhow::Ok(r)
+        })?;
+        match got {
+            Some(r) => r,
+            None => {
+                // Read the database the service writes.
+                let spec = f
+                    .as_ref()
+                    .ok()
+                    .map(fleet_db)
+                    .with_context(|| format!("no telemetry service answered at {ep}, and no fleet.toml names its database (--db)"))?;
+                eprintln!(
+                    "no telemetry service answered at {ep}; reading its database {}",
+                    spec.describe()
+                );
+                read_db(&spec, &a.filter, a.storage).with_context(|| {
+                    format!(
+                        "no telemetry service answered at {ep}, and its database {} does not read",
+                        spec.describe()
+                    )
+                })?
+            }
+        }
+    })
+}
+
+/// `--storage`: the flight history database's figures.
+fn print_storage(s: &skylane_telemetry::store::StorageStats, format: ReportFormat) -> Result<()> {
+    if format == ReportFormat::Json {
+        println!("{}", serde_json::to_string_pretty(s)?);
+    } else {
+        let when = |v: Option<u64>| v.map_or("-".to_string(), skylane_telemetry::query::date_of);
+        println!(
+            "database: {} ({}, schema {})",
+            s.db, s.engine, s.schema_version
+        );
+        println!("flights (rows): {}", s.flights);
+        println!(
+            "paths kept: {} ({} bytes compressed), oldest from {}",
+            s.paths,
+            s.path_bytes,
+            when(s.oldest_path_unix_ms)
+        );
+        println!("flights in progress checkpointed: {}", s.in_progress);
+        println!("bytes on disk: {}", s.bytes);
+        println!("oldest flight: {}", when(s.oldest_flight_unix_ms));
+        println!("paths are kept {} days", s.path_retention_s / 86_400);
     }
     Ok(())
 }
