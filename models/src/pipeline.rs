@@ -7,7 +7,7 @@ use crate::error::ModelError;
 use crate::features::cached_features;
 use crate::heads::HeadSpec;
 use crate::store::Store;
-use crate::train::{train_warm, write_curve_csv, write_curve_png, TrainConfig};
+use crate::train::{train_warm, write_curve_csv, write_curve_png, FeatureSet, TrainConfig};
 use skylane_core::wire::{HeadKind, ModelManifest, MODEL_MANIFEST_VERSION};
 use skylane_dataset::DatasetReader;
 use std::collections::HashMap;
@@ -159,22 +159,7 @@ pub fn train_datasets(
             extra.len() + 1
         )));
     }
-    let reader =
-        DatasetReader::open(&req.dataset).map_err(|e| ModelError::Dataset(e.to_string()))?;
-    let mut others = Vec::with_capacity(extra.len());
-    for p in extra {
-        let r = DatasetReader::open(p).map_err(|e| ModelError::Dataset(e.to_string()))?;
-        if r.meta().route_name != reader.meta().route_name {
-            return Err(ModelError::Dataset(format!(
-                "{} is a dataset of route `{}`, {} of route `{}`: one model learns one route",
-                p.display(),
-                r.meta().route_name,
-                req.dataset.display(),
-                reader.meta().route_name
-            )));
-        }
-        others.push(r);
-    }
+    let (reader, others) = open_datasets(req, extra)?;
     let stored = match &req.backbone_sha256 {
         Some(s) => store.resolve_backbone(s)?,
         None => store.default_backbone()?,
@@ -202,19 +187,7 @@ pub fn train_datasets(
             .map_err(|e| ModelError::Dataset(format!("{}: {e}", req.dataset.display())))?,
     }];
     for (i, (r, p)) in others.iter().zip(extra).enumerate() {
-        let (s, c, cache) =
-            cached_features(store, r, &backbone, req.frame_stride, req.train.progress)?;
-        tracing::info!(cache = %cache.display(), cached = c, frames = s.samples.len(), "features");
-        cached &= c;
-        let offset = (i as u32 + 1) * DATASET_PATH_STRIDE;
-        if let Some(bad) = s.samples.iter().find(|x| x.path >= DATASET_PATH_STRIDE) {
-            return Err(ModelError::Dataset(format!(
-                "{}: path index {} (at most {} per dataset)",
-                p.display(),
-                bad.path,
-                DATASET_PATH_STRIDE - 1
-            )));
-        }
+        let (s, c, one) = dataset_features(store, r, p, i + 1, &backbone, req)?;
         if s.dim != set.dim {
             return Err(ModelError::Dataset(format!(
                 "{}: {} features per frame, {} has {}",
@@ -224,19 +197,10 @@ pub fn train_datasets(
                 set.dim
             )));
         }
-        trained_on.push(TrainedOn {
-            file: p.display().to_string(),
-            sha256: r.sha256().to_string(),
-            frames: s.samples.len(),
-            path_offset: offset,
-            flights: skylane_dataset::provenance::flight_sources(r.meta())
-                .map_err(|e| ModelError::Dataset(format!("{}: {e}", p.display())))?,
-        });
+        cached &= c;
+        trained_on.push(one);
         set.features.extend_from_slice(&s.features);
-        set.samples.extend(s.samples.into_iter().map(|mut x| {
-            x.path += offset;
-            x
-        }));
+        set.samples.extend(s.samples);
     }
     let features_s = t0.elapsed().as_secs_f64();
     let (spec, init_tensors, init_sha) = match warm {
@@ -286,21 +250,7 @@ pub fn train_datasets(
             .map_or(0, |d| d.as_secs()),
     };
     std::fs::create_dir_all(&req.out).map_err(|e| ModelError::io(&req.out, e))?;
-    let record_path = req.out.join(TRAINING_RECORD_FILE);
-    match &record {
-        Some(r) => {
-            let json = serde_json::to_vec_pretty(r).map_err(|e| ModelError::Invalid {
-                what: "training record",
-                message: e.to_string(),
-            })?;
-            crate::store::write_atomic(&record_path, &json)?;
-        }
-        // A folder trained again on one dataset keeps no stale record of an earlier run.
-        None if record_path.exists() => {
-            std::fs::remove_file(&record_path).map_err(|e| ModelError::io(&record_path, e))?
-        }
-        None => {}
-    }
+    write_training_record(&req.out, record.as_ref())?;
     let (manifest, sha256) = artifact::save(&req.out, &manifest, &trained.tensors())?;
     write_curve_csv(&req.out.join(CURVE_CSV), &trained.curve)?;
     if let Err(e) = write_curve_png(&req.out.join(CURVE_PNG), &trained.curve) {
@@ -317,6 +267,87 @@ pub fn train_datasets(
         train_s,
         val_paths: trained.val_paths.clone(),
     })
+}
+
+/// Opens `req.dataset` and the `extra` datasets, all of one route.
+fn open_datasets(
+    req: &TrainRequest,
+    extra: &[PathBuf],
+) -> Result<(DatasetReader, Vec<DatasetReader>), ModelError> {
+    let reader =
+        DatasetReader::open(&req.dataset).map_err(|e| ModelError::Dataset(e.to_string()))?;
+    let mut others = Vec::with_capacity(extra.len());
+    for p in extra {
+        let r = DatasetReader::open(p).map_err(|e| ModelError::Dataset(e.to_string()))?;
+        if r.meta().route_name != reader.meta().route_name {
+            return Err(ModelError::Dataset(format!(
+                "{} is a dataset of route `{}`, {} of route `{}`: one model learns one route",
+                p.display(),
+                r.meta().route_name,
+                req.dataset.display(),
+                reader.meta().route_name
+            )));
+        }
+        others.push(r);
+    }
+    Ok((reader, others))
+}
+
+/// The features of the `n`th extra dataset `r` (file `p`), its paths moved to their own
+/// range ([`DATASET_PATH_STRIDE`]), whether they came from the cache, and what it adds to
+/// the training record.
+fn dataset_features(
+    store: &Store,
+    r: &DatasetReader,
+    p: &Path,
+    n: usize,
+    backbone: &Backbone,
+    req: &TrainRequest,
+) -> Result<(FeatureSet, bool, TrainedOn), ModelError> {
+    let (mut s, c, cache) =
+        cached_features(store, r, backbone, req.frame_stride, req.train.progress)?;
+    tracing::info!(cache = %cache.display(), cached = c, frames = s.samples.len(), "features");
+    let offset = n as u32 * DATASET_PATH_STRIDE;
+    if let Some(bad) = s.samples.iter().find(|x| x.path >= DATASET_PATH_STRIDE) {
+        return Err(ModelError::Dataset(format!(
+            "{}: path index {} (at most {} per dataset)",
+            p.display(),
+            bad.path,
+            DATASET_PATH_STRIDE - 1
+        )));
+    }
+    for x in &mut s.samples {
+        x.path += offset;
+    }
+    let one = TrainedOn {
+        file: p.display().to_string(),
+        sha256: r.sha256().to_string(),
+        frames: s.samples.len(),
+        path_offset: offset,
+        flights: skylane_dataset::provenance::flight_sources(r.meta())
+            .map_err(|e| ModelError::Dataset(format!("{}: {e}", p.display())))?,
+    };
+    Ok((s, c, one))
+}
+
+/// Writes the training record into the artifact folder `out`, or, trained on one dataset
+/// from scratch, removes a stale one of an earlier run.
+fn write_training_record(out: &Path, record: Option<&TrainingRecord>) -> Result<(), ModelError> {
+    let record_path = out.join(TRAINING_RECORD_FILE);
+    match record {
+        Some(r) => {
+            let json = serde_json::to_vec_pretty(r).map_err(|e| ModelError::Invalid {
+                what: "training record",
+                message: e.to_string(),
+            })?;
+            crate::store::write_atomic(&record_path, &json)?;
+        }
+        None if record_path.exists() => {
+            std::fs::remove_file(&record_path).map_err(|e| ModelError::io(&record_path, e))?
+        }
+        None => {}
+    }
+    Ok(())
 }
 
 /// The head spec, tensors and artifact sha256 of the model a warm start begins from,

@@ -278,63 +278,14 @@ pub fn train_warm(
     cfg: &TrainConfig,
     init: Option<&HashMap<String, Tensor>>,
 ) -> Result<Trained, ModelError> {
-    data.validate()?;
-    spec.validate()?;
-    if spec.feature_dim != data.dim {
-        return Err(ModelError::Invalid {
-            what: "head",
-            message: format!(
-                "takes {} features, the data have {}",
-                spec.feature_dim, data.dim
-            ),
-        });
-    }
-    if cfg.epochs == 0 || cfg.batch_size == 0 || cfg.lr_halve_every == 0 {
-        return Err(ModelError::Invalid {
-            what: "training config",
-            message: format!("{cfg:?}: epochs, batch size and lr period must be > 0"),
-        });
-    }
-    let paths: BTreeSet<u32> = data.samples.iter().map(|s| s.path).collect();
-    let (train_paths, val_paths) = split_paths(&paths, cfg.val_fraction, cfg.seed)?;
-    let sample_stride = cfg.sample_stride.max(1);
-    let sampled = |i: &usize| data.samples[*i].step.is_multiple_of(sample_stride);
-    let train_rows: Vec<usize> = (0..data.samples.len())
-        .filter(|&i| train_paths.contains(&data.samples[i].path))
-        .filter(sampled)
-        .collect();
-    let val_rows: Vec<usize> = (0..data.samples.len())
-        .filter(|&i| val_paths.contains(&data.samples[i].path))
-        .filter(sampled)
-        .collect();
-    if train_rows.is_empty() {
-        return Err(ModelError::Dataset(format!(
-            "no training sample at sample stride {sample_stride}"
-        )));
-    }
-    tracing::info!(
-        train_frames = train_rows.len(),
-        val_frames = val_rows.len(),
-        ?val_paths,
-        "path split"
-    );
-    // Standardisation from the training rows.
-    let d = data.dim;
-    let mut mean = vec![0f64; d];
-    let mut sq = vec![0f64; d];
-    for &r in &train_rows {
-        for (j, &v) in data.features[r * d..(r + 1) * d].iter().enumerate() {
-            mean[j] += f64::from(v);
-            sq[j] += f64::from(v) * f64::from(v);
-        }
-    }
-    let n = train_rows.len() as f64;
-    let mean_f: Vec<f32> = mean.iter().map(|m| (m / n) as f32).collect();
-    let std_f: Vec<f32> = mean
-        .iter()
-        .zip(&sq)
-        .map(|(m, s)| ((s / n - (m / n) * (m / n)).max(0.0)).sqrt() as f32)
-        .collect();
+    check_training(data, spec, cfg)?;
+    let Split {
+        train_paths,
+        val_paths,
+        train_rows,
+        val_rows,
+    } = split_rows(data, cfg)?;
+    let (mean_f, std_f) = standardisation(data, &train_rows);
 
     let vars = init_varmap(spec, &mean_f, &std_f, cfg.seed)?;
     if let Some(init) = init {
@@ -354,23 +305,13 @@ pub fn train_warm(
     // Standardised once here, not in every batch's forward pass.
     let all = net.standardize(&Tensor::from_slice(
         &data.features,
-        (data.samples.len(), d),
+        (data.samples.len(), data.dim),
         &Device::Cpu,
     )?)?;
     let windows = data.windows(spec.window());
     let labels: Vec<f32> = data.samples.iter().map(|s| s.yaw).collect();
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
-    let bar = if cfg.progress {
-        ProgressBar::new(cfg.epochs as u64)
-    } else {
-        ProgressBar::hidden()
-    };
-    if let Ok(style) = ProgressStyle::with_template(
-        "{prefix} [{bar:30}] epoch {pos}/{len} {msg} ({elapsed}, eta {eta})",
-    ) {
-        bar.set_style(style.progress_chars("=> "));
-    }
-    bar.set_prefix(format!("train {}", spec.kind));
+    let bar = epoch_bar(cfg, spec);
     let mut order = train_rows.clone();
     let mut curve = Vec::with_capacity(cfg.epochs);
     for epoch in 1..=cfg.epochs {
@@ -430,6 +371,106 @@ pub fn train_warm(
         train_paths,
         val_paths,
     })
+}
+
+/// Checks the data, the spec and the training settings fit together.
+fn check_training(data: &FeatureSet, spec: &HeadSpec, cfg: &TrainConfig) -> Result<(), ModelError> {
+    data.validate()?;
+    spec.validate()?;
+    if spec.feature_dim != data.dim {
+        return Err(ModelError::Invalid {
+            what: "head",
+            message: format!(
+                "takes {} features, the data have {}",
+                spec.feature_dim, data.dim
+            ),
+        });
+    }
+    if cfg.epochs == 0 || cfg.batch_size == 0 || cfg.lr_halve_every == 0 {
+        return Err(ModelError::Invalid {
+            what: "training config",
+            message: format!("{cfg:?}: epochs, batch size and lr period must be > 0"),
+        });
+    }
+    Ok(())
+}
+
+/// The paths trained and validated on, and their rows at the sample stride.
+struct Split {
+    train_paths: Vec<u32>,
+    val_paths: Vec<u32>,
+    train_rows: Vec<usize>,
+    val_rows: Vec<usize>,
+}
+
+/// Splits `data` by path ([`split_paths`]) and keeps the rows at `cfg`'s sample stride.
+fn split_rows(data: &FeatureSet, cfg: &TrainConfig) -> Result<Split, ModelError> {
+    let paths: BTreeSet<u32> = data.samples.iter().map(|s| s.path).collect();
+    let (train_paths, val_paths) = split_paths(&paths, cfg.val_fraction, cfg.seed)?;
+    let sample_stride = cfg.sample_stride.max(1);
+    let sampled = |i: &usize| data.samples[*i].step.is_multiple_of(sample_stride);
+    let train_rows: Vec<usize> = (0..data.samples.len())
+        .filter(|&i| train_paths.contains(&data.samples[i].path))
+        .filter(sampled)
+        .collect();
+    let val_rows: Vec<usize> = (0..data.samples.len())
+        .filter(|&i| val_paths.contains(&data.samples[i].path))
+        .filter(sampled)
+        .collect();
+    if train_rows.is_empty() {
+        return Err(ModelError::Dataset(format!(
+            "no training sample at sample stride {sample_stride}"
+        )));
+    }
+    tracing::info!(
+        train_frames = train_rows.len(),
+        val_frames = val_rows.len(),
+        ?val_paths,
+        "path split"
+    );
+    Ok(Split {
+        train_paths,
+        val_paths,
+        train_rows,
+        val_rows,
+    })
+}
+
+/// Per feature, the mean and standard deviation over the training rows.
+fn standardisation(data: &FeatureSet, train_rows: &[usize]) -> (Vec<f32>, Vec<f32>) {
+    let d = data.dim;
+    let mut mean = vec![0f64; d];
+    let mut sq = vec![0f64; d];
+    for &r in train_rows {
+        for (j, &v) in data.features[r * d..(r + 1) * d].iter().enumerate() {
+            mean[j] += f64::from(v);
+            sq[j] += f64::from(v) * f64::from(v);
+        }
+    }
+    let n = train_rows.len() as f64;
+    let mean_f: Vec<f32> = mean.iter().map(|m| (m / n) as f32).collect();
+    let std_f: Vec<f32> = mean
+        .iter()
+        .zip(&sq)
+        .map(|(m, s)| ((s / n - (m / n) * (m / n)).max(0.0)).sqrt() as f32)
+        .collect();
+    (mean_f, std_f)
+}
+
+/// The epochs' progress bar (hidden unless `cfg.progress`).
+fn epoch_bar(cfg: &TrainConfig, spec: &HeadSpec) -> ProgressBar {
+    let bar = if cfg.progress {
+        ProgressBar::new(cfg.epochs as u64)
+    } else {
+        ProgressBar::hidden()
+    };
+    if let Ok(style) = ProgressStyle::with_template(
+        "{prefix} [{bar:30}] epoch {pos}/{len} {msg} ({elapsed}, eta {eta})",
+    ) {
+        bar.set_style(style.progress_chars("=> "));
+    }
+    bar.set_prefix(format!("train {}", spec.kind));
+    bar
 }
 
 /// Overwrites every variable of `vars` (a head of `spec`) with the tensor of the same name
