@@ -84,16 +84,12 @@ pub(crate) fn report(fleet: Option<&Path>, zenoh: &ZenohArgs, a: ReportArgs) -> 
     }
     if let Some(period) = a.trend {
         let rows = skylane_telemetry::query::trend(&rep.flights, period);
+        let table = |format: &str| skylane_telemetry::query::trend_table(&rows, format);
         match a.format {
             ReportFormat::Json => println!("{}", serde_json::to_string_pretty(&rows)?),
-            ReportFormat::Csv => print!("{}", skylane_telemetry::query::trend_table(&rows, "csv")),
-            ReportFormat::Markdown => print!(
-                "{}",
-                skylane_telemetry::query::trend_table(&rows, "markdown")
-            ),
-            ReportFormat::Text => {
-                print!("{}", skylane_telemetry::query::trend_table(&rows, "text"))
-            }
+            ReportFormat::Csv => print!("{}", table("csv")),
+            ReportFormat::Markdown => print!("{}", table("markdown")),
+            ReportFormat::Text => print!("{}", table("text")),
         }
         std::fs::create_dir_all(&out_dir)
             .with_context(|| format!("creating {}", out_dir.display()))?;
