@@ -18,7 +18,7 @@ mod drone_common;
 use drone_common::*;
 use skylane_core::wire::FlightState;
 use skylane_core::{mctd, mwmd, Route};
-use skylane_e2e::{bin, lines_with, skylane};
+use skylane_e2e::{bin, collect_and_train, lines_with, run_ok, skylane};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::{Mutex, MutexGuard, OnceLock};
@@ -42,16 +42,6 @@ struct Fixture {
     model: PathBuf,
 }
 
-fn run_ok(c: &mut Command) -> String {
-    let out = c.output().expect("run");
-    assert!(
-        out.status.success(),
-        "{c:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
-}
-
 fn fixture() -> &'static Fixture {
     static F: OnceLock<Fixture> = OnceLock::new();
     F.get_or_init(|| {
@@ -61,29 +51,7 @@ fn fixture() -> &'static Fixture {
         std::fs::create_dir_all(&dir).expect("fixture dir");
         let route = dir.join("drone-e2e.toml");
         std::fs::write(&route, ROUTE).expect("route");
-        let ds = dir.join("ds.mcap");
-        let model = dir.join("model");
-        run_ok(
-            skylane()
-                .args(["collect", "--aux-paths", "3", "--width"])
-                .arg(W.to_string())
-                .arg("--height")
-                .arg(H.to_string())
-                .arg("--route")
-                .arg(&route)
-                .arg("--out")
-                .arg(&ds),
-        );
-        run_ok(
-            skylane()
-                .args(["train", "--head", "fcnn", "--grid", "1x2", "--epochs", "20"])
-                .arg("--input")
-                .arg(format!("{W}x{H}"))
-                .arg("--dataset")
-                .arg(&ds)
-                .arg("--out")
-                .arg(&model),
-        );
+        let model = collect_and_train(&dir, &route, W, H);
         Fixture { dir, route, model }
     })
 }

@@ -21,7 +21,7 @@ mod follow_common;
 
 use drone_common::unique_id;
 use skylane_core::{mctd, mwmd, Route};
-use skylane_e2e::{repo_root, skylane};
+use skylane_e2e::{collect_and_train, repo_root, run_ok, skylane};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::{Mutex, MutexGuard, OnceLock};
@@ -49,16 +49,6 @@ struct Fixture {
     model: PathBuf,
 }
 
-fn run_ok(c: &mut Command) -> String {
-    let out = c.output().expect("run");
-    assert!(
-        out.status.success(),
-        "{c:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
-}
-
 /// A route and a model trained for it (as `skylane demo` does), shared by the tests.
 fn fixture() -> &'static Fixture {
     static F: OnceLock<Fixture> = OnceLock::new();
@@ -71,29 +61,7 @@ fn fixture() -> &'static Fixture {
         std::fs::create_dir_all(&routes).expect("routes dir");
         let route = routes.join("mavlink-demo.toml");
         std::fs::write(&route, ROUTE).expect("route");
-        let ds = dir.join("ds.mcap");
-        let model = dir.join("model");
-        run_ok(
-            skylane()
-                .args(["collect", "--aux-paths", "3", "--width"])
-                .arg(W.to_string())
-                .arg("--height")
-                .arg(H.to_string())
-                .arg("--route")
-                .arg(&route)
-                .arg("--out")
-                .arg(&ds),
-        );
-        run_ok(
-            skylane()
-                .args(["train", "--head", "fcnn", "--grid", "1x2", "--epochs", "20"])
-                .arg("--input")
-                .arg(format!("{W}x{H}"))
-                .arg("--dataset")
-                .arg(&ds)
-                .arg("--out")
-                .arg(&model),
-        );
+        let model = collect_and_train(&dir, &route, W, H);
         Fixture { route, model }
     })
 }

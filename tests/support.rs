@@ -63,3 +63,45 @@ pub fn lines_with(path: &Path, what: &str) -> Vec<String> {
         .map(str::to_string)
         .collect()
 }
+
+/// Runs `c` and returns its standard output; a failure panics with the command and its
+/// standard error.
+pub fn run_ok(c: &mut Command) -> String {
+    let out = c.output().expect("run");
+    assert!(
+        out.status.success(),
+        "{c:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// A small model for the route file `route`, as `skylane demo` makes one: an envelope of
+/// three auxiliary paths at `w`x`h` collected into `dir/ds.mcap`, an FCNN on a 1x2 grid
+/// trained 20 epochs into `dir/model`, whose path it gives.
+pub fn collect_and_train(dir: &Path, route: &Path, w: u32, h: u32) -> PathBuf {
+    let ds = dir.join("ds.mcap");
+    let model = dir.join("model");
+    run_ok(
+        skylane()
+            .args(["collect", "--aux-paths", "3", "--width"])
+            .arg(w.to_string())
+            .arg("--height")
+            .arg(h.to_string())
+            .arg("--route")
+            .arg(route)
+            .arg("--out")
+            .arg(&ds),
+    );
+    run_ok(
+        skylane()
+            .args(["train", "--head", "fcnn", "--grid", "1x2", "--epochs", "20"])
+            .arg("--input")
+            .arg(format!("{w}x{h}"))
+            .arg("--dataset")
+            .arg(&ds)
+            .arg("--out")
+            .arg(&model),
+    );
+    model
+}
