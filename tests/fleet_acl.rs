@@ -90,16 +90,7 @@ fn scenario(zenohd: Option<&Path>) {
         store: &store,
         state: &t.join("state"),
         routes: &routes,
-        drones: ["drone-1", "drone-2", "drone-3"]
-            .iter()
-            .map(|d| {
-                (
-                    d.to_string(),
-                    "r1".to_string(),
-                    t.join(format!("cache-{d}")),
-                )
-            })
-            .collect(),
+        drones: shipped_drones(&t, "r1"),
     }
     .write(&t.join("fleet.toml"));
     certs_init(&fleet, &[]);
@@ -419,16 +410,7 @@ fn the_router_drops_oversized_thumbnails() {
         store: &t.join("store"),
         state: &t.join("state"),
         routes: &t.join("routes"),
-        drones: ["drone-1", "drone-2", "drone-3"]
-            .iter()
-            .map(|d| {
-                (
-                    d.to_string(),
-                    "r1".to_string(),
-                    t.join(format!("cache-{d}")),
-                )
-            })
-            .collect(),
+        drones: shipped_drones(&t, "r1"),
     }
     .write(&t.join("fleet.toml"));
     certs_init(&fleet, &[]);

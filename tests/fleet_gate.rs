@@ -190,16 +190,7 @@ fn no_single_drone_steers_the_gate_and_the_real_canarys_crash_rolls_it_back() {
         store: &store_dir,
         state: &t.join("state"),
         routes: &routes,
-        drones: ["drone-1", "drone-2", "drone-3"]
-            .iter()
-            .map(|d| {
-                (
-                    d.to_string(),
-                    "r1".to_string(),
-                    t.join(format!("cache-{d}")),
-                )
-            })
-            .collect(),
+        drones: shipped_drones(&t, "r1"),
     }
     .write(&t.join("fleet.toml"));
     certs_init(&fleet, &[]);

@@ -108,16 +108,7 @@ fn a_flight_log_uploads_in_verified_chunks_resumes_and_only_under_its_own_id() {
         store: &t.join("store"),
         state: &state,
         routes: &routes,
-        drones: ["drone-1", "drone-2", "drone-3"]
-            .iter()
-            .map(|d| {
-                (
-                    d.to_string(),
-                    "r1".to_string(),
-                    t.join(format!("cache-{d}")),
-                )
-            })
-            .collect(),
+        drones: shipped_drones(&t, "r1"),
     }
     .write(&t.join("fleet.toml"));
     certs_init(&fleet, &[]);

@@ -23,6 +23,21 @@ pub fn free_tls_endpoint() -> String {
     format!("tls/127.0.0.1:{}", l.local_addr().expect("addr").port())
 }
 
+/// The shipped fleet's drones (drone-1..3), each on `route` with its cache folder
+/// `cache-<id>` under `dir`, as [`SecureFleet::drones`] takes them.
+pub fn shipped_drones(dir: &Path, route: &str) -> Vec<(String, String, PathBuf)> {
+    ["drone-1", "drone-2", "drone-3"]
+        .iter()
+        .map(|d| {
+            (
+                d.to_string(),
+                route.to_string(),
+                dir.join(format!("cache-{d}")),
+            )
+        })
+        .collect()
+}
+
 /// What a secure fleet.toml holds.
 pub struct SecureFleet<'a> {
     /// Where every process connects.
