@@ -90,7 +90,7 @@ fn scenario(zenohd: Option<&Path>) {
         store: &store,
         state: &t.join("state"),
         routes: &routes,
-        drones: shipped_drones(&t, "r1"),
+        drones: shipped_drones(t, "r1"),
     }
     .write(&t.join("fleet.toml"));
     certs_init(&fleet, &[]);
@@ -410,7 +410,7 @@ fn the_router_drops_oversized_thumbnails() {
         store: &t.join("store"),
         state: &t.join("state"),
         routes: &t.join("routes"),
-        drones: shipped_drones(&t, "r1"),
+        drones: shipped_drones(t, "r1"),
     }
     .write(&t.join("fleet.toml"));
     certs_init(&fleet, &[]);

@@ -190,7 +190,7 @@ fn no_single_drone_steers_the_gate_and_the_real_canarys_crash_rolls_it_back() {
         store: &store_dir,
         state: &t.join("state"),
         routes: &routes,
-        drones: shipped_drones(&t, "r1"),
+        drones: shipped_drones(t, "r1"),
     }
     .write(&t.join("fleet.toml"));
     certs_init(&fleet, &[]);

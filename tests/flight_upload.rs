@@ -108,7 +108,7 @@ fn a_flight_log_uploads_in_verified_chunks_resumes_and_only_under_its_own_id() {
         store: &t.join("store"),
         state: &state,
         routes: &routes,
-        drones: shipped_drones(&t, "r1"),
+        drones: shipped_drones(t, "r1"),
     }
     .write(&t.join("fleet.toml"));
     certs_init(&fleet, &[]);
