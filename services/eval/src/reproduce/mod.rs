@@ -201,6 +201,13 @@ impl Settings {
         skylane_sim::collect::validate_jitter(&j).map_err(|e| EvalError::Config(e.to_string()))
     }
 
+    /// Whether the envelope's jitter is [`defaults`]' (a configuration with another
+    /// envelope is keyed and titled by it: [`config_key`]).
+    pub fn has_default_envelope(&self) -> bool {
+        self.position_jitter_m == defaults::POSITION_JITTER_M
+            && self.heading_jitter_rad == defaults::HEADING_JITTER_RAD
+    }
+
     /// The frame stride a head trains on.
     pub fn frame_stride(&self, head: HeadKind) -> u32 {
         match head {
@@ -223,9 +230,16 @@ fn one() -> u32 {
     1
 }
 
-/// Where one configuration's results live: `<W>x<H>-<backbone id>`.
-pub fn config_key(width: u32, height: u32, backbone_id: &str) -> String {
-    format!("{width}x{height}-{backbone_id}")
+/// Where one configuration's results live: `<W>x<H>-<backbone id>`, and `-j<m>m<rad>rad`
+/// after it when the envelope is not [`defaults`]' (so the paper's own envelope,
+/// `-j1m0.1rad`, is a configuration of its own beside ours, never a change of ours).
+pub fn config_key(s: &Settings, backbone_id: &str) -> String {
+    let envelope = if s.has_default_envelope() {
+        String::new()
+    } else {
+        format!("-j{}m{}rad", s.position_jitter_m, s.heading_jitter_rad)
+    };
+    format!("{}x{}-{backbone_id}{envelope}", s.width, s.height)
 }
 
 /// What one invocation did.
@@ -317,7 +331,7 @@ pub fn run(
         None => store.default_backbone()?,
     };
     let backbone_id = store.backbone_info(&stored)?.id;
-    let key = config_key(s.width, s.height, &backbone_id);
+    let key = config_key(s, &backbone_id);
     let mut inv = Invocation {
         command: command.to_string(),
         started_unix_s,
@@ -830,6 +844,23 @@ mod tests {
             .expect_err("too small")
             .to_string()
             .contains("16x72"));
+    }
+
+    #[test]
+    fn the_papers_envelope_is_a_configuration_of_its_own() {
+        let ours = Settings::default();
+        assert_eq!(config_key(&ours, "b"), "128x72-b");
+        let paper = Settings {
+            position_jitter_m: skylane_core::params::ENVELOPE_POSITION_JITTER_M,
+            heading_jitter_rad: skylane_core::params::ENVELOPE_HEADING_JITTER_RAD,
+            ..Settings::default()
+        };
+        assert_eq!(config_key(&paper, "b"), "128x72-b-j1m0.1rad");
+        let heading_only = Settings {
+            heading_jitter_rad: 0.1,
+            ..Settings::default()
+        };
+        assert_eq!(config_key(&heading_only, "b"), "128x72-b-j2m0.1rad");
     }
 
     #[test]

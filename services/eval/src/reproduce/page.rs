@@ -135,23 +135,36 @@ pub fn write(work: &Work, path: &Path) -> Result<(), EvalError> {
             })
         }
     };
-    let mut generated: Vec<(String, String)> = Vec::new();
+    // (opening, text, family: the input size and backbone, whatever the envelope).
+    let mut generated: Vec<(String, String, String)> = Vec::new();
     for rec in &records {
         let mut text = String::new();
         section(&mut text, work, rec, page_dir)?;
-        generated.push((section_prefix(rec), text));
+        generated.push((section_prefix(rec), text, family(rec)));
     }
+    let on_earlier = |p: &str| earlier.iter().any(|(o, _)| o.starts_with(p));
     let mut body = String::new();
     for (opening, text) in &earlier {
         match generated
             .iter()
-            .position(|(p, _)| opening.starts_with(p.as_str()))
+            .position(|(p, _, _)| opening.starts_with(p.as_str()))
         {
-            Some(i) => body.push_str(&generated.remove(i).1),
+            Some(i) => {
+                let (_, text, fam) = generated.remove(i);
+                body.push_str(&text);
+                // A configuration new to the page that differs from this one only in its
+                // envelope goes right after it, to be read beside it.
+                while let Some(j) = generated
+                    .iter()
+                    .position(|(p, _, f)| *f == fam && !on_earlier(p))
+                {
+                    body.push_str(&generated.remove(j).1);
+                }
+            }
             None => body.push_str(&carried(text)),
         }
     }
-    for (_, text) in generated {
+    for (_, text, _) in generated {
         body.push_str(&text);
     }
     if body.is_empty() {
@@ -162,11 +175,30 @@ pub fn write(work: &Work, path: &Path) -> Result<(), EvalError> {
     write_whole(path, s.as_bytes())
 }
 
-/// The start of the line that opens a configuration's section: its input size and backbone
-/// id (one configuration, one section, whatever the backbone's sha).
+/// The start of the line that opens a configuration's section: its input size, backbone id
+/// and, when it is not the default, its envelope (one configuration, one section, whatever
+/// the backbone's sha).
 fn section_prefix(rec: &RunRecord) -> String {
+    let st = &rec.settings;
+    let envelope = if st.has_default_envelope() {
+        String::new()
+    } else {
+        format!(
+            ", envelope ±{} m / ±{} rad",
+            st.position_jitter_m, st.heading_jitter_rad
+        )
+    };
     format!(
-        "## {}x{}, backbone {} (",
+        "## {}x{}, backbone {}{envelope} (",
+        st.width, st.height, rec.backbone_id
+    )
+}
+
+/// A configuration's family: its input size and backbone (configurations of one family
+/// differ in their envelope only).
+fn family(rec: &RunRecord) -> String {
+    format!(
+        "{}x{}-{}",
         rec.settings.width, rec.settings.height, rec.backbone_id
     )
 }
@@ -207,10 +239,11 @@ fn carried(text: &str) -> String {
 /// code that flew them.
 fn section(s: &mut String, work: &Work, rec: &RunRecord, page_dir: &Path) -> Result<(), EvalError> {
     header(s, rec);
-    let cells = cells(work, rec);
+    let cells = cells_of(work, rec);
     table1(s, rec);
     table2(s, &cells);
     averages(s, &rec.settings, &cells);
+    beside_default_envelope(s, work, rec, &cells)?;
     old_judge(s, &cells);
     // Distributions and flights.
     let img_rel = format!("img/results/{}", rec.key);
@@ -298,7 +331,7 @@ fn header(s: &mut String, rec: &RunRecord) {
 }
 
 /// Every evaluation of the configuration, with its report where it is current.
-fn cells(work: &Work, rec: &RunRecord) -> Vec<Cell> {
+fn cells_of(work: &Work, rec: &RunRecord) -> Vec<Cell> {
     let st = &rec.settings;
     let mut cells = Vec::new();
     for r in &rec.routes {
@@ -483,6 +516,102 @@ fn averages(s: &mut String, st: &Settings, cells: &[Cell]) {
             );
         }
     }
+}
+
+/// For a configuration with another envelope than the default: every flown evaluation beside
+/// the same route, head and start of the default envelope's configuration of its family (the
+/// same input, backbone, seeds and starts), and the totals over the routes both flew.
+fn beside_default_envelope(
+    s: &mut String,
+    work: &Work,
+    rec: &RunRecord,
+    cells: &[Cell],
+) -> Result<(), EvalError> {
+    if rec.settings.has_default_envelope() {
+        return Ok(());
+    }
+    let Some(base) = work
+        .run_records()?
+        .into_iter()
+        .find(|o| o.settings.has_default_envelope() && family(o) == family(rec))
+    else {
+        return Ok(());
+    };
+    let base_cells = cells_of(work, &base);
+    let (a, b) = (&rec.settings, &base.settings);
+    let ours = format!("±{} m / ±{} rad", a.position_jitter_m, a.heading_jitter_rad);
+    let theirs = format!("±{} m / ±{} rad", b.position_jitter_m, b.heading_jitter_rad);
+    let _ = writeln!(
+        s,
+        "\n### Beside the {theirs} envelope\n\nEach evaluation above beside the same route, head \
+         and start flown by the configuration `{}` (the same input, backbone, seeds and starts; \
+         only the envelope differs). All-flight means, metres; the last row adds up the flights \
+         completed and takes the mean of the rows' MCTD.\n",
+        base.key
+    );
+    let _ = writeln!(
+        s,
+        "| route | head | start | completed {ours} | completed {theirs} | MWMD {ours} | MWMD {theirs} | MCTD {ours} | MCTD {theirs} |"
+    );
+    let _ = writeln!(s, "|---|---|---|---:|---:|---:|---:|---:|---:|");
+    // Totals over the rows both flew: flights completed, and MCTD summed for the mean.
+    let mut total = [(0usize, 0usize, 0.0f64); 2];
+    let mut rows = 0usize;
+    for c in cells {
+        let Some(r) = current(c) else { continue };
+        let Some(o) = base_cells
+            .iter()
+            .find(|o| o.route == c.route && o.head == c.head && o.random == c.random)
+            .and_then(current)
+        else {
+            continue;
+        };
+        let (x, y) = (
+            crate::report::SeriesStats::of(&r.per_run),
+            crate::report::SeriesStats::of(&o.per_run),
+        );
+        for (t, st) in total.iter_mut().zip([&x, &y]) {
+            t.0 += st.completed;
+            t.1 += st.runs;
+            t.2 += st.mctd_all_m.unwrap_or(f64::NAN);
+        }
+        rows += 1;
+        let _ = writeln!(
+            s,
+            "| {}{} | {} | {} | {}/{} | {}/{} | {} | {} | {} | {} |",
+            c.route,
+            if c.fresh { " (fresh)" } else { "" },
+            c.head,
+            start_word(c.random),
+            x.completed,
+            x.runs,
+            y.completed,
+            y.runs,
+            f2(x.mwmd_all_m),
+            f2(y.mwmd_all_m),
+            f2(x.mctd_all_m),
+            f2(y.mctd_all_m),
+        );
+    }
+    if rows > 0 {
+        let mean = |t: (usize, usize, f64)| f2(Some(t.2 / rows as f64).filter(|m| m.is_finite()));
+        let _ = writeln!(
+            s,
+            "| all {rows} rows | | | {}/{} | {}/{} | | | {} | {} |",
+            total[0].0,
+            total[0].1,
+            total[1].0,
+            total[1].1,
+            mean(total[0]),
+            mean(total[1]),
+        );
+    } else {
+        let _ = writeln!(
+            s,
+            "\nNo evaluation of this configuration has its counterpart flown yet."
+        );
+    }
+    Ok(())
 }
 
 /// The failed flights the old, lenient judge would have called completed.
@@ -702,6 +831,20 @@ mod tests {
     }
 
     #[test]
+    fn another_envelope_opens_a_section_of_its_own() {
+        let ours = section_prefix(&record(Settings::default()));
+        assert_eq!(ours, "## 128x72, backbone b (");
+        let paper = section_prefix(&record(Settings {
+            position_jitter_m: 1.0,
+            heading_jitter_rad: 0.1,
+            ..Settings::default()
+        }));
+        assert_eq!(paper, "## 128x72, backbone b, envelope ±1 m / ±0.1 rad (");
+        // Neither section is taken for the other when the page is rewritten.
+        assert!(!paper.starts_with(&ours) && !ours.starts_with(&paper));
+    }
+
+    #[test]
     fn the_settings_line_names_only_the_heads_of_the_configuration() {
         let dir = tempfile::tempdir().expect("tmp");
         let work = Work::new(dir.path().join("work"), dir.path().join("records"));
@@ -728,6 +871,55 @@ mod tests {
             all.contains("the FCNN on every") && all.contains("the GRU heads on windows"),
             "{all}"
         );
+    }
+
+    #[test]
+    fn the_papers_envelope_goes_right_after_ours_and_is_compared_with_it() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let work = Work::new(dir.path().join("work"), dir.path().join("records"));
+        let empty = Settings {
+            routes: Vec::new(),
+            fresh_seeds: Vec::new(),
+            ..Settings::default()
+        };
+        let ours = RunRecord {
+            key: "128x72-b".into(),
+            ..record(empty.clone())
+        };
+        let paper = RunRecord {
+            key: "128x72-b-j1m0.1rad".into(),
+            ..record(Settings {
+                position_jitter_m: 1.0,
+                heading_jitter_rad: 0.1,
+                ..empty
+            })
+        };
+        for r in [&ours, &paper] {
+            crate::write_json(&work.run_record(&r.key), r).expect("record");
+        }
+        let page = dir.path().join("results.md");
+        std::fs::write(
+            &page,
+            "# Results\n\n## 128x72, backbone b (`s`)\n\nours\n\n## 512x288, backbone other (`a`)\n\nkept\n",
+        )
+        .expect("old page");
+        write(&work, &page).expect("write");
+        let once = std::fs::read_to_string(&page).expect("page");
+        let at = |p: &str| once.find(p).unwrap_or_else(|| panic!("{p} in {once}"));
+        assert!(
+            at("## 128x72, backbone b (") < at("## 128x72, backbone b, envelope ±1 m / ±0.1 rad (")
+        );
+        assert!(at("## 128x72, backbone b, envelope") < at("## 512x288, backbone other"));
+        // Only the other envelope's section compares itself with ours.
+        assert_eq!(
+            once.matches("### Beside the ±2 m / ±0.3 rad envelope")
+                .count(),
+            1,
+            "{once}"
+        );
+        // In place on the page the next time: written again, the same page.
+        write(&work, &page).expect("write again");
+        assert_eq!(std::fs::read_to_string(&page).expect("page"), once);
     }
 
     #[test]
