@@ -89,11 +89,7 @@ pub fn run(a: FlywheelArgs) -> Result<()> {
                 r.model_sha256
             );
         }
-        Stage::Oracle => eprintln!("flying the oracle from the evaluation starts"),
-        Stage::Flying(k) => eprintln!("iteration {k}: flying the model from random starts"),
-        Stage::Labelling(k) => eprintln!("iteration {k}: labelling the frames it kept"),
-        Stage::Retraining(k) => eprintln!("iteration {k}: retraining (warm start)"),
-        Stage::Evaluating(k) => eprintln!("iteration {k}: evaluating"),
+        other => eprintln!("{}", other.describe().unwrap_or_default()),
     })
     .with_context(|| format!("the flywheel on route {}", req.route.name))?;
     let o = &record.oracle;

@@ -1,7 +1,8 @@
 //! skylane's demo scenarios: the whole system on built-in defaults, in a few minutes on a
-//! laptop's CPU (`skylane demo`), and the canary rollout (`skylane demo --rollout`).
+//! laptop's CPU (`skylane demo`), the canary rollout (`skylane demo --rollout`) and one turn
+//! of the flywheel gated by the canary (`skylane demo --flywheel`).
 //!
-//! Both scenarios share their first four steps ([`prepare`]):
+//! The scenarios share their first four steps ([`prepare`]):
 //!
 //! 1. the fleet's keys — an offline root key and a signing key it lists (in the work
 //!    folder, never inside a repository);
@@ -15,7 +16,8 @@
 //! the registry and telemetry services and three simulated drones as real processes, every
 //! link over mutual TLS through the router, and prints the fleet report and where the JSON,
 //! Markdown and route plot are; [`rollout::run`] flies a canary rollout on the same ground
-//! instead. Before the drones take off the operator's dashboard (`http://`) and the
+//! instead, and [`rollout::run_flywheel`] a canary of model A retrained on its own flights
+//! ([`prepare::turn_flywheel`], crate `skylane-flywheel`). Before the drones take off the operator's dashboard (`http://`) and the
 //! Foxglove feed (`ws://`) are printed; both stay up to the end of the flights, and with
 //! `--keep-running S` for S seconds after the report.
 //!
@@ -63,15 +65,22 @@ pub struct Settings {
     /// Keys are made elsewhere (a temporary folder) when it is inside a git repository.
     #[arg(long)]
     pub work: Option<PathBuf>,
-    /// Simulated drones to fly (default 3; 4 with --rollout).
+    /// Simulated drones to fly (default 3; 4 with --rollout or --flywheel).
     #[arg(long)]
     pub drones: Option<usize>,
     /// Fly a canary rollout instead of one flight per drone: model A stable on every
     /// drone, a poor model B as a canary on one drone (rolled back on its first failed
     /// flight), a good model C as a canary on half the drones (promoted after the gate's
     /// completed flights); prints each decision and writes rollout.json.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "flywheel")]
     pub rollout: bool,
+    /// One turn of the flywheel instead: model A flies the demo route from random starts in
+    /// the simulator, the states it visited are labelled from their poses and A is retrained
+    /// on them beside its envelope (model A'), then A' goes out as a canary on half the
+    /// drones and the gate promotes it or rolls it back on its live flights; prints the
+    /// iteration's figures and each decision, writes flywheel/flywheel.json and rollout.json.
+    #[arg(long)]
+    pub flywheel: bool,
     /// Envelope paths collected besides the optimal one (the paper: 16).
     #[arg(long, default_value_t = 4)]
     pub aux_paths: usize,
@@ -98,14 +107,19 @@ pub struct Settings {
 }
 
 impl Settings {
-    /// Drones to fly: `--drones`, else 3 (4 with `--rollout`); checked for the scenario.
+    /// Drones to fly: `--drones`, else 3 (4 with `--rollout` or `--flywheel`); checked for
+    /// the scenario.
     pub fn drones(&self) -> Result<usize> {
-        let n = self.drones.unwrap_or(if self.rollout { 4 } else { 3 });
+        let canary = self.rollout || self.flywheel;
+        let n = self.drones.unwrap_or(if canary { 4 } else { 3 });
         if n == 0 {
             anyhow::bail!("--drones must be at least 1");
         }
-        if self.rollout && n < 2 {
-            anyhow::bail!("--rollout needs at least 2 drones (a canary and the others)");
+        if canary && n < 2 {
+            anyhow::bail!(
+                "--{} needs at least 2 drones (a canary and the others)",
+                if self.rollout { "rollout" } else { "flywheel" }
+            );
         }
         Ok(n)
     }
@@ -132,10 +146,13 @@ impl Progress for Stderr {
     }
 }
 
-/// Runs the scenario `s` asks for: the rollout with `--rollout`, else the flights.
+/// Runs the scenario `s` asks for: the rollout with `--rollout`, the flywheel with
+/// `--flywheel`, else the flights.
 pub fn run(s: &Settings, progress: &dyn Progress) -> Result<()> {
     if s.rollout {
         rollout::run(s, progress)
+    } else if s.flywheel {
+        rollout::run_flywheel(s, progress)
     } else {
         flights::run(s, progress)
     }
@@ -161,6 +178,11 @@ mod tests {
         assert!(s(&["--drones", "0"]).drones().is_err());
         assert!(s(&["--rollout", "--drones", "1"]).drones().is_err());
         assert_eq!(s(&["--drones", "2", "--rollout"]).drones().expect("2"), 2);
+        assert_eq!(s(&["--flywheel"]).drones().expect("4"), 4);
+        let e = s(&["--flywheel", "--drones", "1"]).drones().expect_err("1");
+        assert!(e.to_string().contains("--flywheel"), "{e}");
+        let both = Cli::try_parse_from(["demo", "--rollout", "--flywheel"]);
+        assert!(both.is_err(), "one scenario at a time");
     }
 
     #[test]

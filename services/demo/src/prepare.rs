@@ -1,6 +1,7 @@
-//! Steps 1 to 4 of both scenarios: the work folder, the fleet's keys, the dataset, the
-//! trained model (and, for the rollout, its poor and its good model), the demo's
-//! fleet.toml and the model published to the registry, signed.
+//! Steps 1 to 4 of every scenario: the work folder, the fleet's keys, the dataset, the
+//! trained model (and, for the rollout, its poor and its good model; for the flywheel, the
+//! model retrained on its own flights), the demo's fleet.toml and the model published to
+//! the registry, signed.
 
 use crate::{ground, Progress, Settings, ROUTE_NAME, ROUTE_TOML};
 use anyhow::{Context, Result};
@@ -294,6 +295,49 @@ pub fn train_rollout_models(
         b.frames, b.manifest.val_loss, c.manifest.val_loss
     ));
     Ok((poor.out, good.out))
+}
+
+/// The flywheel's turn for `skylane demo --flywheel`: model A flies the demo route from
+/// random starts in the simulator, the frames it kept are labelled from their poses, and A
+/// is retrained (warm) on them beside its envelope; model A and A' are judged on the same
+/// evaluation starts beside the oracle. Returns model A''s folder; the record is
+/// `WORK/flywheel/flywheel.json`.
+pub fn turn_flywheel(t: &Trained, progress: &dyn Progress) -> Result<PathBuf> {
+    let req = skylane_flywheel::FlywheelRequest {
+        route: t.route.clone(),
+        model: t.request.out.clone(),
+        envelope: Some(t.request.dataset.clone()),
+        out: t.dirs.work.join("flywheel"),
+        settings: skylane_flywheel::FlywheelSettings {
+            iterations: 1,
+            ..Default::default()
+        },
+    };
+    let record = skylane_flywheel::flywheel(&t.models, &req, &mut |stage| match stage.describe() {
+        Some(what) => progress.note(&format!("  flywheel: {what}")),
+        None => {
+            if let skylane_flywheel::Stage::Done(r) = stage {
+                progress.note(&format!("  flywheel: {}", r.one_line()));
+            }
+        }
+    })
+    .context("one turn of the flywheel on the demo route")?;
+    let o = &record.oracle;
+    progress.note(&format!(
+        "  flywheel: the oracle on the same starts {}/{} completed, MCTD {}; record {}",
+        o.completed,
+        o.runs,
+        o.mctd_all_m.map_or("-".into(), |m| format!("{m:.2} m")),
+        req.out
+            .join(skylane_flywheel::iterate::RECORD_FILE)
+            .display()
+    ));
+    record
+        .iterations
+        .last()
+        .filter(|r| r.iteration == 1)
+        .map(|r| r.model.clone())
+        .context("the flywheel ended without retraining model A")
 }
 
 /// The line about model A's training.

@@ -10,6 +10,10 @@
 //! the figures it used); the run ends with the fleet report (which version every flight
 //! flew) and `rollout.json` in the work folder (the decisions, the canary flights, the
 //! time from the failing canary flight's end to the rollback reaching its drone).
+//!
+//! `skylane demo --flywheel` ([`run_flywheel`]) flies the same machinery with one candidate:
+//! model A' (A retrained on the states it flew, one turn of the flywheel) as a canary on half
+//! the drones, promoted or rolled back by the gate.
 
 use crate::ground::{query, Ground};
 use crate::prepare::{self, Published, Trained};
@@ -91,9 +95,9 @@ enum Phase {
     Stable,
     /// Model B is a canary.
     Poor { version: u64 },
-    /// Model C is a canary.
+    /// The good candidate (model C, or the flywheel's A') is a canary.
     Good { version: u64 },
-    /// Model C promoted as `version`: every drone flies it once more.
+    /// The good candidate promoted as `version`: every drone flies it once more.
     Promoted { version: u64 },
 }
 
@@ -159,15 +163,57 @@ pub fn run(s: &Settings, progress: &dyn Progress) -> Result<()> {
             p.fleet.drones.len()
         ),
     );
+    let candidates = Candidates {
+        poor: Some(&poor),
+        good: &good,
+        good_what: "model C (trained like A, a fifth more epochs)",
+    };
+    fly_and_report(s, &t, &p, candidates, started, progress)
+}
+
+/// Runs `skylane demo --flywheel`: steps 1 to 3 (model A), one turn of the flywheel (model
+/// A', A retrained on its own flights), step 4, then A' as a canary on half the drones, the
+/// gate's decision, the report and `rollout.json`. Either decision is the scenario's result:
+/// the gate, not the demo, says whether the flywheel's model is better.
+pub fn run_flywheel(s: &Settings, progress: &dyn Progress) -> Result<()> {
+    let started = Instant::now();
+    let drones = s.drones()?;
+    let t = prepare::train(s, progress)?;
+    prepare::note_trained(&t, progress);
+    let turned = prepare::turn_flywheel(&t, progress)?;
+    let p = prepare::publish(s, &t, drones, progress)?;
+    progress.step(
+        5,
+        &format!(
+            "the flywheel's model on {} drones: model A stable; A' (A retrained on its own flights) as a canary, gated on live flights",
+            p.fleet.drones.len()
+        ),
+    );
+    let candidates = Candidates {
+        poor: None,
+        good: &turned,
+        good_what: "model A' (A retrained on the states it flew, the flywheel's turn)",
+    };
+    fly_and_report(s, &t, &p, candidates, started, progress)
+}
+
+/// Step 5 on the ground `p` describes, then step 6: the report and `rollout.json`.
+fn fly_and_report(
+    s: &Settings,
+    t: &Trained,
+    p: &Published,
+    candidates: Candidates,
+    started: Instant,
+    progress: &dyn Progress,
+) -> Result<()> {
     let mut ground = Ground::start(&p.fleet, &t.dirs.certs, &t.dirs.work, p.live, progress)?;
     let flights_dir = t.dirs.work.join("flights");
     std::fs::create_dir_all(&flights_dir)?;
     let plan = Plan {
         s,
-        p: &p,
+        p,
         flights_dir: &flights_dir,
-        poor: &poor,
-        good: &good,
+        candidates,
     };
     let (report, summary) = Flying::new(&plan).fly(&mut ground)?;
     let summary_file = write_summary(&t.dirs.work, &summary)?;
@@ -179,7 +225,7 @@ pub fn run(s: &Settings, progress: &dyn Progress) -> Result<()> {
             p.fleet.telemetry.state_dir.display()
         );
     };
-    print_outcome(&report, &t, &summary, &summary_file, started)
+    print_outcome(&report, t, &summary, &summary_file, started)
 }
 
 /// Prints the fleet report, the decisions, the rollback's timing and where the files are.
@@ -240,10 +286,18 @@ struct Plan<'a> {
     s: &'a Settings,
     p: &'a Published,
     flights_dir: &'a Path,
-    /// Model B (poor).
-    poor: &'a Path,
-    /// Model C (good).
+    candidates: Candidates<'a>,
+}
+
+/// The canaries, in the order they go out.
+struct Candidates<'a> {
+    /// Model B (poor), rolled back on its first failed flight; `None` (the flywheel's
+    /// scenario): only the one candidate below.
+    poor: Option<&'a Path>,
+    /// The candidate that goes out on half the drones: model C, or the flywheel's A'.
     good: &'a Path,
+    /// What that candidate is, for the lines printed.
+    good_what: &'a str,
 }
 
 /// Publishes `model` as a canary of the demo's route on the drones `spec` chooses, and
@@ -551,16 +605,38 @@ impl<'a> Flying<'a> {
                     && version_of(f) == Some(stable)
             })
         });
-        if done {
-            let (v, chosen) =
-                publish_canary(self.plan.p, self.plan.poor, CanarySpec::Count(1), ground)?;
-            println!(
-                "  every drone flew v{stable}; publishing model B (poor: one epoch on two envelope paths) as canary v{v} on {}",
-                chosen.join(", ")
-            );
-            self.summary.canary_drones.insert(v, chosen);
-            self.phase = Phase::Poor { version: v };
+        if !done {
+            return Ok(());
         }
+        match self.plan.candidates.poor {
+            Some(poor) => {
+                let (v, chosen) = publish_canary(self.plan.p, poor, CanarySpec::Count(1), ground)?;
+                println!(
+                    "  every drone flew v{stable}; publishing model B (poor: one epoch on two envelope paths) as canary v{v} on {}",
+                    chosen.join(", ")
+                );
+                self.summary.canary_drones.insert(v, chosen);
+                self.phase = Phase::Poor { version: v };
+            }
+            None => {
+                print!("  every drone flew v{stable}; ");
+                self.publish_good(ground)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// The good candidate goes out as a canary on half the drones.
+    fn publish_good(&mut self, ground: &Ground) -> Result<()> {
+        let c = &self.plan.candidates;
+        let (v, chosen) = publish_canary(self.plan.p, c.good, CanarySpec::Percent(50.0), ground)?;
+        println!(
+            "publishing {} as canary v{v} on 50% of the drones: {}",
+            c.good_what,
+            chosen.join(", ")
+        );
+        self.summary.canary_drones.insert(v, chosen);
+        self.phase = Phase::Good { version: v };
         Ok(())
     }
 
@@ -587,31 +663,29 @@ impl<'a> Flying<'a> {
                     .all(|drone| completed_a_flight_from(rep, drone, d.applied_version))
             });
         if back_on_stable {
-            let (v, chosen) = publish_canary(
-                self.plan.p,
-                self.plan.good,
-                CanarySpec::Percent(50.0),
-                ground,
-            )?;
-            println!(
-                "  publishing model C (trained like A, a fifth more epochs) as canary v{v} on 50% of the drones: {}",
-                chosen.join(", ")
-            );
-            self.summary.canary_drones.insert(v, chosen);
-            self.phase = Phase::Good { version: v };
+            print!("  ");
+            self.publish_good(ground)?;
         }
         Ok(())
     }
 
-    /// C was decided: promoted, every drone flies it once more; rolled back, the end.
+    /// The good candidate was decided: promoted, every drone flies it once more; rolled
+    /// back, the end (for model C a failure of the scenario; for the flywheel's A' the
+    /// gate's answer).
     fn after_good(&mut self, st: &RolloutState, version: u64) {
         let Some(d) = st.decisions.iter().find(|d| d.candidate_version == version) else {
             return;
         };
+        let what = self.plan.candidates.good_what;
         match (d.decision, d.applied_version) {
             (DecisionKind::Promoted, Some(v)) => {
-                println!("  every drone now flies v{v} (model C): one more flight each");
+                println!("  every drone now flies v{v} ({what}): one more flight each");
                 self.phase = Phase::Promoted { version: v };
+            }
+            _ if self.plan.candidates.poor.is_none() => {
+                println!("  the gate rolled back {what}: every drone stays on the stable model");
+                self.summary.finished = true;
+                self.stopping = true;
             }
             _ => {
                 self.summary.stopped_because =

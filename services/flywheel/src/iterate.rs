@@ -246,6 +246,40 @@ pub enum Stage {
     Done(Box<IterationRecord>),
 }
 
+impl Stage {
+    /// What the stage is doing, in words (`None` for [`Stage::Done`], whose record says it).
+    pub fn describe(&self) -> Option<String> {
+        Some(match self {
+            Stage::Oracle => "flying the oracle from the evaluation starts".into(),
+            Stage::Flying(k) => format!("iteration {k}: flying the model from random starts"),
+            Stage::Labelling(k) => format!("iteration {k}: labelling the frames it kept"),
+            Stage::Retraining(k) => format!("iteration {k}: retraining (warm start)"),
+            Stage::Evaluating(k) => format!("iteration {k}: evaluating"),
+            Stage::Done(_) => return None,
+        })
+    }
+}
+
+impl IterationRecord {
+    /// The iteration in one line: the model on the evaluation starts beside the oracle, the
+    /// frames it learnt from and its time.
+    pub fn one_line(&self) -> String {
+        let e = &self.evaluation;
+        let fmt = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.2} m"));
+        format!(
+            "iteration {}: {}/{} evaluation flights completed, MWMD {}, MCTD {} ({:+.2} m to the oracle from the same starts); {} frames learnt from; {:.0} s",
+            self.iteration,
+            e.model.completed,
+            e.model.runs,
+            fmt(e.model.mwmd_all_m),
+            fmt(e.model.mctd_all_m),
+            e.mctd_to_oracle_m,
+            self.retraining.as_ref().map_or(0, |t| t.dataset_frames),
+            self.total_s
+        )
+    }
+}
+
 /// Runs the flywheel (see the module doc) and returns its record, also written to
 /// `out/flywheel.json`.
 pub fn flywheel(
