@@ -60,6 +60,19 @@ struct Cell {
     stale: Option<String>,
 }
 
+impl Cell {
+    /// The cell's first three columns in a table: route (fresh or not), head, start.
+    fn label(&self) -> String {
+        format!(
+            "{}{} | {} | {}",
+            self.route,
+            if self.fresh { " (fresh)" } else { "" },
+            self.head,
+            start_word(self.random)
+        )
+    }
+}
+
 /// The routes the record's settings name (and their fresh routes) that have no row yet.
 fn pending_routes(rec: &RunRecord) -> Vec<String> {
     let st = &rec.settings;
@@ -436,11 +449,8 @@ fn table2(s: &mut String, cells: &[Cell]) {
         let st = &crate::report::SeriesStats::of(&r.per_run);
         let _ = writeln!(
             s,
-            "| {}{} | {} | {} | {}/{} ({}–{}) | {} | {} | {} | {} | {} | {} | {} | {} / {} | {} | {} |",
-            c.route,
-            if c.fresh { " (fresh)" } else { "" },
-            c.head,
-            start_word(c.random),
+            "| {} | {}/{} ({}–{}) | {} | {} | {} | {} | {} | {} | {} | {} / {} | {} | {} |",
+            c.label(),
             st.completed,
             st.runs,
             pct(st.completion_ci95[0]),
@@ -578,11 +588,8 @@ fn beside_default_envelope(
         rows += 1;
         let _ = writeln!(
             s,
-            "| {}{} | {} | {} | {}/{} | {}/{} | {} | {} | {} | {} |",
-            c.route,
-            if c.fresh { " (fresh)" } else { "" },
-            c.head,
-            start_word(c.random),
+            "| {} | {}/{} | {}/{} | {} | {} | {} | {} |",
+            c.label(),
             x.completed,
             x.runs,
             y.completed,
