@@ -258,3 +258,82 @@ fn a_poor_canary_is_rolled_back_a_good_one_promoted_and_restarts_lose_nothing() 
     );
     assert!(out.contains("DECISION"), "{out}");
 }
+
+/// `skylane demo --flywheel`: model A's own flights are labelled, A is retrained on them (A'),
+/// and A' goes out as a canary on half the drones; the gate, not the test, says whether A' is
+/// better, so either decision passes, but exactly one is taken, by the gate, on A''s canary
+/// flights, and A' is the flywheel's model byte for byte.
+#[test]
+fn the_flywheels_model_goes_out_as_a_canary_and_the_gate_decides_it() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let home = tmp.path().join("home");
+    follow_common::vgg16_store(&home);
+    let work = tmp.path().join("work");
+    // Bounded: the demo stops its drones after `ROLLOUT_LIMIT` and exits.
+    let run = Command::new(skylane_e2e::bin("skylane"))
+        .current_dir(tmp.path())
+        .args(["demo", "--flywheel", "--drones", "2", "--work"])
+        .arg(&work)
+        .env("SKYLANE_HOME", &home)
+        .env("ORT_DYLIB_PATH", follow_common::ort_library())
+        .output()
+        .expect("skylane demo --flywheel");
+    let out = String::from_utf8_lossy(&run.stdout);
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(
+        run.status.success(),
+        "demo --flywheel failed:\n{out}\n--- stderr ---\n{err}"
+    );
+    // The flywheel's turn: model A judged, its flights labelled, A' trained and judged.
+    let fw = read_json(&work.join("flywheel/flywheel.json"));
+    let its = fw["iterations"].as_array().expect("iterations");
+    assert_eq!(its.len(), 2, "{fw}");
+    let frames = its[1]["retraining"]["dataset_frames"].as_u64().unwrap_or(0);
+    assert!(frames > 0, "A' learnt from no frame: {fw}");
+    for f in its[1]["train_flights"].as_array().expect("train flights") {
+        let log = f["log"].as_str().expect("a flight log");
+        assert!(Path::new(log).is_file(), "{log}");
+    }
+    assert!(err.contains("flywheel: iteration 1:"), "{err}");
+    // A' is version 2, published as a canary on one of the two drones.
+    let summary = read_json(&work.join("rollout.json"));
+    assert_eq!(summary["finished"], Value::Bool(true), "{out}");
+    let canary: Vec<&str> = summary["canary_drones"]["2"]
+        .as_array()
+        .unwrap_or_else(|| panic!("A' was not a canary: {summary}"))
+        .iter()
+        .filter_map(Value::as_str)
+        .collect();
+    assert_eq!(canary.len(), 1, "{summary}");
+    // The signed manifest's body is JSON in a string; the model it carries is A''s.
+    let manifest = read_json(&work.join("registry/manifests/demo/00000000000000000002.json"));
+    let body: Value =
+        serde_json::from_str(manifest["body"].as_str().expect("body")).expect("body JSON");
+    let a1 = Path::new(its[1]["model"].as_str().expect("A' folder"));
+    assert_eq!(
+        body["model"],
+        read_json(&a1.join("manifest.json")),
+        "the canary is not the flywheel's model"
+    );
+    // One decision, by the gate, on A''s canary flights.
+    let decisions = summary["decisions"].as_array().expect("decisions");
+    assert_eq!(decisions.len(), 1, "{summary}");
+    let d = &decisions[0];
+    assert_eq!(d["candidate_version"], 2);
+    assert_eq!(d["by"], "gate", "{d}");
+    let kind = d["decision"].as_str().unwrap_or("");
+    assert!(kind == "promoted" || kind == "rolled_back", "{d}");
+    assert!(d["candidate"]["ended"].as_u64().unwrap_or(0) >= 1, "{d}");
+    // Only the canary flew A' unless it was promoted.
+    let report = read_json(&work.join("report/report.json"));
+    for f in report["flights"].as_array().expect("flights") {
+        let drone = f["drone_id"].as_str().unwrap_or("");
+        if kind == "rolled_back" && versions(f).contains(&2) {
+            assert!(
+                canary.contains(&drone),
+                "{drone} flew A' without being its canary"
+            );
+        }
+    }
+    assert!(out.contains("decision: "), "{out}");
+}
