@@ -10,7 +10,9 @@
 //! - while C is a candidate, the telemetry service and then the registry are restarted
 //!   (SIGTERM; the demo's supervisor starts them again): no decision is lost or taken twice,
 //!   and the canary flight that ended before the restarts is among those the promotion
-//!   counted.
+//!   counted;
+//! - `skylane demo --flywheel`: model A retrained on its own flights goes out as a canary on
+//!   one of two drones, and the gate takes one decision on it.
 
 mod follow_common;
 
