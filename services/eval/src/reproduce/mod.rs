@@ -86,7 +86,8 @@ pub mod defaults {
     /// Envelope waypoint jitter, metres per axis, for every route. Wider than the paper's
     /// U[-1, 1] m ([`params::ENVELOPE_POSITION_JITTER_M`]): with the paper's envelope a model
     /// only ever sees headings within about ±0.15 rad of the path on a leg and never learns
-    /// to come back from further off (blocks-2's random start drifted away with it). Objects
+    /// to come back from further off: flown with it (docs/results.md, the section "envelope
+    /// ±1 m / ±0.1 rad"), the FCNN's 5 random starts on blocks-2 crash into one block. Objects
     /// keep 4 m from the legs, so the paths still never touch one.
     pub const POSITION_JITTER_M: f64 = 2.0;
     /// Envelope heading jitter, radians, for every route (the paper's is
