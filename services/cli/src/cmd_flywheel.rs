@@ -89,7 +89,7 @@ pub fn run(a: FlywheelArgs) -> Result<()> {
                 r.model_sha256
             );
         }
-        other => eprintln!("{}", other.describe().unwrap_or_default()),
+        other => eprintln!("{}", other.describe()),
     })
     .with_context(|| format!("the flywheel on route {}", req.route.name))?;
     let o = &record.oracle;

@@ -313,13 +313,8 @@ pub fn turn_flywheel(t: &Trained, progress: &dyn Progress) -> Result<PathBuf> {
             ..Default::default()
         },
     };
-    let record = skylane_flywheel::flywheel(&t.models, &req, &mut |stage| match stage.describe() {
-        Some(what) => progress.note(&format!("  flywheel: {what}")),
-        None => {
-            if let skylane_flywheel::Stage::Done(r) = stage {
-                progress.note(&format!("  flywheel: {}", r.one_line()));
-            }
-        }
+    let record = skylane_flywheel::flywheel(&t.models, &req, &mut |stage| {
+        progress.note(&format!("  flywheel: {}", stage.describe()))
     })
     .context("one turn of the flywheel on the demo route")?;
     let o = &record.oracle;

@@ -247,16 +247,17 @@ pub enum Stage {
 }
 
 impl Stage {
-    /// What the stage is doing, in words (`None` for [`Stage::Done`], whose record says it).
-    pub fn describe(&self) -> Option<String> {
-        Some(match self {
+    /// What the stage is doing, in words; for [`Stage::Done`] the iteration's figures
+    /// ([`IterationRecord::one_line`]).
+    pub fn describe(&self) -> String {
+        match self {
             Stage::Oracle => "flying the oracle from the evaluation starts".into(),
             Stage::Flying(k) => format!("iteration {k}: flying the model from random starts"),
             Stage::Labelling(k) => format!("iteration {k}: labelling the frames it kept"),
             Stage::Retraining(k) => format!("iteration {k}: retraining (warm start)"),
             Stage::Evaluating(k) => format!("iteration {k}: evaluating"),
-            Stage::Done(_) => return None,
-        })
+            Stage::Done(r) => r.one_line(),
+        }
     }
 }
 
