@@ -618,20 +618,18 @@ impl<'a> Flying<'a> {
                 self.summary.canary_drones.insert(v, chosen);
                 self.phase = Phase::Poor { version: v };
             }
-            None => {
-                print!("  every drone flew v{stable}; ");
-                self.publish_good(ground)?;
-            }
+            None => self.publish_good(ground, &format!("every drone flew v{stable}; "))?,
         }
         Ok(())
     }
 
-    /// The good candidate goes out as a canary on half the drones.
-    fn publish_good(&mut self, ground: &Ground) -> Result<()> {
+    /// The good candidate goes out as a canary on half the drones; the line printed starts
+    /// with `lead`.
+    fn publish_good(&mut self, ground: &Ground, lead: &str) -> Result<()> {
         let c = &self.plan.candidates;
         let (v, chosen) = publish_canary(self.plan.p, c.good, CanarySpec::Percent(50.0), ground)?;
         println!(
-            "publishing {} as canary v{v} on 50% of the drones: {}",
+            "  {lead}publishing {} as canary v{v} on 50% of the drones: {}",
             c.good_what,
             chosen.join(", ")
         );
@@ -663,8 +661,7 @@ impl<'a> Flying<'a> {
                     .all(|drone| completed_a_flight_from(rep, drone, d.applied_version))
             });
         if back_on_stable {
-            print!("  ");
-            self.publish_good(ground)?;
+            self.publish_good(ground, "")?;
         }
         Ok(())
     }
