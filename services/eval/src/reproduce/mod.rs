@@ -209,6 +209,19 @@ impl Settings {
             && self.heading_jitter_rad == defaults::HEADING_JITTER_RAD
     }
 
+    /// The envelope as named in file and folder names: `j<m>m<rad>rad` (`j2m0.3rad`).
+    pub fn envelope_tag(&self) -> String {
+        format!("j{}m{}rad", self.position_jitter_m, self.heading_jitter_rad)
+    }
+
+    /// The envelope in words: `±<m> m / ±<rad> rad`.
+    pub fn envelope_words(&self) -> String {
+        format!(
+            "±{} m / ±{} rad",
+            self.position_jitter_m, self.heading_jitter_rad
+        )
+    }
+
     /// The frame stride a head trains on.
     pub fn frame_stride(&self, head: HeadKind) -> u32 {
         match head {
@@ -231,16 +244,23 @@ fn one() -> u32 {
     1
 }
 
-/// Where one configuration's results live: `<W>x<H>-<backbone id>`, and `-j<m>m<rad>rad`
-/// after it when the envelope is not [`defaults`]' (so the paper's own envelope,
-/// `-j1m0.1rad`, is a configuration of its own beside ours, never a change of ours).
+/// The configurations of one input size and backbone, whatever their envelope:
+/// `<W>x<H>-<backbone id>`.
+pub fn family_key(s: &Settings, backbone_id: &str) -> String {
+    format!("{}x{}-{backbone_id}", s.width, s.height)
+}
+
+/// Where one configuration's results live: its [`family_key`], and `-j<m>m<rad>rad`
+/// ([`Settings::envelope_tag`]) after it when the envelope is not [`defaults`]' (so the
+/// paper's own envelope, `-j1m0.1rad`, is a configuration of its own beside ours, never a
+/// change of ours).
 pub fn config_key(s: &Settings, backbone_id: &str) -> String {
-    let envelope = if s.has_default_envelope() {
-        String::new()
+    let family = family_key(s, backbone_id);
+    if s.has_default_envelope() {
+        family
     } else {
-        format!("-j{}m{}rad", s.position_jitter_m, s.heading_jitter_rad)
-    };
-    format!("{}x{}-{backbone_id}{envelope}", s.width, s.height)
+        format!("{family}-{}", s.envelope_tag())
+    }
 }
 
 /// What one invocation did.

@@ -152,7 +152,7 @@ pub fn write(work: &Work, path: &Path) -> Result<(), EvalError> {
     let mut generated: Vec<(String, String, String)> = Vec::new();
     for rec in &records {
         let mut text = String::new();
-        section(&mut text, work, rec, page_dir)?;
+        section(&mut text, work, rec, &records, page_dir)?;
         generated.push((section_prefix(rec), text, family(rec)));
     }
     let on_earlier = |p: &str| earlier.iter().any(|(o, _)| o.starts_with(p));
@@ -196,10 +196,7 @@ fn section_prefix(rec: &RunRecord) -> String {
     let envelope = if st.has_default_envelope() {
         String::new()
     } else {
-        format!(
-            ", envelope ±{} m / ±{} rad",
-            st.position_jitter_m, st.heading_jitter_rad
-        )
+        format!(", envelope {}", st.envelope_words())
     };
     format!(
         "## {}x{}, backbone {}{envelope} (",
@@ -210,10 +207,7 @@ fn section_prefix(rec: &RunRecord) -> String {
 /// A configuration's family: its input size and backbone (configurations of one family
 /// differ in their envelope only).
 fn family(rec: &RunRecord) -> String {
-    format!(
-        "{}x{}-{}",
-        rec.settings.width, rec.settings.height, rec.backbone_id
-    )
+    super::family_key(&rec.settings, &rec.backbone_id)
 }
 
 /// The configuration sections of a page: (opening line, whole text of the section). What
@@ -250,13 +244,19 @@ fn carried(text: &str) -> String {
 /// A configuration's section of the page: its settings and cost, Table 1, Table 2, the
 /// averages, the strict judge against the old one, the distributions, the flights and the
 /// code that flew them.
-fn section(s: &mut String, work: &Work, rec: &RunRecord, page_dir: &Path) -> Result<(), EvalError> {
+fn section(
+    s: &mut String,
+    work: &Work,
+    rec: &RunRecord,
+    records: &[RunRecord],
+    page_dir: &Path,
+) -> Result<(), EvalError> {
     header(s, rec);
     let cells = cells_of(work, rec);
     table1(s, rec);
     table2(s, &cells);
     averages(s, &rec.settings, &cells);
-    beside_default_envelope(s, work, rec, &cells)?;
+    beside_default_envelope(s, work, rec, records, &cells);
     old_judge(s, &cells);
     // Distributions and flights.
     let img_rel = format!("img/results/{}", rec.key);
@@ -535,22 +535,23 @@ fn beside_default_envelope(
     s: &mut String,
     work: &Work,
     rec: &RunRecord,
+    records: &[RunRecord],
     cells: &[Cell],
-) -> Result<(), EvalError> {
+) {
     if rec.settings.has_default_envelope() {
-        return Ok(());
+        return;
     }
-    let Some(base) = work
-        .run_records()?
-        .into_iter()
+    let Some(base) = records
+        .iter()
         .find(|o| o.settings.has_default_envelope() && family(o) == family(rec))
     else {
-        return Ok(());
+        return;
     };
-    let base_cells = cells_of(work, &base);
-    let (a, b) = (&rec.settings, &base.settings);
-    let ours = format!("±{} m / ±{} rad", a.position_jitter_m, a.heading_jitter_rad);
-    let theirs = format!("±{} m / ±{} rad", b.position_jitter_m, b.heading_jitter_rad);
+    let base_cells = cells_of(work, base);
+    let (ours, theirs) = (
+        rec.settings.envelope_words(),
+        base.settings.envelope_words(),
+    );
     let _ = writeln!(
         s,
         "\n### Beside the {theirs} envelope\n\nEach evaluation above beside the same route, head \
@@ -618,7 +619,6 @@ fn beside_default_envelope(
             "\nNo evaluation of this configuration has its counterpart flown yet."
         );
     }
-    Ok(())
 }
 
 /// The failed flights the old, lenient judge would have called completed.
@@ -864,7 +864,7 @@ mod tests {
         // The settings paragraph only: other text of the section may name any head.
         let text = |heads| {
             let mut s = String::new();
-            section(&mut s, &work, &record(heads), dir.path()).expect("section");
+            section(&mut s, &work, &record(heads), &[], dir.path()).expect("section");
             s.lines()
                 .find(|l| l.starts_with("Settings, the same for every route"))
                 .map(str::to_owned)

@@ -211,12 +211,11 @@ impl Work {
     /// The dataset of a route.
     pub fn dataset(&self, route: &str, s: &Settings) -> PathBuf {
         self.dir("datasets").join(format!(
-            "{route}-{}x{}-k{}-j{}m{}rad-s{}.mcap",
+            "{route}-{}x{}-k{}-{}-s{}.mcap",
             s.width,
             s.height,
             s.aux_paths,
-            s.position_jitter_m,
-            s.heading_jitter_rad,
+            s.envelope_tag(),
             s.collect_seed
         ))
     }
