@@ -32,7 +32,7 @@ pub mod follow;
 pub mod model;
 
 pub use follow::{FollowConfig, ModelFeed};
-pub use model::{load_model, load_model_on, FrameModel, ModelError};
+pub use model::{load_model, load_model_on, FrameModel, InferSplit, ModelError};
 
 use skylane_core::wire::{YawCommand, YAW_COMMAND_VERSION};
 use skylane_shm::{
@@ -200,6 +200,33 @@ pub struct ServiceStats {
     pub refused: u64,
     /// Model swaps applied.
     pub swaps: u64,
+    /// Where the answers' time went, summed over the answered frames.
+    pub time: AnswerTime,
+}
+
+/// Microseconds summed over answered frames: the whole answer (a frame taken from shared
+/// memory → its command ready to send) and the model's split of it, where the model measures one
+/// ([`FrameModel::last_split`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct AnswerTime {
+    /// Frame in hand → command ready to send: validation, the model, the command message.
+    pub answer_us: u64,
+    /// The model's split, summed: conversion, backbone, head.
+    pub split: InferSplit,
+    /// Answers whose model gave a split.
+    pub split_frames: u64,
+}
+
+impl AnswerTime {
+    fn add(&mut self, answer_us: u64, split: Option<InferSplit>) {
+        self.answer_us += answer_us;
+        if let Some(s) = split {
+            self.split.convert_us += s.convert_us;
+            self.split.backbone_us += s.backbone_us;
+            self.split.head_us += s.head_us;
+            self.split_frames += 1;
+        }
+    }
 }
 
 /// The inference service of one drone.
@@ -298,6 +325,7 @@ impl InferenceService {
 
     fn answer(&mut self, sample: FrameSample) -> Result<(), InferenceError> {
         let seq = sample.user_header().seq;
+        let taken = Instant::now();
         if let Err(why) = validate_frame(&sample, self.model.input_size()) {
             self.stats.refused += 1;
             tracing::warn!(seq, %why, "frame refused");
@@ -338,8 +366,12 @@ impl InferenceService {
             Some(s) => msg.with_status(&s.wire_status()),
             None => msg,
         };
+        // The answer's time ends before the send: a send that wakes the controller can be
+        // preempted by it, and that wait is the hand-off's, not the answer's.
+        let answer_us = taken.elapsed().as_micros() as u64;
         self.commands.send(msg)?;
         self.stats.answered += 1;
+        self.stats.time.add(answer_us, self.model.last_split());
         Ok(())
     }
 

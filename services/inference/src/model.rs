@@ -28,6 +28,10 @@ pub trait FrameModel: Send {
     fn input_size(&self) -> (u32, u32);
     /// Forgets the frames seen so far (a GRU's window), as at the start of a flight.
     fn reset(&mut self) {}
+    /// Where the last [`FrameModel::infer`] spent its time, for models that measure it.
+    fn last_split(&self) -> Option<InferSplit> {
+        None
+    }
     /// The relative yaw (radians) for one RGB8 frame captured at flight time `time_s`,
     /// `width * height * 3` bytes read in place from shared memory (the network's input
     /// conversion is the only copy). A GRU's window is kept by this time, so frames the
@@ -41,6 +45,17 @@ pub trait FrameModel: Send {
     ) -> Result<f64, ModelError>;
 }
 
+/// Where one [`FrameModel::infer`] spent its time, microseconds.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct InferSplit {
+    /// The frame into the backbone's f32 input (a resize too, for another size).
+    pub convert_us: u64,
+    /// The backbone's graph.
+    pub backbone_us: u64,
+    /// The head on the features (the GRU's window of kept features included).
+    pub head_us: u64,
+}
+
 /// A model artifact (frozen backbone + trained head) from `skylane-models`, with a
 /// per-flight [`skylane_models::Policy`] (the GRU's window of past frames).
 pub struct ArtifactModel {
@@ -51,6 +66,8 @@ pub struct ArtifactModel {
     input: (u32, u32),
     /// Reused input buffer: the one conversion the network needs (u8 → f32 NHWC 0–255).
     nhwc: Vec<f32>,
+    /// The last frame's split.
+    split: Option<InferSplit>,
 }
 
 impl std::fmt::Debug for ArtifactModel {
@@ -76,6 +93,7 @@ impl ArtifactModel {
             frame: frame_size,
             input,
             nhwc: Vec::new(),
+            split: None,
         }
     }
 
@@ -106,6 +124,9 @@ impl FrameModel for ArtifactModel {
     fn reset(&mut self) {
         self.policy.reset();
     }
+    fn last_split(&self) -> Option<InferSplit> {
+        self.split
+    }
     fn infer(
         &mut self,
         time_s: f64,
@@ -114,24 +135,43 @@ impl FrameModel for ArtifactModel {
         rgb: &[u8],
     ) -> Result<f64, ModelError> {
         let err = |e: skylane_models::ModelError| ModelError::Infer(e.to_string());
+        let us = |t: std::time::Instant| t.elapsed().as_micros() as u64;
         let backbone = self.policy.model().backbone().clone();
-        let features = if (width, height) == self.input {
+        let t0 = std::time::Instant::now();
+        let (features, convert_us, t1) = if (width, height) == self.input {
             // The frame is read in place from shared memory; the only copy is the
             // conversion to the backbone's f32 input, exactly as the backbone does it.
             self.nhwc.clear();
             self.nhwc.extend(rgb.iter().map(|&p| f32::from(p)));
-            backbone.run_raw(&self.nhwc, 1).map_err(err)?
+            let (convert_us, t1) = (us(t0), std::time::Instant::now());
+            (
+                backbone.run_raw(&self.nhwc, 1).map_err(err)?,
+                convert_us,
+                t1,
+            )
         } else {
-            // Another size: the backbone resizes (one copy into an image first).
+            // Another size: the backbone resizes (one copy into an image first), counted
+            // with the graph.
             let img = image::RgbImage::from_raw(width, height, rgb.to_vec()).ok_or_else(|| {
                 ModelError::Infer(format!(
                     "{} bytes is not a {width}x{height} RGB frame",
                     rgb.len()
                 ))
             })?;
-            backbone.features(&img).map_err(err)?
+            let (convert_us, t1) = (us(t0), std::time::Instant::now());
+            (backbone.features(&img).map_err(err)?, convert_us, t1)
         };
-        self.policy.step_features_at(time_s, features).map_err(err)
+        let (backbone_us, t2) = (us(t1), std::time::Instant::now());
+        let yaw = self
+            .policy
+            .step_features_at(time_s, features)
+            .map_err(err)?;
+        self.split = Some(InferSplit {
+            convert_us,
+            backbone_us,
+            head_us: us(t2),
+        });
+        Ok(yaw)
     }
 }
 
