@@ -65,6 +65,44 @@ fn non_finite_yaw_enters_failsafe_and_flies_on() {
     assert_eq!(f.poses.len(), 13, "start pose + one per step");
 }
 
+/// Real time: no answer can come back before the first tick, so the failsafe's clock starts
+/// at the flight's first frame, not at the first tick. The first frame is answered 600 ms
+/// late (two ticks without a command), every later frame at once; with a 1.5 s command
+/// timeout the flight never enters the failsafe. The margin (900 ms) is what load may take
+/// from the test's side; the old rule (a failsafe at every tick before the first command)
+/// gave two failsafe steps here at any load.
+#[test]
+fn real_time_the_failsafe_clock_starts_at_the_first_frame() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let id = unique_id("rt0");
+    let route = write_route(dir.path(), "straight", 30.0);
+    let log = dir.path().join("f.mcap");
+    let pilot = Pilot::new(&id);
+    let ctl = controller(&id, &route, &log)
+        .args(["--no-telemetry", "--clock", "real-time", "--max-steps", "8"])
+        .args(["--command-timeout-ms", "1500"])
+        .spawn()
+        .expect("controller");
+    let mut answered = 0;
+    while let Some(h) = pilot.next_frame(Duration::from_secs(if answered == 0 { 60 } else { 5 })) {
+        if h.seq == 0 {
+            std::thread::sleep(Duration::from_millis(600));
+        }
+        pilot.answer(h.seq, 0.0);
+        answered += 1;
+        if h.seq + 1 >= 8 {
+            break;
+        }
+    }
+    let (st, out, err) = wait_output(ctl, Duration::from_secs(60));
+    assert!(st.success(), "controller failed: {err}");
+    let s = summary(&out);
+    assert_eq!(s["steps"], 8, "{s}");
+    assert_eq!(s["failsafe_steps"], 0, "{s}: {err}");
+    assert_eq!(s["failsafe_entries"], 0, "{s}");
+    assert!(answered >= 2, "{answered} frames answered");
+}
+
 #[test]
 fn zenoh_unreachable_buffers_telemetry_then_delivers_in_order() {
     let dir = tempfile::tempdir().expect("tmp");

@@ -11,8 +11,9 @@
 //!   [`UNHEARD_RESEND_PERIOD`] until one subscribes, within the same timeout.
 //! - **Real time** ([`ClockMode::RealTime`]): one step per `time_step_s` of wall time; the
 //!   newest command that arrived during the step is applied; with none, the drone flies
-//!   straight on (a relative yaw of 0) while the last finite command is younger than the
-//!   timeout.
+//!   straight on (a relative yaw of 0) while the last finite command — before the first
+//!   one, the flight's first frame — is younger than the timeout. (No answer can come back
+//!   before the first tick, whatever the model: that step is not a failsafe.)
 //!
 //! ## Ready before take-off
 //! [`wait_ready`] runs before the drone takes off: it sends one probe frame (mid grey,
@@ -181,8 +182,8 @@ pub struct FlightSummary {
     /// Steps the camera failed or stalled.
     pub camera_fault_steps: u64,
     /// The command latency of each answered frame, in the order the answers came:
-    /// microseconds from the frame published (the loan sent, the last offer of an unheard
-    /// frame) to its command received by the controller (first answer per frame; an
+    /// microseconds from the frame complete in its loan, about to be sent (the last offer
+    /// of an unheard frame) to its command received by the controller (first answer per frame; an
     /// undecodable one is not an answer; see [`LATENCY_FRAMES_KEPT`]).
     pub command_latency_us: Vec<f64>,
 }
@@ -390,6 +391,9 @@ pub struct ShmPilot<'a> {
     ch: &'a Channels<'a>,
     next_tick: Instant,
     last_finite_at: Option<Instant>,
+    /// When the flight's first frame went out: the real-time failsafe's clock until the
+    /// first finite command.
+    first_frame_at: Option<Instant>,
     any_command: bool,
     failsafe: Failsafe,
     refused: u64,
@@ -430,6 +434,7 @@ impl<'a> ShmPilot<'a> {
             ch,
             next_tick: Instant::now(),
             last_finite_at: None,
+            first_frame_at: None,
             any_command: false,
             failsafe: Failsafe::default(),
             refused: 0,
@@ -443,17 +448,17 @@ impl<'a> ShmPilot<'a> {
         }
     }
 
-    /// Frame `seq` went out now (again, for a re-offered frame: the latest offer counts).
-    fn mark_published(&mut self, seq: u64) {
-        let now = Instant::now();
+    /// Frame `seq` was complete in its loan at `at`, and went out (again, for a re-offered
+    /// frame: the latest offer counts).
+    fn mark_published(&mut self, seq: u64, at: Instant) {
         if let Some(e) = self.published.iter_mut().find(|(s, _)| *s == seq) {
-            e.1 = now;
+            e.1 = at;
             return;
         }
         if self.published.len() == LATENCY_FRAMES_KEPT {
             self.published.pop_front();
         }
-        self.published.push_back((seq, now));
+        self.published.push_back((seq, at));
     }
 
     /// A command answering frame `seq` was received now: its latency, once per frame.
@@ -590,13 +595,16 @@ impl<'a> ShmPilot<'a> {
         let len = camera.frame_len();
         let header = FrameHeader::rgb8(ctx.seq, ctx.time_s, w, h);
         let live = self.guard.camera_faults_failsafe;
+        // When the frame was complete in the loan: the command latency starts there (not
+        // once the send returns, which a busy CPU can delay past the answer itself).
+        let mut ready_at = Instant::now();
         // Ok(Err(why)): the camera failed (a live camera's fault, not the flight's end).
-        let send = |camera: &mut dyn Camera| -> Result<Result<usize, String>, PilotError> {
-            match self
-                .ch
-                .frames
-                .send_with(header, len, |buf| camera.capture(ctx.pose, buf))?
-            {
+        let mut send = |camera: &mut dyn Camera| -> Result<Result<usize, String>, PilotError> {
+            match self.ch.frames.send_with(header, len, |buf| {
+                let r = camera.capture(ctx.pose, buf);
+                ready_at = Instant::now();
+                r
+            })? {
                 Ok(n) => Ok(Ok(n)),
                 Err(skylane_flight::PlatformError::Camera(why)) if live => Ok(Err(why)),
                 Err(e) => Err(e.into()),
@@ -625,7 +633,8 @@ impl<'a> ShmPilot<'a> {
                 }
             }
         }
-        self.mark_published(ctx.seq);
+        self.mark_published(ctx.seq, ready_at);
+        self.first_frame_at.get_or_insert(ready_at);
         Ok(Published::Sent)
     }
 
@@ -702,8 +711,9 @@ impl Pilot for ShmPilot<'_> {
             }
             Answer::NonFinite(r) => (None, Some(r), "non-finite yaw command"),
             Answer::None if !fault_why.is_empty() => (None, None, fault_why.as_str()),
-            Answer::None => match (self.cfg.clock, self.last_finite_at) {
-                // Real time: no new command this step but a recent one: fly straight on.
+            Answer::None => match (self.cfg.clock, self.last_finite_at.or(self.first_frame_at)) {
+                // Real time: no new command this step but a recent one (or the flight's first
+                // frame is recent): fly straight on.
                 (ClockMode::RealTime, Some(t))
                     if now.duration_since(t) < self.cfg.failsafe.command_timeout =>
                 {
