@@ -711,6 +711,30 @@ fn bench_drone_reports_the_command_latency_beside_the_step() {
         lock["command_latency_max_ms"].as_f64().unwrap_or(f64::MAX) < 10_000.0,
         "{lock}"
     );
+    // Where the step goes: its rows add up to it, the backbone inside it, and the hand-offs
+    // (the latency less the inference's answer) take some time, never less than none.
+    let p = &lock["profile_ms"];
+    let ms = |k: &str| {
+        p[k].as_f64()
+            .unwrap_or_else(|| panic!("profile_ms.{k} missing: {lock}"))
+    };
+    let rows = [
+        "render",
+        "hand_offs",
+        "convert",
+        "backbone",
+        "head",
+        "answer_rest",
+        "controller_rest",
+    ];
+    let sum: f64 = rows.iter().map(|k| ms(k)).sum();
+    assert!((sum - ms("step")).abs() < 1e-6 * ms("step").max(1.0), "{p}");
+    assert!(
+        (ms("step") - lock["step_ms"].as_f64().unwrap_or(0.0)).abs() < 1e-6,
+        "{p}"
+    );
+    assert!(ms("backbone") > 0.0 && ms("backbone") < ms("step"), "{p}");
+    assert!(ms("render") > 0.0 && ms("hand_offs") > 0.0, "{p}");
     let rt = &m["real_time"];
     let answered = latency_of(rt, "real_time");
     let steps = rt["steps"].as_u64().expect("steps");

@@ -3,6 +3,7 @@
 //! end-to-end step rate of a model against its backbone alone, and the command latency
 //! over MAVLink.
 
+use crate::step_profile::{answer_delta, RoundTimes, StepProfile, TimedCamera};
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -46,7 +47,9 @@ pub struct DroneBench {
     pub rounds: u64,
     /// Print the figures as one JSON object on stdout (the tables go to stderr); per
     /// model (`models`) the backbone's id and sha256, `lock_step` (`step_ms`,
-    /// `backbone_ms`, `overhead_median`) and `real_time` (`step_hz`, `failsafe_steps`), each
+    /// `backbone_ms`, `overhead_median`, and `profile_ms`: where the step goes, ms per step —
+    /// `render`, `hand_offs`, `convert`, `backbone`, `head`, `answer_rest`, `controller_rest`,
+    /// `step`, `backbone_alone`) and `real_time` (`step_hz`, `failsafe_steps`), each
     /// with the command latency, frame published -> command received
     /// (`command_latency_p50_ms`, `_p99_ms`, `_max_ms`, `_samples`).
     #[arg(long)]
@@ -436,11 +439,11 @@ impl Baseline {
     }
 }
 
-/// The inference service on its own thread, as on the drone, until `stop`; `answered`
-/// follows its count of answers.
+/// The inference service on its own thread, as on the drone, until `stop`; `stats` follows
+/// its counters (answers, and where their time went).
 struct InferenceThread {
     stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
-    answered: std::sync::Arc<std::sync::atomic::AtomicU64>,
+    stats: std::sync::Arc<std::sync::Mutex<skylane_inference::ServiceStats>>,
     handle: std::thread::JoinHandle<Result<()>>,
 }
 
@@ -451,30 +454,38 @@ impl InferenceThread {
         frame: (u32, u32),
         channels: skylane_shm::ChannelConfig,
     ) -> Self {
-        use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-        use std::sync::Arc;
+        use std::sync::atomic::{AtomicBool, Ordering};
+        use std::sync::{Arc, Mutex};
         let stop = Arc::new(AtomicBool::new(false));
-        let answered = Arc::new(AtomicU64::new(0));
-        let (stop2, answered2) = (stop.clone(), answered.clone());
+        let stats = Arc::new(Mutex::new(skylane_inference::ServiceStats::default()));
+        let (stop2, stats2) = (stop.clone(), stats.clone());
         let handle = std::thread::spawn(move || -> Result<()> {
             let fm = Box::new(skylane_inference::model::ArtifactModel::new(model, frame));
             let mut svc = skylane_inference::InferenceService::new(&id, fm, &channels)?;
             while !stop2.load(Ordering::Relaxed) {
-                svc.serve_one(Duration::from_millis(200))?;
-                answered2.store(svc.stats().answered, Ordering::Relaxed);
+                if svc.serve_one(Duration::from_millis(200))? {
+                    if let Ok(mut s) = stats2.lock() {
+                        *s = svc.stats();
+                    }
+                }
             }
             Ok(())
         });
         Self {
             stop,
-            answered,
+            stats,
             handle,
         }
     }
 
+    /// The service's counters so far (after its last answer).
+    fn stats(&self) -> skylane_inference::ServiceStats {
+        self.stats.lock().map(|s| *s).unwrap_or_default()
+    }
+
     /// Answers so far.
     fn answered(&self) -> u64 {
-        self.answered.load(std::sync::atomic::Ordering::Relaxed)
+        self.stats().answered
     }
 
     /// Stops the service and waits for its thread.
@@ -490,26 +501,30 @@ impl InferenceThread {
 type Rounds = Vec<(f64, f64)>;
 
 /// The lock-step rounds: the backbone alone for a round's steps, then a flight of as many
-/// steps (`timed`); per round (backbone s/frame, end-to-end s/step), and every timed step's
-/// command latency in µs.
+/// steps (`timed`); per round (backbone s/frame, end-to-end s/step), and every round's
+/// times summed (render, command latency, the inference's answers) for the step's profile.
 fn lock_step_rounds(
     rounds: u64,
     timed: &skylane_controller::ControllerConfig,
     cam: &mut skylane_flight::SimCamera,
     ch: &skylane_controller::Channels<'_>,
+    inf: &InferenceThread,
     base: &Baseline,
-    route: &skylane_core::Route,
     world: &skylane_sim::World,
-) -> Result<(Rounds, Vec<f64>)> {
+) -> Result<(Rounds, RoundTimes)> {
     use skylane_flight::{SimFlight, Start};
     let per_round = timed.max_steps.unwrap_or(1);
     let mut out = Vec::new();
-    let mut latency_us = Vec::new();
+    let mut times = RoundTimes::default();
     for _ in 0..rounds {
         let bb = base.seconds_per_frame(per_round)?;
-        let mut motion = SimFlight::new(route, world, Start::Nominal)?;
+        let mut motion = SimFlight::new(&timed.route, world, Start::Nominal)?;
+        let mut timed_cam = TimedCamera::new(cam);
+        let before = inf.stats();
         let t0 = std::time::Instant::now();
-        let s = skylane_controller::fly(timed, cam, &mut motion, ch, Default::default())?;
+        let s =
+            skylane_controller::fly(timed, &mut timed_cam, &mut motion, ch, Default::default())?;
+        let flight_s = t0.elapsed().as_secs_f64();
         if s.failsafe_steps > 0 {
             bail!(
                 "{} of {} timed steps were failsafe (no answer within {:?}): the figure would not be the step rate",
@@ -518,13 +533,32 @@ fn lock_step_rounds(
                 timed.failsafe.command_timeout
             );
         }
-        latency_us.extend_from_slice(&s.command_latency_us);
-        out.push((
-            bb,
-            t0.elapsed().as_secs_f64() / s.flight.steps.max(1) as f64,
-        ));
+        // The last answer's counters are in once its command is back (they are stored
+        // right after the send): wait briefly for the service's copy to catch up.
+        let after = settled_stats(inf, before.answered + s.flight.steps);
+        times.add(&RoundTimes {
+            steps: s.flight.steps,
+            flight_s,
+            render_s: timed_cam.capture_s,
+            latency_us: s.command_latency_us.clone(),
+            answer: answer_delta(&after.time, &before.time),
+            answered: after.answered - before.answered,
+        });
+        out.push((bb, flight_s / s.flight.steps.max(1) as f64));
     }
-    Ok((out, latency_us))
+    Ok((out, times))
+}
+
+/// The service's counters once it has `answered` answers (or after 1 s, as they are).
+fn settled_stats(inf: &InferenceThread, answered: u64) -> skylane_inference::ServiceStats {
+    let deadline = std::time::Instant::now() + Duration::from_secs(1);
+    loop {
+        let s = inf.stats();
+        if s.answered >= answered || std::time::Instant::now() > deadline {
+            return s;
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
 }
 
 /// What [`step_rate`] measured, for [`step_report`].
@@ -532,8 +566,8 @@ struct StepMeasured {
     /// Per lock-step round: (backbone s/frame, end-to-end s/step).
     rounds: Rounds,
     per_round: u64,
-    /// The lock-step steps' command latency, µs.
-    lock_latency_us: Vec<f64>,
+    /// The lock-step rounds' times, summed (their command latencies included).
+    lock_times: RoundTimes,
     /// The real-time flight, its wall seconds and the answers during it.
     rt: skylane_controller::FlightSummary,
     rt_s: f64,
@@ -602,8 +636,8 @@ fn step_rate(a: &DroneBench, model_dir: &Path) -> Result<serde_json::Value> {
         ..cfg
     };
     // Rounds: the backbone alone on the pre-rendered frames, then a flight of as many steps.
-    let (rounds, lock_latency_us) =
-        lock_step_rounds(a.rounds, &timed, &mut cam, &ch, &base, &route, &world)?;
+    let (rounds, lock_times) =
+        lock_step_rounds(a.rounds, &timed, &mut cam, &ch, &inf, &base, &world)?;
     // The real-time clock: one step per 0.25 s of wall time whatever the inference does;
     // the newest answer steers, none for the timeout is a failsafe step.
     let rt_cfg = ControllerConfig {
@@ -623,7 +657,7 @@ fn step_rate(a: &DroneBench, model_dir: &Path) -> Result<serde_json::Value> {
     let m = StepMeasured {
         rounds,
         per_round,
-        lock_latency_us,
+        lock_times,
         rt,
         rt_s,
         rt_answered,
@@ -647,7 +681,8 @@ fn step_report(
     let mut ratios: Vec<f64> = rounds.iter().map(|(b, e)| e / b - 1.0).collect();
     ratios.sort_by(f64::total_cmp);
     let overhead = ratios[ratios.len() / 2];
-    let lock_latency = crate::Spread::of(&m.lock_latency_us).scaled(1e-3);
+    let lock_latency = crate::Spread::of(&m.lock_times.latency_us).scaled(1e-3);
+    let profile = StepProfile::of(&m.lock_times, backbone_s * 1e3);
     let rt_latency = crate::Spread::of(&rt.command_latency_us).scaled(1e-3);
     say(a, format!(
         "end to end ({} rounds x {per_round} steps, {}x{}): {:.2} steps/s ({:.1} ms/step); backbone alone {:.2} frames/s ({:.1} ms); overhead {:+.1} % median round (rounds {}) (target <= 5 %); {}",
@@ -666,6 +701,13 @@ fn step_report(
             .join(" "),
         latency_text(&lock_latency)
     ));
+    match &profile {
+        Some(p) => p.lines().into_iter().for_each(|l| say(a, l)),
+        None => say(
+            a,
+            "  (no profile of the step: the model reports no split)".into(),
+        ),
+    }
     let steps = rt.flight.steps.max(1);
     let step_hz = steps as f64 / rt_s;
     let answer_hz = rt_answered as f64 / rt_s;
@@ -709,6 +751,9 @@ fn step_report(
         },
     });
     lock_latency.put(&mut out["lock_step"], COMMAND_LATENCY_KEY, "ms");
+    if let Some(p) = &profile {
+        out["lock_step"]["profile_ms"] = p.json();
+    }
     rt_latency.put(&mut out["real_time"], COMMAND_LATENCY_KEY, "ms");
     out
 }

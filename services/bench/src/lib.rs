@@ -15,6 +15,7 @@ pub mod mavlink;
 pub mod model;
 pub mod procfs;
 pub mod sim;
+mod step_profile;
 
 use anyhow::{Context, Result};
 use std::time::Duration;
