@@ -740,4 +740,6 @@ fn bench_drone_reports_the_command_latency_beside_the_step() {
     let steps = rt["steps"].as_u64().expect("steps");
     assert!((1..=steps).contains(&answered), "{rt}");
     assert_eq!(rt["failsafe_steps"], 0, "{rt}");
+    // How the real-time flight ended: the step limit here, or the completion rule's word.
+    assert!(rt["outcome"]["status"].is_string(), "{rt}");
 }

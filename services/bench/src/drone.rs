@@ -49,7 +49,7 @@ pub struct DroneBench {
     /// model (`models`) the backbone's id and sha256, `lock_step` (`step_ms`,
     /// `backbone_ms`, `overhead_median`, and `profile_ms`: where the step goes, ms per step —
     /// `render`, `hand_offs`, `convert`, `backbone`, `head`, `answer_rest`, `controller_rest`,
-    /// `step`, `backbone_alone`) and `real_time` (`step_hz`, `failsafe_steps`), each
+    /// `step`, `backbone_alone`) and `real_time` (`step_hz`, `failsafe_steps`, `outcome`), each
     /// with the command latency, frame published -> command received
     /// (`command_latency_p50_ms`, `_p99_ms`, `_max_ms`, `_samples`).
     #[arg(long)]
@@ -746,6 +746,7 @@ fn step_report(
         "real_time": {
             "steps": steps, "seconds": rt_s, "step_hz": step_hz,
             "failsafe_steps": rt.failsafe_steps, "failsafe_entries": rt.failsafe_entries,
+            "outcome": skylane_controller::cli::outcome_json(rt).unwrap_or_default(),
             "answered": rt_answered, "answer_hz": answer_hz,
             "margin": step_s / backbone_s,
         },

@@ -449,6 +449,16 @@ struct SummaryExtras {
     log: Option<PathBuf>,
 }
 
+/// How a flight ended, as the summary's `outcome`: the completion rule's verdict
+/// (`{"status": "completed" | "crashed" | ...}`), or `stopped` / `step_limit`.
+pub fn outcome_json(summary: &FlightSummary) -> Result<serde_json::Value, serde_json::Error> {
+    Ok(match summary.flight.ended {
+        Ended::Judged => serde_json::to_value(&summary.flight.metrics.completion)?,
+        Ended::Stopped => serde_json::json!({"status": "stopped"}),
+        Ended::StepLimit => serde_json::json!({"status": "step_limit"}),
+    })
+}
+
 /// The one-line JSON summary of a flown flight.
 fn summary_json(
     a: &Args,
@@ -460,11 +470,7 @@ fn summary_json(
     x: SummaryExtras,
 ) -> Result<serde_json::Value> {
     let m = &summary.flight.metrics;
-    let outcome = match summary.flight.ended {
-        Ended::Judged => serde_json::to_value(&m.completion)?,
-        Ended::Stopped => serde_json::json!({"status": "stopped"}),
-        Ended::StepLimit => serde_json::json!({"status": "step_limit"}),
-    };
+    let outcome = outcome_json(summary)?;
     let tstats = x.telemetry;
     Ok(serde_json::json!({
         "drone_id": a.id,
