@@ -31,32 +31,6 @@ pub(crate) struct ReportArgs {
     pub(crate) storage: bool,
 }
 
-/// The database fleet.toml names: `[telemetry] db`, else `<state_dir>/flights.sqlite`.
-fn fleet_db(f: &FleetConfig) -> skylane_telemetry::store::DbSpec {
-    match &f.telemetry.db {
-        Some(d) => skylane_telemetry::store::DbSpec::parse(d),
-        None => skylane_telemetry::store::DbSpec::Sqlite(
-            f.telemetry
-                .state_dir
-                .join(skylane_telemetry::defaults::DB_FILE),
-        ),
-    }
-}
-
-/// The report read from the database, on a thread of its own (the PostgreSQL client runs
-/// its own runtime, which cannot start inside this one's).
-fn read_db(
-    spec: &skylane_telemetry::store::DbSpec,
-    filter: &skylane_telemetry::store::FlightFilter,
-    storage: bool,
-) -> Result<skylane_telemetry::FleetReport> {
-    let (spec, filter) = (spec.clone(), filter.clone());
-    std::thread::spawn(move || skylane_telemetry::service::report_from_db(&spec, &filter, storage))
-        .join()
-        .map_err(|_| anyhow::anyhow!("the database reader panicked"))?
-        .map_err(anyhow::Error::from)
-}
-
 pub(crate) fn report(fleet: Option<&Path>, zenoh: &ZenohArgs, a: ReportArgs) -> Result<()> {
     use skylane_telemetry::service::ReportQuery;
     let f = load_fleet(fleet);
@@ -129,20 +103,13 @@ fn fetch_report(
     f: &Result<FleetConfig>,
     query: &skylane_telemetry::service::ReportQuery,
 ) -> Result<skylane_telemetry::FleetReport> {
+    use skylane_telemetry::service::{fleet_db, report_from_db_apart, report_from_state};
     use skylane_telemetry::store::DbSpec;
     Ok(if let Some(s) = &a.state {
-        let r = skylane_telemetry::service::load_state(s)?
-            .with_context(|| format!("{} does not exist", s.display()))?;
-        let flights = r
-            .flights
-            .iter()
-            .filter(|x| a.filter.matches(x))
-            .cloned()
-            .collect();
-        skylane_telemetry::FleetReport { flights, ..r }
+        report_from_state(s, &a.filter)?
     } else if let Some(d) = &a.db {
         let spec = DbSpec::parse(d);
-        read_db(&spec, &a.filter, a.storage)
+        report_from_db_apart(&spec, &a.filter, a.storage)
             .with_context(|| format!("reading the flight history {}", spec.describe()))?
     } else {
         let client = client_settings(zenoh, f)?;
@@ -180,13 +147,13 @@ fn fetch_report(
                 let spec = f
                     .as_ref()
                     .ok()
-                    .map(fleet_db)
+                    .map(|f| fleet_db(f.telemetry.db.as_deref(), &f.telemetry.state_dir))
                     .with_context(|| format!("no telemetry service answered at {ep}, and no fleet.toml names its database (--db)"))?;
                 eprintln!(
                     "no telemetry service answered at {ep}; reading its database {}",
                     spec.describe()
                 );
-                read_db(&spec, &a.filter, a.storage).with_context(|| {
+                report_from_db_apart(&spec, &a.filter, a.storage).with_context(|| {
                     format!(
                         "no telemetry service answered at {ep}, and its database {} does not read",
                         spec.describe()

@@ -52,6 +52,7 @@ mod answers;
 mod history;
 mod ingest;
 mod live_view;
+mod offline;
 #[cfg(test)]
 mod tests;
 use crate::defaults::INGEST_QUEUE;
@@ -92,6 +93,7 @@ use ingest::Input;
 use ingest::Receipts;
 pub use ingest::MAX_DEFERRED_RECEIPTS;
 use live_view::LiveView;
+pub use offline::{fleet_db, report_from_db_apart, report_from_state};
 use skylane_core::keys;
 use skylane_core::wire::MAX_RESEND_REQUEST_BYTES;
 use skylane_core::wire::MAX_TELEMETRY_SAMPLE_BYTES;
