@@ -169,7 +169,55 @@ fn flights_become_a_dataset_a_warm_retraining_and_a_flywheel_iteration() {
             > 10
     );
 
-    // One flywheel iteration: its figures are those of the flight logs it names.
+    // A fleet of two drones on the route, its keys, and a store whose current version is
+    // m0: the flywheel publishes its model as a canary on one of them.
+    let keys = dir.path().join("keys");
+    skylane_ok(&["keys", "init", arg(&keys)]);
+    let store = dir.path().join("store");
+    let fleet = dir.path().join("fleet.toml");
+    let d = dir.path().display();
+    std::fs::write(
+        &fleet,
+        format!(
+            "[keys]\ndir = \"{d}/keys\"\n[zenoh]\nrouter = \"tls/127.0.0.1:9\"\n\
+             certs = \"{d}/certs\"\nrouter_config = \"{d}/router.json5\"\n\
+             [registry]\nstore = \"{d}/store\"\n[telemetry]\nstate_dir = \"{d}/tel\"\n\
+             routes_dir = \"{d}\"\n\
+             [[drone]]\nid = \"fw-1\"\nroute = \"flywheel-e2e\"\n\
+             [[drone]]\nid = \"fw-2\"\nroute = \"flywheel-e2e\"\n"
+        ),
+    )
+    .expect("fleet.toml");
+    let publish = ["--fleet", arg(&fleet)];
+    skylane_ok(
+        &[
+            &["registry", "publish", "--route", "flywheel-e2e", arg(&m0)][..],
+            &publish,
+        ]
+        .concat(),
+    );
+    // A typo in the publishing settings is refused before the first flight, not after hours.
+    let refused = skylane_e2e::skylane()
+        .args(["flywheel", "--route", arg(&route_file), "--model", arg(&m0)])
+        .args([
+            "--out",
+            arg(&dir.path().join("never")),
+            "--publish-canary",
+            "1",
+        ])
+        .args(["--fleet", arg(&dir.path().join("no-such-fleet.toml"))])
+        .output()
+        .expect("run");
+    assert!(!refused.status.success());
+    let why = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        why.contains("--publish-canary") && why.contains("no-such-fleet.toml"),
+        "{why}"
+    );
+    assert!(!dir.path().join("never").exists(), "nothing flown");
+
+    // One flywheel iteration: its figures are those of the flight logs it names; its
+    // model goes out as a canary on one drone of two.
     let fw = dir.path().join("fw");
     let out = skylane_ok(&[
         "flywheel",
@@ -191,8 +239,16 @@ fn flights_become_a_dataset_a_warm_retraining_and_a_flywheel_iteration() {
         "2",
         "--out",
         arg(&fw),
+        "--publish-canary",
+        "1",
+        "--fleet",
+        arg(&fleet),
     ]);
     assert!(out.contains("iteration 1:"), "{out}");
+    assert!(
+        out.contains("canary: version 2 goes to 1 of the route's 2 drone(s)"),
+        "{out}"
+    );
     let fwr = json(&fw.join("flywheel.json"));
     let its = fwr["iterations"].as_array().expect("iterations");
     assert_eq!(its.len(), 2);
@@ -223,5 +279,18 @@ fn flights_become_a_dataset_a_warm_retraining_and_a_flywheel_iteration() {
     let (m1m, m1sha) = skylane_models::artifact::read_manifest(&model1).expect("flywheel model");
     assert_eq!(m1sha, it1["model_sha256"].as_str().expect("sha"));
     assert_eq!(m1m.route, "flywheel-e2e");
+    // The registry's version 2 is the flywheel's model, a canary beside the stable v1.
+    let listing = skylane_registry::Store::open(&store)
+        .expect("store")
+        .list()
+        .expect("list");
+    let versions = &listing.routes[0].versions;
+    assert_eq!(versions.len(), 2);
+    let v2 = &versions[1];
+    assert_eq!(v2.version, 2);
+    assert_eq!(v2.model.weights_sha256, m1m.weights_sha256);
+    assert_eq!(v2.model.dataset_sha256, m1m.dataset_sha256);
+    let c = v2.canary.as_ref().expect("a canary candidate");
+    assert_eq!((c.stable_version, c.drones.len()), (1, 1));
     assert!(it1["total_s"].as_f64().expect("time") > 0.0);
 }

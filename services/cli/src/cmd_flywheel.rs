@@ -2,6 +2,7 @@
 //! visited, retrain it (warm start), evaluate beside the oracle, repeat (crate
 //! `skylane-flywheel`; this is a thin front).
 
+use crate::cmd_registry::{check_canary_publish, run_registry, RegistryCmd, RegistryOpts};
 use anyhow::{Context, Result};
 use clap::Args;
 use skylane_core::{default_routes_dir, Route};
@@ -47,11 +48,23 @@ pub struct FlywheelArgs {
     /// Output folder: flight logs, datasets, models, flywheel.json.
     #[arg(long)]
     out: PathBuf,
+    /// After the last iteration, publish its model as the route's canary candidate on N
+    /// drones (or P% of them, rounded up) chosen from the fleet file, as `skylane registry
+    /// publish --canary` does; the registry's gate then promotes it or rolls it back on the
+    /// fleet's live flights (`skylane rollout status`). Checked before the first flight.
+    #[arg(long, value_name = "N|P%")]
+    publish_canary: Option<String>,
+    /// Where to publish (with --publish-canary).
+    #[command(flatten, next_help_heading = "Publishing (with --publish-canary)")]
+    registry: RegistryOpts,
 }
 
 /// Runs `skylane flywheel`.
 pub fn run(a: FlywheelArgs) -> Result<()> {
     let route = Route::resolve(&a.route, &default_routes_dir())?;
+    if let Some(spec) = &a.publish_canary {
+        check_canary_publish(&a.registry, spec).context("--publish-canary")?;
+    }
     let req = FlywheelRequest {
         route,
         model: a.model.clone(),
@@ -68,54 +81,36 @@ pub fn run(a: FlywheelArgs) -> Result<()> {
             ..FlywheelSettings::default()
         },
     };
-    println!(
-        "{:>4} {:>11} {:>9} {:>9} {:>12} {:>12} {:>7} {:>8}  model",
-        "iter", "completed", "MWMD m", "MCTD m", "MCTD-oracle", "MWMD-oracle", "frames", "time s"
-    );
+    println!("{}", skylane_flywheel::table::header());
     let record = skylane_flywheel::flywheel(&Store::from_env(), &req, &mut |s| match s {
-        Stage::Done(r) => {
-            let e = &r.evaluation;
-            let fmt = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.2}"));
-            println!(
-                "{:>4} {:>11} {:>9} {:>9} {:>12.2} {:>12.2} {:>7} {:>8.1}  {}",
-                r.iteration,
-                format!("{}/{}", e.model.completed, e.model.runs),
-                fmt(e.model.mwmd_all_m),
-                fmt(e.model.mctd_all_m),
-                e.mctd_to_oracle_m,
-                e.mwmd_to_oracle_m,
-                r.retraining.as_ref().map_or(0, |t| t.dataset_frames),
-                r.total_s,
-                r.model_sha256
-            );
-        }
+        Stage::Done(r) => println!("{}", r.table_row()),
         other => eprintln!("{}", other.describe()),
     })
     .with_context(|| format!("the flywheel on route {}", req.route.name))?;
-    let o = &record.oracle;
-    println!(
-        "oracle on the same starts: {}/{} completed, MCTD {}",
-        o.completed,
-        o.runs,
-        o.mctd_all_m
-            .map_or("-".to_string(), |v| format!("{v:.2} m"))
-    );
-    for r in record.iterations.iter().skip(1) {
-        println!(
-            "iteration {}: fly {:.1} s, label {:.1} s, retrain {:.1} s, evaluate {:.1} s, total {:.1} s",
-            r.iteration, r.fly_s, r.label_s, r.retrain_s, r.eval_s, r.total_s
-        );
+    for line in record.closing_lines() {
+        println!("{line}");
     }
     println!(
         "record: {}",
         a.out.join(skylane_flywheel::iterate::RECORD_FILE).display()
     );
-    if let Some(last) = record.iterations.last().filter(|r| r.iteration > 0) {
-        println!(
-            "to let the canary gate judge it on the fleet: skylane registry publish --route {} {} --canary 1",
+    let last = record.iterations.last().filter(|r| r.iteration > 0);
+    match (last, a.publish_canary) {
+        (Some(last), Some(spec)) => run_registry(RegistryCmd::Publish {
+            route: record.route.clone(),
+            model_dir: last.model.clone(),
+            expires_in: None,
+            canary: Some(spec),
+            opts: a.registry,
+        })
+        .context("publishing the flywheel's model as a canary")?,
+        (Some(last), None) => println!(
+            "to let the canary gate judge it on the fleet: skylane registry publish --route {} {} --canary 1 (or run with --publish-canary 1)",
             record.route,
             last.model.display()
-        );
+        ),
+        (None, Some(_)) => println!("--publish-canary: no iteration retrained a model, nothing published"),
+        (None, None) => {}
     }
     Ok(())
 }

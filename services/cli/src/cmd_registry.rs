@@ -95,21 +95,8 @@ pub fn run_registry(cmd: RegistryCmd) -> Result<()> {
         RegistryCmd::List { opts } => (opts, "list"),
     };
     let fleet = load_fleet(opts.fleet.as_deref());
-    let store_dir = match (&opts.store, &fleet) {
-        (Some(s), _) => s.clone(),
-        (None, Ok(f)) => f.registry.store.clone(),
-        (None, Err(e)) => bail!("no --store and no fleet config: {e:#}"),
-    };
-    let store =
-        Store::open(&store_dir).with_context(|| format!("store {}", store_dir.display()))?;
-    let key = || -> Result<_> {
-        let k = match (&opts.keys, &fleet) {
-            (Some(k), _) => k.clone(),
-            (None, Ok(f)) => f.keys.dir.clone(),
-            (None, Err(e)) => bail!("no --keys and no fleet config: {e:#}"),
-        };
-        load_signer(&k).with_context(|| format!("signing keys in {}", k.display()))
-    };
+    let store = open_store(opts, &fleet)?;
+    let key = || signer(opts, &fleet);
     let client = client_settings(&opts.zenoh, &fleet);
     let chunk = fleet
         .as_ref()
@@ -163,6 +150,46 @@ pub fn run_registry(cmd: RegistryCmd) -> Result<()> {
         unix_date(body.expires_unix_s)
     );
     announce(client);
+    Ok(())
+}
+
+/// The store `--store` names, else fleet.toml's.
+fn open_store(
+    opts: &RegistryOpts,
+    fleet: &Result<skylane_registry::fleet::FleetConfig>,
+) -> Result<Store> {
+    let dir = match (&opts.store, fleet) {
+        (Some(s), _) => s.clone(),
+        (None, Ok(f)) => f.registry.store.clone(),
+        (None, Err(e)) => bail!("no --store and no fleet config: {e:#}"),
+    };
+    Store::open(&dir).with_context(|| format!("store {}", dir.display()))
+}
+
+/// The signing key of the folder `--keys` names, else fleet.toml's.
+fn signer(
+    opts: &RegistryOpts,
+    fleet: &Result<skylane_registry::fleet::FleetConfig>,
+) -> Result<skylane_registry::Signer> {
+    let k = match (&opts.keys, fleet) {
+        (Some(k), _) => k.clone(),
+        (None, Ok(f)) => f.keys.dir.clone(),
+        (None, Err(e)) => bail!("no --keys and no fleet config: {e:#}"),
+    };
+    load_signer(&k).with_context(|| format!("signing keys in {}", k.display()))
+}
+
+/// Checks, before a long job that ends in `registry publish --canary SPEC` (the
+/// flywheel), that it will be able to: the spec parses, the fleet file loads (the canary
+/// drones come from it), the store opens and the signing key loads.
+pub(crate) fn check_canary_publish(opts: &RegistryOpts, spec: &str) -> Result<()> {
+    let _: skylane_registry::rollout::CanarySpec = spec.parse()?;
+    let fleet = load_fleet(opts.fleet.as_deref());
+    if let Err(e) = &fleet {
+        bail!("--canary chooses drones from the fleet file: {e:#}");
+    }
+    open_store(opts, &fleet)?;
+    signer(opts, &fleet)?;
     Ok(())
 }
 

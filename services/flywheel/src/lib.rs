@@ -20,6 +20,7 @@ pub mod defaults;
 pub mod flights;
 pub mod from_flights;
 pub mod iterate;
+pub mod table;
 
 pub use flights::{read_flight_frames, FlightFrames, KeptFrame};
 pub use from_flights::{dataset_from_flights, FromFlights};
