@@ -154,7 +154,7 @@ pub fn run_registry(cmd: RegistryCmd) -> Result<()> {
 }
 
 /// The store `--store` names, else fleet.toml's.
-fn open_store(
+pub(crate) fn open_store(
     opts: &RegistryOpts,
     fleet: &Result<skylane_registry::fleet::FleetConfig>,
 ) -> Result<Store> {
@@ -166,16 +166,24 @@ fn open_store(
     Store::open(&dir).with_context(|| format!("store {}", dir.display()))
 }
 
-/// The signing key of the folder `--keys` names, else fleet.toml's.
-fn signer(
+/// The key folder `--keys` names, else fleet.toml's.
+pub(crate) fn keys_dir(
     opts: &RegistryOpts,
     fleet: &Result<skylane_registry::fleet::FleetConfig>,
-) -> Result<skylane_registry::Signer> {
-    let k = match (&opts.keys, fleet) {
+) -> Result<PathBuf> {
+    Ok(match (&opts.keys, fleet) {
         (Some(k), _) => k.clone(),
         (None, Ok(f)) => f.keys.dir.clone(),
         (None, Err(e)) => bail!("no --keys and no fleet config: {e:#}"),
-    };
+    })
+}
+
+/// The signing key of [`keys_dir`].
+pub(crate) fn signer(
+    opts: &RegistryOpts,
+    fleet: &Result<skylane_registry::fleet::FleetConfig>,
+) -> Result<skylane_registry::Signer> {
+    let k = keys_dir(opts, fleet)?;
     load_signer(&k).with_context(|| format!("signing keys in {}", k.display()))
 }
 

@@ -18,7 +18,7 @@ use skylane_core::rollout::{
     DecisionKind, Gate, GateCandidate, GateFigures, RolloutState, VersionFigures,
 };
 use skylane_registry::rollout;
-use skylane_registry::signing::{load_signer, load_verifying_key};
+use skylane_registry::signing::load_verifying_key;
 use skylane_registry::verify::Verifier;
 use skylane_registry::Store;
 use skylane_zenoh::wait_for_peers;
@@ -69,12 +69,7 @@ fn open_store(
     opts: &RegistryOpts,
 ) -> Result<(Store, Result<skylane_registry::fleet::FleetConfig>)> {
     let fleet = load_fleet(opts.fleet.as_deref());
-    let dir = match (&opts.store, &fleet) {
-        (Some(s), _) => s.clone(),
-        (None, Ok(f)) => f.registry.store.clone(),
-        (None, Err(e)) => bail!("no --store and no fleet config: {e:#}"),
-    };
-    let store = Store::open(&dir).with_context(|| format!("store {}", dir.display()))?;
+    let store = crate::cmd_registry::open_store(opts, &fleet)?;
     Ok((store, fleet))
 }
 
@@ -107,11 +102,7 @@ fn verifier(
     opts: &RegistryOpts,
     fleet: &Result<skylane_registry::fleet::FleetConfig>,
 ) -> Result<Verifier> {
-    let keys = match (&opts.keys, fleet) {
-        (Some(k), _) => k.clone(),
-        (None, Ok(f)) => f.keys.dir.clone(),
-        (None, Err(e)) => bail!("no --keys and no fleet config: {e:#}"),
-    };
+    let keys = crate::cmd_registry::keys_dir(opts, fleet)?;
     let root = load_verifying_key(&keys)
         .with_context(|| format!("the fleet's root key in {}", keys.display()))?;
     Ok(Verifier::new(root, None))
@@ -239,13 +230,7 @@ fn status(only: Option<String>, json: bool, opts: &RegistryOpts) -> Result<()> {
 fn decide(a: &DecideArgs, kind: DecisionKind) -> Result<()> {
     let (route, version, reason, opts) = (&a.route, a.version, &a.reason, &a.opts);
     let (store, fleet) = open_store(opts)?;
-    let keys = match (&opts.keys, &fleet) {
-        (Some(k), _) => k.clone(),
-        (None, Ok(f)) => f.keys.dir.clone(),
-        (None, Err(e)) => bail!("no --keys and no fleet config: {e:#}"),
-    };
-    let signer =
-        load_signer(&keys).with_context(|| format!("signing keys in {}", keys.display()))?;
+    let signer = crate::cmd_registry::signer(opts, &fleet)?;
     let d = rollout::decide_by_operator(&store, &signer, route, version, kind, reason)?;
     println!("{}", skylane_telemetry::report::decision_line(&d));
     if let Ok(c) = client_settings(&opts.zenoh, &fleet) {
