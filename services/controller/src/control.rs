@@ -183,8 +183,8 @@ pub struct FlightSummary {
     pub camera_fault_steps: u64,
     /// The command latency of each answered frame, in the order the answers came:
     /// microseconds from the frame complete in its loan, about to be sent (the last offer
-    /// of an unheard frame) to its command received by the controller (first answer per frame; an
-    /// undecodable one is not an answer; see [`LATENCY_FRAMES_KEPT`]).
+    /// of an unheard frame) to its command received by the controller (first answer per
+    /// frame; an undecodable one is not an answer; see [`LATENCY_FRAMES_KEPT`]).
     pub command_latency_us: Vec<f64>,
 }
 

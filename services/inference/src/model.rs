@@ -48,7 +48,8 @@ pub trait FrameModel: Send {
 /// Where one [`FrameModel::infer`] spent its time, microseconds.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct InferSplit {
-    /// The frame into the backbone's f32 input (a resize too, for another size).
+    /// The frame into the backbone's f32 input (for a frame of another size, its copy into
+    /// an image; the resize is then counted with the backbone).
     pub convert_us: u64,
     /// The backbone's graph.
     pub backbone_us: u64,
