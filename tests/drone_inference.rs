@@ -304,7 +304,11 @@ fn skylane_drone_restarts_a_killed_inference_and_the_flight_completes() {
     let id = unique_id("restart");
     let log = d.join("flight.mcap");
     let err = d.join("drone.log");
-    let drone = skylane_drone(f, &id, &log, &err);
+    // Lock-step: whether the flight completes must not depend on the machine's load (on the
+    // real-time clock a busy CPU answers late, and the fixture's small model then drifts:
+    // once in ten rounds beside `stress-ng --cpu 2`). The kill, the failsafe and the restart
+    // are the same on either clock.
+    let drone = skylane_drone(f, &id, &log, &err, "lock-step");
     // Once it flies on its model: SIGKILL the inference (its pid from the drone's line).
     wait_for_line(&err, "inference serving", Duration::from_secs(120));
     std::thread::sleep(Duration::from_secs(2));
@@ -325,7 +329,7 @@ fn skylane_drone_restarts_a_killed_inference_and_the_flight_completes() {
     // Flying, failsafe while the new process loads, flying again to the end.
     let flight = skylane_flight::read_flight_log(&log).expect("flight log");
     let states: Vec<FlightState> = flight.telemetry.iter().map(|t| t.state).collect();
-    // (On the real-time clock the first frames may go unanswered while the model loads.)
+    // (The first frames may go unanswered while the model loads.)
     let flying = states
         .iter()
         .position(|s| *s == FlightState::Flying)
@@ -345,9 +349,10 @@ fn skylane_drone_restarts_a_killed_inference_and_the_flight_completes() {
     );
 }
 
-/// `skylane drone` on the fixture's route and model, real-time, no telemetry, its stderr in
-/// `err` (at info, so it names its processes' pids).
-fn skylane_drone(f: &Fixture, id: &str, log: &Path, err: &Path) -> Child {
+/// `skylane drone` on the fixture's route and model on `clock` (`real-time` or
+/// `lock-step`), no telemetry, its stderr in `err` (at info, so it names its processes'
+/// pids).
+fn skylane_drone(f: &Fixture, id: &str, log: &Path, err: &Path, clock: &str) -> Child {
     skylane()
         .args(["drone", "--id", id, "--route"])
         .arg(&f.route)
@@ -355,7 +360,7 @@ fn skylane_drone(f: &Fixture, id: &str, log: &Path, err: &Path) -> Child {
         .arg(&f.model)
         .args([
             "--clock",
-            "real-time",
+            clock,
             "--no-telemetry",
             "--command-timeout-ms",
             "500",
@@ -413,7 +418,7 @@ fn a_drone_killed_with_sigkill_takes_its_inference_and_controller_with_it() {
     let d = test_dir("drone-sigkill");
     let id = unique_id("sigkill");
     let err = d.join("drone.log");
-    let mut drone = skylane_drone(f, &id, &d.join("flight.mcap"), &err);
+    let mut drone = skylane_drone(f, &id, &d.join("flight.mcap"), &err, "real-time");
     wait_for_line(&err, "inference serving", Duration::from_secs(120));
     let inf = named_pid(&err, "inference pid ");
     let ctl = named_pid(&err, "controller pid ");
