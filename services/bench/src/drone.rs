@@ -3,7 +3,7 @@
 //! end-to-end step rate of a model against its backbone alone, and the command latency
 //! over MAVLink.
 
-use crate::step_profile::{answer_delta, RoundTimes, StepProfile, TimedCamera};
+use crate::step_profile::{RoundTimes, StepProfile, TimedCamera};
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -541,7 +541,7 @@ fn lock_step_rounds(
             flight_s,
             render_s: timed_cam.capture_s,
             latency_us: s.command_latency_us.clone(),
-            answer: answer_delta(&after.time, &before.time),
+            answer: after.time.since(&before.time),
             answered: after.answered - before.answered,
         });
         out.push((bb, flight_s / s.flight.steps.max(1) as f64));

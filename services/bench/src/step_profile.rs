@@ -84,24 +84,8 @@ impl RoundTimes {
         self.render_s += other.render_s;
         self.latency_us.extend_from_slice(&other.latency_us);
         self.answered += other.answered;
-        let (a, b) = (&mut self.answer, &other.answer);
-        a.answer_us += b.answer_us;
-        a.split_frames += b.split_frames;
-        a.split.convert_us += b.split.convert_us;
-        a.split.backbone_us += b.split.backbone_us;
-        a.split.head_us += b.split.head_us;
+        self.answer += other.answer;
     }
-}
-
-/// The difference of two snapshots of the service's counters: what a round added.
-pub(crate) fn answer_delta(after: &AnswerTime, before: &AnswerTime) -> AnswerTime {
-    let mut d = *after;
-    d.answer_us -= before.answer_us;
-    d.split_frames -= before.split_frames;
-    d.split.convert_us -= before.split.convert_us;
-    d.split.backbone_us -= before.split.backbone_us;
-    d.split.head_us -= before.split.head_us;
-    d
 }
 
 /// The mean step, split: milliseconds per step.
@@ -273,7 +257,7 @@ mod tests {
             },
             split_frames: 3,
         };
-        let d = answer_delta(&after, &before);
+        let d = after.since(&before);
         assert_eq!(
             (d.answer_us, d.split_frames, d.split.backbone_us),
             (20, 2, 14)

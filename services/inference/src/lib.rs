@@ -219,13 +219,35 @@ pub struct AnswerTime {
 
 impl AnswerTime {
     fn add(&mut self, answer_us: u64, split: Option<InferSplit>) {
-        self.answer_us += answer_us;
-        if let Some(s) = split {
-            self.split.convert_us += s.convert_us;
-            self.split.backbone_us += s.backbone_us;
-            self.split.head_us += s.head_us;
-            self.split_frames += 1;
+        *self += AnswerTime {
+            answer_us,
+            split: split.unwrap_or_default(),
+            split_frames: u64::from(split.is_some()),
+        };
+    }
+
+    /// What these sums added since `earlier` (a snapshot of the same counters).
+    pub fn since(&self, earlier: &AnswerTime) -> AnswerTime {
+        let d = |a: u64, b: u64| a.saturating_sub(b);
+        AnswerTime {
+            answer_us: d(self.answer_us, earlier.answer_us),
+            split: InferSplit {
+                convert_us: d(self.split.convert_us, earlier.split.convert_us),
+                backbone_us: d(self.split.backbone_us, earlier.split.backbone_us),
+                head_us: d(self.split.head_us, earlier.split.head_us),
+            },
+            split_frames: d(self.split_frames, earlier.split_frames),
         }
+    }
+}
+
+impl std::ops::AddAssign for AnswerTime {
+    fn add_assign(&mut self, o: AnswerTime) {
+        self.answer_us += o.answer_us;
+        self.split.convert_us += o.split.convert_us;
+        self.split.backbone_us += o.split.backbone_us;
+        self.split.head_us += o.split.head_us;
+        self.split_frames += o.split_frames;
     }
 }
 
