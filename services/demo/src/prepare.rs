@@ -317,12 +317,9 @@ pub fn turn_flywheel(t: &Trained, progress: &dyn Progress) -> Result<PathBuf> {
         progress.note(&format!("  flywheel: {}", stage.describe()))
     })
     .context("one turn of the flywheel on the demo route")?;
-    let o = &record.oracle;
     progress.note(&format!(
-        "  flywheel: the oracle on the same starts {}/{} completed, MCTD {}; record {}",
-        o.completed,
-        o.runs,
-        o.mctd_all_m.map_or("-".into(), |m| format!("{m:.2} m")),
+        "  flywheel: the oracle {}; record {}",
+        record.oracle_words(),
         req.out
             .join(skylane_flywheel::iterate::RECORD_FILE)
             .display()

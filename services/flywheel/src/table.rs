@@ -36,17 +36,22 @@ impl IterationRecord {
 }
 
 impl FlywheelRecord {
-    /// The lines after the table: the oracle on the same starts, each retraining
-    /// iteration's time by stage.
-    pub fn closing_lines(&self) -> Vec<String> {
+    /// The oracle's figures: `on the same starts: C/N completed, MCTD M m`.
+    pub fn oracle_words(&self) -> String {
         let o = &self.oracle;
-        let mut out = vec![format!(
-            "oracle on the same starts: {}/{} completed, MCTD {}",
+        format!(
+            "on the same starts: {}/{} completed, MCTD {}",
             o.completed,
             o.runs,
             o.mctd_all_m
                 .map_or("-".to_string(), |v| format!("{v:.2} m"))
-        )];
+        )
+    }
+
+    /// The lines after the table: the oracle on the same starts, each retraining
+    /// iteration's time by stage.
+    pub fn closing_lines(&self) -> Vec<String> {
+        let mut out = vec![format!("oracle {}", self.oracle_words())];
         out.extend(self.iterations.iter().skip(1).map(|r| {
             format!(
                 "iteration {}: fly {:.1} s, label {:.1} s, retrain {:.1} s, evaluate {:.1} s, total {:.1} s",
